@@ -1,0 +1,297 @@
+"""The ``parrender`` command line: ``info``, ``render`` (and the commands added by later modules).
+
+Every expected failure (bad PLY, bad config, no EGL, a worker dying) prints one line
+``parrender: error: ...`` and exits 2; Ctrl-C exits 130. Set ``PARRENDER_DEBUG=1`` for tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+MODEL_HELP = (
+    "PLY file, or 'synth:NAME[:TRIANGLES][:key=value...]' (sphere, torus_knot, blob, terrain); "
+    "default: the built-in ~500k-triangle model"
+)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """Parse ``WIDTHxHEIGHT``."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if not (1 <= w <= 16384 and 1 <= h <= 16384):
+        raise argparse.ArgumentTypeError(f"width and height must be in [1, 16384], got {text!r}")
+    return w, h
+
+
+def parse_view(text: str) -> tuple[float, float, float]:
+    """Parse ``azimuth,elevation,distance`` (degrees, degrees, model radii)."""
+    try:
+        a, e, d = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AZIMUTH,ELEVATION,DISTANCE, got {text!r}") from None
+    if d <= 0:
+        raise argparse.ArgumentTypeError(f"distance must be positive, got {d}")
+    return a, e, d
+
+
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """The model argument and the kd-tree build options shared by every command that takes a model."""
+    parser.add_argument("model", nargs="?", default=None, help=MODEL_HELP)
+    parser.add_argument("--leaf-triangles", type=int, default=None, help="kd-tree leaf cap (default 21845)")
+    parser.add_argument("--axis-rule", choices=("longest", "rotate"), default=None,
+                        help="kd-tree split axis: longest box side (default) or rotating x, y, z")
+    parser.add_argument("--no-cache", action="store_true", help="build the tree without reading or writing the cache")
+
+
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    """Shading and framebuffer options shared by render, bench and compare."""
+    parser.add_argument("--shading", choices=("flat", "gouraud", "phong"), default=None)
+    parser.add_argument("--depth-format", choices=("depth24", "depth32f"), default=None)
+    parser.add_argument("--backface-cull", action=argparse.BooleanOptionalAction, default=None,
+                        help="cull back faces (default off: scans are open surfaces)")
+    parser.add_argument("--draw-mode", choices=("indirect", "base_vertex"), default=None)
+
+
+def build_params(args):
+    """BuildParams from the command line."""
+    from parrender.mesh.tree import BuildParams
+
+    kwargs = {}
+    if args.leaf_triangles is not None:
+        kwargs["max_leaf_triangles"] = args.leaf_triangles
+    if args.axis_rule is not None:
+        kwargs["axis_rule"] = args.axis_rule
+    return BuildParams(**kwargs)
+
+
+def load_model_from_args(args):
+    """Load (or build and cache) the model the arguments name."""
+    from parrender.mesh.model import load_model
+
+    return load_model(args.model, build_params(args), cache=not args.no_cache)
+
+
+def render_settings_from_args(args, **extra):
+    """RenderSettings with the command-line choices applied."""
+    import dataclasses
+
+    from parrender.render.renderer import RenderSettings
+
+    chosen = {
+        "shading": args.shading, "depth_format": args.depth_format,
+        "backface_cull": args.backface_cull, "draw_mode": args.draw_mode,
+    }  # fmt: skip
+    chosen.update(extra)
+    return dataclasses.replace(RenderSettings(), **{k: v for k, v in chosen.items() if v is not None})
+
+
+# -- info ----------------------------------------------------------------------------------------
+def cmd_info(args) -> int:
+    """Print counts, bounds, normalization, tree shape and timings of a model."""
+    import numpy as np
+
+    model = load_model_from_args(args)
+    tree = model.tree
+    tris = tree.leaf_index_count // 3
+    verts = tree.leaf_vertex_count
+    lo = tree.normalization.to_world(np.asarray(tree.node_lo[0], dtype=np.float64))
+    hi = tree.normalization.to_world(np.asarray(tree.node_hi[0], dtype=np.float64))
+    info = {
+        "model": model.name,
+        "source": model.source,
+        "source_vertices": model.source_vertices,
+        "source_triangles": model.source_triangles,
+        "tree_vertices": tree.vertex_count,
+        "tree_triangles": tree.triangle_count,
+        "has_colors": tree.has_colors,
+        "world_bounds": [lo.tolist(), hi.tolist()],
+        "normalization": {"center": list(tree.normalization.center), "scale": tree.normalization.scale},
+        "tree": {
+            "nodes": tree.node_count,
+            "leaves": tree.leaf_count,
+            "depth": tree.depth(),
+            "axis_rule": tree.params.axis_rule,
+            "max_leaf_triangles": tree.params.max_leaf_triangles,
+            "leaf_triangles": _stats(tris),
+            "leaf_vertices": _stats(verts),
+            "vertex_duplication": tree.vertex_count / max(model.source_vertices, 1),
+        },
+        "timings_s": model.timings,
+        "cache": {"path": str(model.cache_path) if model.cache_path else None, "hit": model.cache_hit,
+                  "verified": model.verified},
+        "content_hash": model.content_hash,
+        "comments": model.comments,
+    }
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    t = info["tree"]
+    print(f"model        {info['model']}  ({info['source']})")
+    print(f"source       {model.source_vertices:,} vertices, {model.source_triangles:,} triangles"
+          f"{', colors' if tree.has_colors else ''}")
+    print(f"tree         {tree.vertex_count:,} vertices ({t['vertex_duplication']:.3f}x, duplicated at leaf borders), "
+          f"{tree.triangle_count:,} triangles")
+    print(f"bounds       min {_fmt3(lo)}  max {_fmt3(hi)}")
+    print(f"normalized   center {_fmt3(tree.normalization.center)}  scale {tree.normalization.scale:.9g}")
+    print(f"kd-tree      {t['nodes']} nodes, {t['leaves']} leaves, depth {t['depth']}, axis {t['axis_rule']}, "
+          f"leaf cap {t['max_leaf_triangles']:,} triangles")
+    for label, key in (("leaf tris", "leaf_triangles"), ("leaf verts", "leaf_vertices")):
+        s = t[key]
+        print(f"{label:<12} min {s['min']:,}  median {s['median']:,.0f}  mean {s['mean']:,.1f}  max {s['max']:,}")
+    times = "  ".join(f"{k.removesuffix('_s')} {v * 1000:.1f} ms" for k, v in model.timings.items())
+    print(f"timings      {times}")
+    hit = "hit" if model.cache_hit else "built"
+    print(f"cache        {model.cache_path or 'disabled'} ({hit}{', verified ' + model.verified if model.verified else ''})")
+    for comment in model.comments[:5]:
+        print(f"comment      {comment}")
+    return 0
+
+
+def _stats(values) -> dict:
+    import numpy as np
+
+    values = np.asarray(values)
+    if values.size == 0:
+        return {"min": 0, "median": 0, "mean": 0.0, "max": 0}
+    return {"min": int(values.min()), "median": float(np.median(values)), "mean": float(values.mean()),
+            "max": int(values.max())}
+
+
+def _fmt3(v) -> str:
+    return "(" + ", ".join(f"{float(x):.6g}" for x in v) + ")"
+
+
+# -- render --------------------------------------------------------------------------------------
+def camera_from_args(args):
+    """The camera of ``--view`` or ``--camera-path``/``--frame`` (default: the first spin frame)."""
+    from parrender.render.camera import Camera, load_camera_path, spin_camera
+
+    if args.camera_path is not None:
+        return load_camera_path(args.camera_path).camera_at(args.frame)
+    if args.view is not None:
+        azimuth, elevation, distance = args.view
+        return Camera.orbit(azimuth, elevation, distance)
+    return spin_camera(args.frame)
+
+
+def cmd_render(args) -> int:
+    """Render one frame to a PNG, in-process or (with -c) through the engine."""
+    import numpy as np
+
+    from parrender.render.single import render_frame, write_png
+
+    model = load_model_from_args(args)
+    camera = camera_from_args(args)
+    settings = render_settings_from_args(args)
+    if args.config is None:
+        if args.demo_colors:
+            settings = render_settings_from_args(args, color_mode="demo")
+        frame = render_frame(model.tree, camera, size=args.size, settings=settings)
+        write_png(args.output, frame.color)
+        if args.depth is not None:
+            np.save(args.depth, frame.depth)
+        print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
+        return 0
+    from parrender.config import resolve_config
+    from parrender.parallel.engine import Engine
+
+    if args.depth is not None:
+        raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
+    config = resolve_config(args.config)
+    with Engine(config, model, size=args.size, settings=settings, demo_colors=args.demo_colors) as engine:
+        image = engine.render(camera)
+        timings = engine.last_timings
+    write_png(args.output, image)
+    print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
+          f"{engine.plan.worker_count} workers, frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
+    return 0
+
+
+def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
+    """Camera selection shared by render, bench and compare."""
+    parser.add_argument("--view", type=parse_view, default=None, metavar="AZ,EL,DIST",
+                        help="orbit camera: azimuth and elevation in degrees, distance in model radii")
+    parser.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
+    parser.add_argument("--frame", type=int, default=0, help="frame of the camera path or spin (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(prog="parrender", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    info = sub.add_parser("info", help="model, kd-tree and cache statistics",
+                          description="Load (or build and cache) a model and print its statistics.")
+    add_model_arguments(info)
+    info.add_argument("--json", action="store_true", help="print JSON instead of text")
+    info.set_defaults(func=cmd_info)
+
+    render = sub.add_parser("render", help="render one frame to a PNG",
+                            description="Render one frame, in-process, or through the engine with -c CONFIG.")
+    add_model_arguments(render)
+    render.add_argument("-o", "--output", type=Path, default=Path("frame.png"), help="PNG to write")
+    render.add_argument("-c", "--config", default=None, help="decomposition config (file or shipped name, e.g. db-2)")
+    render.add_argument("--size", type=parse_size, default=(1280, 720), help="WIDTHxHEIGHT (default 1280x720)")
+    render.add_argument("--depth", type=Path, default=None, help="also write the depth buffer as .npy (no -c)")
+    render.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
+    add_camera_arguments(render)
+    add_render_arguments(render)
+    render.set_defaults(func=cmd_render)
+
+    for register in _extra_commands():
+        register(sub)
+    return parser
+
+
+def _extra_commands():
+    """Subcommands defined next to the code they drive (bench, compare, ...), where present."""
+    registrations = []
+    for module_name in ("parrender.bench", "parrender.report"):
+        try:
+            module = __import__(module_name, fromlist=["register_cli"])
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue
+        registrations.append(module.register_cli)
+    return registrations
+
+
+def expected_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions that mean bad input or environment, reported in one line."""
+    from parrender.config import ConfigError
+    from parrender.mesh.cache import CacheError
+    from parrender.mesh.ply import PlyError
+    from parrender.parallel.engine import EngineError
+    from parrender.render.camera import CameraPathError
+    from parrender.render.context import ContextError
+
+    return (PlyError, ConfigError, CacheError, EngineError, CameraPathError, ContextError, FileNotFoundError,
+            PermissionError, IsADirectoryError, ValueError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``parrender`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("parrender: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - filtered just below
+        if os.environ.get("PARRENDER_DEBUG") or not isinstance(exc, expected_errors()):
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"parrender: error: {message}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,422 @@
+"""Decomposition configs: TOML files loaded into validated, frozen dataclasses.
+
+A config says *who renders what* (the compound tree, after Equalizer) and a few engine settings;
+*how* a task is rendered lives in ``render.renderer.RenderSettings``. Example::
+
+    name = "db-2"
+    [output]
+    size = [1280, 720]
+    [engine]
+    compositing = "direct-send"
+    [compound]
+    mode = "db"
+    workers = 2
+
+A compound has a ``mode`` (``2d``, ``db`` or ``eye``) and either ``workers = N`` (an even split
+over N worker tasks) or a ``[[...children]]`` array whose entries are worker tasks (no ``mode``)
+or nested compounds. Children of a ``2d`` compound may give ``viewport = [x, y, w, h]`` as
+fractions of the parent's rectangle (y from the top); children of a ``db`` compound may give
+``range = [start, end]`` within the parent's range; children of an ``eye`` compound give
+``eye = "left" | "right"``. Explicit values must be given for all children or for none.
+
+Every error is a ``ConfigError`` naming the file and the key path.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MODES = ("2d", "db", "eye")
+COMPOSITING = ("serial", "direct-send")
+EYE_LAYOUTS = ("side-by-side", "anaglyph")
+FAILURE_POLICIES = ("fail",)
+SHADINGS = ("flat", "gouraud", "phong")
+DEPTH_FORMATS = ("depth24", "depth32f")
+DRAW_MODES = ("indirect", "base_vertex")
+
+MEMORY_PER_WORKER_BYTES = 160 * 2**20
+"""Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
+
+HARD_MAX_WORKERS = 64
+
+
+class ConfigError(ValueError):
+    """A config file is malformed; the message names the file and the key path."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A leaf of the compound tree: one worker process."""
+
+    viewport: tuple[float, float, float, float] | None = None  # fractions of the parent rectangle
+    range: tuple[float, float] | None = None  # within the parent's DB range
+    eye: str | None = None
+    device: int | None = None
+
+
+@dataclass(frozen=True)
+class CompoundSpec:
+    """An inner node of the compound tree."""
+
+    mode: str
+    children: tuple[CompoundSpec | TaskSpec, ...]
+    viewport: tuple[float, float, float, float] | None = None
+    range: tuple[float, float] | None = None
+    eye: str | None = None
+    grid: tuple[int, int] | None = None  # 2d even split: (columns, rows)
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """How the engine runs its workers."""
+
+    compositing: str = "direct-send"
+    frame_timeout_s: float = 30.0
+    startup_timeout_s: float = 120.0
+    on_worker_failure: str = "fail"
+    lp_num_threads: int | None = None  # None: derived from the cores and the worker count
+
+
+@dataclass(frozen=True)
+class RenderOverrides:
+    """Render settings a config may pin; None leaves the renderer's default (or the CLI's choice)."""
+
+    shading: str | None = None
+    depth_format: str | None = None
+    backface_cull: bool | None = None
+    draw_mode: str | None = None
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated decomposition config."""
+
+    name: str
+    compound: CompoundSpec | TaskSpec
+    size: tuple[int, int] | None = None
+    eye_layout: str = "side-by-side"
+    eye_base: float = 0.05
+    engine: EngineSettings = field(default_factory=EngineSettings)
+    render: RenderOverrides = field(default_factory=RenderOverrides)
+    source: str = "<memory>"
+
+    def worker_count(self) -> int:
+        """Number of worker processes the compound tree needs."""
+        return _count_tasks(self.compound)
+
+
+def _count_tasks(node: CompoundSpec | TaskSpec) -> int:
+    if isinstance(node, TaskSpec):
+        return 1
+    return sum(_count_tasks(child) for child in node.children)
+
+
+def max_workers() -> int:
+    """How many workers this machine can start: bounded by available memory and a hard cap."""
+    try:
+        pages = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        pages = 8 * 2**30
+    return max(1, min(HARD_MAX_WORKERS, int(pages // MEMORY_PER_WORKER_BYTES)))
+
+
+class _Reader:
+    """Walks a parsed TOML table, checking keys and types, and names the key path on errors."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, path: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {path}: {message}" if path else f"{self.source}: {message}")
+
+    def table(self, value: Any, path: str, allowed: set[str]) -> dict:
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected a table, got {type(value).__name__}")
+        unknown = sorted(set(value) - allowed)
+        if unknown:
+            raise self.fail(_join(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        return value
+
+    def choice(self, table: dict, key: str, path: str, choices: tuple[str, ...], default: str | None) -> str | None:
+        if key not in table:
+            return default
+        value = table[key]
+        if not isinstance(value, str) or value not in choices:
+            raise self.fail(_join(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+        return value
+
+    def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
+        if key not in table:
+            return default
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.fail(_join(path, key), f"must be a finite number, got {value!r}")
+        if not lo <= value <= hi:
+            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value!r}")
+        return float(value)
+
+    def integer(self, table: dict, key: str, path: str, default: int | None, lo: int, hi: int) -> int | None:
+        if key not in table:
+            return default
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(_join(path, key), f"must be an integer, got {value!r}")
+        if not lo <= value <= hi:
+            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value}")
+        return value
+
+    def boolean(self, table: dict, key: str, path: str) -> bool | None:
+        if key not in table:
+            return None
+        value = table[key]
+        if not isinstance(value, bool):
+            raise self.fail(_join(path, key), f"must be true or false, got {value!r}")
+        return value
+
+    def numbers(self, table: dict, key: str, path: str, count: int, lo: float, hi: float) -> tuple[float, ...] | None:
+        if key not in table:
+            return None
+        value = table[key]
+        where = _join(path, key)
+        if not isinstance(value, list) or len(value) != count:
+            raise self.fail(where, f"must be a list of {count} numbers, got {value!r}")
+        out = []
+        for item in value:
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+                raise self.fail(where, f"must hold finite numbers, got {item!r}")
+            if not lo <= item <= hi:
+                raise self.fail(where, f"values must be in [{lo}, {hi}], got {item!r}")
+            out.append(float(item))
+        return tuple(out)
+
+
+def _join(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else key
+
+
+_NODE_KEYS = {"mode", "workers", "children", "viewport", "range", "eye", "device", "grid"}
+
+
+def _read_node(reader: _Reader, value: Any, path: str, parent_mode: str | None) -> CompoundSpec | TaskSpec:
+    table = reader.table(value, path, _NODE_KEYS)
+    viewport = reader.numbers(table, "viewport", path, 4, 0.0, 1.0)
+    if viewport is not None:
+        if parent_mode != "2d":
+            raise reader.fail(_join(path, "viewport"), "only children of a '2d' compound take a viewport")
+        x, y, w, h = viewport
+        if w <= 0 or h <= 0 or x + w > 1.0 + 1e-9 or y + h > 1.0 + 1e-9:
+            raise reader.fail(_join(path, "viewport"), f"[x, y, w, h] must lie inside [0, 1] with w, h > 0, got {list(viewport)}")
+    db_range = reader.numbers(table, "range", path, 2, 0.0, 1.0)
+    if db_range is not None:
+        if parent_mode != "db":
+            raise reader.fail(_join(path, "range"), "only children of a 'db' compound take a range")
+        if not db_range[0] < db_range[1]:
+            raise reader.fail(_join(path, "range"), f"start must be below end, got {list(db_range)}")
+    eye = reader.choice(table, "eye", path, ("left", "right"), None)
+    if eye is not None and parent_mode != "eye":
+        raise reader.fail(_join(path, "eye"), "only children of an 'eye' compound take an eye")
+    mode = reader.choice(table, "mode", path, MODES, None)
+    if mode is None:
+        for key in ("workers", "children", "grid"):
+            if key in table:
+                raise reader.fail(_join(path, key), "a worker task (no 'mode') cannot have this key")
+        device = reader.integer(table, "device", path, None, 0, 1024)
+        return TaskSpec(viewport=viewport, range=db_range, eye=eye, device=device)
+    if "device" in table:
+        raise reader.fail(_join(path, "device"), "only worker tasks take a device")
+    grid = None
+    if "grid" in table:
+        if mode != "2d":
+            raise reader.fail(_join(path, "grid"), "only '2d' compounds take a grid")
+        raw = table["grid"]
+        if not (isinstance(raw, list) and len(raw) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in raw)):
+            raise reader.fail(_join(path, "grid"), f"must be [columns, rows] of positive integers, got {raw!r}")
+        grid = (raw[0], raw[1])
+    if "workers" in table and "children" in table:
+        raise reader.fail(path, "give either 'workers' or 'children', not both")
+    if "workers" in table:
+        count = reader.integer(table, "workers", path, None, 1, HARD_MAX_WORKERS)
+        if mode == "eye" and count != 2:
+            raise reader.fail(_join(path, "workers"), "an 'eye' compound has exactly 2 workers (left, right)")
+        if grid is not None and grid[0] * grid[1] != count:
+            raise reader.fail(_join(path, "grid"), f"{grid[0]} x {grid[1]} tiles do not match workers = {count}")
+        eyes = ("left", "right") if mode == "eye" else (None,) * count
+        children: tuple = tuple(TaskSpec(eye=e) for e in eyes)
+    elif "children" in table:
+        raw_children = table["children"]
+        if not isinstance(raw_children, list) or not raw_children:
+            raise reader.fail(_join(path, "children"), "must be a non-empty array of tables")
+        children = tuple(
+            _read_node(reader, child, _join(_join(path, "children"), i), mode) for i, child in enumerate(raw_children)
+        )
+        if grid is not None and grid[0] * grid[1] != len(children):
+            raise reader.fail(_join(path, "grid"), f"{grid[0]} x {grid[1]} tiles do not match {len(children)} children")
+    else:
+        raise reader.fail(path, "a compound needs 'workers' or 'children'")
+    node = CompoundSpec(mode=mode, children=children, viewport=viewport, range=db_range, eye=eye, grid=grid)
+    _check_children(reader, node, path)
+    return node
+
+
+def _check_children(reader: _Reader, node: CompoundSpec, path: str) -> None:
+    """Explicit viewports must tile the parent and ranges must partition it; eyes appear once each."""
+    key = {"2d": "viewport", "db": "range", "eye": "eye"}[node.mode]
+    given = [getattr(child, key) is not None for child in node.children]
+    if node.mode == "eye":
+        if len(node.children) != 2 or not all(given):
+            raise reader.fail(path, "an 'eye' compound needs 2 children with eye = 'left' and eye = 'right'")
+        if {c.eye for c in node.children} != {"left", "right"}:
+            raise reader.fail(path, "an 'eye' compound needs one 'left' and one 'right' child")
+        return
+    if any(given) and not all(given):
+        missing = given.index(False)
+        raise reader.fail(_join(_join(path, "children"), missing), f"'{key}' is given for some siblings but not this one")
+    if not any(given):
+        return
+    if node.mode == "db":
+        ranges = sorted(child.range for child in node.children)
+        if abs(ranges[0][0]) > 1e-12 or abs(ranges[-1][1] - 1.0) > 1e-12:
+            raise reader.fail(_join(path, "children"), f"ranges must cover [0, 1], they cover [{ranges[0][0]}, {ranges[-1][1]}]")
+        for (_, end), (start, _) in zip(ranges, ranges[1:]):
+            if abs(end - start) > 1e-12:
+                kind = "overlap" if start < end else "leave a gap"
+                raise reader.fail(_join(path, "children"), f"ranges {kind} at {min(start, end)}..{max(start, end)}")
+        return
+    rects = [child.viewport for child in node.children]
+    _check_tiling(reader, _join(path, "children"), rects)
+
+
+def _check_tiling(reader: _Reader, path: str, rects: list[tuple[float, float, float, float]]) -> None:
+    """Viewports (fractions) must cover the unit square exactly once: area sums to 1, no pair overlaps."""
+    eps = 1e-9
+    for i, (xa, ya, wa, ha) in enumerate(rects):
+        for j in range(i + 1, len(rects)):
+            xb, yb, wb, hb = rects[j]
+            overlap_w = min(xa + wa, xb + wb) - max(xa, xb)
+            overlap_h = min(ya + ha, yb + hb) - max(ya, yb)
+            if overlap_w > eps and overlap_h > eps:
+                raise reader.fail(path, f"viewports {i} and {j} overlap")
+    area = sum(w * h for _, _, w, h in rects)
+    if abs(area - 1.0) > 1e-6:
+        raise reader.fail(path, f"viewports cover {area:.6g} of the parent, not all of it")
+
+
+_TOP_KEYS = {"name", "description", "output", "engine", "render", "compound"}
+
+
+def parse_config(data: dict, source: str = "<memory>") -> Config:
+    """Validate an already-parsed TOML document into a ``Config``."""
+    reader = _Reader(source)
+    top = reader.table(data, "", _TOP_KEYS)
+    name = top.get("name", Path(source).stem if source != "<memory>" else "config")
+    if not isinstance(name, str) or not name:
+        raise reader.fail("name", "must be a non-empty string")
+    if "description" in top and not isinstance(top["description"], str):
+        raise reader.fail("description", "must be a string")
+
+    output = reader.table(top.get("output", {}), "output", {"size", "eye_layout", "eye_base"})
+    size = None
+    if "size" in output:
+        raw = output["size"]
+        if not (isinstance(raw, list) and len(raw) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in raw)):
+            raise reader.fail("output.size", f"must be [width, height] integers, got {raw!r}")
+        if not (1 <= raw[0] <= 16384 and 1 <= raw[1] <= 16384):
+            raise reader.fail("output.size", f"width and height must be in [1, 16384], got {raw!r}")
+        size = (raw[0], raw[1])
+    eye_layout = reader.choice(output, "eye_layout", "output", EYE_LAYOUTS, "side-by-side")
+    eye_base = reader.number(output, "eye_base", "output", 0.05, 0.0, 10.0)
+
+    raw_engine = reader.table(
+        top.get("engine", {}), "engine",
+        {"compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "lp_num_threads"},
+    )  # fmt: skip
+    lp = raw_engine.get("lp_num_threads", "auto")
+    if lp == "auto":
+        lp_threads = None
+    else:
+        lp_threads = reader.integer(raw_engine, "lp_num_threads", "engine", None, 0, 256)
+    engine = EngineSettings(
+        compositing=reader.choice(raw_engine, "compositing", "engine", COMPOSITING, "direct-send"),
+        frame_timeout_s=reader.number(raw_engine, "frame_timeout_s", "engine", 30.0, 0.01, 3600.0),
+        startup_timeout_s=reader.number(raw_engine, "startup_timeout_s", "engine", 120.0, 1.0, 3600.0),
+        on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, "fail"),
+        lp_num_threads=lp_threads,
+    )
+
+    raw_render = reader.table(
+        top.get("render", {}), "render", {"shading", "depth_format", "backface_cull", "draw_mode"}
+    )
+    render = RenderOverrides(
+        shading=reader.choice(raw_render, "shading", "render", SHADINGS, None),
+        depth_format=reader.choice(raw_render, "depth_format", "render", DEPTH_FORMATS, None),
+        backface_cull=reader.boolean(raw_render, "backface_cull", "render"),
+        draw_mode=reader.choice(raw_render, "draw_mode", "render", DRAW_MODES, None),
+    )
+
+    if "compound" not in top:
+        raise reader.fail("compound", "missing: every config needs a [compound] table")
+    compound = _read_node(reader, top["compound"], "compound", None)
+    for key in ("viewport", "range", "eye"):
+        if getattr(compound, key) is not None:
+            raise reader.fail(_join("compound", key), "the root compound cannot have this key")
+    config = Config(
+        name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
+        engine=engine, render=render, source=source,
+    )  # fmt: skip
+    workers = config.worker_count()
+    limit = max_workers()
+    if workers > limit:
+        raise reader.fail("compound", f"needs {workers} workers, but this machine can start at most {limit}")
+    return config
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML config file; every problem is a ``ConfigError`` naming the file."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    return parse_config(data, str(path))
+
+
+def single_config() -> Config:
+    """The one-worker config used when no config is given."""
+    return Config(name="single", compound=TaskSpec())
+
+
+def resolve_config(name_or_path: str | Path | None) -> Config:
+    """A config by path, or by the name of a shipped one (``db-2`` means ``configs/db-2.toml``)."""
+    if name_or_path is None:
+        return load_config(shipped_config_path("single"))
+    path = Path(name_or_path)
+    if path.exists() or path.suffix == ".toml" or os.sep in str(name_or_path):
+        return load_config(path)
+    return load_config(shipped_config_path(str(name_or_path)))
+
+
+def shipped_config_dir() -> Path:
+    """The folder of shipped configs: the repository's ``configs/`` (the package installs editable)."""
+    return Path(__file__).resolve().parent.parent / "configs"
+
+
+def shipped_config_path(name: str) -> Path:
+    """Path of a shipped config by name; a ConfigError lists the shipped names when unknown."""
+    path = shipped_config_dir() / f"{name}.toml"
+    if not path.exists():
+        names = ", ".join(sorted(p.stem for p in shipped_config_dir().glob("*.toml")))
+        raise ConfigError(f"{name}: no such config file, and not a shipped config (shipped: {names})")
+    return path

@@ -1,0 +1,144 @@
+"""Config loading, validation errors, and compilation of compounds into frame plans."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from parrender.config import ConfigError, load_config, parse_config, shipped_config_dir
+from parrender.decomp.compound import compile_plan, even_grid
+
+SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    return path
+
+
+def coverage(plan):
+    """Per eye image: an array counting, per pixel, the DB-range measure of the tasks covering it."""
+    import numpy as np
+
+    out = []
+    for eye_index, eye in enumerate(plan.eyes):
+        w, h = eye.size
+        acc = np.zeros((h, w))
+        for t in plan.tasks:
+            if t.eye_index == eye_index:
+                x, y, tw, th = t.viewport
+                acc[y:y + th, x:x + tw] += t.db_range[1] - t.db_range[0]
+        out.append(acc)
+    return out
+
+
+def test_shipped_configs_exist():
+    names = {p.stem for p in SHIPPED}
+    assert {"single", "2d-2", "2d-4", "db-2", "db-4", "eye-2"} <= names
+    assert any("-db-" in n or n.startswith("eye-db") or n.startswith("2d-db") for n in names), "a nested compound"
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+@pytest.mark.parametrize("size", [(64, 48), (7, 5), (1, 1), (2, 3)])
+def test_shipped_configs_compile_to_full_coverage(path, size):
+    config = load_config(path)
+    if config.compound.__class__.__name__ == "CompoundSpec" and config.compound.mode == "eye" and size[0] < 2:
+        with pytest.raises(ConfigError):
+            compile_plan(config, size)
+        return
+    plan = compile_plan(config, size)
+    assert plan.worker_count == config.worker_count()
+    for acc in coverage(plan):
+        assert abs(acc - 1.0).max() < 1e-12, "every pixel is covered by ranges summing to exactly 1"
+    # Regions tile each eye image exactly once.
+    import numpy as np
+
+    for eye_index, eye in enumerate(plan.eyes):
+        hits = np.zeros((eye.size[1], eye.size[0]), dtype=int)
+        for r in plan.regions:
+            if r.eye_index == eye_index:
+                x, y, w, h = r.rect
+                hits[y:y + h, x:x + w] += 1
+        assert (hits == 1).all()
+
+
+def test_depth_only_where_composited():
+    assert not any(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "2d-4.toml")).tasks)
+    assert not any(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "eye-2.toml")).tasks)
+    assert all(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "db-2.toml")).tasks)
+    assert compile_plan(load_config(shipped_config_dir() / "single.toml")).mode == "single"
+
+
+def test_db_ranges_partition_exactly():
+    plan = compile_plan(parse_config({"compound": {"mode": "db", "workers": 3}}))
+    ranges = [t.db_range for t in plan.tasks]
+    assert ranges[0][0] == 0.0 and ranges[-1][1] == 1.0
+    assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+
+
+def test_even_grid_prefers_square_tiles():
+    assert even_grid(2, 1280, 720) == (2, 1)
+    assert even_grid(4, 1280, 720) == (2, 2)
+    assert even_grid(3, 100, 1000) == (1, 3)
+
+
+@pytest.mark.parametrize(
+    "text, where",
+    [
+        ("[compound]\nmode = 'db'\nworkers = 2\nbogus = 1\n", "compound.bogus"),
+        ("[compound]\nmode = 'xx'\nworkers = 2\n", "compound.mode"),
+        ("[compound]\nmode = 'db'\nworkers = 'two'\n", "compound.workers"),
+        ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.6]}, {range = [0.5, 1.0]}]\n", "overlap"),
+        ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.4]}, {range = [0.5, 1.0]}]\n", "gap"),
+        ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.5]}, {}]\n", "compound.children[1]"),
+        ("[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.6, 1]}, {viewport = [0.5, 0, 0.5, 1]}]\n", "overlap"),
+        ("[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.5, 1]}, {viewport = [0.5, 0, 0.4, 1]}]\n", "cover"),
+        ("[compound]\nmode = '2d'\nchildren = [{range = [0, 1]}]\n", "compound.children[0].range"),
+        ("[compound]\nmode = 'eye'\nworkers = 3\n", "compound.workers"),
+        ("[compound]\nmode = 'db'\nworkers = 2\n[engine]\ncompositing = 'magic'\n", "engine.compositing"),
+        ("[compound]\nmode = 'db'\nworkers = 2\n[engine]\nframe_timeout_s = -1\n", "engine.frame_timeout_s"),
+        ("[output]\nsize = [0, 10]\n[compound]\nmode = 'db'\nworkers = 2\n", "output.size"),
+        ("[compound]\nmode = 'db'\nworkers = 60\n", "at most"),
+        ("name = 'x'\n", "compound"),
+        ("[compound\n", "invalid TOML"),
+    ],
+)
+def test_config_errors_name_file_and_key(tmp_path, text, where, monkeypatch):
+    import parrender.config as config_module
+
+    monkeypatch.setattr(config_module, "max_workers", lambda: 16)
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert where in str(err.value)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "absent.toml")
+
+
+toml_scalars = st.one_of(st.integers(-5, 70), st.floats(-2, 2, allow_nan=False), st.text(max_size=6), st.booleans())
+toml_values = st.recursive(
+    toml_scalars,
+    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(
+        ["mode", "workers", "children", "range", "viewport", "eye", "device", "grid", "size", "compositing", "x"]),
+        inner, max_size=4)),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.dictionaries(st.sampled_from(["name", "output", "engine", "render", "compound", "junk"]), toml_values, max_size=4))
+def test_fuzzed_documents_raise_only_config_error(doc):
+    try:
+        config = parse_config(doc, "fuzz.toml")
+    except ConfigError:
+        return
+    plan = compile_plan(config, (16, 9))
+    assert plan.worker_count >= 1
