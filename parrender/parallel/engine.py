@@ -144,6 +144,7 @@ class Engine:
             for task in self.plan.tasks:
                 spec = WorkerSpec(
                     index=task.index, task=task, cache_path=str(self.model.cache_path),
+                    cache_file_id=getattr(self.model, "cache_file_id", None),
                     segment_name=self.memory.name, layout=self.layout, settings=self.settings,
                     lp_num_threads=self.lp_num_threads, region_tables=self._tables["all"],
                     background=self.background, worker_count=self.plan.worker_count, demo=self.demo_colors,
@@ -199,11 +200,11 @@ class Engine:
         for index in live:
             task = self.plan.tasks[index]
             eye = self.plan.eyes[task.eye_index]
-            m = frame_matrices(
+            matrices = frame_matrices(
                 camera, self.tree, eye.size[0], eye.size[1], viewport=task.viewport, eye=task.eye,
                 eye_base=self.config.eye_base,
             )  # fmt: skip
-            self._send(index, ("frame", frame_id, m.view, m.projection, m.near, m.far))
+            self._send(index, ("frame", frame_id, matrices))
         t_sent = time.perf_counter()
         replies = self._collect("done", frame_id, live, self.config.engine.frame_timeout_s)
         t_done = time.perf_counter()
@@ -295,33 +296,33 @@ class Engine:
                 raise WorkerError(f"timed out after {timeout:g} s waiting for '{kind}' from {late}",
                                   min(pending.values()))
             ready = wait(list(pending) + list(sentinels), timeout=remaining)
-            # Read messages before judging deaths: a worker may report its error and exit at once.
+            # A worker may report an error and exit at once: read what its pipe holds before judging its death.
             for obj in ready:
-                if obj in pending:
-                    index = pending[obj]
+                index = pending.get(obj, sentinels.get(obj))
+                if index is None or self.conns[index] not in pending:
+                    continue
+                conn = self.conns[index]
+                message = None
+                if conn.poll(0):
                     try:
-                        message = obj.recv()
+                        message = conn.recv()
                     except (EOFError, OSError):
-                        continue  # its sentinel will tell how it ended
-                    if message[0] == "error":
-                        raise WorkerError(message[2], index, None)
-                    if message[0] != kind or (frame_id is not None and message[1] != frame_id):
-                        raise WorkerError(f"{self._describe_task(index)} sent {message[0]!r} "
-                                          f"(frame {message[1]}) while '{kind}' of frame {frame_id} was expected", index)
-                    replies[index] = message
-                    del pending[obj]
-                    sentinels.pop(self.processes[index].sentinel, None)
-            for obj in ready:
-                if obj in sentinels:
-                    index = sentinels[obj]
-                    if self.conns[index].poll(0):
-                        continue  # a last message is waiting; read it on the next pass
+                        message = None
+                if message is None:  # end of file or a dead process: the worker is gone
                     process = self.processes[index]
-                    process.join(0.5)
+                    process.join(1.0)
                     raise WorkerError(
                         f"{self._describe_task(index)} died with exit code {process.exitcode} "
                         f"while the master waited for '{kind}'", index, process.exitcode
                     )  # fmt: skip
+                if message[0] == "error":
+                    raise WorkerError(message[2], index, None)
+                if message[0] != kind or (frame_id is not None and message[1] != frame_id):
+                    raise WorkerError(f"{self._describe_task(index)} sent {message[0]!r} "
+                                      f"(frame {message[1]}) while '{kind}' of frame {frame_id} was expected", index)
+                replies[index] = message
+                del pending[conn]
+                sentinels.pop(self.processes[index].sentinel, None)
         return replies
 
 

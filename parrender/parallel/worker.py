@@ -4,7 +4,7 @@ Started by the engine with the ``spawn`` method (EGL contexts and fork do not mi
 loads the tree from the memory-mapped cache, uploads only the leaves its DB range can draw, and
 then serves messages from the master over a pipe:
 
-``("frame", frame_id, view, projection)``
+``("frame", frame_id, matrices)``
     cull, draw, read the ROI back into its shared-memory slot;
     replies ``("done", frame_id, roi_in_eye_image, stats)``.
 ``("composite", frame_id, rois, rows)``
@@ -34,6 +34,7 @@ class WorkerSpec:
     index: int
     task: object  # decomp.compound.Task
     cache_path: str
+    cache_file_id: tuple | None  # the exact cache file the master loaded (a rebuilt one is refused)
     segment_name: str
     layout: object  # parallel.shm.BufferLayout
     settings: object  # render.renderer.RenderSettings
@@ -121,7 +122,7 @@ class _State:
 
 def _start(spec: WorkerSpec) -> _State:
     t0 = time.perf_counter()
-    from parrender.mesh.cache import load_tree
+    from parrender.mesh.cache import Expect, load_tree
     from parrender.parallel.compositing import composite_rows  # noqa: F401 - loads the cached kernel now
     from parrender.parallel.shm import FrameMemory
     from parrender.render.context import context_info, create_context
@@ -129,7 +130,8 @@ def _start(spec: WorkerSpec) -> _State:
 
     t_import = time.perf_counter()
     memory = FrameMemory.attach(spec.segment_name, spec.layout)
-    tree = load_tree(spec.cache_path, verify="header")
+    # The master verified this file; the worker checks only that it is that very file, intact in length.
+    tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
     leaf_range = leaf_share(tree, spec.task.db_range)
     t_load = time.perf_counter()
     ctx = create_context(spec.task.device)
@@ -161,7 +163,6 @@ def _serve(spec: WorkerSpec, state: _State, conn) -> None:
     import numpy as np
 
     from parrender.parallel.compositing import composite_rows, split_rows
-    from parrender.render.camera import FrameMatrices
 
     task = spec.task
     memory = state.memory
@@ -175,10 +176,9 @@ def _serve(spec: WorkerSpec, state: _State, conn) -> None:
         message = conn.recv()
         kind = message[0]
         if kind == "frame":
-            _, frame_id, view, projection, near, far = message
+            _, frame_id, matrices = message
             try:
-                stats, roi = _render(renderer, memory, spec, FrameMatrices(view, projection, near, far),
-                                     depth_slot, demo_color)
+                stats, roi = _render(renderer, memory, spec, matrices, depth_slot, demo_color)
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
                 _send(conn, ("error", frame_id, f"worker {spec.index} failed in frame {frame_id}: {_describe(exc)}"))
                 return

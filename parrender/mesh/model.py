@@ -1,0 +1,446 @@
+"""The one entry point every command uses to get a kd-tree: :func:`load_model`.
+
+Sources
+-------
+``None`` or ``"default"``
+    ``synth.default_model()`` (the built-in ~500k-triangle model).
+``"synth:..."``
+    a synthetic model spec, e.g. ``"synth:sphere:10000"`` (see ``parrender.mesh.synth``).
+anything else
+    a PLY file path.
+
+Pipeline: read/generate -> normalize (float64) -> normals -> ``build_kdtree`` -> ``save_tree``;
+or, on a cache hit, ``open_cache`` (memory-mapped, zero copy).
+
+Cache location (first that applies)
+-----------------------------------
+1. ``cache_dir`` argument, then the ``PARRENDER_CACHE_DIR`` environment variable: every cache goes
+   there, named ``<stem>-<hash of absolute source path>[.<params>].prcache`` (PLY) or
+   ``synth-<spec>-<hash of spec>[.<params>].prcache`` (synthetic).
+2. A PLY in a writable directory: next to the model, ``<model file name>[.<params>].prcache``
+   (``bunny.ply`` -> ``bunny.ply.prcache``; ``.gitignore`` ignores ``*.prcache``).
+3. Otherwise (read-only model directory such as ``../shared/models/``, and all synthetic models):
+   the user cache directory ``$XDG_CACHE_HOME/parrender`` or ``~/.cache/parrender``, named as in 1.
+
+``[.<params>]`` is empty for the default :class:`BuildParams` and a short hash of the parameters
+otherwise, so trees built with different parameters coexist instead of evicting each other; the
+header records the parameters too and is checked on load.
+
+"Writable" means both ``os.access`` and a permission bit allow writing: root passes ``os.access``
+everywhere, and the permission bits are how a directory says "do not write here". If writing next
+to the model fails anyway (read-only mount), the user cache directory is used.
+
+Validity
+--------
+A cache is used only when its header matches the current format version, producer (package
+version and code fingerprint, see ``cache.producer_info``), build parameters and source identity.
+For a PLY the identity is size + SHA-256 of the file contents (``source_check="hash"``, the
+default; about 35 ms for a 40 MB file) or size + mtime (``source_check="stat"``: trusts
+timestamps, skips the hash). Touching a file without changing it therefore keeps the cache under
+``"hash"``. A stale or corrupt cache is rebuilt with a :class:`~parrender.mesh.cache.CacheWarning`.
+
+Verification policy (``verify="auto"``, the default): the first time a cache file is loaded its
+array checksums are verified and that fact is recorded in ``<cache root>/verified/`` keyed by the
+file's device, inode, size, mtime and ctime (any rewrite, rename-over or edit changes at least one);
+later loads of the same unchanged file check the header only. A cache this process just wrote is
+recorded as verified (its checksums were computed from the bytes written). ``"full"`` and
+``"header"`` force one mode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import mmap
+import os
+import re
+import stat as stat_mod
+import tempfile
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from parrender.mesh.cache import CacheError, CacheWarning, Expect, file_id, open_cache, save_tree
+from parrender.mesh.tree import BuildParams, KdTree
+
+log = logging.getLogger(__name__)
+
+CACHE_SUFFIX = ".prcache"
+ENV_CACHE_DIR = "PARRENDER_CACHE_DIR"
+
+TIMING_KEYS = ("hash_s", "read_s", "normals_s", "build_s", "cache_load_s", "cache_write_s")
+"""Keys of ``LoadedModel.timings``, always all present (0.0 for a step not taken)."""
+
+SourceCheck = Literal["hash", "stat"]
+VerifyPolicy = Literal["auto", "full", "header"]
+
+
+@dataclass
+class LoadedModel:
+    """A kd-tree ready to render, with where it came from and what getting it cost."""
+
+    tree: KdTree
+    name: str
+    source: str  # human-readable description: the absolute PLY path or the synthetic spec
+    source_triangles: int  # of the source mesh (after polygon triangulation)
+    source_vertices: int
+    timings: dict[str, float]  # seconds per step, see TIMING_KEYS (normals_s includes normalization)
+    cache_path: Path | None
+    cache_hit: bool
+    comments: list[str] = field(default_factory=list)  # PLY header comments
+    content_hash: str | None = None  # "sha256:<hex>" of the PLY file; None for synthetic models
+    verified: str | None = None  # "full" or "header": the check the loaded cache passed
+    # cache.file_id of the mapped file: give it to workers as Expect(file_id=...) so that they
+    # map exactly this version of the cache.
+    cache_file_id: tuple[int, int, int, int] | None = None
+
+
+@dataclass(frozen=True)
+class _Source:
+    kind: Literal["ply", "synth"]
+    spec: str  # "default", "synth:...", or the absolute path
+    path: Path | None = None
+
+
+def _resolve(source: str | os.PathLike | None) -> _Source:
+    if source is None or (isinstance(source, str) and source == "default"):
+        return _Source("synth", "default")
+    if isinstance(source, str) and source.startswith("synth:"):
+        return _Source("synth", source)
+    path = Path(source).expanduser().absolute()
+    return _Source("ply", str(path), path)
+
+
+# --------------------------------------------------------------------------- locations
+
+
+def user_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/parrender`` or ``~/.cache/parrender`` (not created)."""
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base) if base else Path.home() / ".cache") / "parrender"
+
+
+def _override_dir(cache_dir: str | os.PathLike | None) -> Path | None:
+    if cache_dir is not None:
+        return Path(cache_dir)
+    env = os.environ.get(ENV_CACHE_DIR)
+    return Path(env) if env else None
+
+
+def _cache_root(cache_dir: str | os.PathLike | None) -> Path:
+    return _override_dir(cache_dir) or user_cache_dir()
+
+
+def _dir_writable(directory: Path) -> bool:
+    try:
+        st = directory.stat()
+    except OSError:
+        return False
+    any_write_bit = stat_mod.S_IWUSR | stat_mod.S_IWGRP | stat_mod.S_IWOTH
+    return os.access(directory, os.W_OK | os.X_OK) and bool(st.st_mode & any_write_bit)
+
+
+def _params_suffix(params: BuildParams) -> str:
+    if params == BuildParams():
+        return ""
+    digest = hashlib.sha256(json.dumps(asdict(params), sort_keys=True).encode()).hexdigest()
+    return "." + digest[:10]
+
+
+def _short_hash(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8", "surrogateescape")).hexdigest()[:16]
+
+
+def _keyed_name(src: _Source, params: BuildParams) -> str:
+    if src.kind == "ply":
+        assert src.path is not None
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", src.path.name)[:64]
+        return f"{stem}-{_short_hash(src.spec)}{_params_suffix(params)}{CACHE_SUFFIX}"
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "_", src.spec)[:64]
+    return f"synth-{label}-{_short_hash(src.spec)}{_params_suffix(params)}{CACHE_SUFFIX}"
+
+
+def cache_path_for(
+    source: str | os.PathLike | None,
+    params: BuildParams = BuildParams(),
+    cache_dir: str | os.PathLike | None = None,
+) -> Path:
+    """Where :func:`load_model` keeps the cache for ``source`` built with ``params`` (see module docstring)."""
+    src = _resolve(source)
+    override = _override_dir(cache_dir)
+    if override is not None:
+        return override / _keyed_name(src, params)
+    if src.kind == "ply":
+        assert src.path is not None
+        if _dir_writable(src.path.parent):
+            return src.path.parent / f"{src.path.name}{_params_suffix(params)}{CACHE_SUFFIX}"
+    return user_cache_dir() / _keyed_name(src, params)
+
+
+# --------------------------------------------------------------------------- identity
+
+
+def hash_file(path: str | os.PathLike) -> str:
+    """``"sha256:<hex>"`` of a file's contents.
+
+    SHA-256 rather than BLAKE2b because it is hardware-accelerated (SHA-NI) on current x86 and
+    ARM CPUs: ~1.2 GB/s against ~0.7 GB/s here. Hashes an mmap in one call, which also releases
+    the GIL for the whole file.
+    """
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            return "sha256:" + hashlib.sha256(b"").hexdigest()
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            return "sha256:" + hashlib.sha256(m).hexdigest()
+
+
+def _identity(src: _Source, st: os.stat_result | None, content_hash: str | None) -> dict[str, Any]:
+    if src.kind == "synth":
+        return {"kind": "synth", "spec": src.spec}
+    assert st is not None
+    return {"kind": "ply", "path": src.spec, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": content_hash}
+
+
+def _identity_keys(src: _Source, source_check: SourceCheck) -> tuple[str, ...]:
+    # The path is deliberately not part of the check: a model moved together with its cache is
+    # the same model. (Caches under a cache root are keyed by path through their file name.)
+    if src.kind == "synth":
+        return ("kind", "spec")
+    return ("kind", "size", "sha256") if source_check == "hash" else ("kind", "size", "mtime_ns")
+
+
+# --------------------------------------------------------------------------- verification stamps
+
+
+def _stamp_path(cache_path: Path, cache_dir: str | os.PathLike | None) -> Path:
+    return _cache_root(cache_dir) / "verified" / (_short_hash(str(cache_path.absolute())) + ".json")
+
+
+def _stamp_of(st: os.stat_result) -> dict[str, int]:
+    return {
+        "dev": st.st_dev, "ino": st.st_ino, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns,
+    }  # fmt: skip
+
+
+def _read_stamp(stamp: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(stamp.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_stamp(stamp: Path, cache_path: Path, st: os.stat_result) -> None:
+    # Best effort: losing a stamp only costs one more full verification.
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".stamp.", dir=stamp.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump({"path": str(cache_path.absolute()), **_stamp_of(st)}, f)
+            os.replace(tmp, stamp)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError as e:
+        log.debug("could not record verification of %s: %s", cache_path, e)
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _generate(spec: str):
+    from parrender.mesh import synth
+
+    if spec == "default":
+        return synth.default_model()
+    return synth.parse_synth_spec(spec)
+
+
+def _build(mesh, params: BuildParams, timings: dict[str, float]) -> KdTree:
+    from parrender.mesh.geometry import choose_normals, normalize
+    from parrender.mesh.kdtree import build_kdtree
+
+    t = time.perf_counter()
+    positions, normalization = normalize(mesh.positions)
+    normals = choose_normals(mesh, positions, mesh.triangles)
+    timings["normals_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    tree = build_kdtree(positions, mesh.triangles, normals, mesh.colors, normalization, params)
+    timings["build_s"] = time.perf_counter() - t
+    return tree
+
+
+def _fallback_path(src: _Source, params: BuildParams, cache_dir, primary: Path) -> Path | None:
+    # Only without an override: an explicit cache directory that fails should fail loudly.
+    if _override_dir(cache_dir) is not None:
+        return None
+    fallback = user_cache_dir() / _keyed_name(src, params)
+    return None if fallback == primary else fallback
+
+
+def _read_candidates(primary: Path, src: _Source, params: BuildParams, cache_dir) -> list[Path]:
+    # A PLY dir that looked writable but refused the write (read-only mount) leaves its cache in
+    # the user cache dir: look there too, or every run would rebuild.
+    fallback = _fallback_path(src, params, cache_dir, primary)
+    return [primary] if fallback is None else [primary, fallback]
+
+
+def _save_with_fallback(path: Path, src: _Source, params: BuildParams, cache_dir, tree: KdTree,
+                        info: dict[str, Any], timings: dict[str, float]) -> Path | None:  # fmt: skip
+    candidates = _read_candidates(path, src, params, cache_dir)
+    for candidate in candidates:
+        t = time.perf_counter()
+        try:
+            candidate.parent.mkdir(parents=True, exist_ok=True)
+            save_tree(candidate, tree, info)
+        except OSError as e:
+            warnings.warn(f"cannot write kd-tree cache {candidate}: {e}", CacheWarning, stacklevel=3)
+            continue
+        timings["cache_write_s"] = time.perf_counter() - t
+        return candidate
+    return None
+
+
+def load_model(
+    source: str | os.PathLike | None = None,
+    params: BuildParams = BuildParams(),
+    cache: bool = True,
+    cache_dir: str | os.PathLike | None = None,
+    verify: VerifyPolicy = "auto",
+    source_check: SourceCheck = "hash",
+) -> LoadedModel:
+    """Get the kd-tree for ``source`` (see module docstring), from the cache when valid.
+
+    ``cache=False`` builds in memory and neither reads nor writes a cache. ``cache_dir`` (or
+    ``PARRENDER_CACHE_DIR``) overrides where caches live. ``verify`` and ``source_check`` choose
+    how much checking a cache hit gets (module docstring). A stale or corrupt cache is rebuilt
+    with a :class:`~parrender.mesh.cache.CacheWarning`; a cache that cannot be written is only a
+    warning too. Errors reading or building the model itself propagate (``PlyError``,
+    ``ValueError``).
+    """
+    if verify not in ("auto", "full", "header"):
+        raise ValueError(f"verify must be 'auto', 'full' or 'header', got {verify!r}")
+    if source_check not in ("hash", "stat"):
+        raise ValueError(f"source_check must be 'hash' or 'stat', got {source_check!r}")
+    src = _resolve(source)
+    timings = dict.fromkeys(TIMING_KEYS, 0.0)
+
+    st = content_hash = None
+    if src.kind == "ply":
+        assert src.path is not None
+        st = src.path.stat()  # a missing model is the caller's error: FileNotFoundError
+        if source_check == "hash" or not cache:
+            t = time.perf_counter()
+            content_hash = hash_file(src.path)
+            timings["hash_s"] = time.perf_counter() - t
+    identity = _identity(src, st, content_hash)
+
+    path = cache_path_for(source, params, cache_dir) if cache else None
+    if path is not None:
+
+        def chooser(candidate: Path):
+            def choose(file_st: os.stat_result) -> str:
+                if verify != "auto":
+                    return verify
+                recorded = _read_stamp(_stamp_path(candidate, cache_dir))
+                current = _stamp_of(file_st)
+                trusted = recorded is not None and all(recorded.get(k) == v for k, v in current.items())
+                return "header" if trusted else "full"
+
+            return choose
+
+        expect = Expect(params=params, source={k: identity[k] for k in _identity_keys(src, source_check)})
+        t = time.perf_counter()
+        hit, problem = None, None
+        for candidate in _read_candidates(path, src, params, cache_dir):
+            try:
+                hit = open_cache(candidate, expect, chooser(candidate))
+            except CacheError as e:
+                if e.reason != "missing" and problem is None:
+                    problem = e
+                continue
+            path = candidate
+            break
+        if hit is None and problem is not None:
+            kind = "stale" if problem.stale else "corrupt"
+            warnings.warn(f"rebuilding {kind} kd-tree cache: {problem}", CacheWarning, stacklevel=2)
+        if hit is not None:
+            timings["cache_load_s"] = time.perf_counter() - t
+            if hit.verified == "full" and verify == "auto":
+                _write_stamp(_stamp_path(path, cache_dir), path, hit.stat)
+            info = hit.header.source
+            if src.kind == "ply" and content_hash is None:
+                content_hash = info.get("sha256")
+            log.info("kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"])
+            return LoadedModel(
+                tree=hit.tree, name=str(info.get("name", "model")), source=src.spec,
+                source_triangles=int(info.get("triangles", -1)), source_vertices=int(info.get("vertices", -1)),
+                timings=timings, cache_path=path, cache_hit=True, comments=list(info.get("comments", [])),
+                content_hash=content_hash, verified=hit.verified, cache_file_id=file_id(hit.stat),
+            )  # fmt: skip
+
+    t = time.perf_counter()
+    if src.kind == "ply":
+        from parrender.mesh.ply import read_ply
+
+        assert src.path is not None
+        if content_hash is None:
+            # source_check="stat" skipped hashing for the hit test; the header still records a hash.
+            t_hash = time.perf_counter()
+            content_hash = hash_file(src.path)
+            timings["hash_s"] = time.perf_counter() - t_hash
+            identity["sha256"] = content_hash
+            t = time.perf_counter()
+        mesh = read_ply(src.path)
+        timings["read_s"] = time.perf_counter() - t
+        name = getattr(mesh, "name", None) or src.path.stem
+        after = src.path.stat()
+        unchanged = (after.st_size, after.st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    else:
+        mesh = _generate(src.spec)
+        timings["read_s"] = time.perf_counter() - t
+        name = getattr(mesh, "name", None) or src.spec
+        unchanged = True
+    tree = _build(mesh, params, timings)
+
+    info = {
+        **identity,
+        "name": name,
+        "triangles": int(mesh.triangle_count),
+        "vertices": int(mesh.vertex_count),
+        "comments": [str(c) for c in getattr(mesh, "comments", [])],
+    }
+    loaded = LoadedModel(
+        tree=tree, name=name, source=src.spec, source_triangles=info["triangles"], source_vertices=info["vertices"],
+        timings=timings, cache_path=None, cache_hit=False, comments=info["comments"], content_hash=content_hash,
+    )  # fmt: skip
+    if path is None:
+        return loaded
+    if not unchanged:
+        # The file changed while we read it: the hash may not describe what we built from.
+        warnings.warn(f"{src.spec} changed while being read; not caching its kd-tree", CacheWarning, stacklevel=2)
+        return loaded
+    written = _save_with_fallback(path, src, params, cache_dir, tree, info, timings)
+    if written is None:
+        return loaded
+    # Serve the mapped file, not the build's heap arrays, so a fresh build behaves exactly like a
+    # later cache hit (and workers forked/spawned later map the same pages). Another process may
+    # have replaced the file meanwhile with its own equivalent build; that is fine.
+    t = time.perf_counter()
+    try:
+        fresh = open_cache(written, None, "header")
+    except CacheError as e:
+        msg = f"kd-tree cache just written is unreadable, using the in-memory tree: {e}"
+        warnings.warn(msg, CacheWarning, stacklevel=2)
+        return loaded
+    timings["cache_load_s"] = time.perf_counter() - t
+    _write_stamp(_stamp_path(written, cache_dir), written, fresh.stat)
+    loaded.tree = fresh.tree
+    loaded.cache_path = written
+    loaded.verified = "header"
+    loaded.cache_file_id = file_id(fresh.stat)
+    return loaded
