@@ -1,0 +1,225 @@
+"""View-frustum and DB-range culling over the kd-tree, and the drawn leaves' screen region.
+
+The kernels are numba functions over plain arrays (no KdTree inside numba); small Python wrappers
+unpack the tree. Culling is conservative: a rejected node's box lies entirely outside one frustum
+plane (with a small tolerance in the model's favour), so no pixel of it could be drawn.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+PLANE_EPSILON = 1e-5
+"""A box counts as outside a plane only beyond this distance (normalized model units, model spans 2):
+float32 vertex transforms in GL can place a vertex a hair inside where float64 says outside."""
+
+@dataclass(frozen=True, eq=False)
+class CullResult:
+    """The leaves to draw, ascending, plus statistics.
+
+    ``visited``: nodes popped from the stack; ``culled``: nodes rejected by the frustum;
+    ``range_skipped``: nodes rejected because no leaf under them starts in the DB range.
+    """
+
+    leaf_ids: np.ndarray  # int32
+    visited: int
+    culled: int
+    range_skipped: int = 0
+
+    @property
+    def leaf_count(self) -> int:
+        """Number of leaves to draw."""
+        return int(self.leaf_ids.shape[0])
+
+
+def frustum_planes(view_proj) -> np.ndarray:
+    """(6, 4) float64 planes ``(a, b, c, d)``, inside where ``a x + b y + c z + d >= 0``, unit normals.
+
+    Gribb/Hartmann extraction from a GL projection-times-view matrix (left, right, bottom, top, near, far).
+    """
+    m = np.asarray(view_proj, dtype=np.float64)
+    planes = np.stack([m[3] + m[0], m[3] - m[0], m[3] + m[1], m[3] - m[1], m[3] + m[2], m[3] - m[2]])
+    norms = np.linalg.norm(planes[:, :3], axis=1)
+    norms[norms == 0.0] = 1.0
+    return planes / norms[:, None]
+
+
+@njit(cache=True, nogil=True)
+def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
+                 planes, r0, r1, eps, out):
+    n_nodes = node_lo.shape[0]
+    if n_nodes == 0:
+        return 0, 0, 0, 0
+    # a DFS stack never holds more entries than there are nodes
+    stack = np.empty(n_nodes + 1, dtype=np.int64)
+    inside = np.empty(n_nodes + 1, dtype=np.bool_)
+    stack[0] = 0
+    inside[0] = False
+    top = 1
+    count = 0
+    visited = 0
+    culled = 0
+    skipped = 0
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        fully = inside[top]
+        visited += 1
+        ns = node_range[node, 0]
+        ne = node_range[node, 1]
+        # no leaf under this node can start inside [r0, r1)
+        if ns >= r1 or ne <= r0:
+            skipped += 1
+            continue
+        if not fully:
+            outside = False
+            fully = True
+            for p in range(6):
+                a = planes[p, 0]
+                b = planes[p, 1]
+                c = planes[p, 2]
+                d = planes[p, 3]
+                # farthest corner along the plane normal decides "outside", nearest one "partial"
+                far_d = d
+                near_d = d
+                if a >= 0.0:
+                    far_d += a * node_hi[node, 0]
+                    near_d += a * node_lo[node, 0]
+                else:
+                    far_d += a * node_lo[node, 0]
+                    near_d += a * node_hi[node, 0]
+                if b >= 0.0:
+                    far_d += b * node_hi[node, 1]
+                    near_d += b * node_lo[node, 1]
+                else:
+                    far_d += b * node_lo[node, 1]
+                    near_d += b * node_hi[node, 1]
+                if c >= 0.0:
+                    far_d += c * node_hi[node, 2]
+                    near_d += c * node_lo[node, 2]
+                else:
+                    far_d += c * node_lo[node, 2]
+                    near_d += c * node_hi[node, 2]
+                if far_d < -eps:
+                    outside = True
+                    break
+                if near_d < eps:
+                    fully = False
+            if outside:
+                culled += 1
+                continue
+        is_leaf = node_left[node] < 0
+        if fully and ns >= r0 and ne <= r1:
+            # whole subtree visible and inside the range: emit its leaf block without descending
+            for leaf in range(node_leaf_start[node], node_leaf_end[node]):
+                out[count] = leaf
+                count += 1
+        elif is_leaf:
+            # eqPly's rule: a leaf straddling a range border belongs to the range holding its start
+            if ns >= r0 and ns < r1:
+                out[count] = node_leaf_start[node]
+                count += 1
+        else:
+            # right first so the left subtree pops first: leaves come out ascending
+            stack[top] = node_right[node]
+            inside[top] = fully
+            top += 1
+            stack[top] = node_left[node]
+            inside[top] = fully
+            top += 1
+    return count, visited, culled, skipped
+
+
+def cull_arrays(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
+                leaf_count: int, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True) -> CullResult:
+    """``cull`` on plain node arrays (what a worker holding only shared-memory arrays calls).
+
+    ``frustum_cull=False`` keeps every leaf of the DB range (the reference for conservativeness tests).
+    """
+    r0, r1 = float(db_range[0]), float(db_range[1])
+    if not (0.0 <= r0 <= r1 <= 1.0):
+        raise ValueError(f"db_range must satisfy 0 <= start <= end <= 1, got {tuple(db_range)}")
+    out = np.empty(max(int(leaf_count), 1), dtype=np.int32)
+    if frustum_cull:
+        planes = frustum_planes(view_proj)
+    else:
+        planes = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (6, 1))  # every box fully inside
+    count, visited, culled, skipped = _cull_kernel(node_lo, node_hi, node_range, node_left, node_right,
+                                                   node_leaf_start, node_leaf_end, planes, r0, r1,
+                                                   PLANE_EPSILON, out)
+    return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped))
+
+
+def cull(tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True) -> CullResult:
+    """The leaves of ``tree`` to draw for ``view_proj`` (4x4 float64, projection @ view) and a DB range.
+
+    Explicit stack walk over the preorder nodes: nodes whose range holds no leaf start in
+    ``[db_range[0], db_range[1])`` are dropped, each remaining node's box is tested against the six
+    frustum planes (outside: dropped; fully inside: its whole leaf block is emitted; partial:
+    descend). A leaf that straddles a range border is drawn only by the range that holds its
+    start, so for any split of [0, 1) into ranges every leaf is drawn exactly once.
+    """
+    return cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
+                       tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, view_proj, db_range,
+                       frustum_cull)
+
+
+@njit(cache=True, nogil=True)
+def _roi_kernel(node_lo, node_hi, leaf_node, leaf_ids, m, width, height):
+    xmin = math.inf
+    xmax = -math.inf
+    ymin = math.inf
+    ymax = -math.inf
+    for i in range(leaf_ids.shape[0]):
+        node = leaf_node[leaf_ids[i]]
+        for corner in range(8):
+            x = node_hi[node, 0] if corner & 1 else node_lo[node, 0]
+            y = node_hi[node, 1] if corner & 2 else node_lo[node, 1]
+            z = node_hi[node, 2] if corner & 4 else node_lo[node, 2]
+            cx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
+            cy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
+            cw = m[3, 0] * x + m[3, 1] * y + m[3, 2] * z + m[3, 3]
+            if cw <= 1e-12:
+                # corner at or behind the eye: the projection wraps around, the box may cover anything
+                return 0.0, 0.0, float(width), float(height), True
+            px = (cx / cw + 1.0) * 0.5 * width
+            py = (1.0 - cy / cw) * 0.5 * height
+            xmin = min(xmin, px)
+            xmax = max(xmax, px)
+            ymin = min(ymin, py)
+            ymax = max(ymax, py)
+    return xmin, ymin, xmax, ymax, False
+
+
+def screen_roi(tree, leaf_ids, view_proj, width: int, height: int) -> tuple[int, int, int, int]:
+    """Conservative pixel rectangle ``(x, y, w, h)`` (y from the top) covering the drawn leaves.
+
+    Projects the 8 corners of each drawn leaf's box; pads by 1 pixel and clips to the viewport;
+    ``(0, 0, 0, 0)`` when nothing is drawn. When a corner lies at or behind the eye plane
+    (w <= 0) the projection is not convex-preserving and the full viewport is returned; corners
+    merely in front of the near plane are fine (clipping only removes pixels from the hull).
+    """
+    return screen_roi_arrays(tree.node_lo, tree.node_hi, tree.leaf_node, leaf_ids, view_proj, width, height)
+
+
+def screen_roi_arrays(node_lo, node_hi, leaf_node, leaf_ids, view_proj, width: int, height: int):
+    """``screen_roi`` on plain arrays."""
+    width, height = int(width), int(height)
+    leaf_ids = np.asarray(leaf_ids, dtype=np.int32)
+    if leaf_ids.shape[0] == 0 or width <= 0 or height <= 0:
+        return (0, 0, 0, 0)
+    m = np.ascontiguousarray(view_proj, dtype=np.float64)
+    x0, y0, x1, y1, full = _roi_kernel(node_lo, node_hi, leaf_node, leaf_ids, m, width, height)
+    if full:
+        return (0, 0, width, height)
+    ix0 = max(int(math.floor(x0)) - 1, 0)
+    iy0 = max(int(math.floor(y0)) - 1, 0)
+    ix1 = min(int(math.ceil(x1)) + 1, width)
+    iy1 = min(int(math.ceil(y1)) + 1, height)
+    if ix1 <= ix0 or iy1 <= iy0:
+        return (0, 0, 0, 0)
+    return (ix0, iy0, ix1 - ix0, iy1 - iy0)

@@ -1,0 +1,432 @@
+"""The rendering core: what one worker does for one task (cull, draw, read back).
+
+All GL state lives here. Decisions:
+
+* **Rows come out top-down.** The renderer multiplies every projection by ``diag(1, -1, 1, 1)``,
+  so GL's bottom-up memory order *is* the image's top-down order: ``read_into`` copies straight
+  into the caller's buffer, and an ROI's ``y`` (from the top) is also GL's ``y``. The flip
+  mirrors the winding, so the front face is declared clockwise.
+* **Back faces are drawn by default** (``backface_cull=False``) with two-sided lighting: scans
+  are open surfaces, and culling back faces shows holes and the wrong side through them. eqPly
+  culled back faces (sparser DB images); set ``backface_cull=True`` for that.
+* **Phong is the default shading**: the accurate reference (eqPly's default was Gouraud).
+* **Depth is DEPTH32F by default**; read back as float32 in [0, 1] (1 = background). With the
+  same near/far (``frame_matrices`` fits them to the whole model) every worker writes the same
+  depth for the same surface, so z-compositing is exact.
+* **Draw mode**: 'indirect' issues one ``glMultiDrawElementsIndirect`` for all visible leaves
+  (20-byte commands: count, instanceCount, firstIndex, baseVertex, baseInstance); 'base_vertex'
+  issues one single-command indirect draw per leaf (the equivalent of one
+  ``glDrawElementsBaseVertex`` per leaf, which moderngl does not expose). See
+  ``scripts/bench_draw.py`` for the measured difference.
+"""
+
+from __future__ import annotations
+
+import time
+import weakref
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+
+from .camera import FrameMatrices
+from .context import make_current
+from .culling import CullResult, cull_arrays, screen_roi_arrays
+
+_GL_RENDERBUFFER = 0x8D41
+_GL_DEPTH_COMPONENT32F = 0x8CAC
+_GL_RENDERBUFFER_INTERNAL_FORMAT = 0x8D44
+_Y_FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
+
+SHADINGS = ("flat", "gouraud", "phong")
+DEPTH_FORMATS = ("depth24", "depth32f")
+DRAW_MODES = ("indirect", "base_vertex")
+COLOR_MODES = ("model", "white", "demo")
+
+
+def _color3(value, name: str) -> tuple[float, ...]:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.shape not in ((3,), (4,)) or not np.all((arr >= 0.0) & (arr <= 1.0)):
+        raise ValueError(f"{name} must be 3 or 4 floats in [0, 1], got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How to draw (see the module docstring for the defaults' reasons).
+
+    ``color_mode``: 'model' uses the vertex colors (white when the model has none), 'white'
+    ignores them, 'demo' paints everything in ``demo_color`` (or the colour a task passes to
+    ``Renderer.render``), eqPly's way of showing which channel drew what. ``background`` is RGBA
+    in [0, 1]. ``finish`` makes ``render`` wait for the GPU so the 'draw' timing is real.
+    ``frustum_cull=False`` draws every leaf of the DB range (reference and benchmarks).
+    """
+
+    shading: str = "phong"
+    depth_format: str = "depth32f"
+    backface_cull: bool = False
+    draw_mode: str = "indirect"
+    color_mode: str = "model"
+    demo_color: tuple[float, float, float] = (1.0, 0.6, 0.2)
+    background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    finish: bool = True
+    frustum_cull: bool = True
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("shading", SHADINGS), ("depth_format", DEPTH_FORMATS),
+                              ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        demo = _color3(self.demo_color, "demo_color")
+        if len(demo) != 3:
+            raise ValueError(f"demo_color must be 3 floats, got {self.demo_color!r}")
+        object.__setattr__(self, "demo_color", demo)
+        bg = _color3(self.background, "background")
+        object.__setattr__(self, "background", bg if len(bg) == 4 else bg + (1.0,))
+        object.__setattr__(self, "backface_cull", bool(self.backface_cull))
+
+
+@dataclass(frozen=True, eq=False)
+class DrawResult:
+    """What one ``render`` call drew: leaves, triangles, the screen ROI (x, y, w, h; y from the top;
+    (0, 0, 0, 0) when nothing was drawn) and timings in seconds ('cull', 'clear', 'draw')."""
+
+    leaf_count: int
+    triangle_count: int
+    roi: tuple[int, int, int, int]
+    timings: dict = field(default_factory=dict)
+    cull: CullResult | None = None
+    size: tuple[int, int] = (0, 0)
+
+
+@lru_cache(maxsize=None)
+def _shader_source(name: str) -> str:
+    text = resources.files("parrender.render").joinpath("shaders", name).read_text()
+    out = []
+    for line in text.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("#include"):
+            out.append(_shader_source(stripped.split('"')[1]))
+        else:
+            out.append(line)
+    return "\n".join(out)
+
+
+def _program_sources(shading: str) -> dict[str, str]:
+    header = f"#version 430 core\n#define SHADING_{shading.upper()} 1\n"
+    src = {"vertex_shader": header + _shader_source("mesh.vert.glsl"),
+           "fragment_shader": header + _shader_source("mesh.frag.glsl")}
+    if shading == "flat":
+        src["geometry_shader"] = header + _shader_source("flat.geom.glsl")
+    return src
+
+
+_PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _program(ctx, shading: str):
+    # programs are per context and immutable: share them between the renderers of one context
+    programs = _PROGRAMS.setdefault(ctx, {})
+    if shading not in programs:
+        programs[shading] = ctx.program(**_program_sources(shading))
+    return programs[shading]
+
+
+def _mat4_bytes(m: np.ndarray) -> bytes:
+    return np.ascontiguousarray(np.asarray(m, dtype=np.float64).T, dtype=np.float32).tobytes()
+
+
+class Renderer:
+    """Draws the leaves ``leaf_range = (first_leaf, end_leaf)`` of a kd-tree into its own framebuffer.
+
+    The constructor uploads, once, only that range's contiguous slices of positions, normals,
+    colors (when the tree has them) and uint16 indices: a DB worker never touches the other
+    leaves' memory. ``render`` culls, clears and draws; ``read_into`` copies color/depth into
+    caller-supplied buffers. One Renderer per (context, tree share); not thread-safe.
+    """
+
+    def __init__(self, ctx, tree, settings: RenderSettings | None = None, leaf_range=None):
+        self.ctx = ctx
+        self.tree = tree
+        self.settings = settings if settings is not None else RenderSettings()
+        first, end = (0, tree.leaf_count) if leaf_range is None else (int(leaf_range[0]), int(leaf_range[1]))
+        if not 0 <= first <= end <= tree.leaf_count:
+            raise ValueError(f"leaf_range {leaf_range} outside [0, {tree.leaf_count}]")
+        self.leaf_range = (first, end)
+        make_current(ctx)
+        self._program = _program(ctx, self.settings.shading)
+        self._upload(first, end)
+        self._indirect = None
+        self._fbo = None
+        self._color_rb = None
+        self._depth_rb = None
+        self._size = (0, 0)  # the last task's size (a tile's, for a tile)
+        self._fb_size = (0, 0)
+        self._origin = (0, 0)  # the last task's origin in the framebuffer
+        self.last_timings: dict = {}
+
+    # ------------------------------------------------------------------ upload
+
+    def _upload(self, first: int, end: int) -> None:
+        tree, ctx = self.tree, self.ctx
+        if end > first:
+            v0 = int(tree.leaf_vertex_start[first])
+            v1 = int(tree.leaf_vertex_start[end - 1]) + int(tree.leaf_vertex_count[end - 1])
+            i0 = int(tree.leaf_index_start[first])
+            i1 = int(tree.leaf_index_start[end - 1]) + int(tree.leaf_index_count[end - 1])
+        else:
+            v0 = v1 = i0 = i1 = 0
+        self._v0, self._i0 = v0, i0
+        self.uploaded_vertices = v1 - v0
+        self.uploaded_triangles = (i1 - i0) // 3
+        nv = max(self.uploaded_vertices, 1)  # GL buffers must not be empty
+        # one buffer, attribute blocks back to back: each block is written straight from the
+        # tree's slice (no interleaving copy), and the slices are all a worker ever reads
+        has_colors = tree.colors is not None
+        pos_bytes, nrm_bytes = 12 * nv, 12 * nv
+        col_bytes = 4 * nv if has_colors else 0
+        self._vbo = ctx.buffer(reserve=pos_bytes + nrm_bytes + col_bytes)
+        if v1 > v0:
+            self._vbo.write(np.ascontiguousarray(tree.positions[v0:v1], dtype=np.float32), offset=0)
+            self._vbo.write(np.ascontiguousarray(tree.normals[v0:v1], dtype=np.float32), offset=pos_bytes)
+            if has_colors:
+                self._vbo.write(np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8),
+                                offset=pos_bytes + nrm_bytes)
+        self._ibo = ctx.buffer(reserve=max(2 * (i1 - i0), 4))
+        if i1 > i0:
+            self._ibo.write(np.ascontiguousarray(tree.indices[i0:i1], dtype=np.uint16), offset=0)
+        self._vao = ctx.vertex_array(self._program, [], index_buffer=self._ibo, index_element_size=2)
+        prog = self._program
+        for name, fmt, offset in (("in_position", "3f", 0), ("in_normal", "3f", pos_bytes),
+                                  ("in_color", "4f1", pos_bytes + nrm_bytes)):
+            if name not in prog or (name == "in_color" and not has_colors):
+                continue  # optimized out (e.g. normals under flat shading) or absent
+            loc = prog[name].location
+            if name == "in_color":
+                # moderngl 5.13's VertexArray.bind rejects normalize=True: bind raw bytes, the shader scales by 1/255
+                self._vao.bind(loc, "f", self._vbo, "4f1", offset=offset, stride=4)
+            else:
+                self._vao.bind(loc, "f", self._vbo, fmt, offset=offset, stride=12)
+        self.has_colors = has_colors
+        self.gpu_bytes = int(self._vbo.size + self._ibo.size)
+        # per-leaf draw parameters relative to the uploaded slices, for building commands
+        leaves = np.arange(first, end)
+        self._cmd_table = np.zeros((tree.leaf_count, 5), dtype=np.uint32)
+        self._cmd_table[leaves, 0] = tree.leaf_index_count[first:end]
+        self._cmd_table[leaves, 1] = 1
+        self._cmd_table[leaves, 2] = tree.leaf_index_start[first:end] - i0
+        self._cmd_table[leaves, 3] = tree.leaf_vertex_start[first:end] - v0
+
+    # ------------------------------------------------------------------ framebuffer
+
+    def _ensure_framebuffer(self, size: tuple[int, int]) -> None:
+        # kept across frames while the size holds: a tiling that changes every frame (load
+        # balancing) renders into the same full-size framebuffer without reallocating
+        if self._fbo is not None and self._fb_size == size:
+            return
+        for obj in (self._fbo, self._color_rb, self._depth_rb):
+            if obj is not None:
+                obj.release()
+        ctx = self.ctx
+        self._color_rb = ctx.renderbuffer(size, components=4)
+        self._depth_rb = ctx.depth_renderbuffer(size)  # DEPTH_COMPONENT24
+        if self.settings.depth_format == "depth32f":
+            self._respecify_depth32f(size)
+        self._fbo = ctx.framebuffer(color_attachments=[self._color_rb], depth_attachment=self._depth_rb)
+        self._fb_size = size
+
+    def _respecify_depth32f(self, size: tuple[int, int]) -> None:
+        # moderngl only makes 24-bit depth attachments; re-specify the storage as DEPTH32F
+        import ctypes
+
+        from .context import raw_gl
+
+        gl = raw_gl()
+        gl.glBindRenderbuffer(_GL_RENDERBUFFER, self._depth_rb.glo)
+        gl.glRenderbufferStorage(_GL_RENDERBUFFER, _GL_DEPTH_COMPONENT32F, int(size[0]), int(size[1]))
+        fmt = ctypes.c_int(0)
+        gl.glGetRenderbufferParameteriv(_GL_RENDERBUFFER, _GL_RENDERBUFFER_INTERNAL_FORMAT, ctypes.byref(fmt))
+        gl.glBindRenderbuffer(_GL_RENDERBUFFER, 0)
+        if fmt.value != _GL_DEPTH_COMPONENT32F:
+            raise RuntimeError(f"the GL driver refused a DEPTH32F renderbuffer (got format {fmt.value:#x}); "
+                               "use RenderSettings(depth_format='depth24')")
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) of the last rendered task ((0, 0) before the first render)."""
+        return self._size
+
+    # ------------------------------------------------------------------ drawing
+
+    def visible_leaves(self, matrices: FrameMatrices, db_range=(0.0, 1.0)) -> CullResult:
+        """Cull for ``matrices`` and the DB range, restricted to this renderer's leaf range."""
+        tree = self.tree
+        res = cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
+                          tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, matrices.view_proj, db_range,
+                          self.settings.frustum_cull)
+        first, end = self.leaf_range
+        ids = res.leaf_ids
+        if first > 0 or end < tree.leaf_count:
+            ids = ids[(ids >= first) & (ids < end)]  # a DB worker never draws leaves it did not upload
+        return CullResult(ids, res.visited, res.culled, res.range_skipped)
+
+    def _draw_setup(self, matrices: FrameMatrices, w: int, h: int):
+        # A tile is drawn into a framebuffer of the *full* frame's size, with the full frame's
+        # projection and viewport, scissored to the tile. Every vertex, edge equation and
+        # interpolation plane is then computed exactly as for the full frame (rasterizers
+        # evaluate attribute planes relative to the framebuffer origin, so even an integer
+        # viewport shift changes the rounding), and the tile's pixels are bit-identical to that
+        # region of the full frame. The Y flip makes the tile's top-origin y GL's y. Beyond the
+        # driver's size limits it falls back to a tile-sized framebuffer and the tile projection.
+        vp, full = matrices.viewport, matrices.full_size
+        if vp is not None and full is not None and matrices.full_projection is not None and (w, h) == (vp[2], vp[3]):
+            max_w, max_h = self._size_limits()
+            if full[0] <= max_w and full[1] <= max_h:
+                return np.asarray(matrices.full_projection, dtype=np.float64), (int(full[0]), int(full[1])), \
+                    (int(vp[0]), int(vp[1]))
+        return np.asarray(matrices.projection, dtype=np.float64), (w, h), (0, 0)
+
+    def _size_limits(self) -> tuple[int, int]:
+        if not hasattr(self, "_limits"):
+            info = self.ctx.info
+            dims = info.get("GL_MAX_VIEWPORT_DIMS", (8192, 8192))
+            rb = int(info.get("GL_MAX_RENDERBUFFER_SIZE", 8192))
+            self._limits = (min(int(dims[0]), rb), min(int(dims[1]), rb))
+        return self._limits
+
+    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None) -> DrawResult:
+        """Cull, clear and draw one task; returns what was drawn and the timings.
+
+        ``size`` defaults to ``matrices.size``; the framebuffer is resized when it changes.
+        ``demo_color`` (r, g, b) overrides ``settings.demo_color`` under color_mode 'demo'.
+        """
+        if size is None:
+            size = matrices.size
+        if size is None:
+            raise ValueError("render needs a size (matrices carry none)")
+        w, h = int(size[0]), int(size[1])
+        if w <= 0 or h <= 0:
+            raise ValueError(f"size must be positive, got {size}")
+        settings, ctx, prog = self.settings, self.ctx, self._program
+        import moderngl
+
+        make_current(ctx)
+        t0 = time.perf_counter()
+        culled = self.visible_leaves(matrices, db_range)
+        ids = culled.leaf_ids
+        commands = self._cmd_table[ids]
+        commands = commands[commands[:, 0] > 0]
+        tree = self.tree
+        roi = screen_roi_arrays(tree.node_lo, tree.node_hi, tree.leaf_node, ids, matrices.view_proj, w, h)
+        t1 = time.perf_counter()
+
+        projection, fb_size, origin = self._draw_setup(matrices, w, h)
+        self._ensure_framebuffer(fb_size)
+        self._origin, self._size = origin, (w, h)
+        self._fbo.use()
+        ctx.viewport = (0, 0, fb_size[0], fb_size[1])
+        ctx.enable_only(moderngl.DEPTH_TEST | (moderngl.CULL_FACE if settings.backface_cull else 0))
+        ctx.depth_func = "<"
+        ctx.front_face = "cw"  # the Y flip mirrors the winding of counter-clockwise front faces
+        ctx.cull_face = "back"
+        tile = (origin[0], origin[1], w, h)
+        ctx.scissor = None if fb_size == (w, h) else tile
+        self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
+        t2 = time.perf_counter()
+
+        if len(commands):
+            view = np.asarray(matrices.view, dtype=np.float64)
+            prog["u_modelview"].write(_mat4_bytes(view))
+            prog["u_projection"].write(_mat4_bytes(_Y_FLIP @ projection))
+            if "u_normal_matrix" in prog:
+                nm = np.linalg.inv(view[:3, :3]).T
+                prog["u_normal_matrix"].write(np.ascontiguousarray(nm.T, dtype=np.float32).tobytes())
+            if "u_ortho" in prog:
+                prog["u_ortho"].value = bool(matrices.frustum.orthographic) if matrices.frustum is not None \
+                    else bool(abs(matrices.projection[3, 3] - 1.0) < 1e-12)
+            if settings.color_mode == "demo":
+                base = settings.demo_color if demo_color is None else _color3(demo_color, "demo_color")[:3]
+            else:
+                base = (1.0, 1.0, 1.0)
+            use_vertex = settings.color_mode == "model" and self.has_colors
+            if "u_vertex_color" in prog:
+                prog["u_vertex_color"].value = use_vertex
+            if "u_base_color" in prog:
+                prog["u_base_color"].value = tuple(base)
+            data = np.ascontiguousarray(commands, dtype=np.uint32)
+            if self._indirect is None or self._indirect.size < data.nbytes:
+                if self._indirect is not None:
+                    self._indirect.release()
+                self._indirect = ctx.buffer(reserve=max(data.nbytes, 20 * 64), dynamic=True)
+            self._indirect.write(data)
+            if settings.draw_mode == "indirect":
+                self._vao.render_indirect(self._indirect, moderngl.TRIANGLES, count=len(data))
+            else:
+                for i in range(len(data)):
+                    self._vao.render_indirect(self._indirect, moderngl.TRIANGLES, count=1, first=i)
+        ctx.scissor = None
+        if settings.finish:
+            ctx.finish()
+        t3 = time.perf_counter()
+        timings = {"cull": t1 - t0, "clear": t2 - t1, "draw": t3 - t2}
+        self.last_timings = timings
+        triangles = int(commands[:, 0].sum()) // 3 if len(commands) else 0
+        return DrawResult(leaf_count=int(len(ids)), triangle_count=triangles, roi=roi, timings=timings,
+                          cull=culled, size=(w, h))
+
+    # ------------------------------------------------------------------ readback
+
+    def _check_roi(self, roi):
+        w, h = self._size
+        if roi is None:
+            return (0, 0, w, h)
+        x, y, rw, rh = (int(v) for v in roi)
+        if rw < 0 or rh < 0 or x < 0 or y < 0 or x + rw > w or y + rh > h:
+            raise ValueError(f"roi {tuple(roi)} is not inside the {w}x{h} framebuffer")
+        return (x, y, rw, rh)
+
+    def read_into(self, color_out, depth_out=None, roi=None) -> None:
+        """Copy the last frame's color (and depth) into caller-supplied writable buffers.
+
+        ``color_out`` receives uint8 RGBA, ``depth_out`` float32 depth in [0, 1] (1 = background);
+        any writable buffer works (a numpy array, a ``SharedMemory.buf`` slice). With ``roi`` =
+        (x, y, w, h) (y from the top) only that rectangle is read, packed as w*h pixels; rows are
+        top-down, written straight by GL without an intermediate copy.
+        """
+        if self._fbo is None:
+            raise RuntimeError("read_into before the first render")
+        x, y, w, h = self._check_roi(roi)
+        if w == 0 or h == 0:
+            return
+        make_current(self.ctx)
+        t0 = time.perf_counter()
+        need_c, need_d = w * h * 4, w * h * 4
+        if memoryview(color_out).nbytes < need_c:
+            raise ValueError(f"color_out holds {memoryview(color_out).nbytes} bytes, needs {need_c}")
+        # the Y-flipped projection makes GL's bottom-up row order the image's top-down order,
+        # so the image-space rectangle (shifted to the task's origin) is also the GL rectangle
+        rect = (self._origin[0] + x, self._origin[1] + y, w, h)
+        self._fbo.read_into(color_out, viewport=rect, components=4, attachment=0, dtype="f1")
+        if depth_out is not None:
+            if memoryview(depth_out).nbytes < need_d:
+                raise ValueError(f"depth_out holds {memoryview(depth_out).nbytes} bytes, needs {need_d}")
+            self._fbo.read_into(depth_out, viewport=rect, components=1, attachment=-1, dtype="f4")
+        self.last_timings = dict(self.last_timings, readback=time.perf_counter() - t0)
+
+    def read(self, roi=None, depth: bool = True):
+        """Convenience: (color (h, w, 4) uint8, depth (h, w) float32 or None) of the last frame (or an roi)."""
+        x, y, w, h = self._check_roi(roi)
+        color = np.zeros((h, w, 4), dtype=np.uint8)
+        dep = np.ones((h, w), dtype=np.float32) if depth else None
+        self.read_into(color, dep, (x, y, w, h))
+        return color, dep
+
+    def release(self) -> None:
+        """Free the GL objects (buffers, vertex array, framebuffer)."""
+        make_current(self.ctx)
+        for obj in (self._vao, self._vbo, self._ibo, self._indirect, self._fbo, self._color_rb, self._depth_rb):
+            if obj is not None:
+                obj.release()
+        self._fbo = self._indirect = self._color_rb = self._depth_rb = None
+        self._size = self._fb_size = (0, 0)
