@@ -189,3 +189,12 @@ def _alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except OSError:
         return False
+
+
+def test_llvmpipe_threads_per_worker_never_zero():
+    from parrender.parallel.engine import lp_threads_per_worker
+
+    assert lp_threads_per_worker(1, cores=2) == 2
+    assert lp_threads_per_worker(2, cores=2) == 1
+    assert lp_threads_per_worker(8, cores=2) == 1  # 0 would drop llvmpipe's threaded path
+    assert lp_threads_per_worker(2, cores=16) == 8

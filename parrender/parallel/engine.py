@@ -67,14 +67,16 @@ class FrameTimings:
 
 
 def lp_threads_per_worker(workers: int, cores: int | None = None) -> int:
-    """llvmpipe threads for each of ``workers`` processes sharing ``cores`` cores.
+    """llvmpipe threads (``LP_NUM_THREADS``) for each of ``workers`` processes sharing ``cores`` cores.
 
-    ``LP_NUM_THREADS=0`` keeps a context on its calling thread (one core); ``k >= 1`` adds k
-    rasterizer threads on top of the calling thread, so k is only worth it with >= 2 cores each.
+    Never 0: ``LP_NUM_THREADS=0`` does rasterize on the calling thread alone, but it also drops
+    llvmpipe's binned, threaded scene path and is 2-3x slower per triangle. Measured on 2 cores
+    (blob-500k, 1280x720, phong, 30 frames): db-2 at 9.9 FPS with 0 threads per worker against
+    13-16 with 1, 2 or 4 (no clear winner among those); 4 workers the same. So each worker gets
+    its fair share of the cores, at least one rasterizer thread.
     """
     cores = cores or len(os.sched_getaffinity(0))
-    share = cores / max(workers, 1)
-    return 0 if share < 2 else int(share)
+    return max(1, cores // max(workers, 1))
 
 
 def pack_rgba(rgba) -> int:
