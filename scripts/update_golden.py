@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Regenerate the golden images in tests/golden/ (after an intended change to shading or cameras).
 
-The scenes are defined once, in tests/test_render.py (GOLDEN); this runs that test in "write"
-mode. Review the new PNGs before committing them: they are the reference for everyone.
+The scenes are defined once, in tests/test_render.py (GOLDEN: single-context renders) and
+tests/test_engine_golden.py (every shipped config through the engine, demo colours); this runs
+those tests in "write" mode. Review the new PNGs before committing them: they are the reference for everyone.
 
     python scripts/update_golden.py
 """
@@ -18,10 +19,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def main() -> int:
-    """Run the golden test with PARRENDER_UPDATE_GOLDEN=1 and list the files written."""
+    """Run the golden tests with PARRENDER_UPDATE_GOLDEN=1 and list the files written."""
     env = dict(os.environ, PARRENDER_UPDATE_GOLDEN="1")
-    test_file = str(ROOT / "tests" / "test_render.py")
-    rc = subprocess.call([sys.executable, "-m", "pytest", "-q", "-k", "test_golden", test_file], cwd=ROOT, env=env)
+    tests = [str(ROOT / "tests" / "test_render.py"), str(ROOT / "tests" / "test_engine_golden.py")]
+    rc = subprocess.call([sys.executable, "-m", "pytest", "-q", "-k", "golden", *tests], cwd=ROOT, env=env)
     for path in sorted((ROOT / "tests" / "golden").glob("*.png")):
         print(f"{path.relative_to(ROOT)}  {path.stat().st_size} bytes")
     return rc
