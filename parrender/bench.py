@@ -53,7 +53,7 @@ DEFAULT_SIZE = (1280, 720)
 DEFAULT_FRAMES = 100
 DEFAULT_WARMUP = 3
 WORKER_STAGES = ("cull", "draw", "readback")
-MASTER_STAGES = ("sync", "composite", "assemble")
+MASTER_STAGES = ("sync", "composite", "assemble", "upscale")
 STAGES = WORKER_STAGES + MASTER_STAGES
 STAGE_LABELS = {
     "frame": "frame",
@@ -63,11 +63,12 @@ STAGE_LABELS = {
     "sync": "sync wait",
     "composite": "composite",
     "assemble": "assemble",
+    "upscale": "upscale",
 }
 WORKER_COLUMNS = ("cull", "draw", "readback", "composite", "busy")
 CSV_COLUMNS = (
     "frame", "config", "mode", "workers", "width", "height", "total_ms", "wall_ms", "send_ms", "cull_ms",
-    "draw_ms", "readback_ms", "render_wait_ms", "sync_ms", "composite_ms", "assemble_ms", "triangles",
+    "draw_ms", "readback_ms", "render_wait_ms", "sync_ms", "composite_ms", "assemble_ms", "upscale_ms", "triangles",
     "roi_pixels",
 )  # fmt: skip
 OVERHEAD_DEFINITION = "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
@@ -258,6 +259,8 @@ class BenchResult:
     complete: bool = False
     interrupted: bool = False
     started: str = ""
+    restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
+    restart_events: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
         """Medians and percentiles of the measured frames (see :func:`summarize`) and of the pings."""
@@ -287,6 +290,8 @@ class BenchResult:
             "demo_colors": self.demo_colors,
             "startup_s": self.startup_s,
             "ping_s": self.ping_s,
+            "restarts": self.restarts,
+            "restart_events": self.restart_events,
             "workers": self.worker_info,
             "overhead_definition": OVERHEAD_DEFINITION,
             "summary": self.summary(),
@@ -324,12 +329,26 @@ def config_info(config, plan=None, engine: bool = True) -> dict:
         "compositing": config.engine.compositing,
         "source": config.source,
         "eye_layout": config.eye_layout,
+        **frame_knobs(config, plan.output_size),
         "lp_num_threads": None,  # filled in once the engine has chosen
         "tasks": [
             {"index": t.index, "eye": t.eye, "viewport": list(t.viewport), "db_range": list(t.db_range),
              "needs_depth": t.needs_depth}
             for t in plan.tasks
         ],
+    }
+
+
+def frame_knobs(config, size) -> dict:
+    """The config's frame-level speed/accuracy knobs as run, and the size the workers render at."""
+    from parrender.decomp.compound import scaled_size
+
+    engine = config.engine
+    return {
+        "depth_transfer": engine.depth_transfer,
+        "resolution_scale": engine.resolution_scale,
+        "upscale_filter": engine.upscale_filter,
+        "render_size": list(scaled_size(config, size, engine.resolution_scale)),
     }
 
 
@@ -425,10 +444,12 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     out_size = plan.output_size if plan is not None else tuple(size)
     result = BenchResult(
         config=config_info(config, plan, engine=engine), model=model_info(model, load_s),
-        settings=_plain(dataclasses.asdict(run_settings)), size=out_size, frames_requested=frames,
+        settings=dict(_plain(dataclasses.asdict(run_settings)), **(frame_knobs(config, out_size) if engine else {})),
+        size=out_size, frames_requested=frames,
         warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
         started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     )  # fmt: skip
+    target = None
     try:
         progress.status(f"{prefix}starting {'engine' if engine else 'context'}...")
         if engine:
@@ -465,6 +486,8 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         result.interrupted = True
     finally:
         progress.clear()
+        result.restarts = int(getattr(target, "restarts", 0))
+        result.restart_events = _plain(list(getattr(target, "restart_events", [])))
     return result
 
 
@@ -517,7 +540,7 @@ def format_report(result: BenchResult) -> str:
     hit = "cache hit" if mdl.get("cache_hit") else "built"
     lines.append(f"model load {mdl['load_s']:.2f} s ({hit})    "
                  f"{'engine start-up' if result.engine else 'context'} {result.startup_s:.2f} s    "
-                 f"warm-up {result.warmup} frames")
+                 f"warm-up {result.warmup} frames" + (f"    worker restarts {result.restarts}" if result.engine else ""))
     if not s["frames"]:
         lines.append("")
         lines.append("no frames measured")
@@ -611,7 +634,10 @@ def cmd_bench(args) -> int:
         raise ValueError(f"--frames must be at least 1, got {args.frames}")
     if args.warmup < 0:
         raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
-    config = resolve_config(args.config)
+    config = apply_engine_arguments(resolve_config(args.config), args)
+    if args.no_engine and any(getattr(args, k, None) is not None for k in ENGINE_FLAGS):
+        raise ValueError("--no-engine renders in this process: --depth-transfer, --resolution-scale and "
+                         "--upscale-filter apply only to the engine")
     if args.no_engine and config.worker_count() != 1:
         raise ValueError(f"--no-engine renders the whole frame in one context; it cannot run config "
                          f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
@@ -652,6 +678,36 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=parse_size, default=None,
                         help="WIDTHxHEIGHT (default: the config's size, else 1280x720)")
     add_render_arguments(parser)
+    parser.add_argument("--depth-transfer", choices=("float32", "unorm16"), default=None,
+                        help="depth DB workers hand to compositing (default: the config's, else float32)")
+    parser.add_argument("--resolution-scale", type=parse_resolution_scale, default=None, metavar="S",
+                        help="render at round(S * size), 0 < S <= 1, and upscale (default: the config's, else 1)")
+    parser.add_argument("--upscale-filter", choices=("bilinear", "nearest"), default=None,
+                        help="filter of the upscale when S < 1 (default: the config's, else bilinear)")
+
+
+ENGINE_FLAGS = ("depth_transfer", "resolution_scale", "upscale_filter")
+"""``add_bench_arguments`` destinations that override the config's ``[engine]`` table."""
+
+
+def parse_resolution_scale(text: str) -> float:
+    """argparse type of ``--resolution-scale``: a number in (0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text!r}")
+    return value
+
+
+def apply_engine_arguments(config, args):
+    """``config`` with the command line's ``--depth-transfer``/``--resolution-scale``/``--upscale-filter``
+    (those given) replacing its ``[engine]`` values."""
+    changes = {k: getattr(args, k) for k in ENGINE_FLAGS if getattr(args, k, None) is not None}
+    if not changes:
+        return config
+    return dataclasses.replace(config, engine=dataclasses.replace(config.engine, **changes))
 
 
 BENCH_EPILOG = f"""\
@@ -663,6 +719,7 @@ figures:
   sync wait    master time beyond the slowest worker's busy time (messaging, scheduling)
   composite    depth compositing (direct send: the whole parallel composite step)
   assemble     copying 2D tiles and eyes into the output (serial compositing only)
+  upscale      resampling the scaled render to the output size (--resolution-scale < 1)
   overhead     {OVERHEAD_DEFINITION}
 All statistics are medians and 95th percentiles over the measured frames, never means.
 The camera spins one degree a frame (eqPly's default); --view sets the spin's start and

@@ -40,6 +40,17 @@ def parse_view(text: str) -> tuple[float, float, float]:
     return a, e, d
 
 
+def parse_min_leaf_pixels(text: str) -> float:
+    """Parse ``--min-leaf-pixels``: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of pixels, got {text!r}") from None
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """The model argument and the kd-tree build options shared by every command that takes a model."""
     parser.add_argument("model", nargs="?", default=None, help=MODEL_HELP)
@@ -56,6 +67,12 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backface-cull", action=argparse.BooleanOptionalAction, default=None,
                         help="cull back faces (default off: scans are open surfaces)")
     parser.add_argument("--draw-mode", choices=("indirect", "base_vertex"), default=None)
+    parser.add_argument("--position-format", choices=("float32", "unorm16"), default=None,
+                        help="vertex positions: float32 (default) or 16 bits relative to each leaf's box")
+    parser.add_argument("--normal-format", choices=("float32", "oct16", "oct8"), default=None,
+                        help="vertex normals: float32 (default) or octahedral 2 x 16 / 2 x 8 bits")
+    parser.add_argument("--min-leaf-pixels", type=parse_min_leaf_pixels, default=None, metavar="K",
+                        help="skip leaves whose bounding sphere projects under K pixels (default 0: none)")
 
 
 def build_params(args):
@@ -86,6 +103,10 @@ def render_settings_from_args(args, **extra):
     chosen = {
         "shading": args.shading, "depth_format": args.depth_format,
         "backface_cull": args.backface_cull, "draw_mode": args.draw_mode,
+        # getattr: commands built without add_render_arguments' newer flags still work
+        "position_format": getattr(args, "position_format", None),
+        "normal_format": getattr(args, "normal_format", None),
+        "min_leaf_pixels": getattr(args, "min_leaf_pixels", None),
     }  # fmt: skip
     chosen.update(extra)
     return dataclasses.replace(RenderSettings(), **{k: v for k, v in chosen.items() if v is not None})
@@ -250,17 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _extra_commands():
-    """Subcommands defined next to the code they drive (bench, compare, ...), where present."""
-    registrations = []
-    for module_name in ("parrender.bench", "parrender.report"):
-        try:
-            module = __import__(module_name, fromlist=["register_cli"])
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue
-        registrations.append(module.register_cli)
-    return registrations
+    """Subcommands defined next to the code they drive (imported only when the parser is built)."""
+    from parrender import bench, report, trade
+
+    return [bench.register_cli, report.register_cli, trade.register_cli]
 
 
 def expected_errors() -> tuple[type[BaseException], ...]:

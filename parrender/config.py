@@ -12,6 +12,22 @@ A config says *who renders what* (the compound tree, after Equalizer) and a few 
     mode = "db"
     workers = 2
 
+``[engine]`` keys: ``compositing`` (``serial`` | ``direct-send``), ``frame_timeout_s``,
+``startup_timeout_s``, ``lp_num_threads`` (an integer or ``"auto"``), ``on_worker_failure`` and
+``max_restarts``: under ``"fail"`` (the default) a worker that dies, hangs past the frame timeout or
+reports an error raises ``WorkerError``; under ``"restart"`` the engine replaces it and redoes its
+part of the frame, at most ``max_restarts`` times (default 3) over the engine's life.
+Frame-level speed/accuracy knobs: ``depth_transfer`` (``"float32"``, the default, or ``"unorm16"``:
+DB workers hand their depth to compositing quantised to 16 bits, half the bytes),
+``resolution_scale`` (in (0, 1], default 1: the workers render at ``round(scale * size)``, at least
+1 pixel, and the result is upscaled to the output size, Equalizer's DFR) and ``upscale_filter``
+(``"bilinear"``, the default, or ``"nearest"``).
+
+``[render]`` keys pin render settings (see ``render.renderer.RenderSettings``): ``shading``,
+``depth_format``, ``backface_cull``, ``draw_mode``, and the speed-vs-accuracy knobs
+``position_format`` (``float32`` | ``unorm16``), ``normal_format`` (``float32`` | ``oct16`` |
+``oct8``) and ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf).
+
 A compound has a ``mode`` (``2d``, ``db`` or ``eye``) and either ``workers = N`` (an even split
 over N worker tasks) or a ``[[...children]]`` array whose entries are worker tasks (no ``mode``)
 or nested compounds. Children of a ``2d`` compound may give ``viewport = [x, y, w, h]`` as
@@ -26,6 +42,8 @@ from __future__ import annotations
 
 import math
 import os
+import stat
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,19 +52,40 @@ from typing import Any
 MODES = ("2d", "db", "eye")
 COMPOSITING = ("serial", "direct-send")
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
-FAILURE_POLICIES = ("fail",)
+FAILURE_POLICIES = ("fail", "restart")
 SHADINGS = ("flat", "gouraud", "phong")
 DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
+POSITION_FORMATS = ("float32", "unorm16")  # render.quantize.POSITION_FORMATS (not imported: no numba here)
+NORMAL_FORMATS = ("float32", "oct16", "oct8")
+MAX_MIN_LEAF_PIXELS = 16384.0
+"""Largest ``min_leaf_pixels`` a config may ask for: the largest output side (beyond it every leaf goes)."""
+DEPTH_TRANSFERS = ("float32", "unorm16")
+UPSCALE_FILTERS = ("bilinear", "nearest")
 
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
 
 HARD_MAX_WORKERS = 64
 
+MAX_CONFIG_BYTES = 1 << 20
+"""Largest config file read: the shipped ones are a few hundred bytes; a path to a device or a huge
+file is refused instead of read into memory."""
+
+MAX_COMPOUND_DEPTH = 32
+"""Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
+
 
 class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the key path."""
+
+
+def _finite_number(value: Any) -> bool:
+    # math.isfinite(int) converts to float and raises OverflowError beyond ~1.8e308; such an int is
+    # no usable number either, so it counts as not finite
+    if isinstance(value, int):
+        return abs(value) <= sys.float_info.max
+    return math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -78,8 +117,12 @@ class EngineSettings:
     compositing: str = "direct-send"
     frame_timeout_s: float = 30.0
     startup_timeout_s: float = 120.0
-    on_worker_failure: str = "fail"
+    on_worker_failure: str = "fail"  # "fail": raise WorkerError; "restart": replace the worker, redo its part
+    max_restarts: int = 3  # restarts one engine may make before a failure raises anyway
     lp_num_threads: int | None = None  # None: derived from the cores and the worker count
+    depth_transfer: str = "float32"  # depth handed to DB compositing: "float32" or "unorm16" (quantised)
+    resolution_scale: float = 1.0  # workers render at round(scale * size), upscaled to the output
+    upscale_filter: str = "bilinear"  # "bilinear" or "nearest", when resolution_scale < 1
 
 
 @dataclass(frozen=True)
@@ -90,6 +133,9 @@ class RenderOverrides:
     depth_format: str | None = None
     backface_cull: bool | None = None
     draw_mode: str | None = None
+    position_format: str | None = None  # 'float32' | 'unorm16' (16-bit leaf-relative positions)
+    normal_format: str | None = None  # 'float32' | 'oct16' | 'oct8' (octahedral normals)
+    min_leaf_pixels: float | None = None  # drop leaves projecting smaller than this (0 = keep all)
 
 
 @dataclass(frozen=True)
@@ -154,7 +200,7 @@ class _Reader:
         if key not in table:
             return default
         value = table[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite_number(value):
             raise self.fail(_join(path, key), f"must be a finite number, got {value!r}")
         if not lo <= value <= hi:
             raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value!r}")
@@ -187,7 +233,7 @@ class _Reader:
             raise self.fail(where, f"must be a list of {count} numbers, got {value!r}")
         out = []
         for item in value:
-            if isinstance(item, bool) or not isinstance(item, (int, float)) or not math.isfinite(item):
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not _finite_number(item):
                 raise self.fail(where, f"must hold finite numbers, got {item!r}")
             if not lo <= item <= hi:
                 raise self.fail(where, f"values must be in [{lo}, {hi}], got {item!r}")
@@ -204,7 +250,9 @@ def _join(path: str, key: str | int) -> str:
 _NODE_KEYS = {"mode", "workers", "children", "viewport", "range", "eye", "device", "grid"}
 
 
-def _read_node(reader: _Reader, value: Any, path: str, parent_mode: str | None) -> CompoundSpec | TaskSpec:
+def _read_node(reader: _Reader, value: Any, path: str, parent_mode: str | None, depth: int = 0) -> CompoundSpec | TaskSpec:
+    if depth > MAX_COMPOUND_DEPTH:
+        raise reader.fail(path, f"compounds nest deeper than {MAX_COMPOUND_DEPTH} levels")
     table = reader.table(value, path, _NODE_KEYS)
     viewport = reader.numbers(table, "viewport", path, 4, 0.0, 1.0)
     if viewport is not None:
@@ -253,8 +301,13 @@ def _read_node(reader: _Reader, value: Any, path: str, parent_mode: str | None) 
         raw_children = table["children"]
         if not isinstance(raw_children, list) or not raw_children:
             raise reader.fail(_join(path, "children"), "must be a non-empty array of tables")
+        if len(raw_children) > HARD_MAX_WORKERS:
+            # each child needs a worker at least; checked now, before the quadratic tiling check
+            raise reader.fail(_join(path, "children"), f"{len(raw_children)} children, more than the "
+                              f"{HARD_MAX_WORKERS} workers any machine may start")
         children = tuple(
-            _read_node(reader, child, _join(_join(path, "children"), i), mode) for i, child in enumerate(raw_children)
+            _read_node(reader, child, _join(_join(path, "children"), i), mode, depth + 1)
+            for i, child in enumerate(raw_children)
         )
         if grid is not None and grid[0] * grid[1] != len(children):
             raise reader.fail(_join(path, "grid"), f"{grid[0]} x {grid[1]} tiles do not match {len(children)} children")
@@ -335,7 +388,8 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
 
     raw_engine = reader.table(
         top.get("engine", {}), "engine",
-        {"compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "lp_num_threads"},
+        {"compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "max_restarts", "lp_num_threads",
+         "depth_transfer", "resolution_scale", "upscale_filter"},
     )  # fmt: skip
     lp = raw_engine.get("lp_num_threads", "auto")
     if lp == "auto":
@@ -347,17 +401,28 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
         frame_timeout_s=reader.number(raw_engine, "frame_timeout_s", "engine", 30.0, 0.01, 3600.0),
         startup_timeout_s=reader.number(raw_engine, "startup_timeout_s", "engine", 120.0, 1.0, 3600.0),
         on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, "fail"),
+        max_restarts=reader.integer(raw_engine, "max_restarts", "engine", 3, 0, 1000),
         lp_num_threads=lp_threads,
+        depth_transfer=reader.choice(raw_engine, "depth_transfer", "engine", DEPTH_TRANSFERS, "float32"),
+        resolution_scale=reader.number(raw_engine, "resolution_scale", "engine", 1.0, -math.inf, math.inf),
+        upscale_filter=reader.choice(raw_engine, "upscale_filter", "engine", UPSCALE_FILTERS, "bilinear"),
     )
+    if not 0.0 < engine.resolution_scale <= 1.0:
+        raise reader.fail("engine.resolution_scale", f"must be in (0, 1], got {raw_engine['resolution_scale']!r}")
 
     raw_render = reader.table(
-        top.get("render", {}), "render", {"shading", "depth_format", "backface_cull", "draw_mode"}
-    )
+        top.get("render", {}), "render",
+        {"shading", "depth_format", "backface_cull", "draw_mode", "position_format", "normal_format",
+         "min_leaf_pixels"},
+    )  # fmt: skip
     render = RenderOverrides(
         shading=reader.choice(raw_render, "shading", "render", SHADINGS, None),
         depth_format=reader.choice(raw_render, "depth_format", "render", DEPTH_FORMATS, None),
         backface_cull=reader.boolean(raw_render, "backface_cull", "render"),
         draw_mode=reader.choice(raw_render, "draw_mode", "render", DRAW_MODES, None),
+        position_format=reader.choice(raw_render, "position_format", "render", POSITION_FORMATS, None),
+        normal_format=reader.choice(raw_render, "normal_format", "render", NORMAL_FORMATS, None),
+        min_leaf_pixels=reader.number(raw_render, "min_leaf_pixels", "render", None, 0.0, MAX_MIN_LEAF_PIXELS),
     )
 
     if "compound" not in top:
@@ -381,14 +446,22 @@ def load_config(path: str | Path) -> Config:
     """Read and validate a TOML config file; every problem is a ``ConfigError`` naming the file."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        # O_NONBLOCK: opening a FIFO must not wait for a writer (it is then refused as not regular)
+        with os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ConfigError(f"{path}: cannot read config: not a regular file")
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes; not a config")
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
-    except tomllib.TOMLDecodeError as exc:
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid TOML: arrays or tables nest too deeply") from None
+    except ValueError as exc:  # TOMLDecodeError, and int()'s refusal of integers over 4300 digits
         raise ConfigError(f"{path}: invalid TOML: {exc}") from None
     return parse_config(data, str(path))
 

@@ -40,6 +40,7 @@ from parrender.bench import (
     STAGES,
     Progress,
     add_bench_arguments,
+    apply_engine_arguments,
     camera_sequence,
     machine_info,
     run_benchmark,
@@ -56,7 +57,7 @@ ICET_BAD_FRACTION = 0.001
 """IceT's test rule: a run fails when more than 0.1% of the pixels are off (edge rasterization jitter)."""
 STAGE_COLORS = {
     "cull": "#8c6bb1", "draw": "#2c7fb8", "readback": "#41b6c4", "sync": "#fdae61",
-    "composite": "#d7191c", "assemble": "#f768a1", "other": "#bdbdbd",
+    "composite": "#d7191c", "assemble": "#f768a1", "upscale": "#a6d96a", "other": "#bdbdbd",
 }  # fmt: skip
 
 
@@ -134,7 +135,7 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
     def pictures_while_running(engine) -> None:
         progress.status(f"{label} picture and reference...")
         image = engine.render(camera, copy=True)
-        reference = render_reference(engine.plan, model.tree, camera, engine.settings, eye_base=config.eye_base)
+        reference = render_reference(engine.output_plan, model.tree, camera, engine.settings, eye_base=config.eye_base)
         error = image_difference(image, reference, threshold=ICET_THRESHOLD)
         heat, top = diff_heatmap(image, reference)
         write_image(image_dir / f"{stem}-frame.png", image)
@@ -345,6 +346,12 @@ def make_plots(doc: dict, out_dir: Path) -> None:
         if plot_scaling(out_dir / scaling, name, runs):
             plots["scaling"] = scaling
         entry["plots"] = plots
+    trade = doc.get("trade")
+    if trade and any("error" in t for t in trade["settings"]):
+        from parrender.trade import plot_trade
+
+        trade["plot"] = "images/trade.png"
+        plot_trade(out_dir / trade["plot"], trade)
 
 
 # -- tables ---------------------------------------------------------------------------------------
@@ -429,6 +436,14 @@ def summary_markdown(doc: dict) -> str:
         out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))
         for run in entry["runs"]:
             out.append("| " + " | ".join(_md(c) for c in stage_cells(run)) + " |")
+    trade = doc.get("trade")
+    if trade:
+        from parrender.trade import markdown_table
+
+        out += ["", f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}", "",
+                "Each knob changed alone from full precision; error against the full-precision single-context "
+                "reference over every frame; speedup against full precision through the same config.", ""]
+        out.append(markdown_table(trade))
     return "\n".join(out) + "\n"
 
 
@@ -477,8 +492,33 @@ def render_html(doc: dict) -> str:
         parts.append('<p class="bad"><b>Incomplete:</b> interrupted before every run finished.</p>')
     for entry in doc["models"]:
         parts.extend(_model_section(entry))
+    if doc.get("trade"):
+        parts.extend(_trade_section(doc["trade"]))
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
+
+
+def _trade_section(trade: dict) -> list[str]:
+    from parrender.trade import TABLE_COLUMNS as TRADE_COLUMNS
+    from parrender.trade import table_rows
+
+    out = [f"<h2>Speed vs accuracy: {esc(trade['model']['name'])}, {esc(trade['config']['name'])}</h2>",
+           '<p class="meta">Each knob changed alone from full precision (plus one combination), '
+           f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
+           "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
+           "more than 4); speedup = median frame time of full precision through the same config / the setting's.</p>"]
+    if not trade.get("complete"):
+        out.append('<p class="bad"><b>Incomplete:</b> interrupted.</p>')
+    out.append("<table><thead><tr>" + "".join(
+        f'<th class="t">{esc(c)}</th>' if i < 2 else f"<th>{esc(c)}</th>" for i, c in enumerate(TRADE_COLUMNS)
+    ) + "</tr></thead><tbody>")
+    for row in table_rows(trade):
+        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i < 2 else f"<td>{esc(c)}</td>"
+                                    for i, c in enumerate(row)) + "</tr>")
+    out.append("</tbody></table>")
+    if trade.get("plot"):
+        out.append('<div class="plots">' + _img(trade["plot"], "frame time against image error per setting") + "</div>")
+    return out
 
 
 def _model_section(entry: dict) -> list[str]:
@@ -578,7 +618,7 @@ def cmd_compare(args) -> int:
     if args.warmup < 0:
         raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
     progress = Progress()
-    configs = [resolve_config(name) for name in args.config]
+    configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
     settings = render_settings_from_args(args)
     camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame)
     size = args.size or (1280, 720)
@@ -599,6 +639,16 @@ def cmd_compare(args) -> int:
     progress.clear()
     doc = compare(models, configs, size, settings, args.frames, args.warmup, camera_at, camera_desc,
                   args.picture_frame, out_dir, progress)
+    if args.trade is not None and doc["complete"]:
+        from parrender.trade import SETTINGS as TRADE_SETTINGS
+        from parrender.trade import run_trade, settings_by_name
+
+        trade_config = resolve_config(args.trade)
+        chosen = settings_by_name(args.trade_setting) if args.trade_setting else list(TRADE_SETTINGS)
+        doc["trade"] = run_trade(models[0][0], trade_config, size, settings, args.trade_frames, args.warmup,
+                                 camera_at, camera_desc, chosen, progress=progress)
+        if not doc["trade"]["complete"]:
+            doc["complete"] = False
     paths = write_report(doc, out_dir)
     for entry in doc["models"]:
         mdl = entry["model"]
@@ -635,4 +685,10 @@ def register_cli(subparsers) -> None:
     parser.add_argument("--picture-frame", type=int, default=DEFAULT_PICTURE_FRAME,
                         help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})")
     parser.add_argument("-o", "--output", type=Path, default=Path("report"), help="report folder (default report/)")
+    parser.add_argument("--trade", nargs="?", const="db-2", default=None, metavar="CONFIG",
+                        help="add the speed-vs-accuracy section (parrender trade) for the first model and CONFIG "
+                             "(default db-2)")
+    parser.add_argument("--trade-frames", type=int, default=10, help="frames per trade setting (default 10)")
+    parser.add_argument("--trade-setting", action="append", default=None, metavar="NAME",
+                        help="only these trade settings (repeatable; see parrender trade --help)")
     parser.set_defaults(func=cmd_compare, frames=DEFAULT_FRAMES)

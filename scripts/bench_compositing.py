@@ -2,15 +2,18 @@
 
 Usage::
 
-    python scripts/bench_compositing.py [--width 1920] [--height 1080] [--repeats 15]
+    python scripts/bench_compositing.py [--width 1920] [--height 1080] [--repeats 15] [--depth float32|uint16|both]
 
 Cases (all at the given frame size, medians of ``--repeats`` runs after one warm-up):
 
 * DB depth compositing of K = 2, 4, 8 full-frame layers (ROI = whole frame, random depths),
-  single-threaded. The kernel must read K * (4 + 4) * W * H bytes (colour + depth of every layer);
-  the baseline is ``np.copyto`` of a buffer of exactly that many bytes. GB/s is those bytes over
-  the time, and the ratio is kernel GB/s / memcpy GB/s (target >= 70%).
+  single-threaded, with float32 depth and/or unorm16 (uint16) depth (``--depth``; the engine's
+  ``depth_transfer``). The kernel must read K * (4 + d) * W * H bytes (colour + depth of every
+  layer, d = 4 or 2 bytes); the baseline is ``np.copyto`` of a buffer of exactly that many bytes.
+  GB/s is those bytes over the time, and the ratio is kernel GB/s / memcpy GB/s (target >= 70%).
 * 2D assembly of 4 tiles (2 x 2, copy only): 4 * W * H bytes read, against memcpy of as many.
+* Upscaling (``resolution_scale``) of a render at 0.75 and 0.5 of the frame size to the frame,
+  bilinear and nearest: 4 * W * H bytes written, against memcpy of as many.
 * The same cases split between two pooled Python threads by row halves (the kernel releases the
   GIL), with the speed-up over one thread, next to the same split of the memcpy (what the machine's
   memory system allows two threads).
@@ -30,7 +33,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender.parallel.compositing import CompositeTables, composite, pack_rgba, split_rows  # noqa: E402
+from parrender.parallel.compositing import (  # noqa: E402
+    CompositeTables,
+    composite,
+    pack_rgba,
+    quantize_depth_unorm16,
+    split_rows,
+    upscale,
+    upscale_tables,
+)
 
 
 def median_times(fns, repeats: int) -> list[float]:
@@ -87,6 +98,8 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=1920)
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("--depth", choices=("float32", "uint16", "both"), default="both",
+                   help="depth layer dtype of the DB cases (default both)")
     args = p.parse_args(argv)
     W, H, R = args.width, args.height, args.repeats
     if R < 5:
@@ -113,19 +126,27 @@ def main(argv=None) -> None:
         print(f"{name:<24}{nbytes / 1e6:>6.0f}{t1 * 1e3:>10.2f}{k:>7.2f}{m:>8.2f}{k / m:>7.0%}"
               f"{t2 * 1e3:>9.2f}{t1 / t2:>7.2f}x{tm / tm2:>11.2f}x")
 
+    dtypes = ("float32", "uint16") if args.depth == "both" else (args.depth,)
     for K in (2, 4, 8):
-        tables = CompositeTables.from_lists([(0, 0, W, H)], [list(range(K))], out_shape=(H, W))
-        color = rng.integers(0, 2**32, size=(K, W * H), dtype=np.uint32)
-        depth = rng.random(size=(K, W * H), dtype=np.float32)
-        slots = np.arange(K, dtype=np.int64)
-        rois = np.tile(np.array([0, 0, W, H], dtype=np.int64), (K, 1))
-        composite(tables, out, color, depth, slots, rois, bg)  # compile + validate once
+        for dtype in dtypes:
+            tables = CompositeTables.from_lists([(0, 0, W, H)], [list(range(K))], out_shape=(H, W))
+            color = rng.integers(0, 2**32, size=(K, W * H), dtype=np.uint32)
+            depth = rng.random(size=(K, W * H), dtype=np.float32)
+            if dtype == "uint16":
+                quantized = np.empty((K, W * H), dtype=np.uint16)
+                for k in range(K):
+                    quantize_depth_unorm16(depth[k], quantized[k])
+                depth = quantized
+            slots = np.arange(K, dtype=np.int64)
+            rois = np.tile(np.array([0, 0, W, H], dtype=np.int64), (K, 1))
+            composite(tables, out, color, depth, slots, rois, bg)  # compile + validate once
 
-        def fn_rows(rows, tables=tables, color=color, depth=depth, slots=slots, rois=rois):
-            composite(tables, out, color, depth, slots, rois, bg, rows, check=False)
+            def fn_rows(rows, tables=tables, color=color, depth=depth, slots=slots, rois=rois):
+                composite(tables, out, color, depth, slots, rois, bg, rows, check=False)
 
-        report(f"DB depth, {K} layers", K * 8 * W * H, fn_rows)
-        del color, depth
+            name = f"DB {'f32' if dtype == 'float32' else 'u16'}, {K} layers"
+            report(name, K * (4 + depth.itemsize) * W * H, fn_rows)
+            del color, depth
 
     # 2D: 2 x 2 tiles, each its own task without depth, ROI = its tile.
     xs, ys = split_rows(W, 2), split_rows(H, 2)
@@ -141,6 +162,19 @@ def main(argv=None) -> None:
         composite(tables, out, color, None, slots, rois, bg, rows, check=False)
 
     report("2D assembly, 4 tiles", 4 * W * H, fn_rows_2d)
+
+    final = np.zeros((H, W), dtype=np.uint32)
+    for scale in (0.75, 0.5):
+        sw, sh = max(1, int(scale * W + 0.5)), max(1, int(scale * H + 0.5))
+        src = rng.integers(0, 2**32, size=(sh, sw), dtype=np.uint32)
+        up = upscale_tables([((0, 0, sw, sh), (0, 0, W, H))], (sw, sh), (W, H))
+        for bilinear in (True, False):
+            upscale(final, src, up, bilinear)  # compile once
+
+            def fn_rows_up(rows, src=src, up=up, bilinear=bilinear):
+                upscale(final, src, up, bilinear, rows)
+
+            report(f"upscale {scale:g} {'bilinear' if bilinear else 'nearest'}", 4 * W * H, fn_rows_up)
 
 
 if __name__ == "__main__":

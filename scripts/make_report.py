@@ -6,7 +6,7 @@ Usage::
 
 Runs ``parrender compare`` with every shipped config (``configs/*.toml``) on the built-in default
 model and on ``../shared/models/dragon_scans_890k.ply`` (relative to the repository root; skipped
-with a message when absent) at 1280x720, and writes ``index.html``, ``results.json`` and
+with a message when absent) at 1280x720, plus the speed-vs-accuracy section (``--trade db-2``), and writes ``index.html``, ``results.json`` and
 ``summary.md`` into the output folder. ``--dry-run`` prints the command without running it.
 Extra arguments after ``--`` go to ``parrender compare`` unchanged (e.g. ``-- --shading gouraud``).
 """
@@ -34,7 +34,9 @@ def compare_arguments(output: Path, frames: int, size: str, extra: list[str]) ->
         models.append(str(dragon))
     else:
         print(f"make_report: {dragon} not found; the report covers the default model only", file=sys.stderr)
-    return ["compare", *models, "-c", *configs, "--frames", str(frames), "--size", size, "-o", str(output), *extra]
+    # the speed-vs-accuracy section: every knob on the default model through db-2
+    return ["compare", *models, "-c", *configs, "--frames", str(frames), "--size", size, "-o", str(output),
+            "--trade", "db-2", *extra]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,6 +11,9 @@ The plan is data the engine and the compositor run without knowing which modes m
 
 Because 2D children tile their parent and DB children partition its range, the tasks over any
 pixel always hold ranges that partition [0, 1): every leaf is drawn exactly once per pixel.
+
+With ``resolution_scale`` below 1 the engine compiles the plan at :func:`scaled_size` and upscales
+each eye image of it onto the same eye of the full-size plan (:func:`upscale_pairs`).
 """
 
 from __future__ import annotations
@@ -138,9 +141,92 @@ def _edges(origin: int, length: int, fractions: list[float]) -> list[int]:
     return [origin + int(math.floor(f * length + 0.5)) for f in fractions]
 
 
+VIEWPORT_EDGE_TOLERANCE = 1e-9
+"""Explicit viewport edges closer than this (fractions) are one edge: the config check accepts
+tilings off by that much, and unsnapped they could round to different pixels (a gap or overlap)."""
+
+
+def _snap_ranges(ranges: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Explicit DB child ranges made an exact partition of [0, 1): each starts where the previous ends.
+
+    The config check accepts ranges that gap or overlap by up to 1e-12; a leaf starting inside such
+    a gap would be drawn by nobody (and one in an overlap twice).
+    """
+    order = sorted(range(len(ranges)), key=lambda i: ranges[i])
+    snapped = list(ranges)
+    edge = 0.0
+    for k, i in enumerate(order):
+        end = 1.0 if k == len(order) - 1 else ranges[i][1]
+        snapped[i] = (edge, end)
+        edge = end
+    return snapped
+
+
+def _snap_fractions(values: list[float], tolerance: float = VIEWPORT_EDGE_TOLERANCE) -> dict[float, float]:
+    """Map each value to one representative of its cluster (values within ``tolerance`` of a
+    neighbour); clusters touching 0 or 1 snap to exactly 0.0 or 1.0."""
+    mapping: dict[float, float] = {}
+    cluster: list[float] = []
+    for v in sorted(set(values) | {0.0, 1.0}):
+        if cluster and v - cluster[-1] > tolerance:
+            _close_cluster(cluster, mapping)
+            cluster = []
+        cluster.append(v)
+    _close_cluster(cluster, mapping)
+    return mapping
+
+
+def _close_cluster(cluster: list[float], mapping: dict[float, float]) -> None:
+    rep = 0.0 if 0.0 in cluster else 1.0 if 1.0 in cluster else cluster[0]
+    for v in cluster:
+        mapping[v] = rep
+
+
+DEFAULT_SIZE = (1280, 720)
+
+
+def output_size(config: Config, size: tuple[int, int] | None = None) -> tuple[int, int]:
+    """The output size a plan of ``config`` gets: ``size``, else the config's own, else 1280x720."""
+    width, height = size or config.size or DEFAULT_SIZE
+    return int(width), int(height)
+
+
+def scaled_size(config: Config, size: tuple[int, int] | None, scale: float) -> tuple[int, int]:
+    """The size the workers render at for ``resolution_scale = scale``: ``round(scale * size)`` per axis.
+
+    Rounded half up (not to even, so 0.5 * 5 gives 3), never below 1 pixel (2 pixels wide for
+    side-by-side stereo, which needs a pixel per eye) and never above the output size.
+    """
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale <= 1.0:
+        raise ConfigError(f"{config.source}: engine.resolution_scale: must be in (0, 1], got {scale!r}")
+    width, height = output_size(config, size)
+    min_width = 2 if _side_by_side(config) and width >= 2 else 1
+    w = min(width, max(min_width, int(math.floor(scale * width + 0.5))))
+    h = min(height, max(1, int(math.floor(scale * height + 0.5))))
+    return w, h
+
+
+def _side_by_side(config: Config) -> bool:
+    root = config.compound
+    return isinstance(root, CompoundSpec) and root.mode == "eye" and config.eye_layout == "side-by-side"
+
+
+def upscale_pairs(low: Plan, full: Plan) -> list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]:
+    """``(source rect, destination rect)`` per eye: where each eye image of ``low`` lies in its
+    output and where the same eye lies in ``full``'s (``(x, y, w, h)``, output pixels).
+
+    Eyes are resampled one by one so that filtering never mixes the two halves of a side-by-side
+    frame; anaglyph eyes share one rectangle (the pair repeats, and the caller keeps one: the
+    channel-wise filter of the merged image equals the merge of the filtered eyes).
+    """
+    if [e.eye for e in low.eyes] != [e.eye for e in full.eyes]:
+        raise ValueError("plans of different eye layouts")
+    return [((*a.offset, *a.size), (*b.offset, *b.size)) for a, b in zip(low.eyes, full.eyes)]
+
+
 def compile_plan(config: Config, size: tuple[int, int] | None = None) -> Plan:
     """Compile ``config`` for an output of ``size`` (default: the config's own size, else 1280x720)."""
-    width, height = size or config.size or (1280, 720)
+    width, height = output_size(config, size)
     if width < 1 or height < 1:
         raise ConfigError(f"{config.source}: output size must be at least 1x1, got {width}x{height}")
     root = config.compound
@@ -200,7 +286,7 @@ def _walk(config, node, rect, db_range, eye, eye_index, out, path) -> None:
     if node.mode == "db":
         start, end = db_range
         if all(c.range is not None for c in children):
-            fractions = [c.range for c in children]
+            fractions = _snap_ranges([c.range for c in children])
         else:
             n = len(children)
             fractions = [(i / n, (i + 1) / n) for i in range(n)]
@@ -216,9 +302,14 @@ def _walk(config, node, rect, db_range, eye, eye_index, out, path) -> None:
     else:
         cols, rows = node.grid or even_grid(len(children), w, h)
         fracs = [((i % cols) / cols, (i // cols) / rows, 1.0 / cols, 1.0 / rows) for i in range(len(children))]
-    for i, (child, (fx, fy, fw, fh)) in enumerate(zip(children, fracs)):
-        x0, x1 = _edges(x, w, [fx, min(fx + fw, 1.0)])
-        y0, y1 = _edges(y, h, [fy, min(fy + fh, 1.0)])
+    # each tile edge as a (start, end) fraction pair per axis, near-equal edges snapped to one value
+    x_edges = [(fx, min(fx + fw, 1.0)) for fx, _, fw, _ in fracs]
+    y_edges = [(fy, min(fy + fh, 1.0)) for _, fy, _, fh in fracs]
+    snap_x = _snap_fractions([v for pair in x_edges for v in pair])
+    snap_y = _snap_fractions([v for pair in y_edges for v in pair])
+    for i, child in enumerate(children):
+        x0, x1 = _edges(x, w, [snap_x[v] for v in x_edges[i]])
+        y0, y1 = _edges(y, h, [snap_y[v] for v in y_edges[i]])
         _walk(config, child, (x0, y0, x1 - x0, y1 - y0), db_range, eye, eye_index, out, f"{path}.children[{i}]")
 
 

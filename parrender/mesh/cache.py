@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import os
 import struct
 import tempfile
@@ -78,6 +79,18 @@ ALIGN = 64
 _PREFIX = struct.Struct("<8sIIQ")  # magic, version, header crc32, header length
 _MAX_HEADER = 64 << 20  # a sane bound, so a garbage length cannot make us allocate gigabytes
 _OPTIONAL_ARRAYS = frozenset({"colors"})
+# dtype and shape of every array, in the sizes n (nodes), L (leaves), V (vertices), T (triangles)
+# and I (= 3T, indices): checked from the header alone, so that even a file with valid checksums
+# cannot hand the renderer float64 positions or a leaf table shorter than the node table.
+_ARRAY_SPECS = {
+    "node_lo": ("<f4", ("n", 3)), "node_hi": ("<f4", ("n", 3)), "node_center": ("<f4", ("n", 3)),
+    "node_radius": ("<f4", ("n",)), "node_range": ("<f8", ("n", 2)), "node_left": ("<i4", ("n",)),
+    "node_right": ("<i4", ("n",)), "node_end": ("<i4", ("n",)), "node_leaf_start": ("<i4", ("n",)),
+    "node_leaf_end": ("<i4", ("n",)), "leaf_node": ("<i4", ("L",)), "leaf_vertex_start": ("<i8", ("L",)),
+    "leaf_vertex_count": ("<i4", ("L",)), "leaf_index_start": ("<i8", ("L",)),
+    "leaf_index_count": ("<i4", ("L",)), "positions": ("<f4", ("V", 3)), "normals": ("<f4", ("V", 3)),
+    "colors": ("|u1", ("V", 4)), "indices": ("<u2", ("I",)), "triangle_ids": ("<i4", ("T",)),
+}  # fmt: skip
 # Files whose code determines the bytes of a built tree: an edit to any of them invalidates caches
 # even when nobody remembered to bump the package version (the usual case during development).
 _FINGERPRINT_MODULES = ("tree.py", "kdtree.py", "geometry.py", "synth.py", "ply.py")
@@ -339,13 +352,13 @@ def _read_header(f, path: Path, size: int) -> CacheHeader:
         raise CacheError(path, "checksum mismatch at header")
     try:
         raw = json.loads(hbytes.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:  # "[[[[..." nests too deep
         raise CacheError(path, "header JSON invalid", str(e)) from e
     try:
         header = _decode_header(path, raw, _align(_PREFIX.size + hlen))
     except CacheError:
         raise
-    except (KeyError, TypeError, ValueError, AttributeError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as e:  # int(Infinity) overflows
         raise CacheError(path, "header JSON invalid", f"{type(e).__name__}: {e}") from e
     expected = header.data_start + header.data_size
     if size != expected:
@@ -371,7 +384,8 @@ def _decode_header(path: Path, raw: dict[str, Any], data_start: int) -> CacheHea
             raise CacheError(path, "header JSON invalid", f"array {name}: unsupported dtype {e['dtype']!r}")
         shape = tuple(int(s) for s in e["shape"])
         offset, nbytes = int(e["offset"]), int(e["nbytes"])
-        if any(s < 0 for s in shape) or nbytes != int(np.prod(shape, dtype=np.int64)) * dt.itemsize:
+        # math.prod in Python integers: np.prod in int64 wraps, and a wrapped product of 0 would pass
+        if any(s < 0 for s in shape) or nbytes != math.prod(shape) * dt.itemsize:
             raise CacheError(path, "header JSON invalid", f"array {name}: shape {shape} does not match {nbytes} bytes")
         if offset < 0 or offset % ALIGN or offset + nbytes > data_size:
             raise CacheError(path, "header JSON invalid", f"array {name}: offset {offset} out of range")
@@ -379,21 +393,43 @@ def _decode_header(path: Path, raw: dict[str, Any], data_start: int) -> CacheHea
     missing = allowed - _OPTIONAL_ARRAYS - seen
     if missing:
         raise CacheError(path, "header JSON invalid", f"missing arrays {sorted(missing)}")
+    _check_array_shapes(path, arrays)
     norm = raw["normalization"]
     center = tuple(float(c) for c in norm["center"])
     if len(center) != 3:
         raise ValueError("normalization center must have 3 components")
+    scale = float(norm["scale"])
+    if not (all(math.isfinite(c) for c in center) and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"normalization must be finite with a positive scale, got {norm!r}")
     return CacheHeader(
         format_version=int(raw["format_version"]),
         producer=dict(raw["producer"]),
         params=BuildParams(**raw["params"]),
-        normalization=Normalization(center=center, scale=float(norm["scale"])),  # type: ignore[arg-type]
+        normalization=Normalization(center=center, scale=scale),  # type: ignore[arg-type]
         source=dict(raw["source"]),
         arrays=tuple(arrays),
         data_start=data_start,
         data_size=data_size,
         raw=raw,
     )
+
+
+def _check_array_shapes(path: Path, arrays: list[ArrayEntry]) -> None:
+    """Every array has its field's dtype and rank, and the shared sizes (n, L, V, T) agree."""
+    sizes: dict[str, int] = {}
+    for e in arrays:
+        dtype, dims = _ARRAY_SPECS[e.name]
+        if e.dtype != dtype or len(e.shape) != len(dims):
+            raise CacheError(path, "header JSON invalid", f"array {e.name}: {e.dtype} {list(e.shape)}, expected {dtype} "
+                             f"of shape ({', '.join(map(str, dims))})")  # fmt: skip
+        for dim, size in zip(dims, e.shape):
+            if isinstance(dim, int):
+                if size != dim:
+                    raise CacheError(path, "header JSON invalid", f"array {e.name}: shape {list(e.shape)}")
+            elif sizes.setdefault(dim, size) != size:
+                raise CacheError(path, "header JSON invalid", f"array {e.name}: {dim} = {size}, other arrays say {sizes[dim]}")
+    if "I" in sizes and "T" in sizes and sizes["I"] != 3 * sizes["T"]:
+        raise CacheError(path, "header JSON invalid", f"{sizes['I']} indices for {sizes['T']} triangles")
 
 
 def check_expect(path: str | os.PathLike, header: CacheHeader, expect: Expect) -> None:

@@ -305,6 +305,21 @@ def _save_with_fallback(path: Path, src: _Source, params: BuildParams, cache_dir
     return None
 
 
+def _cached_metadata(path: Path, info: dict[str, Any]) -> tuple[str, int, int, list[str], str | None]:
+    """(name, triangles, vertices, comments, sha256) from a cache's source section.
+
+    The header checksum only proves the bytes are as written; a section of the wrong types (a
+    hand-made or foreign file) is treated like corruption, so the caller rebuilds.
+    """
+    name, comments = info.get("name", "model"), info.get("comments", [])
+    triangles, vertices, sha = info.get("triangles", -1), info.get("vertices", -1), info.get("sha256")
+    counts_ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (triangles, vertices))
+    if not (isinstance(name, str) and counts_ok and isinstance(comments, list)
+            and all(isinstance(c, str) for c in comments) and (sha is None or isinstance(sha, str))):
+        raise CacheError(path, "header JSON invalid", "source section has values of the wrong type")
+    return name, triangles, vertices, comments, sha
+
+
 def load_model(
     source: str | os.PathLike | None = None,
     params: BuildParams = BuildParams(),
@@ -359,7 +374,9 @@ def load_model(
         for candidate in _read_candidates(path, src, params, cache_dir):
             try:
                 hit = open_cache(candidate, expect, chooser(candidate))
+                meta = _cached_metadata(candidate, hit.header.source)
             except CacheError as e:
+                hit = None
                 if e.reason != "missing" and problem is None:
                     problem = e
                 continue
@@ -372,14 +389,13 @@ def load_model(
             timings["cache_load_s"] = time.perf_counter() - t
             if hit.verified == "full" and verify == "auto":
                 _write_stamp(_stamp_path(path, cache_dir), path, hit.stat)
-            info = hit.header.source
+            name, triangles, vertices, comments, cached_hash = meta
             if src.kind == "ply" and content_hash is None:
-                content_hash = info.get("sha256")
+                content_hash = cached_hash
             log.info("kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"])
             return LoadedModel(
-                tree=hit.tree, name=str(info.get("name", "model")), source=src.spec,
-                source_triangles=int(info.get("triangles", -1)), source_vertices=int(info.get("vertices", -1)),
-                timings=timings, cache_path=path, cache_hit=True, comments=list(info.get("comments", [])),
+                tree=hit.tree, name=name, source=src.spec, source_triangles=triangles, source_vertices=vertices,
+                timings=timings, cache_path=path, cache_hit=True, comments=comments,
                 content_hash=content_hash, verified=hit.verified, cache_file_id=file_id(hit.stat),
             )  # fmt: skip
 

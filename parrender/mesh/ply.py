@@ -54,6 +54,7 @@ from __future__ import annotations
 import dataclasses
 import mmap
 import os
+import stat
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -233,7 +234,11 @@ def read_ply_header(path) -> PlyHeader:
     """
     path_s = str(path)
     try:
-        size = os.path.getsize(path)
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            # opening a FIFO blocks until someone writes to it; a directory or device is no PLY
+            raise PlyError(path_s, "not a regular file")
+        size = st.st_size
         f = open(path, "rb")
     except OSError as e:
         raise PlyError(path_s, f"cannot open: {e.strerror or e}") from None
@@ -255,7 +260,9 @@ def read_ply_header(path) -> PlyHeader:
         pos = i + len(term)
         lineno = 1
         fmt = version = None
-        elements: list[tuple[str, int, list, int]] = []
+        # (name, count, properties, line, property names: a set, so that a header with
+        # thousands of properties is not checked for duplicates in quadratic time)
+        elements: list[tuple[str, int, list, int, set]] = []
         comments: list[str] = []
         obj_info: list[str] = []
         names: set[str] = set()
@@ -306,13 +313,18 @@ def read_ply_header(path) -> PlyHeader:
                 if len(toks) != 3:
                     raise PlyError(path_s, f"malformed element line {text.strip()!r}", line=lineno)
                 name, cnt = toks[1], toks[2]
-                if not cnt.isdigit():
-                    raise PlyError(path_s, f"element {name!r} count {cnt!r} is not a non-negative "
+                if not (cnt.isascii() and cnt.isdigit()):  # int() refuses '²', isdigit() does not
+                    shown = repr(cnt) if len(cnt) <= 40 else f"{cnt[:40]!r}... ({len(cnt)} characters)"
+                    raise PlyError(path_s, f"element {name!r} count {shown} is not a non-negative "
                                    "integer", line=lineno)
+                if len(cnt.lstrip("0")) > 19:
+                    # no file holds 10**19 records, and int() refuses more than 4300 digits
+                    raise PlyError(path_s, f"element {name!r} count {cnt[:24]}... ({len(cnt)} digits) "
+                                   "is larger than any file can hold", line=lineno)
                 if name in names:
                     raise PlyError(path_s, f"duplicate element {name!r}", line=lineno)
                 names.add(name)
-                elements.append((name, int(cnt), [], lineno))
+                elements.append((name, int(cnt), [], lineno, set()))
                 continue
             if kw == "property":
                 if not elements:
@@ -334,9 +346,14 @@ def read_ply_header(path) -> PlyHeader:
                                        line=lineno)
                     prop = PlyPropertyInfo(toks[2], _canon_type(path_s, toks[1], lineno, "property"),
                                            None, lineno)
-                if any(p.name == prop.name for p in props):
+                if prop.name in elements[-1][4]:
                     raise PlyError(path_s, f"duplicate property {prop.name!r} in element "
                                    f"{elements[-1][0]!r}", line=lineno)
+                if any(ord(ch) < 32 for ch in prop.name):
+                    # a NUL could collide with the reader's own list count fields ('name\0n')
+                    raise PlyError(path_s, f"property name {prop.name!r} contains a control "
+                                   "character", line=lineno)
+                elements[-1][4].add(prop.name)
                 props.append(prop)
                 continue
             if kw == "end_header":
@@ -348,7 +365,7 @@ def read_ply_header(path) -> PlyHeader:
         path=path_s,
         format=fmt,
         version=version,
-        elements=tuple(PlyElementInfo(n, c, tuple(p), ln) for n, c, p, ln in elements),
+        elements=tuple(PlyElementInfo(n, c, tuple(p), ln) for n, c, p, ln, _ in elements),
         comments=tuple(comments),
         obj_info=tuple(obj_info),
         header_length=pos,
@@ -909,11 +926,13 @@ def _to_uint8_colors(raw: list[np.ndarray], types: list[str], n: int) -> np.ndar
             out[:, k] = a
             continue
         a = np.asarray(a, dtype=np.float64)
-        if t.startswith("float"):
-            a = np.nan_to_num(a, nan=0.0) * 255.0
-        elif t == "uint16":
-            a = a * (255.0 / 65535.0)
-        out[:, k] = np.clip(np.rint(a), 0, 255)
+        # a huge float color overflows to inf when scaled; the clip makes it 255 as intended
+        with np.errstate(over="ignore", invalid="ignore"):
+            if t.startswith("float"):
+                a = np.nan_to_num(a, nan=0.0) * 255.0
+            elif t == "uint16":
+                a = a * (255.0 / 65535.0)
+            out[:, k] = np.clip(np.rint(a), 0, 255)
     return out
 
 
@@ -981,7 +1000,9 @@ def _try_fixed(buf, pos, el: PlyElementInfo, bo: str, big: bool):
     if pos + el.count * dt.itemsize > buf.shape[0]:
         return None
     if el.count == 0 or dt.itemsize == 0:
-        return np.empty(0 if dt.itemsize else el.count, dt)
+        # records of no bytes need no view: the caller only advances by count * itemsize = 0
+        # (and numpy refuses a shape beyond 2**63, which the header's count may well be)
+        return np.empty(0, dt)
     view = np.ndarray((el.count,), dt, buffer=buf, offset=pos)
     if el.has_lists:
         k = 0
@@ -1239,7 +1260,10 @@ def read_ply(path) -> Mesh:
     h = read_ply_header(path)
     lay = _mesh_layout(h)
     _check_capacity(h, lay)
-    buf = _map(path)
+    try:
+        buf = _map(path)
+    except (OSError, ValueError) as e:  # removed since the header was read, or not mappable
+        raise PlyError(h.path, f"cannot map the file: {e}") from None
     h = dataclasses.replace(h, file_size=int(buf.shape[0]))
     if h.is_binary:
         positions, tris, normals, colors = _read_binary(h.path, h, lay, buf)

@@ -1,4 +1,5 @@
-"""Compositing kernel: 2D tile assembly, DB depth compositing, stereo side-by-side and anaglyph.
+"""Compositing kernel: 2D tile assembly, DB depth compositing, stereo side-by-side and anaglyph;
+plus the frame knobs' kernels: unorm16 depth quantisation and the upscaling of scaled renders.
 
 One numba kernel, :func:`composite_rows`, serves every compound: it is fed only plain arrays so the
 engine can call it from the master (strategy ``"serial"``) or from each worker on its own band of
@@ -8,8 +9,10 @@ Data model
 ----------
 * ``out`` (H, W) uint32: RGBA8 pixels viewed as little-endian uint32 (R in the low byte), rows
   top-down.
-* ``layers_color`` (T, S) uint32 and ``layers_depth`` (D, S) float32: one colour slot per task and
-  one depth slot per depth-compositing task (``task_depth_slot[t]``, -1 = no depth). A task's pixels
+* ``layers_color`` (T, S) uint32 and ``layers_depth`` (D, S) float32 or uint16: one colour slot per
+  task and one depth slot per depth-compositing task (``task_depth_slot[t]``, -1 = no depth).
+  float32 depth lies in [0, 1]; uint16 depth is the same quantised to unorm16
+  (:func:`quantize_depth_unorm16`: 65535 means background, geometry is at most 65534). A task's pixels
   are PACKED for its ROI ``rois[t] = (x, y, w, h)`` (eye-image coordinates, top-down): eye pixel
   (x, y) lives at ``(y - roi_y) * roi_w + (x - roi_x)``. Outside its ROI a task contributes nothing.
 * Regions (fixed per config, see :class:`CompositeTables`): region r is the eye-image rectangle
@@ -18,7 +21,8 @@ Data model
   (``out = (out & ~mask) | (c & mask)``); its tasks are
   ``region_tasks[region_task_ptr[r]:region_task_ptr[r + 1]]`` in worker order.
 
-Semantics per region pixel: start from ``background`` at depth 1.0; each task in order replaces the
+Semantics per region pixel: start from ``background`` at the far depth (1.0, or 65535 for uint16
+depth); each task in order replaces the
 pixel where its depth is STRICTLY smaller than the best so far (equal depth: the earlier task
 wins); a task without depth must be alone in its region and its ROI pixels are copied verbatim.
 
@@ -48,6 +52,8 @@ from typing import Sequence
 
 import numba as nb
 import numpy as np
+from numba import types
+from numba.extending import overload
 
 __all__ = [
     "ANAGLYPH_LEFT_MASK",
@@ -58,10 +64,19 @@ __all__ = [
     "composite_reference",
     "composite_rows",
     "pack_rgba",
+    "quantize_depth_unorm16",
     "split_rows",
     "unpack_rgba",
+    "upscale",
+    "upscale_rows",
+    "upscale_tables",
     "warmup",
 ]
+
+DEPTH_DTYPES = ("float32", "uint16")
+"""Depth layer dtypes the kernel composites (one numba specialisation each)."""
+UNORM16_FAR = 65535
+"""unorm16 depth of the background (the cleared far plane); geometry quantises to at most 65534."""
 
 FULL_MASK = 0xFFFFFFFF
 """Channel mask that writes the whole RGBA pixel."""
@@ -112,6 +127,20 @@ def split_rows(height: int, n: int) -> list[tuple[int, int]]:
 # (measured 5-8x slower in L1).
 
 
+def _far_depth(layers_depth):
+    """The background depth of a depth-layer array's dtype (numba-only; see the overload)."""
+    raise NotImplementedError("only callable from numba-compiled code")
+
+
+@overload(_far_depth)
+def _far_depth_impl(layers_depth):
+    # Resolved at compile time per specialisation, so the hot loops compare against a constant of
+    # the layers' own type (no float/int conversions inside them).
+    if isinstance(layers_depth.dtype, types.Float):
+        return lambda layers_depth: np.float32(1.0)
+    return lambda layers_depth: np.uint16(UNORM16_FAR)
+
+
 @nb.njit(cache=True, nogil=True)
 def _fill(dst, value, mask, inv, full):
     n = dst.shape[0]
@@ -136,11 +165,10 @@ def _copy(dst, src, mask, inv, full):
 
 
 @nb.njit(cache=True, nogil=True)
-def _first_direct(dst, col, dep, bg, mask, inv, full):
-    # The only layer of the row covers it all: compare against the implicit background depth 1.0
-    # and write the output directly, with no scratch traffic at all.
+def _first_direct(dst, col, dep, bg, one, mask, inv, full):
+    # The only layer of the row covers it all: compare against the implicit background depth
+    # ``one`` (the far plane) and write the output directly, with no scratch traffic at all.
     n = dst.shape[0]
-    one = np.float32(1.0)
     if full:
         for i in range(n):
             c = col[i]
@@ -155,11 +183,10 @@ def _first_direct(dst, col, dep, bg, mask, inv, full):
 
 
 @nb.njit(cache=True, nogil=True)
-def _first_scratch(sc, sd, col, dep, bg):
+def _first_scratch(sc, sd, col, dep, bg, one):
     # Fuses the background fill with the first full-row layer: one pass over the scratch instead
     # of two.
     n = sc.shape[0]
-    one = np.float32(1.0)
     for i in range(n):
         d = dep[i]
         c = col[i]
@@ -212,7 +239,7 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
     """Composite output rows ``[row_start, row_end)`` of every region into ``out`` (in place).
 
     Arguments are the plain arrays described in the module docstring: ``out`` (H, W) uint32,
-    ``layers_color`` (T, S) uint32, ``layers_depth`` (D, S) float32 (D may be 0), ``region_rects``
+    ``layers_color`` (T, S) uint32, ``layers_depth`` (D, S) float32 or uint16 (D may be 0), ``region_rects``
     (R, 4) int64, ``region_offsets`` (R, 2) int64, ``region_masks`` (R,) uint32,
     ``region_task_ptr`` (R + 1,) int64, ``region_tasks`` (M,) int64, ``task_depth_slot`` (T,)
     int64, ``rois`` (T, 4) int64, ``background`` uint32 pixel, and the output row range.
@@ -224,6 +251,7 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
     n_regions = region_rects.shape[0]
     bg = np.uint32(background)
     full_mask = np.uint32(0xFFFFFFFF)
+    far = _far_depth(layers_depth)
 
     # Scratch sized once per call for the widest region and the most tasks per region.
     max_w = 0
@@ -235,7 +263,7 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
         if k > max_k:
             max_k = k
     sc = np.empty(max_w, dtype=np.uint32)
-    sd = np.empty(max_w, dtype=np.float32)
+    sd = np.empty(max_w, dtype=layers_depth.dtype)
     act_t = np.empty(max_k, dtype=np.int64)
     act_a = np.empty(max_k, dtype=np.int64)
     act_b = np.empty(max_k, dtype=np.int64)
@@ -315,13 +343,13 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                 if j == 0:
                     if covers:
                         if last:
-                            _first_direct(dst, col, dep, bg, mask, inv, full)
+                            _first_direct(dst, col, dep, bg, far, mask, inv, full)
                             written = True
                         else:
-                            _first_scratch(scr, sdr, col, dep, bg)
+                            _first_scratch(scr, sdr, col, dep, bg, far)
                         continue
                     scr[:] = bg
-                    sdr[:] = np.float32(1.0)
+                    sdr[:] = far
                 if last and covers:
                     _last_direct(dst, scr, sdr, col, dep, mask, inv, full)
                     written = True
@@ -329,6 +357,199 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                     _update(sc[a:b], sd[a:b], col, dep)
             if not written:
                 _copy(dst, scr, mask, inv, full)
+
+
+# ----------------------------------------------------------------------------------------------
+# unorm16 depth transfer and resolution upscaling
+# ----------------------------------------------------------------------------------------------
+
+
+@nb.njit(cache=True, nogil=True)
+def quantize_depth_unorm16(src, dst):
+    """Quantise float32 depth ``src`` (in [0, 1]) into uint16 ``dst`` of the same length, in place.
+
+    ``q = floor(d * 65535 + 0.5)`` clamped to [0, 65534] for ``d < 1`` and 65535 (the background
+    value :data:`UNORM16_FAR`) for ``d >= 1``. The clamp is the point of doing this here instead of
+    letting GL convert (``read_into(dtype='u2')``): geometry within half a step of the far plane
+    would round to 65535 there and vanish as background in compositing. The order of depths is
+    kept (ties can appear where float32 depths differ by less than a step: compositing then keeps
+    the earlier task, as for equal float depths). One branch-free pass that LLVM vectorises.
+    """
+    n = src.shape[0]
+    scale = np.float32(65535.0)
+    half = np.float32(0.5)
+    zero = np.float32(0.0)
+    top = np.float32(UNORM16_FAR - 1)
+    far = np.float32(UNORM16_FAR)
+    one = np.float32(1.0)
+    for i in range(n):
+        d = src[i]
+        q = d * scale + half
+        q = max(q, zero)
+        q = min(q, top)
+        q = q if d < one else far
+        dst[i] = np.uint16(q)
+
+
+@nb.njit(cache=True, nogil=True)
+def _axis_table(n_dst, n_src, bilinear, i0, i1, w):
+    # Destination pixel x samples the source at u = (x + 0.5) * n_src / n_dst - 0.5 (pixel centres
+    # aligned, as GL's linear texture filter with clamp-to-edge), in 8.8 fixed point computed in
+    # integers so that any implementation of the same rule gets the same bits. Nearest: the
+    # source pixel whose span holds the destination pixel's centre.
+    for x in range(n_dst):
+        if bilinear:
+            u = ((2 * x + 1) * n_src - n_dst) * 128 // n_dst
+            u = min(max(u, 0), (n_src - 1) * 256)
+            a = u >> 8
+            i0[x] = a
+            i1[x] = min(a + 1, n_src - 1)
+            w[x] = u & 255
+        else:
+            a = ((2 * x + 1) * n_src) // (2 * n_dst)
+            i0[x] = a
+            i1[x] = a
+            w[x] = 0
+
+
+@nb.njit(cache=True, nogil=True)
+def _horizontal(h, srow, g0, g1, i0, i1, wa4, wb4):
+    # One source row filtered to the destination width, per channel c0 * (256 - w) + c1 * w, stored
+    # flat (4 values a pixel) for the vertical pass. The taps are gathered as whole pixels first so
+    # that the blend is a flat byte loop LLVM vectorises (a per-pixel, per-channel gather does not).
+    n = i0.shape[0]
+    for x in range(n):
+        g0[x] = srow[i0[x]]
+        g1[x] = srow[i1[x]]
+    b0 = g0.view(np.uint8)
+    b1 = g1.view(np.uint8)
+    for i in range(h.shape[0]):
+        h[i] = np.int32(b0[i]) * wa4[i] + np.int32(b1[i]) * wb4[i]
+
+
+@nb.njit(cache=True, nogil=True)
+def _vertical(drow8, h0, h1, wy):
+    # Blend two filtered rows byte by byte: (h0 * (256 - wy) + h1 * wy + 2^15) >> 16, i.e. rounded
+    # to 8 bits. A flat loop over bytes so LLVM vectorises it.
+    n = drow8.shape[0]
+    b = np.int32(wy)
+    a = np.int32(256) - b
+    r = np.int32(32768)
+    for i in range(n):
+        drow8[i] = np.uint8((h0[i] * a + h1[i] * b + r) >> 16)
+
+
+@nb.njit(cache=True, nogil=True)
+def upscale_rows(dst, src, src_rects, dst_rects, bilinear, row_start, row_end):
+    """Resample rectangles of ``src`` (h, w) uint32 RGBA8 into ``dst`` (H, W), output rows ``[row_start, row_end)``.
+
+    Rectangle e maps ``src_rects[e] = (x, y, w, h)`` onto ``dst_rects[e]`` (both (E, 4) int64),
+    filtered per channel, ``bilinear`` (pixel centres aligned, edges clamped to the rectangle, so
+    side-by-side eyes never bleed into each other) or nearest. Fixed-point weights: destination
+    pixel x samples ``u = (x + 0.5) * w_src / w_dst - 0.5`` rounded down to 1/256 pixel, taps
+    ``floor(u)`` and the next (clamped), weights in 1/256; each channel is
+    ``(row0 * (256 - wy) + row1 * wy + 2^15) >> 16`` of the horizontally filtered rows
+    ``c0 * (256 - wx) + c1 * wx``. Nearest takes source pixel ``floor((x + 0.5) * w_src / w_dst)``.
+
+    Only destination rows in the range are written, and they read any source rows, so bands of
+    rows may run concurrently once the whole source is complete. Inputs are not validated here
+    (see :func:`upscale`). Each horizontally filtered source row is computed once per call.
+    """
+    for e in range(src_rects.shape[0]):
+        sx = src_rects[e, 0]
+        sy = src_rects[e, 1]
+        sw = src_rects[e, 2]
+        sh = src_rects[e, 3]
+        dx = dst_rects[e, 0]
+        dy = dst_rects[e, 1]
+        dw = dst_rects[e, 2]
+        dh = dst_rects[e, 3]
+        y_lo = max(row_start, dy)
+        y_hi = min(row_end, dy + dh, dst.shape[0])
+        if y_lo >= y_hi or dw <= 0 or sw <= 0 or sh <= 0:
+            continue
+        xi0 = np.empty(dw, dtype=np.int64)
+        xi1 = np.empty(dw, dtype=np.int64)
+        xw = np.empty(dw, dtype=np.int64)
+        _axis_table(dw, sw, bilinear, xi0, xi1, xw)
+        if not bilinear:
+            for oy in range(y_lo, y_hi):
+                y = ((2 * (oy - dy) + 1) * sh) // (2 * dh)
+                srow = src[sy + y, sx:sx + sw]
+                drow = dst[oy, dx:dx + dw]
+                for x in range(dw):
+                    drow[x] = srow[xi0[x]]
+            continue
+        rows = np.empty((2, 4 * dw), dtype=np.int32)  # two filtered source rows, reused downwards
+        g0 = np.empty(dw, dtype=np.uint32)
+        g1 = np.empty(dw, dtype=np.uint32)
+        wb4 = np.empty(4 * dw, dtype=np.int32)
+        for i in range(4 * dw):
+            wb4[i] = xw[i >> 2]
+        wa4 = np.int32(256) - wb4
+        tags = np.full(2, -1, dtype=np.int64)
+        for oy in range(y_lo, y_hi):
+            v = ((2 * (oy - dy) + 1) * sh - dh) * 128 // dh
+            v = min(max(v, 0), (sh - 1) * 256)
+            y0 = v >> 8
+            y1 = min(y0 + 1, sh - 1)
+            if tags[0] == y0:
+                b0 = 0
+            elif tags[1] == y0:
+                b0 = 1
+            else:
+                b0 = 1 if tags[0] == y1 else 0  # keep y1 if it is already filtered
+                _horizontal(rows[b0], src[sy + y0, sx:sx + sw], g0, g1, xi0, xi1, wa4, wb4)
+                tags[b0] = y0
+            if y1 == y0:
+                b1 = b0
+            elif tags[1 - b0] == y1:
+                b1 = 1 - b0
+            else:
+                b1 = 1 - b0
+                _horizontal(rows[b1], src[sy + y1, sx:sx + sw], g0, g1, xi0, xi1, wa4, wb4)
+                tags[b1] = y1
+            _vertical(dst[oy, dx:dx + dw].view(np.uint8), rows[b0], rows[b1], v & 255)
+
+
+def upscale_tables(pairs, src_size: tuple[int, int], dst_size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Validated rectangle tables for :func:`upscale_rows` from ``pairs`` of ``(src_rect, dst_rect)``.
+
+    Sizes are (width, height). Duplicate pairs collapse to one (anaglyph eyes share one rectangle);
+    every rectangle must be non-empty and inside its image, and destination rectangles must not
+    overlap, so that any split of the output rows writes disjoint pixels. Returns
+    ``{"upscale_src_rects": (E, 4) int64, "upscale_dst_rects": (E, 4) int64}``, read-only.
+    """
+    unique = list(dict.fromkeys((tuple(int(v) for v in a), tuple(int(v) for v in b)) for a, b in pairs))
+    src = np.array([a for a, _ in unique], dtype=np.int64).reshape(-1, 4)
+    dst = np.array([b for _, b in unique], dtype=np.int64).reshape(-1, 4)
+    for name, rects, (W, H) in (("source", src, src_size), ("destination", dst, dst_size)):
+        for x, y, w, h in rects:
+            if w < 1 or h < 1 or x < 0 or y < 0 or x + w > W or y + h > H:
+                raise ValueError(f"{name} rectangle {(x, y, w, h)} is empty or outside the {W}x{H} image")
+    for i in range(len(dst)):
+        for j in range(i + 1, len(dst)):
+            (ax, ay, aw, ah), (bx, by, bw, bh) = dst[i], dst[j]
+            if ax < bx + bw and bx < ax + aw and ay < by + bh and by < ay + ah:
+                raise ValueError(f"destination rectangles {tuple(dst[i])} and {tuple(dst[j])} overlap")
+    return {"upscale_src_rects": _frozen(src), "upscale_dst_rects": _frozen(dst)}
+
+
+def upscale(dst: np.ndarray, src: np.ndarray, tables: dict, bilinear: bool = True,
+            rows: tuple[int, int] | None = None) -> None:
+    """Checked entry to :func:`upscale_rows`: ``tables`` from :func:`upscale_tables`, ``rows`` of ``dst``."""
+    for name, a in (("dst", dst), ("src", src)):
+        if not (isinstance(a, np.ndarray) and a.dtype == np.uint32 and a.ndim == 2 and a.flags.c_contiguous):
+            raise ValueError(f"{name} must be a C-contiguous (H, W) uint32 array")
+    if not dst.flags.writeable:
+        raise ValueError("dst must be writeable")
+    src_rects, dst_rects = tables["upscale_src_rects"], tables["upscale_dst_rects"]
+    for name, rects, a in (("source", src_rects, src), ("destination", dst_rects, dst)):
+        outside = (rects[:, 0] + rects[:, 2] > a.shape[1]) | (rects[:, 1] + rects[:, 3] > a.shape[0])
+        if np.any(outside):
+            raise ValueError(f"a {name} rectangle lies outside the {a.shape[1]}x{a.shape[0]} image")
+    r0, r1 = (0, dst.shape[0]) if rows is None else (int(rows[0]), int(rows[1]))
+    upscale_rows(dst, src, src_rects, dst_rects, bool(bilinear), r0, r1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -516,9 +737,9 @@ def _check_inputs(tables: CompositeTables, out, layers_color, layers_depth, task
     if not (isinstance(layers_color, np.ndarray) and layers_color.dtype == np.uint32
             and layers_color.ndim == 2 and layers_color.flags.c_contiguous and layers_color.shape[0] == T):
         raise ValueError(f"layers_color must be a C-contiguous ({T}, S) uint32 array")
-    if not (isinstance(layers_depth, np.ndarray) and layers_depth.dtype == np.float32
+    if not (isinstance(layers_depth, np.ndarray) and layers_depth.dtype.name in DEPTH_DTYPES
             and layers_depth.ndim == 2 and layers_depth.flags.c_contiguous):
-        raise ValueError("layers_depth must be a C-contiguous (D, S) float32 array")
+        raise ValueError("layers_depth must be a C-contiguous (D, S) float32 or uint16 array")
     if task_depth_slot.shape != (T,):
         raise ValueError(f"task_depth_slot must have shape ({T},)")
     D = layers_depth.shape[0]
@@ -568,7 +789,7 @@ def composite(
                    tables.task_ptr, tables.tasks, task_depth_slot, rois, np.uint32(background), r0, r1)
 
 
-def warmup(tables=None, *, readonly_layers: bool = False) -> None:
+def warmup(tables=None, *, readonly_layers: bool = False, depth_dtype: str = "float32") -> None:
     """Compile, or load from numba's on-disk cache, the kernel specialisation a caller will use,
     so its first real frame does not pay for it (importing the module loads nothing: numba looks
     up the cache on the first call with each new argument type signature).
@@ -579,7 +800,8 @@ def warmup(tables=None, *, readonly_layers: bool = False) -> None:
     arrays the caller will pass to :func:`composite_rows`; numba specialises on dtype, layout and
     writeability, so warming up with the caller's own arrays is what guarantees a hit.
     ``readonly_layers`` selects read-only ``layers_color``/``layers_depth`` views instead of
-    writable ones (call twice for both). The call composites an empty row range, so nothing is
+    writable ones (call twice for both), ``depth_dtype`` the depth layers' dtype (``"float32"`` or
+    ``"uint16"``, another specialisation). The call composites an empty row range, so nothing is
     written. About 2 s the first time on a machine, a fraction of a second from the cache after.
     """
     if tables is None:
@@ -595,7 +817,7 @@ def warmup(tables=None, *, readonly_layers: bool = False) -> None:
     T = len(slots)
     rois = np.zeros((T, 4), dtype=np.int64)
     color = np.zeros((T, 1), dtype=np.uint32)
-    depth = np.zeros((max(T, 1), 1), dtype=np.float32)
+    depth = np.zeros((max(T, 1), 1), dtype=np.dtype(depth_dtype))
     if readonly_layers:
         color.setflags(write=False)
         depth.setflags(write=False)
@@ -617,12 +839,13 @@ def composite_reference(out, layers_color, layers_depth, region_rects, region_of
     then the requested rows are written through the mask. For tests only.
     """
     bg = np.uint32(background)
+    far = UNORM16_FAR if layers_depth.dtype == np.uint16 else 1.0
     for r in range(len(region_rects)):
         x, y, w, h = (int(v) for v in region_rects[r])
         ox, oy = (int(v) for v in region_offsets[r])
         m = np.uint32(region_masks[r])
         col = np.full((h, w), bg, dtype=np.uint32)
-        dep = np.ones((h, w), dtype=np.float32)
+        dep = np.full((h, w), far, dtype=layers_depth.dtype)
         for t in region_tasks[region_task_ptr[r]:region_task_ptr[r + 1]]:
             tx, ty, tw, th = (int(v) for v in rois[t])
             x0, x1 = max(x, tx), min(x + w, tx + tw)

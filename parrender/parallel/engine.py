@@ -12,6 +12,24 @@ sphere, so every DB worker's depth is comparable), sends them, and waits for eve
 once, a hung one when the frame timeout trips, and neither can hang the master. Compositing then
 runs either in the master (``serial``) or in every worker on its own stripe of output rows
 (``direct-send``), through the same kernel.
+
+Frame-level speed/accuracy knobs (the config's ``[engine]`` table): ``depth_transfer = "unorm16"``
+has DB workers quantise their depth to uint16 slots (half the bytes written, read and composited;
+the master-side kernel is the same, specialised for uint16). ``resolution_scale`` < 1 renders the
+plan at ``scaled_size`` and the master upscales the composited frame (``upscale_filter``, bilinear
+or nearest) into a full-size array of its own (``_upscale`` says why the master and not the workers);
+``engine.plan`` is then the scaled plan the workers run and ``engine.output_plan`` the full-size one
+the output shows (the same object when nothing is scaled).
+
+Failures follow the config's ``on_worker_failure``. ``fail`` raises ``WorkerError`` (naming the
+worker, its task and exit code) and stops the engine. ``restart`` kills the failed worker (a hung
+one included), starts a replacement from the same spec and sends it the message it failed on
+again, while the wait for the other workers goes on: only the failed worker's part is redone,
+which is correct because every worker writes only its own colour/depth slot while rendering and
+only its own stripe of output rows while compositing, and compositing reads slots that are
+complete once their "done" has arrived. ``Engine.restarts`` counts replacements (each is also in
+``restart_events``); past ``max_restarts`` a failure raises as under ``fail``. A worker that fails
+during start-up always raises: a config naming a missing EGL device would fail again.
 """
 
 from __future__ import annotations
@@ -20,6 +38,8 @@ import dataclasses
 import math
 import multiprocessing as mp
 import os
+import signal
+import threading
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -27,8 +47,8 @@ from multiprocessing.connection import wait
 
 import numpy as np
 
-from parrender.config import Config
-from parrender.decomp.compound import Plan, compile_plan
+from parrender.config import DEPTH_TRANSFERS, UPSCALE_FILTERS, Config, ConfigError
+from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
 from parrender.parallel.shm import BufferLayout, FrameMemory
 from parrender.parallel.worker import WorkerSpec, worker_main
 
@@ -59,6 +79,8 @@ class FrameTimings:
     composite: float = 0.0  # depth compositing (DB regions)
     assemble: float = 0.0  # copying single-task regions (2D tiles, eyes)
     sync: float = 0.0  # master-side cost beyond the slowest worker: messaging and scheduling
+    upscale: float = 0.0  # resampling the scaled render to the output size (resolution_scale < 1)
+    restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
     workers: list[dict] = field(default_factory=list)
 
     def as_dict(self) -> dict:
@@ -92,7 +114,11 @@ def apply_overrides(settings, config: Config):
 
 
 class Engine:
-    """Worker processes plus shared memory for one (config, model, size); see the module docstring."""
+    """Worker processes plus shared memory for one (config, model, size); see the module docstring.
+
+    ``restarts`` counts the workers replaced under ``on_worker_failure = "restart"``;
+    ``restart_events`` says which, when (engine frame id), why and how long the replacement took.
+    """
 
     def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None,
                  demo_colors: bool = False):
@@ -101,12 +127,18 @@ class Engine:
         self.config = config
         self.model = model
         self.tree = model.tree
-        self.plan: Plan = compile_plan(config, size)
+        # output_plan is what the output shows; plan is what the workers render: the same plan,
+        # unless resolution_scale shrinks it and an upscaling pass joins the two (see _upscale).
+        self.output_plan: Plan = compile_plan(config, size)
+        self.depth_dtype = _frame_knobs(config)
+        render_size = scaled_size(config, self.output_plan.output_size, config.engine.resolution_scale)
+        self.upscaling = render_size != self.output_plan.output_size
+        self.plan: Plan = compile_plan(config, render_size) if self.upscaling else self.output_plan
         self.settings = apply_overrides(settings or RenderSettings(), config)
         self.demo_colors = demo_colors
         if model.cache_path is None:
             raise EngineError("the engine needs a model with a cache file (workers map it); load it with cache=True")
-        self.layout = BufferLayout.for_plan(self.plan)
+        self.layout = BufferLayout.for_plan(self.plan, self.depth_dtype)
         self.background = pack_rgba(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
         self.lp_num_threads = (
             config.engine.lp_num_threads
@@ -114,15 +146,30 @@ class Engine:
             else lp_threads_per_worker(self.plan.worker_count)
         )
         self.memory: FrameMemory | None = None
+        # These three lists are shared with the finalizer: replace items in place, never rebind them.
         self.processes: list = []
         self.conns: list = []
+        self._retired: list = []  # replaced workers that would not die at once; the cleanup tries again
+        self.specs: list[WorkerSpec] = []
         self.worker_info: list[dict] = []
+        self.restarts = 0
+        self.restart_events: list[dict] = []
         self.startup_s = 0.0
         self.last_timings: FrameTimings | None = None
         self._frame_id = 0
         self._closed = False
         self._started = False
         self._tables = {kind: self.plan.region_arrays(kind) for kind in ("all", "depth", "copy")}
+        self._upscale_tables = None
+        self._final = None  # the upscaled frame (the master's own memory; workers never see it)
+        if self.upscaling:
+            from parrender.parallel.compositing import upscale_tables
+
+            self._upscale_tables = upscale_tables(
+                upscale_pairs(self.plan, self.output_plan), self.plan.output_size, self.output_plan.output_size
+            )
+            width, height = self.output_plan.output_size
+            self._final = np.zeros((height, width), dtype=np.uint32)
         self._finalizer = None
 
     # -- lifecycle -------------------------------------------------------------------------------
@@ -139,10 +186,11 @@ class Engine:
             return self
         self._started = True
         t0 = time.perf_counter()
-        ctx = mp.get_context("spawn")
         try:
             self.memory = FrameMemory.create(self.layout)
-            self._finalizer = weakref.finalize(self, _cleanup, self.processes, self.conns, self.memory)
+            self._finalizer = weakref.finalize(
+                self, _cleanup, self.processes, self.conns, self.memory, self._retired
+            )
             for task in self.plan.tasks:
                 spec = WorkerSpec(
                     index=task.index, task=task, cache_path=str(self.model.cache_path),
@@ -151,14 +199,7 @@ class Engine:
                     lp_num_threads=self.lp_num_threads, region_tables=self._tables["all"],
                     background=self.background, worker_count=self.plan.worker_count, demo=self.demo_colors,
                 )  # fmt: skip
-                parent_conn, child_conn = ctx.Pipe(duplex=True)
-                process = ctx.Process(
-                    target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{task.index}", daemon=True
-                )
-                process.start()
-                child_conn.close()  # only the worker holds its end: EOF then means the worker is gone
-                self.processes.append(process)
-                self.conns.append(parent_conn)
+                self._spawn(task.index, spec)
             replies = self._collect("ready", None, range(self.plan.worker_count), self.config.engine.startup_timeout_s)
             self.worker_info = [replies[i][1] for i in range(self.plan.worker_count)]
         except BaseException:
@@ -197,8 +238,10 @@ class Engine:
         t0 = time.perf_counter()
         self._frame_id += 1
         frame_id = self._frame_id
+        restarts_before = self.restarts
         timings = FrameTimings(frame_id)
         live = [t.index for t in self.plan.tasks if not t.is_empty]
+        frames = {}
         for index in live:
             task = self.plan.tasks[index]
             eye = self.plan.eyes[task.eye_index]
@@ -206,9 +249,10 @@ class Engine:
                 camera, self.tree, eye.size[0], eye.size[1], viewport=task.viewport, eye=task.eye,
                 eye_base=self.config.eye_base,
             )  # fmt: skip
-            self._send(index, ("frame", frame_id, matrices))
+            frames[index] = ("frame", frame_id, matrices)
+            self._deliver(index, frames[index])
         t_sent = time.perf_counter()
-        replies = self._collect("done", frame_id, live, self.config.engine.frame_timeout_s)
+        replies = self._collect("done", frame_id, live, self.config.engine.frame_timeout_s, resend=frames)
         t_done = time.perf_counter()
         rois = np.zeros((self.plan.worker_count, 4), dtype=np.int64)
         stats = [{} for _ in self.plan.tasks]
@@ -216,10 +260,11 @@ class Engine:
             rois[index] = reply[2]
             stats[index] = reply[3]
         if self.config.engine.compositing == "direct-send":
-            for index in range(self.plan.worker_count):
-                self._send(index, ("composite", frame_id, rois))
+            composites = {index: ("composite", frame_id, rois) for index in range(self.plan.worker_count)}
+            for index, message in composites.items():
+                self._deliver(index, message)
             composited = self._collect("composited", frame_id, range(self.plan.worker_count),
-                                       self.config.engine.frame_timeout_s)
+                                       self.config.engine.frame_timeout_s, resend=composites)
             worker_composite = {i: r[2] for i, r in composited.items()}
             t_comp = time.perf_counter()
             timings.composite = t_comp - t_done
@@ -229,14 +274,20 @@ class Engine:
             timings.composite = self._composite_serial("depth", rois)
             timings.assemble = self._composite_serial("copy", rois)
             t_comp = time.perf_counter()
+        if self.upscaling:
+            timings.upscale = self._upscale()
         timings.send = t_sent - t0
         timings.render_wait = t_done - t_sent
         slowest = max((s.get("busy", 0.0) for s in stats if s), default=0.0)
         timings.sync = max(0.0, (t_done - t0) - slowest)
         timings.total = time.perf_counter() - t0
+        timings.restarts = self.restarts - restarts_before
         timings.workers = stats
         self.last_timings = timings
-        image = self.memory.output_rgba()
+        if self.upscaling:
+            image = self._final.view(np.uint8).reshape(self._final.shape[0], self._final.shape[1], 4)
+        else:
+            image = self.memory.output_rgba()
         return image.copy() if copy else image
 
     def _composite_serial(self, kind: str, rois: np.ndarray) -> float:
@@ -254,15 +305,35 @@ class Engine:
         )  # fmt: skip
         return time.perf_counter() - t0
 
+    def _upscale(self) -> float:
+        """Resample the composited scaled frame into the full-size output; the seconds it took.
+
+        The master does it, for direct send too. Splitting it over the workers by output row bands
+        needs a second round of messages (a band's filter reads scaled rows that neighbouring
+        workers composite, so no band may start before every worker has finished compositing),
+        and that round costs more than it saves here. Measured A/B on the same frames (2 cores,
+        blob-500k, 1280x720, bilinear, medians of 30 frames; loaded machine, noisy): db-2 at
+        scale 0.5 / 0.75 took 2.0 / 2.35 ms as worker bands (slowest band busy 0.86 / 1.04 ms)
+        against 1.6 / 2.0 ms in the master alone; db-4 2.75 / 2.9 ms against 1.7 / 2.1 ms.
+        """
+        from parrender.parallel.compositing import upscale_rows
+
+        t0 = time.perf_counter()
+        tables = self._upscale_tables
+        upscale_rows(self._final, self.memory.output, tables["upscale_src_rects"], tables["upscale_dst_rects"],
+                     self.config.engine.upscale_filter == "bilinear", 0, self._final.shape[0])
+        return time.perf_counter() - t0
+
     def ping(self, rounds: int = 100) -> list[float]:
         """Round-trip times (s) of an empty message to every worker and back: the bare sync cost per frame."""
         self._check_open()
         times = []
         for n in range(rounds):
             t0 = time.perf_counter()
-            for index in range(self.plan.worker_count):
-                self._send(index, ("ping", n))
-            self._collect("pong", n, range(self.plan.worker_count), self.config.engine.frame_timeout_s)
+            pings = {index: ("ping", n) for index in range(self.plan.worker_count)}
+            for index, message in pings.items():
+                self._deliver(index, message)
+            self._collect("pong", n, range(self.plan.worker_count), self.config.engine.frame_timeout_s, resend=pings)
             times.append(time.perf_counter() - t0)
         return times
 
@@ -273,7 +344,34 @@ class Engine:
 
     def _describe_task(self, index: int) -> str:
         task = self.plan.tasks[index]
-        return f"worker {index} (eye {task.eye}, viewport {task.viewport}, range [{task.db_range[0]:.6g}, {task.db_range[1]:.6g}))"
+        device = "" if task.device is None else f", EGL device {task.device}"
+        return (f"worker {index} (eye {task.eye}, viewport {task.viewport}, "
+                f"range [{task.db_range[0]:.6g}, {task.db_range[1]:.6g}){device})")
+
+    def _spawn(self, index: int, spec: WorkerSpec) -> None:
+        """Start a worker process for ``spec`` in slot ``index`` (appended, or replacing the slot's old one)."""
+        ctx = mp.get_context("spawn")
+        # The kernel's parent-death signal follows the spawning *thread*: safe only from the main thread.
+        spec = dataclasses.replace(spec, die_with_spawning_thread=threading.current_thread() is threading.main_thread())
+        parent_conn, child_conn = ctx.Pipe(duplex=True)
+        process = ctx.Process(
+            target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}", daemon=True
+        )
+        try:
+            process.start()
+        except BaseException:
+            parent_conn.close()
+            raise
+        finally:
+            child_conn.close()  # only the worker holds its end: EOF then means the worker is gone
+        if index == len(self.processes):
+            self.processes.append(process)
+            self.conns.append(parent_conn)
+            self.specs.append(spec)
+        else:
+            self.processes[index] = process
+            self.conns[index] = parent_conn
+            self.specs[index] = spec
 
     def _send(self, index: int, message) -> None:
         try:
@@ -282,21 +380,89 @@ class Engine:
             process = self.processes[index]
             process.join(0.5)
             raise WorkerError(
-                f"{self._describe_task(index)} is gone (exit code {process.exitcode})", index, process.exitcode
+                f"{self._describe_task(index)} is gone (exit code {_exit_text(process.exitcode)})",
+                index, process.exitcode,
             ) from None
 
-    def _collect(self, kind: str, frame_id, indices, timeout: float) -> dict[int, tuple]:
-        """Wait for one ``kind`` reply from each worker in ``indices``; any death, error or timeout raises."""
+    def _deliver(self, index: int, message) -> None:
+        """Send ``message``; a worker found dead is replaced first under the restart policy."""
+        try:
+            self._send(index, message)
+        except WorkerError as exc:
+            self._recover(index, str(exc), exc.exitcode)
+            self._send(index, message)
+
+    def _recover(self, index: int, failure: str, exitcode: int | None) -> None:
+        """Replace the failed worker ``index`` when the policy allows another restart; else raise ``failure``."""
+        engine = self.config.engine
+        if engine.on_worker_failure != "restart":
+            raise WorkerError(failure, index, exitcode)
+        if self.restarts >= engine.max_restarts:
+            raise WorkerError(f"{failure}; not restarted: this engine already replaced {self.restarts} "
+                              f"worker(s) (max_restarts = {engine.max_restarts})", index, exitcode)
+        t0 = time.perf_counter()
+        old = self.processes[index]
+        if old.is_alive():
+            old.kill()  # hung, or still exiting after its error report: nothing it holds is worth waiting for
+        old.join(STOP_GRACE_S)
+        self.conns[index].close()
+        self.restarts += 1
+        old_spec = self.specs[index]
+        # The old process leaves its slot only once the new one holds it, so the cleanup sees one of them.
+        self._spawn(index, dataclasses.replace(old_spec, generation=old_spec.generation + 1))
+        if old.is_alive():
+            self._retired.append(old)  # stuck in the kernel; the engine's cleanup tries again
+        else:
+            old.close()
+        try:
+            reply = self._collect("ready", None, [index], engine.startup_timeout_s)
+        except WorkerError as exc:
+            raise WorkerError(f"{failure}; its replacement failed too: {exc}", index, exc.exitcode) from None
+        self.worker_info[index] = reply[index][1]
+        self.restart_events.append({
+            "worker": index, "frame_id": self._frame_id, "generation": old_spec.generation + 1,
+            "pid": self.worker_info[index].get("pid"), "failure": failure, "exitcode": exitcode,
+            "restart_s": time.perf_counter() - t0,
+        })  # fmt: skip
+
+    def _collect(self, kind: str, frame_id, indices, timeout: float, resend: dict | None = None) -> dict[int, tuple]:
+        """Wait for one ``kind`` reply from each worker in ``indices``.
+
+        A worker that dies (its sentinel turns ready), reports an error or misses the deadline has
+        failed. With ``resend`` (the message each worker was sent) ``_recover`` may replace it and
+        the replacement gets its message again, with a fresh deadline; otherwise, and always
+        during start-up, ``WorkerError`` is raised.
+        """
         pending = {self.conns[i]: i for i in indices}
         sentinels = {self.processes[i].sentinel: i for i in indices}
         replies: dict[int, tuple] = {}
         deadline = time.monotonic() + timeout
+        of_frame = "" if frame_id is None or kind == "pong" else f" of frame {frame_id}"
+
+        def fail(index: int, failure: str, exitcode: int | None) -> None:
+            if resend is None:
+                raise WorkerError(failure, index, exitcode)
+            # Forget the old process's conn and sentinel first: a new one may reuse the fd number.
+            pending.pop(self.conns[index], None)
+            sentinels.pop(self.processes[index].sentinel, None)
+            self._recover(index, failure, exitcode)
+            self._send(index, resend[index])
+            pending[self.conns[index]] = index
+            sentinels[self.processes[index].sentinel] = index
+
         while pending:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                late = ", ".join(self._describe_task(i) for i in sorted(pending.values()))
-                raise WorkerError(f"timed out after {timeout:g} s waiting for '{kind}' from {late}",
-                                  min(pending.values()))
+                late = sorted(pending.values())
+                names = ", ".join(self._describe_task(i) for i in late)
+                failure = f"timed out after {timeout:g} s waiting for '{kind}'{of_frame} from {names}"
+                for index in late:
+                    # A hung worker would not answer "stop" either: kill it now rather than after the grace.
+                    self.processes[index].kill()
+                for index in late:
+                    fail(index, failure, None)
+                deadline = time.monotonic() + timeout
+                continue
             ready = wait(list(pending) + list(sentinels), timeout=remaining)
             # A worker may report an error and exit at once: read what its pipe holds before judging its death.
             for obj in ready:
@@ -310,25 +476,53 @@ class Engine:
                         message = conn.recv()
                     except (EOFError, OSError):
                         message = None
-                if message is None:  # end of file or a dead process: the worker is gone
-                    process = self.processes[index]
-                    process.join(1.0)
-                    raise WorkerError(
-                        f"{self._describe_task(index)} died with exit code {process.exitcode} "
-                        f"while the master waited for '{kind}'", index, process.exitcode
-                    )  # fmt: skip
-                if message[0] == "error":
-                    raise WorkerError(message[2], index, None)
-                if message[0] != kind or (frame_id is not None and message[1] != frame_id):
+                if message is not None and message[0] not in ("error", kind):
                     raise WorkerError(f"{self._describe_task(index)} sent {message[0]!r} "
-                                      f"(frame {message[1]}) while '{kind}' of frame {frame_id} was expected", index)
-                replies[index] = message
-                del pending[conn]
-                sentinels.pop(self.processes[index].sentinel, None)
+                                      f"(frame {message[1]}) while '{kind}'{of_frame} was expected", index)
+                if message is not None and message[0] == kind:
+                    if frame_id is not None and message[1] != frame_id:
+                        raise WorkerError(f"{self._describe_task(index)} sent '{kind}' of frame {message[1]} "
+                                          f"while '{kind}'{of_frame} was expected", index)
+                    replies[index] = message
+                    del pending[conn]
+                    sentinels.pop(self.processes[index].sentinel, None)
+                    continue
+                process = self.processes[index]
+                process.join(STOP_GRACE_S)  # a worker exits right after reporting an error; a dead one is reaped
+                if message is None:  # end of file or a dead process: the worker is gone
+                    failure = (f"{self._describe_task(index)} died with exit code {_exit_text(process.exitcode)} "
+                               f"while the master waited for '{kind}'{of_frame}")
+                else:
+                    failure = f"{self._describe_task(index)} {message[2]} (exit code {_exit_text(process.exitcode)})"
+                fail(index, failure, process.exitcode)
+                deadline = time.monotonic() + timeout
+                break  # the ready list may name the replaced worker's closed objects: wait afresh
         return replies
 
 
-def _cleanup(processes: list, conns: list, memory: FrameMemory | None) -> None:
+def _frame_knobs(config: Config) -> str:
+    """Check the config's frame-level knobs (it may be built in code); returns the depth slots' dtype."""
+    engine = config.engine
+    if engine.depth_transfer not in DEPTH_TRANSFERS:
+        raise ConfigError(f"{config.source}: engine.depth_transfer: must be one of "
+                          f"{', '.join(repr(c) for c in DEPTH_TRANSFERS)}, got {engine.depth_transfer!r}")
+    if engine.upscale_filter not in UPSCALE_FILTERS:
+        raise ConfigError(f"{config.source}: engine.upscale_filter: must be one of "
+                          f"{', '.join(repr(c) for c in UPSCALE_FILTERS)}, got {engine.upscale_filter!r}")
+    return "uint16" if engine.depth_transfer == "unorm16" else "float32"
+
+
+def _exit_text(exitcode: int | None) -> str:
+    """An exit code as people read it: ``-11 (SIGSEGV)`` for a signal, ``None`` while still running."""
+    if exitcode is None or exitcode >= 0:
+        return str(exitcode)
+    try:
+        return f"{exitcode} ({signal.Signals(-exitcode).name})"
+    except ValueError:
+        return str(exitcode)
+
+
+def _cleanup(processes: list, conns: list, memory: FrameMemory | None, retired: list = ()) -> None:
     """Stop workers politely, then terminate and kill stragglers; unlink the shared memory."""
     for conn in conns:
         try:
@@ -347,7 +541,10 @@ def _cleanup(processes: list, conns: list, memory: FrameMemory | None) -> None:
             process.join(1.0)
     for conn in conns:
         conn.close()
-    for process in processes:
+    for process in retired:
+        process.kill()
+        process.join(1.0)
+    for process in list(processes) + list(retired):
         try:
             process.close()
         except ValueError:

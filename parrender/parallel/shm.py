@@ -4,7 +4,9 @@ One segment holds all buffers, laid out once from the plan, so there is a single
 workers and a single thing to unlink. Python gives the segment an unpredictable name and creates it
 with owner-only permissions (mode 0600). Only what the compound needs is allocated: a depth slot
 exists only for tasks whose pixels are depth-composited, and a slot is as large as the biggest task
-viewport, not the whole frame.
+viewport, not the whole frame. Depth slots hold float32 or, with ``depth_transfer = "unorm16"``,
+uint16 values (half the bytes). The output is the composited plan-size image; with
+``resolution_scale`` < 1 the master upscales it into a private array of its own.
 
 Cleanup: the master unlinks the segment in ``close()``; if the master is killed, multiprocessing's
 resource tracker (shared by the spawned workers) unlinks it once every process has exited.
@@ -18,6 +20,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 ALIGN = 64
+DEPTH_DTYPES = ("float32", "uint16")
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,9 @@ class BufferLayout:
 
     @staticmethod
     def for_plan(plan, depth_dtype: str = "float32") -> BufferLayout:
-        """Lay out the buffers ``plan`` needs."""
+        """Lay out the buffers ``plan`` needs, depth slots of ``depth_dtype`` ("float32" or "uint16")."""
+        if depth_dtype not in DEPTH_DTYPES:
+            raise ValueError(f"depth_dtype must be one of {', '.join(DEPTH_DTYPES)}, got {depth_dtype!r}")
         slot_pixels = max([t.viewport[2] * t.viewport[3] for t in plan.tasks] + [1])
         depth_slots = len(plan.depth_tasks)
         width, height = plan.output_size
@@ -49,6 +54,11 @@ class BufferLayout:
             plan.worker_count, slot_pixels, depth_slots, depth_dtype, (width, height),
             color_offset, depth_offset, output_offset, nbytes,
         )  # fmt: skip
+
+    @property
+    def depth_bytes(self) -> int:
+        """Bytes of all depth slots together."""
+        return self.depth_slots * self.slot_pixels * np.dtype(self.depth_dtype).itemsize
 
 
 def _align(offset: int) -> int:

@@ -14,17 +14,48 @@ then serves messages from the master over a pipe:
 ``("stop",)``
     exits.
 
-A worker never outlives its master: a closed pipe (the master died) ends the loop. SIGINT is
-ignored so that Ctrl-C reaches only the master, which then stops the workers in order.
+A worker never outlives its master. A closed pipe (the master died) ends the loop; a watchdog
+thread waits on the spawn pipe's parent sentinel and exits the process as soon as the master is
+gone, even while the main thread is busy or hung in Python code; and where the master spawned the
+worker from its main thread, Linux's ``PR_SET_PDEATHSIG`` kills the worker even when it is stuck in
+the GL driver holding the GIL. (Only then: the kernel sends that signal when the *thread* that
+spawned the worker ends, not the process.) Once every worker is gone, multiprocessing's resource
+tracker unlinks the shared-memory segment of a killed master. SIGINT is ignored so that Ctrl-C
+reaches only the master, which then stops the workers in order. A worker that reports an error
+exits with ``ERROR_EXIT_CODE``.
+
+Fault injection (tests only): ``PARRENDER_FAULT`` holds ``;``-separated entries of ``key=value``
+pairs, read once when a worker starts, e.g. ``worker=1,frame=3,kind=segv``:
+
+``worker``      the task index that fails (required);
+``kind``        ``raise`` (an exception, reported as an error), ``exit`` (``os._exit(FAULT_EXIT_CODE)``),
+                ``kill`` (SIGKILL itself), ``segv`` (SIGSEGV itself, as a crashing driver would; no
+                core file), ``hang`` (sleep forever in Python, as an endless loop would) or
+                ``stall`` (block forever in C *holding the GIL*, as a deadlocked driver call would:
+                no Python thread of the worker runs again);
+``phase``       ``frame`` (default: on receiving the frame message), ``composite`` (direct-send
+                compositing) or ``start`` (after the GL context is created);
+``frame``       the frame id (1 = the engine's first ``render``) for ``frame``/``composite``, default 1;
+``generation``  which incarnation fails: 0 (default) the original worker, 1 its first replacement,
+                ..., or ``any`` for every one (a worker that always crashes).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass
+
+FAULT_ENV = "PARRENDER_FAULT"
+FAULT_KINDS = ("raise", "exit", "kill", "segv", "hang", "stall")
+FAULT_PHASES = ("start", "frame", "composite")
+FAULT_EXIT_CODE = 3
+ERROR_EXIT_CODE = 1
+MASTER_GONE_EXIT_CODE = 4
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 @dataclass(frozen=True)
@@ -43,6 +74,8 @@ class WorkerSpec:
     background: int  # packed RGBA of the clear colour
     worker_count: int
     demo: bool
+    generation: int = 0  # 0 for the original worker, n for its n-th replacement
+    die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
@@ -68,23 +101,136 @@ def resident_bytes() -> int:
         return 0
 
 
+class InjectedFault(RuntimeError):
+    """The failure a ``PARRENDER_FAULT`` entry of kind ``raise`` asks for."""
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected failure (see the module docstring): ``worker`` fails with ``kind`` in ``phase``."""
+
+    worker: int
+    kind: str
+    phase: str = "frame"
+    frame: int = 1
+    generation: int | None = 0  # None: every incarnation
+
+    def applies(self, spec: WorkerSpec, phase: str, frame_id: int | None = None) -> bool:
+        """Whether this fault fires in ``spec``'s worker now."""
+        if self.worker != spec.index or self.phase != phase:
+            return False
+        if self.generation is not None and self.generation != spec.generation:
+            return False
+        return phase == "start" or frame_id == self.frame
+
+    def fire(self) -> None:
+        """Fail the way ``kind`` says; only ``raise`` returns control (as an exception)."""
+        if self.kind == "raise":
+            raise InjectedFault(f"injected fault: {self}")
+        if self.kind == "exit":
+            os._exit(FAULT_EXIT_CODE)
+        if self.kind == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        if self.kind == "segv":
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # a test crash leaves no core file
+            os.kill(os.getpid(), signal.SIGSEGV)
+        if self.kind == "stall":
+            import ctypes
+
+            pause = ctypes.PyDLL(None).pause  # PyDLL: the call keeps the GIL
+            while True:
+                pause()
+        while True:  # "hang" (and a safety net should a signal above be blocked)
+            time.sleep(1.0)
+
+
+def parse_faults(text: str) -> list[Fault]:
+    """Parse a ``PARRENDER_FAULT`` value; a malformed one raises ``ValueError`` saying what is wrong."""
+    faults = []
+    keys = ("worker", "kind", "phase", "frame", "generation")
+    for entry in filter(None, (part.strip() for part in text.split(";"))):
+        fields: dict[str, str] = {}
+        for item in filter(None, (part.strip() for part in entry.split(","))):
+            key, sep, value = (x.strip() for x in item.partition("="))
+            if not sep or key not in keys:
+                raise ValueError(f"{FAULT_ENV}: {item!r} in {entry!r} is not KEY=VALUE with KEY one of {', '.join(keys)}")
+            fields[key] = value
+        for key in ("worker", "kind"):
+            if key not in fields:
+                raise ValueError(f"{FAULT_ENV}: {entry!r} lacks {key}=")
+        kind, phase = fields["kind"], fields.get("phase", "frame")
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"{FAULT_ENV}: kind must be one of {', '.join(FAULT_KINDS)}, got {kind!r}")
+        if phase not in FAULT_PHASES:
+            raise ValueError(f"{FAULT_ENV}: phase must be one of {', '.join(FAULT_PHASES)}, got {phase!r}")
+        try:
+            worker = int(fields["worker"])
+            frame = int(fields.get("frame", "1"))
+            raw_generation = fields.get("generation", "0")
+            generation = None if raw_generation == "any" else int(raw_generation)
+        except ValueError:
+            raise ValueError(f"{FAULT_ENV}: worker, frame and generation take integers (generation also 'any'), "
+                             f"got {entry!r}") from None
+        faults.append(Fault(worker=worker, kind=kind, phase=phase, frame=frame, generation=generation))
+    return faults
+
+
+def _check_faults(faults: list[Fault], spec: WorkerSpec, phase: str, frame_id: int | None = None) -> None:
+    for fault in faults:
+        if fault.applies(spec, phase, frame_id):
+            fault.fire()
+
+
+def _watch_master(spec: WorkerSpec) -> None:
+    """Make this process exit as soon as the master does (see the module docstring)."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    if parent is None:  # not started by multiprocessing (a direct call in a test): nothing to watch
+        return
+    if spec.die_with_spawning_thread:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # not Linux: the watchdog thread below still covers a master that dies
+    if os.getppid() != parent.pid:  # the master died before the death signal was armed
+        os._exit(MASTER_GONE_EXIT_CODE)
+
+    def watch() -> None:
+        # The sentinel is the read end of the spawn pipe, whose write end only the master holds:
+        # it turns readable when the master exits, however it exits.
+        parent.join()
+        os._exit(MASTER_GONE_EXIT_CODE)
+
+    threading.Thread(target=watch, name="parrender-master-watchdog", daemon=True).start()
+
+
 def worker_main(spec: WorkerSpec, conn) -> None:
     """Entry point of a worker process."""
     # Before the GL driver loads: llvmpipe reads its thread count once, at context creation.
     os.environ["LP_NUM_THREADS"] = str(spec.lp_num_threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _watch_master(spec)
     try:
-        state = _start(spec)
+        faults = parse_faults(os.environ.get(FAULT_ENV, ""))
+        state = _start(spec, faults)
     except BaseException as exc:  # noqa: BLE001 - every start-up failure is reported to the master
-        _send(conn, ("error", -1, f"worker {spec.index} failed to start: {_describe(exc)}"))
-        return
+        _send(conn, ("error", -1, f"failed to start: {_describe(exc)}"))
+        raise SystemExit(ERROR_EXIT_CODE) from None
     _send(conn, ("ready", state.info))
     try:
-        _serve(spec, state, conn)
+        failed = _serve(spec, state, conn, faults)
     except (EOFError, BrokenPipeError, ConnectionResetError):
-        pass  # the master is gone: exit quietly, it owns the cleanup
+        failed = False  # the master is gone: exit quietly, it owns the cleanup
     finally:
         state.close()
+    if failed:
+        raise SystemExit(ERROR_EXIT_CODE)
 
 
 def _describe(exc: BaseException) -> str:
@@ -120,7 +266,7 @@ class _State:
         self.memory.close()
 
 
-def _start(spec: WorkerSpec) -> _State:
+def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     t0 = time.perf_counter()
     from parrender.mesh.cache import Expect, load_tree
     from parrender.parallel.compositing import composite_rows  # noqa: F401 - loads the cached kernel now
@@ -136,6 +282,7 @@ def _start(spec: WorkerSpec) -> _State:
     t_load = time.perf_counter()
     ctx = create_context(spec.task.device)
     t_ctx = time.perf_counter()
+    _check_faults(faults, spec, "start")
     renderer = Renderer(ctx, tree, spec.settings, leaf_range=leaf_range)
     t_upload = time.perf_counter()
     gl = context_info(ctx)
@@ -146,6 +293,7 @@ def _start(spec: WorkerSpec) -> _State:
         "uploaded_triangles": int(renderer.uploaded_triangles),
         "uploaded_vertices": int(renderer.uploaded_vertices),
         "gpu_bytes": int(renderer.gpu_bytes),
+        "vertex_bytes": int(renderer.vertex_buffer_bytes),
         "resident_bytes": resident_bytes(),
         "gl": gl,
         "lp_num_threads": spec.lp_num_threads,
@@ -159,7 +307,8 @@ def _start(spec: WorkerSpec) -> _State:
     return _State(memory, tree, renderer, ctx, info, leaf_range)
 
 
-def _serve(spec: WorkerSpec, state: _State, conn) -> None:
+def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
+    """Answer the master's messages until ``stop``; True when it stopped on an error it reported."""
     import numpy as np
 
     from parrender.parallel.compositing import composite_rows, split_rows
@@ -170,6 +319,10 @@ def _serve(spec: WorkerSpec, state: _State, conn) -> None:
     depth_slot = int(spec.region_tables["task_depth_slot"][spec.index])
     tables = spec.region_tables
     rows = split_rows(spec.layout.output_size[1], spec.worker_count)[spec.index]
+    # unorm16 depth transfer: GL reads float32 here (its fastest path for DEPTH32F, measured), and one
+    # pass quantises it into the uint16 slot
+    depth_scratch = (np.empty(spec.layout.slot_pixels, np.float32)
+                     if depth_slot >= 0 and spec.layout.depth_dtype == "uint16" else None)
     demo_color = task.demo_color if spec.demo else None
     vx, vy = task.viewport[:2]
     while True:
@@ -178,16 +331,18 @@ def _serve(spec: WorkerSpec, state: _State, conn) -> None:
         if kind == "frame":
             _, frame_id, matrices = message
             try:
-                stats, roi = _render(renderer, memory, spec, matrices, depth_slot, demo_color)
+                _check_faults(faults, spec, "frame", frame_id)
+                stats, roi = _render(renderer, memory, spec, matrices, depth_slot, demo_color, depth_scratch)
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
-                _send(conn, ("error", frame_id, f"worker {spec.index} failed in frame {frame_id}: {_describe(exc)}"))
-                return
+                _send(conn, ("error", frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
+                return True
             x, y, w, h = roi
             conn.send(("done", frame_id, (vx + x, vy + y, w, h), stats))
         elif kind == "composite":
             _, frame_id, rois = message
             t0 = time.perf_counter()
             try:
+                _check_faults(faults, spec, "composite", frame_id)
                 composite_rows(
                     memory.output, memory.layers_color, memory.layers_depth, tables["region_rects"],
                     tables["region_offsets"], tables["region_masks"], tables["region_task_ptr"],
@@ -195,30 +350,44 @@ def _serve(spec: WorkerSpec, state: _State, conn) -> None:
                     rows[0], rows[1],
                 )  # fmt: skip
             except Exception as exc:  # noqa: BLE001
-                _send(conn, ("error", frame_id, f"worker {spec.index} failed compositing frame {frame_id}: {_describe(exc)}"))
-                return
+                _send(conn, ("error", frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))
+                return True
             conn.send(("composited", frame_id, time.perf_counter() - t0))
         elif kind == "ping":
             conn.send(("pong", message[1]))
         elif kind == "stop":
-            return
+            return False
         else:
-            _send(conn, ("error", -1, f"worker {spec.index}: unknown message {kind!r}"))
-            return
+            _send(conn, ("error", -1, f"got an unknown message {kind!r}"))
+            return True
 
 
-def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_color):
-    """Draw one frame of the task and read its ROI straight into the shared slots."""
+def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_color, depth_scratch=None):
+    """Draw one frame of the task and read its ROI straight into the shared slots.
+
+    With ``depth_scratch`` (unorm16 depth transfer) the depth goes there first and is quantised
+    into the slot; ``stats["quantize"]`` is that pass's share of ``readback``.
+    """
     t0 = time.perf_counter()
     _, _, vw, vh = spec.task.viewport
     result = renderer.render(matrices, size=(vw, vh), db_range=spec.task.db_range, demo_color=demo_color)
     t_draw = time.perf_counter()
     x, y, w, h = result.roi
     pixels = w * h
+    quantize = 0.0
     if pixels:
         color = memory.color_slot(spec.index, pixels)
-        depth = memory.depth_slot(depth_slot, pixels) if depth_slot >= 0 else None
+        if depth_slot < 0:
+            depth = None
+        else:
+            depth = memory.depth_slot(depth_slot, pixels) if depth_scratch is None else depth_scratch[:pixels]
         renderer.read_into(color, depth, roi=result.roi)
+        if depth_slot >= 0 and depth_scratch is not None:
+            from parrender.parallel.compositing import quantize_depth_unorm16
+
+            t_q = time.perf_counter()
+            quantize_depth_unorm16(depth, memory.depth_slot(depth_slot, pixels))
+            quantize = time.perf_counter() - t_q
     t_read = time.perf_counter()
     stats = {
         "cull": result.timings.get("cull", 0.0),
@@ -229,4 +398,6 @@ def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_
         "triangles": result.triangle_count,
         "roi_pixels": pixels,
     }
+    if depth_scratch is not None:
+        stats["quantize"] = quantize
     return stats, result.roi

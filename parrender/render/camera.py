@@ -33,6 +33,15 @@ NEAR_FAR_MARGIN = 1e-3
 """Relative padding of the fitted near/far planes (of the sphere radius), so rounding never clips the bounding sphere."""
 MIN_NEAR_RATIO = 1e-3
 """Perspective near plane is never closer than ``far * MIN_NEAR_RATIO`` (camera inside the bounding sphere)."""
+MIN_DEPTH_RANGE = 1e-6
+"""Near and far are at least ``2 * MIN_DEPTH_RANGE * depth`` apart. A camera 1e17 radii away
+would otherwise get ``near == far`` in float64 (a degenerate frustum). The floor only widens the
+range (it never clips), and only for a model smaller than 1e-6 of its distance: under a pixel
+unless the field of view is below about 1e-4 degrees."""
+MAX_GL_COORDINATE = 1e30
+"""Largest matrix entry ``frame_matrices`` hands on: GL gets float32 matrices (max 3.4e38) and the
+perspective depth terms grow like ``distance / MIN_DEPTH_RANGE``, so a camera farther than about
+1e24 model units from the model cannot be drawn and is refused with a clear error."""
 
 
 # --------------------------------------------------------------------------- small matrix helpers
@@ -43,6 +52,18 @@ def _vec3(value, name: str) -> tuple[float, float, float]:
     if arr.shape != (3,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
     return (float(arr[0]), float(arr[1]), float(arr[2]))
+
+
+def _tame(v: np.ndarray) -> np.ndarray | None:
+    """``v`` rescaled into a range where its norm neither overflows nor underflows (None if zero).
+
+    The plain norm of (1e300, 0, 0) overflows and that of (1e-300, 0, 0) underflows to zero;
+    ordinary vectors are returned unchanged, so their rounding is what it always was.
+    """
+    peak = float(np.abs(v).max())
+    if peak == 0.0 or not math.isfinite(peak):
+        return None
+    return v / peak if not 1e-150 < peak < 1e150 else v
 
 
 def translation_matrix(offset) -> np.ndarray:
@@ -67,12 +88,13 @@ def euler_matrix(rotation_deg) -> np.ndarray:
 def look_at(position, target, up) -> np.ndarray:
     """4x4 view matrix of a camera at ``position`` looking at ``target`` (gluLookAt)."""
     eye = np.asarray(position, dtype=np.float64)
-    forward = np.asarray(target, dtype=np.float64) - eye
-    norm = np.linalg.norm(forward)
-    if norm == 0.0:
+    forward = _tame(np.asarray(target, dtype=np.float64) - eye)
+    if forward is None:
         raise ValueError("camera position and target coincide")
-    forward /= norm
-    up_v = np.asarray(up, dtype=np.float64)
+    forward /= np.linalg.norm(forward)
+    up_v = _tame(np.asarray(up, dtype=np.float64))
+    if up_v is None:
+        up_v = np.zeros(3)  # a zero up vector: pick a perpendicular one below
     side = np.cross(forward, up_v)
     if np.linalg.norm(side) < 1e-12 * max(np.linalg.norm(up_v), 1e-300):
         # up parallel to the view direction: any perpendicular up gives a valid (if arbitrary) roll
@@ -129,7 +151,7 @@ class Camera:
     @property
     def focal_distance(self) -> float:
         """Distance from the camera to its target: where stereo frusta converge."""
-        return float(np.linalg.norm(np.subtract(self.target, self.position)))
+        return math.hypot(*np.subtract(self.target, self.position))  # hypot: no overflow for far cameras
 
     def view_matrix(self) -> np.ndarray:
         """4x4 float64 world-to-eye matrix (without the model rotation)."""
@@ -230,6 +252,8 @@ def fit_near_far(view_matrix, sphere_center, sphere_radius, orthographic: bool =
     fine for z-compositing, while geometry closer than 0.1 % of far to the eye is clipped (it would
     fill the screen anyway). A sphere entirely behind the camera gives an arbitrary valid range (the
     frame is empty). Orthographic: near may be negative (the volume may extend behind the camera).
+    However far the camera, the planes stay at least ``MIN_DEPTH_RANGE`` of the distance from the
+    sphere's centre, so ``near < far`` holds in float64.
     All workers rendering one frame use the same sphere (the whole model's), hence the same planes
     and comparable depth values.
     """
@@ -240,6 +264,9 @@ def fit_near_far(view_matrix, sphere_center, sphere_radius, orthographic: bool =
     depth = -float(center_eye[2])
     pad = NEAR_FAR_MARGIN * radius
     near, far = depth - radius - pad, depth + radius + pad
+    floor = abs(depth) * MIN_DEPTH_RANGE
+    if radius + pad < floor:
+        near, far = depth - floor, depth + floor
     if orthographic:
         return near, far
     if far <= 0.0:
@@ -352,6 +379,7 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
     Near/far are fitted to the whole model for the full frame, so every tile and every DB range of
     the frame gets the same depth mapping. ``viewport = (x, y, w, h)`` (pixels, y from the top)
     selects a tile via ``sub_frustum``. This is the only place the pipeline's matrices are made.
+    A camera so far away that a matrix entry would exceed ``MAX_GL_COORDINATE`` raises ``ValueError``.
     """
     width, height = int(width), int(height)
     center, radius = _sphere_of(tree_or_sphere)
@@ -366,7 +394,13 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
         vp = tuple(int(v) for v in viewport)
         frustum = sub_frustum(frustum, width, height, vp)
         size = (vp[2], vp[3])
-    return FrameMatrices(view=view, projection=frustum.matrix(), near=near, far=far, frustum=frustum,
+    projection = frustum.matrix()
+    peak = max(float(np.abs(m).max()) for m in (view, projection, full_projection))
+    if not peak <= MAX_GL_COORDINATE:  # also catches NaN
+        distance = math.hypot(*(view[:3, :3] @ center + view[:3, 3]))  # hypot: no overflow at 1e300
+        raise ValueError(f"the camera is {distance:.3g} model units from the model's centre: its matrices "
+                         f"would overflow GL's float32 (limit {MAX_GL_COORDINATE:g}); move the camera closer")
+    return FrameMatrices(view=view, projection=projection, near=near, far=far, frustum=frustum,
                          size=size, viewport=vp, full_size=(width, height), full_projection=full_projection)
 
 

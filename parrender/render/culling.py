@@ -22,18 +22,64 @@ class CullResult:
     """The leaves to draw, ascending, plus statistics.
 
     ``visited``: nodes popped from the stack; ``culled``: nodes rejected by the frustum;
-    ``range_skipped``: nodes rejected because no leaf under them starts in the DB range.
+    ``range_skipped``: nodes rejected because no leaf under them starts in the DB range;
+    ``small_leaf_ids``: leaves inside the frustum and the range that a ``SmallFeatureTest`` dropped.
     """
 
     leaf_ids: np.ndarray  # int32
     visited: int
     culled: int
     range_skipped: int = 0
+    small_leaf_ids: np.ndarray | None = None  # int32, ascending: visible leaves dropped as too small
 
     @property
     def leaf_count(self) -> int:
         """Number of leaves to draw."""
         return int(self.leaf_ids.shape[0])
+
+    @property
+    def small_count(self) -> int:
+        """Number of visible leaves dropped by small-feature culling."""
+        return 0 if self.small_leaf_ids is None else int(self.small_leaf_ids.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class SmallFeatureTest:
+    """Small-feature culling: drop a leaf whose bounding sphere projects under ``min_pixels``.
+
+    The projected size is the classic screen-space LOD estimate, on the generous side:
+    ``2 r s / w_near`` with ``w_near`` the clip-space w of the sphere's nearest point (its eye depth
+    under perspective, 1 under orthographic projection) and ``s`` the pixels per eye unit at w = 1
+    along the finer screen axis. It is exact for a sphere on the view axis seen from afar; off axis
+    a perspective image stretches radially by 1 / cos(angle off axis), which it ignores (about 30 %
+    in the corners of a 16:9 frame with a 45-degree vertical field of view). A sphere reaching the eye plane (``w_near <= 0``) is never dropped. ``w_row`` and
+    ``s`` come from the *full* frame (``for_frame``), never a tile's or a DB range's: every task of
+    a frame then drops the same leaves, so tiles and DB parts still assemble to the single-context
+    frame with the same setting.
+    """
+
+    min_pixels: float
+    w_row: np.ndarray  # (4,) float64: the 4th row of full_projection @ view (a point's clip w)
+    pixels_per_radius: float  # 2 * s * (eye units per model unit)
+
+    @classmethod
+    def for_frame(cls, min_pixels: float, view, full_projection, full_size) -> SmallFeatureTest:
+        """The test for a frame: ``view`` and ``full_projection`` (4x4, float64) and ``full_size`` (w, h)."""
+        view = np.asarray(view, dtype=np.float64)
+        proj = np.asarray(full_projection, dtype=np.float64)
+        width, height = float(full_size[0]), float(full_size[1])
+        s = max(abs(proj[0, 0]) * width / 2.0, abs(proj[1, 1]) * height / 2.0)
+        # a view with a scale (none is made today) would grow radii by its largest singular value
+        stretch = float(np.linalg.svd(view[:3, :3], compute_uv=False).max())
+        return cls(float(min_pixels), (proj @ view)[3].copy(), 2.0 * s * stretch)
+
+    def projected_diameters(self, node_center, node_radius) -> np.ndarray:
+        """The estimated on-screen diameter in pixels of each node's sphere (inf when it reaches the eye)."""
+        c = np.asarray(node_center, dtype=np.float64)
+        r = np.asarray(node_radius, dtype=np.float64)
+        w_near = c @ self.w_row[:3] + self.w_row[3] - r * np.linalg.norm(self.w_row[:3])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(w_near > 0.0, r * self.pixels_per_radius / np.where(w_near > 0.0, w_near, 1.0), np.inf)
 
 
 def frustum_planes(view_proj) -> np.ndarray:
@@ -48,12 +94,25 @@ def frustum_planes(view_proj) -> np.ndarray:
     return planes / norms[:, None]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _too_small(node, node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px):
+    r = np.float64(node_radius[node])
+    w_near = (w_row[0] * node_center[node, 0] + w_row[1] * node_center[node, 1] + w_row[2] * node_center[node, 2]
+              + w_row[3] - r * w_norm)
+    # same expression as SmallFeatureTest.projected_diameters < min_px, without the division
+    return w_near > 0.0 and r * pixels_per_radius < min_px * w_near
+
+
 @njit(cache=True, nogil=True)
 def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
-                 planes, r0, r1, eps, out):
+                 planes, r0, r1, eps, out, leaf_node, node_center, node_radius, w_row, pixels_per_radius,
+                 min_px, small_out):
     n_nodes = node_lo.shape[0]
     if n_nodes == 0:
-        return 0, 0, 0, 0
+        return 0, 0, 0, 0, 0
+    test_small = min_px > 0.0
+    w_norm = math.sqrt(w_row[0] * w_row[0] + w_row[1] * w_row[1] + w_row[2] * w_row[2])
+    small = 0
     # a DFS stack never holds more entries than there are nodes
     stack = np.empty(n_nodes + 1, dtype=np.int64)
     inside = np.empty(n_nodes + 1, dtype=np.bool_)
@@ -116,13 +175,23 @@ def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_
         if fully and ns >= r0 and ne <= r1:
             # whole subtree visible and inside the range: emit its leaf block without descending
             for leaf in range(node_leaf_start[node], node_leaf_end[node]):
-                out[count] = leaf
-                count += 1
+                if test_small and _too_small(leaf_node[leaf], node_center, node_radius, w_row, w_norm,
+                                             pixels_per_radius, min_px):
+                    small_out[small] = leaf
+                    small += 1
+                else:
+                    out[count] = leaf
+                    count += 1
         elif is_leaf:
             # eqPly's rule: a leaf straddling a range border belongs to the range holding its start
             if ns >= r0 and ns < r1:
-                out[count] = node_leaf_start[node]
-                count += 1
+                if test_small and _too_small(node, node_center, node_radius, w_row, w_norm, pixels_per_radius,
+                                             min_px):
+                    small_out[small] = node_leaf_start[node]
+                    small += 1
+                else:
+                    out[count] = node_leaf_start[node]
+                    count += 1
         else:
             # right first so the left subtree pops first: leaves come out ascending
             stack[top] = node_right[node]
@@ -131,14 +200,18 @@ def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_
             stack[top] = node_left[node]
             inside[top] = fully
             top += 1
-    return count, visited, culled, skipped
+    return count, visited, culled, skipped, small
 
 
 def cull_arrays(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
-                leaf_count: int, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True) -> CullResult:
+                leaf_count: int, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True, *,
+                small: SmallFeatureTest | None = None, leaf_node=None, node_center=None,
+                node_radius=None) -> CullResult:
     """``cull`` on plain node arrays (what a worker holding only shared-memory arrays calls).
 
     ``frustum_cull=False`` keeps every leaf of the DB range (the reference for conservativeness tests).
+    ``small`` (with ``min_pixels > 0``) also drops the visible leaves it finds too small; it needs
+    ``leaf_node``, ``node_center`` and ``node_radius``.
     """
     r0, r1 = float(db_range[0]), float(db_range[1])
     if not (0.0 <= r0 <= r1 <= 1.0):
@@ -148,24 +221,43 @@ def cull_arrays(node_lo, node_hi, node_range, node_left, node_right, node_leaf_s
         planes = frustum_planes(view_proj)
     else:
         planes = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (6, 1))  # every box fully inside
-    count, visited, culled, skipped = _cull_kernel(node_lo, node_hi, node_range, node_left, node_right,
-                                                   node_leaf_start, node_leaf_end, planes, r0, r1,
-                                                   PLANE_EPSILON, out)
-    return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped))
+    if small is not None and small.min_pixels > 0.0:
+        if leaf_node is None or node_center is None or node_radius is None:
+            raise ValueError("small-feature culling needs leaf_node, node_center and node_radius")
+        small_out = np.empty_like(out)
+        w_row = np.ascontiguousarray(small.w_row, dtype=np.float64)
+        ppr, min_px = float(small.pixels_per_radius), float(small.min_pixels)
+    else:
+        # placeholders of the right types: one compiled kernel serves both cases
+        small_out = np.empty(1, dtype=np.int32)
+        leaf_node = np.zeros(1, dtype=np.int32)
+        node_center = np.zeros((1, 3), dtype=np.float32)
+        node_radius = np.zeros(1, dtype=np.float32)
+        w_row = np.zeros(4, dtype=np.float64)
+        ppr, min_px = 0.0, 0.0
+    count, visited, culled, skipped, n_small = _cull_kernel(
+        node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end, planes, r0, r1,
+        PLANE_EPSILON, out, leaf_node, node_center, node_radius, w_row, ppr, min_px, small_out)
+    small_ids = small_out[:n_small].copy()  # ascending: emitted in the same DFS order as leaf_ids
+    return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped), small_ids)
 
 
-def cull(tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True) -> CullResult:
+def cull(tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True,
+         small: SmallFeatureTest | None = None) -> CullResult:
     """The leaves of ``tree`` to draw for ``view_proj`` (4x4 float64, projection @ view) and a DB range.
 
     Explicit stack walk over the preorder nodes: nodes whose range holds no leaf start in
     ``[db_range[0], db_range[1])`` are dropped, each remaining node's box is tested against the six
     frustum planes (outside: dropped; fully inside: its whole leaf block is emitted; partial:
     descend). A leaf that straddles a range border is drawn only by the range that holds its
-    start, so for any split of [0, 1) into ranges every leaf is drawn exactly once.
+    start, so for any split of [0, 1) into ranges every leaf is drawn exactly once. ``small``
+    drops, among the leaves left, those whose bounding sphere projects too small (see
+    ``SmallFeatureTest``); they are listed in ``small_leaf_ids``.
     """
     return cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
                        tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, view_proj, db_range,
-                       frustum_cull)
+                       frustum_cull, small=small, leaf_node=tree.leaf_node, node_center=tree.node_center,
+                       node_radius=tree.node_radius)
 
 
 @njit(cache=True, nogil=True)

@@ -17,7 +17,17 @@ All GL state lives here. Decisions:
   (20-byte commands: count, instanceCount, firstIndex, baseVertex, baseInstance); 'base_vertex'
   issues one single-command indirect draw per leaf (the equivalent of one
   ``glDrawElementsBaseVertex`` per leaf, which moderngl does not expose). See
-  ``scripts/bench_draw.py`` for the measured difference.
+  ``scripts/bench_draw.py`` for the measured difference. Every command's ``baseInstance`` is its
+  leaf's index in the upload, so per-leaf data can be fetched as an instanced attribute (GL 4.2
+  core; no ``gl_DrawID``, which a per-leaf draw would reset to 0).
+* **Speed-vs-accuracy knobs, full precision by default**: ``position_format='unorm16'`` stores
+  positions as 16-bit offsets in each leaf's box (decoded in the vertex shader from the leaf's
+  ``lo``/``step``, an instanced attribute), ``normal_format='oct16'|'oct8'`` as octahedral snorm
+  pairs (see ``quantize``); ``min_leaf_pixels`` drops leaves whose bounding sphere projects
+  smaller than that many pixels (``culling.SmallFeatureTest``, judged on the full frame so every
+  DB part and tile agrees). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
+  (the oct8 normal lives in the position record's padding), plus 4 for colors. Flat shading
+  computes face normals from positions, so no normals are uploaded for it.
 """
 
 from __future__ import annotations
@@ -32,7 +42,9 @@ import numpy as np
 
 from .camera import FrameMatrices
 from .context import make_current
-from .culling import CullResult, cull_arrays, screen_roi_arrays
+from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
+from .quantize import (NORMAL_FORMATS, OCT_MAX, POSITION_FORMATS, encode_octahedral, leaf_boxes, normal_bytes,
+                       position_bytes, quantize_positions)
 
 _GL_RENDERBUFFER = 0x8D41
 _GL_DEPTH_COMPONENT32F = 0x8CAC
@@ -61,6 +73,8 @@ class RenderSettings:
     ``Renderer.render``), eqPly's way of showing which channel drew what. ``background`` is RGBA
     in [0, 1]. ``finish`` makes ``render`` wait for the GPU so the 'draw' timing is real.
     ``frustum_cull=False`` draws every leaf of the DB range (reference and benchmarks).
+    ``position_format`` ('float32' | 'unorm16'), ``normal_format`` ('float32' | 'oct16' | 'oct8')
+    and ``min_leaf_pixels`` (>= 0; 0 keeps every leaf) trade accuracy for memory and speed.
     """
 
     shading: str = "phong"
@@ -72,10 +86,14 @@ class RenderSettings:
     background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
     finish: bool = True
     frustum_cull: bool = True
+    position_format: str = "float32"
+    normal_format: str = "float32"
+    min_leaf_pixels: float = 0.0
 
     def __post_init__(self) -> None:
         for name, allowed in (("shading", SHADINGS), ("depth_format", DEPTH_FORMATS),
-                              ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES)):
+                              ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES),
+                              ("position_format", POSITION_FORMATS), ("normal_format", NORMAL_FORMATS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         demo = _color3(self.demo_color, "demo_color")
@@ -85,12 +103,19 @@ class RenderSettings:
         bg = _color3(self.background, "background")
         object.__setattr__(self, "background", bg if len(bg) == 4 else bg + (1.0,))
         object.__setattr__(self, "backface_cull", bool(self.backface_cull))
+        k = self.min_leaf_pixels
+        if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(k) or k < 0:
+            raise ValueError(f"min_leaf_pixels must be a finite number >= 0, got {k!r}")
+        object.__setattr__(self, "min_leaf_pixels", float(k))
 
 
 @dataclass(frozen=True, eq=False)
 class DrawResult:
     """What one ``render`` call drew: leaves, triangles, the screen ROI (x, y, w, h; y from the top;
-    (0, 0, 0, 0) when nothing was drawn) and timings in seconds ('cull', 'clear', 'draw')."""
+    (0, 0, 0, 0) when nothing was drawn) and timings in seconds ('cull', 'clear', 'draw').
+    ``small_leaves_dropped`` / ``small_triangles_dropped``: visible leaves (and their triangles)
+    that ``min_leaf_pixels`` kept from being drawn."""
 
     leaf_count: int
     triangle_count: int
@@ -98,6 +123,8 @@ class DrawResult:
     timings: dict = field(default_factory=dict)
     cull: CullResult | None = None
     size: tuple[int, int] = (0, 0)
+    small_leaves_dropped: int = 0
+    small_triangles_dropped: int = 0
 
 
 @lru_cache(maxsize=None)
@@ -113,8 +140,12 @@ def _shader_source(name: str) -> str:
     return "\n".join(out)
 
 
-def _program_sources(shading: str) -> dict[str, str]:
+def _program_sources(shading: str, position_format: str = "float32", normal_format: str = "float32") -> dict[str, str]:
     header = f"#version 430 core\n#define SHADING_{shading.upper()} 1\n"
+    if position_format == "unorm16":
+        header += "#define POSITION_UNORM16 1\n"
+    if normal_format in OCT_MAX:
+        header += f"#define NORMAL_OCT 1\n#define NORMAL_OCT_MAX {OCT_MAX[normal_format]:.1f}\n"
     src = {"vertex_shader": header + _shader_source("mesh.vert.glsl"),
            "fragment_shader": header + _shader_source("mesh.frag.glsl")}
     if shading == "flat":
@@ -125,12 +156,13 @@ def _program_sources(shading: str) -> dict[str, str]:
 _PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _program(ctx, shading: str):
+def _program(ctx, shading: str, position_format: str = "float32", normal_format: str = "float32"):
     # programs are per context and immutable: share them between the renderers of one context
     programs = _PROGRAMS.setdefault(ctx, {})
-    if shading not in programs:
-        programs[shading] = ctx.program(**_program_sources(shading))
-    return programs[shading]
+    key = (shading, position_format, normal_format)
+    if key not in programs:
+        programs[key] = ctx.program(**_program_sources(*key))
+    return programs[key]
 
 
 def _mat4_bytes(m: np.ndarray) -> bytes:
@@ -144,6 +176,8 @@ class Renderer:
     colors (when the tree has them) and uint16 indices: a DB worker never touches the other
     leaves' memory. ``render`` culls, clears and draws; ``read_into`` copies color/depth into
     caller-supplied buffers. One Renderer per (context, tree share); not thread-safe.
+    After upload: ``bytes_per_vertex`` (in the chosen formats), ``vertex_buffer_bytes`` (vertex
+    attributes plus unorm16's per-leaf boxes) and ``gpu_bytes`` (that plus the index buffer).
     """
 
     def __init__(self, ctx, tree, settings: RenderSettings | None = None, leaf_range=None):
@@ -155,7 +189,8 @@ class Renderer:
             raise ValueError(f"leaf_range {leaf_range} outside [0, {tree.leaf_count}]")
         self.leaf_range = (first, end)
         make_current(ctx)
-        self._program = _program(ctx, self.settings.shading)
+        self._program = _program(ctx, self.settings.shading, self.settings.position_format,
+                                 self.settings.normal_format)
         self._upload(first, end)
         self._indirect = None
         self._fbo = None
@@ -181,35 +216,69 @@ class Renderer:
         self.uploaded_vertices = v1 - v0
         self.uploaded_triangles = (i1 - i0) // 3
         nv = max(self.uploaded_vertices, 1)  # GL buffers must not be empty
-        # one buffer, attribute blocks back to back: each block is written straight from the
-        # tree's slice (no interleaving copy), and the slices are all a worker ever reads
+        settings, prog = self.settings, self._program
+        pos_fmt, nrm_fmt = settings.position_format, settings.normal_format
         has_colors = tree.colors is not None
-        pos_bytes, nrm_bytes = 12 * nv, 12 * nv
+        # flat shading lights the face normal made from positions: vertex normals would be dead weight
+        with_normals = settings.shading != "flat"
+        normal_in_record = with_normals and pos_fmt == "unorm16" and nrm_fmt == "oct8"
+        # one buffer, attribute blocks back to back: each block is written from the tree's slice
+        # (no interleaving copy beyond the encoding), and the slices are all a worker ever reads
+        pos_stride = position_bytes(pos_fmt)
+        nrm_stride = normal_bytes(pos_fmt, nrm_fmt) if with_normals else 0
+        pos_bytes, nrm_bytes = pos_stride * nv, nrm_stride * nv
         col_bytes = 4 * nv if has_colors else 0
         self._vbo = ctx.buffer(reserve=pos_bytes + nrm_bytes + col_bytes)
-        if v1 > v0:
-            self._vbo.write(np.ascontiguousarray(tree.positions[v0:v1], dtype=np.float32), offset=0)
-            self._vbo.write(np.ascontiguousarray(tree.normals[v0:v1], dtype=np.float32), offset=pos_bytes)
-            if has_colors:
-                self._vbo.write(np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8),
-                                offset=pos_bytes + nrm_bytes)
+        self._leaf_vbo = None
+        positions, normals = tree.positions[v0:v1], tree.normals[v0:v1]
+        if pos_fmt == "unorm16":
+            # leaf-relative starts: the slice's own vertex numbering; the box depends on the leaf only
+            starts = tree.leaf_vertex_start[first:end] - v0
+            counts = tree.leaf_vertex_count[first:end]
+            lo, step = leaf_boxes(positions, starts, counts)
+            record = quantize_positions(positions, starts, counts, lo, step)
+            if normal_in_record:
+                record.view(np.int8).reshape(-1, 8)[:, 6:8] = encode_octahedral(normals, "oct8")
+            if v1 > v0:
+                self._vbo.write(record, offset=0)
+            boxes = np.ascontiguousarray(np.hstack([lo, step]), dtype=np.float32)
+            self._leaf_vbo = ctx.buffer(boxes.tobytes() if boxes.size else bytes(24))
+        elif v1 > v0:
+            self._vbo.write(np.ascontiguousarray(positions, dtype=np.float32), offset=0)
+        if v1 > v0 and nrm_bytes:
+            if nrm_fmt == "float32":
+                self._vbo.write(np.ascontiguousarray(normals, dtype=np.float32), offset=pos_bytes)
+            else:
+                self._vbo.write(encode_octahedral(normals, nrm_fmt), offset=pos_bytes)
+        if v1 > v0 and has_colors:
+            self._vbo.write(np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8), offset=pos_bytes + nrm_bytes)
         self._ibo = ctx.buffer(reserve=max(2 * (i1 - i0), 4))
         if i1 > i0:
             self._ibo.write(np.ascontiguousarray(tree.indices[i0:i1], dtype=np.uint16), offset=0)
         self._vao = ctx.vertex_array(self._program, [], index_buffer=self._ibo, index_element_size=2)
-        prog = self._program
-        for name, fmt, offset in (("in_position", "3f", 0), ("in_normal", "3f", pos_bytes),
-                                  ("in_color", "4f1", pos_bytes + nrm_bytes)):
-            if name not in prog or (name == "in_color" and not has_colors):
-                continue  # optimized out (e.g. normals under flat shading) or absent
-            loc = prog[name].location
-            if name == "in_color":
-                # moderngl 5.13's VertexArray.bind rejects normalize=True: bind raw bytes, the shader scales by 1/255
-                self._vao.bind(loc, "f", self._vbo, "4f1", offset=offset, stride=4)
-            else:
-                self._vao.bind(loc, "f", self._vbo, fmt, offset=offset, stride=12)
+        # (name, buffer, format, offset, stride, divisor). Integer formats are bound raw (moderngl
+        # 5.13's VertexArray.bind rejects normalize=True): the shader scales them
+        normal_fmt = {"float32": "3f", "oct16": "2i2", "oct8": "2i1"}[nrm_fmt]
+        bindings = [("in_position", self._vbo, "3f" if pos_fmt == "float32" else "3u2", 0, pos_stride, 0)]
+        if normal_in_record:
+            bindings.append(("in_normal", self._vbo, normal_fmt, 6, pos_stride, 0))
+        elif with_normals:
+            bindings.append(("in_normal", self._vbo, normal_fmt, pos_bytes, nrm_stride, 0))
+        if has_colors:
+            bindings.append(("in_color", self._vbo, "4f1", pos_bytes + nrm_bytes, 4, 0))
+        if self._leaf_vbo is not None:
+            # one element per leaf, fetched at the draw command's baseInstance (= the leaf's index here)
+            bindings += [("in_leaf_lo", self._leaf_vbo, "3f", 0, 24, 1),
+                         ("in_leaf_step", self._leaf_vbo, "3f", 12, 24, 1)]
+        for name, buffer, fmt, offset, stride, divisor in bindings:
+            if name not in prog:
+                continue  # optimized out (e.g. colors under color_mode 'white' on some drivers)
+            self._vao.bind(prog[name].location, "f", buffer, fmt, offset=offset, stride=stride, divisor=divisor)
         self.has_colors = has_colors
-        self.gpu_bytes = int(self._vbo.size + self._ibo.size)
+        self.bytes_per_vertex = pos_stride + nrm_stride + (4 if has_colors else 0)
+        # vertex data on the GPU: attributes plus the per-leaf boxes unorm16 decodes with
+        self.vertex_buffer_bytes = int(self._vbo.size + (self._leaf_vbo.size if self._leaf_vbo else 0))
+        self.gpu_bytes = self.vertex_buffer_bytes + int(self._ibo.size)
         # per-leaf draw parameters relative to the uploaded slices, for building commands
         leaves = np.arange(first, end)
         self._cmd_table = np.zeros((tree.leaf_count, 5), dtype=np.uint32)
@@ -217,6 +286,7 @@ class Renderer:
         self._cmd_table[leaves, 1] = 1
         self._cmd_table[leaves, 2] = tree.leaf_index_start[first:end] - i0
         self._cmd_table[leaves, 3] = tree.leaf_vertex_start[first:end] - v0
+        self._cmd_table[leaves, 4] = leaves - first  # baseInstance: the leaf's row of the leaf-box buffer
 
     # ------------------------------------------------------------------ framebuffer
 
@@ -259,17 +329,32 @@ class Renderer:
 
     # ------------------------------------------------------------------ drawing
 
+    def small_feature_test(self, matrices: FrameMatrices) -> SmallFeatureTest | None:
+        """The ``min_leaf_pixels`` test for this frame (None when it is off), from the *full*
+        frame's view, projection and size so that every tile and DB part drops the same leaves."""
+        k = self.settings.min_leaf_pixels
+        if k <= 0.0:
+            return None
+        full_proj = matrices.full_projection if matrices.full_projection is not None else matrices.projection
+        full_size = matrices.full_size if matrices.full_size is not None else matrices.size
+        if full_size is None:
+            raise ValueError("min_leaf_pixels needs matrices with a size")
+        return SmallFeatureTest.for_frame(k, matrices.view, full_proj, full_size)
+
     def visible_leaves(self, matrices: FrameMatrices, db_range=(0.0, 1.0)) -> CullResult:
         """Cull for ``matrices`` and the DB range, restricted to this renderer's leaf range."""
         tree = self.tree
         res = cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
                           tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, matrices.view_proj, db_range,
-                          self.settings.frustum_cull)
+                          self.settings.frustum_cull, small=self.small_feature_test(matrices),
+                          leaf_node=tree.leaf_node, node_center=tree.node_center, node_radius=tree.node_radius)
         first, end = self.leaf_range
-        ids = res.leaf_ids
+        ids, small = res.leaf_ids, res.small_leaf_ids
         if first > 0 or end < tree.leaf_count:
-            ids = ids[(ids >= first) & (ids < end)]  # a DB worker never draws leaves it did not upload
-        return CullResult(ids, res.visited, res.culled, res.range_skipped)
+            # a DB worker never draws (nor counts) leaves it did not upload
+            ids = ids[(ids >= first) & (ids < end)]
+            small = small[(small >= first) & (small < end)]
+        return CullResult(ids, res.visited, res.culled, res.range_skipped, small)
 
     def _draw_setup(self, matrices: FrameMatrices, w: int, h: int):
         # A tile is drawn into a framebuffer of the *full* frame's size, with the full frame's
@@ -372,8 +457,11 @@ class Renderer:
         timings = {"cull": t1 - t0, "clear": t2 - t1, "draw": t3 - t2}
         self.last_timings = timings
         triangles = int(commands[:, 0].sum()) // 3 if len(commands) else 0
+        small = culled.small_leaf_ids
+        small_triangles = int(self.tree.leaf_index_count[small].sum()) // 3 if culled.small_count else 0
         return DrawResult(leaf_count=int(len(ids)), triangle_count=triangles, roi=roi, timings=timings,
-                          cull=culled, size=(w, h))
+                          cull=culled, size=(w, h), small_leaves_dropped=culled.small_count,
+                          small_triangles_dropped=small_triangles)
 
     # ------------------------------------------------------------------ readback
 
@@ -425,7 +513,8 @@ class Renderer:
     def release(self) -> None:
         """Free the GL objects (buffers, vertex array, framebuffer)."""
         make_current(self.ctx)
-        for obj in (self._vao, self._vbo, self._ibo, self._indirect, self._fbo, self._color_rb, self._depth_rb):
+        for obj in (self._vao, self._vbo, self._leaf_vbo, self._ibo, self._indirect, self._fbo, self._color_rb,
+                    self._depth_rb):
             if obj is not None:
                 obj.release()
         self._fbo = self._indirect = self._color_rb = self._depth_rb = None
