@@ -45,6 +45,11 @@ Decisions
   their tokens are numbers of the declared types (ascii).
 * Header errors report the 1-based header line; binary body errors report the absolute byte
   offset; ascii body errors report the 1-based file line.
+* Hostile input (``scripts/fuzz_ply.py`` mutates real files and checks that every read returns
+  or raises ``PlyError``, within time and 64x-the-file-size memory bounds): an element count of
+  more than 19 digits is a header error (no file holds 10**19 records), so is a property name with
+  a control character (a NUL could forge the reader's internal ``name\\0n`` count fields); a
+  path that is not a regular file (a FIFO would block the open) is refused.
 * ``Mesh.comments`` holds the header's ``comment`` texts followed by its ``obj_info`` texts, the
   latter prefixed ``"obj_info "`` so that ``write_ply`` writes them back as obj_info lines.
 """
