@@ -444,7 +444,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     out_size = plan.output_size if plan is not None else tuple(size)
     result = BenchResult(
         config=config_info(config, plan, engine=engine), model=model_info(model, load_s),
-        settings=dict(_plain(dataclasses.asdict(run_settings)), **(frame_knobs(config, out_size) if engine else {})),
+        settings=dict(plain(dataclasses.asdict(run_settings)), **(frame_knobs(config, out_size) if engine else {})),
         size=out_size, frames_requested=frames,
         warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
         started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -487,16 +487,16 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     finally:
         progress.clear()
         result.restarts = int(getattr(target, "restarts", 0))
-        result.restart_events = _plain(list(getattr(target, "restart_events", [])))
+        result.restart_events = plain(list(getattr(target, "restart_events", [])))
     return result
 
 
-def _plain(value):
+def plain(value):
     """JSON-friendly copy: tuples to lists, numpy scalars to Python numbers."""
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     if isinstance(value, np.generic):
         return value.item()
     return value
@@ -584,11 +584,12 @@ def write_json(path, result: BenchResult, command_line: list[str] | None = None)
     path = Path(path)
     doc = result.to_json(command_line)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json_default) + "\n")
+    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n")
     os.replace(tmp, path)
 
 
-def _json_default(value):
+def json_default(value):
+    """``json.dumps`` fallback for numpy scalars and arrays and paths."""
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
@@ -625,15 +626,20 @@ def write_csv(path, result: BenchResult) -> None:
 
 
 # -- command --------------------------------------------------------------------------------------
+def check_frame_counts(args) -> None:
+    """Refuse ``--frames`` < 1 and ``--warmup`` < 0 (shared by bench, compare and trade)."""
+    if args.frames < 1:
+        raise ValueError(f"--frames must be at least 1, got {args.frames}")
+    if args.warmup < 0:
+        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+
+
 def cmd_bench(args) -> int:
     """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked."""
     from parrender.config import resolve_config
 
     progress = Progress()
-    if args.frames < 1:
-        raise ValueError(f"--frames must be at least 1, got {args.frames}")
-    if args.warmup < 0:
-        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+    check_frame_counts(args)
     config = apply_engine_arguments(resolve_config(args.config), args)
     if args.no_engine and any(getattr(args, k, None) is not None for k in ENGINE_FLAGS):
         raise ValueError("--no-engine renders in this process: --depth-transfer, --resolution-scale and "

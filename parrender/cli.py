@@ -1,4 +1,4 @@
-"""The ``parrender`` command line: ``info``, ``render`` (and the commands added by later modules).
+"""The ``parrender`` command line: ``info`` and ``render`` here; ``bench``, ``compare`` and ``trade`` next to their code.
 
 Every expected failure (bad PLY, bad config, no EGL, a worker dying) prints one line
 ``parrender: error: ...`` and exits 2; Ctrl-C exits 130. Set ``PARRENDER_DEBUG=1`` for tracebacks.

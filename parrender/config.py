@@ -79,6 +79,18 @@ MAX_COMPOUND_DEPTH = 32
 class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the key path."""
 
+    def __init__(self, message: str = ""):
+        message = str(message)
+        if len(message) > MAX_MESSAGE_CHARS:
+            # a hostile file can make a value or a key path huge: keep the start (file, key) and the
+            # end (what is wrong), cut the middle
+            half = MAX_MESSAGE_CHARS // 2
+            message = f"{message[:half]} ...[{len(message) - 2 * half:,} characters cut]... {message[-half:]}"
+        super().__init__(message)
+
+
+MAX_MESSAGE_CHARS = 400
+
 
 def _finite_number(value: Any) -> bool:
     # math.isfinite(int) converts to float and raises OverflowError beyond ~1.8e308; such an int is

@@ -42,6 +42,8 @@ from parrender.bench import (
     add_bench_arguments,
     apply_engine_arguments,
     camera_sequence,
+    check_frame_counts,
+    json_default,
     machine_info,
     run_benchmark,
 )
@@ -592,20 +594,10 @@ def write_report(doc: dict, out_dir: Path) -> dict[str, Path]:
     (out_dir / "images").mkdir(exist_ok=True)
     make_plots(doc, out_dir)
     paths = {"html": out_dir / "index.html", "json": out_dir / "results.json", "md": out_dir / "summary.md"}
-    paths["json"].write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json_default) + "\n")
+    paths["json"].write_text(json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n")
     paths["md"].write_text(summary_markdown(doc))
     paths["html"].write_text(render_html(doc), encoding="utf-8")
     return paths
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
 # -- command --------------------------------------------------------------------------------------
@@ -613,10 +605,7 @@ def cmd_compare(args) -> int:
     """Run the comparison the arguments describe and write the report folder."""
     from parrender.config import resolve_config
 
-    if args.frames < 1:
-        raise ValueError(f"--frames must be at least 1, got {args.frames}")
-    if args.warmup < 0:
-        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+    check_frame_counts(args)
     progress = Progress()
     configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
     settings = render_settings_from_args(args)

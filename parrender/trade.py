@@ -32,7 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from parrender.bench import Progress, add_bench_arguments, camera_sequence, machine_info, model_info
+from parrender.bench import (
+    Progress,
+    add_bench_arguments,
+    camera_sequence,
+    check_frame_counts,
+    json_default,
+    machine_info,
+    model_info,
+    plain,
+)
 from parrender.cli import add_camera_arguments, add_model_arguments, load_model_from_args, render_settings_from_args
 
 SCHEMA = "parrender-trade"
@@ -180,7 +189,7 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
             references.append(render_reference(plan, model.tree, camera_at(i), ref_settings, eye_base=config.eye_base))
             t_ref.append(time.perf_counter() - t0)
         doc["reference"] = {"renderer": "single context, in-process", "frame_ms_median": 1e3 * float(np.median(t_ref)),
-                            "settings": _plain(dataclasses.asdict(ref_settings))}
+                            "settings": plain(dataclasses.asdict(ref_settings))}
         base_ms = None
         for n, setting in enumerate(chosen):
             label = f"[{n + 1}/{len(chosen)}] {setting.name}"
@@ -225,16 +234,6 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
     finally:
         progress.clear()
     return doc
-
-
-def _plain(value):
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 # -- output ---------------------------------------------------------------------------------------
@@ -308,17 +307,9 @@ def plot_trade(path: Path, doc: dict) -> None:
     plt.close(fig)
 
 
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, (Path, tuple)):
-        return str(value) if isinstance(value, Path) else list(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
-
-
 def write_json(path: Path, doc: dict) -> None:
     """Write the trade document (strict JSON: no NaN)."""
-    Path(path).write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json_default) + "\n")
+    Path(path).write_text(json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n")
 
 
 # -- command --------------------------------------------------------------------------------------
@@ -326,10 +317,7 @@ def cmd_trade(args) -> int:
     """Run the trade study the arguments describe; print the table; write JSON and the plot if asked."""
     from parrender.config import resolve_config
 
-    if args.frames < 1:
-        raise ValueError(f"--frames must be at least 1, got {args.frames}")
-    if args.warmup < 0:
-        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+    check_frame_counts(args)
     given = [flag for dest, flag in KNOB_FLAGS.items() if getattr(args, dest, None) is not None]
     if given:
         raise ValueError(f"trade sets the knobs itself, starting from full precision; drop {', '.join(given)} "

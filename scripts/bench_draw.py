@@ -85,7 +85,6 @@ def main(argv=None) -> int:
     from parrender.mesh.tree import BuildParams
     from parrender.render.camera import Camera, spin_camera
     from parrender.render.context import context_info, create_context
-    from parrender.render.renderer import RenderSettings
 
     t = time.perf_counter()
     params = BuildParams() if args.leaf_triangles is None else BuildParams(max_leaf_triangles=args.leaf_triangles)

@@ -20,16 +20,6 @@ EQPLY_LINE = re.compile(r"^\d+\.\d ms for \d+ frames @ \d+\.\d\d FPS$")
 FRAME_KEYS = {"frame_id", "frame", "wall", "total", "send", "render_wait", "composite", "assemble", "sync", "workers"}
 
 
-@pytest.fixture(scope="module")
-def egl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        ctx = create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-    ctx.release()
-
 
 @pytest.fixture(autouse=True)
 def cache_dir(tmp_path_factory, monkeypatch):

@@ -32,16 +32,6 @@ REPO = Path(__file__).resolve().parent.parent
 DETECTION_BOUND_S = 5.0  # the issue asks for 2 s; the margin absorbs a loaded 2-core machine
 
 
-@pytest.fixture(scope="module")
-def egl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        ctx = create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-    ctx.release()
-
 
 @pytest.fixture(scope="module")
 def cache_dir(tmp_path_factory):

@@ -624,3 +624,19 @@ def test_shared_memory_segments_are_private_and_unpredictable():
         for m in segments:
             m.close()
     assert not any(Path(f"/dev/shm/{name}").exists() for name in names)
+
+
+def test_error_messages_do_not_repeat_a_huge_hostile_line(tmp_path):
+    from parrender.mesh.ply import PlyError, read_ply
+
+    path = tmp_path / "long.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x " + b"y " * 500_000
+                     + b"\nend_header\n0\n")
+    with pytest.raises(PlyError) as info:
+        read_ply(path)
+    assert len(str(info.value)) < 1000 and "characters in all" in str(info.value)
+    cfg = tmp_path / "long.toml"
+    cfg.write_text("[compound]\nmode = \"db\"\nworkers = " + "9" * 4000 + "\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(cfg)
+    assert len(str(info.value)) < 1000 and str(cfg) in str(info.value) and "characters cut" in str(info.value)

@@ -18,16 +18,6 @@ SIZE = ["--size", "64x48", "--frames", "3", "--warmup", "1", "--picture-frame", 
 HOSTILE_COMMENT = '<script>alert("x")</script>'
 
 
-@pytest.fixture(scope="module")
-def egl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        ctx = create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-    ctx.release()
-
 
 @pytest.fixture(autouse=True)
 def cache_dir(tmp_path_factory, monkeypatch):

@@ -14,15 +14,6 @@ MODEL = "synth:sphere:2000"
 ARGS = ["--size", "64x48", "--frames", "2", "--warmup", "1"]
 
 
-@pytest.fixture(scope="module")
-def egl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        create_context().release()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-
 
 @pytest.fixture(autouse=True)
 def cache_dir(tmp_path_factory, monkeypatch):

@@ -80,6 +80,10 @@ __all__ = [
 ]
 
 
+MAX_MESSAGE_CHARS = 240
+"""Longest error text quoted from a file before it is cut."""
+
+
 class PlyError(ValueError):
     """A PLY file is malformed or cannot be read as a mesh.
 
@@ -89,6 +93,9 @@ class PlyError(ValueError):
 
     def __init__(self, path, what: str, *, line: int | None = None, offset: int | None = None):
         self.path = str(path)
+        if len(what) > MAX_MESSAGE_CHARS:
+            # a hostile file can put a megabyte on one header line: quote the start, not all of it
+            what = f"{what[:MAX_MESSAGE_CHARS]}... ({len(what):,} characters in all)"
         self.what = what
         self.line = line
         self.offset = offset
