@@ -24,18 +24,6 @@ SIZE = (96, 64)
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
 
 
-@pytest.fixture(scope="module")
-def software():
-    from parrender.render.context import ContextError, context_info, create_context
-
-    try:
-        ctx = create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-    info = context_info(ctx)
-    ctx.release()
-    return info["software"]
-
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):

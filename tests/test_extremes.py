@@ -34,16 +34,6 @@ SIZE = (64, 48)
 # --------------------------------------------------------------------------- helpers
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from parrender.render.context import ContextError
-    from parrender.render.single import default_context
-
-    try:
-        return default_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL OpenGL context: {exc}")
-
 
 def checked_matrices(cam, tree, width, height, viewport=None):
     """``frame_matrices`` plus the invariants every case must keep."""

@@ -28,7 +28,6 @@ from parrender.mesh.kdtree import build_kdtree_from_mesh
 from parrender.mesh.tree import BuildParams
 from parrender.render import quantize as Q
 from parrender.render.camera import Camera, frame_matrices
-from parrender.render.context import ContextError
 from parrender.render.culling import SmallFeatureTest, cull
 from parrender.render.renderer import Renderer, RenderSettings
 
@@ -36,21 +35,6 @@ CAM = Camera.orbit(30, 20, 3.2)
 SIZE = (128, 96)
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from parrender.render.single import default_context
-
-    try:
-        return default_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL OpenGL context: {exc}")
-
-
-@pytest.fixture(scope="module")
-def software(ctx):
-    from parrender.render.context import context_info
-
-    return context_info(ctx)["software"]
 
 
 @pytest.fixture(scope="module")

@@ -34,19 +34,6 @@ UPDATE_GOLDEN = os.environ.get("PARRENDER_UPDATE_GOLDEN") == "1"
 PARAMS = BuildParams(max_leaf_triangles=400)
 
 
-@pytest.fixture(scope="module")
-def ctx():
-    from parrender.render.single import default_context
-
-    try:
-        return default_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL OpenGL context: {exc}")
-
-
-@pytest.fixture(scope="module")
-def software(ctx):
-    return context_info(ctx)["software"]
 
 
 def _tree(name, triangles, seed=0):
