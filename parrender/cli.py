@@ -295,10 +295,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows up here, not in the interpreter's exit
+        return code
     except KeyboardInterrupt:
         print("parrender: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (``parrender info | head``): stop quietly, as cat does; point stdout
+        # at /dev/null so the interpreter's final flush does not raise again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     except Exception as exc:  # noqa: BLE001 - filtered just below
         if os.environ.get("PARRENDER_DEBUG") or not isinstance(exc, expected_errors()):
             raise

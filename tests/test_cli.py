@@ -1,0 +1,18 @@
+"""Command-line behaviour that no subcommand's own tests cover."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+
+def test_closed_stdout_pipe_is_quiet():
+    # `parrender info | head -1`: the reader leaves early; no traceback, exit 141 like other tools
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "info", "synth:sphere:500", "--no-cache"],
+                          stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write_end)
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert proc.returncode == 141
