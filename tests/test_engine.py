@@ -12,6 +12,7 @@ import pytest
 
 from parrender.config import load_config, parse_config, shipped_config_dir
 from parrender.parallel.engine import Engine, WorkerError, image_difference, render_reference
+from procs import process_alive
 
 SIZE = (96, 64)
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
@@ -158,7 +159,7 @@ def test_exception_in_with_block_cleans_up(model, camera):
             pids = [info["pid"] for info in engine.worker_info]
             name = engine.memory.name
             raise RuntimeError("boom")
-    assert not any(_alive(pid) for pid in pids)
+    assert not any(process_alive(pid) for pid in pids)
     assert name not in shm_segments()
 
 
@@ -175,20 +176,9 @@ def test_killed_worker_is_reported_and_cleaned_up(model, camera):
         assert time.monotonic() - t0 < 2.0
         assert "worker 1" in str(err.value)
         assert err.value.worker == 1
-    assert not any(_alive(pid) for pid in pids)
+    assert not any(process_alive(pid) for pid in pids)
     assert name not in shm_segments()
 
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is dead for our purposes
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 def test_llvmpipe_threads_per_worker_never_zero():

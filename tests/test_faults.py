@@ -25,6 +25,7 @@ import pytest
 from parrender.config import ConfigError, load_config
 from parrender.parallel.engine import Engine, WorkerError
 from parrender.parallel.worker import FAULT_ENV, FAULT_EXIT_CODE, Fault, parse_faults
+from procs import process_alive
 
 MODEL = "synth:sphere:2000"
 SIZE = (64, 48)
@@ -59,17 +60,6 @@ def write_config(tmp_path, engine: str, compound: str = 'mode = "db"\nworkers = 
     return path
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:  # a zombie is dead for our purposes
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
 
 def segment_exists(name: str) -> bool:
     return (Path("/dev/shm") / name.lstrip("/")).exists()
@@ -86,7 +76,7 @@ def wait_until(predicate, timeout: float, step: float = 0.01) -> float | None:
 
 
 def assert_nothing_left(pids, segment: str) -> None:
-    assert not any(alive(pid) for pid in pids), "no worker outlives its engine"
+    assert not any(process_alive(pid) for pid in pids), "no worker outlives its engine"
     assert not segment_exists(segment), "the engine's segment is unlinked"
     assert not mp.active_children()
 
@@ -285,7 +275,7 @@ def test_restart_replaces_a_worker_killed_between_frames(egl, model, tmp_path):
         engine.render(views[0])
         victim = engine.worker_info[0]["pid"]
         os.kill(victim, signal.SIGKILL)
-        assert wait_until(lambda: not alive(victim), 5.0) is not None
+        assert wait_until(lambda: not process_alive(victim), 5.0) is not None
         image = engine.render(views[1])
         assert engine.restarts == 1 and engine.worker_info[0]["pid"] != victim
         assert np.array_equal(image, engine.render(views[1]))
@@ -400,19 +390,19 @@ def test_killed_master_takes_its_workers_and_segment_along(egl, cache_dir, tmp_p
         started = json.loads(line)
         pids, segments = started["pids"], started["segments"]
         time.sleep(0.3)  # frame 2 reaches the workers: one stalls, one hangs, two wait in recv
-        assert all(alive(pid) for pid in pids) and all(segment_exists(s) for s in segments)
+        assert all(process_alive(pid) for pid in pids) and all(segment_exists(s) for s in segments)
         t0 = time.monotonic()
         master.kill()
         master.wait(10)
-        workers_gone = wait_until(lambda: not any(alive(p) for p in pids), 10.0)
-        survivors = [p for p in pids if alive(p)]
+        workers_gone = wait_until(lambda: not any(process_alive(p) for p in pids), 10.0)
+        survivors = [p for p in pids if process_alive(p)]
         segments_gone = wait_until(lambda: not any(segment_exists(s) for s in segments), 10.0)
         total = time.monotonic() - t0
     finally:
         if master.poll() is None:
             master.kill()
         for pid in pids:
-            if alive(pid):
+            if process_alive(pid):
                 os.kill(pid, signal.SIGKILL)  # the test failed: leave no hung worker (it holds our pipes)
         master.communicate(timeout=10)
     print(f"after SIGKILL of the master: workers gone in {workers_gone} s, segments gone within {total:.3f} s")

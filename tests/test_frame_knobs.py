@@ -324,18 +324,9 @@ def test_upscale_tables_validation():
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def gl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        return create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-
 
 @pytest.fixture(scope="module")
-def model(tmp_path_factory, gl):
+def model(tmp_path_factory, ctx):
     from parrender.mesh.model import load_model
 
     old = os.environ.get("PARRENDER_CACHE_DIR")
@@ -361,14 +352,14 @@ def with_engine(name: str, **engine):
     return dataclasses.replace(base, engine=dataclasses.replace(base.engine, **engine))
 
 
-def reference(engine, model, camera, gl, plan=None):
+def reference(engine, model, camera, ctx, plan=None):
     from parrender.parallel.engine import render_reference
 
     plan = plan or engine.output_plan
-    return render_reference(plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=gl)
+    return render_reference(plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=ctx)
 
 
-def test_engine_unorm16_depth_db2_matches_reference(model, camera, gl):
+def test_engine_unorm16_depth_db2_matches_reference(model, camera, ctx):
     from parrender.parallel.engine import Engine, image_difference
 
     with Engine(with_engine("db-2"), model, size=SIZE) as plain, \
@@ -379,14 +370,14 @@ def test_engine_unorm16_depth_db2_matches_reference(model, camera, gl):
         assert quantized.layout.depth_bytes * 2 == plain.layout.depth_bytes
         stats = quantized.last_timings.workers
         assert all("quantize" in s for s in stats) and not any("quantize" in s for s in plain.last_timings.workers)
-        ref = reference(quantized, model, camera, gl)
+        ref = reference(quantized, model, camera, ctx)
     assert image_u16.shape == (SIZE[1], SIZE[0], 4)
     diff = image_difference(image_u16, ref)
     assert diff["bad_fraction"] < 0.001, diff  # IceT's rule
     assert image_difference(image_u16, image_f32)["bad_fraction"] < 0.001
 
 
-def test_engine_scale_one_is_the_unscaled_engine(model, camera, gl):
+def test_engine_scale_one_is_the_unscaled_engine(model, camera, ctx):
     from parrender.parallel.engine import Engine
 
     # 0.999 rounds back to the full size: nothing may change, not even the layout
@@ -395,20 +386,20 @@ def test_engine_scale_one_is_the_unscaled_engine(model, camera, gl):
         assert engine.layout == BufferLayout.for_plan(compile_plan(engine.config, (96, 64)))
         image = engine.render(camera)
         assert engine.last_timings.upscale == 0.0
-        ref = reference(engine, model, camera, gl)
+        ref = reference(engine, model, camera, ctx)
     np.testing.assert_array_equal(image, ref)  # one worker: exactly the single-context frame
 
 
 @pytest.mark.parametrize("name, compositing", [("2d-2", "direct-send"), ("eye-2", "serial")])
-def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, model, camera, gl):
+def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, model, camera, ctx):
     from parrender.parallel.engine import Engine, image_difference
 
     with Engine(with_engine(name, resolution_scale=0.5, compositing=compositing), model, size=SIZE) as engine:
         assert engine.upscaling and engine.plan.output_size == (SIZE[0] // 2, SIZE[1] // 2)
         image = engine.render(camera)
         assert engine.last_timings.upscale > 0.0
-        low = as_pixels(reference(engine, model, camera, gl, plan=engine.plan))
-        full = reference(engine, model, camera, gl)
+        low = as_pixels(reference(engine, model, camera, ctx, plan=engine.plan))
+        full = reference(engine, model, camera, ctx)
     assert image.shape == (SIZE[1], SIZE[0], 4)
     expected = np.empty((SIZE[1], SIZE[0]), np.uint32)
     for (sx, sy, sw, sh), (dx, dy, dw, dh) in upscale_pairs(engine.plan, engine.output_plan):
@@ -418,7 +409,7 @@ def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, m
         assert image_difference(image, full)["psnr"] > HALF_SCALE_MIN_PSNR
 
 
-def test_engine_half_scale_db2_upscales_the_composited_frame(model, camera, gl):
+def test_engine_half_scale_db2_upscales_the_composited_frame(model, camera, ctx):
     from parrender.parallel.engine import Engine, image_difference
 
     config = with_engine("db-2", resolution_scale=0.5, depth_transfer="unorm16")
@@ -426,12 +417,12 @@ def test_engine_half_scale_db2_upscales_the_composited_frame(model, camera, gl):
         image = engine.render(camera)
         low = engine.memory.output.copy()  # the composited half-size frame the master upscaled
         assert engine.last_timings.upscale > 0.0
-        full = reference(engine, model, camera, gl)
+        full = reference(engine, model, camera, ctx)
     np.testing.assert_array_equal(as_pixels(image), numpy_upscale(low, *SIZE))
     assert image_difference(image, full)["psnr"] > HALF_SCALE_MIN_PSNR
 
 
-def test_engine_scale_down_to_one_pixel(model, camera, gl):
+def test_engine_scale_down_to_one_pixel(model, camera, ctx):
     from parrender.parallel.engine import Engine
 
     with Engine(with_engine("db-2", resolution_scale=0.01), model, size=(64, 48)) as engine:
