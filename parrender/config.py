@@ -26,7 +26,8 @@ DB workers hand their depth to compositing quantised to 16 bits, half the bytes)
 ``[render]`` keys pin render settings (see ``render.renderer.RenderSettings``): ``shading``,
 ``depth_format``, ``backface_cull``, ``draw_mode``, and the speed-vs-accuracy knobs
 ``position_format`` (``float32`` | ``unorm16``), ``normal_format`` (``float32`` | ``oct16`` |
-``oct8``) and ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf).
+``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf) and ``readback``
+(``direct`` | ``pbo``).
 
 A compound has a ``mode`` (``2d``, ``db`` or ``eye``) and either ``workers = N`` (an even split
 over N worker tasks) or a ``[[...children]]`` array whose entries are worker tasks (no ``mode``)
@@ -56,6 +57,7 @@ FAILURE_POLICIES = ("fail", "restart")
 SHADINGS = ("flat", "gouraud", "phong")
 DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
+READBACK_MODES = ("direct", "pbo")
 POSITION_FORMATS = ("float32", "unorm16")  # render.quantize.POSITION_FORMATS (not imported: no numba here)
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 MAX_MIN_LEAF_PIXELS = 16384.0
@@ -148,6 +150,7 @@ class RenderOverrides:
     position_format: str | None = None  # 'float32' | 'unorm16' (16-bit leaf-relative positions)
     normal_format: str | None = None  # 'float32' | 'oct16' | 'oct8' (octahedral normals)
     min_leaf_pixels: float | None = None  # drop leaves projecting smaller than this (0 = keep all)
+    readback: str | None = None  # 'direct' | 'pbo' (pixel-buffer objects)
 
 
 @dataclass(frozen=True)
@@ -425,7 +428,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     raw_render = reader.table(
         top.get("render", {}), "render",
         {"shading", "depth_format", "backface_cull", "draw_mode", "position_format", "normal_format",
-         "min_leaf_pixels"},
+         "min_leaf_pixels", "readback"},
     )  # fmt: skip
     render = RenderOverrides(
         shading=reader.choice(raw_render, "shading", "render", SHADINGS, None),
@@ -435,6 +438,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
         position_format=reader.choice(raw_render, "position_format", "render", POSITION_FORMATS, None),
         normal_format=reader.choice(raw_render, "normal_format", "render", NORMAL_FORMATS, None),
         min_leaf_pixels=reader.number(raw_render, "min_leaf_pixels", "render", None, 0.0, MAX_MIN_LEAF_PIXELS),
+        readback=reader.choice(raw_render, "readback", "render", READBACK_MODES, None),
     )
 
     if "compound" not in top:

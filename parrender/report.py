@@ -204,11 +204,13 @@ def add_derived(runs: list[dict]) -> None:
         run["speedup"] = (s["fps_median"] / base_fps) if (base_fps and s["fps_median"]) else None
 
 
-def compare(models: list, configs: list, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
+def compare(models: list, configs: list, size, settings, frames: int, warmup: int, cameras,
             picture_frame: int, out_dir: Path, progress: Progress | None = None) -> dict:
     """Run every (model, config) pair and return the ``results.json`` document (not yet written).
 
-    ``models`` holds ``(LoadedModel, load_s)`` pairs. Images are written to ``out_dir/images`` as
+    ``models`` holds ``(LoadedModel, load_s)`` pairs; ``cameras(model)`` gives that model's
+    ``(frame -> Camera, description)`` (``bench.camera_sequence``: the default spin is fitted to
+    each model). Images are written to ``out_dir/images`` as
     they are made. The document's ``complete`` is False when Ctrl-C stopped the runs.
     """
     progress = progress or Progress(enabled=False)
@@ -225,7 +227,7 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
         "size": list(size) if size else None,
         "frames": frames,
         "warmup": warmup,
-        "camera": camera_desc,
+        "camera": cameras(models[0][0])[1] if models else None,
         "picture_frame": picture_frame,
         "baseline": BASELINE,
         "baseline_added": added,
@@ -239,6 +241,8 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
     done = 0
     for mi, (model, load_s) in enumerate(models):
         entry = {"model": model_info(model, load_s), "runs": [], "plots": {}}
+        camera_at, camera_desc = cameras(model)
+        entry["camera"] = camera_desc
         doc["models"].append(entry)
         for ci, config in enumerate(configs):
             done += 1
@@ -609,7 +613,7 @@ def cmd_compare(args) -> int:
     progress = Progress()
     configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
     settings = render_settings_from_args(args)
-    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame)
+    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the models load
     size = args.size or (1280, 720)
     out_dir = Path(args.output)
     models = []
@@ -626,8 +630,11 @@ def cmd_compare(args) -> int:
         print("parrender: interrupted", file=sys.stderr)
         return 130
     progress.clear()
-    doc = compare(models, configs, size, settings, args.frames, args.warmup, camera_at, camera_desc,
-                  args.picture_frame, out_dir, progress)
+    def cameras(model):
+        return camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
+
+    doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
+                  out_dir, progress)
     if args.trade is not None and doc["complete"]:
         from parrender.trade import SETTINGS as TRADE_SETTINGS
         from parrender.trade import run_trade, settings_by_name
@@ -635,7 +642,7 @@ def cmd_compare(args) -> int:
         trade_config = resolve_config(args.trade)
         chosen = settings_by_name(args.trade_setting) if args.trade_setting else list(TRADE_SETTINGS)
         doc["trade"] = run_trade(models[0][0], trade_config, size, settings, args.trade_frames, args.warmup,
-                                 camera_at, camera_desc, chosen, progress=progress)
+                                 *cameras(models[0][0]), chosen, progress=progress)
         if not doc["trade"]["complete"]:
             doc["complete"] = False
     paths = write_report(doc, out_dir)

@@ -328,13 +328,14 @@ def cmd_trade(args) -> int:
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, upscale_filter=args.upscale_filter))
     size = args.size or config.size or (1280, 720)
     settings = render_settings_from_args(args)
-    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame)
+    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the model loads
     progress = Progress()
     try:
         progress.status("loading model (building the kd-tree if it is not cached)...")
         model = load_model_from_args(args)
     finally:
         progress.clear()
+    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
     doc = run_trade(model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, chosen, progress)
     print(f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
           f"{doc['size'][0]}x{doc['size'][1]}, {args.frames} frames")

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from parrender.render.camera import (
+    DEFAULT_FOV_Y_DEG,
     Camera,
     CameraPathError,
     Frustum,
@@ -273,3 +276,17 @@ def test_spin_camera_orbits():
     assert np.linalg.norm(a.position) == pytest.approx(np.linalg.norm(b.position))
     assert np.dot(a.position, b.position) < np.dot(a.position, a.position)
     np.testing.assert_allclose(spin_camera(100, 100).position, a.position, atol=1e-12)
+
+
+@pytest.mark.parametrize("aspect", [16 / 9, 1.0, 0.5])
+def test_fit_distance_puts_the_bounding_sphere_on_the_narrower_side(aspect):
+    from parrender.render.camera import fit_distance
+
+    center, radius = (0.0, 0.0, 0.0), 1.3
+    d = fit_distance((center, radius), aspect)
+    half_y = math.radians(DEFAULT_FOV_Y_DEG) / 2
+    half_x = math.atan(math.tan(half_y) * aspect)
+    # the sphere's angular radius seen from d is exactly the narrower half field of view
+    assert math.asin(radius / d) == pytest.approx(min(half_x, half_y), rel=1e-12)
+    # an off-centre sphere is pushed back by its offset, never cut
+    assert fit_distance(((0.0, 0.0, 0.01), radius), aspect) == pytest.approx(d + 0.01)

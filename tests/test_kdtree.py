@@ -37,6 +37,10 @@ def check_tree(tree: KdTree, positions, triangles, normals, colors, params: Buil
 
     # every source triangle exactly once
     assert np.array_equal(np.sort(tree.triangle_ids), np.arange(m))
+    # inside a leaf, triangles keep their source order (vertex reuse in the draw)
+    tri_leaf = np.repeat(np.arange(n_leaves), tree.leaf_index_count // 3)
+    same_leaf = tri_leaf[1:] == tri_leaf[:-1]
+    assert np.all(np.diff(tree.triangle_ids)[same_leaf] > 0)
 
     # preorder structure: left = i + 1, right = end of left subtree, node_end, leaf blocks
     left, right = tree.node_left, tree.node_right

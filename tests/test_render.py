@@ -74,7 +74,7 @@ GOLDEN = {
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))
-def test_golden(ctx, software, trees, name):
+def test_golden(ctx, golden_tolerance, trees, name):
     from PIL import Image
 
     from parrender.render.single import write_png
@@ -91,7 +91,7 @@ def test_golden(ctx, software, trees, name):
     expected = np.asarray(Image.open(path).convert("RGBA"))
     assert expected.shape == color.shape
     diff = np.abs(expected.astype(np.int16) - color.astype(np.int16)).max(axis=2)
-    threshold, max_bad = (2, 0.001) if software else (8, 0.01)
+    threshold, max_bad = golden_tolerance
     bad = float(np.mean(diff > threshold))
     assert bad <= max_bad, f"{name}: {bad:.3%} of pixels differ by more than {threshold} (max diff {diff.max()})"
     assert (color[..., :3].max(axis=2) > 0).mean() > 0.1  # something was drawn
@@ -349,6 +349,53 @@ def test_draw_modes_and_depth_formats_agree(ctx, trees):
     d24 = _render(tree, CAM, (96, 64), RenderSettings(depth_format="depth24"))
     assert np.mean(np.any(d24.color != base.color, axis=2)) < 0.002
     assert np.abs(d24.depth - base.depth).max() < 1e-6
+
+
+def test_pbo_readback_equals_direct_readback(ctx, trees):
+    tree = trees["torus_knot"]
+    cam = frame_matrices(CAM, tree, 96, 64)
+    frames = []
+    for readback in ("direct", "pbo"):
+        r = Renderer(ctx, tree, RenderSettings(readback=readback))
+        result = r.render(cam)
+        whole = r.read()
+        part = r.read(roi=result.roi)
+        colour_only = np.zeros((64, 96, 4), np.uint8)
+        r.read_into(colour_only)
+        frames.append((*whole, *part, colour_only))
+        r.release()
+    for direct, pbo in zip(*frames):
+        np.testing.assert_array_equal(pbo, direct)
+    assert frames[0][0].any()
+
+
+def test_shader_variants_carry_only_what_is_drawn(ctx, trees):
+    # a colourless model gets no colour attribute; a coloured one drawn white uploads no colours
+    sphere, terrain = trees["sphere"], trees["terrain"]
+    assert not sphere.has_colors and terrain.has_colors
+    plain = Renderer(ctx, sphere, RenderSettings())
+    assert not plain.uses_vertex_colors and "in_color" not in plain._program
+    coloured = Renderer(ctx, terrain, RenderSettings())
+    white = Renderer(ctx, terrain, RenderSettings(color_mode="white"))
+    assert coloured.uses_vertex_colors and "in_color" in coloured._program
+    assert not white.uses_vertex_colors and "in_color" not in white._program
+    assert coloured.vertex_buffer_bytes - white.vertex_buffer_bytes == 4 * terrain.vertex_count
+    # flat shading takes its face normals from positions: no normal attribute, no normals uploaded
+    flat = Renderer(ctx, sphere, RenderSettings(shading="flat"))
+    assert "in_normal" not in flat._program and flat.bytes_per_vertex == 12
+    for r in (plain, coloured, white, flat):
+        r.release()
+
+
+def test_lighting_never_clips_large_regions(ctx, trees):
+    # ambient + diffuse + specular sum to 1: a white surface reaches pure white only where its
+    # normal points exactly at the head light
+    for name in ("sphere", "blob"):
+        color = _render(trees[name], CAM, (240, 180), RenderSettings(color_mode="white")).color[..., :3]
+        lit = color.max(axis=2) > 0
+        clipped = np.all(color == 255, axis=2)
+        assert lit.mean() > 0.2
+        assert clipped[lit].mean() < 0.005, name
 
 
 def test_backface_culling_and_two_sided_lighting(ctx, trees):

@@ -16,6 +16,8 @@ The build follows eqPly's ``VertexBufferNode::setupTree``:
   maximum vertex distance as radius, padded by a few float32 ulps so containment survives the
   float32 rounding of centre and radius.
 
+Inside a leaf, triangles keep their source order (sorted by source id after the splits): it is
+what makes vertices reused by neighbouring triangles in the draw (see ``_sort_leaf_triangles``).
 Each leaf's triangles are re-indexed to uint16 leaf-local indices over the leaf's unique
 vertices (in order of first use), which are appended to one global vertex array: vertices are
 shared inside a leaf and duplicated only across leaf borders.
@@ -303,6 +305,19 @@ def _split_nodes(perm, keys, okeys, tri_lo, tri_hi, nodes, tri_start, tri_count,
 
 
 @nb.njit(cache=True, nogil=True)
+def _sort_leaf_triangles(perm, leaf_node, tri_start, tri_count):
+    # The median splits leave a leaf's triangles in quickselect's scrambled order. A rasterizer
+    # shades each vertex once per run of nearby triangles (a GPU's post-transform cache, llvmpipe's
+    # per-segment vertex map), so scrambled order shades every vertex several times; the source
+    # order of scans and generated grids is spatially coherent, and sorting by source id restores it.
+    for leaf in range(leaf_node.shape[0]):
+        node = leaf_node[leaf]
+        s = tri_start[node]
+        e = s + tri_count[node]
+        perm[s:e] = np.sort(perm[s:e])
+
+
+@nb.njit(cache=True, nogil=True)
 def _reindex_leaves(perm, triangles, n_vertices, leaf_node, tri_start, tri_count):
     # One pass over all indices: stamp[v] == leaf means v already has a local id in this leaf.
     n_leaves = leaf_node.shape[0]
@@ -546,6 +561,7 @@ def build_kdtree(
     _split(perm, okeys, tri_lo, tri_hi, shape, params.axis_rule == "rotate",
            default_threads() if threads is None else int(threads))  # fmt: skip
     del okeys, tri_lo, tri_hi
+    _sort_leaf_triangles(perm, shape["leaf_node"], shape["tri_start"], shape["tri_count"])
 
     vertex_src, indices, leaf_vertex_start, leaf_vertex_count, max_count = _reindex_leaves(
         perm, triangles, positions.shape[0], shape["leaf_node"], shape["tri_start"], shape["tri_count"]

@@ -407,9 +407,29 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
 # --------------------------------------------------------------------------- animation
 
 
+def fit_distance(tree_or_sphere, aspect: float = 1.0, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> float:
+    """Orbit distance (from the origin) at which the bounding sphere just fills the view.
+
+    The sphere (a tree's root sphere, or ``(center, radius)``) touches the narrower of the view's
+    two sides (``aspect`` = width / height), so it stays whole at every orbit angle. The model
+    is normalized about the origin, where orbits aim; the sphere centre's offset from it (float32
+    rounding, at most) is added so the fit stays conservative.
+    """
+    center, radius = _sphere_of(tree_or_sphere)
+    if not (math.isfinite(radius) and radius > 0.0):
+        return DEFAULT_DISTANCE
+    half_y = math.radians(fov_y_deg) / 2.0
+    half_x = math.atan(math.tan(half_y) * float(aspect))
+    return radius / math.sin(min(half_y, half_x)) + float(np.linalg.norm(center))
+
+
 def spin_camera(frame: int, frames_per_turn: int = 360, distance: float = DEFAULT_DISTANCE,
                 elevation: float = 20.0, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> Camera:
-    """The default animation: orbit the model once every ``frames_per_turn`` frames."""
+    """The default animation: orbit the model once every ``frames_per_turn`` frames.
+
+    Front ends pass ``distance = fit_distance(tree, aspect)`` so the model fills the view;
+    ``DEFAULT_DISTANCE`` is the fixed fallback for callers without a model at hand.
+    """
     if frames_per_turn <= 0:
         raise ValueError(f"frames_per_turn must be > 0, got {frames_per_turn}")
     return Camera.orbit(360.0 * (frame % frames_per_turn) / frames_per_turn, elevation, distance,

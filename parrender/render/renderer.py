@@ -26,7 +26,7 @@ All GL state lives here. Decisions:
   pairs (see ``quantize``); ``min_leaf_pixels`` drops leaves whose bounding sphere projects
   smaller than that many pixels (``culling.SmallFeatureTest``, judged on the full frame so every
   DB part and tile agrees). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
-  (the oct8 normal lives in the position record's padding), plus 4 for colors. Flat shading
+  (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn with). Flat shading
   computes face normals from positions, so no normals are uploaded for it.
 """
 
@@ -55,6 +55,7 @@ SHADINGS = ("flat", "gouraud", "phong")
 DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
 COLOR_MODES = ("model", "white", "demo")
+READBACK_MODES = ("direct", "pbo")
 
 
 def _color3(value, name: str) -> tuple[float, ...]:
@@ -75,6 +76,9 @@ class RenderSettings:
     ``frustum_cull=False`` draws every leaf of the DB range (reference and benchmarks).
     ``position_format`` ('float32' | 'unorm16'), ``normal_format`` ('float32' | 'oct16' | 'oct8')
     and ``min_leaf_pixels`` (>= 0; 0 keeps every leaf) trade accuracy for memory and speed.
+    ``readback``: 'direct' reads pixels straight into the caller's buffer; 'pbo' queues colour and
+    depth reads into two pixel-buffer objects and copies out of them once both are queued (the
+    asynchronous DMA path of GPU drivers; an extra copy on a software rasterizer).
     """
 
     shading: str = "phong"
@@ -89,11 +93,13 @@ class RenderSettings:
     position_format: str = "float32"
     normal_format: str = "float32"
     min_leaf_pixels: float = 0.0
+    readback: str = "direct"
 
     def __post_init__(self) -> None:
         for name, allowed in (("shading", SHADINGS), ("depth_format", DEPTH_FORMATS),
                               ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES),
-                              ("position_format", POSITION_FORMATS), ("normal_format", NORMAL_FORMATS)):
+                              ("position_format", POSITION_FORMATS), ("normal_format", NORMAL_FORMATS),
+                              ("readback", READBACK_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         demo = _color3(self.demo_color, "demo_color")
@@ -140,26 +146,28 @@ def _shader_source(name: str) -> str:
     return "\n".join(out)
 
 
-def _program_sources(shading: str, position_format: str = "float32", normal_format: str = "float32") -> dict[str, str]:
+def _program_sources(shading: str, position_format: str = "float32", normal_format: str = "float32",
+                     vertex_color: bool = False) -> dict[str, str]:
     header = f"#version 430 core\n#define SHADING_{shading.upper()} 1\n"
     if position_format == "unorm16":
         header += "#define POSITION_UNORM16 1\n"
     if normal_format in OCT_MAX:
         header += f"#define NORMAL_OCT 1\n#define NORMAL_OCT_MAX {OCT_MAX[normal_format]:.1f}\n"
+    if vertex_color:
+        header += "#define VERTEX_COLOR 1\n"
     src = {"vertex_shader": header + _shader_source("mesh.vert.glsl"),
            "fragment_shader": header + _shader_source("mesh.frag.glsl")}
-    if shading == "flat":
-        src["geometry_shader"] = header + _shader_source("flat.geom.glsl")
     return src
 
 
 _PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _program(ctx, shading: str, position_format: str = "float32", normal_format: str = "float32"):
+def _program(ctx, shading: str, position_format: str = "float32", normal_format: str = "float32",
+             vertex_color: bool = False):
     # programs are per context and immutable: share them between the renderers of one context
     programs = _PROGRAMS.setdefault(ctx, {})
-    key = (shading, position_format, normal_format)
+    key = (shading, position_format, normal_format, vertex_color)
     if key not in programs:
         programs[key] = ctx.program(**_program_sources(*key))
     return programs[key]
@@ -189,10 +197,13 @@ class Renderer:
             raise ValueError(f"leaf_range {leaf_range} outside [0, {tree.leaf_count}]")
         self.leaf_range = (first, end)
         make_current(ctx)
+        # a shader variant carries only what this model and these settings draw with
+        self.uses_vertex_colors = tree.colors is not None and self.settings.color_mode == "model"
         self._program = _program(ctx, self.settings.shading, self.settings.position_format,
-                                 self.settings.normal_format)
+                                 self.settings.normal_format, self.uses_vertex_colors)
         self._upload(first, end)
         self._indirect = None
+        self._pbos = [None, None]  # colour, depth: pixel-buffer objects of the 'pbo' readback
         self._fbo = None
         self._color_rb = None
         self._depth_rb = None
@@ -218,7 +229,7 @@ class Renderer:
         nv = max(self.uploaded_vertices, 1)  # GL buffers must not be empty
         settings, prog = self.settings, self._program
         pos_fmt, nrm_fmt = settings.position_format, settings.normal_format
-        has_colors = tree.colors is not None
+        has_colors = self.uses_vertex_colors  # colours nothing draws with are not uploaded
         # flat shading lights the face normal made from positions: vertex normals would be dead weight
         with_normals = settings.shading != "flat"
         normal_in_record = with_normals and pos_fmt == "unorm16" and nrm_fmt == "oct8"
@@ -422,21 +433,15 @@ class Renderer:
 
         if len(commands):
             view = np.asarray(matrices.view, dtype=np.float64)
-            prog["u_modelview"].write(_mat4_bytes(view))
-            prog["u_projection"].write(_mat4_bytes(_Y_FLIP @ projection))
+            # one float64 product rounded once: as exact as two float32 products, at half the vertex work
+            prog["u_mvp"].write(_mat4_bytes(_Y_FLIP @ projection @ view))
             if "u_normal_matrix" in prog:
                 nm = np.linalg.inv(view[:3, :3]).T
                 prog["u_normal_matrix"].write(np.ascontiguousarray(nm.T, dtype=np.float32).tobytes())
-            if "u_ortho" in prog:
-                prog["u_ortho"].value = bool(matrices.frustum.orthographic) if matrices.frustum is not None \
-                    else bool(abs(matrices.projection[3, 3] - 1.0) < 1e-12)
             if settings.color_mode == "demo":
                 base = settings.demo_color if demo_color is None else _color3(demo_color, "demo_color")[:3]
             else:
                 base = (1.0, 1.0, 1.0)
-            use_vertex = settings.color_mode == "model" and self.has_colors
-            if "u_vertex_color" in prog:
-                prog["u_vertex_color"].value = use_vertex
             if "u_base_color" in prog:
                 prog["u_base_color"].value = tuple(base)
             data = np.ascontiguousarray(commands, dtype=np.uint32)
@@ -495,12 +500,32 @@ class Renderer:
         # the Y-flipped projection makes GL's bottom-up row order the image's top-down order,
         # so the image-space rectangle (shifted to the task's origin) is also the GL rectangle
         rect = (self._origin[0] + x, self._origin[1] + y, w, h)
-        self._fbo.read_into(color_out, viewport=rect, components=4, attachment=0, dtype="f1")
+        if depth_out is not None and memoryview(depth_out).nbytes < need_d:
+            raise ValueError(f"depth_out holds {memoryview(depth_out).nbytes} bytes, needs {need_d}")
+        reads = [(color_out, 4, 0, "f1", need_c)]
         if depth_out is not None:
-            if memoryview(depth_out).nbytes < need_d:
-                raise ValueError(f"depth_out holds {memoryview(depth_out).nbytes} bytes, needs {need_d}")
-            self._fbo.read_into(depth_out, viewport=rect, components=1, attachment=-1, dtype="f4")
+            reads.append((depth_out, 1, -1, "f4", need_d))
+        if self.settings.readback == "pbo":
+            # queue every read before the first copy-out, so the driver can overlap their transfers
+            staged = []
+            for slot, (out, components, attachment, dtype, nbytes) in enumerate(reads):
+                pbo = self._pbo(slot, nbytes)
+                self._fbo.read_into(pbo, viewport=rect, components=components, attachment=attachment, dtype=dtype)
+                staged.append((pbo, out, nbytes))
+            for pbo, out, nbytes in staged:
+                pbo.read_into(out, size=nbytes)
+        else:
+            for out, components, attachment, dtype, _ in reads:
+                self._fbo.read_into(out, viewport=rect, components=components, attachment=attachment, dtype=dtype)
         self.last_timings = dict(self.last_timings, readback=time.perf_counter() - t0)
+
+    def _pbo(self, slot: int, nbytes: int):
+        pbo = self._pbos[slot]
+        if pbo is None or pbo.size < nbytes:
+            if pbo is not None:
+                pbo.release()
+            pbo = self._pbos[slot] = self.ctx.buffer(reserve=nbytes, dynamic=True)
+        return pbo
 
     def read(self, roi=None, depth: bool = True):
         """Convenience: (color (h, w, 4) uint8, depth (h, w) float32 or None) of the last frame (or an roi)."""
@@ -514,8 +539,9 @@ class Renderer:
         """Free the GL objects (buffers, vertex array, framebuffer)."""
         make_current(self.ctx)
         for obj in (self._vao, self._vbo, self._leaf_vbo, self._ibo, self._indirect, self._fbo, self._color_rb,
-                    self._depth_rb):
+                    self._depth_rb, *self._pbos):
             if obj is not None:
                 obj.release()
         self._fbo = self._indirect = self._color_rb = self._depth_rb = None
+        self._pbos = [None, None]
         self._size = self._fb_size = (0, 0)

@@ -1,30 +1,22 @@
-// Shared lighting: one directional light along eye-space +Z (from the viewer, as in eqPly),
-// Blinn-Phong with the halfway vector. The factors are eqPly's light x material products:
-// ambient 0.2, diffuse 0.8, specular 0.5 * 0.5, shininess 64.
-const vec3 LIGHT_DIR = vec3(0.0, 0.0, 1.0);
-const float AMBIENT = 0.2;
-const float DIFFUSE = 0.8;
-const float SPECULAR = 0.25;
-const float SHININESS = 64.0;
+// Shared lighting: eqPly's head light (a directional light along eye-space +Z) seen by an
+// infinitely distant viewer (fixed-function GL's default, LIGHT_MODEL_LOCAL_VIEWER off), so the
+// Blinn-Phong halfway vector is +Z too and the whole lighting is a function of the eye-space
+// normal's z alone: no view vector, no eye position to carry from vertex to fragment.
+// AMBIENT + DIFFUSE + SPECULAR = 1, so a white surface facing the light is exactly white and no
+// colour in [0, 1] ever clips.
+const float AMBIENT = 0.15;
+const float DIFFUSE = 0.7;
+const float SPECULAR = 0.15;
+// shininess 64 (eqPly's), as six squarings: exact, and cheaper than pow's exp2(log2) in software
 
-uniform bool u_ortho;
-
-vec3 view_dir(vec3 eye_pos) {
-    // local viewer for perspective (exact highlights); parallel rays for orthographic
-    if (u_ortho) return vec3(0.0, 0.0, 1.0);
-    float len = length(eye_pos);
-    return len > 0.0 ? -eye_pos / len : vec3(0.0, 0.0, 1.0);
+float specular(float ndl) {
+    float s = ndl * ndl;
+    s *= s; s *= s; s *= s; s *= s; s *= s;
+    return s;
 }
 
-vec3 safe_normalize(vec3 n, vec3 fallback) {
-    // zero normals (isolated degenerate geometry) would give NaN colors
-    float len = length(n);
-    return len > 1e-20 ? n / len : fallback;
-}
-
-vec3 shade(vec3 base, vec3 n, vec3 v) {
-    float ndl = max(dot(n, LIGHT_DIR), 0.0);
-    vec3 h = normalize(LIGHT_DIR + v);
-    float spec = ndl > 0.0 ? pow(max(dot(n, h), 0.0), SHININESS) : 0.0;
-    return min(base * (AMBIENT + DIFFUSE * ndl) + vec3(SPECULAR * spec), vec3(1.0));
+// ``facing_z``: the z of the unit eye-space normal turned towards the viewer's side of the face
+vec3 shade(vec3 base, float facing_z) {
+    float ndl = max(facing_z, 0.0);
+    return base * (AMBIENT + DIFFUSE * ndl) + vec3(SPECULAR * specular(ndl));
 }

@@ -1,7 +1,9 @@
-// Vertex stage for all shading modes; SHADING_FLAT / SHADING_GOURAUD / SHADING_PHONG is defined
-// by the renderer in front of this file, and POSITION_UNORM16 / NORMAL_OCT (with NORMAL_OCT_MAX)
-// when the compact vertex formats are chosen (encoders and a numpy copy of these decoders:
-// parrender/render/quantize.py).
+// Vertex stage for all shading modes. The renderer defines, in front of this file, one of
+// SHADING_FLAT / SHADING_GOURAUD / SHADING_PHONG, and only what the model and the settings use:
+// POSITION_UNORM16, NORMAL_OCT (with NORMAL_OCT_MAX) for the compact vertex formats (encoders and
+// a numpy copy of these decoders: parrender/render/quantize.py) and VERTEX_COLOR when per-vertex
+// colours are drawn. Every stage passes on only the varyings its shading reads: software
+// rasterizers pay per vertex and per fragment for each one.
 #ifdef POSITION_UNORM16
 in vec3 in_position;         // raw uint16 0..65535: the offset in the leaf's box, in steps
 in vec3 in_leaf_lo;          // per leaf: instanced attribute, fetched at the command's baseInstance
@@ -16,24 +18,24 @@ in vec2 in_normal;           // raw snorm integers of the octahedral encoding
 in vec3 in_normal;
 #endif
 #endif
+#ifdef VERTEX_COLOR
 in vec4 in_color;            // raw uint8 0..255 (see renderer: moderngl cannot bind it normalized)
+out vec3 v_color;
+#endif
 
-uniform mat4 u_modelview;
-uniform mat4 u_projection;   // already Y-flipped by the renderer: rows come out top-down
-uniform mat3 u_normal_matrix;
-uniform bool u_vertex_color;
-uniform vec3 u_base_color;
+uniform mat4 u_mvp;          // projection x view, multiplied in float64 and Y-flipped by the renderer
+#ifndef SHADING_FLAT
+uniform mat3 u_normal_matrix;  // view rotation: eye-space normals
+#endif
 
 #include "lighting.glsl"
 
-out vec3 v_eye_pos;
-out vec3 v_normal;
-out vec4 v_color;
-#ifdef SHADING_FLAT
-out vec3 v_model_pos;        // the face normal is taken here, before the view's translation
-#endif
-#ifdef SHADING_GOURAUD
-out vec3 v_back_color;       // two-sided lighting: lit with the flipped normal
+#if defined(SHADING_FLAT)
+out vec3 v_model_pos;        // the fragment stage takes the face normal from its screen derivatives
+#elif defined(SHADING_GOURAUD)
+out vec4 v_light;            // (diffuse, specular) factors lit from the front, then from the back
+#else
+out vec3 v_normal;           // eye space, interpolated and normalized per fragment
 #endif
 
 vec3 model_position() {
@@ -44,10 +46,9 @@ vec3 model_position() {
 #endif
 }
 
+#ifndef SHADING_FLAT
 vec3 model_normal() {
-#if defined(SHADING_FLAT)
-    return vec3(0.0);        // the geometry stage computes the face normal
-#elif defined(NORMAL_OCT)
+#ifdef NORMAL_OCT
     // the code one below the snorm range marks a zero normal: keep it zero (lit as facing the viewer)
     if (in_normal.x < -NORMAL_OCT_MAX - 0.5) return vec3(0.0);
     vec2 e = clamp(in_normal * (1.0 / NORMAL_OCT_MAX), -1.0, 1.0);
@@ -61,23 +62,26 @@ vec3 model_normal() {
     return in_normal;
 #endif
 }
+#endif
 
 void main() {
     vec3 model = model_position();
-#ifdef SHADING_FLAT
-    v_model_pos = model;
+    gl_Position = u_mvp * vec4(model, 1.0);
+#ifdef VERTEX_COLOR
+    v_color = in_color.rgb * (1.0 / 255.0);
 #endif
-    vec4 eye = u_modelview * vec4(model, 1.0);
-    v_eye_pos = eye.xyz;
-    gl_Position = u_projection * eye;
-    v_normal = u_normal_matrix * model_normal();
-    vec3 base = u_vertex_color ? in_color.rgb * (1.0 / 255.0) : u_base_color;
-#ifdef SHADING_GOURAUD
-    vec3 v = view_dir(eye.xyz);
-    vec3 n = safe_normalize(v_normal, v);
-    v_color = vec4(shade(base, n, v), 1.0);
-    v_back_color = shade(base, -n, v);
+#if defined(SHADING_FLAT)
+    v_model_pos = model;
+#elif defined(SHADING_GOURAUD)
+    vec3 n = u_normal_matrix * model_normal();
+    float len2 = dot(n, n);
+    // a zero normal (isolated degenerate geometry) is lit as facing the viewer on both sides
+    float z = len2 > 1e-30 ? n.z * inversesqrt(len2) : 1.0;
+    float lit = len2 > 1e-30 ? abs(z) : 1.0;
+    float s = specular(lit);
+    // one side faces the light, the other gets the ambient term only (both, for a zero normal)
+    v_light = vec4(z >= 0.0 || len2 <= 1e-30 ? vec2(lit, s) : vec2(0.0), z <= 0.0 ? vec2(lit, s) : vec2(0.0));
 #else
-    v_color = vec4(base, 1.0);
+    v_normal = u_normal_matrix * model_normal();
 #endif
 }
