@@ -30,7 +30,8 @@ def make_tree(
 ) -> KdTree:
     """A valid 3-node tree (root + 2 leaves); ``scale`` multiplies the geometry of every leaf.
 
-    (Leaves bigger than 65535 vertices are fine for cache tests: the cache does not interpret data.)
+    The cache validates the tables on load, so leaves must stay within 65535 vertices: use
+    :func:`make_wide_tree` for big geometry.
     """
     rng = np.random.default_rng(seed)
     f32 = np.float32
@@ -53,6 +54,47 @@ def make_tree(
         colors=rng.integers(0, 256, (nv.sum(), 4)).astype(np.uint8) if colors else None,
         indices=np.concatenate(local), triangle_ids=rng.permutation(nt.sum()).astype(np.int32),
         normalization=Normalization(center=(0.1, 1e7 + 0.3, -2.5), scale=1 / 3), params=params,
+    )  # fmt: skip
+
+
+def make_wide_tree(leaf_vertices: list[int], leaf_triangles: list[int], seed: int = 0, colors: bool = True) -> KdTree:
+    """A valid balanced tree over the given leaves (preorder, halving the leaf list at every node)."""
+    rng = np.random.default_rng(seed)
+    nv, nt = np.asarray(leaf_vertices, np.int64), np.asarray(leaf_triangles, np.int64)
+    n_leaves = len(nv)
+    tri_edges = np.concatenate([[0], np.cumsum(nt)]) / nt.sum()
+    left, right, end, lstart, lend, rng_lo, rng_hi, leaf_node = [], [], [], [], [], [], [], [0] * n_leaves
+
+    def build(a: int, b: int) -> int:
+        node = len(left)
+        for column in (left, right, end, lstart, lend, rng_lo, rng_hi):
+            column.append(-1)
+        lstart[node], lend[node], rng_lo[node], rng_hi[node] = a, b, tri_edges[a], tri_edges[b]
+        if b - a == 1:
+            leaf_node[a] = node
+        else:
+            m = (a + b) // 2
+            left[node], right[node] = build(a, m), build(m, b)
+        end[node] = len(left)
+        return node
+
+    build(0, n_leaves)
+    n = len(left)
+    i32 = lambda v: np.asarray(v, np.int32)  # noqa: E731
+    lo = rng.random((n, 3)).astype(np.float32)
+    v_total, t_total = int(nv.sum()), int(nt.sum())
+    # leaf-local indices below each leaf's vertex count
+    indices = (rng.random(3 * t_total) * np.repeat(nv, 3 * nt)).astype(np.uint16)
+    return KdTree(
+        node_lo=lo, node_hi=lo + 1, node_center=lo + 0.5, node_radius=np.ones(n, np.float32),
+        node_range=np.stack([rng_lo, rng_hi], axis=1).astype(np.float64), node_left=i32(left), node_right=i32(right),
+        node_end=i32(end), node_leaf_start=i32(lstart), node_leaf_end=i32(lend), leaf_node=i32(leaf_node),
+        leaf_vertex_start=np.concatenate([[0], np.cumsum(nv)[:-1]]).astype(np.int64), leaf_vertex_count=i32(nv),
+        leaf_index_start=np.concatenate([[0], np.cumsum(3 * nt)[:-1]]).astype(np.int64), leaf_index_count=i32(3 * nt),
+        positions=rng.random((v_total, 3), np.float32), normals=rng.random((v_total, 3), np.float32),
+        colors=rng.integers(0, 256, (v_total, 4), np.uint8) if colors else None,
+        indices=indices, triangle_ids=rng.permutation(t_total).astype(np.int32),
+        normalization=Normalization(center=(0.0, 0.0, 0.0), scale=1.0), params=BuildParams(),
     )  # fmt: skip
 
 
@@ -153,7 +195,14 @@ def test_flipped_array_byte(saved, name):
     with pytest.raises(CacheError, match=f"checksum mismatch at array {name}") as info:
         load_tree(path, verify="full")
     assert not info.value.stale and info.value.path == path
-    load_tree(path, verify="header")  # by design: header mode never reads array bytes
+    if name == "indices":
+        # the flip pushes an index past its leaf's vertices: content validation sees that without checksums
+        with pytest.raises(CacheError, match="invalid array indices"):
+            load_tree(path, verify="header")
+    else:
+        load_tree(path, verify="header")  # by design: header mode computes no checksums
+    # a load pinned to a file id (a DB worker's) checks only the node and leaf tables
+    load_tree(path, Expect(producer=False, file_id=cache.file_id(path.stat())), verify="header")
 
 
 def test_flipped_header_byte(saved):
@@ -386,16 +435,19 @@ def _rss_of_mapping(path: Path) -> int:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs /proc/self/smaps")
 def test_worker_pages_in_only_its_share(tmp_path):
-    # Leaf 1 is a DB worker's share: ~5 MB of a ~63 MB file.
-    tree = make_tree(leaf_vertices=(1_500_000, 150_000), leaf_triangles=(1_500_000, 150_000))
+    # Leaves 25..27 are a DB worker's share: ~5 MB of a ~63 MB file.
+    tree = make_wide_tree([60_000] * 25 + [50_000] * 3, [60_000] * 25 + [50_000] * 3)
     path = tmp_path / "big.prcache"
     save_tree(path, tree, SOURCE)
     del tree
     t = time.perf_counter()
-    loaded = load_tree(path, verify="header")
-    assert time.perf_counter() - t < 0.05  # size-independent: ~0.5 ms measured, generous for busy CI
-    assert _rss_of_mapping(path) < 64 * 1024  # loading touched no array page
-    share = cache.leaf_range_views(loaded, 1, 2)
+    # as a worker loads: pinned to the file the master opened (and fully validated), so tables only
+    loaded = load_tree(path, Expect(producer=False, file_id=cache.file_id(path.stat())), verify="header")
+    assert time.perf_counter() - t < 0.05  # size-independent: ~0.6 ms measured, generous for busy CI
+    # loading read only the node and leaf tables (5 KB at the file's start): the kernel maps one
+    # fault-around window (64 KiB) or one large folio around them, far below any geometry array
+    assert _rss_of_mapping(path) <= 2 * 1024 * 1024
+    share = cache.leaf_range_views(loaded, 25, 28)
     assert share["vertex_base"] == 1_500_000 and share["positions"].shape == (150_000, 3)
     geometry = ("positions", "normals", "colors", "indices", "triangle_ids")
     for key in geometry:

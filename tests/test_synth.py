@@ -10,7 +10,7 @@ import pytest
 from parrender.mesh import synth
 from parrender.mesh.mesh import Mesh
 
-CLOSED = ("sphere", "torus_knot", "blob")
+CLOSED = ("sphere", "torus_knot", "blob", "asteroid")
 
 
 def _signed_volume(mesh: Mesh) -> float:
@@ -19,13 +19,20 @@ def _signed_volume(mesh: Mesh) -> float:
 
 
 def _is_watertight(mesh: Mesh) -> bool:
-    """Every directed edge appears once and its reverse exists: closed, consistently wound manifold."""
+    """Every directed edge appears once and its reverse exists: closed, consistently wound manifold.
+
+    Checked by sorting the undirected edges: each must occur exactly twice, once in each direction
+    (a sort, not ``np.isin``, which took seconds on the 500k-triangle default model).
+    """
     t = mesh.triangles.astype(np.int64)
     e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
-    n = mesh.vertex_count
-    fwd = e[:, 0] * n + e[:, 1]
-    rev = e[:, 1] * n + e[:, 0]
-    return np.unique(fwd).size == fwd.size and bool(np.isin(fwd, rev).all())
+    key = np.minimum(e[:, 0], e[:, 1]) * mesh.vertex_count + np.maximum(e[:, 0], e[:, 1])
+    order = np.argsort(key, kind="stable")
+    k, forward = key[order], (e[:, 0] < e[:, 1])[order]
+    if k.size % 2 or (e[:, 0] == e[:, 1]).any():
+        return False
+    paired = (k[0::2] == k[1::2]).all() and (k[1:-1:2] != k[2::2]).all()
+    return bool(paired and (forward[0::2] != forward[1::2]).all())
 
 
 @pytest.mark.parametrize("name", sorted(synth.SYNTH_MODELS))
@@ -89,13 +96,122 @@ def test_sphere_is_unit():
     assert np.allclose(np.linalg.norm(mesh.positions, axis=1), 1.0)
 
 
-def test_default_model_is_fast_blob():
-    t = time.perf_counter()
+def test_default_model_is_fast_asteroid():
+    cpu, wall = time.process_time(), time.perf_counter()
     mesh = synth.default_model()
-    elapsed = time.perf_counter() - t
-    assert mesh.name == "blob-500k"
+    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+    assert mesh.name == "asteroid-500k"
     assert abs(mesh.triangle_count - 500_000) <= 5000
-    assert elapsed < 2.0  # < 1 s on an idle machine; slack for a loaded one
+    # ~0.4 s of CPU here; CPU time because other processes on a busy machine stretch the wall
+    # clock (the generator itself is single-threaded: no BLAS). Wall only guards against a hang.
+    assert cpu < 1.5
+    assert wall < 10.0
+
+
+# --------------------------------------------------------------------------- asteroid
+
+
+def _edge_use_counts(mesh: Mesh) -> np.ndarray:
+    """How many triangles use each undirected edge."""
+    t = mesh.triangles.astype(np.int64)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    key = np.minimum(e[:, 0], e[:, 1]) * mesh.vertex_count + np.maximum(e[:, 0], e[:, 1])
+    return np.unique(key, return_counts=True)[1]
+
+
+def _face_normals(mesh: Mesh) -> np.ndarray:
+    p = mesh.positions[mesh.triangles]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _normal_variation(mesh: Mesh, rounds=(1, 4, 16)) -> dict[int, float]:
+    """Median angle (degrees) between each face normal and the normal field smoothed over ``k``
+    rounds of face -> vertex -> face averaging (a patch ~sqrt(k) triangles across): the surface's
+    bumpiness at scales up to that patch, independent of any lighting."""
+    t = mesh.triangles
+    faces = _face_normals(mesh)
+    n, done, out = faces, 0, {}
+    for k in rounds:
+        for _ in range(k - done):
+            vertex = np.stack([np.bincount(t.ravel(), np.repeat(n[:, c], 3), mesh.vertex_count) for c in range(3)], 1)
+            n = vertex[t].sum(axis=1)
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+        done = k
+        out[k] = float(np.median(np.degrees(np.arccos(np.clip((faces * n).sum(axis=1), -1.0, 1.0)))))
+    return out
+
+
+def _waist(mesh: Mesh) -> float:
+    """Narrowest mean distance from the x axis in the middle 60% of the length (40 slabs along x),
+    over the smaller of the two widest slabs on either side: < 1 for a body with a neck."""
+    p = mesh.positions
+    x, ryz = p[:, 0], np.hypot(p[:, 1], p[:, 2])
+    slab = np.clip(((x - x.min()) / np.ptp(x) * 40).astype(int), 0, 39)
+    profile = np.bincount(slab, ryz, 40) / np.maximum(np.bincount(slab, None, 40), 1)
+    j = 8 + int(np.argmin(profile[8:32]))
+    return float(profile[j] / min(profile[:j].max(), profile[j + 1 :].max()))
+
+
+@pytest.fixture(scope="module")
+def default_mesh():
+    return synth.default_model()
+
+
+def test_default_model_is_a_closed_welded_surface(default_mesh):
+    mesh = default_mesh
+    assert (_edge_use_counts(mesh) == 2).all()  # every edge shared by exactly two triangles
+    assert _is_watertight(mesh) and _signed_volume(mesh) > 0
+    assert np.unique(mesh.positions, axis=0).shape[0] == mesh.vertex_count  # no duplicate (unwelded) vertices
+    assert np.unique(mesh.triangles).size == mesh.vertex_count
+    p = mesh.positions[mesh.triangles]
+    area2 = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    assert area2.min() > 1e-4 * np.median(area2)  # no degenerate triangles
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_asteroid_bounded_star_shaped(seed):
+    mesh = synth.asteroid(20_000, seed=seed)
+    assert np.isfinite(mesh.positions).all()
+    r = np.linalg.norm(mesh.positions, axis=1)
+    assert 0.3 < r.min() and r.max() < 1.8
+    extent = np.ptp(mesh.positions, axis=0)
+    assert 2.3 < extent[0] < 3.4 and extent[0] > 1.5 * extent[1] and extent[1] >= extent[2] * 0.95  # lobes along x
+    # star-shaped around the origin: every face sees the origin from its back (radial displacement
+    # of a sphere with r > 0), so no part of the surface folds over another
+    centroids = mesh.positions[mesh.triangles].mean(axis=1)
+    assert ((_face_normals(mesh) * centroids).sum(axis=1) > 0).all()
+
+
+def test_asteroid_seeds_and_counts():
+    a, b = synth.asteroid(20_000, seed=0), synth.asteroid(20_000, seed=1)
+    assert a.name == "asteroid-20k" and b.name == "asteroid-20k-s1"
+    assert np.array_equal(a.triangles, b.triangles)  # same grid, different body
+    assert np.abs(a.positions - b.positions).max() > 0.05
+    # the body does not depend on the triangle count, only the finest roughness does
+    for count in (5_000, 200_000):
+        c = synth.asteroid(count, seed=0)
+        assert np.allclose(c.positions.min(axis=0), a.positions.min(axis=0), atol=0.03)
+        assert np.allclose(c.positions.max(axis=0), a.positions.max(axis=0), atol=0.03)
+
+
+def test_asteroid_has_a_neck():
+    # non-convex at the largest scale: two lobes joined by a neck (the blob has none)
+    for seed in range(4):
+        assert _waist(synth.asteroid(50_000, seed=seed)) < 0.95
+    assert _waist(synth.blob(50_000)) > 1.0
+
+
+def test_asteroid_detail_at_several_scales():
+    # Measured at 100k triangles (degrees, median): asteroid 5.4 / 7.6 / 9.5 at 1 / 4 / 16 rounds,
+    # blob 0.5 / 0.8 / 2.1. Lighting-independent: what makes flat and smooth shading differ.
+    rock, blob = _normal_variation(synth.asteroid(100_000)), _normal_variation(synth.blob(100_000))
+    for k, minimum in ((1, 3.0), (4, 4.0), (16, 5.0)):
+        assert rock[k] > minimum, (k, rock, blob)
+        assert rock[k] > 2.5 * blob[k], (k, rock, blob)
+    assert rock[16] > rock[1] + 2.0  # detail beyond the triangle scale too
+    # the finest roughness follows the triangle size: as rough at 500k as at 100k (per triangle)
+    assert _normal_variation(synth.default_model(), rounds=(1,))[1] > 3.0
 
 
 def test_torus_knot_needs_coprime():
@@ -113,6 +229,7 @@ def test_torus_knot_needs_coprime():
         ("synth:torus_knot:20000", "torus_knot", 20000),
         ("sphere:10000:seed=3", "sphere", 10000),
         ("synth:blob:12k", "blob", 12000),
+        ("asteroid:30k:seed=4", "asteroid", 30000),
         ("terrain:triangles=4000:seed=2", "terrain", 4000),
         ("SYNTH:Sphere:1000", "sphere", 1000),
     ],
@@ -155,3 +272,4 @@ def test_bad_specs(spec, message):
 def test_is_synth_spec():
     assert not synth.is_synth_spec("../shared/models/bunny.ply")
     assert synth.is_synth_spec("blob") and synth.is_synth_spec("synth:anything")
+    assert synth.is_synth_spec("asteroid:100k")

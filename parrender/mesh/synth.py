@@ -4,13 +4,18 @@ Each generator takes a requested triangle count and returns a :class:`~parrender
 (float64 positions, int32 triangles, no normals) whose count is close to the request: the
 models are regular grids, so the count is rounded to the nearest grid that fits (within 3% from
 1000 triangles up, typically well under 1%; see each function; tiny requests are clamped to the
-smallest grid). Sphere, torus knot and blob are closed, welded (watertight) surfaces wound
-counter-clockwise seen from outside; the terrain is an open height field facing +z and the
+smallest grid). Sphere, torus knot, blob and asteroid are closed, welded (watertight) surfaces
+wound counter-clockwise seen from outside; the terrain is an open height field facing +z and the
 only model with colors. The mesh name encodes every geometry parameter (callers may key caches
-on it): ``blob-500k``, ``sphere-10k-s3``, ``torus_knot-200k-p3-q5``.
+on it): ``asteroid-500k``, ``sphere-10k-s3``, ``torus_knot-200k-p3-q5``.
+
+The default model (:func:`default_model`) is the asteroid: detail at every scale from its two
+lobes down to the triangle size, so flat, Gouraud and Phong shading, culling and decompositions
+all look different on it. The blob is its smooth predecessor (flat and Gouraud differ by a few
+grey levels on it), kept for tests and comparisons.
 
 CLIs take models as specs: ``synth:NAME[:TRIANGLES][:key=value...]``, e.g.
-``synth:torus_knot:200000:p=3:q=5`` or ``sphere:10k:seed=3`` (see :func:`parse_synth_spec`).
+``synth:torus_knot:200000:p=3:q=5`` or ``asteroid:100k:seed=3`` (see :func:`parse_synth_spec`).
 """
 
 from __future__ import annotations
@@ -213,13 +218,13 @@ def torus_knot(triangles: int = DEFAULT_TRIANGLES, p: int = 2, q: int = 3, seed:
 _BLOB_STRETCH = np.array([1.4, 1.0, 0.8])
 
 
-def _box_counts(triangles: int) -> tuple[int, int, int]:
+def _box_counts(triangles: int, stretch: np.ndarray = _BLOB_STRETCH) -> tuple[int, int, int]:
     """Cells (a, b, c) along x, y, z with ``4 (ab + bc + ca)`` closest to ``triangles``.
 
-    Among near-best choices (within 0.5%) the one closest to the blob's 1.4 : 1 : 0.8 stretch is
-    taken, so cells end up roughly square after stretching.
+    Among near-best choices (within 0.5%) the one closest to ``stretch`` (x : y : z, y = 1; the
+    blob's 1.4 : 1 : 0.8 by default) is taken, so cells end up roughly square after stretching.
     """
-    sx, sy, sz = _BLOB_STRETCH
+    sx, sy, sz = stretch
     s0 = np.sqrt(triangles / (4.0 * (sx * sy + sy * sz + sz * sx)))
     b = np.arange(1, int(1.3 * s0) + 3)
     a = np.concatenate([np.maximum(1, np.rint(sx * b) + d) for d in (-1, 0, 1)]).astype(np.int64)
@@ -288,6 +293,235 @@ def blob(triangles: int = DEFAULT_TRIANGLES, seed: int = 0) -> Mesh:
     return _mesh(positions, tris, _name("blob", triangles, s=seed or None))
 
 
+# --------------------------------------------------------------------------- asteroid
+
+_U32 = np.uint32
+_HASH_PRIMES = (_U32(0x8DA6B343), _U32(0xD8163841), _U32(0xCB1AB31F))
+
+_ASTEROID_STRETCH = np.array([1.75, 1.0, 0.88])
+"""The asteroid's extent x : y : z (y = 1), so that the box-sphere cells come out roughly square."""
+
+_ASTEROID_AREA = 11.2
+"""Surface area of the asteroid's base shape (model units): sets the grid spacing ``h`` that the
+finest detail follows (``h = sqrt(2 area / triangles)``, the leg of an average triangle)."""
+
+# Crater levels: (cell size, share of cells with a crater, depth / radius). The crater, rim
+# included, lies inside its (randomly rotated and shifted) cube cell, so each level needs one
+# lookup per vertex; levels overlap freely, as craters on a real asteroid do.
+_CRATER_LEVELS = ((0.9, 0.8, 0.5), (0.45, 0.8, 0.6), (0.22, 0.8, 0.7), (0.11, 0.8, 0.8), (0.055, 0.8, 0.8))
+_CRATER_RIM = 0.6  # rim width, in crater radii
+_CRATER_RIM_K = 1.2  # rim steepness: rim height ~0.27 crater depths
+
+
+def _fmix32(h: np.ndarray) -> np.ndarray:
+    """MurmurHash3's finalizer on uint32 arrays (wrapping arithmetic): a well-mixed hash."""
+    h = h ^ (h >> _U32(16))
+    h = h * _U32(0x85EBCA6B)
+    h = h ^ (h >> _U32(13))
+    h = h * _U32(0xC2B2AE35)
+    return h ^ (h >> _U32(16))
+
+
+def _lattice_hash(cells: np.ndarray, salt: int) -> np.ndarray:
+    """uint32 hash of integer lattice points (N, 3) and a salt; the same on every platform."""
+    c = cells.astype(np.uint32)  # negative coordinates wrap, which keeps them distinct
+    h = (c[:, 0] * _HASH_PRIMES[0]) ^ (c[:, 1] * _HASH_PRIMES[1]) ^ (c[:, 2] * _HASH_PRIMES[2]) ^ _U32(salt)
+    return _fmix32(h)
+
+
+def _hash_unit(h: np.ndarray, k: int) -> np.ndarray:
+    """The ``k``-th independent uniform [0, 1) float64 drawn from hashes ``h``."""
+    mixed = _fmix32(h ^ _U32((0x9E3779B9 * (k + 1)) & 0xFFFFFFFF))
+    return (mixed >> _U32(8)).astype(np.float64) * (1.0 / (1 << 24))
+
+
+def _value_noise(points: np.ndarray, cell: float, salt: int, octaves: int = 1, gain: float = 0.5) -> np.ndarray:
+    """fBm of hash-lattice value noise at ``points`` (N, 3), float64 in about [-1, 1].
+
+    Octave ``o`` has lattice spacing ``cell / 2**o`` and weight ``gain**o``; values at the lattice
+    points come from :func:`_lattice_hash`, interpolated trilinearly with smoothstep weights.
+    Unlike sums of plane waves it has no quasi-periodic pattern, which matters for fine detail
+    spread over hundreds of wavelengths. float32 throughout (the noise only needs ~1e-5).
+    """
+    pts = points.astype(np.float32)
+    out = np.zeros(pts.shape[0], dtype=np.float32)
+    amp, total = 1.0, 0.0
+    for octave in range(octaves):
+        q = pts * np.float32(1.0 / (cell * 0.5**octave))
+        q += np.float32(1 << 12)  # positive lattice coordinates for the uint32 cast
+        i0 = np.floor(q)
+        f = q - i0
+        f = f * f * (np.float32(3.0) - np.float32(2.0) * f)
+        i0 = i0.astype(np.uint32)
+        s = _U32((int(salt) * 0x27D4EB2F + octave * 0x165667B1) & 0xFFFFFFFF)
+        hx = [i0[:, 0] * _HASH_PRIMES[0], (i0[:, 0] + _U32(1)) * _HASH_PRIMES[0]]
+        hy = [i0[:, 1] * _HASH_PRIMES[1], (i0[:, 1] + _U32(1)) * _HASH_PRIMES[1]]
+        hz = [(i0[:, 2] * _HASH_PRIMES[2]) ^ s, ((i0[:, 2] + _U32(1)) * _HASH_PRIMES[2]) ^ s]
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        along_y = []
+        for dz in (0, 1):
+            along_x = []
+            for dy in (0, 1):
+                hyz = hy[dy] ^ hz[dz]
+                v0 = _fmix32(hx[0] ^ hyz).astype(np.float32)
+                v1 = _fmix32(hx[1] ^ hyz).astype(np.float32)
+                along_x.append(v0 + (v1 - v0) * fx)
+            along_y.append(along_x[0] + (along_x[1] - along_x[0]) * fy)
+        acc = along_y[0] + (along_y[1] - along_y[0]) * fz  # in [0, 2**32)
+        out += np.float32(amp * 2.0 / 4294967296.0) * acc - np.float32(amp)
+        total += amp
+        amp *= gain
+    return out.astype(np.float64) / total
+
+
+def _smin(a, b, k: float):
+    """Polynomial smooth minimum (blend width ``k``)."""
+    h = np.maximum(k - np.abs(a - b), 0.0) / k
+    return np.minimum(a, b) - h * h * (k * 0.25)
+
+
+def _smax(a, b, k: float):
+    return -_smin(-a, -b, k)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def _sq_norm(v: np.ndarray) -> np.ndarray:
+    # Column sums: much faster than v.sum(axis=1) or einsum for (N, 3).
+    return v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]
+
+
+def _times3(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``v @ m`` for (N, 3) @ (3, K) without BLAS (einsum's own loop). The asteroid avoids BLAS for
+    its skinny products: a multi-threaded BLAS on a busy machine made them up to 5x slower."""
+    return np.einsum("ij,jk->ik", v, m)
+
+
+def _waves(points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, octaves: int = 1) -> np.ndarray:
+    """Like :func:`_plane_wave_noise` (sums of random plane waves, ~[-1, 1]), one wave at a time
+    without BLAS (see :func:`_times3`); float32 sines, float64 sum."""
+    pts = points.astype(np.float32)
+    out = np.zeros(pts.shape[0])
+    for octave in range(octaves):
+        dirs = rng.normal(size=(3, waves))
+        dirs *= (f0 * 2.0**octave) / np.linalg.norm(dirs, axis=0, keepdims=True)
+        phase = rng.uniform(0.0, 2.0 * np.pi, size=waves)
+        amp = 0.5**octave / np.sqrt(waves)
+        d = dirs.astype(np.float32)
+        for w in range(waves):
+            arg = pts[:, 0] * d[0, w] + pts[:, 1] * d[1, w]
+            arg += pts[:, 2] * d[2, w] + np.float32(phase[w])
+            np.sin(arg, out=arg)
+            out += amp * arg
+    return out / sum(0.5**o for o in range(octaves))
+
+
+def _craters(points: np.ndarray, rng: np.random.Generator, cell: float, share: float, depth: float) -> np.ndarray:
+    """Radial displacement of one level of bowl craters with raised rims at ``points`` (N, 3) float32.
+
+    Space is cut into cubes of side ``cell`` (randomly rotated and shifted); a cube holds a crater
+    with probability ``share``: a ball (radius 0.12-0.28 cells, rim included inside the cube) whose
+    intersection with the surface is the crater, so where the ball grazes the surface the crater is
+    smaller and shallower. Profile in crater radii ``d``: bowl ``d^2 - 1`` smoothly limited by a
+    flat floor and joined to a rim falling to zero at ``1 + rim``. Each cube's crater comes from
+    :func:`_lattice_hash` of the cube, so craters do not depend on the triangle count.
+    """
+    q = _times3(points, (_random_rotation(rng) / cell).astype(np.float32))
+    q += rng.uniform(0.0, 1.0, 3).astype(np.float32)
+    salt = int(rng.integers(0, 2**32))
+    cube = np.floor(q)
+    q -= cube  # position inside the cube, [0, 1)^3
+    h = _lattice_hash(cube.astype(np.int32), salt)
+    radius = (0.12 + 0.16 * _hash_unit(h, 0)).astype(np.float32)
+    radius[_hash_unit(h, 5) >= share] = 0.0  # an empty cube
+    outer = radius * np.float32(1.0 + _CRATER_RIM)
+    d2 = np.zeros(h.shape[0], dtype=np.float32)
+    for a in range(3):
+        centre = outer + (np.float32(1.0) - np.float32(2.0) * outer) * _hash_unit(h, 1 + a).astype(np.float32)
+        d2 += (q[:, a] - centre) ** 2
+    near = np.flatnonzero(d2 < outer * outer)
+    rn = radius[near].astype(np.float64)
+    d = np.sqrt(d2[near].astype(np.float64)) / rn
+    rim = np.minimum(d - 1.0 - _CRATER_RIM, 0.0)
+    shape = _smin(d * d - 1.0, _CRATER_RIM_K * rim * rim, 0.3)
+    shape = _smax(shape, -0.45 - 0.4 * _hash_unit(h[near], 4), 0.3)  # a flat floor
+    out = np.zeros(points.shape[0])
+    out[near] = shape * (depth * cell) * rn
+    return out
+
+
+def _ray_ellipsoid(u: np.ndarray, centre: np.ndarray, semi: np.ndarray) -> np.ndarray:
+    """Distance from the origin along unit rays ``u`` to an axis-aligned ellipsoid containing the origin."""
+    us = u / semi
+    cs = centre / semi
+    a = _sq_norm(us)
+    b = us[:, 0] * cs[0] + us[:, 1] * cs[1] + us[:, 2] * cs[2]
+    c = cs @ cs - 1.0  # < 0: the origin is inside
+    return (b + np.sqrt(b * b - a * c)) / a
+
+
+def asteroid(triangles: int = DEFAULT_TRIANGLES, seed: int = 0) -> Mesh:
+    """A cratered contact-binary asteroid, about 2.8 x 1.6 x 1.4 model units: the default model.
+
+    A closed, welded, star-shaped surface ``r(u) u`` over the unit directions ``u`` of a subdivided
+    box (equiangular cube map: cells within a factor ~2 in size; ``4 (ab + bc + ca)`` triangles,
+    >= 24, as for :func:`blob`). ``r`` adds detail at every scale:
+
+    - **shape**: two overlapping ellipsoids (lobes of unequal size, seeded jitter) joined by a
+      smooth maximum into a neck, times a lopsided low-frequency plane-wave factor (+-12%);
+    - **mid scale**: domain-warped value-noise fBm (lumps, 5 octaves from 0.35 model units) and a
+      ridged plane-wave term (sharp crests and grooves);
+    - **craters**: five levels, radii from 0.25 down to 0.007 units, bowls with flat floors and
+      raised rims (:func:`_craters`), independent of the triangle count;
+    - **fine roughness**: two octaves of value noise at 2 and 1 grid spacings ``h`` (amplitude
+      0.4 ``h``, at most 0.012), i.e. at the triangle size, like scanner noise on regolith.
+
+    Everything up to the fine roughness is independent of the triangle count, so ``asteroid:50k``
+    and ``asteroid:2m`` are the same body. Displacements are radial and take at most ~20% of the
+    base radius (clamped at 75% to be safe), so ``r > 0``: the surface is star-shaped around the
+    origin and cannot fold over itself. The lobes lie along x (the kd-tree's first split cuts near
+    the neck). About 0.4 s of CPU for 500k triangles (no BLAS calls: see :func:`_times3`).
+    """
+    triangles = _check_count(triangles, 24)
+    unit, tris = _box_sphere(_box_counts(triangles, _ASTEROID_STRETCH))
+    # Equiangular cube map: a face coordinate q in [-1, 1] goes to tan(pi/4 q), which evens out
+    # the cells' solid angles (the largest face point stays +-1, so seams stay welded).
+    m = np.abs(unit).max(axis=1, keepdims=True)
+    unit = np.tan((np.pi / 4.0) * (unit / m))
+    unit /= np.sqrt(_sq_norm(unit))[:, None]
+
+    rng = np.random.default_rng(seed)
+    j = rng.uniform(-1.0, 1.0, 8)
+    big_semi = np.array([0.90, 0.78, 0.68]) * (1.0 + 0.05 * j[0])
+    big = _ray_ellipsoid(unit, np.array([0.5 + 0.04 * j[1], 0.0, 0.04 * j[2]]), big_semi)
+    small_semi = np.array([0.75, 0.62, 0.56]) * (1.0 + 0.05 * j[3])
+    # The origin must lie inside both lobes (|centre / semi| < 1) for the surface to be star-shaped:
+    # the small lobe's centre sits at 0.87-0.93 of its x semi-axis, within 0.96 overall.
+    small_centre = np.array([-(0.90 + 0.03 * j[4]) * small_semi[0], 0.04 * j[5], 0.08 + 0.03 * j[6]])
+    small = _ray_ellipsoid(unit, small_centre, small_semi)
+    base = _smax(big, small, 0.15)  # the neck
+    base *= 1.0 + 0.12 * _waves(unit, rng, waves=8, f0=1.2, octaves=2)
+    p0 = unit * base[:, None]
+
+    salts = rng.integers(0, 2**31, 2)
+    warp = np.stack([_waves(p0, rng, waves=6, f0=1.5) for _ in range(3)], axis=1)
+    warped = _times3(p0, _random_rotation(rng)) + 0.3 * warp
+    r = base + 0.06 * _value_noise(warped, 0.35, salts[0], octaves=5)
+    r += 0.03 * (1.0 - np.abs(_waves(warped, rng, waves=12, f0=2.5))) ** 2
+    p32 = p0.astype(np.float32)
+    for cell, share, depth in _CRATER_LEVELS:
+        r += _craters(p32, rng, cell, share, depth)
+    h = np.sqrt(2.0 * _ASTEROID_AREA / triangles)
+    r += 0.4 * min(h, 0.03) * _value_noise(_times3(p0, _random_rotation(rng)), 2.0 * h, salts[1], octaves=2, gain=0.6)
+    r = np.maximum(r, 0.25 * base)
+    return _mesh(unit * r[:, None], tris, _name("asteroid", triangles, s=seed or None))
+
+
 # --------------------------------------------------------------------------- terrain
 
 _TERRAIN_STOPS = np.array([0.0, 0.30, 0.36, 0.55, 0.78, 1.0])
@@ -328,19 +562,22 @@ SYNTH_MODELS: dict[str, Callable[..., Mesh]] = {
     "sphere": sphere,
     "torus_knot": torus_knot,
     "blob": blob,
+    "asteroid": asteroid,
     "terrain": terrain,
 }
 """Generator by name, for specs like ``synth:blob:500000``."""
 
 
 def default_model() -> Mesh:
-    """The default model when none is given: ``blob`` at ~500k triangles, named ``blob-500k``.
+    """The default model when none is given: ``asteroid`` at ~500k triangles, named ``asteroid-500k``.
 
-    A blob is scan-like (irregular, closed, non-cubic box), which exercises culling and DB
-    decomposition better than a sphere; it generates in well under a second.
+    Scan-like (irregular, closed, non-convex, with a well-defined longest axis) and rough down to
+    the triangle size, so shading modes differ visibly (flat vs Gouraud: >100 grey levels at
+    480x270, against 7 on the smooth ``blob``), which also exercises culling and DB decomposition
+    better than a sphere; it generates in about half a second.
     """
-    mesh = blob(DEFAULT_TRIANGLES, seed=0)
-    mesh.name = "blob-500k"
+    mesh = asteroid(DEFAULT_TRIANGLES, seed=0)
+    mesh.name = "asteroid-500k"
     return mesh
 
 
@@ -372,7 +609,7 @@ def parse_synth_spec(spec: str) -> Mesh:
     ``TRIANGLES`` is an integer, optionally with a ``k`` or ``m`` suffix (``200k``, ``2m``);
     it defaults to 500k. Keys are the generator's keyword arguments (``seed``, and ``p``, ``q``
     for the torus knot), integer valued. Examples: ``synth:torus_knot:200000``,
-    ``sphere:10000:seed=3``, ``synth:blob``.
+    ``sphere:10000:seed=3``, ``synth:blob``, ``asteroid:200k:seed=2``.
 
     Raises ``ValueError`` naming the problem for an unknown model, a bad count or an unknown or
     malformed key.
