@@ -166,13 +166,15 @@ def machine_info(gl: dict | None = None) -> dict:
 
 
 # -- cameras ---------------------------------------------------------------------------------------
-def camera_sequence(camera_path=None, view=None, start: int = 0) -> tuple[Callable[[int], object], str]:
+def camera_sequence(camera_path=None, view=None, start: int = 0, fit=None) -> tuple[Callable[[int], object], str]:
     """``(frame -> Camera, description)``: the eqPly spin, a spin from ``view``, or a camera path.
 
     Frame numbers may be negative (warm-up frames run before frame 0), so the measured frames are
-    the same whatever the warm-up.
+    the same whatever the warm-up. ``fit = (tree, (width, height))`` puts the default spin at the
+    distance where the model's bounding sphere fills the view (``camera.fit_distance``); ``view``
+    and camera paths keep their own distances.
     """
-    from parrender.render.camera import Camera, load_camera_path, spin_camera
+    from parrender.render.camera import DEFAULT_DISTANCE, Camera, fit_distance, load_camera_path, spin_camera
 
     first = f", first frame {start}" if start else ""
     if camera_path is not None:
@@ -183,7 +185,12 @@ def camera_sequence(camera_path=None, view=None, start: int = 0) -> tuple[Callab
         return (
             lambda f: Camera.orbit(azimuth + (start + f) % 360, elevation, distance)
         ), f"spin from azimuth {azimuth:g}, elevation {elevation:g}, distance {distance:g}, 1 deg a frame{first}"
-    return (lambda f: spin_camera(start + f)), f"spin, 1 deg a frame{first}"
+    if fit is None:
+        return (lambda f: spin_camera(start + f)), f"spin, 1 deg a frame{first}"
+    tree, (width, height) = fit
+    distance = fit_distance(tree, width / height) if tree is not None else DEFAULT_DISTANCE
+    return (lambda f: spin_camera(start + f, distance=distance)), \
+        f"spin at distance {distance:.4g} (bounding sphere fitted to the view), 1 deg a frame{first}"
 
 
 # -- in-process target -----------------------------------------------------------------------------
@@ -649,7 +656,7 @@ def cmd_bench(args) -> int:
                          f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
     size = args.size or config.size or DEFAULT_SIZE
     settings = render_settings_from_args(args)
-    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame)
+    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the model loads
 
     try:
         progress.status("loading model (building the kd-tree if it is not cached)...")
@@ -658,6 +665,7 @@ def cmd_bench(args) -> int:
         load_s = time.perf_counter() - t0
     finally:
         progress.clear()
+    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
     result = run_benchmark(
         model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, engine=not args.no_engine,
         demo_colors=args.demo_colors, progress=progress, load_s=load_s,

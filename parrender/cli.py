@@ -1,4 +1,4 @@
-"""The ``parrender`` command line: ``info`` and ``render`` here; ``bench``, ``compare`` and ``trade`` next to their code.
+"""The ``parrender`` command line: ``info``, ``render`` and ``devices`` here; ``bench``, ``compare`` and ``trade`` next to their code.
 
 Every expected failure (bad PLY, bad config, no EGL, a worker dying) prints one line
 ``parrender: error: ...`` and exits 2; Ctrl-C exits 130. Set ``PARRENDER_DEBUG=1`` for tracebacks.
@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 MODEL_HELP = (
-    "PLY file, or 'synth:NAME[:TRIANGLES][:key=value...]' (sphere, torus_knot, blob, terrain); "
+    "PLY file, or 'synth:NAME[:TRIANGLES][:key=value...]' (asteroid, sphere, torus_knot, blob, terrain); "
     "default: the built-in ~500k-triangle model"
 )
 
@@ -67,6 +67,8 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backface-cull", action=argparse.BooleanOptionalAction, default=None,
                         help="cull back faces (default off: scans are open surfaces)")
     parser.add_argument("--draw-mode", choices=("indirect", "base_vertex"), default=None)
+    parser.add_argument("--readback", choices=("direct", "pbo"), default=None,
+                        help="pixels straight into shared memory (default) or through pixel-buffer objects")
     parser.add_argument("--position-format", choices=("float32", "unorm16"), default=None,
                         help="vertex positions: float32 (default) or 16 bits relative to each leaf's box")
     parser.add_argument("--normal-format", choices=("float32", "oct16", "oct8"), default=None,
@@ -107,6 +109,7 @@ def render_settings_from_args(args, **extra):
         "position_format": getattr(args, "position_format", None),
         "normal_format": getattr(args, "normal_format", None),
         "min_leaf_pixels": getattr(args, "min_leaf_pixels", None),
+        "readback": getattr(args, "readback", None),
     }  # fmt: skip
     chosen.update(extra)
     return dataclasses.replace(RenderSettings(), **{k: v for k, v in chosen.items() if v is not None})
@@ -189,16 +192,19 @@ def _fmt3(v) -> str:
 
 
 # -- render --------------------------------------------------------------------------------------
-def camera_from_args(args):
-    """The camera of ``--view`` or ``--camera-path``/``--frame`` (default: the first spin frame)."""
-    from parrender.render.camera import Camera, load_camera_path, spin_camera
+def camera_from_args(args, tree=None):
+    """The camera of ``--view`` or ``--camera-path``/``--frame`` (default: the spin's frame, with the
+    bounding sphere of ``tree`` fitted to the ``--size`` view)."""
+    from parrender.render.camera import Camera, fit_distance, load_camera_path, spin_camera
 
     if args.camera_path is not None:
         return load_camera_path(args.camera_path).camera_at(args.frame)
     if args.view is not None:
         azimuth, elevation, distance = args.view
         return Camera.orbit(azimuth, elevation, distance)
-    return spin_camera(args.frame)
+    if tree is None:
+        return spin_camera(args.frame)
+    return spin_camera(args.frame, distance=fit_distance(tree, args.size[0] / args.size[1]))
 
 
 def cmd_render(args) -> int:
@@ -207,8 +213,9 @@ def cmd_render(args) -> int:
 
     from parrender.render.single import render_frame, write_png
 
+    camera_from_args(args)  # a bad camera path fails before the model loads
     model = load_model_from_args(args)
-    camera = camera_from_args(args)
+    camera = camera_from_args(args, model.tree)
     settings = render_settings_from_args(args)
     if args.config is None:
         if args.demo_colors:
@@ -232,6 +239,40 @@ def cmd_render(args) -> int:
     print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
           f"{engine.plan.worker_count} workers, frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
     return 0
+
+
+# -- devices -------------------------------------------------------------------------------------
+def cmd_devices(args) -> int:
+    """List the EGL devices (GPUs and software rasterizers) with their DRM nodes, CUDA ids and GL strings."""
+    from parrender.render.devices import format_listing, list_devices
+
+    listing = list_devices(probe=not args.no_gl)
+    if args.json:
+        print(json.dumps(listing.to_json(), indent=2))
+    else:
+        print(format_listing(listing))
+    return 0
+
+
+REQUIRE_GPU_COMMANDS = ("render", "bench", "compare", "trade")
+REQUIRE_GPU_HELP = ("refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
+                    "timings then measure the CPU, not a GPU")
+
+
+def add_require_gpu_argument(subparsers) -> None:
+    """Give every rendering subcommand ``--require-gpu`` (also those defined in other modules)."""
+    for name in REQUIRE_GPU_COMMANDS:
+        parser = subparsers.choices.get(name)
+        if parser is not None:
+            parser.add_argument("--require-gpu", action="store_true", help=REQUIRE_GPU_HELP)
+
+
+def apply_require_gpu(args) -> None:
+    """Put ``--require-gpu`` in force: through the environment, so spawned workers check their contexts too."""
+    if getattr(args, "require_gpu", False):
+        from parrender.render.context import REQUIRE_GPU_ENV
+
+        os.environ[REQUIRE_GPU_ENV] = "1"
 
 
 def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
@@ -267,6 +308,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     for register in _extra_commands():
         register(sub)
+
+    devices = sub.add_parser(
+        "devices", help="list the EGL devices (GPUs, software rasterizers)",
+        description="List the EGL devices a context can be created on (EGL_EXT_device_enumeration): index "
+                    "(a config's device key), extensions, DRM nodes, CUDA device id, and GL vendor/renderer/version "
+                    "from a context made on each in a fresh process.",
+    )  # fmt: skip
+    devices.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    devices.add_argument("--no-gl", action="store_true",
+                         help="only ask EGL; create no GL context (no renderer strings)")
+    devices.set_defaults(func=cmd_devices)
+    add_require_gpu_argument(sub)
     return parser
 
 
@@ -285,9 +338,10 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from parrender.parallel.engine import EngineError
     from parrender.render.camera import CameraPathError
     from parrender.render.context import ContextError
+    from parrender.render.devices import DeviceError
 
-    return (PlyError, ConfigError, CacheError, EngineError, CameraPathError, ContextError, FileNotFoundError,
-            PermissionError, IsADirectoryError, ValueError)
+    return (PlyError, ConfigError, CacheError, EngineError, CameraPathError, ContextError, DeviceError,
+            FileNotFoundError, PermissionError, IsADirectoryError, ValueError)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -295,6 +349,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        apply_require_gpu(args)
         code = args.func(args)
         sys.stdout.flush()  # a closed pipe shows up here, not in the interpreter's exit
         return code

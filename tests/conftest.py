@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+GOLDEN_TOLERANCES = {
+    # (threshold, max_bad): a pixel is off when a channel differs by more than threshold; the image
+    # fails when more than max_bad of its pixels are off
+    "software": (2, 0.001),  # llvmpipe renders the goldens bit-for-bit but for rounding
+    "auto-gpu": (8, 0.01),  # what a GPU gets by default: fused multiply-adds, other rasterization rules
+    "gpu": (4, 0.001),  # IceT's regression-test rule: every channel within < 5, at most 0.1% of pixels off
+}
+GOLDEN_TOLERANCE_ENV = "PARRENDER_GOLDEN_TOLERANCE"
 
 
 @pytest.fixture(scope="session")
@@ -34,3 +45,18 @@ def software(ctx):
     from parrender.render.context import context_info
 
     return context_info(ctx)["software"]
+
+
+@pytest.fixture(scope="session")
+def golden_tolerance(software):
+    """``(threshold, max_bad)`` of the golden-image comparisons.
+
+    ``PARRENDER_GOLDEN_TOLERANCE`` picks a rule by name (``software``, ``gpu`` = IceT's rule, or
+    ``auto``); unset or ``auto`` follows the renderer: strict on a software rasterizer, looser on a GPU.
+    """
+    name = os.environ.get(GOLDEN_TOLERANCE_ENV, "auto").strip().lower() or "auto"
+    if name == "auto":
+        name = "software" if software else "auto-gpu"
+    if name not in GOLDEN_TOLERANCES:
+        pytest.fail(f"{GOLDEN_TOLERANCE_ENV}={name!r}: expected auto, software or gpu")
+    return GOLDEN_TOLERANCES[name]

@@ -35,7 +35,7 @@ def model(tmp_path_factory):
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_engine_golden(path, model, software):
+def test_engine_golden(path, model, golden_tolerance):
     from PIL import Image
 
     from parrender.parallel.engine import Engine
@@ -56,7 +56,7 @@ def test_engine_golden(path, model, software):
     expected = np.asarray(Image.open(golden).convert("RGBA"))
     assert expected.shape == image.shape, (expected.shape, image.shape)
     diff = np.abs(expected.astype(np.int16) - image.astype(np.int16)).max(axis=2)
-    threshold, max_bad = (2, 0.001) if software else (8, 0.01)
+    threshold, max_bad = golden_tolerance
     bad = float(np.mean(diff > threshold))
     assert bad <= max_bad, f"{path.stem}: {bad:.3%} of pixels differ by more than {threshold} (max {diff.max()})"
     assert (image[..., :3].max(axis=2) > 0).mean() > 0.05  # something was drawn

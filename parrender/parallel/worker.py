@@ -268,7 +268,7 @@ class _State:
 
 def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     t0 = time.perf_counter()
-    from parrender.mesh.cache import Expect, load_tree
+    from parrender.mesh.cache import Expect, load_tree, validate_leaf_geometry
     from parrender.parallel.compositing import composite_rows  # noqa: F401 - loads the cached kernel now
     from parrender.parallel.shm import FrameMemory
     from parrender.render.context import context_info, create_context
@@ -279,8 +279,13 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
     leaf_range = leaf_share(tree, spec.task.db_range)
+    # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)
+    validate_leaf_geometry(tree, *leaf_range, path=spec.cache_path)
     t_load = time.perf_counter()
-    ctx = create_context(spec.task.device)
+    # A task without a device key gets device 0, never the GLCONTEXT_DEVICE_INDEX this process
+    # inherited from the master: where a worker renders is the config's decision alone.
+    device = 0 if spec.task.device is None else spec.task.device
+    ctx = create_context(device)
     t_ctx = time.perf_counter()
     _check_faults(faults, spec, "start")
     renderer = Renderer(ctx, tree, spec.settings, leaf_range=leaf_range)
@@ -296,6 +301,7 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
         "vertex_bytes": int(renderer.vertex_buffer_bytes),
         "resident_bytes": resident_bytes(),
         "gl": gl,
+        "egl_device": device,
         "lp_num_threads": spec.lp_num_threads,
         "startup": {
             "import_s": t_import - t0,
