@@ -67,6 +67,10 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backface-cull", action=argparse.BooleanOptionalAction, default=None,
                         help="cull back faces (default off: scans are open surfaces)")
     parser.add_argument("--draw-mode", choices=("indirect", "base_vertex"), default=None)
+    parser.add_argument("--cull-closed", action=argparse.BooleanOptionalAction, default=None,
+                        help="skip the never-visible back faces of closed models seen from outside (default on)")
+    parser.add_argument("--draw-order", choices=("front-to-back", "tree"), default=None,
+                        help="visible leaves nearest first (default: early depth rejection) or in leaf order")
     parser.add_argument("--readback", choices=("direct", "pbo"), default=None,
                         help="pixels straight into shared memory (default) or through pixel-buffer objects")
     parser.add_argument("--position-format", choices=("float32", "unorm16"), default=None,
@@ -110,6 +114,8 @@ def render_settings_from_args(args, **extra):
         "normal_format": getattr(args, "normal_format", None),
         "min_leaf_pixels": getattr(args, "min_leaf_pixels", None),
         "readback": getattr(args, "readback", None),
+        "draw_order": getattr(args, "draw_order", None),
+        "cull_closed": getattr(args, "cull_closed", None),
     }  # fmt: skip
     chosen.update(extra)
     return dataclasses.replace(RenderSettings(), **{k: v for k, v in chosen.items() if v is not None})

@@ -26,8 +26,8 @@ DB workers hand their depth to compositing quantised to 16 bits, half the bytes)
 ``[render]`` keys pin render settings (see ``render.renderer.RenderSettings``): ``shading``,
 ``depth_format``, ``backface_cull``, ``draw_mode``, and the speed-vs-accuracy knobs
 ``position_format`` (``float32`` | ``unorm16``), ``normal_format`` (``float32`` | ``oct16`` |
-``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf) and ``readback``
-(``direct`` | ``pbo``).
+``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf), ``readback``
+(``direct`` | ``pbo``), ``draw_order`` (``front-to-back`` | ``tree``) and ``cull_closed`` (a boolean).
 
 A compound has a ``mode`` (``2d``, ``db`` or ``eye``) and either ``workers = N`` (an even split
 over N worker tasks) or a ``[[...children]]`` array whose entries are worker tasks (no ``mode``)
@@ -58,6 +58,7 @@ SHADINGS = ("flat", "gouraud", "phong")
 DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
 READBACK_MODES = ("direct", "pbo")
+DRAW_ORDERS = ("front-to-back", "tree")
 POSITION_FORMATS = ("float32", "unorm16")  # render.quantize.POSITION_FORMATS (not imported: no numba here)
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 MAX_MIN_LEAF_PIXELS = 16384.0
@@ -151,6 +152,8 @@ class RenderOverrides:
     normal_format: str | None = None  # 'float32' | 'oct16' | 'oct8' (octahedral normals)
     min_leaf_pixels: float | None = None  # drop leaves projecting smaller than this (0 = keep all)
     readback: str | None = None  # 'direct' | 'pbo' (pixel-buffer objects)
+    draw_order: str | None = None  # 'front-to-back' | 'tree' (leaf order)
+    cull_closed: bool | None = None  # skip the back faces of closed models seen from outside
 
 
 @dataclass(frozen=True)
@@ -428,7 +431,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     raw_render = reader.table(
         top.get("render", {}), "render",
         {"shading", "depth_format", "backface_cull", "draw_mode", "position_format", "normal_format",
-         "min_leaf_pixels", "readback"},
+         "min_leaf_pixels", "readback", "draw_order", "cull_closed"},
     )  # fmt: skip
     render = RenderOverrides(
         shading=reader.choice(raw_render, "shading", "render", SHADINGS, None),
@@ -439,6 +442,8 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
         normal_format=reader.choice(raw_render, "normal_format", "render", NORMAL_FORMATS, None),
         min_leaf_pixels=reader.number(raw_render, "min_leaf_pixels", "render", None, 0.0, MAX_MIN_LEAF_PIXELS),
         readback=reader.choice(raw_render, "readback", "render", READBACK_MODES, None),
+        draw_order=reader.choice(raw_render, "draw_order", "render", DRAW_ORDERS, None),
+        cull_closed=reader.boolean(raw_render, "cull_closed", "render"),
     )
 
     if "compound" not in top:

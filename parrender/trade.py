@@ -63,15 +63,20 @@ class Setting:
 
 
 FULL_RENDER = {"shading": "phong", "depth_format": "depth32f", "position_format": "float32",
-               "normal_format": "float32", "min_leaf_pixels": 0.0}  # fmt: skip
+               "normal_format": "float32", "min_leaf_pixels": 0.0, "cull_closed": False,
+               "draw_order": "tree"}  # fmt: skip
 FULL_ENGINE = {"depth_transfer": "float32", "resolution_scale": 1.0}
 KNOB_FLAGS = {"shading": "--shading", "depth_format": "--depth-format", "position_format": "--position-format",
               "normal_format": "--normal-format", "min_leaf_pixels": "--min-leaf-pixels",
-              "depth_transfer": "--depth-transfer", "resolution_scale": "--resolution-scale"}  # fmt: skip
+              "depth_transfer": "--depth-transfer", "resolution_scale": "--resolution-scale",
+              "cull_closed": "--cull-closed", "draw_order": "--draw-order"}  # fmt: skip
 """Command-line flags of the knobs ``trade`` varies itself (``--upscale-filter`` is kept: it picks the filter)."""
 
 SETTINGS: tuple[Setting, ...] = (
     Setting(FULL, "reference"),
+    Setting("defaults", "defaults", render={"cull_closed": True, "draw_order": "front-to-back"}),
+    Setting("front to back", "draw order", render={"draw_order": "front-to-back"}),
+    Setting("skip closed back faces", "closed models", render={"cull_closed": True}),
     Setting("depth24", "depth buffer", render={"depth_format": "depth24"}),
     Setting("depth transfer unorm16", "depth transfer", engine={"depth_transfer": "unorm16"}),
     Setting("scale 0.75", "resolution", engine={"resolution_scale": 0.75}),

@@ -10,7 +10,8 @@ Usage::
 root); the meshes are that folder's ``make_mesh.py`` output for each ``--triangles`` count
 (written once under ``$PARRENDER_CACHE_DIR`` or ``~/.cache/parrender/peer-meshes``), or the
 ``--mesh`` files. Each round runs, per mesh: the peer, then every parrender run (each run is a
-``--runs`` entry: ``no-engine`` or a config name, crossed with every ``--shading``), each in a fresh
+``--runs`` entry: ``no-engine`` or a config name plus any ``bench`` flags, crossed with every
+``--shading``), each in a fresh
 process, so every ratio compares runs taken back to back (A B A B across rounds). The peer's
 figure is its own FPS (frames over the wall time of one revolution); parrender's is eqPly's FPS
 line (frames over their summed wall time), both after warm-up. Coverage: the peer frames the
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -66,10 +68,11 @@ def run_peer(peer: Path, mesh: Path, size: tuple[int, int], frames: int) -> floa
 
 
 def run_parrender(mesh: Path, run: str, shading: str, size: tuple[int, int], frames: int) -> float:
-    """eqPly FPS of one ``parrender bench`` run (``run``: a config name or ``no-engine``)."""
+    """eqPly FPS of one ``parrender bench`` run (``run``: ``no-engine`` or a config, then any bench flags)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        mode = ["--no-engine"] if run == "no-engine" else ["-c", run]
+        target, *flags = shlex.split(run)
+        mode = (["--no-engine"] if target == "no-engine" else ["-c", target]) + flags
         cmd = [sys.executable, "-m", "parrender.cli", "bench", str(mesh), *mode, "--frames", str(frames),
                "--size", f"{size[0]}x{size[1]}", "--shading", shading, "--view", SAME_COVERAGE_VIEW,
                "--json", str(out)]
@@ -89,7 +92,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="1280x720")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--runs", default="no-engine,single,db-2,2d-2", help="comma-separated: no-engine or config names")
+    ap.add_argument("--runs", default="no-engine,single,db-2,2d-2",
+                    help="comma-separated: no-engine or a config name, each optionally followed by bench flags "
+                         "(e.g. 'db-2 --no-cull-closed')")
     ap.add_argument("--shading", default="phong,gouraud", help="comma-separated shading modes for parrender")
     ap.add_argument("--json", default=None, help="write every round's figures here")
     args = ap.parse_args(argv)

@@ -37,7 +37,7 @@ def tree(ctx):
 def _render(tree, cam, **kw):
     from parrender.render.single import render_frame
 
-    settings = RenderSettings(shading=kw.pop("shading", "phong"))
+    settings = RenderSettings(shading=kw.pop("shading", "phong"), cull_closed=kw.pop("cull_closed", True))
     return render_frame(tree, cam, SIZE, settings, **kw)
 
 
@@ -72,13 +72,14 @@ def test_zoomed_in_view_culls_leaves(tree):
 
 def test_db_halves_overlap_on_screen(tree):
     # seen obliquely the two kd-tree halves cover common pixels (depth compositing has work to do)
-    # and together exactly the full frame's
+    # and together exactly the full frame's; with both sides drawn the whole surface counts
     cam = spin_camera(45)
-    full = _render(tree, cam).depth < 1.0
-    near = _render(tree, cam, db_range=(0.0, 0.5)).depth < 1.0
-    far = _render(tree, cam, db_range=(0.5, 1.0)).depth < 1.0
-    np.testing.assert_array_equal(near | far, full)
-    assert (near & far).sum() > 0.1 * full.sum()  # measured 26%
+    for cull_closed, share in ((False, 0.1), (True, 0.002)):  # measured 26%, 0.6%
+        full = _render(tree, cam, cull_closed=cull_closed).depth < 1.0
+        near = _render(tree, cam, db_range=(0.0, 0.5), cull_closed=cull_closed).depth < 1.0
+        far = _render(tree, cam, db_range=(0.5, 1.0), cull_closed=cull_closed).depth < 1.0
+        np.testing.assert_array_equal(near | far, full)
+        assert (near & far).sum() > share * full.sum()
 
 
 @pytest.mark.parametrize("shading", ["flat", "gouraud", "phong"])

@@ -262,8 +262,10 @@ def test_duplicate_vertices(ctx):
     assert unwelded.triangle_count == welded.triangle_count
     assert np.all(np.isfinite(unwelded.normals))
     np.testing.assert_allclose(np.linalg.norm(unwelded.normals, axis=1), 1.0, atol=1e-6)
-    # flat shading does not see vertex normals: the same triangles give the same pixels
-    flat = RenderSettings(shading="flat")
+    # flat shading does not see vertex normals: the same triangles give the same pixels (both
+    # two-sided: only the welded sphere is a closed surface whose back faces could be skipped)
+    assert welded.closed_surface == 1 and unwelded.closed_surface == 0
+    flat = RenderSettings(shading="flat", cull_closed=False)
     a, b = render(welded, CAM, settings=flat), render(unwelded, CAM, settings=flat)
     np.testing.assert_array_equal(a.color, b.color)
     np.testing.assert_array_equal(a.depth, b.depth)
@@ -678,9 +680,11 @@ name = "db-2-reversed"
 mode = "db"
 children = [{ range = [0.5, 1.0] }, { range = [0.0, 0.5] }]
 """)
-    for config, winner in ((resolve_config("db-2"), 0), (reversed_ranges, 1)):
+    tree_order = RenderSettings(draw_order="tree")
+    for config, winner, settings in ((resolve_config("db-2"), 0, tree_order), (reversed_ranges, 1, tree_order),
+                                     (resolve_config("db-2"), 0, RenderSettings())):
         images = {}
-        with Engine(config, coplanar_model, size=size) as engine:
+        with Engine(config, coplanar_model, size=size, settings=settings) as engine:
             for cam in (FRONT, OBLIQUE, FRONT, OBLIQUE, FRONT):
                 images.setdefault(id(cam), []).append(engine.render(cam))
             plan, used = engine.plan, engine.settings
@@ -690,7 +694,8 @@ children = [{ range = [0.5, 1.0] }, { range = [0.0, 0.5] }]
         front = images[id(FRONT)][0]
         # the earlier worker wins a tie: worker 0 holds red under db-2, green when reversed
         assert np.all(_dominant(front[overlap]) == winner), np.unique(_dominant(front[overlap]), return_counts=True)
-        if winner == 0:
+        if winner == 0 and settings.draw_order == "tree":
             # db-2's worker order is the kd-tree order, which the single context also draws in
+            # under draw_order 'tree' (front to back, one context keeps whichever leaf is nearer)
             for cam in (FRONT, OBLIQUE):
                 np.testing.assert_array_equal(images[id(cam)][0], render_reference(plan, tree, cam, used))

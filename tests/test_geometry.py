@@ -166,3 +166,23 @@ def test_choose_normals_without_file_normals_computes():
     mesh = Mesh(positions=positions, triangles=triangles)
     p32, _ = normalize(positions)
     assert np.array_equal(choose_normals(mesh, p32, triangles), vertex_normals(p32, triangles))
+
+
+def test_closed_surface_detects_closed_consistent_winding():
+    from parrender.mesh import synth
+    from parrender.mesh.geometry import SURFACE_CLOSED_CCW, SURFACE_CLOSED_CW, SURFACE_OPEN, closed_surface
+
+    sphere = synth.sphere(2000, seed=1)
+    p, t = sphere.positions, sphere.triangles
+    assert closed_surface(p, t) == SURFACE_CLOSED_CCW
+    assert closed_surface(p, t[:, ::-1]) == SURFACE_CLOSED_CW  # every face flipped: inside out
+    assert closed_surface(p + 1e6, t) == SURFACE_CLOSED_CCW  # far from the origin: no cancellation
+    assert closed_surface(p, t[1:]) == SURFACE_OPEN  # a hole
+    one_flipped = t.copy()
+    one_flipped[5] = one_flipped[5, ::-1]
+    assert closed_surface(p, one_flipped) == SURFACE_OPEN  # inconsistent winding
+    assert closed_surface(p, np.concatenate([t, t[:1]])) == SURFACE_OPEN  # a duplicated face
+    soup = np.arange(3 * len(t)).reshape(-1, 3)
+    assert closed_surface(p[t.ravel()], soup) == SURFACE_OPEN  # unwelded: no shared edges
+    terrain = synth.terrain(2000)
+    assert closed_surface(terrain.positions, terrain.triangles) == SURFACE_OPEN

@@ -20,6 +20,23 @@ def _centroids_f32(p32: np.ndarray) -> np.ndarray:
     return (p32.astype(np.float64).sum(axis=1) / 3.0).astype(np.float32)
 
 
+def _leaf_morton_keys(cent, tri_leaf, n_leaves, bits=10):
+    """30-bit Morton code of each centroid, quantized over its own leaf's centroid box (bit by bit)."""
+    c = cent.astype(np.float64)
+    lo = np.full((n_leaves, 3), np.inf)
+    hi = np.full((n_leaves, 3), -np.inf)
+    np.minimum.at(lo, tri_leaf, c)
+    np.maximum.at(hi, tri_leaf, c)
+    extent = (hi - lo)[tri_leaf]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.where(extent > 0, (c - lo[tri_leaf]) / extent * float((1 << bits) - 1), 0.0).astype(np.uint64)
+    code = np.zeros(len(c), np.uint64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return code
+
+
 def check_tree(tree: KdTree, positions, triangles, normals, colors, params: BuildParams) -> None:
     """Assert every invariant of the KdTree contract against the source mesh."""
     m = triangles.shape[0]
@@ -37,10 +54,12 @@ def check_tree(tree: KdTree, positions, triangles, normals, colors, params: Buil
 
     # every source triangle exactly once
     assert np.array_equal(np.sort(tree.triangle_ids), np.arange(m))
-    # inside a leaf, triangles keep their source order (vertex reuse in the draw)
+    # inside a leaf, triangles follow a Morton curve over the leaf's centroid box, ties by source id
     tri_leaf = np.repeat(np.arange(n_leaves), tree.leaf_index_count // 3)
     same_leaf = tri_leaf[1:] == tri_leaf[:-1]
-    assert np.all(np.diff(tree.triangle_ids)[same_leaf] > 0)
+    keys = _leaf_morton_keys(_centroids_f32(positions[triangles])[tree.triangle_ids], tri_leaf, n_leaves)
+    step, id_step = np.diff(keys.astype(np.int64)), np.diff(tree.triangle_ids)
+    assert np.all(~same_leaf | (step > 0) | ((step == 0) & (id_step > 0)))
 
     # preorder structure: left = i + 1, right = end of left subtree, node_end, leaf blocks
     left, right = tree.node_left, tree.node_right

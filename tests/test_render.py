@@ -387,6 +387,36 @@ def test_shader_variants_carry_only_what_is_drawn(ctx, trees):
         r.release()
 
 
+@pytest.mark.parametrize("cam", [CAM, Camera.orbit(200, -30, 2.0), Camera.orbit(60, 10, 0.6)], ids=["whole", "near", "inside"])
+def test_closed_models_skip_back_faces_without_changing_the_image(ctx, trees, cam):
+    from parrender.render.single import render_frame
+
+    for name in ("sphere", "torus_knot"):
+        tree = trees[name]
+        assert tree.closed_surface == 1
+        r = Renderer(ctx, tree, RenderSettings())
+        m = frame_matrices(cam, tree, 160, 120)
+        inside = cam.position == Camera.orbit(60, 10, 0.6).position
+        assert r.skipped_faces(m) == (None if inside else "back")  # never from inside the bounding sphere
+        r.release()
+        skipped = render_frame(tree, cam, (160, 120), RenderSettings())
+        both = render_frame(tree, cam, (160, 120), RenderSettings(cull_closed=False))
+        # only a sample exactly on a silhouette edge can tell (GL's fill rule gives it to the back face)
+        off = np.any(skipped.color != both.color, axis=2)
+        assert off.mean() <= 0.0005, name
+        np.testing.assert_array_equal(skipped.depth[~off], both.depth[~off])
+    # an inside-out closed model (clockwise seen from outside) skips GL's front faces instead
+    sphere = synth.sphere(8000)
+    flipped = build_kdtree_from_mesh(Mesh(sphere.positions, sphere.triangles[:, ::-1]), PARAMS)
+    assert flipped.closed_surface == -1
+    r = Renderer(ctx, flipped, RenderSettings())
+    assert r.skipped_faces(frame_matrices(CAM, flipped, 160, 120)) == "front"
+    r.release()
+    a = render_frame(flipped, CAM, (160, 120), RenderSettings()).depth
+    b = render_frame(flipped, CAM, (160, 120), RenderSettings(cull_closed=False)).depth
+    assert np.mean(a != b) <= 0.0005 and (a < 1).mean() > 0.2
+
+
 def test_lighting_never_clips_large_regions(ctx, trees):
     # ambient + diffuse + specular sum to 1: a white surface reaches pure white only where its
     # normal points exactly at the head light

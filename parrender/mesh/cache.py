@@ -13,7 +13,7 @@ File layout (all integers little-endian)
     D       ...   array data, D = align64(24 + H); every array starts on a 64-byte boundary
 
 The header holds ``format_version``, ``producer`` (parrender version and a fingerprint of the
-code that shapes the tree), ``params`` (BuildParams fields), ``normalization``, ``source`` (the
+code that shapes the tree), ``params`` (BuildParams fields), ``normalization``, ``closed_surface``, ``source`` (the
 caller's ``source_info``: identity such as path/size/mtime_ns/sha256 plus model metadata),
 ``data_size`` (bytes from D to the end of the file: the file must be exactly ``D + data_size``
 long, which catches truncation and appended garbage) and ``arrays``: for each array its
@@ -112,7 +112,7 @@ import numpy as np
 from parrender.mesh.tree import MAX_LEAF_VERTICES, BuildParams, KdTree, Normalization
 
 MAGIC = b"PRKDTREE"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the header records closed_surface
 ALIGN = 64
 _PREFIX = struct.Struct("<8sIIQ")  # magic, version, header crc32, header length
 _MAX_HEADER = 64 << 20  # a sane bound, so a garbage length cannot make us allocate gigabytes
@@ -176,6 +176,7 @@ class CacheHeader:
     producer: dict[str, Any]
     params: BuildParams
     normalization: Normalization
+    closed_surface: int
     source: dict[str, Any]
     arrays: tuple[ArrayEntry, ...]
     data_start: int
@@ -279,6 +280,7 @@ def save_tree(path: str | os.PathLike, tree: KdTree, source_info: dict[str, Any]
             "center": [float(c) for c in tree.normalization.center],
             "scale": float(tree.normalization.scale),
         },
+        "closed_surface": int(tree.closed_surface),
         "source": source_info,
         "counts": {"nodes": tree.node_count, "leaves": tree.leaf_count, "triangles": tree.triangle_count,
                    "vertices": tree.vertex_count},
@@ -442,11 +444,15 @@ def _decode_header(path: Path, raw: dict[str, Any], data_start: int) -> CacheHea
     scale = float(norm["scale"])
     if not (all(math.isfinite(c) for c in center) and math.isfinite(scale) and scale > 0):
         raise ValueError(f"normalization must be finite with a positive scale, got {norm!r}")
+    closed = raw["closed_surface"]
+    if isinstance(closed, bool) or closed not in (-1, 0, 1):
+        raise ValueError(f"closed_surface must be -1, 0 or 1, got {closed!r}")
     return CacheHeader(
         format_version=int(raw["format_version"]),
         producer=dict(raw["producer"]),
         params=BuildParams(**raw["params"]),
         normalization=Normalization(center=center, scale=scale),  # type: ignore[arg-type]
+        closed_surface=int(closed),
         source=dict(raw["source"]),
         arrays=tuple(arrays),
         data_start=data_start,
@@ -573,6 +579,7 @@ def open_cache(
         **{name: views.get(name) for name in KdTree.ARRAY_FIELDS},
         normalization=header.normalization,
         params=header.params,
+        closed_surface=header.closed_surface,
     )
     validate_tables(tree, path)
     if expect is None or expect.file_id is None:

@@ -173,3 +173,42 @@ def choose_normals(mesh, positions_f32: np.ndarray, triangles: np.ndarray) -> np
         computed = vertex_normals(positions_f32, triangles)
         out[~valid] = computed[~valid]
     return out
+
+
+SURFACE_OPEN = 0
+SURFACE_CLOSED_CCW = 1
+SURFACE_CLOSED_CW = -1
+"""``closed_surface`` values: open, closed with counter-clockwise (outward) winding, closed with clockwise winding."""
+
+
+def closed_surface(positions: np.ndarray, triangles: np.ndarray) -> int:
+    """Whether the mesh bounds a volume with consistent winding, and which way it is wound.
+
+    Closed means every directed edge occurs exactly once and its reverse exactly once (each edge is
+    shared by two triangles that traverse it in opposite directions: a closed, consistently
+    oriented 2-manifold, given by shared vertex indices). The winding then follows from the sign
+    of the enclosed volume (positive: counter-clockwise seen from outside). Seen from outside such
+    a surface, the nearest hit of every view ray faces the viewer, so back faces never show: the
+    renderer may skip them (``RenderSettings.cull_closed``). Returns one of ``SURFACE_OPEN``,
+    ``SURFACE_CLOSED_CCW``, ``SURFACE_CLOSED_CW``.
+    """
+    tris = np.asarray(triangles, dtype=np.int64)
+    if tris.ndim != 2 or tris.shape[0] < 4:
+        return SURFACE_OPEN
+    n = np.int64(max(int(tris.max()) + 1, 1))
+    starts = tris.reshape(-1)
+    ends = tris[:, [1, 2, 0]].reshape(-1)
+    directed = np.sort(starts * n + ends)
+    if np.any(directed[1:] == directed[:-1]) or np.any(starts == ends):
+        return SURFACE_OPEN  # an edge traversed twice the same way, or a collapsed edge
+    reverse = ends * n + starts
+    at = np.searchsorted(directed, reverse)
+    if np.any(at >= directed.size) or np.any(directed[np.minimum(at, directed.size - 1)] != reverse):
+        return SURFACE_OPEN  # a boundary edge (or a neighbour wound the other way)
+    p = np.asarray(positions, dtype=np.float64)
+    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+    centre = p.mean(axis=0)  # about the centre: no cancellation for a model far from the origin
+    volume = float(np.einsum("ij,ij->i", a - centre, np.cross(b - centre, c - centre)).sum())
+    if not np.isfinite(volume) or volume == 0.0:
+        return SURFACE_OPEN
+    return SURFACE_CLOSED_CCW if volume > 0.0 else SURFACE_CLOSED_CW

@@ -16,8 +16,9 @@ The build follows eqPly's ``VertexBufferNode::setupTree``:
   maximum vertex distance as radius, padded by a few float32 ulps so containment survives the
   float32 rounding of centre and radius.
 
-Inside a leaf, triangles keep their source order (sorted by source id after the splits): it is
-what makes vertices reused by neighbouring triangles in the draw (see ``_sort_leaf_triangles``).
+Inside a leaf, triangles follow a Morton curve over their centroids (ties: source id), so that
+any run of consecutive triangles is a compact surface patch whose vertices the rasterizer shades
+once for the whole run (see ``_sort_leaf_triangles``).
 Each leaf's triangles are re-indexed to uint16 leaf-local indices over the leaf's unique
 vertices (in order of first use), which are appended to one global vertex array: vertices are
 shared inside a leaf and duplicated only across leaf borders.
@@ -44,6 +45,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba as nb
 import numpy as np
 
+from .geometry import closed_surface
 from .tree import MAX_LEAF_VERTICES, BuildParams, KdTree, Normalization
 
 _FLOAT32_EPS = float(np.finfo(np.float32).eps)
@@ -304,17 +306,53 @@ def _split_nodes(perm, keys, okeys, tri_lo, tri_hi, nodes, tri_start, tri_count,
         _select(keys, perm, okeys, (axis + 2) % 3, s, e - 1, s + n // 2)
 
 
+MORTON_BITS = 10
+"""Bits per axis of the Morton code that orders triangles inside a leaf (a 1024^3 grid over the leaf's centroids)."""
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _spread_bits(v):
+    # the low 10 bits of v, two zero bits between each: one axis of a 30-bit Morton code
+    v &= np.uint64(0x3FF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x30000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x300F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x9249249)
+    return v
+
+
 @nb.njit(cache=True, nogil=True)
-def _sort_leaf_triangles(perm, leaf_node, tri_start, tri_count):
-    # The median splits leave a leaf's triangles in quickselect's scrambled order. A rasterizer
-    # shades each vertex once per run of nearby triangles (a GPU's post-transform cache, llvmpipe's
-    # per-segment vertex map), so scrambled order shades every vertex several times; the source
-    # order of scans and generated grids is spatially coherent, and sorting by source id restores it.
+def _sort_leaf_triangles(perm, centroids, leaf_node, tri_start, tri_count):
+    # The median splits leave a leaf's triangles in quickselect's scrambled order. Rasterizers
+    # shade a vertex once per batch of triangles that use it (a GPU's post-transform cache,
+    # llvmpipe's per-segment vertex map), so what counts is how few distinct vertices each run of
+    # a few hundred consecutive triangles touches. Ordering a leaf along a Morton curve over its
+    # centroids makes every such run a compact surface patch; ties (one Morton cell) fall back to
+    # the source id, so the order is a strict, deterministic function of the input.
+    scale = np.float64((1 << MORTON_BITS) - 1)
     for leaf in range(leaf_node.shape[0]):
         node = leaf_node[leaf]
         s = tri_start[node]
-        e = s + tri_count[node]
-        perm[s:e] = np.sort(perm[s:e])
+        n = tri_count[node]
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for i in range(s, s + n):
+            for d in range(3):
+                c = np.float64(centroids[perm[i], d])
+                lo[d] = min(lo[d], c)
+                hi[d] = max(hi[d], c)
+        keys = np.empty(n, dtype=np.uint64)
+        for i in range(n):
+            t = perm[s + i]
+            code = np.uint64(0)
+            for d in range(3):
+                extent = hi[d] - lo[d]
+                q = (np.float64(centroids[t, d]) - lo[d]) / extent * scale if extent > 0.0 else 0.0
+                code |= _spread_bits(np.uint64(q)) << np.uint64(d)
+            keys[i] = (code << np.uint64(32)) | np.uint64(t)
+        keys.sort()
+        for i in range(n):
+            perm[s + i] = np.int32(keys[i] & np.uint64(0xFFFFFFFF))
 
 
 @nb.njit(cache=True, nogil=True)
@@ -555,13 +593,13 @@ def build_kdtree(
         raise ValueError("triangles reference non-finite vertex positions (NaN or inf)")
 
     okeys = _orderable_u32(centroids)
-    del centroids
     shape = tree_shape(n_tri, params)
     perm = np.arange(n_tri, dtype=np.int32)
     _split(perm, okeys, tri_lo, tri_hi, shape, params.axis_rule == "rotate",
            default_threads() if threads is None else int(threads))  # fmt: skip
     del okeys, tri_lo, tri_hi
-    _sort_leaf_triangles(perm, shape["leaf_node"], shape["tri_start"], shape["tri_count"])
+    _sort_leaf_triangles(perm, centroids, shape["leaf_node"], shape["tri_start"], shape["tri_count"])
+    del centroids
 
     vertex_src, indices, leaf_vertex_start, leaf_vertex_count, max_count = _reindex_leaves(
         perm, triangles, positions.shape[0], shape["leaf_node"], shape["tri_start"], shape["tri_count"]
@@ -612,6 +650,7 @@ def build_kdtree(
         triangle_ids=perm,
         normalization=normalization,
         params=params,
+        closed_surface=closed_surface(positions, triangles),
     )
 
 

@@ -103,6 +103,9 @@ class KdTree:
     # --- provenance
     normalization: Normalization
     params: BuildParams
+    # geometry.closed_surface of the source mesh: 0 open, +1 closed and wound counter-clockwise
+    # seen from outside, -1 closed and wound clockwise (back faces of a closed model never show)
+    closed_surface: int = 0
 
     ARRAY_FIELDS = (
         "node_lo", "node_hi", "node_center", "node_radius", "node_range", "node_left", "node_right",

@@ -20,6 +20,13 @@ All GL state lives here. Decisions:
   ``scripts/bench_draw.py`` for the measured difference. Every command's ``baseInstance`` is its
   leaf's index in the upload, so per-leaf data can be fetched as an instanced attribute (GL 4.2
   core; no ``gl_DrawID``, which a per-leaf draw would reset to 0).
+* **Leaves are drawn front to back** (nearest bounding-sphere point first): the depth test then
+  rejects most hidden fragments before shading. The order is a function of the view alone, so
+  every tile draws its leaves in the full frame's order and 2D stays bit-exact. DB compositing
+  keeps the lower range where two workers' depths are exactly equal, while one context keeps the
+  leaf drawn first: the two can differ only where two different leaves hold coincident triangles
+  that shade differently (exact duplicates shade alike). ``draw_order='tree'`` restores leaf order
+  for data that has them.
 * **Speed-vs-accuracy knobs, full precision by default**: ``position_format='unorm16'`` stores
   positions as 16-bit offsets in each leaf's box (decoded in the vertex shader from the leaf's
   ``lo``/``step``, an instanced attribute), ``normal_format='oct16'|'oct8'`` as octahedral snorm
@@ -56,6 +63,7 @@ DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
 COLOR_MODES = ("model", "white", "demo")
 READBACK_MODES = ("direct", "pbo")
+DRAW_ORDERS = ("front-to-back", "tree")
 
 
 def _color3(value, name: str) -> tuple[float, ...]:
@@ -79,6 +87,11 @@ class RenderSettings:
     ``readback``: 'direct' reads pixels straight into the caller's buffer; 'pbo' queues colour and
     depth reads into two pixel-buffer objects and copies out of them once both are queued (the
     asynchronous DMA path of GPU drivers; an extra copy on a software rasterizer).
+    ``draw_order``: 'front-to-back' draws the visible leaves nearest first, so the depth test
+    rejects hidden fragments before they are shaded; 'tree' draws them in leaf order, which is
+    also the order in which DB compositing breaks exact depth ties (the module docstring says
+    when that matters). ``cull_closed`` skips the faces of a closed model that cannot be seen
+    (``Renderer.skipped_faces``); the image stays the two-sided one.
     """
 
     shading: str = "phong"
@@ -94,12 +107,14 @@ class RenderSettings:
     normal_format: str = "float32"
     min_leaf_pixels: float = 0.0
     readback: str = "direct"
+    draw_order: str = "front-to-back"
+    cull_closed: bool = True
 
     def __post_init__(self) -> None:
         for name, allowed in (("shading", SHADINGS), ("depth_format", DEPTH_FORMATS),
                               ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES),
                               ("position_format", POSITION_FORMATS), ("normal_format", NORMAL_FORMATS),
-                              ("readback", READBACK_MODES)):
+                              ("readback", READBACK_MODES), ("draw_order", DRAW_ORDERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
         demo = _color3(self.demo_color, "demo_color")
@@ -109,6 +124,7 @@ class RenderSettings:
         bg = _color3(self.background, "background")
         object.__setattr__(self, "background", bg if len(bg) == 4 else bg + (1.0,))
         object.__setattr__(self, "backface_cull", bool(self.backface_cull))
+        object.__setattr__(self, "cull_closed", bool(self.cull_closed))
         k = self.min_leaf_pixels
         if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)) \
                 or not np.isfinite(k) or k < 0:
@@ -367,6 +383,41 @@ class Renderer:
             small = small[(small >= first) & (small < end)]
         return CullResult(ids, res.visited, res.culled, res.range_skipped, small)
 
+    def skipped_faces(self, matrices: FrameMatrices) -> str | None:
+        """'back' or 'front': the faces GL skips for this frame (None: it draws both sides).
+
+        ``backface_cull`` skips back faces always. ``cull_closed`` skips the faces that look away
+        from a viewer outside a closed, consistently wound model (``KdTree.closed_surface``), and
+        only while the model's bounding sphere lies wholly beyond the near plane: the eye is then
+        outside the surface and nothing is cut open, so every pixel's nearest surface faces the
+        viewer and the image is the two-sided one. The test uses the whole tree's sphere and the
+        frame's near plane, which every task of a frame shares, so DB parts and tiles all agree.
+        """
+        settings, tree = self.settings, self.tree
+        if settings.backface_cull:
+            return "back"
+        if not settings.cull_closed or tree.closed_surface == 0 or tree.node_count == 0:
+            return None
+        view = np.asarray(matrices.view, dtype=np.float64)
+        depth = -(view[2, :3] @ np.asarray(tree.node_center[0], dtype=np.float64) + view[2, 3])
+        if not depth - float(tree.node_radius[0]) > matrices.near:
+            return None
+        # the Y-flipped projection makes GL see a model-space counter-clockwise face as clockwise
+        return "back" if tree.closed_surface > 0 else "front"
+
+    def _front_to_back(self, ids: np.ndarray, view) -> np.ndarray:
+        """``ids`` ordered by the eye depth of their bounding spheres' nearest points (ties: leaf id).
+
+        The order depends only on the view, never on the tile or the DB range, so every task of a
+        frame draws its leaves in the single context's relative order.
+        """
+        tree = self.tree
+        nodes = tree.leaf_node[ids]
+        view = np.asarray(view, dtype=np.float64)
+        centers = np.asarray(tree.node_center[nodes], dtype=np.float64)
+        near = -(centers @ view[2, :3] + view[2, 3]) - tree.node_radius[nodes]
+        return ids[np.argsort(near, kind="stable")]
+
     def _draw_setup(self, matrices: FrameMatrices, w: int, h: int):
         # A tile is drawn into a framebuffer of the *full* frame's size, with the full frame's
         # projection and viewport, scissored to the tile. Every vertex, edge equation and
@@ -411,7 +462,7 @@ class Renderer:
         t0 = time.perf_counter()
         culled = self.visible_leaves(matrices, db_range)
         ids = culled.leaf_ids
-        commands = self._cmd_table[ids]
+        commands = self._cmd_table[ids if settings.draw_order == "tree" else self._front_to_back(ids, matrices.view)]
         commands = commands[commands[:, 0] > 0]
         tree = self.tree
         roi = screen_roi_arrays(tree.node_lo, tree.node_hi, tree.leaf_node, ids, matrices.view_proj, w, h)
@@ -422,10 +473,11 @@ class Renderer:
         self._origin, self._size = origin, (w, h)
         self._fbo.use()
         ctx.viewport = (0, 0, fb_size[0], fb_size[1])
-        ctx.enable_only(moderngl.DEPTH_TEST | (moderngl.CULL_FACE if settings.backface_cull else 0))
+        skipped_faces = self.skipped_faces(matrices)
+        ctx.enable_only(moderngl.DEPTH_TEST | (moderngl.CULL_FACE if skipped_faces else 0))
         ctx.depth_func = "<"
         ctx.front_face = "cw"  # the Y flip mirrors the winding of counter-clockwise front faces
-        ctx.cull_face = "back"
+        ctx.cull_face = skipped_faces or "back"
         tile = (origin[0], origin[1], w, h)
         ctx.scissor = None if fb_size == (w, h) else tile
         self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
