@@ -195,53 +195,58 @@ def camera_sequence(camera_path=None, view=None, start: int = 0, fit=None) -> tu
 
 # -- in-process target -----------------------------------------------------------------------------
 class InProcessTarget:
-    """``--no-engine``: whole frames rendered in this process through ``render_frame`` and one reused context.
+    """``--no-engine``: whole frames rendered in this process with one context and one reused renderer.
 
-    Looks like an ``Engine`` to the frame loop (``render``, ``last_timings``, ``startup_s``); the
-    single pseudo-worker's readback is the rest of the call beyond cull, clear and draw, so it also
-    holds the (tiny) matrix set-up and, unlike an engine worker, a full-frame depth read.
+    Looks like an ``Engine`` to the frame loop (``render``, ``last_timings``, ``startup_s``). Like
+    a single engine worker it reads back only colour, into one preallocated frame (nothing
+    composites by depth here); the pseudo-worker's readback is the rest of the call beyond cull,
+    clear and draw, so it also holds the (tiny) matrix set-up.
     """
 
     def __init__(self, tree, size: tuple[int, int], settings):
         from parrender.render.context import context_info
+        from parrender.render.renderer import Renderer
         from parrender.render.single import default_context
 
         self.tree = tree
         self.size = size
         self.settings = settings
         t0 = time.perf_counter()
-        # the process's shared context: render_frame keys its renderer cache on it, so it must live on
         self.ctx = default_context()
+        self.renderer = Renderer(self.ctx, tree, settings)
         self.startup_s = time.perf_counter() - t0
         self.gl = context_info(self.ctx)
         self.last_timings = None
         self._frame_id = 0
+        self._color = np.zeros((size[1], size[0], 4), dtype=np.uint8)
 
     def __enter__(self) -> InProcessTarget:
         return self
 
     def __exit__(self, *exc) -> None:
-        pass
+        self.renderer.release()
 
     def render(self, camera, copy: bool = True) -> np.ndarray:
-        """Render one whole frame; returns its (H, W, 4) uint8 color."""
+        """Render one whole frame; returns its (H, W, 4) uint8 color (a view of a reused buffer if not ``copy``)."""
         from parrender.parallel.engine import FrameTimings
-        from parrender.render.single import render_frame
+        from parrender.render.camera import frame_matrices
 
         self._frame_id += 1
         t0 = time.perf_counter()
-        frame = render_frame(self.tree, camera, size=self.size, settings=self.settings, ctx=self.ctx)
+        width, height = self.size
+        result = self.renderer.render(frame_matrices(camera, self.tree, width, height), size=self.size)
+        self.renderer.read_into(self._color)
         total = time.perf_counter() - t0
-        t = frame.result.timings
+        t = result.timings
         cull, clear, draw = (float(t.get(k, 0.0)) for k in ("cull", "clear", "draw"))
-        _, _, w, h = frame.result.roi
+        _, _, w, h = result.roi
         worker = {
             "cull": cull, "clear": clear, "draw": draw, "readback": max(0.0, total - cull - clear - draw),
-            "busy": total, "leaves": int(frame.result.leaf_count), "triangles": int(frame.result.triangle_count),
+            "busy": total, "leaves": int(result.leaf_count), "triangles": int(result.triangle_count),
             "roi_pixels": int(w * h),
         }  # fmt: skip
         self.last_timings = FrameTimings(self._frame_id, total=total, render_wait=total, workers=[worker])
-        return frame.color
+        return self._color.copy() if copy else self._color
 
 
 # -- results ---------------------------------------------------------------------------------------
