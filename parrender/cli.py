@@ -29,6 +29,10 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+SURFACE_NAMES = {0: "open", 1: "closed", -1: "closed (wound clockwise)"}
+"""``KdTree.closed_surface`` as ``info`` reports it."""
+
+
 def parse_view(text: str) -> tuple[float, float, float]:
     """Parse ``azimuth,elevation,distance`` (degrees, degrees, model radii)."""
     try:
@@ -140,6 +144,7 @@ def cmd_info(args) -> int:
         "tree_vertices": tree.vertex_count,
         "tree_triangles": tree.triangle_count,
         "has_colors": tree.has_colors,
+        "surface": SURFACE_NAMES[tree.closed_surface],
         "world_bounds": [lo.tolist(), hi.tolist()],
         "normalization": {"center": list(tree.normalization.center), "scale": tree.normalization.scale},
         "tree": {
@@ -164,7 +169,8 @@ def cmd_info(args) -> int:
     t = info["tree"]
     print(f"model        {info['model']}  ({info['source']})")
     print(f"source       {model.source_vertices:,} vertices, {model.source_triangles:,} triangles"
-          f"{', colors' if tree.has_colors else ''}")
+          f"{', colors' if tree.has_colors else ''}, {info['surface']} surface"
+          f"{' (back faces skipped when seen from outside)' if tree.closed_surface else ''}")
     print(f"tree         {tree.vertex_count:,} vertices ({t['vertex_duplication']:.3f}x, duplicated at leaf borders), "
           f"{tree.triangle_count:,} triangles")
     print(f"bounds       min {_fmt3(lo)}  max {_fmt3(hi)}")

@@ -15,7 +15,8 @@ SIZE=1920x1080
 FRAMES=60
 MODEL=""
 REQUIRE=(--require-gpu)
-CONFIGS=(single db-2 2d-2)
+# NAME+pbo runs NAME with --readback pbo: a GPU decides whether PBO readback becomes the default
+CONFIGS=(single db-2 2d-2 single+pbo db-2+pbo)
 while [ $# -gt 0 ]; do
     case "$1" in
         --allow-software) REQUIRE=() ;;
@@ -105,8 +106,10 @@ model_args=()
 [ -n "$MODEL" ] && model_args=("$MODEL")
 for config in "${CONFIGS[@]}"; do
     rm -f "$OUT_DIR/bench-$config.json"
-    run_step "bench-$config" 100 "${PARRENDER[@]}" bench "${model_args[@]}" -c "$config" --size "$SIZE" \
-        --frames "$FRAMES" "${REQUIRE[@]}" --json "$OUT_DIR/bench-$config.json"
+    extra=()
+    [ "${config%+pbo}" != "$config" ] && extra=(--readback pbo)
+    run_step "bench-$config" 100 "${PARRENDER[@]}" bench "${model_args[@]}" -c "${config%+pbo}" --size "$SIZE" \
+        --frames "$FRAMES" "${extra[@]}" "${REQUIRE[@]}" --json "$OUT_DIR/bench-$config.json"
     # a software rasterizer fails every config the same way: do not wait for the others
     if [ "${#REQUIRE[@]}" -gt 0 ] && grep -q -- "--require-gpu:" "$OUT_DIR/bench-$config.log"; then
         note "the renderer is a software rasterizer: skipping the remaining benchmarks and the golden tests"

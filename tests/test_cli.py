@@ -16,3 +16,16 @@ def test_closed_stdout_pipe_is_quiet():
     os.close(write_end)
     assert "Traceback" not in proc.stderr, proc.stderr
     assert proc.returncode == 141
+
+
+def test_info_reports_whether_the_surface_is_closed():
+    import json
+
+    def surface(model):
+        proc = subprocess.run([sys.executable, "-m", "parrender.cli", "info", model, "--no-cache", "--json"],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)["surface"]
+
+    assert surface("synth:sphere:500") == "closed"
+    assert surface("synth:terrain:500") == "open"
