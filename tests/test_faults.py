@@ -485,3 +485,35 @@ def test_ctrl_c_during_compare_writes_an_incomplete_report(egl, cache_dir, tmp_p
     assert runs[-1]["frames"], "the frames measured before Ctrl-C are kept"
     assert (out_dir / "index.html").exists() and (out_dir / "summary.md").exists()
     assert_nothing_left(pids, segment)
+
+
+def test_ctrl_c_while_workers_start_is_quiet(egl, cache_dir):
+    # Ctrl-C the moment the workers exist, while their interpreters still import numpy and numba:
+    # they must leave SIGINT to the master (no KeyboardInterrupt traceback per worker)
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
+    env.pop(FAULT_ENV, None)
+    for _ in range(2):
+        proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
+                                 "1000000", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        def workers_started() -> bool:
+            found = 0
+            for pid in children_of(proc.pid):
+                try:
+                    cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+                except OSError:
+                    continue
+                found += b"spawn_main" in cmdline and b"resource_tracker" not in cmdline
+            return found > 0
+
+        try:
+            assert wait_until(workers_started, 60.0, 0.002) is not None, "no worker started"
+            os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the whole process group
+            _, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate(timeout=10)
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+        assert err.strip().splitlines()[-1] == "parrender: interrupted", err

@@ -34,6 +34,7 @@ during start-up always raises: a config naming a missing EGL device would fail a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import multiprocessing as mp
@@ -358,7 +359,8 @@ class Engine:
             target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}", daemon=True
         )
         try:
-            process.start()
+            with _sigint_blocked_in_children():
+                process.start()
         except BaseException:
             parent_conn.close()
             raise
@@ -498,6 +500,34 @@ class Engine:
                 deadline = time.monotonic() + timeout
                 break  # the ready list may name the replaced worker's closed objects: wait afresh
         return replies
+
+
+@contextlib.contextmanager
+def _sigint_blocked_in_children():
+    """Create processes with SIGINT blocked from their first instruction on; defer the master's.
+
+    Ctrl-C goes to the whole foreground process group. A spawned worker sets SIGINT aside in
+    ``worker_main``, but only after its interpreter has started and unpickled its spec, which
+    imports numpy and numba: a Ctrl-C in that second printed a ``KeyboardInterrupt`` traceback per
+    worker. The signal mask of the forking thread survives ``fork`` and ``exec``, so blocking
+    SIGINT here while a child is created makes the child hold any Ctrl-C pending until
+    ``worker_main`` ignores it (which discards it) and unblocks. The master must not be interrupted
+    in those moments either: ``Process.start`` writes the child's pickled spec, and a write cut
+    short makes the child die on a truncated pickle. Another thread of the master can still take
+    the signal, so in the main thread a Ctrl-C is recorded and raised once the child has its spec.
+    """
+    main = threading.current_thread() is threading.main_thread()
+    deferred = []
+    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: deferred.append(signum)) if main else None
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+        if main:
+            signal.signal(signal.SIGINT, previous_handler)
+            if deferred:
+                signal.raise_signal(signal.SIGINT)
 
 
 def _frame_knobs(config: Config) -> str:

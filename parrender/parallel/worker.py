@@ -214,7 +214,10 @@ def worker_main(spec: WorkerSpec, conn) -> None:
     """Entry point of a worker process."""
     # Before the GL driver loads: llvmpipe reads its thread count once, at context creation.
     os.environ["LP_NUM_THREADS"] = str(spec.lp_num_threads)
+    # Ctrl-C is the master's to handle: ignore it (discarding one that arrived while this process
+    # started with SIGINT blocked, see engine._sigint_blocked_in_children), then unblock it
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     _watch_master(spec)
     try:
         faults = parse_faults(os.environ.get(FAULT_ENV, ""))
