@@ -639,7 +639,14 @@ def write_csv(path, result: BenchResult) -> None:
 
 # -- command --------------------------------------------------------------------------------------
 def check_frame_counts(args) -> None:
-    """Refuse ``--frames`` < 1 and ``--warmup`` < 0 (shared by bench, compare and trade)."""
+    """Refuse ``--frames`` < 1 and ``--warmup`` < 0, and output paths that cannot be written
+    (shared by bench, compare and trade: a bad path fails before the run, not after it)."""
+    from parrender.cli import check_writable
+
+    for name, flag in (("json", "--json"), ("csv", "--csv"), ("plot", "--plot")):
+        check_writable(getattr(args, name, None), flag)
+    if getattr(args, "output", None) is not None:
+        check_writable(args.output, "-o", directory=True)
     if args.frames < 1:
         raise ValueError(f"--frames must be at least 1, got {args.frames}")
     if args.warmup < 0:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -38,10 +39,52 @@ def parse_view(text: str) -> tuple[float, float, float]:
     try:
         a, e, d = (float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected AZIMUTH,ELEVATION,DISTANCE, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected AZIMUTH,ELEVATION,DISTANCE, got {printable(text)!r}") from None
+    if not all(math.isfinite(v) for v in (a, e, d)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {printable(text)!r}")
     if d <= 0:
-        raise argparse.ArgumentTypeError(f"distance must be positive, got {d}")
+        raise argparse.ArgumentTypeError(f"distance must be positive, got {d:g}")
     return a, e, d
+
+
+def printable(text: str, limit: int = 300) -> str:
+    """``text`` safe to echo to a terminal: control characters (escape codes, newlines) shown as
+    ``\\xNN`` escapes, and cut to ``limit`` characters."""
+    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+    return out if len(out) <= limit else out[: limit - 3] + "..."
+
+
+def check_writable(path, flag: str, directory: bool = False) -> None:
+    """Refuse, before any work, an output ``path`` that cannot be written (``ValueError``, one line).
+
+    A file needs an existing, writable folder and must not be a folder itself; an output folder
+    (``directory``) is created later, so its nearest existing ancestor must be writable.
+    """
+    if path is None:
+        return
+    target = Path(path)
+    if directory:
+        if target.exists() and not target.is_dir():
+            raise ValueError(f"{flag} {printable(str(target))}: exists and is not a folder")
+        probe = target
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not os.access(probe, os.W_OK | os.X_OK):
+            raise ValueError(f"{flag} {printable(str(target))}: cannot create or write there ({probe} is not writable)")
+        return
+    if target.is_dir():
+        raise ValueError(f"{flag} {printable(str(target))}: is a folder, expected a file name")
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise ValueError(f"{flag} {printable(str(target))}: folder {printable(str(folder))} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise ValueError(f"{flag} {printable(str(target))}: not writable")
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one line, ``parrender: warning: ...`` (no source line of parrender's own code)."""
+    text = str(message).strip().splitlines()[0] if str(message).strip() else category.__name__
+    print(f"parrender: warning: {printable(text)}", file=sys.stderr if file is None else file)
 
 
 def parse_min_leaf_pixels(text: str) -> float:
@@ -225,6 +268,8 @@ def cmd_render(args) -> int:
 
     from parrender.render.single import render_frame, write_png
 
+    check_writable(args.output, "-o")
+    check_writable(args.depth, "--depth")
     camera_from_args(args)  # a bad camera path fails before the model loads
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree)
@@ -358,6 +403,16 @@ def expected_errors() -> tuple[type[BaseException], ...]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``parrender`` console script."""
+    import warnings
+
+    shown, warnings.showwarning = warnings.showwarning, _show_warning
+    try:
+        return _run(argv)
+    finally:
+        warnings.showwarning = shown
+
+
+def _run(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -379,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("PARRENDER_DEBUG") or not isinstance(exc, expected_errors()):
             raise
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"parrender: error: {message}", file=sys.stderr)
+        print(f"parrender: error: {printable(message, 1000)}", file=sys.stderr)
         return 2
 
 
