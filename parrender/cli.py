@@ -1,7 +1,7 @@
 """The ``parrender`` command line: ``info``, ``render`` and ``devices`` here; ``bench``, ``compare`` and ``trade`` next to their code.
 
 Every expected failure (bad PLY, bad config, no EGL, a worker dying) prints one line
-``parrender: error: ...`` and exits 2; Ctrl-C exits 130. Set ``PARRENDER_DEBUG=1`` for tracebacks.
+``parrender: error: ...`` and exits 2; Ctrl-C exits 130, SIGTERM 143 (both after writing partial results). Set ``PARRENDER_DEBUG=1`` for tracebacks.
 """
 
 from __future__ import annotations
@@ -412,7 +412,43 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = shown
 
 
+class _Termination:
+    """SIGTERM (a job scheduler, ``timeout``, ``kill``) stops a run as Ctrl-C does, then exits 143.
+
+    The handler raises ``KeyboardInterrupt``, so every command's interrupt path (stop the workers,
+    release shared memory, write the partial results with ``complete: false``) runs unchanged;
+    ``main`` then reports 143 instead of 130.
+    """
+
+    def __init__(self) -> None:
+        self.received = False
+
+    def __call__(self, signum, frame) -> None:
+        self.received = True
+        raise KeyboardInterrupt
+
+    def exit_code(self, code: int) -> int:
+        if self.received and code == 130:
+            print("parrender: terminated", file=sys.stderr)
+            return 143
+        return code
+
+
 def _run(argv: list[str] | None) -> int:
+    import signal
+    import threading
+
+    termination = _Termination()
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, termination)
+    try:
+        return termination.exit_code(_run_command(argv))
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run_command(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

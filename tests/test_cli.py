@@ -50,11 +50,12 @@ def test_cache_warnings_are_one_line(tmp_path):
     model = tmp_path / "m.ply"
     mesh = synth.sphere(500)
     ply.write_ply(model, mesh.positions, mesh.triangles)
-    assert _cli("info", str(model)).returncode == 0
-    cache = Path(str(model) + ".prcache")
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache"))
+    assert _cli("info", str(model), env=env).returncode == 0
+    (cache,) = Path(tmp_path / "cache").rglob("*.prcache")
     data = cache.read_bytes()
     cache.write_bytes(data[:-10])  # truncated: rebuilt with a warning
-    proc = _cli("info", str(model))
+    proc = _cli("info", str(model), env=env)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("parrender: warning: rebuilding"), proc.stderr

@@ -413,8 +413,10 @@ def test_killed_master_takes_its_workers_and_segment_along(egl, cache_dir, tmp_p
 MEASURED = re.compile(rb"frames +\[[# ]*\] [1-9][0-9]*/")  # the progress bar once a frame is measured
 
 
-def interrupt_cli(args: list[str], workers: int, cache_dir) -> tuple[subprocess.CompletedProcess, list[int], str]:
-    """Run ``parrender ARGS``, Ctrl-C it once it has measured a frame; (result, worker pids, segment).
+def interrupt_cli(args: list[str], workers: int, cache_dir,
+                  sig: int = signal.SIGINT) -> tuple[subprocess.CompletedProcess, list[int], str]:
+    """Run ``parrender ARGS``, send ``sig`` (Ctrl-C's SIGINT) to its process group once it has
+    measured a frame; (result, worker pids, segment).
 
     Its stderr is a pseudo-terminal, so the progress bar shows when measuring has begun.
     """
@@ -445,7 +447,7 @@ def interrupt_cli(args: list[str], workers: int, cache_dir) -> tuple[subprocess.
     try:
         assert measuring.wait(60), f"no frame measured: {bytes(err)!r}"
         pids, segment = engine_workers(proc.pid, workers)
-        os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the whole process group
+        os.killpg(proc.pid, sig)  # as a terminal's Ctrl-C or a scheduler's SIGTERM: to the whole group
         out, _ = proc.communicate(timeout=60)
         reader.join(10)
     finally:
@@ -471,6 +473,19 @@ def test_ctrl_c_during_bench_stops_workers_and_releases_memory(egl, cache_dir, t
     assert_nothing_left(pids, segment)
 
 
+def test_sigterm_during_bench_stops_like_ctrl_c_and_exits_143(egl, cache_dir, tmp_path):
+    out_json, out_csv = tmp_path / "partial.json", tmp_path / "partial.csv"
+    result, pids, segment = interrupt_cli(
+        ["bench", MODEL, "-c", "db-2", "--frames", "1000000", "--warmup", "1", "--size", "64x48",
+         "--json", str(out_json), "--csv", str(out_csv)], 2, cache_dir, signal.SIGTERM)  # fmt: skip
+    assert result.returncode == 143, result.stderr
+    assert "terminated" in result.stderr and "Traceback" not in result.stderr, result.stderr
+    doc = json.loads(out_json.read_text())
+    assert doc["complete"] is False and 1 <= doc["frames_measured"] < 1000000
+    assert len(out_csv.read_text().splitlines()) == doc["frames_measured"] + 1  # header + a row per frame
+    assert_nothing_left(pids, segment)
+
+
 def test_ctrl_c_during_compare_writes_an_incomplete_report(egl, cache_dir, tmp_path):
     out_dir = tmp_path / "report"
     result, pids, segment = interrupt_cli(
@@ -487,9 +502,11 @@ def test_ctrl_c_during_compare_writes_an_incomplete_report(egl, cache_dir, tmp_p
     assert_nothing_left(pids, segment)
 
 
-def test_ctrl_c_while_workers_start_is_quiet(egl, cache_dir):
-    # Ctrl-C the moment the workers exist, while their interpreters still import numpy and numba:
-    # they must leave SIGINT to the master (no KeyboardInterrupt traceback per worker)
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, word):
+    # Ctrl-C (or SIGTERM) the moment the workers exist, while their interpreters still import numpy
+    # and numba: they must leave the signal to the master (no traceback per worker, no worker
+    # reported dead)
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
     for _ in range(2):
@@ -508,12 +525,12 @@ def test_ctrl_c_while_workers_start_is_quiet(egl, cache_dir):
 
         try:
             assert wait_until(workers_started, 60.0, 0.002) is not None, "no worker started"
-            os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: to the whole process group
+            os.killpg(proc.pid, sig)  # to the whole process group
             _, err = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.communicate(timeout=10)
-        assert proc.returncode == 130, err
-        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-        assert err.strip().splitlines()[-1] == "parrender: interrupted", err
+        assert proc.returncode == code, err
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err and "error" not in err, err
+        assert err.strip().splitlines()[-1] == f"parrender: {word}", err

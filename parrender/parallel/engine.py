@@ -359,7 +359,7 @@ class Engine:
             target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}", daemon=True
         )
         try:
-            with _sigint_blocked_in_children():
+            with _stop_signals_blocked_in_children():
                 process.start()
         except BaseException:
             parent_conn.close()
@@ -502,32 +502,38 @@ class Engine:
         return replies
 
 
-@contextlib.contextmanager
-def _sigint_blocked_in_children():
-    """Create processes with SIGINT blocked from their first instruction on; defer the master's.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""What a terminal (Ctrl-C) or a job scheduler sends a whole process group; the master alone acts on them."""
 
-    Ctrl-C goes to the whole foreground process group. A spawned worker sets SIGINT aside in
-    ``worker_main``, but only after its interpreter has started and unpickled its spec, which
-    imports numpy and numba: a Ctrl-C in that second printed a ``KeyboardInterrupt`` traceback per
-    worker. The signal mask of the forking thread survives ``fork`` and ``exec``, so blocking
-    SIGINT here while a child is created makes the child hold any Ctrl-C pending until
-    ``worker_main`` ignores it (which discards it) and unblocks. The master must not be interrupted
-    in those moments either: ``Process.start`` writes the child's pickled spec, and a write cut
-    short makes the child die on a truncated pickle. Another thread of the master can still take
-    the signal, so in the main thread a Ctrl-C is recorded and raised once the child has its spec.
+
+@contextlib.contextmanager
+def _stop_signals_blocked_in_children():
+    """Create processes with SIGINT and SIGTERM blocked from their first instruction on; defer the master's.
+
+    Ctrl-C (and a scheduler's SIGTERM) goes to the whole process group. A spawned worker sets these
+    signals aside in ``worker_main``, but only after its interpreter has started and unpickled its
+    spec, which imports numpy and numba: a Ctrl-C in that second printed a ``KeyboardInterrupt``
+    traceback per worker (and a SIGTERM killed the worker, which the master then reported as a
+    failure). The signal mask of the forking thread survives ``fork`` and ``exec``, so blocking
+    them here while a child is created makes the child hold them pending until ``worker_main``
+    ignores them (which discards them) and unblocks. The master must not be interrupted in those
+    moments either: ``Process.start`` writes the child's pickled spec, and a write cut short makes
+    the child die on a truncated pickle. Another thread of the master can still take a signal, so
+    in the main thread one is recorded and raised again once the child has its spec.
     """
     main = threading.current_thread() is threading.main_thread()
-    deferred = []
-    previous_handler = signal.signal(signal.SIGINT, lambda signum, frame: deferred.append(signum)) if main else None
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    deferred: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: deferred.append(signum)) for sig in STOP_SIGNALS} \
+        if main else {}
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
     try:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
-        if main:
-            signal.signal(signal.SIGINT, previous_handler)
-            if deferred:
-                signal.raise_signal(signal.SIGINT)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(deferred):
+            signal.raise_signal(sig)
 
 
 def _frame_knobs(config: Config) -> str:

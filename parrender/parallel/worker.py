@@ -20,8 +20,9 @@ gone, even while the main thread is busy or hung in Python code; and where the m
 worker from its main thread, Linux's ``PR_SET_PDEATHSIG`` kills the worker even when it is stuck in
 the GL driver holding the GIL. (Only then: the kernel sends that signal when the *thread* that
 spawned the worker ends, not the process.) Once every worker is gone, multiprocessing's resource
-tracker unlinks the shared-memory segment of a killed master. SIGINT is ignored so that Ctrl-C
-reaches only the master, which then stops the workers in order. A worker that reports an error
+tracker unlinks the shared-memory segment of a killed master. SIGINT and SIGTERM are ignored so
+that a Ctrl-C or a scheduler's SIGTERM to the process group reaches only the master, which then
+stops the workers in order. A worker that reports an error
 exits with ``ERROR_EXIT_CODE``.
 
 Fault injection (tests only): ``PARRENDER_FAULT`` holds ``;``-separated entries of ``key=value``
@@ -214,10 +215,13 @@ def worker_main(spec: WorkerSpec, conn) -> None:
     """Entry point of a worker process."""
     # Before the GL driver loads: llvmpipe reads its thread count once, at context creation.
     os.environ["LP_NUM_THREADS"] = str(spec.lp_num_threads)
-    # Ctrl-C is the master's to handle: ignore it (discarding one that arrived while this process
-    # started with SIGINT blocked, see engine._sigint_blocked_in_children), then unblock it
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    # Ctrl-C and a group's SIGTERM are the master's to handle (it stops the workers in order): ignore
+    # them, discarding any that arrived while this process started with them blocked (see
+    # engine._stop_signals_blocked_in_children), then unblock them. The engine's clean-up still
+    # ends a stuck worker with SIGKILL.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
     _watch_master(spec)
     try:
         faults = parse_faults(os.environ.get(FAULT_ENV, ""))
