@@ -290,3 +290,12 @@ def test_fit_distance_puts_the_bounding_sphere_on_the_narrower_side(aspect):
     assert math.asin(radius / d) == pytest.approx(min(half_x, half_y), rel=1e-12)
     # an off-centre sphere is pushed back by its offset, never cut
     assert fit_distance(((0.0, 0.0, 0.01), radius), aspect) == pytest.approx(d + 0.01)
+
+
+def test_binary_camera_path_is_an_error_naming_the_file(tmp_path):
+    from parrender.render.camera import CameraPathError
+
+    path = tmp_path / "path.bin"
+    path.write_bytes(b"0 0 0\n\xff\xfe\x00binary")
+    with pytest.raises(CameraPathError, match=r"path\.bin: not a text camera path \(byte 6 is not UTF-8\)"):
+        load_camera_path(path)

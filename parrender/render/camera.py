@@ -507,9 +507,11 @@ def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise CameraPathError(f"{path}: cannot read camera path ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise CameraPathError(f"{path}: not a text camera path (byte {exc.start} is not UTF-8)") from None
     numbers: list[tuple[float, int]] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         for token in line.split("#", 1)[0].split():
