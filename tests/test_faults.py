@@ -326,7 +326,7 @@ def mapped_segment(pid: int) -> str | None:
         return None
     for line in maps.splitlines():
         path = line.split()[-1] if len(line.split()) >= 6 else ""
-        if path.startswith("/dev/shm/psm_"):
+        if path.startswith("/dev/shm/parrender-"):
             return path[len("/dev/shm/"):]
     return None
 
@@ -534,3 +534,39 @@ def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, wor
         assert proc.returncode == code, err
         assert "Traceback" not in err and "KeyboardInterrupt" not in err and "error" not in err, err
         assert err.strip().splitlines()[-1] == f"parrender: {word}", err
+
+
+def test_segments_left_by_a_group_kill_are_reclaimed_by_the_next_start(egl, cache_dir, model):
+    # SIGKILL to the whole group (OOM killer, timeout -s KILL, a scheduler) takes the resource tracker
+    # too: the segment stays in /dev/shm until the next engine of this user starts
+    from parrender.parallel.shm import SHM_DIR, process_start_time, reclaim_orphans
+
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
+    env.pop(FAULT_ENV, None)
+    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
+                             "1000000", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        pids, segment = engine_workers(proc.pid, 2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    assert wait_until(lambda: not any(process_alive(p) for p in pids), 10.0) is not None
+    assert segment_exists(segment), "the group kill left the segment behind"
+    # a live owner's segment and someone else's file are never touched
+    live = SHM_DIR / f"parrender-{os.getuid()}-{os.getpid()}-{process_start_time(os.getpid())}-00aa"
+    foreign = SHM_DIR / "parrender-not-ours"
+    reused_pid = SHM_DIR / f"parrender-{os.getuid()}-{os.getpid()}-1-00bb"  # this pid, another start time
+    for path in (live, foreign, reused_pid):
+        path.write_bytes(b"x")
+    try:
+        from parrender.config import resolve_config
+
+        with Engine(resolve_config("db-2"), model, size=SIZE) as engine:
+            engine.render(cameras()[0])
+        assert not segment_exists(segment), "the next start reclaimed the orphan"
+        assert live.exists() and foreign.exists() and not reused_pid.exists()
+        assert reclaim_orphans() == []
+    finally:
+        for path in (live, foreign, reused_pid):
+            path.unlink(missing_ok=True)

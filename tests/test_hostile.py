@@ -617,9 +617,12 @@ def test_shared_memory_segments_are_private_and_unpredictable():
             st_ = os.stat(f"/dev/shm/{name}")
             assert stat.S_IMODE(st_.st_mode) == 0o600, oct(st_.st_mode)
             assert st_.st_uid == os.getuid()
-            # 32 random bits from the secrets module (multiprocessing's naming): no pid, no counter
-            assert re.fullmatch(r"psm_[0-9a-f]{8}", name), name
-            assert str(os.getpid()) not in name
+            # the owner (uid, pid, start time: orphans can be told from live segments) and 64 random
+            # bits from the secrets module, so a name cannot be guessed ahead and squatted
+            from parrender.parallel.shm import process_start_time
+
+            owner = f"parrender-{os.getuid()}-{os.getpid()}-{process_start_time(os.getpid())}-"
+            assert name.startswith(owner) and re.fullmatch(r"[0-9a-f]{16}", name[len(owner):]), name
     finally:
         for m in segments:
             m.close()

@@ -9,15 +9,29 @@ uint16 values (half the bytes). The output is the composited plan-size image; wi
 ``resolution_scale`` < 1 the master upscales it into a private array of its own.
 
 Cleanup: the master unlinks the segment in ``close()``; if the master is killed, multiprocessing's
-resource tracker (shared by the spawned workers) unlinks it once every process has exited.
+resource tracker (shared by the spawned workers) unlinks it once every process has exited. When
+the whole process group is killed (an OOM killer, ``timeout -s KILL``, a batch scheduler), the
+tracker dies too and nothing unlinks the segment. Segments are therefore named
+``parrender-<uid>-<pid>-<start time>-<random>`` after the master that owns them (its pid and its
+kernel start time, so a reused pid does not pass for the owner), and every new engine first
+unlinks the segments of this user whose owner no longer runs (``reclaim_orphans``): never another
+user's, never a live process's.
 """
 
 from __future__ import annotations
 
+import os
+import re
+import secrets
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
+
+SHM_DIR = Path("/dev/shm")
+SEGMENT_PREFIX = "parrender"
+_SEGMENT_NAME = re.compile(rf"^{SEGMENT_PREFIX}-(\d+)-(\d+)-(\d+)-[0-9a-f]+$")
 
 ALIGN = 64
 DEPTH_DTYPES = ("float32", "uint16")
@@ -65,6 +79,54 @@ def _align(offset: int) -> int:
     return (offset + ALIGN - 1) // ALIGN * ALIGN
 
 
+def process_start_time(pid: int) -> int | None:
+    """The kernel start time of process ``pid`` (clock ticks since boot), or None if it does not run."""
+    try:
+        stat = (Path("/proc") / str(pid) / "stat").read_text()
+    except OSError:
+        return None
+    # the command name (field 2) may hold spaces and parentheses: count from the last ')'
+    fields = stat.rsplit(")", 1)[1].split()
+    return int(fields[19]) if len(fields) > 19 else None
+
+
+def segment_name() -> str:
+    """A fresh segment name that says whose it is (see the module docstring)."""
+    pid = os.getpid()
+    return f"{SEGMENT_PREFIX}-{os.getuid()}-{pid}-{process_start_time(pid) or 0}-{secrets.token_hex(8)}"
+
+
+def reclaim_orphans() -> list[str]:
+    """Unlink this user's parrender segments whose owning master no longer runs; returns their names.
+
+    A segment counts as orphaned only when its name parses, the file belongs to this user, and no
+    process with the recorded pid *and* start time exists. Linux only (``/dev/shm``); elsewhere a
+    no-op.
+    """
+    if not SHM_DIR.is_dir() or not hasattr(os, "getuid"):
+        return []
+    uid = os.getuid()
+    reclaimed = []
+    for entry in SHM_DIR.iterdir():
+        match = _SEGMENT_NAME.match(entry.name)
+        if match is None or int(match.group(1)) != uid:
+            continue
+        try:
+            if entry.lstat().st_uid != uid:
+                continue
+        except OSError:
+            continue
+        pid, started = int(match.group(2)), int(match.group(3))
+        if process_start_time(pid) == started:
+            continue  # its master runs
+        try:
+            entry.unlink()
+            reclaimed.append(entry.name)
+        except OSError:
+            pass
+    return reclaimed
+
+
 class FrameMemory:
     """Numpy views over the engine's shared segment."""
 
@@ -83,8 +145,9 @@ class FrameMemory:
 
     @classmethod
     def create(cls, layout: BufferLayout) -> FrameMemory:
-        """Create a new segment (master side)."""
-        segment = shared_memory.SharedMemory(create=True, size=max(layout.nbytes, 1))
+        """Create a new segment (master side), after reclaiming those of dead masters."""
+        reclaim_orphans()
+        segment = shared_memory.SharedMemory(name=segment_name(), create=True, size=max(layout.nbytes, 1))
         return cls(segment, layout, owner=True)
 
     @classmethod
