@@ -180,13 +180,25 @@ def _count_tasks(node: CompoundSpec | TaskSpec) -> int:
     return sum(_count_tasks(child) for child in node.children)
 
 
+def available_memory_bytes() -> int:
+    """Memory a new allocation can get without swapping: Linux's MemAvailable (free memory plus
+    reclaimable caches), else the free physical pages, else 8 GiB when the system does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return 8 * 2**30
+
+
 def max_workers() -> int:
     """How many workers this machine can start: bounded by available memory and a hard cap."""
-    try:
-        pages = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError):
-        pages = 8 * 2**30
-    return max(1, min(HARD_MAX_WORKERS, int(pages // MEMORY_PER_WORKER_BYTES)))
+    return max(1, min(HARD_MAX_WORKERS, int(available_memory_bytes() // MEMORY_PER_WORKER_BYTES)))
 
 
 class _Reader:

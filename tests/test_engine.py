@@ -188,3 +188,14 @@ def test_llvmpipe_threads_per_worker_never_zero():
     assert lp_threads_per_worker(2, cores=2) == 1
     assert lp_threads_per_worker(8, cores=2) == 1  # 0 would drop llvmpipe's threaded path
     assert lp_threads_per_worker(2, cores=16) == 8
+
+
+def test_a_plan_that_does_not_fit_in_memory_is_refused_before_starting(model, monkeypatch):
+    import parrender.config as config_module
+    from parrender.config import resolve_config
+    from parrender.parallel.engine import Engine, EngineError
+
+    monkeypatch.setattr(config_module, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
+    with pytest.raises(EngineError, match=r"^2 workers at 8192x8192 need about .* GiB .* 1\.0 GiB available$"):
+        Engine(resolve_config("db-2"), model, size=(8192, 8192))
+    Engine(resolve_config("db-2"), model, size=(64, 48)).close()  # a small frame still fits

@@ -273,3 +273,12 @@ def test_is_synth_spec():
     assert not synth.is_synth_spec("../shared/models/bunny.ply")
     assert synth.is_synth_spec("blob") and synth.is_synth_spec("synth:anything")
     assert synth.is_synth_spec("asteroid:100k")
+
+
+def test_a_count_the_machine_cannot_hold_is_refused_before_allocating(monkeypatch):
+    import parrender.config as config
+
+    monkeypatch.setattr(config, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
+    with pytest.raises(ValueError, match=r"synth:sphere:10000000: 10,000,000 triangles need about 4\.7 GiB .* 1\.0 GiB available"):
+        synth.parse_synth_spec("synth:sphere:10000000")
+    assert synth.parse_synth_spec("synth:sphere:1000").triangle_count > 0  # small ones still build

@@ -34,12 +34,24 @@ DEFAULT_TRIANGLES = 500_000
 # --------------------------------------------------------------------------- helpers
 
 
+BUILD_BYTES_PER_TRIANGLE = 500
+"""Peak memory per triangle of generating a model and building its kd-tree (measured about 440 B:
+1.02 GB for 2M triangles against 0.24 GB for 200k), so a count the machine cannot hold is refused
+before anything is allocated."""
+
+
 def _check_count(triangles: int, minimum: int) -> int:
     if isinstance(triangles, bool) or not isinstance(triangles, (int, np.integer)):
         raise ValueError(f"triangle count must be an integer, got {triangles!r}")
     triangles = int(triangles)
     if triangles < 1:
         raise ValueError(f"triangle count must be positive, got {triangles}")
+    from parrender.config import available_memory_bytes
+
+    need, available = max(triangles, minimum) * BUILD_BYTES_PER_TRIANGLE, available_memory_bytes()
+    if need > available:
+        raise ValueError(f"{triangles:,} triangles need about {need / 2**30:,.1f} GiB to generate and build; "
+                         f"this machine has {available / 2**30:,.1f} GiB available")
     return max(triangles, minimum)
 
 
@@ -651,4 +663,8 @@ def parse_synth_spec(spec: str) -> Mesh:
             raise ValueError(f"unexpected {part!r} in {spec!r}: options must be key=value")
     if count < 1:
         raise ValueError(f"triangle count must be positive in {spec!r}")
+    try:
+        _check_count(count, 1)  # the memory bound, before the generator allocates anything
+    except ValueError as exc:
+        raise ValueError(f"{spec}: {exc}") from None
     return fn(count, **kwargs)

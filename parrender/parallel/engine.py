@@ -140,6 +140,7 @@ class Engine:
         if model.cache_path is None:
             raise EngineError("the engine needs a model with a cache file (workers map it); load it with cache=True")
         self.layout = BufferLayout.for_plan(self.plan, self.depth_dtype)
+        _check_footprint(self.plan, self.layout)
         self.background = pack_rgba(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
         self.lp_num_threads = (
             config.engine.lp_num_threads
@@ -534,6 +535,26 @@ def _stop_signals_blocked_in_children():
             signal.signal(sig, handler)
         for sig in dict.fromkeys(deferred):
             signal.raise_signal(sig)
+
+
+FRAMEBUFFER_BYTES_PER_PIXEL = 8
+"""A worker's RGBA8 colour plus 32-bit depth renderbuffer, per pixel of the full frame (tiles draw into
+a full-frame framebuffer: see ``Renderer._draw_setup``)."""
+
+
+def _check_footprint(plan: Plan, layout: BufferLayout) -> None:
+    """Refuse, in one line, a plan whose shared memory and workers would not fit in the memory available."""
+    from parrender.config import MEMORY_PER_WORKER_BYTES, available_memory_bytes
+
+    framebuffer = max(eye.size[0] * eye.size[1] for eye in plan.eyes) * FRAMEBUFFER_BYTES_PER_PIXEL
+    need = layout.nbytes + plan.worker_count * (MEMORY_PER_WORKER_BYTES + framebuffer)
+    available = available_memory_bytes()
+    if need > available:
+        width, height = plan.output_size
+        raise EngineError(f"{plan.worker_count} workers at {width}x{height} need about {need / 2**30:,.1f} GiB "
+                          f"(shared memory {layout.nbytes / 2**30:,.1f} GiB, {framebuffer / 2**30:,.2f} GiB of "
+                          f"framebuffer and {MEMORY_PER_WORKER_BYTES / 2**20:.0f} MiB of process per worker); "
+                          f"this machine has {available / 2**30:,.1f} GiB available")
 
 
 def _frame_knobs(config: Config) -> str:
