@@ -46,6 +46,7 @@ from parrender.cli import (
     parse_size,
     render_settings_from_args,
 )
+from parrender.parallel.engine import WorkerError
 
 SCHEMA = "parrender-bench"
 SCHEMA_VERSION = 1
@@ -270,6 +271,7 @@ class BenchResult:
     ping_s: list[float] = field(default_factory=list)
     complete: bool = False
     interrupted: bool = False
+    failure: str | None = None  # the worker failure that ended the run early, if one did
     started: str = ""
     restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
     restart_events: list[dict] = field(default_factory=list)
@@ -286,6 +288,7 @@ class BenchResult:
             "schema": SCHEMA,
             "schema_version": SCHEMA_VERSION,
             "complete": self.complete,
+            "failure": self.failure,
             "started": self.started,
             "command_line": list(command_line if command_line is not None else sys.argv),
             "units": "seconds (keys ending in _ms: milliseconds)",
@@ -496,6 +499,12 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     except KeyboardInterrupt:
         result.complete = False
         result.interrupted = True
+    except WorkerError as exc:
+        # the frames measured so far are kept: the caller may write them before it reports the failure
+        result.complete = False
+        result.failure = str(exc)
+        exc.partial_result = result
+        raise
     finally:
         progress.clear()
         result.restarts = int(getattr(target, "restarts", 0))
@@ -678,21 +687,31 @@ def cmd_bench(args) -> int:
     finally:
         progress.clear()
     camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
-    result = run_benchmark(
-        model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, engine=not args.no_engine,
-        demo_colors=args.demo_colors, progress=progress, load_s=load_s,
-    )  # fmt: skip
+    try:
+        result = run_benchmark(
+            model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
+            engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
+        )  # fmt: skip
+    except WorkerError as exc:
+        # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message
+        _write_outputs(args, exc.partial_result)
+        raise
     print(format_report(result))
+    _write_outputs(args, result)
+    if result.interrupted:
+        print("parrender: interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT
+    return 0
+
+
+def _write_outputs(args, result: BenchResult) -> None:
+    """The ``--json`` and ``--csv`` files of a run (complete or not)."""
     if args.json is not None:
         write_json(args.json, result, [Path(sys.argv[0]).name] + sys.argv[1:])
         print(f"\nwrote {args.json}")
     if args.csv is not None:
         write_csv(args.csv, result)
         print(f"wrote {args.csv}")
-    if result.interrupted:
-        print("parrender: interrupted", file=sys.stderr)
-        return INTERRUPTED_EXIT
-    return 0
 
 
 def add_bench_arguments(parser: argparse.ArgumentParser) -> None:

@@ -302,6 +302,24 @@ def test_bench_reports_restarts(egl, model, cache_dir, tmp_path, monkeypatch, ca
     assert not mp.active_children()
 
 
+def test_bench_keeps_the_frames_measured_before_a_worker_died(egl, model, cache_dir, tmp_path, monkeypatch, capsys):
+    from parrender.cli import main
+
+    monkeypatch.setenv("PARRENDER_CACHE_DIR", str(cache_dir))
+    monkeypatch.setenv(FAULT_ENV, "worker=1,frame=5,kind=segv")  # engine frame 5: measured frame 3
+    out_json, out_csv = tmp_path / "run.json", tmp_path / "run.csv"
+    rc = main(["bench", MODEL, "-c", "db-2", "--frames", "10", "--warmup", "1", "--size", "64x48",
+               "--json", str(out_json), "--csv", str(out_csv)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("parrender: error: worker 1 ") and "SIGSEGV" in lines[0], err
+    doc = json.loads(out_json.read_text())
+    assert doc["complete"] is False and doc["frames_measured"] == 3 and "worker 1" in doc["failure"]
+    assert len(out_csv.read_text().splitlines()) == 1 + 3
+    assert not mp.active_children()
+
+
 # -- the master's side: SIGKILL and Ctrl-C ------------------------------------------------------------
 def children_of(pid: int) -> list[int]:
     """Live processes whose parent is ``pid`` (from /proc; no psutil)."""
