@@ -289,3 +289,20 @@ def test_bad_arguments(ply, tmp_path):
         load_model(ply, source_check="vibes")
     with pytest.raises(FileNotFoundError):
         load_model(tmp_path / "missing.ply")
+
+
+def test_files_without_triangles_are_refused_naming_what_they_hold(tmp_path):
+    from parrender.mesh.model import load_model
+
+    cloud = tmp_path / "cloud.ply"
+    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                     "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    with pytest.raises(ValueError, match=r"cloud\.ply: 3 vertices and no triangles to draw \(elements: vertex \(3\)\)"):
+        load_model(cloud, cache=False)
+    # a Stanford range scan: a range_grid element and no faces (the element is named, not dropped silently)
+    scan = tmp_path / "scan.ply"
+    scan.write_text("ply\nformat ascii 1.0\nobj_info num_cols 2\nobj_info num_rows 2\nelement vertex 3\n"
+                    "property float x\nproperty float y\nproperty float z\nelement range_grid 4\n"
+                    "property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n1 0\n1 1\n1 2\n0\n")
+    with pytest.raises(ValueError, match=r"scan\.ply: 3 vertices .* \(elements: vertex \(3\), range_grid \(4\)\)"):
+        load_model(scan, cache=False)

@@ -260,6 +260,15 @@ def _generate(spec: str):
     return synth.parse_synth_spec(spec)
 
 
+def _no_triangles(path: Path, mesh) -> str:
+    """What a PLY file without drawable triangles holds, in one line (it cannot be rendered)."""
+    from parrender.mesh.ply import read_ply_header
+
+    elements = ", ".join(f"{e.name} ({e.count:,})" for e in read_ply_header(path).elements)
+    return (f"{path}: {mesh.vertex_count:,} vertices and no triangles to draw (elements: {elements or 'none'}); "
+            "parrender renders triangle meshes (faces), not point clouds")
+
+
 def _build(mesh, params: BuildParams, timings: dict[str, float]) -> KdTree:
     from parrender.mesh.geometry import choose_normals, normalize
     from parrender.mesh.kdtree import build_kdtree
@@ -413,6 +422,8 @@ def load_model(
             t = time.perf_counter()
         mesh = read_ply(src.path)
         timings["read_s"] = time.perf_counter() - t
+        if mesh.triangle_count == 0:
+            raise ValueError(_no_triangles(src.path, mesh))
         name = getattr(mesh, "name", None) or src.path.stem
         after = src.path.stat()
         unchanged = (after.st_size, after.st_mtime_ns) == (st.st_size, st.st_mtime_ns)
