@@ -33,8 +33,9 @@ All GL state lives here. Decisions:
   pairs (see ``quantize``); ``min_leaf_pixels`` drops leaves whose bounding sphere projects
   smaller than that many pixels (``culling.SmallFeatureTest``, judged on the full frame so every
   DB part and tile agrees). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
-  (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn with). Flat shading
-  computes face normals from positions, so no normals are uploaded for it.
+  (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn
+  with). Flat shading takes face normals from the positions' screen derivatives, so no normals
+  are uploaded for it.
 """
 
 from __future__ import annotations
