@@ -49,7 +49,8 @@ from parrender.cli import (
 from parrender.parallel.engine import WorkerError
 
 SCHEMA = "parrender-bench"
-SCHEMA_VERSION = 1
+# 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
+SCHEMA_VERSION = 2
 DEFAULT_SIZE = (1280, 720)
 DEFAULT_FRAMES = 100
 DEFAULT_WARMUP = 3

@@ -50,7 +50,8 @@ from parrender.bench import (
 from parrender.cli import add_camera_arguments, add_model_arguments, load_model_from_args, render_settings_from_args
 
 SCHEMA = "parrender-compare"
-SCHEMA_VERSION = 1
+# 2: each model entry has its own "camera" (the default spin is fitted to each model)
+SCHEMA_VERSION = 2
 BASELINE = "single"
 DEFAULT_FRAMES = 30
 DEFAULT_PICTURE_FRAME = 30

@@ -45,7 +45,8 @@ from parrender.bench import (
 from parrender.cli import add_camera_arguments, add_model_arguments, load_model_from_args, render_settings_from_args
 
 SCHEMA = "parrender-trade"
-SCHEMA_VERSION = 1
+# 2: the reference draws both sides in tree order; rows for the defaults, draw order and closed models
+SCHEMA_VERSION = 2
 DEFAULT_FRAMES = 20
 OFF_THRESHOLD = 5
 """A pixel is 'off' when a channel differs by more than 4 (the issue's rule; IceT's threshold)."""
