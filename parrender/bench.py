@@ -695,7 +695,10 @@ def cmd_bench(args) -> int:
         )  # fmt: skip
     except WorkerError as exc:
         # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message
-        _write_outputs(args, exc.partial_result)
+        # (a run that never measured a frame, e.g. one whose workers failed to start, writes nothing)
+        partial = getattr(exc, "partial_result", None)
+        if partial is not None and partial.frames:
+            _write_outputs(args, partial)
         raise
     print(format_report(result))
     _write_outputs(args, result)
