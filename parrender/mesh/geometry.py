@@ -181,6 +181,76 @@ SURFACE_CLOSED_CW = -1
 """``closed_surface`` values: open, closed with counter-clockwise (outward) winding, closed with clockwise winding."""
 
 
+@nb.njit(cache=True, nogil=True)
+def _edges_pair_up(tris, n_vertices):
+    # Directed edges grouped by their start vertex (counting sort), each group sorted: then "every
+    # directed edge once" is "no equal neighbours in a group" and "its reverse exists" a binary
+    # search in the end vertex's group. O(E log degree), whatever the degrees (a hostile fan too).
+    m = tris.shape[0]
+    start = np.zeros(n_vertices + 1, dtype=np.int64)
+    for t in range(m):
+        for c in range(3):
+            start[tris[t, c] + 1] += 1
+    for v in range(n_vertices):
+        start[v + 1] += start[v]
+    fill = start[:-1].copy()
+    ends = np.empty(3 * m, dtype=np.int64)
+    for t in range(m):
+        for c in range(3):
+            a = tris[t, c]
+            b = tris[t, (c + 1) % 3]
+            if a == b:
+                return False  # a collapsed edge
+            ends[fill[a]] = b
+            fill[a] += 1
+    for v in range(n_vertices):
+        lo, hi = start[v], start[v + 1]
+        if hi - lo > 32:
+            ends[lo:hi].sort()
+            continue
+        for i in range(lo + 1, hi):  # a handful of edges a vertex: insertion sort beats a sort call
+            x = ends[i]
+            j = i - 1
+            while j >= lo and ends[j] > x:
+                ends[j + 1] = ends[j]
+                j -= 1
+            ends[j + 1] = x
+    for a in range(n_vertices):
+        for i in range(start[a], start[a + 1]):
+            b = ends[i]
+            if i > start[a] and ends[i - 1] == b:
+                return False  # an edge traversed twice the same way
+            lo, hi = start[b], start[b + 1]
+            while lo < hi:  # binary search for a among b's sorted ends
+                mid = (lo + hi) // 2
+                if ends[mid] < a:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            if lo >= start[b + 1] or ends[lo] != a:
+                return False  # a boundary edge (or a neighbour wound the other way)
+    return True
+
+
+@nb.njit(cache=True, nogil=True)
+def _signed_volume(positions, tris):
+    # six times the enclosed volume, about the vertices' mean: no cancellation far from the origin
+    centre = np.zeros(3)
+    for v in range(positions.shape[0]):
+        for d in range(3):
+            centre[d] += positions[v, d]
+    centre /= max(positions.shape[0], 1)
+    cx, cy, cz = centre[0], centre[1], centre[2]
+    total = 0.0
+    for t in range(tris.shape[0]):
+        i, j, k = tris[t, 0], tris[t, 1], tris[t, 2]
+        ax, ay, az = positions[i, 0] - cx, positions[i, 1] - cy, positions[i, 2] - cz
+        bx, by, bz = positions[j, 0] - cx, positions[j, 1] - cy, positions[j, 2] - cz
+        qx, qy, qz = positions[k, 0] - cx, positions[k, 1] - cy, positions[k, 2] - cz
+        total += ax * (by * qz - bz * qy) + ay * (bz * qx - bx * qz) + az * (bx * qy - by * qx)
+    return total
+
+
 def closed_surface(positions: np.ndarray, triangles: np.ndarray) -> int:
     """Whether the mesh bounds a volume with consistent winding, and which way it is wound.
 
@@ -190,25 +260,14 @@ def closed_surface(positions: np.ndarray, triangles: np.ndarray) -> int:
     of the enclosed volume (positive: counter-clockwise seen from outside). Seen from outside such
     a surface, the nearest hit of every view ray faces the viewer, so back faces never show: the
     renderer may skip them (``RenderSettings.cull_closed``). Returns one of ``SURFACE_OPEN``,
-    ``SURFACE_CLOSED_CCW``, ``SURFACE_CLOSED_CW``.
+    ``SURFACE_CLOSED_CCW``, ``SURFACE_CLOSED_CW``. Indices must lie in ``[0, len(positions))``.
     """
-    tris = np.asarray(triangles, dtype=np.int64)
+    tris = np.ascontiguousarray(triangles)
     if tris.ndim != 2 or tris.shape[0] < 4:
         return SURFACE_OPEN
-    n = np.int64(max(int(tris.max()) + 1, 1))
-    starts = tris.reshape(-1)
-    ends = tris[:, [1, 2, 0]].reshape(-1)
-    directed = np.sort(starts * n + ends)
-    if np.any(directed[1:] == directed[:-1]) or np.any(starts == ends):
-        return SURFACE_OPEN  # an edge traversed twice the same way, or a collapsed edge
-    reverse = ends * n + starts
-    at = np.searchsorted(directed, reverse)
-    if np.any(at >= directed.size) or np.any(directed[np.minimum(at, directed.size - 1)] != reverse):
-        return SURFACE_OPEN  # a boundary edge (or a neighbour wound the other way)
-    p = np.asarray(positions, dtype=np.float64)
-    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
-    centre = p.mean(axis=0)  # about the centre: no cancellation for a model far from the origin
-    volume = float(np.einsum("ij,ij->i", a - centre, np.cross(b - centre, c - centre)).sum())
+    if not _edges_pair_up(tris, int(tris.max()) + 1):
+        return SURFACE_OPEN
+    volume = _signed_volume(np.ascontiguousarray(positions, dtype=np.float64), tris)
     if not np.isfinite(volume) or volume == 0.0:
         return SURFACE_OPEN
     return SURFACE_CLOSED_CCW if volume > 0.0 else SURFACE_CLOSED_CW
