@@ -44,6 +44,7 @@ from parrender.cli import (
     add_render_arguments,
     load_model_from_args,
     parse_size,
+    read_camera_path,
     render_settings_from_args,
 )
 from parrender.parallel.engine import WorkerError
@@ -176,11 +177,14 @@ def camera_sequence(camera_path=None, view=None, start: int = 0, fit=None) -> tu
     distance where the model's bounding sphere fills the view (``camera.fit_distance``); ``view``
     and camera paths keep their own distances.
     """
-    from parrender.render.camera import DEFAULT_DISTANCE, Camera, fit_distance, load_camera_path, spin_camera
+    from parrender.render.camera import (DEFAULT_DISTANCE, Camera, CameraPath, fit_distance, load_camera_path,
+                                         spin_camera)
 
     first = f", first frame {start}" if start else ""
     if camera_path is not None:
-        path = load_camera_path(camera_path)
+        # a loaded path is used as it is: callers that check the file early do not read it twice
+        path = camera_path if isinstance(camera_path, CameraPath) else load_camera_path(camera_path)
+        camera_path = path.source
         return (lambda f: path.camera_at(start + f)), f"path {camera_path} ({path.loop_frames} frames a loop{first})"
     if view is not None:
         azimuth, elevation, distance = view
@@ -678,7 +682,7 @@ def cmd_bench(args) -> int:
                          f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
     size = args.size or config.size or DEFAULT_SIZE
     settings = render_settings_from_args(args)
-    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the model loads
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
 
     try:
         progress.status("loading model (building the kd-tree if it is not cached)...")
@@ -687,7 +691,7 @@ def cmd_bench(args) -> int:
         load_s = time.perf_counter() - t0
     finally:
         progress.clear()
-    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
+    camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
     try:
         result = run_benchmark(
             model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,

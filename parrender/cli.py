@@ -109,6 +109,8 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     """Shading and framebuffer options shared by render, bench and compare."""
+    from parrender.config import DRAW_ORDERS, READBACK_MODES
+
     parser.add_argument("--shading", choices=("flat", "gouraud", "phong"), default=None)
     parser.add_argument("--depth-format", choices=("depth24", "depth32f"), default=None)
     parser.add_argument("--backface-cull", action=argparse.BooleanOptionalAction, default=None,
@@ -116,9 +118,9 @@ def add_render_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--draw-mode", choices=("indirect", "base_vertex"), default=None)
     parser.add_argument("--cull-closed", action=argparse.BooleanOptionalAction, default=None,
                         help="skip the never-visible back faces of closed models seen from outside (default on)")
-    parser.add_argument("--draw-order", choices=("front-to-back", "tree"), default=None,
+    parser.add_argument("--draw-order", choices=DRAW_ORDERS, default=None,
                         help="visible leaves nearest first (default: early depth rejection) or in leaf order")
-    parser.add_argument("--readback", choices=("direct", "pbo"), default=None,
+    parser.add_argument("--readback", choices=READBACK_MODES, default=None,
                         help="pixels straight into shared memory (default) or through pixel-buffer objects")
     parser.add_argument("--position-format", choices=("float32", "unorm16"), default=None,
                         help="vertex positions: float32 (default) or 16 bits relative to each leaf's box")
@@ -247,13 +249,20 @@ def _fmt3(v) -> str:
 
 
 # -- render --------------------------------------------------------------------------------------
-def camera_from_args(args, tree=None):
-    """The camera of ``--view`` or ``--camera-path``/``--frame`` (default: the spin's frame, with the
-    bounding sphere of ``tree`` fitted to the ``--size`` view)."""
-    from parrender.render.camera import Camera, fit_distance, load_camera_path, spin_camera
+def read_camera_path(args):
+    """The ``--camera-path`` file, loaded (None without one); read once, before the model, so a bad file fails first."""
+    from parrender.render.camera import load_camera_path
 
-    if args.camera_path is not None:
-        return load_camera_path(args.camera_path).camera_at(args.frame)
+    return load_camera_path(args.camera_path) if args.camera_path is not None else None
+
+
+def camera_from_args(args, tree=None, camera_path=None):
+    """The camera of ``--view`` or the loaded ``camera_path`` at ``--frame`` (default: the spin's
+    frame, with the bounding sphere of ``tree`` fitted to the ``--size`` view)."""
+    from parrender.render.camera import Camera, fit_distance, spin_camera
+
+    if camera_path is not None:
+        return camera_path.camera_at(args.frame)
     if args.view is not None:
         azimuth, elevation, distance = args.view
         return Camera.orbit(azimuth, elevation, distance)
@@ -270,9 +279,9 @@ def cmd_render(args) -> int:
 
     check_writable(args.output, "-o")
     check_writable(args.depth, "--depth")
-    camera_from_args(args)  # a bad camera path fails before the model loads
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     model = load_model_from_args(args)
-    camera = camera_from_args(args, model.tree)
+    camera = camera_from_args(args, model.tree, camera_path)
     settings = render_settings_from_args(args)
     if args.config is None:
         if args.demo_colors:

@@ -47,7 +47,8 @@ from parrender.bench import (
     machine_info,
     run_benchmark,
 )
-from parrender.cli import add_camera_arguments, add_model_arguments, load_model_from_args, render_settings_from_args
+from parrender.cli import (add_camera_arguments, add_model_arguments, load_model_from_args, read_camera_path,
+                           render_settings_from_args)
 
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
@@ -614,7 +615,7 @@ def cmd_compare(args) -> int:
     progress = Progress()
     configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
     settings = render_settings_from_args(args)
-    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the models load
+    camera_path = read_camera_path(args)  # a bad camera path fails before the models load
     size = args.size or (1280, 720)
     out_dir = Path(args.output)
     models = []
@@ -632,7 +633,7 @@ def cmd_compare(args) -> int:
         return 130
     progress.clear()
     def cameras(model):
-        return camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
+        return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
 
     doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
                   out_dir, progress)

@@ -42,7 +42,8 @@ from parrender.bench import (
     model_info,
     plain,
 )
-from parrender.cli import add_camera_arguments, add_model_arguments, load_model_from_args, render_settings_from_args
+from parrender.cli import (add_camera_arguments, add_model_arguments, load_model_from_args, read_camera_path,
+                           render_settings_from_args)
 
 SCHEMA = "parrender-trade"
 # 2: the reference draws both sides in tree order; rows for the defaults, draw order and closed models
@@ -334,14 +335,14 @@ def cmd_trade(args) -> int:
         config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, upscale_filter=args.upscale_filter))
     size = args.size or config.size or (1280, 720)
     settings = render_settings_from_args(args)
-    camera_sequence(args.camera_path, args.view, args.frame)  # a bad camera path fails before the model loads
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     progress = Progress()
     try:
         progress.status("loading model (building the kd-tree if it is not cached)...")
         model = load_model_from_args(args)
     finally:
         progress.clear()
-    camera_at, camera_desc = camera_sequence(args.camera_path, args.view, args.frame, fit=(model.tree, size))
+    camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
     doc = run_trade(model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, chosen, progress)
     print(f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
           f"{doc['size'][0]}x{doc['size'][1]}, {args.frames} frames")

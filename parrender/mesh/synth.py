@@ -664,7 +664,6 @@ def parse_synth_spec(spec: str) -> Mesh:
     if count < 1:
         raise ValueError(f"triangle count must be positive in {spec!r}")
     try:
-        _check_count(count, 1)  # the memory bound, before the generator allocates anything
+        return fn(count, **kwargs)  # checks the count (and its memory bound) before allocating anything
     except ValueError as exc:
         raise ValueError(f"{spec}: {exc}") from None
-    return fn(count, **kwargs)

@@ -48,6 +48,8 @@ from importlib import resources
 
 import numpy as np
 
+from parrender.config import DRAW_ORDERS, READBACK_MODES
+
 from .camera import FrameMatrices
 from .context import make_current
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
@@ -63,8 +65,6 @@ SHADINGS = ("flat", "gouraud", "phong")
 DEPTH_FORMATS = ("depth24", "depth32f")
 DRAW_MODES = ("indirect", "base_vertex")
 COLOR_MODES = ("model", "white", "demo")
-READBACK_MODES = ("direct", "pbo")
-DRAW_ORDERS = ("front-to-back", "tree")
 
 
 def _color3(value, name: str) -> tuple[float, ...]:
