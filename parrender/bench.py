@@ -48,6 +48,7 @@ from parrender.cli import (
     render_settings_from_args,
 )
 from parrender.parallel.engine import WorkerError
+from parrender.measure.stats import TaskFrameStats
 
 SCHEMA = "parrender-bench"
 # 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
@@ -246,11 +247,10 @@ class InProcessTarget:
         t = result.timings
         cull, clear, draw = (float(t.get(k, 0.0)) for k in ("cull", "clear", "draw"))
         _, _, w, h = result.roi
-        worker = {
-            "cull": cull, "clear": clear, "draw": draw, "readback": max(0.0, total - cull - clear - draw),
-            "busy": total, "leaves": int(result.leaf_count), "triangles": int(result.triangle_count),
-            "roi_pixels": int(w * h),
-        }  # fmt: skip
+        worker = TaskFrameStats(
+            cull=cull, clear=clear, draw=draw, readback=max(0.0, total - cull - clear - draw), busy=total,
+            leaves=int(result.leaf_count), triangles=int(result.triangle_count), roi_pixels=int(w * h),
+        )
         self.last_timings = FrameTimings(self._frame_id, total=total, render_wait=total, workers=[worker])
         return self._color.copy() if copy else self._color
 
@@ -452,8 +452,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
 
     progress = progress or Progress(enabled=False)
     prefix = f"{label} " if label else ""
-    if demo_colors:
-        # the engine's demo_colors flag tints only under color_mode 'demo'
+    if demo_colors:  # each engine task then shows its own colour
         settings = dataclasses.replace(settings, color_mode="demo")
     if engine:
         plan = compile_plan(config, size)
@@ -473,7 +472,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     try:
         progress.status(f"{prefix}starting {'engine' if engine else 'context'}...")
         if engine:
-            target = Engine(config, model, size=size, settings=settings, demo_colors=demo_colors)
+            target = Engine(config, model, size=size, settings=settings)
         else:
             target = InProcessTarget(model.tree, out_size, run_settings)
         with target:

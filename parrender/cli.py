@@ -13,6 +13,8 @@ import os
 import sys
 from pathlib import Path
 
+from parrender.text import printable
+
 MODEL_HELP = (
     "PLY file, or 'synth:NAME[:TRIANGLES][:key=value...]' (asteroid, sphere, torus_knot, blob, terrain); "
     "default: the built-in ~500k-triangle model"
@@ -45,13 +47,6 @@ def parse_view(text: str) -> tuple[float, float, float]:
     if d <= 0:
         raise argparse.ArgumentTypeError(f"distance must be positive, got {d:g}")
     return a, e, d
-
-
-def printable(text: str, limit: int = 300) -> str:
-    """``text`` safe to echo to a terminal: control characters (escape codes, newlines) shown as
-    ``\\xNN`` escapes, and cut to ``limit`` characters."""
-    out = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
-    return out if len(out) <= limit else out[: limit - 3] + "..."
 
 
 def check_writable(path, flag: str, directory: bool = False) -> None:
@@ -172,10 +167,16 @@ def render_settings_from_args(args, **extra):
 
 # -- info ----------------------------------------------------------------------------------------
 def cmd_info(args) -> int:
-    """Print counts, bounds, normalization, tree shape and timings of a model."""
+    """Print counts, bounds, normalization, tree shape and timings of a model, and what of a PLY file
+    the reader skipped; for a PLY with nothing to draw (a point cloud), what the file holds."""
     import numpy as np
 
-    model = load_model_from_args(args)
+    from parrender.mesh.model import NoTrianglesError
+
+    try:
+        model = load_model_from_args(args)
+    except NoTrianglesError as e:
+        return _info_without_triangles(args, e)
     tree = model.tree
     tris = tree.leaf_index_count // 3
     verts = tree.leaf_vertex_count
@@ -186,6 +187,7 @@ def cmd_info(args) -> int:
         "source": model.source,
         "source_vertices": model.source_vertices,
         "source_triangles": model.source_triangles,
+        "drawable": True,
         "tree_vertices": tree.vertex_count,
         "tree_triangles": tree.triangle_count,
         "has_colors": tree.has_colors,
@@ -207,12 +209,13 @@ def cmd_info(args) -> int:
                   "verified": model.verified},
         "content_hash": model.content_hash,
         "comments": model.comments,
+        "skipped": _skipped_json(_ply_header(model.source)),
     }
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
     t = info["tree"]
-    print(f"model        {info['model']}  ({info['source']})")
+    print(f"model        {info['model']}  ({printable(info['source'])})")
     print(f"source       {model.source_vertices:,} vertices, {model.source_triangles:,} triangles"
           f"{', colors' if tree.has_colors else ''}, {info['surface']} surface"
           f"{' (back faces skipped when seen from outside)' if tree.closed_surface else ''}")
@@ -229,8 +232,87 @@ def cmd_info(args) -> int:
     print(f"timings      {times}")
     hit = "hit" if model.cache_hit else "built"
     print(f"cache        {model.cache_path or 'disabled'} ({hit}{', verified ' + model.verified if model.verified else ''})")
+    _print_skipped(info["skipped"])
     for comment in model.comments[:5]:
-        print(f"comment      {comment}")
+        print(f"comment      {printable(comment)}")
+    return 0
+
+
+def _ply_header(source: str):
+    """The header of the PLY file a loaded model came from (None for a synthetic model).
+
+    Read again rather than kept from loading: on a cache hit the PLY body is never read, and the
+    header (a few KiB) is all that what-was-skipped needs.
+    """
+    from parrender.mesh.ply import read_ply_header
+
+    if source == "default" or source.startswith("synth:"):
+        return None
+    return read_ply_header(source)
+
+
+def _skipped_json(header) -> dict:
+    """``{"elements": [{name, count}], "properties": [{element, name, type}]}``: what the PLY reader
+    does not use (both lists empty for a synthetic model or a file it uses whole)."""
+    from parrender.mesh.ply import unused_parts
+
+    if header is None:
+        return {"elements": [], "properties": []}
+    unused = unused_parts(header)
+    return {
+        "elements": [{"name": e.name, "count": e.count} for e in unused.elements],
+        "properties": [{"element": el, "name": p.name, "type": ("list " if p.is_list else "") + p.type}
+                       for el, p in unused.properties],
+    }
+
+
+def _print_skipped(skipped: dict) -> None:
+    """The ``skipped`` line of ``info``'s text (none when nothing is skipped)."""
+    parts = []
+    if skipped["elements"]:
+        parts.append("elements " + ", ".join(f"{e['name']} ({e['count']:,})" for e in skipped["elements"]))
+    by_element: dict[str, list[str]] = {}
+    for p in skipped["properties"]:
+        by_element.setdefault(p["element"], []).append(p["name"])
+    parts += [f"{el} properties {', '.join(names)}" for el, names in by_element.items()]
+    if parts:
+        print(f"skipped      {printable('; '.join(parts), 2000)}")
+
+
+def _info_without_triangles(args, error) -> int:
+    """``info`` for a PLY that holds no triangles: what is in it (exit 0, where render and bench refuse)."""
+    import numpy as np
+
+    mesh, header = error.mesh, error.header
+    lo = hi = None
+    if mesh.vertex_count:
+        lo, hi = np.min(mesh.positions, axis=0), np.max(mesh.positions, axis=0)
+    skipped = _skipped_json(header)
+    skipped_names = {e["name"] for e in skipped["elements"]}
+    info = {
+        "model": mesh.name,
+        "source": str(error.path),
+        "source_vertices": mesh.vertex_count,
+        "source_triangles": 0,
+        "drawable": False,
+        "elements": [{"name": e.name, "count": e.count} for e in header.elements],
+        "world_bounds": None if lo is None else [lo.tolist(), hi.tolist()],
+        "comments": mesh.comments,
+        "skipped": skipped,
+    }
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    used = ", ".join(f"{e.name} ({e.count:,})" for e in header.elements if e.name not in skipped_names)
+    print(f"model        {info['model']}  ({printable(info['source'])})")
+    print(f"source       {mesh.vertex_count:,} vertices, no triangles: nothing to draw "
+          "(render and bench need triangles: faces or tristrips)")
+    print(f"used         {printable(used, 2000)}")
+    if lo is not None:
+        print(f"bounds       min {_fmt3(lo)}  max {_fmt3(hi)}")
+    _print_skipped(skipped)
+    for comment in mesh.comments[:5]:
+        print(f"comment      {printable(comment)}")
     return 0
 
 
@@ -282,10 +364,8 @@ def cmd_render(args) -> int:
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree, camera_path)
-    settings = render_settings_from_args(args)
+    settings = render_settings_from_args(args, **({"color_mode": "demo"} if args.demo_colors else {}))
     if args.config is None:
-        if args.demo_colors:
-            settings = render_settings_from_args(args, color_mode="demo")
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
         if args.depth is not None:
@@ -298,7 +378,7 @@ def cmd_render(args) -> int:
     if args.depth is not None:
         raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
     config = resolve_config(args.config)
-    with Engine(config, model, size=args.size, settings=settings, demo_colors=args.demo_colors) as engine:
+    with Engine(config, model, size=args.size, settings=settings) as engine:
         image = engine.render(camera)
         timings = engine.last_timings
     write_png(args.output, image)

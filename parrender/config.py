@@ -50,6 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from parrender.text import printable
+
 MODES = ("2d", "db", "eye")
 COMPOSITING = ("serial", "direct-send")
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
@@ -401,6 +403,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     name = top.get("name", Path(source).stem if source != "<memory>" else "config")
     if not isinstance(name, str) or not name:
         raise reader.fail("name", "must be a non-empty string")
+    name = printable(name, 200)  # echoed in tables, reports and file names: no escape codes or newlines
     if "description" in top and not isinstance(top["description"], str):
         raise reader.fail("description", "must be a string")
 

@@ -180,10 +180,9 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
     entry["images"] = {"frame": f"images/{stem}-frame.png", "diff": f"images/{stem}-diff.png"}
     try:
         progress.status(f"{label} demo-colour picture...")
-        # demo colours are fixed when the workers start, hence a second, short-lived engine
-        # Engine(demo_colors=True) tints only under color_mode 'demo', so ask for both
+        # the colour mode is fixed when the workers start, hence a second, short-lived engine
         demo_settings = dataclasses.replace(settings, color_mode="demo")
-        with Engine(config, model, size=size, settings=demo_settings, demo_colors=True) as demo_engine:
+        with Engine(config, model, size=size, settings=demo_settings) as demo_engine:
             demo = demo_engine.render(camera, copy=True)
         write_image(image_dir / f"{stem}-demo.png", demo)
         entry["images"]["demo"] = f"images/{stem}-demo.png"

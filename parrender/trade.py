@@ -147,11 +147,11 @@ def frame_error(image: np.ndarray, reference: np.ndarray) -> dict:
     }
 
 
-def transfer_bytes(plan, worker_stats: list[dict], depth_bytes: int) -> int:
+def transfer_bytes(plan, worker_stats: list, depth_bytes: int) -> int:
     """Bytes workers wrote to shared memory in one frame: RGBA8 of each ROI, plus depth where composited."""
     total = 0
     for task, stats in zip(plan.tasks, worker_stats):
-        pixels = int(stats.get("roi_pixels", 0)) if stats else 0
+        pixels = stats.roi_pixels if stats is not None else 0
         total += pixels * (4 + (depth_bytes if task.needs_depth else 0))
     return total
 

@@ -27,7 +27,9 @@ IndexError instead of silently reading neighbouring memory. Each read is measure
 
 An input fails when reading it
   * raises anything but ``PlyError`` (or kills the child, or takes longer than ``--timeout``);
-  * issues a warning (numpy's overflow warnings, say: a reader returns or raises, nothing else);
+  * issues a warning other than the reader's own ``PlyWarning`` (numpy's overflow warnings, say:
+    a reader returns, warns about what it ignored, or raises, nothing else), or a ``PlyWarning``
+    whose message does not start with the file's path;
   * returns a mesh that breaks the documented contract (float64 finite positions, int32
     triangles in range, float32 normals / uint8 RGBA colors of the right shape);
   * allocates more than ``MEMORY_FACTOR * file size + MEMORY_SLACK`` bytes at its peak.
@@ -180,21 +182,24 @@ def _split(name: str, data: bytes) -> Seed:
 
 def _hand_polygons(fmt: str) -> bytes:
     """A small file with what write_ply never writes: polygons of mixed size, a ushort list count,
-    double positions, float diffuse colors, a scalar after the face list, and extra elements with
-    and without lists before and after the faces."""
+    double positions, float diffuse colors, a scalar after the face list, extra elements with
+    and without lists before and after the faces, and triangle strips (restarts, a degenerate
+    joint, a strip too short for a triangle) next to the faces."""
     rng = np.random.default_rng(3)
     nv = 9
     pos = rng.normal(size=(nv, 3))
     col = rng.random((nv, 3))
     polys = [[0, 1, 2], [2, 3, 4, 5], [5, 6, 7, 8, 0], [1, 3, 5, 7, 8, 4], [8, 7, 6]]
     extra = [[1, 2], [], [3, 4, 5]]
+    strips = [[-1, 0, 1, 2, 3, 3, 4, 5, -1, 6], [7, 8, 0, -1, -1]]
     header = ["ply", f"format {fmt} 1.0", "comment hand-built polygons", "obj_info fuzz seed",
               "element material 2", "property uchar id", "property list uchar short tags",
               f"element vertex {nv}", "property double x", "property double y", "property double z",
               "property float diffuse_red", "property float diffuse_green", "property float diffuse_blue",
               "property int16 confidence",
               f"element face {len(polys)}", "property list ushort uint vertex_index", "property uchar flags",
-              f"element edge {len(extra)}", "property list int uint8 items", "end_header"]
+              f"element edge {len(extra)}", "property list int uint8 items",
+              f"element tristrips {len(strips)}", "property list uint8 int vertex_indices", "end_header"]
     out = [("\n".join(header) + "\n").encode()]
     if fmt == "ascii":
         out.append(b"0 2 7 -7\n1 0\n")
@@ -202,7 +207,7 @@ def _hand_polygons(fmt: str) -> bytes:
             out.append((" ".join(f"{v:.17g}" for v in p) + " " + " ".join(f"{v:.9g}" for v in c) + " -3\n").encode())
         for k, poly in enumerate(polys):
             out.append(f"{len(poly)} {' '.join(map(str, poly))} {k}\n".encode())
-        for items in extra:
+        for items in extra + strips:
             out.append(f"{len(items)} {' '.join(map(str, items))}\n".encode())
         return b"".join(out)
     bo = ">" if fmt == "binary_big_endian" else "<"
@@ -213,6 +218,8 @@ def _hand_polygons(fmt: str) -> bytes:
         out.append(struct.pack(bo + f"H{len(poly)}IB", len(poly), *poly, k))
     for items in extra:
         out.append(struct.pack(bo + f"i{len(items)}B", len(items), *items))
+    for items in strips:
+        out.append(struct.pack(bo + f"B{len(items)}i", len(items), *items))
     return b"".join(out)
 
 
@@ -577,9 +584,12 @@ def _compiled_signatures(kernels: list) -> int:
 
 
 def _read_measured(read_ply, PlyError, path: Path):
+    """(mesh, status, detail, seconds, peak bytes, PlyWarnings issued) of one read."""
     import tracemalloc
     import traceback
     import warnings
+
+    from parrender.mesh.ply import PlyWarning
 
     base = tracemalloc.get_traced_memory()[0]
     tracemalloc.reset_peak()
@@ -596,10 +606,13 @@ def _read_measured(read_ply, PlyError, path: Path):
             status, detail = "error", "".join(traceback.format_exception(e))
     seconds = time.perf_counter() - t
     peak = tracemalloc.get_traced_memory()[1] - base
-    if caught and status != "error":
-        # e.g. numpy's "overflow encountered": a reader should say nothing but its result or error
-        status, detail = "warning", "; ".join(f"{w.category.__name__}: {w.message}" for w in caught)
-    return mesh, status, detail, seconds, peak
+    # the reader's own warning (data it ignored, e.g. bytes after the last element) is part of
+    # its contract when it names the file; anything else (numpy's "overflow encountered") is not
+    own = [w for w in caught if issubclass(w.category, PlyWarning) and str(w.message).startswith(f"{path}: ")]
+    other = [w for w in caught if w not in own]
+    if other and status != "error":
+        status, detail = "warning", "; ".join(f"{w.category.__name__}: {w.message}" for w in other)
+    return mesh, status, detail, seconds, peak, len(own)
 
 
 def _child(conn, workdir: str, boundscheck: bool) -> None:
@@ -629,20 +642,20 @@ def _child(conn, workdir: str, boundscheck: bool) -> None:
             return
         path.write_bytes(data)
         before = _compiled_signatures(kernels)
-        mesh, status, detail, seconds, peak = _read_measured(read_ply, PlyError, path)
+        mesh, status, detail, seconds, peak, warned = _read_measured(read_ply, PlyError, path)
         compiled = _compiled_signatures(kernels) > before
         if compiled:
             # A kernel met new argument types (e.g. an int16 list count) and numba compiled, or
             # loaded from its cache, a specialization: that costs time and memory once per type
             # combination, not per input. Measure the read again, now compiled.
             del mesh
-            mesh, status, detail, seconds, peak = _read_measured(read_ply, PlyError, path)
+            mesh, status, detail, seconds, peak, warned = _read_measured(read_ply, PlyError, path)
         if mesh is not None:
             problem = _check_mesh(mesh, len(data))
             if problem:
                 status, detail = "invalid", problem
         del mesh
-        conn.send((status, detail, seconds, peak, compiled))
+        conn.send((status, detail, seconds, peak, compiled, warned))
 
 
 @dataclass
@@ -657,6 +670,7 @@ class Result:
     peak: int
     compiled: bool = False  # the read compiled a kernel specialization (then measured again)
     data: bytes = field(default=b"", repr=False)  # kept for failures only, to save them
+    warned: int = 0  # PlyWarnings the read issued (expected, e.g. for junk after the last element)
 
     @property
     def failed(self) -> bool:
@@ -704,7 +718,7 @@ class Runner:
                 self._stop()
                 return Result(label, len(data), "hang", f"no answer within {self.timeout} s",
                               time.perf_counter() - t, 0)
-            status, detail, seconds, peak, compiled = self.conn.recv()
+            status, detail, seconds, peak, compiled, warned = self.conn.recv()
         except (EOFError, OSError, BrokenPipeError):
             code = self.proc.exitcode if self.proc is not None else None
             self._stop()
@@ -712,7 +726,7 @@ class Runner:
         if status in ("ok", "PlyError") and peak > MEMORY_FACTOR * len(data) + MEMORY_SLACK:
             detail = f"allocated {peak} bytes for a {len(data)}-byte file ({status}: {detail})"
             status = "memory"
-        return Result(label, len(data), status, detail, seconds, peak, compiled)
+        return Result(label, len(data), status, detail, seconds, peak, compiled, warned=warned)
 
     def close(self) -> None:
         """Stop the child."""
@@ -840,7 +854,8 @@ def main(argv=None) -> int:
           f"in {s.elapsed:.1f} s, bounds checks {'off' if args.no_boundscheck else 'on'}")
     print(f"kernel specializations compiled during the run: {sum(r.compiled for r in s.results)} "
           "(those reads measured a second time)")
-    print(f"ok: {s.count('ok')}  PlyError: {s.count('PlyError')}  failures: {len(s.failures)} "
+    print(f"ok: {s.count('ok')} ({sum(r.warned > 0 for r in s.results)} with a PlyWarning)  "
+          f"PlyError: {s.count('PlyError')}  failures: {len(s.failures)} "
           + " ".join(f"{k}: {s.count(k)}" for k in ("error", "warning", "invalid", "memory", "hang", "crash") if s.count(k)))
     w = s.worst_time
     print(f"worst time: {w.seconds * 1e3:.1f} ms ({w.size} bytes; {w.label})")

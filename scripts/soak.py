@@ -8,8 +8,8 @@ Usage::
 Each config runs ``--frames`` frames of the default spinning camera in its own Engine, one config
 after the other. Every ``--every`` frames it prints the resident set size (``VmRSS`` from
 ``/proc/<pid>/status``) of the master and of each worker, the shared memory the engine's
-processes map (the ``/dev/shm`` files in their ``/proc/<pid>/maps``, each counted once), and
-``/dev/shm`` usage as a whole (every process on the machine: informative only, other programs
+processes map (the parrender segments, ``/memfd:parrender-...``, and any ``/dev/shm`` files in
+their ``/proc/<pid>/maps``, each counted once), and ``/dev/shm`` usage as a whole (every process on the machine: informative only, other programs
 create segments too). After the last frame it prints the growth from the first report, which
 is taken after ``--every`` frames of warm-up (allocator pools, numba dispatch caches and the
 pages of the model a worker sees fill up during the first turn of the camera), to the last,
@@ -52,14 +52,17 @@ def proc_status(pid: int) -> dict[str, int]:
 
 
 def mapped_shm(pids: list[int]) -> dict[str, int]:
-    """``/dev/shm`` files mapped by any of ``pids``: path -> mapped bytes (largest mapping of each)."""
+    """Shared memory mapped by any of ``pids`` (``/dev/shm`` files and parrender's anonymous segments).
+
+    Returns path -> mapped bytes (the largest mapping of each).
+    """
     seen: dict[str, int] = {}
     for pid in pids:
         try:
             with open(f"/proc/{pid}/maps") as f:
                 for line in f:
                     parts = line.split(maxsplit=5)
-                    if len(parts) == 6 and parts[5].startswith("/dev/shm/"):
+                    if len(parts) == 6 and parts[5].startswith(("/dev/shm/", "/memfd:parrender")):
                         lo, hi = (int(x, 16) for x in parts[0].split("-"))
                         path = parts[5].strip()
                         seen[path] = max(seen.get(path, 0), hi - lo)
@@ -120,6 +123,7 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
     """Run one config; print its reports and verdict; True if nothing grew."""
     from parrender.config import resolve_config
     from parrender.parallel.engine import Engine
+    from parrender.parallel.shm import segment_holders
     from parrender.render.camera import spin_camera
 
     config = resolve_config(name)
@@ -154,7 +158,7 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
     # what the engine owned must be gone now that it is closed
     time.sleep(0.2)
     alive = [pid for pid in pids if os.path.exists(f"/proc/{pid}") and _not_zombie(pid)]
-    leftover = os.path.exists(f"/dev/shm/{segment.lstrip('/')}")
+    leftover = bool(segment_holders(segment))
     print(f"  after close: {len(alive)} worker processes alive, segment {segment} "
           f"{'STILL PRESENT' if leftover else 'removed'}")
     return ok and not alive and not leftover

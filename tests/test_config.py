@@ -142,3 +142,26 @@ def test_fuzzed_documents_raise_only_config_error(doc):
         return
     plan = compile_plan(config, (16, 9))
     assert plan.worker_count >= 1
+
+
+def test_config_name_with_control_characters_is_echoed_escaped(tmp_path):
+    # a name is echoed in tables, reports, JSON and file names: escape codes and newlines from a
+    # config file must not reach a terminal raw
+    import os
+    import subprocess
+    import sys
+
+    path = write(tmp_path, 'name = "evil\\u001b[31mRED\\nline2\\u0007"\n[compound]\nmode = "db"\nworkers = 2\n')
+    config = load_config(path)
+    assert config.name == "evil\\x1b[31mRED\\nline2\\x07" and config.name.isprintable()
+    out_json = tmp_path / "b.json"
+    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:500", "-c", str(path),
+                           "--frames", "2", "--size", "32x24", "--json", str(out_json)],
+                          capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache")))
+    assert proc.returncode == 0, proc.stderr
+    assert "\x1b" not in proc.stdout + proc.stderr and "\x07" not in proc.stdout + proc.stderr
+    assert "evil\\x1b[31mRED\\nline2\\x07" in proc.stdout
+    import json
+
+    assert json.loads(out_json.read_text())["config"]["name"] == config.name

@@ -50,8 +50,10 @@ def camera():
     return spin_camera(25)
 
 
-def shm_segments() -> set[str]:
-    return {p.name for p in Path("/dev/shm").iterdir()} if Path("/dev/shm").exists() else set()
+def segment_alive(label: str) -> bool:
+    from parrender.parallel.shm import segment_holders
+
+    return bool(segment_holders(label))
 
 
 def assert_icet_rule(image, reference, exact=False):
@@ -145,12 +147,12 @@ def test_close_leaves_nothing_behind(model, camera):
     engine = Engine(load_config(shipped_config_dir() / "db-2.toml"), model, size=SIZE).start()
     processes = list(engine.processes)
     name = engine.memory.name
-    assert name in shm_segments()
+    assert segment_alive(name)
     engine.render(camera)
     engine.close()
     engine.close()  # idempotent
     assert all(p._closed or not p.is_alive() for p in processes)
-    assert name not in shm_segments()
+    assert not segment_alive(name)
 
 
 def test_exception_in_with_block_cleans_up(model, camera):
@@ -160,7 +162,7 @@ def test_exception_in_with_block_cleans_up(model, camera):
             name = engine.memory.name
             raise RuntimeError("boom")
     assert not any(process_alive(pid) for pid in pids)
-    assert name not in shm_segments()
+    assert not segment_alive(name)
 
 
 def test_killed_worker_is_reported_and_cleaned_up(model, camera):
@@ -177,7 +179,7 @@ def test_killed_worker_is_reported_and_cleaned_up(model, camera):
         assert "worker 1" in str(err.value)
         assert err.value.worker == 1
     assert not any(process_alive(pid) for pid in pids)
-    assert name not in shm_segments()
+    assert not segment_alive(name)
 
 
 

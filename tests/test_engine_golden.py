@@ -45,7 +45,7 @@ def test_engine_golden(path, model, golden_tolerance):
 
     config = load_config(path)
     settings = RenderSettings(color_mode="demo")
-    with Engine(config, model, size=SIZE, settings=settings, demo_colors=True) as engine:
+    with Engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(spin_camera(25))
     golden = GOLDEN_DIR / f"engine-{path.stem}.png"
     if UPDATE_GOLDEN:

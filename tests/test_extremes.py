@@ -565,9 +565,9 @@ children = [{ range = [0.0, 1e-9] }, { range = [1e-9, 0.5] }, { range = [0.5, 1.
     away = Camera(position=(0, 0, 3), target=(0, 0, 6))
     with Engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(CAM)
-        busy = [dict(w) for w in engine.last_timings.workers]
+        busy = [dataclasses.asdict(w) for w in engine.last_timings.workers]
         empty = engine.render(away)
-        idle = [dict(w) for w in engine.last_timings.workers]
+        idle = [dataclasses.asdict(w) for w in engine.last_timings.workers]
         info = engine.worker_info
         plan, used = engine.plan, engine.settings
     uploaded = [i["uploaded_triangles"] for i in info]

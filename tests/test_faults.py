@@ -1,8 +1,8 @@
 """Reliability of the multiprocess engine: dying, crashing and hung workers, a killed master, Ctrl-C.
 
 Faults are injected through the worker's ``PARRENDER_FAULT`` hook (see ``parallel/worker.py``).
-Every test checks that no worker process and no shared-memory segment of *its* engine is left
-(other tests may create segments at the same time, so only the engine's own name is checked).
+Every test checks that no worker process and no process holding the shared memory of *its* engine
+is left (other tests may create segments at the same time, so only the engine's own label is checked).
 """
 
 from __future__ import annotations
@@ -61,8 +61,11 @@ def write_config(tmp_path, engine: str, compound: str = 'mode = "db"\nworkers = 
 
 
 
-def segment_exists(name: str) -> bool:
-    return (Path("/dev/shm") / name.lstrip("/")).exists()
+def segment_exists(label: str) -> bool:
+    """Whether any process still maps or holds the anonymous segment ``label`` (its memory exists)."""
+    from parrender.parallel.shm import segment_holders
+
+    return bool(segment_holders(label))
 
 
 def wait_until(predicate, timeout: float, step: float = 0.01) -> float | None:
@@ -77,7 +80,7 @@ def wait_until(predicate, timeout: float, step: float = 0.01) -> float | None:
 
 def assert_nothing_left(pids, segment: str) -> None:
     assert not any(process_alive(pid) for pid in pids), "no worker outlives its engine"
-    assert not segment_exists(segment), "the engine's segment is unlinked"
+    assert not segment_exists(segment), "nothing holds the engine's segment any more"
     assert not mp.active_children()
 
 
@@ -337,16 +340,13 @@ def children_of(pid: int) -> list[int]:
 
 
 def mapped_segment(pid: int) -> str | None:
-    """The multiprocessing shared-memory segment ``pid`` maps, if any: how a worker shows its engine's segment."""
+    """The label of the parrender segment ``pid`` maps, if any: how a worker shows its engine's segment."""
     try:
         maps = Path(f"/proc/{pid}/maps").read_text()
     except OSError:
         return None
-    for line in maps.splitlines():
-        path = line.split()[-1] if len(line.split()) >= 6 else ""
-        if path.startswith("/dev/shm/parrender-"):
-            return path[len("/dev/shm/"):]
-    return None
+    match = re.search(r"/memfd:(parrender-[0-9a-f-]+) \(deleted\)$", maps, re.M)
+    return match.group(1) if match else None
 
 
 def engine_workers(master: int, count: int) -> tuple[list[int], str]:
@@ -554,11 +554,11 @@ def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, wor
         assert err.strip().splitlines()[-1] == f"parrender: {word}", err
 
 
-def test_segments_left_by_a_group_kill_are_reclaimed_by_the_next_start(egl, cache_dir, model):
-    # SIGKILL to the whole group (OOM killer, timeout -s KILL, a scheduler) takes the resource tracker
-    # too: the segment stays in /dev/shm until the next engine of this user starts
-    from parrender.parallel.shm import SHM_DIR, process_start_time, reclaim_orphans
-
+def test_a_group_kill_leaves_no_shared_memory(egl, cache_dir, model):
+    # SIGKILL to the whole group (OOM killer, timeout -s KILL, a scheduler) kills master, workers and
+    # multiprocessing's resource tracker at once: the anonymous segment goes with its last holder,
+    # and nothing was ever put in /dev/shm
+    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
     proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
@@ -566,25 +566,67 @@ def test_segments_left_by_a_group_kill_are_reclaimed_by_the_next_start(egl, cach
                             stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         pids, segment = engine_workers(proc.pid, 2)
+        assert segment_exists(segment)
+        during = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+        assert not [n for n in during - before if n.startswith("parrender")], "a named segment was created"
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
     assert wait_until(lambda: not any(process_alive(p) for p in pids), 10.0) is not None
-    assert segment_exists(segment), "the group kill left the segment behind"
-    # a live owner's segment and someone else's file are never touched
+    assert wait_until(lambda: not segment_exists(segment), 10.0) is not None, "the segment outlived the group"
+
+
+def test_killing_the_resource_tracker_is_harmless(egl, cache_dir):
+    # the tracker is multiprocessing's, started with the first spawned worker; parrender's memory
+    # does not depend on it, so its death changes nothing (no KeyError traceback at exit)
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
+    env.pop(FAULT_ENV, None)
+    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
+                             "40", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        pids, _ = engine_workers(proc.pid, 2)
+        trackers = []
+        for pid in children_of(proc.pid):
+            try:
+                if b"resource_tracker" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    trackers.append(pid)
+            except OSError:
+                pass
+        assert trackers, "no resource tracker found to kill"
+        for pid in trackers:
+            os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "KeyError" not in err and "resource_tracker" not in err, err
+
+
+def test_named_segments_of_dead_masters_are_reclaimed(egl, model):
+    # versions before anonymous segments named them in /dev/shm after their master; a start unlinks
+    # those whose owner is dead, never a live owner's, another user's or a reused pid's
+    from parrender.config import resolve_config
+    from parrender.parallel.shm import SHM_DIR, process_start_time, reclaim_orphans
+
+    if not SHM_DIR.is_dir():
+        pytest.skip("no /dev/shm")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    orphan = SHM_DIR / f"parrender-{os.getuid()}-{dead_pid}-12345-00cc"
     live = SHM_DIR / f"parrender-{os.getuid()}-{os.getpid()}-{process_start_time(os.getpid())}-00aa"
     foreign = SHM_DIR / "parrender-not-ours"
     reused_pid = SHM_DIR / f"parrender-{os.getuid()}-{os.getpid()}-1-00bb"  # this pid, another start time
-    for path in (live, foreign, reused_pid):
+    for path in (orphan, live, foreign, reused_pid):
         path.write_bytes(b"x")
     try:
-        from parrender.config import resolve_config
-
         with Engine(resolve_config("db-2"), model, size=SIZE) as engine:
             engine.render(cameras()[0])
-        assert not segment_exists(segment), "the next start reclaimed the orphan"
-        assert live.exists() and foreign.exists() and not reused_pid.exists()
+        assert not orphan.exists() and not reused_pid.exists()
+        assert live.exists() and foreign.exists()
         assert reclaim_orphans() == []
     finally:
-        for path in (live, foreign, reused_pid):
+        for path in (orphan, live, foreign, reused_pid):
             path.unlink(missing_ok=True)

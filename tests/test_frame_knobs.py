@@ -369,7 +369,8 @@ def test_engine_unorm16_depth_db2_matches_reference(model, camera, ctx):
         assert quantized.memory.layers_depth.dtype == np.uint16
         assert quantized.layout.depth_bytes * 2 == plain.layout.depth_bytes
         stats = quantized.last_timings.workers
-        assert all("quantize" in s for s in stats) and not any("quantize" in s for s in plain.last_timings.workers)
+        assert all(s.quantize is not None for s in stats)
+        assert all(s.quantize is None for s in plain.last_timings.workers)
         ref = reference(quantized, model, camera, ctx)
     assert image_u16.shape == (SIZE[1], SIZE[0], 4)
     diff = image_difference(image_u16, ref)

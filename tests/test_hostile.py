@@ -604,29 +604,36 @@ def test_config_path_to_fifo_device_or_huge_file(tmp_path):
 # Shared memory: private, unpredictable segment names
 
 
-@pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="no /dev/shm")
-def test_shared_memory_segments_are_private_and_unpredictable():
-    from parrender.parallel.shm import BufferLayout, FrameMemory
+def test_shared_memory_segments_are_anonymous_and_private():
+    # no name in any file system that another process could open or squat; only a descriptor,
+    # handed to the workers at spawn, and the memory goes with its last holder
+    from parrender.parallel.shm import BufferLayout, FrameMemory, segment_holders
 
+    before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     layout = BufferLayout.for_plan(compile_plan(resolve_config("db-2"), (32, 16)))
     segments = [FrameMemory.create(layout) for _ in range(12)]
     try:
-        names = [m.name.lstrip("/") for m in segments]
-        assert len(set(names)) == len(names)
-        for name in names:
-            st_ = os.stat(f"/dev/shm/{name}")
-            assert stat.S_IMODE(st_.st_mode) == 0o600, oct(st_.st_mode)
-            assert st_.st_uid == os.getuid()
-            # the owner (uid, pid, start time: orphans can be told from live segments) and 64 random
-            # bits from the secrets module, so a name cannot be guessed ahead and squatted
-            from parrender.parallel.shm import process_start_time
-
-            owner = f"parrender-{os.getuid()}-{os.getpid()}-{process_start_time(os.getpid())}-"
-            assert name.startswith(owner) and re.fullmatch(r"[0-9a-f]{16}", name[len(owner):]), name
+        labels = [m.name for m in segments]
+        assert len(set(labels)) == len(labels)
+        after = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+        assert not [n for n in after - before if n.startswith("parrender")]
+        for label in labels:
+            assert segment_holders(label) == [os.getpid()]
+            assert re.fullmatch(rf"parrender-{os.getuid()}-{os.getpid()}-[0-9a-f]{{16}}", label), label
+        mine = {}
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                target = os.readlink(f"/proc/self/fd/{fd}")
+            except FileNotFoundError:
+                continue
+            if target.startswith("/memfd:parrender"):
+                mine[int(fd)] = target[len("/memfd:"):].removesuffix(" (deleted)")
+        assert set(mine.values()) == set(labels)
+        assert not any(os.get_inheritable(fd) for fd in mine), "a segment descriptor leaks into unrelated children"
     finally:
         for m in segments:
             m.close()
-    assert not any(Path(f"/dev/shm/{name}").exists() for name in names)
+    assert not any(segment_holders(label) for label in labels)
 
 
 def test_error_messages_do_not_repeat_a_huge_hostile_line(tmp_path):
@@ -643,3 +650,26 @@ def test_error_messages_do_not_repeat_a_huge_hostile_line(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_config(cfg)
     assert len(str(info.value)) < 1000 and str(cfg) in str(info.value) and "characters cut" in str(info.value)
+
+
+def test_escape_codes_from_a_ply_file_name_and_comment_are_echoed_escaped(tmp_path):
+    # a model's name comes from its file name and its comments from the header: neither may reach
+    # a terminal as raw escape codes (info, bench tables, reports)
+    import subprocess
+    import sys
+
+    path = tmp_path / "evil\x1b[31mred.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\ncomment hi \x1b]0;owned\x07 there\nelement vertex 3\n"
+                     b"property float x\nproperty float y\nproperty float z\nelement face 1\n"
+                     b"property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache"))
+    outputs = []
+    for args in (["info", str(path)], ["info", str(path)],  # built, then from the cache
+                 ["bench", str(path), "--no-engine", "--frames", "1", "--size", "16x16"]):
+        proc = subprocess.run([sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True,
+                              timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr
+        assert "\x1b" not in proc.stdout + proc.stderr and "\x07" not in proc.stdout, proc.stdout
+        assert "evil\\x1b[31mred" in proc.stdout
+        outputs.append(proc.stdout)
+    assert all("comment      hi \\x1b]0;owned\\x07 there" in out for out in outputs[:2]), outputs[0]

@@ -17,6 +17,7 @@ from plyfile import PlyData, PlyElement  # noqa: E402
 
 from parrender.mesh.mesh import Mesh  # noqa: E402
 from parrender.mesh.ply import PlyError, read_ply, read_ply_header, write_ply  # noqa: E402
+from test_ply_layouts import strip_reference  # noqa: E402  (a plain-loop reference)
 
 MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 MODEL_FILES = sorted(MODELS.glob("*.ply")) if MODELS.is_dir() else []
@@ -79,6 +80,11 @@ def _reference(path: Path, uniform_faces: int | None = None) -> dict:
             tris = np.asarray(f[key]).astype(np.int64).reshape(-1, 3)
         else:
             tris = _fan(f[key])
+    if "tristrips" in ply:
+        # faces first, then the strips, wherever the elements are in the file
+        s = ply["tristrips"]
+        key = "vertex_indices" if "vertex_indices" in s.data.dtype.names else "vertex_index"
+        tris = np.concatenate([tris, strip_reference(s[key])])
     ref["triangles"] = tris
     ref["comments"] = list(ply.comments) + [f"obj_info {o}" for o in ply.obj_info]
     return ref
@@ -574,14 +580,41 @@ def test_bad_ascii_garbage_numbers(tmp_path):
     _raises(_ascii(tmp_path, HDR, GOOD_VERTS + b"300 0 1 2\n"), "out of range for uint8", "line 13")
 
 
+def _read_warned(path):
+    """read_ply, returning (mesh, the PlyWarnings it issued)."""
+    import warnings
+
+    from parrender.mesh.ply import PlyWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mesh = read_ply(path)
+    assert all(issubclass(w.category, PlyWarning) for w in caught), [str(w.message) for w in caught]
+    return mesh, [w.message for w in caught]
+
+
 def test_trailing_data(tmp_path):
-    # whitespace after the last element is fine, anything else is not (ascii); binary tails are
-    # ignored because exporters pad
-    m = read_ply(_ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 2\n\n \t\n", name="ok.ply"))
+    # whitespace after the last element is ignored silently (and NUL padding in binary); anything
+    # else is ignored with a warning naming the file, how many bytes and where they start, alike
+    # in ascii and binary
+    m, warned = _read_warned(_ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 2\n\n \t\r\n", name="ok.ply"))
+    assert m.triangle_count == 1 and not warned
+    body = GOOD_VERTS + b"3 0 1 2\n\njunk\n"
+    p = _ascii(tmp_path, HDR, body)
+    m, (w,) = _read_warned(p)
     assert m.triangle_count == 1
-    _raises(_ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 2\n\njunk\n"), "trailing data 'junk'", "line 15")
-    p, _, _ = _bin(tmp_path, VERTS, [[0, 1, 2]], tail=b"\n\0\0")
-    assert read_ply(p).triangle_count == 1
+    start = p.stat().st_size - len(b"junk\n")
+    assert (w.path, w.line, w.offset) == (str(p), 15, start)
+    for needle in (str(p), "5 trailing bytes", "'junk\\n'", "line 15", f"byte offset {start}"):
+        assert needle in str(w), (needle, str(w))
+    p, _, _ = _bin(tmp_path, VERTS, [[0, 1, 2]], tail=b"\n\0\0 \t\r")
+    m, warned = _read_warned(p)
+    assert m.triangle_count == 1 and not warned
+    p, _, _ = _bin(tmp_path, VERTS, [[0, 1, 2]], tail=b"\n\0\x07\xff\0")
+    m, (w,) = _read_warned(p)
+    start = p.stat().st_size - 3
+    assert m.triangle_count == 1 and (w.line, w.offset) == (None, start)
+    assert "3 trailing bytes" in str(w) and f"byte offset {start}" in str(w) and str(p) in str(w), str(w)
 
 
 def test_errors_are_plyerror_and_valueerror(tmp_path):

@@ -29,5 +29,5 @@ class Mesh:
 
     @property
     def triangle_count(self) -> int:
-        """Number of triangles (after fan triangulation of polygons)."""
+        """Number of triangles (after fan triangulation of polygons and splitting of triangle strips)."""
         return int(self.triangles.shape[0])

@@ -65,6 +65,7 @@ from typing import Any, Literal
 
 from parrender.mesh.cache import CacheError, CacheWarning, Expect, file_id, open_cache, save_tree
 from parrender.mesh.tree import BuildParams, KdTree
+from parrender.text import printable
 
 log = logging.getLogger(__name__)
 
@@ -260,13 +261,29 @@ def _generate(spec: str):
     return synth.parse_synth_spec(spec)
 
 
-def _no_triangles(path: Path, mesh) -> str:
+class NoTrianglesError(ValueError):
+    """A PLY file read without error holds no triangles to draw (a point cloud, a range scan, zero faces).
+
+    The message is the one line ``render`` and ``bench`` print (see ``_no_triangles``); ``mesh``
+    (what was read, vertices only) and ``header`` (its ``PlyHeader``) let ``info`` describe the
+    file without reading it again.
+    """
+
+    def __init__(self, path: Path, mesh, header) -> None:
+        self.path = path
+        self.mesh = mesh
+        self.header = header
+        super().__init__(_no_triangles(path, mesh, header))
+
+
+def _no_triangles(path: Path, mesh, header=None) -> str:
     """What a PLY file without drawable triangles holds, in one line (it cannot be rendered)."""
     from parrender.mesh.ply import read_ply_header
 
-    elements = ", ".join(f"{e.name} ({e.count:,})" for e in read_ply_header(path).elements)
+    header = read_ply_header(path) if header is None else header
+    elements = ", ".join(f"{e.name} ({e.count:,})" for e in header.elements)
     return (f"{path}: {mesh.vertex_count:,} vertices and no triangles to draw (elements: {elements or 'none'}); "
-            "parrender renders triangle meshes (faces), not point clouds")
+            "parrender renders triangle meshes (faces or tristrips), not point clouds")
 
 
 def _build(mesh, params: BuildParams, timings: dict[str, float]) -> KdTree:
@@ -344,7 +361,7 @@ def load_model(
     how much checking a cache hit gets (module docstring). A stale or corrupt cache is rebuilt
     with a :class:`~parrender.mesh.cache.CacheWarning`; a cache that cannot be written is only a
     warning too. Errors reading or building the model itself propagate (``PlyError``,
-    ``ValueError``).
+    ``ValueError``; :class:`NoTrianglesError` for a PLY that holds nothing to draw).
     """
     if verify not in ("auto", "full", "header"):
         raise ValueError(f"verify must be 'auto', 'full' or 'header', got {verify!r}")
@@ -403,8 +420,8 @@ def load_model(
                 content_hash = cached_hash
             log.info("kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"])
             return LoadedModel(
-                tree=hit.tree, name=name, source=src.spec, source_triangles=triangles, source_vertices=vertices,
-                timings=timings, cache_path=path, cache_hit=True, comments=comments,
+                tree=hit.tree, name=printable(name, 200), source=src.spec, source_triangles=triangles,
+                source_vertices=vertices, timings=timings, cache_path=path, cache_hit=True, comments=comments,
                 content_hash=content_hash, verified=hit.verified, cache_file_id=file_id(hit.stat),
             )  # fmt: skip
 
@@ -423,8 +440,10 @@ def load_model(
         mesh = read_ply(src.path)
         timings["read_s"] = time.perf_counter() - t
         if mesh.triangle_count == 0:
-            raise ValueError(_no_triangles(src.path, mesh))
-        name = getattr(mesh, "name", None) or src.path.stem
+            from parrender.mesh.ply import read_ply_header
+
+            raise NoTrianglesError(src.path, mesh, read_ply_header(src.path))
+        name = printable(getattr(mesh, "name", None) or src.path.stem, 200)  # a file name may hold escape codes
         after = src.path.stat()
         unchanged = (after.st_size, after.st_mtime_ns) == (st.st_size, st.st_mtime_ns)
     else:

@@ -7,15 +7,21 @@ Public API
     ``int8``..``float64`` aliases) for every property; optional ``nx ny nz`` normals; optional
     ``red green blue [alpha]`` colors (``diffuse_*`` accepted too) as integers or floats in [0, 1];
     faces from a ``vertex_indices`` or ``vertex_index`` list with any integer count and index
-    types, polygons fan-triangulated as ``(v0, vi, vi+1)``; extra properties and extra elements
-    (with or without list properties, anywhere in the file) are skipped. No face element gives a
-    point cloud with 0 triangles.
+    types, polygons fan-triangulated as ``(v0, vi, vi+1)``; triangle strips from a ``tristrips``
+    element's list of the same name (see Decisions); extra properties and extra elements (with
+    or without list properties, anywhere in the file) are skipped. No face or tristrips element
+    gives a point cloud with 0 triangles.
 ``read_ply_header(path) -> PlyHeader``
     the parsed header only (format, elements with counts and properties, comments, header length).
+``unused_parts(header) -> PlyUnused``
+    the elements and properties ``read_ply`` skips, decided from the header alone.
 ``write_ply(path, mesh | positions, triangles=None, ...)``
     binary little-endian by default (also big-endian and ascii), written atomically.
 ``PlyError``
     every malformed-input failure; the message names the file, what is wrong and where.
+``PlyWarning``
+    a ``UserWarning`` for what a readable file holds that is ignored (data after the last
+    element); the message names the file, how many bytes and where they start.
 
 How the body is read
 --------------------
@@ -25,14 +31,15 @@ element is first *assumed* fixed-stride with the counts found in its first recor
 verified by comparing every count field against it in one vectorized pass, which is exact (record
 k starts where the guess says iff records 0..k-1 all had the guessed counts). Only when that fails
 does a numba kernel walk the records, in two passes for faces (count the triangles, then fill).
-ASCII bodies are tokenized by a numba kernel straight from the bytes.
+Triangle strips are always walked that way (a strip file typically holds a single record with one
+long list, and which strip triangles survive depends on the indices). ASCII bodies are tokenized
+by a numba kernel straight from the bytes, strips and fans triangulated as the tokens go by.
 
 Decisions
 ---------
 * ASCII: one record per line (as the spec and plyfile have it); blank lines between records are
-  tolerated; after the last declared element only whitespace may follow, anything else is a
-  ``PlyError`` ("trailing data"). Numbers for integer-typed properties must be integer tokens
-  ("3.5" or "3.0" as a list count is an error); ``nan``/``inf`` tokens parse, and are then
+  tolerated. Numbers for integer-typed properties must be integer tokens ("3.5" or "3.0" as a
+  list count is an error); ``nan``/``inf`` tokens parse, and are then
   rejected if they land in x/y/z. Values are rounded to the declared type (a ``float`` property
   gives float32 precision, as plyfile does), then widened to float64.
 * ASCII numbers are converted in numba with Clinger's exact fast path (up to 15-16 significant
@@ -40,16 +47,34 @@ Decisions
   a value lies within a few double ulp of a float32 rounding boundary; the remaining values
   (typically full-precision ``%.17g`` doubles) are redone by Python's ``float()``, exact but at
   about a microsecond each.
-* Binary: bytes after the last element are ignored (exporters often add a newline or padding).
+* After the last declared element, whitespace (space, tab, CR, LF; in ascii also VT and FF, which
+  the tokenizer treats as blanks; in binary also NUL padding) is ignored silently: exporters
+  often add a newline or pad. Any other trailing bytes, ascii or binary alike, are ignored with a
+  ``PlyWarning`` naming the file, the number of bytes from the first non-whitespace one and its
+  byte offset (ascii: and line), rather than a ``PlyError``: everything the header declared was
+  read and checked, so the mesh is whole, and refusing it would make a model unusable for junk
+  that a reader cannot interpret anyway. ``read_ply`` warns on every read of such a file; through
+  ``load_model`` that is on a kd-tree cache miss only.
+* ``tristrips`` (the Cyberware/Stanford convention): each record's ``vertex_indices`` (or
+  ``vertex_index``) list holds strips separated by -1, and each record starts a new strip.
+  Triangle i of a strip is ``(s[i], s[i+1], s[i+2])``, the first two swapped for odd i so that
+  all keep the strip's orientation; triangles with a repeated vertex (the joints chaining strips)
+  are dropped, strips of fewer than 3 indices give none. Other indices are checked as face
+  indices are; a negative index other than -1 is an error. An unsigned list cannot hold -1, so
+  all its values are indices (4294967295 is out of range, not a restart). With both elements,
+  face triangles come first, then strip triangles, whatever their order in the file. The
+  element is held to the rules of ``face``: records but no index list, a scalar or a float list
+  are errors.
 * Extra elements are validated only as far as reading past them requires (binary) or as far as
   their tokens are numbers of the declared types (ascii).
 * Header errors report the 1-based header line; binary body errors report the absolute byte
   offset; ascii body errors report the 1-based file line.
-* Hostile input (``scripts/fuzz_ply.py`` mutates real files and checks that every read returns
-  or raises ``PlyError``, within time and 64x-the-file-size memory bounds): an element count of
-  more than 19 digits is a header error (no file holds 10**19 records), so is a property name with
-  a control character (a NUL could forge the reader's internal ``name\\0n`` count fields); a
-  path that is not a regular file (a FIFO would block the open) is refused.
+* Hostile input (``scripts/fuzz_ply.py`` mutates real files and checks that every read returns,
+  with at most a ``PlyWarning``, or raises ``PlyError``, within time and 64x-the-file-size memory
+  bounds): an element count of more than 19 digits is a header error (no file holds 10**19
+  records), so is a property name with a control character (a NUL could forge the reader's
+  internal ``name\\0n`` count fields); a path that is not a regular file (a FIFO would block the
+  open) is refused.
 * ``Mesh.comments`` holds the header's ``comment`` texts followed by its ``obj_info`` texts, the
   latter prefixed ``"obj_info "`` so that ``write_ply`` writes them back as obj_info lines.
 """
@@ -61,6 +86,7 @@ import mmap
 import os
 import stat
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,17 +97,45 @@ from .mesh import Mesh
 
 __all__ = [
     "PlyError",
+    "PlyWarning",
     "PlyHeader",
     "PlyElementInfo",
     "PlyPropertyInfo",
+    "PlyUnused",
     "read_ply",
     "read_ply_header",
+    "unused_parts",
     "write_ply",
 ]
 
 
 MAX_MESSAGE_CHARS = 240
 """Longest error text quoted from a file before it is cut."""
+
+
+def _where(line: int | None, offset: int | None) -> str:
+    """`` (at line L, byte offset P)``, or empty when neither is known."""
+    where = []
+    if line is not None:
+        where.append(f"line {line}")
+    if offset is not None:
+        where.append(f"byte offset {offset}")
+    return f" (at {', '.join(where)})" if where else ""
+
+
+class PlyWarning(UserWarning):
+    """A PLY file was read, but part of it was ignored (so far: data after the last element).
+
+    ``path``, ``line`` (1-based file line, ascii) and ``offset`` (absolute byte offset) are kept as
+    attributes; the message repeats them, as ``PlyError``'s does.
+    """
+
+    def __init__(self, path, what: str, *, line: int | None = None, offset: int | None = None):
+        self.path = str(path)
+        self.what = what
+        self.line = line
+        self.offset = offset
+        super().__init__(f"{self.path}: {what}{_where(line, offset)}")
 
 
 class PlyError(ValueError):
@@ -99,13 +153,7 @@ class PlyError(ValueError):
         self.what = what
         self.line = line
         self.offset = offset
-        where = []
-        if line is not None:
-            where.append(f"line {line}")
-        if offset is not None:
-            where.append(f"byte offset {offset}")
-        suffix = f" (at {', '.join(where)})" if where else ""
-        super().__init__(f"{self.path}: {what}{suffix}")
+        super().__init__(f"{self.path}: {what}{_where(line, offset)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -420,11 +468,50 @@ def _rd_int(buf, p, code, big):
 
 
 @njit(cache=True)
-def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, fill, tris, err):
+def _bin_strip(buf, pos, c, it, isz, big, nverts, r, p, fill, tris, ntri, err):
+    """Triangles of one binary strip list of ``c`` items at ``pos`` (record ``r``, property ``p``).
+
+    -1 restarts the strip; triangle i of a strip is (s[i], s[i+1], s[i+2]), the first two swapped
+    for odd i so that every triangle keeps the strip's orientation; triangles with a repeated
+    vertex (the joints that chain strips) are dropped. Counts them, and with ``fill`` writes them
+    to ``tris`` from row ``ntri``; returns the new ``ntri`` (``err`` set on a bad index).
+    """
+    k = 0  # position in the current strip
+    a = np.int64(0)  # s[k-2] and s[k-1]
+    b = np.int64(0)
+    for j in range(c):
+        q = pos + j * isz
+        v = _rd_int(buf, q, it, big)
+        if v == -1:
+            k = 0
+            continue
+        if v < 0 or v >= nverts:
+            err[0] = E_INDEX; err[1] = q; err[2] = r; err[3] = p; err[4] = v
+            return ntri
+        if k >= 2 and a != b and b != v and a != v:
+            if fill:
+                if k % 2 == 0:
+                    tris[ntri, 0] = a
+                    tris[ntri, 1] = b
+                else:
+                    tris[ntri, 0] = b
+                    tris[ntri, 1] = a
+                tris[ntri, 2] = v
+            ntri += 1
+        a = b
+        b = v
+        k += 1
+    return ntri
+
+
+@njit(cache=True)
+def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, fill, strip, tris, err):
     """Walk ``count`` variable-size binary records from ``pos``; return (end, triangles).
 
-    With ``fill`` the fan triangles of list property ``cap`` are written to ``tris`` and their
-    indices checked against ``nverts``; without, only counted (first pass).
+    With ``fill`` the triangles of list property ``cap`` (fans of a face list, or with ``strip``
+    a triangle strip list, see ``_bin_strip``) are written to ``tris`` and their indices checked
+    against ``nverts``; without, only counted (first pass; strips are then checked too, since
+    which of their triangles are dropped depends on the indices).
     """
     n = buf.shape[0]
     nprop = pkind.shape[0]
@@ -445,7 +532,7 @@ def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, f
             if c < 0:
                 err[0] = E_NEGCOUNT; err[1] = pos; err[2] = r; err[3] = p; err[4] = c
                 return pos, ntri
-            if p == cap and c < 3:
+            if p == cap and c < 3 and not strip:
                 err[0] = E_SHORT; err[1] = pos; err[2] = r; err[3] = p; err[4] = c
                 return pos, ntri
             pos += cs
@@ -453,7 +540,11 @@ def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, f
             if pos + c * isz > n:
                 err[0] = E_TRUNC; err[1] = pos; err[2] = r; err[3] = p
                 return pos, ntri
-            if p == cap:
+            if p == cap and strip:
+                ntri = _bin_strip(buf, pos, c, pitype[p], isz, big, nverts, r, p, fill, tris, ntri, err)
+                if err[0]:
+                    return pos, ntri
+            elif p == cap:
                 if fill:
                     it = pitype[p]
                     a = _rd_int(buf, pos, it, big)
@@ -638,6 +729,19 @@ def _grow_rows(a, n):
     return b
 
 
+_BINARY_PADDING = np.zeros(256, np.bool_)
+_BINARY_PADDING[[0, 9, 10, 13, 32]] = True  # what exporters append: newlines, blanks, NUL padding
+
+
+@njit(cache=True)
+def _skip_table(buf, pos, table):
+    """First offset from ``pos`` whose byte is not marked in ``table`` (or the buffer's end)."""
+    n = buf.shape[0]
+    while pos < n and table[buf[pos]]:
+        pos += 1
+    return pos
+
+
 @njit(cache=True)
 def _ascii_skip_ws(buf, pos, line):
     n = buf.shape[0]
@@ -659,13 +763,15 @@ def _ascii_skip_ws(buf, pos, line):
 
 
 @njit(cache=True)
-def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, cap, nverts, out, err):
+def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, cap, strip, nverts, out,
+                   err):
     """Parse ``count`` ascii records from ``pos`` (file line ``line``).
 
     Scalars with ``dest[p] >= 0`` go to ``out[:, dest[p]]`` rounded to their declared type; the
-    list property ``cap`` is fan-triangulated. Returns (pos, line, triangles, n_triangles,
-    fallback rows, n_fallback); a fallback row (record, column, start, end, line, type) marks a
-    value whose exact rounding Python must redo.
+    list property ``cap`` is fan-triangulated, or with ``strip`` read as triangle strips (as
+    ``_bin_strip`` does). Returns (pos, line, triangles, n_triangles, fallback rows, n_fallback);
+    a fallback row (record, column, start, end, line, type) marks a value whose exact rounding
+    Python must redo.
     """
     n = buf.shape[0]
     nprop = pkind.shape[0]
@@ -673,8 +779,11 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
     ntri = 0
     fb = np.empty((0, 6), np.int64)
     nfb = 0
-    a = np.int64(0)  # fan apex and previous index of the current polygon
+    # fan: apex and previous index of the current polygon; strip: s[k-2] and s[k-1], with k the
+    # position in the current strip
+    a = np.int64(0)
     b = np.int64(0)
+    k = 0
     for r in range(count):
         pos, line = _ascii_skip_ws(buf, pos, line)
         if pos >= n:
@@ -732,11 +841,34 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                         if iv < 0:
                             err[0] = E_NEGCOUNT; err[1] = line; err[2] = r; err[3] = p; err[4] = iv
                             return pos, line, tris, ntri, fb, nfb
-                        if p == cap and iv < 3:
+                        if p == cap and iv < 3 and not strip:
                             err[0] = E_SHORT; err[1] = line; err[2] = r; err[3] = p; err[4] = iv
                             return pos, line, tris, ntri, fb, nfb
+                        k = 0  # every record starts a new strip
                     elif is_list:
-                        if p == cap:
+                        if p == cap and strip:
+                            if iv == -1:
+                                k = 0
+                            elif iv < 0 or iv >= nverts:
+                                err[0] = E_INDEX; err[1] = line; err[2] = r; err[3] = p
+                                err[4] = iv; err[5] = s; err[6] = e
+                                return pos, line, tris, ntri, fb, nfb
+                            else:
+                                if k >= 2 and a != b and b != iv and a != iv:
+                                    if ntri == tris.shape[0]:
+                                        tris = _grow_rows(tris, ntri)
+                                    if k % 2 == 0:
+                                        tris[ntri, 0] = a
+                                        tris[ntri, 1] = b
+                                    else:
+                                        tris[ntri, 0] = b
+                                        tris[ntri, 1] = a
+                                    tris[ntri, 2] = iv
+                                    ntri += 1
+                                a = b
+                                b = iv
+                                k += 1
+                        elif p == cap:
                             if iv < 0 or iv >= nverts:
                                 err[0] = E_INDEX; err[1] = line; err[2] = r; err[3] = p
                                 err[4] = iv; err[5] = s; err[6] = e
@@ -839,6 +971,26 @@ class _Layout:
     columns: dict  # property name -> output column (ascii) / field to extract (binary)
     normals: tuple | None
     colors: tuple | None
+    strips: PlyElementInfo | None = None
+    strip_list: int = -1  # as face_list, for the tristrips element
+
+
+def _index_list(p: str, el: PlyElementInfo | None) -> int:
+    """Index of ``el``'s vertex index list property (-1 if none), checked to be an integer list."""
+    if el is None:
+        return -1
+    k = next((k for want in _FACE_LISTS for k, prop in enumerate(el.properties) if prop.name == want), -1)
+    if k < 0:
+        if el.count:
+            raise PlyError(p, f"{el.name} element has no 'vertex_indices' or 'vertex_index' property",
+                           line=el.line)
+        return -1
+    prop = el.properties[k]
+    if not prop.is_list:
+        raise PlyError(p, f"{el.name} property {prop.name!r} must be a list", line=prop.line)
+    if prop.type.startswith("float"):
+        raise PlyError(p, f"{el.name} indices have non-integer type {prop.type!r}", line=prop.line)
+    return k
 
 
 def _mesh_layout(h: PlyHeader) -> _Layout:
@@ -868,26 +1020,43 @@ def _mesh_layout(h: PlyHeader) -> _Layout:
     for name in (normals or ()) + (colors or ()):
         columns[name] = len(columns)
     face = h.element("face")
-    face_list = -1
-    if face is not None:
-        for want in _FACE_LISTS:
-            for k, prop in enumerate(face.properties):
-                if prop.name == want:
-                    face_list = k
-                    break
-            if face_list >= 0:
-                break
-        if face_list < 0:
-            if face.count:
-                raise PlyError(p, "face element has no 'vertex_indices' or 'vertex_index' property",
-                               line=face.line)
-        else:
-            prop = face.properties[face_list]
-            if not prop.is_list:
-                raise PlyError(p, f"face property {prop.name!r} must be a list", line=prop.line)
-            if prop.type.startswith("float"):
-                raise PlyError(p, f"face indices have non-integer type {prop.type!r}", line=prop.line)
-    return _Layout(v, face, face_list, columns, normals, colors)
+    strips = h.element("tristrips")
+    return _Layout(v, face, _index_list(p, face), columns, normals, colors, strips, _index_list(p, strips))
+
+
+@dataclass(frozen=True)
+class PlyUnused:
+    """What ``read_ply`` skips in a file: whole elements, and properties of the elements it reads.
+
+    ``properties`` holds (element name, property) pairs in file order.
+    """
+
+    elements: tuple[PlyElementInfo, ...]
+    properties: tuple[tuple[str, PlyPropertyInfo], ...]
+
+    def __bool__(self) -> bool:
+        """Whether anything is skipped."""
+        return bool(self.elements or self.properties)
+
+
+def unused_parts(header: PlyHeader) -> PlyUnused:
+    """The elements and properties of ``header`` that ``read_ply`` does not use.
+
+    Decided from the header alone (the same layout ``read_ply`` chooses), so it also answers for a
+    model whose kd-tree comes from the cache. Used: x/y/z, nx/ny/nz when all three are present,
+    the first complete color set (red/green/blue[/alpha], else diffuse_*), the index list of
+    ``face`` and of ``tristrips``. Raises ``PlyError`` where ``read_ply`` would refuse the header.
+    """
+    lay = _mesh_layout(header)
+    used = {lay.vertex.name: set(lay.columns)}
+    for el, k in ((lay.face, lay.face_list), (lay.strips, lay.strip_list)):
+        if el is not None:
+            used[el.name] = {el.properties[k].name} if k >= 0 else set()
+    return PlyUnused(
+        elements=tuple(e for e in header.elements if e.name not in used),
+        properties=tuple((e.name, q) for e in header.elements if e.name in used
+                         for q in e.properties if q.name not in used[e.name]),
+    )
 
 
 def _check_capacity(h: PlyHeader, lay: _Layout) -> None:
@@ -958,11 +1127,20 @@ def _bin_error(h: PlyHeader, el: PlyElementInfo, err: np.ndarray) -> PlyError:
     elif code == E_SHORT:
         what = f"face {rec} has {val} indices; a face needs at least 3"
     elif code == E_INDEX:
-        what = (f"face {rec} has vertex index {val} out of range [0, {h.element('vertex').count})"
-                if val >= 0 else f"face {rec} has negative vertex index {val}")
+        what = _index_what(el, rec, val, h.element("vertex").count)
     else:
         what = f"bad data in element {el.name!r} record {rec} (code {code})"
     return PlyError(h.path, what, offset=off)
+
+
+def _index_what(el: PlyElementInfo, rec: int, val: int, nverts: int) -> str:
+    """The message for a bad vertex index ``val`` in record ``rec`` of a face or tristrips element."""
+    who = "face" if el.name == "face" else f"{el.name} record"
+    if val >= 0:
+        return f"{who} {rec} has vertex index {val} out of range [0, {nverts})"
+    if el.name == "tristrips":
+        return f"{who} {rec} has negative vertex index {val} (only -1, a strip restart, may be negative)"
+    return f"{who} {rec} has negative vertex index {val}"
 
 
 def _fixed_dtype(el: PlyElementInfo, bo: str, counts: list[int]) -> np.dtype:
@@ -1034,11 +1212,15 @@ def _read_binary(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
     pos = h.header_length
     vert = None
     vert_pos = 0
-    tris = np.empty((0, 3), idx_dtype)
+    tris = strip_tris = np.empty((0, 3), idx_dtype)
     for el in h.elements:
         if el is lay.face and lay.face_list >= 0:
             tris, pos = _read_binary_faces(path, h, el, lay.face_list, buf, pos, big, nverts,
                                            idx_dtype)
+            continue
+        if el is lay.strips and lay.strip_list >= 0:
+            strip_tris, pos = _read_binary_strips(h, el, lay.strip_list, buf, pos, big, nverts,
+                                                  idx_dtype)
             continue
         view = _try_fixed(buf, pos, el, bo, big)
         if el is lay.vertex:
@@ -1057,7 +1239,7 @@ def _read_binary(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
         err = np.zeros(8, np.int64)
         pkind, psize, pctype, pitype = _prop_arrays(el)
         pos, _ = _bin_walk(buf, pos, el.count, pkind, psize, pctype, pitype, big, -1, nverts, False,
-                           np.empty((0, 3), np.int32), err)
+                           False, np.empty((0, 3), np.int32), err)
         if err[0]:
             raise _bin_error(h, el, err)
         pos = int(pos)
@@ -1090,7 +1272,17 @@ def _read_binary(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
     if lay.colors:
         colors = _to_uint8_colors([vert[c] for c in lay.colors],
                                   [lay.vertex.prop(c).type for c in lay.colors], nverts)
-    return positions, tris, normals, colors
+    tail = int(_skip_table(buf, pos, _BINARY_PADDING))
+    return positions, _faces_then_strips(tris, strip_tris), normals, colors, (tail, None)
+
+
+def _faces_then_strips(faces: np.ndarray, strips: np.ndarray) -> np.ndarray:
+    # the usual file has one of the two: return it as it is rather than copy it
+    if not strips.shape[0]:
+        return faces
+    if not faces.shape[0]:
+        return strips
+    return np.concatenate([faces, strips])
 
 
 def _index_error(path, nverts, rec, v, off) -> PlyError:
@@ -1154,11 +1346,31 @@ def _read_binary_faces(path, h, el, k, buf, pos, big, nverts, idx_dtype):
     err = np.zeros(8, np.int64)
     pkind, psize, pctype, pitype = _prop_arrays(el)
     args = (pkind, psize, pctype, pitype, big, k, nverts)
-    end, ntri = _bin_walk(buf, pos, el.count, *args, False, np.empty((0, 3), idx_dtype), err)
+    end, ntri = _bin_walk(buf, pos, el.count, *args, False, False, np.empty((0, 3), idx_dtype), err)
     if err[0]:
         raise _bin_error(h, el, err)
     tris = np.empty((ntri, 3), idx_dtype)
-    _bin_walk(buf, pos, el.count, *args, True, tris, err)
+    _bin_walk(buf, pos, el.count, *args, True, False, tris, err)
+    if err[0]:
+        raise _bin_error(h, el, err)
+    return tris, int(end)
+
+
+def _read_binary_strips(h, el, k, buf, pos, big, nverts, idx_dtype):
+    """Triangles of the tristrips element at ``pos`` and the offset after it.
+
+    Always walked by the kernel, in two passes (count, then fill): a strip file usually holds one
+    record with one long list, which the fixed-stride view would not make any faster, and which
+    triangles survive depends on the indices themselves.
+    """
+    err = np.zeros(8, np.int64)
+    pkind, psize, pctype, pitype = _prop_arrays(el)
+    args = (pkind, psize, pctype, pitype, big, k, nverts)
+    end, ntri = _bin_walk(buf, pos, el.count, *args, False, True, np.empty((0, 3), idx_dtype), err)
+    if err[0]:
+        raise _bin_error(h, el, err)
+    tris = np.empty((ntri, 3), idx_dtype)
+    _bin_walk(buf, pos, el.count, *args, True, True, tris, err)
     if err[0]:
         raise _bin_error(h, el, err)
     return tris, int(end)
@@ -1196,9 +1408,7 @@ def _ascii_error(h: PlyHeader, el: PlyElementInfo, err, buf) -> PlyError:
     elif code == E_NEGCOUNT:
         what = f"negative list count {val} for property {pname!r} in {where}"
     elif code == E_INDEX:
-        nv = h.element("vertex").count
-        what = (f"face {rec} has negative vertex index {val}" if val < 0
-                else f"face {rec} has vertex index {val} out of range [0, {nv})")
+        what = _index_what(el, rec, val, h.element("vertex").count)
     elif code == E_NONFINITE:
         what = f"vertex {rec} has a non-finite {pname} coordinate {tok!r}"
     else:
@@ -1212,7 +1422,7 @@ def _read_ascii(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
     nverts = lay.vertex.count
     idx_dtype = np.int32 if nverts < 2**31 else np.int64
     vals = None
-    tris = np.empty((0, 3), idx_dtype)
+    tris = strip_tris = np.empty((0, 3), idx_dtype)
     for el in h.elements:
         if not el.properties:
             continue
@@ -1222,11 +1432,12 @@ def _read_ascii(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
                         np.int64)
         finite = np.array([is_vertex and p.name in ("x", "y", "z") for p in el.properties],
                           np.bool_)
-        cap = lay.face_list if el is lay.face else -1
+        strip = el is lay.strips
+        cap = lay.face_list if el is lay.face else (lay.strip_list if strip else -1)
         out = np.empty((el.count, len(lay.columns)) if is_vertex else (0, 0), np.float64)
         err = np.zeros(8, np.int64)
         pos, line, t, nt, fb, nfb = _ascii_element(buf, pos, line, el.count, pkind, ptype, pctype,
-                                                   dest, finite, cap, nverts, out, err)
+                                                   dest, finite, cap, strip, nverts, out, err)
         if err[0]:
             raise _ascii_error(h, el, err, buf)
         for r, col, s, e, ln, typ in fb[:nfb].tolist():
@@ -1241,14 +1452,11 @@ def _read_ascii(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
             out[r, col] = v
         if is_vertex:
             vals = out
-        if cap >= 0:
+        if cap >= 0 and strip:
+            strip_tris = t[:nt].astype(idx_dtype)
+        elif cap >= 0:
             tris = t[:nt].astype(idx_dtype)
     pos, line = _ascii_skip_ws(buf, pos, line)
-    if pos < buf.shape[0]:
-        e = pos
-        while e < buf.shape[0] and e - pos < 40 and buf[e] not in b" \t\r\n":
-            e += 1
-        raise PlyError(path, f"trailing data {_token(buf, pos, e)!r} after the last element", line=line)
     positions = np.ascontiguousarray(vals[:, :3])
     normals = None
     if lay.normals:
@@ -1257,7 +1465,18 @@ def _read_ascii(path, h: PlyHeader, lay: _Layout, buf: np.ndarray):
     if lay.colors:
         colors = _to_uint8_colors([vals[:, lay.columns[c]] for c in lay.colors],
                                   [lay.vertex.prop(c).type for c in lay.colors], nverts)
-    return positions, tris, normals, colors
+    return positions, _faces_then_strips(tris, strip_tris), normals, colors, (int(pos), int(line))
+
+
+def _warn_trailing(h: PlyHeader, buf: np.ndarray, start: int, line: int | None) -> None:
+    """Warn (``PlyWarning``, naming the file) about bytes from ``start`` that no element holds."""
+    n = buf.shape[0] - start
+    if n <= 0:
+        return
+    sample = bytes(buf[start:start + 20]).decode("latin-1") + ("..." if n > 20 else "")
+    warnings.warn(PlyWarning(h.path, f"ignored {n:,} trailing byte{'s' if n != 1 else ''} after the "
+                             f"last element, starting {sample!r}", line=line, offset=start),
+                  stacklevel=3)
 
 
 def read_ply(path) -> Mesh:
@@ -1266,8 +1485,9 @@ def read_ply(path) -> Mesh:
     Positions come back float64 (N, 3), triangles int32 (M, 3) (int64 when N >= 2**31), normals
     float32 (N, 3) if the file has nx/ny/nz, colors uint8 (N, 4) RGBA if it has red/green/blue
     (alpha 255 when absent; float colors scaled from [0, 1] with rounding and clipping). Polygons
-    are fan-triangulated. Raises ``PlyError`` for any malformed input (see the module docstring
-    for what is accepted).
+    are fan-triangulated; a ``tristrips`` element's strips follow the faces' triangles. Raises
+    ``PlyError`` for any malformed input, warns (``PlyWarning``) about non-whitespace bytes after
+    the last element (see the module docstring for what is accepted).
     """
     h = read_ply_header(path)
     lay = _mesh_layout(h)
@@ -1278,9 +1498,10 @@ def read_ply(path) -> Mesh:
         raise PlyError(h.path, f"cannot map the file: {e}") from None
     h = dataclasses.replace(h, file_size=int(buf.shape[0]))
     if h.is_binary:
-        positions, tris, normals, colors = _read_binary(h.path, h, lay, buf)
+        positions, tris, normals, colors, tail = _read_binary(h.path, h, lay, buf)
     else:
-        positions, tris, normals, colors = _read_ascii(h.path, h, lay, buf)
+        positions, tris, normals, colors, tail = _read_ascii(h.path, h, lay, buf)
+    _warn_trailing(h, buf, *tail)
     comments = list(h.comments) + [f"obj_info {o}" for o in h.obj_info]
     return Mesh(positions=positions, triangles=tris, normals=normals, colors=colors,
                 name=Path(path).stem, comments=comments)

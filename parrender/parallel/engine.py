@@ -50,6 +50,7 @@ import numpy as np
 
 from parrender.config import DEPTH_TRANSFERS, UPSCALE_FILTERS, Config, ConfigError
 from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
+from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.shm import BufferLayout, FrameMemory
 from parrender.parallel.worker import WorkerSpec, worker_main
 
@@ -82,7 +83,7 @@ class FrameTimings:
     sync: float = 0.0  # master-side cost beyond the slowest worker: messaging and scheduling
     upscale: float = 0.0  # resampling the scaled render to the output size (resolution_scale < 1)
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
-    workers: list[dict] = field(default_factory=list)
+    workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -121,8 +122,7 @@ class Engine:
     ``restart_events`` says which, when (engine frame id), why and how long the replacement took.
     """
 
-    def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None,
-                 demo_colors: bool = False):
+    def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None):
         from parrender.render.renderer import RenderSettings
 
         self.config = config
@@ -136,9 +136,9 @@ class Engine:
         self.upscaling = render_size != self.output_plan.output_size
         self.plan: Plan = compile_plan(config, render_size) if self.upscaling else self.output_plan
         self.settings = apply_overrides(settings or RenderSettings(), config)
-        self.demo_colors = demo_colors
         if model.cache_path is None:
-            raise EngineError("the engine needs a model with a cache file (workers map it); load it with cache=True")
+            raise EngineError("the engine's workers map the kd-tree cache file, and this model was loaded without one "
+                              "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c")
         self.layout = BufferLayout.for_plan(self.plan, self.depth_dtype)
         _check_footprint(self.plan, self.layout)
         self.background = pack_rgba(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
@@ -197,9 +197,9 @@ class Engine:
                 spec = WorkerSpec(
                     index=task.index, task=task, cache_path=str(self.model.cache_path),
                     cache_file_id=getattr(self.model, "cache_file_id", None),
-                    segment_name=self.memory.name, layout=self.layout, settings=self.settings,
+                    segment=self.memory.segment, layout=self.layout, settings=self.settings,
                     lp_num_threads=self.lp_num_threads, region_tables=self._tables["all"],
-                    background=self.background, worker_count=self.plan.worker_count, demo=self.demo_colors,
+                    background=self.background, worker_count=self.plan.worker_count,
                 )  # fmt: skip
                 self._spawn(task.index, spec)
             replies = self._collect("ready", None, range(self.plan.worker_count), self.config.engine.startup_timeout_s)
@@ -257,7 +257,7 @@ class Engine:
         replies = self._collect("done", frame_id, live, self.config.engine.frame_timeout_s, resend=frames)
         t_done = time.perf_counter()
         rois = np.zeros((self.plan.worker_count, 4), dtype=np.int64)
-        stats = [{} for _ in self.plan.tasks]
+        stats: list[TaskFrameStats | None] = [None for _ in self.plan.tasks]
         for index, reply in replies.items():
             rois[index] = reply[2]
             stats[index] = reply[3]
@@ -271,7 +271,9 @@ class Engine:
             t_comp = time.perf_counter()
             timings.composite = t_comp - t_done
             for index, seconds in worker_composite.items():
-                stats[index]["composite"] = seconds
+                if stats[index] is None:  # an empty task still composites its share of rows
+                    stats[index] = TaskFrameStats()
+                stats[index].composite = seconds
         else:
             timings.composite = self._composite_serial("depth", rois)
             timings.assemble = self._composite_serial("copy", rois)
@@ -280,7 +282,7 @@ class Engine:
             timings.upscale = self._upscale()
         timings.send = t_sent - t0
         timings.render_wait = t_done - t_sent
-        slowest = max((s.get("busy", 0.0) for s in stats if s), default=0.0)
+        slowest = max((s.busy for s in stats if s is not None), default=0.0)
         timings.sync = max(0.0, (t_done - t0) - slowest)
         timings.total = time.perf_counter() - t0
         timings.restarts = self.restarts - restarts_before
@@ -580,7 +582,7 @@ def _exit_text(exitcode: int | None) -> str:
 
 
 def _cleanup(processes: list, conns: list, memory: FrameMemory | None, retired: list = ()) -> None:
-    """Stop workers politely, then terminate and kill stragglers; unlink the shared memory."""
+    """Stop workers politely, then terminate and kill stragglers; release the shared memory."""
     for conn in conns:
         try:
             conn.send(("stop",))

@@ -1,30 +1,33 @@
 """Shared memory for one engine: every worker's colour (and, where needed, depth) slot and the output.
 
-One segment holds all buffers, laid out once from the plan, so there is a single name to hand to
-workers and a single thing to unlink. Python gives the segment an unpredictable name and creates it
-with owner-only permissions (mode 0600). Only what the compound needs is allocated: a depth slot
+One segment holds all buffers, laid out once from the plan, so there is a single thing to hand to
+workers and a single thing to release. Only what the compound needs is allocated: a depth slot
 exists only for tasks whose pixels are depth-composited, and a slot is as large as the biggest task
 viewport, not the whole frame. Depth slots hold float32 or, with ``depth_transfer = "unorm16"``,
 uint16 values (half the bytes). The output is the composited plan-size image; with
 ``resolution_scale`` < 1 the master upscales it into a private array of its own.
 
-Cleanup: the master unlinks the segment in ``close()``; if the master is killed, multiprocessing's
-resource tracker (shared by the spawned workers) unlinks it once every process has exited. When
-the whole process group is killed (an OOM killer, ``timeout -s KILL``, a batch scheduler), the
-tracker dies too and nothing unlinks the segment. Segments are therefore named
-``parrender-<uid>-<pid>-<start time>-<random>`` after the master that owns them (its pid and its
-kernel start time, so a reused pid does not pass for the owner), and every new engine first
-unlinks the segments of this user whose owner no longer runs (``reclaim_orphans``): never another
-user's, never a live process's.
+Lifetime: the segment is anonymous memory (``memfd_create``), not a file in ``/dev/shm``. Workers
+receive its file descriptor when they are spawned (passed like the spawn pipe itself), so no name
+exists that another process could open, and the kernel frees the memory when the last process
+holding it ends, however every process ends: a clean ``close()``, a killed master, or SIGKILL to
+the whole process group (an OOM killer, ``timeout -s KILL``, a batch scheduler). No resource
+tracker is involved, so killing multiprocessing's tracker cannot disturb it either. The segment's
+label, ``parrender-<uid>-<pid>-<random>``, shows in ``/proc/<pid>/maps`` as ``/memfd:<label>``.
+
+Versions before anonymous segments left named ones in ``/dev/shm`` after a group kill
+(``parrender-<uid>-<pid>-<start time>-<random>``); every new engine still unlinks those whose
+owner no longer runs (``reclaim_orphans``): never another user's, never a live process's.
 """
 
 from __future__ import annotations
 
+import mmap
 import os
 import re
 import secrets
 from dataclasses import dataclass
-from multiprocessing import shared_memory
+from multiprocessing import reduction
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +93,78 @@ def process_start_time(pid: int) -> int | None:
     return int(fields[19]) if len(fields) > 19 else None
 
 
-def segment_name() -> str:
-    """A fresh segment name that says whose it is (see the module docstring)."""
-    pid = os.getpid()
-    return f"{SEGMENT_PREFIX}-{os.getuid()}-{pid}-{process_start_time(pid) or 0}-{secrets.token_hex(8)}"
+def segment_label() -> str:
+    """A fresh label for a segment, saying whose it is (it shows in ``/proc/<pid>/maps``)."""
+    return f"{SEGMENT_PREFIX}-{os.getuid()}-{os.getpid()}-{secrets.token_hex(8)}"
+
+
+def segment_holders(label: str) -> list[int]:
+    """Pids of the processes that still map or hold the segment ``label`` (Linux ``/proc``; those this user may read).
+
+    The memory of an anonymous segment exists exactly as long as this list is not empty.
+    """
+    target = f"/memfd:{label} (deleted)"
+    holders = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if any(line.rstrip("\n").endswith(target) for line in (entry / "maps").open()):
+                holders.append(int(entry.name))
+                continue
+            for fd in (entry / "fd").iterdir():
+                if os.readlink(fd) == target:
+                    holders.append(int(entry.name))
+                    break
+        except OSError:
+            continue
+    return holders
+
+
+class Segment:
+    """Anonymous shared memory of a fixed size, mapped read-write.
+
+    Pickling a segment while spawning a process hands the child a duplicate of its file descriptor
+    (as multiprocessing does for a pipe); the child maps the same memory. See the module docstring
+    for its lifetime.
+    """
+
+    def __init__(self, fd: int, size: int, label: str):
+        self.size = size
+        self.label = label
+        self._fd = fd
+        self._map = mmap.mmap(fd, size)
+        self.buf = memoryview(self._map)
+
+    @classmethod
+    def create(cls, size: int) -> Segment:
+        """A new zero-filled segment of ``size`` bytes."""
+        label = segment_label()
+        fd = os.memfd_create(label, os.MFD_CLOEXEC)
+        try:
+            os.ftruncate(fd, size)
+            return cls(fd, size, label)
+        except BaseException:
+            os.close(fd)
+            raise
+
+    def __reduce__(self):
+        return _rebuild_segment, (reduction.DupFd(self._fd), self.size, self.label)
+
+    def close(self) -> None:
+        """Close the descriptor and unmap; raises ``BufferError`` (keeping the mapping) while a view is held."""
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        if self._map is None:
+            return
+        self.buf.release()
+        self._map.close()
+        self._map = None
+
+
+def _rebuild_segment(dup, size: int, label: str) -> Segment:
+    return Segment(dup.detach(), size, label)
 
 
 def reclaim_orphans() -> list[str]:
@@ -130,10 +201,9 @@ def reclaim_orphans() -> list[str]:
 class FrameMemory:
     """Numpy views over the engine's shared segment."""
 
-    def __init__(self, segment: shared_memory.SharedMemory, layout: BufferLayout, owner: bool):
+    def __init__(self, segment: Segment, layout: BufferLayout):
         self.segment = segment
         self.layout = layout
-        self.owner = owner
         buf = segment.buf
         lay = layout
         width, height = lay.output_size
@@ -145,20 +215,14 @@ class FrameMemory:
 
     @classmethod
     def create(cls, layout: BufferLayout) -> FrameMemory:
-        """Create a new segment (master side), after reclaiming those of dead masters."""
+        """Create a new segment (master side), after reclaiming the named ones dead masters left."""
         reclaim_orphans()
-        segment = shared_memory.SharedMemory(name=segment_name(), create=True, size=max(layout.nbytes, 1))
-        return cls(segment, layout, owner=True)
-
-    @classmethod
-    def attach(cls, name: str, layout: BufferLayout) -> FrameMemory:
-        """Map an existing segment (worker side)."""
-        return cls(shared_memory.SharedMemory(name=name), layout, owner=False)
+        return cls(Segment.create(max(layout.nbytes, 1)), layout)
 
     @property
     def name(self) -> str:
-        """The segment's name, for workers to attach."""
-        return self.segment.name
+        """The segment's label (``/memfd:<label>`` in ``/proc/<pid>/maps``)."""
+        return self.segment.label
 
     def output_rgba(self) -> np.ndarray:
         """The output image as (H, W, 4) uint8, rows top-down (a view, no copy)."""
@@ -173,13 +237,8 @@ class FrameMemory:
         return self.layers_depth[slot, :pixels]
 
     def close(self) -> None:
-        """Drop the views and unmap; the owner also unlinks, first, so a lingering view cannot leak the name."""
+        """Drop the views and unmap (the memory goes when no process holds it any more)."""
         self.layers_color = self.layers_depth = self.output = None  # type: ignore[assignment]
-        if self.owner:
-            try:
-                self.segment.unlink()
-            except FileNotFoundError:
-                pass
         try:
             self.segment.close()
         except BufferError:

@@ -19,8 +19,8 @@ thread waits on the spawn pipe's parent sentinel and exits the process as soon a
 gone, even while the main thread is busy or hung in Python code; and where the master spawned the
 worker from its main thread, Linux's ``PR_SET_PDEATHSIG`` kills the worker even when it is stuck in
 the GL driver holding the GIL. (Only then: the kernel sends that signal when the *thread* that
-spawned the worker ends, not the process.) Once every worker is gone, multiprocessing's resource
-tracker unlinks the shared-memory segment of a killed master. SIGINT and SIGTERM are ignored so
+spawned the worker ends, not the process.) The shared memory is anonymous: the kernel frees it once
+the master and every worker are gone (see ``parallel.shm``). SIGINT and SIGTERM are ignored so
 that a Ctrl-C or a scheduler's SIGTERM to the process group reaches only the master, which then
 stops the workers in order. A worker that reports an error
 exits with ``ERROR_EXIT_CODE``.
@@ -50,6 +50,8 @@ import time
 import traceback
 from dataclasses import dataclass
 
+from parrender.measure.stats import TaskFrameStats
+
 FAULT_ENV = "PARRENDER_FAULT"
 FAULT_KINDS = ("raise", "exit", "kill", "segv", "hang", "stall")
 FAULT_PHASES = ("start", "frame", "composite")
@@ -67,14 +69,13 @@ class WorkerSpec:
     task: object  # decomp.compound.Task
     cache_path: str
     cache_file_id: tuple | None  # the exact cache file the master loaded (a rebuilt one is refused)
-    segment_name: str
+    segment: object  # parallel.shm.Segment (its descriptor is handed over at spawn)
     layout: object  # parallel.shm.BufferLayout
     settings: object  # render.renderer.RenderSettings
     lp_num_threads: int
     region_tables: dict  # numpy arrays for direct-send compositing (all regions)
     background: int  # packed RGBA of the clear colour
     worker_count: int
-    demo: bool
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
     die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
 
@@ -282,7 +283,7 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     from parrender.render.renderer import Renderer
 
     t_import = time.perf_counter()
-    memory = FrameMemory.attach(spec.segment_name, spec.layout)
+    memory = FrameMemory(spec.segment, spec.layout)
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
     leaf_range = leaf_share(tree, spec.task.db_range)
@@ -336,7 +337,8 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
     # pass quantises it into the uint16 slot
     depth_scratch = (np.empty(spec.layout.slot_pixels, np.float32)
                      if depth_slot >= 0 and spec.layout.depth_dtype == "uint16" else None)
-    demo_color = task.demo_color if spec.demo else None
+    # under color_mode 'demo' each task shows its own colour, so the decomposition is visible
+    demo_color = task.demo_color if spec.settings.color_mode == "demo" else None
     vx, vy = task.viewport[:2]
     while True:
         message = conn.recv()
@@ -379,7 +381,7 @@ def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_
     """Draw one frame of the task and read its ROI straight into the shared slots.
 
     With ``depth_scratch`` (unorm16 depth transfer) the depth goes there first and is quantised
-    into the slot; ``stats["quantize"]`` is that pass's share of ``readback``.
+    into the slot; ``stats.quantize`` is that pass's share of ``readback``.
     """
     t0 = time.perf_counter()
     _, _, vw, vh = spec.task.viewport
@@ -402,15 +404,10 @@ def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_
             quantize_depth_unorm16(depth, memory.depth_slot(depth_slot, pixels))
             quantize = time.perf_counter() - t_q
     t_read = time.perf_counter()
-    stats = {
-        "cull": result.timings.get("cull", 0.0),
-        "draw": result.timings.get("draw", t_draw - t0),
-        "readback": t_read - t_draw,
-        "busy": t_read - t0,
-        "leaves": result.leaf_count,
-        "triangles": result.triangle_count,
-        "roi_pixels": pixels,
-    }
-    if depth_scratch is not None:
-        stats["quantize"] = quantize
+    stats = TaskFrameStats(
+        cull=result.timings.get("cull", 0.0), draw=result.timings.get("draw", t_draw - t0),
+        readback=t_read - t_draw, busy=t_read - t0, leaves=int(result.leaf_count),
+        triangles=int(result.triangle_count), roi_pixels=int(pixels),
+        quantize=quantize if depth_scratch is not None else None,
+    )
     return stats, result.roi

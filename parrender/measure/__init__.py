@@ -1,0 +1,1 @@
+"""Measurement: what a run records about its frames, and how results are compared and shown."""
