@@ -573,9 +573,18 @@ def _check_mesh(mesh, size: int) -> str | None:
     return None
 
 
-def _kernels(module) -> list:
-    """The module's numba dispatchers."""
-    return [obj for obj in vars(module).values() if hasattr(obj, "overloads") and hasattr(obj, "py_func")]
+def _kernels(package) -> list:
+    """The numba dispatchers defined in the modules of ``package``."""
+    import importlib
+    import pkgutil
+
+    found = {}
+    for info in pkgutil.iter_modules(package.__path__):
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        for obj in vars(module).values():
+            if hasattr(obj, "overloads") and hasattr(obj, "py_func"):
+                found[id(obj)] = obj
+    return list(found.values())
 
 
 def _compiled_signatures(kernels: list) -> int:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from parrender import fileio
 from parrender.mesh import cache
 from parrender.mesh.cache import CacheError, Expect, load_tree, open_cache, read_header, save_tree
 from parrender.mesh.tree import BuildParams, KdTree, Normalization
@@ -295,7 +296,7 @@ def test_expect(saved, monkeypatch):
     with pytest.raises(CacheError, match="source mismatch.*spec") as info:
         load_tree(path, Expect(source={"spec": "other"}))
     assert info.value.stale
-    monkeypatch.setattr(cache, "producer_info", lambda: {"parrender": "0.0.1", "code": "old"})
+    monkeypatch.setattr(cache.format, "_fingerprint", "old")  # as if other code wrote the file
     with pytest.raises(CacheError, match="producer mismatch") as info:
         load_tree(path, Expect())
     assert info.value.stale
@@ -361,11 +362,11 @@ def test_atomic_failure_keeps_old_cache(tmp_path, monkeypatch, where):
     exc: type[BaseException] = KeyboardInterrupt if where == "interrupt" else OSError
     if where in ("write", "interrupt"):
         real_fdopen = os.fdopen
-        monkeypatch.setattr(cache.os, "fdopen", lambda fd, *a, **k: _FailingFile(real_fdopen(fd, *a, **k), 8, exc))
+        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: _FailingFile(real_fdopen(fd, *a, **k), 8, exc))
     elif where == "fsync":
-        monkeypatch.setattr(cache.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
+        monkeypatch.setattr(fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
     else:
-        monkeypatch.setattr(cache.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace")))
+        monkeypatch.setattr(fileio.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace")))
     with pytest.raises(exc, match="injected"):
         save_tree(path, make_tree(seed=5), SOURCE)
     monkeypatch.undo()

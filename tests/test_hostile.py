@@ -193,14 +193,14 @@ def test_fifo_and_directory_are_refused_without_blocking(tmp_path):
 
 
 def test_file_gone_before_mapping_is_ply_error(tmp_path, monkeypatch):
-    from parrender.mesh import ply
+    from parrender.mesh.ply import reader
 
     path = _ply(tmp_path, HEAD + FACE, VERTS + ONE_FACE)
 
     def vanished(p):
         raise FileNotFoundError(2, "No such file or directory")
 
-    monkeypatch.setattr(ply, "_map", vanished)
+    monkeypatch.setattr(reader, "_map", vanished)
     with pytest.raises(PlyError, match="cannot map"):
         read_ply(path)
 

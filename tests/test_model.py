@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from parrender import fileio
 from parrender.mesh import cache, model, synth
 from parrender.mesh.cache import CacheWarning, load_tree, read_header
 from parrender.mesh.model import cache_path_for, load_model
@@ -200,7 +201,7 @@ def test_older_format_version_rebuilds(ply):
 
 def test_other_producer_rebuilds(ply, monkeypatch):
     load_model(ply)
-    monkeypatch.setattr(cache, "producer_info", lambda: {"parrender": "9.9", "code": "new"})
+    monkeypatch.setattr(cache.format, "_fingerprint", "new")  # as if the code had changed
     with pytest.warns(CacheWarning, match="stale.*producer mismatch"):
         assert not load_model(ply).cache_hit
     assert load_model(ply).cache_hit
@@ -249,7 +250,7 @@ def test_truncated_or_garbage_cache_rebuilds(ply, damage):
 
 
 def test_failed_write_leaves_no_temp_and_still_returns(ply, monkeypatch):
-    monkeypatch.setattr(cache.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
+    monkeypatch.setattr(fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
     with pytest.warns(CacheWarning, match="cannot write"):
         m = load_model(ply, cache_dir=ply.parent)
     assert m.cache_path is None and m.tree.triangle_count > 0
@@ -275,8 +276,8 @@ def test_concurrent_builders_spawn(tmp_path, monkeypatch):
     files = sorted(p.name for p in (tmp_path / "c").iterdir())
     assert files == [cache_path_for(SPEC, cache_dir=tmp_path / "c").name, "verified"]
     # The children fingerprinted the code files as they are now; so must we, in case someone
-    # edited one since this process first did (see cache.producer_info).
-    monkeypatch.setattr(cache, "_fingerprint", None)
+    # edited one since this process first did (see cache.format.producer_info).
+    monkeypatch.setattr(cache.format, "_fingerprint", None)
     m = load_model(SPEC, cache_dir=tmp_path / "c", verify="full")
     assert m.cache_hit
     assert_same_tree(m.tree, load_model(SPEC, cache=False).tree)

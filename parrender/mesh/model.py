@@ -56,13 +56,13 @@ import mmap
 import os
 import re
 import stat as stat_mod
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from parrender.fileio import atomic_write
 from parrender.mesh.cache import CacheError, CacheWarning, Expect, file_id, open_cache, save_tree
 from parrender.mesh.tree import BuildParams, KdTree
 from parrender.text import printable
@@ -238,14 +238,8 @@ def _write_stamp(stamp: Path, cache_path: Path, st: os.stat_result) -> None:
     # Best effort: losing a stamp only costs one more full verification.
     try:
         stamp.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".stamp.", dir=stamp.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump({"path": str(cache_path.absolute()), **_stamp_of(st)}, f)
-            os.replace(tmp, stamp)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        with atomic_write(stamp, durable=False) as f:
+            f.write(json.dumps({"path": str(cache_path.absolute()), **_stamp_of(st)}).encode())
     except OSError as e:
         log.debug("could not record verification of %s: %s", cache_path, e)
 

@@ -25,6 +25,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .budget import BUILD_BYTES_PER_TRIANGLE, memory_refusal
 from .mesh import Mesh
 
 DEFAULT_TRIANGLES = 500_000
@@ -34,24 +35,15 @@ DEFAULT_TRIANGLES = 500_000
 # --------------------------------------------------------------------------- helpers
 
 
-BUILD_BYTES_PER_TRIANGLE = 500
-"""Peak memory per triangle of generating a model and building its kd-tree (measured about 440 B:
-1.02 GB for 2M triangles against 0.24 GB for 200k), so a count the machine cannot hold is refused
-before anything is allocated."""
-
-
 def _check_count(triangles: int, minimum: int) -> int:
     if isinstance(triangles, bool) or not isinstance(triangles, (int, np.integer)):
         raise ValueError(f"triangle count must be an integer, got {triangles!r}")
     triangles = int(triangles)
     if triangles < 1:
         raise ValueError(f"triangle count must be positive, got {triangles}")
-    from parrender.config import available_memory_bytes
-
-    need, available = max(triangles, minimum) * BUILD_BYTES_PER_TRIANGLE, available_memory_bytes()
-    if need > available:
-        raise ValueError(f"{triangles:,} triangles need about {need / 2**30:,.1f} GiB to generate and build; "
-                         f"this machine has {available / 2**30:,.1f} GiB available")
+    refusal = memory_refusal(max(triangles, minimum) * BUILD_BYTES_PER_TRIANGLE, "to generate and build")
+    if refusal:
+        raise ValueError(f"{triangles:,} triangles {refusal}")
     return max(triangles, minimum)
 
 

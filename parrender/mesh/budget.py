@@ -1,0 +1,24 @@
+"""Memory budget of making a model: refuse, before allocating, what the machine cannot hold.
+
+Generated meshes (``synth``) and PLY files (``ply``, ``model.load_model``) estimate their peak
+memory from counts alone and compare it with ``config.available_memory_bytes()``; the refusal is
+one line naming the estimate and the limit.
+"""
+
+from __future__ import annotations
+
+BUILD_BYTES_PER_TRIANGLE = 500
+"""Peak memory per triangle of generating a model and building its kd-tree (measured about 440 B:
+1.02 GB for 2M triangles against 0.24 GB for 200k), so a count the machine cannot hold is refused
+before anything is allocated."""
+
+
+def memory_refusal(need: int, doing: str) -> str | None:
+    """``"need about X GiB <doing>; this machine has Y GiB available"`` when ``need`` bytes exceed
+    the memory available now, else None (the caller names what needs it and raises)."""
+    from parrender import config
+
+    available = config.available_memory_bytes()
+    if need <= available:
+        return None
+    return f"need about {need / 2**30:,.1f} GiB {doing}; this machine has {available / 2**30:,.1f} GiB available"
