@@ -11,27 +11,20 @@ The build follows eqPly's ``VertexBufferNode::setupTree``:
   the source triangle id, a strict total order, so the same input always gives the same tree;
 * a node is split while it has more than ``max_leaf_triangles`` triangles or is shallower than
   ``min_depth``, but never when it has 0 or 1 triangles (so a tiny mesh gives a shallow tree);
-* a node's box is the box of its triangles' vertices (as in eqPly, not of the centroids: culling
-  needs to contain the geometry); its bounding sphere is centred on the box centre with the exact
-  maximum vertex distance as radius, padded by a few float32 ulps so containment survives the
-  float32 rounding of centre and radius.
+* a node's box is the box of its triangles' vertices, with a padded bounding sphere around it
+  (``bounds.py``).
 
-Inside a leaf, triangles follow a Morton curve over their centroids (ties: source id), so that
-any run of consecutive triangles is a compact surface patch whose vertices the rasterizer shades
-once for the whole run (see ``_sort_leaf_triangles``).
-Each leaf's triangles are re-indexed to uint16 leaf-local indices over the leaf's unique
-vertices (in order of first use), which are appended to one global vertex array: vertices are
-shared inside a leaf and duplicated only across leaf borders.
+Inside a leaf, triangles follow a Morton curve over their centroids and index the leaf's own
+vertices with uint16 (``leaves.py``).
 
 Centroids are float32 (the float64 mean of the three float32 vertices, rounded), turned into
 order-preserving uint32 so that (primary, secondary) coordinates pack into one uint64 key.
 
 Everything runs in numba kernels (``cache=True``), with no Python loop over nodes or triangles.
 Median selection is an O(n) quickselect per node on a contiguous copy of the node's uint64 keys
-(the third axis and the id are only read on ties), and the re-indexing uses a global "last seen
-in leaf" stamp array, so the build is O(triangles * depth). (Keeping per-triangle records
-physically in tree order instead of indirecting through the permutation was tried and measured
-slower on the real scans, whose source order is already spatially coherent.)
+(the third axis and the id are only read on ties), so the build is O(triangles * depth). (Keeping
+per-triangle records physically in tree order instead of indirecting through the permutation was
+tried and measured slower on the real scans, whose source order is already spatially coherent.)
 
 A mesh without triangles is rejected with ``ValueError``: an empty tree has no meaningful DB
 ranges or bounds, and callers should not render such a model.
@@ -45,13 +38,10 @@ from concurrent.futures import ThreadPoolExecutor
 import numba as nb
 import numpy as np
 
+from .bounds import node_bounds
 from .geometry import closed_surface
-from .tree import MAX_LEAF_VERTICES, BuildParams, KdTree, Normalization
-
-_FLOAT32_EPS = float(np.finfo(np.float32).eps)
-_RADIUS_PAD = 4.0 * _FLOAT32_EPS
-"""Relative radius padding: covers the float32 rounding of the radius (<= eps/2) with margin, so a
-vertex stays inside even when a consumer recomputes distances in float32."""
+from .leaves import leaf_vertices, order_leaf_triangles
+from .tree import BuildParams, KdTree, Normalization
 
 
 # --------------------------------------------------------------------------- kernels
@@ -306,170 +296,7 @@ def _split_nodes(perm, keys, okeys, tri_lo, tri_hi, nodes, tri_start, tri_count,
         _select(keys, perm, okeys, (axis + 2) % 3, s, e - 1, s + n // 2)
 
 
-MORTON_BITS = 10
-"""Bits per axis of the Morton code that orders triangles inside a leaf (a 1024^3 grid over the leaf's centroids)."""
 
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _spread_bits(v):
-    # the low 10 bits of v, two zero bits between each: one axis of a 30-bit Morton code
-    v &= np.uint64(0x3FF)
-    v = (v | (v << np.uint64(16))) & np.uint64(0x30000FF)
-    v = (v | (v << np.uint64(8))) & np.uint64(0x300F00F)
-    v = (v | (v << np.uint64(4))) & np.uint64(0x30C30C3)
-    v = (v | (v << np.uint64(2))) & np.uint64(0x9249249)
-    return v
-
-
-@nb.njit(cache=True, nogil=True)
-def _sort_leaf_triangles(perm, centroids, leaf_node, tri_start, tri_count):
-    # The median splits leave a leaf's triangles in quickselect's scrambled order. Rasterizers
-    # shade a vertex once per batch of triangles that use it (a GPU's post-transform cache,
-    # llvmpipe's per-segment vertex map), so what counts is how few distinct vertices each run of
-    # a few hundred consecutive triangles touches. Ordering a leaf along a Morton curve over its
-    # centroids makes every such run a compact surface patch; ties (one Morton cell) fall back to
-    # the source id, so the order is a strict, deterministic function of the input.
-    scale = np.float64((1 << MORTON_BITS) - 1)
-    for leaf in range(leaf_node.shape[0]):
-        node = leaf_node[leaf]
-        s = tri_start[node]
-        n = tri_count[node]
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for i in range(s, s + n):
-            for d in range(3):
-                c = np.float64(centroids[perm[i], d])
-                lo[d] = min(lo[d], c)
-                hi[d] = max(hi[d], c)
-        keys = np.empty(n, dtype=np.uint64)
-        for i in range(n):
-            t = perm[s + i]
-            code = np.uint64(0)
-            for d in range(3):
-                extent = hi[d] - lo[d]
-                q = (np.float64(centroids[t, d]) - lo[d]) / extent * scale if extent > 0.0 else 0.0
-                code |= _spread_bits(np.uint64(q)) << np.uint64(d)
-            keys[i] = (code << np.uint64(32)) | np.uint64(t)
-        keys.sort()
-        for i in range(n):
-            perm[s + i] = np.int32(keys[i] & np.uint64(0xFFFFFFFF))
-
-
-@nb.njit(cache=True, nogil=True)
-def _reindex_leaves(perm, triangles, n_vertices, leaf_node, tri_start, tri_count):
-    # One pass over all indices: stamp[v] == leaf means v already has a local id in this leaf.
-    n_leaves = leaf_node.shape[0]
-    n_tri = perm.shape[0]
-    stamp = np.full(n_vertices, -1, dtype=np.int32)
-    local = np.empty(n_vertices, dtype=np.int32)
-    vertex_src = np.empty(3 * n_tri, dtype=np.int64)
-    indices = np.empty(3 * n_tri, dtype=np.uint16)
-    leaf_vertex_start = np.empty(n_leaves, dtype=np.int64)
-    leaf_vertex_count = np.empty(n_leaves, dtype=np.int32)
-    max_count = 0
-    nv = 0
-    for leaf in range(n_leaves):
-        node = leaf_node[leaf]
-        s = tri_start[node]
-        e = s + tri_count[node]
-        count = 0
-        for i in range(s, e):
-            t = perm[i]
-            for c in range(3):
-                v = triangles[t, c]
-                if stamp[v] != leaf:
-                    stamp[v] = leaf
-                    local[v] = count
-                    vertex_src[nv + count] = v
-                    count += 1
-                indices[3 * i + c] = local[v]  # would wrap past 65535: the caller checks max_count
-        leaf_vertex_start[leaf] = nv
-        leaf_vertex_count[leaf] = count
-        max_count = max(max_count, count)
-        nv += count
-    return vertex_src[:nv], indices, leaf_vertex_start, leaf_vertex_count, max_count
-
-
-@nb.njit(cache=True, nogil=True)
-def _gather_rows_f32(src, rows, out):
-    for i in range(rows.shape[0]):
-        r = rows[i]
-        out[i, 0] = src[r, 0]
-        out[i, 1] = src[r, 1]
-        out[i, 2] = src[r, 2]
-
-
-@nb.njit(cache=True, nogil=True)
-def _gather_rows_u8x4(src, rows, out):
-    for i in range(rows.shape[0]):
-        r = rows[i]
-        for c in range(4):
-            out[i, c] = src[r, c]
-
-
-@nb.njit(cache=True, nogil=True)
-def _node_bounds(positions, left, right, leaf_node, leaf_vertex_start, leaf_vertex_count,
-                 node_leaf_start, node_leaf_end, radius_pad):  # fmt: skip
-    # Leaf vertices are unique within a leaf and contiguous per subtree, so a node's vertices are
-    # one contiguous slice of the output positions: boxes and spheres read it sequentially.
-    n_nodes = left.shape[0]
-    lo = np.empty((n_nodes, 3), dtype=np.float32)
-    hi = np.empty((n_nodes, 3), dtype=np.float32)
-    center = np.empty((n_nodes, 3), dtype=np.float32)
-    radius = np.empty(n_nodes, dtype=np.float32)
-    for leaf in range(leaf_node.shape[0]):
-        node = leaf_node[leaf]
-        s = leaf_vertex_start[leaf]
-        e = s + leaf_vertex_count[leaf]
-        for d in range(3):
-            lo[node, d] = np.inf
-            hi[node, d] = -np.inf
-        for v in range(s, e):
-            for d in range(3):
-                x = positions[v, d]
-                if x < lo[node, d]:
-                    lo[node, d] = x
-                if x > hi[node, d]:
-                    hi[node, d] = x
-        if e == s:  # an empty leaf cannot occur for >= 1 triangle, but keep boxes finite
-            for d in range(3):
-                lo[node, d] = 0.0
-                hi[node, d] = 0.0
-    for node in range(n_nodes - 1, -1, -1):
-        if left[node] >= 0:
-            a = left[node]
-            b = right[node]
-            for d in range(3):
-                lo[node, d] = min(lo[a, d], lo[b, d])
-                hi[node, d] = max(hi[a, d], hi[b, d])
-    for node in range(n_nodes):
-        cx = np.float32((np.float64(lo[node, 0]) + np.float64(hi[node, 0])) * 0.5)
-        cy = np.float32((np.float64(lo[node, 1]) + np.float64(hi[node, 1])) * 0.5)
-        cz = np.float32((np.float64(lo[node, 2]) + np.float64(hi[node, 2])) * 0.5)
-        center[node, 0] = cx
-        center[node, 1] = cy
-        center[node, 2] = cz
-        # Distances from the float32 centre that is actually stored, in float64.
-        fx = np.float64(cx)
-        fy = np.float64(cy)
-        fz = np.float64(cz)
-        first = node_leaf_start[node]
-        last = node_leaf_end[node] - 1
-        s = leaf_vertex_start[first]
-        e = leaf_vertex_start[last] + leaf_vertex_count[last]
-        r2 = 0.0
-        for v in range(s, e):
-            dx = np.float64(positions[v, 0]) - fx
-            dy = np.float64(positions[v, 1]) - fy
-            dz = np.float64(positions[v, 2]) - fz
-            q = dx * dx + dy * dy + dz * dz
-            if q > r2:
-                r2 = q
-        radius[node] = np.float32(np.sqrt(r2) * (1.0 + radius_pad))
-    return lo, hi, center, radius
-
-
-# --------------------------------------------------------------------------- small pure helpers
 
 
 def tree_shape(n_triangles: int, params: BuildParams) -> dict[str, np.ndarray]:
@@ -598,29 +425,14 @@ def build_kdtree(
     _split(perm, okeys, tri_lo, tri_hi, shape, params.axis_rule == "rotate",
            default_threads() if threads is None else int(threads))  # fmt: skip
     del okeys, tri_lo, tri_hi
-    _sort_leaf_triangles(perm, centroids, shape["leaf_node"], shape["tri_start"], shape["tri_count"])
+    order_leaf_triangles(perm, centroids, shape)
     del centroids
-
-    vertex_src, indices, leaf_vertex_start, leaf_vertex_count, max_count = _reindex_leaves(
-        perm, triangles, positions.shape[0], shape["leaf_node"], shape["tri_start"], shape["tri_count"]
-    )
-    if max_count > MAX_LEAF_VERTICES:
-        # Cannot happen with max_leaf_triangles <= 21845 (3 * 21845 = 65535); guard the contract anyway.
-        raise RuntimeError(f"a leaf has {max_count} unique vertices, more than {MAX_LEAF_VERTICES}")
-
-    out_positions = np.empty((vertex_src.shape[0], 3), dtype=np.float32)
-    _gather_rows_f32(positions, vertex_src, out_positions)
-    out_normals = np.empty((vertex_src.shape[0], 3), dtype=np.float32)
-    _gather_rows_f32(normals, vertex_src, out_normals)
-    out_colors = None
-    if colors is not None:
-        out_colors = np.empty((vertex_src.shape[0], 4), dtype=np.uint8)
-        _gather_rows_u8x4(colors, vertex_src, out_colors)
+    leaves = leaf_vertices(perm, triangles, positions, normals, colors, shape)
 
     leaf_node = shape["leaf_node"]
-    node_lo, node_hi, node_center, node_radius = _node_bounds(
-        out_positions, shape["left"], shape["right"], leaf_node, leaf_vertex_start, leaf_vertex_count,
-        shape["leaf_start"], shape["leaf_end"], _RADIUS_PAD,
+    node_lo, node_hi, node_center, node_radius = node_bounds(
+        leaves.positions, shape["left"], shape["right"], leaf_node, leaves.leaf_vertex_start,
+        leaves.leaf_vertex_count, shape["leaf_start"], shape["leaf_end"],
     )  # fmt: skip
 
     leaf_tri_start = shape["tri_start"][leaf_node]
@@ -639,14 +451,14 @@ def build_kdtree(
         node_leaf_start=shape["leaf_start"],
         node_leaf_end=shape["leaf_end"],
         leaf_node=leaf_node,
-        leaf_vertex_start=leaf_vertex_start,
-        leaf_vertex_count=leaf_vertex_count,
+        leaf_vertex_start=leaves.leaf_vertex_start,
+        leaf_vertex_count=leaves.leaf_vertex_count,
         leaf_index_start=(3 * leaf_tri_start).astype(np.int64),
         leaf_index_count=(3 * shape["tri_count"][leaf_node]).astype(np.int32),
-        positions=out_positions,
-        normals=out_normals,
-        colors=out_colors,
-        indices=indices,
+        positions=leaves.positions,
+        normals=leaves.normals,
+        colors=leaves.colors,
+        indices=leaves.indices,
         triangle_ids=perm,
         normalization=normalization,
         params=params,

@@ -30,6 +30,8 @@ import math
 import numpy as np
 from numba import njit
 
+from parrender.mesh.bounds import vertex_run_boxes
+
 POSITION_FORMATS = ("float32", "unorm16")
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 
@@ -84,40 +86,13 @@ def _check(value: str, allowed: tuple[str, ...], name: str) -> str:
 # ------------------------------------------------------------------------ positions
 
 
-@njit(cache=True, nogil=True)
-def _leaf_boxes_kernel(positions, starts, counts, lo, hi):
-    for leaf in range(starts.shape[0]):
-        s = starts[leaf]
-        n = counts[leaf]
-        for a in range(3):
-            lo[leaf, a] = 0.0
-            hi[leaf, a] = 0.0
-        if n == 0:
-            continue
-        for a in range(3):
-            lo[leaf, a] = positions[s, a]
-            hi[leaf, a] = positions[s, a]
-        for v in range(s + 1, s + n):
-            for a in range(3):
-                p = positions[v, a]
-                if p < lo[leaf, a]:
-                    lo[leaf, a] = p
-                if p > hi[leaf, a]:
-                    hi[leaf, a] = p
-
-
 def leaf_boxes(positions, leaf_vertex_start, leaf_vertex_count) -> tuple[np.ndarray, np.ndarray]:
     """Per-leaf float32 ``(lo, step)`` of the unorm16 encoding, each (L, 3).
 
     ``leaf_vertex_start`` indexes ``positions`` (pass a slice's own starts for a slice). A leaf
     without vertices gets a zero box.
     """
-    positions = np.ascontiguousarray(positions, dtype=np.float32)
-    starts = np.ascontiguousarray(leaf_vertex_start, dtype=np.int64)
-    counts = np.ascontiguousarray(leaf_vertex_count, dtype=np.int64)
-    lo = np.empty((starts.shape[0], 3), dtype=np.float32)
-    hi = np.empty_like(lo)
-    _leaf_boxes_kernel(positions, starts, counts, lo, hi)
+    lo, hi = vertex_run_boxes(positions, leaf_vertex_start, leaf_vertex_count)
     extent = hi.astype(np.float64) - lo.astype(np.float64)
     step = (extent / UNORM16_MAX).astype(np.float32)
     # round up so that lo + 65535 * step reaches hi: no code needs clipping, error <= step / 2
