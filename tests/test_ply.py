@@ -655,3 +655,69 @@ def test_fuzz_bytes_never_crash(tmp_path):
             continue
         assert np.isfinite(m.positions).all()
         assert m.triangles.size == 0 or (m.triangles.min() >= 0 and m.triangles.max() < m.vertex_count)
+
+
+# --------------------------------------------------------------------------------------------
+# Memory: counts that fit the file but not the machine are refused before anything is allocated
+
+
+def _no_mapping(path):
+    raise AssertionError("the file was mapped: the refusal came after allocating")
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
+def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, monkeypatch, fmt):
+    import parrender.config as config
+    from parrender.mesh.ply import reader
+    from parrender.mesh.synth import sphere
+
+    path = tmp_path / "big.ply"
+    mesh = sphere(200_000)
+    write_ply(path, mesh, format=fmt)
+    need = mesh.vertex_count * 24 + mesh.triangle_count * 12  # float64 positions, int32 triangles
+    monkeypatch.setattr(config, "available_memory_bytes", lambda: need - 1)
+    monkeypatch.setattr(reader, "_map", _no_mapping)
+    with pytest.raises(PlyError) as info:
+        read_ply(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: {mesh.vertex_count:,} vertices and about {mesh.triangle_count:,} "
+                              f"triangles need about {need / 2**20:.1f} MiB to read; this machine has "
+                              f"{(need - 1) / 2**20:.1f} MiB available")
+    monkeypatch.undo()
+    monkeypatch.setattr(config, "available_memory_bytes", lambda: need)  # exactly enough
+    assert read_ply(path).triangle_count == mesh.triangle_count
+
+
+def test_strip_triangles_are_estimated_from_the_bytes_the_element_holds(tmp_path, monkeypatch):
+    import parrender.config as config
+
+    strip = np.arange(10_000, dtype="<i4")  # one strip: 9,998 triangles
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 10000\nproperty float x\n"
+              "property float y\nproperty float z\nelement tristrips 1\n"
+              "property list int int vertex_indices\nend_header\n").encode()
+    rng = np.random.default_rng(0)
+    path = tmp_path / "strip.ply"
+    path.write_bytes(header + rng.random((10_000, 3)).astype("<f4").tobytes()
+                     + struct.pack("<i", strip.size) + strip.tobytes())
+    assert read_ply(path).triangle_count == 9_998
+    monkeypatch.setattr(config, "available_memory_bytes", lambda: 1000)
+    with pytest.raises(PlyError, match=r"10,000 vertices and about 9,998 triangles need about"):
+        read_ply(path)
+
+
+def test_load_model_refuses_what_it_could_read_but_not_build(tmp_path, monkeypatch):
+    import parrender.config as config
+    from parrender.mesh.budget import BUILD_BYTES_PER_TRIANGLE
+    from parrender.mesh.model import load_model
+    from parrender.mesh.synth import sphere
+
+    path = tmp_path / "ball.ply"
+    mesh = sphere(20_000)
+    write_ply(path, mesh)
+    read_need = mesh.vertex_count * 24 + mesh.triangle_count * 12
+    monkeypatch.setattr(config, "available_memory_bytes", lambda: read_need + mesh.triangle_count * 100)
+    assert read_ply(path).triangle_count == mesh.triangle_count  # reading alone fits
+    build_need = read_need + mesh.triangle_count * BUILD_BYTES_PER_TRIANGLE
+    with pytest.raises(PlyError, match=rf"^{path}: .* need about {build_need / 2**20:.1f} MiB to read and build; "):
+        load_model(path, cache=False)

@@ -21,4 +21,9 @@ def memory_refusal(need: int, doing: str) -> str | None:
     available = config.available_memory_bytes()
     if need <= available:
         return None
-    return f"need about {need / 2**30:,.1f} GiB {doing}; this machine has {available / 2**30:,.1f} GiB available"
+    return f"need about {_size(need)} {doing}; this machine has {_size(available)} available"
+
+
+def _size(n: int) -> str:
+    # GiB for what this is about (big models); MiB keeps a small limit from reading "0.0 GiB"
+    return f"{n / 2**30:,.1f} GiB" if n >= 2**30 else f"{n / 2**20:,.1f} MiB"

@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from parrender.fileio import atomic_write
+from parrender.mesh.budget import BUILD_BYTES_PER_TRIANGLE
 from parrender.mesh.cache import CacheError, CacheWarning, Expect, file_id, open_cache, save_tree
 from parrender.mesh.tree import BuildParams, KdTree
 from parrender.text import printable
@@ -355,7 +356,9 @@ def load_model(
     how much checking a cache hit gets (module docstring). A stale or corrupt cache is rebuilt
     with a :class:`~parrender.mesh.cache.CacheWarning`; a cache that cannot be written is only a
     warning too. Errors reading or building the model itself propagate (``PlyError``,
-    ``ValueError``; :class:`NoTrianglesError` for a PLY that holds nothing to draw).
+    ``ValueError``; :class:`NoTrianglesError` for a PLY that holds nothing to draw); a PLY whose
+    header counts need more memory to read and build than the machine has is refused with a
+    ``PlyError`` before it is read (``budget.BUILD_BYTES_PER_TRIANGLE``).
     """
     if verify not in ("auto", "full", "header"):
         raise ValueError(f"verify must be 'auto', 'full' or 'header', got {verify!r}")
@@ -431,7 +434,7 @@ def load_model(
             timings["hash_s"] = time.perf_counter() - t_hash
             identity["sha256"] = content_hash
             t = time.perf_counter()
-        mesh = read_ply(src.path)
+        mesh = read_ply(src.path, reserve_bytes_per_triangle=BUILD_BYTES_PER_TRIANGLE)
         timings["read_s"] = time.perf_counter() - t
         if mesh.triangle_count == 0:
             from parrender.mesh.ply import read_ply_header

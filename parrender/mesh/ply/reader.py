@@ -38,7 +38,7 @@ from .binary import read_binary
 from .errors import PlyError, PlyWarning
 from .header import PlyHeader, read_ply_header
 from .layout import mesh_layout
-from .limits import check_capacity, check_memory, read_bytes
+from .limits import check_capacity, check_memory, read_bytes, triangle_estimate
 
 
 def _map(path) -> np.ndarray:
@@ -92,7 +92,7 @@ def _warn_trailing(h: PlyHeader, buf: np.ndarray, start: int, line: int | None) 
                   stacklevel=3)
 
 
-def read_ply(path) -> Mesh:
+def read_ply(path, *, reserve_bytes_per_triangle: int = 0) -> Mesh:
     """Read a PLY file into a ``Mesh``.
 
     Positions come back float64 (N, 3), triangles int32 (M, 3) (int64 when N >= 2**31), normals
@@ -101,11 +101,16 @@ def read_ply(path) -> Mesh:
     are fan-triangulated; a ``tristrips`` element's strips follow the faces' triangles. Raises
     ``PlyError`` for any malformed input, warns (``PlyWarning``) about non-whitespace bytes after
     the last element (see the module docstring for what is accepted).
+
+    Before anything is allocated, a file is refused (``PlyError``, one line) when the arrays it
+    would be read into, plus ``reserve_bytes_per_triangle`` per triangle for what the caller does
+    next (``model.load_model`` builds a kd-tree), need more memory than the machine has available.
     """
     h = read_ply_header(path)
     lay = mesh_layout(h)
     check_capacity(h)
-    check_memory(h, lay, read_bytes(h, lay), "to read")
+    then = reserve_bytes_per_triangle * triangle_estimate(h, lay)
+    check_memory(h, lay, read_bytes(h, lay) + then, "to read and build" if then else "to read")
     try:
         buf = _map(path)
     except (OSError, ValueError) as e:  # removed since the header was read, or not mappable
