@@ -30,7 +30,6 @@ from .errors import (E_EXTRA, E_FEW, E_INDEX, E_NEGCOUNT, E_NONFINITE, E_NOTINT,
                      E_SHORT, E_TRUNC, PlyError, index_message)
 from .header import PlyElementInfo, PlyHeader
 from .layout import MeshLayout, PlyBody
-from .types import prop_arrays
 
 _INT_LO = np.array([-128, 0, -32768, 0, -(2**31), 0, 0, 0], dtype=np.int64)
 _INT_HI = np.array([127, 255, 32767, 65535, 2**31 - 1, 2**32 - 1, 0, 0], dtype=np.int64)
@@ -394,7 +393,7 @@ def _ascii_error(h: PlyHeader, el: PlyElementInfo, err, buf) -> PlyError:
     elif code == E_NEGCOUNT:
         what = f"negative list count {val} for property {pname!r} in {where}"
     elif code == E_INDEX:
-        what = index_message(el, rec, val, h.element("vertex").count)
+        what = index_message(el.name, rec, val, h.element("vertex").count)
     elif code == E_NONFINITE:
         what = f"vertex {rec} has a non-finite {pname} coordinate {tok!r}"
     else:
@@ -413,7 +412,7 @@ def read_ascii(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody:
     for el in h.elements:
         if not el.properties:
             continue
-        pkind, _, pctype, ptype = prop_arrays(el)
+        pkind, _, pctype, ptype = el.kernel_tables()
         is_vertex = el is lay.vertex
         dest = np.array([lay.columns.get(p.name, -1) if is_vertex else -1 for p in el.properties],
                         np.int64)

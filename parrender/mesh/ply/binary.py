@@ -29,7 +29,7 @@ from numba import njit
 from .errors import E_INDEX, E_NEGCOUNT, E_SHORT, E_TRUNC, PlyError, index_message
 from .header import PlyElementInfo, PlyHeader
 from .layout import MeshLayout, PlyBody
-from .types import CANON, prop_arrays
+from .types import CANON
 
 _SIZE = np.array([size for _, _, size in CANON.values()], dtype=np.int64)
 """Byte size per kernel type code."""
@@ -245,7 +245,7 @@ def _bin_error(h: PlyHeader, el: PlyElementInfo, err: np.ndarray) -> PlyError:
     elif code == E_SHORT:
         what = f"face {rec} has {val} indices; a face needs at least 3"
     elif code == E_INDEX:
-        what = index_message(el, rec, val, h.element("vertex").count)
+        what = index_message(el.name, rec, val, h.element("vertex").count)
     else:
         what = f"bad data in element {el.name!r} record {rec} (code {code})"
     return PlyError(h.path, what, offset=off)
@@ -347,7 +347,7 @@ def read_binary(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody
             pos += el.count * view.dtype.itemsize
             continue
         err = np.zeros(8, np.int64)
-        pkind, psize, pctype, pitype = prop_arrays(el)
+        pkind, psize, pctype, pitype = el.kernel_tables()
         pos, _ = _bin_walk(buf, pos, el.count, pkind, psize, pctype, pitype, big, -1, nverts, False,
                            False, np.empty((0, 3), np.int32), err)
         if err[0]:
@@ -442,7 +442,7 @@ def _read_binary_faces(path, h, el, k, buf, pos, big, nverts, idx_dtype):
             return tris.reshape(-1, 3), end
     # variable-length lists: count the triangles, then fill them
     err = np.zeros(8, np.int64)
-    pkind, psize, pctype, pitype = prop_arrays(el)
+    pkind, psize, pctype, pitype = el.kernel_tables()
     args = (pkind, psize, pctype, pitype, big, k, nverts)
     end, ntri = _bin_walk(buf, pos, el.count, *args, False, False, np.empty((0, 3), idx_dtype), err)
     if err[0]:
@@ -462,7 +462,7 @@ def _read_binary_strips(h, el, k, buf, pos, big, nverts, idx_dtype):
     triangles survive depends on the indices themselves.
     """
     err = np.zeros(8, np.int64)
-    pkind, psize, pctype, pitype = prop_arrays(el)
+    pkind, psize, pctype, pitype = el.kernel_tables()
     args = (pkind, psize, pctype, pitype, big, k, nverts)
     end, ntri = _bin_walk(buf, pos, el.count, *args, False, True, np.empty((0, 3), idx_dtype), err)
     if err[0]:

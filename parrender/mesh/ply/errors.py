@@ -7,11 +7,6 @@ absolute byte offset; ascii body errors report the 1-based file line. A message 
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from .header import PlyElementInfo
-
 MAX_MESSAGE_CHARS = 240
 """Longest error text quoted from a file before it is cut."""
 
@@ -64,12 +59,11 @@ class PlyError(ValueError):
 E_TRUNC, E_FEW, E_EXTRA, E_NUM, E_NOTINT, E_RANGE, E_NEGCOUNT, E_SHORT, E_INDEX, E_NONFINITE = range(1, 11)
 
 
-def index_message(el: PlyElementInfo, rec: int, val: int, nverts: int) -> str:
+def index_message(element: str, rec: int, val: int, nverts: int) -> str:
     """The message for a bad vertex index ``val`` in record ``rec`` of a face or tristrips element."""
-    who = "face" if el.name == "face" else f"{el.name} record"
+    who = "face" if element == "face" else f"{element} record"
     if val >= 0:
         return f"{who} {rec} has vertex index {val} out of range [0, {nverts})"
-    if el.name == "tristrips":
+    if element == "tristrips":
         return f"{who} {rec} has negative vertex index {val} (only -1, a strip restart, may be negative)"
     return f"{who} {rec} has negative vertex index {val}"
-

@@ -12,6 +12,8 @@ import os
 import stat
 from dataclasses import dataclass
 
+import numpy as np
+
 from .errors import PlyError
 from .types import ALIASES, CANON, FORMATS
 
@@ -59,6 +61,16 @@ class PlyElementInfo:
     def has_lists(self) -> bool:
         """Whether any property is a list (records then may differ in size)."""
         return any(p.is_list for p in self.properties)
+
+    def kernel_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The properties as the body kernels take them, int64 per property: kind (1 list, 0
+        scalar), size (of a list's item), count type code (lists) and type code (of a list's item)."""
+        props = self.properties
+        pkind = np.array([1 if p.is_list else 0 for p in props], np.int64)
+        psize = np.array([p.size for p in props], np.int64)
+        pctype = np.array([CANON[p.count_type][0] if p.is_list else 0 for p in props], np.int64)
+        pitype = np.array([CANON[p.type][0] for p in props], np.int64)
+        return pkind, psize, pctype, pitype
 
 
 @dataclass(frozen=True)

@@ -8,13 +8,6 @@ index their per-type tables.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-import numpy as np
-
-if TYPE_CHECKING:
-    from .header import PlyElementInfo
-
 CANON = {
     "int8": (0, "i1", 1),
     "uint8": (1, "u1", 1),
@@ -46,13 +39,3 @@ PLY_NAME = {"int8": "char", "uint8": "uchar", "int16": "short", "uint16": "ushor
 
 FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
 """The ``format`` values of a PLY header."""
-
-
-def prop_arrays(el: PlyElementInfo) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``el``'s properties as kernel tables: kind (1 list, 0 scalar), size (of a list's item),
-    count type code (lists) and type code (of a list's item), each int64 per property."""
-    pkind = np.array([1 if p.is_list else 0 for p in el.properties], np.int64)
-    psize = np.array([p.size for p in el.properties], np.int64)
-    pctype = np.array([CANON[p.count_type][0] if p.is_list else 0 for p in el.properties], np.int64)
-    pitype = np.array([CANON[p.type][0] for p in el.properties], np.int64)
-    return pkind, psize, pctype, pitype
