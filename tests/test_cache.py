@@ -471,3 +471,10 @@ def test_leaf_range_views_small(saved):
     assert cache.leaf_range_views(loaded, 1, 1)["positions"].shape == (0, 3)
     with pytest.raises(ValueError):
         cache.leaf_range_views(loaded, 1, 3)
+
+
+def test_fingerprint_covers_every_module_that_shapes_a_tree():
+    mesh = Path(cache.__file__).resolve().parent.parent
+    for name in cache.format._FINGERPRINT_SOURCES:
+        assert (mesh / name).exists(), name  # a renamed module would silently drop out
+    assert (mesh / "ply").is_dir() and len(list((mesh / "ply").glob("*.py"))) > 1

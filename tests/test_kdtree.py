@@ -340,3 +340,20 @@ def test_threads_do_not_change_the_tree():
     b = build_kdtree(p32, mesh.triangles, normals, None, norm, params, threads=3)
     for name, arr in a.array_items():
         assert np.array_equal(arr, getattr(b, name)), name
+
+
+def test_leaf_boxes_are_one_computation_for_the_tree_and_the_quantizer():
+    from parrender.mesh.bounds import vertex_run_boxes
+    from parrender.render.quantize import leaf_boxes
+
+    tree = build_kdtree_from_mesh(synth.blob(20_000), BuildParams(max_leaf_triangles=500))
+    lo, hi = vertex_run_boxes(tree.positions, tree.leaf_vertex_start, tree.leaf_vertex_count)
+    for leaf in (0, tree.leaf_count // 2, tree.leaf_count - 1):  # against a plain min/max
+        s, n = int(tree.leaf_vertex_start[leaf]), int(tree.leaf_vertex_count[leaf])
+        assert np.array_equal(lo[leaf], tree.positions[s:s + n].min(axis=0))
+        assert np.array_equal(hi[leaf], tree.positions[s:s + n].max(axis=0))
+    assert np.array_equal(np.asarray(tree.node_lo)[tree.leaf_node], lo)
+    assert np.array_equal(np.asarray(tree.node_hi)[tree.leaf_node], hi)
+    assert np.array_equal(leaf_boxes(tree.positions, tree.leaf_vertex_start, tree.leaf_vertex_count)[0], lo)
+    empty_lo, empty_hi = vertex_run_boxes(tree.positions, np.array([5]), np.array([0]))
+    assert not empty_lo.any() and not empty_hi.any()  # an empty run: the zero box
