@@ -56,13 +56,14 @@ import mmap
 import os
 import re
 import stat as stat_mod
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from parrender.fileio import atomic_write
+from parrender.mesh.budget import BUILD_BYTES_PER_TRIANGLE
 from parrender.mesh.cache import CacheError, CacheWarning, Expect, file_id, open_cache, save_tree
 from parrender.mesh.tree import BuildParams, KdTree
 from parrender.text import printable
@@ -238,14 +239,8 @@ def _write_stamp(stamp: Path, cache_path: Path, st: os.stat_result) -> None:
     # Best effort: losing a stamp only costs one more full verification.
     try:
         stamp.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".stamp.", dir=stamp.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump({"path": str(cache_path.absolute()), **_stamp_of(st)}, f)
-            os.replace(tmp, stamp)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        with atomic_write(stamp, durable=False) as f:
+            f.write(json.dumps({"path": str(cache_path.absolute()), **_stamp_of(st)}).encode())
     except OSError as e:
         log.debug("could not record verification of %s: %s", cache_path, e)
 
@@ -361,7 +356,9 @@ def load_model(
     how much checking a cache hit gets (module docstring). A stale or corrupt cache is rebuilt
     with a :class:`~parrender.mesh.cache.CacheWarning`; a cache that cannot be written is only a
     warning too. Errors reading or building the model itself propagate (``PlyError``,
-    ``ValueError``; :class:`NoTrianglesError` for a PLY that holds nothing to draw).
+    ``ValueError``; :class:`NoTrianglesError` for a PLY that holds nothing to draw); a PLY whose
+    header counts need more memory to read and build than the machine has is refused with a
+    ``PlyError`` before it is read (``budget.BUILD_BYTES_PER_TRIANGLE``).
     """
     if verify not in ("auto", "full", "header"):
         raise ValueError(f"verify must be 'auto', 'full' or 'header', got {verify!r}")
@@ -437,7 +434,7 @@ def load_model(
             timings["hash_s"] = time.perf_counter() - t_hash
             identity["sha256"] = content_hash
             t = time.perf_counter()
-        mesh = read_ply(src.path)
+        mesh = read_ply(src.path, reserve_bytes_per_triangle=BUILD_BYTES_PER_TRIANGLE)
         timings["read_s"] = time.perf_counter() - t
         if mesh.triangle_count == 0:
             from parrender.mesh.ply import read_ply_header
