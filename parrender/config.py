@@ -28,6 +28,7 @@ DB workers hand their depth to compositing quantised to 16 bits, half the bytes)
 ``position_format`` (``float32`` | ``unorm16``), ``normal_format`` (``float32`` | ``oct16`` |
 ``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf), ``readback``
 (``direct`` | ``pbo``), ``draw_order`` (``front-to-back`` | ``tree``) and ``cull_closed`` (a boolean).
+Both knob lists, their choices and ranges come from ``parrender.knobs``.
 
 A compound has a ``mode`` (``2d``, ``db`` or ``eye``) and either ``workers = N`` (an even split
 over N worker tasks) or a ``[[...children]]`` array whose entries are worker tasks (no ``mode``)
@@ -41,6 +42,7 @@ Every error is a ``ConfigError`` naming the file and the key path.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import stat
@@ -50,23 +52,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from parrender import knobs
 from parrender.text import printable
 
 MODES = ("2d", "db", "eye")
 COMPOSITING = ("serial", "direct-send")
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
-SHADINGS = ("flat", "gouraud", "phong")
-DEPTH_FORMATS = ("depth24", "depth32f")
-DRAW_MODES = ("indirect", "base_vertex")
-READBACK_MODES = ("direct", "pbo")
-DRAW_ORDERS = ("front-to-back", "tree")
-POSITION_FORMATS = ("float32", "unorm16")  # render.quantize.POSITION_FORMATS (not imported: no numba here)
-NORMAL_FORMATS = ("float32", "oct16", "oct8")
-MAX_MIN_LEAF_PIXELS = 16384.0
-"""Largest ``min_leaf_pixels`` a config may ask for: the largest output side (beyond it every leaf goes)."""
-DEPTH_TRANSFERS = ("float32", "unorm16")
-UPSCALE_FILTERS = ("bilinear", "nearest")
 
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
@@ -129,7 +121,7 @@ class CompoundSpec:
 
 @dataclass(frozen=True)
 class EngineSettings:
-    """How the engine runs its workers."""
+    """How the engine runs its workers; the frame-level knobs (``knobs.ENGINE_KNOBS``) are checked on creation."""
 
     compositing: str = "direct-send"
     frame_timeout_s: float = 30.0
@@ -137,25 +129,37 @@ class EngineSettings:
     on_worker_failure: str = "fail"  # "fail": raise WorkerError; "restart": replace the worker, redo its part
     max_restarts: int = 3  # restarts one engine may make before a failure raises anyway
     lp_num_threads: int | None = None  # None: derived from the cores and the worker count
-    depth_transfer: str = "float32"  # depth handed to DB compositing: "float32" or "unorm16" (quantised)
-    resolution_scale: float = 1.0  # workers render at round(scale * size), upscaled to the output
-    upscale_filter: str = "bilinear"  # "bilinear" or "nearest", when resolution_scale < 1
+    depth_transfer: str = knobs.BY_NAME["depth_transfer"].default
+    resolution_scale: float = knobs.BY_NAME["resolution_scale"].default
+    upscale_filter: str = knobs.BY_NAME["upscale_filter"].default
+
+    def __post_init__(self) -> None:
+        # a config built in code is held to the same rule as a file
+        knobs.check_fields(self, knobs.ENGINE_KNOBS, ConfigError, f"{knobs.ENGINE}.")
 
 
-@dataclass(frozen=True)
-class RenderOverrides:
-    """Render settings a config may pin; None leaves the renderer's default (or the CLI's choice)."""
+def _check_overrides(self) -> None:
+    knobs.check_fields(self, knobs.RENDER_KNOBS, ConfigError, f"{knobs.RENDER}.")
 
-    shading: str | None = None
-    depth_format: str | None = None
-    backface_cull: bool | None = None
-    draw_mode: str | None = None
-    position_format: str | None = None  # 'float32' | 'unorm16' (16-bit leaf-relative positions)
-    normal_format: str | None = None  # 'float32' | 'oct16' | 'oct8' (octahedral normals)
-    min_leaf_pixels: float | None = None  # drop leaves projecting smaller than this (0 = keep all)
-    readback: str | None = None  # 'direct' | 'pbo' (pixel-buffer objects)
-    draw_order: str | None = None  # 'front-to-back' | 'tree' (leaf order)
-    cull_closed: bool | None = None  # skip the back faces of closed models seen from outside
+
+def _apply_overrides(self, settings):
+    """``settings`` (a ``RenderSettings``) with every pinned value replacing its own."""
+    pinned = {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+    return dataclasses.replace(settings, **pinned) if pinned else settings
+
+
+RenderOverrides = dataclasses.make_dataclass(
+    "RenderOverrides",
+    [(k.name, f"{type(k.default).__name__} | None", field(default=None)) for k in knobs.RENDER_KNOBS],
+    frozen=True,
+    namespace={
+        "__doc__": "The render knobs a config pins (``[render]``): one optional field per render knob "
+                   "of ``knobs.KNOBS``; None leaves the renderer's default (or the command line's choice).",
+        "__post_init__": _check_overrides,
+        "apply": _apply_overrides,
+        "__module__": __name__,  # pickles by name (make_dataclass's module= needs Python 3.12)
+    },
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -228,6 +232,17 @@ class _Reader:
             raise self.fail(_join(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
         return value
 
+    def knob_values(self, table: dict, entries: tuple[knobs.Knob, ...]) -> dict:
+        """The values ``table`` gives for the knobs ``entries``, each checked by its registry entry."""
+        values = {}
+        for knob in entries:
+            if knob.name in table:
+                try:
+                    values[knob.name] = knob.check(table[knob.name])
+                except ValueError as exc:
+                    raise self.fail(knob.key, str(exc)) from None
+        return values
+
     def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
         if key not in table:
             return default
@@ -246,14 +261,6 @@ class _Reader:
             raise self.fail(_join(path, key), f"must be an integer, got {value!r}")
         if not lo <= value <= hi:
             raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value}")
-        return value
-
-    def boolean(self, table: dict, key: str, path: str) -> bool | None:
-        if key not in table:
-            return None
-        value = table[key]
-        if not isinstance(value, bool):
-            raise self.fail(_join(path, key), f"must be true or false, got {value!r}")
         return value
 
     def numbers(self, table: dict, key: str, path: str, count: int, lo: float, hi: float) -> tuple[float, ...] | None:
@@ -419,10 +426,11 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     eye_layout = reader.choice(output, "eye_layout", "output", EYE_LAYOUTS, "side-by-side")
     eye_base = reader.number(output, "eye_base", "output", 0.05, 0.0, 10.0)
 
+    engine_keys = {k.name for k in knobs.ENGINE_KNOBS}
     raw_engine = reader.table(
         top.get("engine", {}), "engine",
-        {"compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "max_restarts", "lp_num_threads",
-         "depth_transfer", "resolution_scale", "upscale_filter"},
+        {"compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "max_restarts",
+         "lp_num_threads"} | engine_keys,
     )  # fmt: skip
     lp = raw_engine.get("lp_num_threads", "auto")
     if lp == "auto":
@@ -436,30 +444,10 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
         on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, "fail"),
         max_restarts=reader.integer(raw_engine, "max_restarts", "engine", 3, 0, 1000),
         lp_num_threads=lp_threads,
-        depth_transfer=reader.choice(raw_engine, "depth_transfer", "engine", DEPTH_TRANSFERS, "float32"),
-        resolution_scale=reader.number(raw_engine, "resolution_scale", "engine", 1.0, -math.inf, math.inf),
-        upscale_filter=reader.choice(raw_engine, "upscale_filter", "engine", UPSCALE_FILTERS, "bilinear"),
+        **reader.knob_values(raw_engine, knobs.ENGINE_KNOBS),
     )
-    if not 0.0 < engine.resolution_scale <= 1.0:
-        raise reader.fail("engine.resolution_scale", f"must be in (0, 1], got {raw_engine['resolution_scale']!r}")
-
-    raw_render = reader.table(
-        top.get("render", {}), "render",
-        {"shading", "depth_format", "backface_cull", "draw_mode", "position_format", "normal_format",
-         "min_leaf_pixels", "readback", "draw_order", "cull_closed"},
-    )  # fmt: skip
-    render = RenderOverrides(
-        shading=reader.choice(raw_render, "shading", "render", SHADINGS, None),
-        depth_format=reader.choice(raw_render, "depth_format", "render", DEPTH_FORMATS, None),
-        backface_cull=reader.boolean(raw_render, "backface_cull", "render"),
-        draw_mode=reader.choice(raw_render, "draw_mode", "render", DRAW_MODES, None),
-        position_format=reader.choice(raw_render, "position_format", "render", POSITION_FORMATS, None),
-        normal_format=reader.choice(raw_render, "normal_format", "render", NORMAL_FORMATS, None),
-        min_leaf_pixels=reader.number(raw_render, "min_leaf_pixels", "render", None, 0.0, MAX_MIN_LEAF_PIXELS),
-        readback=reader.choice(raw_render, "readback", "render", READBACK_MODES, None),
-        draw_order=reader.choice(raw_render, "draw_order", "render", DRAW_ORDERS, None),
-        cull_closed=reader.boolean(raw_render, "cull_closed", "render"),
-    )
+    raw_render = reader.table(top.get("render", {}), "render", {k.name for k in knobs.RENDER_KNOBS})
+    render = RenderOverrides(**reader.knob_values(raw_render, knobs.RENDER_KNOBS))
 
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")

@@ -10,8 +10,12 @@ import re
 
 import pytest
 
-from parrender import bench
 from parrender.cli import main
+from parrender.commands import bench as bench_command
+from parrender.measure import benchmark, bench_text, summary
+from parrender.measure.run import Progress
+from parrender.measure.stats import TaskFrameStats
+from parrender.measure.summary import FrameRecord
 
 MODEL = "synth:sphere:2000"
 SIZE = "64x48"
@@ -32,7 +36,7 @@ def run_cli(args, capsys) -> tuple[int, str]:
 
 
 def check_document(doc: dict, frames: int, complete: bool, workers: int) -> None:
-    assert doc["schema"] == bench.SCHEMA and doc["schema_version"] == bench.SCHEMA_VERSION
+    assert doc["schema"] == benchmark.SCHEMA and doc["schema_version"] == benchmark.SCHEMA_VERSION
     assert doc["complete"] is complete
     for key, kind in (("machine", dict), ("config", dict), ("model", dict), ("settings", dict), ("summary", dict),
                       ("frames", list), ("command_line", list), ("workers", list), ("startup_s", float),
@@ -60,14 +64,14 @@ def check_document(doc: dict, frames: int, complete: bool, workers: int) -> None
     if frames:
         assert s["frame_ms"]["median"] > 0 and s["frame_ms"]["p95"] >= s["frame_ms"]["median"]
         assert 0.0 <= s["overhead"] <= 1.0
-        assert set(bench.STAGES) <= set(s["stages_ms"])
+        assert set(summary.STAGES) <= set(s["stages_ms"])
 
 
 def check_csv(path, frames: int, config: str) -> None:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == frames
-    assert list(rows[0]) == list(bench.CSV_COLUMNS)
+    assert list(rows[0]) == list(bench_text.CSV_COLUMNS)
     assert all(r["config"] == config and r["width"] == "64" and r["height"] == "48" for r in rows)
     assert all(float(r["total_ms"]) > 0 for r in rows)
 
@@ -111,7 +115,7 @@ def test_no_engine_rejects_parallel_config(egl, capsys):
 
 
 def test_ctrl_c_writes_partial_json_and_exits_130(egl, tmp_path, capsys, monkeypatch):
-    real = bench.camera_sequence
+    real = bench_command.camera_sequence
 
     def interrupting(*args, **kwargs):
         camera_at, desc = real(*args, **kwargs)
@@ -123,7 +127,7 @@ def test_ctrl_c_writes_partial_json_and_exits_130(egl, tmp_path, capsys, monkeyp
 
         return at, desc
 
-    monkeypatch.setattr(bench, "camera_sequence", interrupting)
+    monkeypatch.setattr(bench_command, "camera_sequence", interrupting)
     out_json = tmp_path / "partial.json"
     rc, out = run_cli(["bench", MODEL, "-c", "single", "--frames", "10", "--warmup", "1", "--size", SIZE,
                        "--json", str(out_json)], capsys)  # fmt: skip
@@ -136,34 +140,37 @@ def test_ctrl_c_writes_partial_json_and_exits_130(egl, tmp_path, capsys, monkeyp
 
 
 # -- no GL needed ---------------------------------------------------------------------------------
-def fake_frame(i: int, wall: float, draws: list[float]) -> dict:
-    workers = [{"cull": 0.001, "draw": d, "readback": 0.002, "busy": d + 0.003, "composite": 0.001,
-                "triangles": 10, "leaves": 1, "roi_pixels": 100} for d in draws]  # fmt: skip
-    return {"frame_id": i + 1, "frame": i, "wall": wall, "total": wall, "send": 0.0, "render_wait": wall,
-            "composite": 0.001, "assemble": 0.0, "sync": 0.0005, "workers": workers}  # fmt: skip
+def fake_frame(i: int, wall: float, draws: list[float]) -> FrameRecord:
+    from parrender.parallel.engine import FrameTimings
+
+    workers = [TaskFrameStats(cull=0.001, draw=d, readback=0.002, busy=d + 0.003, composite=0.001, triangles=10,
+                              leaves=1, roi_pixels=100) for d in draws]  # fmt: skip
+    timings = FrameTimings(i + 1, total=wall, render_wait=wall, composite=0.001, sync=0.0005, workers=workers)
+    return FrameRecord(i, wall, timings)
 
 
 def test_summary_uses_medians_and_defines_overhead():
     frames = [fake_frame(0, 0.010, [0.004, 0.006]), fake_frame(1, 0.020, [0.008, 0.005]),
               fake_frame(2, 1.000, [0.500, 0.001])]  # fmt: skip
-    s = bench.summarize(frames)
+    s = summary.summarize(frames)
     assert s["frame_ms"]["median"] == pytest.approx(20.0)  # the 1 s outlier does not move a median
     assert s["stages_ms"]["draw"]["median"] == pytest.approx(8.0)  # slowest worker per frame: 6, 8, 500
     assert s["overhead"] == pytest.approx(1 - 8.0 / 20.0)
     assert s["fps_median"] == pytest.approx(50.0)
     assert s["fps_mean"] == pytest.approx(3 / 1.03)
     assert [w["draw"]["median"] for w in s["workers"]] == pytest.approx([8.0, 5.0])
-    assert EQPLY_LINE.match(bench.eqply_line(s))
+    assert frames[0].to_json()["frame"] == 0 and frames[0].to_json()["workers"][1]["draw"] == 0.006
+    assert EQPLY_LINE.match(summary.eqply_line(s))
 
 
 def test_progress_is_silent_without_a_terminal():
     stream = io.StringIO()
-    progress = bench.Progress(stream)
+    progress = Progress(stream)
     progress.status("loading")
     progress.update("frames", 3, 10)
     progress.clear()
     assert stream.getvalue() == ""
-    shown = bench.Progress(stream, enabled=True)
+    shown = Progress(stream, enabled=True)
     shown.update("frames", 10, 10)
     shown.clear()
     assert "10/10" in stream.getvalue() and stream.getvalue().endswith("\r")

@@ -176,11 +176,13 @@ def test_bench_engine_require_gpu_exits_2_naming_llvmpipe(ctx, software, tmp_pat
 
 
 def test_require_gpu_flag_on_every_rendering_command():
-    from parrender.cli import REQUIRE_GPU_COMMANDS, build_parser
+    from parrender.cli import build_parser
 
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    for name in REQUIRE_GPU_COMMANDS:
+    for name in ("render", "bench", "compare", "trade"):
         assert "--require-gpu" in sub.choices[name].format_help(), name
+    for name in ("info", "devices"):
+        assert "--require-gpu" not in sub.choices[name].format_help(), name
 
 
 # -- GLCONTEXT_DEVICE_INDEX --------------------------------------------------------------------------

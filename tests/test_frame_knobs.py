@@ -101,28 +101,28 @@ def test_config_rejects_bad_values_naming_the_key(key, value):
         _engine_config(**{key: value})
 
 
-def test_engine_rejects_bad_knobs_of_a_config_built_in_code(tmp_path):
+def test_engine_settings_built_in_code_reject_bad_knobs():
+    base = resolve_config("db-2")
+    for change, key in (({"depth_transfer": "f16"}, "depth_transfer"), ({"resolution_scale": 0.0}, "resolution_scale"),
+                        ({"upscale_filter": "x"}, "upscale_filter"), ({"resolution_scale": "1"}, "resolution_scale")):
+        with pytest.raises(ConfigError, match=rf"^engine\.{key}: "):
+            dataclasses.replace(base.engine, **change)
+    assert dataclasses.replace(base.engine, resolution_scale=1).resolution_scale == 1.0  # canonical float
+
+
+def test_command_line_flags_override_the_config_and_show_in_the_bench_record(tmp_path):
+    import argparse
+
+    from parrender.commands.args import add_run_arguments, apply_engine_arguments
+    from parrender.measure.benchmark import config_info
     from parrender.parallel.engine import Engine
 
-    class Model:  # the checks come before anything touches the model
+    class Model:  # constructing an engine reads no more of the model than this
         tree = None
         cache_path = tmp_path / "x.cache"
 
-    base = resolve_config("db-2")
-    for change, key in (({"depth_transfer": "f16"}, "depth_transfer"), ({"resolution_scale": 0.0}, "resolution_scale"),
-                        ({"upscale_filter": "x"}, "upscale_filter")):
-        cfg = dataclasses.replace(base, engine=dataclasses.replace(base.engine, **change))
-        with pytest.raises(ConfigError, match=rf"engine\.{key}"):
-            Engine(cfg, Model(), size=SIZE)
-
-
-def test_command_line_flags_override_the_config_and_show_in_the_bench_record():
-    import argparse
-
-    from parrender.bench import add_bench_arguments, apply_engine_arguments, config_info
-
     parser = argparse.ArgumentParser()
-    add_bench_arguments(parser)
+    add_run_arguments(parser)
     config = resolve_config("db-2")
     assert apply_engine_arguments(config, parser.parse_args([])) is config
     args = parser.parse_args(
@@ -132,9 +132,10 @@ def test_command_line_flags_override_the_config_and_show_in_the_bench_record():
     assert (changed.engine.depth_transfer, changed.engine.resolution_scale, changed.engine.upscale_filter) == (
         "unorm16", 0.75, "nearest")
     assert changed.engine.compositing == config.engine.compositing
-    info = config_info(changed, compile_plan(changed, (1280, 720)))
+    info = config_info(changed, Engine(changed, Model(), size=(1280, 720)))
     assert info["depth_transfer"] == "unorm16" and info["resolution_scale"] == 0.75
     assert info["upscale_filter"] == "nearest" and info["render_size"] == [960, 540]
+    assert [t["viewport"] for t in info["tasks"]] == [[0, 0, 1280, 720]] * 2  # the output plan's tasks
     for bad in ("0", "1.5", "x", "nan"):
         with pytest.raises(SystemExit):
             parser.parse_args(["--resolution-scale", bad])
@@ -360,7 +361,8 @@ def reference(engine, model, camera, ctx, plan=None):
 
 
 def test_engine_unorm16_depth_db2_matches_reference(model, camera, ctx):
-    from parrender.parallel.engine import Engine, image_difference
+    from parrender.measure.quality import image_error
+    from parrender.parallel.engine import Engine
 
     with Engine(with_engine("db-2"), model, size=SIZE) as plain, \
          Engine(with_engine("db-2", depth_transfer="unorm16"), model, size=SIZE) as quantized:  # fmt: skip
@@ -373,9 +375,9 @@ def test_engine_unorm16_depth_db2_matches_reference(model, camera, ctx):
         assert all(s.quantize is None for s in plain.last_timings.workers)
         ref = reference(quantized, model, camera, ctx)
     assert image_u16.shape == (SIZE[1], SIZE[0], 4)
-    diff = image_difference(image_u16, ref)
-    assert diff["bad_fraction"] < 0.001, diff  # IceT's rule
-    assert image_difference(image_u16, image_f32)["bad_fraction"] < 0.001
+    error = image_error(image_u16, ref)
+    assert error.passes_icet_rule, error
+    assert image_error(image_u16, image_f32).passes_icet_rule
 
 
 def test_engine_scale_one_is_the_unscaled_engine(model, camera, ctx):
@@ -393,7 +395,8 @@ def test_engine_scale_one_is_the_unscaled_engine(model, camera, ctx):
 
 @pytest.mark.parametrize("name, compositing", [("2d-2", "direct-send"), ("eye-2", "serial")])
 def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, model, camera, ctx):
-    from parrender.parallel.engine import Engine, image_difference
+    from parrender.measure.quality import image_error
+    from parrender.parallel.engine import Engine
 
     with Engine(with_engine(name, resolution_scale=0.5, compositing=compositing), model, size=SIZE) as engine:
         assert engine.upscaling and engine.plan.output_size == (SIZE[0] // 2, SIZE[1] // 2)
@@ -407,11 +410,12 @@ def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, m
         expected[dy:dy + dh, dx:dx + dw] = numpy_upscale(low[sy:sy + sh, sx:sx + sw], dw, dh)
     np.testing.assert_array_equal(as_pixels(image), expected)
     if name == "2d-2":
-        assert image_difference(image, full)["psnr"] > HALF_SCALE_MIN_PSNR
+        assert image_error(image, full).psnr > HALF_SCALE_MIN_PSNR
 
 
 def test_engine_half_scale_db2_upscales_the_composited_frame(model, camera, ctx):
-    from parrender.parallel.engine import Engine, image_difference
+    from parrender.measure.quality import image_error
+    from parrender.parallel.engine import Engine
 
     config = with_engine("db-2", resolution_scale=0.5, depth_transfer="unorm16")
     with Engine(config, model, size=SIZE) as engine:
@@ -420,7 +424,7 @@ def test_engine_half_scale_db2_upscales_the_composited_frame(model, camera, ctx)
         assert engine.last_timings.upscale > 0.0
         full = reference(engine, model, camera, ctx)
     np.testing.assert_array_equal(as_pixels(image), numpy_upscale(low, *SIZE))
-    assert image_difference(image, full)["psnr"] > HALF_SCALE_MIN_PSNR
+    assert image_error(image, full).psnr > HALF_SCALE_MIN_PSNR
 
 
 def test_engine_scale_down_to_one_pixel(model, camera, ctx):

@@ -21,8 +21,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from parrender.config import ConfigError, NORMAL_FORMATS as CONFIG_NORMAL_FORMATS, parse_config
-from parrender.config import POSITION_FORMATS as CONFIG_POSITION_FORMATS
+from parrender import knobs
+from parrender.config import ConfigError, parse_config
 from parrender.mesh import synth
 from parrender.mesh.kdtree import build_kdtree_from_mesh
 from parrender.mesh.tree import BuildParams
@@ -94,7 +94,7 @@ def test_settings_defaults_and_validation():
                 {"min_leaf_pixels": "2"}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             RenderSettings(**bad)
-    assert CONFIG_POSITION_FORMATS == Q.POSITION_FORMATS and CONFIG_NORMAL_FORMATS == Q.NORMAL_FORMATS
+    assert Q.POSITION_FORMATS is knobs.POSITION_FORMATS and Q.NORMAL_FORMATS is knobs.NORMAL_FORMATS
 
 
 # --------------------------------------------------------------------------- positions (no GL)
@@ -368,7 +368,7 @@ def test_min_leaf_pixels_drops_exactly_the_small_visible_leaves(ctx, fine_blob, 
 
 def test_huge_min_leaf_pixels_draws_nothing(ctx, fine_blob):
     tree = fine_blob
-    res = _render(tree, settings=RenderSettings(min_leaf_pixels=1e6))
+    res = _render(tree, settings=RenderSettings(min_leaf_pixels=knobs.MAX_MIN_LEAF_PIXELS))
     assert res.result.leaf_count == 0 and res.result.triangle_count == 0
     assert res.result.small_leaves_dropped == tree.leaf_count
     assert res.result.small_triangles_dropped == tree.triangle_count
@@ -432,16 +432,15 @@ def test_tiles_with_min_leaf_pixels_assemble_to_the_full_frame(ctx, fine_blob):
 
 def test_config_render_knobs(tmp_path):
     from parrender.config import load_config
-    from parrender.parallel.engine import apply_overrides
 
     config = parse_config({"render": {"position_format": "unorm16", "normal_format": "oct8", "min_leaf_pixels": 2},
                            "compound": {"mode": "db", "workers": 2}}, "k.toml")
     assert (config.render.position_format, config.render.normal_format, config.render.min_leaf_pixels) == \
         ("unorm16", "oct8", 2.0)
-    settings = apply_overrides(RenderSettings(), config)
+    settings = config.render.apply(RenderSettings())
     assert (settings.position_format, settings.normal_format, settings.min_leaf_pixels) == ("unorm16", "oct8", 2.0)
     plain = parse_config({"compound": {"mode": "db", "workers": 2}})
-    assert apply_overrides(RenderSettings(), plain) == RenderSettings()
+    assert plain.render.apply(RenderSettings()) == RenderSettings()
     for key, value in (("position_format", "float16"), ("normal_format", "oct12"), ("normal_format", 8),
                        ("min_leaf_pixels", -1), ("min_leaf_pixels", "4"), ("min_leaf_pixels", True),
                        ("min_leaf_pixels", 1e9)):
@@ -454,7 +453,7 @@ def test_config_render_knobs(tmp_path):
 
 
 def test_command_line_knobs():
-    from parrender.cli import add_render_arguments, render_settings_from_args
+    from parrender.commands.args import add_render_arguments, render_settings_from_args
 
     parser = argparse.ArgumentParser()
     add_render_arguments(parser)
@@ -466,3 +465,55 @@ def test_command_line_knobs():
                 ["--normal-format", "oct4"]):
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
+
+
+# --------------------------------------------------------------------------- the registry
+
+
+def test_registry_defaults_are_the_settings_defaults():
+    from parrender.config import EngineSettings, RenderOverrides
+
+    render, engine = RenderSettings(), EngineSettings()
+    for knob in knobs.KNOBS:
+        owner = render if knob.section == knobs.RENDER else engine
+        assert getattr(owner, knob.name) == knob.default, knob.name
+        assert knob.check(knob.default) == knob.default
+    assert [f.name for f in dataclasses.fields(RenderOverrides)] == [k.name for k in knobs.RENDER_KNOBS]
+    assert RenderOverrides() == RenderOverrides(**{k.name: None for k in knobs.RENDER_KNOBS})
+
+
+def _bad_value(knob):
+    if isinstance(knob, knobs.Choice):
+        return "no-such-choice"
+    if isinstance(knob, knobs.Switch):
+        return 1
+    return knob.hi * 2 + 1
+
+
+@pytest.mark.parametrize("knob", knobs.KNOBS, ids=lambda k: k.name)
+def test_every_knob_is_a_flag_and_a_checked_config_key(knob, tmp_path):
+    from parrender.commands.args import add_run_arguments
+    from parrender.config import load_config
+
+    parser = argparse.ArgumentParser()
+    add_run_arguments(parser)
+    assert parser.parse_args([]).__dict__[knob.name] is None  # not given: the config's or the default
+    value = knob.trade[0][1] if knob.trade else knob.default
+    if isinstance(knob, knobs.Switch):
+        argv = [knob.flag if value else "--no-" + knob.flag[2:]]
+    else:
+        argv = [knob.flag, str(value)]
+    assert getattr(parser.parse_args(argv), knob.name) == value
+    if not isinstance(knob, knobs.Switch):
+        with pytest.raises(SystemExit):
+            parser.parse_args([knob.flag, str(_bad_value(knob))])
+    path = tmp_path / "k.toml"
+    bad = _bad_value(knob)
+    path.write_text(f"[{knob.section}]\n{knob.name} = {bad!r}\n[compound]\nmode = 'db'\nworkers = 2\n".replace("'", '"'))
+    with pytest.raises(ConfigError, match=rf"k\.toml: {knob.section}\.{knob.name}: "):
+        load_config(path)
+    good = parse_config({knob.section: {knob.name: value}, "compound": {"mode": "db", "workers": 2}})
+    assert getattr(getattr(good, knob.section), knob.name) == value
+    if knob.section == knobs.RENDER:
+        with pytest.raises(ValueError, match=knob.name):
+            RenderSettings(**{knob.name: bad})

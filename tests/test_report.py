@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from parrender import report
 from parrender.cli import main
+from parrender.measure import compare
+from parrender.measure.html import esc
+from parrender.measure.images import slug
 
 MODEL = "synth:sphere:2000"
 SIZE = ["--size", "64x48", "--frames", "3", "--warmup", "1", "--picture-frame", "5"]
@@ -77,7 +79,7 @@ def test_compare_writes_a_linked_report(compared):
 def test_results_json_schema(compared):
     _, out = compared
     doc = json.loads((out / "results.json").read_text())
-    assert doc["schema"] == report.SCHEMA and doc["schema_version"] == report.SCHEMA_VERSION
+    assert doc["schema"] == compare.SCHEMA and doc["schema_version"] == compare.SCHEMA_VERSION
     assert doc["complete"] is True and doc["baseline_added"] is True
     assert doc["size"] == [64, 48] and doc["frames"] == 3
     assert isinstance(doc["machine"]["cpu_model"], str) and doc["machine"]["gl"]["renderer"]
@@ -136,6 +138,6 @@ def test_hostile_model_name_and_comment_are_escaped(egl, tmp_path):
 
 
 def test_escape_and_slug_helpers():
-    assert report.esc('<a href="x">') == "&lt;a href=&quot;x&quot;&gt;"
-    assert report.slug('evil<b>&"x/../y') == "evil_b_x_.._y"
-    assert report.slug("") == "x"
+    assert esc('<a href="x">') == "&lt;a href=&quot;x&quot;&gt;"
+    assert slug('evil<b>&"x/../y') == "evil_b_x_.._y"
+    assert slug("") == "x"

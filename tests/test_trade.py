@@ -7,8 +7,10 @@ import multiprocessing as mp
 
 import pytest
 
-from parrender import trade
+from parrender import knobs
 from parrender.cli import main
+from parrender.measure import trade
+from parrender.measure.quality import image_error, pooled_error
 
 MODEL = "synth:sphere:2000"
 ARGS = ["--size", "64x48", "--frames", "2", "--warmup", "1"]
@@ -55,18 +57,54 @@ def test_unknown_setting_is_one_line_error(capsys):
     assert "warp speed" in err and "Traceback" not in err
 
 
-def test_pooled_error_and_transfer_bytes():
+def test_pooled_error():
     import numpy as np
 
     a = np.zeros((2, 2, 4), np.uint8)
     b = a.copy()
     b[0, 0, 0] = 10
-    e = trade.frame_error(b, a)
-    assert e["max_diff"] == 10 and e["off_fraction"] == 0.25
-    pooled = trade.pooled_error([e, trade.frame_error(a, a)])
-    assert pooled["max_diff"] == 10 and pooled["off_fraction"] == 0.125
-    assert pooled["psnr"] == pytest.approx(10 * np.log10(255**2 / (100 / 12 / 2)))
-    assert trade.pooled_error([trade.frame_error(a, a)])["psnr"] is None
+    e = image_error(b, a)
+    assert e.max_diff == 10 and e.off_fraction == 0.25
+    pooled = pooled_error([e, image_error(a, a)])
+    assert pooled.max_diff == 10 and pooled.off_fraction == 0.125
+    assert pooled.psnr == pytest.approx(10 * np.log10(255**2 / (100 / 12 / 2)))
+    assert trade.error_json(pooled_error([image_error(a, a)]))["psnr"] is None
+    assert trade.error_json(None) == {"max_diff": None, "psnr": None, "off_fraction": None}
+
+
+def test_settings_come_from_the_knob_registry():
+    names = [s.name for s in trade.SETTINGS]
+    assert names[:2] == [trade.FULL, "defaults"]
+    assert len(names) == len(set(names))
+    # every cheaper value the registry lists is measured, changing that knob alone
+    for knob in knobs.TRADED:
+        for name, value in knob.trade:
+            (s,) = [s for s in trade.SETTINGS if s.name == name]
+            assert {**s.render, **s.engine} == {knob.name: value} and s.knob == knob.trade_label
+    defaults = trade.SETTINGS[1]
+    assert {**defaults.render, **defaults.engine} == {"draw_order": "front-to-back", "cull_closed": True}
+    # a combination follows its label's last single-knob setting
+    quant = [s.name for s in trade.SETTINGS if s.knob == "vertex quantization"]
+    assert quant[-1] == "unorm16 + oct8" and names.index("unorm16 + oct8") == names.index(quant[-2]) + 1
+    assert names[-1] == "all fast"
+    with pytest.raises(ValueError, match="upscale_filter"):
+        trade.make_setting("x", "y", {"upscale_filter": "nearest"})  # trade leaves that knob alone
+    with pytest.raises(ValueError, match="must be a number"):
+        trade.make_setting("x", "y", {"resolution_scale": 2.0})
+
+
+def test_full_precision_unpins_the_config_and_sets_every_traded_knob():
+    from parrender.config import parse_config
+    from parrender.render.renderer import RenderSettings
+
+    config = parse_config({"render": {"shading": "flat", "readback": "pbo"}, "engine": {"resolution_scale": 0.5,
+                           "upscale_filter": "nearest"}, "compound": {"mode": "db", "workers": 2}}, "t.toml")
+    render, full = trade.full_precision(RenderSettings(draw_mode="base_vertex"), config)
+    for knob in knobs.TRADED:
+        owner = render if knob.section == knobs.RENDER else full.engine
+        assert getattr(owner, knob.name) == knob.full, knob.name
+    assert render.draw_mode == "base_vertex" and full.engine.upscale_filter == "nearest"
+    assert full.render.shading is None and full.render.readback is None
 
 
 def test_knob_flags_are_refused(capsys):

@@ -48,7 +48,8 @@ from multiprocessing.connection import wait
 
 import numpy as np
 
-from parrender.config import DEPTH_TRANSFERS, UPSCALE_FILTERS, Config, ConfigError
+from parrender.config import Config, ConfigError
+from parrender.knobs import DEPTH_TRANSFERS, UPSCALE_FILTERS
 from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
 from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.shm import BufferLayout, FrameMemory

@@ -30,8 +30,7 @@ import math
 import numpy as np
 from numba import njit
 
-POSITION_FORMATS = ("float32", "unorm16")
-NORMAL_FORMATS = ("float32", "oct16", "oct8")
+from parrender.knobs import NORMAL_FORMATS, POSITION_FORMATS
 
 UNORM16_MAX = 65535
 OCT_MAX = {"oct16": 32767, "oct8": 127}

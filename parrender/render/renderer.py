@@ -48,12 +48,12 @@ from importlib import resources
 
 import numpy as np
 
-from parrender.config import DRAW_ORDERS, READBACK_MODES
+from parrender import knobs
 
 from .camera import FrameMatrices
 from .context import make_current
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
-from .quantize import (NORMAL_FORMATS, OCT_MAX, POSITION_FORMATS, encode_octahedral, leaf_boxes, normal_bytes,
+from .quantize import (OCT_MAX, encode_octahedral, leaf_boxes, normal_bytes,
                        position_bytes, quantize_positions)
 
 _GL_RENDERBUFFER = 0x8D41
@@ -61,9 +61,6 @@ _GL_DEPTH_COMPONENT32F = 0x8CAC
 _GL_RENDERBUFFER_INTERNAL_FORMAT = 0x8D44
 _Y_FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
 
-SHADINGS = ("flat", "gouraud", "phong")
-DEPTH_FORMATS = ("depth24", "depth32f")
-DRAW_MODES = ("indirect", "base_vertex")
 COLOR_MODES = ("model", "white", "demo")
 
 
@@ -112,25 +109,15 @@ class RenderSettings:
     cull_closed: bool = True
 
     def __post_init__(self) -> None:
-        for name, allowed in (("shading", SHADINGS), ("depth_format", DEPTH_FORMATS),
-                              ("draw_mode", DRAW_MODES), ("color_mode", COLOR_MODES),
-                              ("position_format", POSITION_FORMATS), ("normal_format", NORMAL_FORMATS),
-                              ("readback", READBACK_MODES), ("draw_order", DRAW_ORDERS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        knobs.check_fields(self, knobs.RENDER_KNOBS)
+        if self.color_mode not in COLOR_MODES:
+            raise ValueError(f"color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}")
         demo = _color3(self.demo_color, "demo_color")
         if len(demo) != 3:
             raise ValueError(f"demo_color must be 3 floats, got {self.demo_color!r}")
         object.__setattr__(self, "demo_color", demo)
         bg = _color3(self.background, "background")
         object.__setattr__(self, "background", bg if len(bg) == 4 else bg + (1.0,))
-        object.__setattr__(self, "backface_cull", bool(self.backface_cull))
-        object.__setattr__(self, "cull_closed", bool(self.cull_closed))
-        k = self.min_leaf_pixels
-        if isinstance(k, bool) or not isinstance(k, (int, float, np.integer, np.floating)) \
-                or not np.isfinite(k) or k < 0:
-            raise ValueError(f"min_leaf_pixels must be a finite number >= 0, got {k!r}")
-        object.__setattr__(self, "min_leaf_pixels", float(k))
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,193 @@
+"""Argument helpers shared by the subcommands: model, size, view, knobs, output paths, ``--require-gpu``.
+
+The knob flags come from the knob registry (``parrender.knobs``): each knob's flag, choices or
+range and help text are defined there once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+from pathlib import Path
+
+from parrender import knobs
+from parrender.text import printable
+
+MODEL_HELP = (
+    "PLY file, or 'synth:NAME[:TRIANGLES][:key=value...]' (asteroid, sphere, torus_knot, blob, terrain); "
+    "default: the built-in ~500k-triangle model"
+)
+MAX_SIDE = 16384
+"""Largest output width or height."""
+DEFAULT_FRAMES = 100
+DEFAULT_WARMUP = 3
+REQUIRE_GPU_HELP = ("refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
+                    "timings then measure the CPU, not a GPU")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """Parse ``WIDTHxHEIGHT``."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {text!r}") from None
+    if not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE):
+        raise argparse.ArgumentTypeError(f"width and height must be in [1, {MAX_SIDE}], got {text!r}")
+    return w, h
+
+
+def parse_view(text: str) -> tuple[float, float, float]:
+    """Parse ``azimuth,elevation,distance`` (degrees, degrees, model radii)."""
+    try:
+        a, e, d = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected AZIMUTH,ELEVATION,DISTANCE, got {printable(text)!r}") from None
+    if not all(math.isfinite(v) for v in (a, e, d)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {printable(text)!r}")
+    if d <= 0:
+        raise argparse.ArgumentTypeError(f"distance must be positive, got {d:g}")
+    return a, e, d
+
+
+def check_writable(path, flag: str, directory: bool = False) -> None:
+    """Refuse, before any work, an output ``path`` that cannot be written (``ValueError``, one line).
+
+    A file needs an existing, writable folder and must not be a folder itself; an output folder
+    (``directory``) is created later, so its nearest existing ancestor must be writable.
+    """
+    if path is None:
+        return
+    target = Path(path)
+    if directory:
+        if target.exists() and not target.is_dir():
+            raise ValueError(f"{flag} {printable(str(target))}: exists and is not a folder")
+        probe = target
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not os.access(probe, os.W_OK | os.X_OK):
+            raise ValueError(f"{flag} {printable(str(target))}: cannot create or write there ({probe} is not writable)")
+        return
+    if target.is_dir():
+        raise ValueError(f"{flag} {printable(str(target))}: is a folder, expected a file name")
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise ValueError(f"{flag} {printable(str(target))}: folder {printable(str(folder))} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK) or (target.exists() and not os.access(target, os.W_OK)):
+        raise ValueError(f"{flag} {printable(str(target))}: not writable")
+
+
+# -- model ---------------------------------------------------------------------------------------
+def add_model_arguments(parser: argparse.ArgumentParser) -> None:
+    """The model argument and the kd-tree build options shared by every command that takes a model."""
+    parser.add_argument("model", nargs="?", default=None, help=MODEL_HELP)
+    parser.add_argument("--leaf-triangles", type=int, default=None, help="kd-tree leaf cap (default 21845)")
+    parser.add_argument("--axis-rule", choices=("longest", "rotate"), default=None,
+                        help="kd-tree split axis: longest box side (default) or rotating x, y, z")
+    parser.add_argument("--no-cache", action="store_true", help="build the tree without reading or writing the cache")
+
+
+def build_params(args):
+    """BuildParams from the command line."""
+    from parrender.mesh.tree import BuildParams
+
+    kwargs = {}
+    if args.leaf_triangles is not None:
+        kwargs["max_leaf_triangles"] = args.leaf_triangles
+    if args.axis_rule is not None:
+        kwargs["axis_rule"] = args.axis_rule
+    return BuildParams(**kwargs)
+
+
+def load_model_from_args(args):
+    """Load (or build and cache) the model the arguments name."""
+    from parrender.mesh.model import load_model
+
+    return load_model(args.model, build_params(args), cache=not args.no_cache)
+
+
+# -- knobs ---------------------------------------------------------------------------------------
+def add_knob_arguments(parser: argparse.ArgumentParser, section: str) -> None:
+    """One flag per knob of ``section`` (``knobs.RENDER`` or ``knobs.ENGINE``); None means not given."""
+    for knob in knobs.KNOBS:
+        if knob.section == section:
+            parser.add_argument(knob.flag, dest=knob.name, **knob.cli_options())
+
+
+def add_render_arguments(parser: argparse.ArgumentParser) -> None:
+    """The render knobs' flags (shading, formats, culling, readback...), shared by render, bench, compare, trade."""
+    add_knob_arguments(parser, knobs.RENDER)
+
+
+def given_knobs(args, entries: tuple[knobs.Knob, ...]) -> dict:
+    """The values the command line gave for the knobs ``entries`` (those left out are not in the dict)."""
+    return {k.name: getattr(args, k.name) for k in entries if getattr(args, k.name, None) is not None}
+
+
+def render_settings_from_args(args, **extra):
+    """RenderSettings with the command-line choices (and ``extra`` fields) applied."""
+    from parrender.render.renderer import RenderSettings
+
+    chosen = given_knobs(args, knobs.RENDER_KNOBS)
+    chosen.update(extra)
+    return dataclasses.replace(RenderSettings(), **chosen)
+
+
+def apply_engine_arguments(config, args):
+    """``config`` with the engine knobs the command line gave replacing its ``[engine]`` values."""
+    changes = given_knobs(args, knobs.ENGINE_KNOBS)
+    if not changes:
+        return config
+    return dataclasses.replace(config, engine=dataclasses.replace(config.engine, **changes))
+
+
+# -- runs ----------------------------------------------------------------------------------------
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Frame count, warm-up, size and every knob's flag: what bench, compare and trade runs share."""
+    parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
+                        help=f"frames to measure (default {DEFAULT_FRAMES})")
+    parser.add_argument("--warmup", type=int, default=DEFAULT_WARMUP,
+                        help=f"frames rendered before measuring (JIT, shader and cache warm-up; default {DEFAULT_WARMUP})")
+    from parrender.decomp.compound import DEFAULT_SIZE
+
+    parser.add_argument("--size", type=parse_size, default=None,
+                        help=f"WIDTHxHEIGHT (default: the config's size, else {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    add_render_arguments(parser)
+    add_knob_arguments(parser, knobs.ENGINE)
+
+
+def check_run_arguments(args) -> None:
+    """Refuse ``--frames`` < 1 and ``--warmup`` < 0, and output paths that cannot be written
+    (shared by bench, compare and trade: a bad path fails before the run, not after it)."""
+    for name, flag in (("json", "--json"), ("csv", "--csv"), ("plot", "--plot")):
+        check_writable(getattr(args, name, None), flag)
+    if getattr(args, "output", None) is not None:
+        check_writable(args.output, "-o", directory=True)
+    if args.frames < 1:
+        raise ValueError(f"--frames must be at least 1, got {args.frames}")
+    if args.warmup < 0:
+        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+
+
+# -- camera --------------------------------------------------------------------------------------
+def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
+    """Camera selection shared by render, bench, compare and trade."""
+    parser.add_argument("--view", type=parse_view, default=None, metavar="AZ,EL,DIST",
+                        help="orbit camera: azimuth and elevation in degrees, distance in model radii")
+    parser.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
+    parser.add_argument("--frame", type=int, default=0, help="frame of the camera path or spin (default 0)")
+
+
+# -- GPU -----------------------------------------------------------------------------------------
+def add_require_gpu_argument(parser: argparse.ArgumentParser) -> None:
+    """``--require-gpu`` (every command that renders has it)."""
+    parser.add_argument("--require-gpu", action="store_true", help=REQUIRE_GPU_HELP)
+
+
+def apply_require_gpu(args) -> None:
+    """Put ``--require-gpu`` in force: through the environment, so spawned workers check their contexts too."""
+    if getattr(args, "require_gpu", False):
+        from parrender.render.context import REQUIRE_GPU_ENV
+
+        os.environ[REQUIRE_GPU_ENV] = "1"

@@ -1,0 +1,128 @@
+"""``parrender bench``: frame-rate benchmark of one (model, config), after eqPly's statistics line.
+
+The command prints eqPly's line ``<ms> ms for <n> frames @ <fps> FPS`` (wall time of the measured
+frames, so its FPS is a mean) and then medians and 95th percentiles per stage and per worker
+(``measure.summary`` defines them), taken from the engine's ``FrameTimings``. ``--no-engine``
+renders whole frames in this process with one reused context (``measure.inprocess``: no workers,
+no shared memory, no compositing) so that the engine's own cost shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from parrender import knobs
+from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
+                                     apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
+                                     render_settings_from_args)
+from parrender.commands.cameras import camera_sequence, read_camera_path
+from parrender.measure.summary import OVERHEAD_DEFINITION
+
+NAME = "bench"
+RENDERS = True
+INTERRUPTED_EXIT = 130
+
+EPILOG = f"""\
+figures:
+  eqPly line   wall time of the measured frames, their count and mean FPS
+  frame        wall time of one render call; FPS (median frame) = 1000 / median frame ms
+  cull, draw, readback
+               per frame the slowest worker's value (the critical path)
+  sync wait    master time beyond the slowest worker's busy time (messaging, scheduling)
+  composite    depth compositing (direct send: the whole parallel composite step)
+  assemble     copying 2D tiles and eyes into the output (serial compositing only)
+  upscale      resampling the scaled render to the output size (--resolution-scale < 1)
+  overhead     {OVERHEAD_DEFINITION}
+All statistics are medians and 95th percentiles over the measured frames, never means.
+The camera spins one degree a frame (eqPly's default); --view sets the spin's start and
+distance, --camera-path replays an eqPly path, --frame offsets the first frame.
+Ctrl-C stops the run, writes what was measured (JSON "complete": false) and exits 130.
+"""
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``bench`` to the command line."""
+    parser = subparsers.add_parser(
+        "bench", help="frame-rate benchmark of one config (eqPly's statistics)",
+        description="Render a spinning (or path-driven) camera through the engine and report frame "
+                    "times per stage and per worker.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    add_model_arguments(parser)
+    parser.add_argument("-c", "--config", default=None,
+                        help="decomposition config (file or shipped name, e.g. db-2; default single)")
+    add_run_arguments(parser)
+    add_camera_arguments(parser)
+    parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
+    parser.add_argument("--no-engine", action="store_true",
+                        help="render in this process with one context (no workers) to show the engine's cost")
+    parser.add_argument("--json", type=Path, default=None, help="write every frame's timings and the run's identity")
+    parser.add_argument("--csv", type=Path, default=None, help="write one row per frame (IceT SimpleTiming style)")
+    return parser
+
+
+def run(args) -> int:
+    """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked."""
+    from parrender.config import resolve_config
+    from parrender.decomp.compound import output_size
+    from parrender.measure.bench_text import format_report
+    from parrender.measure.benchmark import run_benchmark
+    from parrender.measure.run import Progress
+    from parrender.parallel.engine import WorkerError
+
+    progress = Progress()
+    check_run_arguments(args)
+    config = apply_engine_arguments(resolve_config(args.config), args)
+    engine_only = given_knobs(args, knobs.ENGINE_KNOBS)
+    if args.no_engine and engine_only:
+        flags = ", ".join(knobs.BY_NAME[name].flag for name in engine_only)
+        raise ValueError(f"--no-engine renders in this process: {flags} apply only to the engine")
+    if args.no_engine and config.worker_count() != 1:
+        raise ValueError(f"--no-engine renders the whole frame in one context; it cannot run config "
+                         f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
+    size = output_size(config, args.size)
+    settings = render_settings_from_args(args)
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+
+    try:
+        progress.status("loading model (building the kd-tree if it is not cached)...")
+        t0 = time.perf_counter()
+        model = load_model_from_args(args)
+        load_s = time.perf_counter() - t0
+    finally:
+        progress.clear()
+    camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
+    try:
+        result = run_benchmark(
+            model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
+            engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
+        )  # fmt: skip
+    except WorkerError as exc:
+        # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message
+        # (a run that never measured a frame, e.g. one whose workers failed to start, writes nothing)
+        partial = getattr(exc, "partial_result", None)
+        if partial is not None and partial.frames:
+            _write_outputs(args, partial)
+        raise
+    print(format_report(result))
+    _write_outputs(args, result)
+    if result.interrupted:
+        print("parrender: interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT
+    return 0
+
+
+def _write_outputs(args, result) -> None:
+    """The ``--json`` and ``--csv`` files of a run (complete or not)."""
+    from parrender.measure.bench_text import write_csv
+    from parrender.measure.run import command_line, write_json
+
+    if args.json is not None:
+        write_json(args.json, result.to_json(command_line()))
+        print(f"\nwrote {args.json}")
+    if args.csv is not None:
+        write_csv(args.csv, result)
+        print(f"wrote {args.csv}")

@@ -1,0 +1,119 @@
+"""``parrender compare``: benchmark several configs on several models and write a comparison report.
+
+Output, in ``-o DIR`` (``measure.report``): ``index.html`` (self-contained: inline CSS, no script,
+no network; images are files next to it), ``images/`` (frames, decomposition pictures, diff heat
+maps, plots), ``results.json`` (schema ``parrender-compare``) and ``summary.md``. With ``--trade``
+the speed-vs-accuracy study of ``parrender trade`` joins the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+from pathlib import Path
+
+from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
+                                     apply_engine_arguments, check_run_arguments, load_model_from_args,
+                                     render_settings_from_args)
+from parrender.commands.cameras import camera_sequence, read_camera_path
+from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_PICTURE_FRAME
+from parrender.measure.summary import OVERHEAD_DEFINITION
+
+NAME = "compare"
+RENDERS = True
+DEFAULT_TRADE_FRAMES = 10
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``compare`` to the command line."""
+    parser = subparsers.add_parser(
+        "compare", help="benchmark configs on models and write an HTML comparison report",
+        description="Benchmark every config on every model (single is added as the baseline) and write "
+                    "index.html, results.json and summary.md. Give the models first, then -c CONFIG...",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"overhead = {OVERHEAD_DEFINITION}\nspeedup  = median FPS / median FPS of {BASELINE}",
+    )  # fmt: skip
+    add_model_arguments(parser)
+    for action in parser._actions:
+        # the shared model argument takes one model; compare takes any number
+        if action.dest == "model":
+            action.nargs = "*"
+            action.default = []
+            action.help = "PLY files or synth specs (default: the built-in model)"
+    parser.add_argument("-c", "--config", action="extend", nargs="+", required=True, metavar="CONFIG",
+                        help=f"configs to compare (files or shipped names); {BASELINE} is added as the baseline")
+    add_run_arguments(parser)
+    add_camera_arguments(parser)
+    parser.add_argument("--picture-frame", type=int, default=DEFAULT_PICTURE_FRAME,
+                        help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})")
+    parser.add_argument("-o", "--output", type=Path, default=Path("report"), help="report folder (default report/)")
+    parser.add_argument("--trade", nargs="?", const="db-2", default=None, metavar="CONFIG",
+                        help="add the speed-vs-accuracy section (parrender trade) for the first model and CONFIG "
+                             "(default db-2)")
+    parser.add_argument("--trade-frames", type=int, default=DEFAULT_TRADE_FRAMES,
+                        help=f"frames per trade setting (default {DEFAULT_TRADE_FRAMES})")
+    parser.add_argument("--trade-setting", action="append", default=None, metavar="NAME",
+                        help="only these trade settings (repeatable; see parrender trade --help)")
+    parser.set_defaults(frames=DEFAULT_FRAMES)
+    return parser
+
+
+def run(args) -> int:
+    """Run the comparison the arguments describe and write the report folder."""
+    from parrender.config import resolve_config
+    from parrender.decomp.compound import DEFAULT_SIZE
+    from parrender.measure.compare import compare
+    from parrender.measure.report import write_report
+    from parrender.measure.run import Progress
+    from parrender.measure.tables import compare_text_table
+
+    check_run_arguments(args)
+    progress = Progress()
+    configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
+    settings = render_settings_from_args(args)
+    camera_path = read_camera_path(args)  # a bad camera path fails before the models load
+    size = args.size or DEFAULT_SIZE
+    out_dir = Path(args.output)
+    models = []
+    try:
+        for spec in args.model or [None]:
+            progress.status(f"loading {spec or 'the default model'} (building the kd-tree if it is not cached)...")
+            one = copy.copy(args)
+            one.model = spec
+            t0 = time.perf_counter()
+            model = load_model_from_args(one)
+            models.append((model, time.perf_counter() - t0))
+    except KeyboardInterrupt:
+        progress.clear()
+        print("parrender: interrupted", file=sys.stderr)
+        return 130
+    progress.clear()
+
+    def cameras(model):
+        return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
+
+    doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
+                  out_dir, progress)
+    if args.trade is not None and doc["complete"]:
+        from parrender.measure.trade import SETTINGS as TRADE_SETTINGS
+        from parrender.measure.trade import run_trade, settings_by_name
+
+        trade_config = resolve_config(args.trade)
+        chosen = settings_by_name(args.trade_setting) if args.trade_setting else list(TRADE_SETTINGS)
+        doc["trade"] = run_trade(models[0][0], trade_config, size, settings, args.trade_frames, args.warmup,
+                                 *cameras(models[0][0]), chosen, progress=progress)
+        if not doc["trade"]["complete"]:
+            doc["complete"] = False
+    paths = write_report(doc, out_dir)
+    for entry in doc["models"]:
+        mdl = entry["model"]
+        print(f"{mdl['name']}  ({mdl['triangles']:,} triangles), {size[0]}x{size[1]}, {args.frames} frames")
+        print(compare_text_table(entry["runs"]))
+        print()
+    print(f"wrote {paths['html']}, {paths['json'].name}, {paths['md'].name}")
+    if not doc["complete"]:
+        print("parrender: interrupted (report holds the finished runs)", file=sys.stderr)
+        return 130
+    return 0

@@ -1,0 +1,65 @@
+"""``parrender render``: one frame to a PNG, in-process or (with ``-c``) through the engine."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_render_arguments, check_writable,
+                                     load_model_from_args, parse_size, render_settings_from_args)
+from parrender.commands.cameras import camera_from_args, read_camera_path
+
+NAME = "render"
+RENDERS = True
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``render`` to the command line."""
+    from parrender.decomp.compound import DEFAULT_SIZE
+
+    parser = subparsers.add_parser("render", help="render one frame to a PNG",
+                                   description="Render one frame, in-process, or through the engine with -c CONFIG.")
+    add_model_arguments(parser)
+    parser.add_argument("-o", "--output", type=Path, default=Path("frame.png"), help="PNG to write")
+    parser.add_argument("-c", "--config", default=None, help="decomposition config (file or shipped name, e.g. db-2)")
+    parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE,
+                        help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument("--depth", type=Path, default=None, help="also write the depth buffer as .npy (no -c)")
+    parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
+    add_camera_arguments(parser)
+    add_render_arguments(parser)
+    return parser
+
+
+def run(args) -> int:
+    """Render one frame to a PNG, in-process or (with -c) through the engine."""
+    import numpy as np
+
+    from parrender.render.single import render_frame, write_png
+
+    check_writable(args.output, "-o")
+    check_writable(args.depth, "--depth")
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+    model = load_model_from_args(args)
+    camera = camera_from_args(args, model.tree, camera_path)
+    settings = render_settings_from_args(args, **({"color_mode": "demo"} if args.demo_colors else {}))
+    if args.config is None:
+        frame = render_frame(model.tree, camera, size=args.size, settings=settings)
+        write_png(args.output, frame.color)
+        if args.depth is not None:
+            np.save(args.depth, frame.depth)
+        print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
+        return 0
+    from parrender.config import resolve_config
+    from parrender.parallel.engine import Engine
+
+    if args.depth is not None:
+        raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
+    config = resolve_config(args.config)
+    with Engine(config, model, size=args.size, settings=settings) as engine:
+        image = engine.render(camera)
+        timings = engine.last_timings
+    write_png(args.output, image)
+    print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
+          f"{engine.plan.worker_count} workers, frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
+    return 0

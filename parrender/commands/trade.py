@@ -1,0 +1,88 @@
+"""``parrender trade``: every speed knob's frame time, memory and image error against a full-precision reference.
+
+The study itself is ``measure.trade``; its settings come from the knob registry, so the flags of
+the knobs it varies (``knobs.TRADED``) are refused here: it sets them itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from parrender import knobs
+from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
+                                     apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
+                                     render_settings_from_args)
+from parrender.commands.cameras import camera_sequence, read_camera_path
+from parrender.measure.trade import DEFAULT_FRAMES, FULL, SETTINGS
+
+NAME = "trade"
+RENDERS = True
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add ``trade`` to the command line."""
+    parser = subparsers.add_parser(
+        "trade", help="speed vs accuracy: every knob's frame time, memory and image error",
+        description="Render the camera path through the engine with each speed knob setting and compare "
+                    "every frame with the full-precision single-context reference.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="settings: " + ", ".join(s.name for s in SETTINGS) + f"\nspeedup = median frame time of "
+               f"'{FULL}' (same config, same run) / the setting's",
+    )  # fmt: skip
+    add_model_arguments(parser)
+    parser.add_argument("-c", "--config", default="db-2", help="decomposition config (default db-2)")
+    add_run_arguments(parser)
+    add_camera_arguments(parser)
+    parser.add_argument("--setting", action="append", default=None, metavar="NAME",
+                        help="measure only these settings (repeatable; full precision is always measured)")
+    parser.add_argument("--json", type=Path, default=None, help="write the settings' figures and errors")
+    parser.add_argument("--plot", type=Path, default=None, help="write the time-vs-error scatter plot (PNG)")
+    parser.set_defaults(frames=DEFAULT_FRAMES)
+    return parser
+
+
+def run(args) -> int:
+    """Run the trade study the arguments describe; print the table; write JSON and the plot if asked."""
+    from parrender.config import resolve_config
+    from parrender.decomp.compound import output_size
+    from parrender.measure.plots import plot_trade
+    from parrender.measure.run import Progress, write_json
+    from parrender.measure.tables import trade_text_table
+    from parrender.measure.trade import run_trade, settings_by_name
+
+    check_run_arguments(args)
+    given = [knobs.BY_NAME[name].flag for name in given_knobs(args, knobs.TRADED)]
+    if given:
+        raise ValueError(f"trade sets the knobs itself, starting from full precision; drop {', '.join(given)} "
+                         "(use --setting NAME to choose settings)")
+    chosen = settings_by_name(args.setting) if args.setting else list(SETTINGS)
+    config = apply_engine_arguments(resolve_config(args.config), args)  # the knobs trade leaves (upscale filter)
+    size = output_size(config, args.size)
+    settings = render_settings_from_args(args)
+    camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+    progress = Progress()
+    try:
+        progress.status("loading model (building the kd-tree if it is not cached)...")
+        model = load_model_from_args(args)
+    finally:
+        progress.clear()
+    camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
+    doc = run_trade(model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, chosen, progress)
+    print(f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
+          f"{doc['size'][0]}x{doc['size'][1]}, {args.frames} frames")
+    if doc["reference"]:
+        print(f"reference: full-precision single context, {doc['reference']['frame_ms_median']:.1f} ms a frame "
+              f"in-process; speedup is against '{FULL}' through the same config")
+    print(trade_text_table(doc))
+    if args.json is not None:
+        write_json(args.json, doc)
+        print(f"\nwrote {args.json}")
+    if args.plot is not None:
+        plot_trade(args.plot, doc)
+        print(f"wrote {args.plot}")
+    if not doc["complete"]:
+        print("parrender: interrupted", file=sys.stderr)
+        return 130
+    return 0

@@ -1,0 +1,112 @@
+"""What a benchmark run prints and writes besides its JSON: the text report and the per-frame CSV."""
+
+from __future__ import annotations
+
+import csv
+
+from parrender.measure.benchmark import BenchResult
+from parrender.measure.summary import (STAGE_LABELS, STAGES, WORKER_COLUMNS, WORKER_STAGES, eqply_line, stage_series,
+                                      stats_ms)
+
+CSV_COLUMNS = (
+    "frame", "config", "mode", "workers", "width", "height", "total_ms", "wall_ms", "send_ms", "cull_ms",
+    "draw_ms", "readback_ms", "render_wait_ms", "sync_ms", "composite_ms", "assemble_ms", "upscale_ms", "triangles",
+    "roi_pixels",
+)  # fmt: skip
+LABEL_W = 27
+
+
+def _ms(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _task_text(task: dict) -> str:
+    parts = []
+    if task["eye"] != "mono":
+        parts.append(task["eye"])
+    x, y, w, h = task["viewport"]
+    parts.append(f"{w}x{h}+{x}+{y}")
+    a, b = task["db_range"]
+    if (a, b) != (0.0, 1.0):
+        parts.append(f"range [{a:.3g}, {b:.3g})")
+    return " ".join(parts)
+
+
+def format_report(result: BenchResult) -> str:
+    """The text printed after a run: eqPly's line, the run's identity, the stage and worker tables."""
+    s = result.summary()
+    cfg, mdl = result.config, result.model
+    lines = [eqply_line(s), ""]
+    where = f"{cfg['workers']} worker{'' if cfg['workers'] == 1 else 's'}" if result.engine else "no engine"
+    lines.append(f"config     {cfg['name']}  ({cfg['mode']}, {where}, compositing {cfg['compositing']})")
+    lines.append(f"model      {mdl['name']}  ({mdl['triangles']:,} triangles, {mdl['leaves']} leaves)")
+    lines.append(f"output     {result.size[0]}x{result.size[1]}, {result.settings.get('shading')} shading, "
+                 f"camera {result.camera}")
+    renderer = result.gl.get("renderer", "?")
+    lines.append(f"GL         {renderer}")
+    hit = "cache hit" if mdl.get("cache_hit") else "built"
+    lines.append(f"model load {mdl['load_s']:.2f} s ({hit})    "
+                 f"{'engine start-up' if result.engine else 'context'} {result.startup_s:.2f} s    "
+                 f"warm-up {result.warmup} frames" + (f"    worker restarts {result.restarts}" if result.engine else ""))
+    if not s["frames"]:
+        lines.append("")
+        lines.append("no frames measured")
+        return "\n".join(lines)
+    lines.append("")
+    lines.append(f"{'stage':<{LABEL_W}}{'median ms':>11}{'p95 ms':>10}")
+    rows = [("frame", s["frame_ms"])]
+    for key in STAGES:
+        label = STAGE_LABELS[key] + (" (slowest worker)" if key in WORKER_STAGES and result.engine else "")
+        rows.append((label, s["stages_ms"][key]))
+    for label, st in rows:
+        lines.append(f"{label:<{LABEL_W}}{_ms(st['median']):>11}{_ms(st['p95']):>10}")
+    fps = s["fps_median"]
+    overhead = s["overhead"]
+    if fps:
+        lines.append(f"{'FPS (median frame)':<{LABEL_W}}{fps:>11.2f}")
+    if overhead is not None:
+        lines.append(f"{'overhead':<{LABEL_W}}{overhead * 100:>10.1f}%   (time outside the slowest worker's draw)")
+    if result.ping_s:
+        ping = stats_ms(result.ping_s)
+        lines.append(f"{'ping (all workers)':<{LABEL_W}}{_ms(ping['median']):>11}{_ms(ping['p95']):>10}"
+                     f"   (bare message round trip, {len(result.ping_s)} rounds)")
+    lines.append("")
+    tasks = cfg.get("tasks") or []
+    header = f"{'worker':<8}{'task':<30}{'triangles':>11}" + "".join(f"{c:>17}" for c in WORKER_COLUMNS)
+    lines.append(header)
+    lines.append(f"{'':<49}" + "".join(f"{'median / p95':>17}" for _ in WORKER_COLUMNS))
+    for w in s["workers"]:
+        task = _task_text(tasks[w["index"]]) if w["index"] < len(tasks) else "whole frame, in-process"
+        tris = "-" if w["triangles_median"] is None else f"{w['triangles_median']:,.0f}"
+        cells = "".join(f"{_ms(w[c]['median']) + ' / ' + _ms(w[c]['p95']):>17}" for c in WORKER_COLUMNS)
+        lines.append(f"{w['index']:<8}{task[:29]:<30}{tris:>11}{cells}")
+    if not result.complete:
+        lines.append("")
+        lines.append(f"incomplete: {len(result.frames)} of {result.frames_requested} frames measured")
+    return "\n".join(lines)
+
+
+def csv_rows(result: BenchResult) -> list[dict]:
+    """One row a frame, IceT SimpleTiming-style: run identity columns then per-stage milliseconds."""
+    series = stage_series(result.frames)
+    cfg = result.config
+    rows = []
+    for i, rec in enumerate(result.frames):
+        workers = rec.workers()
+        row = {"frame": rec.frame, "config": cfg["name"], "mode": cfg["mode"], "workers": cfg["workers"],
+               "width": result.size[0], "height": result.size[1]}
+        for key in ("total", "send", "render_wait") + STAGES:
+            row[f"{key}_ms"] = f"{series[key][i] * 1000:.4f}"
+        row["wall_ms"] = f"{series['frame'][i] * 1000:.4f}"
+        row["triangles"] = sum(int(w.triangles) for w in workers)
+        row["roi_pixels"] = sum(int(w.roi_pixels) for w in workers)
+        rows.append(row)
+    return rows
+
+
+def write_csv(path, result: BenchResult) -> None:
+    """Write one CSV row per measured frame, with a header (columns: ``CSV_COLUMNS``)."""
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        writer.writeheader()
+        writer.writerows(csv_rows(result))

@@ -1,0 +1,217 @@
+"""One benchmark run: start the engine (or the in-process target), render warm-up and measured frames, stop.
+
+Every measured frame moves the camera (``camera_at(frame)``), renders and composites; nothing is
+skipped or cached. The run's identity (config as run, model, settings, machine) and every frame's
+``FrameTimings`` go into a ``BenchResult``, whose JSON document is schema ``parrender-bench``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import sys
+import time
+from dataclasses import dataclass, field
+
+from parrender import knobs
+from parrender.measure.run import Progress, machine_info, plain
+from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms, summarize
+
+SCHEMA = "parrender-bench"
+# 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
+SCHEMA_VERSION = 2
+PING_ROUNDS = 20
+
+
+@dataclass
+class BenchResult:
+    """What one benchmark run measured, plus everything needed to compare it with other runs later."""
+
+    config: dict
+    model: dict
+    settings: dict
+    size: tuple[int, int]
+    frames_requested: int
+    warmup: int
+    camera: str
+    engine: bool
+    demo_colors: bool = False
+    frames: list[FrameRecord] = field(default_factory=list)
+    startup_s: float = 0.0
+    worker_info: list[dict] = field(default_factory=list)
+    gl: dict = field(default_factory=dict)
+    ping_s: list[float] = field(default_factory=list)
+    complete: bool = False
+    interrupted: bool = False
+    failure: str | None = None  # the worker failure that ended the run early, if one did
+    started: str = ""
+    restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
+    restart_events: list[dict] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
+        summary = summarize(self.frames)
+        summary["ping_ms"] = stats_ms(self.ping_s) if self.ping_s else None
+        return summary
+
+    def frames_json(self) -> list[dict]:
+        """Every measured frame as its JSON record."""
+        return [rec.to_json() for rec in self.frames]
+
+    def to_json(self, command_line: list[str] | None = None) -> dict:
+        """The JSON document: schema, run identity, every frame and the summary."""
+        return {
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "complete": self.complete,
+            "failure": self.failure,
+            "started": self.started,
+            "command_line": list(command_line if command_line is not None else sys.argv),
+            "units": "seconds (keys ending in _ms: milliseconds)",
+            "machine": machine_info(self.gl),
+            "config": self.config,
+            "model": self.model,
+            "settings": self.settings,
+            "size": list(self.size),
+            "frames_requested": self.frames_requested,
+            "frames_measured": len(self.frames),
+            "warmup": self.warmup,
+            "camera": self.camera,
+            "engine": self.engine,
+            "demo_colors": self.demo_colors,
+            "startup_s": self.startup_s,
+            "ping_s": self.ping_s,
+            "restarts": self.restarts,
+            "restart_events": self.restart_events,
+            "workers": self.worker_info,
+            "overhead_definition": OVERHEAD_DEFINITION,
+            "summary": self.summary(),
+            "frames": self.frames_json(),
+        }
+
+
+def model_info(model, load_s: float) -> dict:
+    """The JSON description of a ``LoadedModel``."""
+    tree = model.tree
+    return {
+        "name": model.name,
+        "source": model.source,
+        "triangles": int(model.source_triangles),
+        "tree_triangles": int(tree.triangle_count),
+        "leaves": int(tree.leaf_count),
+        "content_hash": model.content_hash,
+        "comments": list(getattr(model, "comments", []) or []),
+        "cache_path": str(model.cache_path) if model.cache_path else None,
+        "cache_hit": bool(getattr(model, "cache_hit", False)),
+        "load_s": load_s,
+        "timings_s": dict(model.timings),
+    }
+
+
+def engine_knobs_info(config, engine) -> dict:
+    """The config's frame-level knobs as run, and the size the workers render at (``engine.plan``)."""
+    info = {k.name: getattr(config.engine, k.name) for k in knobs.ENGINE_KNOBS}
+    info["render_size"] = list(engine.plan.output_size)
+    return info
+
+
+def config_info(config, engine) -> dict:
+    """The JSON description of ``config`` as the (constructed, not necessarily started) ``engine`` runs it."""
+    plan = engine.output_plan
+    return {
+        "name": config.name,
+        "mode": plan.mode,
+        "workers": plan.worker_count,
+        "compositing": config.engine.compositing,
+        "source": config.source,
+        "eye_layout": config.eye_layout,
+        **engine_knobs_info(config, engine),
+        "lp_num_threads": None,  # filled in once the engine has chosen
+        "tasks": [
+            {"index": t.index, "eye": t.eye, "viewport": list(t.viewport), "db_range": list(t.db_range),
+             "needs_depth": t.needs_depth}
+            for t in plan.tasks
+        ],
+    }
+
+
+def in_process_config_info(config) -> dict:
+    """The JSON description of the in-process path (``--no-engine``)."""
+    return {"name": "no-engine", "mode": "in-process", "workers": 0, "compositing": "none",
+            "source": config.source, "lp_num_threads": None, "tasks": []}
+
+
+def run_benchmark(model, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
+                  *, engine: bool = True, demo_colors: bool = False, progress: Progress | None = None,
+                  load_s: float = 0.0, after=None, label: str = "") -> BenchResult:
+    """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
+
+    ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
+    ``after(target)``, if given, runs while the workers are still up (the report renders its
+    pictures there). Ctrl-C anywhere stops the run cleanly: the result comes back with
+    ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
+    """
+    from parrender.measure.inprocess import InProcessTarget
+    from parrender.parallel.engine import Engine, WorkerError
+
+    progress = progress or Progress(enabled=False)
+    prefix = f"{label} " if label else ""
+    if demo_colors:  # each engine task then shows its own colour
+        settings = dataclasses.replace(settings, color_mode="demo")
+    # constructing spawns nothing: the plan and the settings as run are read off the target
+    if engine:
+        target = Engine(config, model, size=size, settings=settings)
+        out_size = target.output_plan.output_size
+        described = config_info(config, target)
+        run_settings = dict(plain(dataclasses.asdict(target.settings)), **engine_knobs_info(config, target))
+    else:
+        target = InProcessTarget(model.tree, size, settings)
+        out_size = target.size
+        described = in_process_config_info(config)
+        run_settings = plain(dataclasses.asdict(target.settings))
+    result = BenchResult(
+        config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
+        frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
+        started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    )  # fmt: skip
+    try:
+        progress.status(f"{prefix}starting {'engine' if engine else 'context'}...")
+        with target:
+            result.startup_s = target.startup_s
+            if engine:
+                result.worker_info = list(target.worker_info)
+                result.gl = dict(target.worker_info[0].get("gl", {})) if target.worker_info else {}
+                result.config["lp_num_threads"] = target.lp_num_threads
+            else:
+                result.gl = dict(target.gl)
+            for k in range(warmup):
+                progress.update(f"{prefix}warm-up", k, warmup)
+                target.render(camera_at(k - warmup), copy=False)
+            for i in range(frames):
+                progress.update(f"{prefix}frames ", i, frames)
+                camera = camera_at(i)
+                t0 = time.perf_counter()
+                target.render(camera, copy=False)
+                wall = time.perf_counter() - t0
+                result.frames.append(FrameRecord(i, wall, target.last_timings))
+            progress.update(f"{prefix}frames ", frames, frames)
+            if engine:
+                # the bare message round trip to every worker: the floor under "sync wait"
+                result.ping_s = target.ping(PING_ROUNDS)
+            result.complete = True
+            if after is not None:
+                after(target)
+    except KeyboardInterrupt:
+        result.complete = False
+        result.interrupted = True
+    except WorkerError as exc:
+        # the frames measured so far are kept: the caller may write them before it reports the failure
+        result.complete = False
+        result.failure = str(exc)
+        exc.partial_result = result
+        raise
+    finally:
+        progress.clear()
+        result.restarts = int(getattr(target, "restarts", 0))
+        result.restart_events = plain(list(getattr(target, "restart_events", [])))
+    return result

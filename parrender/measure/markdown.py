@@ -1,0 +1,47 @@
+"""``summary.md`` of a comparison: the machine, the settings, one table per model and the trade table."""
+
+from __future__ import annotations
+
+import html
+
+from parrender.measure.quality import OFF_THRESHOLD
+from parrender.measure.summary import OVERHEAD_DEFINITION
+from parrender.measure.tables import COMPARE_COLUMNS, STAGE_COLUMNS, compare_cells, stage_cells, trade_markdown_table
+
+
+def _md(text: str) -> str:
+    # angle brackets and ampersands escaped (Markdown renders raw HTML); quotes are harmless there
+    return html.escape(str(text), quote=False).replace("|", "\\|")
+
+
+def summary_markdown(doc: dict) -> str:
+    """``summary.md``: the machine, the settings and one table per model."""
+    m = doc["machine"]
+    out = ["# parrender decomposition comparison", ""]
+    out.append(f"- machine: {_md(m['cpu_model'])}, {m['cores']} cores, GL {_md(m['gl'].get('renderer', '?'))}")
+    out.append(f"- size {_md('x'.join(map(str, doc['size'] or ['config'])))}, {doc['frames']} frames "
+               f"(+{doc['warmup']} warm-up), camera: {_md(doc['camera'])}; created {_md(doc['created'])}")
+    out.append(f"- overhead = {_md(OVERHEAD_DEFINITION)}")
+    out.append(f"- image error: against the single-context reference of frame {doc['picture_frame']}; "
+               f"a pixel is off when a channel differs by >= {OFF_THRESHOLD}")
+    if not doc["complete"]:
+        out.append("- **incomplete**: interrupted before every run finished")
+    for entry in doc["models"]:
+        mdl = entry["model"]
+        out += ["", f"## {_md(mdl['name'])}", "", f"{_md(mdl['source'])}, {mdl['triangles']:,} triangles", ""]
+        out.append("| " + " | ".join(COMPARE_COLUMNS) + " |")
+        out.append("|" + "|".join("---" if i < 4 else "---:" for i in range(len(COMPARE_COLUMNS))) + "|")
+        for run in entry["runs"]:
+            out.append("| " + " | ".join(_md(c) for c in compare_cells(run)) + " |")
+        out += ["", "Median per stage (worker stages: the slowest worker):", ""]
+        out.append("| " + " | ".join(STAGE_COLUMNS) + " |")
+        out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))
+        for run in entry["runs"]:
+            out.append("| " + " | ".join(_md(c) for c in stage_cells(run)) + " |")
+    trade = doc.get("trade")
+    if trade:
+        out += ["", f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}", "",
+                "Each knob changed alone from full precision; error against the full-precision single-context "
+                "reference over every frame; speedup against full precision through the same config.", ""]
+        out.append(trade_markdown_table(trade))
+    return "\n".join(out) + "\n"

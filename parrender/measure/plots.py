@@ -1,0 +1,130 @@
+"""The plots of a comparison and of a trade study (matplotlib, Agg backend: no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from parrender.measure.compare import BASELINE
+from parrender.measure.summary import STAGE_LABELS, STAGES
+
+STAGE_COLORS = {
+    "cull": "#8c6bb1", "draw": "#2c7fb8", "readback": "#41b6c4", "sync": "#fdae61",
+    "composite": "#d7191c", "assemble": "#f768a1", "upscale": "#a6d96a", "other": "#bdbdbd",
+}  # fmt: skip
+
+
+def mpl_text(text: str) -> str:
+    """``text`` safe for a matplotlib label: '$' would switch to mathtext, which may fail on arbitrary names."""
+    return str(text).replace("$", r"\$")
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
+    """Horizontal bars of the median FPS of each config."""
+    plt = pyplot()
+    names = [mpl_text(r["config"]["name"]) for r in runs]
+    fps = [r["fps_median"] or 0.0 for r in runs]
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(runs) + 1.2), dpi=100)
+    bars = ax.barh(names, fps, color=["#7f7f7f" if r["config"]["name"] == BASELINE else "#2c7fb8" for r in runs])
+    ax.invert_yaxis()
+    ax.bar_label(bars, labels=[f"{v:.1f}" for v in fps], padding=3, fontsize=8)
+    ax.set_xlabel("frames per second (median frame)")
+    ax.set_title(mpl_text(f"{model_name}: frame rate"), fontsize=10)
+    ax.margins(x=0.15)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_stages(path: Path, model_name: str, runs: list[dict]) -> None:
+    """Stacked bars of the median time per stage; 'other' is the rest of the median frame."""
+    plt = pyplot()
+    names = [mpl_text(r["config"]["name"]) for r in runs]
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(runs) + 2.0), dpi=100)
+    left = np.zeros(len(runs))
+    for key in STAGES + ("other",):
+        if key == "other":
+            values = np.array([max(0.0, (r["summary"]["frame_ms"]["median"] or 0.0) - used)
+                               for r, used in zip(runs, left)])
+        else:
+            values = np.array([r["summary"]["stages_ms"][key]["median"] or 0.0 for r in runs])
+        ax.barh(names, values, left=left, color=STAGE_COLORS[key], label=STAGE_LABELS.get(key, key))
+        left += values
+    ax.invert_yaxis()
+    ax.set_xlabel("milliseconds (median per stage; worker stages: slowest worker)")
+    ax.set_title(mpl_text(f"{model_name}: where the frame time goes"), fontsize=10)
+    ax.legend(fontsize=7, ncol=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_scaling(path: Path, model_name: str, runs: list[dict]) -> bool:
+    """Workers vs FPS, one line per mode, starting at the baseline; False (no file) with one worker count."""
+    counts = {r["config"]["workers"] for r in runs if r["fps_median"]}
+    if len(counts) < 2:
+        return False
+    plt = pyplot()
+    base = next((r for r in runs if r["config"]["name"] == BASELINE and r["fps_median"]), None)
+    by_mode: dict[str, list[tuple[int, float]]] = {}
+    for r in runs:
+        if r is base or not r["fps_median"]:
+            continue
+        by_mode.setdefault(r["config"]["mode"], []).append((r["config"]["workers"], r["fps_median"]))
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    top = max(counts)
+    if base:
+        ax.plot([1, top], [base["fps_median"], base["fps_median"] * top], "--", color="#bdbdbd",
+                label="linear from single")
+    for mode, points in sorted(by_mode.items()):
+        points = sorted(points)
+        if base:
+            points = [(1, base["fps_median"])] + points
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, "o-", label=mpl_text(mode))
+    ax.set_xlabel("workers")
+    ax.set_ylabel("frames per second (median frame)")
+    ax.set_xticks(sorted(counts | {1}))
+    ax.set_title(mpl_text(f"{model_name}: scaling"), fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def plot_trade(path: Path, doc: dict) -> None:
+    """Scatter of frame time against error (share of pixels off), one colour per knob."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=100)
+    labels = sorted({s["knob"] for s in doc["settings"] if "error" in s})
+    cmap = plt.get_cmap("tab10")
+    for k, label in enumerate(labels):
+        pts = [s for s in doc["settings"] if s["knob"] == label and "error" in s]
+        xs = [max(100 * s["error"]["off_fraction"], 1e-4) for s in pts]
+        ys = [s["frame_ms_median"] for s in pts]
+        ax.scatter(xs, ys, color=cmap(k % 10), label=mpl_text(label), zorder=3)
+        for s, x, y in zip(pts, xs, ys):
+            ax.annotate(mpl_text(s["name"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("pixels off by > 4 vs the full-precision reference (%; 1e-4 = none)")
+    ax.set_ylabel("frame time, median (ms)")
+    ax.set_title(mpl_text(f"{doc['model']['name']}, {doc['config']['name']}, "
+                          f"{doc['size'][0]}x{doc['size'][1]}: time vs error"))
+    ax.grid(True, alpha=0.3, zorder=0)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,44 @@
+"""The report folder of a comparison: plots, ``index.html``, ``results.json`` and ``summary.md``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from parrender.measure.html import render_html
+from parrender.measure.images import slug
+from parrender.measure.markdown import summary_markdown
+from parrender.measure.plots import plot_fps, plot_scaling, plot_stages, plot_trade
+from parrender.measure.run import write_json
+
+
+def make_plots(doc: dict, out_dir: Path) -> None:
+    """Draw every model's plots (and the trade plot) into ``out_dir/images`` and record their paths in ``doc``."""
+    for mi, entry in enumerate(doc["models"]):
+        runs = [r for r in entry["runs"] if r["summary"]["frames"]]
+        if not runs:
+            continue
+        name = entry["model"]["name"]
+        stem = f"m{mi}-{slug(name, 24)}"
+        plots = {"fps": f"images/{stem}-fps.png", "stages": f"images/{stem}-stages.png"}
+        plot_fps(out_dir / plots["fps"], name, runs)
+        plot_stages(out_dir / plots["stages"], name, runs)
+        scaling = f"images/{stem}-scaling.png"
+        if plot_scaling(out_dir / scaling, name, runs):
+            plots["scaling"] = scaling
+        entry["plots"] = plots
+    trade = doc.get("trade")
+    if trade and any("error" in t for t in trade["settings"]):
+        trade["plot"] = "images/trade.png"
+        plot_trade(out_dir / trade["plot"], trade)
+
+
+def write_report(doc: dict, out_dir: Path) -> dict[str, Path]:
+    """Draw the plots and write ``index.html``, ``results.json`` and ``summary.md``; returns their paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "images").mkdir(exist_ok=True)
+    make_plots(doc, out_dir)
+    paths = {"html": out_dir / "index.html", "json": out_dir / "results.json", "md": out_dir / "summary.md"}
+    write_json(paths["json"], doc)
+    paths["md"].write_text(summary_markdown(doc))
+    paths["html"].write_text(render_html(doc), encoding="utf-8")
+    return paths

@@ -1,0 +1,124 @@
+"""Medians and percentiles of measured frames: per stage (the critical path) and per worker.
+
+Definitions (all times wall-clock seconds in records, milliseconds in summaries):
+
+* frame: the wall time of one ``render`` call as seen by the measuring loop;
+* cull / draw / readback: per frame, the slowest worker's value of that stage (the critical path);
+* sync wait: master time beyond the slowest worker's busy time until its last "done"
+  (messaging and scheduling, ``FrameTimings.sync``);
+* composite / assemble: the master's depth-compositing / tile-copy time (direct send: the wall time
+  of the parallel composite step, which includes the 2D assembly);
+* overhead: ``OVERHEAD_DEFINITION``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+WORKER_STAGES = ("cull", "draw", "readback")
+MASTER_STAGES = ("sync", "composite", "assemble", "upscale")
+STAGES = WORKER_STAGES + MASTER_STAGES
+STAGE_LABELS = {
+    "frame": "frame",
+    "cull": "cull",
+    "draw": "draw",
+    "readback": "readback",
+    "sync": "sync wait",
+    "composite": "composite",
+    "assemble": "assemble",
+    "upscale": "upscale",
+}
+SERIES = ("total", "send", "render_wait") + STAGES
+"""The per-frame series besides the wall time: the engine's own figures, then the stages."""
+WORKER_COLUMNS = ("cull", "draw", "readback", "composite", "busy")
+OVERHEAD_DEFINITION = "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
+
+
+@dataclass
+class FrameRecord:
+    """One measured frame: its number, the loop's wall time and the target's ``FrameTimings``.
+
+    ``timings`` is a ``parallel.engine.FrameTimings`` (not imported here: the engine imports this
+    package); its ``workers`` hold one ``TaskFrameStats`` per task (None: nothing to do).
+    """
+
+    frame: int
+    wall: float
+    timings: object
+
+    def to_json(self) -> dict:
+        """The frame as it appears in a run's JSON: the timings' fields plus ``frame`` and ``wall``."""
+        record = self.timings.as_dict()
+        record["frame"] = self.frame
+        record["wall"] = self.wall
+        return record
+
+    def workers(self) -> list:
+        """The ``TaskFrameStats`` of the tasks that drew this frame."""
+        return [w for w in self.timings.workers if w is not None]
+
+
+def stage_series(frames: list[FrameRecord]) -> dict[str, np.ndarray]:
+    """Per-frame seconds of every stage: ``frame`` (wall), worker stages as the slowest worker's value."""
+    series: dict[str, list[float]] = {name: [] for name in ("frame",) + SERIES}
+    for rec in frames:
+        workers = rec.workers()
+        series["frame"].append(rec.wall)
+        for key in ("total", "send", "render_wait") + MASTER_STAGES:
+            series[key].append(float(getattr(rec.timings, key)))
+        for key in WORKER_STAGES:
+            series[key].append(max((float(getattr(w, key)) for w in workers), default=0.0))
+    return {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
+
+
+def stats_ms(values) -> dict:
+    """Median, 95th percentile, min, max and mean of ``values`` (seconds) in milliseconds (None when empty)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 0:
+        return {"median": None, "p95": None, "min": None, "max": None, "mean": None}
+    ms = values * 1000.0
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "min": float(ms.min()),
+            "max": float(ms.max()), "mean": float(ms.mean())}
+
+
+def summarize(frames: list[FrameRecord]) -> dict:
+    """Summary of measured frames, in ms: per stage and per worker median/p95, FPS and overhead.
+
+    ``fps_median`` is ``1000 / median frame ms``; ``fps_mean`` is eqPly's figure (frames over their
+    summed wall time); ``overhead`` follows ``OVERHEAD_DEFINITION``.
+    """
+    n = len(frames)
+    series = stage_series(frames)
+    wall_total = float(series["frame"].sum()) if n else 0.0
+    frame_ms = stats_ms(series["frame"])
+    summary = {
+        "frames": n,
+        "wall_total_ms": wall_total * 1000.0,
+        "fps_mean": n / wall_total if wall_total > 0 else None,
+        "fps_median": 1000.0 / frame_ms["median"] if n and frame_ms["median"] > 0 else None,
+        "frame_ms": frame_ms,
+        "stages_ms": {k: stats_ms(series[k]) for k in SERIES},
+        "overhead": None,
+        "workers": [],
+    }
+    if n and frame_ms["median"] > 0:
+        summary["overhead"] = max(0.0, 1.0 - summary["stages_ms"]["draw"]["median"] / frame_ms["median"])
+    worker_count = max((len(rec.timings.workers) for rec in frames), default=0)
+    for i in range(worker_count):
+        per = [rec.timings.workers[i] for rec in frames
+               if i < len(rec.timings.workers) and rec.timings.workers[i] is not None]
+        entry = {"index": i, "frames": len(per)}
+        for key in WORKER_COLUMNS:
+            entry[key] = stats_ms([float(getattr(w, key)) for w in per])
+        for key in ("triangles", "leaves", "roi_pixels"):
+            entry[f"{key}_median"] = float(np.median([getattr(w, key) for w in per])) if per else None
+        summary["workers"].append(entry)
+    return summary
+
+
+def eqply_line(summary: dict) -> str:
+    """eqPly's statistics line: ``<ms> ms for <n> frames @ <fps> FPS`` (wall time, mean FPS)."""
+    fps = summary["fps_mean"] or 0.0
+    return f"{summary['wall_total_ms']:.1f} ms for {summary['frames']} frames @ {fps:.2f} FPS"

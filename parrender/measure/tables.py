@@ -1,0 +1,95 @@
+"""The figures of a comparison and of a trade study as display strings (text, Markdown and HTML tables share them)."""
+
+from __future__ import annotations
+
+from parrender.measure.summary import STAGE_LABELS, STAGES
+
+COMPARE_COLUMNS = ("config", "workers", "mode", "strategy", "FPS median", "p95 frame ms", "speedup", "overhead %",
+                   "max diff", "PSNR dB", "% px off")  # fmt: skip
+STAGE_COLUMNS = ("config", "frame ms") + tuple(f"{STAGE_LABELS[k]} ms" for k in STAGES) + ("start-up s", "ping ms")
+TRADE_COLUMNS = ("setting", "knob", "ms median", "speedup", "vertex MB", "transfer MB/frame", "max diff",
+                 "PSNR dB", "% off > 4", "max pos err")  # fmt: skip
+
+
+def compare_cells(run: dict) -> list[str]:
+    """The headline figures of a comparison run, in ``COMPARE_COLUMNS`` order."""
+    cfg = run["config"]
+    err = run.get("image_error")
+
+    def num(value, fmt):
+        return "-" if value is None else format(value, fmt)
+
+    if err is None:
+        err_cells = ["-", "-", "-"]
+    else:
+        psnr = "inf" if err["psnr"] is None else f"{err['psnr']:.1f}"
+        err_cells = [str(err["max_diff"]), psnr, f"{err['bad_fraction'] * 100:.3f}"]
+    return [
+        cfg["name"], str(cfg["workers"]), cfg["mode"], cfg["compositing"], num(run.get("fps_median"), ".2f"),
+        num(run.get("frame_p95_ms"), ".2f"), num(run.get("speedup"), ".2f") + ("x" if run.get("speedup") else ""),
+        num(None if run.get("overhead") is None else run["overhead"] * 100, ".1f"), *err_cells,
+    ]  # fmt: skip
+
+
+def stage_cells(run: dict) -> list[str]:
+    """Median milliseconds of the frame and of every stage, the start-up time and the ping, in ``STAGE_COLUMNS`` order."""
+    s = run["summary"]
+
+    def ms(value):
+        return "-" if value is None else f"{value:.2f}"
+
+    ping = (s.get("ping_ms") or {}).get("median")
+    return [run["config"]["name"], ms(s["frame_ms"]["median"]),
+            *(ms(s["stages_ms"][k]["median"]) for k in STAGES), f"{run['startup_s']:.2f}", ms(ping)]
+
+
+def compare_text_table(runs: list[dict]) -> str:
+    """One model's comparison table as aligned plain text (printed at the end of ``compare``)."""
+    rows = [list(COMPARE_COLUMNS)] + [compare_cells(r) for r in runs]
+    widths = [max(len(row[i]) for row in rows) for i in range(len(COMPARE_COLUMNS))]
+    lines = []
+    for n, row in enumerate(rows):
+        cells = [c.ljust(w) if i < 4 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))]
+        lines.append("  ".join(cells).rstrip())
+        if n == 0:
+            lines.append("  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def trade_rows(doc: dict) -> list[list[str]]:
+    """The trade table (one row per setting), in ``TRADE_COLUMNS`` order."""
+    rows = []
+    for s in doc["settings"]:
+        if "not_applicable" in s:
+            rows.append([s["name"], s["knob"], "n/a: " + s["not_applicable"]] + [""] * (len(TRADE_COLUMNS) - 3))
+            continue
+        err = s["error"]
+        rows.append([
+            s["name"], s["knob"], f"{s['frame_ms_median']:.1f}",
+            f"{s['speedup']:.2f}x" if s["speedup"] else "-",
+            f"{s['vertex_bytes'] / 1e6:.2f}", f"{s['transfer_bytes_per_frame'] / 1e6:.2f}",
+            str(err["max_diff"]), "inf" if err["psnr"] is None else f"{err['psnr']:.1f}",
+            f"{100 * err['off_fraction']:.3f}", f"{s['max_position_error']:.3g}",
+        ])  # fmt: skip
+    return rows
+
+
+def trade_text_table(doc: dict) -> str:
+    """The trade table as aligned text."""
+    rows = [list(TRADE_COLUMNS)] + trade_rows(doc)
+    widths = [max(len(r[i]) for r in rows if len(r) > i and not r[i].startswith("n/a")) for i in range(len(TRADE_COLUMNS))]
+    lines = []
+    for r in rows:
+        if len(r) > 2 and r[2].startswith("n/a"):
+            lines.append(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]}")
+            continue
+        lines.append("  ".join(c.ljust(widths[i]) if i < 2 else c.rjust(widths[i]) for i, c in enumerate(r)))
+    return "\n".join(lines)
+
+
+def trade_markdown_table(doc: dict) -> str:
+    """The trade table in Markdown."""
+    out = ["| " + " | ".join(TRADE_COLUMNS) + " |", "|" + "---|" * len(TRADE_COLUMNS)]
+    for r in trade_rows(doc):
+        out.append("| " + " | ".join(c.replace("|", "/") for c in r) + " |")
+    return "\n".join(out)
