@@ -30,10 +30,8 @@ import math
 import numpy as np
 from numba import njit
 
+from parrender.knobs import NORMAL_FORMATS, POSITION_FORMATS
 from parrender.mesh.bounds import vertex_run_boxes
-
-POSITION_FORMATS = ("float32", "unorm16")
-NORMAL_FORMATS = ("float32", "oct16", "oct8")
 
 UNORM16_MAX = 65535
 OCT_MAX = {"oct16": 32767, "oct8": 127}
