@@ -352,7 +352,7 @@ def config_info(config, plan=None, engine: bool = True) -> dict:
         **frame_knobs(config, plan.output_size),
         "lp_num_threads": None,  # filled in once the engine has chosen
         "tasks": [
-            {"index": t.index, "eye": t.eye, "viewport": list(t.viewport), "db_range": list(t.db_range),
+            {"index": t.index, "eye": t.share.eye, "viewport": list(t.share.viewport), "db_range": list(t.share.db_range),
              "needs_depth": t.needs_depth}
             for t in plan.tasks
         ],

@@ -34,7 +34,8 @@ over N worker tasks) or a ``[[...children]]`` array whose entries are worker tas
 or nested compounds. Children of a ``2d`` compound may give ``viewport = [x, y, w, h]`` as
 fractions of the parent's rectangle (y from the top); children of a ``db`` compound may give
 ``range = [start, end]`` within the parent's range; children of an ``eye`` compound give
-``eye = "left" | "right"``. Explicit values must be given for all children or for none.
+``eye = "left" | "right"``. Explicit values must be given for all children or for none. Each mode
+is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
 Every error is a ``ConfigError`` naming the file and the key path.
 """
@@ -50,10 +51,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from parrender.decomp.modes.base import join_path
+from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks
+from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
+from parrender.parallel.compositing.registry import STRATEGIES
 from parrender.text import printable
 
-MODES = ("2d", "db", "eye")
-COMPOSITING = ("serial", "direct-send")
+COMPOSITING = tuple(STRATEGIES)
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
 SHADINGS = ("flat", "gouraud", "phong")
@@ -71,14 +75,9 @@ UPSCALE_FILTERS = ("bilinear", "nearest")
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
 
-HARD_MAX_WORKERS = 64
-
 MAX_CONFIG_BYTES = 1 << 20
 """Largest config file read: the shipped ones are a few hundred bytes; a path to a device or a huge
 file is refused instead of read into memory."""
-
-MAX_COMPOUND_DEPTH = 32
-"""Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
 
 
 class ConfigError(ValueError):
@@ -103,28 +102,6 @@ def _finite_number(value: Any) -> bool:
     if isinstance(value, int):
         return abs(value) <= sys.float_info.max
     return math.isfinite(value)
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """A leaf of the compound tree: one worker process."""
-
-    viewport: tuple[float, float, float, float] | None = None  # fractions of the parent rectangle
-    range: tuple[float, float] | None = None  # within the parent's DB range
-    eye: str | None = None
-    device: int | None = None
-
-
-@dataclass(frozen=True)
-class CompoundSpec:
-    """An inner node of the compound tree."""
-
-    mode: str
-    children: tuple[CompoundSpec | TaskSpec, ...]
-    viewport: tuple[float, float, float, float] | None = None
-    range: tuple[float, float] | None = None
-    eye: str | None = None
-    grid: tuple[int, int] | None = None  # 2d even split: (columns, rows)
 
 
 @dataclass(frozen=True)
@@ -173,13 +150,7 @@ class Config:
 
     def worker_count(self) -> int:
         """Number of worker processes the compound tree needs."""
-        return _count_tasks(self.compound)
-
-
-def _count_tasks(node: CompoundSpec | TaskSpec) -> int:
-    if isinstance(node, TaskSpec):
-        return 1
-    return sum(_count_tasks(child) for child in node.children)
+        return count_tasks(self.compound)
 
 
 def available_memory_bytes() -> int:
@@ -217,7 +188,7 @@ class _Reader:
             raise self.fail(path, f"expected a table, got {type(value).__name__}")
         unknown = sorted(set(value) - allowed)
         if unknown:
-            raise self.fail(_join(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise self.fail(join_path(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
         return value
 
     def choice(self, table: dict, key: str, path: str, choices: tuple[str, ...], default: str | None) -> str | None:
@@ -225,7 +196,7 @@ class _Reader:
             return default
         value = table[key]
         if not isinstance(value, str) or value not in choices:
-            raise self.fail(_join(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+            raise self.fail(join_path(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
         return value
 
     def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
@@ -233,9 +204,9 @@ class _Reader:
             return default
         value = table[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite_number(value):
-            raise self.fail(_join(path, key), f"must be a finite number, got {value!r}")
+            raise self.fail(join_path(path, key), f"must be a finite number, got {value!r}")
         if not lo <= value <= hi:
-            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value!r}")
+            raise self.fail(join_path(path, key), f"must be in [{lo}, {hi}], got {value!r}")
         return float(value)
 
     def integer(self, table: dict, key: str, path: str, default: int | None, lo: int, hi: int) -> int | None:
@@ -243,9 +214,9 @@ class _Reader:
             return default
         value = table[key]
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(_join(path, key), f"must be an integer, got {value!r}")
+            raise self.fail(join_path(path, key), f"must be an integer, got {value!r}")
         if not lo <= value <= hi:
-            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value}")
+            raise self.fail(join_path(path, key), f"must be in [{lo}, {hi}], got {value}")
         return value
 
     def boolean(self, table: dict, key: str, path: str) -> bool | None:
@@ -253,14 +224,14 @@ class _Reader:
             return None
         value = table[key]
         if not isinstance(value, bool):
-            raise self.fail(_join(path, key), f"must be true or false, got {value!r}")
+            raise self.fail(join_path(path, key), f"must be true or false, got {value!r}")
         return value
 
     def numbers(self, table: dict, key: str, path: str, count: int, lo: float, hi: float) -> tuple[float, ...] | None:
         if key not in table:
             return None
         value = table[key]
-        where = _join(path, key)
+        where = join_path(path, key)
         if not isinstance(value, list) or len(value) != count:
             raise self.fail(where, f"must be a list of {count} numbers, got {value!r}")
         out = []
@@ -271,126 +242,6 @@ class _Reader:
                 raise self.fail(where, f"values must be in [{lo}, {hi}], got {item!r}")
             out.append(float(item))
         return tuple(out)
-
-
-def _join(path: str, key: str | int) -> str:
-    if isinstance(key, int):
-        return f"{path}[{key}]"
-    return f"{path}.{key}" if path else key
-
-
-_NODE_KEYS = {"mode", "workers", "children", "viewport", "range", "eye", "device", "grid"}
-
-
-def _read_node(reader: _Reader, value: Any, path: str, parent_mode: str | None, depth: int = 0) -> CompoundSpec | TaskSpec:
-    if depth > MAX_COMPOUND_DEPTH:
-        raise reader.fail(path, f"compounds nest deeper than {MAX_COMPOUND_DEPTH} levels")
-    table = reader.table(value, path, _NODE_KEYS)
-    viewport = reader.numbers(table, "viewport", path, 4, 0.0, 1.0)
-    if viewport is not None:
-        if parent_mode != "2d":
-            raise reader.fail(_join(path, "viewport"), "only children of a '2d' compound take a viewport")
-        x, y, w, h = viewport
-        if w <= 0 or h <= 0 or x + w > 1.0 + 1e-9 or y + h > 1.0 + 1e-9:
-            raise reader.fail(_join(path, "viewport"), f"[x, y, w, h] must lie inside [0, 1] with w, h > 0, got {list(viewport)}")
-    db_range = reader.numbers(table, "range", path, 2, 0.0, 1.0)
-    if db_range is not None:
-        if parent_mode != "db":
-            raise reader.fail(_join(path, "range"), "only children of a 'db' compound take a range")
-        if not db_range[0] < db_range[1]:
-            raise reader.fail(_join(path, "range"), f"start must be below end, got {list(db_range)}")
-    eye = reader.choice(table, "eye", path, ("left", "right"), None)
-    if eye is not None and parent_mode != "eye":
-        raise reader.fail(_join(path, "eye"), "only children of an 'eye' compound take an eye")
-    mode = reader.choice(table, "mode", path, MODES, None)
-    if mode is None:
-        for key in ("workers", "children", "grid"):
-            if key in table:
-                raise reader.fail(_join(path, key), "a worker task (no 'mode') cannot have this key")
-        device = reader.integer(table, "device", path, None, 0, 1024)
-        return TaskSpec(viewport=viewport, range=db_range, eye=eye, device=device)
-    if "device" in table:
-        raise reader.fail(_join(path, "device"), "only worker tasks take a device")
-    grid = None
-    if "grid" in table:
-        if mode != "2d":
-            raise reader.fail(_join(path, "grid"), "only '2d' compounds take a grid")
-        raw = table["grid"]
-        if not (isinstance(raw, list) and len(raw) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in raw)):
-            raise reader.fail(_join(path, "grid"), f"must be [columns, rows] of positive integers, got {raw!r}")
-        grid = (raw[0], raw[1])
-    if "workers" in table and "children" in table:
-        raise reader.fail(path, "give either 'workers' or 'children', not both")
-    if "workers" in table:
-        count = reader.integer(table, "workers", path, None, 1, HARD_MAX_WORKERS)
-        if mode == "eye" and count != 2:
-            raise reader.fail(_join(path, "workers"), "an 'eye' compound has exactly 2 workers (left, right)")
-        if grid is not None and grid[0] * grid[1] != count:
-            raise reader.fail(_join(path, "grid"), f"{grid[0]} x {grid[1]} tiles do not match workers = {count}")
-        eyes = ("left", "right") if mode == "eye" else (None,) * count
-        children: tuple = tuple(TaskSpec(eye=e) for e in eyes)
-    elif "children" in table:
-        raw_children = table["children"]
-        if not isinstance(raw_children, list) or not raw_children:
-            raise reader.fail(_join(path, "children"), "must be a non-empty array of tables")
-        if len(raw_children) > HARD_MAX_WORKERS:
-            # each child needs a worker at least; checked now, before the quadratic tiling check
-            raise reader.fail(_join(path, "children"), f"{len(raw_children)} children, more than the "
-                              f"{HARD_MAX_WORKERS} workers any machine may start")
-        children = tuple(
-            _read_node(reader, child, _join(_join(path, "children"), i), mode, depth + 1)
-            for i, child in enumerate(raw_children)
-        )
-        if grid is not None and grid[0] * grid[1] != len(children):
-            raise reader.fail(_join(path, "grid"), f"{grid[0]} x {grid[1]} tiles do not match {len(children)} children")
-    else:
-        raise reader.fail(path, "a compound needs 'workers' or 'children'")
-    node = CompoundSpec(mode=mode, children=children, viewport=viewport, range=db_range, eye=eye, grid=grid)
-    _check_children(reader, node, path)
-    return node
-
-
-def _check_children(reader: _Reader, node: CompoundSpec, path: str) -> None:
-    """Explicit viewports must tile the parent and ranges must partition it; eyes appear once each."""
-    key = {"2d": "viewport", "db": "range", "eye": "eye"}[node.mode]
-    given = [getattr(child, key) is not None for child in node.children]
-    if node.mode == "eye":
-        if len(node.children) != 2 or not all(given):
-            raise reader.fail(path, "an 'eye' compound needs 2 children with eye = 'left' and eye = 'right'")
-        if {c.eye for c in node.children} != {"left", "right"}:
-            raise reader.fail(path, "an 'eye' compound needs one 'left' and one 'right' child")
-        return
-    if any(given) and not all(given):
-        missing = given.index(False)
-        raise reader.fail(_join(_join(path, "children"), missing), f"'{key}' is given for some siblings but not this one")
-    if not any(given):
-        return
-    if node.mode == "db":
-        ranges = sorted(child.range for child in node.children)
-        if abs(ranges[0][0]) > 1e-12 or abs(ranges[-1][1] - 1.0) > 1e-12:
-            raise reader.fail(_join(path, "children"), f"ranges must cover [0, 1], they cover [{ranges[0][0]}, {ranges[-1][1]}]")
-        for (_, end), (start, _) in zip(ranges, ranges[1:]):
-            if abs(end - start) > 1e-12:
-                kind = "overlap" if start < end else "leave a gap"
-                raise reader.fail(_join(path, "children"), f"ranges {kind} at {min(start, end)}..{max(start, end)}")
-        return
-    rects = [child.viewport for child in node.children]
-    _check_tiling(reader, _join(path, "children"), rects)
-
-
-def _check_tiling(reader: _Reader, path: str, rects: list[tuple[float, float, float, float]]) -> None:
-    """Viewports (fractions) must cover the unit square exactly once: area sums to 1, no pair overlaps."""
-    eps = 1e-9
-    for i, (xa, ya, wa, ha) in enumerate(rects):
-        for j in range(i + 1, len(rects)):
-            xb, yb, wb, hb = rects[j]
-            overlap_w = min(xa + wa, xb + wb) - max(xa, xb)
-            overlap_h = min(ya + ha, yb + hb) - max(ya, yb)
-            if overlap_w > eps and overlap_h > eps:
-                raise reader.fail(path, f"viewports {i} and {j} overlap")
-    area = sum(w * h for _, _, w, h in rects)
-    if abs(area - 1.0) > 1e-6:
-        raise reader.fail(path, f"viewports cover {area:.6g} of the parent, not all of it")
 
 
 _TOP_KEYS = {"name", "description", "output", "engine", "render", "compound"}
@@ -463,10 +314,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
 
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
-    compound = _read_node(reader, top["compound"], "compound", None)
-    for key in ("viewport", "range", "eye"):
-        if getattr(compound, key) is not None:
-            raise reader.fail(_join("compound", key), "the root compound cannot have this key")
+    compound = read_compound(reader, top["compound"])
     config = Config(
         name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
         engine=engine, render=render, source=source,

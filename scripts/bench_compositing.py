@@ -33,15 +33,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender.parallel.compositing import (  # noqa: E402
-    CompositeTables,
-    composite,
-    pack_rgba,
-    quantize_depth_unorm16,
-    split_rows,
-    upscale,
-    upscale_tables,
-)
+from parrender.parallel.compositing.direct_send import split_rows  # noqa: E402
+from parrender.parallel.compositing.kernels import quantize_depth_unorm16  # noqa: E402
+from parrender.parallel.compositing.tables import CompositeTables, composite  # noqa: E402
+from parrender.parallel.compositing.upscale import upscale, upscale_tables  # noqa: E402
+from parrender.parallel.pixels import pack_rgba  # noqa: E402
 
 
 def median_times(fns, repeats: int) -> list[float]:

@@ -1,4 +1,5 @@
-"""Tests for parrender.parallel.compositing: the numba kernel against the numpy reference."""
+"""Tests for parrender.parallel.compositing: the numba kernel against the numpy reference, the
+tables, and the strategies' row ownership."""
 
 from __future__ import annotations
 
@@ -14,19 +15,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from parrender.parallel.compositing import (
-    ANAGLYPH_LEFT_MASK,
-    ANAGLYPH_RIGHT_MASK,
-    FULL_MASK,
-    CompositeTables,
-    composite,
-    composite_reference,
-    composite_rows,
-    pack_rgba,
-    split_rows,
-    unpack_rgba,
-    warmup,
-)
+from parrender.parallel.compositing.direct_send import split_rows
+from parrender.parallel.compositing.kernels import composite_rows
+from parrender.parallel.compositing.reference import composite_reference
+from parrender.parallel.compositing.registry import STRATEGIES
+from parrender.parallel.compositing.tables import CompositeTables, FrameComposite, composite
+from parrender.parallel.pixels import ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK, FULL_MASK, pack_rgba, unpack_rgba
 
 REPO = Path(__file__).resolve().parents[1]
 BG = int(pack_rgba(10, 20, 30, 255))
@@ -448,14 +442,45 @@ def test_pack_and_split_helpers():
 # ----------------------------------------------------------------------------------------------
 
 
-def test_warmup_prepares_the_callers_specialisation():
-    warmup()  # what composite() uses; already compiled by the tests above, so a no-op here
-    # The engine's own writable table arrays with read-only layer views: a distinct specialisation.
+class _Memory:
+    """The three arrays of a ``FrameMemory`` that compositing reads and writes."""
+
+    def __init__(self, output, layers_color, layers_depth):
+        self.output, self.layers_color, self.layers_depth = output, layers_color, layers_depth
+
+
+def test_warm_prepares_the_callers_specialisation():
+    # read-only layer views with read-only tables: a specialisation no other test uses
     t = CompositeTables.from_lists([(0, 0, 3, 3)], [[0, 1]], out_shape=(3, 3))
-    own = {k: np.array(v) for k, v in t.kernel_arrays().items()}
-    own["task_depth_slot"] = np.array([0, 1])
-    warmup(own, readonly_layers=True)
-    assert any(sig[3].mutable and not sig[1].mutable for sig in composite_rows.signatures)
+    job = FrameComposite(t, [0, 1], BG)
+    color, depth = np.zeros((2, 9), np.uint32), np.zeros((2, 9), np.float32)
+    color.setflags(write=False)
+    depth.setflags(write=False)
+    out = np.full((3, 3), 7, np.uint32)
+    before = len(composite_rows.signatures)
+    job.warm(_Memory(out, color, depth))
+    assert np.all(out == 7), "the warm-up composites no row"
+    assert any(not sig[1].mutable and not sig[3].mutable and not sig[8].mutable for sig in composite_rows.signatures)
+    assert len(composite_rows.signatures) >= before
+
+
+def test_frame_composite_round_trip_and_bands():
+    W, H = 6, 5
+    tables, color, depth, slots, rois = full_frame_db(W, H, [0.5, 0.25], [1, 2])
+    job = pickle.loads(pickle.dumps(FrameComposite(tables, slots, BG)))
+    assert not job.depth_slots.flags.writeable and not job.tables.rects.flags.writeable
+    with pytest.raises(ValueError, match="no depth"):
+        FrameComposite(tables, [-1, 0], BG)
+    memory = _Memory(np.zeros((H, W), np.uint32), color, depth)
+    rois = rois.astype(np.int64)
+    # every strategy's split of the rows between workers and master composites each row once
+    for strategy in STRATEGIES.values():
+        memory.output[...] = 0
+        for worker in range(3):
+            job.run(memory, rois, strategy.worker_rows(worker, 3, H))
+        job.run(memory, rois, strategy.master_rows(3, H))
+        assert np.all(memory.output == 2), strategy.name
+    assert job.run(memory, rois, (2, 2)) == 0.0
 
 
 def test_kernel_is_cached_and_nogil():
@@ -474,7 +499,8 @@ def test_fresh_process_loads_kernel_from_cache():
     composite(tables, np.zeros((2, 2), np.uint32), color, depth, slots, rois)  # ensure cache written
     code = textwrap.dedent("""
         import numpy as np
-        from parrender.parallel.compositing import CompositeTables, composite, composite_rows
+        from parrender.parallel.compositing.kernels import composite_rows
+        from parrender.parallel.compositing.tables import CompositeTables, composite
         t = CompositeTables.from_lists([(0, 0, 2, 2)], [[0]], out_shape=(2, 2))
         composite(t, np.zeros((2, 2), np.uint32), np.ones((1, 4), np.uint32), np.zeros((1, 4), np.float32),
                   [0], [(0, 0, 2, 2)])

@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from parrender.config import ConfigError, load_config, parse_config, shipped_config_dir
-from parrender.decomp.compound import compile_plan, even_grid
+from parrender.decomp.compound import compile_plan
+from parrender.decomp.modes.two_d import even_grid
 
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
 
@@ -29,9 +30,9 @@ def coverage(plan):
         w, h = eye.size
         acc = np.zeros((h, w))
         for t in plan.tasks:
-            if t.eye_index == eye_index:
-                x, y, tw, th = t.viewport
-                acc[y:y + th, x:x + tw] += t.db_range[1] - t.db_range[0]
+            if t.share.eye_index == eye_index:
+                x, y, tw, th = t.share.viewport
+                acc[y:y + th, x:x + tw] += t.share.db_range[1] - t.share.db_range[0]
         out.append(acc)
     return out
 
@@ -75,7 +76,7 @@ def test_depth_only_where_composited():
 
 def test_db_ranges_partition_exactly():
     plan = compile_plan(parse_config({"compound": {"mode": "db", "workers": 3}}))
-    ranges = [t.db_range for t in plan.tasks]
+    ranges = [t.share.db_range for t in plan.tasks]
     assert ranges[0][0] == 0.0 and ranges[-1][1] == 1.0
     assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
 

@@ -1,7 +1,12 @@
-"""The multiprocess engine against the single-context reference, plus process and memory hygiene."""
+"""The multiprocess engine against the single-context reference, plus process and memory hygiene.
+
+Scenario tests cross every shipped config with every registered compositing strategy (IceT's rule
+against one context rendering each eye image whole), and move shares between frames.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import time
@@ -10,12 +15,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from parrender.config import load_config, parse_config, shipped_config_dir
+from parrender.config import COMPOSITING, load_config, parse_config, shipped_config_dir
 from parrender.parallel.engine import Engine, WorkerError, image_difference, render_reference
 from procs import process_alive
 
 SIZE = (96, 64)
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
+
+
+def with_strategy(config, strategy: str):
+    """``config`` composited by ``strategy``."""
+    return dataclasses.replace(config, engine=dataclasses.replace(config.engine, compositing=strategy))
 
 
 def egl_or_skip():
@@ -64,11 +74,12 @@ def assert_icet_rule(image, reference, exact=False):
         assert diff["bad_fraction"] < 0.001, diff
 
 
+@pytest.mark.parametrize("strategy", COMPOSITING)
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_shipped_config_matches_reference(path, model, camera, gl):
+def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
     from parrender.render.renderer import RenderSettings
 
-    config = load_config(path)
+    config = with_strategy(load_config(path), strategy)
     settings = RenderSettings()
     with Engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(camera)
@@ -84,21 +95,72 @@ def test_shipped_config_matches_reference(path, model, camera, gl):
     assert image[..., :3].max() > 0, "something was drawn"
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
-def test_random_splits_match_reference(seed, model, camera, gl):
+@pytest.mark.parametrize("strategy", COMPOSITING)
+@pytest.mark.parametrize("seed", [1, 2])
+def test_random_splits_match_reference(seed, strategy, model, camera, gl):
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.uniform(0.05, 0.95, size=2))
     db = {"mode": "db", "children": [{"range": [0.0, cuts[0]]}, {"range": [cuts[0], cuts[1]]}, {"range": [cuts[1], 1.0]}]}
     x = float(np.round(rng.uniform(0.1, 0.9), 3))
     tiles = {"mode": "2d", "children": [{"viewport": [0.0, 0.0, x, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}]}
     for doc in ({"compound": db}, {"compound": tiles}):
-        config = parse_config({**doc, "engine": {"compositing": ["serial", "direct-send"][seed % 2]}})
+        config = parse_config({**doc, "engine": {"compositing": strategy}})
         with Engine(config, model, size=SIZE) as engine:
             image = engine.render(camera)
             settings = engine.settings
             plan = engine.plan
         reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
-        assert_icet_rule(image, reference, exact=doc is not None and doc["compound"]["mode"] == "2d")
+        assert_icet_rule(image, reference, exact=doc["compound"]["mode"] == "2d")
+
+
+@pytest.mark.parametrize("strategy", COMPOSITING)
+def test_db_split_moves_between_frames_without_restarting(strategy, model, camera, gl):
+    config = with_strategy(load_config(shipped_config_dir() / "db-2.toml"), strategy)
+    with Engine(config, model, size=SIZE) as engine:
+        plan, settings = engine.plan, engine.settings
+        first, second = plan.shares
+        start = [tuple(info["leaf_range"]) for info in engine.worker_info]
+        pids = [info["pid"] for info in engine.worker_info]
+        images, triangles = {}, {}
+        for cut in (0.5, 0.3, 0.7, 0.5):
+            moved = [dataclasses.replace(first, db_range=(0.0, cut)), dataclasses.replace(second, db_range=(cut, 1.0))]
+            images[cut] = engine.render_with_shares(camera, moved)
+            triangles[cut] = [w.triangles for w in engine.last_timings.workers]
+        with pytest.raises(ValueError, match="partition"):  # a gap in the ranges: refused, the engine runs on
+            engine.render_with_shares(camera, [dataclasses.replace(second, db_range=(0.6, 1.0)), second][::-1])
+        again = engine.render(camera)
+        assert engine.restarts == 0 and [info["pid"] for info in engine.worker_info] == pids
+    # at 0.3 worker 1 draws leaves below 0.5 it did not upload at start, at 0.7 worker 0 those above
+    tree = model.tree
+    assert start[0][1] < tree.leaf_count * 0.6 and start[1][0] > tree.leaf_count * 0.4
+    assert triangles[0.3][0] < triangles[0.5][0] < triangles[0.7][0]
+    assert triangles[0.3][1] > triangles[0.5][1] > triangles[0.7][1]
+    reference = render_reference(plan, tree, camera, settings, ctx=gl)
+    for image in images.values():
+        assert_icet_rule(image, reference)
+    assert np.array_equal(again, images[0.5])
+
+
+@pytest.mark.parametrize("strategy", COMPOSITING)
+def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl):
+    config = with_strategy(load_config(shipped_config_dir() / "2d-2.toml"), strategy)
+    width, height = SIZE
+    with Engine(config, model, size=SIZE) as engine:
+        plan, settings = engine.plan, engine.settings
+        left, right = plan.shares
+        assert left.viewport == (0, 0, width // 2, height)
+        images = []
+        for edge in (29, 71, 1):
+            moved = [dataclasses.replace(left, viewport=(0, 0, edge, height)),
+                     dataclasses.replace(right, viewport=(edge, 0, width - edge, height))]
+            images.append(engine.render_with_shares(camera, moved))
+            assert engine.last_timings.workers[1].roi_pixels > 0
+        with pytest.raises(ValueError, match="copies pixels"):  # overlapping tiles have no depth to compose by
+            engine.render_with_shares(camera, [dataclasses.replace(left, viewport=(0, 0, 60, height)), right])
+        engine.render(camera)
+    reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
+    for image in images:
+        np.testing.assert_array_equal(image, reference)  # 2D tiles are exact wherever the edge lies
 
 
 def test_db_workers_upload_only_their_share(model, gl):
@@ -119,7 +181,8 @@ def test_2d_has_no_depth_and_db_has_depth(model):
 
     two_d = BufferLayout.for_plan(compile_plan(load_config(shipped_config_dir() / "2d-4.toml"), SIZE))
     db = BufferLayout.for_plan(compile_plan(load_config(shipped_config_dir() / "db-2.toml"), SIZE))
-    assert two_d.depth_slots == 0 and two_d.slot_pixels == SIZE[0] * SIZE[1] // 4
+    # slots hold a whole eye image, so shares may grow between frames
+    assert two_d.depth_slots == 0 and two_d.slot_pixels == SIZE[0] * SIZE[1]
     assert db.depth_slots == 2 and db.slot_pixels == SIZE[0] * SIZE[1]
 
 

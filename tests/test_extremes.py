@@ -473,7 +473,7 @@ def _leaf_owners(plan, tree):
 
     owners = np.zeros(tree.leaf_count, dtype=int)
     for task in plan.tasks:
-        first, end = leaf_share(tree, task.db_range)
+        first, end = leaf_share(tree, task.share.db_range)
         owners[first:end] += 1
     return owners
 
@@ -489,7 +489,7 @@ def test_near_contiguous_db_ranges_still_draw_every_leaf_once(gap):
     config = parse_config({"compound": {"mode": "db", "children": [
         {"range": [cut + gap, 1.0]}, {"range": [0.0, cut]}]}})
     plan = compile_plan(config, (8, 8))
-    assert plan.tasks[0].db_range[0] == plan.tasks[1].db_range[1]
+    assert plan.tasks[0].share.db_range[0] == plan.tasks[1].share.db_range[1]
     np.testing.assert_array_equal(_leaf_owners(plan, tree), 1)
 
 
@@ -503,7 +503,7 @@ def test_near_contiguous_viewports_neither_gap_nor_overlap(nudge):
         {"viewport": [0.0, 0.0, 0.25, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}]}})
     for width in (2, 4, 6, 1000):
         plan = compile_plan(config, (width, 3))
-        a, b = plan.tasks[0].viewport, plan.tasks[1].viewport
+        a, b = plan.tasks[0].share.viewport, plan.tasks[1].share.viewport
         assert a[0] == 0 and a[0] + a[2] == b[0] and b[0] + b[2] == width
         assert not any(t.needs_depth for t in plan.tasks)  # pure 2D: no pixel shared
 
@@ -518,7 +518,7 @@ def test_tiny_db_ranges_and_more_workers_than_leaves_plan():
     config = parse_config({"compound": {"mode": "db", "children": [
         {"range": [a, b]} for a, b in zip(edges[:-1], edges[1:])]}})
     plan = compile_plan(config, (8, 8))
-    assert [t.db_range for t in plan.tasks] == list(zip(edges[:-1], edges[1:]))
+    assert [t.share.db_range for t in plan.tasks] == list(zip(edges[:-1], edges[1:]))
     np.testing.assert_array_equal(_leaf_owners(plan, tree), 1)
 
 
@@ -596,7 +596,7 @@ grid = [3, 1]
 """)
     cam = Camera.orbit(30, 20, 1.5)
     with Engine(config, two_leaf_model, size=(2, 3)) as engine:
-        widths = [t.viewport[2] for t in engine.plan.tasks]
+        widths = [t.share.viewport[2] for t in engine.plan.tasks]
         image = engine.render(cam)
         plan, used = engine.plan, engine.settings
     assert widths == [1, 0, 1]

@@ -13,16 +13,11 @@ import pytest
 
 from parrender.config import ConfigError, parse_config, resolve_config
 from parrender.decomp.compound import compile_plan, scaled_size, upscale_pairs
-from parrender.parallel.compositing import (
-    CompositeTables,
-    composite,
-    composite_reference,
-    quantize_depth_unorm16,
-    split_rows,
-    upscale,
-    upscale_rows,
-    upscale_tables,
-)
+from parrender.parallel.compositing.direct_send import split_rows
+from parrender.parallel.compositing.kernels import quantize_depth_unorm16
+from parrender.parallel.compositing.reference import composite_reference
+from parrender.parallel.compositing.tables import CompositeTables, composite
+from parrender.parallel.compositing.upscale import upscale, upscale_rows, upscale_tables
 from parrender.parallel.shm import BufferLayout, FrameMemory
 
 SIZE = (128, 96)

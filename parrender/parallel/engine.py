@@ -1,4 +1,5 @@
-"""The engine: N spawned worker processes render their tasks into shared memory; the master composites.
+"""The engine: N workers render their shares of each frame into shared frame buffers; then they or
+the master composite.
 
 Usage::
 
@@ -7,67 +8,51 @@ Usage::
         engine.last_timings                 # FrameTimings of that frame
 
 Per frame the master computes each task's matrices (near/far fitted once to the model's bounding
-sphere, so every DB worker's depth is comparable), sends them, and waits for every worker's
-``done`` with a timeout while watching the process sentinels: a worker that dies is noticed at
-once, a hung one when the frame timeout trips, and neither can hang the master. Compositing then
-runs either in the master (``serial``) or in every worker on its own stripe of output rows
-(``direct-send``), through the same kernel.
+sphere, so every DB worker's depth is comparable) and sends every worker a message carrying them
+and every task's share of the frame (``render_with_shares`` moves shares between frames, as a
+load balancer would, without restarting anyone). It then waits for every worker's reply, and the
+compositing strategy (``parallel.compositing``) says who composites which output rows: the master
+(``serial``), each worker its own band (``direct-send``), through the same kernel. The engine never
+asks which strategy or which decomposition mode it runs.
+
+The parts: ``transport.local`` starts the workers and owns the shared memory; ``supervisor`` holds
+the failure policy (the config's ``on_worker_failure``: fail, or restart a worker and redo its part
+of the frame) on top of the transport's events; ``worker`` is the worker process.
 
 Frame-level speed/accuracy knobs (the config's ``[engine]`` table): ``depth_transfer = "unorm16"``
 has DB workers quantise their depth to uint16 slots (half the bytes written, read and composited;
-the master-side kernel is the same, specialised for uint16). ``resolution_scale`` < 1 renders the
-plan at ``scaled_size`` and the master upscales the composited frame (``upscale_filter``, bilinear
-or nearest) into a full-size array of its own (``_upscale`` says why the master and not the workers);
+the kernel is the same, specialised for uint16). ``resolution_scale`` < 1 renders the plan at
+``scaled_size`` and the master upscales the composited frame (``upscale_filter``, bilinear or
+nearest) into a full-size array of its own (``_upscale`` says why the master and not the workers);
 ``engine.plan`` is then the scaled plan the workers run and ``engine.output_plan`` the full-size one
 the output shows (the same object when nothing is scaled).
-
-Failures follow the config's ``on_worker_failure``. ``fail`` raises ``WorkerError`` (naming the
-worker, its task and exit code) and stops the engine. ``restart`` kills the failed worker (a hung
-one included), starts a replacement from the same spec and sends it the message it failed on
-again, while the wait for the other workers goes on: only the failed worker's part is redone,
-which is correct because every worker writes only its own colour/depth slot while rendering and
-only its own stripe of output rows while compositing, and compositing reads slots that are
-complete once their "done" has arrived. ``Engine.restarts`` counts replacements (each is also in
-``restart_events``); past ``max_restarts`` a failure raises as under ``fail``. A worker that fails
-during start-up always raises: a config naming a missing EGL device would fail again.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import multiprocessing as mp
 import os
-import signal
-import threading
 import time
-import weakref
 from dataclasses import dataclass, field
-from multiprocessing.connection import wait
 
 import numpy as np
 
 from parrender.config import DEPTH_TRANSFERS, UPSCALE_FILTERS, Config, ConfigError
 from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
+from parrender.decomp.share import CompositeOp
 from parrender.measure.stats import TaskFrameStats
-from parrender.parallel.shm import BufferLayout, FrameMemory
-from parrender.parallel.worker import WorkerSpec, worker_main
+from parrender.parallel.compositing.registry import STRATEGIES
+from parrender.parallel.compositing.strategy import NO_ROWS
+from parrender.parallel.compositing.tables import FrameComposite
+from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping, Pong
+from parrender.parallel.pixels import color_pixel
+from parrender.parallel.shm import BufferLayout
+from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
+from parrender.parallel.transport.local import LocalTransport
+from parrender.parallel.worker import WorkerSpec
 
-STOP_GRACE_S = 2.0
-
-
-class EngineError(RuntimeError):
-    """The engine cannot start or was used after closing."""
-
-
-class WorkerError(EngineError):
-    """A worker failed: it died, timed out, or reported an error. Names the worker and its task."""
-
-    def __init__(self, message: str, worker: int | None = None, exitcode: int | None = None):
-        super().__init__(message)
-        self.worker = worker
-        self.exitcode = exitcode
+__all__ = ["Engine", "EngineError", "FrameTimings", "WorkerError", "lp_threads_per_worker", "render_reference"]
 
 
 @dataclass
@@ -103,20 +88,31 @@ def lp_threads_per_worker(workers: int, cores: int | None = None) -> int:
     return max(1, cores // max(workers, 1))
 
 
-def pack_rgba(rgba) -> int:
-    """Pack float RGBA in [0, 1] into the uint32 a little-endian RGBA8 pixel reads as."""
-    r, g, b, a = (int(round(min(max(float(c), 0.0), 1.0) * 255)) for c in rgba)
-    return r | (g << 8) | (b << 16) | (a << 24)
-
-
 def apply_overrides(settings, config: Config):
     """The render settings with the config's pinned values applied."""
     pinned = {k: v for k, v in dataclasses.asdict(config.render).items() if v is not None}
     return dataclasses.replace(settings, **pinned) if pinned else settings
 
 
+@dataclass(frozen=True)
+class _FrameJobs:
+    """A plan of some shares and the compositing of its frames: all regions (what workers run)
+    and the regions of each operation (what the master runs, timed apart)."""
+
+    plan: Plan
+    all: FrameComposite
+    depth: FrameComposite
+    copy: FrameComposite
+
+    @classmethod
+    def for_plan(cls, plan: Plan, background: int) -> _FrameJobs:
+        """Build the compositing of ``plan``'s regions."""
+        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, CompositeOp.DEPTH_MIN),
+                   FrameComposite.for_plan(plan, background, CompositeOp.COPY))
+
+
 class Engine:
-    """Worker processes plus shared memory for one (config, model, size); see the module docstring.
+    """Workers plus shared frame buffers for one (config, model, size); see the module docstring.
 
     ``restarts`` counts the workers replaced under ``on_worker_failure = "restart"``;
     ``restart_events`` says which, when (engine frame id), why and how long the replacement took.
@@ -132,6 +128,10 @@ class Engine:
         # unless resolution_scale shrinks it and an upscaling pass joins the two (see _upscale).
         self.output_plan: Plan = compile_plan(config, size)
         self.depth_dtype = _frame_knobs(config)
+        if config.engine.compositing not in STRATEGIES:
+            raise ConfigError(f"{config.source}: engine.compositing: must be one of "
+                              f"{', '.join(repr(c) for c in STRATEGIES)}, got {config.engine.compositing!r}")
+        self.strategy = STRATEGIES[config.engine.compositing]
         render_size = scaled_size(config, self.output_plan.output_size, config.engine.resolution_scale)
         self.upscaling = render_size != self.output_plan.output_size
         self.plan: Plan = compile_plan(config, render_size) if self.upscaling else self.output_plan
@@ -141,38 +141,68 @@ class Engine:
                               "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c")
         self.layout = BufferLayout.for_plan(self.plan, self.depth_dtype)
         _check_footprint(self.plan, self.layout)
-        self.background = pack_rgba(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
+        self.background = color_pixel(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
         self.lp_num_threads = (
             config.engine.lp_num_threads
             if config.engine.lp_num_threads is not None
             else lp_threads_per_worker(self.plan.worker_count)
         )
-        self.memory: FrameMemory | None = None
-        # These three lists are shared with the finalizer: replace items in place, never rebind them.
-        self.processes: list = []
-        self.conns: list = []
-        self._retired: list = []  # replaced workers that would not die at once; the cleanup tries again
-        self.specs: list[WorkerSpec] = []
-        self.worker_info: list[dict] = []
-        self.restarts = 0
-        self.restart_events: list[dict] = []
+        self._base = _FrameJobs.for_plan(self.plan, self.background)
+        self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
+        self._frame = self._base  # the frame in flight (its shares name the workers in messages)
+        n, height = self.plan.worker_count, self.plan.output_size[1]
+        warm = self._base.all if self.strategy.worker_round(n, height) else None
+        depth_slots = self._base.all.depth_slots
+        specs = [
+            WorkerSpec(
+                index=task.index, task=task, depth_slot=int(depth_slots[task.index]),
+                cache_path=str(model.cache_path), cache_file_id=getattr(model, "cache_file_id", None),
+                layout=self.layout, settings=self.settings, lp_num_threads=self.lp_num_threads, warm=warm,
+            )
+            for task in self.plan.tasks
+        ]  # fmt: skip
+        self.transport = LocalTransport()
+        self._supervisor = Supervisor(self.transport, config.engine, specs, self._describe_task)
         self.startup_s = 0.0
         self.last_timings: FrameTimings | None = None
         self._frame_id = 0
         self._closed = False
         self._started = False
-        self._tables = {kind: self.plan.region_arrays(kind) for kind in ("all", "depth", "copy")}
         self._upscale_tables = None
         self._final = None  # the upscaled frame (the master's own memory; workers never see it)
         if self.upscaling:
-            from parrender.parallel.compositing import upscale_tables
+            from parrender.parallel.compositing.upscale import upscale_tables
 
             self._upscale_tables = upscale_tables(
                 upscale_pairs(self.plan, self.output_plan), self.plan.output_size, self.output_plan.output_size
             )
             width, height = self.output_plan.output_size
             self._final = np.zeros((height, width), dtype=np.uint32)
-        self._finalizer = None
+
+    @property
+    def memory(self):
+        """The shared frame buffers (``FrameMemory``; None before ``start``)."""
+        return self.transport.memory
+
+    @property
+    def processes(self) -> list:
+        """The worker processes, in task order."""
+        return self.transport.processes
+
+    @property
+    def worker_info(self) -> list[dict]:
+        """Each worker's start-up figures (pid, uploads, GL, times), in task order."""
+        return self._supervisor.worker_info
+
+    @property
+    def restarts(self) -> int:
+        """Workers replaced so far."""
+        return self._supervisor.restarts
+
+    @property
+    def restart_events(self) -> list[dict]:
+        """One entry per replaced worker."""
+        return self._supervisor.restart_events
 
     # -- lifecycle -------------------------------------------------------------------------------
     def __enter__(self) -> Engine:
@@ -183,27 +213,16 @@ class Engine:
         self.close()
 
     def start(self) -> Engine:
-        """Create the shared memory, spawn the workers and wait until every one is ready."""
+        """Create the shared memory, start the workers and wait until every one is ready."""
         if self._started:
             return self
         self._started = True
         t0 = time.perf_counter()
         try:
-            self.memory = FrameMemory.create(self.layout)
-            self._finalizer = weakref.finalize(
-                self, _cleanup, self.processes, self.conns, self.memory, self._retired
-            )
-            for task in self.plan.tasks:
-                spec = WorkerSpec(
-                    index=task.index, task=task, cache_path=str(self.model.cache_path),
-                    cache_file_id=getattr(self.model, "cache_file_id", None),
-                    segment=self.memory.segment, layout=self.layout, settings=self.settings,
-                    lp_num_threads=self.lp_num_threads, region_tables=self._tables["all"],
-                    background=self.background, worker_count=self.plan.worker_count,
-                )  # fmt: skip
-                self._spawn(task.index, spec)
-            replies = self._collect("ready", None, range(self.plan.worker_count), self.config.engine.startup_timeout_s)
-            self.worker_info = [replies[i][1] for i in range(self.plan.worker_count)]
+            memory = self.transport.open(self.layout)
+            if self.strategy.master_rows(self.plan.worker_count, self.plan.output_size[1]) != NO_ROWS:
+                self._base.all.warm(memory)
+            self._supervisor.start()
         except BaseException:
             self.close()
             raise
@@ -215,69 +234,85 @@ class Engine:
         if self._closed:
             return
         self._closed = True
-        if self._finalizer is not None:
-            self._finalizer()
-        elif self.memory is not None:
-            self.memory.close()
+        self.transport.close()
 
     # -- frames ----------------------------------------------------------------------------------
     def render(self, camera, copy: bool = True) -> np.ndarray:
-        """Render one frame of ``camera``; returns the (H, W, 4) uint8 output (a view if ``copy`` is False).
+        """Render one frame of ``camera`` with the plan's shares; returns the (H, W, 4) uint8 output
+        (a view if ``copy`` is False, valid only until the next frame or ``close``)."""
+        return self._run(camera, self._base, copy)
 
-        A view stays valid only until the next ``render`` or ``close``.
+    def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
+        """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
+        in plan-pixel coordinates of ``engine.plan``); the workers keep running.
+
+        ``ValueError`` (the engine stays usable) unless the shares cover every pixel with ranges
+        partitioning [0, 1) and meet only where the plan transfers depth (``Plan.with_shares``).
         """
         self._check_open()
+        shares = tuple(shares)
+        if shares == self.plan.shares:
+            jobs = self._base
+        elif self._moved is not None and shares == self._moved.plan.shares:
+            jobs = self._moved
+        else:
+            jobs = self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
+        return self._run(camera, jobs, copy)
+
+    def _run(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
+        self._check_open()
+        self._frame = jobs
         try:
-            return self._render(camera, copy)
+            return self._render(camera, jobs, copy)
         except WorkerError:
             # The frame protocol's state is unknown after a failure: stop everything now.
             self.close()
             raise
 
-    def _render(self, camera, copy: bool) -> np.ndarray:
+    def _render(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
         from parrender.render.camera import frame_matrices
 
         t0 = time.perf_counter()
         self._frame_id += 1
         frame_id = self._frame_id
-        restarts_before = self.restarts
+        supervisor = self._supervisor
+        supervisor.frame_id = frame_id
+        restarts_before = supervisor.restarts
         timings = FrameTimings(frame_id)
-        live = [t.index for t in self.plan.tasks if not t.is_empty]
-        frames = {}
+        plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
+        shares = plan.shares
+        live = [t.index for t in plan.tasks if not t.share.is_empty]
+        draws = {}
         for index in live:
-            task = self.plan.tasks[index]
-            eye = self.plan.eyes[task.eye_index]
+            share = shares[index]
+            eye = plan.eyes[share.eye_index]
             matrices = frame_matrices(
-                camera, self.tree, eye.size[0], eye.size[1], viewport=task.viewport, eye=task.eye,
+                camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
                 eye_base=self.config.eye_base,
             )  # fmt: skip
-            frames[index] = ("frame", frame_id, matrices)
-            self._deliver(index, frames[index])
+            draws[index] = Draw(frame_id, matrices, shares)
+            supervisor.deliver(index, draws[index])
         t_sent = time.perf_counter()
-        replies = self._collect("done", frame_id, live, self.config.engine.frame_timeout_s, resend=frames)
+        replies = supervisor.collect(Drawn, frame_id, live, timeout, resend=draws)
         t_done = time.perf_counter()
-        rois = np.zeros((self.plan.worker_count, 4), dtype=np.int64)
-        stats: list[TaskFrameStats | None] = [None for _ in self.plan.tasks]
+        rois = np.zeros((plan.worker_count, 4), dtype=np.int64)
+        stats: list[TaskFrameStats | None] = [None for _ in plan.tasks]
         for index, reply in replies.items():
-            rois[index] = reply[2]
-            stats[index] = reply[3]
-        if self.config.engine.compositing == "direct-send":
-            composites = {index: ("composite", frame_id, rois) for index in range(self.plan.worker_count)}
-            for index, message in composites.items():
-                self._deliver(index, message)
-            composited = self._collect("composited", frame_id, range(self.plan.worker_count),
-                                       self.config.engine.frame_timeout_s, resend=composites)
-            worker_composite = {i: r[2] for i, r in composited.items()}
-            t_comp = time.perf_counter()
-            timings.composite = t_comp - t_done
-            for index, seconds in worker_composite.items():
+            rois[index] = reply.roi
+            stats[index] = reply.stats
+        workers, height = plan.worker_count, plan.output_size[1]
+        if self.strategy.worker_round(workers, height):
+            rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))
+                      for i in range(workers)}
+            composited = supervisor.broadcast(rounds, Composited, frame_id, timeout)
+            timings.composite = time.perf_counter() - t_done
+            for index, reply in composited.items():
                 if stats[index] is None:  # an empty task still composites its share of rows
                     stats[index] = TaskFrameStats()
-                stats[index].composite = seconds
-        else:
-            timings.composite = self._composite_serial("depth", rois)
-            timings.assemble = self._composite_serial("copy", rois)
-            t_comp = time.perf_counter()
+                stats[index].composite = reply.seconds
+        rows = self.strategy.master_rows(workers, height)
+        timings.composite += jobs.depth.run(memory, rois, rows)
+        timings.assemble = jobs.copy.run(memory, rois, rows)
         if self.upscaling:
             timings.upscale = self._upscale()
         timings.send = t_sent - t0
@@ -285,29 +320,14 @@ class Engine:
         slowest = max((s.busy for s in stats if s is not None), default=0.0)
         timings.sync = max(0.0, (t_done - t0) - slowest)
         timings.total = time.perf_counter() - t0
-        timings.restarts = self.restarts - restarts_before
+        timings.restarts = supervisor.restarts - restarts_before
         timings.workers = stats
         self.last_timings = timings
         if self.upscaling:
             image = self._final.view(np.uint8).reshape(self._final.shape[0], self._final.shape[1], 4)
         else:
-            image = self.memory.output_rgba()
+            image = memory.output_rgba()
         return image.copy() if copy else image
-
-    def _composite_serial(self, kind: str, rois: np.ndarray) -> float:
-        from parrender.parallel.compositing import composite_rows
-
-        tables = self._tables[kind]
-        if len(tables["region_rects"]) == 0:
-            return 0.0
-        t0 = time.perf_counter()
-        memory = self.memory
-        composite_rows(
-            memory.output, memory.layers_color, memory.layers_depth, tables["region_rects"],
-            tables["region_offsets"], tables["region_masks"], tables["region_task_ptr"], tables["region_tasks"],
-            tables["task_depth_slot"], rois, np.uint32(self.background), 0, self.plan.output_size[1],
-        )  # fmt: skip
-        return time.perf_counter() - t0
 
     def _upscale(self) -> float:
         """Resample the composited scaled frame into the full-size output; the seconds it took.
@@ -320,7 +340,7 @@ class Engine:
         scale 0.5 / 0.75 took 2.0 / 2.35 ms as worker bands (slowest band busy 0.86 / 1.04 ms)
         against 1.6 / 2.0 ms in the master alone; db-4 2.75 / 2.9 ms against 1.7 / 2.1 ms.
         """
-        from parrender.parallel.compositing import upscale_rows
+        from parrender.parallel.compositing.upscale import upscale_rows
 
         t0 = time.perf_counter()
         tables = self._upscale_tables
@@ -334,209 +354,22 @@ class Engine:
         times = []
         for n in range(rounds):
             t0 = time.perf_counter()
-            pings = {index: ("ping", n) for index in range(self.plan.worker_count)}
-            for index, message in pings.items():
-                self._deliver(index, message)
-            self._collect("pong", n, range(self.plan.worker_count), self.config.engine.frame_timeout_s, resend=pings)
+            pings = {index: Ping(n) for index in range(self.plan.worker_count)}
+            self._supervisor.broadcast(pings, Pong, n, self.config.engine.frame_timeout_s)
             times.append(time.perf_counter() - t0)
         return times
 
-    # -- messaging -------------------------------------------------------------------------------
     def _check_open(self) -> None:
         if self._closed or not self._started:
             raise EngineError("the engine is not running (use it as a context manager or call start())")
 
     def _describe_task(self, index: int) -> str:
-        task = self.plan.tasks[index]
+        task = self._frame.plan.tasks[index]
+        share = task.share
         device = "" if task.device is None else f", EGL device {task.device}"
-        return (f"worker {index} (eye {task.eye}, viewport {task.viewport}, "
-                f"range [{task.db_range[0]:.6g}, {task.db_range[1]:.6g}){device})")
+        return (f"worker {index} (eye {share.eye}, viewport {share.viewport}, "
+                f"range [{share.db_range[0]:.6g}, {share.db_range[1]:.6g}){device})")
 
-    def _spawn(self, index: int, spec: WorkerSpec) -> None:
-        """Start a worker process for ``spec`` in slot ``index`` (appended, or replacing the slot's old one)."""
-        ctx = mp.get_context("spawn")
-        # The kernel's parent-death signal follows the spawning *thread*: safe only from the main thread.
-        spec = dataclasses.replace(spec, die_with_spawning_thread=threading.current_thread() is threading.main_thread())
-        parent_conn, child_conn = ctx.Pipe(duplex=True)
-        process = ctx.Process(
-            target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}", daemon=True
-        )
-        try:
-            with _stop_signals_blocked_in_children():
-                process.start()
-        except BaseException:
-            parent_conn.close()
-            raise
-        finally:
-            child_conn.close()  # only the worker holds its end: EOF then means the worker is gone
-        if index == len(self.processes):
-            self.processes.append(process)
-            self.conns.append(parent_conn)
-            self.specs.append(spec)
-        else:
-            self.processes[index] = process
-            self.conns[index] = parent_conn
-            self.specs[index] = spec
-
-    def _send(self, index: int, message) -> None:
-        try:
-            self.conns[index].send(message)
-        except (BrokenPipeError, OSError):
-            process = self.processes[index]
-            process.join(0.5)
-            raise WorkerError(
-                f"{self._describe_task(index)} is gone (exit code {_exit_text(process.exitcode)})",
-                index, process.exitcode,
-            ) from None
-
-    def _deliver(self, index: int, message) -> None:
-        """Send ``message``; a worker found dead is replaced first under the restart policy."""
-        try:
-            self._send(index, message)
-        except WorkerError as exc:
-            self._recover(index, str(exc), exc.exitcode)
-            self._send(index, message)
-
-    def _recover(self, index: int, failure: str, exitcode: int | None) -> None:
-        """Replace the failed worker ``index`` when the policy allows another restart; else raise ``failure``."""
-        engine = self.config.engine
-        if engine.on_worker_failure != "restart":
-            raise WorkerError(failure, index, exitcode)
-        if self.restarts >= engine.max_restarts:
-            raise WorkerError(f"{failure}; not restarted: this engine already replaced {self.restarts} "
-                              f"worker(s) (max_restarts = {engine.max_restarts})", index, exitcode)
-        t0 = time.perf_counter()
-        old = self.processes[index]
-        if old.is_alive():
-            old.kill()  # hung, or still exiting after its error report: nothing it holds is worth waiting for
-        old.join(STOP_GRACE_S)
-        self.conns[index].close()
-        self.restarts += 1
-        old_spec = self.specs[index]
-        # The old process leaves its slot only once the new one holds it, so the cleanup sees one of them.
-        self._spawn(index, dataclasses.replace(old_spec, generation=old_spec.generation + 1))
-        if old.is_alive():
-            self._retired.append(old)  # stuck in the kernel; the engine's cleanup tries again
-        else:
-            old.close()
-        try:
-            reply = self._collect("ready", None, [index], engine.startup_timeout_s)
-        except WorkerError as exc:
-            raise WorkerError(f"{failure}; its replacement failed too: {exc}", index, exc.exitcode) from None
-        self.worker_info[index] = reply[index][1]
-        self.restart_events.append({
-            "worker": index, "frame_id": self._frame_id, "generation": old_spec.generation + 1,
-            "pid": self.worker_info[index].get("pid"), "failure": failure, "exitcode": exitcode,
-            "restart_s": time.perf_counter() - t0,
-        })  # fmt: skip
-
-    def _collect(self, kind: str, frame_id, indices, timeout: float, resend: dict | None = None) -> dict[int, tuple]:
-        """Wait for one ``kind`` reply from each worker in ``indices``.
-
-        A worker that dies (its sentinel turns ready), reports an error or misses the deadline has
-        failed. With ``resend`` (the message each worker was sent) ``_recover`` may replace it and
-        the replacement gets its message again, with a fresh deadline; otherwise, and always
-        during start-up, ``WorkerError`` is raised.
-        """
-        pending = {self.conns[i]: i for i in indices}
-        sentinels = {self.processes[i].sentinel: i for i in indices}
-        replies: dict[int, tuple] = {}
-        deadline = time.monotonic() + timeout
-        of_frame = "" if frame_id is None or kind == "pong" else f" of frame {frame_id}"
-
-        def fail(index: int, failure: str, exitcode: int | None) -> None:
-            if resend is None:
-                raise WorkerError(failure, index, exitcode)
-            # Forget the old process's conn and sentinel first: a new one may reuse the fd number.
-            pending.pop(self.conns[index], None)
-            sentinels.pop(self.processes[index].sentinel, None)
-            self._recover(index, failure, exitcode)
-            self._send(index, resend[index])
-            pending[self.conns[index]] = index
-            sentinels[self.processes[index].sentinel] = index
-
-        while pending:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                late = sorted(pending.values())
-                names = ", ".join(self._describe_task(i) for i in late)
-                failure = f"timed out after {timeout:g} s waiting for '{kind}'{of_frame} from {names}"
-                for index in late:
-                    # A hung worker would not answer "stop" either: kill it now rather than after the grace.
-                    self.processes[index].kill()
-                for index in late:
-                    fail(index, failure, None)
-                deadline = time.monotonic() + timeout
-                continue
-            ready = wait(list(pending) + list(sentinels), timeout=remaining)
-            # A worker may report an error and exit at once: read what its pipe holds before judging its death.
-            for obj in ready:
-                index = pending.get(obj, sentinels.get(obj))
-                if index is None or self.conns[index] not in pending:
-                    continue
-                conn = self.conns[index]
-                message = None
-                if conn.poll(0):
-                    try:
-                        message = conn.recv()
-                    except (EOFError, OSError):
-                        message = None
-                if message is not None and message[0] not in ("error", kind):
-                    raise WorkerError(f"{self._describe_task(index)} sent {message[0]!r} "
-                                      f"(frame {message[1]}) while '{kind}'{of_frame} was expected", index)
-                if message is not None and message[0] == kind:
-                    if frame_id is not None and message[1] != frame_id:
-                        raise WorkerError(f"{self._describe_task(index)} sent '{kind}' of frame {message[1]} "
-                                          f"while '{kind}'{of_frame} was expected", index)
-                    replies[index] = message
-                    del pending[conn]
-                    sentinels.pop(self.processes[index].sentinel, None)
-                    continue
-                process = self.processes[index]
-                process.join(STOP_GRACE_S)  # a worker exits right after reporting an error; a dead one is reaped
-                if message is None:  # end of file or a dead process: the worker is gone
-                    failure = (f"{self._describe_task(index)} died with exit code {_exit_text(process.exitcode)} "
-                               f"while the master waited for '{kind}'{of_frame}")
-                else:
-                    failure = f"{self._describe_task(index)} {message[2]} (exit code {_exit_text(process.exitcode)})"
-                fail(index, failure, process.exitcode)
-                deadline = time.monotonic() + timeout
-                break  # the ready list may name the replaced worker's closed objects: wait afresh
-        return replies
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""What a terminal (Ctrl-C) or a job scheduler sends a whole process group; the master alone acts on them."""
-
-
-@contextlib.contextmanager
-def _stop_signals_blocked_in_children():
-    """Create processes with SIGINT and SIGTERM blocked from their first instruction on; defer the master's.
-
-    Ctrl-C (and a scheduler's SIGTERM) goes to the whole process group. A spawned worker sets these
-    signals aside in ``worker_main``, but only after its interpreter has started and unpickled its
-    spec, which imports numpy and numba: a Ctrl-C in that second printed a ``KeyboardInterrupt``
-    traceback per worker (and a SIGTERM killed the worker, which the master then reported as a
-    failure). The signal mask of the forking thread survives ``fork`` and ``exec``, so blocking
-    them here while a child is created makes the child hold them pending until ``worker_main``
-    ignores them (which discards them) and unblocks. The master must not be interrupted in those
-    moments either: ``Process.start`` writes the child's pickled spec, and a write cut short makes
-    the child die on a truncated pickle. Another thread of the master can still take a signal, so
-    in the main thread one is recorded and raised again once the child has its spec.
-    """
-    main = threading.current_thread() is threading.main_thread()
-    deferred: list[int] = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: deferred.append(signum)) for sig in STOP_SIGNALS} \
-        if main else {}
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        for sig in dict.fromkeys(deferred):
-            signal.raise_signal(sig)
 
 
 FRAMEBUFFER_BYTES_PER_PIXEL = 8
@@ -571,47 +404,6 @@ def _frame_knobs(config: Config) -> str:
     return "uint16" if engine.depth_transfer == "unorm16" else "float32"
 
 
-def _exit_text(exitcode: int | None) -> str:
-    """An exit code as people read it: ``-11 (SIGSEGV)`` for a signal, ``None`` while still running."""
-    if exitcode is None or exitcode >= 0:
-        return str(exitcode)
-    try:
-        return f"{exitcode} ({signal.Signals(-exitcode).name})"
-    except ValueError:
-        return str(exitcode)
-
-
-def _cleanup(processes: list, conns: list, memory: FrameMemory | None, retired: list = ()) -> None:
-    """Stop workers politely, then terminate and kill stragglers; release the shared memory."""
-    for conn in conns:
-        try:
-            conn.send(("stop",))
-        except (BrokenPipeError, OSError):
-            pass
-    deadline = time.monotonic() + STOP_GRACE_S
-    for process in processes:
-        process.join(max(0.0, deadline - time.monotonic()))
-    for process in processes:
-        if process.is_alive():
-            process.terminate()
-            process.join(1.0)
-        if process.is_alive():
-            process.kill()
-            process.join(1.0)
-    for conn in conns:
-        conn.close()
-    for process in retired:
-        process.kill()
-        process.join(1.0)
-    for process in list(processes) + list(retired):
-        try:
-            process.close()
-        except ValueError:
-            pass
-    if memory is not None:
-        memory.close()
-
-
 def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None) -> np.ndarray:
     """The single-context reference of what ``plan`` outputs: each eye image rendered whole, then placed.
 
@@ -621,7 +413,7 @@ def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05,
     from parrender.render.single import render_frame
 
     width, height = plan.output_size
-    out = np.full((height, width), pack_rgba(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
+    out = np.full((height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
     for eye in plan.eyes:
         frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye, eye_base=eye_base)
         pixels = np.ascontiguousarray(frame.color).view(np.uint32).reshape(eye.size[1], eye.size[0])

@@ -2,8 +2,8 @@
 
 One segment holds all buffers, laid out once from the plan, so there is a single thing to hand to
 workers and a single thing to release. Only what the compound needs is allocated: a depth slot
-exists only for tasks whose pixels are depth-composited, and a slot is as large as the biggest task
-viewport, not the whole frame. Depth slots hold float32 or, with ``depth_transfer = "unorm16"``,
+exists only for tasks whose pixels are depth-composited, and a slot is as large as an eye image, so
+that a task's share may move or grow from frame to frame (a balancer) without new memory. Depth slots hold float32 or, with ``depth_transfer = "unorm16"``,
 uint16 values (half the bytes). The output is the composited plan-size image; with
 ``resolution_scale`` < 1 the master upscales it into a private array of its own.
 
@@ -32,12 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from parrender.parallel.pixels import DEPTH_DTYPES
+
 SHM_DIR = Path("/dev/shm")
 SEGMENT_PREFIX = "parrender"
 _SEGMENT_NAME = re.compile(rf"^{SEGMENT_PREFIX}-(\d+)-(\d+)-(\d+)-[0-9a-f]+$")
 
 ALIGN = 64
-DEPTH_DTYPES = ("float32", "uint16")
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ class BufferLayout:
         """Lay out the buffers ``plan`` needs, depth slots of ``depth_dtype`` ("float32" or "uint16")."""
         if depth_dtype not in DEPTH_DTYPES:
             raise ValueError(f"depth_dtype must be one of {', '.join(DEPTH_DTYPES)}, got {depth_dtype!r}")
-        slot_pixels = max([t.viewport[2] * t.viewport[3] for t in plan.tasks] + [1])
+        # a slot holds a whole eye image, so a task's viewport may move and grow from frame to frame
+        slot_pixels = max([eye.size[0] * eye.size[1] for eye in plan.eyes] + [1])
         depth_slots = len(plan.depth_tasks)
         width, height = plan.output_size
         itemsize = np.dtype(depth_dtype).itemsize

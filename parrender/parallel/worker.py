@@ -2,16 +2,19 @@
 
 Started by the engine with the ``spawn`` method (EGL contexts and fork do not mix). The worker
 loads the tree from the memory-mapped cache, uploads only the leaves its DB range can draw, and
-then serves messages from the master over a pipe:
+then serves the master's messages (``parallel.messages``) over a pipe:
 
-``("frame", frame_id, matrices)``
-    cull, draw, read the ROI back into its shared-memory slot;
-    replies ``("done", frame_id, roi_in_eye_image, stats)``.
-``("composite", frame_id, rois, rows)``
-    direct-send: composite output rows ``rows`` from every task's layer; replies ``("composited", ...)``.
-``("ping", n)``
-    replies ``("pong", n)`` (measures the bare synchronisation cost).
-``("stop",)``
+``Draw``
+    cull, draw its own share of the frame (the message carries every task's share), read the ROI
+    back into its shared-memory slot; replies ``Drawn`` (the ROI in eye-image pixels, its figures).
+    A share whose DB range reaches leaves the worker has not uploaded makes it upload the union of
+    what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
+    upload when a range grows, none when it shrinks or comes back).
+``Composite``
+    composite the rows it is given from every task's layer; replies ``Composited``.
+``Ping``
+    replies ``Pong`` (measures the bare synchronisation cost).
+``Stop``
     exits.
 
 A worker never outlives its master. A closed pipe (the master died) ends the loop; a watchdog
@@ -51,6 +54,7 @@ import traceback
 from dataclasses import dataclass
 
 from parrender.measure.stats import TaskFrameStats
+from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Failed, Ping, Pong, Ready, Stop
 
 FAULT_ENV = "PARRENDER_FAULT"
 FAULT_KINDS = ("raise", "exit", "kill", "segv", "hang", "stall")
@@ -66,16 +70,15 @@ class WorkerSpec:
     """Everything a worker needs at start-up (picklable; sent once)."""
 
     index: int
-    task: object  # decomp.compound.Task
+    task: object  # decomp.compound.Task: its device and demo colour, and the share it uploads for first
+    depth_slot: int  # its depth slot in the frame buffers, -1: its depth is not transferred
     cache_path: str
     cache_file_id: tuple | None  # the exact cache file the master loaded (a rebuilt one is refused)
-    segment: object  # parallel.shm.Segment (its descriptor is handed over at spawn)
     layout: object  # parallel.shm.BufferLayout
     settings: object  # render.renderer.RenderSettings
     lp_num_threads: int
-    region_tables: dict  # numpy arrays for direct-send compositing (all regions)
-    background: int  # packed RGBA of the clear colour
-    worker_count: int
+    warm: object | None = None  # a compositing.tables.FrameComposite whose kernel to load at start (None: never composites)
+    segment: object = None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
     die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
 
@@ -228,9 +231,9 @@ def worker_main(spec: WorkerSpec, conn) -> None:
         faults = parse_faults(os.environ.get(FAULT_ENV, ""))
         state = _start(spec, faults)
     except BaseException as exc:  # noqa: BLE001 - every start-up failure is reported to the master
-        _send(conn, ("error", -1, f"failed to start: {_describe(exc)}"))
+        _send(conn, Failed(-1, f"failed to start: {_describe(exc)}"))
         raise SystemExit(ERROR_EXIT_CODE) from None
-    _send(conn, ("ready", state.info))
+    _send(conn, Ready(state.info))
     try:
         failed = _serve(spec, state, conn, faults)
     except (EOFError, BrokenPipeError, ConnectionResetError):
@@ -256,15 +259,34 @@ def _send(conn, message) -> None:
 
 
 class _State:
-    def __init__(self, memory, tree, renderer, ctx, info, leaf_range):
+    """What a started worker holds: its frame buffers, tree, renderer and GL context."""
+
+    def __init__(self, spec: WorkerSpec, memory, tree, renderer, ctx, info):
+        self.spec = spec
         self.memory = memory
         self.tree = tree
         self.renderer = renderer
         self.ctx = ctx
         self.info = info
-        self.leaf_range = leaf_range
+
+    def renderer_for(self, db_range: tuple[float, float]):
+        """The renderer, holding every leaf ``db_range`` draws: grown to the union of the leaves it
+        holds and those, uploaded afresh, the first time the range reaches beyond them."""
+        from parrender.mesh.cache import validate_leaf_geometry
+        from parrender.render.renderer import Renderer
+
+        first, end = leaf_share(self.tree, db_range)
+        held = self.renderer.leaf_range
+        if first == end or (held[0] <= first and end <= held[1]):
+            return self.renderer
+        grown = (min(first, held[0]), max(end, held[1])) if held[0] < held[1] else (first, end)
+        validate_leaf_geometry(self.tree, *grown, path=self.spec.cache_path)
+        self.renderer.release()
+        self.renderer = Renderer(self.ctx, self.tree, self.spec.settings, leaf_range=grown)
+        return self.renderer
 
     def close(self) -> None:
+        """Release the GL context and unmap the frame buffers."""
         self.renderer = None
         if self.ctx is not None:
             try:
@@ -277,16 +299,17 @@ class _State:
 def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     t0 = time.perf_counter()
     from parrender.mesh.cache import Expect, load_tree, validate_leaf_geometry
-    from parrender.parallel.compositing import composite_rows  # noqa: F401 - loads the cached kernel now
     from parrender.parallel.shm import FrameMemory
     from parrender.render.context import context_info, create_context
     from parrender.render.renderer import Renderer
 
-    t_import = time.perf_counter()
     memory = FrameMemory(spec.segment, spec.layout)
+    if spec.warm is not None:
+        spec.warm.warm(memory)  # importing loads no kernel: this call loads the cached one, before frame 1
+    t_import = time.perf_counter()
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
-    leaf_range = leaf_share(tree, spec.task.db_range)
+    leaf_range = leaf_share(tree, spec.task.share.db_range)
     # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)
     validate_leaf_geometry(tree, *leaf_range, path=spec.cache_path)
     t_load = time.perf_counter()
@@ -318,74 +341,63 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
             "upload_s": t_upload - t_ctx,
         },
     }
-    return _State(memory, tree, renderer, ctx, info, leaf_range)
+    return _State(spec, memory, tree, renderer, ctx, info)
 
 
 def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
-    """Answer the master's messages until ``stop``; True when it stopped on an error it reported."""
+    """Answer the master's messages until ``Stop``; True when it stopped on an error it reported."""
     import numpy as np
 
-    from parrender.parallel.compositing import composite_rows, split_rows
-
-    task = spec.task
     memory = state.memory
-    renderer = state.renderer
-    depth_slot = int(spec.region_tables["task_depth_slot"][spec.index])
-    tables = spec.region_tables
-    rows = split_rows(spec.layout.output_size[1], spec.worker_count)[spec.index]
     # unorm16 depth transfer: GL reads float32 here (its fastest path for DEPTH32F, measured), and one
     # pass quantises it into the uint16 slot
     depth_scratch = (np.empty(spec.layout.slot_pixels, np.float32)
-                     if depth_slot >= 0 and spec.layout.depth_dtype == "uint16" else None)
+                     if spec.depth_slot >= 0 and spec.layout.depth_dtype == "uint16" else None)
     # under color_mode 'demo' each task shows its own colour, so the decomposition is visible
-    demo_color = task.demo_color if spec.settings.color_mode == "demo" else None
-    vx, vy = task.viewport[:2]
+    demo_color = spec.task.demo_color if spec.settings.color_mode == "demo" else None
     while True:
         message = conn.recv()
-        kind = message[0]
-        if kind == "frame":
-            _, frame_id, matrices = message
+        if isinstance(message, Draw):
+            frame_id = message.frame_id
+            share = message.shares[spec.index]
             try:
                 _check_faults(faults, spec, "frame", frame_id)
-                stats, roi = _render(renderer, memory, spec, matrices, depth_slot, demo_color, depth_scratch)
+                renderer = state.renderer_for(share.db_range)
+                stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
-                _send(conn, ("error", frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
+                _send(conn, Failed(frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
                 return True
             x, y, w, h = roi
-            conn.send(("done", frame_id, (vx + x, vy + y, w, h), stats))
-        elif kind == "composite":
-            _, frame_id, rois = message
-            t0 = time.perf_counter()
+            vx, vy = share.viewport[:2]
+            conn.send(Drawn(frame_id, (vx + x, vy + y, w, h), stats))
+        elif isinstance(message, Composite):
+            frame_id = message.frame_id
             try:
                 _check_faults(faults, spec, "composite", frame_id)
-                composite_rows(
-                    memory.output, memory.layers_color, memory.layers_depth, tables["region_rects"],
-                    tables["region_offsets"], tables["region_masks"], tables["region_task_ptr"],
-                    tables["region_tasks"], tables["task_depth_slot"], rois, np.uint32(spec.background),
-                    rows[0], rows[1],
-                )  # fmt: skip
+                seconds = message.job.run(memory, message.rois, message.rows)
             except Exception as exc:  # noqa: BLE001
-                _send(conn, ("error", frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))
+                _send(conn, Failed(frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))
                 return True
-            conn.send(("composited", frame_id, time.perf_counter() - t0))
-        elif kind == "ping":
-            conn.send(("pong", message[1]))
-        elif kind == "stop":
+            conn.send(Composited(frame_id, seconds))
+        elif isinstance(message, Ping):
+            conn.send(Pong(message.frame_id))
+        elif isinstance(message, Stop):
             return False
         else:
-            _send(conn, ("error", -1, f"got an unknown message {kind!r}"))
+            _send(conn, Failed(-1, f"got an unknown message {type(message).__name__}"))
             return True
 
 
-def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_color, depth_scratch=None):
-    """Draw one frame of the task and read its ROI straight into the shared slots.
+def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, depth_scratch=None):
+    """Draw the task's ``share`` of one frame and read its ROI straight into the shared slots.
 
     With ``depth_scratch`` (unorm16 depth transfer) the depth goes there first and is quantised
     into the slot; ``stats.quantize`` is that pass's share of ``readback``.
     """
     t0 = time.perf_counter()
-    _, _, vw, vh = spec.task.viewport
-    result = renderer.render(matrices, size=(vw, vh), db_range=spec.task.db_range, demo_color=demo_color)
+    _, _, vw, vh = share.viewport
+    depth_slot = spec.depth_slot
+    result = renderer.render(matrices, size=(vw, vh), db_range=share.db_range, demo_color=demo_color)
     t_draw = time.perf_counter()
     x, y, w, h = result.roi
     pixels = w * h
@@ -398,7 +410,7 @@ def _render(renderer, memory, spec: WorkerSpec, matrices, depth_slot: int, demo_
             depth = memory.depth_slot(depth_slot, pixels) if depth_scratch is None else depth_scratch[:pixels]
         renderer.read_into(color, depth, roi=result.roi)
         if depth_slot >= 0 and depth_scratch is not None:
-            from parrender.parallel.compositing import quantize_depth_unorm16
+            from parrender.parallel.compositing.kernels import quantize_depth_unorm16
 
             t_q = time.perf_counter()
             quantize_depth_unorm16(depth, memory.depth_slot(depth_slot, pixels))
