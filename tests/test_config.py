@@ -166,3 +166,56 @@ def test_config_name_with_control_characters_is_echoed_escaped(tmp_path):
     import json
 
     assert json.loads(out_json.read_text())["config"]["name"] == config.name
+
+
+def test_region_operations_follow_the_compounds():
+    from parrender.decomp.share import CompositeOp
+
+    ops = {p.stem: {r.op for r in compile_plan(load_config(p), (64, 48)).regions} for p in SHIPPED}
+    assert ops["2d-4"] == ops["eye-2"] == ops["single"] == {CompositeOp.COPY}
+    assert ops["db-2"] == ops["2d-db-4"] == ops["eye-db-4"] == {CompositeOp.DEPTH_MIN}
+
+
+def test_moved_shares_are_checked():
+    import dataclasses
+
+    plan = compile_plan(load_config(shipped_config_dir() / "2d-db-4.toml"), (64, 48))
+    a, b, c, d = plan.shares
+    # the left tile's DB split moves and the tile edge moves: still every pixel drawn once
+    moved = plan.with_shares([
+        dataclasses.replace(a, viewport=(0, 0, 20, 48), db_range=(0.0, 0.25)),
+        dataclasses.replace(b, viewport=(0, 0, 20, 48), db_range=(0.25, 1.0)),
+        dataclasses.replace(c, viewport=(20, 0, 44, 48)), dataclasses.replace(d, viewport=(20, 0, 44, 48)),
+    ])  # fmt: skip
+    assert [t.share.viewport[2] for t in moved.tasks] == [20, 20, 44, 44]
+    assert {r.tasks for r in moved.regions} == {(0, 1), (2, 3)} and moved.eyes == plan.eyes
+    assert [t.needs_depth for t in moved.tasks] == [t.needs_depth for t in plan.tasks]
+    bad = {
+        "3 shares": [a, b, c],
+        "covered by no task": [dataclasses.replace(s, viewport=(0, 0, 30, 48)) if i < 2 else s
+                               for i, s in enumerate((a, b, c, d))],
+        "partition": [dataclasses.replace(a, db_range=(0.0, 0.3)), b, c, d],
+        "not inside the 64x48": [dataclasses.replace(a, viewport=(0, 0, 65, 48)), b, c, d],
+        "jitter": [dataclasses.replace(a, jitter=(0.5, 0.0)), b, c, d],
+        "eye": [dataclasses.replace(a, eye="left"), b, c, d],
+    }  # fmt: skip
+    for words, shares in bad.items():
+        with pytest.raises(ValueError, match=words):
+            plan.with_shares(shares)
+    # tiles of a 2d compound meet nowhere, so they transfer no depth and may not overlap
+    tiles = compile_plan(load_config(shipped_config_dir() / "2d-2.toml"), (64, 48))
+    left, right = tiles.shares
+    with pytest.raises(ValueError, match="copies pixels"):
+        tiles.with_shares([dataclasses.replace(left, viewport=(0, 0, 40, 48)), right])
+
+
+def test_compositing_choices_come_from_the_strategy_registry_without_numba():
+    import subprocess
+    import sys
+
+    code = ("import sys; import parrender.config as c; "
+            "from parrender.parallel.compositing.registry import STRATEGIES; "
+            "print(c.COMPOSITING == tuple(STRATEGIES), 'numba' in sys.modules, 'moderngl' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["True", "False", "False"], out.stderr

@@ -1,6 +1,6 @@
 """Reliability of the multiprocess engine: dying, crashing and hung workers, a killed master, Ctrl-C.
 
-Faults are injected through the worker's ``PARRENDER_FAULT`` hook (see ``parallel/worker.py``).
+Faults are injected through the worker's ``PARRENDER_FAULT`` hook (see ``parallel/faults.py``).
 Every test checks that no worker process and no process holding the shared memory of *its* engine
 is left (other tests may create segments at the same time, so only the engine's own label is checked).
 """
@@ -24,7 +24,7 @@ import pytest
 
 from parrender.config import ConfigError, load_config
 from parrender.parallel.engine import Engine, WorkerError
-from parrender.parallel.worker import FAULT_ENV, FAULT_EXIT_CODE, Fault, parse_faults
+from parrender.parallel.faults import FAULT_ENV, FAULT_EXIT_CODE, Fault, parse_faults
 from procs import process_alive
 
 MODEL = "synth:sphere:2000"

@@ -26,22 +26,7 @@ spawned the worker ends, not the process.) The shared memory is anonymous: the k
 the master and every worker are gone (see ``parallel.shm``). SIGINT and SIGTERM are ignored so
 that a Ctrl-C or a scheduler's SIGTERM to the process group reaches only the master, which then
 stops the workers in order. A worker that reports an error
-exits with ``ERROR_EXIT_CODE``.
-
-Fault injection (tests only): ``PARRENDER_FAULT`` holds ``;``-separated entries of ``key=value``
-pairs, read once when a worker starts, e.g. ``worker=1,frame=3,kind=segv``:
-
-``worker``      the task index that fails (required);
-``kind``        ``raise`` (an exception, reported as an error), ``exit`` (``os._exit(FAULT_EXIT_CODE)``),
-                ``kill`` (SIGKILL itself), ``segv`` (SIGSEGV itself, as a crashing driver would; no
-                core file), ``hang`` (sleep forever in Python, as an endless loop would) or
-                ``stall`` (block forever in C *holding the GIL*, as a deadlocked driver call would:
-                no Python thread of the worker runs again);
-``phase``       ``frame`` (default: on receiving the frame message), ``composite`` (direct-send
-                compositing) or ``start`` (after the GL context is created);
-``frame``       the frame id (1 = the engine's first ``render``) for ``frame``/``composite``, default 1;
-``generation``  which incarnation fails: 0 (default) the original worker, 1 its first replacement,
-                ..., or ``any`` for every one (a worker that always crashes).
+exits with ``ERROR_EXIT_CODE``. Tests inject failures through ``parallel.faults``.
 """
 
 from __future__ import annotations
@@ -54,12 +39,9 @@ import traceback
 from dataclasses import dataclass
 
 from parrender.measure.stats import TaskFrameStats
+from parrender.parallel.faults import FAULT_ENV, Fault, check_faults, parse_faults
 from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Failed, Ping, Pong, Ready, Stop
 
-FAULT_ENV = "PARRENDER_FAULT"
-FAULT_KINDS = ("raise", "exit", "kill", "segv", "hang", "stall")
-FAULT_PHASES = ("start", "frame", "composite")
-FAULT_EXIT_CODE = 3
 ERROR_EXIT_CODE = 1
 MASTER_GONE_EXIT_CODE = 4
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -104,88 +86,6 @@ def resident_bytes() -> int:
             return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
     except (OSError, ValueError, IndexError):
         return 0
-
-
-class InjectedFault(RuntimeError):
-    """The failure a ``PARRENDER_FAULT`` entry of kind ``raise`` asks for."""
-
-
-@dataclass(frozen=True)
-class Fault:
-    """One injected failure (see the module docstring): ``worker`` fails with ``kind`` in ``phase``."""
-
-    worker: int
-    kind: str
-    phase: str = "frame"
-    frame: int = 1
-    generation: int | None = 0  # None: every incarnation
-
-    def applies(self, spec: WorkerSpec, phase: str, frame_id: int | None = None) -> bool:
-        """Whether this fault fires in ``spec``'s worker now."""
-        if self.worker != spec.index or self.phase != phase:
-            return False
-        if self.generation is not None and self.generation != spec.generation:
-            return False
-        return phase == "start" or frame_id == self.frame
-
-    def fire(self) -> None:
-        """Fail the way ``kind`` says; only ``raise`` returns control (as an exception)."""
-        if self.kind == "raise":
-            raise InjectedFault(f"injected fault: {self}")
-        if self.kind == "exit":
-            os._exit(FAULT_EXIT_CODE)
-        if self.kind == "kill":
-            os.kill(os.getpid(), signal.SIGKILL)
-        if self.kind == "segv":
-            import resource
-
-            resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # a test crash leaves no core file
-            os.kill(os.getpid(), signal.SIGSEGV)
-        if self.kind == "stall":
-            import ctypes
-
-            pause = ctypes.PyDLL(None).pause  # PyDLL: the call keeps the GIL
-            while True:
-                pause()
-        while True:  # "hang" (and a safety net should a signal above be blocked)
-            time.sleep(1.0)
-
-
-def parse_faults(text: str) -> list[Fault]:
-    """Parse a ``PARRENDER_FAULT`` value; a malformed one raises ``ValueError`` saying what is wrong."""
-    faults = []
-    keys = ("worker", "kind", "phase", "frame", "generation")
-    for entry in filter(None, (part.strip() for part in text.split(";"))):
-        fields: dict[str, str] = {}
-        for item in filter(None, (part.strip() for part in entry.split(","))):
-            key, sep, value = (x.strip() for x in item.partition("="))
-            if not sep or key not in keys:
-                raise ValueError(f"{FAULT_ENV}: {item!r} in {entry!r} is not KEY=VALUE with KEY one of {', '.join(keys)}")
-            fields[key] = value
-        for key in ("worker", "kind"):
-            if key not in fields:
-                raise ValueError(f"{FAULT_ENV}: {entry!r} lacks {key}=")
-        kind, phase = fields["kind"], fields.get("phase", "frame")
-        if kind not in FAULT_KINDS:
-            raise ValueError(f"{FAULT_ENV}: kind must be one of {', '.join(FAULT_KINDS)}, got {kind!r}")
-        if phase not in FAULT_PHASES:
-            raise ValueError(f"{FAULT_ENV}: phase must be one of {', '.join(FAULT_PHASES)}, got {phase!r}")
-        try:
-            worker = int(fields["worker"])
-            frame = int(fields.get("frame", "1"))
-            raw_generation = fields.get("generation", "0")
-            generation = None if raw_generation == "any" else int(raw_generation)
-        except ValueError:
-            raise ValueError(f"{FAULT_ENV}: worker, frame and generation take integers (generation also 'any'), "
-                             f"got {entry!r}") from None
-        faults.append(Fault(worker=worker, kind=kind, phase=phase, frame=frame, generation=generation))
-    return faults
-
-
-def _check_faults(faults: list[Fault], spec: WorkerSpec, phase: str, frame_id: int | None = None) -> None:
-    for fault in faults:
-        if fault.applies(spec, phase, frame_id):
-            fault.fire()
 
 
 def _watch_master(spec: WorkerSpec) -> None:
@@ -318,7 +218,7 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     device = 0 if spec.task.device is None else spec.task.device
     ctx = create_context(device)
     t_ctx = time.perf_counter()
-    _check_faults(faults, spec, "start")
+    check_faults(faults, spec, "start")
     renderer = Renderer(ctx, tree, spec.settings, leaf_range=leaf_range)
     t_upload = time.perf_counter()
     gl = context_info(ctx)
@@ -361,7 +261,7 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
             frame_id = message.frame_id
             share = message.shares[spec.index]
             try:
-                _check_faults(faults, spec, "frame", frame_id)
+                check_faults(faults, spec, "frame", frame_id)
                 renderer = state.renderer_for(share.db_range)
                 stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
@@ -373,7 +273,7 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
         elif isinstance(message, Composite):
             frame_id = message.frame_id
             try:
-                _check_faults(faults, spec, "composite", frame_id)
+                check_faults(faults, spec, "composite", frame_id)
                 seconds = message.job.run(memory, message.rois, message.rows)
             except Exception as exc:  # noqa: BLE001
                 _send(conn, Failed(frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))
