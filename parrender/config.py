@@ -51,7 +51,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from parrender.decomp.modes.base import join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
 from parrender.parallel.compositing.registry import STRATEGIES
@@ -188,7 +187,7 @@ class _Reader:
             raise self.fail(path, f"expected a table, got {type(value).__name__}")
         unknown = sorted(set(value) - allowed)
         if unknown:
-            raise self.fail(join_path(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise self.fail(_join(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
         return value
 
     def choice(self, table: dict, key: str, path: str, choices: tuple[str, ...], default: str | None) -> str | None:
@@ -196,7 +195,7 @@ class _Reader:
             return default
         value = table[key]
         if not isinstance(value, str) or value not in choices:
-            raise self.fail(join_path(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+            raise self.fail(_join(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
         return value
 
     def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
@@ -204,9 +203,9 @@ class _Reader:
             return default
         value = table[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not _finite_number(value):
-            raise self.fail(join_path(path, key), f"must be a finite number, got {value!r}")
+            raise self.fail(_join(path, key), f"must be a finite number, got {value!r}")
         if not lo <= value <= hi:
-            raise self.fail(join_path(path, key), f"must be in [{lo}, {hi}], got {value!r}")
+            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value!r}")
         return float(value)
 
     def integer(self, table: dict, key: str, path: str, default: int | None, lo: int, hi: int) -> int | None:
@@ -214,9 +213,9 @@ class _Reader:
             return default
         value = table[key]
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(join_path(path, key), f"must be an integer, got {value!r}")
+            raise self.fail(_join(path, key), f"must be an integer, got {value!r}")
         if not lo <= value <= hi:
-            raise self.fail(join_path(path, key), f"must be in [{lo}, {hi}], got {value}")
+            raise self.fail(_join(path, key), f"must be in [{lo}, {hi}], got {value}")
         return value
 
     def boolean(self, table: dict, key: str, path: str) -> bool | None:
@@ -224,14 +223,14 @@ class _Reader:
             return None
         value = table[key]
         if not isinstance(value, bool):
-            raise self.fail(join_path(path, key), f"must be true or false, got {value!r}")
+            raise self.fail(_join(path, key), f"must be true or false, got {value!r}")
         return value
 
     def numbers(self, table: dict, key: str, path: str, count: int, lo: float, hi: float) -> tuple[float, ...] | None:
         if key not in table:
             return None
         value = table[key]
-        where = join_path(path, key)
+        where = _join(path, key)
         if not isinstance(value, list) or len(value) != count:
             raise self.fail(where, f"must be a list of {count} numbers, got {value!r}")
         out = []
@@ -242,6 +241,12 @@ class _Reader:
                 raise self.fail(where, f"values must be in [{lo}, {hi}], got {item!r}")
             out.append(float(item))
         return tuple(out)
+
+
+def _join(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else key
 
 
 _TOP_KEYS = {"name", "description", "output", "engine", "render", "compound"}

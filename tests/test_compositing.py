@@ -449,21 +449,6 @@ class _Memory:
         self.output, self.layers_color, self.layers_depth = output, layers_color, layers_depth
 
 
-def test_warm_prepares_the_callers_specialisation():
-    # read-only layer views with read-only tables: a specialisation no other test uses
-    t = CompositeTables.from_lists([(0, 0, 3, 3)], [[0, 1]], out_shape=(3, 3))
-    job = FrameComposite(t, [0, 1], BG)
-    color, depth = np.zeros((2, 9), np.uint32), np.zeros((2, 9), np.float32)
-    color.setflags(write=False)
-    depth.setflags(write=False)
-    out = np.full((3, 3), 7, np.uint32)
-    before = len(composite_rows.signatures)
-    job.warm(_Memory(out, color, depth))
-    assert np.all(out == 7), "the warm-up composites no row"
-    assert any(not sig[1].mutable and not sig[3].mutable and not sig[8].mutable for sig in composite_rows.signatures)
-    assert len(composite_rows.signatures) >= before
-
-
 def test_frame_composite_round_trip_and_bands():
     W, H = 6, 5
     tables, color, depth, slots, rois = full_frame_db(W, H, [0.5, 0.25], [1, 2])

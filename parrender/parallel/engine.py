@@ -43,7 +43,6 @@ from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_p
 from parrender.decomp.share import CompositeOp
 from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.compositing.registry import STRATEGIES
-from parrender.parallel.compositing.strategy import NO_ROWS
 from parrender.parallel.compositing.tables import FrameComposite
 from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping, Pong
 from parrender.parallel.pixels import color_pixel
@@ -150,14 +149,12 @@ class Engine:
         self._base = _FrameJobs.for_plan(self.plan, self.background)
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
-        n, height = self.plan.worker_count, self.plan.output_size[1]
-        warm = self._base.all if self.strategy.worker_round(n, height) else None
         depth_slots = self._base.all.depth_slots
         specs = [
             WorkerSpec(
                 index=task.index, task=task, depth_slot=int(depth_slots[task.index]),
                 cache_path=str(model.cache_path), cache_file_id=getattr(model, "cache_file_id", None),
-                layout=self.layout, settings=self.settings, lp_num_threads=self.lp_num_threads, warm=warm,
+                layout=self.layout, settings=self.settings, lp_num_threads=self.lp_num_threads,
             )
             for task in self.plan.tasks
         ]  # fmt: skip
@@ -219,9 +216,7 @@ class Engine:
         self._started = True
         t0 = time.perf_counter()
         try:
-            memory = self.transport.open(self.layout)
-            if self.strategy.master_rows(self.plan.worker_count, self.plan.output_size[1]) != NO_ROWS:
-                self._base.all.warm(memory)
+            self.transport.open(self.layout)
             self._supervisor.start()
         except BaseException:
             self.close()

@@ -59,7 +59,6 @@ class WorkerSpec:
     layout: object  # parallel.shm.BufferLayout
     settings: object  # render.renderer.RenderSettings
     lp_num_threads: int
-    warm: object | None = None  # a compositing.tables.FrameComposite whose kernel to load at start (None: never composites)
     segment: object = None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
     die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
@@ -204,8 +203,6 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     from parrender.render.renderer import Renderer
 
     memory = FrameMemory(spec.segment, spec.layout)
-    if spec.warm is not None:
-        spec.warm.warm(memory)  # importing loads no kernel: this call loads the cached one, before frame 1
     t_import = time.perf_counter()
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
@@ -274,6 +271,10 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
             frame_id = message.frame_id
             try:
                 check_faults(faults, spec, "composite", frame_id)
+                # Unpickling the job imported the kernels module, which loads no machine code; this first
+                # call loads the cached kernel. Not earlier on purpose: numba initialising its LLVM before
+                # llvmpipe compiles its first shaders made every later draw of the worker ~25% slower
+                # (measured, db-2 at 1280x720: 66 against 53 ms).
                 seconds = message.job.run(memory, message.rois, message.rows)
             except Exception as exc:  # noqa: BLE001
                 _send(conn, Failed(frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))

@@ -148,11 +148,13 @@ class CompositeTables:
         return tables
 
     def __reduce__(self):
-        # Rebuild through the constructor so an unpickled copy (e.g. sent to a spawned worker) is
-        # validated and read-only again: writable arrays would be a different numba signature and
-        # cost the worker a fresh compile instead of a cache load.
-        return (type(self), (np.array(self.rects), np.array(self.offsets), np.array(self.masks),
-                             np.array(self.task_ptr), np.array(self.tasks), self.n_tasks, self.out_shape))
+        # An unpickled copy (a worker's, with every frame's message) comes from validated tables: it
+        # is rebuilt read-only without checking again (the checks would cost more than the frame's
+        # whole message). Read-only matters: writable arrays would be another numba signature, and
+        # a worker would compile afresh instead of loading the cached kernel.
+        return (_rebuilt, (type(self), dict(rects=self.rects, offsets=self.offsets, masks=self.masks,
+                                            task_ptr=self.task_ptr, tasks=self.tasks, n_tasks=self.n_tasks,
+                                            out_shape=self.out_shape)))
 
     def kernel_arrays(self) -> dict[str, np.ndarray]:
         """The tables under :func:`composite_rows`'s argument names (``region_rects``,
@@ -183,6 +185,14 @@ class CompositeTables:
             k = int(np.flatnonzero(bad)[0])
             raise ValueError(f"task {int(self.tasks[k])} has no depth but shares region {int(region_of[k])} "
                              "with other tasks")
+
+
+def _rebuilt(cls, fields: dict):
+    """An instance of the frozen dataclass ``cls`` from already validated ``fields``, arrays made read-only."""
+    obj = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(obj, name, frozen(value) if isinstance(value, np.ndarray) else value)
+    return obj
 
 
 def _check_inputs(tables: CompositeTables, out, layers_color, layers_depth, task_depth_slot, rois):
@@ -264,8 +274,8 @@ def run_kernel(tables: CompositeTables, out, layers_color, layers_depth, task_de
 @dataclass(frozen=True, eq=False)
 class FrameComposite:
     """What compositing one frame needs besides the pixels and the ROIs: the regions of the frame's
-    shares, each task's depth slot (-1: none) and the background pixel. Validated on construction,
-    and again when unpickled (it travels in every frame's message), with read-only arrays.
+    shares, each task's depth slot (-1: none) and the background pixel. Validated on construction;
+    it travels in every frame's message, and a copy unpickled there is trusted (read-only arrays).
     """
 
     tables: CompositeTables
@@ -279,7 +289,9 @@ class FrameComposite:
         object.__setattr__(self, "background", int(self.background))
 
     def __reduce__(self):
-        return (type(self), (self.tables, np.array(self.depth_slots), self.background))
+        # see CompositeTables.__reduce__
+        return (_rebuilt, (type(self), dict(tables=self.tables, depth_slots=self.depth_slots,
+                                            background=self.background)))
 
     @classmethod
     def for_plan(cls, plan, background: int, op=None) -> FrameComposite:
@@ -307,14 +319,3 @@ class FrameComposite:
         run_kernel(self.tables, memory.output, memory.layers_color, memory.layers_depth, self.depth_slots, rois,
                    self.background, rows[0], rows[1])
         return time.perf_counter() - t0
-
-    def warm(self, memory) -> None:
-        """Load (or compile) the kernel specialisation :meth:`run` takes for ``memory``, now.
-
-        Importing the kernels module loads nothing: numba looks its cache up on the first call with
-        each new signature, and the signature depends on the arrays' dtypes, layout and
-        writeability, so the warm-up runs on the very arrays the frames will use (an empty row range).
-        """
-        rois = np.zeros((self.tables.n_tasks, 4), dtype=np.int64)
-        run_kernel(self.tables, memory.output, memory.layers_color, memory.layers_depth, self.depth_slots, rois,
-                   self.background, 0, 0)
