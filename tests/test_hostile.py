@@ -18,7 +18,6 @@ import os
 import pickle
 import re
 import shutil
-import stat
 import struct
 import sys
 import threading
