@@ -264,3 +264,38 @@ def test_a_plan_that_does_not_fit_in_memory_is_refused_before_starting(model, mo
     with pytest.raises(EngineError, match=r"^2 workers at 8192x8192 need about .* GiB .* 1\.0 GiB available$"):
         Engine(resolve_config("db-2"), model, size=(8192, 8192))
     Engine(resolve_config("db-2"), model, size=(64, 48)).close()  # a small frame still fits
+
+
+@pytest.mark.parametrize("strategy", COMPOSITING)
+def test_the_engine_runs_on_the_transport_it_is_given(strategy, model, camera, gl):
+    # a second transport (MPI later) plugs in without touching the engine: everything the engine
+    # and its supervisor say to workers and hear back goes through the Transport interface
+    from parrender.parallel.transport.local import LocalTransport
+
+    class Recording(LocalTransport):
+        def __init__(self):
+            super().__init__()
+            self.sent, self.received = [], []
+
+        def send(self, index, message):
+            self.sent.append((index, type(message).__name__))
+            super().send(index, message)
+
+        def wait(self, indices, timeout):
+            events = super().wait(indices, timeout)
+            self.received += [(e.index, type(getattr(e, "message", e)).__name__) for e in events]
+            return events
+
+    transport = Recording()
+    config = with_strategy(load_config(shipped_config_dir() / "db-2.toml"), strategy)
+    with Engine(config, model, size=SIZE, transport=transport) as engine:
+        assert engine.transport is transport
+        images = [engine.render(camera) for _ in range(3)]
+        plan = engine.plan
+    reference = render_reference(plan, model.tree, camera, engine.settings, ctx=gl)
+    for image in images:
+        assert_icet_rule(image, reference)
+    draws = [s for s in transport.sent if s[1] == "Draw"]
+    assert sorted(draws) == sorted([(i, "Draw") for i in range(2)] * 3)
+    assert sum(r[1] == "Drawn" for r in transport.received) == 6
+    assert sum(r[1] == "Ready" for r in transport.received) == 2

@@ -26,6 +26,7 @@ import itertools
 import math
 from dataclasses import dataclass
 
+from parrender import knobs
 from parrender.config import Config, ConfigError
 from parrender.decomp.modes.base import Mode
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
@@ -145,8 +146,10 @@ def scaled_size(config: Config, size: tuple[int, int] | None, scale: float) -> t
     Rounded half up (not to even, so 0.5 * 5 gives 3), never below 1 pixel (nor below the width
     the root mode needs, such as a pixel per eye side by side) and never above the output size.
     """
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0.0 < scale <= 1.0:
-        raise ConfigError(f"{config.source}: engine.resolution_scale: must be in (0, 1], got {scale!r}")
+    try:
+        scale = knobs.BY_NAME["resolution_scale"].check(scale)  # the registry holds the one range check
+    except ValueError as exc:
+        raise ConfigError(f"{config.source}: engine.resolution_scale: {exc}") from None
     width, height = output_size(config, size)
     mode = _root_mode(config)
     needed = mode.min_width(config.eye_layout)[0] if mode is not None else 1

@@ -47,6 +47,7 @@ from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.shm import BufferLayout
 from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
+from parrender.parallel.transport.base import Transport
 from parrender.parallel.transport.local import LocalTransport
 from parrender.parallel.worker import WorkerSpec
 
@@ -110,7 +111,10 @@ class Engine:
     ``restart_events`` says which, when (engine frame id), why and how long the replacement took.
     """
 
-    def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None):
+    def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None,
+                 transport: Transport | None = None):
+        """``transport`` carries the workers and their frame buffers (default: local processes and
+        shared memory, ``LocalTransport``); the supervisor and the strategies work with any."""
         from parrender.render.renderer import RenderSettings
 
         self.config = config
@@ -151,7 +155,7 @@ class Engine:
             )
             for task in self.plan.tasks
         ]  # fmt: skip
-        self.transport = LocalTransport()
+        self.transport = transport if transport is not None else LocalTransport()
         self._supervisor = Supervisor(self.transport, config.engine, specs, self._describe_task)
         self.startup_s = 0.0
         self.last_timings: FrameTimings | None = None
