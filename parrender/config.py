@@ -289,11 +289,11 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     else:
         lp_threads = reader.integer(raw_engine, "lp_num_threads", "engine", None, 0, 256)
     engine = EngineSettings(
-        compositing=reader.choice(raw_engine, "compositing", "engine", COMPOSITING, "direct-send"),
-        frame_timeout_s=reader.number(raw_engine, "frame_timeout_s", "engine", 30.0, 0.01, 3600.0),
-        startup_timeout_s=reader.number(raw_engine, "startup_timeout_s", "engine", 120.0, 1.0, 3600.0),
-        on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, "fail"),
-        max_restarts=reader.integer(raw_engine, "max_restarts", "engine", 3, 0, 1000),
+        compositing=reader.choice(raw_engine, "compositing", "engine", COMPOSITING, EngineSettings.compositing),
+        frame_timeout_s=reader.number(raw_engine, "frame_timeout_s", "engine", EngineSettings.frame_timeout_s, 0.01, 3600.0),
+        startup_timeout_s=reader.number(raw_engine, "startup_timeout_s", "engine", EngineSettings.startup_timeout_s, 1.0, 3600.0),
+        on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, EngineSettings.on_worker_failure),
+        max_restarts=reader.integer(raw_engine, "max_restarts", "engine", EngineSettings.max_restarts, 0, 1000),
         lp_num_threads=lp_threads,
         **reader.knob_values(raw_engine, knobs.ENGINE_KNOBS),
     )
