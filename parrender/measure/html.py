@@ -72,7 +72,7 @@ def render_html(doc: dict) -> str:
 
 def _trade_section(trade: dict) -> list[str]:
     out = [f"<h2>Speed vs accuracy: {esc(trade['model']['name'])}, {esc(trade['config']['name'])}</h2>",
-           '<p class="meta">Each knob changed alone from full precision (plus one combination), '
+           '<p class="meta">Each knob changed alone from full precision (plus the defaults and the combinations), '
            f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
            "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
            f"{OFF_THRESHOLD} or more); speedup = median frame time of full precision through the same config / "
