@@ -119,6 +119,9 @@ def test_zoom_side_grows_and_moves_off_centre(tree):
     on = np.abs(x) <= 1.0
     left, right = int((on & (x < 0)).sum()), int((on & (x >= 0)).sum())
     assert left > 1.5 * right
+    # and an even DB split loses leaves of its first half (the -x side) to culling, none of the second
+    first_half, second_half = (cull(tree, vp, db_range=r).leaf_count for r in ((0.0, 0.5), (0.5, 1.0)))
+    assert first_half < second_half == tree.leaf_count // 2
 
 
 def test_zoom_side_holds_then_returns(tree):
@@ -172,6 +175,16 @@ def test_close_up_culls_most_leaves(tree):
     # from the far start the same view direction keeps most leaves: culling, not the angle, does it
     far = kept_leaves(view_proj(path, 0, tree), tree)
     assert far >= 0.75 * tree.leaf_count and far >= 2.5 * kept.max()
+
+
+def test_close_up_starves_one_half_of_an_even_db_split(tree):
+    path = load("close-up")
+    first, last = int(path.frames[1] - path.frames[0]), int(path.frames[-2] - path.frames[0])
+    for frame in range(first, last + 1, 10):
+        vp = view_proj(path, frame, tree)
+        # db-2's even split: [0, 0.5) draws nothing, [0.5, 1) every kept leaf
+        assert cull(tree, vp, db_range=(0.0, 0.5)).leaf_count == 0, frame
+        assert cull(tree, vp, db_range=(0.5, 1.0)).leaf_count == kept_leaves(vp, tree) > 0
 
 
 def test_close_up_views_from_near_the_surface(tree):
