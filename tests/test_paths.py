@@ -27,11 +27,17 @@ GRID = (64, 36)  # coverage cells: 20x20 pixels at 1280x720
 
 
 @pytest.fixture(scope="module")
-def tree(tmp_path_factory):
-    """The default model's kd-tree, built once for the module (cached under the test's temp dir)."""
+def cache_dir(tmp_path_factory):
+    """Where this module's kd-tree cache lives (the bench runs reuse what the tree fixture built)."""
+    return tmp_path_factory.mktemp("paths-cache")
+
+
+@pytest.fixture(scope="module")
+def tree(cache_dir):
+    """The default model's kd-tree, built once for the module."""
     from parrender.mesh.model import load_model
 
-    return load_model(None, cache_dir=tmp_path_factory.mktemp("paths-cache")).tree
+    return load_model(None, cache_dir=cache_dir).tree
 
 
 def load(name: str):
@@ -200,10 +206,10 @@ def test_close_up_views_from_near_the_surface(tree):
 
 
 @pytest.mark.parametrize("name", PATH_NAMES)
-def test_bench_runs_each_path(name, egl, tmp_path, capsys, monkeypatch):
+def test_bench_runs_each_path(name, egl, tree, cache_dir, tmp_path, capsys, monkeypatch):
     from parrender.cli import main
 
-    monkeypatch.setenv("PARRENDER_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("PARRENDER_CACHE_DIR", str(cache_dir))  # the default model's tree, already built
     out_json = tmp_path / "run.json"
     path = PATHS_DIR / f"{name}.path"
     rc = main(["bench", "--camera-path", str(path), "--frames", "5", "--warmup", "1", "--size", "160x90",
