@@ -63,6 +63,9 @@ from parrender.text import printable
 COMPOSITING = tuple(STRATEGIES)
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
+BALANCE_MODES = ("none", "load")
+BALANCED_ROOTS = ("2d", "db")
+"""Root modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
 
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
@@ -115,6 +118,46 @@ class EngineSettings:
         knobs.check_fields(self, knobs.ENGINE_KNOBS, ConfigError, f"{knobs.ENGINE}.")
 
 
+@dataclass(frozen=True)
+class BalanceSettings:
+    """The root compound's equalizer (``[balance]``), after Equalizer's load equalizer.
+
+    ``mode``: ``"none"`` keeps the plan's shares; ``"load"`` moves them every frame from the last
+    frame's per-worker busy time (``balance.load``). ``damping`` in [0, 1]: how much of the old
+    split each move keeps (0 jumps to the measured split, 1 never moves; Equalizer's default 0.5).
+    ``boundary``: splits sit on multiples of this many units, pixels for ``2d`` and kd-tree leaves
+    for ``db``. ``resistance``: a split that would move by fewer units than this stays (reused
+    culling, no flicker between neighbouring pixels). ``usage``: one positive weight per worker,
+    the share of the work it is meant to take relative to the others (None: all equal).
+    """
+
+    mode: str = "none"
+    damping: float = 0.5
+    boundary: int = 1
+    resistance: float = 0.0
+    usage: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        # a config built in code is held to the same rules as a file
+        if self.mode not in BALANCE_MODES:
+            raise ConfigError(f"balance.mode: must be one of {', '.join(repr(m) for m in BALANCE_MODES)}, got {self.mode!r}")
+        if not (isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0):
+            raise ConfigError(f"balance.damping: must be in [0, 1], got {self.damping!r}")
+        if isinstance(self.boundary, bool) or not isinstance(self.boundary, int) or not 1 <= self.boundary <= MAX_BALANCE_BOUNDARY:
+            raise ConfigError(f"balance.boundary: must be an integer in [1, {MAX_BALANCE_BOUNDARY}], got {self.boundary!r}")
+        if not (isinstance(self.resistance, (int, float)) and 0.0 <= self.resistance <= MAX_BALANCE_BOUNDARY):
+            raise ConfigError(f"balance.resistance: must be in [0, {MAX_BALANCE_BOUNDARY}], got {self.resistance!r}")
+        if self.usage is not None and not (
+            self.usage and all(isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) and u > 0
+                               for u in self.usage)
+        ):
+            raise ConfigError(f"balance.usage: must be a list of positive numbers, got {self.usage!r}")
+
+
+MAX_BALANCE_BOUNDARY = 16384
+"""Largest ``boundary`` and ``resistance``: the largest output side, in pixels."""
+
+
 def _check_overrides(self) -> None:
     knobs.check_fields(self, knobs.RENDER_KNOBS, ConfigError, f"{knobs.RENDER}.")
 
@@ -150,7 +193,25 @@ class Config:
     eye_base: float = 0.05
     engine: EngineSettings = field(default_factory=EngineSettings)
     render: RenderOverrides = field(default_factory=RenderOverrides)
+    balance: BalanceSettings = field(default_factory=BalanceSettings)
     source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        # here and not in the reader, so that a --balance flag replacing the mode is checked too
+        if self.balance.mode == "none":
+            return
+        root = self.compound
+        if not (isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS
+                and all(isinstance(c, TaskSpec) for c in root.children)):
+            what = f"a {root.mode!r} compound" if isinstance(root, CompoundSpec) else "a single task"
+            if isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS:
+                what += " with nested compounds"
+            raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances a root "
+                              f"{' or '.join(repr(m) for m in BALANCED_ROOTS)} compound of worker tasks, "
+                              f"and this config's root is {what}")
+        if self.balance.usage is not None and len(self.balance.usage) != self.worker_count():
+            raise ConfigError(f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
+                              f"{self.worker_count()} workers")
 
     def worker_count(self) -> int:
         """Number of worker processes the compound tree needs."""
@@ -251,7 +312,7 @@ class _Reader:
         return tuple(out)
 
 
-_TOP_KEYS = {"name", "description", "output", "engine", "render", "compound"}
+_TOP_KEYS = {"name", "description", "output", "engine", "render", "balance", "compound"}
 
 
 def parse_config(data: dict, source: str = "<memory>") -> Config:
@@ -300,18 +361,41 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     raw_render = reader.table(top.get("render", {}), "render", {k.name for k in knobs.RENDER_KNOBS})
     render = RenderOverrides(**reader.knob_values(raw_render, knobs.RENDER_KNOBS))
 
+    balance = _read_balance(reader, top.get("balance", {}))
+
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
     compound = read_compound(reader, top["compound"])
     config = Config(
         name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
-        engine=engine, render=render, source=source,
+        engine=engine, render=render, balance=balance, source=source,
     )  # fmt: skip
     workers = config.worker_count()
     limit = max_workers()
     if workers > limit:
         raise reader.fail("compound", f"needs {workers} workers, but this machine can start at most {limit}")
     return config
+
+
+def _read_balance(reader: _Reader, raw: Any) -> BalanceSettings:
+    """``[balance]``: types and ranges checked here, so each error names the file and the key."""
+    table = reader.table(raw, "balance", {f.name for f in dataclasses.fields(BalanceSettings)})
+    defaults = BalanceSettings()
+    usage = None
+    if "usage" in table:
+        value = table["usage"]
+        if not isinstance(value, list) or not value:
+            raise reader.fail("balance.usage", f"must be a list of positive numbers, one per worker, got {value!r}")
+        usage = reader.numbers(table, "usage", "balance", len(value), 0.0, math.inf)
+        if min(usage) <= 0:
+            raise reader.fail("balance.usage", f"weights must be positive, got {list(usage)}")
+    return BalanceSettings(
+        mode=reader.choice(table, "mode", "balance", BALANCE_MODES, defaults.mode),
+        damping=reader.number(table, "damping", "balance", defaults.damping, 0.0, 1.0),
+        boundary=reader.integer(table, "boundary", "balance", defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
+        resistance=reader.number(table, "resistance", "balance", defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
+        usage=usage,
+    )
 
 
 def load_config(path: str | Path) -> Config:

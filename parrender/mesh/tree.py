@@ -139,6 +139,11 @@ class KdTree:
         """True when the model carries per-vertex colors."""
         return self.colors is not None
 
+    @property
+    def leaf_starts(self) -> np.ndarray:
+        """(L,) float64, each leaf's DB range start, increasing: the points a DB split can sit on."""
+        return np.asarray(self.node_range[self.leaf_node, 0])
+
     def depth(self) -> int:
         """Depth of the tree (a single leaf has depth 0)."""
         depth = np.zeros(self.node_count, dtype=np.int32)
@@ -147,6 +152,15 @@ class KdTree:
                 if child >= 0:
                     depth[child] = depth[node] + 1
         return int(depth.max()) if self.node_count else 0
+
+    def leaf_block(self, db_range: tuple[float, float]) -> tuple[int, int]:
+        """The contiguous leaf block ``[first, end)`` a DB range draws: leaves whose range start lies
+        in [start, end).
+
+        This is eqPly's rule (a leaf is drawn by the range holding its start), so the blocks of a
+        partition of [0, 1) are disjoint and together hold every leaf.
+        """
+        return leaf_block(self.leaf_starts, db_range)
 
     def leaf_triangles_global(self) -> np.ndarray:
         """(T, 3) int64 global vertex ids of every tree triangle, in tree order (de-indexed view)."""
@@ -160,3 +174,10 @@ class KdTree:
 
 
 assert {f.name for f in fields(KdTree)} >= set(KdTree.ARRAY_FIELDS)
+
+
+def leaf_block(leaf_starts: np.ndarray, db_range: tuple[float, float]) -> tuple[int, int]:
+    """``KdTree.leaf_block`` from the leaves' range starts alone (what a balancer holds of a tree)."""
+    first = int(np.searchsorted(leaf_starts, db_range[0], side="left"))
+    end = int(np.searchsorted(leaf_starts, db_range[1], side="left")) if db_range[1] < 1.0 else len(leaf_starts)
+    return first, max(first, end)

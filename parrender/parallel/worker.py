@@ -65,17 +65,9 @@ class WorkerSpec:
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
-    """The contiguous leaf block a DB range draws: leaves whose range start lies in [start, end).
-
-    This is eqPly's rule (a leaf is drawn by the range holding its start), so the shares of a
-    partition of [0, 1) are disjoint and together hold every leaf.
-    """
-    import numpy as np
-
-    starts = np.asarray(tree.node_range[tree.leaf_node, 0])
-    first = int(np.searchsorted(starts, db_range[0], side="left"))
-    end = int(np.searchsorted(starts, db_range[1], side="left")) if db_range[1] < 1.0 else len(starts)
-    return first, max(first, end)
+    """The contiguous leaf block a DB range draws (``KdTree.leaf_block``: eqPly's rule, a leaf is
+    drawn by the range holding its start)."""
+    return tree.leaf_block(db_range)
 
 
 def resident_bytes() -> int:
