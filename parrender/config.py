@@ -203,7 +203,7 @@ class Config:
         root = self.compound
         if not (isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS
                 and all(isinstance(c, TaskSpec) for c in root.children)):
-            what = f"a {root.mode!r} compound" if isinstance(root, CompoundSpec) else "a single task"
+            what = f"a compound of mode {root.mode!r}" if isinstance(root, CompoundSpec) else "a single task"
             if isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS:
                 what += " with nested compounds"
             raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances a root "

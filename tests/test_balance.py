@@ -211,3 +211,31 @@ def test_balance_config_is_checked_key_by_key():
         parse_config({"balance": {"mode": "load"}, "compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}})
     with pytest.raises(ConfigError, match="balance.damping"):
         BalanceSettings(damping=-0.1)
+
+
+def test_frame_imbalance_and_idle_share():
+    from parrender.measure.stats import TaskFrameStats
+    from parrender.measure.summary import frame_balance
+
+    imbalance_, idle = frame_balance([TaskFrameStats(busy=0.02), TaskFrameStats(busy=0.01)])
+    assert imbalance_ == pytest.approx(2.0) and idle == pytest.approx(0.25)
+    # a task with nothing to do idles the whole frame but has no ratio
+    imbalance_, idle = frame_balance([TaskFrameStats(busy=0.02), None])
+    assert imbalance_ is None and idle == pytest.approx(0.5)
+    assert frame_balance([TaskFrameStats(busy=0.02)]) == (None, None)
+
+
+def test_balance_flags_replace_the_mode_and_refuse_what_cannot_balance():
+    import argparse
+
+    from parrender.commands.args import add_balance_arguments, apply_balance_arguments
+    from parrender.config import resolve_config
+
+    parser = argparse.ArgumentParser()
+    add_balance_arguments(parser)
+    args = parser.parse_args(["--balance", "load", "--freeze-balance"])
+    assert args.freeze_balance
+    assert apply_balance_arguments(resolve_config("db-2"), args).balance.mode == "load"
+    assert apply_balance_arguments(resolve_config("db-2"), parser.parse_args([])).balance.mode == "none"
+    with pytest.raises(ConfigError, match=r"eye-db-4\.toml: balance\.mode: .*root is a compound of mode 'eye'"):
+        apply_balance_arguments(resolve_config("eye-db-4"), args)

@@ -142,6 +142,29 @@ def apply_engine_arguments(config, args):
     return dataclasses.replace(config, engine=dataclasses.replace(config.engine, **changes))
 
 
+# -- balance -------------------------------------------------------------------------------------
+def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) -> None:
+    """``--balance MODE`` (replaces the config's ``balance.mode``) and, for runs of many frames,
+    ``--freeze-balance`` (the split moves during the warm-up only)."""
+    from parrender.config import BALANCE_MODES
+
+    parser.add_argument("--balance", choices=BALANCE_MODES, default=None,
+                        help="load balancing of the root compound: none (the config's static split) or load "
+                             "(Equalizer's load equalizer, from each frame's worker times); default: the config's")
+    if freeze:
+        parser.add_argument("--freeze-balance", action="store_true",
+                            help="balance during the warm-up frames, then hold that split for the measured ones")
+
+
+def apply_balance_arguments(config, args):
+    """``config`` with ``--balance`` replacing its ``balance.mode`` (a ``ConfigError`` if the config
+    cannot be balanced so)."""
+    mode = getattr(args, "balance", None)
+    if mode is None or mode == config.balance.mode:
+        return config
+    return dataclasses.replace(config, balance=dataclasses.replace(config.balance, mode=mode))
+
+
 # -- runs ----------------------------------------------------------------------------------------
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Frame count, warm-up, size and every knob's flag: what bench, compare and trade runs share."""

@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 
 from parrender import knobs
-from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
-                                     apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
+from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
+                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
                                      render_settings_from_args)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.summary import OVERHEAD_DEFINITION
@@ -55,6 +55,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("-c", "--config", default=None,
                         help="decomposition config (file or shipped name, e.g. db-2; default single)")
     add_run_arguments(parser)
+    add_balance_arguments(parser)
     add_camera_arguments(parser)
     parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
     parser.add_argument("--no-engine", action="store_true",
@@ -75,7 +76,7 @@ def run(args) -> int:
 
     progress = Progress()
     check_run_arguments(args)
-    config = apply_engine_arguments(resolve_config(args.config), args)
+    config = apply_balance_arguments(apply_engine_arguments(resolve_config(args.config), args), args)
     engine_only = given_knobs(args, knobs.ENGINE_KNOBS)
     if args.no_engine and engine_only:
         flags = ", ".join(knobs.BY_NAME[name].flag for name in engine_only)
@@ -99,6 +100,7 @@ def run(args) -> int:
         result = run_benchmark(
             model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
             engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
+            freeze_balance=args.freeze_balance,
         )  # fmt: skip
     except WorkerError as exc:
         # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message

@@ -14,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
-                                     apply_engine_arguments, check_run_arguments, load_model_from_args,
+from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
+                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments, check_run_arguments, load_model_from_args,
                                      render_settings_from_args)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_PICTURE_FRAME
@@ -45,6 +45,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("-c", "--config", action="extend", nargs="+", required=True, metavar="CONFIG",
                         help=f"configs to compare (files or shipped names); {BASELINE} is added as the baseline")
     add_run_arguments(parser)
+    add_balance_arguments(parser)
     add_camera_arguments(parser)
     parser.add_argument("--picture-frame", type=int, default=DEFAULT_PICTURE_FRAME,
                         help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})")
@@ -71,7 +72,7 @@ def run(args) -> int:
 
     check_run_arguments(args)
     progress = Progress()
-    configs = [apply_engine_arguments(resolve_config(name), args) for name in args.config]
+    configs = [apply_balance_arguments(apply_engine_arguments(resolve_config(name), args), args) for name in args.config]
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the models load
     size = args.size or DEFAULT_SIZE
@@ -95,7 +96,7 @@ def run(args) -> int:
         return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
 
     doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
-                  out_dir, progress)
+                  out_dir, progress, freeze_balance=args.freeze_balance)
     if args.trade is not None and doc["complete"]:
         from parrender.measure.trade import SETTINGS as TRADE_SETTINGS
         from parrender.measure.trade import run_trade, settings_by_name

@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_render_arguments, check_writable,
+from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
+                                     add_render_arguments, apply_balance_arguments, check_writable,
                                      load_model_from_args, parse_size, render_settings_from_args)
 from parrender.commands.cameras import camera_from_args, read_camera_path
 
 NAME = "render"
 RENDERS = True
+BALANCE_SETTLE_FRAMES = 10
+"""Frames of the same camera rendered before the written one when the config balances: the load
+equalizer's tests converge within 10 frames, so the picture shows the settled split."""
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -28,6 +32,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
     add_camera_arguments(parser)
     add_render_arguments(parser)
+    # one frame: the balancer settles over BALANCE_SETTLE_FRAMES of the same camera first, so
+    # there is no warm-up after which to freeze it
+    add_balance_arguments(parser, freeze=False)
     return parser
 
 
@@ -39,6 +46,8 @@ def run(args) -> int:
 
     check_writable(args.output, "-o")
     check_writable(args.depth, "--depth")
+    if args.balance is not None and args.config is None:
+        raise ValueError("--balance balances the engine's workers: give a config with -c")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree, camera_path)
@@ -55,8 +64,11 @@ def run(args) -> int:
 
     if args.depth is not None:
         raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
-    config = resolve_config(args.config)
+    config = apply_balance_arguments(resolve_config(args.config), args)
     with Engine(config, model, size=args.size, settings=settings) as engine:
+        if engine.equalizer is not None:
+            for _ in range(BALANCE_SETTLE_FRAMES):
+                engine.render(camera, copy=False)
         image = engine.render(camera)
         timings = engine.last_timings
     write_png(args.output, image)

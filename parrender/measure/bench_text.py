@@ -38,7 +38,11 @@ def format_report(result: BenchResult) -> str:
     cfg, mdl = result.config, result.model
     lines = [eqply_line(s), ""]
     where = f"{cfg['workers']} worker{'' if cfg['workers'] == 1 else 's'}" if result.engine else "no engine"
-    lines.append(f"config     {cfg['name']}  ({cfg['mode']}, {where}, compositing {cfg['compositing']})")
+    balance = cfg.get("balance") or {}
+    balanced = ""
+    if balance.get("mode", "none") != "none":
+        balanced = f", balance {balance['mode']}{' (frozen after warm-up)' if balance.get('frozen') else ''}"
+    lines.append(f"config     {cfg['name']}  ({cfg['mode']}, {where}, compositing {cfg['compositing']}{balanced})")
     lines.append(f"model      {mdl['name']}  ({mdl['triangles']:,} triangles, {mdl['leaves']} leaves)")
     lines.append(f"output     {result.size[0]}x{result.size[1]}, {result.settings.get('shading')} shading, "
                  f"camera {result.camera}")
@@ -66,13 +70,24 @@ def format_report(result: BenchResult) -> str:
         lines.append(f"{'FPS (median frame)':<{LABEL_W}}{fps:>11.2f}")
     if overhead is not None:
         lines.append(f"{'overhead':<{LABEL_W}}{overhead * 100:>10.1f}%   (time outside the slowest worker's draw)")
+    if s["imbalance_median"] is not None:
+        lines.append(f"{'imbalance (median)':<{LABEL_W}}{s['imbalance_median']:>11.3f}   (max / min worker busy)")
+    if s["idle_share_median"] is not None:
+        lines.append(f"{'idle share (median)':<{LABEL_W}}{s['idle_share_median'] * 100:>10.1f}%   "
+                     "(worker time spent waiting for the slowest)")
     if result.ping_s:
         ping = stats_ms(result.ping_s)
         lines.append(f"{'ping (all workers)':<{LABEL_W}}{_ms(ping['median']):>11}{_ms(ping['p95']):>10}"
                      f"   (bare message round trip, {len(result.ping_s)} rounds)")
     lines.append("")
     tasks = cfg.get("tasks") or []
-    header = f"{'worker':<8}{'task':<30}{'triangles':>11}" + "".join(f"{c:>17}" for c in WORKER_COLUMNS)
+    task_label = "task"
+    last_shares = result.frames[-1].timings.shares if balanced else []
+    if len(last_shares) == len(tasks):
+        # balanced shares move: show where the last measured frame had them
+        tasks = [{**task, **share} for task, share in zip(tasks, last_shares)]
+        task_label = "task (last frame)"
+    header = f"{'worker':<8}{task_label:<30}{'triangles':>11}" + "".join(f"{c:>17}" for c in WORKER_COLUMNS)
     lines.append(header)
     lines.append(f"{'':<49}" + "".join(f"{'median / p95':>17}" for _ in WORKER_COLUMNS))
     for w in s["workers"]:

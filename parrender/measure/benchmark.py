@@ -19,7 +19,10 @@ from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms
 
 SCHEMA = "parrender-bench"
 # 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
-SCHEMA_VERSION = 2
+# 3: config gained "balance" (the [balance] table as run, with "frozen"); every frame gained "shares"
+#    (each task's viewport and db_range), "imbalance" and "idle_share"; the summary gained
+#    "imbalance_median" and "idle_share_median"
+SCHEMA_VERSION = 3
 PING_ROUNDS = 20
 
 
@@ -127,6 +130,7 @@ def config_info(config, engine) -> dict:
         "eye_layout": config.eye_layout,
         **engine_knobs_info(config, engine),
         "lp_num_threads": None,  # filled in once the engine has chosen
+        "balance": {**plain(dataclasses.asdict(config.balance)), "frozen": False},
         "tasks": [
             {"index": t.index, "eye": t.share.eye, "viewport": list(t.share.viewport),
              "db_range": list(t.share.db_range),
@@ -139,15 +143,18 @@ def config_info(config, engine) -> dict:
 def in_process_config_info(config) -> dict:
     """The JSON description of the in-process path (``--no-engine``)."""
     return {"name": "no-engine", "mode": "in-process", "workers": 0, "compositing": "none",
-            "source": config.source, "lp_num_threads": None, "tasks": []}
+            "source": config.source, "lp_num_threads": None, "balance": {"mode": "none", "frozen": False},
+            "tasks": []}
 
 
 def run_benchmark(model, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
                   *, engine: bool = True, demo_colors: bool = False, progress: Progress | None = None,
-                  load_s: float = 0.0, after=None, label: str = "") -> BenchResult:
+                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False) -> BenchResult:
     """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
 
     ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
+    ``freeze_balance``: the equalizer balances the warm-up frames only and holds that split for
+    the measured ones (eqPly's freeze key; no effect without ``[balance]``).
     ``after(target)``, if given, runs while the workers are still up (the report renders its
     pictures there). Ctrl-C anywhere stops the run cleanly: the result comes back with
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
@@ -188,6 +195,9 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
             for k in range(warmup):
                 progress.update(f"{prefix}warm-up", k, warmup)
                 target.render(camera_at(k - warmup), copy=False)
+            if engine and freeze_balance:
+                target.freeze_balance()
+                result.config["balance"]["frozen"] = True
             for i in range(frames):
                 progress.update(f"{prefix}frames ", i, frames)
                 camera = camera_at(i)

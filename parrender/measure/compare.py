@@ -39,8 +39,10 @@ def with_baseline(configs: list) -> tuple[list, bool]:
 
 
 def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
-             picture_frame: int, image_dir: Path, stem: str, progress: Progress, label: str) -> dict:
-    """Benchmark one (model, config), then render its picture, demo picture and diff heatmap.
+             picture_frame: int, image_dir: Path, stem: str, progress: Progress, label: str,
+             freeze_balance: bool = False) -> dict:
+    """Benchmark one (model, config), then render its picture, demo picture and diff heatmap
+    (``freeze_balance``: see ``run_benchmark``; the demo picture's own engine shows the plan's split).
 
     Returns the run's entry for ``results.json`` (image paths relative to the report folder); the
     entry's ``interrupted`` is True when Ctrl-C stopped it.
@@ -62,7 +64,7 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
 
     result = run_benchmark(
         model, config, size, settings, frames, warmup, camera_at, camera_desc, engine=True, progress=progress,
-        load_s=load_s, after=pictures_while_running, label=label,
+        load_s=load_s, after=pictures_while_running, label=label, freeze_balance=freeze_balance,
     )  # fmt: skip
     entry = {
         "config": result.config,
@@ -119,13 +121,13 @@ def add_derived(runs: list[dict]) -> None:
 
 
 def compare(models: list, configs: list, size, settings, frames: int, warmup: int, cameras,
-            picture_frame: int, out_dir: Path, progress: Progress | None = None) -> dict:
+            picture_frame: int, out_dir: Path, progress: Progress | None = None, freeze_balance: bool = False) -> dict:
     """Run every (model, config) pair and return the ``results.json`` document (not yet written).
 
     ``models`` holds ``(LoadedModel, load_s)`` pairs; ``cameras(model)`` gives that model's
     ``(frame -> Camera, description)`` (the default spin is fitted to each model). Images are
     written to ``out_dir/images`` as they are made. The document's ``complete`` is False when
-    Ctrl-C stopped the runs.
+    Ctrl-C stopped the runs. ``freeze_balance`` holds each balanced run's split after its warm-up.
     """
     progress = progress or Progress(enabled=False)
     image_dir = out_dir / "images"
@@ -161,7 +163,7 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
             label = f"[{done}/{total}] {model.name} {config.name}"
             stem = f"m{mi}-c{ci}-{slug(model.name, 24)}-{slug(config.name, 24)}"
             run = run_pair(model, load_s, config, size, settings, frames, warmup, camera_at, camera_desc,
-                           picture_frame, image_dir, stem, progress, label)
+                           picture_frame, image_dir, stem, progress, label, freeze_balance)
             entry["runs"].append(run)
             if doc["machine"]["gl"] == {} and run["gl"]:
                 doc["machine"]["gl"] = run["gl"]

@@ -8,7 +8,8 @@ Definitions (all times wall-clock seconds in records, milliseconds in summaries)
   (messaging and scheduling, ``FrameTimings.sync``);
 * composite / assemble: the master's depth-compositing / tile-copy time (direct send: the wall time
   of the parallel composite step, which includes the 2D assembly);
-* overhead: ``OVERHEAD_DEFINITION``.
+* overhead: ``OVERHEAD_DEFINITION``;
+* imbalance: ``IMBALANCE_DEFINITION``; idle share: ``IDLE_DEFINITION`` (what load balancing removes).
 """
 
 from __future__ import annotations
@@ -34,6 +35,21 @@ SERIES = ("total", "send", "render_wait") + STAGES
 """The per-frame series besides the wall time: the engine's own figures, then the stages."""
 WORKER_COLUMNS = ("cull", "draw", "readback", "composite", "busy")
 OVERHEAD_DEFINITION = "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
+IMBALANCE_DEFINITION = "max / min busy (draw start to readback end) over the tasks that drew, per frame"
+IDLE_DEFINITION = ("mean over the tasks of (slowest busy - own busy) / slowest busy, per frame (a task with "
+                   "nothing to do idles the whole frame): the share of worker time spent waiting")
+
+
+def frame_balance(workers: list) -> tuple[float | None, float | None]:
+    """(imbalance, idle share) of one frame's per-task ``TaskFrameStats`` (None: nothing to do), after
+    ``IMBALANCE_DEFINITION`` and ``IDLE_DEFINITION``; None where fewer than two tasks make it meaningless."""
+    busy = np.array([0.0 if w is None else float(w.busy) for w in workers], dtype=np.float64)
+    drew = busy[busy > 0.0]
+    if len(busy) < 2 or drew.size == 0:
+        return None, None
+    slowest = float(drew.max())
+    imbalance = slowest / float(drew.min()) if drew.size >= 2 else None
+    return imbalance, float(np.mean((slowest - busy) / slowest))
 
 
 @dataclass
@@ -53,6 +69,7 @@ class FrameRecord:
         record = self.timings.as_dict()
         record["frame"] = self.frame
         record["wall"] = self.wall
+        record["imbalance"], record["idle_share"] = frame_balance(self.timings.workers)
         return record
 
     def workers(self) -> list:
@@ -101,6 +118,8 @@ def summarize(frames: list[FrameRecord]) -> dict:
         "frame_ms": frame_ms,
         "stages_ms": {k: stats_ms(series[k]) for k in SERIES},
         "overhead": None,
+        "imbalance_median": _median_of([frame_balance(rec.timings.workers)[0] for rec in frames]),
+        "idle_share_median": _median_of([frame_balance(rec.timings.workers)[1] for rec in frames]),
         "workers": [],
     }
     if n and frame_ms["median"] > 0:
@@ -116,6 +135,12 @@ def summarize(frames: list[FrameRecord]) -> dict:
             entry[f"{key}_median"] = float(np.median([getattr(w, key) for w in per])) if per else None
         summary["workers"].append(entry)
     return summary
+
+
+def _median_of(values: list) -> float | None:
+    """Median of the values that are not None (None when there are none)."""
+    known = [v for v in values if v is not None]
+    return float(np.median(known)) if known else None
 
 
 def eqply_line(summary: dict) -> str:

@@ -26,6 +26,11 @@ the kernel is the same, specialised for uint16). ``resolution_scale`` < 1 render
 nearest) into a full-size array of its own (``_upscale`` says why the master and not the workers);
 ``engine.plan`` is then the scaled plan the workers run and ``engine.output_plan`` the full-size one
 the output shows (the same object when nothing is scaled).
+
+Load balancing (the config's ``[balance]``): the equalizer attached to the root compound
+(``balance.load``) holds the shares ``render`` uses and moves them after each frame from that
+frame's busy times; ``freeze_balance()`` holds them where they are. Callers render the same way
+whatever the balance mode.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parrender.balance.load import equalizer_for
 from parrender.config import Config, ConfigError
 from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
 from parrender.decomp.share import CompositeOp
@@ -68,6 +74,7 @@ class FrameTimings:
     upscale: float = 0.0  # resampling the scaled render to the output size (resolution_scale < 1)
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
+    shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -143,6 +150,8 @@ class Engine:
             if config.engine.lp_num_threads is not None
             else lp_threads_per_worker(self.plan.worker_count)
         )
+        # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
+        self.equalizer = equalizer_for(config, self.plan, self.tree.leaf_starts)
         self._base = _FrameJobs.for_plan(self.plan, self.background)
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
@@ -230,9 +239,25 @@ class Engine:
 
     # -- frames ----------------------------------------------------------------------------------
     def render(self, camera, copy: bool = True) -> np.ndarray:
-        """Render one frame of ``camera`` with the plan's shares; returns the (H, W, 4) uint8 output
-        (a view if ``copy`` is False, valid only until the next frame or ``close``)."""
-        return self._run(camera, self._base, copy)
+        """Render one frame of ``camera``; returns the (H, W, 4) uint8 output (a view if ``copy`` is
+        False, valid only until the next frame or ``close``).
+
+        The shares are the plan's, or with balancing on the equalizer's, which then moves them from
+        this frame's busy times. A frame in which a worker was replaced is not used to move them:
+        its busy time is a fresh process's first draw.
+        """
+        if self.equalizer is None:
+            return self._run(camera, self._base, copy)
+        image = self.render_with_shares(camera, self.equalizer.shares, copy)
+        timings = self.last_timings
+        if timings.restarts == 0:
+            self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
+        return image
+
+    def freeze_balance(self, frozen: bool = True) -> None:
+        """Hold the balanced shares where they are (``frozen``) or let them move again; no-op without balancing."""
+        if self.equalizer is not None:
+            self.equalizer.frozen = frozen
 
     def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
         """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
@@ -314,6 +339,7 @@ class Engine:
         timings.total = time.perf_counter() - t0
         timings.restarts = supervisor.restarts - restarts_before
         timings.workers = stats
+        timings.shares = [{"viewport": list(s.viewport), "db_range": list(s.db_range)} for s in shares]
         self.last_timings = timings
         if self.upscaling:
             image = self._final.view(np.uint8).reshape(self._final.shape[0], self._final.shape[1], 4)
