@@ -38,6 +38,12 @@ fractions of the parent's rectangle (y from the top); children of a ``db`` compo
 ``eye = "left" | "right"``. Explicit values must be given for all children or for none. Each mode
 is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
+``[balance]`` attaches a load equalizer to the root compound (``BalanceSettings``; root only:
+the root must be a ``2d`` or ``db`` compound of worker tasks): ``mode`` (``"none"`` | ``"load"``),
+``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
+leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
+weight per worker).
+
 Every error is a ``ConfigError`` naming the file and the key path.
 """
 
@@ -141,11 +147,13 @@ class BalanceSettings:
         # a config built in code is held to the same rules as a file
         if self.mode not in BALANCE_MODES:
             raise ConfigError(f"balance.mode: must be one of {', '.join(repr(m) for m in BALANCE_MODES)}, got {self.mode!r}")
-        if not (isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0):
+        if isinstance(self.damping, bool) or not (isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0):
             raise ConfigError(f"balance.damping: must be in [0, 1], got {self.damping!r}")
         if isinstance(self.boundary, bool) or not isinstance(self.boundary, int) or not 1 <= self.boundary <= MAX_BALANCE_BOUNDARY:
             raise ConfigError(f"balance.boundary: must be an integer in [1, {MAX_BALANCE_BOUNDARY}], got {self.boundary!r}")
-        if not (isinstance(self.resistance, (int, float)) and 0.0 <= self.resistance <= MAX_BALANCE_BOUNDARY):
+        if isinstance(self.resistance, bool) or not (
+            isinstance(self.resistance, (int, float)) and 0.0 <= self.resistance <= MAX_BALANCE_BOUNDARY
+        ):
             raise ConfigError(f"balance.resistance: must be in [0, {MAX_BALANCE_BOUNDARY}], got {self.resistance!r}")
         if self.usage is not None and not (
             self.usage and all(isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) and u > 0

@@ -223,12 +223,14 @@ class LoadEqualizer:
             self.shares = balance_shares(self.shares, busy, self.settings, self.mode, self.root, self.leaf_starts)
 
 
-def equalizer_for(config: Config, plan, leaf_starts: np.ndarray) -> LoadEqualizer | None:
+def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
     """The equalizer ``config``'s ``[balance]`` attaches to the root compound of ``plan`` (a
-    ``decomp.compound.Plan``), or None for ``mode = "none"``. The config has checked that the root
-    is a ``2d`` or ``db`` compound of tasks, so its share is its eye image whole."""
+    ``decomp.compound.Plan`` of the model's kd-tree ``tree``), or None for ``mode = "none"``. The
+    config has checked that the root is a ``2d`` or ``db`` compound of tasks, so its share is its
+    eye image whole."""
     if config.balance.mode == "none":
         return None
     eye = plan.eyes[0]
     root = Share(eye.eye, 0, (0, 0, *eye.size))
-    return LoadEqualizer(config.balance, config.compound.mode, root, plan.shares, leaf_starts)
+    mode = config.compound.mode
+    return LoadEqualizer(config.balance, mode, root, plan.shares, tree.leaf_starts if mode == "db" else None)

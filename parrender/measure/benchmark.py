@@ -195,7 +195,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
             for k in range(warmup):
                 progress.update(f"{prefix}warm-up", k, warmup)
                 target.render(camera_at(k - warmup), copy=False)
-            if engine and freeze_balance:
+            if engine and freeze_balance and target.equalizer is not None:
                 target.freeze_balance()
                 result.config["balance"]["frozen"] = True
             for i in range(frames):

@@ -151,7 +151,7 @@ class Engine:
             else lp_threads_per_worker(self.plan.worker_count)
         )
         # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
-        self.equalizer = equalizer_for(config, self.plan, self.tree.leaf_starts)
+        self.equalizer = equalizer_for(config, self.plan, self.tree)
         self._base = _FrameJobs.for_plan(self.plan, self.background)
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
@@ -255,9 +255,10 @@ class Engine:
         return image
 
     def freeze_balance(self, frozen: bool = True) -> None:
-        """Hold the balanced shares where they are (``frozen``) or let them move again; no-op without balancing."""
-        if self.equalizer is not None:
-            self.equalizer.frozen = frozen
+        """Hold the balanced shares where they are (``frozen``) or let them move again."""
+        if self.equalizer is None:
+            raise EngineError("this engine does not balance (its config's balance.mode is 'none')")
+        self.equalizer.frozen = frozen
 
     def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
         """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
