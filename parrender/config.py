@@ -38,8 +38,8 @@ fractions of the parent's rectangle (y from the top); children of a ``db`` compo
 ``eye = "left" | "right"``. Explicit values must be given for all children or for none. Each mode
 is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
-``[balance]`` attaches a load equalizer to the root compound (``BalanceSettings``; root only:
-the root must be a ``2d`` or ``db`` compound of worker tasks): ``mode`` (``"none"`` | ``"load"``),
+``[balance]`` attaches a load equalizer to every ``2d`` and ``db`` compound of the tree, nested
+ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"``),
 ``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
 leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
 weight per worker).
@@ -70,8 +70,8 @@ COMPOSITING = tuple(STRATEGIES)
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
 BALANCE_MODES = ("none", "load")
-BALANCED_ROOTS = ("2d", "db")
-"""Root modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
+BALANCED_MODES = ("2d", "db")
+"""Compound modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
 
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
@@ -126,7 +126,7 @@ class EngineSettings:
 
 @dataclass(frozen=True)
 class BalanceSettings:
-    """The root compound's equalizer (``[balance]``), after Equalizer's load equalizer.
+    """The compounds' equalizers (``[balance]``), after Equalizer's load equalizer.
 
     ``mode``: ``"none"`` keeps the plan's shares; ``"load"`` moves them every frame from the last
     frame's per-worker busy time (``balance.load``). ``damping`` in [0, 1]: how much of the old
@@ -208,15 +208,9 @@ class Config:
         # here and not in the reader, so that a --balance flag replacing the mode is checked too
         if self.balance.mode == "none":
             return
-        root = self.compound
-        if not (isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS
-                and all(isinstance(c, TaskSpec) for c in root.children)):
-            what = f"a compound of mode {root.mode!r}" if isinstance(root, CompoundSpec) else "a single task"
-            if isinstance(root, CompoundSpec) and root.mode in BALANCED_ROOTS:
-                what += " with nested compounds"
-            raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances a root "
-                              f"{' or '.join(repr(m) for m in BALANCED_ROOTS)} compound of worker tasks, "
-                              f"and this config's root is {what}")
+        if not _has_balanced_compound(self.compound):
+            raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances "
+                              f"{' and '.join(repr(m) for m in BALANCED_MODES)} compounds, and this config has none")
         if self.balance.usage is not None and len(self.balance.usage) != self.worker_count():
             raise ConfigError(f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
                               f"{self.worker_count()} workers")
@@ -224,6 +218,13 @@ class Config:
     def worker_count(self) -> int:
         """Number of worker processes the compound tree needs."""
         return count_tasks(self.compound)
+
+
+def _has_balanced_compound(node: CompoundSpec | TaskSpec) -> bool:
+    """Whether a compound the load equalizer can split lies in the tree under ``node``."""
+    return isinstance(node, CompoundSpec) and (
+        (node.mode in BALANCED_MODES and len(node.children) > 1) or any(_has_balanced_compound(c) for c in node.children)
+    )
 
 
 def available_memory_bytes() -> int:

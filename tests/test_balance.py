@@ -24,7 +24,7 @@ LOAD = BalanceSettings(mode="load")
 
 def plan_of(mode: str, workers: int, size=(W, H)):
     """The compiled plan of a root compound of ``workers`` tasks (checks shares with ``with_shares``)."""
-    return compile_plan(parse_config({"balance": {"mode": "load"}, "compound": {"mode": mode, "workers": workers}}), size)
+    return compile_plan(parse_config({"compound": {"mode": mode, "workers": workers}}), size)
 
 
 def root_of(plan) -> Share:
@@ -207,7 +207,7 @@ def test_balance_config_is_checked_key_by_key():
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as err:
             parse_config({**base, "balance": {"mode": "load", **table}})
         assert "\n" not in str(err.value)
-    with pytest.raises(ConfigError, match=r"balance\.mode: 'load' balances a root '2d' or 'db' compound"):
+    with pytest.raises(ConfigError, match=r"balance\.mode: 'load' balances '2d' and 'db' compounds, and this config has none"):
         parse_config({"balance": {"mode": "load"}, "compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}})
     with pytest.raises(ConfigError, match="balance.damping"):
         BalanceSettings(damping=-0.1)
@@ -237,5 +237,73 @@ def test_balance_flags_replace_the_mode_and_refuse_what_cannot_balance():
     assert args.freeze_balance
     assert apply_balance_arguments(resolve_config("db-2"), args).balance.mode == "load"
     assert apply_balance_arguments(resolve_config("db-2"), parser.parse_args([])).balance.mode == "none"
-    with pytest.raises(ConfigError, match=r"eye-db-4\.toml: balance\.mode: .*root is a compound of mode 'eye'"):
-        apply_balance_arguments(resolve_config("eye-db-4"), args)
+    assert apply_balance_arguments(resolve_config("eye-db-4"), args).balance.mode == "load"  # its db compounds
+    with pytest.raises(ConfigError, match=r"eye-2\.toml: balance\.mode: .* and this config has none"):
+        apply_balance_arguments(resolve_config("eye-2"), args)
+
+
+def nested_times(shares, field: np.ndarray, cost: np.ndarray, starts: np.ndarray) -> list[float]:
+    """A task's time in a separable cost model: its pixels' share of the screen's cost times its
+    leaves' share of the model's."""
+    pixels = tile_times(shares, field)
+    leaves = leaf_times(shares, cost, starts)
+    return [p * lv / (field.sum() * cost.sum()) for p, lv in zip(pixels, leaves)]
+
+
+@pytest.mark.parametrize("name", ["2d-db-4", "eye-db-4"])
+def test_nested_compounds_balance_each_node_and_stay_a_partition(name):
+    from parrender.balance.load import BalanceNode, balance_tree
+    from parrender.config import resolve_config
+
+    config = dataclasses.replace(resolve_config(name), balance=LOAD)
+    plan = compile_plan(config, (W, H))
+    starts = even_starts(256)
+    cost = np.ones(256)
+    cost[:64] = 6.0  # the first leaves hold most of the visible triangles
+    node = BalanceNode.of(config.compound)
+    assert node.tasks == (0, 1, 2, 3)
+    eye = plan.eyes[0]
+    field = off_centre_field()[:, : eye.size[0]]
+    shares, history = plan.shares, []
+    for _ in range(11):
+        times = nested_times(shares, field, cost, starts)
+        history.append(times)
+        shares = balance_tree(node, Share(eye.eye, 0, (0, 0, *eye.size)), shares, times, LOAD, starts, plan.shares)
+        plan.with_shares(shares)  # tiles cover every pixel, ranges partition [0, 1) under every pixel
+    if name == "eye-db-4":
+        # an eye compound moves nothing: each eye keeps its image, its two workers split its range
+        assert [s.viewport for s in shares] == [s.viewport for s in plan.shares]
+        assert all(imbalance(history[10][i:i + 2]) < 1.10 for i in (0, 2))
+    else:  # converged within 10 frames: tiles against tiles, and the ranges inside each tile
+        assert imbalance(history[0]) > 3
+        assert imbalance(history[10]) < 1.10, history[10]
+        assert shares[0].viewport == shares[1].viewport and shares[0].viewport != plan.shares[0].viewport
+
+
+NESTED = {
+    "2d of db": {"mode": "2d", "children": [{"mode": "db", "workers": 2}, {"mode": "db", "workers": 3}]},
+    "db of 2d": {"mode": "db", "children": [{"mode": "2d", "workers": 2}, {"mode": "2d", "workers": 2}, {}]},
+    "2d of 2d": {"mode": "2d", "children": [{"mode": "2d", "workers": 3}, {}, {"mode": "2d", "workers": 2}]},
+    "db of db": {"mode": "db", "children": [{"mode": "db", "workers": 2}, {"mode": "db", "workers": 2}]},
+    "eye of 2d": {"mode": "eye", "children": [{"eye": "left", "mode": "2d", "workers": 2},
+                                              {"eye": "right", "mode": "2d", "workers": 2}]},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("size", [(W, H), (5, 3)])
+@pytest.mark.parametrize("tree", sorted(NESTED))
+def test_nested_shares_always_partition(tree, size):
+    from parrender.balance.load import BalanceNode, balance_tree
+
+    config = parse_config({"balance": {"mode": "load", "damping": 0.3}, "compound": NESTED[tree]})
+    plan = compile_plan(config, size)
+    node = BalanceNode.of(config.compound)
+    rng = np.random.default_rng(len(tree))
+    starts = np.concatenate(([0.0], np.sort(rng.uniform(0, 1, 40))))
+    eye = plan.eyes[0]
+    shares = plan.shares
+    for _ in range(15):
+        times = rng.exponential(1.0, len(shares)) * rng.integers(0, 2, len(shares))
+        shares = balance_tree(node, Share(eye.eye, 0, (0, 0, *eye.size)), shares, times, config.balance, starts,
+                              plan.shares)  # fmt: skip
+        plan.with_shares(shares)  # every pixel covered, ranges partitioning [0, 1) under each

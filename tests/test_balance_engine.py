@@ -39,7 +39,7 @@ def balanced(name: str, **changes):
     return dataclasses.replace(config, balance=BalanceSettings(mode="load", **changes))
 
 
-@pytest.mark.parametrize("name", ["db-2", "2d-2"])
+@pytest.mark.parametrize("name", ["db-2", "2d-2", "2d-db-4", "eye-db-4"])
 def test_every_balanced_frame_equals_the_reference(name, model, ctx):
     config = balanced(name)
     cameras = off_centre_cameras(FRAMES)

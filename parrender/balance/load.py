@@ -1,8 +1,8 @@
-"""The load equalizer (after Equalizer's ``loadEqualizer.cpp``): move the root compound's splits
-each frame so that every worker's busy time matches its usage share.
+"""The load equalizer (after Equalizer's ``loadEqualizer.cpp``): move every ``2d`` and ``db``
+compound's splits each frame so that every worker's busy time matches its usage share.
 
-:func:`balance_shares` is the whole algorithm, a pure function of (shares, the last complete
-frame's busy times, ``BalanceSettings``) -> shares:
+:func:`balance_shares` is one compound's algorithm, a pure function of (its children's shares,
+the last complete frame's busy times, ``BalanceSettings``) -> shares:
 
 * the workers form a binary split tree (each node's first half of the tasks to the left), and
   each node cuts its area in two: a ``2d`` node along the longer side of its rectangle, a ``db``
@@ -16,19 +16,25 @@ frame's busy times, ``BalanceSettings``) -> shares:
   ``resistance`` units.
 
 Because every node cuts its own region in two, the shares always tile the screen (2D) or partition
-[0, 1) (DB) exactly, whatever the times say. :class:`LoadEqualizer` holds the current shares for
-the engine, which attaches one to its root compound (:func:`equalizer_for`).
+[0, 1) (DB) exactly, whatever the times say. :func:`balance_tree` runs it top-down over a
+compound tree, a nested compound counting as one child of its parent (the sum of its tasks' times
+and weights), then balancing its own tasks inside the part its parent gave it; ``eye`` compounds
+move nothing. :class:`LoadEqualizer` holds the current shares for the engine, which attaches one to
+its compound tree (:func:`equalizer_for`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from parrender.config import BalanceSettings, Config
+from parrender.config import BALANCED_MODES, BalanceSettings, Config
+from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.share import Share
 from parrender.mesh.tree import leaf_block
 
@@ -171,29 +177,35 @@ def _divide(space, region, tasks: list[int], usage: np.ndarray, settings: Balanc
 
 
 def balance_shares(shares: Sequence[Share], busy: Sequence[float | None], settings: BalanceSettings, mode: str,
-                   root: Share, leaf_starts: np.ndarray | None = None) -> tuple[Share, ...]:
-    """The next frame's shares of the root compound's tasks, from their current ``shares`` and the
+                   root: Share, leaf_starts: np.ndarray | None = None, usage: Sequence[float] | None = None,
+                   measured: Sequence[Share] | None = None) -> tuple[Share, ...]:
+    """The next frame's shares of one compound's children, from their current ``shares`` and the
     ``busy`` seconds each took in the last complete frame (None: it had nothing to do).
 
-    ``mode`` is the root's (``"2d"``: ``root.viewport`` is cut; ``"db"``: ``root.db_range`` is cut
-    on the leaf starts ``leaf_starts``, the tree's ``KdTree.leaf_starts``). With fewer than two
-    tasks, or no time measured at all, the shares stay as they are.
+    ``mode`` is the compound's (``"2d"``: ``root.viewport`` is cut; ``"db"``: ``root.db_range`` is
+    cut on the leaf starts ``leaf_starts``, the tree's ``KdTree.leaf_starts``). ``usage``: one
+    weight per child (default: ``settings.usage``, else all equal). ``measured``: the shares the
+    times were measured on when they differ from ``shares`` (a parent compound has just moved this
+    one: its cost is estimated from where the times came from). With fewer than two children, or no
+    time measured at all, ``shares`` come back as they are.
     """
     shares = tuple(shares)
+    measured = shares if measured is None else tuple(measured)
     times = _busy_times(busy)
-    if len(times) != len(shares):
-        raise ValueError(f"{len(times)} busy times for {len(shares)} shares")
+    if not len(times) == len(shares) == len(measured):
+        raise ValueError(f"{len(times)} busy times and {len(measured)} measured shares for {len(shares)} shares")
     if len(shares) < 2 or times.sum() <= 0.0:
         return shares
-    usage = np.ones(len(shares)) if settings.usage is None else np.asarray(settings.usage, dtype=np.float64)
+    usage = usage if usage is not None else settings.usage
+    usage = np.ones(len(shares)) if usage is None else np.asarray(usage, dtype=np.float64)
     if len(usage) != len(shares):
         raise ValueError(f"{len(usage)} usage weights for {len(shares)} shares")
     if mode == "2d":
-        space = _Tiles(shares, times, root)
+        space = _Tiles(measured, times, root)
     elif mode == "db":
         if leaf_starts is None:
             raise ValueError("a db split needs the tree's leaf starts")
-        space = _Leaves(shares, times, root, leaf_starts)
+        space = _Leaves(measured, times, root, leaf_starts)
     else:
         raise ValueError(f"the load equalizer splits '2d' or 'db' compounds, not {mode!r}")
     regions: list = [None] * len(shares)
@@ -201,36 +213,156 @@ def balance_shares(shares: Sequence[Share], busy: Sequence[float | None], settin
     return tuple(space.share(s, r) for s, r in zip(shares, regions))
 
 
+@dataclass(frozen=True)
+class BalanceNode:
+    """A compound of the tree as the equalizers see it: its mode and its children, each a task
+    index (worker order) or a nested ``BalanceNode``."""
+
+    mode: str
+    children: tuple[int | BalanceNode, ...]
+
+    @property
+    def tasks(self) -> tuple[int, ...]:
+        """Every task under this compound, in worker order."""
+        return tuple(t for c in self.children for t in ((c,) if isinstance(c, int) else c.tasks))
+
+    @classmethod
+    def of(cls, compound: CompoundSpec) -> BalanceNode:
+        """The node of a config's compound tree; tasks are numbered depth-first, as ``compile_plan`` does."""
+        numbers = itertools.count()
+
+        def walk(node: CompoundSpec) -> BalanceNode:
+            return cls(node.mode, tuple(next(numbers) if isinstance(c, TaskSpec) else walk(c) for c in node.children))
+
+        return walk(compound)
+
+
+def _envelope(shares: Sequence[Share], tasks: Sequence[int]) -> Share:
+    """The part of the frame a compound's tasks hold together: their bounding viewport and their
+    joined range (the first task's share, widened)."""
+    held = [shares[t] for t in tasks]
+    live = [s.viewport for s in held if not s.is_empty] or [held[0].viewport]
+    x0, y0 = min(v[0] for v in live), min(v[1] for v in live)
+    x1, y1 = max(v[0] + v[2] for v in live), max(v[1] + v[3] for v in live)
+    return dataclasses.replace(held[0], viewport=(x0, y0, x1 - x0, y1 - y0),
+                               db_range=(min(s.db_range[0] for s in held), max(s.db_range[1] for s in held)))
+
+
+def _extent(mode: str, share: Share) -> float:
+    """How much of a ``mode`` compound's dimension ``share`` holds: pixels for ``2d``, range for ``db``."""
+    return share.viewport[2] * share.viewport[3] if mode == "2d" else share.db_range[1] - share.db_range[0]
+
+
+def _edge_map(old: tuple[float, float], new: tuple[float, float], to_int: bool):
+    """The map of edges from the interval ``old`` onto ``new``: ends to ends exactly, affine
+    between (rounded half up to pixels for ``to_int``), so tasks that tiled or partitioned
+    ``old`` tile or partition ``new``."""
+    (a, b), (c, d) = old, new
+
+    def edge(e: float):
+        if e <= a:
+            return c
+        if e >= b:
+            return d
+        value = c + (e - a) * (d - c) / (b - a)
+        return min(max(int(math.floor(value + 0.5)), c), d) if to_int else value
+
+    return edge
+
+
+def _move(shares: list[Share], tasks: Sequence[int], mode: str, old: Share, new: Share) -> None:
+    """Carry ``tasks`` (a child compound's) from its old part ``old`` of a ``mode`` parent to ``new``:
+    the parent's dimension only (viewports for ``2d``, ranges for ``db``)."""
+    if mode == "2d":
+        ox, oy, ow, oh = old.viewport
+        nx, ny, nw, nh = new.viewport
+        fx = _edge_map((ox, ox + ow), (nx, nx + nw), True)
+        fy = _edge_map((oy, oy + oh), (ny, ny + nh), True)
+        for t in tasks:
+            x, y, w, h = shares[t].viewport
+            x0, x1, y0, y1 = fx(x), fx(x + w), fy(y), fy(y + h)
+            shares[t] = dataclasses.replace(shares[t], viewport=(x0, y0, x1 - x0, y1 - y0))
+    else:
+        f = _edge_map(old.db_range, new.db_range, False)
+        for t in tasks:
+            a, b = shares[t].db_range
+            shares[t] = dataclasses.replace(shares[t], db_range=(f(a), f(b)))
+
+
+def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy: Sequence[float | None],
+                 settings: BalanceSettings, leaf_starts: np.ndarray | None, plan_shares: Sequence[Share],
+                 measured: Sequence[Share] | None = None) -> tuple[Share, ...]:
+    """The next frame's shares of every task under ``node`` (which holds ``region``), every ``2d``
+    and ``db`` compound balanced on its own, top-down (Equalizer's nested load equalizers).
+
+    A compound's child compound counts as one child: its time is the sum of its tasks', its usage
+    the sum of their weights. Once a parent has moved a child compound's part of the frame, the
+    child's tasks are carried along (``_move``) and the child balances them inside it, estimating
+    cost from where their times were measured. A child compound whose part was empty is carried
+    from the plan's shares (nothing else says how its tasks divided it). ``eye`` compounds move
+    nothing and pass their children's parts on.
+    """
+    shares = list(shares)
+    measured = list(shares if measured is None else measured)
+    times = _busy_times(busy)
+    weights = np.ones(len(shares)) if settings.usage is None else np.asarray(settings.usage, dtype=np.float64)
+    children = node.children
+    groups = [(c,) if isinstance(c, int) else c.tasks for c in children]
+    parts = [_envelope(shares, g) for g in groups]
+    # a child compound empty in the plan (more tiles than pixels) has no division of its tasks to
+    # carry into a part it might get: such a compound keeps its plan split
+    movable = node.mode in BALANCED_MODES and len(children) > 1 and all(
+        _extent(node.mode, _envelope(plan_shares, g)) > 0 for c, g in zip(children, groups) if not isinstance(c, int))
+    if movable:
+        moved = balance_shares(parts, [times[list(g)].sum() for g in groups], settings, node.mode, region, leaf_starts,
+                               usage=[weights[list(g)].sum() for g in groups],
+                               measured=[_envelope(measured, g) for g in groups])  # fmt: skip
+        for child, group, old, new in zip(children, groups, parts, moved):
+            if isinstance(child, int):
+                shares[child] = new
+            elif new != old:
+                if _extent(node.mode, old) <= 0:  # an empty part says nothing of how its tasks divided it
+                    for t in group:
+                        shares[t] = plan_shares[t]
+                    old = _envelope(shares, group)
+                _move(shares, group, node.mode, old, new)
+        parts = moved
+    for child, part in zip(children, parts):
+        if not isinstance(child, int):
+            shares = list(balance_tree(child, part, shares, busy, settings, leaf_starts, plan_shares, measured))
+    return tuple(shares)
+
+
 class LoadEqualizer:
-    """A load equalizer attached to a compound: its tasks' current shares, moved after each frame.
+    """Load equalizers attached to a compound tree: its tasks' current shares, moved after each frame.
 
     ``frozen`` holds the shares where they are (eqPly's ``f`` key); ``observe`` then changes nothing.
     """
 
-    def __init__(self, settings: BalanceSettings, mode: str, root: Share, shares: Sequence[Share],
+    def __init__(self, settings: BalanceSettings, node: BalanceNode, root: Share, shares: Sequence[Share],
                  leaf_starts: np.ndarray | None = None):
-        """Start from ``shares`` (the plan's) inside the compound's ``root`` share."""
+        """Start from ``shares`` (the plan's) of the tasks under ``node``, which holds ``root``."""
         self.settings = settings
-        self.mode = mode
+        self.node = node
         self.root = root
         self.leaf_starts = leaf_starts
-        self.shares: tuple[Share, ...] = tuple(shares)
+        self.plan_shares: tuple[Share, ...] = tuple(shares)
+        self.shares: tuple[Share, ...] = self.plan_shares
         self.frozen = False
 
     def observe(self, busy: Sequence[float | None]) -> None:
         """Take the busy seconds of the frame just rendered with ``shares``; move them for the next."""
         if not self.frozen:
-            self.shares = balance_shares(self.shares, busy, self.settings, self.mode, self.root, self.leaf_starts)
+            self.shares = balance_tree(self.node, self.root, self.shares, busy, self.settings, self.leaf_starts,
+                                       self.plan_shares)
 
 
 def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
-    """The equalizer ``config``'s ``[balance]`` attaches to the root compound of ``plan`` (a
+    """The equalizers ``config``'s ``[balance]`` attaches to the compounds of ``plan`` (a
     ``decomp.compound.Plan`` of the model's kd-tree ``tree``), or None for ``mode = "none"``. The
-    config has checked that the root is a ``2d`` or ``db`` compound of tasks, so its share is its
-    eye image whole."""
+    config has checked that there is a ``2d`` or ``db`` compound to balance."""
     if config.balance.mode == "none":
         return None
     eye = plan.eyes[0]
     root = Share(eye.eye, 0, (0, 0, *eye.size))
-    mode = config.compound.mode
-    return LoadEqualizer(config.balance, mode, root, plan.shares, tree.leaf_starts if mode == "db" else None)
+    return LoadEqualizer(config.balance, BalanceNode.of(config.compound), root, plan.shares, tree.leaf_starts)
