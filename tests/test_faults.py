@@ -568,7 +568,10 @@ def test_a_group_kill_leaves_no_shared_memory(egl, cache_dir, model):
         pids, segment = engine_workers(proc.pid, 2)
         assert segment_exists(segment)
         during = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
-        assert not [n for n in during - before if n.startswith("parrender")], "a named segment was created"
+        # only this run's processes count (other test sessions on the machine may create files there)
+        ours = {str(proc.pid), *map(str, pids)}
+        created = [n for n in during - before if n.startswith("parrender") and set(n.split("-")) & ours]
+        assert not created, f"a named segment was created: {created}"
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
