@@ -19,6 +19,7 @@ from parrender import fileio
 from parrender.mesh import cache
 from parrender.mesh.cache import CacheError, Expect, load_tree, open_cache, read_header, save_tree
 from parrender.mesh.tree import BuildParams, KdTree, Normalization
+from faulty_io import FailingFile
 
 
 def make_tree(
@@ -332,28 +333,6 @@ def test_atomic_success_leaves_no_temp(tmp_path):
     assert (tmp_path / "a.prcache").stat().st_mode & 0o044  # readable by others, unlike mkstemp's 0600
 
 
-class _FailingFile:
-    """Wraps the temp file so that its ``n``-th write raises (a full disk mid-file, or Ctrl-C)."""
-
-    def __init__(self, f, n: int, exc: type[BaseException]):
-        self._f, self._n, self._exc = f, n, exc
-
-    def write(self, b):
-        self._n -= 1
-        if self._n == 0:
-            raise self._exc("injected write failure")
-        return self._f.write(b)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return self._f.__exit__(*exc)
-
-
 @pytest.mark.parametrize("where", ["write", "fsync", "replace", "interrupt"])
 def test_atomic_failure_keeps_old_cache(tmp_path, monkeypatch, where):
     path = tmp_path / "a.prcache"
@@ -362,7 +341,7 @@ def test_atomic_failure_keeps_old_cache(tmp_path, monkeypatch, where):
     exc: type[BaseException] = KeyboardInterrupt if where == "interrupt" else OSError
     if where in ("write", "interrupt"):
         real_fdopen = os.fdopen
-        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: _FailingFile(real_fdopen(fd, *a, **k), 8, exc))
+        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 8, exc))
     elif where == "fsync":
         monkeypatch.setattr(fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
     else:

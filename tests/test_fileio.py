@@ -10,6 +10,7 @@ import pytest
 
 from parrender import fileio
 from parrender.mesh.ply import read_ply, write_ply
+from faulty_io import FailingFile
 
 
 def _names(folder) -> list[str]:
@@ -45,28 +46,6 @@ def test_failure_or_interrupt_leaves_the_old_file_and_no_temp(tmp_path, exc):
     assert _names(tmp_path) == ["a.bin"]
 
 
-class _FailsAfterHeader:
-    """A file whose second write (the body, after the header) raises ``exc``."""
-
-    def __init__(self, f, exc):
-        self._f, self._exc, self._writes = f, exc, 0
-
-    def write(self, b):
-        self._writes += 1
-        if self._writes == 2:
-            raise self._exc("injected")
-        return self._f.write(b)
-
-    def __getattr__(self, name):
-        return getattr(self._f, name)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return self._f.__exit__(*exc)
-
-
 @pytest.mark.parametrize("where", ["write", "replace", "interrupt"])
 def test_write_ply_failure_keeps_the_old_file(tmp_path, monkeypatch, where):
     path = tmp_path / "m.ply"
@@ -77,7 +56,7 @@ def test_write_ply_failure_keeps_the_old_file(tmp_path, monkeypatch, where):
     else:
         exc = KeyboardInterrupt if where == "interrupt" else OSError
         real_fdopen = os.fdopen
-        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: _FailsAfterHeader(real_fdopen(fd, *a, **k), exc))
+        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 2, exc))  # the body, after the header
     with pytest.raises((OSError, KeyboardInterrupt), match="injected"):
         write_ply(path, np.eye(3) * 2, np.array([[0, 1, 2]]))
     monkeypatch.undo()
