@@ -56,7 +56,8 @@ def test_write_ply_failure_keeps_the_old_file(tmp_path, monkeypatch, where):
     else:
         exc = KeyboardInterrupt if where == "interrupt" else OSError
         real_fdopen = os.fdopen
-        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 2, exc))  # the body, after the header
+        # the second write is the body, after the header
+        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 2, exc))
     with pytest.raises((OSError, KeyboardInterrupt), match="injected"):
         write_ply(path, np.eye(3) * 2, np.array([[0, 1, 2]]))
     monkeypatch.undo()
