@@ -3,7 +3,9 @@
 Output, in ``-o DIR`` (``measure.report``): ``index.html`` (self-contained: inline CSS, no script,
 no network; images are files next to it), ``images/`` (frames, decomposition pictures, diff heat
 maps, plots), ``results.json`` (schema ``parrender-compare``) and ``summary.md``. With ``--trade``
-the speed-vs-accuracy study of ``parrender trade`` joins the report.
+the speed-vs-accuracy study of ``parrender trade`` joins the report. With ``--balance-pairs``
+every config with a ``2d`` or ``db`` compound runs static and balanced, and the report compares
+the two (split position and worker busy times over the frames, FPS, imbalance, idle share).
 """
 
 from __future__ import annotations
@@ -46,6 +48,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                         help=f"configs to compare (files or shipped names); {BASELINE} is added as the baseline")
     add_run_arguments(parser)
     add_balance_arguments(parser)
+    parser.add_argument("--balance-pairs", action="store_true",
+                        help="run each config that has a 2d or db compound twice, static (balance none) and "
+                             "balanced (balance load), and compare the two in the report")
     add_camera_arguments(parser)
     parser.add_argument("--picture-frame", type=int, default=DEFAULT_PICTURE_FRAME,
                         help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})")
@@ -65,14 +70,18 @@ def run(args) -> int:
     """Run the comparison the arguments describe and write the report folder."""
     from parrender.config import resolve_config
     from parrender.decomp.compound import DEFAULT_SIZE
-    from parrender.measure.compare import compare
+    from parrender.measure.compare import BalancePair, compare, paired_configs
     from parrender.measure.report import write_report
     from parrender.measure.run import Progress
-    from parrender.measure.tables import compare_text_table
+    from parrender.measure.tables import balance_text_table, compare_text_table
 
     check_run_arguments(args)
+    if args.balance_pairs and args.balance is not None:
+        raise ValueError("--balance-pairs runs each config with both balance modes: leave out --balance")
     progress = Progress()
     configs = [apply_balance_arguments(apply_engine_arguments(resolve_config(name), args), args) for name in args.config]
+    if args.balance_pairs and all(paired_configs(c)[0][1] is None for c in configs):
+        raise ValueError("--balance-pairs: none of the configs has a 2d or db compound to balance")
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the models load
     size = args.size or DEFAULT_SIZE
@@ -96,7 +105,7 @@ def run(args) -> int:
         return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
 
     doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
-                  out_dir, progress, freeze_balance=args.freeze_balance)
+                  out_dir, progress, freeze_balance=args.freeze_balance, balance_pairs=args.balance_pairs)
     if args.trade is not None and doc["complete"]:
         from parrender.measure.trade import SETTINGS as TRADE_SETTINGS
         from parrender.measure.trade import run_trade, settings_by_name
@@ -112,6 +121,9 @@ def run(args) -> int:
         mdl = entry["model"]
         print(f"{mdl['name']}  ({mdl['triangles']:,} triangles), {size[0]}x{size[1]}, {args.frames} frames")
         print(compare_text_table(entry["runs"]))
+        if entry["balance_pairs"]:
+            print()
+            print(balance_text_table([BalancePair.from_json(p) for p in entry["balance_pairs"]]))
         print()
     print(f"wrote {paths['html']}, {paths['json'].name}, {paths['md'].name}")
     if not doc["complete"]:

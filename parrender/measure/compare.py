@@ -6,6 +6,12 @@ renders one more frame (the picture frame) that is compared with the single-cont
 the same frame (``measure.quality``, IceT's rule), and a second engine renders that frame with
 demo colours to show who drew what. The result is the ``results.json`` document (schema
 ``parrender-compare``); ``measure.report`` turns it into the report folder.
+
+With ``balance_pairs`` every config that has a ``2d`` or ``db`` compound runs twice, static
+(``balance.mode = "none"``) then balanced (``"load"``, the config's other ``[balance]`` values
+kept), one right after the other so that both see the same machine state; each model entry's
+``balance_pairs`` then holds one ``BalancePair`` per such config: the split position and every
+worker's busy time over the frames, and the headline figures of both sides with their ratios.
 """
 
 from __future__ import annotations
@@ -13,7 +19,11 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import math
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from parrender.measure.benchmark import model_info, run_benchmark
 from parrender.measure.images import slug, write_image
@@ -23,10 +33,13 @@ from parrender.measure.summary import OVERHEAD_DEFINITION
 
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
-SCHEMA_VERSION = 2
+# 3: runs of a static/balanced pair carry "pair"; each model entry gained "balance_pairs"
+SCHEMA_VERSION = 3
 BASELINE = "single"
 DEFAULT_FRAMES = 30
 DEFAULT_PICTURE_FRAME = 30
+PAIR_SIDES = {"static": "none", "balanced": "load"}
+"""The two runs of a balance pair, in the order they run, and the ``balance.mode`` of each."""
 
 
 def with_baseline(configs: list) -> tuple[list, bool]:
@@ -36,6 +49,23 @@ def with_baseline(configs: list) -> tuple[list, bool]:
     if any(c.name == BASELINE for c in configs):
         return configs, False
     return [resolve_config(BASELINE)] + configs, True
+
+
+def paired_configs(config) -> list[tuple[object, dict | None]]:
+    """``config`` as its static and its balanced run, each with the run entry's ``pair`` tag; or
+    ``config`` alone (tag None) when it has no ``2d`` or ``db`` compound to balance."""
+    from parrender.config import ConfigError
+
+    out = []
+    for side, mode in PAIR_SIDES.items():
+        try:
+            # Config checks there is something to balance, so its own rule decides who pairs
+            paired = dataclasses.replace(config, name=f"{config.name} ({side})",
+                                         balance=dataclasses.replace(config.balance, mode=mode))
+        except ConfigError:
+            return [(config, None)]
+        out.append((paired, {"config": config.name, "side": side}))
+    return out
 
 
 def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
@@ -108,8 +138,106 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
     return entry
 
 
-def add_derived(runs: list[dict]) -> None:
-    """Fill each run's headline figures: FPS, p95 frame time, speedup vs the baseline, overhead."""
+@dataclass(frozen=True)
+class BalanceSide:
+    """One side (static or balanced) of a balance pair, per measured frame and in medians."""
+
+    run: str  # the run's config name, as in the tables
+    split: tuple[float, ...]  # the split position per frame (``BalancePair.axis`` says in what)
+    busy_ms: tuple[tuple[float, ...], ...]  # per task, its busy time per frame (0: nothing to do)
+    fps_median: float | None
+    imbalance_median: float | None
+    idle_share_median: float | None
+
+    @classmethod
+    def of_run(cls, run: dict, axis: str) -> BalanceSide:
+        """The side a ``results.json`` run entry measured (its frames need not be complete)."""
+        frames = run["frames"]
+        busy = np.array([[0.0 if w is None else w["busy"] for w in f["workers"]] for f in frames],
+                        dtype=np.float64).reshape(len(frames), -1)
+        s = run["summary"]
+        return cls(run=run["config"]["name"], split=tuple(split_series(frames, axis).tolist()),
+                   busy_ms=tuple(map(tuple, (busy.T * 1000.0).tolist())), fps_median=s["fps_median"],
+                   imbalance_median=s["imbalance_median"], idle_share_median=s["idle_share_median"])
+
+
+@dataclass(frozen=True)
+class BalancePair:
+    """One config run static and balanced: what the report's "static vs balanced" section shows.
+
+    ``axis``: ``"x"`` or ``"y"``, the pixel coordinate of the first cut of a ``2d`` root (the far
+    edge of the first task's tile), or ``"db"``, the end of the first task's kd-tree range.
+    ``plots``: the report's plot files (``measure.report`` fills them in).
+    """
+
+    config: str
+    mode: str
+    axis: str
+    static: BalanceSide
+    balanced: BalanceSide
+    plots: dict[str, str] = field(default_factory=dict)
+
+    def ratio(self, figure: str) -> float | None:
+        """Balanced over static of ``figure`` (a ``BalanceSide`` median); None where either is unknown or 0."""
+        static, balanced = getattr(self.static, figure), getattr(self.balanced, figure)
+        return None if static is None or balanced is None or static == 0 else balanced / static
+
+    def to_json(self) -> dict:
+        """Plain data for ``results.json``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> BalancePair:
+        """The pair ``to_json`` wrote."""
+        sides = {k: BalanceSide(**{**data[k], "split": tuple(data[k]["split"]),
+                                   "busy_ms": tuple(map(tuple, data[k]["busy_ms"]))}) for k in PAIR_SIDES}
+        return cls(config=data["config"], mode=data["mode"], axis=data["axis"], plots=dict(data.get("plots", {})),
+                   **sides)
+
+
+def split_axis(mode: str, frames: list[dict]) -> str:
+    """The axis a pair's split position is read along (``BalancePair.axis``): the first balanced
+    compound from the root (``mode`` as in ``Plan.mode``, e.g. ``"2d/db"``) decides between a pixel
+    cut and a range end; a 2D cut is along x when another task's tile starts where the first one's
+    ends in the first frame, else along y."""
+    from parrender.config import BALANCED_MODES
+
+    first = next(m for m in re.split(r"[/+]", mode) if m in BALANCED_MODES)
+    if first == "db":
+        return "db"
+    tiles = np.array([s["viewport"] for s in frames[0]["shares"]], dtype=np.float64)
+    return "x" if np.any(tiles[1:, 0] == tiles[0, 0] + tiles[0, 2]) else "y"
+
+
+def split_series(frames: list[dict], axis: str) -> np.ndarray:
+    """The split position of every frame along ``axis`` (``BalancePair.axis``)."""
+    if axis == "db":
+        return np.array([f["shares"][0]["db_range"][1] for f in frames], dtype=np.float64)
+    first = np.array([f["shares"][0]["viewport"] for f in frames], dtype=np.float64).reshape(len(frames), 4)
+    return first[:, 0] + first[:, 2] if axis == "x" else first[:, 1] + first[:, 3]
+
+
+def pairs_of(runs: list[dict]) -> list[BalancePair]:
+    """The pairs among ``runs``, in run order: each static run followed by its balanced run, both
+    with measured frames (an interrupted compare may leave the balanced side out)."""
+    static, balanced = PAIR_SIDES
+    pairs = []
+    for first, second in zip(runs, runs[1:]):
+        tags = first.get("pair"), second.get("pair")
+        if not (tags[0] and tags[1] and tags[0]["side"] == static and tags[1]["side"] == balanced
+                and tags[0]["config"] == tags[1]["config"] and first["frames"] and second["frames"]):
+            continue
+        mode = first["config"]["mode"]
+        axis = split_axis(mode, first["frames"])
+        pairs.append(BalancePair(config=tags[0]["config"], mode=mode, axis=axis,
+                                 static=BalanceSide.of_run(first, axis), balanced=BalanceSide.of_run(second, axis)))
+    return pairs
+
+
+def add_derived(entry: dict) -> None:
+    """Fill a model entry's derived figures: each run's FPS, p95 frame time, speedup vs the
+    baseline and overhead, and the entry's ``balance_pairs``."""
+    runs = entry["runs"]
     base = next((r for r in runs if r["config"]["name"] == BASELINE), None)
     base_fps = base["summary"]["fps_median"] if base else None
     for run in runs:
@@ -118,21 +246,26 @@ def add_derived(runs: list[dict]) -> None:
         run["frame_p95_ms"] = s["frame_ms"]["p95"]
         run["overhead"] = s["overhead"]
         run["speedup"] = (s["fps_median"] / base_fps) if (base_fps and s["fps_median"]) else None
+    entry["balance_pairs"] = [p.to_json() for p in pairs_of(runs)]
 
 
 def compare(models: list, configs: list, size, settings, frames: int, warmup: int, cameras,
-            picture_frame: int, out_dir: Path, progress: Progress | None = None, freeze_balance: bool = False) -> dict:
+            picture_frame: int, out_dir: Path, progress: Progress | None = None, freeze_balance: bool = False,
+            balance_pairs: bool = False) -> dict:
     """Run every (model, config) pair and return the ``results.json`` document (not yet written).
 
     ``models`` holds ``(LoadedModel, load_s)`` pairs; ``cameras(model)`` gives that model's
     ``(frame -> Camera, description)`` (the default spin is fitted to each model). Images are
     written to ``out_dir/images`` as they are made. The document's ``complete`` is False when
     Ctrl-C stopped the runs. ``freeze_balance`` holds each balanced run's split after its warm-up.
+    ``balance_pairs``: each config with something to balance runs static, then balanced
+    (``paired_configs``), and each model entry's ``balance_pairs`` holds their ``BalancePair``.
     """
     progress = progress or Progress(enabled=False)
     image_dir = out_dir / "images"
     image_dir.mkdir(parents=True, exist_ok=True)
     configs, added = with_baseline(list(configs))
+    runs_of = [one for c in configs for one in (paired_configs(c) if balance_pairs else [(c, None)])]
     doc = {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
@@ -151,25 +284,27 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
         "icet_rule": {"threshold": OFF_THRESHOLD, "max_bad_fraction": ICET_BAD_FRACTION},
         "models": [],
     }
-    total = len(models) * len(configs)
+    total = len(models) * len(runs_of)
     done = 0
     for mi, (model, load_s) in enumerate(models):
-        entry = {"model": model_info(model, load_s), "runs": [], "plots": {}}
+        entry = {"model": model_info(model, load_s), "runs": [], "plots": {}, "balance_pairs": []}
         camera_at, camera_desc = cameras(model)
         entry["camera"] = camera_desc
         doc["models"].append(entry)
-        for ci, config in enumerate(configs):
+        for ci, (config, pair) in enumerate(runs_of):
             done += 1
             label = f"[{done}/{total}] {model.name} {config.name}"
             stem = f"m{mi}-c{ci}-{slug(model.name, 24)}-{slug(config.name, 24)}"
             run = run_pair(model, load_s, config, size, settings, frames, warmup, camera_at, camera_desc,
                            picture_frame, image_dir, stem, progress, label, freeze_balance)
+            if pair:
+                run["pair"] = pair
             entry["runs"].append(run)
             if doc["machine"]["gl"] == {} and run["gl"]:
                 doc["machine"]["gl"] = run["gl"]
             if run["interrupted"]:
-                add_derived(entry["runs"])
+                add_derived(entry)
                 return doc
-        add_derived(entry["runs"])
+        add_derived(entry)
     doc["complete"] = True
     return doc

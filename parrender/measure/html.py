@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import html
 
-from parrender.measure.compare import BASELINE
+from parrender.measure.compare import BASELINE, BalancePair
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD
-from parrender.measure.summary import OVERHEAD_DEFINITION
-from parrender.measure.tables import (COMPARE_COLUMNS, STAGE_COLUMNS, TRADE_COLUMNS, compare_cells, stage_cells,
-                                     trade_rows)
+from parrender.measure.summary import IDLE_DEFINITION, IMBALANCE_DEFINITION, OVERHEAD_DEFINITION
+from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, TRADE_COLUMNS, balance_cells,
+                                     compare_cells, stage_cells, trade_rows)
 
 
 def esc(value) -> str:
@@ -91,6 +91,28 @@ def _trade_section(trade: dict) -> list[str]:
     return out
 
 
+def _balance_section(model_name: str, pairs: list[BalancePair]) -> list[str]:
+    out = ["<h3>Static vs balanced</h3>",
+           '<p class="meta">Each config run with its static split (balance none) and then with the load '
+           f"equalizer (balance load); ratio = balanced / static; imbalance = {esc(IMBALANCE_DEFINITION)}; "
+           f"idle share = {esc(IDLE_DEFINITION)}. Split position: the far edge of the first task's tile (2D, "
+           "pixels) or the end of its kd-tree range (DB).</p>"]
+    out.append("<table><thead><tr>" + "".join(
+        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(BALANCE_COLUMNS)
+    ) + "</tr></thead><tbody>")
+    for pair in pairs:
+        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                                    for i, c in enumerate(balance_cells(pair))) + "</tr>")
+    out.append("</tbody></table>")
+    for pair in pairs:
+        if pair.plots:
+            out.append('<div class="plots">')
+            out.append(_img(pair.plots["split"], f"{model_name}, {pair.config}: split position, static and balanced"))
+            out.append(_img(pair.plots["busy"], f"{model_name}, {pair.config}: worker busy time, static and balanced"))
+            out.append("</div>")
+    return out
+
+
 def _model_section(entry: dict) -> list[str]:
     mdl = entry["model"]
     out = [f"<h2>{esc(mdl['name'])}</h2>", '<p class="meta">']
@@ -130,6 +152,8 @@ def _model_section(entry: dict) -> list[str]:
             if key in plots:
                 out.append(_img(plots[key], f"{mdl['name']}: {alt}"))
         out.append("</div>")
+    if entry["balance_pairs"]:
+        out.extend(_balance_section(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]]))
     out.append('<div class="grid">')
     for run in entry["runs"]:
         cfg = run["config"]

@@ -4,14 +4,35 @@ from __future__ import annotations
 
 import html
 
+from parrender.measure.compare import BalancePair
 from parrender.measure.quality import OFF_THRESHOLD
 from parrender.measure.summary import OVERHEAD_DEFINITION
-from parrender.measure.tables import COMPARE_COLUMNS, STAGE_COLUMNS, compare_cells, stage_cells, trade_markdown_table
+from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, balance_cells, compare_cells,
+                                     stage_cells, trade_markdown_table)
 
 
 def _md(text: str) -> str:
     # angle brackets and ampersands escaped (Markdown renders raw HTML); quotes are harmless there
     return html.escape(str(text), quote=False).replace("|", "\\|")
+
+
+def _md_alt(text: str) -> str:
+    # an image's alt text: brackets escaped too, so a name cannot close it early
+    return _md(text).replace("[", "\\[").replace("]", "\\]")
+
+
+def _balance_markdown(model_name: str, pairs: list[BalancePair]) -> list[str]:
+    out = ["", "Static vs balanced (ratio = balanced / static):", ""]
+    out.append("| " + " | ".join(BALANCE_COLUMNS) + " |")
+    out.append("|---|" + "---:|" * (len(BALANCE_COLUMNS) - 1))
+    for pair in pairs:
+        out.append("| " + " | ".join(_md(c) for c in balance_cells(pair)) + " |")
+    for pair in pairs:
+        if pair.plots:
+            out.append("")
+            out += [f"![{_md_alt(f'{model_name}, {pair.config}: {what}')}]({_md(pair.plots[key])})"
+                    for key, what in (("split", "split position"), ("busy", "worker busy time"))]
+    return out
 
 
 def summary_markdown(doc: dict) -> str:
@@ -38,6 +59,8 @@ def summary_markdown(doc: dict) -> str:
         out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))
         for run in entry["runs"]:
             out.append("| " + " | ".join(_md(c) for c in stage_cells(run)) + " |")
+        if entry["balance_pairs"]:
+            out += _balance_markdown(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]])
     trade = doc.get("trade")
     if trade:
         out += ["", f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}", "",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from parrender.measure.compare import BASELINE
+from parrender.measure.compare import BASELINE, PAIR_SIDES, BalancePair
 from parrender.measure.summary import STAGE_LABELS, STAGES
 
 STAGE_COLORS = {
@@ -103,6 +103,48 @@ def plot_scaling(path: Path, model_name: str, runs: list[dict]) -> bool:
     fig.savefig(path)
     plt.close(fig)
     return True
+
+
+SPLIT_LABELS = {"x": "first cut, x (pixels)", "y": "first cut, y (pixels)", "db": "first range end (of [0, 1))"}
+"""The split plot's axis label, by the pair's ``axis``."""
+SIDE_STYLES = {"static": dict(color="#7f7f7f", linestyle="--"), "balanced": dict(color="#2c7fb8", linestyle="-")}
+"""How each side of a balance pair is drawn in its split plot."""
+
+
+def plot_balance_split(path: Path, model_name: str, pair: BalancePair) -> None:
+    """The split position over the frames, static and balanced on one axis."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for side in PAIR_SIDES:
+        split = getattr(pair, side).split
+        ax.plot(np.arange(len(split)), split, marker=".", label=side, **SIDE_STYLES[side])
+    ax.set_xlabel("measured frame")
+    ax.set_ylabel(SPLIT_LABELS[pair.axis])
+    ax.set_title(mpl_text(f"{model_name}, {pair.config}: split position"), fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_balance_busy(path: Path, model_name: str, pair: BalancePair) -> None:
+    """Each worker's busy time over the frames: static and balanced side by side, one y scale."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(PAIR_SIDES), figsize=(9, 3.6), dpi=100, sharey=True, squeeze=False)
+    cmap = plt.get_cmap("tab10")
+    for ax, side in zip(axes[0], PAIR_SIDES):
+        for task, busy in enumerate(getattr(pair, side).busy_ms):
+            ax.plot(np.arange(len(busy)), busy, marker=".", color=cmap(task % 10), label=f"task {task}")
+        ax.set_title(side, fontsize=9)
+        ax.set_xlabel("measured frame")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("busy ms (draw start to readback end)")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(mpl_text(f"{model_name}, {pair.config}: worker busy time"), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def plot_trade(path: Path, doc: dict) -> None:

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from parrender.measure.compare import BalancePair
 from parrender.measure.html import render_html
 from parrender.measure.images import slug
 from parrender.measure.markdown import summary_markdown
-from parrender.measure.plots import plot_fps, plot_scaling, plot_stages, plot_trade
+from parrender.measure.plots import (plot_balance_busy, plot_balance_split, plot_fps, plot_scaling, plot_stages,
+                                     plot_trade)
 from parrender.measure.run import write_json
 
 
@@ -26,6 +28,12 @@ def make_plots(doc: dict, out_dir: Path) -> None:
         if plot_scaling(out_dir / scaling, name, runs):
             plots["scaling"] = scaling
         entry["plots"] = plots
+        for pi, data in enumerate(entry["balance_pairs"]):
+            pair = BalancePair.from_json(data)
+            pair_stem = f"{stem}-p{pi}-{slug(pair.config, 24)}"
+            data["plots"] = {"split": f"images/{pair_stem}-split.png", "busy": f"images/{pair_stem}-busy.png"}
+            plot_balance_split(out_dir / data["plots"]["split"], name, pair)
+            plot_balance_busy(out_dir / data["plots"]["busy"], name, pair)
     trade = doc.get("trade")
     if trade and any("error" in t for t in trade["settings"]):
         trade["plot"] = "images/trade.png"

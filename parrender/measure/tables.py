@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+from parrender.measure.compare import BalancePair
 from parrender.measure.summary import STAGE_LABELS, STAGES
 
 COMPARE_COLUMNS = ("config", "workers", "mode", "strategy", "FPS median", "p95 frame ms", "speedup", "overhead %",
                    "max diff", "PSNR dB", "% px off")  # fmt: skip
 STAGE_COLUMNS = ("config", "frame ms") + tuple(f"{STAGE_LABELS[k]} ms" for k in STAGES) + ("start-up s", "ping ms")
+BALANCE_FIGURES = (("FPS", "fps_median", 1.0, ".2f"), ("imbalance", "imbalance_median", 1.0, ".3f"),
+                   ("idle %", "idle_share_median", 100.0, ".1f"))
+"""The figures of a balance pair's row: label, ``BalanceSide`` field, display scale, format."""
+BALANCE_COLUMNS = ("config",) + tuple(f"{label} {part}" for label, *_ in BALANCE_FIGURES
+                                      for part in ("static", "balanced", "ratio"))
 TRADE_COLUMNS = ("setting", "knob", "ms median", "speedup", "vertex MB", "transfer MB/frame", "max diff",
                  "PSNR dB", "% off > 4", "max pos err")  # fmt: skip
 
@@ -43,17 +49,39 @@ def stage_cells(run: dict) -> list[str]:
             *(ms(s["stages_ms"][k]["median"]) for k in STAGES), f"{run['startup_s']:.2f}", ms(ping)]
 
 
-def compare_text_table(runs: list[dict]) -> str:
-    """One model's comparison table as aligned plain text (printed at the end of ``compare``)."""
-    rows = [list(COMPARE_COLUMNS)] + [compare_cells(r) for r in runs]
-    widths = [max(len(row[i]) for row in rows) for i in range(len(COMPARE_COLUMNS))]
+def balance_cells(pair: BalancePair) -> list[str]:
+    """A balance pair's row, in ``BALANCE_COLUMNS`` order: per figure static, balanced and
+    balanced / static."""
+    cells = [pair.config]
+    for _, key, scale, fmt in BALANCE_FIGURES:
+        for value in (getattr(pair.static, key), getattr(pair.balanced, key)):
+            cells.append("-" if value is None else format(value * scale, fmt))
+        ratio = pair.ratio(key)
+        cells.append("-" if ratio is None else f"{ratio:.2f}x")
+    return cells
+
+
+def _text_table(columns: tuple[str, ...], rows: list[list[str]], text_columns: int) -> str:
+    """Rows under their column names as aligned plain text; the first ``text_columns`` left-aligned."""
+    rows = [list(columns)] + rows
+    widths = [max(len(row[i]) for row in rows) for i in range(len(columns))]
     lines = []
     for n, row in enumerate(rows):
-        cells = [c.ljust(w) if i < 4 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))]
+        cells = [c.ljust(w) if i < text_columns else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths))]
         lines.append("  ".join(cells).rstrip())
         if n == 0:
             lines.append("  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def compare_text_table(runs: list[dict]) -> str:
+    """One model's comparison table as aligned plain text (printed at the end of ``compare``)."""
+    return _text_table(COMPARE_COLUMNS, [compare_cells(r) for r in runs], 4)
+
+
+def balance_text_table(pairs: list[BalancePair]) -> str:
+    """One model's static-vs-balanced table as aligned plain text (printed at the end of ``compare``)."""
+    return _text_table(BALANCE_COLUMNS, [balance_cells(p) for p in pairs], 1)
 
 
 def trade_rows(doc: dict) -> list[list[str]]:
