@@ -42,7 +42,10 @@ is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.rea
 ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"``),
 ``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
 leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
-weight per worker).
+weight per worker). ``target_fps`` (a positive finite number; absent: off) turns on dynamic frame
+resolution: every frame's resolution scale follows ``balance.dfr`` toward that rate, between
+``min_scale`` and ``[engine] resolution_scale`` (the first frame's scale), stepped with
+``dfr_damping``. It works with any compound and with or without ``mode = "load"``.
 
 Every error is a ``ConfigError`` naming the file and the key path.
 """
@@ -60,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 from parrender import knobs
+from parrender.balance import dfr
 from parrender.decomp.modes.base import join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
@@ -142,9 +146,15 @@ class BalanceSettings:
     boundary: int = 1
     resistance: float = 0.0
     usage: tuple[float, ...] | None = None
+    target_fps: float | None = None
+    dfr_damping: float = dfr.DEFAULT_DAMPING
+    min_scale: float = dfr.DEFAULT_MIN_SCALE
 
     def __post_init__(self) -> None:
         # a config built in code is held to the same rules as a file
+        for key, value in ((k, getattr(self, k)) for k in DFR_KEYS):
+            if key != "target_fps" or value is not None:
+                object.__setattr__(self, key, _dfr_check(key, value))
         if self.mode not in BALANCE_MODES:
             raise ConfigError(f"balance.mode: must be one of {', '.join(repr(m) for m in BALANCE_MODES)}, got {self.mode!r}")
         if isinstance(self.damping, bool) or not (isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0):
@@ -164,6 +174,19 @@ class BalanceSettings:
 
 MAX_BALANCE_BOUNDARY = 16384
 """Largest ``boundary`` and ``resistance``: the largest output side, in pixels."""
+
+DFR_KEYS = ("target_fps", "dfr_damping", "min_scale")
+"""The ``[balance]`` keys of dynamic frame resolution (``BalanceSettings``; the bench JSON shows them
+only when ``target_fps`` turns it on)."""
+
+
+def _dfr_check(key: str, value) -> float:
+    """``value`` of the DFR key ``key`` checked by the controller's own rule; a ``ConfigError`` naming the key."""
+    check = {"target_fps": dfr.check_target_fps, "dfr_damping": dfr.check_damping, "min_scale": dfr.check_min_scale}[key]
+    try:
+        return check(value)
+    except ValueError as exc:
+        raise ConfigError(f"balance.{key}: {exc}") from None
 
 
 def _check_overrides(self) -> None:
@@ -205,6 +228,10 @@ class Config:
     source: str = "<memory>"
 
     def __post_init__(self) -> None:
+        if self.balance.target_fps is not None and self.balance.min_scale > self.engine.resolution_scale:
+            # resolution_scale is DFR's largest scale: a range from above it to below it is empty
+            raise ConfigError(f"{self.source}: balance.min_scale: {self.balance.min_scale:g} is above "
+                              f"engine.resolution_scale {self.engine.resolution_scale:g}, DFR's largest scale")
         # here and not in the reader, so that a --balance flag replacing the mode is checked too
         if self.balance.mode == "none":
             return
@@ -404,7 +431,16 @@ def _read_balance(reader: _Reader, raw: Any) -> BalanceSettings:
         boundary=reader.integer(table, "boundary", "balance", defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
         resistance=reader.number(table, "resistance", "balance", defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
         usage=usage,
+        **{key: _read_dfr(reader, table, key) for key in DFR_KEYS if key in table},
     )
+
+
+def _read_dfr(reader: _Reader, table: dict, key: str) -> float:
+    """A DFR key of ``[balance]``, checked by the controller's rule; the error names the file and the key."""
+    try:
+        return _dfr_check(key, table[key])
+    except ConfigError as exc:
+        raise reader.fail("", str(exc)) from None
 
 
 def load_config(path: str | Path) -> Config:

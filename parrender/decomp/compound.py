@@ -172,6 +172,30 @@ def upscale_pairs(low: Plan, full: Plan) -> list[tuple[tuple[int, int, int, int]
     return [((*a.offset, *a.size), (*b.offset, *b.size)) for a, b in zip(low.eyes, full.eyes)]
 
 
+def rescale_shares(shares, old: Plan, new: Plan) -> tuple[Share, ...]:
+    """``shares`` (in ``old``'s eye-image pixels) carried to ``new``, the same compound at another size.
+
+    Every viewport edge ``e`` of an eye ``W`` pixels wide goes to ``round(e * W' / W)`` (half up,
+    as ``scaled_size`` rounds; exact integer arithmetic). One monotone map per eye and axis sends
+    0 to 0 and ``W`` to ``W'``, and edges two tiles share to one edge, so shares that tiled an eye
+    still tile it; a tile may become empty, never overlap. DB ranges are fractions and stay.
+    """
+    if [e.eye for e in old.eyes] != [e.eye for e in new.eyes]:
+        raise ValueError("plans of different eye layouts")
+
+    def edge(e: int, old_n: int, new_n: int) -> int:
+        return (2 * e * new_n + old_n) // (2 * old_n)
+
+    out = []
+    for share in shares:
+        (ow, oh), (nw, nh) = old.eyes[share.eye_index].size, new.eyes[share.eye_index].size
+        x, y, w, h = share.viewport
+        x0, x1 = edge(x, ow, nw), edge(x + w, ow, nw)
+        y0, y1 = edge(y, oh, nh), edge(y + h, oh, nh)
+        out.append(dataclasses.replace(share, viewport=(x0, y0, x1 - x0, y1 - y0)))
+    return tuple(out)
+
+
 def compile_plan(config: Config, size: tuple[int, int] | None = None) -> Plan:
     """Compile ``config`` for an output of ``size`` (default: the config's own size, else ``DEFAULT_SIZE``)."""
     width, height = output_size(config, size)

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, field
 
 from parrender import knobs
+from parrender.config import DFR_KEYS
 from parrender.measure.run import Progress, machine_info, plain
 from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms, summarize
 
@@ -22,6 +23,9 @@ SCHEMA = "parrender-bench"
 # 3: config gained "balance" (the [balance] table as run, with "frozen"); every frame gained "shares"
 #    (each task's viewport and db_range), "imbalance" and "idle_share"; the summary gained
 #    "imbalance_median" and "idle_share_median"
+#    Dynamic frame resolution added optional keys without a bump (readers of 3 ignore what they do
+#    not know, and nothing existing changed meaning): every frame's "scale" and "render_size", the
+#    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set
 SCHEMA_VERSION = 3
 PING_ROUNDS = 20
 
@@ -130,7 +134,7 @@ def config_info(config, engine) -> dict:
         "eye_layout": config.eye_layout,
         **engine_knobs_info(config, engine),
         "lp_num_threads": None,  # filled in once the engine has chosen
-        "balance": {**plain(dataclasses.asdict(config.balance)), "frozen": False},
+        "balance": {**balance_info(config), "frozen": False},
         "tasks": [
             {"index": t.index, "eye": t.share.eye, "viewport": list(t.share.viewport),
              "db_range": list(t.share.db_range),
@@ -138,6 +142,15 @@ def config_info(config, engine) -> dict:
             for t in plan.tasks
         ],
     }
+
+
+def balance_info(config) -> dict:
+    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on."""
+    table = plain(dataclasses.asdict(config.balance))
+    if config.balance.target_fps is None:
+        for key in DFR_KEYS:
+            del table[key]
+    return table
 
 
 def in_process_config_info(config) -> dict:
@@ -153,8 +166,8 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
 
     ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
-    ``freeze_balance``: the equalizer balances the warm-up frames only and holds that split for
-    the measured ones (eqPly's freeze key; no effect without ``[balance]``).
+    ``freeze_balance``: the equalizer balances the warm-up frames only and holds that split (and
+    DFR its scale) for the measured ones (eqPly's freeze key; no effect without ``[balance]``).
     ``after(target)``, if given, runs while the workers are still up (the report renders its
     pictures there). Ctrl-C anywhere stops the run cleanly: the result comes back with
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
@@ -195,7 +208,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
             for k in range(warmup):
                 progress.update(f"{prefix}warm-up", k, warmup)
                 target.render(camera_at(k - warmup), copy=False)
-            if engine and freeze_balance and target.equalizer is not None:
+            if engine and freeze_balance and (target.equalizer is not None or target.dfr is not None):
                 target.freeze_balance()
                 result.config["balance"]["frozen"] = True
             for i in range(frames):

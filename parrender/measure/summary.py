@@ -120,6 +120,8 @@ def summarize(frames: list[FrameRecord]) -> dict:
         "overhead": None,
         "imbalance_median": _median_of([frame_balance(rec.timings.workers)[0] for rec in frames]),
         "idle_share_median": _median_of([frame_balance(rec.timings.workers)[1] for rec in frames]),
+        # the resolution scale DFR settled on (a fixed resolution_scale, or 1, without DFR)
+        "scale_median": _median_of([getattr(rec.timings, "scale", None) for rec in frames]),
         "workers": [],
     }
     if n and frame_ms["median"] > 0:

@@ -31,6 +31,19 @@ Load balancing (the config's ``[balance]``): the equalizer attached to the root 
 (``balance.load``) holds the shares ``render`` uses and moves them after each frame from that
 frame's busy times; ``freeze_balance()`` holds them where they are. Callers render the same way
 whatever the balance mode.
+
+Dynamic frame resolution (``[balance] target_fps``): ``render`` feeds each frame's wall time to a
+``balance.dfr.DFRController`` (``engine.dfr``), whose scale (between ``min_scale`` and
+``resolution_scale``, where it starts) the next frame renders at: ``engine.plan`` then changes
+between frames, to ``compile_plan`` at ``scaled_size`` of that scale. The frame buffers are laid
+out for the full size once, so every scale fits without new memory or a worker restart; each
+render size's plan, region tables and upscale tables are built the first time it comes and kept
+(the rounded size repeats: a settled scale moves by fractions of a pixel). A scale that rounds to
+the full size skips the upscale. The load equalizer keeps its shares in plan pixels (its
+``boundary``, ``resistance`` and per-pixel cost model are in pixels); when the render size changes
+they are carried to the new size (``decomp.compound.rescale_shares``: viewport edges scaled and
+rounded, still a tiling; DB ranges unchanged), so what it learnt survives the change.
+``freeze_balance()`` holds the scale too.
 """
 
 from __future__ import annotations
@@ -42,9 +55,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parrender.balance.dfr import DFRController
 from parrender.balance.load import equalizer_for
 from parrender.config import Config, ConfigError
-from parrender.decomp.compound import Plan, compile_plan, scaled_size, upscale_pairs
+from parrender.decomp.compound import Plan, compile_plan, rescale_shares, scaled_size, upscale_pairs
 from parrender.decomp.share import CompositeOp
 from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.compositing.registry import STRATEGIES
@@ -72,6 +86,8 @@ class FrameTimings:
     assemble: float = 0.0  # copying single-task regions (2D tiles, eyes)
     sync: float = 0.0  # master-side cost beyond the slowest worker: messaging and scheduling
     upscale: float = 0.0  # resampling the scaled render to the output size (resolution_scale < 1)
+    scale: float = 1.0  # the resolution scale this frame rendered at (DFR moves it between frames)
+    render_size: tuple[int, int] | None = None  # the size the workers rendered at (None: the output's)
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
@@ -111,6 +127,14 @@ class _FrameJobs:
                    FrameComposite.for_plan(plan, background, CompositeOp.COPY))
 
 
+@dataclass(frozen=True)
+class _SizedFrame:
+    """What one render size needs: its plan's compositing and, below the full size, the upscale tables."""
+
+    jobs: _FrameJobs
+    upscale_tables: dict | None  # None: the render size is the output size (nothing to upscale)
+
+
 class Engine:
     """Workers plus shared frame buffers for one (config, model, size); see the module docstring.
 
@@ -135,16 +159,24 @@ class Engine:
             raise ConfigError(f"{config.source}: engine.compositing: must be one of "
                               f"{', '.join(repr(c) for c in STRATEGIES)}, got {config.engine.compositing!r}")
         self.strategy = STRATEGIES[config.engine.compositing]
-        render_size = scaled_size(config, self.output_plan.output_size, config.engine.resolution_scale)
-        self.upscaling = render_size != self.output_plan.output_size
-        self.plan: Plan = compile_plan(config, render_size) if self.upscaling else self.output_plan
         self.settings = config.render.apply(settings or RenderSettings())
+        self.background = color_pixel(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
+        balance = config.balance
+        # resolution_scale is DFR's first and largest scale (the config checked min_scale <= it)
+        self.dfr: DFRController | None = None if balance.target_fps is None else DFRController(
+            balance.target_fps, balance.dfr_damping, balance.min_scale, scale=config.engine.resolution_scale,
+            max_scale=config.engine.resolution_scale)
+        self._scale_frozen = False
+        self._sized: dict[tuple[int, int], _SizedFrame] = {}  # by render size; see the module docstring
+        self.scale = self.dfr.scale if self.dfr is not None else config.engine.resolution_scale
+        self.plan: Plan = self._sized_frame(self._render_size(self.scale)).jobs.plan
+        self.upscaling = self.plan.output_size != self.output_plan.output_size
         if model.cache_path is None:
             raise EngineError("the engine's workers map the kd-tree cache file, and this model was loaded without one "
                               "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c")
-        self.layout = BufferLayout.for_plan(self.plan, self.depth_dtype)
-        _check_footprint(self.plan, self.layout)
-        self.background = color_pixel(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
+        # under DFR the buffers fit the full size, so that any frame's scale fits them
+        self.layout = BufferLayout.for_plan(self.output_plan if self.dfr is not None else self.plan, self.depth_dtype)
+        _check_footprint(self.output_plan if self.dfr is not None else self.plan, self.layout)
         self.lp_num_threads = (
             config.engine.lp_num_threads
             if config.engine.lp_num_threads is not None
@@ -152,7 +184,7 @@ class Engine:
         )
         # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
         self.equalizer = equalizer_for(config, self.plan, self.tree)
-        self._base = _FrameJobs.for_plan(self.plan, self.background)
+        self._base = self._sized[self.plan.output_size].jobs
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
         depth_slots = self._base.all.depth_slots
@@ -171,16 +203,34 @@ class Engine:
         self._frame_id = 0
         self._closed = False
         self._started = False
-        self._upscale_tables = None
         self._final = None  # the upscaled frame (the master's own memory; workers never see it)
-        if self.upscaling:
-            from parrender.parallel.compositing.upscale import upscale_tables
-
-            self._upscale_tables = upscale_tables(
-                upscale_pairs(self.plan, self.output_plan), self.plan.output_size, self.output_plan.output_size
-            )
+        if self.upscaling or (self.dfr is not None and self.dfr.min_scale < 1.0):
             width, height = self.output_plan.output_size
             self._final = np.zeros((height, width), dtype=np.uint32)
+
+    def _render_size(self, scale: float) -> tuple[int, int]:
+        """The size the workers render a frame of resolution scale ``scale`` at."""
+        return scaled_size(self.config, self.output_plan.output_size, scale)
+
+    def _sized_frame(self, size: tuple[int, int]) -> _SizedFrame:
+        """The plan's compositing and upscale tables at render size ``size``, built once per size."""
+        sized = self._sized.get(size)
+        if sized is not None:
+            return sized
+        full = size == self.output_plan.output_size
+        plan = self.output_plan if full else compile_plan(self.config, size)
+        tables = None
+        if not full:
+            from parrender.parallel.compositing.upscale import upscale_tables
+
+            tables = upscale_tables(upscale_pairs(plan, self.output_plan), plan.output_size, self.output_plan.output_size)
+        sized = _SizedFrame(_FrameJobs.for_plan(plan, self.background), tables)
+        first = next(iter(self._sized.values()), sized)
+        if not np.array_equal(sized.jobs.all.depth_slots, first.jobs.all.depth_slots):
+            # the workers were given their depth slots once, at start-up
+            raise EngineError(f"the plan at {size[0]}x{size[1]} gives the tasks other depth slots")
+        self._sized[size] = sized
+        return sized
 
     @property
     def memory(self):
@@ -246,19 +296,43 @@ class Engine:
         this frame's busy times. A frame in which a worker was replaced is not used to move them:
         its busy time is a fresh process's first draw.
         """
+        t0 = time.perf_counter()
         if self.equalizer is None:
-            return self._run(camera, self._base, copy)
-        image = self.render_with_shares(camera, self.equalizer.shares, copy)
-        timings = self.last_timings
-        if timings.restarts == 0:
-            self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
+            image = self._run(camera, self._base, copy)
+        else:
+            image = self.render_with_shares(camera, self.equalizer.shares, copy)
+            timings = self.last_timings
+            if timings.restarts == 0:
+                self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
+        # a frame with a replaced worker timed a fresh process's start-up, not the scale's cost
+        if self.dfr is not None and not self._scale_frozen and self.last_timings.restarts == 0:
+            self._use_scale(self.dfr.update_frame_time(time.perf_counter() - t0))
         return image
 
+    def _use_scale(self, scale: float) -> None:
+        """Render the frames from the next one on at ``scale``: its plan, and the equalizer's shares carried to it."""
+        self.scale = scale
+        plan = self._sized_frame(self._render_size(scale)).jobs.plan
+        if plan.output_size == self.plan.output_size:
+            return
+        if self.equalizer is not None:
+            moved = equalizer_for(self.config, plan, self.tree)
+            moved.shares = rescale_shares(self.equalizer.shares, self.plan, plan)
+            moved.frozen = self.equalizer.frozen
+            self.equalizer = moved
+        self.plan = plan
+        self.upscaling = plan.output_size != self.output_plan.output_size
+        self._base = self._sized[plan.output_size].jobs
+        self._moved = None
+
     def freeze_balance(self, frozen: bool = True) -> None:
-        """Hold the balanced shares where they are (``frozen``) or let them move again."""
-        if self.equalizer is None:
-            raise EngineError("this engine does not balance (its config's balance.mode is 'none')")
-        self.equalizer.frozen = frozen
+        """Hold the balanced shares and the DFR scale where they are (``frozen``) or let them move again."""
+        if self.equalizer is None and self.dfr is None:
+            raise EngineError("this engine does not balance (its config's balance.mode is 'none' "
+                              "and it sets no balance.target_fps)")
+        if self.equalizer is not None:
+            self.equalizer.frozen = frozen
+        self._scale_frozen = frozen
 
     def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
         """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
@@ -299,6 +373,7 @@ class Engine:
         timings = FrameTimings(frame_id)
         plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
         shares = plan.shares
+        memory.shape_output((plan.output_size[1], plan.output_size[0]))
         live = [t.index for t in plan.tasks if not t.share.is_empty]
         draws = {}
         for index in live:
@@ -331,8 +406,9 @@ class Engine:
         rows = self.strategy.master_rows(workers, height)
         timings.composite += jobs.depth.run(memory, rois, rows)
         timings.assemble = jobs.copy.run(memory, rois, rows)
-        if self.upscaling:
-            timings.upscale = self._upscale()
+        upscale_tables = self._sized[plan.output_size].upscale_tables
+        if upscale_tables is not None:
+            timings.upscale = self._upscale(upscale_tables)
         timings.send = t_sent - t0
         timings.render_wait = t_done - t_sent
         slowest = max((s.busy for s in stats if s is not None), default=0.0)
@@ -341,14 +417,16 @@ class Engine:
         timings.restarts = supervisor.restarts - restarts_before
         timings.workers = stats
         timings.shares = [{"viewport": list(s.viewport), "db_range": list(s.db_range)} for s in shares]
+        timings.scale = self.scale
+        timings.render_size = plan.output_size
         self.last_timings = timings
-        if self.upscaling:
+        if upscale_tables is not None:
             image = self._final.view(np.uint8).reshape(self._final.shape[0], self._final.shape[1], 4)
         else:
             image = memory.output_rgba()
         return image.copy() if copy else image
 
-    def _upscale(self) -> float:
+    def _upscale(self, tables: dict) -> float:
         """Resample the composited scaled frame into the full-size output; the seconds it took.
 
         The master does it, for direct send too. Splitting it over the workers by output row bands
@@ -362,7 +440,6 @@ class Engine:
         from parrender.parallel.compositing.upscale import upscale_rows
 
         t0 = time.perf_counter()
-        tables = self._upscale_tables
         upscale_rows(self._final, self.memory.output, tables["upscale_src_rects"], tables["upscale_dst_rects"],
                      self.config.engine.upscale_filter == "bilinear", 0, self._final.shape[0])
         return time.perf_counter() - t0

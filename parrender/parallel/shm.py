@@ -5,7 +5,9 @@ workers and a single thing to release. Only what the compound needs is allocated
 exists only for tasks whose pixels are depth-composited, and a slot is as large as an eye image, so
 that a task's share may move or grow from frame to frame (a balancer) without new memory. Depth slots hold float32 or, with ``depth_transfer = "unorm16"``,
 uint16 values (half the bytes). The output is the composited plan-size image; with
-``resolution_scale`` < 1 the master upscales it into a private array of its own.
+``resolution_scale`` < 1 the master upscales it into a private array of its own. Under dynamic
+frame resolution the engine lays the buffers out for the full size and each frame's image takes
+the start of the output buffer (``FrameMemory.shape_output``).
 
 Lifetime: the segment is anonymous memory (``memfd_create``), not a file in ``/dev/shm``. Workers
 receive its file descriptor when they are spawned (passed like the spawn pipe itself), so no name
@@ -225,6 +227,21 @@ class FrameMemory:
     def name(self) -> str:
         """The segment's label (``/memfd:<label>`` in ``/proc/<pid>/maps``)."""
         return self.segment.label
+
+    def shape_output(self, shape: tuple[int, int]) -> np.ndarray:
+        """Make ``output`` the ``shape`` (H, W) image at the start of the output buffer; returns it.
+
+        Dynamic frame resolution renders each frame at its own size into a buffer laid out for the
+        full size: the frame's pixels are packed row after row (not a window of the full-size
+        rows), so the kernel and the upscaler see one C-contiguous image whatever the size.
+        """
+        height, width = (int(v) for v in shape)
+        full_w, full_h = self.layout.output_size
+        if not (0 < width and 0 < height and width * height <= full_w * full_h):
+            raise ValueError(f"an output of {width}x{height} does not fit the {full_w}x{full_h} output buffer")
+        if self.output.shape != (height, width):
+            self.output = np.ndarray((height, width), np.uint32, self.segment.buf, self.layout.output_offset)
+        return self.output
 
     def output_rgba(self) -> np.ndarray:
         """The output image as (H, W, 4) uint8, rows top-down (a view, no copy)."""

@@ -267,6 +267,8 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
                 # call loads the cached kernel. Not earlier on purpose: numba initialising its LLVM before
                 # llvmpipe compiles its first shaders made every later draw of the worker ~25% slower
                 # (measured, db-2 at 1280x720: 66 against 53 ms).
+                # the frame's render size (dynamic frame resolution changes it between frames)
+                memory.shape_output(message.job.tables.out_shape)
                 seconds = message.job.run(memory, message.rois, message.rows)
             except Exception as exc:  # noqa: BLE001
                 _send(conn, Failed(frame_id, f"failed compositing frame {frame_id}: {_describe(exc)}"))
