@@ -51,8 +51,9 @@ def test_tune_writes_a_loadable_config_naming_a_measured_candidate(tuned):
     shipped = load_config(shipped_config_dir() / f"{name}.toml")
     assert config.worker_count() == shipped.worker_count()
     # the recommendation is the highest median ratio among the measured
-    best = max((c for c in doc["candidates"] if c["ratio_median"] is not None), key=lambda c: c["ratio_median"])
-    assert best["ratio_median"] == next(c for c in doc["candidates"] if c["label"] == doc["recommended"])["ratio_median"]
+    compared = [c for c in doc["candidates"] if c["ratio_median"] is not None]
+    chosen = next(c for c in compared if c["label"] == doc["recommended"])
+    assert chosen["ratio_median"] == max(c["ratio_median"] for c in compared)
 
 
 def test_tuned_config_loads_in_bench(tuned, tmp_path, capsys):
@@ -187,3 +188,23 @@ def test_ctrl_c_stops_with_what_was_measured(tmp_path, capsys, monkeypatch):
     assert load_config(out).name == second["label"].partition("+")[0]
     assert "(interrupted)" in out.read_text().splitlines()[0]
     assert "parrender: interrupted" in capsys.readouterr().err
+
+
+def test_ctrl_c_between_runs_keeps_the_runs_before_it(tmp_path, capsys, monkeypatch):
+    """Ctrl-C outside a run's frames (say, while an engine starts) ends the study as cleanly."""
+    calls = []
+
+    def fake_run_benchmark(model, config, *args, label="", **kwargs):
+        calls.append(label)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return FakeRun({3: 2.0}.get(len(calls), 4.0))
+
+    monkeypatch.setattr("parrender.measure.benchmark.run_benchmark", fake_run_benchmark)
+    doc_path = tmp_path / "t.json"
+    out = tmp_path / "tuned.toml"
+    assert main(["tune", MODEL, "--size", SIZE, "--budget", "1000", "-o", str(out), "--json", str(doc_path)]) == 130
+    doc = json.loads(doc_path.read_text())
+    assert doc["interrupted"] is True
+    assert [len(c["rounds"]) for c in doc["candidates"][:3]] == [1, 1, 0]
+    assert doc["recommended"] == doc["candidates"][1]["label"]

@@ -295,37 +295,43 @@ def run_tune(model, size, settings, camera_at: Callable, camera_desc: str, budge
     last_wall: dict[str, float] = {}
     failed: set[str] = set()
     stop = False
-    for rnd in range(ROUNDS):
-        if rnd >= plan.rounds:
-            # a round beyond the plan runs only if the runs as measured show it fits whole
-            if stop or time.perf_counter() - t_start + sum(last_wall.values()) > budget_s:
+    try:
+        for rnd in range(ROUNDS):
+            if rnd >= plan.rounds:
+                # a round beyond the plan runs only if the runs as measured show it fits whole
+                if stop or time.perf_counter() - t_start + sum(last_wall.values()) > budget_s:
+                    break
+            order = plan.candidates if rnd % 2 == 0 else plan.candidates[::-1]
+            for cand in order:
+                if cand.label in failed:
+                    continue
+                elapsed = time.perf_counter() - t_start
+                estimate = last_wall.get(cand.label, probe.run_estimate_s(cand, plan.frames, plan.warmup))
+                if stop or elapsed + estimate > budget_s:
+                    stop = True
+                    why = f"round {rnd + 1} onward not run: the budget would be exceeded"
+                    result.skipped.setdefault(cand.label, why)
+                    continue
+                t0 = time.perf_counter()
+                try:
+                    run = run_benchmark(model, cand.config, size, settings, plan.frames, plan.warmup,
+                                        camera_at, camera_desc, progress=progress,
+                                        label=f"round {rnd + 1} {cand.label}")
+                except WorkerError as exc:
+                    # one failing config does not end the study: it drops out, the others go on
+                    failed.add(cand.label)
+                    result.skipped[cand.label] = f"failed in round {rnd + 1}: {exc}"
+                    continue
+                last_wall[cand.label] = time.perf_counter() - t0
+                result.runs.append(RunFigures.of(rnd, cand.label, last_wall[cand.label], run))
+                if run.interrupted:
+                    result.interrupted = True
+                    break
+            if result.interrupted:
                 break
-        order = plan.candidates if rnd % 2 == 0 else plan.candidates[::-1]
-        for cand in order:
-            if cand.label in failed:
-                continue
-            elapsed = time.perf_counter() - t_start
-            estimate = last_wall.get(cand.label, probe.run_estimate_s(cand, plan.frames, plan.warmup))
-            if stop or elapsed + estimate > budget_s:
-                stop = True
-                result.skipped.setdefault(cand.label, f"round {rnd + 1} onward not run: the budget would be exceeded")
-                continue
-            t0 = time.perf_counter()
-            try:
-                run = run_benchmark(model, cand.config, size, settings, plan.frames, plan.warmup, camera_at,
-                                    camera_desc, progress=progress, label=f"round {rnd + 1} {cand.label}")
-            except WorkerError as exc:
-                # one failing config does not end the study: it drops out, the others go on
-                failed.add(cand.label)
-                result.skipped[cand.label] = f"failed in round {rnd + 1}: {exc}"
-                continue
-            last_wall[cand.label] = time.perf_counter() - t0
-            result.runs.append(RunFigures.of(rnd, cand.label, last_wall[cand.label], run))
-            if run.interrupted:
-                result.interrupted = True
-                break
-        if result.interrupted:
-            break
+    except KeyboardInterrupt:
+        # Ctrl-C between a run's frames (building an engine, timing a run): the runs so far stand
+        result.interrupted = True
     result.elapsed_s = time.perf_counter() - t_start
     return result
 
