@@ -107,6 +107,20 @@ def load_model_from_args(args):
     return load_model(args.model, build_params(args), cache=not args.no_cache)
 
 
+def load_model_showing_progress(args, progress) -> tuple:
+    """``load_model_from_args`` with a status line on ``progress`` (a ``measure.run.Progress``)
+    while it runs; returns the model and the seconds loading took."""
+    import time
+
+    try:
+        progress.status("loading model (building the kd-tree if it is not cached)...")
+        t0 = time.perf_counter()
+        model = load_model_from_args(args)
+        return model, time.perf_counter() - t0
+    finally:
+        progress.clear()
+
+
 # -- knobs ---------------------------------------------------------------------------------------
 def add_knob_arguments(parser: argparse.ArgumentParser, section: str) -> None:
     """One flag per knob of ``section`` (``knobs.RENDER`` or ``knobs.ENGINE``); None means not given."""

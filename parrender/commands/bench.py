@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 from parrender import knobs
 from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
-                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
+                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments,
+                                     check_run_arguments, given_knobs, load_model_showing_progress,
                                      render_settings_from_args)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.summary import OVERHEAD_DEFINITION
@@ -88,13 +88,7 @@ def run(args) -> int:
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
 
-    try:
-        progress.status("loading model (building the kd-tree if it is not cached)...")
-        t0 = time.perf_counter()
-        model = load_model_from_args(args)
-        load_s = time.perf_counter() - t0
-    finally:
-        progress.clear()
+    model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
     try:
         result = run_benchmark(

@@ -12,8 +12,8 @@ from pathlib import Path
 
 from parrender import knobs
 from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
-                                     apply_engine_arguments, check_run_arguments, given_knobs, load_model_from_args,
-                                     render_settings_from_args)
+                                     apply_engine_arguments, check_run_arguments, given_knobs,
+                                     load_model_showing_progress, render_settings_from_args)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.trade import DEFAULT_FRAMES, FULL, SETTINGS
 
@@ -63,11 +63,7 @@ def run(args) -> int:
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     progress = Progress()
-    try:
-        progress.status("loading model (building the kd-tree if it is not cached)...")
-        model = load_model_from_args(args)
-    finally:
-        progress.clear()
+    model, _ = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
     doc = run_trade(model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, chosen, progress)
     print(f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "

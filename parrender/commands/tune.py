@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-from parrender.commands.args import add_model_arguments, check_writable, load_model_from_args, parse_size, parse_view
+from parrender.commands.args import (add_model_arguments, check_writable, load_model_showing_progress, parse_size,
+                                     parse_view)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.tune import BASELINE, DEFAULT_BUDGET_S, ROUNDS, WARMUP
 
@@ -70,13 +70,7 @@ def run(args) -> int:
     check_writable(args.json, "--json")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     progress = Progress()
-    try:
-        progress.status("loading model (building the kd-tree if it is not cached)...")
-        t0 = time.perf_counter()
-        model = load_model_from_args(args)
-        load_s = time.perf_counter() - t0
-    finally:
-        progress.clear()
+    model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, 0, fit=(model.tree, args.size))
     result = run_tune(model, args.size, RenderSettings(), camera_at, camera_desc, args.budget,
                       shipped_config_dir(), progress=progress, load_s=load_s)
