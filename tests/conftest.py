@@ -60,3 +60,12 @@ def golden_tolerance(software):
     if name not in GOLDEN_TOLERANCES:
         pytest.fail(f"{GOLDEN_TOLERANCE_ENV}={name!r}: expected auto, software or gpu")
     return GOLDEN_TOLERANCES[name]
+
+
+def cached_model(tmp_path_factory, spec: str, params=None):
+    """``load_model(spec)`` with its kd-tree cache in a fresh temporary folder (engine workers map the
+    cache file, so engine tests need one), leaving ``PARRENDER_CACHE_DIR`` untouched."""
+    from parrender.mesh.model import load_model
+    from parrender.mesh.tree import BuildParams
+
+    return load_model(spec, params or BuildParams(), cache_dir=tmp_path_factory.mktemp("cache"))

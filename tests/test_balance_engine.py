@@ -7,6 +7,7 @@ import dataclasses
 import os
 
 import pytest
+from conftest import cached_model
 
 from parrender.config import BalanceSettings, load_config, parse_config, shipped_config_dir
 from parrender.measure.quality import image_error
@@ -19,12 +20,10 @@ FRAMES = 12
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from parrender.mesh.model import load_model
     from parrender.mesh.tree import BuildParams
 
-    os.environ["PARRENDER_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
     # small leaves, so that DB splits have many leaf starts to move over
-    return load_model("synth:torus_knot:30000", BuildParams(max_leaf_triangles=1000))
+    return cached_model(tmp_path_factory, "synth:torus_knot:30000", BuildParams(max_leaf_triangles=1000))
 
 
 def off_centre_cameras(count: int):

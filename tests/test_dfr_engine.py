@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import cached_model
 
 from parrender.config import BalanceSettings, ConfigError, parse_config, resolve_config
 from parrender.decomp.compound import compile_plan, rescale_shares, scaled_size, upscale_pairs
@@ -106,17 +107,7 @@ def test_rescaled_edges_round_half_up_and_may_empty_a_tile():
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory, ctx):
-    from parrender.mesh.model import load_model
-
-    old = os.environ.get("PARRENDER_CACHE_DIR")
-    os.environ["PARRENDER_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        yield load_model("synth:sphere:2000")
-    finally:
-        if old is None:
-            os.environ.pop("PARRENDER_CACHE_DIR", None)
-        else:
-            os.environ["PARRENDER_CACHE_DIR"] = old
+    return cached_model(tmp_path_factory, "synth:sphere:2000")
 
 
 def cameras(count: int):

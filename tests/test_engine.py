@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import cached_model
 
 from parrender.config import COMPOSITING, load_config, parse_config, shipped_config_dir
 from parrender.measure.quality import image_error
@@ -45,12 +46,10 @@ def gl():
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from parrender.mesh.model import load_model
     from parrender.mesh.tree import BuildParams
 
-    os.environ["PARRENDER_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
     # Small leaves so that DB splits have many leaves to share.
-    return load_model("synth:torus_knot:30000", BuildParams(max_leaf_triangles=1000))
+    return cached_model(tmp_path_factory, "synth:torus_knot:30000", BuildParams(max_leaf_triangles=1000))
 
 
 @pytest.fixture(scope="module")

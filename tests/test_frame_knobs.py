@@ -6,10 +6,10 @@ Kernel tests run everywhere; engine tests need EGL and skip cleanly without it.
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import numpy as np
 import pytest
+from conftest import cached_model
 
 from parrender.config import ConfigError, parse_config, resolve_config
 from parrender.decomp.compound import compile_plan, scaled_size, upscale_pairs
@@ -323,17 +323,7 @@ def test_upscale_tables_validation():
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory, ctx):
-    from parrender.mesh.model import load_model
-
-    old = os.environ.get("PARRENDER_CACHE_DIR")
-    os.environ["PARRENDER_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        yield load_model("synth:sphere:2000")
-    finally:
-        if old is None:
-            os.environ.pop("PARRENDER_CACHE_DIR", None)
-        else:
-            os.environ["PARRENDER_CACHE_DIR"] = old
+    return cached_model(tmp_path_factory, "synth:sphere:2000")
 
 
 @pytest.fixture(scope="module")
