@@ -372,7 +372,7 @@ class FrameMatrices:
 
 def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, viewport=None,
                    eye: str = "mono", eye_base: float = DEFAULT_EYE_BASE,
-                   focal_distance: float | None = None) -> FrameMatrices:
+                   focal_distance: float | None = None, jitter=(0.0, 0.0)) -> FrameMatrices:
     """The matrices of one frame (``viewport=None``) or of one tile of it, for one eye.
 
     ``tree_or_sphere`` is a KdTree (its root's bounding sphere is used) or ``(center, radius)``.
@@ -380,6 +380,11 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
     the frame gets the same depth mapping. ``viewport = (x, y, w, h)`` (pixels, y from the top)
     selects a tile via ``sub_frustum``. This is the only place the pipeline's matrices are made.
     A camera so far away that a matrix entry would exceed ``MAX_GL_COORDINATE`` raises ``ValueError``.
+
+    ``jitter = (dx, dy)`` moves every pixel's sample point by that many pixels of the full output
+    (x right, y down: the image convention), for sub-pixel anti-aliasing and subpixel compounds:
+    the image is translated by ``-jitter`` in NDC, after the projection, so a tile and the full
+    frame move alike and ``(0, 0)`` leaves the matrices bit for bit as without it.
     """
     width, height = int(width), int(height)
     center, radius = _sphere_of(tree_or_sphere)
@@ -395,6 +400,13 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
         frustum = sub_frustum(frustum, width, height, vp)
         size = (vp[2], vp[3])
     projection = frustum.matrix()
+    dx, dy = (float(v) for v in jitter)
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        raise ValueError(f"jitter must be finite pixels, got {tuple(jitter)}")
+    if dx != 0.0 or dy != 0.0:
+        full_projection = _ndc_shift(-2.0 * dx / width, 2.0 * dy / height) @ full_projection
+        tw, th = size
+        projection = _ndc_shift(-2.0 * dx / tw, 2.0 * dy / th) @ projection
     peak = max(float(np.abs(m).max()) for m in (view, projection, full_projection))
     if not peak <= MAX_GL_COORDINATE:  # also catches NaN
         distance = math.hypot(*(view[:3, :3] @ center + view[:3, 3]))  # hypot: no overflow at 1e300
@@ -402,6 +414,13 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
                          f"would overflow GL's float32 (limit {MAX_GL_COORDINATE:g}); move the camera closer")
     return FrameMatrices(view=view, projection=projection, near=near, far=far, frustum=frustum,
                          size=size, viewport=vp, full_size=(width, height), full_projection=full_projection)
+
+
+def _ndc_shift(tx: float, ty: float) -> np.ndarray:
+    """Clip-space matrix that adds ``(tx, ty)`` to NDC x and y (``x' = x + tx * w``)."""
+    m = np.eye(4)
+    m[0, 3], m[1, 3] = tx, ty
+    return m
 
 
 # --------------------------------------------------------------------------- animation
