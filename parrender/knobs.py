@@ -39,6 +39,9 @@ POSITION_FORMATS = ("float32", "unorm16")
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
+MAX_AA_SAMPLES = 256
+"""Most ``aa`` samples: ``render.samples.MAX_SAMPLES`` (that module needs numpy; this one loads
+light; ``tests/test_aa.py`` checks the two agree)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -146,6 +149,33 @@ class Range(Knob):
         return {"type": self.parse, "default": None, "metavar": self.metavar, "help": self.help}
 
 
+@dataclass(frozen=True)
+class Count(Knob):
+    """A knob that takes a whole number in ``[lo, hi]``."""
+
+    lo: int = 1
+    hi: int = 1
+    metavar: str = "N"
+
+    def check(self, value: Any) -> int:
+        """``value`` as an int when it is a whole number inside the range (bools and floats are not)."""
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not self.lo <= value <= self.hi:
+            raise ValueError(f"must be a whole number from {self.lo} to {self.hi}, got {value!r}")
+        return int(value)
+
+    def parse(self, text: str) -> int:
+        """argparse type of the flag: the text as a whole number in range (``ArgumentTypeError`` otherwise)."""
+        try:
+            return self.check(int(text))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number from {self.lo} to {self.hi}, "
+                                             f"got {text!r}") from None
+
+    def cli_options(self) -> dict:
+        """``type=`` the range check."""
+        return {"type": self.parse, "default": None, "metavar": self.metavar, "help": self.help}
+
+
 KNOBS: tuple[Knob, ...] = (
     # trade measures the knobs in this order (its table groups them by trade_label)
     Choice("draw_order", RENDER, "front-to-back", choices=DRAW_ORDERS, full="tree",
@@ -178,6 +208,11 @@ KNOBS: tuple[Knob, ...] = (
     Choice("shading", RENDER, "phong", choices=SHADINGS, full="phong",
            trade=(("gouraud", "gouraud"), ("flat", "flat")), trade_label="shading",
            help="per-pixel Phong (default), per-vertex Gouraud or flat faces"),
+    # the frame loops (render, bench, trade) accumulate the samples (render.accumulate); one
+    # sample is the aliased frame itself, so 1 is both the default and full precision's value
+    Count("aa", RENDER, 1, lo=1, hi=MAX_AA_SAMPLES, full=1,
+          trade=(("aa 4", 4), ("aa 8", 8), ("aa 16", 16)), trade_label="anti-aliasing",
+          help=f"anti-aliasing: average N jittered samples per pixel, 1 to {MAX_AA_SAMPLES} (default 1: aliased)"),
     Switch("backface_cull", RENDER, False,
            help="cull back faces (default off: scans are open surfaces)"),
     Choice("draw_mode", RENDER, "indirect", choices=DRAW_MODES,

@@ -60,6 +60,9 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
     parser.add_argument("--no-engine", action="store_true",
                         help="render in this process with one context (no workers) to show the engine's cost")
+    parser.add_argument("--idle-aa", action="store_true",
+                        help="idle anti-aliasing: one jittered sample a frame, accumulated up to --aa N while "
+                             "the camera holds still (a camera change restarts; see configs/paths/hold.path)")
     parser.add_argument("--json", type=Path, default=None, help="write every frame's timings and the run's identity")
     parser.add_argument("--csv", type=Path, default=None, help="write one row per frame (IceT SimpleTiming style)")
     return parser
@@ -86,6 +89,8 @@ def run(args) -> int:
                          f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
     size = output_size(config, args.size)
     settings = render_settings_from_args(args)
+    if args.idle_aa and (args.aa if args.aa is not None else config.render.apply(settings).aa) < 2:
+        raise ValueError("--idle-aa accumulates up to --aa N samples while the camera holds: give --aa 2 or more")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
 
     model, load_s = load_model_showing_progress(args, progress)
@@ -94,7 +99,7 @@ def run(args) -> int:
         result = run_benchmark(
             model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
             engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
-            freeze_balance=args.freeze_balance,
+            freeze_balance=args.freeze_balance, idle_aa=args.idle_aa,
         )  # fmt: skip
     except WorkerError as exc:
         # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message
@@ -104,11 +109,30 @@ def run(args) -> int:
             _write_outputs(args, partial)
         raise
     print(format_report(result))
+    _print_samples(result, args.idle_aa)
     _write_outputs(args, result)
     if result.interrupted:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
     return 0
+
+
+def _print_samples(result, idle: bool) -> None:
+    """How many samples the displayed frames had (anti-aliasing only)."""
+    from parrender.measure.antialias import sample_counts
+
+    aa = result.settings.get("aa", 1)
+    if aa < 2 or not result.frames:
+        return
+    counts = sample_counts(result.frames)
+    if idle:
+        full = sum(1 for n in counts["samples"] if n >= aa)
+        print(f"idle anti-aliasing (up to {aa} samples): displayed frames had median {counts['median']:g} samples "
+              f"(min {counts['min']}, max {counts['max']}); {full} of {len(result.frames)} had all {aa}; "
+              f"{counts['rendered_frames']} rendered a sample")
+    else:
+        print(f"anti-aliasing: every displayed frame averages {counts['median']:g} jittered samples "
+              "(frame and stage times are per displayed frame)")
 
 
 def _write_outputs(args, result) -> None:

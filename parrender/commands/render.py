@@ -42,6 +42,7 @@ def run(args) -> int:
     """Render one frame to a PNG, in-process or (with -c) through the engine."""
     import numpy as np
 
+    from parrender.render.accumulate import render_accumulated
     from parrender.render.single import render_frame, write_png
 
     check_writable(args.output, "-o")
@@ -53,6 +54,15 @@ def run(args) -> int:
     camera = camera_from_args(args, model.tree, camera_path)
     settings = render_settings_from_args(args, **({"color_mode": "demo"} if args.demo_colors else {}))
     if args.config is None:
+        if settings.aa > 1:
+            if args.depth is not None:
+                raise ValueError("--depth writes one sample's depth: it cannot go with --aa > 1")
+            color, _ = render_accumulated(lambda jitter: render_frame(model.tree, camera, size=args.size,
+                                                                      settings=settings, jitter=jitter).color,
+                                          settings.aa)
+            write_png(args.output, color)
+            print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel)")
+            return 0
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
         if args.depth is not None:
@@ -60,6 +70,7 @@ def run(args) -> int:
         print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
         return 0
     from parrender.config import resolve_config
+    from parrender.measure.antialias import AntiAliased
     from parrender.parallel.engine import Engine
 
     if args.depth is not None:
@@ -69,9 +80,12 @@ def run(args) -> int:
         if engine.equalizer is not None:
             for _ in range(BALANCE_SETTLE_FRAMES):
                 engine.render(camera, copy=False)
-        image = engine.render(camera)
-        timings = engine.last_timings
+        # the master averages the engine's jittered frames (the config may pin [render] aa)
+        target = AntiAliased(engine, engine.settings.aa) if engine.settings.aa > 1 else engine
+        image = target.render(camera)
+        timings = target.last_timings
     write_png(args.output, image)
     print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
-          f"{engine.plan.worker_count} workers, frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
+          f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
+          f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
     return 0

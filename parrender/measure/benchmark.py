@@ -162,14 +162,16 @@ def in_process_config_info(config) -> dict:
 
 def run_benchmark(model, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
                   *, engine: bool = True, demo_colors: bool = False, progress: Progress | None = None,
-                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False) -> BenchResult:
+                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False,
+                  idle_aa: bool = False) -> BenchResult:
     """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
 
     ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
     ``freeze_balance``: the equalizer balances the warm-up frames only and holds that split (and
     DFR its scale) for the measured ones (eqPly's freeze key; no effect without ``[balance]``).
     ``after(target)``, if given, runs while the workers are still up (the report renders its
-    pictures there). Ctrl-C anywhere stops the run cleanly: the result comes back with
+    pictures there). ``settings.aa`` > 1 averages that many jittered frames per frame, or with
+    ``idle_aa`` adds one per frame while the camera holds (``measure.antialias``). Ctrl-C anywhere stops the run cleanly: the result comes back with
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
     """
     from parrender.measure.inprocess import InProcessTarget
@@ -190,6 +192,11 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         out_size = target.size
         described = in_process_config_info(config)
         run_settings = plain(dataclasses.asdict(target.settings))
+    if idle_aa or target.settings.aa > 1:
+        from parrender.measure.antialias import AntiAliased
+
+        target = AntiAliased(target, target.settings.aa, idle=idle_aa)
+        run_settings["idle_aa"] = idle_aa
     result = BenchResult(
         config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
         frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,

@@ -51,15 +51,16 @@ class InProcessTarget:
         if self.renderer is not None:
             self.renderer.release()
 
-    def render(self, camera, copy: bool = True) -> np.ndarray:
-        """Render one whole frame; returns its (H, W, 4) uint8 color (a view of a reused buffer if not ``copy``)."""
+    def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
+        """Render one whole frame at sub-pixel ``jitter``; returns its (H, W, 4) uint8 color (a view
+        of a reused buffer if not ``copy``)."""
         from parrender.parallel.engine import FrameTimings
         from parrender.render.camera import frame_matrices
 
         self._frame_id += 1
         t0 = time.perf_counter()
         width, height = self.size
-        result = self.renderer.render(frame_matrices(camera, self.tree, width, height), size=self.size)
+        result = self.renderer.render(frame_matrices(camera, self.tree, width, height, jitter=jitter), size=self.size)
         self.renderer.read_into(self._color)
         total = time.perf_counter() - t0
         t = result.timings

@@ -89,6 +89,7 @@ class FrameTimings:
     scale: float = 1.0  # the resolution scale this frame rendered at (DFR moves it between frames)
     render_size: tuple[int, int] | None = None  # the size the workers rendered at (None: the output's)
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
+    samples: int = 1  # jittered frames averaged into the output (anti-aliasing; measure.antialias)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
 
@@ -288,19 +289,20 @@ class Engine:
         self.transport.close()
 
     # -- frames ----------------------------------------------------------------------------------
-    def render(self, camera, copy: bool = True) -> np.ndarray:
+    def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """Render one frame of ``camera``; returns the (H, W, 4) uint8 output (a view if ``copy`` is
         False, valid only until the next frame or ``close``).
 
         The shares are the plan's, or with balancing on the equalizer's, which then moves them from
         this frame's busy times. A frame in which a worker was replaced is not used to move them:
-        its busy time is a fresh process's first draw.
+        its busy time is a fresh process's first draw. ``jitter`` (pixels, ``frame_matrices``)
+        moves every task's sample points; anti-aliasing averages jittered frames (``render.accumulate``).
         """
         t0 = time.perf_counter()
         if self.equalizer is None:
-            image = self._run(camera, self._base, copy)
+            image = self._run(camera, self._base, copy, jitter)
         else:
-            image = self.render_with_shares(camera, self.equalizer.shares, copy)
+            image = self.render_with_shares(camera, self.equalizer.shares, copy, jitter)
             timings = self.last_timings
             if timings.restarts == 0:
                 self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
@@ -334,7 +336,7 @@ class Engine:
             self.equalizer.frozen = frozen
         self._scale_frozen = frozen
 
-    def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
+    def render_with_shares(self, camera, shares, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
         in plan-pixel coordinates of ``engine.plan``); the workers keep running.
 
@@ -349,19 +351,19 @@ class Engine:
             jobs = self._moved
         else:
             jobs = self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
-        return self._run(camera, jobs, copy)
+        return self._run(camera, jobs, copy, jitter)
 
-    def _run(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
+    def _run(self, camera, jobs: _FrameJobs, copy: bool, jitter=(0.0, 0.0)) -> np.ndarray:
         self._check_open()
         self._frame = jobs
         try:
-            return self._render(camera, jobs, copy)
+            return self._render(camera, jobs, copy, jitter)
         except WorkerError:
             # The frame protocol's state is unknown after a failure: stop everything now.
             self.close()
             raise
 
-    def _render(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
+    def _render(self, camera, jobs: _FrameJobs, copy: bool, jitter=(0.0, 0.0)) -> np.ndarray:
         from parrender.render.camera import frame_matrices
 
         t0 = time.perf_counter()
@@ -381,7 +383,7 @@ class Engine:
             eye = plan.eyes[share.eye_index]
             matrices = frame_matrices(
                 camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
-                eye_base=self.config.eye_base,
+                eye_base=self.config.eye_base, jitter=jitter,
             )  # fmt: skip
             draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])

@@ -107,6 +107,7 @@ class RenderSettings:
     readback: str = "direct"
     draw_order: str = "front-to-back"
     cull_closed: bool = True
+    aa: int = 1  # samples per displayed frame: the frame loops accumulate them (render.accumulate)
 
     def __post_init__(self) -> None:
         knobs.check_fields(self, knobs.RENDER_KNOBS)
