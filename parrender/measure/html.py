@@ -75,7 +75,9 @@ def _trade_section(trade: dict) -> list[str]:
            '<p class="meta">Each knob changed alone from full precision (plus the defaults and the combinations), '
            f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
            "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
-           f"{OFF_THRESHOLD} or more); speedup = median frame time of full precision through the same config / "
+           f"{OFF_THRESHOLD} or more); the truth columns against the "
+           f"{esc((trade.get('ground_truth') or {}).get('samples', '?'))}-sample anti-aliased ground truth, on which "
+           "the Pareto front (*) is drawn; speedup = median frame time of full precision through the same config / "
            "the setting's.</p>"]
     if not trade.get("complete"):
         out.append('<p class="bad"><b>Incomplete:</b> interrupted.</p>')

@@ -148,25 +148,50 @@ def plot_balance_busy(path: Path, model_name: str, pair: BalancePair) -> None:
 
 
 def plot_trade(path: Path, doc: dict) -> None:
-    """Scatter of frame time against error (share of pixels off), one colour per knob."""
+    """Frame time against PSNR versus the ground truth, one colour per knob; the Pareto front joined
+    by a line, the recommended setting (if any) ringed."""
+    import math
+
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=100)
-    labels = sorted({s["knob"] for s in doc["settings"] if "error" in s})
-    cmap = plt.get_cmap("tab10")
+    measured = [s for s in doc["settings"] if "error" in s and s.get("error_truth")]
+    finite = [s["error_truth"]["psnr"] for s in measured if s["error_truth"]["psnr"] is not None]
+    # identical to the ground truth (no trade setting is): drawn just right of the best finite PSNR
+    cap = (max(finite) if finite else 60.0) + 3.0
+
+    def x_of(s):
+        psnr = s["error_truth"]["psnr"]
+        return cap if psnr is None else psnr
+
+    labels = sorted({s["knob"] for s in measured})
+    cmap = plt.get_cmap("tab20")
     for k, label in enumerate(labels):
-        pts = [s for s in doc["settings"] if s["knob"] == label and "error" in s]
-        xs = [max(100 * s["error"]["off_fraction"], 1e-4) for s in pts]
-        ys = [s["frame_ms_median"] for s in pts]
-        ax.scatter(xs, ys, color=cmap(k % 10), label=mpl_text(label), zorder=3)
+        pts = [s for s in measured if s["knob"] == label]
+        xs, ys = [x_of(s) for s in pts], [s["frame_ms_median"] for s in pts]
+        ax.scatter(xs, ys, color=cmap(k % 20), label=mpl_text(label), zorder=3)
         for s, x, y in zip(pts, xs, ys):
             ax.annotate(mpl_text(s["name"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
-    ax.set_xscale("log")
-    ax.set_xlabel("pixels off by > 4 vs the full-precision reference (%; 1e-4 = none)")
-    ax.set_ylabel("frame time, median (ms)")
+    front = sorted((s for s in measured if s.get("pareto")), key=lambda s: s["frame_ms_median"])
+    if front:
+        ax.plot([x_of(s) for s in front], [s["frame_ms_median"] for s in front], color="black", lw=1,
+                ls="--", zorder=2, label="Pareto front")
+    rec = doc.get("recommendation")
+    chosen = [s for s in measured if rec and s["name"] == rec["name"]]
+    if chosen:
+        ax.scatter([x_of(chosen[0])], [chosen[0]["frame_ms_median"]], s=200, facecolors="none", edgecolors="red",
+                   lw=1.5, zorder=4, label=mpl_text(f"recommended ({rec['criterion']})"))
+    if rec and rec.get("target_ms") is not None:
+        ax.axhline(rec["target_ms"], color="red", lw=0.8, ls=":", zorder=1)
+    if rec and rec.get("min_psnr") is not None and math.isfinite(rec["min_psnr"]):
+        ax.axvline(rec["min_psnr"], color="red", lw=0.8, ls=":", zorder=1)
+    truth = (doc.get("ground_truth") or {}).get("samples", "?")
+    ax.set_xlabel(f"PSNR against the {truth}-sample ground truth (dB; higher is more accurate)")
+    ax.set_yscale("log")  # aa N costs N frames: a linear axis squeezes every other setting into a line
+    ax.set_ylabel("frame time, median (ms, log)")
     ax.set_title(mpl_text(f"{doc['model']['name']}, {doc['config']['name']}, "
                           f"{doc['size'][0]}x{doc['size'][1]}: time vs error"))
     ax.grid(True, alpha=0.3, zorder=0)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=6, loc="best")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

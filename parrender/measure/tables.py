@@ -14,7 +14,9 @@ BALANCE_FIGURES = (("FPS", "fps_median", 1.0, ".2f"), ("imbalance", "imbalance_m
 BALANCE_COLUMNS = ("config",) + tuple(f"{label} {part}" for label, *_ in BALANCE_FIGURES
                                       for part in ("static", "balanced", "ratio"))
 TRADE_COLUMNS = ("setting", "knob", "ms median", "speedup", "vertex MB", "transfer MB/frame", "max diff",
-                 "PSNR dB", "% off > 4", "max pos err")  # fmt: skip
+                 "PSNR dB", "% off > 4", "PSNR truth dB", "% off truth", "pareto", "max pos err")  # fmt: skip
+"""``max diff``, ``PSNR dB`` and ``% off > 4``: against the full-precision aliased reference; the
+``truth`` columns against the anti-aliased ground truth, which ``pareto`` (``*``) is measured on."""
 
 
 def compare_cells(run: dict) -> list[str]:
@@ -86,18 +88,23 @@ def balance_text_table(pairs: list[BalancePair]) -> str:
 
 def trade_rows(doc: dict) -> list[list[str]]:
     """The trade table (one row per setting), in ``TRADE_COLUMNS`` order."""
+
+    def psnr(e):
+        return "-" if e is None else "inf" if e["psnr"] is None else f"{e['psnr']:.1f}"
+
     rows = []
     for s in doc["settings"]:
         if "not_applicable" in s:
             rows.append([s["name"], s["knob"], "n/a: " + s["not_applicable"]] + [""] * (len(TRADE_COLUMNS) - 3))
             continue
-        err = s["error"]
+        err, truth = s["error"], s.get("error_truth")
         rows.append([
             s["name"], s["knob"], f"{s['frame_ms_median']:.1f}",
             f"{s['speedup']:.2f}x" if s["speedup"] else "-",
             f"{s['vertex_bytes'] / 1e6:.2f}", f"{s['transfer_bytes_per_frame'] / 1e6:.2f}",
-            str(err["max_diff"]), "inf" if err["psnr"] is None else f"{err['psnr']:.1f}",
-            f"{100 * err['off_fraction']:.3f}", f"{s['max_position_error']:.3g}",
+            str(err["max_diff"]), psnr(err), f"{100 * err['off_fraction']:.3f}",
+            psnr(truth), "-" if truth is None else f"{100 * truth['off_fraction']:.3f}",
+            "*" if s.get("pareto") else "", f"{s['max_position_error']:.3g}",
         ])  # fmt: skip
     return rows
 

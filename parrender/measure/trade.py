@@ -1,4 +1,4 @@
-"""Speed versus accuracy: every knob's cost and error, measured against a full-precision reference.
+"""Speed versus accuracy: every knob's cost and error, measured against two references.
 
 One knob at a time (and a few combinations) is changed from full precision and the same camera
 path is rendered through the engine with the chosen config. Each setting is compared with:
@@ -7,6 +7,10 @@ path is rendered through the engine with the chosen config. Each setting is comp
   its ``full`` value: DEPTH32F, float32 positions and normals, Phong, no small-leaf culling, scale
   1, float32 depth transfer, both sides in tree order), made in this process before any engine
   starts, so its images come from the code path every decomposition test is checked against;
+* the **ground truth**: the same reference with ``GROUND_TRUTH_SAMPLES`` (64) jittered samples a
+  pixel accumulated in one context (``render.accumulate``), i.e. the box-filtered image the
+  aliased reference only approximates: anti-aliasing rows (``aa N``) approach it, and every fast
+  row's distance from it says how much of the picture it loses;
 * the **full-precision run** of the same config through the engine: speedup = its median frame
   time / the setting's median frame time, measured in the same invocation.
 
@@ -16,7 +20,13 @@ reference over all frames (``measure.quality``: max channel difference, PSNR of 
 error, the share of pixels off), and for geometry knobs the max position error in model units.
 Settings that cannot matter for the config (depth transfer where nothing composites by depth) are
 listed as not applicable instead of being measured. The single-knob settings come from the knob
-registry (``knobs.KNOBS``: each knob's ``full`` value and its ``trade`` values).
+registry (``knobs.KNOBS``: each knob's ``full`` value and its ``trade`` values); ``aa N`` rows
+average N jittered frames through the engine (``measure.antialias``); DFR rows turn on
+``[balance] target_fps`` at a multiple of the full-precision frame rate measured just before.
+
+The **Pareto front** (``pareto_front``) is the settings no other setting beats on both frame time
+and error against the ground truth; ``recommend`` picks the most accurate setting within a frame
+time or the fastest with at least a PSNR against the ground truth.
 """
 
 from __future__ import annotations
@@ -36,9 +46,16 @@ from parrender.measure.run import Progress, command_line, machine_info, plain
 
 SCHEMA = "parrender-trade"
 # 2: the reference draws both sides in tree order; rows for the defaults, draw order and closed models
-SCHEMA_VERSION = 2
+# 3: "ground_truth" (the 64-sample reference), every setting's "error_truth" and "pareto", DFR rows
+#    ("dfr_speedup", "target_fps", "scale_median"), aa rows, "recommendation"
+SCHEMA_VERSION = 3
 DEFAULT_FRAMES = 20
 FULL = "full precision"
+GROUND_TRUTH_SAMPLES = 64
+"""Jittered samples a pixel of the ground truth (well past where the error stops falling, see README)."""
+DFR_LABEL = "DFR"
+DFR_SETTLE_FRAMES = 10
+"""Warm-up frames of a DFR row at least: its controller settles within about 10 frames (``balance.dfr``)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +66,7 @@ class Setting:
     knob: str
     render: dict = field(default_factory=dict)
     engine: dict = field(default_factory=dict)
+    dfr_speedup: float | None = None  # DFR rows: target_fps = this x the full-precision frame rate
 
 
 def make_setting(name: str, label: str, changes: dict) -> Setting:
@@ -70,6 +88,11 @@ COMBINATIONS: tuple[Setting, ...] = (
 """Settings that change several knobs: each is measured after the last single-knob setting with its label."""
 
 
+DFR_SETTINGS: tuple[Setting, ...] = tuple(
+    Setting(f"DFR {speedup:g}x", DFR_LABEL, dfr_speedup=speedup) for speedup in (1.5, 2.0))
+"""DFR toward 1.5x and 2x the full-precision frame rate: measured after the resolution rows."""
+
+
 def _all_settings() -> tuple[Setting, ...]:
     chosen = [make_setting(FULL, "reference", {}),
               make_setting("defaults", "defaults", {k.name: k.default for k in knobs.TRADED if k.default != k.full})]
@@ -77,6 +100,9 @@ def _all_settings() -> tuple[Setting, ...]:
     for combo in COMBINATIONS:
         same = [i for i, s in enumerate(chosen) if s.knob == combo.knob]
         chosen.insert(same[-1] + 1 if same else len(chosen), combo)
+    after = [i for i, s in enumerate(chosen) if s.knob == knobs.BY_NAME["resolution_scale"].trade_label]
+    at = after[-1] + 1 if after else len(chosen)
+    chosen[at:at] = DFR_SETTINGS
     return tuple(chosen)
 
 
@@ -139,12 +165,84 @@ def position_error(tree, render_settings) -> float:
     return float(max_position_error(tree, render_settings.position_format))
 
 
+def pareto_front(entries: list[dict]) -> list[bool]:
+    """For each measured setting, whether it is on the front of frame time against error vs the ground truth.
+
+    A setting is off the front when another is at least as fast and at least as accurate (PSNR
+    against the ground truth; identical images count as infinitely accurate) and better in one of
+    the two. Entries without figures (not applicable) are never on it.
+    """
+    points = [(e["frame_ms_median"], _truth_psnr(e)) if "frame_ms_median" in e else None for e in entries]
+    front = []
+    for i, p in enumerate(points):
+        if p is None:
+            front.append(False)
+            continue
+        dominated = any(q is not None and j != i and q[0] <= p[0] and q[1] >= p[1] and (q[0] < p[0] or q[1] > p[1])
+                        for j, q in enumerate(points))
+        front.append(not dominated)
+    return front
+
+
+def _truth_psnr(entry: dict) -> float:
+    """A measured setting's PSNR against the ground truth (inf for identical images)."""
+    psnr = entry["error_truth"]["psnr"]
+    return math.inf if psnr is None else float(psnr)
+
+
+def recommend(doc: dict, target_ms: float | None = None, min_psnr: float | None = None) -> dict:
+    """The setting ``trade`` recommends: the most accurate (PSNR vs the ground truth) within
+    ``target_ms`` a frame, or the fastest with PSNR >= ``min_psnr``; ties go to the faster / the more
+    accurate. ``ValueError`` (one line) when both or neither are given or no setting qualifies.
+    """
+    if (target_ms is None) == (min_psnr is None):
+        raise ValueError("give one of --target-ms and --min-psnr, not both")
+    measured = [e for e in doc["settings"] if "frame_ms_median" in e]
+    if target_ms is not None:
+        within = [e for e in measured if e["frame_ms_median"] <= target_ms]
+        if not within:
+            fastest = min(measured, key=lambda e: e["frame_ms_median"], default=None)
+            best = "" if fastest is None else f" (the fastest, {fastest['name']!r}, took {fastest['frame_ms_median']:.1f} ms)"
+            raise ValueError(f"--target-ms {target_ms:g}: no setting rendered within {target_ms:g} ms a frame{best}")
+        chosen = max(within, key=lambda e: (_truth_psnr(e), -e["frame_ms_median"]))
+        criterion = f"most accurate within {target_ms:g} ms a frame"
+    else:
+        good = [e for e in measured if _truth_psnr(e) >= min_psnr]
+        if not good:
+            best = max(measured, key=_truth_psnr, default=None)
+            most = "" if best is None else f" (the most accurate, {best['name']!r}, reached {_truth_psnr(best):.1f} dB)"
+            raise ValueError(f"--min-psnr {min_psnr:g}: no setting reached {min_psnr:g} dB against the "
+                             f"{doc['ground_truth']['samples']}-sample ground truth{most}")
+        chosen = min(good, key=lambda e: (e["frame_ms_median"], -_truth_psnr(e)))
+        criterion = f"fastest with PSNR >= {min_psnr:g} dB against the ground truth"
+    return {"criterion": criterion, "target_ms": target_ms, "min_psnr": min_psnr, "name": chosen["name"],
+            "frame_ms_median": chosen["frame_ms_median"], "psnr_truth": chosen["error_truth"]["psnr"],
+            "render": chosen["render"], "engine": chosen["engine"], "dfr_speedup": chosen.get("dfr_speedup")}
+
+
+def _truth_frames(plan, tree, camera_at, settings, eye_base: float, frames: int, samples: int, progress) -> list:
+    """The ground truth of every frame: ``samples`` jittered full-precision references averaged."""
+    from parrender.parallel.engine import render_reference
+    from parrender.render.accumulate import render_accumulated
+
+    truths = []
+    for i in range(frames):
+        progress.update(f"ground truth ({samples} samples)", i, frames)
+        image, _ = render_accumulated(
+            lambda jitter: render_reference(plan, tree, camera_at(i), settings, eye_base=eye_base, jitter=jitter),
+            samples)
+        truths.append(image.copy())
+    return truths
+
+
 def run_trade(model, config, size, base_settings, frames: int, warmup: int, camera_at, camera_desc: str,
-              chosen: list[Setting] | None = None, progress: Progress | None = None) -> dict:
+              chosen: list[Setting] | None = None, progress: Progress | None = None,
+              truth_samples: int = GROUND_TRUTH_SAMPLES) -> dict:
     """Measure every setting of ``chosen`` (default: all) on ``config``; returns the ``trade`` document.
 
     Ctrl-C stops the study: the document then has ``complete: False`` and the finished settings.
     """
+    from parrender.measure.antialias import AntiAliased
     from parrender.parallel.engine import Engine, render_reference
 
     progress = progress or Progress(enabled=False)
@@ -160,7 +258,7 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
         "model": model_info(model, 0.0), "config": {"name": config.name, "mode": plan.mode,
                                                     "workers": plan.worker_count},
         "size": list(plan.output_size), "frames": frames, "warmup": warmup, "camera": camera_desc,
-        "off_threshold": OFF_THRESHOLD, "reference": None, "settings": [],
+        "off_threshold": OFF_THRESHOLD, "reference": None, "ground_truth": None, "settings": [],
     }  # fmt: skip
     try:
         progress.status("rendering the full-precision single-context reference...")
@@ -173,30 +271,52 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
             t_ref.append(time.perf_counter() - t0)
         doc["reference"] = {"renderer": "single context, in-process", "frame_ms_median": 1e3 * float(np.median(t_ref)),
                             "settings": plain(dataclasses.asdict(ref_settings))}
+        t0 = time.perf_counter()
+        truths = _truth_frames(plan, model.tree, camera_at, ref_settings, config.eye_base, frames, truth_samples,
+                               progress)
+        doc["ground_truth"] = {"renderer": f"single context, in-process, {truth_samples} jittered samples a pixel "
+                                           "averaged (render.accumulate)", "samples": truth_samples,
+                               "frame_ms": 1e3 * (time.perf_counter() - t0) / max(frames, 1),
+                               "reference_error": error_json(pooled_error(
+                                   [image_error(r, t) for r, t in zip(references, truths)]))}
         base_ms = None
         for n, setting in enumerate(chosen):
             label = f"[{n + 1}/{len(chosen)}] {setting.name}"
             entry = {"name": setting.name, "knob": setting.knob, "render": setting.render, "engine": setting.engine}
+            if setting.dfr_speedup is not None:
+                entry["dfr_speedup"] = setting.dfr_speedup
             reason = applicable(setting, plan)
+            if reason is None and setting.dfr_speedup is not None and not base_ms:
+                reason = "DFR aims at a multiple of the full-precision frame rate, which was not measured"
             if reason is not None:
                 entry["not_applicable"] = reason
                 doc["settings"].append(entry)
                 continue
             render = dataclasses.replace(full_render, **setting.render)
             run_config = dataclasses.replace(full_config, engine=dataclasses.replace(full_config.engine, **setting.engine))
+            settle = warmup
+            if setting.dfr_speedup is not None:
+                entry["target_fps"] = setting.dfr_speedup * 1e3 / base_ms
+                run_config = dataclasses.replace(run_config, balance=dataclasses.replace(
+                    run_config.balance, target_fps=entry["target_fps"]))
+                settle = max(warmup, DFR_SETTLE_FRAMES)
             progress.status(f"{label}: starting the engine...")
-            times, errors, transfers = [], [], []
+            times, errors, truth_errors, transfers, scales = [], [], [], [], []
             with Engine(run_config, model, size=size, settings=render) as engine:
+                # aa N: the engine renders N jittered frames and the master averages them
+                target = AntiAliased(engine, render.aa) if render.aa > 1 else engine
                 depth_bytes = 2 if run_config.engine.depth_transfer == "unorm16" else 4
-                for k in range(warmup):
-                    engine.render(camera_at(k - warmup), copy=False)
+                for k in range(settle):
+                    target.render(camera_at(k - settle), copy=False)
                 for i in range(frames):
                     progress.update(label, i, frames)
                     t0 = time.perf_counter()
-                    image = engine.render(camera_at(i), copy=False)
+                    image = target.render(camera_at(i), copy=False)
                     times.append(time.perf_counter() - t0)
                     errors.append(image_error(image, references[i]))
-                    transfers.append(transfer_bytes(engine.plan, engine.last_timings.workers, depth_bytes))
+                    truth_errors.append(image_error(image, truths[i]))
+                    transfers.append(transfer_bytes(engine.plan, target.last_timings.workers, depth_bytes))
+                    scales.append(target.last_timings.scale)
                 vertex_bytes = sum(int(w.get("vertex_bytes", w.get("gpu_bytes", 0))) for w in engine.worker_info)
             median_ms = 1e3 * float(np.median(times))
             if setting.name == FULL:
@@ -208,7 +328,10 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
                 "vertex_bytes": vertex_bytes,
                 "transfer_bytes_per_frame": int(np.median(transfers)),
                 "error": error_json(pooled_error(errors)),
+                "error_truth": error_json(pooled_error(truth_errors)),
                 "max_position_error": position_error(model.tree, render),
+                "samples": render.aa,
+                "scale_median": float(np.median(scales)),
             })  # fmt: skip
             doc["settings"].append(entry)
         doc["complete"] = True
@@ -216,4 +339,6 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
         doc["interrupted"] = True
     finally:
         progress.clear()
+        for entry, on_front in zip(doc["settings"], pareto_front(doc["settings"])):
+            entry["pareto"] = on_front
     return doc

@@ -495,18 +495,20 @@ def _depth_slot_dtype(config: Config) -> str:
     return "uint16" if config.engine.depth_transfer == "unorm16" else "float32"
 
 
-def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None) -> np.ndarray:
+def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None,
+                     jitter=(0.0, 0.0)) -> np.ndarray:
     """The single-context reference of what ``plan`` outputs: each eye image rendered whole, then placed.
 
     Mono plans give exactly ``single.render_frame``; stereo plans are placed side by side or merged
-    through the anaglyph channel masks, as the engine does.
+    through the anaglyph channel masks, as the engine does. ``jitter``: as ``Engine.render``'s.
     """
     from parrender.render.single import render_frame
 
     width, height = plan.output_size
     out = np.full((height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
     for eye in plan.eyes:
-        frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye, eye_base=eye_base)
+        frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye, eye_base=eye_base,
+                             jitter=jitter)
         pixels = np.ascontiguousarray(frame.color).view(np.uint32).reshape(eye.size[1], eye.size[0])
         ox, oy = eye.offset
         target = out[oy:oy + eye.size[1], ox:ox + eye.size[0]]
