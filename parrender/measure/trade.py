@@ -52,7 +52,9 @@ SCHEMA_VERSION = 3
 DEFAULT_FRAMES = 20
 FULL = "full precision"
 GROUND_TRUTH_SAMPLES = 64
-"""Jittered samples a pixel of the ground truth (well past where the error stops falling, see README)."""
+"""Jittered samples a pixel of the ground truth. Against 256 samples, 64 are at 64.5 dB PSNR with
+0.006% of the pixels off by more than 4 (IceT's rule allows 0.1%), where 16 are at 55 dB and 0.2%
+(``scripts/bench_aa.py``, asteroid-50k, 640x360): a truth for every error trade can tell apart."""
 DFR_LABEL = "DFR"
 DFR_SETTLE_FRAMES = 10
 """Warm-up frames of a DFR row at least: its controller settles within about 10 frames (``balance.dfr``)."""
