@@ -140,7 +140,7 @@ def _one_context(model, camera, n):
     return image.copy()
 
 
-@pytest.mark.parametrize("config_name", ["single", "2d-2"])
+@pytest.mark.parametrize("config_name", ["single", "2d-2", "db-2"])
 def test_engine_aa_equals_one_context_accumulation(egl, model, config_name):
     from parrender.config import resolve_config
     from parrender.measure.antialias import AntiAliased
