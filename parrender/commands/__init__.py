@@ -7,6 +7,6 @@ Every command module has ``NAME``, ``RENDERS`` (True: it creates GL contexts, so
 
 from __future__ import annotations
 
-from parrender.commands import bench, compare, devices, info, render, trade, tune
+from parrender.commands import bench, compare, devices, info, render, trade, tune, view
 
-COMMANDS = (info, render, bench, compare, trade, tune, devices)
+COMMANDS = (info, render, bench, compare, trade, tune, devices, view)

@@ -1,0 +1,183 @@
+"""The engine behind the view: on its own thread, switched live in the background.
+
+The engine is blocking (``render`` waits for the workers), so every call on it runs on one thread
+(``parrender-engine``) and the event loop stays free. A new engine (another config, shading or
+demo colours: all of them are fixed when workers start) starts on a second thread while the old
+one keeps rendering; only when it is ready is it swapped in on the engine thread and the old one
+closed there. A start that fails leaves the old engine serving and reports the error's one line.
+
+The host talks to an engine through ``render(camera)``, ``freeze_balance(frozen)``,
+``last_timings`` and ``close()`` only, and builds engines through ``make_engine(config, model,
+size, settings)``, so any engine-like object and factory fit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from parrender.knobs import SHADINGS
+from parrender.text import printable
+
+
+@dataclass(frozen=True)
+class EngineChoice:
+    """What an engine is started with: a shipped config's name, the shading, demo colours on/off."""
+
+    config: str
+    shading: str
+    demo: bool
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One engine frame: the image ((H, W, 4) uint8, the host's own copy), its timings, its engine."""
+
+    image: np.ndarray
+    timings: object  # parallel.engine.FrameTimings (or an engine-like object's equivalent)
+    choice: EngineChoice
+
+
+def next_shading(shading: str) -> str:
+    """The shading after ``shading`` in the ``r`` key's cycle (phong -> flat -> gouraud -> phong)."""
+    return SHADINGS[(SHADINGS.index(shading) + 1) % len(SHADINGS)] if shading in SHADINGS else SHADINGS[0]
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as the one line the page shows (as the command line would print it)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return printable(text, 300)
+
+
+class EngineHost:
+    """The serving engine, its thread, and the background start of the next one."""
+
+    def __init__(self, model, size: tuple[int, int], settings, configs: dict, choice: EngineChoice,
+                 make_engine: Callable):
+        """``configs``: shipped config name -> ``Config`` (what the menu offers); ``settings``: the
+        ``RenderSettings`` every engine starts from (``choice`` sets its shading and colour mode)."""
+        self.model = model
+        self.size = size
+        self.settings = settings
+        self.configs = dict(configs)
+        self.choice = choice
+        self._make_engine = make_engine
+        self._engine = None
+        self._render_thread = ThreadPoolExecutor(1, thread_name_prefix="parrender-engine")
+        self._start_thread = ThreadPoolExecutor(1, thread_name_prefix="parrender-engine-start")
+        self._lock = threading.Lock()  # guards _starting and _closed against close() from another thread
+        self._starting: EngineChoice | None = None
+        self._alive: set = set()  # every engine constructed and not yet closed
+        self._closed = False
+        self.balance_frozen = False
+        self.listeners: list[Callable[[dict], None]] = []  # called on the event loop with status messages
+
+    # -- engines -----------------------------------------------------------------------------------
+    def _build(self, choice: EngineChoice):
+        """Construct and start an engine for ``choice`` (runs on the start thread)."""
+        config = self.configs[choice.config]
+        settings = dataclasses.replace(self.settings, shading=choice.shading,
+                                       color_mode="demo" if choice.demo else self.settings.color_mode)
+        engine = self._make_engine(config, self.model, self.size, settings)
+        with self._lock:
+            self._alive.add(engine)  # close() closes it whatever happens to the coroutine that wanted it
+        try:
+            engine.start()
+            if self.balance_frozen:
+                engine.freeze_balance(True)
+        except BaseException:
+            self._retire(engine)
+            raise
+        return engine
+
+    def _retire(self, engine) -> None:
+        with self._lock:
+            self._alive.discard(engine)
+        engine.close()
+
+    def start(self) -> None:
+        """Start the first engine (blocking; its errors propagate to the command line)."""
+        self._engine = self._start_thread.submit(self._build, self.choice).result()
+
+    async def switch(self, choice: EngineChoice) -> None:
+        """Start an engine for ``choice`` in the background and swap it in when it is ready; the
+        listeners hear ``starting``, then ``switched`` or the error (the old engine keeps serving)."""
+        with self._lock:
+            if self._closed:
+                return
+            if self._starting is not None:
+                self._notify({"type": "error", "text": f"{self._starting.config} is still starting; try again when it is up"})
+                return
+            self._starting = choice
+        loop = asyncio.get_running_loop()
+        self._notify({"type": "status", "text": f"starting {choice.config} ({choice.shading}"
+                      f"{', demo colours' if choice.demo else ''}) ..."})
+        try:
+            engine = await loop.run_in_executor(self._start_thread, self._build, choice)
+        except Exception as exc:  # noqa: BLE001 - any failure keeps the old engine; the page shows why
+            with self._lock:
+                self._starting = None
+            self._notify({"type": "error", "text": f"{choice.config}: {one_line(exc)}"})
+            return
+        try:
+            await loop.run_in_executor(self._render_thread, self._swap, engine, choice)
+        except RuntimeError:  # the host is closing (its threads refuse work): close() closes the engine
+            return
+        finally:
+            with self._lock:
+                self._starting = None
+        self._notify({"type": "switched", "choice": dataclasses.asdict(choice)})
+
+    def _swap(self, engine, choice: EngineChoice) -> None:
+        """Put ``engine`` in service and close the old one (on the engine thread, between frames)."""
+        old, self._engine, self.choice = self._engine, engine, choice
+        if old is not None:
+            self._retire(old)
+
+    @property
+    def starting(self) -> EngineChoice | None:
+        """The choice whose engine is starting in the background (None: none is)."""
+        return self._starting
+
+    # -- frames and balance ------------------------------------------------------------------------
+    def _render(self, camera) -> RenderedFrame:
+        engine = self._engine
+        image = engine.render(camera)  # copy=True: the frame stays valid after the next one starts
+        return RenderedFrame(image, engine.last_timings, self.choice)
+
+    async def render(self, camera) -> RenderedFrame:
+        """Render ``camera`` on the engine thread (frames of all sessions queue there, one at a time)."""
+        return await asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, camera)
+
+    def _freeze(self, frozen: bool) -> None:
+        self.balance_frozen = frozen
+        self._engine.freeze_balance(frozen)
+
+    async def freeze_balance(self, frozen: bool) -> None:
+        """Freeze (True) or unfreeze the serving engine's load balancing, and every later engine's."""
+        await asyncio.get_running_loop().run_in_executor(self._render_thread, self._freeze, frozen)
+
+    def _notify(self, message: dict) -> None:
+        for listener in list(self.listeners):
+            listener(message)
+
+    # -- shutdown ----------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Wait for the frame and the start in progress, then close every engine. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._start_thread.shutdown(wait=True, cancel_futures=True)
+        self._render_thread.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            engines, self._alive = list(self._alive), set()
+        self._engine = None
+        for engine in engines:
+            engine.close()

@@ -1,0 +1,239 @@
+"""The view's web server (aiohttp): the page, its three static files, and one WebSocket per client.
+
+Security: the command binds 127.0.0.1 unless told otherwise, and any other address needs a token
+(``--token``), which every request must carry (``?token=``; compared in constant time). Without a
+token only loopback ``Host`` names are served, so a web page that rebinds its DNS name to
+127.0.0.1 gets nothing. The WebSocket refuses an ``Origin`` other than the page's own (a browser
+always sends one; other clients may omit it). Client messages are limited in size (a longer one is
+dropped; one beyond ``MAX_FRAME_BYTES`` closes that connection) and in rate (a token bucket per
+connection); whatever is malformed or over a limit is logged (at most one line a second per
+connection, with a count) and dropped before it reaches the session, never the engine. The
+client never names a file: the static files are a fixed table read at start-up, and the config
+menu offers the shipped configs by name.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import importlib.resources
+import json
+import logging
+import re
+import secrets
+import time
+from dataclasses import dataclass
+
+from aiohttp import WSMsgType, web
+
+from parrender.text import printable
+from parrender.view.host import EngineHost
+from parrender.view.keys import KEY_TABLE, help_lines
+from parrender.view.protocol import MAX_FRAME_BYTES, ProtocolError, parse_message
+from parrender.view.session import Session
+
+log = logging.getLogger("parrender.view")
+
+STATIC = {"view.js": "application/javascript", "view.css": "text/css"}
+"""The static files besides the page (package data in ``parrender/view/static``)."""
+RATE_PER_S = 300.0
+BURST = 600.0
+"""Messages a connection may send per second, and in one burst: pointer moves come at the screen's
+rate (60-240 Hz) plus one ack per frame; a flood beyond that is dropped."""
+MAX_CLIENTS = 8
+"""WebSockets served at once; each renders its own frames through the one engine."""
+LOG_INTERVAL_S = 1.0
+"""At most one log line per connection per interval for dropped messages (a flood must not flood the log)."""
+TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_-]{16,128}")
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
+
+
+def new_token() -> str:
+    """A random token for ``--token`` (URL-safe, 128 bits)."""
+    return secrets.token_urlsafe(16)
+
+
+def check_token(token: str | None) -> None:
+    """``ValueError`` (one line) unless ``token`` is None or 16-128 URL-safe characters."""
+    if token is not None and not TOKEN_PATTERN.fullmatch(token):
+        raise ValueError("--token: must be 16 to 128 characters of A-Z a-z 0-9 _ - (or 'random')")
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """How the server serves: the token (None: loopback only), the first JPEG quality, the orbit distance."""
+
+    token: str | None
+    jpeg_quality: int
+    distance: float
+
+
+class _Limiter:
+    """Token bucket plus the throttled log of what one connection had dropped."""
+
+    def __init__(self, peer: str):
+        self.peer = peer
+        self.tokens = BURST
+        self.stamp = time.monotonic()
+        self.dropped = 0
+        self.logged = 0.0
+        self.reason = ""
+
+    def allow(self) -> bool:
+        now = time.monotonic()
+        self.tokens = min(BURST, self.tokens + (now - self.stamp) * RATE_PER_S)
+        self.stamp = now
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
+    def drop(self, reason: str) -> None:
+        self.dropped += 1
+        self.reason = reason
+        now = time.monotonic()
+        if now - self.logged >= LOG_INTERVAL_S:
+            log.warning("%s: dropped %d message%s (last: %s)", self.peer, self.dropped,
+                        "" if self.dropped == 1 else "s", printable(reason, 200))
+            self.logged, self.dropped = now, 0
+
+
+def _static_files() -> dict[str, bytes]:
+    root = importlib.resources.files("parrender.view") / "static"
+    return {name: (root / name).read_bytes() for name in ["index.html", *STATIC]}
+
+
+class ViewServer:
+    """The application: ``app`` to run, ``sessions`` being served."""
+
+    def __init__(self, host: EngineHost, options: ViewOptions):
+        self.host = host
+        self.options = options
+        self.files = _static_files()
+        self.sessions: set[Session] = set()
+        self.app = web.Application(middlewares=[self._guard], client_max_size=MAX_FRAME_BYTES)
+        self.app.router.add_get("/", self._page)
+        self.app.router.add_get("/ws", self._websocket)
+        for name in STATIC:
+            self.app.router.add_get(f"/{name}", self._static)
+        self.app.on_shutdown.append(self._on_shutdown)
+        host.listeners.append(self._engine_message)
+
+    # -- HTTP --------------------------------------------------------------------------------------
+    @web.middleware
+    async def _guard(self, request: web.Request, handler):
+        """The token on every request; without one, loopback Host names only."""
+        token = self.options.token
+        if token is not None:
+            given = request.query.get("token", "")
+            if not hmac.compare_digest(given.encode(), token.encode()):
+                log.warning("%s: refused %s (missing or wrong token)", request.remote, printable(request.path, 100))
+                raise web.HTTPForbidden(text="missing or wrong token\n")
+        else:
+            name = request.host.rsplit(":", 1)[0] if not request.host.endswith("]") else request.host
+            if name not in LOOPBACK_NAMES:
+                log.warning("%s: refused Host %s (not loopback; serve other names with --token)", request.remote,
+                            printable(request.host, 100))
+                raise web.HTTPForbidden(text="this server answers loopback names only\n")
+        return await handler(request)
+
+    def _suffix(self) -> str:
+        return f"?token={self.options.token}" if self.options.token else ""
+
+    async def _page(self, request: web.Request) -> web.Response:
+        html = self.files["index.html"].decode().replace("{{SUFFIX}}", self._suffix())
+        return web.Response(text=html, content_type="text/html", headers=_NO_CACHE)
+
+    async def _static(self, request: web.Request) -> web.Response:
+        name = request.path.lstrip("/")
+        return web.Response(body=self.files[name], content_type=STATIC[name], headers=_NO_CACHE)
+
+    # -- WebSocket ---------------------------------------------------------------------------------
+    def _origin_ok(self, request: web.Request) -> bool:
+        origin = request.headers.get("Origin")
+        return origin is None or origin in (f"http://{request.host}", f"https://{request.host}")
+
+    async def _websocket(self, request: web.Request) -> web.StreamResponse:
+        if not self._origin_ok(request):
+            log.warning("%s: refused a WebSocket from Origin %s", request.remote,
+                        printable(request.headers.get("Origin", ""), 100))
+            raise web.HTTPForbidden(text="cross-origin WebSocket refused\n")
+        if len(self.sessions) >= MAX_CLIENTS:
+            raise web.HTTPServiceUnavailable(text=f"at most {MAX_CLIENTS} viewers at once\n")
+        ws = web.WebSocketResponse(max_msg_size=MAX_FRAME_BYTES, heartbeat=30.0)
+        await ws.prepare(request)
+        peer = f"viewer {request.remote}"
+        limiter = _Limiter(peer)
+
+        async def send_json(message: dict) -> None:
+            if not ws.closed:
+                await ws.send_str(json.dumps(message))
+
+        async def send_bytes(data: bytes) -> None:
+            if not ws.closed:
+                await ws.send_bytes(data)
+
+        session = Session(self.host, send_bytes, send_json, self.options.jpeg_quality, self.options.distance)
+        self.sessions.add(session)
+        log.info("%s connected (%d viewing)", peer, len(self.sessions))
+        await send_json({"type": "hello", "configs": sorted(self.host.configs), "keys": sorted(KEY_TABLE),
+                         "help": help_lines(), "size": list(self.host.size), "starting": None, **session.state()})
+        frames = asyncio.create_task(self._frames(session, peer))
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.ERROR:
+                    break
+                if not limiter.allow():
+                    limiter.drop("over the rate limit")
+                    continue
+                if msg.type != WSMsgType.TEXT:
+                    limiter.drop("binary message")
+                    continue
+                try:
+                    message = parse_message(msg.data)
+                except ProtocolError as exc:
+                    limiter.drop(str(exc))
+                    continue
+                await session.handle(message)
+        finally:
+            session.close()
+            self.sessions.discard(session)
+            frames.cancel()
+            await asyncio.gather(frames, return_exceptions=True)
+            if ws.close_code and ws.close_code != 1000:
+                log.info("%s: connection closed (code %s)", peer, ws.close_code)
+            log.info("%s left (%d viewing)", peer, len(self.sessions))
+        return ws
+
+    async def _frames(self, session: Session, peer: str) -> None:
+        try:
+            await session.run()
+        except (ConnectionResetError, asyncio.CancelledError):
+            pass
+        except Exception as exc:  # noqa: BLE001 - a failed frame is reported to that viewer; the server stays up
+            from parrender.view.host import one_line
+
+            log.warning("%s: frames stopped: %s", peer, one_line(exc))
+            try:
+                await session.send_json({"type": "error", "text": f"frames stopped: {one_line(exc)}"})
+            except Exception:  # noqa: BLE001 - the connection may be gone already
+                pass
+
+    def _engine_message(self, message: dict) -> None:
+        """A host event (engine starting, switched, failed) goes to every viewer."""
+        for session in list(self.sessions):
+            if message["type"] == "switched":
+                session.engine_changed()
+            payload = dict(message, **session.state())
+            payload.pop("choice", None)
+            if message["type"] == "switched":
+                payload["text"] = f"now {session.host.choice.config}, {session.host.choice.shading}"
+            asyncio.ensure_future(session.send_json(payload))
+
+    async def _on_shutdown(self, app) -> None:
+        for session in list(self.sessions):
+            session.close()
+
+
+_NO_CACHE = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer"}
+

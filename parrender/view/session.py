@@ -1,0 +1,262 @@
+"""One client of the view: its camera, its keys, and the pacing of its frames.
+
+Pacing: a session has at most one frame in flight. Input only changes the session's state (the
+trackball, the newest event's sequence number) and marks it dirty; the frame loop renders the
+state as it is when the previous frame has been acknowledged (``ack``: the page has drawn it). A
+slow client therefore gets fewer frames, each showing the latest state, and nothing queues up:
+the events between two frames are folded into one camera. When no input has come for
+``STILL_SECONDS`` after a JPEG frame, the same image is sent again as lossless PNG.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import time
+from dataclasses import replace
+from typing import Awaitable, Callable
+
+from parrender.view import encode
+from parrender.view.host import EngineHost, next_shading
+from parrender.view.keys import IDLE_AA_UNAVAILABLE, KEY_TABLE
+from parrender.view.protocol import Ack, FrameHeader, Key, Message, Pointer, SelectConfig, Wheel, WorkerBar, pack_frame
+from parrender.view.trackball import Trackball
+
+log = logging.getLogger("parrender.view")
+
+STILL_SECONDS = 0.25
+"""Quiet time after the last input before the still frame is sent as PNG (a pause, not a drag's jitter)."""
+FPS_WINDOW_S = 1.0
+"""The overlay's frame rate counts the frames displayed over this last stretch of time."""
+LEFT, RIGHT, MIDDLE = 1, 2, 4
+"""DOM ``buttons`` bits."""
+LATENCY_SAMPLES = 10_000
+"""Latencies kept per session for ``view --measure`` (a bounded ring)."""
+
+
+class Session:
+    """One WebSocket client. ``send_bytes`` / ``send_json`` write to it (awaitable)."""
+
+    def __init__(self, host: EngineHost, send_bytes: Callable[[bytes], Awaitable[None]],
+                 send_json: Callable[[dict], Awaitable[None]], jpeg_quality: int, distance: float):
+        self.host = host
+        self._send_bytes = send_bytes
+        self.send_json = send_json
+        self.quality = jpeg_quality
+        self.trackball = Trackball(distance=distance)
+        self.overlay = False
+        self.help = False
+        self.seq = 0  # newest input event folded into the state
+        self.frame = 0  # frames sent
+        self.in_flight = False
+        self.dirty = True  # the first frame
+        self.still_sent = False
+        self.last_input = 0.0
+        self.last_image = None  # the newest RenderedFrame (the PNG still re-encodes it)
+        self.last_sent_format = ""
+        self._drag: tuple[float, float, int] | None = None  # last pointer x, y and buttons of a drag
+        self._wake = asyncio.Event()
+        self._wake.set()  # the first frame
+        self._closed = False
+        self.displayed: collections.deque[float] = collections.deque()
+        self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self.frames_displayed = 0
+        self.engine_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+
+    # -- input -------------------------------------------------------------------------------------
+    def _changed(self, seq: int | None = None) -> None:
+        if seq is not None:
+            self.seq = max(self.seq, seq)
+        self.dirty = True
+        self.still_sent = False
+        self.last_input = time.monotonic()
+        self._wake.set()
+
+    async def handle(self, message: Message) -> None:
+        """Apply one validated message."""
+        if isinstance(message, Ack):
+            self._ack(message)
+        elif isinstance(message, Pointer):
+            self._pointer(message)
+        elif isinstance(message, Wheel):
+            self.trackball.zoom(message.dy)
+            self._changed(message.seq)
+        elif isinstance(message, Key):
+            self.seq = max(self.seq, message.seq)
+            await getattr(self, KEY_TABLE[message.key].method)()
+        elif isinstance(message, SelectConfig):
+            await self.select_config(message.name)
+
+    def _pointer(self, event: Pointer) -> None:
+        if event.action == "down":
+            self._drag = (event.x, event.y, event.buttons)
+            return
+        if event.action == "up" or self._drag is None:
+            self._drag = None
+            return
+        x0, y0, _ = self._drag
+        self._drag = (event.x, event.y, event.buttons)
+        dx, dy = event.x - x0, event.y - y0
+        if event.buttons & LEFT:
+            self.trackball.orbit(dx, dy)
+        elif event.buttons & (RIGHT | MIDDLE):
+            self.trackball.pan(dx, dy, self.host.size[1])
+        else:  # a move after the button went up outside the page
+            self._drag = None
+            return
+        self._changed(event.seq)
+
+    def _ack(self, ack: Ack) -> None:
+        if not self.in_flight or ack.frame != self.frame:
+            return  # a stale or invented ack frees nothing
+        now = time.monotonic()
+        self.in_flight = False
+        self.frames_displayed += 1
+        self.displayed.append(now)
+        while self.displayed and self.displayed[0] < now - FPS_WINDOW_S:
+            self.displayed.popleft()
+        if ack.latency_ms is not None:
+            self.latencies.append(ack.latency_ms)
+        self._wake.set()
+
+    # -- keys --------------------------------------------------------------------------------------
+    async def _status(self, text: str) -> None:
+        await self.send_json({"type": "status", "text": text, **self.state()})
+
+    def state(self) -> dict:
+        """The session's visible state (the page mirrors it: overlay, help, quality...)."""
+        choice = self.host.choice
+        return {"overlay": self.overlay, "help": self.help, "quality": self.quality, "config": choice.config,
+                "shading": choice.shading, "demo": choice.demo, "orthographic": self.trackball.orthographic,
+                "balance_frozen": self.host.balance_frozen}
+
+    async def toggle_overlay(self) -> None:
+        """``s``."""
+        self.overlay = not self.overlay
+        await self._status(f"statistics {'on' if self.overlay else 'off'}")
+
+    async def toggle_help(self) -> None:
+        """``h``."""
+        self.help = not self.help
+        await self._status("help")
+
+    async def toggle_demo(self) -> None:
+        """``d``: a new engine with (or without) demo colours, started in the background."""
+        choice = self.host.starting or self.host.choice
+        await self.host.switch(replace(choice, demo=not choice.demo))
+
+    async def cycle_shading(self) -> None:
+        """``r``: the next shading, in a new engine started in the background."""
+        choice = self.host.starting or self.host.choice
+        await self.host.switch(replace(choice, shading=next_shading(choice.shading)))
+
+    async def select_config(self, name: str) -> None:
+        """The config menu: only the names the server offered are accepted."""
+        if name not in self.host.configs:
+            log.warning("dropped a config request for an unknown name (%d characters)", len(name))
+            await self.send_json({"type": "error", "text": "no such config in the menu"})
+            return
+        await self.host.switch(replace(self.host.choice, config=name))
+
+    async def freeze_balance(self) -> None:
+        """``f``."""
+        await self.host.freeze_balance(True)
+        await self._status("load balancing frozen")
+
+    async def unfreeze_balance(self) -> None:
+        """``F``."""
+        await self.host.freeze_balance(False)
+        await self._status("load balancing running")
+
+    async def reset_camera(self) -> None:
+        """``space``."""
+        self.trackball.reset()
+        self._changed()
+
+    async def toggle_ortho(self) -> None:
+        """``o``."""
+        self.trackball.orthographic = not self.trackball.orthographic
+        self._changed()
+        await self._status("orthographic" if self.trackball.orthographic else "perspective")
+
+    async def lower_quality(self) -> None:
+        """``q``."""
+        self.quality = max(encode.MIN_JPEG_QUALITY, self.quality - encode.QUALITY_STEP)
+        self._changed()
+        await self._status(f"JPEG quality {self.quality}")
+
+    async def raise_quality(self) -> None:
+        """``Q``."""
+        self.quality = min(encode.MAX_JPEG_QUALITY, self.quality + encode.QUALITY_STEP)
+        self._changed()
+        await self._status(f"JPEG quality {self.quality}")
+
+    async def idle_antialiasing(self) -> None:
+        """``i``: not wired in this build (see ``KEY_TABLE``)."""
+        await self._status(IDLE_AA_UNAVAILABLE)
+
+    # -- frames ------------------------------------------------------------------------------------
+    def engine_changed(self) -> None:
+        """A new engine serves: render the current state through it."""
+        self._changed()
+
+    def fps(self) -> float:
+        """Frames displayed over the last ``FPS_WINDOW_S``."""
+        now = time.monotonic()
+        return sum(1 for t in self.displayed if t >= now - FPS_WINDOW_S) / FPS_WINDOW_S
+
+    async def run(self) -> None:
+        """The frame loop: render when dirty and nothing is in flight; the PNG still after a pause."""
+        while not self._closed:
+            timeout = None
+            if not self.in_flight and not self.dirty and not self.still_sent and self.last_image is not None:
+                timeout = max(0.0, self.last_input + STILL_SECONDS - time.monotonic())
+            if timeout != 0.0:
+                try:
+                    await asyncio.wait_for(self._wake.wait(), timeout)
+                except asyncio.TimeoutError:
+                    pass
+                self._wake.clear()
+            if self._closed or self.in_flight:
+                continue
+            if self.dirty:
+                self.dirty = False
+                seq, quality = self.seq, self.quality
+                rendered = await self.host.render(self.trackball.camera())
+                self.last_image = rendered
+                self.engine_ms.append(float(getattr(rendered.timings, "total", 0.0)) * 1000.0)
+                await self._send_frame(rendered, seq, "jpeg", quality)
+            elif not self.still_sent and self.last_image is not None \
+                    and time.monotonic() - self.last_input >= STILL_SECONDS:
+                self.still_sent = True
+                await self._send_frame(self.last_image, self.seq, "png", None)
+
+    async def _send_frame(self, rendered, seq: int, fmt: str, quality: int | None) -> None:
+        loop = asyncio.get_running_loop()
+        t0 = time.perf_counter()
+        if fmt == "jpeg":
+            data = await loop.run_in_executor(None, encode.encode_jpeg, rendered.image, quality)
+        else:
+            data = await loop.run_in_executor(None, encode.encode_png, rendered.image)
+        encode_ms = (time.perf_counter() - t0) * 1000.0
+        timings = rendered.timings
+        bars = tuple(
+            WorkerBar(draw=w.draw * 1000.0, readback=w.readback * 1000.0, composite=w.composite * 1000.0,
+                      busy=w.busy * 1000.0)
+            for w in (getattr(timings, "workers", None) or []) if w is not None
+        )
+        height, width = rendered.image.shape[:2]
+        self.frame += 1
+        header = FrameHeader(frame=self.frame, seq=seq, format=fmt, width=width, height=height, quality=quality,
+                             config=rendered.choice.config, shading=rendered.choice.shading,
+                             frame_ms=float(getattr(timings, "total", 0.0)) * 1000.0, encode_ms=encode_ms,
+                             fps=self.fps(), workers=bars)
+        self.in_flight = True
+        self.last_sent_format = fmt
+        await self._send_bytes(pack_frame(header, data))
+
+    def close(self) -> None:
+        """Stop the frame loop."""
+        self._closed = True
+        self._wake.set()
