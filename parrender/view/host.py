@@ -55,6 +55,11 @@ def one_line(exc: BaseException) -> str:
     return printable(text, 300)
 
 
+def _balances(engine) -> bool:
+    """Whether ``engine`` moves shares or resolution between frames (only then is there anything to freeze)."""
+    return getattr(engine, "equalizer", None) is not None or getattr(engine, "dfr", None) is not None
+
+
 class EngineHost:
     """The serving engine, its thread, and the background start of the next one."""
 
@@ -89,7 +94,7 @@ class EngineHost:
             self._alive.add(engine)  # close() closes it whatever happens to the coroutine that wanted it
         try:
             engine.start()
-            if self.balance_frozen:
+            if self.balance_frozen and _balances(engine):
                 engine.freeze_balance(True)
         except BaseException:
             self._retire(engine)
@@ -156,8 +161,8 @@ class EngineHost:
         return await asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, camera)
 
     def _freeze(self, frozen: bool) -> None:
+        self._engine.freeze_balance(frozen)  # raises for an engine that does not balance
         self.balance_frozen = frozen
-        self._engine.freeze_balance(frozen)
 
     async def freeze_balance(self, frozen: bool) -> None:
         """Freeze (True) or unfreeze the serving engine's load balancing, and every later engine's."""

@@ -18,7 +18,7 @@ from dataclasses import replace
 from typing import Awaitable, Callable
 
 from parrender.view import encode
-from parrender.view.host import EngineHost, next_shading
+from parrender.view.host import EngineHost, next_shading, one_line
 from parrender.view.keys import IDLE_AA_UNAVAILABLE, KEY_TABLE
 from parrender.view.protocol import Ack, FrameHeader, Key, Message, Pointer, SelectConfig, Wheel, WorkerBar, pack_frame
 from parrender.view.trackball import Trackball
@@ -84,7 +84,10 @@ class Session:
             self._changed(message.seq)
         elif isinstance(message, Key):
             self.seq = max(self.seq, message.seq)
-            await getattr(self, KEY_TABLE[message.key].method)()
+            try:
+                await getattr(self, KEY_TABLE[message.key].method)()
+            except Exception as exc:  # noqa: BLE001 - e.g. f on an engine that does not balance: the page says why
+                await self.send_json({"type": "error", "text": one_line(exc), **self.state()})
         elif isinstance(message, SelectConfig):
             await self.select_config(message.name)
 

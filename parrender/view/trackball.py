@@ -19,6 +19,8 @@ DEG_PER_PIXEL = 0.4
 """Trackball rotation per pixel of drag: a drag across a 900-pixel-wide view turns the model once."""
 ZOOM_PER_NOTCH = 1.1
 """Distance factor per wheel notch (100 units of ``deltaY``, a mouse's notch in Chromium and Firefox)."""
+MAX_NOTCHES = 120.0
+"""Most wheel notches one event counts (1.1**120 is 93,000x: more than the nearest to the farthest zoom)."""
 MIN_DISTANCE, MAX_DISTANCE = 0.05, 1000.0
 """Zoom limits in normalized model units (the model spans 2)."""
 MAX_PAN = 100.0
@@ -76,7 +78,9 @@ class Trackball:
 
     def zoom(self, wheel_delta: float) -> None:
         """Zoom by a wheel's ``deltaY`` (positive: away)."""
-        factor = ZOOM_PER_NOTCH ** (float(wheel_delta) / 100.0)
+        # one event moves at most MAX_NOTCHES: a hostile delta must not overflow the power
+        notches = min(max(float(wheel_delta) / 100.0, -MAX_NOTCHES), MAX_NOTCHES)
+        factor = ZOOM_PER_NOTCH ** notches
         self.distance = min(max(self.distance * factor, MIN_DISTANCE), MAX_DISTANCE)
 
     def view_height(self) -> float:
