@@ -117,3 +117,16 @@ def test_the_knob_registry_stays_light():
     imported |= {node.module.split(".")[0] for node in ast.walk(registry)
                  if isinstance(node, ast.ImportFrom) and node.module}
     assert not imported & {"numba", "moderngl", "numpy", PACKAGE}, imported
+
+
+def test_the_view_sits_on_top_beside_the_commands():
+    # parrender.view is an application (a server over the engine): only the command line and its
+    # command use it, and it uses the layers below it, never the commands (checked above)
+    offenders = sorted(
+        f"{name} imports {target}"
+        for name, targets in import_graph().items()
+        if not name.startswith(f"{PACKAGE}.view") and name != f"{PACKAGE}.commands.view"
+        for target in targets
+        if target == f"{PACKAGE}.view" or target.startswith(f"{PACKAGE}.view.")
+    )
+    assert not offenders, "; ".join(offenders)

@@ -12,7 +12,7 @@
   const helpEl = document.getElementById("help");
   const menu = document.getElementById("config");
   const COLORS = { draw: "#4a90e2", readback: "#e2c94a", composite: "#5cc85c" };
-  const view = { frames: 0, last: null, state: {}, keys: [], errors: 0 };
+  const view = { frames: 0, counts: { jpeg: 0, png: 0 }, last: null, state: {}, keys: [], errors: 0 };
   window.parrenderView = view;  // for tests and curious users
   let seq = 0;
   const sentAt = new Map();  // input seq -> performance.now() when sent
@@ -77,6 +77,7 @@
       lastSeqShown = header.seq;
     }
     view.frames += 1;
+    view.counts[header.format] += 1;
     view.last = header;
     drawOverlay(header);
     infoEl.textContent = `${header.config} · ${header.shading} · ${header.format}` +
