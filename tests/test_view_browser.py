@@ -77,14 +77,28 @@ def test_the_page_shows_frames_follows_a_drag_and_matches_the_engine(host):
             assert np.abs(after - engine_after).max() <= 2
             assert session.trackball.camera().position != start.position
 
-            # a moving frame (JPEG) matches the engine's within JPEG's tolerance; should the still have
-            # replaced it before the screenshot, that is the same engine frame, lossless
+            # a moving frame (JPEG) is the engine's frame as the encoder sent it: decoders differ by
+            # rounding only (should the still have replaced it before the screenshot, it is lossless)
+            from parrender.view.encode import encode_jpeg
+
             jpegs = await browser.evaluate("window.parrenderView.counts.jpeg")
             await browser.drag(left + 100, top + 60, left + 80, top + 50, steps=2)
             await browser.wait_for(f"window.parrenderView.counts.jpeg > {jpegs}", 30)
-            moving = image(await browser.screenshot(left, top, *SIZE))
-            diff = np.abs(moving - session.last_image.image[..., :3].astype(np.int16))
-            assert diff.mean() < 4 and (diff > 40).mean() < 0.01, (diff.mean(), (diff > 40).mean())
+            for _ in range(50):  # a screenshot of the frame the server sent last (not of one before it)
+                shown = await browser.evaluate("[window.parrenderView.last.frame, window.parrenderView.last.format]")
+                moving = image(await browser.screenshot(left, top, *SIZE))
+                if shown == await browser.evaluate("[window.parrenderView.last.frame, window.parrenderView.last.format]") \
+                        and shown[0] == session.frame:
+                    break
+            else:
+                pytest.fail("the page never settled on the server's last frame")
+            engine_frame = session.last_image.image
+            lossless = engine_frame[..., :3].astype(np.int16)
+            sent = image(encode_jpeg(engine_frame, session.quality)) if shown[1] == "jpeg" else lossless
+            jpeg_error = np.abs(image(encode_jpeg(engine_frame, session.quality)) - lossless)
+            diff = np.abs(moving - sent)
+            assert diff.mean() < 1.5 and np.percentile(diff, 99.9) <= 16, (diff.mean(), np.percentile(diff, 99.9))
+            assert diff.mean() < jpeg_error.mean() + 0.5, "within what JPEG itself loses"
         finally:
             await browser.close()
             await web.close()
