@@ -509,3 +509,55 @@ def test_ctrl_c_and_sigterm_stop_the_view_and_leave_nothing(egl, tmp_path, sig, 
     # (not test_faults.assert_nothing_left: this module's own host keeps workers of this process alive)
     assert not any(process_alive(pid) for pid in pids), "no worker outlives the view"
     assert not segment_exists(segment), "nothing holds the engine's segment any more"
+
+
+# -- encoders and failures ------------------------------------------------------------------------------
+def test_every_jpeg_encoder_and_the_png_round_trip_an_engine_sized_frame():
+    from parrender.view import encode
+
+    rng = np.random.default_rng(5)
+    frame = np.zeros((48, 64, 4), dtype=np.uint8)
+    frame[..., :3] = np.linspace(0, 255, 64, dtype=np.uint8)[None, :, None]  # a smooth ramp: JPEG keeps it
+    frame[10:20, 10:30, :3] = rng.integers(0, 255, 3, dtype=np.uint8)
+    frame[..., 3] = 255
+    assert encode.JPEG_ENCODER == next(iter(encode.JPEG_ENCODERS)) and "pillow" in encode.JPEG_ENCODERS
+    for name, encoder in encode.JPEG_ENCODERS.items():
+        decoded = decode(encoder(frame, 90))
+        assert decoded.shape == (48, 64, 3), name
+        assert np.abs(decoded - frame[..., :3]).mean() < 4, name
+    assert np.array_equal(decode(encode.encode_png(frame)), frame[..., :3])
+    timed = encode.time_encoders(frame, rounds=1)
+    assert set(timed) == {f"jpeg {n}" for n in encode.JPEG_ENCODERS} | {"png"}
+
+
+def test_a_failed_frame_is_reported_and_the_next_input_renders_again(host):
+    server = serve(host)
+    real_render = host._render
+    failures = []
+
+    def failing_render(camera):
+        if not failures:
+            failures.append(camera)
+            from parrender.parallel.engine import EngineError
+
+            raise EngineError("worker 1 (db range [0.5, 1)) died: exit code -9")
+        return real_render(camera)
+
+    async def scenario():
+        client = await client_for(server)
+        try:
+            ws = await client.ws_connect("/ws")
+            error = await next_text(ws, "error")
+            assert error["text"] == "frame failed: worker 1 (db range [0.5, 1)) died: exit code -9"
+            await ws.send_str('{"type":"key","key":" ","seq":1}')
+            header, _ = await next_frame(ws)
+            assert header["seq"] == 1
+            await ws.close()
+        finally:
+            await client.close()
+
+    host._render = failing_render
+    try:
+        run(scenario())
+    finally:
+        host._render = real_render

@@ -85,5 +85,5 @@ async def measure_view(host: EngineHost, options: ViewOptions, seconds: float, p
     print(f"  event -> displayed    median {figures['latency_median_ms']:.1f} ms, p95 {figures['latency_p95_ms']:.1f} ms")
     print(f"  engine frame          median {figures['engine_frame_median_ms']:.1f} ms")
     for name, (secs, size) in figures["encoders"].items():
-        print(f"  encode {name:<15}median {secs * 1000:.1f} ms, {size / 1024:.0f} KiB")
+        print(f"  encode {name:<16}median {secs * 1000:.1f} ms, {size / 1024:.0f} KiB")
     return figures

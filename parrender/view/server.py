@@ -111,6 +111,7 @@ class ViewServer:
         self.options = options
         self.files = _static_files()
         self.sessions: set[Session] = set()
+        self._notices: set[asyncio.Task] = set()  # sends in progress (held so they are not collected mid-way)
         self.app = web.Application(middlewares=[self._guard], client_max_size=MAX_FRAME_BYTES)
         self.app.router.add_get("/", self._page)
         self.app.router.add_get("/ws", self._websocket)
@@ -177,7 +178,7 @@ class ViewServer:
         self.sessions.add(session)
         log.info("%s connected (%d viewing)", peer, len(self.sessions))
         await send_json({"type": "hello", "configs": sorted(self.host.configs), "keys": sorted(KEY_TABLE),
-                         "help": help_lines(), "size": list(self.host.size), "starting": None, **session.state()})
+                         "help": help_lines(), "size": list(self.host.size), **session.state()})
         frames = asyncio.create_task(self._frames(session, peer))
         try:
             async for msg in ws:
@@ -228,7 +229,9 @@ class ViewServer:
             payload.pop("choice", None)
             if message["type"] == "switched":
                 payload["text"] = f"now {session.host.choice.config}, {session.host.choice.shading}"
-            asyncio.ensure_future(session.send_json(payload))
+            task = asyncio.ensure_future(session.send_json(payload))
+            self._notices.add(task)
+            task.add_done_callback(self._notices.discard)
 
     async def _on_shutdown(self, app) -> None:
         for session in list(self.sessions):

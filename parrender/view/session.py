@@ -226,7 +226,12 @@ class Session:
             if self.dirty:
                 self.dirty = False
                 seq, quality = self.seq, self.quality
-                rendered = await self.host.render(self.trackball.camera())
+                try:
+                    rendered = await self.host.render(self.trackball.camera())
+                except Exception as exc:  # noqa: BLE001 - a failed frame (a worker died) is shown; the next input retries
+                    log.warning("frame failed: %s", one_line(exc))
+                    await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
+                    continue
                 self.last_image = rendered
                 self.engine_ms.append(float(getattr(rendered.timings, "total", 0.0)) * 1000.0)
                 await self._send_frame(rendered, seq, "jpeg", quality)
