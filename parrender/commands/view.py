@@ -104,7 +104,10 @@ def menu_configs(first: str) -> tuple[dict, str]:
 def run(args) -> int:
     """Serve the view (or measure it) until Ctrl-C / SIGTERM."""
     import asyncio
+    import importlib.util
 
+    if importlib.util.find_spec("aiohttp") is None:
+        raise ValueError("parrender view needs aiohttp: pip install -e '.[view]'")
     from parrender.render.camera import fit_distance
     from parrender.view.app import LOOPBACK, serve, setup_logging
     from parrender.view.host import EngineChoice, EngineHost
