@@ -199,6 +199,8 @@ def test_an_orbit_changes_the_camera_and_yields_a_new_frame(host):
             ws = await client.ws_connect("/ws")
             hello = await next_text(ws, "hello")
             assert hello["configs"] == ["broken", "db-2", "single"] and hello["size"] == list(SIZE)
+            assert hello["help"] is False and hello["help_lines"][0] == "left drag: orbit (trackball)"
+            assert "i: idle anti-aliasing" in hello["help_lines"] and " " in hello["keys"]
             header, image = await next_frame(ws)
             assert (header["format"], header["width"], header["height"], header["config"]) == ("jpeg", 64, 48, "db-2")
             assert len(header["workers"]) == 2 and header["workers"][0]["draw"] > 0

@@ -178,7 +178,7 @@ class ViewServer:
         self.sessions.add(session)
         log.info("%s connected (%d viewing)", peer, len(self.sessions))
         await send_json({"type": "hello", "configs": sorted(self.host.configs), "keys": sorted(KEY_TABLE),
-                         "help": help_lines(), "size": list(self.host.size), **session.state()})
+                         "help_lines": help_lines(), "size": list(self.host.size), **session.state()})
         frames = asyncio.create_task(self._frames(session, peer))
         try:
             async for msg in ws:

@@ -46,7 +46,7 @@
       if (msg.type === "hello") {
         view.keys = msg.keys;
         menu.replaceChildren(...msg.configs.map((name) => new Option(name, name)));
-        helpEl.textContent = msg.help.join("\n");
+        helpEl.textContent = msg.help_lines.join("\n");
       }
       if (msg.type === "error") view.errors += 1;
       applyState(msg);
