@@ -210,7 +210,10 @@ def test_an_orbit_changes_the_camera_and_yields_a_new_frame(host):
             await asyncio.sleep(0.2)
             await ack(ws, header)
             moved, moved_image = await next_frame(ws)
-            assert moved["frame"] == header["frame"] + 1 and moved["seq"] == last  # all moves folded into one frame
+            if moved["seq"] != last:  # the frame rendered ahead while the first was in flight, then the newest
+                await ack(ws, moved)
+                moved, moved_image = await next_frame(ws)
+            assert moved["frame"] <= header["frame"] + 2 and moved["seq"] == last  # the moves folded into 1-2 frames
             assert session.trackball.camera().position != before.position
             assert np.abs(decode(moved_image) - decode(image)).max() > 30, "the sphere turned: shading moved"
             await ws.close()
@@ -258,12 +261,16 @@ def test_a_slow_client_gets_one_frame_in_flight_and_no_queue(host):
                 last = await drag(ws, last + 1, 19)
                 await asyncio.sleep(0.05)
             await asyncio.sleep(0.5)
-            assert session.frame == 1 and session.in_flight, "nothing more is rendered while a frame is in flight"
+            assert session.frame == 1 and session.in_flight, "nothing more is sent while a frame is in flight"
+            assert session.prepared is not None and session.prepared.seq < last, "one frame was rendered ahead"
             with pytest.raises(asyncio.TimeoutError):
                 await asyncio.wait_for(ws.receive(), 0.3)
             await ack(ws, header)
+            ahead, _ = await next_frame(ws)  # the frame rendered ahead, then one of the newest state
+            assert ahead["seq"] < last and session.frame == 2
+            await ack(ws, ahead)
             newest, _ = await next_frame(ws)
-            assert newest["seq"] == last and session.frame == 2  # one frame, of the newest state
+            assert newest["seq"] == last and session.frame == 3
             transport = ws._response.connection.transport if ws._response.connection else None
             assert transport is None or transport.get_write_buffer_size() == 0
             await ws.close()
@@ -400,7 +407,10 @@ def test_keys_change_the_view_and_i_says_idle_aa_is_not_available(host):
             assert (await next_text(ws, "error"))["balance_frozen"] is False
             await ack(ws, header)
             frame, _ = await next_frame(ws)
-            assert frame["quality"] == 70 and frame["seq"] == 5
+            while frame["seq"] < 3:  # a frame rendered ahead after q, before o
+                await ack(ws, frame)
+                frame, _ = await next_frame(ws)
+            assert frame["quality"] == 70 and frame["format"] == "jpeg"
             (session,) = server.sessions
             assert session.trackball.camera().orthographic
             await ws.close()

@@ -2,9 +2,11 @@
 
 Pacing: a session has at most one frame in flight. Input only changes the session's state (the
 trackball, the newest event's sequence number) and marks it dirty; the frame loop renders the
-state as it is when the previous frame has been acknowledged (``ack``: the page has drawn it). A
-slow client therefore gets fewer frames, each showing the latest state, and nothing queues up:
-the events between two frames are folded into one camera. When no input has come for
+state as it is, and sends the frame when the previous one has been acknowledged (``ack``: the
+page has drawn it). While a frame is in flight the next one is rendered and encoded ahead (one,
+``prepared``), so the engine does not idle during the transfer, the decode and the ack's way
+back. A slow client therefore gets fewer frames and nothing queues up: at most one frame on the
+wire and one prepared; the events between two frames are folded into one camera. When no input has come for
 ``STILL_SECONDS`` after a JPEG frame, the same image is sent again as lossless PNG.
 """
 
@@ -14,11 +16,11 @@ import asyncio
 import collections
 import logging
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Awaitable, Callable
 
 from parrender.view import encode
-from parrender.view.host import EngineHost, next_shading, one_line
+from parrender.view.host import EngineHost, RenderedFrame, next_shading, one_line
 from parrender.view.keys import IDLE_AA_UNAVAILABLE, KEY_TABLE
 from parrender.view.protocol import Ack, FrameHeader, Key, Message, Pointer, SelectConfig, Wheel, WorkerBar, pack_frame
 from parrender.view.trackball import Trackball
@@ -33,6 +35,18 @@ LEFT, RIGHT, MIDDLE = 1, 2, 4
 """DOM ``buttons`` bits."""
 LATENCY_SAMPLES = 10_000
 """Latencies kept per session for ``view --measure`` (a bounded ring)."""
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame rendered and encoded, waiting for the previous one's acknowledgement."""
+
+    rendered: RenderedFrame
+    seq: int
+    format: str
+    quality: int | None
+    data: bytes
+    encode_ms: float
 
 
 class Session:
@@ -53,7 +67,8 @@ class Session:
         self.dirty = True  # the first frame
         self.still_sent = False
         self.last_input = 0.0
-        self.last_image = None  # the newest RenderedFrame (the PNG still re-encodes it)
+        self.last_image = None  # the RenderedFrame sent last (the PNG still re-encodes it)
+        self.prepared: PreparedFrame | None = None  # the next frame, rendered while the previous is in flight
         self.last_sent_format = ""
         self._drag: tuple[float, float, int] | None = None  # last pointer x, y and buttons of a drag
         self._wake = asyncio.Event()
@@ -210,45 +225,63 @@ class Session:
         return sum(1 for t in self.displayed if t >= now - FPS_WINDOW_S) / FPS_WINDOW_S
 
     async def run(self) -> None:
-        """The frame loop: render when dirty and nothing is in flight; the PNG still after a pause."""
+        """The frame loop: prepare the next frame when the state changed (while the previous one may
+        still be in flight), send it once the previous is acknowledged; the PNG still after a pause."""
         while not self._closed:
             timeout = None
-            if not self.in_flight and not self.dirty and not self.still_sent and self.last_image is not None:
-                timeout = max(0.0, self.last_input + STILL_SECONDS - time.monotonic())
+            if self._still_due_in() is not None:
+                timeout = self._still_due_in()
+            elif (self.dirty and self.prepared is None) or (self.prepared is not None and not self.in_flight):
+                timeout = 0.0  # render (ahead, if a frame is in flight) or send now
             if timeout != 0.0:
                 try:
                     await asyncio.wait_for(self._wake.wait(), timeout)
                 except asyncio.TimeoutError:
                     pass
                 self._wake.clear()
-            if self._closed or self.in_flight:
+            if self._closed:
+                break
+            if self.prepared is not None:
+                if not self.in_flight:
+                    prepared, self.prepared = self.prepared, None
+                    await self._send(prepared)
                 continue
             if self.dirty:
-                self.dirty = False
-                seq, quality = self.seq, self.quality
-                try:
-                    rendered = await self.host.render(self.trackball.camera())
-                except Exception as exc:  # noqa: BLE001 - a failed frame (a worker died) is shown; the next input retries
-                    log.warning("frame failed: %s", one_line(exc))
-                    await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
-                    continue
-                self.last_image = rendered
-                self.engine_ms.append(float(getattr(rendered.timings, "total", 0.0)) * 1000.0)
-                await self._send_frame(rendered, seq, "jpeg", quality)
-            elif not self.still_sent and self.last_image is not None \
-                    and time.monotonic() - self.last_input >= STILL_SECONDS:
+                await self._prepare()
+            elif not self.in_flight and self._still_due_in() == 0.0:
                 self.still_sent = True
-                await self._send_frame(self.last_image, self.seq, "png", None)
+                await self._send(await self._encode(self.last_image, self.seq, "png", None))
 
-    async def _send_frame(self, rendered, seq: int, fmt: str, quality: int | None) -> None:
+    def _still_due_in(self) -> float | None:
+        """Seconds until the PNG still is due (0: now); None when none is due (moving, sent, or in flight)."""
+        if self.in_flight or self.dirty or self.prepared is not None or self.still_sent or self.last_image is None:
+            return None
+        return max(0.0, self.last_input + STILL_SECONDS - time.monotonic())
+
+    async def _prepare(self) -> None:
+        """Render and encode the current state into ``prepared`` (at most one frame waits there)."""
+        self.dirty = False
+        seq, quality = self.seq, self.quality
+        try:
+            rendered = await self.host.render(self.trackball.camera())
+        except Exception as exc:  # noqa: BLE001 - a failed frame (a worker died) is shown; the next input retries
+            log.warning("frame failed: %s", one_line(exc))
+            await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
+            return
+        self.engine_ms.append(float(getattr(rendered.timings, "total", 0.0)) * 1000.0)
+        self.prepared = await self._encode(rendered, seq, "jpeg", quality)
+
+    async def _encode(self, rendered, seq: int, fmt: str, quality: int | None) -> PreparedFrame:
         loop = asyncio.get_running_loop()
         t0 = time.perf_counter()
         if fmt == "jpeg":
             data = await loop.run_in_executor(None, encode.encode_jpeg, rendered.image, quality)
         else:
             data = await loop.run_in_executor(None, encode.encode_png, rendered.image)
-        encode_ms = (time.perf_counter() - t0) * 1000.0
-        timings = rendered.timings
+        return PreparedFrame(rendered, seq, fmt, quality, data, (time.perf_counter() - t0) * 1000.0)
+
+    async def _send(self, prepared: PreparedFrame) -> None:
+        rendered, timings = prepared.rendered, prepared.rendered.timings
         bars = tuple(
             WorkerBar(draw=w.draw * 1000.0, readback=w.readback * 1000.0, composite=w.composite * 1000.0,
                       busy=w.busy * 1000.0)
@@ -256,13 +289,14 @@ class Session:
         )
         height, width = rendered.image.shape[:2]
         self.frame += 1
-        header = FrameHeader(frame=self.frame, seq=seq, format=fmt, width=width, height=height, quality=quality,
-                             config=rendered.choice.config, shading=rendered.choice.shading,
-                             frame_ms=float(getattr(timings, "total", 0.0)) * 1000.0, encode_ms=encode_ms,
+        header = FrameHeader(frame=self.frame, seq=prepared.seq, format=prepared.format, width=width, height=height,
+                             quality=prepared.quality, config=rendered.choice.config, shading=rendered.choice.shading,
+                             frame_ms=float(getattr(timings, "total", 0.0)) * 1000.0, encode_ms=prepared.encode_ms,
                              fps=self.fps(), workers=bars)
         self.in_flight = True
-        self.last_sent_format = fmt
-        await self._send_bytes(pack_frame(header, data))
+        self.last_image = rendered  # what the page shows next: the still re-encodes it
+        self.last_sent_format = prepared.format
+        await self._send_bytes(pack_frame(header, prepared.data))
 
     def close(self) -> None:
         """Stop the frame loop."""
