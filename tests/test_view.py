@@ -430,14 +430,18 @@ def test_a_config_switch_starts_in_the_background_and_a_failed_one_keeps_the_old
             header, _ = await next_frame(ws)
             await ack(ws, header)
             await ws.send_str('{"type":"config","name":"single"}')
-            texts = []
+            await ws.send_str('{"type":"key","key":" ","seq":1}')  # input while single starts
+            texts, served_meanwhile = [], []
             while True:
                 header, _ = await next_frame(ws, texts)
                 await ack(ws, header)
                 if header["config"] == "single":
                     break
+                if "switched" not in [t["type"] for t in texts]:
+                    served_meanwhile.append(header["seq"])
             kinds = [t["type"] for t in texts]
             assert "switched" in kinds and kinds.index("status") < kinds.index("switched")
+            assert 1 in served_meanwhile, "the old engine served the input while the new one started"
             assert len(header["workers"]) == 1
             host.factory.fail = True
             try:
@@ -445,13 +449,13 @@ def test_a_config_switch_starts_in_the_background_and_a_failed_one_keeps_the_old
                 error = await next_text(ws, "error")
                 assert error["text"] == "broken: the workers could not start: out of llamas"
                 assert host.choice.config == "single"
-                await ws.send_str('{"type":"key","key":" ","seq":1}')
+                await ws.send_str('{"type":"key","key":" ","seq":2}')
                 header, _ = await next_frame(ws)
                 assert header["config"] == "single"
             finally:
                 host.factory.fail = False
             await ack(ws, header)
-            await ws.send_str('{"type":"key","key":"r","seq":2}')  # shading: also a new engine
+            await ws.send_str('{"type":"key","key":"r","seq":3}')  # shading: also a new engine
             while True:
                 header, _ = await next_frame(ws)
                 await ack(ws, header)

@@ -74,6 +74,7 @@ class Session:
         self._wake = asyncio.Event()
         self._wake.set()  # the first frame
         self._closed = False
+        self._tasks: set[asyncio.Task] = set()  # engine switches this session asked for, in progress
         self.displayed: collections.deque[float] = collections.deque()
         self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self.frames_displayed = 0
@@ -162,12 +163,12 @@ class Session:
     async def toggle_demo(self) -> None:
         """``d``: a new engine with (or without) demo colours, started in the background."""
         choice = self.host.starting or self.host.choice
-        await self.host.switch(replace(choice, demo=not choice.demo))
+        self._background(self.host.switch(replace(choice, demo=not choice.demo)))
 
     async def cycle_shading(self) -> None:
         """``r``: the next shading, in a new engine started in the background."""
         choice = self.host.starting or self.host.choice
-        await self.host.switch(replace(choice, shading=next_shading(choice.shading)))
+        self._background(self.host.switch(replace(choice, shading=next_shading(choice.shading))))
 
     async def select_config(self, name: str) -> None:
         """The config menu: only the names the server offered are accepted."""
@@ -175,7 +176,13 @@ class Session:
             log.warning("dropped a config request for an unknown name (%d characters)", len(name))
             await self.send_json({"type": "error", "text": "no such config in the menu"})
             return
-        await self.host.switch(replace(self.host.choice, config=name))
+        self._background(self.host.switch(replace(self.host.choice, config=name)))
+
+    def _background(self, coro) -> None:
+        """Run an engine switch beside the message loop, so acks and input keep flowing while it starts."""
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     async def freeze_balance(self) -> None:
         """``f``."""
