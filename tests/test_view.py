@@ -577,3 +577,54 @@ def test_a_failed_frame_is_reported_and_the_next_input_renders_again(host):
         run(scenario())
     finally:
         host._render = real_render
+
+
+def segment_holders_of(master: int) -> list[int]:
+    """Processes that still map a shared-memory segment master ``master`` created (its label names its pid)."""
+    mark = f"/memfd:parrender-{os.getuid()}-{master}-"
+    holders = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if mark in (entry / "maps").read_text():
+                    holders.append(int(entry.name))
+            except OSError:
+                continue
+    return holders
+
+
+def test_sigterm_while_a_new_engine_starts_leaves_neither_engine_behind(egl, tmp_path):
+    from test_faults import engine_workers, process_alive
+
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "view", MODEL, "-c", "db-2", "--size", "64x48",
+                             "--port", "0"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        match = re.search(r"serving http://127\.0\.0\.1:(\d+)/", proc.stdout.readline())
+        assert match
+        pids, _ = engine_workers(proc.pid, 2)
+
+        async def switch_then_stop():
+            async with aiohttp.ClientSession() as http:
+                async with http.ws_connect(f"ws://127.0.0.1:{match.group(1)}/ws") as ws:
+                    await next_frame(ws)
+                    await ws.send_str('{"type":"config","name":"db-4"}')
+                    while True:  # until the new engine is starting in the background
+                        msg = await asyncio.wait_for(ws.receive(), TIMEOUT)
+                        if msg.type == aiohttp.WSMsgType.TEXT and json.loads(msg.data)["type"] == "status":
+                            break
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    async for _ in ws:
+                        pass
+
+        threading.Thread(target=lambda: asyncio.run(switch_then_stop()), daemon=True).start()
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate(timeout=10)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "parrender: terminated", err
+    assert not any(process_alive(pid) for pid in pids)
+    assert segment_holders_of(proc.pid) == [], "no worker of either engine holds its segment"
