@@ -200,7 +200,7 @@ def test_an_orbit_changes_the_camera_and_yields_a_new_frame(host):
             hello = await next_text(ws, "hello")
             assert hello["configs"] == ["broken", "db-2", "single"] and hello["size"] == list(SIZE)
             assert hello["help"] is False and hello["help_lines"][0] == "left drag: orbit (trackball)"
-            assert "i: idle anti-aliasing" in hello["help_lines"] and " " in hello["keys"]
+            assert any(line.startswith("i: idle anti-aliasing") for line in hello["help_lines"]) and " " in hello["keys"]
             header, image = await next_frame(ws)
             assert (header["format"], header["width"], header["height"], header["config"]) == ("jpeg", 64, 48, "db-2")
             assert len(header["workers"]) == 2 and header["workers"][0]["draw"] > 0
@@ -384,9 +384,7 @@ def test_the_token_is_required_on_every_request_and_origin_and_host_are_checked(
     run(scenario())
 
 
-def test_keys_change_the_view_and_i_says_idle_aa_is_not_available(host):
-    from parrender.view.keys import IDLE_AA_UNAVAILABLE
-
+def test_keys_change_the_view(host):
     server = serve(host)
 
     async def scenario():
@@ -394,8 +392,8 @@ def test_keys_change_the_view_and_i_says_idle_aa_is_not_available(host):
         try:
             ws = await client.ws_connect("/ws")
             header, _ = await next_frame(ws)
-            await ws.send_str('{"type":"key","key":"i","seq":1}')
-            assert (await next_text(ws, "status"))["text"] == IDLE_AA_UNAVAILABLE
+            await ws.send_str('{"type":"key","key":"h","seq":1}')
+            assert (await next_text(ws, "status"))["help"] is True
             await ws.send_str('{"type":"key","key":"q","seq":2}')
             assert (await next_text(ws, "status"))["quality"] == 70
             await ws.send_str('{"type":"key","key":"o","seq":3}')
@@ -628,3 +626,40 @@ def test_sigterm_while_a_new_engine_starts_leaves_neither_engine_behind(egl, tmp
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "parrender: terminated", err
     assert not any(process_alive(pid) for pid in pids)
     assert segment_holders_of(proc.pid) == [], "no worker of either engine holds its segment"
+
+
+def test_idle_antialiasing_refines_the_still_view_up_to_its_samples(host):
+    """``i``: while the camera holds still, frames add jittered samples; the last is the PNG mean of
+    all of them, equal to accumulating the same jittered frames of the engine directly."""
+    from parrender.render.accumulate import render_accumulated
+    from parrender.view.keys import IDLE_AA_SAMPLES
+
+    server = serve(host)
+
+    async def scenario():
+        client = await client_for(server)
+        try:
+            ws = await client.ws_connect("/ws")
+            header, plain = await next_frame(ws)
+            await ws.send_str('{"type":"key","key":"i","seq":1}')
+            status = await next_text(ws, "status")
+            assert status["idle_aa"] is True and status["text"] == "idle anti-aliasing on"
+            frame, data = header, plain
+            formats = []
+            (session,) = server.sessions
+            while not (frame["format"] == "png" and session.idle.done):
+                await ack(ws, frame)
+                frame, data = await next_frame(ws)
+                formats.append(frame["format"])
+            assert session.idle.count == IDLE_AA_SAMPLES
+            assert formats.count("jpeg") >= IDLE_AA_SAMPLES - 1 and formats[-1] == "png"
+            camera = session.trackball.camera()
+            await ws.close()
+        finally:
+            await client.close()
+        return camera, decode(data)
+
+    camera, shown = run(scenario())
+    engine = host._engine
+    expected, _ = render_accumulated(lambda jitter: engine.render(camera, jitter=jitter), IDLE_AA_SAMPLES)
+    assert np.array_equal(shown, expected[..., :3].astype(np.int16))

@@ -6,7 +6,7 @@ demo colours: all of them are fixed when workers start) starts on a second threa
 one keeps rendering; only when it is ready is it swapped in on the engine thread and the old one
 closed there. A start that fails leaves the old engine serving and reports the error's one line.
 
-The host talks to an engine through ``render(camera)``, ``freeze_balance(frozen)``,
+The host talks to an engine through ``render(camera[, jitter=])``, ``freeze_balance(frozen)``,
 ``last_timings`` and ``close()`` only, and builds engines through ``make_engine(config, model,
 size, settings)``, so any engine-like object and factory fit.
 """
@@ -151,14 +151,17 @@ class EngineHost:
         return self._starting
 
     # -- frames and balance ------------------------------------------------------------------------
-    def _render(self, camera) -> RenderedFrame:
+    def _render(self, camera, jitter) -> RenderedFrame:
         engine = self._engine
-        image = engine.render(camera)  # copy=True: the frame stays valid after the next one starts
+        # copy=True: the frame stays valid after the next one starts
+        image = engine.render(camera, jitter=jitter) if jitter != (0.0, 0.0) else engine.render(camera)
         return RenderedFrame(image, engine.last_timings, self.choice)
 
-    async def render(self, camera) -> RenderedFrame:
-        """Render ``camera`` on the engine thread (frames of all sessions queue there, one at a time)."""
-        return await asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, camera)
+    async def render(self, camera, jitter=(0.0, 0.0)) -> RenderedFrame:
+        """Render ``camera`` on the engine thread (frames of all sessions queue there, one at a time);
+        ``jitter`` moves the sample points (idle anti-aliasing, ``render.accumulate.IdleAA``)."""
+        return await asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, camera,
+                                                                tuple(jitter))
 
     def _freeze(self, frozen: bool) -> None:
         self._engine.freeze_balance(frozen)  # raises for an engine that does not balance

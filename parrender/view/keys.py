@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-IDLE_AA_UNAVAILABLE = "idle anti-aliasing is not available in this build"
+IDLE_AA_SAMPLES = 16
+"""Samples idle anti-aliasing accumulates per still view (``i``): 16 reach about 55 dB against the
+64-sample ground truth (see the README's trade study) in about a second at the default size."""
 
 
 @dataclass(frozen=True)
@@ -25,9 +27,8 @@ KEY_TABLE: dict[str, KeyAction] = {
     "r": KeyAction("cycle shading (phong, flat, gouraud)", "cycle_shading"),
     "q": KeyAction("lower JPEG quality", "lower_quality"),
     "Q": KeyAction("raise JPEG quality", "raise_quality"),
-    # idle anti-aliasing plugs in here: point this entry at the session method that starts it
-    # (the "aa" work); until then the key reports that it is not available
-    "i": KeyAction("idle anti-aliasing", "idle_antialiasing"),
+    "i": KeyAction(f"idle anti-aliasing on/off ({IDLE_AA_SAMPLES} samples while the camera holds still)",
+                   "idle_antialiasing"),
     "h": KeyAction("help on/off", "toggle_help"),
 }
 """Every key of the view, once: the page's help and the protocol's accepted keys come from it."""

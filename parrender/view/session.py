@@ -7,7 +7,10 @@ page has drawn it). While a frame is in flight the next one is rendered and enco
 ``prepared``), so the engine does not idle during the transfer, the decode and the ack's way
 back. A slow client therefore gets fewer frames and nothing queues up: at most one frame on the
 wire and one prepared; the events between two frames are folded into one camera. When no input has come for
-``STILL_SECONDS`` after a JPEG frame, the same image is sent again as lossless PNG.
+``STILL_SECONDS`` after a JPEG frame, the same image is sent again as lossless PNG. With idle
+anti-aliasing on (``i``), the still view is instead refined: one jittered sample per frame
+(``render.accumulate.IdleAA``), each sent as JPEG, the last (all ``IDLE_AA_SAMPLES``) as PNG; any
+input restarts it.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from typing import Awaitable, Callable
 
 from parrender.view import encode
 from parrender.view.host import EngineHost, RenderedFrame, next_shading, one_line
-from parrender.view.keys import IDLE_AA_UNAVAILABLE, KEY_TABLE
+from parrender.render.accumulate import IdleAA
+from parrender.view.keys import IDLE_AA_SAMPLES, KEY_TABLE
 from parrender.view.protocol import Ack, FrameHeader, Key, Message, Pointer, SelectConfig, Wheel, WorkerBar, pack_frame
 from parrender.view.trackball import Trackball
 
@@ -79,6 +83,7 @@ class Session:
         self.latencies: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self.frames_displayed = 0
         self.engine_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
+        self.idle: IdleAA | None = None  # idle anti-aliasing (``i``): None while off
 
     # -- input -------------------------------------------------------------------------------------
     def _changed(self, seq: int | None = None) -> None:
@@ -148,7 +153,8 @@ class Session:
         choice = self.host.choice
         return {"overlay": self.overlay, "help": self.help, "quality": self.quality, "config": choice.config,
                 "shading": choice.shading, "demo": choice.demo, "orthographic": self.trackball.orthographic,
-                "balance_frozen": self.host.balance_frozen}
+                "balance_frozen": self.host.balance_frozen, "idle_aa": self.idle is not None,
+                "samples": 0 if self.idle is None else self.idle.count}
 
     async def toggle_overlay(self) -> None:
         """``s``."""
@@ -218,8 +224,10 @@ class Session:
         await self._status(f"JPEG quality {self.quality}")
 
     async def idle_antialiasing(self) -> None:
-        """``i``: not wired in this build (see ``KEY_TABLE``)."""
-        await self._status(IDLE_AA_UNAVAILABLE)
+        """``i``: idle anti-aliasing on (the still view gains samples) or off."""
+        self.idle = IdleAA(IDLE_AA_SAMPLES) if self.idle is None else None
+        self._changed()  # the view is redrawn plain, then refined while it holds still
+        await self._status(f"idle anti-aliasing {'on' if self.idle is not None else 'off'}")
 
     # -- frames ------------------------------------------------------------------------------------
     def engine_changed(self) -> None:
@@ -256,14 +264,40 @@ class Session:
             if self.dirty:
                 await self._prepare()
             elif not self.in_flight and self._still_due_in() == 0.0:
-                self.still_sent = True
-                await self._send(await self._encode(self.last_image, self.seq, "png", None))
+                if self.idle is not None:
+                    await self._refine()
+                else:
+                    self.still_sent = True
+                    await self._send(await self._encode(self.last_image, self.seq, "png", None))
 
     def _still_due_in(self) -> float | None:
         """Seconds until the PNG still is due (0: now); None when none is due (moving, sent, or in flight)."""
         if self.in_flight or self.dirty or self.prepared is not None or self.still_sent or self.last_image is None:
             return None
         return max(0.0, self.last_input + STILL_SECONDS - time.monotonic())
+
+    async def _refine(self) -> None:
+        """Idle anti-aliasing: render the still view's next jittered sample and send the mean so far
+        (JPEG), the final mean as PNG; ``still_sent`` once every sample is in."""
+        camera, seq = self.trackball.camera(), self.seq
+        jitter = self.idle.begin(camera)
+        if jitter is None:  # every sample is in and was sent
+            self.still_sent = True
+            return
+        try:
+            rendered = await self.host.render(camera, jitter)
+        except Exception as exc:  # noqa: BLE001 - as in _prepare: the page shows why
+            log.warning("frame failed: %s", one_line(exc))
+            await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
+            self.still_sent = True
+            return
+        if self.dirty or self.idle is None:  # input came while it rendered: that view is gone
+            return
+        self.idle.add(rendered.image)
+        refined = replace(rendered, image=self.idle.image())
+        final = self.idle.done
+        self.still_sent = final
+        await self._send(await self._encode(refined, seq, "png" if final else "jpeg", None if final else self.quality))
 
     async def _prepare(self) -> None:
         """Render and encode the current state into ``prepared`` (at most one frame waits there)."""
