@@ -122,6 +122,7 @@ class EngineSettings:
     depth_transfer: str = knobs.BY_NAME["depth_transfer"].default
     resolution_scale: float = knobs.BY_NAME["resolution_scale"].default
     upscale_filter: str = knobs.BY_NAME["upscale_filter"].default
+    color_transfer: str = knobs.BY_NAME["color_transfer"].default  # between MPI ranks (parrender.cluster)
 
     def __post_init__(self) -> None:
         # a config built in code is held to the same rule as a file

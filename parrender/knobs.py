@@ -39,6 +39,9 @@ POSITION_FORMATS = ("float32", "unorm16")
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
+JPEG_QUALITY = {"jpeg95": 95, "jpeg85": 85, "jpeg70": 70}
+"""The JPEG levels of ``color_transfer``: name -> Pillow quality."""
+COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -163,6 +166,9 @@ KNOBS: tuple[Knob, ...] = (
     Range("resolution_scale", ENGINE, 1.0, lo=0.0, hi=1.0, lo_open=True, metavar="S", full=1.0,
           trade=(("scale 0.75", 0.75), ("scale 0.5", 0.5)), trade_label="resolution",
           help="render at round(S * size), 0 < S <= 1, and upscale (default: the config's, else 1)"),
+    Choice("color_transfer", ENGINE, "lossless", choices=COLOR_TRANSFERS,
+           help="colour of the final gather between MPI ranks: run-length encoded (default) or JPEG at "
+                "quality 95/85/70 (background and silhouettes stay exact; cluster runs only)"),
     Choice("upscale_filter", ENGINE, "bilinear", choices=UPSCALE_FILTERS,
            help="filter of the upscale when S < 1 (default: the config's, else bilinear)"),
     Range("min_leaf_pixels", RENDER, 0.0, lo=0.0, hi=MAX_MIN_LEAF_PIXELS, metavar="K", full=0.0,

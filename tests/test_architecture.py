@@ -117,3 +117,19 @@ def test_the_knob_registry_stays_light():
     imported |= {node.module.split(".")[0] for node in ast.walk(registry)
                  if isinstance(node, ast.ImportFrom) and node.module}
     assert not imported & {"numba", "moderngl", "numpy", PACKAGE}, imported
+
+
+def test_cluster_sits_beside_parallel():
+    # cluster (ranks across machines) may use parallel/render/decomp/mesh and the registry below them;
+    # nothing under it imports cluster, and cluster never imports measuring or command code
+    graph = import_graph()
+    below = ("parallel", "render", "decomp", "mesh", "balance", "knobs", "config", "fileio", "text")
+    upward = sorted(f"{name} imports {target}" for name, targets in graph.items()
+                    if name.startswith(f"{PACKAGE}.cluster") for target in targets
+                    if target != PACKAGE and not target.startswith(f"{PACKAGE}.cluster")
+                    and not any(target == f"{PACKAGE}.{b}" or target.startswith(f"{PACKAGE}.{b}.") for b in below))
+    assert not upward, "; ".join(upward)
+    downward = sorted(f"{name} imports {target}" for name, targets in graph.items()
+                      if any(name == f"{PACKAGE}.{b}" or name.startswith(f"{PACKAGE}.{b}.") for b in below)
+                      for target in targets if target.startswith(f"{PACKAGE}.cluster"))
+    assert not downward, "; ".join(downward)

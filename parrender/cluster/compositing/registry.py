@@ -1,0 +1,16 @@
+"""The strategies between ranks by name. A new one is one module in this package and one entry here.
+
+Importing this module loads no numba kernel (the executor loads on the first ``composite``), so
+configs can offer the names.
+"""
+
+from __future__ import annotations
+
+import parrender.cluster.compositing.binary_swap as binary_swap
+import parrender.cluster.compositing.direct_send as direct_send
+import parrender.cluster.compositing.radix_k as radix_k
+from parrender.cluster.compositing.base import Strategy
+
+STRATEGIES: dict[str, Strategy] = {s.STRATEGY.name: s.STRATEGY for s in (direct_send, binary_swap, radix_k)}
+DEFAULT_STRATEGY = "radix-k"
+"""What a cluster run uses unless its config names another (IceT's default is also radix-k)."""
