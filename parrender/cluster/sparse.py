@@ -126,7 +126,9 @@ def empty(start: int, end: int, depth_dtype) -> SparseImage:
 
 @nb.njit(cache=True, nogil=True)
 def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, out_c, out_d):
-    # Walks the range row by row; only ROI columns are read, the rest extend the current inactive run.
+    # Row by row; only ROI columns are read, everything else extends the current inactive run. Inside
+    # the ROI two tight scans find the next active span and its end, and the span's colour and depth
+    # are copied in one contiguous loop each (no per-pixel branch around the stores).
     n_runs = 0
     n_act = 0
     inactive = 0
@@ -141,38 +143,41 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, o
         else:
             seg_a = min(max(y * width + rx, p), row_end)
             seg_b = min(max(y * width + rx + rw, p), row_end)
-        # background before the ROI columns
-        if seg_a > p:
-            if active > 0:
-                runs[n_runs, 0] = inactive
-                runs[n_runs, 1] = active
-                n_runs += 1
-                inactive = 0
-                active = 0
-            inactive += seg_a - p
-        for q in range(seg_a, seg_b):
-            d = depth[q]
-            if d < far:
-                out_c[n_act] = color[q]
-                out_d[n_act] = d
-                n_act += 1
-                active += 1
-            else:
+        q = p
+        while True:
+            # background up to the next active pixel (or the row's end)
+            z = q
+            if q < seg_a:
+                z = seg_a
+            while z < seg_b and depth[z] >= far:
+                z += 1
+            if z >= seg_b:
+                z = row_end
+            if z > q:
                 if active > 0:
                     runs[n_runs, 0] = inactive
                     runs[n_runs, 1] = active
                     n_runs += 1
                     inactive = 0
                     active = 0
-                inactive += 1
-        if row_end > seg_b:
-            if active > 0:
-                runs[n_runs, 0] = inactive
-                runs[n_runs, 1] = active
-                n_runs += 1
-                inactive = 0
-                active = 0
-            inactive += row_end - seg_b
+                inactive += z - q
+            if z >= row_end:
+                break
+            e = z
+            while e < seg_b and depth[e] < far:
+                e += 1
+            m = e - z
+            dc = out_c[n_act:n_act + m]
+            dd = out_d[n_act:n_act + m]
+            sc = color[z:e]
+            sd = depth[z:e]
+            for j in range(m):
+                dc[j] = sc[j]
+            for j in range(m):
+                dd[j] = sd[j]
+            n_act += m
+            active += m
+            q = e
         p = row_end
     if inactive > 0 or active > 0:
         runs[n_runs, 0] = inactive
@@ -279,6 +284,15 @@ def _emit_inactive(out_runs, n_out, cur_active, length):
 
 
 @nb.njit(cache=True, nogil=True)
+def _copy_pixels(oc, od, sc, sd):
+    n = oc.shape[0]
+    for j in range(n):
+        oc[j] = sc[j]
+    for j in range(n):
+        od[j] = sd[j]
+
+
+@nb.njit(cache=True, nogil=True)
 def _merge_kernel(ra, ca, da, rb, cb, db, out_runs, out_c, out_d):
     na = ra.shape[0]
     nb_ = rb.shape[0]
@@ -333,23 +347,27 @@ def _merge_kernel(ra, ca, da, rb, cb, db, out_runs, out_c, out_d):
                 out_runs[0, 0] = 0
                 out_runs[0, 1] = 0
                 n_out = 1
+            oc = out_c[n_px:n_px + n]
+            od = out_d[n_px:n_px + n]
             if a_act and b_act:
+                sca = ca[pa:pa + n]
+                sda = da[pa:pa + n]
+                scb = cb[pb:pb + n]
+                sdb = db[pb:pb + n]
                 for j in range(n):
-                    dA = da[pa + j]
-                    dB = db[pb + j]
-                    cA = ca[pa + j]
-                    cB = cb[pb + j]
+                    dA = sda[j]
+                    dB = sdb[j]
+                    cA = sca[j]
+                    cB = scb[j]
                     take = dB < dA  # strictly nearer: on a tie the front (lower-rank) image stays
-                    out_c[n_px + j] = cB if take else cA
-                    out_d[n_px + j] = dB if take else dA
+                    cA = cB if take else cA
+                    dA = dB if take else dA
+                    oc[j] = cA
+                    od[j] = dA
             elif a_act:
-                for j in range(n):
-                    out_c[n_px + j] = ca[pa + j]
-                    out_d[n_px + j] = da[pa + j]
+                _copy_pixels(oc, od, ca[pa:pa + n], da[pa:pa + n])
             else:
-                for j in range(n):
-                    out_c[n_px + j] = cb[pb + j]
-                    out_d[n_px + j] = db[pb + j]
+                _copy_pixels(oc, od, cb[pb:pb + n], db[pb:pb + n])
             out_runs[n_out - 1, 1] += n
             cur_active[0] += n
             n_px += n
@@ -383,16 +401,20 @@ def merge(front: SparseImage, back: SparseImage) -> SparseImage:
 
 @nb.njit(cache=True, nogil=True)
 def _decode_kernel(runs, color, out, start, background):
+    # sliced views indexed from 0 only: numba then drops its wraparound code and vectorises the loops
     p = start
     a = 0
     for r in range(runs.shape[0]):
         ina = runs[r, 0]
+        dst = out[p:p + ina]
         for j in range(ina):
-            out[p + j] = background
+            dst[j] = background
         p += ina
         ac = runs[r, 1]
+        dst = out[p:p + ac]
+        src = color[a:a + ac]
         for j in range(ac):
-            out[p + j] = color[a + j]
+            dst[j] = src[j]
         p += ac
         a += ac
 
