@@ -157,6 +157,7 @@ def main(argv=None) -> int:
     lossy_records: dict[str, list] = {q: [] for q in lossy}
     baseline, compress = [], []
     exact = {name: True for name in args.strategies}
+    frame_out = np.empty((args.size[1], args.size[0]), np.uint32) if me == 0 else None  # reused, as a frame loop does
     for frame in range(args.frames):
         image = render_part(comm, model, args.size, frame, args.depth)
         everything = comm.gather_object(image)
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
         quiet_barrier(comm)
         for name in args.strategies:
             quiet_barrier(comm)
-            out, stats = STRATEGIES[name].composite(comm, image, 0, **options.get(name, {}))
+            out, stats = STRATEGIES[name].composite(comm, image, 0, out=frame_out, **options.get(name, {}))
             if me == 0:
                 exact[name] &= bool(np.array_equal(out, reference))
             records[name].append(comm.gather_object(stats))

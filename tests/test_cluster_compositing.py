@@ -150,6 +150,16 @@ def test_strategies_equal_the_serial_rule(name, n, mode, dtype):
     assert sum(s.bytes_sent for s in stats) == sum(s.bytes_received for s in stats)
 
 
+def test_root_writes_into_the_buffer_it_is_given():
+    images = synthetic_ranks(3, 19, 23, "2d-db", np.float32, seed=4)
+    out = np.zeros((19, 23), np.uint32)
+    results = run_threads(3, lambda comm: STRATEGIES["binary-swap"].composite(
+        comm, images[comm.rank], 1, out=out if comm.rank == 1 else None))
+    assert results[1][0] is out and np.array_equal(out, reference_frame(images))
+    with pytest.raises(ValueError, match="out must be"):
+        composite_threads("direct-send", images[:1], out=np.zeros((19, 23), np.uint16))
+
+
 def test_radix_k_with_small_k_on_odd_counts():
     for n, k in ((5, 2), (7, 3), (6, 4)):
         images = synthetic_ranks(n, 23, 29, "db", np.uint16, seed=k)

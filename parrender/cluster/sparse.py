@@ -210,7 +210,8 @@ def encode(color: np.ndarray, depth: np.ndarray, roi: tuple[int, int, int, int],
     out_d = np.empty(cap_px, depth.dtype)
     n_runs, n_act = _encode_kernel(color.reshape(-1), depth.reshape(-1), w, start, end, x0, y0, rw, rh, far,
                                    runs, out_c, out_d)
-    return SparseImage(start, end, runs[:n_runs].copy(), out_c[:n_act].copy(), out_d[:n_act].copy())
+    # views, not copies: the untouched tail of the worst-case buffers was never faulted in
+    return SparseImage(start, end, runs[:n_runs], out_c[:n_act], out_d[:n_act])
 
 
 @nb.njit(cache=True, nogil=True)

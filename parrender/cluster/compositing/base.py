@@ -42,10 +42,12 @@ class Strategy(abc.ABC):
         Root gets the (H, W) uint32 frame (depth-min over all ranks, ties to the lower rank, the
         serial kernel's rule), the others None; every rank gets its :class:`CompositeStats`.
         Options: ``color_transfer`` (``knobs.COLOR_TRANSFERS``: lossless or JPEG for the final
-        gather) and the strategy's own (radix-k: ``k``).
+        gather), ``out`` (root only: an (H, W) uint32 array to write the frame into and return, so a
+        frame loop reuses one buffer) and the strategy's own (radix-k: ``k``).
         """
         from parrender.cluster.compositing.exchange import run  # numba kernels load on first use only
 
         color_transfer = options.pop("color_transfer", None)
+        out = options.pop("out", None)
         sched = self.schedule(comm.size, image.color.size, **options)
-        return run(comm, image, sched, self.name, root, color_transfer)
+        return run(comm, image, sched, self.name, root, color_transfer, out)

@@ -27,7 +27,7 @@ GATHER_TAG = 7099
 
 
 def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: int = 0,
-        color_transfer: str | None = None) -> tuple[np.ndarray | None, CompositeStats]:
+        color_transfer: str | None = None, out: np.ndarray | None = None) -> tuple[np.ndarray | None, CompositeStats]:
     """Run ``sched`` for this rank's ``image``; root returns the frame (see ``Strategy.composite``)."""
     transfer = knobs.BY_NAME["color_transfer"].default if color_transfer is None else color_transfer
     try:
@@ -36,6 +36,8 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
         raise ValueError(f"color_transfer: {exc}") from None
     if not 0 <= root < comm.size:
         raise ValueError(f"root {root} is not a rank of {comm.size}")
+    if out is not None and (out.shape != image.shape or out.dtype != np.uint32 or not out.flags.c_contiguous):
+        raise ValueError(f"out must be a C-contiguous {image.shape} uint32 array")
     t_start = time.perf_counter()
     me = comm.rank
     stats = CompositeStats(rank=me, strategy=name, ranks=comm.size, raw_bytes=image.raw_bytes,
@@ -85,13 +87,13 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
         for req in requests:
             req.wait()
 
-    frame = _gather(comm, held, sched, root, image, transfer, stats, w)
+    frame = _gather(comm, held, sched, root, image, transfer, stats, w, out)
     stats.seconds = time.perf_counter() - t_start
     return frame, stats
 
 
 def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankImage, transfer: str,
-            stats: CompositeStats, width: int) -> np.ndarray | None:
+            stats: CompositeStats, width: int, out: np.ndarray | None) -> np.ndarray | None:
     me = comm.rank
     quality = knobs.JPEG_QUALITY.get(transfer)
     if me != root:
@@ -101,7 +103,7 @@ def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankIma
             stats.gather_bytes_sent += len(data)
             stats.gather_messages += 1
         return None
-    frame = np.empty(image.shape, np.uint32)
+    frame = np.empty(image.shape, np.uint32) if out is None else out
     for owner, start, end in sched.pieces:
         if owner == me:
             t0 = time.perf_counter()
