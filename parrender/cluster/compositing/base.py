@@ -21,8 +21,11 @@ import abc
 import numpy as np
 
 from parrender.cluster.comm import Communicator
-from parrender.cluster.compositing.image import CompositeStats, RankImage
-from parrender.cluster.compositing.schedule import Schedule
+from parrender.cluster.compositing.image import CompositeStats, RankImage, roi_of
+from parrender.cluster.compositing.schedule import Group, Schedule, even_bounds, radix_schedule
+
+# the interface as first committed defined these here; they stay importable from this module
+__all__ = ["CompositeStats", "Group", "RankImage", "Schedule", "Strategy", "even_bounds", "radix_schedule", "roi_of"]
 
 
 class Strategy(abc.ABC):
