@@ -11,7 +11,7 @@ rank sent and received in the compositing rounds (MB and image-sizes, one image-
 colour + depth of the frame) against binary-swap's bound 2(1 - 1/N) and against the dense pattern
 of the strategy's schedule, messages per rank and the gather's bytes; then each rank's run-length
 compression of its own image; the same split composited by the shared-memory engine's kernel
-(``parallel/compositing``, one thread and two, on ROI-packed layers as the engine's workers hand them
+(``parallel/compositing``, one thread, on ROI-packed layers as the engine's workers hand them
 over); and the JPEG gather levels (``color_transfer``) with their bytes and image error against the
 lossless frame. Every composite is checked against the kernel's frame (``exact`` column).
 """
@@ -23,7 +23,6 @@ import json
 import statistics
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +97,7 @@ def quiet_barrier(comm) -> None:
 
 
 def kernel_baseline(images: list[RankImage], repeats: int = 5):
-    """The shared-memory engine's compositing of the same layers: (frame, ms one thread, ms two threads)."""
+    """The shared-memory engine's compositing kernel on the same layers, one thread: (frame, median ms)."""
     from parrender.parallel.compositing.tables import CompositeTables, composite
 
     h, w = images[0].shape
@@ -115,24 +114,12 @@ def kernel_baseline(images: list[RankImage], repeats: int = 5):
     out = np.zeros((h, w), np.uint32)
     bg = images[0].background
     composite(tables, out, color, depth, slots, rois, bg)
-    pool = ThreadPoolExecutor(2)
-    half = h // 2
-
-    def two():
-        for f in [pool.submit(composite, tables, out, color, depth, slots, rois, bg, rows, check=False)
-                  for rows in ((0, half), (half, h))]:
-            f.result()
-
-    t1, t2 = [], []
+    times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         composite(tables, out, color, depth, slots, rois, bg, check=False)
-        t1.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        two()
-        t2.append(time.perf_counter() - t0)
-    pool.shutdown()
-    return out.copy(), statistics.median(t1) * 1e3, statistics.median(t2) * 1e3
+        times.append(time.perf_counter() - t0)
+    return out.copy(), statistics.median(times) * 1e3
 
 
 def main(argv=None) -> int:
@@ -163,8 +150,8 @@ def main(argv=None) -> int:
         everything = comm.gather_object(image)
         reference = None
         if me == 0:
-            reference, ms1, ms2 = kernel_baseline(everything)
-            baseline.append((ms1, ms2))
+            reference, ms = kernel_baseline(everything)
+            baseline.append(ms)
         quiet_barrier(comm)
         for name in args.strategies:
             quiet_barrier(comm)
@@ -210,8 +197,8 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
         print(f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {(s_ + r_).max():.3f} | "
               f"{bound:.3f} | {msgs} | {gather / MB:.3f} | {'yes' if exact[name] else 'NO'} |")
     print()
-    print("| strategy | busy ms (not blocked) | encode ms | split + merge ms | decode ms (root) | "
-          "blocked receiving ms |")
+    print("| strategy | busy ms (not waiting) | encode ms | split + merge ms | decode ms (root) | "
+          "waiting for other ranks ms |")
     print("|---|---:|---:|---:|---:|---:|")
     for name, frames in records.items():
         # each: the median over frames of the largest rank's value
@@ -220,10 +207,8 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
                 for k in ("encode_s", "merge_s", "decode_s", "wait_s")]
         print(f"| {name} | {busy:.2f} | " + " | ".join(f"{c:.2f}" for c in cols) + " |")
     print()
-    ms1 = statistics.median(b[0] for b in baseline)
-    ms2 = statistics.median(b[1] for b in baseline)
-    print(f"shared-memory engine kernel, same {n} layers (ROI-packed): {ms1:.2f} ms on one thread, "
-          f"{ms2:.2f} ms on two threads (row halves, as the engine's direct-send splits them)")
+    print(f"shared-memory engine kernel, same {n} layers (ROI-packed, one thread): "
+          f"{statistics.median(baseline):.2f} ms")
     print()
     print("| rank | active pixels % | raw MB | RLE MB | compression ratio |")
     print("|---:|---:|---:|---:|---:|")

@@ -84,8 +84,10 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
             held = acc
         else:
             held = None
+        t0 = time.perf_counter()
         for req in requests:
             req.wait()
+        stats.wait_s += time.perf_counter() - t0
 
     frame = _gather(comm, held, sched, root, image, transfer, stats, w, out)
     stats.seconds = time.perf_counter() - t_start
@@ -99,7 +101,9 @@ def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankIma
     if me != root:
         if held is not None:
             data = held.to_bytes() if quality is None else encode_piece(held, width, image.background, quality)
-            comm.send_bytes(data, root, GATHER_TAG)
+            t0 = time.perf_counter()
+            comm.send_bytes(data, root, GATHER_TAG)  # blocks until root takes it (rendezvous)
+            stats.wait_s += time.perf_counter() - t0
             stats.gather_bytes_sent += len(data)
             stats.gather_messages += 1
         return None

@@ -62,7 +62,7 @@ class CompositeStats:
     (dense colour + depth of the frame) and ``encoded_bytes`` the rank's own image run-length encoded
     (``compression_ratio`` = raw / encoded). Seconds: ``seconds`` the whole call; ``encode_s``,
     ``merge_s`` (splitting and compositing), ``decode_s`` (root writing the frame, JPEG included),
-    ``wait_s`` (blocked receiving).
+    ``wait_s`` (blocked in a receive, a send or a request's wait: time the rank waited for others).
     """
 
     rank: int
