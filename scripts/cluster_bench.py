@@ -182,8 +182,8 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
           f"image-size {raw / MB:.2f} MB (colour + depth), model {args.model or 'default (asteroid-500k)'}")
     print()
     print("| strategy | ms median (slowest rank) | sent MB/rank max | recv MB/rank max | exchanged image-sizes "
-          "max (measured) | dense pattern image-sizes max | bound 2(1-1/N) | messages/rank max | gather MB to root "
-          "| exact |")
+          "max (measured) | dense pattern: sent / sent + recv image-sizes max | bound 2(1-1/N) | messages/rank max "
+          "| gather MB to root | exact |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for name, frames in records.items():
         ms = statistics.median(max(s.seconds for s in f) for f in frames) * 1e3
@@ -194,7 +194,7 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
         s_, r_, m_ = STRATEGIES[name].schedule(n, pixels, **opts).traffic()
         gather = statistics.median(sum(s.gather_bytes_received for s in f) for f in frames)
         msgs = max(max(s.messages for s in f) for f in frames)
-        print(f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {(s_ + r_).max():.3f} | "
+        print(f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {s_.max():.3f} / {(s_ + r_).max():.3f} | "
               f"{bound:.3f} | {msgs} | {gather / MB:.3f} | {'yes' if exact[name] else 'NO'} |")
     print()
     print("| strategy | busy ms (not waiting) | encode ms | split + merge ms | decode ms (root) | "

@@ -108,10 +108,12 @@ def test_schedules_partition_the_frame(name, n):
 
 
 @pytest.mark.parametrize("name", ["binary-swap", "radix-k"])
-@pytest.mark.parametrize("n", [2, 4, 8, 16, 64])
-def test_swap_strategies_exchange_at_most_two_image_sizes(name, n):
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 7, 8, 12, 13, 16, 64, 100])
+def test_swap_strategies_send_at_most_two_image_sizes(name, n):
     sent, recv, _ = STRATEGIES[name].schedule(n, 1 << 20).traffic()
-    assert np.all(sent + recv <= 2 * (1 - 1 / n) + 1e-9)
+    assert np.all(sent <= 2 * (1 - 1 / n) + 1e-9)
+    if n & (n - 1) == 0:  # no folded or remainder ranks: sent and received together stay within it too
+        assert np.all(sent + recv <= 2 * (1 - 1 / n) + 1e-9)
 
 
 def test_message_patterns_differ_as_they_should():
