@@ -22,7 +22,8 @@ Model, per frame (all ranks are equal, so one rank's critical path is the frame'
   decode at the measured cost per pixel of the frame.
 
 Per-pixel costs come from this machine's numba kernels (``cluster/sparse``), measured at start-up on a
-synthetic 1080p image (encode per scanned pixel, merge per active pixel, decode per frame pixel).
+synthetic 1080p image (encode per scanned pixel, merge per active pixel, decode per frame pixel), in
+thread CPU time (robust to other load on the machine).
 
 Check: Kendall et al. composited 64-megapixel images with radix-k in about 0.08 s on 32K processes
 of Intrepid (Blue Gene/P). Assumed for that machine: 425 MB/s per torus link, 3 microseconds MPI
@@ -83,12 +84,14 @@ def measure_costs(repeats: int = 7) -> PixelCosts:
     roi = (0, 0, w, h)
 
     def median(fn):
+        # CPU time of this thread, not wall time: on a shared, loaded machine wall time counts the other
+        # processes' turns on the core, which no node of a cluster would pay
         fn()
         ts = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             fn()
-            ts.append(time.perf_counter() - t0)
+            ts.append(time.thread_time() - t0)
         return statistics.median(ts)
 
     t_enc = median(lambda: sparse.encode(color, depth, roi))
