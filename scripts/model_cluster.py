@@ -26,7 +26,9 @@ synthetic 1080p image (encode per scanned pixel, merge per active pixel, decode 
 thread CPU time (robust to other load on the machine).
 
 Check: Kendall et al. composited 64-megapixel images with radix-k in about 0.08 s on 32K processes
-of Intrepid (Blue Gene/P). Assumed for that machine: 425 MB/s per torus link, 3 microseconds MPI
+of Intrepid (Blue Gene/P). The script prints the model's prediction for that run under two footprint
+assumptions, sparse (the 2/3 law above) and dense (every rank covers the frame), which bracket it.
+Assumed for that machine: 425 MB/s per torus link, 6 links driven at once, 3 microseconds MPI
 latency, RGBA pixels without depth (their volume renderer blends) of 4 bytes (RGBA8) or 16 bytes (float
 RGBA; the script prints both, the paper's format being the one assumption it cannot pin), the image fully
 covered by the volume,
@@ -52,7 +54,7 @@ from parrender.cluster.compositing import STRATEGIES  # noqa: E402
 SIZES = {"1080p": (1920, 1080), "4k": (3840, 2160), "64mp": (8192, 8192)}
 NODES = (2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 KENDALL = {"ranks": 32768, "size": (8192, 8192), "seconds": 0.08, "bandwidth": 425e6, "latency": 3e-6,
-           "bytes_per_pixel": (4, 16), "coverage": 1.0}
+           "bytes_per_pixel": (4, 16), "coverage": 1.0, "ports": 6}
 """The published point and the machine assumed for it (Intrepid, Blue Gene/P)."""
 
 
@@ -104,9 +106,14 @@ def measure_costs(repeats: int = 7) -> PixelCosts:
     return PixelCosts(t_enc / (h * w), t_merge / (h * w), t_dec / (h * w))
 
 
-def footprint(m: float, n: int, coverage: float) -> float:
-    """Active share of the frame of the union of m of n DB parts (see the module docstring)."""
-    return min(coverage, coverage * (m / n) ** (2.0 / 3.0))
+FOOTPRINT_EXPONENT = 2.0 / 3.0
+"""How a DB part's screen footprint shrinks with its share of the model (projected area of a 3D cell)."""
+
+
+def footprint(m: float, n: int, coverage: float, exponent: float = FOOTPRINT_EXPONENT) -> float:
+    """Active share of the frame of the union of m of n DB parts (see the module docstring); exponent 0:
+    every part covers the whole ``coverage`` (dense images)."""
+    return min(coverage, coverage * (m / n) ** exponent)
 
 
 @dataclass(frozen=True)
@@ -131,11 +138,12 @@ class Prediction:
 
 
 def predict(name: str, ranks: int, size: tuple[int, int], bandwidth: float, latency: float, bpp: float,
-            coverage: float, costs: PixelCosts) -> Prediction:
-    """The model's frame for one strategy (see the module docstring)."""
+            coverage: float, costs: PixelCosts, ports: int = 1, exponent: float = FOOTPRINT_EXPONENT) -> Prediction:
+    """The model's frame for one strategy (see the module docstring); ``ports``: links a rank drives at
+    once (1 for one NIC; a torus node reaches up to 6 partners concurrently)."""
     pixels = size[0] * size[1]
     sched = STRATEGIES[name].schedule(ranks, pixels)
-    encode = costs.encode * min(pixels, 2 * footprint(1, ranks, coverage) * pixels)
+    encode = costs.encode * min(pixels, 2 * footprint(1, ranks, coverage, exponent) * pixels)
     rounds = 0.0
     moved = 0.0
     messages = 0
@@ -144,12 +152,13 @@ def predict(name: str, ranks: int, size: tuple[int, int], bandwidth: float, late
         g = max(groups, key=lambda gr: len(gr.ranks))
         members, k = len(g.ranks), g.keepers
         span = g.bounds[-1] - g.bounds[0]
-        active = footprint(m, ranks, coverage)
+        active = footprint(m, ranks, coverage, exponent)
         piece_px = span / k * active
         recv_px = (members - 1) * piece_px
         send_px = (k - 1) * piece_px if members == k else k * piece_px  # remainder ranks send all k
         wire = max(recv_px, send_px) * bpp
-        rounds += latency * (members - 1) + wire / bandwidth + costs.merge * recv_px
+        rounds += latency * (members - 1) + wire / (bandwidth * min(ports, max(members - 1, 1))) \
+            + costs.merge * recv_px
         moved += (recv_px + min(send_px, (k - 1) * piece_px)) * bpp
         messages += max(members - 1, 1)
         m *= members
@@ -208,14 +217,16 @@ def main(argv=None) -> int:
 
     k = KENDALL
     bgp = costs.scaled(args.bgp_slowdown)
-    for bpp_k in k["bytes_per_pixel"]:
-        check = predict("radix-k", k["ranks"], k["size"], k["bandwidth"], k["latency"], bpp_k, k["coverage"], bgp)
-        ratio = check.composite / k["seconds"]
-        print(f"check: radix-k, {k['ranks']} ranks, 64 MP, Blue Gene/P assumed ({k['bandwidth'] / 1e6:.0f} MB/s per "
-              f"link, {k['latency'] * 1e6:.0f} us latency, {bpp_k}-byte RGBA without depth, full coverage, per-pixel "
-              f"costs x{args.bgp_slowdown:g}): predicted {check.composite:.3f} s (encode {check.encode:.3f}, rounds "
-              f"{check.rounds:.3f}) against the published {k['seconds']} s: {ratio:.2f}x "
-              f"({'within' if 0.5 <= ratio <= 2 else 'OUTSIDE'} a factor of 2)")
+    print(f"check against Kendall et al. (EGPGV 2010): radix-k, {k['ranks']} ranks, 64 MP in {k['seconds']} s on "
+          f"Blue Gene/P, assumed {k['bandwidth'] / 1e6:.0f} MB/s per torus link, {k['ports']} links at once, "
+          f"{k['latency'] * 1e6:.0f} us latency, RGBA without depth, per-pixel costs x{args.bgp_slowdown:g}:")
+    for label, exponent in (("sparse (footprints shrink as (m/N)^(2/3))", FOOTPRINT_EXPONENT),
+                            ("dense (every rank covers the frame)", 0.0)):
+        for bpp_k in k["bytes_per_pixel"]:
+            check = predict("radix-k", k["ranks"], k["size"], k["bandwidth"], k["latency"], bpp_k, k["coverage"],
+                            bgp, ports=k["ports"], exponent=exponent)
+            print(f"  {label}, {bpp_k} bytes/pixel: predicted {check.composite:.3f} s (encode {check.encode:.3f}, "
+                  f"rounds {check.rounds:.3f}), {check.composite / k['seconds']:.2f}x the published figure")
     if args.plot:
         plot(args, names, results)
         print(f"plot: {args.plot}")
