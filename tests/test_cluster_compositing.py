@@ -214,3 +214,32 @@ def test_a_failing_rank_aborts_the_others():
         run_threads(3, body, timeout_s=20)
     with pytest.raises(CommAborted):
         run_threads(2, lambda comm: comm.abort(3, "stop") if comm.rank == 0 else comm.barrier())
+
+
+def test_without_mpi4py_the_error_is_one_line_saying_what_to_install(monkeypatch):
+    import sys
+
+    from parrender.cluster.comm import MPICommunicator, MPIUnavailable
+
+    monkeypatch.setitem(sys.modules, "mpi4py", None)  # import mpi4py now raises ImportError
+    with pytest.raises(MPIUnavailable) as info:
+        MPICommunicator()
+    assert "pip install 'parrender[mpi]'" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_in_process_sends_copy_and_check_sizes():
+    def body(comm):
+        if comm.rank == 0:
+            a = np.arange(6, dtype=np.int32)
+            comm.send(a, 1, 3)
+            a[:] = -1  # the receiver must see the values at the time of the send
+            comm.isend(np.zeros(2, np.float64), 1, 4).wait()
+            return None
+        got = np.empty(6, np.int32)
+        comm.recv(got, 0, 3)
+        req = comm.irecv(np.empty(3, np.float64), 0, 4)
+        with pytest.raises(ValueError, match="has 16 bytes, buffer 24"):
+            req.wait()
+        return got
+
+    assert run_threads(2, body)[1].tolist() == list(range(6))
