@@ -1,5 +1,5 @@
 """IceT's test matrix under ``mpiexec -n N python tests/mpi_composite_matrix.py [--gl]``: one launch runs every
-strategy x {db, 2d, 2d over db} x {float32, unorm16 depth} (plus radix-k with small k and the JPEG gather)
+strategy x {db, 2d, 2d over db} x {float32, unorm16 depth} (plus radix-k with small k and interlaced images)
 on synthetic rank images, and with ``--gl`` ranks rendering DB ranges with ``render_frame`` against the
 single-context frame. Root prints one JSON line (``{"ranks": N, "passed": [...], "failed": [...],
 "skipped": [...]}``) and the launch exits 1 if anything failed. Driven by ``test_cluster_compositing_mpi.py``.
@@ -30,7 +30,8 @@ def synthetic_cases(comm, passed, failed):
     n = comm.size
     cases = [(name, mode, dtype, {}) for name in sorted(STRATEGIES) for mode in MODES
              for dtype in (np.float32, np.uint16)]
-    cases += [("radix-k", "db", np.uint16, {"k": 2}), ("radix-k", "2d-db", np.float32, {"k": 3})]
+    cases += [("radix-k", "db", np.uint16, {"k": 2}), ("radix-k", "2d-db", np.float32, {"k": 3}),
+              ("binary-swap", "2d-db", np.uint16, {"interlace": True}), ("radix-k", "db", np.float32, {"interlace": True})]
     for index, (name, mode, dtype, options) in enumerate(cases):
         label = f"{name}{options or ''}/{mode}/{np.dtype(dtype).name}"
         root = index % n  # every rank takes a turn as root

@@ -152,6 +152,42 @@ def test_strategies_equal_the_serial_rule(name, n, mode, dtype):
     assert sum(s.bytes_sent for s in stats) == sum(s.bytes_received for s in stats)
 
 
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_interlaced_images_give_the_same_frame(name, n):
+    images = synthetic_ranks(n, 29, 37, "2d-db", np.uint16, seed=20 + n)
+    out = np.zeros((29, 37), np.uint32)
+    frame, _ = composite_threads(name, images, root=n // 2, interlace=True)
+    assert np.array_equal(frame, reference_frame(images))
+    frame2, _ = composite_threads(name, images, out=out, interlace=True, color_transfer="lossless")
+    assert frame2 is out and np.array_equal(out, frame)
+
+
+def test_interlace_order_spreads_rows_and_encode_follows_it():
+    order = sparse.interlace_order(10)
+    assert sorted(order.tolist()) == list(range(10)) and order[:4].tolist() == [0, 8, 4, 2]
+    (im,) = synthetic_ranks(1, 10, 7, "db", np.float32, seed=8)
+    enc = sparse.encode(im.color, im.depth, im.roi, row_order=order)
+    color, _ = sparse.dense(enc, BG)
+    expect = np.where(im.depth < 1, im.color, np.uint32(BG))[order]
+    assert np.array_equal(color.reshape(10, 7), expect)
+    with pytest.raises(ValueError, match="permutation"):
+        sparse.encode(im.color, im.depth, im.roi, row_order=np.zeros(10, np.int64))
+
+
+def test_interlacing_evens_out_the_pieces():
+    # one rank's geometry in a band of rows: without interlacing one piece gets it all
+    h, w, n = 64, 64, 4
+    depth = np.ones((h, w), np.float32)
+    depth[16:32] = 0.5
+    color = np.full((h, w), 7, np.uint32)
+    bounds = [h * w * i // n for i in range(n + 1)]
+    plain = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16)), bounds)]
+    mixed = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16),
+                                                          row_order=sparse.interlace_order(h)), bounds)]
+    assert plain == [0, 16 * w, 0, 0] and mixed == [4 * w] * 4
+
+
 def test_root_writes_into_the_buffer_it_is_given():
     images = synthetic_ranks(3, 19, 23, "2d-db", np.float32, seed=4)
     out = np.zeros((19, 23), np.uint32)

@@ -61,7 +61,7 @@ def test_icet_matrix_under_mpiexec(ranks):
     assert summary["ranks"] == ranks
     assert not summary["failed"], summary["failed"]
     assert summary["returncode"] == 0
-    expected_synthetic = 3 * 3 * 2 + 2
+    expected_synthetic = 3 * 3 * 2 + 4
     assert len([p for p in summary["passed"] if not p.startswith("gl/")]) == expected_synthetic
     if not summary["skipped"]:
         assert len([p for p in summary["passed"] if p.startswith("gl/")]) == 3 * 2

@@ -125,10 +125,11 @@ def empty(start: int, end: int, depth_dtype) -> SparseImage:
 
 
 @nb.njit(cache=True, nogil=True)
-def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, out_c, out_d):
+def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, order, runs, out_c, out_d):
     # Row by row; only ROI columns are read, everything else extends the current inactive run. Inside
     # the ROI two tight scans find the next active span and its end, and the span's colour and depth
-    # are copied in one contiguous loop each (no per-pixel branch around the stores).
+    # are copied in one contiguous loop each (no per-pixel branch around the stores). Pixel p of the
+    # range lies in row p // width of the *encoded* order; order[row] is the frame row it is read from.
     n_runs = 0
     n_act = 0
     inactive = 0
@@ -137,7 +138,9 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, o
     while p < end:
         y = p // width
         row_end = min(end, (y + 1) * width)
-        if y < ry or y >= ry + rh or rw <= 0:
+        src = order[y]
+        off = (src - y) * width  # encoded index + off = frame index
+        if src < ry or src >= ry + rh or rw <= 0:
             seg_a = row_end
             seg_b = row_end
         else:
@@ -149,7 +152,7 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, o
             z = q
             if q < seg_a:
                 z = seg_a
-            while z < seg_b and depth[z] >= far:
+            while z < seg_b and depth[z + off] >= far:
                 z += 1
             if z >= seg_b:
                 z = row_end
@@ -164,13 +167,13 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, o
             if z >= row_end:
                 break
             e = z
-            while e < seg_b and depth[e] < far:
+            while e < seg_b and depth[e + off] < far:
                 e += 1
             m = e - z
             dc = out_c[n_act:n_act + m]
             dd = out_d[n_act:n_act + m]
-            sc = color[z:e]
-            sd = depth[z:e]
+            sc = color[z + off:e + off]
+            sd = depth[z + off:e + off]
             for j in range(m):
                 dc[j] = sc[j]
             for j in range(m):
@@ -187,11 +190,13 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, runs, o
 
 
 def encode(color: np.ndarray, depth: np.ndarray, roi: tuple[int, int, int, int], start: int = 0,
-           end: int | None = None) -> SparseImage:
+           end: int | None = None, row_order: np.ndarray | None = None) -> SparseImage:
     """Run-length encode pixels ``[start, end)`` of a dense (H, W) frame, reading only inside ``roi``.
 
     ``color`` uint32 and ``depth`` float32/uint16 of the same shape; ``roi = (x, y, w, h)`` must hold
-    every active pixel (pixels outside it are taken as background unread).
+    every active pixel (pixels outside it are taken as background unread). ``row_order`` (H,) int64, a
+    permutation of the rows: the image is encoded as if row i of the frame were ``row_order[i]``
+    (:func:`interlace_order`); decoding then gives the rows in that order.
     """
     h, w = depth.shape
     end = h * w if end is None else end
@@ -208,8 +213,9 @@ def encode(color: np.ndarray, depth: np.ndarray, roi: tuple[int, int, int, int],
     runs = np.empty((min(n, cap_px + rh + 2) + 1, 2), np.int32)
     out_c = np.empty(cap_px, np.uint32)
     out_d = np.empty(cap_px, depth.dtype)
+    order = _order_or_identity(row_order, h)
     n_runs, n_act = _encode_kernel(color.reshape(-1), depth.reshape(-1), w, start, end, x0, y0, rw, rh, far,
-                                   runs, out_c, out_d)
+                                   order, runs, out_c, out_d)
     # views, not copies: the untouched tail of the worst-case buffers was never faulted in
     return SparseImage(start, end, runs[:n_runs], out_c[:n_act], out_d[:n_act])
 
@@ -421,11 +427,39 @@ def _decode_kernel(runs, color, out, start, background):
 
 
 def decode_into(image: SparseImage, out: np.ndarray, background: int) -> None:
-    """Write the image's pixels into the flattened frame ``out`` (uint32), background where inactive."""
+    """Write the image's pixels into the flattened frame ``out`` (uint32), background where inactive
+    (an image encoded with a ``row_order`` lands in that order: the caller puts the rows back)."""
     flat = out.reshape(-1)
     if image.end > flat.shape[0]:
         raise ValueError(f"pixel range ends at {image.end}, frame holds {flat.shape[0]}")
     _decode_kernel(image.runs, image.color, flat, image.start, np.uint32(background))
+
+
+def interlace_order(height: int) -> np.ndarray:
+    """IceT's image interlacing, by rows: the frame rows in bit-reversed order.
+
+    Any contiguous block of 2^j encoded rows then samples the whole frame evenly, so the pieces that
+    binary-swap and radix-k cut by pixel count carry about the same share of the geometry, wherever it
+    sits on screen (without it the ranks owning the rows through the model do most of the work).
+    """
+    if height <= 0:
+        return np.zeros(0, np.int64)
+    bits = max(1, (height - 1).bit_length())
+    i = np.arange(1 << bits, dtype=np.int64)
+    rev = np.zeros_like(i)
+    for b in range(bits):
+        rev |= ((i >> b) & 1) << (bits - 1 - b)
+    return rev[rev < height]
+
+
+def _order_or_identity(row_order, h: int) -> np.ndarray:
+    if row_order is None:
+        return np.arange(h, dtype=np.int64)
+    order = np.ascontiguousarray(row_order, np.int64)
+    # the kernel reads rows through it unchecked: it must be a permutation
+    if order.shape != (h,) or not np.array_equal(np.sort(order), np.arange(h)):
+        raise ValueError(f"row_order must be a permutation of the {h} rows")
+    return order
 
 
 def dense(image: SparseImage, background: int) -> tuple[np.ndarray, np.ndarray]:

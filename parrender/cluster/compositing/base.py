@@ -46,11 +46,14 @@ class Strategy(abc.ABC):
         serial kernel's rule), the others None; every rank gets its :class:`CompositeStats`.
         Options: ``color_transfer`` (``knobs.COLOR_TRANSFERS``: lossless or JPEG for the final
         gather), ``out`` (root only: an (H, W) uint32 array to write the frame into and return, so a
-        frame loop reuses one buffer) and the strategy's own (radix-k: ``k``).
+        frame loop reuses one buffer), ``interlace`` (IceT's image interlacing: pieces cut from
+        bit-reversed rows, so every rank's share of the geometry evens out; the same frame) and the
+        strategy's own (radix-k: ``k``).
         """
         from parrender.cluster.compositing.exchange import run  # numba kernels load on first use only
 
         color_transfer = options.pop("color_transfer", None)
         out = options.pop("out", None)
+        interlace = bool(options.pop("interlace", False))
         sched = self.schedule(comm.size, image.color.size, **options)
-        return run(comm, image, sched, self.name, root, color_transfer, out)
+        return run(comm, image, sched, self.name, root, color_transfer, out, interlace)

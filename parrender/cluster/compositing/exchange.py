@@ -27,7 +27,8 @@ GATHER_TAG = 7099
 
 
 def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: int = 0,
-        color_transfer: str | None = None, out: np.ndarray | None = None) -> tuple[np.ndarray | None, CompositeStats]:
+        color_transfer: str | None = None, out: np.ndarray | None = None, interlace: bool = False
+        ) -> tuple[np.ndarray | None, CompositeStats]:
     """Run ``sched`` for this rank's ``image``; root returns the frame (see ``Strategy.composite``)."""
     transfer = knobs.BY_NAME["color_transfer"].default if color_transfer is None else color_transfer
     try:
@@ -45,7 +46,8 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
     h, w = image.shape
 
     t0 = time.perf_counter()
-    held = sparse.encode(image.color, image.depth, image.roi)
+    order = sparse.interlace_order(h) if interlace else None
+    held = sparse.encode(image.color, image.depth, image.roi, row_order=order)
     stats.encode_s = time.perf_counter() - t0
     stats.encoded_bytes = held.nbytes
     stats.active_pixels = held.active
@@ -89,7 +91,13 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
             req.wait()
         stats.wait_s += time.perf_counter() - t0
 
-    frame = _gather(comm, held, sched, root, image, transfer, stats, w, out)
+    frame = _gather(comm, held, sched, root, image, transfer, stats, w, out if order is None else None)
+    if frame is not None and order is not None:
+        t0 = time.perf_counter()
+        target = np.empty(image.shape, np.uint32) if out is None else out
+        target[order] = frame  # the interlaced rows back in frame order
+        frame = target
+        stats.decode_s += time.perf_counter() - t0
     stats.seconds = time.perf_counter() - t_start
     return frame, stats
 
