@@ -46,6 +46,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--k", type=int, default=None, help="radix-k's target k (default: the strategy's)")
     p.add_argument("--depth", choices=("float32", "uint16"), default="float32", help="depth transferred")
     p.add_argument("--no-lossy", action="store_true", help="skip the JPEG gather levels")
+    p.add_argument("--interlace", action="store_true",
+                   help="also run every strategy with interlaced images (rows named 'NAME+interlace')")
     p.add_argument("--json", default=None, help="write every rank's per-frame stats here (rank 0)")
     args = p.parse_args(argv)
     try:
@@ -140,10 +142,13 @@ def main(argv=None) -> int:
     n, me = comm.size, comm.rank
     options = {"radix-k": {"k": args.k}} if args.k else {}
     lossy = () if args.no_lossy else tuple(knobs.JPEG_QUALITY)
-    records: dict[str, list] = {name: [] for name in args.strategies}
+    runs = [(name, name, {}) for name in args.strategies]
+    if args.interlace:
+        runs += [(f"{name}+interlace", name, {"interlace": True}) for name in args.strategies]
+    records: dict[str, list] = {label: [] for label, _, _ in runs}
     lossy_records: dict[str, list] = {q: [] for q in lossy}
     baseline, compress = [], []
-    exact = {name: True for name in args.strategies}
+    exact = {label: True for label, _, _ in runs}
     frame_out = np.empty((args.size[1], args.size[0]), np.uint32) if me == 0 else None  # reused, as a frame loop does
     for frame in range(args.frames):
         image = render_part(comm, model, args.size, frame, args.depth)
@@ -153,12 +158,12 @@ def main(argv=None) -> int:
             reference, ms = kernel_baseline(everything)
             baseline.append(ms)
         quiet_barrier(comm)
-        for name in args.strategies:
+        for label, name, extra in runs:
             quiet_barrier(comm)
-            out, stats = STRATEGIES[name].composite(comm, image, 0, out=frame_out, **options.get(name, {}))
+            out, stats = STRATEGIES[name].composite(comm, image, 0, out=frame_out, **options.get(name, {}), **extra)
             if me == 0:
-                exact[name] &= bool(np.array_equal(out, reference))
-            records[name].append(comm.gather_object(stats))
+                exact[label] &= bool(np.array_equal(out, reference))
+            records[label].append(comm.gather_object(stats))
         compress.append(comm.gather_object((stats.raw_bytes, stats.encoded_bytes, stats.active_pixels)))
         for level in lossy:
             quiet_barrier(comm)
@@ -190,8 +195,9 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
         sent = statistics.median(max(s.bytes_sent for s in f) for f in frames)
         recv = statistics.median(max(s.bytes_received for s in f) for f in frames)
         exch = statistics.median(max(s.image_sizes_exchanged for s in f) for f in frames)
-        opts = {"k": args.k} if args.k and name == "radix-k" else {}
-        s_, r_, m_ = STRATEGIES[name].schedule(n, pixels, **opts).traffic()
+        base_name = name.split("+")[0]
+        opts = {"k": args.k} if args.k and base_name == "radix-k" else {}
+        s_, r_, m_ = STRATEGIES[base_name].schedule(n, pixels, **opts).traffic()
         gather = statistics.median(sum(s.gather_bytes_received for s in f) for f in frames)
         msgs = max(max(s.messages for s in f) for f in frames)
         print(f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {s_.max():.3f} / {(s_ + r_).max():.3f} | "
