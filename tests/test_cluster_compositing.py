@@ -279,3 +279,18 @@ def test_in_process_sends_copy_and_check_sizes():
         return got
 
     assert run_threads(2, body)[1].tolist() == list(range(6))
+
+
+def test_a_received_piece_with_bad_runs_is_refused_before_any_kernel_reads_it():
+    from parrender.cluster.compositing.exchange import _received
+
+    (im,) = synthetic_ranks(1, 8, 9, "db", np.float32, seed=2)
+    enc = sparse.encode(im.color, im.depth, im.roi)
+    good = enc.to_bytes()
+    assert _received(good.tobytes(), 0, 72, 3).active == enc.active
+    with pytest.raises(ValueError, match="rank 3 sent pixels"):
+        _received(good.tobytes(), 0, 50, 3)
+    bad = good.copy()
+    bad[48:52] = np.frombuffer(np.int32(1000).tobytes(), np.uint8)  # first run's background length
+    with pytest.raises(ValueError, match="rank 3: sparse image runs do not add up"):
+        _received(bad.tobytes(), 0, 72, 3)

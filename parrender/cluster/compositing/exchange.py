@@ -79,7 +79,7 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
                     data = comm.recv_bytes(member, tag)
                     stats.wait_s += time.perf_counter() - t0
                     stats.bytes_received += len(data)
-                    piece = sparse.SparseImage.from_bytes(data)
+                    piece = _received(data, group.bounds[pos], group.bounds[pos + 1], member)
                 t0 = time.perf_counter()
                 acc = piece if acc is None else sparse.merge(acc, piece)
                 stats.merge_s += time.perf_counter() - t0
@@ -128,14 +128,22 @@ def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankIma
         stats.gather_bytes_received += len(data)
         t0 = time.perf_counter()
         if quality is None:
-            piece = sparse.SparseImage.from_bytes(data)
-            sparse.decode_into(piece, frame, image.background)
+            sparse.decode_into(_received(data, start, end, owner), frame, image.background)
         else:
             piece_start, piece_end = decode_piece(data, frame, image.background)
-            piece = None
             if (piece_start, piece_end) != (start, end):
                 raise ValueError(f"rank {owner} sent pixels [{piece_start}, {piece_end}), expected [{start}, {end})")
-        if piece is not None and (piece.start, piece.end) != (start, end):
-            raise ValueError(f"rank {owner} sent pixels [{piece.start}, {piece.end}), expected [{start}, {end})")
         stats.decode_s += time.perf_counter() - t0
     return frame
+
+
+def _received(data, start: int, end: int, source: int) -> sparse.SparseImage:
+    """A received piece, checked before any kernel trusts its runs (ValueError naming the sender)."""
+    piece = sparse.SparseImage.from_bytes(data)
+    if (piece.start, piece.end) != (start, end):
+        raise ValueError(f"rank {source} sent pixels [{piece.start}, {piece.end}), expected [{start}, {end})")
+    try:
+        piece.check()
+    except ValueError as exc:
+        raise ValueError(f"rank {source}: {exc}") from None
+    return piece
