@@ -42,6 +42,9 @@ UPSCALE_FILTERS = ("bilinear", "nearest")
 MAX_AA_SAMPLES = 256
 """Most ``aa`` samples: ``render.samples.MAX_SAMPLES`` (that module needs numpy; this one loads
 light; ``tests/test_aa.py`` checks the two agree)."""
+JPEG_QUALITY = {"jpeg95": 95, "jpeg85": 85, "jpeg70": 70}
+"""The JPEG levels of ``color_transfer``: name -> Pillow quality."""
+COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -193,6 +196,9 @@ KNOBS: tuple[Knob, ...] = (
     Range("resolution_scale", ENGINE, 1.0, lo=0.0, hi=1.0, lo_open=True, metavar="S", full=1.0,
           trade=(("scale 0.75", 0.75), ("scale 0.5", 0.5)), trade_label="resolution",
           help="render at round(S * size), 0 < S <= 1, and upscale (default: the config's, else 1)"),
+    Choice("color_transfer", ENGINE, "lossless", choices=COLOR_TRANSFERS,
+           help="colour of the final gather between MPI ranks: run-length encoded (default) or JPEG at "
+                "quality 95/85/70 (background and silhouettes stay exact; cluster runs only)"),
     Choice("upscale_filter", ENGINE, "bilinear", choices=UPSCALE_FILTERS,
            help="filter of the upscale when S < 1 (default: the config's, else bilinear)"),
     Range("min_leaf_pixels", RENDER, 0.0, lo=0.0, hi=MAX_MIN_LEAF_PIXELS, metavar="K", full=0.0,

@@ -130,3 +130,19 @@ def test_the_view_sits_on_top_beside_the_commands():
         if target == f"{PACKAGE}.view" or target.startswith(f"{PACKAGE}.view.")
     )
     assert not offenders, "; ".join(offenders)
+
+
+def test_cluster_sits_beside_parallel():
+    # cluster (ranks across machines) may use parallel/render/decomp/mesh and the registry below them;
+    # nothing under it imports cluster, and cluster never imports measuring or command code
+    graph = import_graph()
+    below = ("parallel", "render", "decomp", "mesh", "balance", "knobs", "config", "fileio", "text")
+    upward = sorted(f"{name} imports {target}" for name, targets in graph.items()
+                    if name.startswith(f"{PACKAGE}.cluster") for target in targets
+                    if target != PACKAGE and not target.startswith(f"{PACKAGE}.cluster")
+                    and not any(target == f"{PACKAGE}.{b}" or target.startswith(f"{PACKAGE}.{b}.") for b in below))
+    assert not upward, "; ".join(upward)
+    downward = sorted(f"{name} imports {target}" for name, targets in graph.items()
+                      if any(name == f"{PACKAGE}.{b}" or name.startswith(f"{PACKAGE}.{b}.") for b in below)
+                      for target in targets if target.startswith(f"{PACKAGE}.cluster"))
+    assert not downward, "; ".join(downward)
