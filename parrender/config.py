@@ -179,6 +179,9 @@ DFR_KEYS = ("target_fps", "dfr_damping", "min_scale")
 """The ``[balance]`` keys of dynamic frame resolution (``BalanceSettings``; the bench JSON shows them
 only when ``target_fps`` turns it on)."""
 
+NODE_BALANCE_KEYS = {f.name for f in dataclasses.fields(BalanceSettings)} - set(DFR_KEYS)
+"""The keys a compound's own balance table takes: the equalizer's (the DFR keys are the frame's)."""
+
 
 def _dfr_check(key: str, value) -> float:
     """``value`` of the DFR key ``key`` checked by the controller's own rule; a ``ConfigError`` naming the key."""
@@ -245,6 +248,34 @@ class Config:
     def worker_count(self) -> int:
         """Number of worker processes the compound tree needs."""
         return count_tasks(self.compound)
+
+    def with_balance_mode(self, mode: str) -> Config:
+        """This config with every compound balanced by ``mode``: the top-level ``[balance]`` and each
+        compound's own table (``--balance MODE`` overrides all nodes); their other keys stay."""
+        if mode not in BALANCE_MODES:
+            raise ConfigError(f"{self.source}: balance.mode: must be one of "
+                              f"{', '.join(repr(m) for m in BALANCE_MODES)}, got {mode!r}")
+
+        def walk(node):
+            if not isinstance(node, CompoundSpec):
+                return node
+            own = node.balance if node.balance is None else dataclasses.replace(node.balance, mode=mode)
+            return dataclasses.replace(node, children=tuple(walk(c) for c in node.children), balance=own)
+
+        return dataclasses.replace(self, balance=dataclasses.replace(self.balance, mode=mode),
+                                   compound=walk(self.compound))
+
+    def balances(self) -> bool:
+        """Whether any compound's equalizer moves its split (a mode other than ``"none"``, its own or inherited)."""
+
+        def walk(node, settings: BalanceSettings) -> bool:
+            if not isinstance(node, CompoundSpec):
+                return False
+            settings = settings if node.balance is None else node.balance
+            here = settings.mode != "none" and node.mode in BALANCED_MODES and len(node.children) > 1
+            return here or any(walk(c, settings) for c in node.children)
+
+        return walk(self.compound, self.balance)
 
 
 def _has_balanced_compound(node: CompoundSpec | TaskSpec) -> bool:
@@ -401,7 +432,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
 
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
-    compound = read_compound(reader, top["compound"])
+    compound = _attach_balance(reader, top["compound"], read_compound(reader, top["compound"]), balance)
     config = Config(
         name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
         engine=engine, render=render, balance=balance, source=source,
@@ -413,26 +444,66 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     return config
 
 
-def _read_balance(reader: _Reader, raw: Any) -> BalanceSettings:
-    """``[balance]``: types and ranges checked here, so each error names the file and the key."""
-    table = reader.table(raw, "balance", {f.name for f in dataclasses.fields(BalanceSettings)})
-    defaults = BalanceSettings()
+def _read_balance(reader: _Reader, raw: Any, path: str = "balance", inherited: BalanceSettings | None = None,
+                  tasks: int | None = None) -> BalanceSettings:
+    """A balance table at ``path``: the top-level ``[balance]`` (``inherited`` None: the defaults), or a
+    compound's own (``inherited``: the settings it inherits, ``tasks``: how many workers it holds, the
+    length its ``usage`` must have). Types and ranges are checked here, so each error names the file
+    and the key path. A compound's table holds the equalizer's keys only (``NODE_BALANCE_KEYS``):
+    the DFR keys steer the whole frame's resolution."""
+    node = inherited is not None
+    allowed = NODE_BALANCE_KEYS if node else {f.name for f in dataclasses.fields(BalanceSettings)}
+    if node and isinstance(raw, dict):
+        for key in DFR_KEYS:
+            if key in raw:
+                raise reader.fail(join_path(path, key), "DFR sets the whole frame's resolution: give it in the "
+                                  "top-level [balance] table")
+    table = reader.table(raw, path, allowed)
+    # a compound's usage weighs its own workers: the list it inherits counts another set of workers
+    defaults = BalanceSettings() if not node else dataclasses.replace(inherited, usage=None)
     usage = None
     if "usage" in table:
+        where = join_path(path, "usage")
         value = table["usage"]
         if not isinstance(value, list) or not value:
-            raise reader.fail("balance.usage", f"must be a list of positive numbers, one per worker, got {value!r}")
-        usage = reader.numbers(table, "usage", "balance", len(value), 0.0, math.inf)
+            raise reader.fail(where, f"must be a list of positive numbers, one per worker, got {value!r}")
+        usage = reader.numbers(table, "usage", path, len(value), 0.0, math.inf)
         if min(usage) <= 0:
-            raise reader.fail("balance.usage", f"weights must be positive, got {list(usage)}")
-    return BalanceSettings(
-        mode=reader.choice(table, "mode", "balance", BALANCE_MODES, defaults.mode),
-        damping=reader.number(table, "damping", "balance", defaults.damping, 0.0, 1.0),
-        boundary=reader.integer(table, "boundary", "balance", defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
-        resistance=reader.number(table, "resistance", "balance", defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
+            raise reader.fail(where, f"weights must be positive, got {list(usage)}")
+        if tasks is not None and len(usage) != tasks:
+            raise reader.fail(where, f"{len(usage)} weights for the {tasks} workers of this compound")
+    return dataclasses.replace(
+        defaults,
+        mode=reader.choice(table, "mode", path, BALANCE_MODES, defaults.mode),
+        damping=reader.number(table, "damping", path, defaults.damping, 0.0, 1.0),
+        boundary=reader.integer(table, "boundary", path, defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
+        resistance=reader.number(table, "resistance", path, defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
         usage=usage,
         **{key: _read_dfr(reader, table, key) for key in DFR_KEYS if key in table},
     )
+
+
+def _attach_balance(reader: _Reader, raw: Any, node: CompoundSpec | TaskSpec, inherited: BalanceSettings,
+                    path: str = "compound") -> CompoundSpec | TaskSpec:
+    """``node`` (read from the ``[compound]`` table ``raw``) with every compound's own ``balance``
+    table read into its ``balance`` field, inheriting from its nearest ancestor's (the top-level
+    ``[balance]`` at the root). ``read_compound`` has checked that only compounds carry one."""
+    if not isinstance(node, CompoundSpec):
+        return node
+    own = None
+    if "balance" in raw:
+        own = _read_balance(reader, raw["balance"], join_path(path, "balance"), inherited, count_tasks(node))
+        if own.mode != "none" and not _has_balanced_compound(node):
+            raise reader.fail(join_path(join_path(path, "balance"), "mode"),
+                              f"{own.mode!r} balances {' and '.join(repr(m) for m in BALANCED_MODES)} compounds "
+                              "of two or more children, and this compound has none")
+    below = inherited if own is None else own
+    raw_children = raw.get("children") if isinstance(raw.get("children"), list) else [{}] * len(node.children)
+    children = tuple(_attach_balance(reader, r, c, below, join_path(join_path(path, "children"), i))
+                     for i, (r, c) in enumerate(zip(raw_children, node.children)))
+    if own is None and children == node.children:
+        return node
+    return dataclasses.replace(node, children=children, balance=own)
 
 
 def _read_dfr(reader: _Reader, table: dict, key: str) -> float:

@@ -215,11 +215,14 @@ def balance_shares(shares: Sequence[Share], busy: Sequence[float | None], settin
 
 @dataclass(frozen=True)
 class BalanceNode:
-    """A compound of the tree as the equalizers see it: its mode and its children, each a task
-    index (worker order) or a nested ``BalanceNode``."""
+    """A compound of the tree as the equalizers see it: its mode, its children (each a task index,
+    in worker order, or a nested ``BalanceNode``) and its equalizer's settings (None: the settings
+    ``balance_tree`` is given). Equalizer attaches one load equalizer per compound: each node may
+    balance with its own damping, boundary, resistance and usage, or not at all (mode ``"none"``)."""
 
     mode: str
     children: tuple[int | BalanceNode, ...]
+    settings: BalanceSettings | None = None
 
     @property
     def tasks(self) -> tuple[int, ...]:
@@ -227,14 +230,39 @@ class BalanceNode:
         return tuple(t for c in self.children for t in ((c,) if isinstance(c, int) else c.tasks))
 
     @classmethod
-    def of(cls, compound: CompoundSpec) -> BalanceNode:
-        """The node of a config's compound tree; tasks are numbered depth-first, as ``compile_plan`` does."""
+    def of(cls, compound: CompoundSpec, settings: BalanceSettings | None = None) -> BalanceNode:
+        """The node of a config's compound tree; tasks are numbered depth-first, as ``compile_plan`` does.
+
+        With ``settings`` (the top-level ``[balance]``) every node carries its own: its compound's
+        balance table, else its parent's settings. A compound's ``usage`` weighs its own workers, so
+        a child that inherits its parent's settings does not inherit its weights."""
         numbers = itertools.count()
 
-        def walk(node: CompoundSpec) -> BalanceNode:
-            return cls(node.mode, tuple(next(numbers) if isinstance(c, TaskSpec) else walk(c) for c in node.children))
+        def walk(node: CompoundSpec, inherited: BalanceSettings | None) -> BalanceNode:
+            own = inherited if node.balance is None else node.balance
+            below = None if own is None else dataclasses.replace(own, usage=None)
+            children = tuple(next(numbers) if isinstance(c, TaskSpec) else walk(c, below) for c in node.children)
+            return cls(node.mode, children, own)
 
-        return walk(compound)
+        return walk(compound, settings)
+
+    def walk(self):
+        """This node and every compound under it, parents first."""
+        yield self
+        for child in self.children:
+            if not isinstance(child, int):
+                yield from child.walk()
+
+
+def task_weights(node: BalanceNode, usage: Sequence[float] | None = None) -> np.ndarray:
+    """Each task's weight (its part of the work): ``usage`` (one per task of ``node``, default all 1),
+    replaced under every compound whose settings give their own ``usage`` (the innermost wins)."""
+    tasks = node.tasks
+    weights = np.ones(max(tasks, default=-1) + 1) if usage is None else np.asarray(usage, dtype=np.float64).copy()
+    for sub in node.walk():
+        if sub.settings is not None and sub.settings.usage is not None:
+            weights[list(sub.tasks)] = sub.settings.usage
+    return weights
 
 
 def _envelope(shares: Sequence[Share], tasks: Sequence[int]) -> Share:
@@ -291,7 +319,7 @@ def _move(shares: list[Share], tasks: Sequence[int], mode: str, old: Share, new:
 
 def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy: Sequence[float | None],
                  settings: BalanceSettings, leaf_starts: np.ndarray | None, plan_shares: Sequence[Share],
-                 measured: Sequence[Share] | None = None) -> tuple[Share, ...]:
+                 measured: Sequence[Share] | None = None, weights: np.ndarray | None = None) -> tuple[Share, ...]:
     """The next frame's shares of every task under ``node`` (which holds ``region``), every ``2d``
     and ``db`` compound balanced on its own, top-down (Equalizer's nested load equalizers).
 
@@ -301,20 +329,26 @@ def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy
     cost from where their times were measured. A child compound whose part was empty is carried
     from the plan's shares (nothing else says how its tasks divided it). ``eye`` compounds move
     nothing and pass their children's parts on.
+
+    Each node balances with its own ``node.settings`` (``settings`` where it has none); one whose
+    mode is ``"none"`` keeps its children's split, and its child compounds still balance inside
+    their parts. ``weights``: each task's weight (``task_weights``; default from ``settings.usage``).
     """
     shares = list(shares)
     measured = list(shares if measured is None else measured)
     times = _busy_times(busy)
-    weights = np.ones(len(shares)) if settings.usage is None else np.asarray(settings.usage, dtype=np.float64)
+    if weights is None:
+        weights = task_weights(node, settings.usage)
+    own = node.settings if node.settings is not None else settings
     children = node.children
     groups = [(c,) if isinstance(c, int) else c.tasks for c in children]
     parts = [_envelope(shares, g) for g in groups]
     # a child compound empty in the plan (more tiles than pixels) has no division of its tasks to
     # carry into a part it might get: such a compound keeps its plan split
-    movable = node.mode in BALANCED_MODES and len(children) > 1 and all(
+    movable = own.mode == "load" and node.mode in BALANCED_MODES and len(children) > 1 and all(
         _extent(node.mode, _envelope(plan_shares, g)) > 0 for c, g in zip(children, groups) if not isinstance(c, int))
     if movable:
-        moved = balance_shares(parts, [times[list(g)].sum() for g in groups], settings, node.mode, region, leaf_starts,
+        moved = balance_shares(parts, [times[list(g)].sum() for g in groups], own, node.mode, region, leaf_starts,
                                usage=[weights[list(g)].sum() for g in groups],
                                measured=[_envelope(measured, g) for g in groups])  # fmt: skip
         for child, group, old, new in zip(children, groups, parts, moved):
@@ -329,7 +363,7 @@ def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy
         parts = moved
     for child, part in zip(children, parts):
         if not isinstance(child, int):
-            shares = list(balance_tree(child, part, shares, busy, settings, leaf_starts, plan_shares, measured))
+            shares = list(balance_tree(child, part, shares, busy, settings, leaf_starts, plan_shares, measured, weights))
     return tuple(shares)
 
 
@@ -341,9 +375,11 @@ class LoadEqualizer:
 
     def __init__(self, settings: BalanceSettings, node: BalanceNode, root: Share, shares: Sequence[Share],
                  leaf_starts: np.ndarray | None = None):
-        """Start from ``shares`` (the plan's) of the tasks under ``node``, which holds ``root``."""
+        """Start from ``shares`` (the plan's) of the tasks under ``node``, which holds ``root``;
+        ``settings`` serve the nodes that carry none."""
         self.settings = settings
         self.node = node
+        self.weights = task_weights(node, settings.usage)
         self.root = root
         self.leaf_starts = leaf_starts
         self.plan_shares: tuple[Share, ...] = tuple(shares)
@@ -354,15 +390,16 @@ class LoadEqualizer:
         """Take the busy seconds of the frame just rendered with ``shares``; move them for the next."""
         if not self.frozen:
             self.shares = balance_tree(self.node, self.root, self.shares, busy, self.settings, self.leaf_starts,
-                                       self.plan_shares)
+                                       self.plan_shares, weights=self.weights)
 
 
 def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
-    """The equalizers ``config``'s ``[balance]`` attaches to the compounds of ``plan`` (a
-    ``decomp.compound.Plan`` of the model's kd-tree ``tree``), or None for ``mode = "none"``. The
-    config has checked that there is a ``2d`` or ``db`` compound to balance."""
-    if config.balance.mode == "none":
+    """The equalizers ``config``'s balance tables attach to the compounds of ``plan`` (a
+    ``decomp.compound.Plan`` of the model's kd-tree ``tree``): the top-level ``[balance]`` and each
+    compound's own (``CompoundSpec.balance``), or None when no compound balances."""
+    if not config.balances():
         return None
     eye = plan.eyes[0]
     root = Share(eye.eye, 0, (0, 0, *eye.size))
-    return LoadEqualizer(config.balance, BalanceNode.of(config.compound), root, plan.shares, tree.leaf_starts)
+    return LoadEqualizer(config.balance, BalanceNode.of(config.compound, config.balance), root, plan.shares,
+                         tree.leaf_starts)

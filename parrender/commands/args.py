@@ -171,12 +171,12 @@ def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) 
 
 
 def apply_balance_arguments(config, args):
-    """``config`` with ``--balance`` replacing its ``balance.mode`` (a ``ConfigError`` if the config
-    cannot be balanced so)."""
+    """``config`` with ``--balance`` replacing the ``balance.mode`` of its top-level ``[balance]`` and of
+    every compound's own table (a ``ConfigError`` if the config cannot be balanced so)."""
     mode = getattr(args, "balance", None)
-    if mode is None or mode == config.balance.mode:
+    if mode is None:
         return config
-    return dataclasses.replace(config, balance=dataclasses.replace(config.balance, mode=mode))
+    return config.with_balance_mode(mode)
 
 
 # -- runs ----------------------------------------------------------------------------------------

@@ -3,7 +3,9 @@
 A node's ``place`` is its explicit part of its parent's share, in the parent mode's own key (a
 ``2d`` child's viewport, a ``db`` child's range, an ``eye`` child's eye), or None for an even
 split; a compound's ``params`` are its mode's own settings (a ``2d`` grid). Only the mode reads
-either (see ``decomp.modes``).
+either (see ``decomp.modes``). A compound's ``balance`` is its own balance table (a
+``config.BalanceSettings``, already resolved against what it inherits), or None when it takes its
+parent's (the top-level ``[balance]`` at the root).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class CompoundSpec:
     children: tuple[CompoundSpec | TaskSpec, ...]
     place: Any = None
     params: Any = None
+    balance: Any = None
 
 
 def count_tasks(node: CompoundSpec | TaskSpec) -> int:

@@ -19,7 +19,9 @@ HARD_MAX_WORKERS = 64
 MAX_COMPOUND_DEPTH = 32
 """Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
 
-_COMMON_KEYS = ("mode", "workers", "children", "device")
+_COMMON_KEYS = ("mode", "workers", "children", "device", "balance")
+"""Keys of any node; ``balance`` (a compound's own balance table) is read by ``config``, which owns
+its settings type, after the tree is read."""
 _NODE_KEYS = set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.own_keys}
 
 
@@ -43,7 +45,7 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
         place = given
     name = reader.choice(table, "mode", path, tuple(MODES), None)
     if name is None:
-        for key in ("workers", "children", *(k for m in MODES.values() for k in m.own_keys)):
+        for key in ("workers", "children", "balance", *(k for m in MODES.values() for k in m.own_keys)):
             if key in table:
                 raise reader.fail(join_path(path, key), "a worker task (no 'mode') cannot have this key")
         device = reader.integer(table, "device", path, None, 0, 1024)

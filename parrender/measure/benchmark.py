@@ -145,12 +145,27 @@ def config_info(config, engine) -> dict:
 
 
 def balance_info(config) -> dict:
-    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on."""
+    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on; and,
+    when compounds carry their own balance tables, ``nodes``: each one's key path and settings."""
     table = plain(dataclasses.asdict(config.balance))
     if config.balance.target_fps is None:
         for key in DFR_KEYS:
             del table[key]
+    nodes = [{"path": path, **{k: v for k, v in plain(dataclasses.asdict(own)).items() if k not in DFR_KEYS}}
+             for path, own in node_balance_tables(config.compound)]
+    if nodes:
+        table["nodes"] = nodes
     return table
+
+
+def node_balance_tables(node, path: str = "compound") -> list[tuple[str, object]]:
+    """(key path, ``BalanceSettings``) of every compound under ``node`` that has its own balance table."""
+    from parrender.decomp.nodes import CompoundSpec
+
+    if not isinstance(node, CompoundSpec):
+        return []
+    own = [(path, node.balance)] if node.balance is not None else []
+    return own + [t for i, c in enumerate(node.children) for t in node_balance_tables(c, f"{path}.children[{i}]")]
 
 
 def in_process_config_info(config) -> dict:

@@ -60,8 +60,7 @@ def paired_configs(config) -> list[tuple[object, dict | None]]:
     for side, mode in PAIR_SIDES.items():
         try:
             # Config checks there is something to balance, so its own rule decides who pairs
-            paired = dataclasses.replace(config, name=f"{config.name} ({side})",
-                                         balance=dataclasses.replace(config.balance, mode=mode))
+            paired = dataclasses.replace(config.with_balance_mode(mode), name=f"{config.name} ({side})")
         except ConfigError:
             return [(config, None)]
         out.append((paired, {"config": config.name, "side": side}))

@@ -92,7 +92,7 @@ def shipped_candidates(config_dir: Path) -> tuple[list[Candidate], list[Unbalanc
                 config = base
             else:
                 try:
-                    config = dataclasses.replace(base, balance=dataclasses.replace(base.balance, mode=mode))
+                    config = base.with_balance_mode(mode)
                 except ConfigError as exc:
                     refused.append(Unbalanceable(path.stem, mode, str(exc)))
                     continue
