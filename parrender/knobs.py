@@ -39,6 +39,9 @@ POSITION_FORMATS = ("float32", "unorm16")
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
+LEAF_UPLOADS = ("all", "range")
+MAX_LEAF_BUDGET_MB = 1048576.0
+"""Largest ``leaf_budget_mb``: 1 TiB (0 is the default, no budget)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -184,6 +187,12 @@ KNOBS: tuple[Knob, ...] = (
            help="one multi-draw-indirect call for all visible leaves (default) or one draw per leaf"),
     Choice("readback", RENDER, "direct", choices=READBACK_MODES,
            help="pixels straight into shared memory (default) or through pixel-buffer objects"),
+    Choice("leaf_upload", RENDER, "all", choices=LEAF_UPLOADS,
+           help="what a DB worker uploads at start: the whole tree (default, no re-upload when a balanced "
+                "range grows) or its own range's leaves (grown on demand)"),
+    Range("leaf_budget_mb", RENDER, 0.0, lo=0.0, hi=MAX_LEAF_BUDGET_MB, metavar="MB",
+          help="GPU memory a DB worker's leaves may take (default 0: no limit); over it the worker holds "
+               "only its range's leaves and swaps them when the range moves"),
 )  # fmt: skip
 
 BY_NAME: dict[str, Knob] = {k.name: k for k in KNOBS}

@@ -75,6 +75,12 @@ def format_report(result: BenchResult) -> str:
     if s["idle_share_median"] is not None:
         lines.append(f"{'idle share (median)':<{LABEL_W}}{s['idle_share_median'] * 100:>10.1f}%   "
                      "(worker time spent waiting for the slowest)")
+    scales = [rec.timings.scale for rec in result.frames if getattr(rec.timings, "scale", None) is not None]
+    if "target_fps" in balance or (scales and min(scales) < 1.0):
+        # DFR moves the scale every frame; a fixed resolution_scale shows as one value
+        dfr = f"DFR toward {balance['target_fps']:g} FPS, " if "target_fps" in balance else ""
+        lines.append(f"{'resolution scale (median)':<{LABEL_W}}{s['scale_median']:>11.3f}   "
+                     f"({dfr}min {min(scales):.3f}, max {max(scales):.3f})")
     if result.ping_s:
         ping = stats_ms(result.ping_s)
         lines.append(f"{'ping (all workers)':<{LABEL_W}}{_ms(ping['median']):>11}{_ms(ping['p95']):>10}"
@@ -95,10 +101,31 @@ def format_report(result: BenchResult) -> str:
         tris = "-" if w["triangles_median"] is None else f"{w['triangles_median']:,.0f}"
         cells = "".join(f"{_ms(w[c]['median']) + ' / ' + _ms(w[c]['p95']):>17}" for c in WORKER_COLUMNS)
         lines.append(f"{w['index']:<8}{task[:29]:<30}{tris:>11}{cells}")
+    if s.get("uploads"):
+        lines.append("")
+        lines.extend(upload_lines(s["uploads"]))
     if not result.complete:
         lines.append("")
         lines.append(f"incomplete: {len(result.frames)} of {result.frames_requested} frames measured")
     return "\n".join(lines)
+
+
+def upload_lines(uploads: list[dict]) -> list[str]:
+    """The workers' leaf uploads (``benchmark.upload_summary``): at start-up, and re-uploads during the
+    measured frames (a DB worker whose balanced range grew past the leaves it held)."""
+    mb = 2.0**20
+    lines = [f"{'worker':<8}{'leaves held':>13}{'start-up upload':>17}{'GPU MB held':>13}{'resident MB':>13}"
+             f"{'re-uploads':>12}{'re-upload ms':>14}{'re-upload MB':>14}{'max resident MB':>17}"]
+    for u in uploads:
+        held = u["leaf_range"]
+        held = f"[{held[0]}, {held[1]})" if len(held) == 2 else "-"
+        start = "-" if u["startup_upload_s"] is None else f"{u['startup_upload_s'] * 1000:.1f} ms"
+        gpu = "-" if u["gpu_bytes_last"] is None else f"{u['gpu_bytes_last'] / mb:.1f}"
+        resident = "-" if not u["startup_resident_bytes"] else f"{u['startup_resident_bytes'] / mb:.0f}"
+        lines.append(f"{u['index']:<8}{held:>13}{start:>17}{gpu:>13}{resident:>13}{u['reuploads']:>12}"
+                     f"{u['reupload_s'] * 1000:>14.1f}{u['reupload_bytes'] / mb:>14.1f}"
+                     f"{(u['resident_bytes_max'] or 0) / mb:>17.0f}")
+    return lines
 
 
 def csv_rows(result: BenchResult) -> list[dict]:

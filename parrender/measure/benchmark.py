@@ -25,7 +25,10 @@ SCHEMA = "parrender-bench"
 #    "imbalance_median" and "idle_share_median"
 #    Dynamic frame resolution added optional keys without a bump (readers of 3 ignore what they do
 #    not know, and nothing existing changed meaning): every frame's "scale" and "render_size", the
-#    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set
+#    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set.
+#    Per-compound balance tables and leaf uploads too: "balance"'s "nodes" (compounds with their own
+#    table), every worker's frame stats' "upload", "upload_bytes" and "resident_bytes", and the
+#    summary's "uploads" (per worker: start-up upload and re-uploads; ``upload_summary``)
 SCHEMA_VERSION = 3
 PING_ROUNDS = 20
 
@@ -59,6 +62,7 @@ class BenchResult:
         """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
         summary = summarize(self.frames)
         summary["ping_ms"] = stats_ms(self.ping_s) if self.ping_s else None
+        summary["uploads"] = upload_summary(self.frames, self.worker_info)
         return summary
 
     def frames_json(self) -> list[dict]:
@@ -95,6 +99,30 @@ class BenchResult:
             "summary": self.summary(),
             "frames": self.frames_json(),
         }
+
+
+def upload_summary(frames: list[FrameRecord], worker_info: list[dict]) -> list[dict]:
+    """Per worker: what it uploaded at start (``worker_info``: leaves, seconds, GPU and resident
+    bytes) and its re-uploads during the measured frames (count, seconds, bytes, the largest
+    resident size after one), so upload policies compare on one record."""
+    out = []
+    for i, info in enumerate(worker_info):
+        uploads = [rec.timings.workers[i] for rec in frames if i < len(rec.timings.workers)
+                   and rec.timings.workers[i] is not None and rec.timings.workers[i].upload_bytes > 0]
+        out.append({
+            "index": i,
+            "leaf_range": list(info.get("leaf_range", ())),
+            "startup_upload_s": info.get("startup", {}).get("upload_s"),
+            "startup_gpu_bytes": info.get("gpu_bytes"),
+            "startup_resident_bytes": info.get("resident_bytes"),
+            "reuploads": len(uploads),
+            "reupload_s": float(sum(w.upload for w in uploads)),
+            "reupload_bytes": int(sum(w.upload_bytes for w in uploads)),
+            "reupload_max_s": float(max((w.upload for w in uploads), default=0.0)),
+            "gpu_bytes_last": int(uploads[-1].upload_bytes) if uploads else info.get("gpu_bytes"),
+            "resident_bytes_max": max([info.get("resident_bytes") or 0] + [w.resident_bytes for w in uploads]),
+        })
+    return out
 
 
 def model_info(model, load_s: float) -> dict:

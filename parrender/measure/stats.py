@@ -2,7 +2,8 @@
 
 Times are seconds on the reporting process's clock. The engine fills in ``composite`` for
 direct-send (the rows that worker composited); ``quantize`` is set only when the worker
-quantizes its depth to unorm16 (that pass's share of ``readback``).
+quantizes its depth to unorm16 (that pass's share of ``readback``); ``upload`` and its bytes only
+when a worker re-uploaded leaves before the frame's draw (``parallel.worker``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ class TaskFrameStats:
     roi_pixels: int = 0
     composite: float = 0.0
     quantize: float | None = None
+    # a DB worker's re-upload before this frame's draw (its range reached leaves it did not hold):
+    # seconds, GPU bytes uploaded and the process's resident bytes after it; 0 when none
+    upload: float = 0.0
+    upload_bytes: int = 0
+    resident_bytes: int = 0
 
     def get(self, key: str, default=0.0):
         """The figure ``key`` (``default`` when it is unset), for code that reads figures by name."""

@@ -7,9 +7,13 @@ then serves the master's messages (``parallel.messages``) over a pipe:
 ``Draw``
     cull, draw its own share of the frame (the message carries every task's share), read the ROI
     back into its shared-memory slot; replies ``Drawn`` (the ROI in eye-image pixels, its figures).
-    A share whose DB range reaches leaves the worker has not uploaded makes it upload the union of
-    what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
-    upload when a range grows, none when it shrinks or comes back).
+    Under ``leaf_upload = 'all'`` (the default) the worker holds the whole tree from the start.
+    Under ``'range'`` (or when the whole tree exceeds ``leaf_budget_mb``) it holds its range's
+    leaves, and a share whose DB range reaches leaves it has not uploaded makes it upload the union
+    of what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
+    upload when a range grows, none when it shrinks or comes back); a union over the budget is
+    replaced by the range's own leaves. The frame's figures carry that upload (``upload``,
+    ``upload_bytes``, ``resident_bytes``); it is outside ``busy``, which the balancer reads.
 ``Composite``
     composite the rows it is given from every task's layer; replies ``Composited``.
 ``Ping``
@@ -68,6 +72,26 @@ def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
     """The contiguous leaf block a DB range draws (``KdTree.leaf_block``: eqPly's rule, a leaf is
     drawn by the range holding its start)."""
     return tree.leaf_block(db_range)
+
+
+def budget_bytes(settings) -> int:
+    """The settings' ``leaf_budget_mb`` in bytes (0: no budget)."""
+    return int(settings.leaf_budget_mb * 2**20)
+
+
+def initial_leaves(tree, db_range: tuple[float, float], settings) -> tuple[int, int]:
+    """The leaves a worker uploads at start: the whole tree under ``leaf_upload = 'all'`` when it
+    fits the settings' budget, else its range's own."""
+    from parrender.render.renderer import upload_bytes
+
+    own = leaf_share(tree, db_range)
+    if settings.leaf_upload != "all":
+        return own
+    budget = budget_bytes(settings)
+    whole = (0, tree.leaf_count)
+    if budget and upload_bytes(tree, settings, *whole) > budget:
+        return own
+    return whole
 
 
 def resident_bytes() -> int:
@@ -159,10 +183,13 @@ class _State:
         self.renderer = renderer
         self.ctx = ctx
         self.info = info
+        self.uploaded: tuple[float, int] | None = None  # (seconds, bytes) of this frame's re-upload
 
     def renderer_for(self, db_range: tuple[float, float]):
-        """The renderer, holding every leaf ``db_range`` draws: grown to the union of the leaves it
-        holds and those, uploaded afresh, the first time the range reaches beyond them."""
+        """The renderer, holding every leaf ``db_range`` draws. The first time the range reaches
+        beyond what it holds, it uploads afresh the union of both, or, when that would take more
+        than the settings' ``leaf_budget_mb``, only the range's own leaves (the rest is dropped).
+        The upload's seconds and bytes wait in ``uploaded`` for the frame's figures."""
         from parrender.mesh.cache import validate_leaf_geometry
         from parrender.render.renderer import Renderer
 
@@ -170,11 +197,24 @@ class _State:
         held = self.renderer.leaf_range
         if first == end or (held[0] <= first and end <= held[1]):
             return self.renderer
+        t0 = time.perf_counter()
         grown = (min(first, held[0]), max(end, held[1])) if held[0] < held[1] else (first, end)
+        budget = budget_bytes(self.spec.settings)
+        if budget and self.renderer.bytes_for(*grown) > budget:
+            grown = (first, end)
         validate_leaf_geometry(self.tree, *grown, path=self.spec.cache_path)
         self.renderer.release()
         self.renderer = Renderer(self.ctx, self.tree, self.spec.settings, leaf_range=grown)
+        self.uploaded = (time.perf_counter() - t0, int(self.renderer.gpu_bytes))
         return self.renderer
+
+    def take_upload(self) -> tuple[float, int, int]:
+        """(seconds, bytes, resident bytes after it) of the upload ``renderer_for`` made for this
+        frame, and forget it; (0, 0, 0) when it made none."""
+        if self.uploaded is None:
+            return 0.0, 0, 0
+        (seconds, size), self.uploaded = self.uploaded, None
+        return seconds, size, resident_bytes()
 
     def close(self) -> None:
         """Release the GL context and unmap the frame buffers."""
@@ -198,7 +238,7 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     t_import = time.perf_counter()
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
-    leaf_range = leaf_share(tree, spec.task.share.db_range)
+    leaf_range = initial_leaves(tree, spec.task.share.db_range, spec.settings)
     # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)
     validate_leaf_geometry(tree, *leaf_range, path=spec.cache_path)
     t_load = time.perf_counter()
@@ -253,6 +293,7 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
                 check_faults(faults, spec, "frame", frame_id)
                 renderer = state.renderer_for(share.db_range)
                 stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
+                stats.upload, stats.upload_bytes, stats.resident_bytes = state.take_upload()
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
                 _send(conn, Failed(frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
                 return True

@@ -89,7 +89,10 @@ class RenderSettings:
     rejects hidden fragments before they are shaded; 'tree' draws them in leaf order, which is
     also the order in which DB compositing breaks exact depth ties (the module docstring says
     when that matters). ``cull_closed`` skips the faces of a closed model that cannot be seen
-    (``Renderer.skipped_faces``); the image stays the two-sided one.
+    (``Renderer.skipped_faces``); the image stays the two-sided one. ``leaf_upload`` and
+    ``leaf_budget_mb`` say which leaves an engine worker holds (``parallel.worker``): 'all' the
+    whole tree, 'range' its DB range's, grown on demand; a non-zero budget caps the GPU bytes of
+    what it holds (over it, only the range's own leaves).
     """
 
     shading: str = "phong"
@@ -107,6 +110,8 @@ class RenderSettings:
     readback: str = "direct"
     draw_order: str = "front-to-back"
     cull_closed: bool = True
+    leaf_upload: str = "all"
+    leaf_budget_mb: float = 0.0
 
     def __post_init__(self) -> None:
         knobs.check_fields(self, knobs.RENDER_KNOBS)
@@ -181,6 +186,28 @@ def _mat4_bytes(m: np.ndarray) -> bytes:
     return np.ascontiguousarray(np.asarray(m, dtype=np.float64).T, dtype=np.float32).tobytes()
 
 
+def vertex_bytes(tree, settings: RenderSettings) -> int:
+    """Bytes one vertex of ``tree`` takes on the GPU under ``settings`` (``Renderer.bytes_per_vertex``):
+    its position, its normal (none under flat shading) and its colour (only when drawn with)."""
+    pos_fmt, nrm_fmt = settings.position_format, settings.normal_format
+    normals = normal_bytes(pos_fmt, nrm_fmt) if settings.shading != "flat" else 0
+    colors = 4 if tree.colors is not None and settings.color_mode == "model" else 0
+    return position_bytes(pos_fmt) + normals + colors
+
+
+def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
+    """GPU bytes of the leaves ``first .. end`` of ``tree`` under ``settings`` (the ``gpu_bytes`` of a
+    ``Renderer`` holding them): its vertices, uint16 indices, and under unorm16 positions the
+    24-byte box of each leaf."""
+    per_vertex = vertex_bytes(tree, settings)
+    boxes = 24 * max(end - first, 1) if settings.position_format == "unorm16" else 0
+    if end <= first:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
+        return per_vertex + 4 + boxes
+    vertices = int(tree.leaf_vertex_start[end - 1]) + int(tree.leaf_vertex_count[end - 1]) - int(tree.leaf_vertex_start[first])
+    indices = int(tree.leaf_index_start[end - 1]) + int(tree.leaf_index_count[end - 1]) - int(tree.leaf_index_start[first])
+    return per_vertex * vertices + 2 * indices + boxes
+
+
 class Renderer:
     """Draws the leaves ``leaf_range = (first_leaf, end_leaf)`` of a kd-tree into its own framebuffer.
 
@@ -217,6 +244,11 @@ class Renderer:
         self.last_timings: dict = {}
 
     # ------------------------------------------------------------------ upload
+
+    def bytes_for(self, first: int, end: int) -> int:
+        """GPU bytes the leaves ``first .. end`` would take in this renderer's formats (``gpu_bytes``
+        of a renderer holding them), to decide an upload before making it."""
+        return upload_bytes(self.tree, self.settings, first, end)
 
     def _upload(self, first: int, end: int) -> None:
         tree, ctx = self.tree, self.ctx
