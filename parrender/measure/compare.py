@@ -34,6 +34,9 @@ from parrender.measure.summary import OVERHEAD_DEFINITION
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
 # 3: runs of a static/balanced pair carry "pair"; each model entry gained "balance_pairs"
+#    Optional keys since, without a bump (nothing existing changed meaning): each run's
+#    "picture_scale" (the resolution scale of its picture frame) and each model entry's "dfr_runs"
+#    (one ``DFRRun`` per run with [balance] target_fps) and its plots' "dfr"
 SCHEMA_VERSION = 3
 BASELINE = "single"
 DEFAULT_FRAMES = 30
@@ -90,6 +93,9 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
         write_image(image_dir / f"{stem}-diff.png", heat)
         pictures["error"] = image_error(image, reference)
         pictures["diff_scale_max"] = top
+        # under DFR the picture renders at the scale the controller had reached: its error above is
+        # against the full-resolution reference, the detail the scale gave up
+        pictures["scale"] = float(getattr(engine.last_timings, "scale", 1.0))
 
     result = run_benchmark(
         model, config, size, settings, frames, warmup, camera_at, camera_desc, engine=True, progress=progress,
@@ -107,12 +113,14 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
         "summary": result.summary(),
         "frames": result.frames_json(),
         "picture_frame": picture_frame,
+        "picture_scale": None,
         "images": {},
         "image_error": None,
     }
     if result.interrupted or "error" not in pictures:
         return entry
     error = pictures["error"]
+    entry["picture_scale"] = pictures["scale"]
     entry["image_error"] = {
         "max_diff": error.max_diff,
         "psnr": None if math.isinf(error.psnr) else error.psnr,  # null: identical images
@@ -194,6 +202,58 @@ class BalancePair:
                    **sides)
 
 
+DFR_COLUMNS = ("config", "target FPS", "FPS median", "scale median", "scale min / max", "picture scale",
+               "PSNR vs full dB", "% px off vs full")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class DFRRun:
+    """A run with dynamic frame resolution (``[balance] target_fps``): its resolution scale per
+    measured frame and its picture frame's error against the full-resolution single-context
+    reference (what the scale cost in detail)."""
+
+    run: str  # the run's config name, as in the tables
+    target_fps: float
+    scale: tuple[float, ...]  # per measured frame
+    fps_median: float | None
+    scale_median: float | None
+    picture_scale: float | None  # the scale the picture frame rendered at
+    psnr: float | None  # of the picture frame against the full-resolution reference (None: identical or no picture)
+    off_fraction: float | None
+
+    @classmethod
+    def of_run(cls, run: dict) -> DFRRun | None:
+        """The DFR figures of a ``results.json`` run entry, or None when the run had no DFR."""
+        target = (run["config"].get("balance") or {}).get("target_fps")
+        if target is None:
+            return None
+        err = run.get("image_error") or {}
+        return cls(run=run["config"]["name"], target_fps=float(target),
+                   scale=tuple(float(f.get("scale", 1.0)) for f in run["frames"]),
+                   fps_median=run["summary"]["fps_median"], scale_median=run["summary"].get("scale_median"),
+                   picture_scale=run.get("picture_scale"), psnr=err.get("psnr"), off_fraction=err.get("bad_fraction"))
+
+    def cells(self) -> list[str]:
+        """The run's row, in ``DFR_COLUMNS`` order."""
+
+        def num(value, fmt: str, scale: float = 1.0) -> str:
+            return "-" if value is None else format(value * scale, fmt)
+
+        spread = f"{min(self.scale):.3f} / {max(self.scale):.3f}" if self.scale else "-"
+        psnr = "inf" if self.psnr is None and self.off_fraction is not None else num(self.psnr, ".1f")
+        return [self.run, f"{self.target_fps:g}", num(self.fps_median, ".2f"), num(self.scale_median, ".3f"), spread,
+                num(self.picture_scale, ".3f"), psnr, num(self.off_fraction, ".3f", 100.0)]
+
+    def to_json(self) -> dict:
+        """Plain data for ``results.json``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> DFRRun:
+        """The run ``to_json`` wrote."""
+        return cls(**{**data, "scale": tuple(data["scale"])})
+
+
 def split_axis(mode: str, frames: list[dict]) -> str:
     """The axis a pair's split position is read along (``BalancePair.axis``): the first balanced
     compound from the root (``mode`` as in ``Plan.mode``, e.g. ``"2d/db"``) decides between a pixel
@@ -246,6 +306,7 @@ def add_derived(entry: dict) -> None:
         run["overhead"] = s["overhead"]
         run["speedup"] = (s["fps_median"] / base_fps) if (base_fps and s["fps_median"]) else None
     entry["balance_pairs"] = [p.to_json() for p in pairs_of(runs)]
+    entry["dfr_runs"] = [d.to_json() for d in (DFRRun.of_run(r) for r in runs if r["frames"]) if d is not None]
 
 
 def compare(models: list, configs: list, size, settings, frames: int, warmup: int, cameras,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import html
 
-from parrender.measure.compare import BASELINE, BalancePair
+from parrender.measure.compare import BASELINE, DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD
 from parrender.measure.summary import IDLE_DEFINITION, IMBALANCE_DEFINITION, OVERHEAD_DEFINITION
 from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, TRADE_COLUMNS, balance_cells,
@@ -113,6 +113,24 @@ def _balance_section(model_name: str, pairs: list[BalancePair]) -> list[str]:
     return out
 
 
+def _dfr_section(model_name: str, runs: list[DFRRun], plot: str | None) -> list[str]:
+    out = ["<h3>Dynamic frame resolution</h3>",
+           '<p class="meta">Runs with <code>[balance] target_fps</code>: the resolution scale DFR chose per frame '
+           "(median, smallest and largest over the measured frames), and the picture frame's scale and its error "
+           "against the full-resolution single-context reference: the detail the lower scale gave up. Any scale "
+           "below 1 loses detail, so these runs rarely pass IceT's rule.</p>"]
+    out.append("<table><thead><tr>" + "".join(
+        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(DFR_COLUMNS)
+    ) + "</tr></thead><tbody>")
+    for run in runs:
+        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                                    for i, c in enumerate(run.cells())) + "</tr>")
+    out.append("</tbody></table>")
+    if plot:
+        out.append('<div class="plots">' + _img(plot, f"{model_name}: DFR resolution scale per frame") + "</div>")
+    return out
+
+
 def _model_section(entry: dict) -> list[str]:
     mdl = entry["model"]
     out = [f"<h2>{esc(mdl['name'])}</h2>", '<p class="meta">']
@@ -154,6 +172,8 @@ def _model_section(entry: dict) -> list[str]:
         out.append("</div>")
     if entry["balance_pairs"]:
         out.extend(_balance_section(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]]))
+    if entry.get("dfr_runs"):
+        out.extend(_dfr_section(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]], plots.get("dfr")))
     out.append('<div class="grid">')
     for run in entry["runs"]:
         cfg = run["config"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import html
 
-from parrender.measure.compare import BalancePair
+from parrender.measure.compare import DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import OFF_THRESHOLD
 from parrender.measure.summary import OVERHEAD_DEFINITION
 from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, balance_cells, compare_cells,
@@ -35,6 +35,18 @@ def _balance_markdown(model_name: str, pairs: list[BalancePair]) -> list[str]:
     return out
 
 
+def _dfr_markdown(model_name: str, runs: list[DFRRun], plot: str | None) -> list[str]:
+    out = ["", "Dynamic frame resolution (scale per frame; the picture frame's error against the full-resolution "
+           "reference):", ""]
+    out.append("| " + " | ".join(DFR_COLUMNS) + " |")
+    out.append("|---|" + "---:|" * (len(DFR_COLUMNS) - 1))
+    for run in runs:
+        out.append("| " + " | ".join(_md(c) for c in run.cells()) + " |")
+    if plot:
+        out += ["", f"![{_md_alt(f'{model_name}: DFR resolution scale')}]({_md(plot)})"]
+    return out
+
+
 def summary_markdown(doc: dict) -> str:
     """``summary.md``: the machine, the settings and one table per model."""
     m = doc["machine"]
@@ -61,6 +73,9 @@ def summary_markdown(doc: dict) -> str:
             out.append("| " + " | ".join(_md(c) for c in stage_cells(run)) + " |")
         if entry["balance_pairs"]:
             out += _balance_markdown(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]])
+        if entry.get("dfr_runs"):
+            out += _dfr_markdown(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]],
+                                 entry.get("plots", {}).get("dfr"))
     trade = doc.get("trade")
     if trade:
         out += ["", f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}", "",

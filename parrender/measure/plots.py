@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from parrender.measure.compare import BASELINE, PAIR_SIDES, BalancePair
+from parrender.measure.compare import BASELINE, PAIR_SIDES, BalancePair, DFRRun
 from parrender.measure.summary import STAGE_LABELS, STAGES
 
 STAGE_COLORS = {
@@ -142,6 +142,23 @@ def plot_balance_busy(path: Path, model_name: str, pair: BalancePair) -> None:
     axes[0][0].set_ylabel("busy ms (draw start to readback end)")
     axes[0][-1].legend(fontsize=7)
     fig.suptitle(mpl_text(f"{model_name}, {pair.config}: worker busy time"), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_dfr_scale(path: Path, model_name: str, runs: list[DFRRun]) -> None:
+    """The resolution scale DFR chose over the frames, one line per run (its target in the legend)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for run in runs:
+        ax.plot(np.arange(len(run.scale)), run.scale, marker=".", label=mpl_text(f"{run.run} (target {run.target_fps:g} FPS)"))
+    ax.set_xlabel("measured frame")
+    ax.set_ylabel("resolution scale (1 = full size)")
+    ax.set_ylim(0.0, 1.05)
+    ax.set_title(mpl_text(f"{model_name}: DFR resolution scale"), fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

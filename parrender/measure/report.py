@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from parrender.measure.compare import BalancePair
+from parrender.measure.compare import BalancePair, DFRRun
 from parrender.measure.html import render_html
 from parrender.measure.images import slug
 from parrender.measure.markdown import summary_markdown
-from parrender.measure.plots import (plot_balance_busy, plot_balance_split, plot_fps, plot_scaling, plot_stages,
-                                     plot_trade)
+from parrender.measure.plots import (plot_balance_busy, plot_balance_split, plot_dfr_scale, plot_fps, plot_scaling,
+                                     plot_stages, plot_trade)
 from parrender.measure.run import write_json
 
 
@@ -27,6 +27,10 @@ def make_plots(doc: dict, out_dir: Path) -> None:
         scaling = f"images/{stem}-scaling.png"
         if plot_scaling(out_dir / scaling, name, runs):
             plots["scaling"] = scaling
+        dfr = [DFRRun.from_json(d) for d in entry.get("dfr_runs", [])]
+        if dfr:
+            plots["dfr"] = f"images/{stem}-dfr.png"
+            plot_dfr_scale(out_dir / plots["dfr"], name, dfr)
         entry["plots"] = plots
         for pi, data in enumerate(entry["balance_pairs"]):
             pair = BalancePair.from_json(data)
