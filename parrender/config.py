@@ -39,7 +39,11 @@ fractions of the parent's rectangle (y from the top); children of a ``db`` compo
 is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
 ``[balance]`` attaches a load equalizer to every ``2d`` and ``db`` compound of the tree, nested
-ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"``),
+ones included (``BalanceSettings``). Any compound may carry its own table (``[compound.balance]``,
+``balance = {...}`` in a ``[[compound.children]]`` entry), read into ``CompoundSpec.balance``: its
+keys override those of its nearest ancestor's table (the top-level ``[balance]`` at the root), its
+``usage`` weighs its own workers (one weight each) and the DFR keys stay top-level only;
+``Config.with_balance_mode`` (``--balance MODE``) sets the mode of every table. Keys: ``mode`` (``"none"`` | ``"load"``),
 ``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
 leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
 weight per worker). ``target_fps`` (a positive finite number; absent: off) turns on dynamic frame

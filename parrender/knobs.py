@@ -41,7 +41,7 @@ DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
 LEAF_UPLOADS = ("all", "range")
 MAX_LEAF_BUDGET_MB = 1048576.0
-"""Largest ``leaf_budget_mb``: 1 TiB (0 is the default, no budget)."""
+"""Largest ``leaf_budget_mb``: 1 TiB (the default 0 sizes the budget from the available memory)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -191,8 +191,8 @@ KNOBS: tuple[Knob, ...] = (
            help="what a DB worker uploads at start: the whole tree (default, no re-upload when a balanced "
                 "range grows) or its own range's leaves (grown on demand)"),
     Range("leaf_budget_mb", RENDER, 0.0, lo=0.0, hi=MAX_LEAF_BUDGET_MB, metavar="MB",
-          help="GPU memory a DB worker's leaves may take (default 0: no limit); over it the worker holds "
-               "only its range's leaves and swaps them when the range moves"),
+          help="GPU memory a DB worker's leaves may take (default 0: an eighth of the memory available when it "
+               "starts); over it the worker holds only its range's leaves and swaps them when the range moves"),
 )  # fmt: skip
 
 BY_NAME: dict[str, Knob] = {k.name: k for k in KNOBS}

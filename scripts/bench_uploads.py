@@ -93,19 +93,27 @@ def main(argv=None) -> int:
                 figures = measure(model, config, args.size, dataclasses.replace(settings[policy]), path,
                                   args.frames, args.warmup)
                 runs.setdefault((path, policy), []).append(figures)
-                print(f"round {r + 1} {Path(path).stem:<10} {policy:<10} {figures['fps']:6.2f} FPS  "
-                      f"{figures['reuploads']} re-uploads", file=sys.stderr)
-    keys = ("fps", "worst_ms", "p95_ms", "startup_upload_ms", "startup_gpu_mb", "startup_resident_mb", "reuploads",
-            "reupload_ms", "reupload_max_ms", "reupload_mb", "resident_max_mb")
-    print(f"{args.config}, {model.name} ({model.tree.leaf_count} leaves), {args.size[0]}x{args.size[1]}, balance load, "
-          f"{args.frames} frames after {args.warmup}, medians of {args.rounds} interleaved rounds")
-    print("| path | policy | " + " | ".join(keys) + " |")
-    print("|" + "---|" * (len(keys) + 2))
+                # each run's row as it ends: an interrupted study still leaves its figures
+                print(f"round {r + 1}: " + _row(path, policy, figures), flush=True)
+    print(f"\n{args.config}, {model.name} ({model.tree.leaf_count} leaves), {args.size[0]}x{args.size[1]}, balance "
+          f"load, {args.frames} frames after {args.warmup}, medians of {args.rounds} interleaved rounds")
+    print(_row("path", "policy", {k: k for k in KEYS}))
+    print("|" + "---|" * (len(KEYS) + 2))
     for (path, policy), figures in runs.items():
-        cells = [statistics.median(f[k] for f in figures) for k in keys]
-        print(f"| {Path(path).stem} | {policy} | " + " | ".join(f"{c:.2f}" if isinstance(c, float) else str(c)
-                                                             for c in cells) + " |")
+        print(_row(path, policy, {k: statistics.median(f[k] for f in figures) for k in KEYS}))
     return 0
+
+
+KEYS = ("fps", "worst_ms", "p95_ms", "startup_upload_ms", "startup_gpu_mb", "startup_resident_mb", "reuploads",
+        "reupload_ms", "reupload_max_ms", "reupload_mb", "resident_max_mb")
+"""The printed figures, in column order (``measure``'s keys)."""
+
+
+def _row(path: str, policy: str, figures: dict) -> str:
+    """One Markdown table row of ``figures`` (numbers to two decimals)."""
+    cells = [figures[k] for k in KEYS]
+    return (f"| {Path(path).stem} | {policy} | "
+            + " | ".join(f"{c:.2f}" if isinstance(c, float) else str(c) for c in cells) + " |")
 
 
 if __name__ == "__main__":

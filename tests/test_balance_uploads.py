@@ -135,3 +135,18 @@ def test_text_report_prints_the_dfr_scale():
     text = format_report(fake_result(False, scales=(0.5, 0.75, 0.6)))
     line = next(line for line in text.splitlines() if line.startswith("resolution scale"))
     assert "0.600" in line and "30 FPS" in line and "min 0.500" in line and "max 0.750" in line
+
+
+def test_the_default_budget_is_a_share_of_the_available_memory(model, monkeypatch):
+    import parrender.config
+    from parrender.parallel.worker import AUTO_BUDGET_FRACTION, budget_bytes
+
+    tree = model.tree
+    whole = upload_bytes(tree, RenderSettings(), 0, tree.leaf_count)
+    monkeypatch.setattr(parrender.config, "available_memory_bytes", lambda: whole * AUTO_BUDGET_FRACTION * 2)
+    assert budget_bytes(RenderSettings()) == 2 * whole
+    assert initial_leaves(tree, (0.0, 0.5), RenderSettings()) == (0, tree.leaf_count)
+    # a machine with little memory left: the whole tree would take more than its share of it
+    monkeypatch.setattr(parrender.config, "available_memory_bytes", lambda: whole * AUTO_BUDGET_FRACTION // 2)
+    assert initial_leaves(tree, (0.0, 0.5), RenderSettings()) == tree.leaf_block((0.0, 0.5))
+    assert budget_bytes(RenderSettings(leaf_budget_mb=3.0)) == 3 * 2**20

@@ -18,7 +18,11 @@ from conftest import cached_model
 from parrender.config import COMPOSITING, load_config, parse_config, shipped_config_dir
 from parrender.measure.quality import image_error
 from parrender.parallel.engine import Engine, WorkerError, render_reference
+from parrender.render.renderer import RenderSettings
 from procs import process_alive
+
+RANGE_UPLOAD = RenderSettings(leaf_upload="range")
+"""Workers that upload their own leaves at start (``leaf_upload = "range"``), for the tests of that path."""
 
 SIZE = (96, 64)
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
@@ -115,7 +119,8 @@ def test_random_splits_match_reference(seed, strategy, model, camera, gl):
 @pytest.mark.parametrize("strategy", COMPOSITING)
 def test_db_split_moves_between_frames_without_restarting(strategy, model, camera, gl):
     config = with_strategy(load_config(shipped_config_dir() / "db-2.toml"), strategy)
-    with Engine(config, model, size=SIZE) as engine:
+    # each worker starts with its range's leaves only (the default uploads the whole tree)
+    with Engine(config, model, size=SIZE, settings=RANGE_UPLOAD) as engine:
         plan, settings = engine.plan, engine.settings
         first, second = plan.shares
         start = [tuple(info["leaf_range"]) for info in engine.worker_info]
@@ -164,7 +169,7 @@ def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl):
 
 def test_db_workers_upload_only_their_share(model, gl):
     config = load_config(shipped_config_dir() / "db-4.toml")
-    with Engine(config, model, size=SIZE) as engine:
+    with Engine(config, model, size=SIZE, settings=RANGE_UPLOAD) as engine:
         uploaded = [info["uploaded_triangles"] for info in engine.worker_info]
         leaf_ranges = [tuple(info["leaf_range"]) for info in engine.worker_info]
     tree = model.tree
@@ -190,7 +195,7 @@ def test_more_workers_than_leaves(tmp_path, camera, gl):
 
     tiny = load_model("synth:sphere:200")
     config = parse_config({"compound": {"mode": "db", "workers": tiny.tree.leaf_count + 3}})
-    with Engine(config, tiny, size=(32, 24)) as engine:
+    with Engine(config, tiny, size=(32, 24), settings=RANGE_UPLOAD) as engine:
         image = engine.render(camera)
         uploaded = [info["uploaded_triangles"] for info in engine.worker_info]
         plan, settings = engine.plan, engine.settings

@@ -561,7 +561,8 @@ mode = "db"
 children = [{ range = [0.0, 1e-9] }, { range = [1e-9, 0.5] }, { range = [0.5, 1.0] }]
 """)
     model, tree = two_leaf_model, two_leaf_model.tree
-    settings = RenderSettings(background=(0.2, 0.4, 0.6, 1.0))
+    # workers upload only their ranges' leaves (the default uploads the whole tree)
+    settings = RenderSettings(background=(0.2, 0.4, 0.6, 1.0), leaf_upload="range")
     away = Camera(position=(0, 0, 3), target=(0, 0, 6))
     with Engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(CAM)

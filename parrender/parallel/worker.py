@@ -8,7 +8,8 @@ then serves the master's messages (``parallel.messages``) over a pipe:
     cull, draw its own share of the frame (the message carries every task's share), read the ROI
     back into its shared-memory slot; replies ``Drawn`` (the ROI in eye-image pixels, its figures).
     Under ``leaf_upload = 'all'`` (the default) the worker holds the whole tree from the start.
-    Under ``'range'`` (or when the whole tree exceeds ``leaf_budget_mb``) it holds its range's
+    Under ``'range'`` (or when the whole tree exceeds the ``leaf_budget_mb`` budget, by default an
+    eighth of the memory available at start: ``budget_bytes``) it holds its range's
     leaves, and a share whose DB range reaches leaves it has not uploaded makes it upload the union
     of what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
     upload when a range grows, none when it shrinks or comes back); a union over the budget is
@@ -74,24 +75,32 @@ def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
     return tree.leaf_block(db_range)
 
 
+AUTO_BUDGET_FRACTION = 8
+"""``leaf_budget_mb = 0`` gives each worker this fraction (1/8) of the memory available when it
+starts: up to eight workers each at its budget cannot exhaust it, and a model whose whole tree is
+far below it (the default model's 9 MB against gigabytes) is uploaded whole."""
+
+
 def budget_bytes(settings) -> int:
-    """The settings' ``leaf_budget_mb`` in bytes (0: no budget)."""
-    return int(settings.leaf_budget_mb * 2**20)
+    """The settings' ``leaf_budget_mb`` in bytes; 0 there means ``AUTO_BUDGET_FRACTION`` of the
+    memory available now (``config.available_memory_bytes``)."""
+    if settings.leaf_budget_mb > 0:
+        return int(settings.leaf_budget_mb * 2**20)
+    from parrender.config import available_memory_bytes
+
+    return available_memory_bytes() // AUTO_BUDGET_FRACTION
 
 
 def initial_leaves(tree, db_range: tuple[float, float], settings) -> tuple[int, int]:
     """The leaves a worker uploads at start: the whole tree under ``leaf_upload = 'all'`` when it
-    fits the settings' budget, else its range's own."""
+    fits the settings' budget (``budget_bytes``), else its range's own."""
     from parrender.render.renderer import upload_bytes
 
     own = leaf_share(tree, db_range)
     if settings.leaf_upload != "all":
         return own
-    budget = budget_bytes(settings)
     whole = (0, tree.leaf_count)
-    if budget and upload_bytes(tree, settings, *whole) > budget:
-        return own
-    return whole
+    return own if upload_bytes(tree, settings, *whole) > budget_bytes(settings) else whole
 
 
 def resident_bytes() -> int:
@@ -184,6 +193,7 @@ class _State:
         self.ctx = ctx
         self.info = info
         self.uploaded: tuple[float, int] | None = None  # (seconds, bytes) of this frame's re-upload
+        self.budget = budget_bytes(spec.settings)  # fixed at start: the memory available then
 
     def renderer_for(self, db_range: tuple[float, float]):
         """The renderer, holding every leaf ``db_range`` draws. The first time the range reaches
@@ -199,8 +209,7 @@ class _State:
             return self.renderer
         t0 = time.perf_counter()
         grown = (min(first, held[0]), max(end, held[1])) if held[0] < held[1] else (first, end)
-        budget = budget_bytes(self.spec.settings)
-        if budget and self.renderer.bytes_for(*grown) > budget:
+        if self.renderer.bytes_for(*grown) > self.budget:
             grown = (first, end)
         validate_leaf_geometry(self.tree, *grown, path=self.spec.cache_path)
         self.renderer.release()

@@ -54,7 +54,7 @@ from .camera import FrameMatrices
 from .context import make_current
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
 from .quantize import (OCT_MAX, encode_octahedral, leaf_boxes, normal_bytes,
-                       position_bytes, quantize_positions)
+                       position_bytes, quantize_positions, vertex_bytes)
 
 _GL_RENDERBUFFER = 0x8D41
 _GL_DEPTH_COMPONENT32F = 0x8CAC
@@ -91,8 +91,8 @@ class RenderSettings:
     when that matters). ``cull_closed`` skips the faces of a closed model that cannot be seen
     (``Renderer.skipped_faces``); the image stays the two-sided one. ``leaf_upload`` and
     ``leaf_budget_mb`` say which leaves an engine worker holds (``parallel.worker``): 'all' the
-    whole tree, 'range' its DB range's, grown on demand; a non-zero budget caps the GPU bytes of
-    what it holds (over it, only the range's own leaves).
+    whole tree, 'range' its DB range's, grown on demand; the budget caps the GPU bytes of what it
+    holds (over it, only the range's own leaves; 0: an eighth of the memory available at start).
     """
 
     shading: str = "phong"
@@ -186,20 +186,12 @@ def _mat4_bytes(m: np.ndarray) -> bytes:
     return np.ascontiguousarray(np.asarray(m, dtype=np.float64).T, dtype=np.float32).tobytes()
 
 
-def vertex_bytes(tree, settings: RenderSettings) -> int:
-    """Bytes one vertex of ``tree`` takes on the GPU under ``settings`` (``Renderer.bytes_per_vertex``):
-    its position, its normal (none under flat shading) and its colour (only when drawn with)."""
-    pos_fmt, nrm_fmt = settings.position_format, settings.normal_format
-    normals = normal_bytes(pos_fmt, nrm_fmt) if settings.shading != "flat" else 0
-    colors = 4 if tree.colors is not None and settings.color_mode == "model" else 0
-    return position_bytes(pos_fmt) + normals + colors
-
-
 def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
     """GPU bytes of the leaves ``first .. end`` of ``tree`` under ``settings`` (the ``gpu_bytes`` of a
     ``Renderer`` holding them): its vertices, uint16 indices, and under unorm16 positions the
     24-byte box of each leaf."""
-    per_vertex = vertex_bytes(tree, settings)
+    per_vertex = vertex_bytes(settings.position_format, settings.normal_format,
+                              tree.colors is not None and settings.color_mode == "model", settings.shading != "flat")
     boxes = 24 * max(end - first, 1) if settings.position_format == "unorm16" else 0
     if end <= first:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
         return per_vertex + 4 + boxes
