@@ -40,8 +40,8 @@ NORMAL_FORMATS = ("float32", "oct16", "oct8")
 DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
 LEAF_UPLOADS = ("all", "range")
-MAX_LEAF_BUDGET_MB = 1048576.0
-"""Largest ``leaf_budget_mb``: 1 TiB (the default 0 sizes the budget from the available memory)."""
+MAX_LEAF_BUDGET_MB = 1e6
+"""Largest ``leaf_budget_mb``: about 1 TB (the default 0 sizes the budget from the available memory)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
