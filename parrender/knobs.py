@@ -45,6 +45,9 @@ light; ``tests/test_aa.py`` checks the two agree)."""
 JPEG_QUALITY = {"jpeg95": 95, "jpeg85": 85, "jpeg70": 70}
 """The JPEG levels of ``color_transfer``: name -> Pillow quality."""
 COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
+LEAF_UPLOADS = ("all", "range")
+MAX_LEAF_BUDGET_MB = 1e6
+"""Largest ``leaf_budget_mb``: about 1 TB (the default 0 sizes the budget from the available memory)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -225,6 +228,12 @@ KNOBS: tuple[Knob, ...] = (
            help="one multi-draw-indirect call for all visible leaves (default) or one draw per leaf"),
     Choice("readback", RENDER, "direct", choices=READBACK_MODES,
            help="pixels straight into shared memory (default) or through pixel-buffer objects"),
+    Choice("leaf_upload", RENDER, "all", choices=LEAF_UPLOADS,
+           help="what a DB worker uploads at start: the whole tree (default, no re-upload when a balanced "
+                "range grows) or its own range's leaves (grown on demand)"),
+    Range("leaf_budget_mb", RENDER, 0.0, lo=0.0, hi=MAX_LEAF_BUDGET_MB, metavar="MB",
+          help="GPU memory a DB worker's leaves may take (default 0: an eighth of the memory available when it "
+               "starts); over it the worker holds only its range's leaves and swaps them when the range moves"),
 )  # fmt: skip
 
 BY_NAME: dict[str, Knob] = {k.name: k for k in KNOBS}
