@@ -39,7 +39,9 @@ fractions of the parent's rectangle (y from the top); children of a ``db`` compo
 is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
 ``[balance]`` attaches a load equalizer to every ``2d`` and ``db`` compound of the tree, nested
-ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"``),
+ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"`` |
+``"tiles"``: the tile queue, ``balance.tiles``, with ``tile_size = [w, h]`` for a ``2d`` root and
+``leaves_per_chunk`` for a ``db`` root),
 ``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
 leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
 weight per worker). ``target_fps`` (a positive finite number; absent: off) turns on dynamic frame
@@ -63,7 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from parrender import knobs
-from parrender.balance import dfr
+from parrender.balance import dfr, tiles
 from parrender.decomp.modes.base import join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
@@ -73,7 +75,7 @@ from parrender.text import printable
 COMPOSITING = tuple(STRATEGIES)
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
-BALANCE_MODES = ("none", "load")
+BALANCE_MODES = ("none", "load", "tiles")
 BALANCED_MODES = ("2d", "db")
 """Compound modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
 
@@ -149,9 +151,13 @@ class BalanceSettings:
     target_fps: float | None = None
     dfr_damping: float = dfr.DEFAULT_DAMPING
     min_scale: float = dfr.DEFAULT_MIN_SCALE
+    tile_size: tuple[int, int] = tiles.DEFAULT_TILE_SIZE
+    leaves_per_chunk: int = tiles.DEFAULT_LEAVES_PER_CHUNK
 
     def __post_init__(self) -> None:
         # a config built in code is held to the same rules as a file
+        for key in TILE_KEYS:
+            object.__setattr__(self, key, _tile_check(key, getattr(self, key)))
         for key, value in ((k, getattr(self, k)) for k in DFR_KEYS):
             if key != "target_fps" or value is not None:
                 object.__setattr__(self, key, _dfr_check(key, value))
@@ -175,6 +181,10 @@ class BalanceSettings:
 MAX_BALANCE_BOUNDARY = 16384
 """Largest ``boundary`` and ``resistance``: the largest output side, in pixels."""
 
+TILE_KEYS = ("tile_size", "leaves_per_chunk")
+"""The ``[balance]`` keys of the tile queue (``mode = "tiles"``; the bench JSON shows them only then):
+``tile_size = [w, h]`` pixels for ``2d``, ``leaves_per_chunk`` kd-tree leaves for ``db``."""
+
 DFR_KEYS = ("target_fps", "dfr_damping", "min_scale")
 """The ``[balance]`` keys of dynamic frame resolution (``BalanceSettings``; the bench JSON shows them
 only when ``target_fps`` turns it on)."""
@@ -183,6 +193,15 @@ only when ``target_fps`` turns it on)."""
 def _dfr_check(key: str, value) -> float:
     """``value`` of the DFR key ``key`` checked by the controller's own rule; a ``ConfigError`` naming the key."""
     check = {"target_fps": dfr.check_target_fps, "dfr_damping": dfr.check_damping, "min_scale": dfr.check_min_scale}[key]
+    try:
+        return check(value)
+    except ValueError as exc:
+        raise ConfigError(f"balance.{key}: {exc}") from None
+
+
+def _tile_check(key: str, value):
+    """``value`` of the tile-queue key ``key`` checked by ``balance.tiles``' rule; a ``ConfigError`` naming the key."""
+    check = {"tile_size": tiles.check_tile_size, "leaves_per_chunk": tiles.check_leaves_per_chunk}[key]
     try:
         return check(value)
     except ValueError as exc:
@@ -238,6 +257,10 @@ class Config:
         if not _has_balanced_compound(self.compound):
             raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances "
                               f"{' and '.join(repr(m) for m in BALANCED_MODES)} compounds, and this config has none")
+        if self.balance.mode == "tiles" and not _tile_queue_root(self.compound):
+            raise ConfigError(f"{self.source}: balance.mode: 'tiles' cuts the root compound, which must be "
+                              f"{' or '.join(repr(m) for m in tiles.TILE_MODES)} with two or more worker children "
+                              "(no nested compounds)")
         if self.balance.usage is not None and len(self.balance.usage) != self.worker_count():
             raise ConfigError(f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
                               f"{self.worker_count()} workers")
@@ -252,6 +275,12 @@ def _has_balanced_compound(node: CompoundSpec | TaskSpec) -> bool:
     return isinstance(node, CompoundSpec) and (
         (node.mode in BALANCED_MODES and len(node.children) > 1) or any(_has_balanced_compound(c) for c in node.children)
     )
+
+
+def _tile_queue_root(node: CompoundSpec | TaskSpec) -> bool:
+    """Whether the tile queue can cut ``node``: a ``2d`` or ``db`` compound of two or more worker tasks."""
+    return (isinstance(node, CompoundSpec) and node.mode in tiles.TILE_MODES and len(node.children) > 1
+            and all(isinstance(c, TaskSpec) for c in node.children))
 
 
 def available_memory_bytes() -> int:
@@ -431,14 +460,14 @@ def _read_balance(reader: _Reader, raw: Any) -> BalanceSettings:
         boundary=reader.integer(table, "boundary", "balance", defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
         resistance=reader.number(table, "resistance", "balance", defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
         usage=usage,
-        **{key: _read_dfr(reader, table, key) for key in DFR_KEYS if key in table},
+        **{key: _read_dfr(reader, table, key) for key in DFR_KEYS + TILE_KEYS if key in table},
     )
 
 
-def _read_dfr(reader: _Reader, table: dict, key: str) -> float:
-    """A DFR key of ``[balance]``, checked by the controller's rule; the error names the file and the key."""
+def _read_dfr(reader: _Reader, table: dict, key: str):
+    """A DFR or tile-queue key of ``[balance]``, checked by its module's rule; the error names the file and the key."""
     try:
-        return _dfr_check(key, table[key])
+        return (_tile_check if key in TILE_KEYS else _dfr_check)(key, table[key])
     except ConfigError as exc:
         raise reader.fail("", str(exc)) from None
 

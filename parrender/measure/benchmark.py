@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 
 from parrender import knobs
-from parrender.config import DFR_KEYS
+from parrender.config import DFR_KEYS, TILE_KEYS
 from parrender.measure.run import Progress, machine_info, plain
 from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms, summarize
 
@@ -145,10 +145,14 @@ def config_info(config, engine) -> dict:
 
 
 def balance_info(config) -> dict:
-    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on."""
+    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on, the tile
+    queue's only under ``mode = "tiles"``."""
     table = plain(dataclasses.asdict(config.balance))
     if config.balance.target_fps is None:
         for key in DFR_KEYS:
+            del table[key]
+    if config.balance.mode != "tiles":
+        for key in TILE_KEYS:
             del table[key]
     return table
 

@@ -67,6 +67,7 @@ from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.shm import BufferLayout
 from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
+from parrender.parallel.tiling import TileScheduler
 from parrender.parallel.transport.base import Transport
 from parrender.parallel.transport.local import LocalTransport
 from parrender.parallel.worker import WorkerSpec
@@ -91,6 +92,8 @@ class FrameTimings:
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
+    chunks: list[int] | None = None  # the tile queue: how many chunks each task drew (None: no tile queue)
+    chunk_owners: list[int] | None = None  # the tile queue: the task that drew each chunk, in chunk order
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -182,8 +185,10 @@ class Engine:
             if config.engine.lp_num_threads is not None
             else lp_threads_per_worker(self.plan.worker_count)
         )
-        # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
-        self.equalizer = equalizer_for(config, self.plan, self.tree)
+        # the tile queue (balance.mode "tiles"), or the root compound's equalizer (None: static shares,
+        # or tiles); the equalizer works in engine.plan's pixels
+        self.tiles = TileScheduler(config, self.tree) if balance.mode == "tiles" else None
+        self.equalizer = None if self.tiles is not None else equalizer_for(config, self.plan, self.tree)
         self._base = self._sized[self.plan.output_size].jobs
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
@@ -273,6 +278,9 @@ class Engine:
         t0 = time.perf_counter()
         try:
             self.transport.open(self.layout)
+            if self.tiles is not None:  # the queue's memfd goes to every worker (and replacement) at spawn
+                queue = self.tiles.open()
+                self._supervisor.specs[:] = [dataclasses.replace(s, tile_queue=queue) for s in self._supervisor.specs]
             self._supervisor.start()
         except BaseException:
             self.close()
@@ -286,6 +294,8 @@ class Engine:
             return
         self._closed = True
         self.transport.close()
+        if self.tiles is not None:
+            self.tiles.close()
 
     # -- frames ----------------------------------------------------------------------------------
     def render(self, camera, copy: bool = True) -> np.ndarray:
@@ -374,16 +384,26 @@ class Engine:
         plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
         shares = plan.shares
         memory.shape_output((plan.output_size[1], plan.output_size[0]))
-        live = [t.index for t in plan.tasks if not t.share.is_empty]
-        draws = {}
+        if self.tiles is not None:
+            # every worker pulls chunks of the whole eye image (a mono root: the config checked it)
+            chunks = self.tiles.begin(frame_id, plan)
+            eye = plan.eyes[0]
+            matrices = frame_matrices(camera, self.tree, eye.size[0], eye.size[1], eye=eye.eye,
+                                      eye_base=self.config.eye_base)
+            live = [t.index for t in plan.tasks]
+            draws = {index: Draw(frame_id, matrices, shares, tiles=chunks) for index in live}
+        else:
+            live = [t.index for t in plan.tasks if not t.share.is_empty]
+            draws = {}
+            for index in live:
+                share = shares[index]
+                eye = plan.eyes[share.eye_index]
+                matrices = frame_matrices(
+                    camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
+                    eye_base=self.config.eye_base,
+                )  # fmt: skip
+                draws[index] = Draw(frame_id, matrices, shares)
         for index in live:
-            share = shares[index]
-            eye = plan.eyes[share.eye_index]
-            matrices = frame_matrices(
-                camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
-                eye_base=self.config.eye_base,
-            )  # fmt: skip
-            draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])
         t_sent = time.perf_counter()
         replies = supervisor.collect(Drawn, frame_id, live, timeout, resend=draws)
@@ -393,6 +413,16 @@ class Engine:
         for index, reply in replies.items():
             rois[index] = reply.roi
             stats[index] = reply.stats
+        if self.tiles is not None:
+            try:
+                owners = self.tiles.owners(chunks, replies)
+            except RuntimeError as exc:
+                raise EngineError(f"frame {frame_id}: {exc}") from None
+            timings.chunks = [len(replies[i].chunks) if i in replies else 0 for i in range(plan.worker_count)]
+            timings.chunk_owners = owners.tolist()
+            if chunks.mode == "2d":  # each tile copied from its owner's slot (the plan's 2D regions have no depth)
+                tile_copy = self.tiles.jobs_2d(plan, chunks, owners, jobs.all.depth_slots, self.background)
+                jobs = dataclasses.replace(jobs, all=tile_copy, copy=tile_copy)
         workers, height = plan.worker_count, plan.output_size[1]
         if self.strategy.worker_round(workers, height):
             rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))

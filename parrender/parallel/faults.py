@@ -10,8 +10,9 @@ pairs, read once when a worker starts, e.g. ``worker=1,frame=3,kind=segv``:
                 ``stall`` (block forever in C *holding the GIL*, as a deadlocked driver call would:
                 no Python thread of the worker runs again);
 ``phase``       ``frame`` (default: on receiving the frame message), ``composite`` (direct-send
-                compositing) or ``start`` (after the GL context is created);
-``frame``       the frame id (1 = the engine's first ``render``) for ``frame``/``composite``, default 1;
+                compositing), ``start`` (after the GL context is created) or ``tile`` (the tile
+                queue: after drawing the first chunk it pulled, before reporting it);
+``frame``       the frame id (1 = the engine's first ``render``) for ``frame``/``composite``/``tile``, default 1;
 ``generation``  which incarnation fails: 0 (default) the original worker, 1 its first replacement,
                 ..., or ``any`` for every one (a worker that always crashes).
 """
@@ -25,7 +26,7 @@ from dataclasses import dataclass
 
 FAULT_ENV = "PARRENDER_FAULT"
 FAULT_KINDS = ("raise", "exit", "kill", "segv", "hang", "stall")
-FAULT_PHASES = ("start", "frame", "composite")
+FAULT_PHASES = ("start", "frame", "composite", "tile")
 FAULT_EXIT_CODE = 3
 
 

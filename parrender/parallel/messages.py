@@ -12,17 +12,24 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from parrender.balance.tiles import TileChunks
 from parrender.decomp.share import Share
 from parrender.measure.stats import TaskFrameStats
 
 
 @dataclass(frozen=True)
 class Draw:
-    """Draw frame ``frame_id``: ``matrices`` for the receiving worker, every task's share of the frame."""
+    """Draw frame ``frame_id``: ``matrices`` for the receiving worker, every task's share of the frame.
+
+    With ``tiles`` (``[balance] mode = "tiles"``) the worker draws the chunks it pulls from the
+    tile queue (``parallel.tilequeue``) instead of its share; ``matrices`` are then the whole eye
+    image's.
+    """
 
     frame_id: int
     matrices: Any  # render.camera.FrameMatrices
     shares: tuple[Share, ...]
+    tiles: TileChunks | None = None
 
 
 @dataclass(frozen=True)
@@ -59,12 +66,14 @@ class Ready:
 
 @dataclass(frozen=True)
 class Drawn:
-    """Frame drawn: the ROI read back (eye-image pixels) and the task's figures."""
+    """Frame drawn: the ROI read back (eye-image pixels) and the task's figures; under the tile
+    queue also the ``chunks`` it drew (indices into the ``Draw``'s ``tiles``)."""
 
     kind: ClassVar[str] = "done"
     frame_id: int
     roi: tuple[int, int, int, int]
     stats: TaskFrameStats
+    chunks: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -152,6 +152,10 @@ class Segment:
             os.close(fd)
             raise
 
+    def fileno(self) -> int:
+        """The segment's descriptor in this process (for record locks on it: ``parallel.tilequeue``)."""
+        return self._fd
+
     def __reduce__(self):
         return _rebuild_segment, (reduction.DupFd(self._fd), self.size, self.label)
 

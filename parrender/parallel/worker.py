@@ -62,6 +62,7 @@ class WorkerSpec:
     segment: object = None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
     die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
+    tile_queue: object = None  # parallel.tilequeue.TileQueue under [balance] mode = "tiles" (its memfd goes at spawn)
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
@@ -177,8 +178,10 @@ class _State:
         return self.renderer
 
     def close(self) -> None:
-        """Release the GL context and unmap the frame buffers."""
+        """Release the GL context and unmap the frame buffers (and the tile queue)."""
         self.renderer = None
+        if self.spec.tile_queue is not None:
+            self.spec.tile_queue.close()
         if self.ctx is not None:
             try:
                 self.ctx.release()
@@ -251,6 +254,11 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
             share = message.shares[spec.index]
             try:
                 check_faults(faults, spec, "frame", frame_id)
+                if message.tiles is not None:  # the tile queue: pull chunks instead of drawing the share
+                    from parrender.parallel.tiling import draw_chunks
+
+                    conn.send(draw_chunks(state, spec, message, demo_color, depth_scratch, faults))
+                    continue
                 renderer = state.renderer_for(share.db_range)
                 stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits

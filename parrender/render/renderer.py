@@ -430,11 +430,14 @@ class Renderer:
             self._limits = (min(int(dims[0]), rb), min(int(dims[1]), rb))
         return self._limits
 
-    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None) -> DrawResult:
+    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None,
+               clear: bool = True) -> DrawResult:
         """Cull, clear and draw one task; returns what was drawn and the timings.
 
         ``size`` defaults to ``matrices.size``; the framebuffer is resized when it changes.
         ``demo_color`` (r, g, b) overrides ``settings.demo_color`` under color_mode 'demo'.
+        ``clear=False`` draws over what the framebuffer holds (the tile queue's DB chunks of one
+        worker go into one framebuffer, read back once).
         """
         if size is None:
             size = matrices.size
@@ -468,7 +471,8 @@ class Renderer:
         ctx.cull_face = skipped_faces or "back"
         tile = (origin[0], origin[1], w, h)
         ctx.scissor = None if fb_size == (w, h) else tile
-        self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
+        if clear:
+            self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
         t2 = time.perf_counter()
 
         if len(commands):
