@@ -199,7 +199,7 @@ def test_balance_config_is_checked_key_by_key():
     config = parse_config({**base, "balance": {"mode": "load", "damping": 0.25, "boundary": 2, "resistance": 1,
                                                "usage": [1, 2]}})  # fmt: skip
     assert config.balance == BalanceSettings("load", 0.25, 2, 1.0, (1.0, 2.0))
-    for table, key in (({"mode": "tiles"}, "balance.mode"), ({"damping": 1.5}, "balance.damping"),
+    for table, key in (({"mode": "tiling"}, "balance.mode"), ({"damping": 1.5}, "balance.damping"),
                        ({"boundary": 0}, "balance.boundary"), ({"boundary": 1.5}, "balance.boundary"),
                        ({"resistance": -1}, "balance.resistance"), ({"usage": [1]}, "balance.usage"),
                        ({"usage": [1, 0]}, "balance.usage"), ({"usage": "1,2"}, "balance.usage"),

@@ -59,8 +59,10 @@ def test_every_tile_frame_equals_the_reference_and_draws_each_chunk_once(mode, w
             # every chunk drawn by exactly one worker; the reply counts agree with the owners
             assert owners.shape == (chunks.count,) and owners.min() >= 0 and owners.max() < workers
             assert timings.chunks == np.bincount(owners, minlength=workers).tolist()
-            # the shared table says the same as the replies
-            assert np.array_equal(engine.tiles.queue.owner_table(), owners)
+            # the shared table (by claim) says the same as the replies (by chunk)
+            order = engine.tiles.last.order
+            assert sorted(order.tolist()) == list(range(chunks.count))
+            assert np.array_equal(engine.tiles.queue.owner_table(), owners[order])
             reference = render_reference(plan, model.tree, camera, engine.settings, ctx=ctx)
             error = image_error(image, reference)
             assert error.passes_icet_rule, f"frame {k}: {error}"

@@ -24,8 +24,10 @@ import numpy as np
 
 from parrender.mesh.tree import leaf_block
 
-DEFAULT_TILE_SIZE = (320, 180)
-"""Default ``balance.tile_size`` in pixels: 16 tiles of a 1280x720 frame (measured, README)."""
+DEFAULT_TILE_SIZE = (640, 360)
+"""Default ``balance.tile_size`` in pixels: 4 tiles of a 1280x720 frame. Every tile re-culls and
+re-draws each leaf it touches, and on a geometry-bound model that costs more than finer tiles
+gain (measured, README "Tile queue")."""
 
 DEFAULT_LEAVES_PER_CHUNK = 2
 """Default ``balance.leaves_per_chunk``: 16 chunks of the default model's 32 leaves (measured, README)."""
@@ -59,6 +61,20 @@ class TileChunks:
     def count(self) -> int:
         """Number of chunks."""
         return int(self.rects.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class TileFrame:
+    """One frame's tile queue, as every ``Draw`` carries it: the ``chunks`` and the ``order`` (a
+    permutation of their indices) the counter hands them out in: the k-th claim gets chunk ``order[k]``."""
+
+    chunks: TileChunks
+    order: np.ndarray
+
+
+def near_order(chunk_near: np.ndarray) -> np.ndarray:
+    """Chunk indices nearest first (``chunk_near``: each chunk's nearest eye depth; ties: index)."""
+    return np.argsort(np.asarray(chunk_near, dtype=np.float64), kind="stable").astype(np.int64)
 
 
 def check_tile_size(value) -> tuple[int, int]:

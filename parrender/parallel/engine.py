@@ -386,12 +386,13 @@ class Engine:
         memory.shape_output((plan.output_size[1], plan.output_size[0]))
         if self.tiles is not None:
             # every worker pulls chunks of the whole eye image (a mono root: the config checked it)
-            chunks = self.tiles.begin(frame_id, plan)
             eye = plan.eyes[0]
             matrices = frame_matrices(camera, self.tree, eye.size[0], eye.size[1], eye=eye.eye,
                                       eye_base=self.config.eye_base)
+            tile_frame = self.tiles.begin(frame_id, plan, matrices.view)
+            chunks = tile_frame.chunks
             live = [t.index for t in plan.tasks]
-            draws = {index: Draw(frame_id, matrices, shares, tiles=chunks) for index in live}
+            draws = {index: Draw(frame_id, matrices, shares, tiles=tile_frame) for index in live}
         else:
             live = [t.index for t in plan.tasks if not t.share.is_empty]
             draws = {}

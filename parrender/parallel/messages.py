@@ -12,7 +12,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from parrender.balance.tiles import TileChunks
+from parrender.balance.tiles import TileFrame
 from parrender.decomp.share import Share
 from parrender.measure.stats import TaskFrameStats
 
@@ -29,7 +29,7 @@ class Draw:
     frame_id: int
     matrices: Any  # render.camera.FrameMatrices
     shares: tuple[Share, ...]
-    tiles: TileChunks | None = None
+    tiles: TileFrame | None = None
 
 
 @dataclass(frozen=True)

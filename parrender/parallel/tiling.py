@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from parrender.balance.tiles import TileChunks, chunks_for
+from parrender.balance.tiles import TileChunks, TileFrame, chunks_for, near_order
 from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.compositing.tables import CompositeTables, FrameComposite
 from parrender.parallel.faults import check_faults
@@ -50,19 +50,20 @@ def tile_matrices(full, rect) -> object:
                                full_size=(width, height), full_projection=full.projection)
 
 
-def _chunk_order(queue: TileQueue, task: int, frame_id: int):
-    """The chunks this worker draws: those its task owns already, then each newly claimed one."""
-    yield from (int(c) for c in queue.adopt(task, frame_id))
+def _chunk_order(queue: TileQueue, task: int, frame_id: int, order: np.ndarray):
+    """The chunks this worker draws: those its task owns already, then each newly claimed one (the
+    queue counts claims; the frame's ``order`` says which chunk the k-th claim is)."""
+    yield from (int(order[k]) for k in queue.adopt(task, frame_id))
     while True:
-        chunk = queue.claim(task, frame_id)
-        if chunk < 0:
+        k = queue.claim(task, frame_id)
+        if k < 0:
             return
-        yield chunk
+        yield int(order[k])
 
 
 def draw_chunks(state, spec, message, demo_color, depth_scratch, faults) -> Drawn:
     """Draw the chunks this worker pulls for ``message`` (a ``Draw`` with ``tiles``) into its slots."""
-    tiles: TileChunks = message.tiles
+    tiles: TileChunks = message.tiles.chunks
     frame_id, full = message.frame_id, message.matrices
     queue: TileQueue = spec.tile_queue
     if queue is None:
@@ -79,7 +80,7 @@ def draw_chunks(state, spec, message, demo_color, depth_scratch, faults) -> Draw
         tile_px = int((tiles.rects[:, 2] * tiles.rects[:, 3]).max()) if tiles.count else 0
         scratch = np.empty(tile_px, np.uint32)
         background = np.uint32(color_pixel(spec.settings.background))
-    for chunk in _chunk_order(queue, spec.index, frame_id):
+    for chunk in _chunk_order(queue, spec.index, frame_id, message.tiles.order):
         if tiles.mode == "2d":
             x, y, w, h = (int(v) for v in tiles.rects[chunk])
             result = renderer.render(tile_matrices(full, (x, y, w, h)), size=(w, h),
@@ -171,7 +172,11 @@ class TileScheduler:
         self.settings = config.balance
         self.mode = config.compound.mode
         self.leaf_starts = np.asarray(tree.leaf_starts, dtype=np.float64)
+        self.leaf_node = np.asarray(tree.leaf_node)
+        self.node_center = np.asarray(tree.node_center, dtype=np.float64)
+        self.node_radius = np.asarray(tree.node_radius, dtype=np.float64)
         self.queue: TileQueue | None = None
+        self.last: TileFrame | None = None  # the frame last begun
         self._sized: dict[tuple[int, int], tuple[TileChunks, CompositeTables | None]] = {}
 
     def chunks(self, plan) -> TileChunks:
@@ -199,11 +204,25 @@ class TileScheduler:
             self.queue = TileQueue.create()
         return self.queue
 
-    def begin(self, frame_id: int, plan) -> TileChunks:
-        """Reset the queue for frame ``frame_id`` (no worker is drawing); the frame's chunks."""
+    def begin(self, frame_id: int, plan, view) -> TileFrame:
+        """Reset the queue for frame ``frame_id`` (no worker is drawing); the frame's chunks and their order.
+
+        DB chunks go out nearest first (``view``: the frame's view matrix; a chunk is as near as its
+        nearest leaf's bounding sphere, the renderer's own front-to-back measure), so every worker
+        draws its chunks roughly front to back and the depth test rejects what they hide, as one
+        context drawing its leaves front to back does. Tiles go out row-major.
+        """
         chunks = self.chunks(plan)
+        if chunks.mode == "db" and chunks.count:
+            view = np.asarray(view, dtype=np.float64)
+            nodes = self.leaf_node
+            near = -(self.node_center[nodes] @ view[2, :3] + view[2, 3]) - self.node_radius[nodes]
+            order = near_order(np.minimum.reduceat(near, chunks.blocks[:, 0]))
+        else:
+            order = np.arange(chunks.count, dtype=np.int64)
         self.queue.reset(frame_id, chunks.count)
-        return chunks
+        self.last = TileFrame(chunks, order)
+        return self.last
 
     def owners(self, chunks: TileChunks, replies: dict) -> np.ndarray:
         """Each chunk's task from the workers' replies; ``RuntimeError`` unless every chunk is named exactly once."""
