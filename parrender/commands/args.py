@@ -163,8 +163,9 @@ def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) 
     from parrender.config import BALANCE_MODES
 
     parser.add_argument("--balance", choices=BALANCE_MODES, default=None,
-                        help="load balancing of the root compound: none (the config's static split) or load "
-                             "(Equalizer's load equalizer, from each frame's worker times); default: the config's")
+                        help="load balancing of the root compound: none (the config's static split), load "
+                             "(Equalizer's load equalizer, from each frame's worker times) or tiles (the tile "
+                             "queue: workers pull screen tiles or kd-tree chunks each frame); default: the config's")
     if freeze:
         parser.add_argument("--freeze-balance", action="store_true",
                             help="balance during the warm-up frames, then hold that split for the measured ones")
