@@ -32,6 +32,11 @@ Load balancing (the config's ``[balance]``): the equalizer attached to the root 
 frame's busy times; ``freeze_balance()`` holds them where they are. Callers render the same way
 whatever the balance mode.
 
+The tile queue (``[balance] mode = "tiles"``, ``parallel.tiling``): each frame the master resets
+the shared counter, sends every worker the whole eye image's matrices and the frame's chunks, and
+the workers pull chunks until none are left; the replies say who drew which, 2D tiles are copied
+from their owners' slots through per-frame region tables and DB chunks depth-composite as usual.
+
 Dynamic frame resolution (``[balance] target_fps``): ``render`` feeds each frame's wall time to a
 ``balance.dfr.DFRController`` (``engine.dfr``), whose scale (between ``min_scale`` and
 ``resolution_scale``, where it starts) the next frame renders at: ``engine.plan`` then changes
