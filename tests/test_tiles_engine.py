@@ -127,3 +127,19 @@ def test_bench_json_says_how_many_chunks_each_worker_drew(tmp_path):
     for frame in doc["frames"]:
         assert len(frame["chunks"]) == 2 and sum(frame["chunks"]) == count
         assert len(frame["chunk_owners"]) == count and set(frame["chunk_owners"]) <= {0, 1}
+
+
+def test_tiles_at_a_resolution_scale_give_the_static_split_s_frames(model):
+    # the chunks are cut at the render size and the upscale is the engine's: a 2D tile frame equals
+    # the static 2D frame at the same scale, pixel for pixel
+    def run(balance: dict):
+        config = parse_config({"engine": {"resolution_scale": 0.5, "frame_timeout_s": 30}, "balance": balance,
+                               "compound": {"mode": "2d", "workers": 2}})  # fmt: skip
+        with Engine(config, model, size=SIZE) as engine:
+            return [engine.render(camera) for camera in cameras(2)], engine.last_timings
+
+    static, _ = run({"mode": "none"})
+    tiled, timings = run({"mode": "tiles", "tile_size": [16, 15]})
+    assert timings.render_size == (80, 45) and sum(timings.chunks) == 5 * 3
+    for a, b in zip(static, tiled):
+        assert np.array_equal(a, b)
