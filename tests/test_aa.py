@@ -140,8 +140,9 @@ def _one_context(model, camera, n):
     return image.copy()
 
 
-@pytest.mark.parametrize("config_name", ["single", "2d-2", "db-2"])
-def test_engine_aa_equals_one_context_accumulation(egl, model, config_name):
+@pytest.mark.parametrize("config_name, balance", [("single", None), ("2d-2", None), ("db-2", None),
+                                                  ("2d-2", "tiles"), ("db-2", "tiles")])
+def test_engine_aa_equals_one_context_accumulation(egl, model, config_name, balance):
     from parrender.config import resolve_config
     from parrender.measure.antialias import AntiAliased
     from parrender.parallel.engine import Engine
@@ -152,7 +153,9 @@ def test_engine_aa_equals_one_context_accumulation(egl, model, config_name):
     want = _one_context(model, camera, 4)
     aliased = _one_context(model, camera, 1)
     assert not np.array_equal(want, aliased)  # the jitter changed the edges
-    with Engine(resolve_config(config_name), model, size=SIZE, settings=RenderSettings(aa=4)) as engine:
+    config = resolve_config(config_name)
+    config = config if balance is None else config.with_balance_mode(balance)  # the tile queue jitters too
+    with Engine(config, model, size=SIZE, settings=RenderSettings(aa=4)) as engine:
         target = AntiAliased(engine, engine.settings.aa)
         got = target.render(camera)
         timings = target.last_timings

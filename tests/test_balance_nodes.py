@@ -170,3 +170,11 @@ def test_bench_json_lists_the_node_tables():
     assert [(n["path"], n["mode"], n["damping"]) for n in info["nodes"]] == [("compound.children[1]", "none", 0.8)]
     assert "target_fps" not in info["nodes"][0]
     assert "nodes" not in balance_info(parse_config(nested(top={"mode": "load"})))
+
+
+def test_a_node_table_cannot_start_the_tile_queue():
+    data = {"compound": {"mode": "2d", "balance": {"mode": "tiles"}, "workers": 2}}
+    with pytest.raises(ConfigError, match=r"cfg.toml: compound.balance.mode: the tile queue cuts the root"):
+        parse_config(data, "cfg.toml")
+    data["balance"] = {"mode": "tiles"}
+    assert parse_config(data, "cfg.toml").balance.mode == "tiles"

@@ -32,6 +32,11 @@ Load balancing (the config's ``[balance]``): the equalizer attached to the root 
 frame's busy times; ``freeze_balance()`` holds them where they are. Callers render the same way
 whatever the balance mode.
 
+The tile queue (``[balance] mode = "tiles"``, ``parallel.tiling``): each frame the master resets
+the shared counter, sends every worker the whole eye image's matrices and the frame's chunks, and
+the workers pull chunks until none are left; the replies say who drew which, 2D tiles are copied
+from their owners' slots through per-frame region tables and DB chunks depth-composite as usual.
+
 Dynamic frame resolution (``[balance] target_fps``): ``render`` feeds each frame's wall time to a
 ``balance.dfr.DFRController`` (``engine.dfr``), whose scale (between ``min_scale`` and
 ``resolution_scale``, where it starts) the next frame renders at: ``engine.plan`` then changes
@@ -67,6 +72,7 @@ from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.shm import BufferLayout
 from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
+from parrender.parallel.tiling import TileScheduler
 from parrender.parallel.transport.base import Transport
 from parrender.parallel.transport.local import LocalTransport
 from parrender.parallel.worker import WorkerSpec
@@ -92,6 +98,8 @@ class FrameTimings:
     samples: int = 1  # jittered frames averaged into the output (anti-aliasing; measure.antialias)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
+    chunks: list[int] | None = None  # the tile queue: how many chunks each task drew (None: no tile queue)
+    chunk_owners: list[int] | None = None  # the tile queue: the task that drew each chunk, in chunk order
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -183,8 +191,10 @@ class Engine:
             if config.engine.lp_num_threads is not None
             else lp_threads_per_worker(self.plan.worker_count)
         )
-        # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
-        self.equalizer = equalizer_for(config, self.plan, self.tree)
+        # the tile queue (balance.mode "tiles"), or the root compound's equalizer (None: static shares,
+        # or tiles); the equalizer works in engine.plan's pixels
+        self.tiles = TileScheduler(config, self.tree) if balance.mode == "tiles" else None
+        self.equalizer = None if self.tiles is not None else equalizer_for(config, self.plan, self.tree)
         self._base = self._sized[self.plan.output_size].jobs
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
@@ -274,6 +284,9 @@ class Engine:
         t0 = time.perf_counter()
         try:
             self.transport.open(self.layout)
+            if self.tiles is not None:  # the queue's memfd goes to every worker (and replacement) at spawn
+                queue = self.tiles.open()
+                self._supervisor.specs[:] = [dataclasses.replace(s, tile_queue=queue) for s in self._supervisor.specs]
             self._supervisor.start()
         except BaseException:
             self.close()
@@ -287,6 +300,8 @@ class Engine:
             return
         self._closed = True
         self.transport.close()
+        if self.tiles is not None:
+            self.tiles.close()
 
     # -- frames ----------------------------------------------------------------------------------
     def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
@@ -376,16 +391,27 @@ class Engine:
         plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
         shares = plan.shares
         memory.shape_output((plan.output_size[1], plan.output_size[0]))
-        live = [t.index for t in plan.tasks if not t.share.is_empty]
-        draws = {}
+        if self.tiles is not None:
+            # every worker pulls chunks of the whole eye image (a mono root: the config checked it)
+            eye = plan.eyes[0]
+            matrices = frame_matrices(camera, self.tree, eye.size[0], eye.size[1], eye=eye.eye,
+                                      eye_base=self.config.eye_base, jitter=jitter)
+            tile_frame = self.tiles.begin(frame_id, plan, matrices.view)
+            chunks = tile_frame.chunks
+            live = [t.index for t in plan.tasks]
+            draws = {index: Draw(frame_id, matrices, shares, tiles=tile_frame) for index in live}
+        else:
+            live = [t.index for t in plan.tasks if not t.share.is_empty]
+            draws = {}
+            for index in live:
+                share = shares[index]
+                eye = plan.eyes[share.eye_index]
+                matrices = frame_matrices(
+                    camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
+                    eye_base=self.config.eye_base, jitter=jitter,
+                )  # fmt: skip
+                draws[index] = Draw(frame_id, matrices, shares)
         for index in live:
-            share = shares[index]
-            eye = plan.eyes[share.eye_index]
-            matrices = frame_matrices(
-                camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
-                eye_base=self.config.eye_base, jitter=jitter,
-            )  # fmt: skip
-            draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])
         t_sent = time.perf_counter()
         replies = supervisor.collect(Drawn, frame_id, live, timeout, resend=draws)
@@ -395,6 +421,16 @@ class Engine:
         for index, reply in replies.items():
             rois[index] = reply.roi
             stats[index] = reply.stats
+        if self.tiles is not None:
+            try:
+                owners = self.tiles.owners(chunks, replies)
+            except RuntimeError as exc:
+                raise EngineError(f"frame {frame_id}: {exc}") from None
+            timings.chunks = [len(replies[i].chunks) if i in replies else 0 for i in range(plan.worker_count)]
+            timings.chunk_owners = owners.tolist()
+            if chunks.mode == "2d":  # each tile copied from its owner's slot (the plan's 2D regions have no depth)
+                tile_copy = self.tiles.jobs_2d(plan, chunks, owners, jobs.all.depth_slots, self.background)
+                jobs = dataclasses.replace(jobs, all=tile_copy, copy=tile_copy)
         workers, height = plan.worker_count, plan.output_size[1]
         if self.strategy.worker_round(workers, height):
             rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))

@@ -363,6 +363,7 @@ class FrameMatrices:
     viewport: tuple[int, int, int, int] | None = None
     full_size: tuple[int, int] | None = None
     full_projection: np.ndarray | None = None
+    jitter: tuple[float, float] = (0.0, 0.0)  # the sample offset both projections carry (pixels)
 
     @property
     def view_proj(self) -> np.ndarray:
@@ -403,24 +404,28 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
     dx, dy = (float(v) for v in jitter)
     if not (math.isfinite(dx) and math.isfinite(dy)):
         raise ValueError(f"jitter must be finite pixels, got {tuple(jitter)}")
-    if dx != 0.0 or dy != 0.0:
-        full_projection = _ndc_shift(-2.0 * dx / width, 2.0 * dy / height) @ full_projection
-        tw, th = size
-        projection = _ndc_shift(-2.0 * dx / tw, 2.0 * dy / th) @ projection
+    full_projection = jitter_projection(full_projection, (dx, dy), (width, height))
+    projection = jitter_projection(projection, (dx, dy), size)
     peak = max(float(np.abs(m).max()) for m in (view, projection, full_projection))
     if not peak <= MAX_GL_COORDINATE:  # also catches NaN
         distance = math.hypot(*(view[:3, :3] @ center + view[:3, 3]))  # hypot: no overflow at 1e300
         raise ValueError(f"the camera is {distance:.3g} model units from the model's centre: its matrices "
                          f"would overflow GL's float32 (limit {MAX_GL_COORDINATE:g}); move the camera closer")
     return FrameMatrices(view=view, projection=projection, near=near, far=far, frustum=frustum,
-                         size=size, viewport=vp, full_size=(width, height), full_projection=full_projection)
+                         size=size, viewport=vp, full_size=(width, height), full_projection=full_projection,
+                         jitter=(dx, dy))
 
 
-def _ndc_shift(tx: float, ty: float) -> np.ndarray:
-    """Clip-space matrix that adds ``(tx, ty)`` to NDC x and y (``x' = x + tx * w``)."""
-    m = np.eye(4)
-    m[0, 3], m[1, 3] = tx, ty
-    return m
+def jitter_projection(projection: np.ndarray, jitter, size) -> np.ndarray:
+    """``projection`` with every sample point of its ``size = (w, h)`` image moved by ``jitter``
+    pixels (x right, y down): the image translated by ``-jitter`` in NDC (``x' = x + tx * w_clip``).
+    Zero jitter returns ``projection`` itself."""
+    dx, dy = (float(v) for v in jitter)
+    if dx == 0.0 and dy == 0.0:
+        return projection
+    shift = np.eye(4)
+    shift[0, 3], shift[1, 3] = -2.0 * dx / size[0], 2.0 * dy / size[1]
+    return shift @ projection
 
 
 # --------------------------------------------------------------------------- animation
