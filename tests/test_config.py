@@ -22,17 +22,21 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def coverage(plan):
-    """Per eye image: an array counting, per pixel, the DB-range measure of the tasks covering it."""
+    """Per eye image: an array counting, per pixel, the DB-range measure of the tasks covering it
+    (on a pixel compound's task's lattice only; divided by the sample groups of subpixel compounds)."""
     import numpy as np
 
     out = []
+    groups = max(1, len({t.group for t in plan.tasks if t.group >= 0}))
     for eye_index, eye in enumerate(plan.eyes):
         w, h = eye.size
         acc = np.zeros((h, w))
         for t in plan.tasks:
             if t.share.eye_index == eye_index:
                 x, y, tw, th = t.share.viewport
-                acc[y:y + th, x:x + tw] += t.share.db_range[1] - t.share.db_range[0]
+                (sx, sy), (px, py) = t.share.pixel_stride, t.share.pixel_offset
+                tile = acc[y:y + th, x:x + tw]
+                tile[(py - y) % sy::sy, (px - x) % sx::sx] += (t.share.db_range[1] - t.share.db_range[0]) / groups
         out.append(acc)
     return out
 

@@ -9,6 +9,11 @@ The plan is data the engine and the compositor run without knowing which modes m
 * ``regions``: the eye images cut into rectangles, each listing the tasks that cover it in worker
   order and the ``CompositeOp`` that combines them (``decomp.regions``).
 
+Pixel compounds give tasks pixel lattices inside their viewports and subpixel compounds give each
+child a sample group (``Task.group``): over any pixel, the tasks whose lattice holds it fall into
+groups (one per subpixel child, or a single one), and within each group their ranges partition
+[0, 1). A task's depth is transferred only where another task of its group shares a pixel with it.
+
 Each mode (``decomp.registry``) divides its parent's share among its children; ``compile_plan``
 walks the tree and knows no mode by name. Because tiling children tile their parent and DB
 children partition its range, the tasks over any pixel always hold ranges that partition [0, 1):
@@ -32,7 +37,7 @@ from parrender.decomp.modes.base import Mode
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.regions import Lineage, Region, cut_regions
 from parrender.decomp.registry import MODES
-from parrender.decomp.share import CompositeOp, EyeImage, Share
+from parrender.decomp.share import CompositeOp, EyeImage, Share, lattices_meet
 from parrender.parallel.pixels import FULL_MASK
 
 DEFAULT_SIZE = (1280, 720)
@@ -54,6 +59,8 @@ class Task:
     device: int | None
     demo_color: tuple[float, float, float]
     lineage: Lineage
+    group: int = -1
+    """The sample group: one number per child of a subpixel compound above (-1: none above)."""
 
 
 @dataclass(frozen=True)
@@ -91,22 +98,12 @@ class Plan:
             raise ValueError(f"{len(shares)} shares for a plan of {len(self.tasks)} tasks")
         for task, share in zip(self.tasks, shares):
             _check_share(task, share, self.eyes)
+        groups = tuple(t.group for t in self.tasks)
         regions = cut_regions(self.eyes, shares, tuple(t.lineage for t in self.tasks))
-        for region in regions:
-            ranges = sorted(shares[t].db_range for t in region.tasks)
-            edge = 0.0
-            for start, end in ranges:
-                if start != edge:
-                    raise ValueError(f"the ranges over {region.rect} of eye image {region.eye_index} do not "
-                                     f"partition [0, 1): {ranges}")
-                edge = end
-            if edge != 1.0:
-                raise ValueError(f"the ranges over {region.rect} of eye image {region.eye_index} end at {edge}, not 1")
-            if region.op is CompositeOp.DEPTH_MIN:
-                lacking = [t for t in region.tasks if not self.tasks[t].needs_depth]
-                if lacking:
-                    raise ValueError(f"task {lacking[0]} shares pixels {region.rect} of eye image {region.eye_index} "
-                                     "with other tasks, but its plan transfers no depth for it")
+        check_pixel_owners(regions, shares, groups)
+        lacking = sorted(depth_tasks(regions, shares, groups) - set(self.depth_tasks))
+        if lacking:
+            raise ValueError(f"task {lacking[0]} shares pixels with other tasks, but its plan transfers no depth for it")
         tasks = tuple(dataclasses.replace(t, share=s) for t, s in zip(self.tasks, shares))
         return dataclasses.replace(self, tasks=tasks, regions=regions)
 
@@ -125,8 +122,57 @@ def _check_share(task: Task, share: Share, eyes: tuple[EyeImage, ...]) -> None:
     start, end = share.db_range
     if not 0.0 <= start <= end <= 1.0:
         raise ValueError(f"{where}: range {share.db_range} is not inside [0, 1]")
-    if share.pixel_stride != (1, 1) or share.jitter != (0.0, 0.0):
-        raise ValueError(f"{where}: pixel strides and sub-pixel jitter are not rendered yet")
+    if (share.pixel_stride, share.pixel_offset, share.jitter) != (task.share.pixel_stride, task.share.pixel_offset,
+                                                                  task.share.jitter):
+        # they are the compound's structure, not a balancer's to move
+        raise ValueError(f"{where}: pixel stride {share.pixel_stride}, offset {share.pixel_offset} and jitter "
+                         f"{share.jitter} differ from the plan's {task.share.pixel_stride}, "
+                         f"{task.share.pixel_offset} and {task.share.jitter}")
+
+
+def _owners(x: int, y: int, tasks, shares) -> list[int]:
+    """The tasks of ``tasks`` whose pixel lattice holds eye pixel ``(x, y)``."""
+    return [t for t in tasks if all((v - shares[t].pixel_offset[k]) % shares[t].pixel_stride[k] == 0
+                                    for k, v in enumerate((x, y)))]
+
+
+def check_pixel_owners(regions, shares, groups) -> None:
+    """``ValueError`` unless over every pixel of every region some task's lattice holds it and, per
+    sample group, the DB ranges of the tasks holding it partition [0, 1).
+
+    A lattice repeats with its stride, so each region is checked over one period of its tasks'
+    strides (one pixel where nothing is strided).
+    """
+    for region in regions:
+        x0, y0, w, h = region.rect
+        period_x = math.lcm(*(shares[t].pixel_stride[0] for t in region.tasks))
+        period_y = math.lcm(*(shares[t].pixel_stride[1] for t in region.tasks))
+        where = f"{region.rect} of eye image {region.eye_index}"
+        for y in range(y0, y0 + min(h, period_y)):
+            for x in range(x0, x0 + min(w, period_x)):
+                owners = _owners(x, y, region.tasks, shares)
+                if not owners:
+                    raise ValueError(f"pixel ({x}, {y}) of region {where} lies on no task's pixel lattice")
+                for group in sorted({groups[t] for t in owners}):
+                    ranges = sorted(shares[t].db_range for t in owners if groups[t] == group)
+                    edge = 0.0
+                    for start, end in ranges:
+                        if start != edge:
+                            raise ValueError(f"the ranges over {where} do not partition [0, 1): {ranges}")
+                        edge = end
+                    if edge != 1.0:
+                        raise ValueError(f"the ranges over {where} end at {edge}, not 1")
+
+
+def depth_tasks(regions, shares, groups) -> set[int]:
+    """The tasks whose depth compositing needs: those sharing a pixel with another task of their sample group."""
+    need: set[int] = set()
+    for region in regions:
+        for i, a in enumerate(region.tasks):
+            for b in region.tasks[i + 1:]:
+                if groups[a] == groups[b] and lattices_meet(shares[a], shares[b]):
+                    need |= {a, b}
+    return need
 
 
 def output_size(config: Config, size: tuple[int, int] | None = None) -> tuple[int, int]:
@@ -211,19 +257,25 @@ def compile_plan(config: Config, size: tuple[int, int] | None = None) -> Plan:
         eyes = mode.eye_images(config.eye_layout, width, height)
     eyes = eyes or (EyeImage("mono", (width, height), (0, 0), FULL_MASK),)
 
-    found: list[tuple[Share, int | None, Lineage]] = []
-    _walk(config, root, Share(eyes[0].eye, 0, (0, 0, *eyes[0].size)), eyes, "compound", (), found, itertools.count())
-    shares = tuple(share for share, _, _ in found)
-    lineages = tuple(lineage for _, _, lineage in found)
+    found: list[tuple[Share, int | None, Lineage, int]] = []
+    # at the config's own size a kernel that cannot fit is a mistake; scaled plans (resolution_scale,
+    # DFR) and other sizes leave the children it misses empty
+    strict = (width, height) == output_size(config)
+    _walk(config, root, Share(eyes[0].eye, 0, (0, 0, *eyes[0].size)), eyes, "compound", (), found,
+          itertools.count(), -1, itertools.count(), strict)
+    shares = tuple(share for share, _, _, _ in found)
+    lineages = tuple(lineage for _, _, lineage, _ in found)
+    groups = tuple(group for _, _, _, group in found)
     try:
         regions = cut_regions(eyes, shares, lineages)
+        check_pixel_owners(regions, shares, groups)
     except ValueError as exc:
         raise ConfigError(f"{config.source}: {exc}") from None
-    shared = {t for r in regions if r.op is not CompositeOp.COPY for t in r.tasks}
+    shared = depth_tasks(regions, shares, groups)
     tasks = tuple(
         Task(index=i, share=share, needs_depth=i in shared, device=device,
-             demo_color=DEMO_PALETTE[i % len(DEMO_PALETTE)], lineage=lineage)
-        for i, (share, device, lineage) in enumerate(found)
+             demo_color=DEMO_PALETTE[i % len(DEMO_PALETTE)], lineage=lineage, group=group)
+        for i, (share, device, lineage, group) in enumerate(found)
     )  # fmt: skip
     summary = "single" if len(tasks) == 1 else _summary(root)
     return Plan(config.name, (width, height), tasks, eyes, regions, summary)
@@ -236,14 +288,29 @@ def _summary(node: CompoundSpec | TaskSpec) -> str:
     return node.mode + ("/" + "+".join(sorted(inner)) if inner else "")
 
 
-def _walk(config: Config, node, share: Share, eyes, path: str, lineage: Lineage, out: list, numbers) -> None:
+def _walk(config: Config, node, share: Share, eyes, path: str, lineage: Lineage, out: list, numbers,
+          group: int, group_numbers, strict: bool) -> None:
     """Depth-first: each mode hands its children their shares of its own."""
     if isinstance(node, TaskSpec):
-        out.append((share, node.device, lineage))
+        out.append((share, node.device, lineage, group))
         return
     mode = MODES[node.mode]
     if mode.root_only and lineage:
         raise ConfigError(f"{config.source}: {path}: an '{mode.name}' compound is allowed only at the root")
+    averaging = mode.op is CompositeOp.AVERAGE
+    if averaging:
+        # depth compositing cannot combine averaged colours, and averaging twice would round twice
+        above = {op for _, op in lineage} & {CompositeOp.DEPTH_MIN, CompositeOp.AVERAGE}
+        if above:
+            outer = "a 'db'" if CompositeOp.DEPTH_MIN in above else "another averaging"
+            raise ConfigError(f"{config.source}: {path}: an averaging '{mode.name}' compound cannot lie inside "
+                              f"{outer} compound (put the db inside it, or give the outer one more children)")
+    check_fits = getattr(mode, "check_fits", None)
+    why = check_fits(node, share) if strict and check_fits is not None and not share.is_empty else None
+    if why is not None:
+        width, height = output_size(config)
+        raise ConfigError(f"{config.source}: {path}.children: at {width}x{height}, {why}")
     below = lineage + ((next(numbers), mode.op),)
     for i, (child, part) in enumerate(zip(node.children, mode.divide(node, share, eyes))):
-        _walk(config, child, part, eyes, f"{path}.children[{i}]", below, out, numbers)
+        _walk(config, child, part, eyes, f"{path}.children[{i}]", below, out, numbers,
+              next(group_numbers) if averaging else group, group_numbers, strict)

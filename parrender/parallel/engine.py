@@ -123,7 +123,8 @@ class _FrameJobs:
     @classmethod
     def for_plan(cls, plan: Plan, background: int) -> _FrameJobs:
         """Build the compositing of ``plan``'s regions."""
-        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, CompositeOp.DEPTH_MIN),
+        combining = tuple(op for op in CompositeOp if op is not CompositeOp.COPY)
+        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, combining),
                    FrameComposite.for_plan(plan, background, CompositeOp.COPY))
 
 
@@ -381,7 +382,7 @@ class Engine:
             eye = plan.eyes[share.eye_index]
             matrices = frame_matrices(
                 camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
-                eye_base=self.config.eye_base,
+                eye_base=self.config.eye_base, jitter=share.jitter,
             )  # fmt: skip
             draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])
@@ -497,15 +498,24 @@ def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05,
     """The single-context reference of what ``plan`` outputs: each eye image rendered whole, then placed.
 
     Mono plans give exactly ``single.render_frame``; stereo plans are placed side by side or merged
-    through the anaglyph channel masks, as the engine does.
+    through the anaglyph channel masks, as the engine does. A plan whose tasks carry sub-pixel
+    jitters (subpixel compounds) gets, per eye, the mean of one frame per distinct jitter, per
+    channel ``(sum + n // 2) // n`` (``CompositeOp.AVERAGE``'s rounding).
     """
     from parrender.render.single import render_frame
 
     width, height = plan.output_size
     out = np.full((height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
-    for eye in plan.eyes:
-        frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye, eye_base=eye_base)
-        pixels = np.ascontiguousarray(frame.color).view(np.uint32).reshape(eye.size[1], eye.size[0])
+    for index, eye in enumerate(plan.eyes):
+        jitters = sorted({t.share.jitter for t in plan.tasks if t.share.eye_index == index}) or [(0.0, 0.0)]
+        total = np.zeros((eye.size[1], eye.size[0], 4), dtype=np.uint32)
+        for jitter in jitters:
+            frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye,
+                                 eye_base=eye_base, jitter=jitter)
+            total += frame.color
+        n = len(jitters)
+        mean = ((total + n // 2) // n).astype(np.uint8)
+        pixels = np.ascontiguousarray(mean).view(np.uint32).reshape(eye.size[1], eye.size[0])
         ox, oy = eye.offset
         target = out[oy:oy + eye.size[1], ox:ox + eye.size[0]]
         mask = np.uint32(eye.mask)

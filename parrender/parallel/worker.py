@@ -256,9 +256,7 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
                 _send(conn, Failed(frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
                 return True
-            x, y, w, h = roi
-            vx, vy = share.viewport[:2]
-            conn.send(Drawn(frame_id, (vx + x, vy + y, w, h), stats))
+            conn.send(Drawn(frame_id, roi, stats))
         elif isinstance(message, Composite):
             frame_id = message.frame_id
             try:
@@ -284,17 +282,26 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
 
 
 def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, depth_scratch=None):
-    """Draw the task's ``share`` of one frame and read its ROI straight into the shared slots.
+    """Draw the task's ``share`` of one frame and read its ROI straight into the shared slots; the
+    stats and the ROI in eye-image pixels (a pixel compound's task: in its lattice's columns and rows).
 
     With ``depth_scratch`` (unorm16 depth transfer) the depth goes there first and is quantised
     into the slot; ``stats.quantize`` is that pass's share of ``readback``.
     """
     t0 = time.perf_counter()
-    _, _, vw, vh = share.viewport
+    vx, vy, vw, vh = share.viewport
     depth_slot = spec.depth_slot
     result = renderer.render(matrices, size=(vw, vh), db_range=share.db_range, demo_color=demo_color)
     t_draw = time.perf_counter()
     x, y, w, h = result.roi
+    read = None  # the framebuffer rectangle a lattice share reads (its ROI's lattice points)
+    if share.strided:
+        (i0, i1), (j0, j1) = share.lattice_span(0, vx + x, w), share.lattice_span(1, vy + y, h)
+        (sx, sy), (px, py) = share.pixel_stride, share.pixel_offset
+        x, y, w, h = i0, j0, max(0, i1 - i0), max(0, j1 - j0)
+        read = (px + i0 * sx - vx, py + j0 * sy - vy, (w - 1) * sx + 1, (h - 1) * sy + 1)
+    else:
+        x, y = vx + x, vy + y
     pixels = w * h
     quantize = 0.0
     if pixels:
@@ -303,7 +310,10 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
             depth = None
         else:
             depth = memory.depth_slot(depth_slot, pixels) if depth_scratch is None else depth_scratch[:pixels]
-        renderer.read_into(color, depth, roi=result.roi)
+        if read is None:
+            renderer.read_into(color, depth, roi=result.roi)
+        else:
+            renderer.read_lattice_into(color, depth, read, share.pixel_stride)
         if depth_slot >= 0 and depth_scratch is not None:
             from parrender.parallel.compositing.kernels import quantize_depth_unorm16
 
@@ -317,4 +327,4 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
         triangles=int(result.triangle_count), roi_pixels=int(pixels),
         quantize=quantize if depth_scratch is not None else None,
     )
-    return stats, result.roi
+    return stats, (x, y, w, h)

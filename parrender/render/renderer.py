@@ -559,6 +559,34 @@ class Renderer:
                 self._fbo.read_into(out, viewport=rect, components=components, attachment=attachment, dtype=dtype)
         self.last_timings = dict(self.last_timings, readback=time.perf_counter() - t0)
 
+    def read_lattice_into(self, color_out, depth_out, rect, stride) -> None:
+        """Read every ``stride = (sx, sy)``-th pixel of ``rect = (x, y, w, h)`` (framebuffer pixels
+        of the last task, y from the top, starting at its corner) packed into the caller's buffers,
+        as :meth:`read_into` packs a rectangle: ``ceil(w / sx) * ceil(h / sy)`` pixels.
+
+        A pixel compound's task renders its whole area at the full frame's sample positions (the
+        only way its pixels are bit for bit the single context's: rasterizing a compact,
+        rescaled viewport snaps vertices to a different sub-pixel grid) and keeps its lattice:
+        the rectangle is read into a scratch buffer and subsampled into the outputs.
+        """
+        x, y, w, h = (int(v) for v in rect)
+        sx, sy = (int(v) for v in stride)
+        cw, ch = -(-w // sx), -(-h // sy)
+        if cw == 0 or ch == 0:
+            return
+        need = w * h
+        scratch = getattr(self, "_lattice_scratch", None)
+        if scratch is None or scratch[0].shape[0] < need:
+            scratch = self._lattice_scratch = (np.empty((need, 4), np.uint8), np.empty(need, np.float32))
+        color = scratch[0][:need]
+        depth = scratch[1][:need] if depth_out is not None else None
+        self.read_into(color, depth, roi=(x, y, w, h))
+        out = np.frombuffer(color_out, dtype=np.uint8, count=cw * ch * 4).reshape(ch, cw, 4)
+        np.copyto(out, color.reshape(h, w, 4)[::sy, ::sx])
+        if depth_out is not None:
+            dout = np.frombuffer(depth_out, dtype=np.float32, count=cw * ch).reshape(ch, cw)
+            np.copyto(dout, depth.reshape(h, w)[::sy, ::sx])
+
     def _pbo(self, slot: int, nbytes: int):
         pbo = self._pbos[slot]
         if pbo is None or pbo.size < nbytes:

@@ -1,5 +1,10 @@
-"""The compositing kernel (2D tile assembly, DB depth compositing, stereo side-by-side and anaglyph)
-and the unorm16 depth quantisation DB workers run before it.
+"""The compositing kernels (2D tile assembly, DB depth compositing, stereo side-by-side and
+anaglyph; pixel-lattice interleaving and sub-pixel averaging) and the unorm16 depth quantisation DB
+workers run before them.
+
+Regions whose tasks are all unstrided and of one sample group run :func:`composite_rows`; regions
+of pixel or subpixel compounds run :func:`composite_lattice_rows` (see its docstring for what it
+adds); ``tables.CompositeTables`` splits a frame's regions between the two.
 
 One numba kernel, :func:`composite_rows`, serves every compound and every compositing strategy: it
 is fed only plain arrays and writes only the output rows it is given, so the master and each
@@ -298,6 +303,166 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
             if not written:
                 _copy(dst, scr, mask, inv, full)
 
+
+
+AVERAGE_MAX_GROUPS = 256
+"""Most sample groups one pixel averages: their 8-bit channel sums must fit 16 bits (256 * 255)."""
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _spread(c):
+    # RGBA8 in a uint32 to four 16-bit lanes of a uint64: up to 256 pixels add without carries
+    c = np.uint64(c)
+    return ((c & np.uint64(0xFF)) | ((c & np.uint64(0xFF00)) << np.uint64(8))
+            | ((c & np.uint64(0xFF0000)) << np.uint64(16)) | ((c & np.uint64(0xFF000000)) << np.uint64(24)))
+
+
+@nb.njit(cache=True, nogil=True)
+def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region_offsets, region_masks,
+                           region_task_ptr, region_tasks, region_groups, region_group_count, task_lattice,
+                           task_depth_slot, rois, background, row_start, row_end):
+    """Composite output rows ``[row_start, row_end)`` of pixel-lattice and sample-group regions.
+
+    As :func:`composite_rows`, plus: ``task_lattice`` (T, 4) int64 ``(sx, sy, px, py)``: task t owns
+    the eye pixels with ``x = px (mod sx)`` and ``y = py (mod sy)`` of the regions it is listed in,
+    and its slot is its compact image: its ROI ``rois[t]`` counts lattice columns and rows (lattice
+    column ``i`` is eye column ``px + i * sx``). ``region_groups`` (M,) int64 is each region task's
+    sample group, numbered ``0 .. region_group_count[r] - 1`` within its region.
+
+    Per pixel: within each group, the tasks whose lattice holds it composite as in
+    :func:`composite_rows` (background at the far depth, nearest strictly wins, a task without depth
+    is copied: validated to share no pixel with its group); a group none of whose tasks' lattices
+    holds the pixel does not count. The pixel is the mean of the ``n`` counted groups, per 8-bit
+    channel ``(sum + n // 2) // n`` (the rounding, half up, of ``CompositeOp.AVERAGE``), so one
+    group is copied exactly; no group at all gives the background.
+    """
+    n_regions = region_rects.shape[0]
+    bg = np.uint32(background)
+    full_mask = np.uint32(FULL_MASK)
+    far = _far_depth(layers_depth)
+    max_w = 1
+    max_g = 1
+    for r in range(n_regions):
+        max_w = max(max_w, region_rects[r, 2])
+        max_g = max(max_g, region_group_count[r])
+    gc = np.empty(max_w, dtype=np.uint32)
+    gd = np.empty(max_w, dtype=layers_depth.dtype)
+    own = np.empty(max_w, dtype=np.uint8)
+    sums = np.empty(max_w, dtype=np.uint64)
+    counts = np.empty(max_w, dtype=np.int64)
+    # exact reciprocals: floor(x * ceil(2^32 / n) / 2^32) == x // n for x < 2^17, n <= 256
+    recip = np.zeros(max_g + 1, dtype=np.uint64)
+    for n in range(1, max_g + 1):
+        recip[n] = np.uint64((2 ** 32 + n - 1) // n)
+    lane = np.uint64(0xFFFF)
+    r0 = max(row_start, 0)
+    r1 = min(row_end, out.shape[0])
+    for r in range(n_regions):
+        rx = region_rects[r, 0]
+        ry = region_rects[r, 1]
+        rw = region_rects[r, 2]
+        rh = region_rects[r, 3]
+        ox = region_offsets[r, 0]
+        oy = region_offsets[r, 1]
+        mask = np.uint32(region_masks[r])
+        inv = full_mask ^ mask
+        full = mask == full_mask
+        n_groups = region_group_count[r]
+        y_lo = max(r0, oy + ry)
+        y_hi = min(r1, oy + ry + rh)
+        if rw <= 0 or y_lo >= y_hi:
+            continue
+        k0 = region_task_ptr[r]
+        k1 = region_task_ptr[r + 1]
+        x0 = ox + rx
+        for orow in range(y_lo, y_hi):
+            y = orow - oy
+            dst = out[orow, x0:x0 + rw]
+            if n_groups > 1:
+                for i in range(rw):
+                    sums[i] = 0
+                    counts[i] = 0
+            for g in range(n_groups):
+                for i in range(rw):
+                    gc[i] = bg
+                    gd[i] = far
+                if n_groups > 1:
+                    for i in range(rw):
+                        own[i] = 0
+                owned = False
+                for k in range(k0, k1):
+                    if region_groups[k] != g:
+                        continue
+                    t = region_tasks[k]
+                    sx = task_lattice[t, 0]
+                    sy = task_lattice[t, 1]
+                    px = task_lattice[t, 2]
+                    py = task_lattice[t, 3]
+                    if (y - py) % sy != 0:
+                        continue
+                    j = (y - py) // sy
+                    ia = -((px - rx) // sx)
+                    ib = -((px - rx - rw) // sx)
+                    if ia >= ib:
+                        continue
+                    owned = True
+                    if n_groups > 1:
+                        for i in range(ia, ib):
+                            own[px + i * sx - rx] = 1
+                    tx = rois[t, 0]
+                    ty = rois[t, 1]
+                    tw = rois[t, 2]
+                    th = rois[t, 3]
+                    if tw <= 0 or th <= 0 or j < ty or j >= ty + th:
+                        continue
+                    a = max(ia, tx)
+                    b = min(ib, tx + tw)
+                    if a >= b:
+                        continue
+                    s0 = (j - ty) * tw + (a - tx)
+                    c0 = px + a * sx - rx
+                    col = layers_color[t, s0:s0 + b - a]
+                    slot = task_depth_slot[t]
+                    if slot < 0:
+                        for n in range(b - a):
+                            gc[c0 + n * sx] = col[n]
+                    else:
+                        dep = layers_depth[slot, s0:s0 + b - a]
+                        for n in range(b - a):
+                            c = c0 + n * sx
+                            d = dep[n]
+                            if d < gd[c]:
+                                gd[c] = d
+                                gc[c] = col[n]
+                if n_groups == 1:
+                    break
+                if owned:
+                    for i in range(rw):
+                        o = np.int64(own[i])
+                        sums[i] += _spread(gc[i]) * np.uint64(o)
+                        counts[i] += o
+            if n_groups == 1:
+                # one group: its pixels as they are (a pixel on no lattice kept the background)
+                if full:
+                    for i in range(rw):
+                        dst[i] = gc[i]
+                else:
+                    for i in range(rw):
+                        dst[i] = (dst[i] & inv) | (gc[i] & mask)
+                continue
+            for i in range(rw):
+                n = counts[i]
+                v = bg
+                if n > 0:
+                    m = recip[n]
+                    half = np.uint64(n // 2)
+                    s = sums[i]
+                    red = (((s & lane) + half) * m) >> np.uint64(32)
+                    green = ((((s >> np.uint64(16)) & lane) + half) * m) >> np.uint64(32)
+                    blue = ((((s >> np.uint64(32)) & lane) + half) * m) >> np.uint64(32)
+                    alpha = ((((s >> np.uint64(48)) & lane) + half) * m) >> np.uint64(32)
+                    v = np.uint32(red | (green << np.uint64(8)) | (blue << np.uint64(16)) | (alpha << np.uint64(24)))
+                dst[i] = (dst[i] & inv) | (v & mask)
 
 
 @nb.njit(cache=True, nogil=True)

@@ -8,13 +8,14 @@ checked entry for callers that have not validated their inputs.
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
-from parrender.parallel.compositing.kernels import composite_rows
+from parrender.parallel.compositing.kernels import AVERAGE_MAX_GROUPS, composite_lattice_rows, composite_rows
 from parrender.parallel.pixels import DEPTH_DTYPES, FULL_MASK
 
 KERNEL_ARGUMENTS = ("region_rects", "region_offsets", "region_masks", "region_task_ptr", "region_tasks")
@@ -36,7 +37,11 @@ class CompositeTables:
     Fields: ``rects`` (R, 4) int64 ``(x, y, w, h)`` in eye-image coordinates, ``offsets`` (R, 2)
     int64 ``(ox, oy)`` output placement, ``masks`` (R,) uint32 channel masks, ``task_ptr`` (R + 1,)
     int64 and ``tasks`` (M,) int64 (CSR list of contributing tasks per region, in worker order),
-    ``n_tasks`` (T), and optionally ``out_shape`` (H, W) to bounds-check placement.
+    ``n_tasks`` (T), and optionally ``out_shape`` (H, W) to bounds-check placement. Pixel and
+    subpixel compounds add ``lattice`` (T, 4) int64 ``(sx, sy, px, py)``, each task's pixel lattice
+    (None: every task owns every pixel of its regions), and ``groups`` (T,) int64, each task's
+    sample group (None: one group); the regions they make strided or multi-group run
+    ``kernels.composite_lattice_rows``, the others ``kernels.composite_rows`` (``split``, derived).
 
     Construction checks that regions have non-negative sizes, task indices are in ``[0, T)``,
     placed regions lie inside ``out_shape`` (when given) and regions overlapping in the output have
@@ -51,6 +56,9 @@ class CompositeTables:
     tasks: np.ndarray
     n_tasks: int
     out_shape: tuple[int, int] | None = None
+    lattice: np.ndarray | None = None
+    groups: np.ndarray | None = None
+    split: "_Split | None" = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         rects = np.asarray(self.rects)
@@ -104,6 +112,20 @@ class CompositeTables:
         object.__setattr__(self, "task_ptr", frozen(ptr.astype(np.int64)))
         object.__setattr__(self, "tasks", frozen(tasks.astype(np.int64)))
         object.__setattr__(self, "n_tasks", n_tasks)
+        if self.lattice is not None:
+            lattice = np.asarray(self.lattice)
+            if lattice.shape != (n_tasks, 4):
+                raise ValueError(f"lattice must be ({n_tasks}, 4), got shape {lattice.shape}")
+            if n_tasks and (np.any(lattice[:, :2] < 1) or np.any(lattice[:, 2:] < 0)
+                            or np.any(lattice[:, 2:] >= lattice[:, :2])):
+                raise ValueError("lattice rows must be (sx, sy, px, py) with strides >= 1 and 0 <= offset < stride")
+            object.__setattr__(self, "lattice", frozen(lattice.astype(np.int64)))
+        if self.groups is not None:
+            groups = np.asarray(self.groups)
+            if groups.shape != (n_tasks,):
+                raise ValueError(f"groups must be ({n_tasks},), got shape {groups.shape}")
+            object.__setattr__(self, "groups", frozen(groups.astype(np.int64)))
+        object.__setattr__(self, "split", _Split.of(self))
 
     @classmethod
     def from_lists(
@@ -116,6 +138,8 @@ class CompositeTables:
         n_tasks: int | None = None,
         out_shape: tuple[int, int] | None = None,
         task_depth_slot: Sequence[int] | None = None,
+        lattice: Sequence[Sequence[int]] | None = None,
+        groups: Sequence[int] | None = None,
     ) -> "CompositeTables":
         """Build tables from per-region lists: ``rects[r] = (x, y, w, h)``, ``tasks[r]`` = task
         indices in worker order, ``offsets[r] = (ox, oy)`` (default (0, 0)), ``masks[r]`` (default
@@ -142,6 +166,8 @@ class CompositeTables:
             tasks=flat,
             n_tasks=n_tasks,
             out_shape=out_shape,
+            lattice=None if lattice is None else np.array(lattice, dtype=np.int64).reshape(-1, 4),
+            groups=None if groups is None else np.array(groups, dtype=np.int64),
         )
         if task_depth_slot is not None:
             tables.check_depth_rule(task_depth_slot)
@@ -154,7 +180,8 @@ class CompositeTables:
         # a worker would compile afresh instead of loading the cached kernel.
         return (_rebuilt, (type(self), dict(rects=self.rects, offsets=self.offsets, masks=self.masks,
                                             task_ptr=self.task_ptr, tasks=self.tasks, n_tasks=self.n_tasks,
-                                            out_shape=self.out_shape)))
+                                            out_shape=self.out_shape, lattice=self.lattice, groups=self.groups,
+                                            split=self.split)))
 
     def kernel_arrays(self) -> dict[str, np.ndarray]:
         """The tables under :func:`composite_rows`'s argument names (``region_rects``,
@@ -180,11 +207,89 @@ class CompositeTables:
             return
         counts = np.diff(self.task_ptr)
         region_of = np.repeat(np.arange(self.n_regions), counts)
-        bad = (slots[self.tasks] < 0) & (counts[region_of] > 1)
+        bad = (slots[self.tasks] < 0) & (counts[region_of] > 1) & ~self.split.general[region_of]
         if np.any(bad):
             k = int(np.flatnonzero(bad)[0])
             raise ValueError(f"task {int(self.tasks[k])} has no depth but shares region {int(region_of[k])} "
                              "with other tasks")
+        # lattice regions: a task without depth may share the region, not a pixel of its sample group
+        for r in np.flatnonzero(self.split.general):
+            tasks = self.region_task_list(int(r))
+            for i, a in enumerate(tasks):
+                for b in tasks[i + 1:]:
+                    if (slots[a] < 0 or slots[b] < 0) and self._same_group(a, b) and self._lattices_meet(a, b):
+                        lacking = int(a if slots[a] < 0 else b)
+                        raise ValueError(f"task {lacking} has no depth but shares pixels of region {int(r)} "
+                                         "with another task of its sample group")
+
+    def _same_group(self, a: int, b: int) -> bool:
+        return self.groups is None or self.groups[a] == self.groups[b]
+
+    def _lattices_meet(self, a: int, b: int) -> bool:
+        if self.lattice is None:
+            return True
+        (sa, ta, pa, qa), (sb, tb, pb, qb) = self.lattice[a], self.lattice[b]
+        return (pa - pb) % math.gcd(int(sa), int(sb)) == 0 and (qa - qb) % math.gcd(int(ta), int(tb)) == 0
+
+
+@dataclass(frozen=True, eq=False)
+class _Split:
+    """The regions of a ``CompositeTables`` per kernel: ``classic`` (rects, offsets, masks, task_ptr,
+    tasks) for ``composite_rows``; ``lattice`` (the same plus each entry's group within its region
+    and each region's group count) for ``composite_lattice_rows``, None when no region needs it;
+    ``general`` (R,) bool, which regions went there."""
+
+    general: np.ndarray
+    classic: tuple
+    lattice: tuple | None
+
+    def __reduce__(self):
+        # read-only again when unpickled (see CompositeTables.__reduce__: the kernels' cached signatures)
+        return (_rebuilt_split, (self.general, self.classic, self.lattice))
+
+    @classmethod
+    def of(cls, tables: CompositeTables) -> _Split:
+        """Sort ``tables``' regions: strided tasks or several sample groups make a region a lattice region."""
+        R, ptr, tasks = tables.n_regions, tables.task_ptr, tables.tasks
+        general = np.zeros(R, dtype=bool)
+        strided = (np.zeros(tables.n_tasks, dtype=bool) if tables.lattice is None
+                   else np.any(tables.lattice[:, :2] != 1, axis=1))
+        local = np.zeros(tasks.size, dtype=np.int64)
+        count = np.ones(R, dtype=np.int64)
+        for r in range(R):
+            members = tasks[ptr[r]:ptr[r + 1]]
+            if tables.groups is not None and members.size:
+                _, inverse = np.unique(tables.groups[members], return_inverse=True)
+                local[ptr[r]:ptr[r + 1]] = inverse
+                count[r] = int(inverse.max()) + 1
+            general[r] = bool(np.any(strided[members])) or count[r] > 1
+        if np.any(count > AVERAGE_MAX_GROUPS):
+            raise ValueError(f"a region averages more than {AVERAGE_MAX_GROUPS} sample groups")
+        whole = (tables.rects, tables.offsets, tables.masks, tables.task_ptr, tables.tasks)
+        if not general.any():
+            return cls(frozen(general), whole, None)
+        return cls(frozen(general), _subset(tables, ~general), _subset(tables, general) + (
+            frozen(np.concatenate([local[ptr[r]:ptr[r + 1]] for r in np.flatnonzero(general)])),
+            frozen(count[general]),
+            tables.lattice if tables.lattice is not None else frozen(np.tile(np.array([1, 1, 0, 0]), (tables.n_tasks, 1))),
+        ))
+
+
+def _rebuilt_split(general, classic, lattice) -> _Split:
+    """A ``_Split`` from unpickled arrays, made read-only."""
+    return _Split(frozen(general), tuple(frozen(a) for a in classic),
+                  None if lattice is None else tuple(frozen(a) for a in lattice))
+
+
+def _subset(tables: CompositeTables, keep: np.ndarray) -> tuple:
+    """(rects, offsets, masks, task_ptr, tasks) of the regions ``keep`` selects."""
+    rows = np.flatnonzero(keep)
+    lists = [tables.tasks[tables.task_ptr[r]:tables.task_ptr[r + 1]] for r in rows]
+    ptr = np.zeros(rows.size + 1, dtype=np.int64)
+    ptr[1:] = np.cumsum([len(t) for t in lists])
+    flat = np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, dtype=np.int64)
+    return (frozen(tables.rects[rows]), frozen(tables.offsets[rows]), frozen(tables.masks[rows]), frozen(ptr),
+            frozen(flat))
 
 
 def _rebuilt(cls, fields: dict):
@@ -267,8 +372,15 @@ def composite(
 def run_kernel(tables: CompositeTables, out, layers_color, layers_depth, task_depth_slot, rois, background: int,
                row_start: int, row_end: int) -> None:
     """The kernel call itself, on inputs already checked: the one place its arguments are spelled out."""
-    composite_rows(out, layers_color, layers_depth, tables.rects, tables.offsets, tables.masks, tables.task_ptr,
-                   tables.tasks, task_depth_slot, rois, np.uint32(background), row_start, row_end)
+    split = tables.split
+    rects, offsets, masks, task_ptr, tasks = split.classic
+    if rects.shape[0]:
+        composite_rows(out, layers_color, layers_depth, rects, offsets, masks, task_ptr, tasks, task_depth_slot, rois,
+                       np.uint32(background), row_start, row_end)
+    if split.lattice is not None:
+        rects, offsets, masks, task_ptr, tasks, groups, group_count, lattice = split.lattice
+        composite_lattice_rows(out, layers_color, layers_depth, rects, offsets, masks, task_ptr, tasks, groups,
+                               group_count, lattice, task_depth_slot, rois, np.uint32(background), row_start, row_end)
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,8 +407,15 @@ class FrameComposite:
 
     @classmethod
     def for_plan(cls, plan, background: int, op=None) -> FrameComposite:
-        """The regions of ``plan`` (a ``decomp.compound.Plan``), all of them or those of ``op``."""
-        regions = [r for r in plan.regions if op is None or r.op is op]
+        """The regions of ``plan`` (a ``decomp.compound.Plan``), all of them or those of ``op`` (a
+        ``CompositeOp`` or a collection of them)."""
+        ops = None if op is None else {op} if not isinstance(op, (set, frozenset, tuple, list)) else set(op)
+        regions = [r for r in plan.regions if ops is None or r.op in ops]
+        shares = plan.shares
+        lattice = None
+        if any(s.strided for s in shares):
+            lattice = [(*s.pixel_stride, *s.pixel_offset) for s in shares]
+        groups = [t.group for t in plan.tasks] if any(t.group >= 0 for t in plan.tasks) else None
         slots = np.full(len(plan.tasks), -1, dtype=np.int64)
         for slot, task in enumerate(plan.depth_tasks):
             slots[task] = slot
@@ -304,7 +423,7 @@ class FrameComposite:
         tables = CompositeTables.from_lists(
             [r.rect for r in regions], [r.tasks for r in regions],
             [plan.eyes[r.eye_index].offset for r in regions], [plan.eyes[r.eye_index].mask for r in regions],
-            n_tasks=len(plan.tasks), out_shape=(height, width),
+            n_tasks=len(plan.tasks), out_shape=(height, width), lattice=lattice, groups=groups,
         )  # fmt: skip
         return cls(tables, slots, background)
 
