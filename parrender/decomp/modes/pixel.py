@@ -80,8 +80,7 @@ class Pixel(Mode):
         # the parent's first lattice column and row inside its viewport: child offsets count from there
         i0, j0 = share.lattice_span(0, vx, vw)[0], share.lattice_span(1, vy, vh)[0]
         shares = []
-        for child in node.children:
-            x, y, w, h = child.place
+        for x, y, w, h in _places(node):
             stride = (sx * w, sy * h)
             offset = ((px + sx * (i0 + x)) % stride[0], (py + sy * (j0 + y)) % stride[1])
             shares.append(dataclasses.replace(share, pixel_stride=stride, pixel_offset=offset))
@@ -90,11 +89,19 @@ class Pixel(Mode):
     def check_fits(self, node: CompoundSpec, share: Share) -> str | None:
         """Why ``node``'s kernel does not fit ``share``'s area (None: it fits)."""
         columns, rows = share.compact_size()
-        x, y, w, h = node.children[0].place
+        x, y, w, h = _places(node)[0]
         if w > columns or h > rows:
             return (f"a {w} x {h} pixel kernel does not fit the {columns} x {rows} pixels of its area "
                     "(some children would render nothing)")
         return None
+
+
+def _places(node: CompoundSpec) -> list[tuple[int, int, int, int]]:
+    """The children's ``[x, y, w, h]``: as given (all or none, checked on reading), else ``[k, 0, n, 1]``."""
+    if all(c.place is not None for c in node.children):
+        return [c.place for c in node.children]
+    n = len(node.children)
+    return [(k, 0, n, 1) for k in range(n)]
 
 
 MODE = Pixel()

@@ -72,11 +72,19 @@ class Subpixel(Mode):
             seen[index] = i
 
     def divide(self, node: CompoundSpec, share: Share, eyes: tuple[EyeImage, ...]) -> list[Share]:
-        """Each child: the parent's share, its sample point moved by its offset of the pattern."""
-        size = node.children[0].place[1]
-        offsets = sample_offsets(size)
-        return [dataclasses.replace(share, jitter=(float(offsets[c.place[0]][0]), float(offsets[c.place[0]][1])))
-                for c in node.children]
+        """Each child: the parent's share, its sample point moved by its offset of the pattern
+        (children without a ``subpixel`` key: sample k of their count)."""
+        places = _places(node)
+        offsets = sample_offsets(places[0][1])
+        return [dataclasses.replace(share, jitter=(float(offsets[index][0]), float(offsets[index][1])))
+                for index, _ in places]
+
+
+def _places(node: CompoundSpec) -> list[tuple[int, int]]:
+    """The children's ``[index, size]``: as given (all or none, checked on reading), else ``[k, n]``."""
+    if all(c.place is not None for c in node.children):
+        return [c.place for c in node.children]
+    return [(k, len(node.children)) for k in range(len(node.children))]
 
 
 MODE = Subpixel()
