@@ -113,6 +113,33 @@ def test_moved_pixel_shares_are_checked():
             plan.with_shares(shares)
 
 
+def test_random_nestings_compile_or_refuse_in_one_line():
+    import random
+
+    from parrender.parallel.compositing.tables import FrameComposite
+
+    rng = random.Random(7)
+
+    def node(depth):
+        if depth > 2 or rng.random() < 0.3:
+            return {}
+        return {"mode": rng.choice(["2d", "db", "pixel", "subpixel"]),
+                "children": [node(depth + 1) for _ in range(rng.randint(1, 3))]}
+
+    compiled = 0
+    for _ in range(600):
+        doc = node(0) or {"mode": "pixel", "workers": 2}
+        try:
+            plan = compile_plan(parse_config({"compound": doc}), (rng.randint(1, 9), rng.randint(1, 9)))
+        except ConfigError as exc:
+            assert "\n" not in str(exc) and "cannot lie inside" in str(exc), exc
+            continue
+        # compile_plan checked every pixel's owners; the compositing tables accept the depth plan
+        FrameComposite.for_plan(plan, 0)
+        compiled += 1
+    assert compiled > 200
+
+
 # ---------------------------------------------------------------------------------- the kernel
 
 
