@@ -143,16 +143,25 @@ def test_random_nestings_compile_or_refuse_in_one_line():
 # ---------------------------------------------------------------------------------- the kernel
 
 
-def random_lattice_frame(rng, depth_dtype):
-    """Random tasks on random lattices over random regions, sample groups and ROIs: the kernel's inputs."""
+def random_lattice_frame(rng, depth_dtype, kind="depth"):
+    """Random tasks on random lattices over random regions, sample groups and ROIs: the kernel's inputs.
+
+    ``kind``: "depth" (every task has depth), "groups" (no depth, every task its own sample group,
+    some unstrided) or "interleave" (no depth, one group, the disjoint lattices of a 3 x 2 kernel).
+    """
     from parrender.parallel.compositing.tables import CompositeTables
 
-    T = 7
+    T = 7 if kind != "interleave" else 6
     S = 40 * 30
     strides = rng.integers(1, 4, size=(T, 2))
+    if kind == "groups":
+        strides[: T // 2] = 1
     offsets = np.stack([rng.integers(0, s) for s in strides.ravel()]).reshape(T, 2)
+    if kind == "interleave":
+        strides[:] = (3, 2)
+        offsets = np.array([(x, y) for y in range(2) for x in range(3)])
     lattice = np.concatenate([strides, offsets], axis=1)
-    groups = rng.integers(0, 3, size=T)
+    groups = {"depth": rng.integers(0, 3, size=T), "groups": np.arange(T), "interleave": np.zeros(T, int)}[kind]
     rects = [(0, 0, 17, 11), (17, 0, 13, 11), (0, 11, 30, 9)]
     tasks = [sorted(rng.choice(T, size=rng.integers(1, T + 1), replace=False).tolist()) for _ in rects]
     color = rng.integers(0, 2**32, size=(T, S), dtype=np.uint64).astype(np.uint32)
@@ -166,23 +175,27 @@ def random_lattice_frame(rng, depth_dtype):
         rois[t] = (rng.integers(-2, 10), rng.integers(-2, 10), w, h)
     tables = CompositeTables.from_lists(rects, tasks, offsets=[(3, 2)] * 3, masks=[0xFFFFFFFF, 0x00FF00FF, 0xFFFFFFFF],
                                         n_tasks=T, out_shape=(24, 36), lattice=lattice, groups=groups)
-    return tables, color, depth, np.arange(T, dtype=np.int64), rois
+    slots = np.arange(T, dtype=np.int64) if kind == "depth" else np.full(T, -1, dtype=np.int64)
+    return tables, color, depth, slots, rois
 
 
-@pytest.mark.parametrize("depth_dtype", ["float32", "uint16"])
-@pytest.mark.parametrize("seed", range(6))
-def test_lattice_kernel_matches_its_numpy_statement(seed, depth_dtype):
-    from parrender.parallel.compositing.reference import composite_lattice_reference
+@pytest.mark.parametrize("kind, depth_dtype", [("depth", "float32"), ("depth", "uint16"), ("groups", "float32"),
+                                               ("interleave", "float32")])  # fmt: skip
+@pytest.mark.parametrize("seed", range(5))
+def test_lattice_kernel_matches_its_numpy_statement(seed, kind, depth_dtype):
+    from parrender.parallel.compositing.reference import composite_lattice_reference, composite_reference
     from parrender.parallel.compositing.tables import composite
 
     rng = np.random.default_rng(seed)
-    tables, color, depth, slots, rois = random_lattice_frame(rng, depth_dtype)
+    tables, color, depth, slots, rois = random_lattice_frame(rng, depth_dtype, kind)
     split = tables.split
     rects, offsets, masks, ptr, tasks, local, _, lattice = split.lattice
     out = rng.integers(0, 2**32, size=(24, 36), dtype=np.uint64).astype(np.uint32)
     expected = out.copy()
     composite_lattice_reference(expected, color, depth, rects, offsets, masks, ptr, tasks, local, lattice, slots,
                                 rois, 0xFF102030, 0, 24)
+    # regions of one unstrided group run the other kernel
+    composite_reference(expected, color, depth, *split.classic, slots, rois, 0xFF102030, 0, 24)
     composite(tables, out, color, depth, slots, rois, background=0xFF102030, rows=(0, 10))
     composite(tables, out, color, depth, slots, rois, background=0xFF102030, rows=(10, 24))
     assert np.array_equal(out, expected)

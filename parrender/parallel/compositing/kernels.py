@@ -375,14 +375,84 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
         k0 = region_task_ptr[r]
         k1 = region_task_ptr[r + 1]
         x0 = ox + rx
+        # no task of a one-group region has depth: its lattices are disjoint, scatter straight to the output
+        scatter = n_groups == 1
+        for k in range(k0, k1):
+            if task_depth_slot[region_tasks[k]] >= 0:
+                scatter = False
         for orow in range(y_lo, y_hi):
             y = orow - oy
             dst = out[orow, x0:x0 + rw]
+            if scatter:
+                _fill(dst, bg, mask, inv, full)
+                for k in range(k0, k1):
+                    t = region_tasks[k]
+                    sx = task_lattice[t, 0]
+                    sy = task_lattice[t, 1]
+                    px = task_lattice[t, 2]
+                    py = task_lattice[t, 3]
+                    if (y - py) % sy != 0:
+                        continue
+                    j = (y - py) // sy
+                    tx = rois[t, 0]
+                    ty = rois[t, 1]
+                    tw = rois[t, 2]
+                    th = rois[t, 3]
+                    if tw <= 0 or th <= 0 or j < ty or j >= ty + th:
+                        continue
+                    a = max(-((px - rx) // sx), tx)
+                    b = min(-((px - rx - rw) // sx), tx + tw)
+                    if a >= b:
+                        continue
+                    s0 = (j - ty) * tw + (a - tx)
+                    c0 = px + a * sx - rx
+                    col = layers_color[t, s0:s0 + b - a]
+                    if full:
+                        for n in range(b - a):
+                            dst[c0 + n * sx] = col[n]
+                    else:
+                        for n in range(b - a):
+                            c = c0 + n * sx
+                            dst[c] = (dst[c] & inv) | (col[n] & mask)
+                continue
             if n_groups > 1:
                 for i in range(rw):
                     sums[i] = 0
                     counts[i] = 0
             for g in range(n_groups):
+                # a group of one whole-pixel task without depth: add its row (background off its ROI) directly
+                only = -1
+                members = 0
+                for k in range(k0, k1):
+                    if region_groups[k] == g:
+                        members += 1
+                        only = region_tasks[k]
+                if (n_groups > 1 and members == 1 and task_lattice[only, 0] == 1 and task_lattice[only, 1] == 1
+                        and task_depth_slot[only] < 0):
+                    t = only
+                    tx = rois[t, 0]
+                    ty = rois[t, 1]
+                    tw = rois[t, 2]
+                    th = rois[t, 3]
+                    a = rw
+                    b = rw
+                    if tw > 0 and th > 0 and ty <= y < ty + th:
+                        a = min(max(tx - rx, 0), rw)
+                        b = max(min(tx + tw - rx, rw), a)
+                    spread_bg = _spread(bg)
+                    for i in range(a):
+                        sums[i] += spread_bg
+                    for i in range(b, rw):
+                        sums[i] += spread_bg
+                    if a < b:
+                        s0 = (y - ty) * tw + (rx + a - tx)
+                        col = layers_color[t, s0:s0 + b - a]
+                        seg = sums[a:b]
+                        for n in range(b - a):
+                            seg[n] += _spread(col[n])
+                    for i in range(rw):
+                        counts[i] += 1
+                    continue
                 for i in range(rw):
                     gc[i] = bg
                     gd[i] = far
