@@ -62,7 +62,8 @@ class BufferLayout:
         """Lay out the buffers ``plan`` needs, depth slots of ``depth_dtype`` ("float32" or "uint16")."""
         if depth_dtype not in DEPTH_DTYPES:
             raise ValueError(f"depth_dtype must be one of {', '.join(DEPTH_DTYPES)}, got {depth_dtype!r}")
-        # a slot holds a whole eye image, so a task's viewport may move and grow from frame to frame
+        # a slot holds a whole eye image, so a task's viewport may move and grow from frame to frame;
+        # a pixel compound's task fills only its compact image (Share.compact_size) of it
         slot_pixels = max([eye.size[0] * eye.size[1] for eye in plan.eyes] + [1])
         depth_slots = len(plan.depth_tasks)
         width, height = plan.output_size
