@@ -151,7 +151,9 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     assert data["balance"]["mode"] == "load" and data["compound"]["mode"] == "2d"
     static = next(c for c in candidates if c.label == "2d-db-4")
     assert "balance" not in tomllib.loads(tune.tuned_config_text(static, ["x"]))
-    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load")}
+    # the load equalizer moves 2d and db compounds: a root of one task, eyes, lattices or samples has nothing to move
+    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load"), ("pixel-2", "load"),
+                                                      ("subpixel-4", "load")}
 
 
 class FakeRun:
