@@ -151,9 +151,12 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     assert data["balance"]["mode"] == "load" and data["compound"]["mode"] == "2d"
     static = next(c for c in candidates if c.label == "2d-db-4")
     assert "balance" not in tomllib.loads(tune.tuned_config_text(static, ["x"]))
-    # the tile queue cuts a flat 2d or db root only
-    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load"), ("single", "tiles"),
-                                                      ("eye-2", "tiles"), ("2d-db-4", "tiles"), ("eye-db-4", "tiles")}
+    # the load equalizer moves 2d and db compounds: a root of one task, eyes, lattices or samples has
+    # nothing to move; the tile queue cuts a flat 2d or db root only
+    assert {(u.name, u.balance) for u in refused} == {
+        ("single", "load"), ("eye-2", "load"), ("pixel-2", "load"), ("subpixel-4", "load"),
+        ("single", "tiles"), ("eye-2", "tiles"), ("2d-db-4", "tiles"), ("eye-db-4", "tiles"),
+        ("pixel-2", "tiles"), ("subpixel-4", "tiles"), ("2d-pixel-4", "tiles"), ("subpixel-db-4", "tiles")}
 
 
 class FakeRun:
