@@ -9,7 +9,7 @@ import tomllib
 import pytest
 
 from parrender.cli import main
-from parrender.config import load_config, shipped_config_dir
+from parrender.config import BALANCE_MODES, load_config, shipped_config_dir
 from parrender.measure import tune
 
 MODEL = "synth:sphere:2000"
@@ -76,7 +76,7 @@ def test_tune_json_holds_every_candidates_rounds(tuned):
     refused = {f"{u['name']}+{u['balance']}" for u in doc["not_balanceable"]}
     assert "single+load" in refused and "eye-2+load" in refused
     shipped = {p.stem for p in shipped_config_dir().glob("*.toml")}
-    every = {s for s in shipped} | {f"{s}+load" for s in shipped}
+    every = {s for s in shipped} | {f"{s}+{mode}" for s in shipped for mode in BALANCE_MODES if mode != "none"}
     assert set(plan["candidates"]) | set(plan["left_out"]) | refused == every
     for cand in doc["candidates"]:
         rounds = [r["round"] for r in cand["rounds"]]
