@@ -20,7 +20,8 @@ MAX_COMPOUND_DEPTH = 32
 """Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
 
 _COMMON_KEYS = ("mode", "workers", "children", "device")
-_NODE_KEYS = set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.own_keys}
+_NODE_KEYS = (set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.place_keys}
+              | {k for m in MODES.values() for k in m.own_keys})
 
 
 def read_compound(reader, value: Any, path: str = "compound") -> CompoundSpec | TaskSpec:

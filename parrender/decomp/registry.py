@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from parrender.decomp.modes import db, eye, two_d
+from parrender.decomp.modes import db, dplex, eye, two_d
 from parrender.decomp.modes.base import Mode
 
-MODES: dict[str, Mode] = {mode.name: mode for mode in (two_d.MODE, db.MODE, eye.MODE)}
+MODES: dict[str, Mode] = {mode.name: mode for mode in (two_d.MODE, db.MODE, eye.MODE, dplex.MODE)}

@@ -40,9 +40,12 @@ IDLE_DEFINITION = ("mean over the tasks of (slowest busy - own busy) / slowest b
                    "nothing to do idles the whole frame): the share of worker time spent waiting")
 
 
-def frame_balance(workers: list) -> tuple[float | None, float | None]:
+def frame_balance(workers: list, tasks: list[int] | None = None) -> tuple[float | None, float | None]:
     """(imbalance, idle share) of one frame's per-task ``TaskFrameStats`` (None: nothing to do), after
-    ``IMBALANCE_DEFINITION`` and ``IDLE_DEFINITION``; None where fewer than two tasks make it meaningless."""
+    ``IMBALANCE_DEFINITION`` and ``IDLE_DEFINITION``; None where fewer than two tasks make it meaningless.
+    ``tasks``: the tasks that belonged to the frame (a dplex phase's; None: all)."""
+    if tasks is not None:
+        workers = [workers[i] for i in tasks]
     busy = np.array([0.0 if w is None else float(w.busy) for w in workers], dtype=np.float64)
     drew = busy[busy > 0.0]
     if len(busy) < 2 or drew.size == 0:
@@ -69,7 +72,7 @@ class FrameRecord:
         record = self.timings.as_dict()
         record["frame"] = self.frame
         record["wall"] = self.wall
-        record["imbalance"], record["idle_share"] = frame_balance(self.timings.workers)
+        record["imbalance"], record["idle_share"] = _balance_of(self.timings)
         return record
 
     def workers(self) -> list:
@@ -118,8 +121,8 @@ def summarize(frames: list[FrameRecord]) -> dict:
         "frame_ms": frame_ms,
         "stages_ms": {k: stats_ms(series[k]) for k in SERIES},
         "overhead": None,
-        "imbalance_median": _median_of([frame_balance(rec.timings.workers)[0] for rec in frames]),
-        "idle_share_median": _median_of([frame_balance(rec.timings.workers)[1] for rec in frames]),
+        "imbalance_median": _median_of([_balance_of(rec.timings)[0] for rec in frames]),
+        "idle_share_median": _median_of([_balance_of(rec.timings)[1] for rec in frames]),
         # the resolution scale DFR settled on (a fixed resolution_scale, or 1, without DFR)
         "scale_median": _median_of([getattr(rec.timings, "scale", None) for rec in frames]),
         "workers": [],
@@ -137,6 +140,11 @@ def summarize(frames: list[FrameRecord]) -> dict:
             entry[f"{key}_median"] = float(np.median([getattr(w, key) for w in per])) if per else None
         summary["workers"].append(entry)
     return summary
+
+
+def _balance_of(timings) -> tuple[float | None, float | None]:
+    """``frame_balance`` of a frame's timings, over its dplex phase's tasks where it has one."""
+    return frame_balance(timings.workers, getattr(timings, "phase_tasks", None))
 
 
 def _median_of(values: list) -> float | None:

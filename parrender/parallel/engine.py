@@ -91,6 +91,8 @@ class FrameTimings:
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
+    phase: int | None = None  # under a dplex root: the child that rendered this frame (None: no dplex)
+    phase_tasks: list[int] | None = None  # under dplex: that child's tasks (the others drew other frames)
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -125,6 +127,20 @@ class _FrameJobs:
         """Build the compositing of ``plan``'s regions."""
         return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, CompositeOp.DEPTH_MIN),
                    FrameComposite.for_plan(plan, background, CompositeOp.COPY))
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A submitted frame not yet collected: what its collection needs."""
+
+    frame_id: int
+    jobs: _FrameJobs
+    live: list[int]  # the tasks drawing (not empty)
+    draws: dict  # task index -> its Draw (resent to a replaced worker)
+    t0: float  # submit's start (the frame's time starts there)
+    t_sent: float
+    restarts_before: int
+    balanced: bool  # the equalizer's shares: their busy times go back to it
 
 
 @dataclass(frozen=True)
@@ -201,6 +217,7 @@ class Engine:
         self.startup_s = 0.0
         self.last_timings: FrameTimings | None = None
         self._frame_id = 0
+        self._pending: _Pending | None = None  # the frame submitted and not yet collected
         self._closed = False
         self._started = False
         self._final = None  # the upscaled frame (the master's own memory; workers never see it)
@@ -288,25 +305,64 @@ class Engine:
         self.transport.close()
 
     # -- frames ----------------------------------------------------------------------------------
+    frames_in_flight = 1
+    """Frames a caller may ``submit`` before it must ``collect`` (a pipeline of several engines has more)."""
+
     def render(self, camera, copy: bool = True) -> np.ndarray:
         """Render one frame of ``camera``; returns the (H, W, 4) uint8 output (a view if ``copy`` is
-        False, valid only until the next frame or ``close``).
+        False, valid only until the next frame or ``close``). The same as ``submit`` then ``collect``.
 
         The shares are the plan's, or with balancing on the equalizer's, which then moves them from
         this frame's busy times. A frame in which a worker was replaced is not used to move them:
         its busy time is a fresh process's first draw.
         """
+        self.submit(camera)
+        return self.collect(copy)
+
+    def submit(self, camera, shares=None) -> int:
+        """Send the workers the frame of ``camera`` and return at once (its engine frame id); the
+        workers draw while the caller does something else (in a pipeline: another engine's frame).
+
+        ``shares``: as ``render_with_shares`` (None: the plan's or the equalizer's). One frame may be
+        in flight: ``collect`` it before the next ``submit``.
+        """
+        self._check_open()
+        if self._pending is not None:
+            raise EngineError("a frame is already in flight: collect() it before the next submit()")
         t0 = time.perf_counter()
-        if self.equalizer is None:
-            image = self._run(camera, self._base, copy)
+        balanced = shares is None and self.equalizer is not None
+        if shares is None and not balanced:
+            jobs = self._base
         else:
-            image = self.render_with_shares(camera, self.equalizer.shares, copy)
-            timings = self.last_timings
-            if timings.restarts == 0:
-                self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
+            jobs = self._jobs_for(self.equalizer.shares if balanced else shares)
+        self._frame = jobs
+        try:
+            self._pending = self._send_draws(camera, jobs, t0, balanced)
+        except WorkerError:
+            self.close()
+            raise
+        return self._pending.frame_id
+
+    def collect(self, copy: bool = True) -> np.ndarray:
+        """Wait for the frame in flight, composite it and return the output (see ``render``)."""
+        self._check_open()
+        pending = self._pending
+        if pending is None:
+            raise EngineError("no frame in flight: submit() one first")
+        self._pending = None
+        self._frame = pending.jobs
+        try:
+            image = self._finish(pending, copy)
+        except WorkerError:
+            # The frame protocol's state is unknown after a failure: stop everything now.
+            self.close()
+            raise
+        timings = self.last_timings
+        if pending.balanced and timings.restarts == 0:
+            self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
         # a frame with a replaced worker timed a fresh process's start-up, not the scale's cost
-        if self.dfr is not None and not self._scale_frozen and self.last_timings.restarts == 0:
-            self._use_scale(self.dfr.update_frame_time(time.perf_counter() - t0))
+        if self.dfr is not None and not self._scale_frozen and timings.restarts == 0:
+            self._use_scale(self.dfr.update_frame_time(time.perf_counter() - pending.t0))
         return image
 
     def _use_scale(self, scale: float) -> None:
@@ -341,39 +397,30 @@ class Engine:
         ``ValueError`` (the engine stays usable) unless the shares cover every pixel with ranges
         partitioning [0, 1) and meet only where the plan transfers depth (``Plan.with_shares``).
         """
-        self._check_open()
+        self.submit(camera, shares=shares)
+        return self.collect(copy)
+
+    def _jobs_for(self, shares) -> _FrameJobs:
+        """The compositing of a frame of ``shares`` (the plan's, the last moved ones', or built now)."""
         shares = tuple(shares)
         if shares == self.plan.shares:
-            jobs = self._base
-        elif self._moved is not None and shares == self._moved.plan.shares:
-            jobs = self._moved
-        else:
-            jobs = self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
-        return self._run(camera, jobs, copy)
+            return self._base
+        if self._moved is not None and shares == self._moved.plan.shares:
+            return self._moved
+        self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
+        return self._moved
 
-    def _run(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
-        self._check_open()
-        self._frame = jobs
-        try:
-            return self._render(camera, jobs, copy)
-        except WorkerError:
-            # The frame protocol's state is unknown after a failure: stop everything now.
-            self.close()
-            raise
-
-    def _render(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
+    def _send_draws(self, camera, jobs: _FrameJobs, t0: float, balanced: bool) -> _Pending:
+        """Every live task's ``Draw`` of the next frame, sent; what ``_finish`` needs to complete it."""
         from parrender.render.camera import frame_matrices
 
-        t0 = time.perf_counter()
         self._frame_id += 1
         frame_id = self._frame_id
         supervisor = self._supervisor
         supervisor.frame_id = frame_id
         restarts_before = supervisor.restarts
-        timings = FrameTimings(frame_id)
-        plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
+        plan = jobs.plan
         shares = plan.shares
-        memory.shape_output((plan.output_size[1], plan.output_size[0]))
         live = [t.index for t in plan.tasks if not t.share.is_empty]
         draws = {}
         for index in live:
@@ -385,9 +432,19 @@ class Engine:
             )  # fmt: skip
             draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])
-        t_sent = time.perf_counter()
-        replies = supervisor.collect(Drawn, frame_id, live, timeout, resend=draws)
+        return _Pending(frame_id, jobs, live, draws, t0, time.perf_counter(), restarts_before, balanced)
+
+    def _finish(self, pending: _Pending, copy: bool) -> np.ndarray:
+        """Wait for the pending frame's draws, composite it, time it (``last_timings``), return its output."""
+        frame_id, jobs, t0, t_sent = pending.frame_id, pending.jobs, pending.t0, pending.t_sent
+        supervisor = self._supervisor
+        supervisor.frame_id = frame_id
+        timings = FrameTimings(frame_id)
+        plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
+        shares = plan.shares
+        replies = supervisor.collect(Drawn, frame_id, pending.live, timeout, resend=pending.draws)
         t_done = time.perf_counter()
+        memory.shape_output((plan.output_size[1], plan.output_size[0]))
         rois = np.zeros((plan.worker_count, 4), dtype=np.int64)
         stats: list[TaskFrameStats | None] = [None for _ in plan.tasks]
         for index, reply in replies.items():
@@ -414,7 +471,7 @@ class Engine:
         slowest = max((s.busy for s in stats if s is not None), default=0.0)
         timings.sync = max(0.0, (t_done - t0) - slowest)
         timings.total = time.perf_counter() - t0
-        timings.restarts = supervisor.restarts - restarts_before
+        timings.restarts = supervisor.restarts - pending.restarts_before
         timings.workers = stats
         timings.shares = [{"viewport": list(s.viewport), "db_range": list(s.db_range)} for s in shares]
         timings.scale = self.scale

@@ -31,6 +31,8 @@ class Mode(ABC):
     """The key a child of this mode's compound may give: its explicit part of the share."""
     child_key_phrase: str
     """``child_key`` with its article, for messages ("a viewport")."""
+    place_keys: tuple[str, ...] = ()
+    """Every key a child may give for its place, when there are several (empty: ``child_key`` alone)."""
     own_keys: tuple[str, ...] = ()
     """Keys of the compound itself besides mode, workers and children."""
     root_only: bool = False
