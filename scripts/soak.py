@@ -122,7 +122,7 @@ def growth(first: Probe, last: Probe) -> list[tuple[str, int, int]]:
 def soak_config(name: str, model, size, frames: int, every: int, tolerance: float, settings) -> bool:
     """Run one config; print its reports and verdict; True if nothing grew."""
     from parrender.config import resolve_config
-    from parrender.parallel.engine import Engine
+    from parrender.parallel.pipeline import open_engine
     from parrender.parallel.shm import segment_holders
     from parrender.render.camera import spin_camera
 
@@ -131,7 +131,7 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
           f"model {model.name} ({model.tree.triangle_count} triangles)", flush=True)
     probes: list[Probe] = []
     t0 = time.perf_counter()
-    with Engine(config, model, size, settings) as engine:
+    with open_engine(config, model, size, settings) as engine:
         pids = [p.pid for p in engine.processes]
         segment = engine.memory.name
         start = Probe(0, engine)

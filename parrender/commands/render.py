@@ -60,12 +60,12 @@ def run(args) -> int:
         print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
         return 0
     from parrender.config import resolve_config
-    from parrender.parallel.engine import Engine
+    from parrender.parallel.pipeline import open_engine
 
     if args.depth is not None:
         raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
     config = apply_balance_arguments(resolve_config(args.config), args)
-    with Engine(config, model, size=args.size, settings=settings) as engine:
+    with open_engine(config, model, size=args.size, settings=settings) as engine:
         if engine.equalizer is not None:
             for _ in range(BALANCE_SETTLE_FRAMES):
                 engine.render(camera, copy=False)

@@ -9,7 +9,7 @@ from parrender.measure.summary import (STAGE_LABELS, STAGES, WORKER_COLUMNS, WOR
                                       stats_ms)
 
 CSV_COLUMNS = (
-    "frame", "config", "mode", "workers", "width", "height", "total_ms", "wall_ms", "send_ms", "cull_ms",
+    "frame", "config", "mode", "workers", "width", "height", "total_ms", "wall_ms", "interval_ms", "phase", "send_ms", "cull_ms",
     "draw_ms", "readback_ms", "render_wait_ms", "sync_ms", "composite_ms", "assemble_ms", "upscale_ms", "triangles",
     "roi_pixels",
 )  # fmt: skip
@@ -68,6 +68,7 @@ def format_report(result: BenchResult) -> str:
     overhead = s["overhead"]
     if fps:
         lines.append(f"{'FPS (median frame)':<{LABEL_W}}{fps:>11.2f}")
+    lines.extend(delivery_lines(s, result.frames_in_flight))
     if overhead is not None:
         lines.append(f"{'overhead':<{LABEL_W}}{overhead * 100:>10.1f}%   (time outside the slowest worker's draw)")
     if s["imbalance_median"] is not None:
@@ -101,6 +102,23 @@ def format_report(result: BenchResult) -> str:
     return "\n".join(lines)
 
 
+def delivery_lines(s: dict, in_flight: int) -> list[str]:
+    """Throughput, latency and the intervals' jitter (``summary.delivery_summary``) as report lines."""
+    lines = []
+    if s.get("throughput_fps"):
+        lines.append(f"{'throughput (FPS)':<{LABEL_W}}{s['throughput_fps']:>11.2f}   "
+                     f"(frames delivered per second, {in_flight} in flight)")
+    latency = s.get("latency_ms") or {}
+    if latency.get("median") is not None:
+        lines.append(f"{'latency':<{LABEL_W}}{_ms(latency['median']):>11}{_ms(latency['p95']):>10}   "
+                     "(submit to image)")
+    if in_flight > 1 and s.get("jitter_ms") is not None:
+        interval = s["interval_ms"]
+        lines.append(f"{'interval':<{LABEL_W}}{_ms(interval['median']):>11}{_ms(interval['p95']):>10}   "
+                     f"(between deliveries; jitter {s['jitter_ms']:.2f} ms std dev)")
+    return lines
+
+
 def csv_rows(result: BenchResult) -> list[dict]:
     """One row a frame, IceT SimpleTiming-style: run identity columns then per-stage milliseconds."""
     series = stage_series(result.frames)
@@ -113,6 +131,8 @@ def csv_rows(result: BenchResult) -> list[dict]:
         for key in ("total", "send", "render_wait") + STAGES:
             row[f"{key}_ms"] = f"{series[key][i] * 1000:.4f}"
         row["wall_ms"] = f"{series['frame'][i] * 1000:.4f}"
+        row["interval_ms"] = f"{rec.delivered_every * 1000:.4f}"
+        row["phase"] = "" if getattr(rec.timings, "phase", None) is None else rec.timings.phase
         row["triangles"] = sum(int(w.triangles) for w in workers)
         row["roi_pixels"] = sum(int(w.roi_pixels) for w in workers)
         rows.append(row)

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from parrender import knobs
 from parrender.config import DFR_KEYS
 from parrender.measure.run import Progress, machine_info, plain
-from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms, summarize
+from parrender.measure.summary import (INTERVAL_DEFINITION, JITTER_DEFINITION, LATENCY_DEFINITION,
+                                      OVERHEAD_DEFINITION, THROUGHPUT_DEFINITION, FrameRecord, stats_ms, summarize)
 
 SCHEMA = "parrender-bench"
 # 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
@@ -26,6 +27,10 @@ SCHEMA = "parrender-bench"
 #    Dynamic frame resolution added optional keys without a bump (readers of 3 ignore what they do
 #    not know, and nothing existing changed meaning): every frame's "scale" and "render_size", the
 #    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set
+#    Time-multiplexing (dplex) added optional keys without a bump, for every config: each frame's
+#    "latency" (= "wall") and "interval" (null with one frame in flight: read it as "wall"), "phase"
+#    and "phase_tasks" (null outside dplex); the summary's "throughput_fps", "latency_ms",
+#    "interval_ms" and "jitter_ms"; the run's "frames_in_flight" and "delivery_definitions"
 SCHEMA_VERSION = 3
 PING_ROUNDS = 20
 
@@ -54,6 +59,7 @@ class BenchResult:
     started: str = ""
     restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
     restart_events: list[dict] = field(default_factory=list)
+    frames_in_flight: int = 1  # frames the loop kept submitted (a dplex pipeline's child count)
 
     def summary(self) -> dict:
         """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
@@ -92,6 +98,9 @@ class BenchResult:
             "restart_events": self.restart_events,
             "workers": self.worker_info,
             "overhead_definition": OVERHEAD_DEFINITION,
+            "frames_in_flight": self.frames_in_flight,
+            "delivery_definitions": {"latency": LATENCY_DEFINITION, "interval": INTERVAL_DEFINITION,
+                                     "throughput": THROUGHPUT_DEFINITION, "jitter": JITTER_DEFINITION},
             "summary": self.summary(),
             "frames": self.frames_json(),
         }
@@ -173,7 +182,8 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
     """
     from parrender.measure.inprocess import InProcessTarget
-    from parrender.parallel.engine import Engine, WorkerError
+    from parrender.parallel.engine import WorkerError
+    from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     prefix = f"{label} " if label else ""
@@ -181,7 +191,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         settings = dataclasses.replace(settings, color_mode="demo")
     # constructing spawns nothing: the plan and the settings as run are read off the target
     if engine:
-        target = Engine(config, model, size=size, settings=settings)
+        target = open_engine(config, model, size=size, settings=settings)
         out_size = target.output_plan.output_size
         described = config_info(config, target)
         run_settings = dict(plain(dataclasses.asdict(target.settings)), **engine_knobs_info(config, target))
@@ -194,6 +204,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
         frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
         started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        frames_in_flight=int(getattr(target, "frames_in_flight", 1)),
     )  # fmt: skip
     try:
         progress.status(f"{prefix}starting {'engine' if engine else 'context'}...")
@@ -205,20 +216,13 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
                 result.config["lp_num_threads"] = target.lp_num_threads
             else:
                 result.gl = dict(target.gl)
-            for k in range(warmup):
-                progress.update(f"{prefix}warm-up", k, warmup)
-                target.render(camera_at(k - warmup), copy=False)
-            if engine and freeze_balance and (target.equalizer is not None or target.dfr is not None):
+
+            def freeze() -> None:
                 target.freeze_balance()
                 result.config["balance"]["frozen"] = True
-            for i in range(frames):
-                progress.update(f"{prefix}frames ", i, frames)
-                camera = camera_at(i)
-                t0 = time.perf_counter()
-                target.render(camera, copy=False)
-                wall = time.perf_counter() - t0
-                result.frames.append(FrameRecord(i, wall, target.last_timings))
-            progress.update(f"{prefix}frames ", frames, frames)
+
+            freezing = engine and freeze_balance and (target.equalizer is not None or target.dfr is not None)
+            _run_frames(target, result, warmup, frames, camera_at, progress, prefix, freeze if freezing else None)
             if engine:
                 # the bare message round trip to every worker: the floor under "sync wait"
                 result.ping_s = target.ping(PING_ROUNDS)
@@ -239,3 +243,44 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         result.restarts = int(getattr(target, "restarts", 0))
         result.restart_events = plain(list(getattr(target, "restart_events", [])))
     return result
+
+
+def _run_frames(target, result: BenchResult, warmup: int, frames: int, camera_at, progress: Progress, prefix: str,
+                freeze) -> None:
+    """Warm-up then measured frames through ``target``, ``result.frames_in_flight`` of them submitted
+    at a time (one: submit, collect, as ``render`` does); each measured frame is recorded with its
+    latency (submit to image) and, with several in flight, its interval since the previous delivery.
+
+    The warm-up and the measured frames are one stream, so the first measured frames find the
+    pipeline full. ``freeze()`` (None: nothing to freeze) runs once the last warm-up frame is
+    delivered, and then no measured frame is submitted before it, so every one renders frozen.
+    """
+    depth = result.frames_in_flight
+    total = warmup + frames
+    submitted_at: dict[int, float] = {}
+    submitted = 0
+    last_delivery = None
+    if freeze is not None and warmup == 0:
+        freeze()
+    for n in range(total):
+        limit = warmup if (freeze is not None and n < warmup) else total
+        while submitted < limit and submitted - n < depth:
+            camera = camera_at(submitted - warmup)
+            submitted_at[submitted] = time.perf_counter()
+            target.submit(camera)
+            submitted += 1
+        if n < warmup:
+            progress.update(f"{prefix}warm-up", n, warmup)
+        else:
+            progress.update(f"{prefix}frames ", n - warmup, frames)
+        target.collect(copy=False)
+        now = time.perf_counter()
+        if n >= warmup:
+            interval = None if depth == 1 or last_delivery is None else now - last_delivery
+            result.frames.append(FrameRecord(n - warmup, now - submitted_at.pop(n), target.last_timings, interval))
+        else:
+            submitted_at.pop(n)
+        last_delivery = now
+        if freeze is not None and n == warmup - 1:
+            freeze()
+    progress.update(f"{prefix}frames ", frames, frames)

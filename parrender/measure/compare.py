@@ -34,6 +34,9 @@ from parrender.measure.summary import OVERHEAD_DEFINITION
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
 # 3: runs of a static/balanced pair carry "pair"; each model entry gained "balance_pairs"
+#    Time-multiplexing added, without a bump, each run's "throughput_fps", "latency_ms",
+#    "latency_p95_ms" and "jitter_ms"; "speedup" is now the throughput's (for one frame in flight
+#    throughput is eqPly's mean FPS, which the older median-frame speedup approximated)
 SCHEMA_VERSION = 3
 BASELINE = "single"
 DEFAULT_FRAMES = 30
@@ -77,7 +80,8 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
     Returns the run's entry for ``results.json`` (image paths relative to the report folder); the
     entry's ``interrupted`` is True when Ctrl-C stopped it.
     """
-    from parrender.parallel.engine import Engine, render_reference
+    from parrender.parallel.engine import render_reference
+    from parrender.parallel.pipeline import open_engine
 
     pictures: dict = {}
     camera = camera_at(picture_frame)
@@ -127,7 +131,7 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
         progress.status(f"{label} demo-colour picture...")
         # the colour mode is fixed when the workers start, hence a second, short-lived engine
         demo_settings = dataclasses.replace(settings, color_mode="demo")
-        with Engine(config, model, size=size, settings=demo_settings) as demo_engine:
+        with open_engine(config, model, size=size, settings=demo_settings) as demo_engine:
             demo = demo_engine.render(camera, copy=True)
         write_image(image_dir / f"{stem}-demo.png", demo)
         entry["images"]["demo"] = f"images/{stem}-demo.png"
@@ -234,18 +238,29 @@ def pairs_of(runs: list[dict]) -> list[BalancePair]:
     return pairs
 
 
+def delivery_figures(summary: dict) -> dict:
+    """A run's throughput (FPS), median and p95 latency (ms) and jitter (ms) from its bench summary;
+    a summary from before time-multiplexing gives eqPly's mean FPS and the frame time instead."""
+    latency = summary.get("latency_ms") or summary["frame_ms"]
+    throughput = summary["throughput_fps"] if "throughput_fps" in summary else summary.get("fps_mean")
+    return {"throughput_fps": throughput, "latency_ms": latency["median"], "latency_p95_ms": latency["p95"],
+            "jitter_ms": summary.get("jitter_ms")}
+
+
 def add_derived(entry: dict) -> None:
-    """Fill a model entry's derived figures: each run's FPS, p95 frame time, speedup vs the
-    baseline and overhead, and the entry's ``balance_pairs``."""
+    """Fill a model entry's derived figures: each run's FPS, p95 frame time, throughput and latency,
+    speedup (throughput) vs the baseline and overhead, and the entry's ``balance_pairs``."""
     runs = entry["runs"]
     base = next((r for r in runs if r["config"]["name"] == BASELINE), None)
-    base_fps = base["summary"]["fps_median"] if base else None
+    base_fps = delivery_figures(base["summary"])["throughput_fps"] if base else None
     for run in runs:
         s = run["summary"]
         run["fps_median"] = s["fps_median"]
         run["frame_p95_ms"] = s["frame_ms"]["p95"]
         run["overhead"] = s["overhead"]
-        run["speedup"] = (s["fps_median"] / base_fps) if (base_fps and s["fps_median"]) else None
+        run.update(delivery_figures(s))
+        fps = run["throughput_fps"]
+        run["speedup"] = (fps / base_fps) if (base_fps and fps) else None
     entry["balance_pairs"] = [p.to_json() for p in pairs_of(runs)]
 
 

@@ -148,7 +148,8 @@ def _model_section(entry: dict) -> list[str]:
     plots = entry.get("plots", {})
     if plots:
         out.append('<div class="plots">')
-        for key, alt in (("fps", "FPS per config"), ("stages", "time per stage"), ("scaling", "scaling")):
+        for key, alt in (("fps", "FPS per config"), ("stages", "time per stage"),
+                         ("delivery", "throughput and latency per config"), ("scaling", "scaling")):
             if key in plots:
                 out.append(_img(plots[key], f"{mdl['name']}: {alt}"))
         out.append("</div>")

@@ -29,6 +29,7 @@ class InProcessTarget:
         self.ctx = None
         self.renderer = None
         self._frame_id = 0
+        self._camera = None
         self._color = np.zeros((self.size[1], self.size[0], 4), dtype=np.uint8)
 
     def start(self) -> InProcessTarget:
@@ -50,6 +51,21 @@ class InProcessTarget:
     def __exit__(self, *exc) -> None:
         if self.renderer is not None:
             self.renderer.release()
+
+    frames_in_flight = 1
+    """One frame at a time: ``submit`` only holds the camera, ``collect`` renders it."""
+
+    def submit(self, camera) -> int:
+        """Hold ``camera`` for the next ``collect`` (the frame loop's interface; nothing runs ahead here)."""
+        self._camera = camera
+        return self._frame_id + 1
+
+    def collect(self, copy: bool = True) -> np.ndarray:
+        """Render the submitted camera's frame (see ``render``)."""
+        camera, self._camera = self._camera, None
+        if camera is None:
+            raise RuntimeError("no frame submitted")
+        return self.render(camera, copy)
 
     def render(self, camera, copy: bool = True) -> np.ndarray:
         """Render one whole frame; returns its (H, W, 4) uint8 color (a view of a reused buffer if not ``copy``)."""

@@ -54,6 +54,10 @@ def summary_markdown(doc: dict) -> str:
         out.append("|" + "|".join("---" if i < 4 else "---:" for i in range(len(COMPARE_COLUMNS))) + "|")
         for run in entry["runs"]:
             out.append("| " + " | ".join(_md(c) for c in compare_cells(run)) + " |")
+        out += ["", "Throughput: frames delivered per second; latency: median ms from a frame's submit to its "
+                "image (one frame in flight: its frame time; dplex keeps several in flight).", ""]
+        if entry.get("plots", {}).get("delivery"):
+            out += [f"![{_md_alt(mdl['name'] + ': throughput and latency')}]({_md(entry['plots']['delivery'])})", ""]
         out += ["", "Median per stage (worker stages: the slowest worker):", ""]
         out.append("| " + " | ".join(STAGE_COLUMNS) + " |")
         out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))

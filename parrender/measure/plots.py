@@ -47,6 +47,32 @@ def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
     plt.close(fig)
 
 
+def plot_delivery(path: Path, model_name: str, runs: list[dict]) -> None:
+    """Throughput against latency, one point per config: time-multiplexing buys the first with the second
+    (one frame in flight sits on the curve throughput = 1000 / latency, drawn dashed)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
+    latency = np.array([r.get("latency_ms") or 0.0 for r in runs], dtype=np.float64)
+    fps = np.array([r.get("throughput_fps") or 0.0 for r in runs], dtype=np.float64)
+    for r, x, y in zip(runs, latency, fps):
+        base = r["config"]["name"] == BASELINE
+        ax.scatter([x], [y], color="#7f7f7f" if base else "#2c7fb8", zorder=3)
+        ax.annotate(mpl_text(r["config"]["name"]), (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    if latency.max(initial=0.0) > 0:
+        xs = np.linspace(max(latency[latency > 0].min() * 0.7, 1e-3), latency.max() * 1.3, 100)
+        ax.plot(xs, 1000.0 / xs, "--", color="#bdbdbd", lw=1, label="one frame in flight (1000 / latency)")
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_xlabel("latency, ms (median, submit to image)")
+    ax.set_ylabel("throughput, frames per second delivered")
+    ax.set_title(mpl_text(f"{model_name}: throughput and latency"), fontsize=10)
+    ax.set_ylim(bottom=0)
+    ax.set_xlim(left=0)
+    ax.margins(x=0.2, y=0.2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def plot_stages(path: Path, model_name: str, runs: list[dict]) -> None:
     """Stacked bars of the median time per stage; 'other' is the rest of the median frame."""
     plt = pyplot()

@@ -35,6 +35,10 @@ SERIES = ("total", "send", "render_wait") + STAGES
 """The per-frame series besides the wall time: the engine's own figures, then the stages."""
 WORKER_COLUMNS = ("cull", "draw", "readback", "composite", "busy")
 OVERHEAD_DEFINITION = "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
+LATENCY_DEFINITION = "time from a frame's submit (its camera) to its image; with one frame in flight its frame time"
+INTERVAL_DEFINITION = "time between the delivery of a frame and of the frame before it"
+THROUGHPUT_DEFINITION = "frames delivered / their summed intervals (frames per second)"
+JITTER_DEFINITION = "standard deviation of the intervals between delivered frames"
 IMBALANCE_DEFINITION = "max / min busy (draw start to readback end) over the tasks that drew, per frame"
 IDLE_DEFINITION = ("mean over the tasks of (slowest busy - own busy) / slowest busy, per frame (a task with "
                    "nothing to do idles the whole frame): the share of worker time spent waiting")
@@ -61,17 +65,33 @@ class FrameRecord:
 
     ``timings`` is a ``parallel.engine.FrameTimings`` (not imported here: the engine imports this
     package); its ``workers`` hold one ``TaskFrameStats`` per task (None: nothing to do).
+    ``wall`` is the frame's latency (``LATENCY_DEFINITION``); ``interval`` the time since the frame
+    before it was delivered (``INTERVAL_DEFINITION``; None: not measured, read as ``wall``).
     """
 
     frame: int
     wall: float
     timings: object
+    interval: float | None = None
+
+    @property
+    def latency(self) -> float:
+        """Seconds from the frame's submit (its camera) to its image."""
+        return self.wall
+
+    @property
+    def delivered_every(self) -> float:
+        """The frame's interval, or its wall time where none was measured (one frame in flight)."""
+        return self.wall if self.interval is None else self.interval
 
     def to_json(self) -> dict:
-        """The frame as it appears in a run's JSON: the timings' fields plus ``frame`` and ``wall``."""
+        """The frame as it appears in a run's JSON: the timings' fields plus ``frame``, ``wall``
+        (= ``latency``) and ``interval``."""
         record = self.timings.as_dict()
         record["frame"] = self.frame
         record["wall"] = self.wall
+        record["latency"] = self.wall
+        record["interval"] = self.interval
         record["imbalance"], record["idle_share"] = _balance_of(self.timings)
         return record
 
@@ -106,12 +126,14 @@ def stats_ms(values) -> dict:
 def summarize(frames: list[FrameRecord]) -> dict:
     """Summary of measured frames, in ms: per stage and per worker median/p95, FPS and overhead.
 
-    ``fps_median`` is ``1000 / median frame ms``; ``fps_mean`` is eqPly's figure (frames over their
-    summed wall time); ``overhead`` follows ``OVERHEAD_DEFINITION``.
+    ``fps_median`` is ``1000 / median frame ms`` (the frame's latency); ``fps_mean`` is eqPly's
+    figure (frames over their summed wall time: the summed intervals, so with several frames in
+    flight it is ``throughput_fps``); ``overhead`` follows ``OVERHEAD_DEFINITION``.
     """
     n = len(frames)
     series = stage_series(frames)
-    wall_total = float(series["frame"].sum()) if n else 0.0
+    # the frames' summed intervals: with several in flight their latencies overlap
+    wall_total = float(sum(rec.delivered_every for rec in frames)) if n else 0.0
     frame_ms = stats_ms(series["frame"])
     summary = {
         "frames": n,
@@ -119,6 +141,7 @@ def summarize(frames: list[FrameRecord]) -> dict:
         "fps_mean": n / wall_total if wall_total > 0 else None,
         "fps_median": 1000.0 / frame_ms["median"] if n and frame_ms["median"] > 0 else None,
         "frame_ms": frame_ms,
+        **delivery_summary(frames),
         "stages_ms": {k: stats_ms(series[k]) for k in SERIES},
         "overhead": None,
         "imbalance_median": _median_of([_balance_of(rec.timings)[0] for rec in frames]),
@@ -140,6 +163,18 @@ def summarize(frames: list[FrameRecord]) -> dict:
             entry[f"{key}_median"] = float(np.median([getattr(w, key) for w in per])) if per else None
         summary["workers"].append(entry)
     return summary
+
+
+def delivery_summary(frames: list[FrameRecord]) -> dict:
+    """Throughput, latency, intervals and their jitter (``THROUGHPUT_DEFINITION`` ...) of measured frames."""
+    intervals = np.array([rec.delivered_every for rec in frames], dtype=np.float64)
+    total = float(intervals.sum())
+    return {
+        "throughput_fps": len(frames) / total if total > 0 else None,
+        "latency_ms": stats_ms([rec.latency for rec in frames]),
+        "interval_ms": stats_ms(intervals),
+        "jitter_ms": float(np.std(intervals) * 1000.0) if len(frames) > 1 else None,
+    }
 
 
 def _balance_of(timings) -> tuple[float | None, float | None]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from parrender.measure.compare import BalancePair
 from parrender.measure.summary import STAGE_LABELS, STAGES
 
-COMPARE_COLUMNS = ("config", "workers", "mode", "strategy", "FPS median", "p95 frame ms", "speedup", "overhead %",
+COMPARE_COLUMNS = ("config", "workers", "mode", "strategy", "FPS median", "p95 frame ms", "throughput FPS",
+                   "latency ms", "speedup", "overhead %",
                    "max diff", "PSNR dB", "% px off")  # fmt: skip
 STAGE_COLUMNS = ("config", "frame ms") + tuple(f"{STAGE_LABELS[k]} ms" for k in STAGES) + ("start-up s", "ping ms")
 BALANCE_FIGURES = (("FPS", "fps_median", 1.0, ".2f"), ("imbalance", "imbalance_median", 1.0, ".3f"),
@@ -32,7 +33,8 @@ def compare_cells(run: dict) -> list[str]:
         err_cells = [str(err["max_diff"]), psnr, f"{err['bad_fraction'] * 100:.3f}"]
     return [
         cfg["name"], str(cfg["workers"]), cfg["mode"], cfg["compositing"], num(run.get("fps_median"), ".2f"),
-        num(run.get("frame_p95_ms"), ".2f"), num(run.get("speedup"), ".2f") + ("x" if run.get("speedup") else ""),
+        num(run.get("frame_p95_ms"), ".2f"), num(run.get("throughput_fps"), ".2f"), num(run.get("latency_ms"), ".1f"),
+        num(run.get("speedup"), ".2f") + ("x" if run.get("speedup") else ""),
         num(None if run.get("overhead") is None else run["overhead"] * 100, ".1f"), *err_cells,
     ]  # fmt: skip
 

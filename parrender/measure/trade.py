@@ -145,13 +145,14 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
 
     Ctrl-C stops the study: the document then has ``complete: False`` and the finished settings.
     """
-    from parrender.parallel.engine import Engine, render_reference
+    from parrender.parallel.engine import render_reference
+    from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     chosen = list(chosen or SETTINGS)
     full_render, full_config = full_precision(base_settings, config)
     # constructed, never started: the full-precision plan and settings as the engine would run them
-    full_engine = Engine(full_config, model, size=size, settings=full_render)
+    full_engine = open_engine(full_config, model, size=size, settings=full_render)
     plan, ref_settings = full_engine.output_plan, full_engine.settings
     doc = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "complete": False,
@@ -186,7 +187,7 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
             run_config = dataclasses.replace(full_config, engine=dataclasses.replace(full_config.engine, **setting.engine))
             progress.status(f"{label}: starting the engine...")
             times, errors, transfers = [], [], []
-            with Engine(run_config, model, size=size, settings=render) as engine:
+            with open_engine(run_config, model, size=size, settings=render) as engine:
                 depth_bytes = 2 if run_config.engine.depth_transfer == "unorm16" else 4
                 for k in range(warmup):
                     engine.render(camera_at(k - warmup), copy=False)
