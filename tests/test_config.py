@@ -46,7 +46,15 @@ def test_shipped_configs_exist():
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 @pytest.mark.parametrize("size", [(64, 48), (7, 5), (1, 1), (2, 3)])
 def test_shipped_configs_compile_to_full_coverage(path, size):
+    from parrender.parallel.pipeline import child_configs, is_dplex
+
     config = load_config(path)
+    # a dplex root is no frame's plan: each of its children is one, run by its own engine
+    for one in [p.config for p in child_configs(config)] if is_dplex(config) else [config]:
+        _check_full_coverage(one, size)
+
+
+def _check_full_coverage(config, size):
     if config.compound.__class__.__name__ == "CompoundSpec" and config.compound.mode == "eye" and size[0] < 2:
         with pytest.raises(ConfigError):
             compile_plan(config, size)
@@ -171,7 +179,11 @@ def test_config_name_with_control_characters_is_echoed_escaped(tmp_path):
 def test_region_operations_follow_the_compounds():
     from parrender.decomp.share import CompositeOp
 
-    ops = {p.stem: {r.op for r in compile_plan(load_config(p), (64, 48)).regions} for p in SHIPPED}
+    from parrender.parallel.pipeline import is_dplex
+
+    configs = {p.stem: load_config(p) for p in SHIPPED}
+    # a dplex root has no frame plan of its own (test_shipped_configs_compile_to_full_coverage checks its children)
+    ops = {name: {r.op for r in compile_plan(c, (64, 48)).regions} for name, c in configs.items() if not is_dplex(c)}
     assert ops["2d-4"] == ops["eye-2"] == ops["single"] == {CompositeOp.COPY}
     assert ops["db-2"] == ops["2d-db-4"] == ops["eye-db-4"] == {CompositeOp.DEPTH_MIN}
 

@@ -78,9 +78,11 @@ def assert_icet_rule(image, reference, exact=False):
 def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
     from parrender.render.renderer import RenderSettings
 
+    from parrender.parallel.pipeline import open_engine
+
     config = with_strategy(load_config(path), strategy)
     settings = RenderSettings()
-    with Engine(config, model, size=SIZE, settings=settings) as engine:
+    with open_engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(camera)
         image2 = engine.render(camera)
         pids = {info["pid"] for info in engine.worker_info}

@@ -38,14 +38,14 @@ def model(tmp_path_factory):
 def test_engine_golden(path, model, golden_tolerance):
     from PIL import Image
 
-    from parrender.parallel.engine import Engine
+    from parrender.parallel.pipeline import open_engine
     from parrender.render.camera import spin_camera
     from parrender.render.renderer import RenderSettings
     from parrender.render.single import write_png
 
     config = load_config(path)
     settings = RenderSettings(color_mode="demo")
-    with Engine(config, model, size=SIZE, settings=settings) as engine:
+    with open_engine(config, model, size=SIZE, settings=settings) as engine:
         image = engine.render(spin_camera(25))
     golden = GOLDEN_DIR / f"engine-{path.stem}.png"
     if UPDATE_GOLDEN:

@@ -166,7 +166,7 @@ class RunFigures:
     label: str
     frames: int
     wall_s: float
-    fps_median: float | None  # 1000 / median frame ms
+    fps_median: float | None  # 1000 / median frame ms (several frames in flight: the throughput)
     frame_ms_median: float | None
     imbalance_median: float | None
     idle_share_median: float | None
@@ -177,7 +177,9 @@ class RunFigures:
         """The figures of a ``BenchResult``."""
         summary = result.summary()
         frame_ms = summary["frame_ms"]["median"] if summary["frames"] else None
-        return cls(round_index, label, summary["frames"], wall_s, summary["fps_median"], frame_ms,
+        # with several frames in flight (dplex) a frame's time is its latency, not the rate frames come at
+        fps = summary["throughput_fps"] if getattr(result, "frames_in_flight", 1) > 1 else summary["fps_median"]
+        return cls(round_index, label, summary["frames"], wall_s, fps, frame_ms,
                    summary["imbalance_median"], summary["idle_share_median"], result.complete)
 
 
