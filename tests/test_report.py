@@ -97,7 +97,7 @@ def test_results_json_schema(compared):
         assert all((out / p).is_file() for p in run["images"].values())
     assert entry["runs"][0]["speedup"] == pytest.approx(1.0)
     assert entry["runs"][1]["config"]["mode"] == "db" and entry["runs"][1]["config"]["workers"] == 2
-    assert set(entry["plots"]) == {"fps", "stages", "scaling"}
+    assert set(entry["plots"]) == {"fps", "stages", "delivery", "scaling"}
 
 
 def test_demo_picture_shows_the_decomposition(compared):

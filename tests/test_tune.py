@@ -151,7 +151,8 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     assert data["balance"]["mode"] == "load" and data["compound"]["mode"] == "2d"
     static = next(c for c in candidates if c.label == "2d-db-4")
     assert "balance" not in tomllib.loads(tune.tuned_config_text(static, ["x"]))
-    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load")}
+    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load"), ("dplex-2", "load"),
+                                                      ("dplex-2-paced", "load")}
 
 
 class FakeRun:
