@@ -6,6 +6,14 @@ Usage::
     with Engine(config, model, size=(1280, 720)) as engine:
         image = engine.render(camera)       # (H, W, 4) uint8, rows top-down
         engine.last_timings                 # FrameTimings of that frame
+        engine.submit(camera)               # the same in two steps: send the frame's draws ...
+        image = engine.collect()            # ... then wait, composite and return it
+
+``submit`` returns as soon as the workers have their ``Draw`` messages, so a caller can keep other
+engines busy meanwhile (``parallel.pipeline`` runs one engine per phase of a time-multiplex
+compound that way); one frame per engine is in flight. Callers open engines through
+``parallel.pipeline.open_engine``, which returns an ``Engine`` or, for a ``dplex`` root, a pipeline
+of them with the same interface.
 
 Per frame the master computes each task's matrices (near/far fitted once to the model's bounding
 sphere, so every DB worker's depth is comparable) and sends every worker a message carrying them
@@ -141,6 +149,7 @@ class _Pending:
     t_sent: float
     restarts_before: int
     balanced: bool  # the equalizer's shares: their busy times go back to it
+    scaled: bool  # a frame of the engine's own choosing (not render_with_shares): its time goes to DFR
 
 
 @dataclass(frozen=True)
@@ -337,7 +346,7 @@ class Engine:
             jobs = self._jobs_for(self.equalizer.shares if balanced else shares)
         self._frame = jobs
         try:
-            self._pending = self._send_draws(camera, jobs, t0, balanced)
+            self._pending = self._send_draws(camera, jobs, t0, balanced, shares is None)
         except WorkerError:
             self.close()
             raise
@@ -361,7 +370,7 @@ class Engine:
         if pending.balanced and timings.restarts == 0:
             self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
         # a frame with a replaced worker timed a fresh process's start-up, not the scale's cost
-        if self.dfr is not None and not self._scale_frozen and timings.restarts == 0:
+        if pending.scaled and self.dfr is not None and not self._scale_frozen and timings.restarts == 0:
             self._use_scale(self.dfr.update_frame_time(time.perf_counter() - pending.t0))
         return image
 
@@ -410,7 +419,7 @@ class Engine:
         self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
         return self._moved
 
-    def _send_draws(self, camera, jobs: _FrameJobs, t0: float, balanced: bool) -> _Pending:
+    def _send_draws(self, camera, jobs: _FrameJobs, t0: float, balanced: bool, scaled: bool) -> _Pending:
         """Every live task's ``Draw`` of the next frame, sent; what ``_finish`` needs to complete it."""
         from parrender.render.camera import frame_matrices
 
@@ -432,7 +441,7 @@ class Engine:
             )  # fmt: skip
             draws[index] = Draw(frame_id, matrices, shares)
             supervisor.deliver(index, draws[index])
-        return _Pending(frame_id, jobs, live, draws, t0, time.perf_counter(), restarts_before, balanced)
+        return _Pending(frame_id, jobs, live, draws, t0, time.perf_counter(), restarts_before, balanced, scaled)
 
     def _finish(self, pending: _Pending, copy: bool) -> np.ndarray:
         """Wait for the pending frame's draws, composite it, time it (``last_timings``), return its output."""

@@ -19,8 +19,12 @@ collected first and held (their images stay valid: a child's output is rewritten
 frame is collected, which comes after them). ``collect`` returns the oldest frame. A caller keeping
 ``frames_in_flight`` (the child count) frames submitted keeps every child drawing.
 
-Workers of all children share the machine: unless the config pins ``lp_num_threads``, each gets
-``lp_threads_per_worker`` of the total worker count, as one engine of that many workers would.
+llvmpipe threads: unless the config pins ``lp_num_threads``, each child's engine picks them as if
+it had the machine alone (``lp_threads_per_worker`` of its own worker count), not of the pipeline's
+total. The phases oversubscribe the cores, and that fills the gaps where one frame's rasterizer
+threads wait on its serial vertex and binning stage: on 2 cores, 1M triangles, 1280x720, dplex-2
+with 2 threads per worker delivered 1.21x single's throughput against 1.04x with 1 (medians of 4
+interleaved rounds of ``scripts/bench_dplex.py``, loaded machine).
 
 With ``framerate = true`` on the dplex compound, ``collect`` paces the frames it returns with the
 frame-rate equalizer (``balance.framerate``), fed each delivered frame's service time (its slowest
@@ -43,7 +47,7 @@ from parrender.config import Config, ConfigError
 from parrender.decomp.compound import Plan
 from parrender.decomp.modes import dplex
 from parrender.decomp.nodes import CompoundSpec, count_tasks
-from parrender.parallel.engine import Engine, EngineError, FrameTimings, WorkerError, lp_threads_per_worker
+from parrender.parallel.engine import Engine, EngineError, FrameTimings, WorkerError
 
 __all__ = ["Pipeline", "open_engine", "is_dplex", "child_configs"]
 
@@ -76,12 +80,10 @@ def child_configs(config: Config) -> list[Phase]:
     setting cannot be split over the children)."""
     root = config.compound
     slots = dplex.schedule(root)
-    total = count_tasks(root)
     if config.balance.target_fps is not None:
         raise ConfigError(f"{config.source}: balance.target_fps: dynamic frame resolution is not supported under "
                           "a 'dplex' root (each phase's frame time is not the delivered frame rate)")
-    lp = config.engine.lp_num_threads
-    engine = dataclasses.replace(config.engine, lp_num_threads=lp_threads_per_worker(total) if lp is None else lp)
+    engine = config.engine  # lp_num_threads: each child's own rule (see the module docstring)
     phases, first = [], 0
     for k, (child, (period, phase)) in enumerate(zip(root.children, slots)):
         where = f"compound.children[{k}]"
@@ -125,7 +127,7 @@ class Pipeline:
                                   "children[0]; every phase must output the same frame")
         self.frames_in_flight = len(self.engines)
         self.settings = first.settings
-        self.lp_num_threads = first.lp_num_threads
+        self.lp_num_threads = max(e.lp_num_threads for e in self.engines)
         self.output_plan = _joined_plan(config, [e.output_plan for e in self.engines], self.phases)
         params = config.compound.params
         self.pacer = FramerateEqualizer([p.period for p in self.phases]) if params.framerate else None
