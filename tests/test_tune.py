@@ -156,7 +156,9 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     assert {(u.name, u.balance) for u in refused} == {
         ("single", "load"), ("eye-2", "load"), ("pixel-2", "load"), ("subpixel-4", "load"),
         ("single", "tiles"), ("eye-2", "tiles"), ("2d-db-4", "tiles"), ("eye-db-4", "tiles"),
-        ("pixel-2", "tiles"), ("subpixel-4", "tiles"), ("2d-pixel-4", "tiles"), ("subpixel-db-4", "tiles")}
+        ("pixel-2", "tiles"), ("subpixel-4", "tiles"), ("2d-pixel-4", "tiles"), ("subpixel-db-4", "tiles"),
+        ("dplex-2", "load"), ("dplex-2-paced", "load"), ("dplex-2", "tiles"), ("dplex-2-paced", "tiles"),
+        ("dplex-db-4", "tiles")}
 
 
 class FakeRun:

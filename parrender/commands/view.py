@@ -73,10 +73,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def make_engine(config, model, size, settings):
-    """The engine the view serves a config with (the one place that constructs it)."""
-    from parrender.parallel.engine import Engine
+    """The engine the view serves a config with (the one place that constructs it): an ``Engine``,
+    or for a dplex root a ``Pipeline`` (``parallel.pipeline.open_engine``)."""
+    from parrender.parallel.pipeline import open_engine
 
-    return Engine(config, model, size=size, settings=settings)
+    return open_engine(config, model, size=size, settings=settings)
 
 
 def menu_configs(first: str) -> tuple[dict, str]:

@@ -22,7 +22,8 @@ MAX_COMPOUND_DEPTH = 32
 _COMMON_KEYS = ("mode", "workers", "children", "device", "balance")
 """Keys of any node; ``balance`` (a compound's own balance table) is read by ``config``, which owns
 its settings type, after the tree is read."""
-_NODE_KEYS = set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.own_keys}
+_NODE_KEYS = (set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.place_keys}
+              | {k for m in MODES.values() for k in m.own_keys})
 
 
 def read_compound(reader, value: Any, path: str = "compound") -> CompoundSpec | TaskSpec:

@@ -67,6 +67,7 @@ class AntiAliased:
         self.offsets = [(float(dx), float(dy)) for dx, dy in sample_offsets(self.samples)]
         self._accumulator_type = Accumulator
         self._acc = None
+        self._camera = None
         self.last_timings = None
 
     def __getattr__(self, name):
@@ -85,6 +86,21 @@ class AntiAliased:
 
     def __exit__(self, *exc) -> None:
         self.target.__exit__(*exc)
+
+    frames_in_flight = 1
+    """A displayed frame waits for all its samples: the frame loop keeps one in flight (the samples of
+    a pipeline's frame still go through the pipeline, one after another)."""
+
+    def submit(self, camera) -> None:
+        """Hold ``camera`` for ``collect`` (the frame loop's interface, as ``InProcessTarget``'s)."""
+        self._camera = camera
+
+    def collect(self, copy: bool = True) -> np.ndarray:
+        """Render the submitted camera's displayed frame (see ``render``)."""
+        camera, self._camera = self._camera, None
+        if camera is None:
+            raise RuntimeError("no frame submitted")
+        return self.render(camera, copy)
 
     def render(self, camera, copy: bool = True) -> np.ndarray:
         """The displayed frame of ``camera`` (a reused buffer unless ``copy``); ``last_timings`` says its cost."""

@@ -245,13 +245,14 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
     Ctrl-C stops the study: the document then has ``complete: False`` and the finished settings.
     """
     from parrender.measure.antialias import AntiAliased
-    from parrender.parallel.engine import Engine, render_reference
+    from parrender.parallel.engine import render_reference
+    from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     chosen = list(chosen or SETTINGS)
     full_render, full_config = full_precision(base_settings, config)
     # constructed, never started: the full-precision plan and settings as the engine would run them
-    full_engine = Engine(full_config, model, size=size, settings=full_render)
+    full_engine = open_engine(full_config, model, size=size, settings=full_render)
     plan, ref_settings = full_engine.output_plan, full_engine.settings
     doc = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "complete": False,
@@ -304,7 +305,7 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
                 settle = max(warmup, DFR_SETTLE_FRAMES)
             progress.status(f"{label}: starting the engine...")
             times, errors, truth_errors, transfers, scales = [], [], [], [], []
-            with Engine(run_config, model, size=size, settings=render) as engine:
+            with open_engine(run_config, model, size=size, settings=render) as engine:
                 # aa N: the engine renders N jittered frames and the master averages them
                 target = AntiAliased(engine, render.aa) if render.aa > 1 else engine
                 depth_bytes = 2 if run_config.engine.depth_transfer == "unorm16" else 4
