@@ -155,15 +155,7 @@ def tile_composite(chunks: TileChunks, owners: np.ndarray, base: CompositeTables
     owners = np.asarray(owners, dtype=np.int64)
     if owners.shape != (chunks.count,) or (owners.size and (owners.min() < 0 or owners.max() >= base.n_tasks)):
         raise ValueError(f"owners must be {chunks.count} task indices in [0, {base.n_tasks})")
-    return FrameComposite(_with_tasks(base, owners), depth_slots, background)
-
-
-def _with_tasks(base: CompositeTables, owners: np.ndarray) -> CompositeTables:
-    # the pickling path of CompositeTables rebuilds validated tables without checking again; the
-    # rects, offsets and masks are base's (checked), the owners were checked by the caller
-    rebuild, (cls, fields) = base.__reduce__()
-    fields = dict(fields, tasks=owners)
-    return rebuild(cls, fields)
+    return FrameComposite(base.with_tasks(owners), depth_slots, background)
 
 
 class TileScheduler:

@@ -183,6 +183,18 @@ class CompositeTables:
                                             out_shape=self.out_shape, lattice=self.lattice, groups=self.groups,
                                             split=self.split)))
 
+    def with_tasks(self, tasks: np.ndarray) -> CompositeTables:
+        """These tables with the regions' task list replaced by ``tasks`` (the same length; the caller
+        checked the indices), without validating the regions again: the tile queue's per-frame owners
+        of tiles checked once. The kernel split is derived again from the new tasks."""
+        tasks = np.asarray(tasks, dtype=np.int64)
+        if tasks.shape != self.tasks.shape:
+            raise ValueError(f"tasks must have shape {self.tasks.shape}, got {tasks.shape}")
+        _, (cls, fields) = self.__reduce__()
+        tables = _rebuilt(cls, dict(fields, tasks=tasks, split=None))
+        object.__setattr__(tables, "split", _Split.of(tables))
+        return tables
+
     def kernel_arrays(self) -> dict[str, np.ndarray]:
         """The tables under :func:`composite_rows`'s argument names (``region_rects``,
         ``region_offsets``, ``region_masks``, ``region_task_ptr``, ``region_tasks``)."""
