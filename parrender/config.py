@@ -65,7 +65,7 @@ from typing import Any
 from parrender import knobs
 from parrender.balance import dfr
 from parrender.decomp.modes.base import join_path
-from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks
+from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks, names_nodes
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
 from parrender.parallel.compositing.registry import STRATEGIES
 from parrender.text import printable
@@ -215,6 +215,37 @@ RenderOverrides = dataclasses.make_dataclass(
 
 
 @dataclass(frozen=True)
+class ClusterSettings:
+    """A cluster config's ``[cluster]`` table (``parrender.cluster`` runs it over MPI ranks).
+
+    ``compositing``: the strategy between ranks (a name of ``cluster.compositing``'s registry, checked
+    when the ranks start, since nothing below ``cluster`` imports it; None: its default, radix-k);
+    ``k``: radix-k's radix (IceT's default 8); ``frame_timeout_s``: how long a rank waits for another
+    before the run is aborted naming the late rank (MPI detects no failure).
+    """
+
+    compositing: str | None = None
+    k: int = 8
+    frame_timeout_s: float = 60.0
+
+
+CLUSTER_MAX_K = 1024
+
+
+def _read_cluster(reader: _Reader, raw: Any) -> ClusterSettings:
+    """``[cluster]``: every problem names the file and the key."""
+    table = reader.table(raw, "cluster", {f.name for f in dataclasses.fields(ClusterSettings)})
+    compositing = table.get("compositing")
+    if compositing is not None and (not isinstance(compositing, str) or not compositing):
+        raise reader.fail("cluster.compositing", f"must be a strategy name, got {compositing!r}")
+    return ClusterSettings(
+        compositing=compositing,
+        k=reader.integer(table, "k", "cluster", ClusterSettings.k, 2, CLUSTER_MAX_K),
+        frame_timeout_s=reader.number(table, "frame_timeout_s", "cluster", ClusterSettings.frame_timeout_s, 0.1, 3600.0),
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """A validated decomposition config."""
 
@@ -227,6 +258,7 @@ class Config:
     render: RenderOverrides = field(default_factory=RenderOverrides)
     balance: BalanceSettings = field(default_factory=BalanceSettings)
     source: str = "<memory>"
+    cluster: ClusterSettings | None = None  # a cluster config's [cluster] (MPI ranks; None: one machine)
 
     def __post_init__(self) -> None:
         if self.balance.target_fps is not None and self.balance.min_scale > self.engine.resolution_scale:
@@ -349,7 +381,7 @@ class _Reader:
         return tuple(out)
 
 
-_TOP_KEYS = {"name", "description", "output", "engine", "render", "balance", "compound"}
+_TOP_KEYS = {"name", "description", "output", "engine", "render", "balance", "compound", "cluster"}
 
 
 def parse_config(data: dict, source: str = "<memory>") -> Config:
@@ -403,9 +435,12 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
     compound = read_compound(reader, top["compound"])
+    # node keys alone make a cluster config too (with the [cluster] defaults): see cluster.config
+    cluster = _read_cluster(reader, top["cluster"]) if "cluster" in top else (
+        ClusterSettings() if names_nodes(compound) else None)
     config = Config(
         name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
-        engine=engine, render=render, balance=balance, source=source,
+        engine=engine, render=render, balance=balance, source=source, cluster=cluster,
     )  # fmt: skip
     workers = config.worker_count()
     limit = max_workers()

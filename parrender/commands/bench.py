@@ -66,7 +66,16 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked."""
+    """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked.
+
+    Under ``mpiexec`` every rank runs this; only rank 0 reports a bad input (``cluster.launch``)."""
+    from parrender.cluster.launch import quiet_off_root
+
+    return quiet_off_root(_run, args)
+
+
+def _run(args) -> int:
+    from parrender.cluster.launch import refuse_mpi_for_plain_config
     from parrender.config import resolve_config
     from parrender.decomp.compound import output_size
     from parrender.measure.bench_text import format_report
@@ -87,6 +96,9 @@ def run(args) -> int:
     size = output_size(config, args.size)
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+    refuse_mpi_for_plain_config(config)
+    if config.cluster is not None:
+        return _run_cluster(args, config, size, settings, camera_path, progress)
 
     model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
@@ -109,6 +121,22 @@ def run(args) -> int:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
     return 0
+
+
+def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
+    """A cluster config: this process is one MPI rank of the run (``cluster.launch``)."""
+    from parrender.measure.cluster_bench import BenchRequest, run_cluster_bench
+
+    for flag, given in (("--no-engine", args.no_engine), ("--demo-colors", args.demo_colors),
+                        ("--freeze-balance", args.freeze_balance)):
+        if given:
+            raise ValueError(f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)")
+    return run_cluster_bench(BenchRequest(
+        config, size, settings, args.frames, args.warmup,
+        load_model=lambda: load_model_showing_progress(args, progress),
+        cameras=lambda model: camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size)),
+        json=args.json, csv=args.csv, progress=progress,
+    ))  # fmt: skip
 
 
 def _write_outputs(args, result) -> None:

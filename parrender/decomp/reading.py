@@ -16,10 +16,13 @@ from parrender.decomp.registry import MODES
 HARD_MAX_WORKERS = 64
 """Most worker tasks a compound may have, whatever the machine."""
 
+MAX_NODE = 65535
+"""Largest ``node`` (MPI rank) a compound or task may name."""
+
 MAX_COMPOUND_DEPTH = 32
 """Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
 
-_COMMON_KEYS = ("mode", "workers", "children", "device")
+_COMMON_KEYS = ("mode", "workers", "children", "device", "node")
 _NODE_KEYS = set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.own_keys}
 
 
@@ -42,12 +45,13 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
                               f"only children of a '{mode.name}' compound take {mode.child_key_phrase}")
         place = given
     name = reader.choice(table, "mode", path, tuple(MODES), None)
+    rank = reader.integer(table, "node", path, None, 0, MAX_NODE)  # an MPI rank: see cluster.config
     if name is None:
         for key in ("workers", "children", *(k for m in MODES.values() for k in m.own_keys)):
             if key in table:
                 raise reader.fail(join_path(path, key), "a worker task (no 'mode') cannot have this key")
         device = reader.integer(table, "device", path, None, 0, 1024)
-        return TaskSpec(place=place, device=device)
+        return TaskSpec(place=place, device=device, node=rank)
     mode = MODES[name]
     if "device" in table:
         raise reader.fail(join_path(path, "device"), "only worker tasks take a device")
@@ -77,6 +81,6 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
         mode.check_count(reader, params, path, len(children), from_workers=False)
     else:
         raise reader.fail(path, "a compound needs 'workers' or 'children'")
-    node = CompoundSpec(mode=name, children=children, place=place, params=params)
+    node = CompoundSpec(mode=name, children=children, place=place, params=params, node=rank)
     mode.check_children(reader, node, path)
     return node

@@ -143,9 +143,11 @@ class Engine:
     """
 
     def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None,
-                 transport: Transport | None = None):
+                 transport: Transport | None = None, plan: Plan | None = None):
         """``transport`` carries the workers and their frame buffers (default: local processes and
-        shared memory, ``LocalTransport``); the supervisor and the strategies work with any."""
+        shared memory, ``LocalTransport``); the supervisor and the strategies work with any.
+        ``plan`` replaces the config's compiled plan (a cluster rank's part of a larger compound,
+        ``cluster.part``: unscaled, unbalanced)."""
         from parrender.render.renderer import RenderSettings
 
         self.config = config
@@ -153,7 +155,7 @@ class Engine:
         self.tree = model.tree
         # output_plan is what the output shows; plan is what the workers render: the same plan,
         # unless resolution_scale shrinks it and an upscaling pass joins the two (see _upscale).
-        self.output_plan: Plan = compile_plan(config, size)
+        self.output_plan: Plan = plan if plan is not None else compile_plan(config, size)
         self.depth_dtype = _depth_slot_dtype(config)
         if config.engine.compositing not in STRATEGIES:
             raise ConfigError(f"{config.source}: engine.compositing: must be one of "
@@ -200,6 +202,7 @@ class Engine:
         self._supervisor = Supervisor(self.transport, config.engine, specs, self._describe_task)
         self.startup_s = 0.0
         self.last_timings: FrameTimings | None = None
+        self.last_rois: np.ndarray | None = None  # (T, 4) what each task read back in the last frame
         self._frame_id = 0
         self._closed = False
         self._started = False
@@ -393,6 +396,7 @@ class Engine:
         for index, reply in replies.items():
             rois[index] = reply.roi
             stats[index] = reply.stats
+        self.last_rois = rois
         workers, height = plan.worker_count, plan.output_size[1]
         if self.strategy.worker_round(workers, height):
             rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))
@@ -443,6 +447,20 @@ class Engine:
         upscale_rows(self._final, self.memory.output, tables["upscale_src_rects"], tables["upscale_dst_rects"],
                      self.config.engine.upscale_filter == "bilinear", 0, self._final.shape[0])
         return time.perf_counter() - t0
+
+    def composited_depth(self, out: np.ndarray) -> np.ndarray:
+        """The last frame's composited depth into ``out`` ((H, W) of the slots' dtype): the nearest
+        depth of the tasks over each output pixel, far (1.0 or 65535) where none drew.
+
+        Only tasks with a depth slot count, so a plan whose every task needs depth (a cluster rank's
+        part, whose pixels are depth-composited with other ranks') gives the whole frame's depth.
+        """
+        from parrender.parallel.compositing.depth import composite_depth
+
+        self._check_open()
+        plan = self._frame.plan
+        offsets = [plan.eyes[t.share.eye_index].offset for t in plan.tasks]
+        return composite_depth(out, self.memory.layers_depth, self._frame.all.depth_slots, self.last_rois, offsets)
 
     def ping(self, rounds: int = 100) -> list[float]:
         """Round-trip times (s) of an empty message to every worker and back: the bare sync cost per frame."""

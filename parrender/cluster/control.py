@@ -1,0 +1,185 @@
+"""The control messages of a cluster run, each received before a deadline (MPI detects no failure).
+
+Per frame rank 0 sends every rank a command (``Frame``: the frame's number and camera, or ``Stop``)
+and every rank answers with a ``Status`` (its part rendered, with its figures). A message that is
+not there by its deadline raises :class:`RankTimeout` naming the rank it waited for; the caller
+stops its own part and aborts the job (``comm.abort``), so a rank that died or hangs ends the run
+within the timeout instead of leaving the others blocked for ever.
+
+Messages are pickled into fixed-size buffers, so that each is one non-blocking ``Irecv`` into a
+buffer posted in advance and polled (``Test``) against the deadline. Compositing itself (the
+strategies' blocking sends and receives) runs under a :class:`Watchdog` with the same timeout.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MESSAGE_BYTES = 16384
+"""Room for one pickled control message (a camera, or a rank's figures for a frame)."""
+TAG_FRAME = 30001
+TAG_STATUS = 30002
+POLL_MIN_S = 2e-5
+POLL_MAX_S = 1e-3
+
+
+class RankTimeout(RuntimeError):
+    """A rank did not send what it had to within the frame timeout; the message names it."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Rank 0's command: render frame ``number`` (``measured``: it counts; warm-up frames do not)."""
+
+    number: int
+    camera: object
+    measured: bool
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Rank 0's command: the run is over (``interrupted``: by Ctrl-C)."""
+
+    interrupted: bool = False
+
+
+@dataclass
+class Status:
+    """A rank's answer: frame ``number`` rendered; its part's figures and the previous frame's compositing."""
+
+    rank: int
+    number: int
+    render_s: float = 0.0
+    depth_s: float = 0.0
+    previous_composite: object = None  # the CompositeStats of the frame before (None for the first)
+    info: dict = field(default_factory=dict)  # start-up figures, sent with the first status
+
+
+def _pack(obj, buf: np.ndarray) -> np.ndarray:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    if len(data) + 8 > buf.size:
+        raise ValueError(f"control message of {len(data)} bytes exceeds {buf.size - 8}")
+    buf[:8] = np.frombuffer(np.int64(len(data)).tobytes(), np.uint8)
+    buf[8:8 + len(data)] = np.frombuffer(data, np.uint8)
+    return buf
+
+
+def _unpack(buf: np.ndarray):
+    n = int(buf[:8].view(np.int64)[0])
+    return pickle.loads(buf[8:8 + n].tobytes())
+
+
+class Control:
+    """Deadline-guarded control messages over an mpi4py communicator (``MPICommunicator.mpi_comm``)."""
+
+    def __init__(self, mpi_comm, timeout_s: float):
+        self.comm = mpi_comm
+        self.rank = mpi_comm.Get_rank()
+        self.size = mpi_comm.Get_size()
+        self.timeout_s = float(timeout_s)
+        self._out = np.zeros(MESSAGE_BYTES, np.uint8)
+        self._in = [np.zeros(MESSAGE_BYTES, np.uint8) for _ in range(self.size)]
+
+    def _wait(self, requests: dict, what: str) -> None:
+        """Poll ``{rank: request}`` until all complete; ``RankTimeout`` naming the missing ranks at the deadline."""
+        deadline = time.monotonic() + self.timeout_s
+        pause = POLL_MIN_S
+        pending = dict(requests)
+        while pending:
+            for rank in [r for r, req in pending.items() if req.Test()]:
+                del pending[rank]
+            if not pending:
+                return
+            if time.monotonic() > deadline:
+                for req in pending.values():
+                    req.Cancel()
+                late = sorted(pending)
+                names = ", ".join(map(str, late))
+                raise RankTimeout(f"rank {names} sent no {what} within {self.timeout_s:g} s "
+                                  f"(it died or hangs; cluster.frame_timeout_s)")
+            time.sleep(pause)
+            pause = min(POLL_MAX_S, pause * 2)
+
+    def command(self, message) -> None:
+        """Rank 0: send ``message`` (a ``Frame`` or ``Stop``) to every other rank."""
+        _pack(message, self._out)
+        requests = [self.comm.Isend(self._out, dest=r, tag=TAG_FRAME) for r in range(1, self.size)]
+        for req in requests:  # a small message is buffered eagerly: this returns at once
+            req.Wait()
+
+    def next_command(self):
+        """Other ranks: rank 0's next command, before the deadline."""
+        buf = self._in[0]
+        self._wait({0: self.comm.Irecv(buf, source=0, tag=TAG_FRAME)}, "frame command")
+        return _unpack(buf)
+
+    def report(self, status: Status) -> None:
+        """Other ranks: send this rank's status to rank 0."""
+        _pack(status, self._out)
+        self.comm.Isend(self._out, dest=0, tag=TAG_STATUS).Wait()
+
+    def statuses(self, number: int) -> dict[int, Status]:
+        """Rank 0: every other rank's status for frame ``number``, before the deadline."""
+        requests = {r: self.comm.Irecv(self._in[r], source=r, tag=TAG_STATUS) for r in range(1, self.size)}
+        self._wait(requests, f"status for frame {number}")
+        return {r: _unpack(self._in[r]) for r in requests}
+
+
+class Watchdog:
+    """Calls ``expire(label)`` from a thread when an armed phase lasts longer than ``timeout_s``.
+
+    The strategies' sends and receives block in MPI, where no Python signal or exception reaches
+    them; the watchdog's thread can still stop the rank's part and ``MPI_Abort`` the job.
+    """
+
+    def __init__(self, timeout_s: float, expire):
+        self.timeout_s = float(timeout_s)
+        self._expire = expire
+        self._lock = threading.Condition()
+        self._armed: tuple[float, str] | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="parrender-watchdog", daemon=True)
+        self._thread.start()
+
+    def arm(self, label: str) -> None:
+        """Start timing a phase called ``label``."""
+        with self._lock:
+            self._armed = (time.monotonic() + self.timeout_s, label)
+            self._lock.notify()
+
+    def disarm(self) -> None:
+        """The phase finished in time."""
+        with self._lock:
+            self._armed = None
+
+    def close(self) -> None:
+        """Stop the thread."""
+        with self._lock:
+            self._closed = True
+            self._lock.notify()
+        self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        with self._lock:
+            while not self._closed:
+                if self._armed is None:
+                    self._lock.wait()
+                    continue
+                deadline, label = self._armed
+                left = deadline - time.monotonic()
+                if left > 0:
+                    self._lock.wait(left)
+                    continue
+                break
+            else:
+                return
+        try:
+            self._expire(label)
+        finally:
+            os._exit(2)  # expire aborts the job; should it return, this rank must not go on

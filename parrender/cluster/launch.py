@@ -1,0 +1,177 @@
+"""Running a cluster config over MPI ranks: ``mpiexec -n N parrender bench -c configs/cluster-db-4.toml``.
+
+Every rank runs the same command line. :func:`launched_rank` tells from the launcher's environment
+whether this process is one rank of several (before MPI is even loaded), so that a bad config is
+reported once, by rank 0, while the other ranks exit quietly with the same status
+(:func:`quiet_off_root`). :func:`start_cluster` then brings MPI up (``cluster.comm``), checks the
+config against the ranks started, compiles the plan, loads the model (rank 0 first: it may build the
+kd-tree cache the others then map), and starts this rank's part (``cluster.part``);
+``cluster.rank.RankLoop`` runs the frames.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import os
+from dataclasses import dataclass
+
+from parrender.cluster.config import check_ranks, check_strategy, task_nodes
+
+RANK_VARIABLES = (("PMI_RANK", "PMI_SIZE"), ("OMPI_COMM_WORLD_RANK", "OMPI_COMM_WORLD_SIZE"),
+                  ("PMIX_RANK", None), ("SLURM_PROCID", "SLURM_NTASKS"))
+"""Where MPICH's hydra, Open MPI, PMIx launchers and Slurm's srun say which rank a process is."""
+
+
+def launched_rank() -> tuple[int, int | None] | None:
+    """``(rank, size)`` when a launcher started this process as one rank (size None where unknown), else None."""
+    for rank_key, size_key in RANK_VARIABLES:
+        value = os.environ.get(rank_key)
+        if value is None:
+            continue
+        try:
+            size = int(os.environ[size_key]) if size_key and size_key in os.environ else None
+            return int(value), size
+        except ValueError:
+            continue
+    return None
+
+
+_running = False  # set once this rank's part is up: from then on a failure is reported by the rank it hit
+
+
+def quiet_off_root(function, *args) -> int:
+    """Run ``function(*args)``; on a rank other than 0, an error before the rank's part is up (a bad
+    config, a bad model, a flag) ends it with status 2 without a word: every rank reads the same input,
+    and rank 0 reports the error once. Later failures are reported by the rank they hit
+    (``cluster.rank``). ``PARRENDER_DEBUG=1`` shows every rank's traceback."""
+    launched = launched_rank()
+    if launched is None or launched[0] == 0:
+        return function(*args)
+    try:
+        return function(*args)
+    except Exception:  # noqa: BLE001 - rank 0 runs the same code on the same input and says what is wrong
+        if _running or os.environ.get("PARRENDER_DEBUG"):
+            raise
+        return 2
+
+
+def refuse_mpi_for_plain_config(config) -> None:
+    """A config without nodes started as several ranks would run the whole benchmark once per rank."""
+    launched = launched_rank()
+    if config.cluster is None and launched is not None and (launched[1] or 1) > 1:
+        raise ValueError(f"{config.source}: this config places no part on a node (no [cluster] table and no "
+                         f"'node' key), so each of the {launched[1]} ranks would run it whole: run it without "
+                         "mpiexec, or use a cluster config (configs/cluster-*.toml)")
+
+
+def check_cluster_config(config) -> None:
+    """Refuse what the cluster path does not do (yet): one line naming the file and the key."""
+    source = config.source
+    if config.balance.mode != "none":
+        raise ValueError(f"{source}: balance.mode: the load equalizer does not move shares between ranks; "
+                         "use 'none' in a cluster config")
+    if config.balance.target_fps is not None:
+        raise ValueError(f"{source}: balance.target_fps: dynamic frame resolution is not run across ranks")
+    if config.engine.resolution_scale != 1.0:
+        raise ValueError(f"{source}: engine.resolution_scale: ranks render at the output size; leave it at 1")
+    if config.eye_layout == "anaglyph":
+        raise ValueError(f"{source}: output.eye_layout: ranks are composited by depth, and anaglyph eyes share "
+                         "pixels through channel masks; use 'side-by-side'")
+
+
+def world():
+    """This process's ``MPICommunicator`` over ``MPI.COMM_WORLD``; a one-line ``ValueError`` without mpi4py."""
+    from parrender.cluster.comm import MPICommunicator, MPIUnavailable
+
+    try:
+        return MPICommunicator()
+    except MPIUnavailable as exc:
+        raise ValueError(f"cluster configs run over MPI ranks: {exc}") from None
+
+
+def strategy_options(strategy, config) -> dict:
+    """The options ``strategy.composite`` takes from the config: ``[cluster] k`` where its schedule
+    has one, and ``[engine] color_transfer``."""
+    options = {"color_transfer": config.engine.color_transfer}
+    if "k" in inspect.signature(strategy.schedule).parameters:
+        options["k"] = config.cluster.k
+    return options
+
+
+@dataclass
+class ClusterSetup:
+    """A started rank: its communicator, the global plan, its part renderer, the strategy and the model."""
+
+    comm: object
+    plan: object
+    ranks: tuple[int, ...]
+    renderer: object
+    strategy: object
+    strategy_name: str
+    options: dict
+    model: object
+    load_s: float
+    background: int
+
+
+def start_cluster(config, size, settings, load_model) -> ClusterSetup:
+    """Bring this rank up for ``config`` at output ``size`` (see the module docstring).
+
+    ``load_model()`` returns ``(model, load seconds)``. Errors before any rank renders are raised
+    (rank 0 reports them, the others stay quiet: :func:`quiet_off_root`); a rank that fails to load
+    the model rank 0 loaded aborts the job naming itself.
+    """
+    from parrender.cluster.compositing.registry import STRATEGIES
+    from parrender.cluster.part import PartRenderer, rank_part
+    from parrender.decomp.compound import compile_plan
+    from parrender.parallel.pixels import color_pixel
+
+    check_cluster_config(config)
+    name = check_strategy(config)
+    comm = world()
+    nodes = task_nodes(config.compound)
+    check_ranks(config.source, nodes, comm.size)
+    plan = compile_plan(config, size)
+    ranks = tuple(n.rank for n in nodes)
+    part = rank_part(plan, ranks, comm.rank)
+    strategy = STRATEGIES[name]
+    options = strategy_options(strategy, config)
+    # rank 0 loads first (it may write the kd-tree cache); the others learn whether it could
+    model = load_s = None
+    if comm.rank == 0:
+        try:
+            model, load_s = load_model()
+        except BaseException:
+            comm.bcast_object(False)
+            raise
+        comm.bcast_object(True)
+    else:
+        if not comm.bcast_object(None):
+            raise ValueError("rank 0 could not load the model")  # rank 0 printed why
+        try:
+            model, load_s = load_model()
+        except Exception as exc:  # noqa: BLE001 - the others are waiting: end them all, naming this rank
+            comm.abort(2, f"parrender: error: rank {comm.rank}: {exc}")
+    background = color_pixel(getattr(settings, "background", (0.0, 0.0, 0.0, 1.0)))
+    depth_dtype = "uint16" if config.engine.depth_transfer == "unorm16" else "float32"
+    renderer = PartRenderer(part, config, model, settings, background, depth_dtype)
+    global _running
+    _running = True
+    try:
+        renderer.start()
+    except Exception as exc:  # noqa: BLE001
+        renderer.close()
+        comm.abort(2, f"parrender: error: rank {comm.rank}: {exc}")
+    return ClusterSetup(comm, plan, ranks, renderer, strategy, name, options, model, load_s, background)
+
+
+@contextlib.contextmanager
+def started(config, size, settings, load_model):
+    """:func:`start_cluster` as a context manager that stops the rank's part however it ends."""
+    setup = start_cluster(config, size, settings, load_model)
+    try:
+        yield setup
+    finally:
+        setup.renderer.close()
+

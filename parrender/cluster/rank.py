@@ -1,0 +1,201 @@
+"""The frame loop every rank of a cluster run executes (see ``cluster.control`` for the messages).
+
+Rank 0 drives: per frame it sends the camera to every rank, renders its own part, waits (with a
+deadline) for every rank's status, then all ranks composite with the configured strategy and rank 0
+keeps the frame. The other ranks wait (with a deadline) for the command, render their part, report,
+composite. Each status carries the previous frame's compositing figures, so rank 0 ends with every
+rank's figures of every frame without an extra round.
+
+Any failure stops this rank's part (its workers and shared memory) first and then aborts the whole
+job with one line naming the rank (``MPI_Abort``: the only way to end ranks blocked in MPI calls):
+a rank whose part raised reports itself; a rank that died or hangs is named by the rank that waited
+for it (``RankTimeout``), or, inside compositing, by the watchdog.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+
+from parrender.cluster.control import Control, Frame, RankTimeout, Status, Stop, Watchdog
+from parrender.cluster.faults import check_rank_fault, rank_fault
+
+INTERRUPTED_EXIT = 130
+FAILED_EXIT = 2
+
+
+@dataclass
+class RankFrameStats:
+    """One rank's figures for one frame (seconds; bytes as on the wire)."""
+
+    rank: int
+    render_s: float = 0.0
+    depth_s: float = 0.0
+    composite: object = None  # cluster.compositing.CompositeStats
+
+
+@dataclass
+class ClusterFrame:
+    """One measured frame as rank 0 saw it: wall time, its own waits, and every rank's figures."""
+
+    index: int
+    wall: float
+    render: float  # rank 0's own part
+    status_wait: float  # rank 0 waiting for the other ranks' parts after its own
+    composite: float  # the strategy's call on rank 0
+    ranks: list[RankFrameStats] = field(default_factory=list)
+
+
+@dataclass
+class ClusterRun:
+    """What a run measured on rank 0 (the other ranks return an empty one)."""
+
+    frames: list[ClusterFrame] = field(default_factory=list)
+    rank_info: list[dict] = field(default_factory=list)  # per rank: part kind, tasks, start-up, workers
+    complete: bool = False
+    interrupted: bool = False
+
+
+class RankLoop:
+    """One rank's side of a run: ``comm`` (a ``Communicator`` over MPI), its ``PartRenderer`` (started),
+    the strategy and its options, and the frame timeout."""
+
+    def __init__(self, comm, renderer, strategy, options: dict, timeout_s: float, startup_timeout_s: float):
+        self.comm = comm
+        self.rank = comm.rank
+        self.size = comm.size
+        self.renderer = renderer
+        self.strategy = strategy
+        self.options = options
+        self.control = Control(comm.mpi_comm, timeout_s)
+        self.startup_timeout_s = startup_timeout_s
+        self.fault = rank_fault()
+        self.watchdog = Watchdog(timeout_s, self._watchdog_expired)
+
+    # -- failure ---------------------------------------------------------------------------------
+    def fail(self, message: str, code: int = FAILED_EXIT) -> None:
+        """Stop this rank's part, then end every rank with ``code`` after printing ``message``."""
+        self.renderer.close()
+        if message:
+            self.comm.abort(code, f"parrender: error: {message}")
+        else:
+            sys.stderr.flush()
+            self.comm.mpi_comm.Abort(code)
+
+    def _watchdog_expired(self, label: str) -> None:
+        self.fail(f"rank {self.rank}: {label} did not finish within {self.watchdog.timeout_s:g} s "
+                  "(a rank stopped during compositing; cluster.frame_timeout_s)")
+
+    def _composite(self, image, number: int):
+        self.watchdog.arm(f"compositing frame {number}")
+        try:
+            return self.strategy.composite(self.comm, image, root=0, **self.options)
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the others are inside the same collective: end them all
+            self.fail(f"rank {self.rank}: compositing frame {number}: {exc}")
+        finally:
+            self.watchdog.disarm()
+
+    def _render(self, camera, number: int):
+        try:
+            check_rank_fault(self.fault, self.rank, number)
+            return self.renderer.render(camera)
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure of the part ends the job, naming this rank
+            self.fail(f"rank {self.rank}: frame {number}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+
+    def _startup_info(self) -> dict:
+        part = self.renderer.part
+        return {"rank": self.rank, "kind": part.kind, "tasks": list(part.tasks), "startup_s": self.renderer.startup_s,
+                "workers": len(self.renderer.worker_pids), "worker_pids": self.renderer.worker_pids}
+
+    # -- rank 0 ----------------------------------------------------------------------------------
+    def drive(self, frames: int, warmup: int, camera_at, on_image=None, progress=None) -> ClusterRun:
+        """Rank 0: run ``warmup`` then ``frames`` frames; ``on_image(index, frame)`` sees each measured
+        (H, W) uint32 frame. Ctrl-C ends the run early (``interrupted``); the caller then calls
+        :meth:`end_interrupted` once it has written what was measured."""
+        run = ClusterRun()
+        try:
+            self.control.timeout_s, timeout = self.startup_timeout_s, self.control.timeout_s
+            statuses = self.control.statuses(-1)
+            self.control.timeout_s = timeout
+            run.rank_info = [self._startup_info()] + [statuses[r].info for r in sorted(statuses)]
+            previous: ClusterFrame | None = None
+            for number in range(warmup + frames):
+                measured = number >= warmup
+                index = number - warmup
+                if progress is not None:
+                    progress.update("frames " if measured else "warm-up", index if measured else number,
+                                    frames if measured else warmup)
+                camera = camera_at(index)
+                t0 = time.perf_counter()
+                self.control.command(Frame(number, camera, measured))
+                image = self._render(camera, number)
+                t1 = time.perf_counter()
+                statuses = self.control.statuses(number)
+                t2 = time.perf_counter()
+                out, stats = self._composite(image, number)
+                t3 = time.perf_counter()
+                if previous is not None:
+                    for r, status in statuses.items():
+                        previous.ranks[r].composite = status.previous_composite
+                mine = self.renderer.last
+                record = ClusterFrame(index, t3 - t0, t1 - t0, t2 - t1, t3 - t2,
+                                      [RankFrameStats(0, mine.render, mine.depth, stats)]
+                                      + [RankFrameStats(r, statuses[r].render_s, statuses[r].depth_s)
+                                         for r in sorted(statuses)])
+                previous = record if measured else None
+                if measured:
+                    run.frames.append(record)
+                    if on_image is not None:
+                        on_image(index, out)
+            self.control.command(Stop())
+            statuses = self.control.statuses(warmup + frames)
+            if previous is not None:
+                for r, status in statuses.items():
+                    previous.ranks[r].composite = status.previous_composite
+            run.complete = True
+        except KeyboardInterrupt:
+            run.interrupted = True
+        except RankTimeout as exc:
+            self.fail(str(exc))
+        finally:
+            if progress is not None:
+                progress.clear()
+        if run.interrupted:
+            # the frame whose compositing was cut short has no figures from the others: drop it
+            if run.frames and any(r.composite is None for r in run.frames[-1].ranks):
+                run.frames.pop()
+        self.watchdog.close()
+        return run
+
+    def end_interrupted(self) -> None:
+        """After Ctrl-C: stop this rank's part, then end every rank (those blocked in MPI included)."""
+        self.fail("", INTERRUPTED_EXIT)
+
+    # -- other ranks -----------------------------------------------------------------------------
+    def follow(self) -> int:
+        """Every rank but 0: serve rank 0's commands until it stops the run; the exit status."""
+        try:
+            self.control.report(Status(self.rank, -1, info=self._startup_info()))
+            previous = None
+            while True:
+                command = self.control.next_command()
+                if isinstance(command, Stop):
+                    self.control.report(Status(self.rank, -1, previous_composite=previous))
+                    break
+                image = self._render(command.camera, command.number)
+                mine = self.renderer.last
+                self.control.report(Status(self.rank, command.number, mine.render, mine.depth, previous))
+                _, stats = self._composite(image, command.number)
+                previous = dataclasses.replace(stats) if stats is not None else None
+        except KeyboardInterrupt:
+            self.fail("", INTERRUPTED_EXIT)
+        except RankTimeout as exc:
+            self.fail(f"rank {self.rank}: {exc}")
+        self.watchdog.close()
+        return 0
