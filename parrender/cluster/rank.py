@@ -15,6 +15,8 @@ for it (``RankTimeout``), or, inside compositing, by the watchdog.
 from __future__ import annotations
 
 import dataclasses
+import os
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -110,7 +112,8 @@ class RankLoop:
 
     def _startup_info(self) -> dict:
         part = self.renderer.part
-        return {"rank": self.rank, "kind": part.kind, "tasks": list(part.tasks), "startup_s": self.renderer.startup_s,
+        return {"rank": self.rank, "pid": os.getpid(), "host": socket.gethostname(), "kind": part.kind,
+                "tasks": list(part.tasks), "startup_s": self.renderer.startup_s,
                 "workers": len(self.renderer.worker_pids), "worker_pids": self.renderer.worker_pids}
 
     # -- rank 0 ----------------------------------------------------------------------------------
@@ -124,6 +127,9 @@ class RankLoop:
             statuses = self.control.statuses(-1)
             self.control.timeout_s = timeout
             run.rank_info = [self._startup_info()] + [statuses[r].info for r in sorted(statuses)]
+            # MPI launchers report a vanished rank by its pid and host: this line says which rank that was
+            print("parrender: cluster: " + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}"
+                                                     for i in run.rank_info), file=sys.stderr, flush=True)
             previous: ClusterFrame | None = None
             for number in range(warmup + frames):
                 measured = number >= warmup

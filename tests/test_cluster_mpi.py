@@ -1,0 +1,266 @@
+"""Cluster runs under ``mpiexec`` (IceT's test matrix, faults, Ctrl-C, bad configs).
+
+Slow by nature (every launch starts MPI, a GL context per rank and, for engine parts, workers), so
+each launch covers a lot: one launch per rank count runs every config of that count with every
+strategy and both depth transfers (``tests/cluster_driver.py``). Oversubscribed on this machine:
+correctness only, no timings. Skipped with the reason where mpi4py or mpiexec is missing.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from procs import process_alive
+
+pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
+
+BIN = Path(sys.executable).parent
+MPIEXEC = shutil.which("mpiexec", path=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)")
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+DRIVER = Path(__file__).resolve().parent / "cluster_driver.py"
+MODEL = "synth:asteroid:20000"
+SIZE = (160, 96)
+FRAMES = 2
+DEPTHS = ("float32", "unorm16")
+
+
+def strategies() -> tuple[str, ...]:
+    """Every strategy icet's registry ships."""
+    from parrender.cluster.compositing.registry import STRATEGIES
+
+    return tuple(STRATEGIES)
+
+
+def env() -> dict:
+    """The ranks' environment: this interpreter's folder first (mpiexec finds hydra_pmi_proxy there),
+    and this checkout's package ahead of any installed one."""
+    out = dict(os.environ)
+    out["PATH"] = f"{BIN}{os.pathsep}{out.get('PATH', '')}"
+    out["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), out.get("PYTHONPATH")) if p)
+    out.pop("PARRENDER_DEBUG", None)
+    return out
+
+
+def mpiexec(n: int, *args: str, timeout: float = 240, extra_env: dict | None = None,
+            flags: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+    """``mpiexec [flags] -n n python ARGS`` from the repository root; stdout and stderr captured."""
+    return subprocess.run([MPIEXEC, *flags, "-n", str(n), sys.executable, *args], cwd=REPO,
+                          env={**env(), **(extra_env or {})}, capture_output=True, text=True, timeout=timeout)
+
+
+# -- configs of every shape for any rank count ---------------------------------------------------
+def db_config(n: int) -> str:
+    """DB over n ranks; with 3 ranks the middle one runs a local engine of 2 workers on its range."""
+    children = ", ".join("{ node = 1, mode = 'db', workers = 2 }" if n == 3 and r == 1 else f"{{ node = {r} }}"
+                         for r in range(n))
+    return f"name = 'gen-db-{n}'\n[cluster]\n[compound]\nmode = 'db'\nchildren = [{children}]\n"
+
+
+def twod_config(n: int) -> str:
+    """n screen tiles on n ranks."""
+    children = ", ".join(f"{{ node = {r} }}" for r in range(n))
+    return f"name = 'gen-2d-{n}'\n[compound]\nmode = '2d'\nchildren = [{children}]\n"
+
+
+def twod_db_config(n: int) -> str:
+    """Two tiles, each DB: over ranks split between the tiles, or (a tile with one rank) that rank's
+    local engine of 2 workers."""
+    halves = [list(range(0, (n + 1) // 2)), list(range((n + 1) // 2, n))]
+    text = f"name = 'gen-2d-db-{n}'\n[compound]\nmode = '2d'\n"
+    for ranks in halves:
+        text += "[[compound.children]]\nmode = 'db'\n"
+        if len(ranks) == 1:
+            text += f"node = {ranks[0]}\nworkers = 2\n"
+        else:
+            text += "children = [" + ", ".join(f"{{ node = {r} }}" for r in ranks) + "]\n"
+    return text
+
+
+LAUNCHES = {
+    2: ["gen:db", "gen:2d", "gen:2d-db", "cluster-db-2x2"],
+    3: ["gen:db", "gen:2d", "gen:2d-db"],
+    4: ["cluster-db-4", "cluster-2d-4", "cluster-2d-db-4"],
+    5: ["gen:db", "gen:2d", "gen:2d-db", "cluster-db-4"],  # rank 4 of cluster-db-4 has no part
+}
+GENERATORS = {"db": db_config, "2d": twod_config, "2d-db": twod_db_config}
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    """One kd-tree cache for every launch (rank 0 builds it in the first one)."""
+    return tmp_path_factory.mktemp("cluster-cache")
+
+
+@pytest.mark.parametrize("ranks", sorted(LAUNCHES))
+def test_every_config_strategy_and_depth_equals_the_single_context_reference(ranks, tmp_path, cache_dir, ctx):
+    from parrender.config import load_config
+    from parrender.decomp.compound import compile_plan
+    from parrender.measure.quality import image_error
+    from parrender.mesh.model import load_model
+    from parrender.parallel.engine import render_reference
+    from parrender.render.renderer import RenderSettings
+
+    paths = []
+    for entry in LAUNCHES[ranks]:
+        if entry.startswith("gen:"):
+            path = tmp_path / f"{entry[4:]}-{ranks}.toml"
+            path.write_text(GENERATORS[entry[4:]](ranks))
+        else:
+            path = CONFIGS / f"{entry}.toml"
+        paths.append(path)
+    out = tmp_path / "frames"
+    out.mkdir()
+    names = strategies()
+    result = mpiexec(ranks, str(DRIVER), str(out), MODEL, str(cache_dir), f"{SIZE[0]}x{SIZE[1]}", str(FRAMES),
+                     ",".join(names), ",".join(DEPTHS), *map(str, paths))
+    assert result.returncode == 0, result.stderr[-3000:]
+    cameras = pickle.loads((out / "cameras.pkl").read_bytes())
+    model = load_model(MODEL, cache_dir=cache_dir)
+    failures, checked = [], 0
+    for path in paths:
+        config = load_config(path)
+        plan = compile_plan(config, SIZE)
+        settings = config.render.apply(RenderSettings())
+        for index, camera in enumerate(cameras):
+            reference = render_reference(plan, model.tree, camera, settings, config.eye_base, ctx=ctx)
+            for depth in DEPTHS:
+                for name in names:
+                    frame = np.load(out / f"{config.name}-{depth}-{name}-{index}.npy")
+                    image = frame.view(np.uint8).reshape(SIZE[1], SIZE[0], 4)
+                    error = image_error(image, reference)
+                    checked += 1
+                    if not error.passes_icet_rule:
+                        failures.append(f"{config.name} {depth} {name} frame {index}: max diff {error.max_diff}, "
+                                        f"{error.off_fraction:.2%} off")
+    assert checked == len(paths) * len(cameras) * len(DEPTHS) * len(names)
+    assert not failures, "; ".join(failures)
+
+
+# -- faults ------------------------------------------------------------------------------------
+def marked_processes(mark: str) -> list[int]:
+    """Live processes whose environment holds ``PARRENDER_TEST_MARK=mark`` (ranks, their workers, mpiexec)."""
+    needle = f"PARRENDER_TEST_MARK={mark}".encode()
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                if needle in f.read().split(b"\0") and process_alive(int(entry)):
+                    found.append(int(entry))
+        except OSError:
+            continue
+    return found
+
+
+def assert_nothing_left(mark: str, grace_s: float = 10.0) -> None:
+    """Every process of the run is gone within ``grace_s`` (no rank, no worker)."""
+    deadline = time.monotonic() + grace_s
+    while marked_processes(mark) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not marked_processes(mark), f"left behind: {marked_processes(mark)}"
+
+
+def cluster_config(tmp_path, timeout_s: float, body: str = "") -> Path:
+    """DB over 2 ranks, each a local engine of 2 workers (so workers and shared memory exist on every rank)."""
+    path = tmp_path / "faulty.toml"
+    path.write_text(f"name = 'faulty'\n[cluster]\nframe_timeout_s = {timeout_s}\n[engine]\nframe_timeout_s = {timeout_s}\n"
+                    "[compound]\nmode = 'db'\nchildren = [{ node = 0, mode = 'db', workers = 2 }, "
+                    "{ node = 1, mode = 'db', workers = 2 }]\n" + body)
+    return path
+
+
+def bench_args(config: Path, frames: int = 6, *extra: str) -> list[str]:
+    return ["-m", "parrender.cli", "bench", MODEL, "-c", str(config), "--size", "128x96", "--frames", str(frames),
+            "--warmup", "1", *extra]
+
+
+@pytest.mark.parametrize("kind, flags, names", [
+    ("hang", (), "rank 1 sent no status for frame 3 within 4 s"),
+    ("raise", (), "rank 1: frame 3: injected fault"),
+    ("kill", (), None),  # hydra ends the others at once and names a pid
+])
+def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kind, flags, names, tmp_path, cache_dir):
+    mark = f"{os.getpid()}-{kind}-{len(flags)}"
+    config = cluster_config(tmp_path, 4.0)
+    t0 = time.monotonic()
+    result = mpiexec(2, *bench_args(config), timeout=120, flags=flags, extra_env={
+        "PARRENDER_RANK_FAULT": "rank=1,frame=3,kind=" + kind, "PARRENDER_TEST_MARK": mark,
+        "PARRENDER_CACHE_DIR": str(cache_dir)})
+    elapsed = time.monotonic() - t0
+    assert result.returncode != 0
+    output = result.stdout + result.stderr
+    if names is not None:
+        assert names in result.stderr, output[-2000:]
+    else:  # hydra ends every rank at once (its report gives a pid); rank 0's start-up line maps pids to ranks
+        assert "BAD TERMINATION" in output and "signal 9" in output, output[-2000:]
+        assert any(line.startswith("parrender: cluster: rank 0 = pid ") and "rank 1 = pid " in line
+                   for line in result.stderr.splitlines()), result.stderr
+    assert elapsed < 60, f"took {elapsed:.1f} s"
+    assert "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert_nothing_left(mark)
+
+
+def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
+    mark = f"{os.getpid()}-sigint"
+    config = cluster_config(tmp_path, 30.0)
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:
+        proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000)], cwd=REPO,
+                                env={**env(), "PARRENDER_TEST_MARK": mark, "PARRENDER_CACHE_DIR": str(cache_dir)},
+                                stdout=subprocess.DEVNULL, stderr=err, text=True, start_new_session=True)
+    try:
+        # frames run once rank 0 has heard from every rank (its start-up line)
+        deadline = time.monotonic() + 90
+        while "parrender: cluster: " not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert proc.poll() is None, log.read_text()[-2000:]
+        time.sleep(1.0)
+        assert len(marked_processes(mark)) >= 6  # mpiexec, its proxy, 2 ranks, 4 workers at least
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    stderr = log.read_text()
+    assert proc.returncode != 0
+    assert "Traceback" not in stderr, stderr[-3000:]
+    assert_nothing_left(mark)
+
+
+# -- bad configs: one line on rank 0, exit 2 -------------------------------------------------------
+@pytest.mark.parametrize("compound, ranks, message", [
+    ("children = [{ node = 0 }, { node = 'one' }]", 2, "compound.children[1].node: must be an integer, got 'one'"),
+    ("children = [{ node = 0 }, { node = 7 }]", 4, "compound.children[1].node: rank 7 does not exist: 4 ranks (0-3)"),
+    ("children = [{ node = 0 }, { node = 1 }, { node = 2 }]", 2,
+     "compound.children[2].node: rank 2 does not exist: 2 ranks (0-1) started, and the config names 3 ranks"),
+])
+def test_bad_cluster_configs_are_one_line_on_rank_0_only(compound, ranks, message, tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(f"name = 'bad'\n[compound]\nmode = 'db'\n{compound}\n")
+    result = mpiexec(ranks, *bench_args(path), timeout=120)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("parrender: error: ") and message in lines[0], lines[0]
+
+
+def test_a_plain_config_under_mpiexec_is_refused_once(tmp_path):
+    result = mpiexec(2, *bench_args(CONFIGS / "db-2.toml"), timeout=120)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "places no part on a node" in lines[0], result.stderr
