@@ -1,0 +1,132 @@
+"""Cluster configs without MPI: node keys, which rank runs which task, a rank's part plan, the part's
+composited depth, and the one-line errors (no mpi4py, ranks not started)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from parrender.cluster.config import check_ranks, task_nodes
+from parrender.cluster.part import part_plan, rank_part
+from parrender.config import ConfigError, parse_config
+from parrender.decomp.compound import compile_plan
+from parrender.decomp.share import CompositeOp
+from parrender.parallel.compositing.depth import composite_depth
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def config_of(compound: str, extra: str = ""):
+    import tomllib
+
+    return parse_config(tomllib.loads(f"name = 't'\n{extra}\n[compound]\n{compound}\n"), "t.toml")
+
+
+def test_node_keys_are_inherited_and_the_root_defaults_to_rank_0():
+    config = config_of("mode = '2d'\n[[compound.children]]\nmode = 'db'\nnode = 2\nworkers = 2\n"
+                       "[[compound.children]]\nmode = 'db'\nchildren = [{}, { node = 1 }]\n")
+    nodes = task_nodes(config.compound)
+    assert [n.rank for n in nodes] == [2, 2, 0, 1]
+    assert [n.path for n in nodes] == ["compound.children[0].node", "compound.children[0].node", "compound",
+                                       "compound.children[1].children[1].node"]
+    assert config.cluster is not None  # node keys alone make a cluster config
+
+
+def test_a_config_without_nodes_or_cluster_table_is_not_a_cluster_config():
+    assert config_of("mode = 'db'\nworkers = 2").cluster is None
+    assert config_of("mode = 'db'\nworkers = 2", "[cluster]\ncompositing = 'binary-swap'\nk = 4").cluster.k == 4
+
+
+@pytest.mark.parametrize("compound, extra, message", [
+    ("mode = 'db'\nchildren = [{ node = 'x' }, {}]", "", "t.toml: compound.children[0].node: must be an integer, got 'x'"),
+    ("mode = 'db'\nchildren = [{ node = -1 }, {}]", "", "compound.children[0].node: must be in [0, 65535], got -1"),
+    ("mode = 'db'\nnode = 1.5\nworkers = 2", "", "compound.node: must be an integer, got 1.5"),
+    ("mode = 'db'\nworkers = 2", "[cluster]\nk = 1", "t.toml: cluster.k: must be in [2, 1024], got 1"),
+    ("mode = 'db'\nworkers = 2", "[cluster]\nranks = 3", "t.toml: cluster.ranks: unknown key"),
+    ("mode = 'db'\nworkers = 2", "[cluster]\nframe_timeout_s = 0", "cluster.frame_timeout_s: must be in [0.1, 3600.0]"),
+])
+def test_bad_node_and_cluster_keys_name_the_file_and_key(compound, extra, message):
+    with pytest.raises(ConfigError) as info:
+        config_of(compound, extra)
+    assert message in str(info.value)
+
+
+def test_ranks_not_started_are_refused_naming_the_key_and_the_count():
+    config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }, { node = 3 }]")
+    nodes = task_nodes(config.compound)
+    check_ranks("t.toml", nodes, 4)
+    with pytest.raises(ValueError) as info:
+        check_ranks("t.toml", nodes, 2)
+    assert str(info.value) == ("t.toml: compound.children[2].node: rank 3 does not exist: 2 ranks (0-1) started, "
+                               "and the config names 3 ranks (0, 1, 3): start it with mpiexec -n 4")
+
+
+def test_a_part_plan_keeps_the_rank_s_tasks_with_depth_and_covers_the_frame():
+    config = config_of("mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
+                       "[[compound.children]]\nmode = 'db'\nnode = 1\nworkers = 2\n")
+    plan = compile_plan(config, (64, 32))
+    ranks = tuple(n.rank for n in task_nodes(config.compound))
+    part = rank_part(plan, ranks, 1)
+    assert part.tasks == (1, 2, 3) and part.kind == "engine"
+    assert [t.share for t in part.plan.tasks] == [plan.tasks[i].share for i in (1, 2, 3)]
+    assert all(t.needs_depth for t in part.plan.tasks)
+    assert [t.index for t in part.plan.tasks] == [0, 1, 2]
+    # left tile: rank 1 holds one of two ranges (copied); right tile: both of its tasks (depth-min)
+    by_rect = {r.rect: r for r in part.plan.regions}
+    assert by_rect[(0, 0, 32, 32)].tasks == (0,) and by_rect[(0, 0, 32, 32)].op is CompositeOp.COPY
+    assert by_rect[(32, 0, 32, 32)].tasks == (1, 2) and by_rect[(32, 0, 32, 32)].op is CompositeOp.DEPTH_MIN
+    assert rank_part(plan, ranks, 0).kind == "task"
+    empty = rank_part(plan, ranks, 2)
+    assert empty.kind == "empty" and all(r.tasks == () for r in empty.plan.regions)
+    assert part_plan(plan, tuple(range(4))).regions[0].rect == plan.regions[0].rect
+
+
+def test_composited_depth_is_the_minimum_over_the_tasks_rois_and_far_elsewhere():
+    layers = np.ones((2, 16), np.float32)
+    layers[0, :4] = [0.5, 0.2, 0.9, 0.1]  # task 0: 2x2 ROI at (1, 1)
+    layers[1, :6] = [0.3, 0.3, 0.3, 0.6, 0.6, 0.6]  # task 1: 3x2 ROI at (0, 1), second eye offset (0, 0)
+    out = np.empty((4, 4), np.float32)
+    composite_depth(out, layers, [0, 1], np.array([[1, 1, 2, 2], [0, 1, 3, 2]]), [(0, 0), (0, 0)])
+    expected = np.ones((4, 4), np.float32)
+    expected[1, 0:3] = [0.3, 0.3, 0.2]
+    expected[2, 0:3] = [0.6, 0.6, 0.1]
+    np.testing.assert_array_equal(out, expected)
+    as16 = np.empty((4, 4), np.uint16)
+    composite_depth(as16, np.full((1, 16), 65535, np.uint16), [0], np.array([[0, 0, 4, 4]]), [(0, 0)])
+    assert (as16 == 65535).all()
+    with pytest.raises(ValueError):
+        composite_depth(out, layers, [0], np.array([[3, 3, 2, 2]]), [(0, 0)])
+
+
+def run_cli(*args: str, front: Path | None = None) -> subprocess.CompletedProcess:
+    """``parrender ARGS`` in a fresh process outside any MPI launcher (``front``: a folder put first on the path)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "OMPI_", "PMIX_", "SLURM_"))}
+    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (front, REPO, env.get("PYTHONPATH")) if p)
+    return subprocess.run([sys.executable, "-m", "parrender.cli", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_without_mpi4py_a_cluster_config_fails_in_one_line_saying_what_to_install(tmp_path):
+    fake = tmp_path / "mpi4py"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('mpi4py is not installed')\n")
+    result = run_cli("bench", "synth:sphere:2000", "-c", "configs/cluster-db-4.toml", "--frames", "1",
+                     front=tmp_path)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pip install 'parrender[mpi]'" in lines[0], result.stderr
+
+
+def test_a_cluster_config_started_without_mpiexec_says_how_to_start_it():
+    pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
+    result = run_cli("bench", "synth:sphere:2000", "-c", "configs/cluster-db-4.toml", "--frames", "1")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "configs/cluster-db-4.toml: compound.children[1].node: rank 1 does not exist: 1 rank (0) started" in lines[0]
+    assert "mpiexec -n 4" in lines[0]
