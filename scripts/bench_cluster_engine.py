@@ -1,6 +1,6 @@
 """Compositing between 2 MPI ranks against the shared-memory engine's compositing, same split, interleaved.
 
-    python scripts/bench_cluster.py [--model M] [--size 1280x720] [--frames 20] [--rounds 3]
+    python scripts/bench_cluster_engine.py [--model M] [--size 1280x720] [--frames 20] [--rounds 3]
 
 Per round it runs ``parrender bench -c db-2`` (two workers of one engine, direct send through shared
 memory) and then, for every strategy between ranks, ``mpiexec -n 2 parrender bench -c cluster-db-2``
