@@ -4,8 +4,8 @@
 
 Per round it runs ``parrender bench -c db-2`` (two workers of one engine, direct send through shared
 memory) and then, for every strategy between ranks, ``mpiexec -n 2 parrender bench -c cluster-db-2``
-with that strategy (two ranks, each rendering the same half of the kd-tree in its own context), all
-in fresh processes, and reads each run's JSON: the engine's ``composite`` stage median against rank
+with that strategy (two ranks, each rendering the same half of the kd-tree in its own context; the
+strategies' order turns every round), all in fresh processes, and reads each run's JSON: the engine's ``composite`` stage median against rank
 0's compositing call median (sparse encoding, the strategy's exchanges and the gather included).
 Prints each round's figures, the medians over the rounds and their ratio (the issue's target: the
 ranks under twice the engine). Also per strategy: bytes rank 0 sent and received per frame and its
@@ -33,7 +33,11 @@ def bench(command: list[str], out: Path) -> dict:
     """Run one benchmark command writing ``out``; its JSON document."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    subprocess.run(command + ["--json", str(out)], cwd=REPO, env=env, check=True, stdout=subprocess.DEVNULL)
+    done = subprocess.run(command + ["--json", str(out)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        sys.stderr.write(done.stderr)
+        raise SystemExit(f"bench_cluster_engine: {' '.join(command)} failed ({done.returncode})")
     return json.loads(out.read_text())
 
 
@@ -68,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
             doc = bench([sys.executable, "-m", "parrender.cli", "bench", "-c", "db-2", *common], tmp / "engine.json")
             engine_ms.append(doc["summary"]["stages_ms"]["composite"]["median"])
             line = [f"round {r + 1}: engine db-2 composite {engine_ms[-1]:.2f} ms"]
-            for name in strategies:
+            # the strategies' order turns every round, so none always runs right after the engine
+            for name in strategies[r % len(strategies):] + strategies[:r % len(strategies)]:
                 doc = bench([mpiexec, "-n", "2", sys.executable, "-m", "parrender.cli", "bench", "-c",
                              str(configs[name]), *common], tmp / "ranks.json")
                 summary = doc["summary"]
