@@ -47,6 +47,10 @@ resolution: every frame's resolution scale follows ``balance.dfr`` toward that r
 ``min_scale`` and ``[engine] resolution_scale`` (the first frame's scale), stepped with
 ``dfr_damping``. It works with any compound and with or without ``mode = "load"``.
 
+A **cluster config** (``[cluster]``, or any ``node = R`` key on a compound or task) runs its parts
+on MPI ranks (``parrender.cluster``): ``[cluster]`` keys ``compositing`` (the strategy between
+ranks), ``k`` (radix-k's radix) and ``frame_timeout_s`` (``ClusterSettings``).
+
 Every error is a ``ConfigError`` naming the file and the key path.
 """
 

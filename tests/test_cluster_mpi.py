@@ -8,6 +8,7 @@ correctness only, no timings. Skipped with the reason where mpi4py or mpiexec is
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import shutil
@@ -218,8 +219,10 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     mark = f"{os.getpid()}-sigint"
     config = cluster_config(tmp_path, 30.0)
     log = tmp_path / "stderr.txt"
+    written = tmp_path / "run.json"
     with open(log, "w") as err:
-        proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000)], cwd=REPO,
+        proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000, "--json", str(written))],
+                                cwd=REPO,
                                 env={**env(), "PARRENDER_TEST_MARK": mark, "PARRENDER_CACHE_DIR": str(cache_dir)},
                                 stdout=subprocess.DEVNULL, stderr=err, text=True, start_new_session=True)
     try:
@@ -228,7 +231,7 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
         while "parrender: cluster: " not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert proc.poll() is None, log.read_text()[-2000:]
-        time.sleep(1.0)
+        time.sleep(6.0)  # past the warm-up frame (the first composite loads the sparse kernels)
         assert len(marked_processes(mark)) >= 6  # mpiexec, its proxy, 2 ranks, 4 workers at least
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=30)
@@ -240,6 +243,10 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     assert proc.returncode != 0
     assert "Traceback" not in stderr, stderr[-3000:]
     assert_nothing_left(mark)
+    # rank 0 wrote what it measured before it ended the others
+    doc = json.loads(written.read_text())
+    assert doc["complete"] is False and doc["interrupted"] is True and doc["frames_measured"] >= 1
+    assert len(doc["frames"][0]["ranks"]) == 2
 
 
 # -- bad configs: one line on rank 0, exit 2 -------------------------------------------------------

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -185,7 +187,12 @@ class RankLoop:
 
     # -- other ranks -----------------------------------------------------------------------------
     def follow(self) -> int:
-        """Every rank but 0: serve rank 0's commands until it stops the run; the exit status."""
+        """Every rank but 0: serve rank 0's commands until it stops the run; the exit status.
+
+        Ctrl-C is left to rank 0: it reaches every rank of the launcher's process group at once, and
+        rank 0 must write what was measured before it ends the others (``end_interrupted``)."""
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
             self.control.report(Status(self.rank, -1, info=self._startup_info()))
             previous = None
