@@ -6,15 +6,17 @@ not there by its deadline raises :class:`RankTimeout` naming the rank it waited 
 stops its own part and aborts the job (``comm.abort``), so a rank that died or hangs ends the run
 within the timeout instead of leaving the others blocked for ever.
 
-Messages are pickled into fixed-size buffers, so that each is one non-blocking ``Irecv`` into a
-buffer posted in advance and polled (``Test``) against the deadline. Compositing itself (the
+Messages are JSON (never pickles: nothing in the package unpickles) in fixed-size buffers, so that
+each is one non-blocking ``Irecv`` into a buffer posted in advance and polled (``Test``) against
+the deadline. Compositing itself (the
 strategies' blocking sends and receives) runs under a :class:`Watchdog` with the same timeout.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
-import pickle
 import threading
 import time
 from dataclasses import dataclass, field
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 MESSAGE_BYTES = 16384
-"""Room for one pickled control message (a camera, or a rank's figures for a frame)."""
+"""Room for one control message as JSON (a camera, or a rank's figures for a frame)."""
 TAG_FRAME = 30001
 TAG_STATUS = 30002
 POLL_MIN_S = 2e-5
@@ -61,8 +63,37 @@ class Status:
     info: dict = field(default_factory=dict)  # start-up figures, sent with the first status
 
 
-def _pack(obj, buf: np.ndarray) -> np.ndarray:
-    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+def _encode(message) -> dict:
+    """A control message as plain JSON data."""
+    if isinstance(message, Frame):
+        return {"kind": "frame", "number": message.number, "measured": message.measured,
+                "camera": dataclasses.asdict(message.camera)}
+    if isinstance(message, Stop):
+        return {"kind": "stop", "interrupted": message.interrupted}
+    previous = message.previous_composite
+    return {"kind": "status", "rank": message.rank, "number": message.number, "render_s": message.render_s,
+            "depth_s": message.depth_s, "info": message.info,
+            "previous_composite": None if previous is None else dataclasses.asdict(previous)}
+
+
+def _decode(data: dict):
+    """The control message of ``_encode``'s data."""
+    if data["kind"] == "frame":
+        from parrender.render.camera import Camera
+
+        camera = Camera(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["camera"].items()})
+        return Frame(data["number"], camera, data["measured"])
+    if data["kind"] == "stop":
+        return Stop(data["interrupted"])
+    from parrender.cluster.compositing.image import CompositeStats
+
+    previous = data["previous_composite"]
+    return Status(data["rank"], data["number"], data["render_s"], data["depth_s"],
+                  None if previous is None else CompositeStats(**previous), data["info"])
+
+
+def _pack(message, buf: np.ndarray) -> np.ndarray:
+    data = json.dumps(_encode(message)).encode()
     if len(data) + 8 > buf.size:
         raise ValueError(f"control message of {len(data)} bytes exceeds {buf.size - 8}")
     buf[:8] = np.frombuffer(np.int64(len(data)).tobytes(), np.uint8)
@@ -72,7 +103,7 @@ def _pack(obj, buf: np.ndarray) -> np.ndarray:
 
 def _unpack(buf: np.ndarray):
     n = int(buf[:8].view(np.int64)[0])
-    return pickle.loads(buf[8:8 + n].tobytes())
+    return _decode(json.loads(buf[8:8 + n].tobytes()))
 
 
 class Control:
