@@ -39,7 +39,13 @@ fractions of the parent's rectangle (y from the top); children of a ``db`` compo
 is a module of ``decomp/modes`` that reads and checks its own keys (``decomp.reading``).
 
 ``[balance]`` attaches a load equalizer to every ``2d`` and ``db`` compound of the tree, nested
-ones included (``BalanceSettings``; one table for all of them): ``mode`` (``"none"`` | ``"load"``),
+ones included (``BalanceSettings``). Any compound may carry its own table (``[compound.balance]``,
+``balance = {...}`` in a ``[[compound.children]]`` entry), read into ``CompoundSpec.balance``: its
+keys override those of its nearest ancestor's table (the top-level ``[balance]`` at the root), its
+``usage`` weighs its own workers (one weight each) and the DFR keys stay top-level only;
+``Config.with_balance_mode`` (``--balance MODE``) sets the mode of every table. Keys: ``mode`` (``"none"`` |
+``"load"`` | ``"tiles"``: the tile queue, ``balance.tiles``, top-level only, with ``tile_size = [w, h]``
+for a ``2d`` root and ``leaves_per_chunk`` for a ``db`` root),
 ``damping`` in [0, 1] (default 0.5), ``boundary`` (an integer >= 1: pixels for ``2d``, kd-tree
 leaves for ``db``; default 1), ``resistance`` (same units, default 0) and ``usage`` (one positive
 weight per worker). ``target_fps`` (a positive finite number; absent: off) turns on dynamic frame
@@ -67,7 +73,7 @@ from pathlib import Path
 from typing import Any
 
 from parrender import knobs
-from parrender.balance import dfr
+from parrender.balance import dfr, tiles
 from parrender.decomp.modes.base import join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks, names_nodes
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
@@ -77,7 +83,7 @@ from parrender.text import printable
 COMPOSITING = tuple(STRATEGIES)
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
-BALANCE_MODES = ("none", "load")
+BALANCE_MODES = ("none", "load", "tiles")
 BALANCED_MODES = ("2d", "db")
 """Compound modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
 
@@ -154,9 +160,13 @@ class BalanceSettings:
     target_fps: float | None = None
     dfr_damping: float = dfr.DEFAULT_DAMPING
     min_scale: float = dfr.DEFAULT_MIN_SCALE
+    tile_size: tuple[int, int] = tiles.DEFAULT_TILE_SIZE
+    leaves_per_chunk: int = tiles.DEFAULT_LEAVES_PER_CHUNK
 
     def __post_init__(self) -> None:
         # a config built in code is held to the same rules as a file
+        for key in TILE_KEYS:
+            object.__setattr__(self, key, _tile_check(key, getattr(self, key)))
         for key, value in ((k, getattr(self, k)) for k in DFR_KEYS):
             if key != "target_fps" or value is not None:
                 object.__setattr__(self, key, _dfr_check(key, value))
@@ -180,14 +190,30 @@ class BalanceSettings:
 MAX_BALANCE_BOUNDARY = 16384
 """Largest ``boundary`` and ``resistance``: the largest output side, in pixels."""
 
+TILE_KEYS = ("tile_size", "leaves_per_chunk")
+"""The ``[balance]`` keys of the tile queue (``mode = "tiles"``; the bench JSON shows them only then):
+``tile_size = [w, h]`` pixels for ``2d``, ``leaves_per_chunk`` kd-tree leaves for ``db``."""
+
 DFR_KEYS = ("target_fps", "dfr_damping", "min_scale")
 """The ``[balance]`` keys of dynamic frame resolution (``BalanceSettings``; the bench JSON shows them
 only when ``target_fps`` turns it on)."""
+
+NODE_BALANCE_KEYS = {f.name for f in dataclasses.fields(BalanceSettings)} - set(DFR_KEYS)
+"""The keys a compound's own balance table takes: the equalizer's (the DFR keys are the frame's)."""
 
 
 def _dfr_check(key: str, value) -> float:
     """``value`` of the DFR key ``key`` checked by the controller's own rule; a ``ConfigError`` naming the key."""
     check = {"target_fps": dfr.check_target_fps, "dfr_damping": dfr.check_damping, "min_scale": dfr.check_min_scale}[key]
+    try:
+        return check(value)
+    except ValueError as exc:
+        raise ConfigError(f"balance.{key}: {exc}") from None
+
+
+def _tile_check(key: str, value):
+    """``value`` of the tile-queue key ``key`` checked by ``balance.tiles``' rule; a ``ConfigError`` naming the key."""
+    check = {"tile_size": tiles.check_tile_size, "leaves_per_chunk": tiles.check_leaves_per_chunk}[key]
     try:
         return check(value)
     except ValueError as exc:
@@ -270,11 +296,19 @@ class Config:
             raise ConfigError(f"{self.source}: balance.min_scale: {self.balance.min_scale:g} is above "
                               f"engine.resolution_scale {self.engine.resolution_scale:g}, DFR's largest scale")
         # here and not in the reader, so that a --balance flag replacing the mode is checked too
+        for path, own in self.node_balance_tables():
+            if own.mode == "tiles" and self.balance.mode != "tiles":
+                raise ConfigError(f"{self.source}: {path}.balance.mode: the tile queue cuts the root compound: "
+                                  "set mode = 'tiles' in the top-level [balance] table")
         if self.balance.mode == "none":
             return
         if not _has_balanced_compound(self.compound):
             raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances "
                               f"{' and '.join(repr(m) for m in BALANCED_MODES)} compounds, and this config has none")
+        if self.balance.mode == "tiles" and not _tile_queue_root(self.compound):
+            raise ConfigError(f"{self.source}: balance.mode: 'tiles' cuts the root compound, which must be "
+                              f"{' or '.join(repr(m) for m in tiles.TILE_MODES)} with two or more worker children "
+                              "(no nested compounds)")
         if self.balance.usage is not None and len(self.balance.usage) != self.worker_count():
             raise ConfigError(f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
                               f"{self.worker_count()} workers")
@@ -283,12 +317,57 @@ class Config:
         """Number of worker processes the compound tree needs."""
         return count_tasks(self.compound)
 
+    def node_balance_tables(self) -> list[tuple[str, BalanceSettings]]:
+        """(key path, settings) of every compound that carries its own balance table, in tree order."""
+
+        def walk(node, path: str) -> list:
+            if not isinstance(node, CompoundSpec):
+                return []
+            own = [(path, node.balance)] if node.balance is not None else []
+            return own + [t for i, c in enumerate(node.children) for t in walk(c, f"{path}.children[{i}]")]
+
+        return walk(self.compound, "compound")
+
+    def with_balance_mode(self, mode: str) -> Config:
+        """This config with every compound balanced by ``mode``: the top-level ``[balance]`` and each
+        compound's own table (``--balance MODE`` overrides all nodes); their other keys stay."""
+        if mode not in BALANCE_MODES:
+            raise ConfigError(f"{self.source}: balance.mode: must be one of "
+                              f"{', '.join(repr(m) for m in BALANCE_MODES)}, got {mode!r}")
+
+        def walk(node):
+            if not isinstance(node, CompoundSpec):
+                return node
+            own = node.balance if node.balance is None else dataclasses.replace(node.balance, mode=mode)
+            return dataclasses.replace(node, children=tuple(walk(c) for c in node.children), balance=own)
+
+        return dataclasses.replace(self, balance=dataclasses.replace(self.balance, mode=mode),
+                                   compound=walk(self.compound))
+
+    def balances(self) -> bool:
+        """Whether any compound's equalizer moves its split (a mode other than ``"none"``, its own or inherited)."""
+
+        def walk(node, settings: BalanceSettings) -> bool:
+            if not isinstance(node, CompoundSpec):
+                return False
+            settings = settings if node.balance is None else node.balance
+            here = settings.mode != "none" and node.mode in BALANCED_MODES and len(node.children) > 1
+            return here or any(walk(c, settings) for c in node.children)
+
+        return walk(self.compound, self.balance)
+
 
 def _has_balanced_compound(node: CompoundSpec | TaskSpec) -> bool:
     """Whether a compound the load equalizer can split lies in the tree under ``node``."""
     return isinstance(node, CompoundSpec) and (
         (node.mode in BALANCED_MODES and len(node.children) > 1) or any(_has_balanced_compound(c) for c in node.children)
     )
+
+
+def _tile_queue_root(node: CompoundSpec | TaskSpec) -> bool:
+    """Whether the tile queue can cut ``node``: a ``2d`` or ``db`` compound of two or more worker tasks."""
+    return (isinstance(node, CompoundSpec) and node.mode in tiles.TILE_MODES and len(node.children) > 1
+            and all(isinstance(c, TaskSpec) for c in node.children))
 
 
 def available_memory_bytes() -> int:
@@ -438,7 +517,7 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
 
     if "compound" not in top:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
-    compound = read_compound(reader, top["compound"])
+    compound = _attach_balance(reader, top["compound"], read_compound(reader, top["compound"]), balance)
     # node keys alone make a cluster config too (with the [cluster] defaults): see cluster.config
     cluster = _read_cluster(reader, top["cluster"]) if "cluster" in top else (
         ClusterSettings() if names_nodes(compound) else None)
@@ -453,32 +532,72 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     return config
 
 
-def _read_balance(reader: _Reader, raw: Any) -> BalanceSettings:
-    """``[balance]``: types and ranges checked here, so each error names the file and the key."""
-    table = reader.table(raw, "balance", {f.name for f in dataclasses.fields(BalanceSettings)})
-    defaults = BalanceSettings()
+def _read_balance(reader: _Reader, raw: Any, path: str = "balance", inherited: BalanceSettings | None = None,
+                  tasks: int | None = None) -> BalanceSettings:
+    """A balance table at ``path``: the top-level ``[balance]`` (``inherited`` None: the defaults), or a
+    compound's own (``inherited``: the settings it inherits, ``tasks``: how many workers it holds, the
+    length its ``usage`` must have). Types and ranges are checked here, so each error names the file
+    and the key path. A compound's table holds the equalizer's keys only (``NODE_BALANCE_KEYS``):
+    the DFR keys steer the whole frame's resolution."""
+    node = inherited is not None
+    allowed = NODE_BALANCE_KEYS if node else {f.name for f in dataclasses.fields(BalanceSettings)}
+    if node and isinstance(raw, dict):
+        for key in DFR_KEYS:
+            if key in raw:
+                raise reader.fail(join_path(path, key), "DFR sets the whole frame's resolution: give it in the "
+                                  "top-level [balance] table")
+    table = reader.table(raw, path, allowed)
+    # a compound's usage weighs its own workers: the list it inherits counts another set of workers
+    defaults = BalanceSettings() if not node else dataclasses.replace(inherited, usage=None)
     usage = None
     if "usage" in table:
+        where = join_path(path, "usage")
         value = table["usage"]
         if not isinstance(value, list) or not value:
-            raise reader.fail("balance.usage", f"must be a list of positive numbers, one per worker, got {value!r}")
-        usage = reader.numbers(table, "usage", "balance", len(value), 0.0, math.inf)
+            raise reader.fail(where, f"must be a list of positive numbers, one per worker, got {value!r}")
+        usage = reader.numbers(table, "usage", path, len(value), 0.0, math.inf)
         if min(usage) <= 0:
-            raise reader.fail("balance.usage", f"weights must be positive, got {list(usage)}")
-    return BalanceSettings(
-        mode=reader.choice(table, "mode", "balance", BALANCE_MODES, defaults.mode),
-        damping=reader.number(table, "damping", "balance", defaults.damping, 0.0, 1.0),
-        boundary=reader.integer(table, "boundary", "balance", defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
-        resistance=reader.number(table, "resistance", "balance", defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
+            raise reader.fail(where, f"weights must be positive, got {list(usage)}")
+        if tasks is not None and len(usage) != tasks:
+            raise reader.fail(where, f"{len(usage)} weights for the {tasks} workers of this compound")
+    return dataclasses.replace(
+        defaults,
+        mode=reader.choice(table, "mode", path, BALANCE_MODES, defaults.mode),
+        damping=reader.number(table, "damping", path, defaults.damping, 0.0, 1.0),
+        boundary=reader.integer(table, "boundary", path, defaults.boundary, 1, MAX_BALANCE_BOUNDARY),
+        resistance=reader.number(table, "resistance", path, defaults.resistance, 0.0, MAX_BALANCE_BOUNDARY),
         usage=usage,
-        **{key: _read_dfr(reader, table, key) for key in DFR_KEYS if key in table},
+        **{key: _read_dfr(reader, table, key) for key in DFR_KEYS + TILE_KEYS if key in table},
     )
 
 
-def _read_dfr(reader: _Reader, table: dict, key: str) -> float:
-    """A DFR key of ``[balance]``, checked by the controller's rule; the error names the file and the key."""
+def _attach_balance(reader: _Reader, raw: Any, node: CompoundSpec | TaskSpec, inherited: BalanceSettings,
+                    path: str = "compound") -> CompoundSpec | TaskSpec:
+    """``node`` (read from the ``[compound]`` table ``raw``) with every compound's own ``balance``
+    table read into its ``balance`` field, inheriting from its nearest ancestor's (the top-level
+    ``[balance]`` at the root). ``read_compound`` has checked that only compounds carry one."""
+    if not isinstance(node, CompoundSpec):
+        return node
+    own = None
+    if "balance" in raw:
+        own = _read_balance(reader, raw["balance"], join_path(path, "balance"), inherited, count_tasks(node))
+        if own.mode != "none" and not _has_balanced_compound(node):
+            raise reader.fail(join_path(join_path(path, "balance"), "mode"),
+                              f"{own.mode!r} balances {' and '.join(repr(m) for m in BALANCED_MODES)} compounds "
+                              "of two or more children, and this compound has none")
+    below = inherited if own is None else own
+    raw_children = raw.get("children") if isinstance(raw.get("children"), list) else [{}] * len(node.children)
+    children = tuple(_attach_balance(reader, r, c, below, join_path(join_path(path, "children"), i))
+                     for i, (r, c) in enumerate(zip(raw_children, node.children)))
+    if own is None and children == node.children:
+        return node
+    return dataclasses.replace(node, children=children, balance=own)
+
+
+def _read_dfr(reader: _Reader, table: dict, key: str):
+    """A DFR or tile-queue key of ``[balance]``, checked by its module's rule; the error names the file and the key."""
     try:
-        return _dfr_check(key, table[key])
+        return (_tile_check if key in TILE_KEYS else _dfr_check)(key, table[key])
     except ConfigError as exc:
         raise reader.fail("", str(exc)) from None
 

@@ -39,9 +39,15 @@ POSITION_FORMATS = ("float32", "unorm16")
 NORMAL_FORMATS = ("float32", "oct16", "oct8")
 DEPTH_TRANSFERS = ("float32", "unorm16")
 UPSCALE_FILTERS = ("bilinear", "nearest")
+MAX_AA_SAMPLES = 256
+"""Most ``aa`` samples: ``render.samples.MAX_SAMPLES`` (that module needs numpy; this one loads
+light; ``tests/test_aa.py`` checks the two agree)."""
 JPEG_QUALITY = {"jpeg95": 95, "jpeg85": 85, "jpeg70": 70}
 """The JPEG levels of ``color_transfer``: name -> Pillow quality."""
 COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
+LEAF_UPLOADS = ("all", "range")
+MAX_LEAF_BUDGET_MB = 1e6
+"""Largest ``leaf_budget_mb``: about 1 TB (the default 0 sizes the budget from the available memory)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -149,6 +155,33 @@ class Range(Knob):
         return {"type": self.parse, "default": None, "metavar": self.metavar, "help": self.help}
 
 
+@dataclass(frozen=True)
+class Count(Knob):
+    """A knob that takes a whole number in ``[lo, hi]``."""
+
+    lo: int = 1
+    hi: int = 1
+    metavar: str = "N"
+
+    def check(self, value: Any) -> int:
+        """``value`` as an int when it is a whole number inside the range (bools and floats are not)."""
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not self.lo <= value <= self.hi:
+            raise ValueError(f"must be a whole number from {self.lo} to {self.hi}, got {value!r}")
+        return int(value)
+
+    def parse(self, text: str) -> int:
+        """argparse type of the flag: the text as a whole number in range (``ArgumentTypeError`` otherwise)."""
+        try:
+            return self.check(int(text))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number from {self.lo} to {self.hi}, "
+                                             f"got {text!r}") from None
+
+    def cli_options(self) -> dict:
+        """``type=`` the range check."""
+        return {"type": self.parse, "default": None, "metavar": self.metavar, "help": self.help}
+
+
 KNOBS: tuple[Knob, ...] = (
     # trade measures the knobs in this order (its table groups them by trade_label)
     Choice("draw_order", RENDER, "front-to-back", choices=DRAW_ORDERS, full="tree",
@@ -184,12 +217,23 @@ KNOBS: tuple[Knob, ...] = (
     Choice("shading", RENDER, "phong", choices=SHADINGS, full="phong",
            trade=(("gouraud", "gouraud"), ("flat", "flat")), trade_label="shading",
            help="per-pixel Phong (default), per-vertex Gouraud or flat faces"),
+    # the frame loops (render, bench, trade) accumulate the samples (render.accumulate); one
+    # sample is the aliased frame itself, so 1 is both the default and full precision's value
+    Count("aa", RENDER, 1, lo=1, hi=MAX_AA_SAMPLES, full=1,
+          trade=(("aa 4", 4), ("aa 8", 8), ("aa 16", 16)), trade_label="anti-aliasing",
+          help=f"anti-aliasing: average N jittered samples per pixel, 1 to {MAX_AA_SAMPLES} (default 1: aliased)"),
     Switch("backface_cull", RENDER, False,
            help="cull back faces (default off: scans are open surfaces)"),
     Choice("draw_mode", RENDER, "indirect", choices=DRAW_MODES,
            help="one multi-draw-indirect call for all visible leaves (default) or one draw per leaf"),
     Choice("readback", RENDER, "direct", choices=READBACK_MODES,
            help="pixels straight into shared memory (default) or through pixel-buffer objects"),
+    Choice("leaf_upload", RENDER, "all", choices=LEAF_UPLOADS,
+           help="what a DB worker uploads at start: the whole tree (default, no re-upload when a balanced "
+                "range grows) or its own range's leaves (grown on demand)"),
+    Range("leaf_budget_mb", RENDER, 0.0, lo=0.0, hi=MAX_LEAF_BUDGET_MB, metavar="MB",
+          help="GPU memory a DB worker's leaves may take (default 0: an eighth of the memory available when it "
+               "starts); over it the worker holds only its range's leaves and swaps them when the range moves"),
 )  # fmt: skip
 
 BY_NAME: dict[str, Knob] = {k.name: k for k in KNOBS}

@@ -119,6 +119,19 @@ def test_the_knob_registry_stays_light():
     assert not imported & {"numba", "moderngl", "numpy", PACKAGE}, imported
 
 
+def test_the_view_sits_on_top_beside_the_commands():
+    # parrender.view is an application (a server over the engine): only the command line and its
+    # command use it, and it uses the layers below it, never the commands (checked above)
+    offenders = sorted(
+        f"{name} imports {target}"
+        for name, targets in import_graph().items()
+        if not name.startswith(f"{PACKAGE}.view") and name != f"{PACKAGE}.commands.view"
+        for target in targets
+        if target == f"{PACKAGE}.view" or target.startswith(f"{PACKAGE}.view.")
+    )
+    assert not offenders, "; ".join(offenders)
+
+
 def test_cluster_sits_beside_parallel():
     # cluster (ranks across machines) may use parallel/render/decomp/mesh and the registry below them;
     # nothing under it imports cluster, and cluster never imports measuring or command code

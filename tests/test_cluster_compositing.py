@@ -152,6 +152,42 @@ def test_strategies_equal_the_serial_rule(name, n, mode, dtype):
     assert sum(s.bytes_sent for s in stats) == sum(s.bytes_received for s in stats)
 
 
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
+def test_interlaced_images_give_the_same_frame(name, n):
+    images = synthetic_ranks(n, 29, 37, "2d-db", np.uint16, seed=20 + n)
+    out = np.zeros((29, 37), np.uint32)
+    frame, _ = composite_threads(name, images, root=n // 2, interlace=True)
+    assert np.array_equal(frame, reference_frame(images))
+    frame2, _ = composite_threads(name, images, out=out, interlace=True, color_transfer="lossless")
+    assert frame2 is out and np.array_equal(out, frame)
+
+
+def test_interlace_order_spreads_rows_and_encode_follows_it():
+    order = sparse.interlace_order(10)
+    assert sorted(order.tolist()) == list(range(10)) and order[:4].tolist() == [0, 8, 4, 2]
+    (im,) = synthetic_ranks(1, 10, 7, "db", np.float32, seed=8)
+    enc = sparse.encode(im.color, im.depth, im.roi, row_order=order)
+    color, _ = sparse.dense(enc, BG)
+    expect = np.where(im.depth < 1, im.color, np.uint32(BG))[order]
+    assert np.array_equal(color.reshape(10, 7), expect)
+    with pytest.raises(ValueError, match="permutation"):
+        sparse.encode(im.color, im.depth, im.roi, row_order=np.zeros(10, np.int64))
+
+
+def test_interlacing_evens_out_the_pieces():
+    # one rank's geometry in a band of rows: without interlacing one piece gets it all
+    h, w, n = 64, 64, 4
+    depth = np.ones((h, w), np.float32)
+    depth[16:32] = 0.5
+    color = np.full((h, w), 7, np.uint32)
+    bounds = [h * w * i // n for i in range(n + 1)]
+    plain = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16)), bounds)]
+    mixed = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16),
+                                                          row_order=sparse.interlace_order(h)), bounds)]
+    assert plain == [0, 16 * w, 0, 0] and mixed == [4 * w] * 4
+
+
 def test_root_writes_into_the_buffer_it_is_given():
     images = synthetic_ranks(3, 19, 23, "2d-db", np.float32, seed=4)
     out = np.zeros((19, 23), np.uint32)
@@ -214,3 +250,47 @@ def test_a_failing_rank_aborts_the_others():
         run_threads(3, body, timeout_s=20)
     with pytest.raises(CommAborted):
         run_threads(2, lambda comm: comm.abort(3, "stop") if comm.rank == 0 else comm.barrier())
+
+
+def test_without_mpi4py_the_error_is_one_line_saying_what_to_install(monkeypatch):
+    import sys
+
+    from parrender.cluster.comm import MPICommunicator, MPIUnavailable
+
+    monkeypatch.setitem(sys.modules, "mpi4py", None)  # import mpi4py now raises ImportError
+    with pytest.raises(MPIUnavailable) as info:
+        MPICommunicator()
+    assert "pip install 'parrender[mpi]'" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_in_process_sends_copy_and_check_sizes():
+    def body(comm):
+        if comm.rank == 0:
+            a = np.arange(6, dtype=np.int32)
+            comm.send(a, 1, 3)
+            a[:] = -1  # the receiver must see the values at the time of the send
+            comm.isend(np.zeros(2, np.float64), 1, 4).wait()
+            return None
+        got = np.empty(6, np.int32)
+        comm.recv(got, 0, 3)
+        req = comm.irecv(np.empty(3, np.float64), 0, 4)
+        with pytest.raises(ValueError, match="has 16 bytes, buffer 24"):
+            req.wait()
+        return got
+
+    assert run_threads(2, body)[1].tolist() == list(range(6))
+
+
+def test_a_received_piece_with_bad_runs_is_refused_before_any_kernel_reads_it():
+    from parrender.cluster.compositing.exchange import _received
+
+    (im,) = synthetic_ranks(1, 8, 9, "db", np.float32, seed=2)
+    enc = sparse.encode(im.color, im.depth, im.roi)
+    good = enc.to_bytes()
+    assert _received(good.tobytes(), 0, 72, 3).active == enc.active
+    with pytest.raises(ValueError, match="rank 3 sent pixels"):
+        _received(good.tobytes(), 0, 50, 3)
+    bad = good.copy()
+    bad[48:52] = np.frombuffer(np.int32(1000).tobytes(), np.uint8)  # first run's background length
+    with pytest.raises(ValueError, match="rank 3: sparse image runs do not add up"):
+        _received(bad.tobytes(), 0, 72, 3)

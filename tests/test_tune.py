@@ -9,7 +9,7 @@ import tomllib
 import pytest
 
 from parrender.cli import main
-from parrender.config import load_config, shipped_config_dir
+from parrender.config import BALANCE_MODES, load_config, shipped_config_dir
 from parrender.measure import tune
 
 MODEL = "synth:sphere:2000"
@@ -76,7 +76,7 @@ def test_tune_json_holds_every_candidates_rounds(tuned):
     refused = {f"{u['name']}+{u['balance']}" for u in doc["not_balanceable"]}
     assert "single+load" in refused and "eye-2+load" in refused
     shipped = {p.stem for p in shipped_config_dir().glob("*.toml")}
-    every = {s for s in shipped} | {f"{s}+load" for s in shipped}
+    every = {s for s in shipped} | {f"{s}+{mode}" for s in shipped for mode in BALANCE_MODES if mode != "none"}
     assert set(plan["candidates"]) | set(plan["left_out"]) | refused == every
     for cand in doc["candidates"]:
         rounds = [r["round"] for r in cand["rounds"]]
@@ -151,7 +151,14 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     assert data["balance"]["mode"] == "load" and data["compound"]["mode"] == "2d"
     static = next(c for c in candidates if c.label == "2d-db-4")
     assert "balance" not in tomllib.loads(tune.tuned_config_text(static, ["x"]))
-    assert {(u.name, u.balance) for u in refused} == {("single", "load"), ("eye-2", "load")}
+    # the load equalizer moves 2d and db compounds: a root of one task, eyes, lattices or samples has
+    # nothing to move; the tile queue cuts a flat 2d or db root only
+    assert {(u.name, u.balance) for u in refused} == {
+        ("single", "load"), ("eye-2", "load"), ("pixel-2", "load"), ("subpixel-4", "load"),
+        ("single", "tiles"), ("eye-2", "tiles"), ("2d-db-4", "tiles"), ("eye-db-4", "tiles"),
+        ("pixel-2", "tiles"), ("subpixel-4", "tiles"), ("2d-pixel-4", "tiles"), ("subpixel-db-4", "tiles"),
+        ("dplex-2", "load"), ("dplex-2-paced", "load"), ("dplex-2", "tiles"), ("dplex-2-paced", "tiles"),
+        ("dplex-db-4", "tiles")}
 
 
 class FakeRun:

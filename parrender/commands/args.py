@@ -163,20 +163,21 @@ def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) 
     from parrender.config import BALANCE_MODES
 
     parser.add_argument("--balance", choices=BALANCE_MODES, default=None,
-                        help="load balancing of the root compound: none (the config's static split) or load "
-                             "(Equalizer's load equalizer, from each frame's worker times); default: the config's")
+                        help="load balancing of the root compound: none (the config's static split), load "
+                             "(Equalizer's load equalizer, from each frame's worker times) or tiles (the tile "
+                             "queue: workers pull screen tiles or kd-tree chunks each frame); default: the config's")
     if freeze:
         parser.add_argument("--freeze-balance", action="store_true",
                             help="balance during the warm-up frames, then hold that split for the measured ones")
 
 
 def apply_balance_arguments(config, args):
-    """``config`` with ``--balance`` replacing its ``balance.mode`` (a ``ConfigError`` if the config
-    cannot be balanced so)."""
+    """``config`` with ``--balance`` replacing the ``balance.mode`` of its top-level ``[balance]`` and of
+    every compound's own table (a ``ConfigError`` if the config cannot be balanced so)."""
     mode = getattr(args, "balance", None)
-    if mode is None or mode == config.balance.mode:
+    if mode is None:
         return config
-    return dataclasses.replace(config, balance=dataclasses.replace(config.balance, mode=mode))
+    return config.with_balance_mode(mode)
 
 
 # -- runs ----------------------------------------------------------------------------------------

@@ -3,8 +3,10 @@
 A node's ``place`` is its explicit part of its parent's share, in the parent mode's own key (a
 ``2d`` child's viewport, a ``db`` child's range, an ``eye`` child's eye), or None for an even
 split; a compound's ``params`` are its mode's own settings (a ``2d`` grid). Only the mode reads
-either (see ``decomp.modes``). ``node`` is the MPI rank a node's tasks run on in a cluster config
-(``cluster.config``: a child without one inherits its parent's, the root's defaults to 0).
+either (see ``decomp.modes``). A compound's ``balance`` is its own balance table (a
+``config.BalanceSettings``, already resolved against what it inherits), or None when it takes its
+parent's (the top-level ``[balance]`` at the root). ``node`` is the MPI rank a node's tasks run on in
+a cluster config (``cluster.config``: a child without one inherits its parent's, the root's defaults to 0).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ class CompoundSpec:
     place: Any = None
     params: Any = None
     node: int | None = None  # the MPI rank its tasks run on unless they name another; None: its parent's
+    balance: Any = None
 
 
 def count_tasks(node: CompoundSpec | TaskSpec) -> int:

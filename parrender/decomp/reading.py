@@ -22,8 +22,11 @@ MAX_NODE = 65535
 MAX_COMPOUND_DEPTH = 32
 """Deepest compound nesting accepted (a deeper file would otherwise end in a RecursionError)."""
 
-_COMMON_KEYS = ("mode", "workers", "children", "device", "node")
-_NODE_KEYS = set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.own_keys}
+_COMMON_KEYS = ("mode", "workers", "children", "device", "balance", "node")
+"""Keys of any node; ``balance`` (a compound's own balance table) is read by ``config``, which owns
+its settings type, after the tree is read."""
+_NODE_KEYS = (set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.place_keys}
+              | {k for m in MODES.values() for k in m.own_keys})
 
 
 def read_compound(reader, value: Any, path: str = "compound") -> CompoundSpec | TaskSpec:
@@ -47,7 +50,7 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
     name = reader.choice(table, "mode", path, tuple(MODES), None)
     rank = reader.integer(table, "node", path, None, 0, MAX_NODE)  # an MPI rank: see cluster.config
     if name is None:
-        for key in ("workers", "children", *(k for m in MODES.values() for k in m.own_keys)):
+        for key in ("workers", "children", "balance", *(k for m in MODES.values() for k in m.own_keys)):
             if key in table:
                 raise reader.fail(join_path(path, key), "a worker task (no 'mode') cannot have this key")
         device = reader.integer(table, "device", path, None, 0, 1024)

@@ -14,9 +14,10 @@ import time
 from dataclasses import dataclass, field
 
 from parrender import knobs
-from parrender.config import DFR_KEYS
+from parrender.config import DFR_KEYS, TILE_KEYS
 from parrender.measure.run import Progress, machine_info, plain
-from parrender.measure.summary import OVERHEAD_DEFINITION, FrameRecord, stats_ms, summarize
+from parrender.measure.summary import (INTERVAL_DEFINITION, JITTER_DEFINITION, LATENCY_DEFINITION,
+                                      OVERHEAD_DEFINITION, THROUGHPUT_DEFINITION, FrameRecord, stats_ms, summarize)
 
 SCHEMA = "parrender-bench"
 # 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
@@ -25,7 +26,14 @@ SCHEMA = "parrender-bench"
 #    "imbalance_median" and "idle_share_median"
 #    Dynamic frame resolution added optional keys without a bump (readers of 3 ignore what they do
 #    not know, and nothing existing changed meaning): every frame's "scale" and "render_size", the
-#    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set
+#    summary's "scale_median", and in "balance" the DFR keys, present only when target_fps is set.
+#    Per-compound balance tables and leaf uploads too: "balance"'s "nodes" (compounds with their own
+#    table), every worker's frame stats' "upload", "upload_bytes" and "resident_bytes", and the
+#    summary's "uploads" (per worker: start-up upload and re-uploads; ``upload_summary``)
+#    Time-multiplexing (dplex) added optional keys without a bump, for every config: each frame's
+#    "latency" (= "wall") and "interval" (null with one frame in flight: read it as "wall"), "phase"
+#    and "phase_tasks" (null outside dplex); the summary's "throughput_fps", "latency_ms",
+#    "interval_ms" and "jitter_ms"; the run's "frames_in_flight" and "delivery_definitions"
 SCHEMA_VERSION = 3
 PING_ROUNDS = 20
 
@@ -54,11 +62,13 @@ class BenchResult:
     started: str = ""
     restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
     restart_events: list[dict] = field(default_factory=list)
+    frames_in_flight: int = 1  # frames the loop kept submitted (a dplex pipeline's child count)
 
     def summary(self) -> dict:
         """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
         summary = summarize(self.frames)
         summary["ping_ms"] = stats_ms(self.ping_s) if self.ping_s else None
+        summary["uploads"] = upload_summary(self.frames, self.worker_info)
         return summary
 
     def frames_json(self) -> list[dict]:
@@ -92,9 +102,36 @@ class BenchResult:
             "restart_events": self.restart_events,
             "workers": self.worker_info,
             "overhead_definition": OVERHEAD_DEFINITION,
+            "frames_in_flight": self.frames_in_flight,
+            "delivery_definitions": {"latency": LATENCY_DEFINITION, "interval": INTERVAL_DEFINITION,
+                                     "throughput": THROUGHPUT_DEFINITION, "jitter": JITTER_DEFINITION},
             "summary": self.summary(),
             "frames": self.frames_json(),
         }
+
+
+def upload_summary(frames: list[FrameRecord], worker_info: list[dict]) -> list[dict]:
+    """Per worker: what it uploaded at start (``worker_info``: leaves, seconds, GPU and resident
+    bytes) and its re-uploads during the measured frames (count, seconds, bytes, the largest
+    resident size after one), so upload policies compare on one record."""
+    out = []
+    for i, info in enumerate(worker_info):
+        uploads = [rec.timings.workers[i] for rec in frames if i < len(rec.timings.workers)
+                   and rec.timings.workers[i] is not None and rec.timings.workers[i].upload_bytes > 0]
+        out.append({
+            "index": i,
+            "leaf_range": list(info.get("leaf_range", ())),
+            "startup_upload_s": info.get("startup", {}).get("upload_s"),
+            "startup_gpu_bytes": info.get("gpu_bytes"),
+            "startup_resident_bytes": info.get("resident_bytes"),
+            "reuploads": len(uploads),
+            "reupload_s": float(sum(w.upload for w in uploads)),
+            "reupload_bytes": int(sum(w.upload_bytes for w in uploads)),
+            "reupload_max_s": float(max((w.upload for w in uploads), default=0.0)),
+            "gpu_bytes_last": int(uploads[-1].upload_bytes) if uploads else info.get("gpu_bytes"),
+            "resident_bytes_max": max([info.get("resident_bytes") or 0] + [w.resident_bytes for w in uploads]),
+        })
+    return out
 
 
 def model_info(model, load_s: float) -> dict:
@@ -145,11 +182,21 @@ def config_info(config, engine) -> dict:
 
 
 def balance_info(config) -> dict:
-    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on."""
+    """The config's ``[balance]`` as run; the DFR keys only when ``target_fps`` turns DFR on, the tile
+    queue's only under ``mode = "tiles"``; and, when compounds carry their own balance tables,
+    ``nodes``: each one's key path and settings."""
     table = plain(dataclasses.asdict(config.balance))
     if config.balance.target_fps is None:
         for key in DFR_KEYS:
             del table[key]
+    if config.balance.mode != "tiles":
+        for key in TILE_KEYS:
+            del table[key]
+    nodes = [{"path": path, **{k: v for k, v in plain(dataclasses.asdict(own)).items()
+                               if k not in DFR_KEYS and k not in TILE_KEYS}}
+             for path, own in config.node_balance_tables()]
+    if nodes:
+        table["nodes"] = nodes
     return table
 
 
@@ -162,18 +209,21 @@ def in_process_config_info(config) -> dict:
 
 def run_benchmark(model, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
                   *, engine: bool = True, demo_colors: bool = False, progress: Progress | None = None,
-                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False) -> BenchResult:
+                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False,
+                  idle_aa: bool = False) -> BenchResult:
     """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
 
     ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
     ``freeze_balance``: the equalizer balances the warm-up frames only and holds that split (and
     DFR its scale) for the measured ones (eqPly's freeze key; no effect without ``[balance]``).
     ``after(target)``, if given, runs while the workers are still up (the report renders its
-    pictures there). Ctrl-C anywhere stops the run cleanly: the result comes back with
+    pictures there). ``settings.aa`` > 1 averages that many jittered frames per frame, or with
+    ``idle_aa`` adds one per frame while the camera holds (``measure.antialias``). Ctrl-C anywhere stops the run cleanly: the result comes back with
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
     """
     from parrender.measure.inprocess import InProcessTarget
-    from parrender.parallel.engine import Engine, WorkerError
+    from parrender.parallel.engine import WorkerError
+    from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     prefix = f"{label} " if label else ""
@@ -181,7 +231,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         settings = dataclasses.replace(settings, color_mode="demo")
     # constructing spawns nothing: the plan and the settings as run are read off the target
     if engine:
-        target = Engine(config, model, size=size, settings=settings)
+        target = open_engine(config, model, size=size, settings=settings)
         out_size = target.output_plan.output_size
         described = config_info(config, target)
         run_settings = dict(plain(dataclasses.asdict(target.settings)), **engine_knobs_info(config, target))
@@ -190,10 +240,16 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         out_size = target.size
         described = in_process_config_info(config)
         run_settings = plain(dataclasses.asdict(target.settings))
+    if idle_aa or target.settings.aa > 1:
+        from parrender.measure.antialias import AntiAliased
+
+        target = AntiAliased(target, target.settings.aa, idle=idle_aa)
+        run_settings["idle_aa"] = idle_aa
     result = BenchResult(
         config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
         frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
         started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        frames_in_flight=int(getattr(target, "frames_in_flight", 1)),
     )  # fmt: skip
     try:
         progress.status(f"{prefix}starting {'engine' if engine else 'context'}...")
@@ -205,20 +261,13 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
                 result.config["lp_num_threads"] = target.lp_num_threads
             else:
                 result.gl = dict(target.gl)
-            for k in range(warmup):
-                progress.update(f"{prefix}warm-up", k, warmup)
-                target.render(camera_at(k - warmup), copy=False)
-            if engine and freeze_balance and (target.equalizer is not None or target.dfr is not None):
+
+            def freeze() -> None:
                 target.freeze_balance()
                 result.config["balance"]["frozen"] = True
-            for i in range(frames):
-                progress.update(f"{prefix}frames ", i, frames)
-                camera = camera_at(i)
-                t0 = time.perf_counter()
-                target.render(camera, copy=False)
-                wall = time.perf_counter() - t0
-                result.frames.append(FrameRecord(i, wall, target.last_timings))
-            progress.update(f"{prefix}frames ", frames, frames)
+
+            freezing = engine and freeze_balance and (target.equalizer is not None or target.dfr is not None)
+            _run_frames(target, result, warmup, frames, camera_at, progress, prefix, freeze if freezing else None)
             if engine:
                 # the bare message round trip to every worker: the floor under "sync wait"
                 result.ping_s = target.ping(PING_ROUNDS)
@@ -239,3 +288,44 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
         result.restarts = int(getattr(target, "restarts", 0))
         result.restart_events = plain(list(getattr(target, "restart_events", [])))
     return result
+
+
+def _run_frames(target, result: BenchResult, warmup: int, frames: int, camera_at, progress: Progress, prefix: str,
+                freeze) -> None:
+    """Warm-up then measured frames through ``target``, ``result.frames_in_flight`` of them submitted
+    at a time (one: submit, collect, as ``render`` does); each measured frame is recorded with its
+    latency (submit to image) and, with several in flight, its interval since the previous delivery.
+
+    The warm-up and the measured frames are one stream, so the first measured frames find the
+    pipeline full. ``freeze()`` (None: nothing to freeze) runs once the last warm-up frame is
+    delivered, and then no measured frame is submitted before it, so every one renders frozen.
+    """
+    depth = result.frames_in_flight
+    total = warmup + frames
+    submitted_at: dict[int, float] = {}
+    submitted = 0
+    last_delivery = None
+    if freeze is not None and warmup == 0:
+        freeze()
+    for n in range(total):
+        limit = warmup if (freeze is not None and n < warmup) else total
+        while submitted < limit and submitted - n < depth:
+            camera = camera_at(submitted - warmup)
+            submitted_at[submitted] = time.perf_counter()
+            target.submit(camera)
+            submitted += 1
+        if n < warmup:
+            progress.update(f"{prefix}warm-up", n, warmup)
+        else:
+            progress.update(f"{prefix}frames ", n - warmup, frames)
+        target.collect(copy=False)
+        now = time.perf_counter()
+        if n >= warmup:
+            interval = None if depth == 1 or last_delivery is None else now - last_delivery
+            result.frames.append(FrameRecord(n - warmup, now - submitted_at.pop(n), target.last_timings, interval))
+        else:
+            submitted_at.pop(n)
+        last_delivery = now
+        if freeze is not None and n == warmup - 1:
+            freeze()
+    progress.update(f"{prefix}frames ", frames, frames)

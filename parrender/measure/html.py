@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import html
 
-from parrender.measure.compare import BASELINE, BalancePair
+from parrender.measure.compare import BASELINE, DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD
 from parrender.measure.summary import IDLE_DEFINITION, IMBALANCE_DEFINITION, OVERHEAD_DEFINITION
 from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, TRADE_COLUMNS, balance_cells,
@@ -75,7 +75,9 @@ def _trade_section(trade: dict) -> list[str]:
            '<p class="meta">Each knob changed alone from full precision (plus the defaults and the combinations), '
            f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
            "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
-           f"{OFF_THRESHOLD} or more); speedup = median frame time of full precision through the same config / "
+           f"{OFF_THRESHOLD} or more); the truth columns against the "
+           f"{esc((trade.get('ground_truth') or {}).get('samples', '?'))}-sample anti-aliased ground truth, on which "
+           "the Pareto front (*) is drawn; speedup = median frame time of full precision through the same config / "
            "the setting's.</p>"]
     if not trade.get("complete"):
         out.append('<p class="bad"><b>Incomplete:</b> interrupted.</p>')
@@ -110,6 +112,24 @@ def _balance_section(model_name: str, pairs: list[BalancePair]) -> list[str]:
             out.append(_img(pair.plots["split"], f"{model_name}, {pair.config}: split position, static and balanced"))
             out.append(_img(pair.plots["busy"], f"{model_name}, {pair.config}: worker busy time, static and balanced"))
             out.append("</div>")
+    return out
+
+
+def _dfr_section(model_name: str, runs: list[DFRRun], plot: str | None) -> list[str]:
+    out = ["<h3>Dynamic frame resolution</h3>",
+           '<p class="meta">Runs with <code>[balance] target_fps</code>: the resolution scale DFR chose per frame '
+           "(median, smallest and largest over the measured frames), and the picture frame's scale and its error "
+           "against the full-resolution single-context reference: the detail the lower scale gave up. Any scale "
+           "below 1 loses detail, so these runs rarely pass IceT's rule.</p>"]
+    out.append("<table><thead><tr>" + "".join(
+        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(DFR_COLUMNS)
+    ) + "</tr></thead><tbody>")
+    for run in runs:
+        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                                    for i, c in enumerate(run.cells())) + "</tr>")
+    out.append("</tbody></table>")
+    if plot:
+        out.append('<div class="plots">' + _img(plot, f"{model_name}: DFR resolution scale per frame") + "</div>")
     return out
 
 
@@ -148,12 +168,15 @@ def _model_section(entry: dict) -> list[str]:
     plots = entry.get("plots", {})
     if plots:
         out.append('<div class="plots">')
-        for key, alt in (("fps", "FPS per config"), ("stages", "time per stage"), ("scaling", "scaling")):
+        for key, alt in (("fps", "FPS per config"), ("stages", "time per stage"),
+                         ("delivery", "throughput and latency per config"), ("scaling", "scaling")):
             if key in plots:
                 out.append(_img(plots[key], f"{mdl['name']}: {alt}"))
         out.append("</div>")
     if entry["balance_pairs"]:
         out.extend(_balance_section(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]]))
+    if entry.get("dfr_runs"):
+        out.extend(_dfr_section(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]], plots.get("dfr")))
     out.append('<div class="grid">')
     for run in entry["runs"]:
         cfg = run["config"]

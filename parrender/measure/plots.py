@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from parrender.measure.compare import BASELINE, PAIR_SIDES, BalancePair
+from parrender.measure.compare import BASELINE, PAIR_SIDES, BalancePair, DFRRun
 from parrender.measure.summary import STAGE_LABELS, STAGES
 
 STAGE_COLORS = {
@@ -42,6 +42,32 @@ def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
     ax.set_xlabel("frames per second (median frame)")
     ax.set_title(mpl_text(f"{model_name}: frame rate"), fontsize=10)
     ax.margins(x=0.15)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_delivery(path: Path, model_name: str, runs: list[dict]) -> None:
+    """Throughput against latency, one point per config: time-multiplexing buys the first with the second
+    (one frame in flight sits on the curve throughput = 1000 / latency, drawn dashed)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=100)
+    latency = np.array([r.get("latency_ms") or 0.0 for r in runs], dtype=np.float64)
+    fps = np.array([r.get("throughput_fps") or 0.0 for r in runs], dtype=np.float64)
+    for r, x, y in zip(runs, latency, fps):
+        base = r["config"]["name"] == BASELINE
+        ax.scatter([x], [y], color="#7f7f7f" if base else "#2c7fb8", zorder=3)
+        ax.annotate(mpl_text(r["config"]["name"]), (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    if latency.max(initial=0.0) > 0:
+        xs = np.linspace(max(latency[latency > 0].min() * 0.7, 1e-3), latency.max() * 1.3, 100)
+        ax.plot(xs, 1000.0 / xs, "--", color="#bdbdbd", lw=1, label="one frame in flight (1000 / latency)")
+        ax.legend(fontsize=8, loc="upper right")
+    ax.set_xlabel("latency, ms (median, submit to image)")
+    ax.set_ylabel("throughput, frames per second delivered")
+    ax.set_title(mpl_text(f"{model_name}: throughput and latency"), fontsize=10)
+    ax.set_ylim(bottom=0)
+    ax.set_xlim(left=0)
+    ax.margins(x=0.2, y=0.2)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -147,26 +173,68 @@ def plot_balance_busy(path: Path, model_name: str, pair: BalancePair) -> None:
     plt.close(fig)
 
 
+def plot_dfr_scale(path: Path, model_name: str, runs: list[DFRRun]) -> None:
+    """The resolution scale DFR chose over the frames, one line per run (its target in the legend)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
+    for run in runs:
+        ax.plot(np.arange(len(run.scale)), run.scale, marker=".", label=mpl_text(f"{run.run} (target {run.target_fps:g} FPS)"))
+    ax.set_xlabel("measured frame")
+    ax.set_ylabel("resolution scale (1 = full size)")
+    ax.set_ylim(0.0, 1.05)
+    ax.set_title(mpl_text(f"{model_name}: DFR resolution scale"), fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def plot_trade(path: Path, doc: dict) -> None:
-    """Scatter of frame time against error (share of pixels off), one colour per knob."""
+    """Frame time against PSNR versus the ground truth, one colour per knob; the Pareto front joined
+    by a line, the recommended setting (if any) ringed."""
+    import math
+
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=100)
-    labels = sorted({s["knob"] for s in doc["settings"] if "error" in s})
-    cmap = plt.get_cmap("tab10")
+    measured = [s for s in doc["settings"] if "error" in s and s.get("error_truth")]
+    finite = [s["error_truth"]["psnr"] for s in measured if s["error_truth"]["psnr"] is not None]
+    # identical to the ground truth (no trade setting is): drawn just right of the best finite PSNR
+    cap = (max(finite) if finite else 60.0) + 3.0
+
+    def x_of(s):
+        psnr = s["error_truth"]["psnr"]
+        return cap if psnr is None else psnr
+
+    labels = sorted({s["knob"] for s in measured})
+    cmap = plt.get_cmap("tab20")
     for k, label in enumerate(labels):
-        pts = [s for s in doc["settings"] if s["knob"] == label and "error" in s]
-        xs = [max(100 * s["error"]["off_fraction"], 1e-4) for s in pts]
-        ys = [s["frame_ms_median"] for s in pts]
-        ax.scatter(xs, ys, color=cmap(k % 10), label=mpl_text(label), zorder=3)
+        pts = [s for s in measured if s["knob"] == label]
+        xs, ys = [x_of(s) for s in pts], [s["frame_ms_median"] for s in pts]
+        ax.scatter(xs, ys, color=cmap(k % 20), label=mpl_text(label), zorder=3)
         for s, x, y in zip(pts, xs, ys):
             ax.annotate(mpl_text(s["name"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
-    ax.set_xscale("log")
-    ax.set_xlabel("pixels off by > 4 vs the full-precision reference (%; 1e-4 = none)")
-    ax.set_ylabel("frame time, median (ms)")
+    front = sorted((s for s in measured if s.get("pareto")), key=lambda s: s["frame_ms_median"])
+    if front:
+        ax.plot([x_of(s) for s in front], [s["frame_ms_median"] for s in front], color="black", lw=1,
+                ls="--", zorder=2, label="Pareto front")
+    rec = doc.get("recommendation")
+    chosen = [s for s in measured if rec and s["name"] == rec["name"]]
+    if chosen:
+        ax.scatter([x_of(chosen[0])], [chosen[0]["frame_ms_median"]], s=200, facecolors="none", edgecolors="red",
+                   lw=1.5, zorder=4, label=mpl_text(f"recommended ({rec['criterion']})"))
+    if rec and rec.get("target_ms") is not None:
+        ax.axhline(rec["target_ms"], color="red", lw=0.8, ls=":", zorder=1)
+    if rec and rec.get("min_psnr") is not None and math.isfinite(rec["min_psnr"]):
+        ax.axvline(rec["min_psnr"], color="red", lw=0.8, ls=":", zorder=1)
+    truth = (doc.get("ground_truth") or {}).get("samples", "?")
+    ax.set_xlabel(f"PSNR against the {truth}-sample ground truth (dB; higher is more accurate)")
+    ax.set_yscale("log")  # aa N costs N frames: a linear axis squeezes every other setting into a line
+    ax.set_ylabel("frame time, median (ms, log)")
     ax.set_title(mpl_text(f"{doc['model']['name']}, {doc['config']['name']}, "
                           f"{doc['size'][0]}x{doc['size'][1]}: time vs error"))
     ax.grid(True, alpha=0.3, zorder=0)
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=6, loc="best")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -6,6 +6,14 @@ Usage::
     with Engine(config, model, size=(1280, 720)) as engine:
         image = engine.render(camera)       # (H, W, 4) uint8, rows top-down
         engine.last_timings                 # FrameTimings of that frame
+        engine.submit(camera)               # the same in two steps: send the frame's draws ...
+        image = engine.collect()            # ... then wait, composite and return it
+
+``submit`` returns as soon as the workers have their ``Draw`` messages, so a caller can keep other
+engines busy meanwhile (``parallel.pipeline`` runs one engine per phase of a time-multiplex
+compound that way); one frame per engine is in flight. Callers open engines through
+``parallel.pipeline.open_engine``, which returns an ``Engine`` or, for a ``dplex`` root, a pipeline
+of them with the same interface.
 
 Per frame the master computes each task's matrices (near/far fitted once to the model's bounding
 sphere, so every DB worker's depth is comparable) and sends every worker a message carrying them
@@ -31,6 +39,11 @@ Load balancing (the config's ``[balance]``): the equalizer attached to the root 
 (``balance.load``) holds the shares ``render`` uses and moves them after each frame from that
 frame's busy times; ``freeze_balance()`` holds them where they are. Callers render the same way
 whatever the balance mode.
+
+The tile queue (``[balance] mode = "tiles"``, ``parallel.tiling``): each frame the master resets
+the shared counter, sends every worker the whole eye image's matrices and the frame's chunks, and
+the workers pull chunks until none are left; the replies say who drew which, 2D tiles are copied
+from their owners' slots through per-frame region tables and DB chunks depth-composite as usual.
 
 Dynamic frame resolution (``[balance] target_fps``): ``render`` feeds each frame's wall time to a
 ``balance.dfr.DFRController`` (``engine.dfr``), whose scale (between ``min_scale`` and
@@ -67,6 +80,7 @@ from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.shm import BufferLayout
 from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
+from parrender.parallel.tiling import TileScheduler
 from parrender.parallel.transport.base import Transport
 from parrender.parallel.transport.local import LocalTransport
 from parrender.parallel.worker import WorkerSpec
@@ -89,8 +103,13 @@ class FrameTimings:
     scale: float = 1.0  # the resolution scale this frame rendered at (DFR moves it between frames)
     render_size: tuple[int, int] | None = None  # the size the workers rendered at (None: the output's)
     restarts: int = 0  # workers replaced during this frame (its time includes their start-up)
+    samples: int = 1  # jittered frames averaged into the output (anti-aliasing; measure.antialias)
     workers: list[TaskFrameStats | None] = field(default_factory=list)  # None: a task with nothing to do
     shares: list[dict] = field(default_factory=list)  # each task's viewport and DB range this frame
+    chunks: list[int] | None = None  # the tile queue: how many chunks each task drew (None: no tile queue)
+    chunk_owners: list[int] | None = None  # the tile queue: the task that drew each chunk, in chunk order
+    phase: int | None = None  # under a dplex root: the child that rendered this frame (None: no dplex)
+    phase_tasks: list[int] | None = None  # under dplex: that child's tasks (the others drew other frames)
 
     def as_dict(self) -> dict:
         """Plain data for JSON."""
@@ -123,8 +142,25 @@ class _FrameJobs:
     @classmethod
     def for_plan(cls, plan: Plan, background: int) -> _FrameJobs:
         """Build the compositing of ``plan``'s regions."""
-        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, CompositeOp.DEPTH_MIN),
+        combining = tuple(op for op in CompositeOp if op is not CompositeOp.COPY)
+        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, combining),
                    FrameComposite.for_plan(plan, background, CompositeOp.COPY))
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A submitted frame not yet collected: what its collection needs."""
+
+    frame_id: int
+    jobs: _FrameJobs
+    live: list[int]  # the tasks drawing (not empty)
+    draws: dict  # task index -> its Draw (resent to a replaced worker)
+    t0: float  # submit's start (the frame's time starts there)
+    t_sent: float
+    restarts_before: int
+    balanced: bool  # the equalizer's shares: their busy times go back to it
+    scaled: bool  # a frame of the engine's own choosing (not render_with_shares): its time goes to DFR
+    tiles: object = None  # the tile queue's frame (``parallel.tiling.TileFrame``; None: no tile queue)
 
 
 @dataclass(frozen=True)
@@ -184,8 +220,10 @@ class Engine:
             if config.engine.lp_num_threads is not None
             else lp_threads_per_worker(self.plan.worker_count)
         )
-        # the root compound's equalizer (None: static shares); it works in engine.plan's pixels
-        self.equalizer = equalizer_for(config, self.plan, self.tree)
+        # the tile queue (balance.mode "tiles"), or the root compound's equalizer (None: static shares,
+        # or tiles); the equalizer works in engine.plan's pixels
+        self.tiles = TileScheduler(config, self.tree) if balance.mode == "tiles" else None
+        self.equalizer = None if self.tiles is not None else equalizer_for(config, self.plan, self.tree)
         self._base = self._sized[self.plan.output_size].jobs
         self._moved: _FrameJobs | None = None  # the last frame's jobs when its shares differ from the plan's
         self._frame = self._base  # the frame in flight (its shares name the workers in messages)
@@ -204,6 +242,7 @@ class Engine:
         self.last_timings: FrameTimings | None = None
         self.last_rois: np.ndarray | None = None  # (T, 4) what each task read back in the last frame
         self._frame_id = 0
+        self._pending: _Pending | None = None  # the frame submitted and not yet collected
         self._closed = False
         self._started = False
         self._final = None  # the upscaled frame (the master's own memory; workers never see it)
@@ -276,6 +315,9 @@ class Engine:
         t0 = time.perf_counter()
         try:
             self.transport.open(self.layout)
+            if self.tiles is not None:  # the queue's memfd goes to every worker (and replacement) at spawn
+                queue = self.tiles.open()
+                self._supervisor.specs[:] = [dataclasses.replace(s, tile_queue=queue) for s in self._supervisor.specs]
             self._supervisor.start()
         except BaseException:
             self.close()
@@ -289,27 +331,69 @@ class Engine:
             return
         self._closed = True
         self.transport.close()
+        if self.tiles is not None:
+            self.tiles.close()
 
     # -- frames ----------------------------------------------------------------------------------
-    def render(self, camera, copy: bool = True) -> np.ndarray:
+    frames_in_flight = 1
+    """Frames a caller may ``submit`` before it must ``collect`` (a pipeline of several engines has more)."""
+
+    def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """Render one frame of ``camera``; returns the (H, W, 4) uint8 output (a view if ``copy`` is
-        False, valid only until the next frame or ``close``).
+        False, valid only until the next frame or ``close``). The same as ``submit`` then ``collect``.
 
         The shares are the plan's, or with balancing on the equalizer's, which then moves them from
         this frame's busy times. A frame in which a worker was replaced is not used to move them:
-        its busy time is a fresh process's first draw.
+        its busy time is a fresh process's first draw. ``jitter`` (pixels, ``frame_matrices``)
+        moves every task's sample points; anti-aliasing averages jittered frames (``render.accumulate``).
         """
+        self.submit(camera, jitter=jitter)
+        return self.collect(copy)
+
+    def submit(self, camera, shares=None, jitter=(0.0, 0.0)) -> int:
+        """Send the workers the frame of ``camera`` and return at once (its engine frame id); the
+        workers draw while the caller does something else (in a pipeline: another engine's frame).
+
+        ``shares``: as ``render_with_shares`` (None: the plan's or the equalizer's); ``jitter``: as
+        ``render``'s. One frame may be in flight: ``collect`` it before the next ``submit``.
+        """
+        self._check_open()
+        if self._pending is not None:
+            raise EngineError("a frame is already in flight: collect() it before the next submit()")
         t0 = time.perf_counter()
-        if self.equalizer is None:
-            image = self._run(camera, self._base, copy)
+        balanced = shares is None and self.equalizer is not None
+        if shares is None and not balanced:
+            jobs = self._base
         else:
-            image = self.render_with_shares(camera, self.equalizer.shares, copy)
-            timings = self.last_timings
-            if timings.restarts == 0:
-                self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
+            jobs = self._jobs_for(self.equalizer.shares if balanced else shares)
+        self._frame = jobs
+        try:
+            self._pending = self._send_draws(camera, jobs, t0, balanced, shares is None, jitter)
+        except WorkerError:
+            self.close()
+            raise
+        return self._pending.frame_id
+
+    def collect(self, copy: bool = True) -> np.ndarray:
+        """Wait for the frame in flight, composite it and return the output (see ``render``)."""
+        self._check_open()
+        pending = self._pending
+        if pending is None:
+            raise EngineError("no frame in flight: submit() one first")
+        self._pending = None
+        self._frame = pending.jobs
+        try:
+            image = self._finish(pending, copy)
+        except WorkerError:
+            # The frame protocol's state is unknown after a failure: stop everything now.
+            self.close()
+            raise
+        timings = self.last_timings
+        if pending.balanced and timings.restarts == 0:
+            self.equalizer.observe([None if w is None else w.busy for w in timings.workers])
         # a frame with a replaced worker timed a fresh process's start-up, not the scale's cost
-        if self.dfr is not None and not self._scale_frozen and self.last_timings.restarts == 0:
-            self._use_scale(self.dfr.update_frame_time(time.perf_counter() - t0))
+        if pending.scaled and self.dfr is not None and not self._scale_frozen and timings.restarts == 0:
+            self._use_scale(self.dfr.update_frame_time(time.perf_counter() - pending.t0))
         return image
 
     def _use_scale(self, scale: float) -> None:
@@ -337,66 +421,91 @@ class Engine:
             self.equalizer.frozen = frozen
         self._scale_frozen = frozen
 
-    def render_with_shares(self, camera, shares, copy: bool = True) -> np.ndarray:
+    def render_with_shares(self, camera, shares, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """Render one frame with each task's share replaced by ``shares`` (one ``Share`` per task,
         in plan-pixel coordinates of ``engine.plan``); the workers keep running.
 
         ``ValueError`` (the engine stays usable) unless the shares cover every pixel with ranges
         partitioning [0, 1) and meet only where the plan transfers depth (``Plan.with_shares``).
         """
-        self._check_open()
+        self.submit(camera, shares=shares, jitter=jitter)
+        return self.collect(copy)
+
+    def _jobs_for(self, shares) -> _FrameJobs:
+        """The compositing of a frame of ``shares`` (the plan's, the last moved ones', or built now)."""
         shares = tuple(shares)
         if shares == self.plan.shares:
-            jobs = self._base
-        elif self._moved is not None and shares == self._moved.plan.shares:
-            jobs = self._moved
-        else:
-            jobs = self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
-        return self._run(camera, jobs, copy)
+            return self._base
+        if self._moved is not None and shares == self._moved.plan.shares:
+            return self._moved
+        self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
+        return self._moved
 
-    def _run(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
-        self._check_open()
-        self._frame = jobs
-        try:
-            return self._render(camera, jobs, copy)
-        except WorkerError:
-            # The frame protocol's state is unknown after a failure: stop everything now.
-            self.close()
-            raise
-
-    def _render(self, camera, jobs: _FrameJobs, copy: bool) -> np.ndarray:
+    def _send_draws(self, camera, jobs: _FrameJobs, t0: float, balanced: bool, scaled: bool,
+                    jitter=(0.0, 0.0)) -> _Pending:
+        """Every live task's ``Draw`` of the next frame, sent; what ``_finish`` needs to complete it."""
         from parrender.render.camera import frame_matrices
 
-        t0 = time.perf_counter()
         self._frame_id += 1
         frame_id = self._frame_id
         supervisor = self._supervisor
         supervisor.frame_id = frame_id
         restarts_before = supervisor.restarts
+        plan = jobs.plan
+        shares = plan.shares
+        tile_frame = None
+        if self.tiles is not None:
+            # every worker pulls chunks of the whole eye image (a mono root: the config checked it)
+            eye = plan.eyes[0]
+            matrices = frame_matrices(camera, self.tree, eye.size[0], eye.size[1], eye=eye.eye,
+                                      eye_base=self.config.eye_base, jitter=jitter)
+            tile_frame = self.tiles.begin(frame_id, plan, matrices.view)
+            live = [t.index for t in plan.tasks]
+            draws = {index: Draw(frame_id, matrices, shares, tiles=tile_frame) for index in live}
+        else:
+            live = [t.index for t in plan.tasks if not t.share.is_empty]
+            draws = {}
+            for index in live:
+                share = shares[index]
+                eye = plan.eyes[share.eye_index]
+                matrices = frame_matrices(
+                    camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
+                    eye_base=self.config.eye_base, jitter=(jitter[0] + share.jitter[0], jitter[1] + share.jitter[1]),
+                )  # fmt: skip  # the frame's (anti-aliasing) plus the task's own (a subpixel compound's sample)
+                draws[index] = Draw(frame_id, matrices, shares)
+        for index in live:
+            supervisor.deliver(index, draws[index])
+        return _Pending(frame_id, jobs, live, draws, t0, time.perf_counter(), restarts_before, balanced, scaled,
+                        tile_frame)
+
+    def _finish(self, pending: _Pending, copy: bool) -> np.ndarray:
+        """Wait for the pending frame's draws, composite it, time it (``last_timings``), return its output."""
+        frame_id, jobs, t0, t_sent = pending.frame_id, pending.jobs, pending.t0, pending.t_sent
+        supervisor = self._supervisor
+        supervisor.frame_id = frame_id
         timings = FrameTimings(frame_id)
         plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
         shares = plan.shares
-        memory.shape_output((plan.output_size[1], plan.output_size[0]))
-        live = [t.index for t in plan.tasks if not t.share.is_empty]
-        draws = {}
-        for index in live:
-            share = shares[index]
-            eye = plan.eyes[share.eye_index]
-            matrices = frame_matrices(
-                camera, self.tree, eye.size[0], eye.size[1], viewport=share.viewport, eye=share.eye,
-                eye_base=self.config.eye_base,
-            )  # fmt: skip
-            draws[index] = Draw(frame_id, matrices, shares)
-            supervisor.deliver(index, draws[index])
-        t_sent = time.perf_counter()
-        replies = supervisor.collect(Drawn, frame_id, live, timeout, resend=draws)
+        replies = supervisor.collect(Drawn, frame_id, pending.live, timeout, resend=pending.draws)
         t_done = time.perf_counter()
+        memory.shape_output((plan.output_size[1], plan.output_size[0]))
         rois = np.zeros((plan.worker_count, 4), dtype=np.int64)
         stats: list[TaskFrameStats | None] = [None for _ in plan.tasks]
         for index, reply in replies.items():
             rois[index] = reply.roi
             stats[index] = reply.stats
         self.last_rois = rois
+        if pending.tiles is not None:
+            chunks = pending.tiles.chunks
+            try:
+                owners = self.tiles.owners(chunks, replies)
+            except RuntimeError as exc:
+                raise EngineError(f"frame {frame_id}: {exc}") from None
+            timings.chunks = [len(replies[i].chunks) if i in replies else 0 for i in range(plan.worker_count)]
+            timings.chunk_owners = owners.tolist()
+            if chunks.mode == "2d":  # each tile copied from its owner's slot (the plan's 2D regions have no depth)
+                tile_copy = self.tiles.jobs_2d(plan, chunks, owners, jobs.all.depth_slots, self.background)
+                jobs = dataclasses.replace(jobs, all=tile_copy, copy=tile_copy)
         workers, height = plan.worker_count, plan.output_size[1]
         if self.strategy.worker_round(workers, height):
             rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))
@@ -418,7 +527,7 @@ class Engine:
         slowest = max((s.busy for s in stats if s is not None), default=0.0)
         timings.sync = max(0.0, (t_done - t0) - slowest)
         timings.total = time.perf_counter() - t0
-        timings.restarts = supervisor.restarts - restarts_before
+        timings.restarts = supervisor.restarts - pending.restarts_before
         timings.workers = stats
         timings.shares = [{"viewport": list(s.viewport), "db_range": list(s.db_range)} for s in shares]
         timings.scale = self.scale
@@ -511,19 +620,30 @@ def _depth_slot_dtype(config: Config) -> str:
     return "uint16" if config.engine.depth_transfer == "unorm16" else "float32"
 
 
-def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None) -> np.ndarray:
+def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None,
+                     jitter=(0.0, 0.0)) -> np.ndarray:
     """The single-context reference of what ``plan`` outputs: each eye image rendered whole, then placed.
 
     Mono plans give exactly ``single.render_frame``; stereo plans are placed side by side or merged
-    through the anaglyph channel masks, as the engine does.
+    through the anaglyph channel masks, as the engine does. A plan whose tasks carry sub-pixel
+    jitters (subpixel compounds) gets, per eye, the mean of one frame per distinct jitter, per
+    channel ``(sum + n // 2) // n`` (``CompositeOp.AVERAGE``'s rounding). ``jitter``: as
+    ``Engine.render``'s, added to every task's own.
     """
     from parrender.render.single import render_frame
 
     width, height = plan.output_size
     out = np.full((height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
-    for eye in plan.eyes:
-        frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye, eye_base=eye_base)
-        pixels = np.ascontiguousarray(frame.color).view(np.uint32).reshape(eye.size[1], eye.size[0])
+    for index, eye in enumerate(plan.eyes):
+        jitters = sorted({t.share.jitter for t in plan.tasks if t.share.eye_index == index}) or [(0.0, 0.0)]
+        total = np.zeros((eye.size[1], eye.size[0], 4), dtype=np.uint32)
+        for sample in jitters:
+            frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye,
+                                 eye_base=eye_base, jitter=(sample[0] + jitter[0], sample[1] + jitter[1]))
+            total += frame.color
+        n = len(jitters)
+        mean = ((total + n // 2) // n).astype(np.uint8)
+        pixels = np.ascontiguousarray(mean).view(np.uint32).reshape(eye.size[1], eye.size[0])
         ox, oy = eye.offset
         target = out[oy:oy + eye.size[1], ox:ox + eye.size[0]]
         mask = np.uint32(eye.mask)

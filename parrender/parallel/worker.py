@@ -7,9 +7,14 @@ then serves the master's messages (``parallel.messages``) over a pipe:
 ``Draw``
     cull, draw its own share of the frame (the message carries every task's share), read the ROI
     back into its shared-memory slot; replies ``Drawn`` (the ROI in eye-image pixels, its figures).
-    A share whose DB range reaches leaves the worker has not uploaded makes it upload the union of
-    what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
-    upload when a range grows, none when it shrinks or comes back).
+    Under ``leaf_upload = 'all'`` (the default) the worker holds the whole tree from the start.
+    Under ``'range'`` (or when the whole tree exceeds the ``leaf_budget_mb`` budget, by default an
+    eighth of the memory available at start: ``budget_bytes``) it holds its range's
+    leaves, and a share whose DB range reaches leaves it has not uploaded makes it upload the union
+    of what it holds and what it now needs, once, before drawing (a balancer moving ranges pays one
+    upload when a range grows, none when it shrinks or comes back); a union over the budget is
+    replaced by the range's own leaves. The frame's figures carry that upload (``upload``,
+    ``upload_bytes``, ``resident_bytes``); it is outside ``busy``, which the balancer reads.
 ``Composite``
     composite the rows it is given from every task's layer; replies ``Composited``.
 ``Ping``
@@ -62,12 +67,41 @@ class WorkerSpec:
     segment: object = None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
     die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
+    tile_queue: object = None  # parallel.tilequeue.TileQueue under [balance] mode = "tiles" (its memfd goes at spawn)
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
     """The contiguous leaf block a DB range draws (``KdTree.leaf_block``: eqPly's rule, a leaf is
     drawn by the range holding its start)."""
     return tree.leaf_block(db_range)
+
+
+AUTO_BUDGET_FRACTION = 8
+"""``leaf_budget_mb = 0`` gives each worker this fraction (1/8) of the memory available when it
+starts: up to eight workers each at its budget cannot exhaust it, and a model whose whole tree is
+far below it (the default model's 9 MB against gigabytes) is uploaded whole."""
+
+
+def budget_bytes(settings) -> int:
+    """The settings' ``leaf_budget_mb`` in bytes; 0 there means ``AUTO_BUDGET_FRACTION`` of the
+    memory available now (``config.available_memory_bytes``)."""
+    if settings.leaf_budget_mb > 0:
+        return int(settings.leaf_budget_mb * 2**20)
+    from parrender.config import available_memory_bytes
+
+    return available_memory_bytes() // AUTO_BUDGET_FRACTION
+
+
+def initial_leaves(tree, db_range: tuple[float, float], settings) -> tuple[int, int]:
+    """The leaves a worker uploads at start: the whole tree under ``leaf_upload = 'all'`` when it
+    fits the settings' budget (``budget_bytes``), else its range's own."""
+    from parrender.render.renderer import upload_bytes
+
+    own = leaf_share(tree, db_range)
+    if settings.leaf_upload != "all":
+        return own
+    whole = (0, tree.leaf_count)
+    return own if upload_bytes(tree, settings, *whole) > budget_bytes(settings) else whole
 
 
 def resident_bytes() -> int:
@@ -159,10 +193,14 @@ class _State:
         self.renderer = renderer
         self.ctx = ctx
         self.info = info
+        self.uploaded: tuple[float, int] | None = None  # (seconds, bytes) of this frame's re-upload
+        self.budget = budget_bytes(spec.settings)  # fixed at start: the memory available then
 
     def renderer_for(self, db_range: tuple[float, float]):
-        """The renderer, holding every leaf ``db_range`` draws: grown to the union of the leaves it
-        holds and those, uploaded afresh, the first time the range reaches beyond them."""
+        """The renderer, holding every leaf ``db_range`` draws. The first time the range reaches
+        beyond what it holds, it uploads afresh the union of both, or, when that would take more
+        than the settings' ``leaf_budget_mb``, only the range's own leaves (the rest is dropped).
+        The upload's seconds and bytes wait in ``uploaded`` for the frame's figures."""
         from parrender.mesh.cache import validate_leaf_geometry
         from parrender.render.renderer import Renderer
 
@@ -170,15 +208,29 @@ class _State:
         held = self.renderer.leaf_range
         if first == end or (held[0] <= first and end <= held[1]):
             return self.renderer
+        t0 = time.perf_counter()
         grown = (min(first, held[0]), max(end, held[1])) if held[0] < held[1] else (first, end)
+        if self.renderer.bytes_for(*grown) > self.budget:
+            grown = (first, end)
         validate_leaf_geometry(self.tree, *grown, path=self.spec.cache_path)
         self.renderer.release()
         self.renderer = Renderer(self.ctx, self.tree, self.spec.settings, leaf_range=grown)
+        self.uploaded = (time.perf_counter() - t0, int(self.renderer.gpu_bytes))
         return self.renderer
 
+    def take_upload(self) -> tuple[float, int, int]:
+        """(seconds, bytes, resident bytes after it) of the upload ``renderer_for`` made for this
+        frame, and forget it; (0, 0, 0) when it made none."""
+        if self.uploaded is None:
+            return 0.0, 0, 0
+        (seconds, size), self.uploaded = self.uploaded, None
+        return seconds, size, resident_bytes()
+
     def close(self) -> None:
-        """Release the GL context and unmap the frame buffers."""
+        """Release the GL context and unmap the frame buffers (and the tile queue)."""
         self.renderer = None
+        if self.spec.tile_queue is not None:
+            self.spec.tile_queue.close()
         if self.ctx is not None:
             try:
                 self.ctx.release()
@@ -198,7 +250,7 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     t_import = time.perf_counter()
     # The master verified this file; the worker checks only that it is that very file, intact in length.
     tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
-    leaf_range = leaf_share(tree, spec.task.share.db_range)
+    leaf_range = initial_leaves(tree, spec.task.share.db_range, spec.settings)
     # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)
     validate_leaf_geometry(tree, *leaf_range, path=spec.cache_path)
     t_load = time.perf_counter()
@@ -251,14 +303,18 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
             share = message.shares[spec.index]
             try:
                 check_faults(faults, spec, "frame", frame_id)
+                if message.tiles is not None:  # the tile queue: pull chunks instead of drawing the share
+                    from parrender.parallel.tiling import draw_chunks
+
+                    conn.send(draw_chunks(state, spec, message, demo_color, depth_scratch, faults))
+                    continue
                 renderer = state.renderer_for(share.db_range)
                 stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
+                stats.upload, stats.upload_bytes, stats.resident_bytes = state.take_upload()
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
                 _send(conn, Failed(frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
                 return True
-            x, y, w, h = roi
-            vx, vy = share.viewport[:2]
-            conn.send(Drawn(frame_id, (vx + x, vy + y, w, h), stats))
+            conn.send(Drawn(frame_id, roi, stats))
         elif isinstance(message, Composite):
             frame_id = message.frame_id
             try:
@@ -284,17 +340,26 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
 
 
 def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, depth_scratch=None):
-    """Draw the task's ``share`` of one frame and read its ROI straight into the shared slots.
+    """Draw the task's ``share`` of one frame and read its ROI straight into the shared slots; the
+    stats and the ROI in eye-image pixels (a pixel compound's task: in its lattice's columns and rows).
 
     With ``depth_scratch`` (unorm16 depth transfer) the depth goes there first and is quantised
     into the slot; ``stats.quantize`` is that pass's share of ``readback``.
     """
     t0 = time.perf_counter()
-    _, _, vw, vh = share.viewport
+    vx, vy, vw, vh = share.viewport
     depth_slot = spec.depth_slot
     result = renderer.render(matrices, size=(vw, vh), db_range=share.db_range, demo_color=demo_color)
     t_draw = time.perf_counter()
     x, y, w, h = result.roi
+    read = None  # the framebuffer rectangle a lattice share reads (its ROI's lattice points)
+    if share.strided:
+        (i0, i1), (j0, j1) = share.lattice_span(0, vx + x, w), share.lattice_span(1, vy + y, h)
+        (sx, sy), (px, py) = share.pixel_stride, share.pixel_offset
+        x, y, w, h = i0, j0, max(0, i1 - i0), max(0, j1 - j0)
+        read = (px + i0 * sx - vx, py + j0 * sy - vy, (w - 1) * sx + 1, (h - 1) * sy + 1)
+    else:
+        x, y = vx + x, vy + y
     pixels = w * h
     quantize = 0.0
     if pixels:
@@ -303,7 +368,10 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
             depth = None
         else:
             depth = memory.depth_slot(depth_slot, pixels) if depth_scratch is None else depth_scratch[:pixels]
-        renderer.read_into(color, depth, roi=result.roi)
+        if read is None:
+            renderer.read_into(color, depth, roi=result.roi)
+        else:
+            renderer.read_lattice_into(color, depth, read, share.pixel_stride)
         if depth_slot >= 0 and depth_scratch is not None:
             from parrender.parallel.compositing.kernels import quantize_depth_unorm16
 
@@ -317,4 +385,4 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
         triangles=int(result.triangle_count), roi_pixels=int(pixels),
         quantize=quantize if depth_scratch is not None else None,
     )
-    return stats, result.roi
+    return stats, (x, y, w, h)

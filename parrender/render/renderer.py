@@ -54,7 +54,7 @@ from .camera import FrameMatrices
 from .context import make_current
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
 from .quantize import (OCT_MAX, encode_octahedral, leaf_boxes, normal_bytes,
-                       position_bytes, quantize_positions)
+                       position_bytes, quantize_positions, vertex_bytes)
 
 _GL_RENDERBUFFER = 0x8D41
 _GL_DEPTH_COMPONENT32F = 0x8CAC
@@ -89,7 +89,10 @@ class RenderSettings:
     rejects hidden fragments before they are shaded; 'tree' draws them in leaf order, which is
     also the order in which DB compositing breaks exact depth ties (the module docstring says
     when that matters). ``cull_closed`` skips the faces of a closed model that cannot be seen
-    (``Renderer.skipped_faces``); the image stays the two-sided one.
+    (``Renderer.skipped_faces``); the image stays the two-sided one. ``leaf_upload`` and
+    ``leaf_budget_mb`` say which leaves an engine worker holds (``parallel.worker``): 'all' the
+    whole tree, 'range' its DB range's, grown on demand; the budget caps the GPU bytes of what it
+    holds (over it, only the range's own leaves; 0: an eighth of the memory available at start).
     """
 
     shading: str = "phong"
@@ -107,6 +110,9 @@ class RenderSettings:
     readback: str = "direct"
     draw_order: str = "front-to-back"
     cull_closed: bool = True
+    aa: int = 1  # samples per displayed frame: the frame loops accumulate them (render.accumulate)
+    leaf_upload: str = "all"
+    leaf_budget_mb: float = 0.0
 
     def __post_init__(self) -> None:
         knobs.check_fields(self, knobs.RENDER_KNOBS)
@@ -181,6 +187,20 @@ def _mat4_bytes(m: np.ndarray) -> bytes:
     return np.ascontiguousarray(np.asarray(m, dtype=np.float64).T, dtype=np.float32).tobytes()
 
 
+def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
+    """GPU bytes of the leaves ``first .. end`` of ``tree`` under ``settings`` (the ``gpu_bytes`` of a
+    ``Renderer`` holding them): its vertices, uint16 indices, and under unorm16 positions the
+    24-byte box of each leaf."""
+    per_vertex = vertex_bytes(settings.position_format, settings.normal_format,
+                              tree.colors is not None and settings.color_mode == "model", settings.shading != "flat")
+    boxes = 24 * max(end - first, 1) if settings.position_format == "unorm16" else 0
+    if end <= first:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
+        return per_vertex + 4 + boxes
+    vertices = int(tree.leaf_vertex_start[end - 1]) + int(tree.leaf_vertex_count[end - 1]) - int(tree.leaf_vertex_start[first])
+    indices = int(tree.leaf_index_start[end - 1]) + int(tree.leaf_index_count[end - 1]) - int(tree.leaf_index_start[first])
+    return per_vertex * vertices + 2 * indices + boxes
+
+
 class Renderer:
     """Draws the leaves ``leaf_range = (first_leaf, end_leaf)`` of a kd-tree into its own framebuffer.
 
@@ -217,6 +237,11 @@ class Renderer:
         self.last_timings: dict = {}
 
     # ------------------------------------------------------------------ upload
+
+    def bytes_for(self, first: int, end: int) -> int:
+        """GPU bytes the leaves ``first .. end`` would take in this renderer's formats (``gpu_bytes``
+        of a renderer holding them), to decide an upload before making it."""
+        return upload_bytes(self.tree, self.settings, first, end)
 
     def _upload(self, first: int, end: int) -> None:
         tree, ctx = self.tree, self.ctx
@@ -430,11 +455,14 @@ class Renderer:
             self._limits = (min(int(dims[0]), rb), min(int(dims[1]), rb))
         return self._limits
 
-    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None) -> DrawResult:
+    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None,
+               clear: bool = True) -> DrawResult:
         """Cull, clear and draw one task; returns what was drawn and the timings.
 
         ``size`` defaults to ``matrices.size``; the framebuffer is resized when it changes.
         ``demo_color`` (r, g, b) overrides ``settings.demo_color`` under color_mode 'demo'.
+        ``clear=False`` draws over what the framebuffer holds (the tile queue's DB chunks of one
+        worker go into one framebuffer, read back once).
         """
         if size is None:
             size = matrices.size
@@ -468,7 +496,8 @@ class Renderer:
         ctx.cull_face = skipped_faces or "back"
         tile = (origin[0], origin[1], w, h)
         ctx.scissor = None if fb_size == (w, h) else tile
-        self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
+        if clear:
+            self._fbo.clear(*settings.background, depth=1.0, viewport=tile)
         t2 = time.perf_counter()
 
         if len(commands):
@@ -558,6 +587,34 @@ class Renderer:
             for out, components, attachment, dtype, _ in reads:
                 self._fbo.read_into(out, viewport=rect, components=components, attachment=attachment, dtype=dtype)
         self.last_timings = dict(self.last_timings, readback=time.perf_counter() - t0)
+
+    def read_lattice_into(self, color_out, depth_out, rect, stride) -> None:
+        """Read every ``stride = (sx, sy)``-th pixel of ``rect = (x, y, w, h)`` (framebuffer pixels
+        of the last task, y from the top, starting at its corner) packed into the caller's buffers,
+        as :meth:`read_into` packs a rectangle: ``ceil(w / sx) * ceil(h / sy)`` pixels.
+
+        A pixel compound's task renders its whole area at the full frame's sample positions (the
+        only way its pixels are bit for bit the single context's: rasterizing a compact,
+        rescaled viewport snaps vertices to a different sub-pixel grid) and keeps its lattice:
+        the rectangle is read into a scratch buffer and subsampled into the outputs.
+        """
+        x, y, w, h = (int(v) for v in rect)
+        sx, sy = (int(v) for v in stride)
+        cw, ch = -(-w // sx), -(-h // sy)
+        if cw == 0 or ch == 0:
+            return
+        need = w * h
+        scratch = getattr(self, "_lattice_scratch", None)
+        if scratch is None or scratch[0].shape[0] < need:
+            scratch = self._lattice_scratch = (np.empty((need, 4), np.uint8), np.empty(need, np.float32))
+        color = scratch[0][:need]
+        depth = scratch[1][:need] if depth_out is not None else None
+        self.read_into(color, depth, roi=(x, y, w, h))
+        out = np.frombuffer(color_out, dtype=np.uint8, count=cw * ch * 4).reshape(ch, cw, 4)
+        np.copyto(out, color.reshape(h, w, 4)[::sy, ::sx])
+        if depth_out is not None:
+            dout = np.frombuffer(depth_out, dtype=np.float32, count=cw * ch).reshape(ch, cw)
+            np.copyto(dout, depth.reshape(h, w)[::sy, ::sx])
 
     def _pbo(self, slot: int, nbytes: int):
         pbo = self._pbos[slot]

@@ -27,7 +27,8 @@ GATHER_TAG = 7099
 
 
 def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: int = 0,
-        color_transfer: str | None = None, out: np.ndarray | None = None) -> tuple[np.ndarray | None, CompositeStats]:
+        color_transfer: str | None = None, out: np.ndarray | None = None, interlace: bool = False
+        ) -> tuple[np.ndarray | None, CompositeStats]:
     """Run ``sched`` for this rank's ``image``; root returns the frame (see ``Strategy.composite``)."""
     transfer = knobs.BY_NAME["color_transfer"].default if color_transfer is None else color_transfer
     try:
@@ -45,7 +46,8 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
     h, w = image.shape
 
     t0 = time.perf_counter()
-    held = sparse.encode(image.color, image.depth, image.roi)
+    order = sparse.interlace_order(h) if interlace else None
+    held = sparse.encode(image.color, image.depth, image.roi, row_order=order)
     stats.encode_s = time.perf_counter() - t0
     stats.encoded_bytes = held.nbytes
     stats.active_pixels = held.active
@@ -77,7 +79,7 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
                     data = comm.recv_bytes(member, tag)
                     stats.wait_s += time.perf_counter() - t0
                     stats.bytes_received += len(data)
-                    piece = sparse.SparseImage.from_bytes(data)
+                    piece = _received(data, group.bounds[pos], group.bounds[pos + 1], member)
                 t0 = time.perf_counter()
                 acc = piece if acc is None else sparse.merge(acc, piece)
                 stats.merge_s += time.perf_counter() - t0
@@ -89,7 +91,13 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
             req.wait()
         stats.wait_s += time.perf_counter() - t0
 
-    frame = _gather(comm, held, sched, root, image, transfer, stats, w, out)
+    frame = _gather(comm, held, sched, root, image, transfer, stats, w, out if order is None else None)
+    if frame is not None and order is not None:
+        t0 = time.perf_counter()
+        target = np.empty(image.shape, np.uint32) if out is None else out
+        target[order] = frame  # the interlaced rows back in frame order
+        frame = target
+        stats.decode_s += time.perf_counter() - t0
     stats.seconds = time.perf_counter() - t_start
     return frame, stats
 
@@ -120,14 +128,22 @@ def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankIma
         stats.gather_bytes_received += len(data)
         t0 = time.perf_counter()
         if quality is None:
-            piece = sparse.SparseImage.from_bytes(data)
-            sparse.decode_into(piece, frame, image.background)
+            sparse.decode_into(_received(data, start, end, owner), frame, image.background)
         else:
             piece_start, piece_end = decode_piece(data, frame, image.background)
-            piece = None
             if (piece_start, piece_end) != (start, end):
                 raise ValueError(f"rank {owner} sent pixels [{piece_start}, {piece_end}), expected [{start}, {end})")
-        if piece is not None and (piece.start, piece.end) != (start, end):
-            raise ValueError(f"rank {owner} sent pixels [{piece.start}, {piece.end}), expected [{start}, {end})")
         stats.decode_s += time.perf_counter() - t0
     return frame
+
+
+def _received(data, start: int, end: int, source: int) -> sparse.SparseImage:
+    """A received piece, checked before any kernel trusts its runs (ValueError naming the sender)."""
+    piece = sparse.SparseImage.from_bytes(data)
+    if (piece.start, piece.end) != (start, end):
+        raise ValueError(f"rank {source} sent pixels [{piece.start}, {piece.end}), expected [{start}, {end})")
+    try:
+        piece.check()
+    except ValueError as exc:
+        raise ValueError(f"rank {source}: {exc}") from None
+    return piece
