@@ -69,7 +69,16 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked."""
+    """Run the benchmark the arguments describe; print the figures; write JSON/CSV if asked.
+
+    Under ``mpiexec`` every rank runs this; only rank 0 reports a bad input (``cluster.launch``)."""
+    from parrender.cluster.launch import quiet_off_root
+
+    return quiet_off_root(_run, args)
+
+
+def _run(args) -> int:
+    from parrender.cluster.launch import refuse_mpi_for_plain_config
     from parrender.config import resolve_config
     from parrender.decomp.compound import output_size
     from parrender.measure.bench_text import format_report
@@ -92,6 +101,9 @@ def run(args) -> int:
     if args.idle_aa and (args.aa if args.aa is not None else config.render.apply(settings).aa) < 2:
         raise ValueError("--idle-aa accumulates up to --aa N samples while the camera holds: give --aa 2 or more")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+    refuse_mpi_for_plain_config(config)
+    if config.cluster is not None:
+        return _run_cluster(args, config, size, settings, camera_path, progress)
 
     model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
@@ -115,6 +127,23 @@ def run(args) -> int:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
     return 0
+
+
+def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
+    """A cluster config: this process is one MPI rank of the run (``cluster.launch``)."""
+    from parrender.measure.cluster_bench import BenchRequest, run_cluster_bench
+
+    for flag, given in (("--no-engine", args.no_engine), ("--demo-colors", args.demo_colors),
+                        ("--freeze-balance", args.freeze_balance), ("--idle-aa", args.idle_aa),
+                        ("--aa N > 1", config.render.apply(settings).aa > 1)):
+        if given:
+            raise ValueError(f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)")
+    return run_cluster_bench(BenchRequest(
+        config, size, settings, args.frames, args.warmup,
+        load_model=lambda: load_model_showing_progress(args, progress),
+        cameras=lambda model: camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size)),
+        json=args.json, csv=args.csv, progress=progress,
+    ))  # fmt: skip
 
 
 def _print_samples(result, idle: bool) -> None:
