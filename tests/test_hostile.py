@@ -492,8 +492,12 @@ def _load_only_config_error(path: Path) -> None:
     except ConfigError as e:
         assert str(path) in str(e)
         return
-    plan = compile_plan(config, (16, 9))
-    assert plan.worker_count == config.worker_count() >= 1
+    from parrender.parallel.pipeline import child_configs, is_dplex
+
+    # a dplex root is one plan per child (its pipeline's phases), each compiled as the engine does
+    parts = [p.config for p in child_configs(config)] if is_dplex(config) else [config]
+    workers = sum(compile_plan(part, (16, 9)).worker_count for part in parts)
+    assert workers == config.worker_count() >= 1
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
