@@ -167,12 +167,20 @@ def marked_processes(mark: str) -> list[int]:
     return found
 
 
-def assert_nothing_left(mark: str, grace_s: float = 10.0) -> None:
-    """Every process of the run is gone within ``grace_s`` (no rank, no worker)."""
+def mpich_segments() -> set[str]:
+    """MPICH's named shared memory in /dev/shm (what a killed or aborted rank could leave behind)."""
+    return {p.name for p in Path("/dev/shm").glob("mpich_shm_*")} if Path("/dev/shm").is_dir() else set()
+
+
+def assert_nothing_left(mark: str, grace_s: float = 10.0, segments_before: set[str] | None = None) -> None:
+    """Every process of the run is gone within ``grace_s`` (no rank, no worker), and with
+    ``segments_before`` no MPICH segment is left that was not there before the run."""
     deadline = time.monotonic() + grace_s
     while marked_processes(mark) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not marked_processes(mark), f"left behind: {marked_processes(mark)}"
+    if segments_before is not None:
+        assert not mpich_segments() - segments_before, f"left in /dev/shm: {sorted(mpich_segments() - segments_before)}"
 
 
 def cluster_config(tmp_path, timeout_s: float, body: str = "") -> Path:
@@ -197,6 +205,7 @@ def bench_args(config: Path, frames: int = 6, *extra: str) -> list[str]:
 def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kind, flags, names, tmp_path, cache_dir):
     mark = f"{os.getpid()}-{kind}-{len(flags)}"
     config = cluster_config(tmp_path, 4.0)
+    segments = mpich_segments()
     t0 = time.monotonic()
     result = mpiexec(2, *bench_args(config), timeout=120, flags=flags, extra_env={
         "PARRENDER_RANK_FAULT": "rank=1,frame=3,kind=" + kind, "PARRENDER_TEST_MARK": mark,
@@ -212,7 +221,7 @@ def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kin
                    for line in result.stderr.splitlines()), result.stderr
     assert elapsed < 60, f"took {elapsed:.1f} s"
     assert "Traceback" not in result.stderr, result.stderr[-2000:]
-    assert_nothing_left(mark)
+    assert_nothing_left(mark, segments_before=segments)  # MPI_Abort and SIGKILL leave no named segment
 
 
 def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
@@ -220,6 +229,7 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     config = cluster_config(tmp_path, 30.0)
     log = tmp_path / "stderr.txt"
     written = tmp_path / "run.json"
+    segments = mpich_segments()
     with open(log, "w") as err:
         proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000, "--json", str(written))],
                                 cwd=REPO,
@@ -242,7 +252,7 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     stderr = log.read_text()
     assert proc.returncode != 0
     assert "Traceback" not in stderr, stderr[-3000:]
-    assert_nothing_left(mark)
+    assert_nothing_left(mark, segments_before=segments)
     # rank 0 wrote what it measured before it ended the others
     doc = json.loads(written.read_text())
     assert doc["complete"] is False and doc["interrupted"] is True and doc["frames_measured"] >= 1

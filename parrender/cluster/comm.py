@@ -16,6 +16,7 @@ Two implementations:
 from __future__ import annotations
 
 import abc
+import os
 import queue
 import threading
 from collections.abc import Callable
@@ -125,6 +126,45 @@ def load_mpi():
     return MPI
 
 
+MPICH_SEGMENT_PREFIX = "/dev/shm/mpich_shm_"
+"""Where MPICH's ch4 device names the node's shared memory it creates in ``MPI_Init``."""
+_names_forgotten = False
+
+
+def forget_mpi_shared_memory_names(MPI) -> list[str]:
+    """Unlink the names of the MPICH shared-memory segments this rank has mapped, once every rank is
+    past ``MPI_Init`` (a barrier on ``COMM_WORLD``); returns the paths unlinked.
+
+    MPICH keeps its node segment named in ``/dev/shm`` until ``MPI_Finalize``, so a rank that is
+    killed or aborts (``MPI_Abort`` is how a failed frame stops the job) leaves it behind for good.
+    Once every local rank has attached, nothing opens it by name again: the mappings stay valid, the
+    kernel frees the memory with its last holder however the ranks end, and finalize tolerates the
+    missing name (measured with the mpich 5 wheel: clean exit, no message; segments made later for
+    collectives did not appear). Only MPICH's own prefix is touched, only segments this process
+    maps: another job's segments are never seen.
+    """
+    global _names_forgotten
+    if _names_forgotten:
+        return []
+    _names_forgotten = True
+    MPI.COMM_WORLD.Barrier()
+    try:
+        with open("/proc/self/maps", encoding="ascii", errors="replace") as maps:
+            paths = {line.split(maxsplit=5)[-1].strip() for line in maps if MPICH_SEGMENT_PREFIX in line}
+    except OSError:
+        return []  # not Linux: nothing to forget
+    gone = []
+    for path in sorted(p for p in paths if p.startswith(MPICH_SEGMENT_PREFIX) and not p.endswith("(deleted)")):
+        try:
+            os.unlink(path)
+            gone.append(path)
+        except FileNotFoundError:
+            pass  # another rank of this node unlinked it first
+        except OSError:
+            pass  # not ours to remove (another user's job cannot be mapped here; be safe anyway)
+    return gone
+
+
 class _MPIRequest(Request):
     def __init__(self, request, keep: Any = None):
         self._request = request
@@ -148,6 +188,7 @@ class MPICommunicator(Communicator):
         self._comm = self._MPI.COMM_WORLD if comm is None else comm
         self.rank = self._comm.Get_rank()
         self.size = self._comm.Get_size()
+        forget_mpi_shared_memory_names(self._MPI)
 
     @property
     def mpi_comm(self):
