@@ -18,6 +18,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from parrender.config import load_config
+
 ROOT = Path(__file__).resolve().parents[1]
 DRAGON = ROOT / ".." / "shared" / "models" / "dragon_scans_890k.ply"
 
@@ -25,7 +27,9 @@ DRAGON = ROOT / ".." / "shared" / "models" / "dragon_scans_890k.ply"
 def compare_arguments(output: Path, frames: int, size: str, extra: list[str]) -> list[str]:
     """The ``parrender compare`` argument list for the standard report (the dragon only if present)."""
     # the baseline first, so every table reads from it
-    configs = sorted((p.stem for p in (ROOT / "configs").glob("*.toml")), key=lambda name: (name != "single", name))
+    # cluster configs run across MPI ranks; on one machine they repeat the plain configs they mirror
+    configs = sorted((p.stem for p in (ROOT / "configs").glob("*.toml") if load_config(p).cluster is None),
+                     key=lambda name: (name != "single", name))
     if not configs:
         raise SystemExit(f"make_report: no configs in {ROOT / 'configs'}")
     models = ["default"]

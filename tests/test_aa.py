@@ -196,3 +196,27 @@ def test_bench_idle_aa_reports_the_samples(egl, tmp_path, capsys, monkeypatch):
     doc = json.loads(out.read_text())
     assert [f["samples"] for f in doc["frames"]] == [1, 2, 3, 4, 4, 4]
     assert doc["settings"]["aa"] == 4 and doc["settings"]["idle_aa"] is True
+
+
+def test_a_jitter_moves_the_whole_sample_pattern(egl, model):
+    """``AntiAliased.render(jitter=j)`` (the view refining an N-sample frame) averages the pattern moved by j."""
+    from parrender.commands.view import make_engine
+    from parrender.measure.antialias import AntiAliased
+    from parrender.measure.inprocess import InProcessTarget
+    from parrender.render.camera import spin_camera
+    from parrender.render.renderer import RenderSettings
+    from parrender.render.single import render_frame
+
+    camera, shift = spin_camera(20, distance=2.8), (0.25, -0.125)
+    with AntiAliased(InProcessTarget(model.tree, SIZE, RenderSettings(aa=2)), 2) as target:
+        got = target.render(camera, jitter=shift)
+    acc = Accumulator((SIZE[1], SIZE[0], 4))
+    for dx, dy in samples.sample_offsets(2):
+        acc.add(render_frame(model.tree, camera, size=SIZE, jitter=(dx + shift[0], dy + shift[1])).color)
+    assert np.array_equal(got, acc.image())
+    with AntiAliased(InProcessTarget(model.tree, SIZE, RenderSettings(aa=2)), 2, idle=True) as idle:
+        with pytest.raises(ValueError, match="own jitter"):
+            idle.render(camera, jitter=shift)
+    from parrender.config import resolve_config
+
+    assert isinstance(make_engine(resolve_config("single"), model, SIZE, RenderSettings(aa=2)), AntiAliased)

@@ -75,7 +75,7 @@ def test_tune_json_holds_every_candidates_rounds(tuned):
     # every candidate is in the plan, left out by it, or refused by its config (no compound to balance)
     refused = {f"{u['name']}+{u['balance']}" for u in doc["not_balanceable"]}
     assert "single+load" in refused and "eye-2+load" in refused
-    shipped = {p.stem for p in shipped_config_dir().glob("*.toml")}
+    shipped = {p.stem for p in shipped_config_dir().glob("*.toml") if load_config(p).cluster is None}
     every = {s for s in shipped} | {f"{s}+{mode}" for s in shipped for mode in BALANCE_MODES if mode != "none"}
     assert set(plan["candidates"]) | set(plan["left_out"]) | refused == every
     for cand in doc["candidates"]:

@@ -74,10 +74,13 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def make_engine(config, model, size, settings):
     """The engine the view serves a config with (the one place that constructs it): an ``Engine``,
-    or for a dplex root a ``Pipeline`` (``parallel.pipeline.open_engine``)."""
+    or for a dplex root a ``Pipeline`` (``parallel.pipeline.open_engine``); with ``--aa N`` every
+    frame the averaged N jittered frames (``measure.antialias.AntiAliased``)."""
+    from parrender.measure.antialias import AntiAliased
     from parrender.parallel.pipeline import open_engine
 
-    return open_engine(config, model, size=size, settings=settings)
+    engine = open_engine(config, model, size=size, settings=settings)
+    return AntiAliased(engine, settings.aa) if settings.aa > 1 else engine
 
 
 def menu_configs(first: str) -> tuple[dict, str]:
@@ -91,9 +94,12 @@ def menu_configs(first: str) -> tuple[dict, str]:
     configs = {}
     for path in sorted(shipped_config_dir().glob("*.toml")):
         try:
-            configs[path.stem] = load_config(path)
+            config = load_config(path)
         except ConfigError as exc:  # a shipped config this machine cannot run stays out of the menu
             warnings.warn(f"config menu: {exc}")
+            continue
+        if config.cluster is None:  # cluster configs run across MPI ranks, not in one view
+            configs[path.stem] = config
     if first in configs:
         return configs, first
     config = resolve_config(first)

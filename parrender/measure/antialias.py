@@ -102,14 +102,19 @@ class AntiAliased:
             raise RuntimeError("no frame submitted")
         return self.render(camera, copy)
 
-    def render(self, camera, copy: bool = True) -> np.ndarray:
-        """The displayed frame of ``camera`` (a reused buffer unless ``copy``); ``last_timings`` says its cost."""
+    def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
+        """The displayed frame of ``camera`` (a reused buffer unless ``copy``); ``last_timings`` says its cost.
+
+        ``jitter`` moves the whole sample pattern (the view's idle anti-aliasing refines an N-sample
+        frame this way); it must be zero under idle AA, which picks its own offsets."""
         t0 = time.perf_counter()
         if self.idle is not None:
+            if tuple(jitter) != (0.0, 0.0):
+                raise ValueError("idle anti-aliasing chooses its own jitter")
             return self._render_idle(camera, copy, t0)
         parts = []
-        for offset in self.offsets:
-            image = self.target.render(camera, copy=False, jitter=offset)
+        for dx, dy in self.offsets:
+            image = self.target.render(camera, copy=False, jitter=(dx + jitter[0], dy + jitter[1]))
             parts.append(self.target.last_timings)
             if self._acc is None or self._acc.shape != image.shape:
                 self._acc = self._accumulator_type(image.shape)

@@ -78,7 +78,9 @@ class Unbalanceable:
 
 def shipped_candidates(config_dir: Path) -> tuple[list[Candidate], list[Unbalanceable]]:
     """Every shipped config with ``balance = none`` and, where it has a 2d/db compound to balance,
-    ``load``; ``single`` first. Configs a mode cannot balance come back with the reason."""
+    ``load``; ``single`` first. Configs a mode cannot balance come back with the reason. Cluster
+    configs (``[cluster]`` / ``node`` keys) are left out: they run across MPI ranks, and on one
+    machine they are the same decomposition as the plain config they mirror."""
     from parrender.config import BALANCE_MODES, ConfigError, load_config
 
     paths = sorted(config_dir.glob("*.toml"), key=lambda p: (p.stem != BASELINE, p.stem))
@@ -87,6 +89,8 @@ def shipped_candidates(config_dir: Path) -> tuple[list[Candidate], list[Unbalanc
     candidates, refused = [], []
     for path in paths:
         base = load_config(path)
+        if base.cluster is not None:
+            continue
         for mode in BALANCE_MODES:
             if mode == base.balance.mode:
                 config = base
