@@ -130,3 +130,17 @@ def test_a_cluster_config_started_without_mpiexec_says_how_to_start_it():
     assert len(lines) == 1, result.stderr
     assert "configs/cluster-db-4.toml: compound.children[1].node: rank 1 does not exist: 1 rank (0) started" in lines[0]
     assert "mpiexec -n 4" in lines[0]
+
+
+@pytest.mark.parametrize("compound, path, mode", [
+    ("mode = 'pixel'\nchildren = [{ node = 0 }, { node = 1 }]", "compound", "pixel"),
+    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'subpixel', workers = 2 }]",
+     "compound.children[1]", "subpixel"),
+])
+def test_pixel_and_subpixel_compounds_are_refused_across_ranks(compound, path, mode):
+    from parrender.cluster.launch import check_cluster_config
+
+    import re
+
+    with pytest.raises(ValueError, match=re.escape(f"t.toml: {path}.mode: a '{mode}' compound does not run across ranks")):
+        check_cluster_config(config_of(compound))

@@ -75,9 +75,27 @@ def check_cluster_config(config) -> None:
         raise ValueError(f"{source}: balance.target_fps: dynamic frame resolution is not run across ranks")
     if config.engine.resolution_scale != 1.0:
         raise ValueError(f"{source}: engine.resolution_scale: ranks render at the output size; leave it at 1")
+    sampled = _lattice_or_sample_compound(config.compound)
+    if sampled is not None:
+        path, mode = sampled
+        raise ValueError(f"{source}: {path}.mode: a {mode!r} compound does not run across ranks (a rank renders "
+                         "its part with neither pixel lattices nor sub-pixel samples, and ranks composite by depth "
+                         "alone); keep it out of cluster configs")
     if config.eye_layout == "anaglyph":
         raise ValueError(f"{source}: output.eye_layout: ranks are composited by depth, and anaglyph eyes share "
                          "pixels through channel masks; use 'side-by-side'")
+
+
+def _lattice_or_sample_compound(node, path: str = "compound") -> tuple[str, str] | None:
+    """The key path and mode of the first pixel or subpixel compound under ``node`` (None: there is none)."""
+    from parrender.decomp.nodes import CompoundSpec
+
+    if not isinstance(node, CompoundSpec):
+        return None
+    if node.mode in ("pixel", "subpixel"):
+        return path, node.mode
+    return next((found for i, child in enumerate(node.children)
+                 if (found := _lattice_or_sample_compound(child, f"{path}.children[{i}]")) is not None), None)
 
 
 def world():
