@@ -549,13 +549,13 @@ def test_a_failed_frame_is_reported_and_the_next_input_renders_again(host):
     real_render = host._render
     failures = []
 
-    def failing_render(camera):
+    def failing_render(camera, jitter=(0.0, 0.0)):
         if not failures:
             failures.append(camera)
             from parrender.parallel.engine import EngineError
 
             raise EngineError("worker 1 (db range [0.5, 1)) died: exit code -9")
-        return real_render(camera)
+        return real_render(camera, jitter)
 
     async def scenario():
         client = await client_for(server)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import signal
 import sys
 from typing import Awaitable, Callable
 
@@ -40,10 +41,19 @@ def url_of(bind: str, port: int, token: str | None) -> str:
 
 async def serve(host: EngineHost, options: ViewOptions, bind: str, port: int,
                 until: Callable[[ViewServer, str], Awaitable[None]] | None = None) -> None:
-    """Serve the view on ``bind``:``port`` (0: any free port) until cancelled (Ctrl-C, SIGTERM), or
-    until ``until(server, url)`` returns. A port that cannot be bound is a one-line ``ValueError``."""
+    """Serve the view on ``bind``:``port`` (0: any free port) until Ctrl-C / SIGTERM, or until
+    ``until(server, url)`` returns. A port that cannot be bound is a one-line ``ValueError``.
+
+    Ctrl-C and SIGTERM are taken by the event loop while it serves, so they stop it between
+    callbacks instead of raising ``KeyboardInterrupt`` inside whatever task runs (a frame being
+    written, which would leave a task with an exception nobody retrieves); once the server is
+    closed, the signal is raised again for the command line's own handler (exit 130 / 143).
+    """
     server = ViewServer(host, options)
     runner = web.AppRunner(server.app, handle_signals=False, access_log=None, shutdown_timeout=2.0)
+    received: list[int] = []
+    stop = asyncio.Event()
+    restore = _take_stop_signals(received, stop)
     await runner.setup()
     try:
         site = web.TCPSite(runner, bind, port)
@@ -55,8 +65,40 @@ async def serve(host: EngineHost, options: ViewOptions, bind: str, port: int,
         url = url_of(bind, actual, options.token)
         if until is None:
             print(f"parrender view: serving {url} (Ctrl-C stops)", flush=True)
-            await asyncio.Event().wait()
+            await stop.wait()
         else:
-            await until(server, url)
+            work = asyncio.ensure_future(until(server, url))
+            stopping = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({work, stopping}, return_when=asyncio.FIRST_COMPLETED)
+            stopping.cancel()
+            if not work.done():
+                work.cancel()
+                await asyncio.gather(work, return_exceptions=True)
+            else:
+                work.result()
     finally:
         await runner.cleanup()
+        restore()
+    if received:
+        signal.raise_signal(received[0])  # the command line's handler: KeyboardInterrupt, exit 130 / 143
+
+
+def _take_stop_signals(received: list[int], stop: asyncio.Event) -> Callable[[], None]:
+    """Route SIGINT and SIGTERM to ``stop`` while the loop serves; returns what puts the previous
+    handlers back. Outside the main thread (tests) signals stay as they are."""
+    loop = asyncio.get_running_loop()
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            handler = signal.getsignal(sig)
+            loop.add_signal_handler(sig, lambda s=sig: (received.append(s), stop.set()))
+            previous[sig] = handler
+        except (RuntimeError, ValueError, NotImplementedError):
+            continue
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            loop.remove_signal_handler(sig)
+            signal.signal(sig, handler)  # remove_signal_handler alone would leave SIGTERM at SIG_DFL
+
+    return restore
