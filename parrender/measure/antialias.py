@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from parrender.measure.inprocess import OneFrameInFlight
 from parrender.measure.stats import TIME_FIELDS, TaskFrameStats
 
 FRAME_TIME_FIELDS = ("send", "render_wait", "composite", "assemble", "sync", "upscale")
@@ -53,8 +54,11 @@ def combine_timings(parts: list, total: float, samples: int):
     return dataclasses.replace(last, total=total, samples=samples, restarts=restarts, workers=workers, **sums)
 
 
-class AntiAliased:
-    """A frame target whose frames average ``samples`` jittered renders (see the module docstring)."""
+class AntiAliased(OneFrameInFlight):
+    """A frame target whose frames average ``samples`` jittered renders (see the module docstring).
+
+    One displayed frame is in flight at a time (``OneFrameInFlight``): it waits for all its samples,
+    which go through the wrapped target (a pipeline's too) one after another."""
 
     def __init__(self, target, samples: int, idle: bool = False):
         """Wrap ``target`` (started or not); ``samples`` from 1 to ``render.samples.MAX_SAMPLES``."""
@@ -67,7 +71,6 @@ class AntiAliased:
         self.offsets = [(float(dx), float(dy)) for dx, dy in sample_offsets(self.samples)]
         self._accumulator_type = Accumulator
         self._acc = None
-        self._camera = None
         self.last_timings = None
 
     def __getattr__(self, name):
@@ -86,21 +89,6 @@ class AntiAliased:
 
     def __exit__(self, *exc) -> None:
         self.target.__exit__(*exc)
-
-    frames_in_flight = 1
-    """A displayed frame waits for all its samples: the frame loop keeps one in flight (the samples of
-    a pipeline's frame still go through the pipeline, one after another)."""
-
-    def submit(self, camera) -> None:
-        """Hold ``camera`` for ``collect`` (the frame loop's interface, as ``InProcessTarget``'s)."""
-        self._camera = camera
-
-    def collect(self, copy: bool = True) -> np.ndarray:
-        """Render the submitted camera's displayed frame (see ``render``)."""
-        camera, self._camera = self._camera, None
-        if camera is None:
-            raise RuntimeError("no frame submitted")
-        return self.render(camera, copy)
 
     def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """The displayed frame of ``camera`` (a reused buffer unless ``copy``); ``last_timings`` says its cost.

@@ -9,7 +9,26 @@ import numpy as np
 from parrender.measure.stats import TaskFrameStats
 
 
-class InProcessTarget:
+class OneFrameInFlight:
+    """The frame loop's ``submit``/``collect`` for a target that renders only when asked: ``submit``
+    holds the camera, ``collect`` renders it with the subclass's ``render(camera, copy)``."""
+
+    frames_in_flight = 1
+    _camera = None
+
+    def submit(self, camera) -> None:
+        """Hold ``camera`` for the next ``collect`` (nothing runs ahead)."""
+        self._camera = camera
+
+    def collect(self, copy: bool = True) -> np.ndarray:
+        """Render the submitted camera's frame (see ``render``)."""
+        camera, self._camera = self._camera, None
+        if camera is None:
+            raise RuntimeError("no frame submitted")
+        return self.render(camera, copy)
+
+
+class InProcessTarget(OneFrameInFlight):
     """Whole frames rendered in this process with one context and one reused renderer.
 
     Looks like an ``Engine`` to the frame loop (``settings``, ``start``/``with``, ``render``,
@@ -29,7 +48,6 @@ class InProcessTarget:
         self.ctx = None
         self.renderer = None
         self._frame_id = 0
-        self._camera = None
         self._color = np.zeros((self.size[1], self.size[0], 4), dtype=np.uint8)
 
     def start(self) -> InProcessTarget:
@@ -51,21 +69,6 @@ class InProcessTarget:
     def __exit__(self, *exc) -> None:
         if self.renderer is not None:
             self.renderer.release()
-
-    frames_in_flight = 1
-    """One frame at a time: ``submit`` only holds the camera, ``collect`` renders it."""
-
-    def submit(self, camera) -> int:
-        """Hold ``camera`` for the next ``collect`` (the frame loop's interface; nothing runs ahead here)."""
-        self._camera = camera
-        return self._frame_id + 1
-
-    def collect(self, copy: bool = True) -> np.ndarray:
-        """Render the submitted camera's frame (see ``render``)."""
-        camera, self._camera = self._camera, None
-        if camera is None:
-            raise RuntimeError("no frame submitted")
-        return self.render(camera, copy)
 
     def render(self, camera, copy: bool = True, jitter=(0.0, 0.0)) -> np.ndarray:
         """Render one whole frame at sub-pixel ``jitter``; returns its (H, W, 4) uint8 color (a view

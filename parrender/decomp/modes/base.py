@@ -15,6 +15,11 @@ from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.share import CompositeOp, EyeImage, Share
 
 
+def is_integer(value) -> bool:
+    """A TOML integer (``bool`` is an ``int`` subclass in Python, and ``true`` is no stride or index)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def join_path(path: str, key: str | int) -> str:
     """A config key path one level down: ``a.b`` for a key, ``a[3]`` for an index."""
     if isinstance(key, int):

@@ -17,13 +17,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from parrender.decomp.modes.base import Mode, join_path
+from parrender.decomp.modes.base import Mode, is_integer, join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.share import CompositeOp, EyeImage, Share
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 class Pixel(Mode):
@@ -40,7 +36,7 @@ class Pixel(Mode):
             return None
         raw = table["pixel"]
         where = join_path(path, "pixel")
-        if not (isinstance(raw, list) and len(raw) == 4 and all(_is_int(v) for v in raw)):
+        if not (isinstance(raw, list) and len(raw) == 4 and all(is_integer(v) for v in raw)):
             raise reader.fail(where, f"must be [x, y, w, h], four integers, got {raw!r}")
         x, y, w, h = raw
         if w < 1 or h < 1:

@@ -19,14 +19,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from parrender.decomp.modes.base import Mode, join_path
+from parrender.decomp.modes.base import Mode, is_integer, join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.share import CompositeOp, EyeImage, Share
 from parrender.render.samples import MAX_SAMPLES, sample_offsets
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 class Subpixel(Mode):
@@ -43,7 +39,7 @@ class Subpixel(Mode):
             return None
         raw = table["subpixel"]
         where = join_path(path, "subpixel")
-        if not (isinstance(raw, list) and len(raw) == 2 and all(_is_int(v) for v in raw)):
+        if not (isinstance(raw, list) and len(raw) == 2 and all(is_integer(v) for v in raw)):
             raise reader.fail(where, f"must be [index, size], two integers, got {raw!r}")
         index, size = raw
         if not 1 <= size <= MAX_SAMPLES:

@@ -10,7 +10,7 @@ import dataclasses
 import math
 from typing import Any
 
-from parrender.decomp.modes.base import Mode, join_path
+from parrender.decomp.modes.base import Mode, is_integer, join_path
 from parrender.decomp.nodes import CompoundSpec
 from parrender.decomp.share import CompositeOp, EyeImage, Share
 
@@ -84,7 +84,7 @@ class TwoD(Mode):
             return None
         raw = table["grid"]
         if not (isinstance(raw, list) and len(raw) == 2
-                and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in raw)):
+                and all(is_integer(v) and v >= 1 for v in raw)):
             raise reader.fail(join_path(path, "grid"), f"must be [columns, rows] of positive integers, got {raw!r}")
         return (raw[0], raw[1])
 
