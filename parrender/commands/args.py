@@ -38,6 +38,22 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def bounded(number, lo, hi, expected: str, unit: str = ""):
+    """An argparse ``type`` reading a ``number`` (``int`` or ``float``) in ``[lo, hi]``; its errors say
+    what was ``expected`` (e.g. "a port number") and the range, with ``unit`` after it."""
+
+    def parse(text: str):
+        try:
+            value = number(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {printable(text)!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo:g}, {hi:g}]{unit}, got {printable(text)}")
+        return value
+
+    return parse
+
+
 def parse_view(text: str) -> tuple[float, float, float]:
     """Parse ``azimuth,elevation,distance`` (degrees, degrees, model radii)."""
     try:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from parrender.commands.args import (add_model_arguments, add_render_arguments, load_model_from_args, parse_size,
-                                     render_settings_from_args)
+from parrender.commands.args import (add_model_arguments, add_render_arguments, bounded, load_model_from_args,
+                                     parse_size, render_settings_from_args)
 
 NAME = "view"
 RENDERS = True
@@ -15,35 +15,13 @@ DEFAULT_MEASURE_S = 10.0
 
 
 def _quality(text: str) -> int:
-    from parrender.view.encode import MAX_JPEG_QUALITY, MIN_JPEG_QUALITY
+    from parrender.view.encode import MAX_JPEG_QUALITY, MIN_JPEG_QUALITY  # the view's modules load only when it runs
 
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not MIN_JPEG_QUALITY <= value <= MAX_JPEG_QUALITY:
-        raise argparse.ArgumentTypeError(f"must be in [{MIN_JPEG_QUALITY}, {MAX_JPEG_QUALITY}], got {value}")
-    return value
+    return bounded(int, MIN_JPEG_QUALITY, MAX_JPEG_QUALITY, "an integer")(text)
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be in [0, 65535], got {value}")
-    return value
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
-    if not 1.0 <= value <= 3600.0:
-        raise argparse.ArgumentTypeError(f"must be in [1, 3600] seconds, got {text}")
-    return value
+_port = bounded(int, 0, 65535, "a port number")
+_seconds = bounded(float, 1.0, 3600.0, "seconds", " seconds")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
