@@ -33,16 +33,9 @@ def composite_reference(out, layers_color, layers_depth, region_rects, region_of
             y0, y1 = max(y, ty), min(y + h, ty + th)
             if tw == 0 or th == 0 or x0 >= x1 or y0 >= y1:
                 continue
-            src = layers_color[t, :tw * th].reshape(th, tw)[y0 - ty:y1 - ty, x0 - tx:x1 - tx]
-            dst = (slice(y0 - y, y1 - y), slice(x0 - x, x1 - x))
-            slot = int(task_depth_slot[t])
-            if slot < 0:
-                col[dst] = src
-                continue
-            sdep = layers_depth[slot, :tw * th].reshape(th, tw)[y0 - ty:y1 - ty, x0 - tx:x1 - tx]
-            take = sdep < dep[dst]
-            col[dst] = np.where(take, src, col[dst])
-            dep[dst] = np.where(take, sdep, dep[dst])
+            window = (slice(y0 - ty, y1 - ty), slice(x0 - tx, x1 - tx))
+            _merge_layer(col, dep, (slice(y0 - y, y1 - y), slice(x0 - x, x1 - x)), layers_color, layers_depth,
+                         t, int(task_depth_slot[t]), (tw, th), window)
         a = max(int(row_start), oy + y)
         b = min(int(row_end), oy + y + h, out.shape[0])
         if a >= b or w == 0:
@@ -90,17 +83,10 @@ def composite_lattice_reference(out, layers_color, layers_depth, region_rects, r
                 c, d = max(j0, ty), min(j0 + n_j, ty + th)
                 if tw == 0 or th == 0 or a >= b or c >= d:
                     continue
-                src = layers_color[t, :tw * th].reshape(th, tw)[c - ty:d - ty, a - tx:b - tx]
                 dst = (slice(cy + (c - j0) * sy, cy + (d - j0 - 1) * sy + 1, sy),
                        slice(cx + (a - i0) * sx, cx + (b - i0 - 1) * sx + 1, sx))
-                slot = int(task_depth_slot[t])
-                if slot < 0:
-                    col[dst] = src
-                    continue
-                sdep = layers_depth[slot, :tw * th].reshape(th, tw)[c - ty:d - ty, a - tx:b - tx]
-                take = sdep < dep[dst]
-                col[dst] = np.where(take, src, col[dst])
-                dep[dst] = np.where(take, sdep, dep[dst])
+                _merge_layer(col, dep, dst, layers_color, layers_depth, t, int(task_depth_slot[t]), (tw, th),
+                             (slice(c - ty, d - ty), slice(a - tx, b - tx)))
             total += np.where(own[..., None], col.view(np.uint8).reshape(h, w, 4), 0)
             count += own
         n = np.maximum(count, 1)[..., None]
@@ -112,3 +98,18 @@ def composite_lattice_reference(out, layers_color, layers_depth, region_rects, r
             continue
         target = out[a:b, ox + x:ox + x + w]
         target[...] = (target & ~m) | (pixels[a - oy - y:b - oy - y] & m)
+
+
+def _merge_layer(col, dep, dst, layers_color, layers_depth, task: int, slot: int, roi_size, window) -> None:
+    """Merge ``window`` of ``task``'s layer (its ROI is ``roi_size = (w, h)``) into ``col[dst]``: a copy
+    when its depth does not travel (``slot < 0``), else where it is strictly nearer than ``dep[dst]``
+    (ties keep the earlier task, the kernels' rule)."""
+    tw, th = roi_size
+    src = layers_color[task, :tw * th].reshape(th, tw)[window]
+    if slot < 0:
+        col[dst] = src
+        return
+    sdep = layers_depth[slot, :tw * th].reshape(th, tw)[window]
+    take = sdep < dep[dst]
+    col[dst] = np.where(take, src, col[dst])
+    dep[dst] = np.where(take, sdep, dep[dst])
