@@ -264,6 +264,11 @@ class _Split:
         """Sort ``tables``' regions: strided tasks or several sample groups make a region a lattice region."""
         R, ptr, tasks = tables.n_regions, tables.task_ptr, tables.tasks
         general = np.zeros(R, dtype=bool)
+        whole = (tables.rects, tables.offsets, tables.masks, tables.task_ptr, tables.tasks)
+        if tables.lattice is None and tables.groups is None:
+            # no strides and one sample group: every region is classic, without a walk over them (the
+            # tile queue derives the split again every frame)
+            return cls(frozen(general), whole, None)
         strided = (np.zeros(tables.n_tasks, dtype=bool) if tables.lattice is None
                    else np.any(tables.lattice[:, :2] != 1, axis=1))
         local = np.zeros(tasks.size, dtype=np.int64)
@@ -277,7 +282,6 @@ class _Split:
             general[r] = bool(np.any(strided[members])) or count[r] > 1
         if np.any(count > AVERAGE_MAX_GROUPS):
             raise ValueError(f"a region averages more than {AVERAGE_MAX_GROUPS} sample groups")
-        whole = (tables.rects, tables.offsets, tables.masks, tables.task_ptr, tables.tasks)
         if not general.any():
             return cls(frozen(general), whole, None)
         return cls(frozen(general), _subset(tables, ~general), _subset(tables, general) + (
