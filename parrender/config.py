@@ -55,7 +55,8 @@ resolution: every frame's resolution scale follows ``balance.dfr`` toward that r
 
 A **cluster config** (``[cluster]``, or any ``node = R`` key on a compound or task) runs its parts
 on MPI ranks (``parrender.cluster``): ``[cluster]`` keys ``compositing`` (the strategy between
-ranks), ``k`` (radix-k's radix) and ``frame_timeout_s`` (``ClusterSettings``).
+ranks), ``k`` (radix-k's radix), ``interlace`` (IceT's image interlacing, a boolean) and
+``frame_timeout_s`` (``ClusterSettings``).
 
 Every error is a ``ConfigError`` naming the file and the key path.
 """
@@ -250,12 +251,15 @@ class ClusterSettings:
 
     ``compositing``: the strategy between ranks (a name of ``cluster.compositing``'s registry, checked
     when the ranks start, since nothing below ``cluster`` imports it; None: its default, radix-k);
-    ``k``: radix-k's radix (IceT's default 8); ``frame_timeout_s``: how long a rank waits for another
-    before the run is aborted naming the late rank (MPI detects no failure).
+    ``k``: radix-k's radix (IceT's default 8); ``interlace``: IceT's image interlacing (the strategy
+    cuts its pieces from the rows in bit-reversed order, so each rank's piece holds an even share of
+    the geometry; the same frame); ``frame_timeout_s``: how long a rank waits for another before the
+    run is aborted naming the late rank (MPI detects no failure).
     """
 
     compositing: str | None = None
     k: int = 8
+    interlace: bool = False
     frame_timeout_s: float = 60.0
 
 
@@ -271,6 +275,7 @@ def _read_cluster(reader: _Reader, raw: Any) -> ClusterSettings:
     return ClusterSettings(
         compositing=compositing,
         k=reader.integer(table, "k", "cluster", ClusterSettings.k, 2, CLUSTER_MAX_K),
+        interlace=reader.boolean(table, "interlace", "cluster", ClusterSettings.interlace),
         frame_timeout_s=reader.number(table, "frame_timeout_s", "cluster", ClusterSettings.frame_timeout_s, 0.1, 3600.0),
     )
 
@@ -426,6 +431,14 @@ class _Reader:
                 except ValueError as exc:
                     raise self.fail(knob.key, str(exc)) from None
         return values
+
+    def boolean(self, table: dict, key: str, path: str, default: bool) -> bool:
+        if key not in table:
+            return default
+        value = table[key]
+        if not isinstance(value, bool):
+            raise self.fail(join_path(path, key), f"must be true or false, got {value!r}")
+        return value
 
     def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
         if key not in table:

@@ -42,18 +42,56 @@ def test_a_config_without_nodes_or_cluster_table_is_not_a_cluster_config():
     assert config_of("mode = 'db'\nworkers = 2", "[cluster]\ncompositing = 'binary-swap'\nk = 4").cluster.k == 4
 
 
+def test_cluster_interlace_is_off_by_default_and_reaches_the_strategy_options():
+    from parrender.cluster.compositing.registry import STRATEGIES
+    from parrender.cluster.launch import strategy_options
+
+    off = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]")
+    on = config_of("mode = 'db'\nworkers = 2", "[cluster]\ninterlace = true")
+    assert off.cluster.interlace is False and on.cluster.interlace is True
+    for name, strategy in STRATEGIES.items():
+        assert strategy_options(strategy, off)["interlace"] is False, name
+        assert strategy_options(strategy, on)["interlace"] is True, name
+
+
+def test_bench_json_and_text_record_whether_interlacing_was_on():
+    from types import SimpleNamespace
+
+    from parrender.cluster.compositing.registry import STRATEGIES
+    from parrender.cluster.launch import strategy_options
+    from parrender.cluster.rank import ClusterRun
+    from parrender.measure.cluster_bench import ClusterBenchResult, config_info, format_report
+
+    lines = {}
+    for flag in ("false", "true"):
+        config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
+                           f"[cluster]\ncompositing = 'binary-swap'\ninterlace = {flag}")
+        plan = compile_plan(config, (64, 32))
+        setup = SimpleNamespace(plan=plan, comm=SimpleNamespace(size=2), strategy_name="binary-swap", ranks=(0, 1),
+                                options=strategy_options(STRATEGIES["binary-swap"], config))
+        info = config_info(config, setup)
+        assert info["options"]["interlace"] is (flag == "true")
+        result = ClusterBenchResult(config=info, model={}, settings={}, size=(64, 32), ranks=2, frames_requested=0,
+                                    warmup=0, camera="", run=ClusterRun())
+        lines[flag] = format_report(result).splitlines()[1]
+    assert lines["false"].startswith("config t over 2 ranks (db), compositing binary-swap, depth")
+    assert lines["true"].startswith("config t over 2 ranks (db), compositing binary-swap interlaced, depth")
+
+
 @pytest.mark.parametrize("compound, extra, message", [
     ("mode = 'db'\nchildren = [{ node = 'x' }, {}]", "", "t.toml: compound.children[0].node: must be an integer, got 'x'"),
     ("mode = 'db'\nchildren = [{ node = -1 }, {}]", "", "compound.children[0].node: must be in [0, 65535], got -1"),
     ("mode = 'db'\nnode = 1.5\nworkers = 2", "", "compound.node: must be an integer, got 1.5"),
     ("mode = 'db'\nworkers = 2", "[cluster]\nk = 1", "t.toml: cluster.k: must be in [2, 1024], got 1"),
     ("mode = 'db'\nworkers = 2", "[cluster]\nranks = 3", "t.toml: cluster.ranks: unknown key"),
+    ("mode = 'db'\nworkers = 2", "[cluster]\ninterlace = 1", "t.toml: cluster.interlace: must be true or false, got 1"),
+    ("mode = 'db'\nworkers = 2", "[cluster]\ninterlace = 'yes'", "t.toml: cluster.interlace: must be true or false, got 'yes'"),
     ("mode = 'db'\nworkers = 2", "[cluster]\nframe_timeout_s = 0", "cluster.frame_timeout_s: must be in [0.1, 3600.0]"),
 ])
 def test_bad_node_and_cluster_keys_name_the_file_and_key(compound, extra, message):
     with pytest.raises(ConfigError) as info:
         config_of(compound, extra)
-    assert message in str(info.value)
+    assert message in str(info.value) and "\n" not in str(info.value)
 
 
 def test_ranks_not_started_are_refused_naming_the_key_and_the_count():

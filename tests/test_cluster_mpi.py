@@ -90,13 +90,19 @@ def twod_db_config(n: int) -> str:
     return text
 
 
+def db_interlace_config(n: int) -> str:
+    """:func:`db_config` with ``[cluster] interlace = true`` (IceT's image interlacing, from the config)."""
+    return db_config(n).replace(f"name = 'gen-db-{n}'\n[cluster]\n",
+                                f"name = 'gen-db-interlace-{n}'\n[cluster]\ninterlace = true\n")
+
+
 LAUNCHES = {
     2: ["gen:db", "gen:2d", "gen:2d-db", "cluster-db-2x2"],
-    3: ["gen:db", "gen:2d", "gen:2d-db"],
+    3: ["gen:db", "gen:2d", "gen:2d-db", "gen:db-interlace"],
     4: ["cluster-db-4", "cluster-2d-4", "cluster-2d-db-4"],
     5: ["gen:db", "gen:2d", "gen:2d-db", "cluster-db-4"],  # rank 4 of cluster-db-4 has no part
 }
-GENERATORS = {"db": db_config, "2d": twod_config, "2d-db": twod_db_config}
+GENERATORS = {"db": db_config, "2d": twod_config, "2d-db": twod_db_config, "db-interlace": db_interlace_config}
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +271,8 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     ("children = [{ node = 0 }, { node = 7 }]", 4, "compound.children[1].node: rank 7 does not exist: 4 ranks (0-3)"),
     ("children = [{ node = 0 }, { node = 1 }, { node = 2 }]", 2,
      "compound.children[2].node: rank 2 does not exist: 2 ranks (0-1) started, and the config names 3 ranks"),
+    ("children = [{ node = 0 }, { node = 1 }]\n[cluster]\ninterlace = 'yes'", 2,
+     "bad.toml: cluster.interlace: must be true or false, got 'yes'"),
 ])
 def test_bad_cluster_configs_are_one_line_on_rank_0_only(compound, ranks, message, tmp_path):
     path = tmp_path / "bad.toml"

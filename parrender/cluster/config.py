@@ -5,8 +5,8 @@ compound or a task, as Equalizer configs name nodes). A node without one inherit
 the root's defaults to 0. Every task therefore runs on exactly one rank; rank 0 holds the output.
 
 The ``[cluster]`` table (``config.ClusterSettings``: the strategy between ranks, radix-k's ``k``,
-the frame timeout) is read with the rest of the config; the colour gather's ``color_transfer`` and
-the depth's ``depth_transfer`` are ``[engine]`` knobs.
+``interlace``, the frame timeout) is read with the rest of the config; the colour gather's
+``color_transfer`` and the depth's ``depth_transfer`` are ``[engine]`` knobs.
 
 What depends on the number of ranks started is checked by :func:`check_ranks` once MPI is up, and
 the strategy's name by :func:`check_strategy` (nothing below ``cluster`` imports its registry).

@@ -110,8 +110,9 @@ def world():
 
 def strategy_options(strategy, config) -> dict:
     """The options ``strategy.composite`` takes from the config: ``[cluster] k`` where its schedule
-    has one, and ``[engine] color_transfer``."""
-    options = {"color_transfer": config.engine.color_transfer}
+    has one, ``[cluster] interlace`` and ``[engine] color_transfer`` (the same on every rank: each
+    reads the same config)."""
+    options = {"color_transfer": config.engine.color_transfer, "interlace": config.cluster.interlace}
     if "k" in inspect.signature(strategy.schedule).parameters:
         options["k"] = config.cluster.k
     return options

@@ -140,7 +140,8 @@ def format_report(result: ClusterBenchResult) -> str:
     lines = [
         f"{s['wall_total_ms']:.1f} ms for {s['frames']} frames @ {fps:.2f} FPS",
         f"config {cfg['name']} over {result.ranks} ranks ({cfg['mode']}), compositing {cfg['compositing']}"
-        f"{' k=' + str(cfg['options']['k']) if 'k' in cfg['options'] else ''}, depth {cfg['depth_transfer']}, "
+        f"{' k=' + str(cfg['options']['k']) if 'k' in cfg['options'] else ''}"
+        f"{' interlaced' if cfg['options'].get('interlace') else ''}, depth {cfg['depth_transfer']}, "
         f"{result.size[0]}x{result.size[1]}",
         "",
         f"{'stage':<16} {'median / p95 ms':>18}",
