@@ -39,7 +39,14 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    """Render one frame to a PNG, in-process or (with -c) through the engine."""
+    """Render one frame to a PNG, in-process or (with -c) through the engine, or with a cluster config
+    under ``mpiexec`` across the ranks (rank 0 writes it; only rank 0 reports a bad input)."""
+    from parrender.cluster.launch import quiet_off_root
+
+    return quiet_off_root(_run, args)
+
+
+def _run(args) -> int:
     import numpy as np
 
     from parrender.render.accumulate import render_accumulated
@@ -50,6 +57,14 @@ def run(args) -> int:
     if args.balance is not None and args.config is None:
         raise ValueError("--balance balances the engine's workers: give a config with -c")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
+    if args.config is not None:
+        from parrender.cluster.launch import launched_rank, refuse_mpi_for_plain_config
+        from parrender.config import resolve_config
+
+        config = apply_balance_arguments(resolve_config(args.config), args)
+        refuse_mpi_for_plain_config(config)
+        if config.cluster is not None and launched_rank() is not None:
+            return _render_across_ranks(args, config, camera_path)
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree, camera_path)
     settings = render_settings_from_args(args, **({"color_mode": "demo"} if args.demo_colors else {}))
@@ -69,13 +84,11 @@ def run(args) -> int:
             np.save(args.depth, frame.depth)
         print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
         return 0
-    from parrender.config import resolve_config
     from parrender.measure.antialias import AntiAliased
     from parrender.parallel.pipeline import open_engine
 
     if args.depth is not None:
         raise SystemExit("parrender: error: --depth is only available without -c (the engine outputs colour)")
-    config = apply_balance_arguments(resolve_config(args.config), args)
     with open_engine(config, model, size=args.size, settings=settings) as engine:
         if engine.equalizer is not None:
             for _ in range(BALANCE_SETTLE_FRAMES):
@@ -88,4 +101,48 @@ def run(args) -> int:
     print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
           f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
           f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
+    return 0
+
+
+def _render_across_ranks(args, config, camera_path) -> int:
+    """A cluster config under ``mpiexec``: every rank renders its part, the ranks composite with the
+    config's strategy, and rank 0 writes the PNG (``cluster.launch``, ``cluster.rank``)."""
+    import sys
+    import time
+
+    import numpy as np
+
+    from parrender.cluster.launch import started
+    from parrender.cluster.rank import INTERRUPTED_EXIT, RankLoop
+    from parrender.decomp.compound import output_size
+    from parrender.render.single import write_png
+
+    settings = render_settings_from_args(args)
+    for flag, given in (("--depth", args.depth is not None), ("--demo-colors", args.demo_colors),
+                        ("--aa N > 1", config.render.apply(settings).aa > 1)):
+        if given:
+            raise ValueError(f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)")
+
+    def load():
+        t0 = time.perf_counter()
+        return load_model_from_args(args), time.perf_counter() - t0
+
+    size = output_size(config, args.size)
+    with started(config, size, settings, load) as setup:
+        loop = RankLoop(setup.comm, setup.renderer, setup.strategy, setup.options, config.cluster.frame_timeout_s,
+                        config.engine.startup_timeout_s)
+        if setup.comm.rank != 0:
+            return loop.follow()
+        camera = camera_from_args(args, setup.model.tree, camera_path)
+        frames = []
+        run = loop.drive(1, 0, lambda index: camera, on_image=lambda index, image: frames.append(image.copy()))
+        if run.interrupted or not frames:
+            print("parrender: interrupted", file=sys.stderr)
+            sys.stdout.flush()
+            loop.end_interrupted()
+            return INTERRUPTED_EXIT
+        height, width = frames[0].shape
+        write_png(args.output, frames[0].view(np.uint8).reshape(height, width, 4))
+        print(f"wrote {args.output} ({width}x{height}, config {config.name}, {setup.comm.size} ranks, "
+              f"{setup.strategy_name} between them, frame {run.frames[0].wall * 1000:.1f} ms)")
     return 0
