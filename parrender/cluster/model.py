@@ -309,6 +309,82 @@ def _torus_hops(coords: np.ndarray, shape: tuple[int, ...], a: np.ndarray, b: np
     return np.minimum(d, size - d)
 
 
+@dataclass
+class _Holdings:
+    """Per rank (structure of arrays): what it holds (a rectangle inside the pixel range [lo, hi);
+    ``holds`` False once it handed everything on) and when it finished its last round."""
+
+    rects: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    holds: np.ndarray
+    finish: np.ndarray
+
+    @classmethod
+    def start(cls, footprints: Footprints, encode_cost: float) -> _Holdings:
+        """Every rank holds its footprint over the whole frame, once it has encoded its ROI."""
+        rects = footprints.rects.astype(np.int64).copy()
+        n = len(rects)
+        area = np.maximum(rects[:, 1] - rects[:, 0], 0) * np.maximum(rects[:, 3] - rects[:, 2], 0)
+        return cls(rects, np.zeros(n, np.int64), np.full(n, footprints.pixels, np.int64), np.ones(n, bool),
+                   encode_cost * area.astype(float))
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """One round's (sender, keeper) pairs over every group, members in order within each keeper's
+    block, with the keeper's piece; and the groups' members and keepers, flat."""
+
+    senders: np.ndarray
+    keepers: np.ndarray
+    piece_lo: np.ndarray
+    piece_hi: np.ndarray
+    members: np.ndarray  # every group's members, group after group
+    group_starts: np.ndarray  # where each group's members start in ``members``
+    kept: np.ndarray  # every group's keepers, group after group
+
+    @classmethod
+    def of(cls, groups) -> _Pairs:
+        """The pairs of one round's groups."""
+        senders, keepers, piece_lo, piece_hi, members, kept = [], [], [], [], [], []
+        for g in groups:
+            m = np.asarray(g.ranks, np.int64)
+            bounds = np.asarray(g.bounds, np.int64)
+            senders.append(np.tile(m, g.keepers))
+            keepers.append(np.repeat(m[:g.keepers], len(m)))
+            piece_lo.append(np.repeat(bounds[:-1], len(m)))
+            piece_hi.append(np.repeat(bounds[1:], len(m)))
+            members.append(m)
+            kept.append(m[:g.keepers])
+        sizes = np.array([len(m) for m in members])
+        return cls(np.concatenate(senders), np.concatenate(keepers), np.concatenate(piece_lo),
+                   np.concatenate(piece_hi), np.concatenate(members),
+                   np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64), np.concatenate(kept))
+
+
+def _hand_over(held: _Holdings, groups, pairs: _Pairs, work: np.ndarray, width: int, interlace: bool) -> None:
+    """After a round: every keeper holds its piece of the bounding box of what its group held and
+    finishes ``work`` after the last member of its group finished the round before; members past
+    the keepers hold nothing and finish when their pieces are out."""
+    starts = np.maximum.reduceat(held.finish[pairs.members], pairs.group_starts)
+    old_rects, old_holds = held.rects.copy(), held.holds.copy()
+    for gi, g in enumerate(groups):
+        members = np.asarray(g.ranks, np.int64)
+        had = members[old_holds[members]]
+        box = (np.array([old_rects[had, 0].min(), old_rects[had, 1].max(), old_rects[had, 2].min(),
+                         old_rects[had, 3].max()]) if had.size else np.zeros(4, np.int64))
+        held.finish[members] = starts[gi] + work[members]
+        held.holds[members] = False
+        for j, r in enumerate(members[:g.keepers]):
+            held.holds[r] = had.size > 0
+            held.rects[r] = box
+            held.lo[r], held.hi[r] = g.bounds[j], g.bounds[j + 1]
+    if not interlace:  # frame order: a piece's rows bound what it can hold
+        k = pairs.kept
+        held.rects[k, 2] = np.maximum(held.rects[k, 2], held.lo[k] // width)
+        held.rects[k, 3] = np.minimum(held.rects[k, 3], (held.hi[k] + width - 1) // width)
+
+
 def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, network: Network,
             bytes_per_pixel: float, interlace: bool = False) -> Prediction:
     """Play ``schedule`` over ``footprints`` (see the module docstring)."""
@@ -317,15 +393,9 @@ def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, netwo
         raise ValueError("footprints do not match the schedule's ranks and pixels")
     width = footprints.width
     order, inverse = row_order(footprints.height, interlace)
-    rects = footprints.rects.astype(np.int64).copy()
-    lo = np.zeros(ranks, np.int64)
-    hi = np.full(ranks, schedule.pixels, np.int64)
-    holds = np.ones(ranks, bool)
-    roi = np.maximum(rects[:, 1] - rects[:, 0], 0) * np.maximum(rects[:, 3] - rects[:, 2], 0)
-    finish = costs.encode * roi.astype(float)
-    encode = float(finish.max())
-    sent = np.zeros(ranks)
-    received = np.zeros(ranks)
+    held = _Holdings.start(footprints, costs.encode)
+    encode = float(held.finish.max())
+    sent, received = np.zeros(ranks), np.zeros(ranks)
     messages = np.zeros(ranks, np.int64)
     coords = network.node_coordinates(ranks) if network.torus is not None else None
     nodes = int(np.prod(network.torus)) if network.torus is not None else ranks
@@ -333,94 +403,45 @@ def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, netwo
     for groups in schedule.rounds:
         if not groups:
             continue
-        # every (member, keeper) pair of every group, members in order within each keeper's block
-        senders, keepers, piece_lo, piece_hi = [], [], [], []
-        member_lists, keeper_lists = [], []
-        for g in groups:
-            members = np.asarray(g.ranks, np.int64)
-            bounds = np.asarray(g.bounds, np.int64)
-            k = g.keepers
-            senders.append(np.tile(members, k))
-            keepers.append(np.repeat(members[:k], len(members)))
-            piece_lo.append(np.repeat(bounds[:-1], len(members)))
-            piece_hi.append(np.repeat(bounds[1:], len(members)))
-            member_lists.append(members)
-            keeper_lists.append(members[:k])
-        s = np.concatenate(senders)
-        kp = np.concatenate(keepers)
-        plo, phi = np.concatenate(piece_lo), np.concatenate(piece_hi)
+        pairs = _Pairs.of(groups)
+        s, kp = pairs.senders, pairs.keepers
         counts = np.empty(len(s), np.int64)
         runs = np.empty(len(s), np.int64)  # one run of active pixels per row slot that has any
-        _pair_kernel(rects, lo, hi, holds, s, plo, phi, width, order, inverse, counts, runs)
+        _pair_kernel(held.rects, held.lo, held.hi, held.holds, s, pairs.piece_lo, pairs.piece_hi, width, order,
+                     inverse, counts, runs)
         wire = s != kp
         msg_bytes = np.where(wire, counts * bytes_per_pixel + runs * RUN_BYTES + MESSAGE_HEADER_BYTES, 0.0)
-
-        send_b = np.bincount(s, msg_bytes, ranks)
-        recv_b = np.bincount(kp, msg_bytes, ranks)
-        send_m = np.bincount(s[wire], minlength=ranks)
-        recv_m = np.bincount(kp[wire], minlength=ranks)
+        send_b, recv_b = np.bincount(s, msg_bytes, ranks), np.bincount(kp, msg_bytes, ranks)
+        send_m, recv_m = np.bincount(s[wire], minlength=ranks), np.bincount(kp[wire], minlength=ranks)
         recv_px = np.bincount(kp[wire], counts[wire], ranks)
         sent += send_b
         received += recv_b
         messages += send_m
 
         contention = 0.0
-        if coords is not None:
+        if coords is not None and wire.any():
             hops = _torus_hops(coords, network.torus, s[wire], kp[wire])
             load = (msg_bytes[wire, None] * hops).sum(axis=0)  # byte-hops per dimension
-            contention = float((load / (2 * nodes * network.bandwidth)).max()) if load.size else 0.0
-
-        merge_px = _merge_walk(counts, kp, phi - plo, ranks)
-
+            contention = float((load / (2 * nodes * network.bandwidth)).max())
         partners = np.maximum(send_m, recv_m)
         comm = network.latency * partners + np.maximum(
             np.maximum(send_b, recv_b) / network.rank_bandwidth(partners), contention)
-        work = comm + costs.merge * merge_px
+        work = comm + costs.merge * _merge_walk(counts, kp, pairs.piece_hi - pairs.piece_lo, ranks)
 
-        # a keeper starts when every member of its group has finished the previous round
-        members_flat = np.concatenate(member_lists)
-        group_sizes = np.array([len(m) for m in member_lists])
-        starts = np.maximum.reduceat(finish[members_flat], np.concatenate([[0], np.cumsum(group_sizes)[:-1]]))
-        before = float(finish.max())
-        new_finish = finish.copy()
-        new_holds = np.zeros(ranks, bool)
-        new_rects = rects.copy()
-        new_lo, new_hi = lo.copy(), hi.copy()
-        in_group = np.zeros(ranks, bool)
-        in_group[members_flat] = True
-        for gi, (members, kept) in enumerate(zip(member_lists, keeper_lists)):
-            g = groups[gi]
-            held = members[holds[members]]
-            if held.size:
-                box = np.array([rects[held, 0].min(), rects[held, 1].max(), rects[held, 2].min(), rects[held, 3].max()])
-            else:
-                box = np.array([0, 0, 0, 0])
-            for j, r in enumerate(kept):
-                new_holds[r] = held.size > 0
-                new_rects[r] = box
-                new_lo[r], new_hi[r] = g.bounds[j], g.bounds[j + 1]
-                new_finish[r] = starts[gi] + work[r]
-            for r in members[len(kept):]:
-                new_finish[r] = starts[gi] + work[r]  # senders only: done when their pieces are out
-        if not interlace:  # frame order: a piece's rows bound what it can hold
-            row_lo = new_lo // width
-            row_hi = (new_hi + width - 1) // width
-            new_rects[:, 2] = np.maximum(new_rects[:, 2], np.where(in_group, row_lo, new_rects[:, 2]))
-            new_rects[:, 3] = np.minimum(new_rects[:, 3], np.where(in_group, row_hi, new_rects[:, 3]))
-        holds = np.where(in_group, new_holds, holds)
-        rects, lo, hi, finish = new_rects, new_lo, new_hi, new_finish
-        kept_all = np.concatenate(keeper_lists)
-        rounds.append(Round(float(finish.max()) - before, float(msg_bytes.sum()), contention, recv_px, kept_all))
-    composite = float(finish.max())
+        before = float(held.finish.max())
+        _hand_over(held, groups, pairs, work, width, interlace)
+        rounds.append(Round(float(held.finish.max()) - before, float(msg_bytes.sum()), contention, recv_px,
+                            pairs.kept))
+    composite = float(held.finish.max())
 
-    owners = [p for p in schedule.pieces if p[0] != 0]
+    owners = np.array([p[0] for p in schedule.pieces if p[0] != 0], np.int64)
     gather = 0.0
-    if owners:
-        own = np.array([p[0] for p in owners])
-        held_px = count_in_range(rects[own], lo[own], hi[own], width, order, inverse)
-        held_px[~holds[own]] = 0
-        gather_bytes = float(held_px.sum()) * bytes_per_pixel + len(owners) * MESSAGE_HEADER_BYTES
-        gather = network.latency * len(owners) + gather_bytes / float(network.rank_bandwidth(np.array([len(owners)]))[0])
+    if owners.size:
+        held_px = count_in_range(held.rects[owners], held.lo[owners], held.hi[owners], width, order, inverse)
+        held_px[~held.holds[owners]] = 0
+        gather_bytes = float(held_px.sum()) * bytes_per_pixel + owners.size * MESSAGE_HEADER_BYTES
+        root_bandwidth = float(network.rank_bandwidth(np.array([owners.size]))[0])
+        gather = network.latency * owners.size + gather_bytes / root_bandwidth
     gather += costs.decode * schedule.pixels
     return Prediction(encode, composite, gather, tuple(rounds), sent, received, messages)
 
