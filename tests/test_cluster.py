@@ -182,3 +182,138 @@ def test_pixel_and_subpixel_compounds_are_refused_across_ranks(compound, path, m
 
     with pytest.raises(ValueError, match=re.escape(f"t.toml: {path}.mode: a '{mode}' compound does not run across ranks")):
         check_cluster_config(config_of(compound))
+
+
+# -- the load equalizer between ranks (cluster.balance) -------------------------------------------
+@pytest.mark.parametrize("compound", [
+    "mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
+    "mode = '2d'\nchildren = [{ node = 0 }, { node = 1 }, { node = 2 }, { node = 3 }]",
+    "mode = 'db'\nchildren = [{ node = 1 }, { node = 0 }, { node = 2 }]",
+])
+def test_a_flat_root_of_one_task_per_rank_may_balance_across_ranks(compound):
+    from parrender.cluster.launch import check_cluster_config
+
+    check_cluster_config(config_of(compound, "[balance]\nmode = 'load'"))
+    check_cluster_config(config_of(compound + "\nbalance = { mode = 'load', damping = 0.3 }"))
+
+
+@pytest.mark.parametrize("compound, extra, message", [
+    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'",
+     "t.toml: compound.children[1].node: rank 0 also runs compound.children[0] (a local engine part"),
+    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]", "[balance]\nmode = 'load'",
+     "t.toml: compound.children[1]: a nested compound is not balanced across ranks"),
+    ("mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
+     "[[compound.children]]\nnode = 2\n", "[balance]\nmode = 'load'",
+     "t.toml: compound.children[0]: a nested compound is not balanced across ranks"),
+    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]", "[balance]\nmode = 'tiles'",
+     "t.toml: balance.mode: the tile queue does not run across ranks"),
+])
+def test_what_does_not_balance_across_ranks_is_one_line_saying_what_does(compound, extra, message):
+    from parrender.cluster.balance import SUPPORTED
+    from parrender.cluster.launch import check_cluster_config
+
+    with pytest.raises(ValueError) as info:
+        check_cluster_config(config_of(compound, extra))
+    text = str(info.value)
+    assert message in text and text.endswith(SUPPORTED) and "\n" not in text, text
+
+
+def test_a_frame_command_carries_the_moved_shares_exactly():
+    from parrender.cluster.control import Frame, _decode, _encode
+    from parrender.decomp.share import Share
+    from parrender.render.camera import spin_camera
+
+    import json
+
+    shares = (Share("mono", 0, (0, 0, 64, 32), (0.0, 0.1 + 0.2)), Share("mono", 0, (0, 0, 64, 32), (0.1 + 0.2, 1.0)))
+    for frame in (Frame(3, spin_camera(5), True, shares), Frame(4, spin_camera(6), False)):
+        back = _decode(json.loads(json.dumps(_encode(frame))))
+        assert back == frame
+
+
+def leaf_costs(shares, leaf_starts, cost):
+    """A DB task's render time: the cost of the leaves its range draws, plus a fixed overhead."""
+    from parrender.mesh.tree import leaf_block
+
+    return [0.001 + cost[slice(*leaf_block(leaf_starts, s.db_range))].sum() for s in shares]
+
+
+def test_rank_balancer_evens_db_ranks_whose_even_split_is_unbalanced():
+    from types import SimpleNamespace
+
+    from parrender.cluster.balance import RankBalancer, imbalance
+
+    config = config_of("mode = 'db'\nchildren = [{ node = 2 }, { node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'")
+    plan = compile_plan(config, (64, 32))
+    tree = SimpleNamespace(leaf_starts=np.arange(64) / 64.0)
+    cost = np.where(np.arange(64) < 32, 0.0001, 0.004)  # the first half nearly culled
+    balancer = RankBalancer(config, plan, (2, 0, 1), tree)
+    assert balancer.take() is None  # nothing moved yet: the plan's shares
+    first = imbalance(leaf_costs(balancer.shares, tree.leaf_starts, cost))
+    ratios = []
+    for _ in range(12):
+        shares = balancer.take() or balancer.shares
+        times = leaf_costs(shares, tree.leaf_starts, cost)
+        ratios.append(imbalance(times))
+        balancer.observe({rank: times[t] for t, rank in enumerate((2, 0, 1))})  # by rank, as the statuses say
+    final = balancer.shares
+    assert final[0].db_range[0] == 0.0 and final[-1].db_range[1] == 1.0
+    assert all(a.db_range[1] == b.db_range[0] for a, b in zip(final, final[1:]))
+    assert final[0].db_range[1] > 0.5  # the cheap half went to the first task
+    assert first > 1.5 and ratios[-1] < 1.2, ratios
+    # once settled (a split sits on a leaf start: the next move rounds back), no shares go out
+    balancer.observe({rank: t for rank, t in zip((2, 0, 1), leaf_costs(final, tree.leaf_starts, cost))})
+    assert balancer.shares == final and balancer.take() is None
+
+
+def test_a_task_part_takes_its_own_moved_share_and_an_engine_part_refuses():
+    import dataclasses
+
+    from parrender.cluster.part import PartRenderer
+
+    config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }, { node = 1 }]")
+    plan = compile_plan(config, (64, 32))
+    moved = tuple(dataclasses.replace(s, db_range=r) for s, r in zip(plan.shares, ((0, .5), (.5, .75), (.75, 1))))
+    task = PartRenderer(rank_part(plan, (0, 1, 1), 0), config, None, None, 0, "float32")
+    assert task.share == plan.shares[0]
+    task.apply_shares(moved)
+    assert task.share == moved[0]
+    engine = PartRenderer(rank_part(plan, (0, 1, 1), 1), config, None, None, 0, "float32")
+    with pytest.raises(ValueError, match="local engine"):
+        engine.apply_shares(moved)
+    empty = PartRenderer(rank_part(plan, (0, 1, 1), 2), config, None, None, 0, "float32")
+    empty.apply_shares(moved)
+
+
+def test_cluster_bench_reports_the_render_imbalance_and_the_final_split():
+    from types import SimpleNamespace
+
+    from parrender.cluster.compositing.registry import STRATEGIES
+    from parrender.cluster.launch import strategy_options
+    from parrender.cluster.rank import ClusterFrame, ClusterRun, RankFrameStats
+    from parrender.measure.cluster_bench import ClusterBenchResult, config_info, format_report
+
+    config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'")
+    plan = compile_plan(config, (64, 32))
+    setup = SimpleNamespace(plan=plan, comm=SimpleNamespace(size=3), strategy_name="binary-swap", ranks=(0, 1),
+                            options=strategy_options(STRATEGIES["binary-swap"], config))
+    import dataclasses
+
+    moved = tuple(dataclasses.replace(s, db_range=r) for s, r in zip(plan.shares, ((0.0, 0.75), (0.75, 1.0))))
+    frames = [ClusterFrame(0, 0.01, 0.004, 0.0, 0.001, [RankFrameStats(0, 0.001), RankFrameStats(1, 0.003),
+                                                        RankFrameStats(2, 0.0)], plan.shares),
+              ClusterFrame(1, 0.01, 0.002, 0.0, 0.001, [RankFrameStats(0, 0.002), RankFrameStats(1, 0.002),
+                                                        RankFrameStats(2, 0.0)], moved)]
+    run = ClusterRun(frames, [{"rank": 0, "kind": "task"}, {"rank": 1, "kind": "task"}, {"rank": 2, "kind": "empty"}],
+                     complete=True)
+    result = ClusterBenchResult(config=config_info(config, setup), model={}, settings={}, size=(64, 32), ranks=3,
+                                frames_requested=2, warmup=0, camera="", run=run)
+    doc = result.to_json([])
+    assert doc["config"]["balance"] == "load"
+    assert [f["render_imbalance"] for f in doc["frames"]] == [1.5, 1.0]  # rank 2 composites only: not counted
+    assert doc["frames"][1]["shares"][0]["db_range"] == [0.0, 0.75]
+    assert doc["summary"]["render_imbalance"]["median"] == 1.25
+    assert doc["summary"]["final_shares"][1]["db_range"] == [0.75, 1.0]
+    text = format_report(result)
+    assert "render imbalance between ranks (max / mean): median 1.25" in text
+    assert "balance load, final split [0.000, 0.750) | [0.750, 1.000)" in text

@@ -42,6 +42,7 @@ class Frame:
     number: int
     camera: object
     measured: bool
+    shares: tuple | None = None  # every task's Share from this frame on (the load equalizer moved them); None: as before
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,8 @@ def _encode(message) -> dict:
     """A control message as plain JSON data."""
     if isinstance(message, Frame):
         return {"kind": "frame", "number": message.number, "measured": message.measured,
-                "camera": dataclasses.asdict(message.camera)}
+                "camera": dataclasses.asdict(message.camera),
+                "shares": None if message.shares is None else [dataclasses.asdict(s) for s in message.shares]}
     if isinstance(message, Stop):
         return {"kind": "stop", "interrupted": message.interrupted}
     previous = message.previous_composite
@@ -76,13 +78,23 @@ def _encode(message) -> dict:
             "previous_composite": None if previous is None else dataclasses.asdict(previous)}
 
 
+def _tuples(fields: dict) -> dict:
+    """JSON lists back to the tuples of a frozen dataclass's fields."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+
+
 def _decode(data: dict):
     """The control message of ``_encode``'s data."""
     if data["kind"] == "frame":
         from parrender.render.camera import Camera
 
-        camera = Camera(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["camera"].items()})
-        return Frame(data["number"], camera, data["measured"])
+        camera = Camera(**_tuples(data["camera"]))
+        shares = data.get("shares")
+        if shares is not None:
+            from parrender.decomp.share import Share
+
+            shares = tuple(Share(**_tuples(s)) for s in shares)
+        return Frame(data["number"], camera, data["measured"], shares)
     if data["kind"] == "stop":
         return Stop(data["interrupted"])
     from parrender.cluster.compositing.image import CompositeStats

@@ -67,10 +67,10 @@ def refuse_mpi_for_plain_config(config) -> None:
 
 def check_cluster_config(config) -> None:
     """Refuse what the cluster path does not do (yet): one line naming the file and the key."""
+    from parrender.cluster.balance import check_rank_balance
+
     source = config.source
-    if config.balance.mode != "none":
-        raise ValueError(f"{source}: balance.mode: the load equalizer does not move shares between ranks; "
-                         "use 'none' in a cluster config")
+    check_rank_balance(config)  # the load equalizer between ranks: a flat root of one task per rank
     if config.balance.target_fps is not None:
         raise ValueError(f"{source}: balance.target_fps: dynamic frame resolution is not run across ranks")
     if config.engine.resolution_scale != 1.0:

@@ -98,6 +98,7 @@ class PartRenderer:
         self.far = far_value(self.depth_dtype)
         self.depth = np.full((height, width), self.far, dtype=self.depth_dtype)
         self.engine = None
+        self.share = part.plan.tasks[0].share if part.kind == "task" else None  # a task part's current share
         self.startup_s = 0.0
         self.last = PartTimings()
 
@@ -130,6 +131,15 @@ class PartRenderer:
         if self.engine is None:
             return []
         return [p.pid for p in self.engine.processes if p is not None]
+
+    def apply_shares(self, shares) -> None:
+        """Render the next frames with every task's share replaced by ``shares`` (the global plan's
+        tasks, in plan order: the load equalizer between ranks); this rank keeps its task's. Only a
+        task part takes a moved share (``cluster.balance``); an empty part has none."""
+        if self.part.kind == "engine":
+            raise ValueError("a rank running a local engine does not take shares from the equalizer between ranks")
+        if self.part.kind == "task":
+            self.share = shares[self.part.tasks[0]]
 
     def render(self, camera):
         """This rank's ``RankImage`` of ``camera``'s frame (its arrays are reused by the next frame)."""
@@ -167,8 +177,7 @@ class PartRenderer:
         """Render the one task in this process; place its tile; (its ROI in output pixels, placing seconds)."""
         from parrender.render.single import render_frame
 
-        task = self.part.plan.tasks[0]
-        share = task.share
+        share = self.share
         eye = self.part.plan.eyes[share.eye_index]
         frame = render_frame(self.model.tree, camera, size=eye.size, settings=self.settings,
                              viewport=share.viewport, eye=share.eye, db_range=share.db_range,

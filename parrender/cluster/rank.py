@@ -50,6 +50,7 @@ class ClusterFrame:
     status_wait: float  # rank 0 waiting for the other ranks' parts after its own
     composite: float  # the strategy's call on rank 0
     ranks: list[RankFrameStats] = field(default_factory=list)
+    shares: tuple | None = None  # every task's Share this frame, when the load equalizer moves them
 
 
 @dataclass
@@ -64,9 +65,11 @@ class ClusterRun:
 
 class RankLoop:
     """One rank's side of a run: ``comm`` (a ``Communicator`` over MPI), its ``PartRenderer`` (started),
-    the strategy and its options, and the frame timeout."""
+    the strategy and its options, and the frame timeout; on rank 0 ``balancer`` (a
+    ``cluster.balance.RankBalancer``, None: the shares stay) moves the tasks' shares between frames."""
 
-    def __init__(self, comm, renderer, strategy, options: dict, timeout_s: float, startup_timeout_s: float):
+    def __init__(self, comm, renderer, strategy, options: dict, timeout_s: float, startup_timeout_s: float,
+                 balancer=None):
         self.comm = comm
         self.rank = comm.rank
         self.size = comm.size
@@ -77,6 +80,7 @@ class RankLoop:
         self.startup_timeout_s = startup_timeout_s
         self.fault = rank_fault()
         self.watchdog = Watchdog(timeout_s, self._watchdog_expired)
+        self.balancer = balancer
 
     # -- failure ---------------------------------------------------------------------------------
     def fail(self, message: str, code: int = FAILED_EXIT) -> None:
@@ -103,9 +107,11 @@ class RankLoop:
         finally:
             self.watchdog.disarm()
 
-    def _render(self, camera, number: int):
+    def _render(self, camera, number: int, shares=None):
         try:
             check_rank_fault(self.fault, self.rank, number)
+            if shares is not None:
+                self.renderer.apply_shares(shares)
             return self.renderer.render(camera)
         except KeyboardInterrupt:
             raise
@@ -141,8 +147,9 @@ class RankLoop:
                                     frames if measured else warmup)
                 camera = camera_at(index)
                 t0 = time.perf_counter()
-                self.control.command(Frame(number, camera, measured))
-                image = self._render(camera, number)
+                shares = None if self.balancer is None else self.balancer.take()
+                self.control.command(Frame(number, camera, measured, shares))
+                image = self._render(camera, number, shares)
                 t1 = time.perf_counter()
                 statuses = self.control.statuses(number)
                 t2 = time.perf_counter()
@@ -156,6 +163,9 @@ class RankLoop:
                                       [RankFrameStats(0, mine.render, mine.depth, stats)]
                                       + [RankFrameStats(r, statuses[r].render_s, statuses[r].depth_s)
                                          for r in sorted(statuses)])
+                if self.balancer is not None:  # the next frame's shares, from this one's render times
+                    record.shares = self.balancer.shares
+                    self.balancer.observe({r.rank: r.render_s for r in record.ranks})
                 previous = record if measured else None
                 if measured:
                     run.frames.append(record)
@@ -201,7 +211,7 @@ class RankLoop:
                 if isinstance(command, Stop):
                     self.control.report(Status(self.rank, -1, previous_composite=previous))
                     break
-                image = self._render(command.camera, command.number)
+                image = self._render(command.camera, command.number, command.shares)
                 mine = self.renderer.last
                 self.control.report(Status(self.rank, command.number, mine.render, mine.depth, previous))
                 _, stats = self._composite(image, command.number)

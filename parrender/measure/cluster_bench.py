@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from parrender.cluster.balance import balancer_for, imbalance, share_json
 from parrender.cluster.launch import ClusterSetup, started
 from parrender.measure.run import machine_info, plain
 from parrender.measure.summary import stats_ms
@@ -41,14 +42,23 @@ def _composite_fields(stats) -> dict:
     return out
 
 
-def frame_json(frame) -> dict:
-    """One ``ClusterFrame`` as its JSON record."""
-    return {
+def frame_json(frame, rendering: list[int] | None = None) -> dict:
+    """One ``ClusterFrame`` as its JSON record (``rendering``: the ranks with a part, for the imbalance;
+    the tasks' shares when the load equalizer moves them)."""
+    out = {
         "frame": frame.index, "wall_s": frame.wall, "render_s": frame.render, "status_wait_s": frame.status_wait,
-        "composite_s": frame.composite,
+        "composite_s": frame.composite, "render_imbalance": frame_imbalance(frame, rendering),
         "ranks": [{"rank": r.rank, "render_s": r.render_s, "depth_s": r.depth_s, **_composite_fields(r.composite)}
                   for r in frame.ranks],
     }
+    if frame.shares is not None:
+        out["shares"] = [share_json(s) for s in frame.shares]
+    return out
+
+
+def frame_imbalance(frame, rendering: list[int] | None = None) -> float | None:
+    """The frame's render-time imbalance (max / mean) over the ranks ``rendering`` (default: all)."""
+    return imbalance([r.render_s for r in frame.ranks if rendering is None or r.rank in rendering])
 
 
 def per_rank(frames, size: int) -> list[dict]:
@@ -75,11 +85,18 @@ def per_rank(frames, size: int) -> list[dict]:
     return out
 
 
-def summary(frames, size: int) -> dict:
-    """Medians and p95 per stage (ms), FPS, and the per-rank table."""
+def summary(frames, size: int, rendering: list[int] | None = None) -> dict:
+    """Medians and p95 per stage (ms), FPS, the render-time imbalance between the ranks ``rendering``
+    (those with a part; default all), the final shares when balanced, and the per-rank table."""
     walls = [f.wall for f in frames]
     total = float(sum(walls))
+    ratios = [r for r in (frame_imbalance(f, rendering) for f in frames) if r is not None]
+    final = next((f.shares for f in reversed(frames) if f.shares is not None), None)
     return {
+        "render_imbalance": {"median": float(np.median(ratios)) if ratios else None,
+                             "p95": float(np.percentile(ratios, 95)) if ratios else None,
+                             "max": float(max(ratios)) if ratios else None},
+        "final_shares": None if final is None else [share_json(s) for s in final],
         "frames": len(frames),
         "wall_total_ms": total * 1000.0,
         "fps_mean": len(frames) / total if total > 0 else None,
@@ -105,9 +122,13 @@ class ClusterBenchResult:
     started: str = dataclasses.field(
         default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
 
+    def rendering(self) -> list[int]:
+        """The ranks with a part to render (the others only composite)."""
+        return [i["rank"] for i in self.run.rank_info if i.get("kind") != "empty"] or list(range(self.ranks))
+
     def summary(self) -> dict:
         """See :func:`summary`."""
-        return summary(self.run.frames, self.ranks)
+        return summary(self.run.frames, self.ranks, self.rendering())
 
     def to_json(self, command_line: list[str] | None = None) -> dict:
         """The JSON document (schema ``parrender-cluster-bench``)."""
@@ -120,7 +141,7 @@ class ClusterBenchResult:
             "size": list(self.size), "ranks": self.ranks, "rank_info": plain(self.run.rank_info),
             "frames_requested": self.frames_requested, "frames_measured": len(self.run.frames),
             "warmup": self.warmup, "camera": self.camera, "summary": self.summary(),
-            "frames": [frame_json(f) for f in self.run.frames],
+            "frames": [frame_json(f, self.rendering()) for f in self.run.frames],
         }
 
 
@@ -148,6 +169,7 @@ def format_report(result: ClusterBenchResult) -> str:
     ]
     for stage in STAGES:
         lines.append(f"{STAGE_LABELS[stage]:<16} {_ms(s[stage + '_ms']):>18}")
+    lines += ["", _balance_line(cfg, s)]
     lines += ["", f"{'rank':>4} {'part':<7} {'tasks':<10} {'render ms':>16} {'composite ms':>16} {'sent KiB':>10} "
                   f"{'recv KiB':>10} {'msgs':>5} {'RLE x':>6}"]
     info = {i.get("rank"): i for i in result.run.rank_info}
@@ -162,6 +184,22 @@ def format_report(result: ClusterBenchResult) -> str:
             f"{'-' if ratio is None else f'{ratio:.1f}':>6}")
     lines.append("(per rank: medians over the frames; bytes and messages of compositing and the gather to rank 0)")
     return "\n".join(lines)
+
+
+def _balance_line(cfg: dict, s: dict) -> str:
+    """The render-time imbalance between ranks and, when balanced, the final split."""
+    spread = s["render_imbalance"]
+    text = "render imbalance between ranks (max / mean): " + (
+        "-" if spread["median"] is None else f"median {spread['median']:.2f}, p95 {spread['p95']:.2f}")
+    text += f"; balance {cfg.get('balance', 'none')}"
+    final = s["final_shares"]
+    if final is not None:
+        if cfg["mode"] == "db":
+            split = " | ".join(f"[{f['db_range'][0]:.3f}, {f['db_range'][1]:.3f})" for f in final)
+        else:
+            split = " | ".join("{}x{}+{}+{}".format(*f["viewport"][2:], *f["viewport"][:2]) for f in final)
+        text += f", final split {split}"
+    return text
 
 
 def write_csv(path, result: ClusterBenchResult) -> None:
@@ -208,6 +246,7 @@ def config_info(config, setup: ClusterSetup) -> dict:
         "name": config.name, "source": config.source, "mode": setup.plan.mode, "ranks": setup.comm.size,
         "compositing": setup.strategy_name, "options": dict(setup.options),
         "depth_transfer": config.engine.depth_transfer, "frame_timeout_s": config.cluster.frame_timeout_s,
+        "balance": "load" if config.balances() else "none",
         "tasks": [{"index": t.index, "node": setup.ranks[t.index], "eye": t.share.eye,
                    "viewport": list(t.share.viewport), "db_range": list(t.share.db_range)}
                   for t in setup.plan.tasks],
@@ -226,7 +265,7 @@ def run_cluster_bench(request: BenchRequest) -> int:
     config = request.config
     with started(config, request.size, request.settings, request.load_model) as setup:
         loop = RankLoop(setup.comm, setup.renderer, setup.strategy, setup.options, config.cluster.frame_timeout_s,
-                        config.engine.startup_timeout_s)
+                        config.engine.startup_timeout_s, balancer=balancer_for(config, setup))
         if setup.comm.rank != 0:
             return loop.follow()
         camera_at, camera_desc = request.cameras(setup.model)
