@@ -95,3 +95,17 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
             if not error.passes_icet_rule:
                 failures.append(f"{tag}: max diff {error.max_diff}, {error.off_fraction:.2%} off")
     assert not failures, "; ".join(failures)
+
+
+def test_a_balance_the_ranks_do_not_run_is_one_line_on_rank_0_saying_what_they_do(tmp_path):
+    from test_cluster_mpi import bench_args
+
+    path = tmp_path / "nested.toml"
+    path.write_text("name = 'nested'\n[balance]\nmode = 'load'\n[compound]\nmode = 'db'\n"
+                    "children = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]\n")
+    result = mpiexec(2, *bench_args(path), timeout=120)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("parrender: error: ") and "compound.children[1]: a nested compound" in lines[0]
+    assert "one task on its own rank" in lines[0], lines[0]

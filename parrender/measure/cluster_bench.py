@@ -4,8 +4,10 @@ Rank 0 holds them (``cluster.rank.ClusterRun``). Per frame: the wall time on ran
 to the last rank's compositing done), rank 0's own part, its wait for the other ranks' parts, and
 the compositing call; per rank per frame: its part's render time, the bytes it sent and received
 compositing (the strategy's rounds plus the gather to rank 0), its messages, its image's
-run-length compression ratio and its compositing time. The JSON document is schema
-``parrender-cluster-bench``.
+run-length compression ratio and its compositing time. Per frame and in the summary, the
+render-time imbalance between the ranks with a part (slowest over mean, ``cluster.balance``); with
+the load equalizer between ranks, every frame's shares and the final split. The JSON document is
+schema ``parrender-cluster-bench``.
 """
 
 from __future__ import annotations
