@@ -249,6 +249,8 @@ def test_rank_balancer_evens_db_ranks_whose_even_split_is_unbalanced():
     cost = np.where(np.arange(64) < 32, 0.0001, 0.004)  # the first half nearly culled
     balancer = RankBalancer(config, plan, (2, 0, 1), tree)
     assert balancer.take() is None  # nothing moved yet: the plan's shares
+    balancer.observe({0: 9.0, 1: 0.1, 2: 0.1})  # the first frame (every rank's start-up) moves nothing
+    assert balancer.take() is None and balancer.shares == plan.shares
     first = imbalance(leaf_costs(balancer.shares, tree.leaf_starts, cost))
     ratios = []
     for _ in range(12):

@@ -58,7 +58,8 @@ class RankBalancer:
 
     ``plan``: the global plan; ``ranks[t]``: the rank task ``t`` runs on; ``tree``: the model's
     kd-tree (its leaf starts are where a ``db`` split may sit). ``shares`` are the current ones
-    (the next frame's); :meth:`observe` moves them from one frame's render times;
+    (the next frame's); :meth:`observe` moves them from one frame's render times (except the
+    first frame's: a task part makes its context and uploads the model then, ``cluster.part``);
     :meth:`take` hands them out once after each move (None while they stay).
     """
 
@@ -70,6 +71,7 @@ class RankBalancer:
         if self.equalizer is None:
             raise ValueError(f"{config.source}: nothing to balance")
         self._sent = self.equalizer.shares
+        self.observed = 0  # frames whose times reached observe, the first one included
 
     @property
     def shares(self):
@@ -82,7 +84,9 @@ class RankBalancer:
 
     def observe(self, render_s: dict[int, float]) -> None:
         """One frame's render seconds per rank, rendered with the shares :meth:`take` last gave."""
-        self.equalizer.observe(self.busy(render_s))
+        self.observed += 1
+        if self.observed > 1:  # the first frame timed every rank's start-up, not its share
+            self.equalizer.observe(self.busy(render_s))
 
     def take(self):
         """The shares to send with the next frame, or None when they are those sent last."""
