@@ -1,12 +1,13 @@
 """The load equalizer between ranks under ``mpiexec`` (``cluster.balance``): a flat ``db`` or ``2d``
-root of one task per rank, with the model off to one side so that an even split gives one rank
-most of the work.
+root of one task per rank (2 and 4 ranks), with the model off to one side so that an even split
+gives some ranks most of the work.
 
 One launch per config runs it unbalanced and balanced, interleaved, twice
 (``tests/cluster_balance_driver.py``). Every frame of both must equal the single-context reference
 under IceT's rule; the balanced runs must move the split toward the loaded rank, and their median
-per-rank render-time imbalance (max / mean) must be below the unbalanced runs'. That comparison
-is the only timing check: 2 ranks share 2 cores with whatever else runs here.
+per-rank render-time imbalance (max / mean) must be below the unbalanced runs' over 2 ranks. That
+comparison is the only timing check: 2 ranks share 2 cores with whatever else runs here, and 4
+ranks time mostly their waits for a core, so over 4 ranks only the split's direction is checked.
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ def twod_2(tmp_path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("which", ["cluster-db-2", "gen-2d-2"])
-def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_exact(which, tmp_path, ctx):
+@pytest.mark.parametrize("which, ranks", [("cluster-db-2", 2), ("gen-2d-2", 2), ("cluster-db-4", 4),
+                                          ("cluster-2d-4", 4)])
+def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_exact(which, ranks, tmp_path, ctx):
     from parrender.config import load_config
     from parrender.decomp.compound import compile_plan
     from parrender.measure.quality import image_error
@@ -53,7 +55,7 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
     out = tmp_path / "frames"
     out.mkdir()
     cache = tmp_path / "cache"
-    result = mpiexec(2, str(DRIVER), str(out), MODEL, str(cache), f"{SIZE[0]}x{SIZE[1]}", str(FRAMES), str(WARMUP),
+    result = mpiexec(ranks, str(DRIVER), str(out), MODEL, str(cache), f"{SIZE[0]}x{SIZE[1]}", str(FRAMES), str(WARMUP),
                      str(ROUNDS), str(config_path), str(camera_path), timeout=400)
     assert result.returncode == 0, result.stderr[-3000:]
     runs = json.loads((out / "runs.json").read_text())
@@ -71,7 +73,7 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
             assert all(s is not None for s in shares) and any(s != planned for s in shares), shares
             split = [s[0][1][1] if config.compound.mode == "db" else s[0][0][2] for s in shares]
             even = planned[0][1][1] if config.compound.mode == "db" else planned[0][0][2]
-            # DB: the first rank's range (the culled half) grows; 2D: the first (loaded) tile shrinks
+            # DB: the first task's range (in the culled half) grows; 2D: the first (loaded) tile narrows
             assert (np.median(split) > even) if config.compound.mode == "db" else (np.median(split) < even), split
 
     def imbalance(mode):
@@ -80,7 +82,8 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
 
     unbalanced, balanced = imbalance("none"), imbalance("load")
     assert unbalanced > 1.2, f"the camera does not unbalance the even split: {unbalanced:.2f}"
-    assert balanced < unbalanced, f"balanced {balanced:.2f} vs unbalanced {unbalanced:.2f}"
+    if ranks == 2:  # 4 ranks on 2 shared cores: each rank's time is mostly its wait for a core
+        assert balanced < unbalanced, f"balanced {balanced:.2f} vs unbalanced {unbalanced:.2f}"
 
     cameras = pickle.loads((out / "cameras.pkl").read_bytes())
     model = load_model(MODEL, cache_dir=cache)
