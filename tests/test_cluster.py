@@ -231,6 +231,20 @@ def test_a_frame_command_carries_the_moved_shares_exactly():
         assert back == frame
 
 
+def test_the_shares_of_the_most_tasks_a_config_may_have_fit_one_frame_command():
+    from parrender.cluster.control import MESSAGE_BYTES, Frame, _pack, _unpack
+    from parrender.decomp.reading import HARD_MAX_WORKERS
+    from parrender.decomp.share import Share
+    from parrender.render.camera import Camera
+
+    worst = Share("right", 1, (16383, 16383, 16383, 16383), (0.12345678901234568, 0.9876543210987654))
+    long = -1.2345678901234567
+    camera = Camera((long,) * 3, (-long,) * 3, (long, -long, long), 44.44444444444444, "orthographic",
+                    2.3456789012345678, (-123.45678901234568,) * 3)
+    frame = Frame(123456, camera, True, (worst,) * HARD_MAX_WORKERS)
+    assert _unpack(_pack(frame, np.zeros(MESSAGE_BYTES, np.uint8))) == frame
+
+
 def leaf_costs(shares, leaf_starts, cost):
     """A DB task's render time: the cost of the leaves its range draws, plus a fixed overhead."""
     from parrender.mesh.tree import leaf_block

@@ -5,15 +5,18 @@ task on a rank of its own (every rank's part is of kind ``task``: it renders in-
 holds a :class:`RankBalancer`: the engine's ``balance.load.LoadEqualizer`` over the global plan
 (``balance.load.equalizer_for``, the same one an engine attaches to its compound tree), fed each
 frame with every task's rank's render time (``Status.render_s``: the rank's part rendered and
-placed, its busy time, no waits). The next frame's shares go to every rank with that frame's
-``Frame`` command (``Frame.shares``, None while nothing moved); each rank applies its task's share
-before rendering (``PartRenderer.apply_shares``). A ``db`` split sits on a kd-tree leaf start,
-and every rank loads the whole model, so any range it is given is one ``render_frame`` draws. A
-rank's image stays the whole frame at depth-min, so the compositing between ranks is unchanged.
+placed, its busy time, no waits; the first frame's, which time every rank's start-up, are left
+out). The next frame's shares go to every rank with that frame's ``Frame`` command
+(``Frame.shares``: every task's share, None while nothing moved; the command's fixed JSON buffer
+holds the shares of the most tasks a config may have, ``decomp.reading.HARD_MAX_WORKERS``), and
+each rank applies its task's share before rendering (``PartRenderer.apply_shares``). A ``db``
+split sits on a kd-tree leaf start, and every rank loads the whole model (and its renderer uploads
+the whole tree), so any range it is given is one ``render_frame`` draws. A rank's image stays the
+whole frame at depth-min, so the compositing between ranks is unchanged.
 
 What else a config asks to balance is refused in one line by :func:`check_rank_balance` (called
-from ``cluster.launch.check_cluster_config``): nested compounds, several tasks on one rank (a
-local engine), the tile queue, balance tables below the root.
+from ``cluster.launch.check_cluster_config``), saying what is supported: nested compounds, several
+tasks on one rank (a local engine part), the tile queue.
 """
 
 from __future__ import annotations
@@ -23,7 +26,6 @@ import numpy as np
 SUPPORTED = ("balance.mode = 'load' moves shares between ranks only for a flat '2d' or 'db' root compound "
              "whose children are each one task on its own rank")
 """What the refusals say is supported."""
-
 
 def check_rank_balance(config) -> None:
     """Refuse, as a one-line ``ValueError`` naming the file and key, a balance the ranks do not run

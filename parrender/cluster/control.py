@@ -1,6 +1,7 @@
 """The control messages of a cluster run, each received before a deadline (MPI detects no failure).
 
-Per frame rank 0 sends every rank a command (``Frame``: the frame's number and camera, or ``Stop``)
+Per frame rank 0 sends every rank a command (``Frame``: the frame's number and camera, and the
+tasks' shares when the load equalizer between ranks moved them, ``cluster.balance``; or ``Stop``)
 and every rank answers with a ``Status`` (its part rendered, with its figures). A message that is
 not there by its deadline raises :class:`RankTimeout` naming the rank it waited for; the caller
 stops its own part and aborts the job (``comm.abort``), so a rank that died or hangs ends the run
