@@ -27,6 +27,7 @@ SUPPORTED = ("balance.mode = 'load' moves shares between ranks only for a flat '
              "whose children are each one task on its own rank")
 """What the refusals say is supported."""
 
+
 def check_rank_balance(config) -> None:
     """Refuse, as a one-line ``ValueError`` naming the file and key, a balance the ranks do not run
     (see the module docstring); nothing for a config whose compounds do not balance."""
