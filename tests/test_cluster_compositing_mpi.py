@@ -1,8 +1,9 @@
 """IceT's matrix under real MPI: one ``mpiexec -n N`` launch per rank count (launches are slow) runs
 ``mpi_composite_matrix.py``, every strategy x {db, 2d, 2d over db} x {float32, unorm16} plus the GL case.
 
-Oversubscribed on this machine (N may exceed the cores): correctness only. Skipped, with the reason,
-where mpi4py or mpiexec is missing (``pip install 'parrender[mpi]'``).
+Oversubscribed on this machine (N may exceed the cores; Open MPI's launcher is told so:
+``mpi_launcher.launcher_env``): correctness only. Skipped, with the reason, where mpi4py or mpiexec
+is missing (``pip install 'parrender[mpi]'``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from mpi_launcher import launcher_env
 
 HERE = Path(__file__).resolve().parent
 SCRIPT = HERE / "mpi_composite_matrix.py"
@@ -38,7 +41,7 @@ def mpiexec_or_skip() -> str:
 def run_matrix(ranks: int, *args: str) -> dict:
     """Launch the matrix on ``ranks`` ranks; rank 0's JSON summary (the whole group is killed on a timeout)."""
     mpiexec = mpiexec_or_skip()
-    env = dict(os.environ, LP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    env = launcher_env(dict(os.environ, LP_NUM_THREADS="1", PYTHONUNBUFFERED="1"))
     proc = subprocess.Popen([mpiexec, "-n", str(ranks), sys.executable, str(SCRIPT), *args], cwd=HERE.parent,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)

@@ -3,7 +3,8 @@
 Slow by nature (every launch starts MPI, a GL context per rank and, for engine parts, workers), so
 each launch covers a lot: one launch per rank count runs every config of that count with every
 strategy and both depth transfers (``tests/cluster_driver.py``). Oversubscribed on this machine:
-correctness only, no timings. Skipped with the reason where mpi4py or mpiexec is missing.
+correctness only, no timings. Under MPICH (hydra) or Open MPI (prterun): ``mpi_launcher`` says which
+and what each launcher needs and reports. Skipped with the reason where mpi4py or mpiexec is missing.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpi_launcher import is_open_mpi, launcher_env, mpi_leftovers, mpi_segments, program_lines, reports_killed_rank
 from procs import process_alive
 
 pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
@@ -30,6 +32,8 @@ MPIEXEC = shutil.which("mpiexec", path=f"{BIN}{os.pathsep}{os.environ.get('PATH'
 pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)")
 
 REPO = Path(__file__).resolve().parents[1]
+CTRL_C_WRITES_RESULTS = MPIEXEC is not None and not is_open_mpi()
+"""Whether rank 0 gets to write its partial results after Ctrl-C on mpiexec (hydra: yes; Open MPI: racy)."""
 CONFIGS = REPO / "configs"
 DRIVER = Path(__file__).resolve().parent / "cluster_driver.py"
 MODEL = "synth:asteroid:20000"
@@ -52,7 +56,7 @@ def env() -> dict:
     out["PATH"] = f"{BIN}{os.pathsep}{out.get('PATH', '')}"
     out["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), out.get("PYTHONPATH")) if p)
     out.pop("PARRENDER_DEBUG", None)
-    return out
+    return launcher_env(out)
 
 
 def mpiexec(n: int, *args: str, timeout: float = 240, extra_env: dict | None = None,
@@ -173,20 +177,19 @@ def marked_processes(mark: str) -> list[int]:
     return found
 
 
-def mpich_segments() -> set[str]:
-    """MPICH's named shared memory in /dev/shm (what a killed or aborted rank could leave behind)."""
-    return {p.name for p in Path("/dev/shm").glob("mpich_shm_*")} if Path("/dev/shm").is_dir() else set()
-
-
 def assert_nothing_left(mark: str, grace_s: float = 10.0, segments_before: set[str] | None = None) -> None:
     """Every process of the run is gone within ``grace_s`` (no rank, no worker), and with
-    ``segments_before`` no MPICH segment is left that was not there before the run."""
+    ``segments_before`` (``mpi_leftovers()`` before the run) no MPI segment in /dev/shm or Open MPI
+    session folder is left that was not there before the run."""
     deadline = time.monotonic() + grace_s
     while marked_processes(mark) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not marked_processes(mark), f"left behind: {marked_processes(mark)}"
     if segments_before is not None:
-        assert not mpich_segments() - segments_before, f"left in /dev/shm: {sorted(mpich_segments() - segments_before)}"
+        deadline = time.monotonic() + grace_s  # the launcher removes its session folder as it exits
+        while mpi_leftovers() - segments_before and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not mpi_leftovers() - segments_before, f"left behind: {sorted(mpi_leftovers() - segments_before)}"
 
 
 def cluster_config(tmp_path, timeout_s: float, body: str = "") -> Path:
@@ -211,7 +214,7 @@ def bench_args(config: Path, frames: int = 6, *extra: str) -> list[str]:
 def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kind, flags, names, tmp_path, cache_dir):
     mark = f"{os.getpid()}-{kind}-{len(flags)}"
     config = cluster_config(tmp_path, 4.0)
-    segments = mpich_segments()
+    segments = mpi_leftovers()
     t0 = time.monotonic()
     result = mpiexec(2, *bench_args(config), timeout=120, flags=flags, extra_env={
         "PARRENDER_RANK_FAULT": "rank=1,frame=3,kind=" + kind, "PARRENDER_TEST_MARK": mark,
@@ -222,7 +225,7 @@ def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kin
     if names is not None:
         assert names in result.stderr, output[-2000:]
     else:  # hydra ends every rank at once (its report gives a pid); rank 0's start-up line maps pids to ranks
-        assert "BAD TERMINATION" in output and "signal 9" in output, output[-2000:]
+        assert reports_killed_rank(output, 1), output[-2000:]
         assert any(line.startswith("parrender: cluster: rank 0 = pid ") and "rank 1 = pid " in line
                    for line in result.stderr.splitlines()), result.stderr
     assert elapsed < 60, f"took {elapsed:.1f} s"
@@ -235,7 +238,7 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     config = cluster_config(tmp_path, 30.0)
     log = tmp_path / "stderr.txt"
     written = tmp_path / "run.json"
-    segments = mpich_segments()
+    segments = mpi_leftovers()
     with open(log, "w") as err:
         proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000, "--json", str(written))],
                                 cwd=REPO,
@@ -259,10 +262,13 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     assert proc.returncode != 0
     assert "Traceback" not in stderr, stderr[-3000:]
     assert_nothing_left(mark, segments_before=segments)
-    # rank 0 wrote what it measured before it ended the others
-    doc = json.loads(written.read_text())
-    assert doc["complete"] is False and doc["interrupted"] is True and doc["frames_measured"] >= 1
-    assert len(doc["frames"][0]["ranks"]) == 2
+    # rank 0 wrote what it measured before it ended the others. Open MPI's mpiexec turns Ctrl-C into
+    # SIGTERM to every rank (each in its own process group) and SIGKILL about 0.25 s later, which
+    # often comes before the file (CTRL_C_WRITES_RESULTS): there it is checked when written
+    if CTRL_C_WRITES_RESULTS or written.exists():
+        doc = json.loads(written.read_text())
+        assert doc["complete"] is False and doc["interrupted"] is True and doc["frames_measured"] >= 1
+        assert len(doc["frames"][0]["ranks"]) == 2
 
 
 # -- bad configs: one line on rank 0, exit 2 -------------------------------------------------------
@@ -279,7 +285,7 @@ def test_bad_cluster_configs_are_one_line_on_rank_0_only(compound, ranks, messag
     path.write_text(f"name = 'bad'\n[compound]\nmode = 'db'\n{compound}\n")
     result = mpiexec(ranks, *bench_args(path), timeout=120)
     assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    lines = [line for line in program_lines(result.stderr) if line.strip()]
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("parrender: error: ") and message in lines[0], lines[0]
 
@@ -287,5 +293,18 @@ def test_bad_cluster_configs_are_one_line_on_rank_0_only(compound, ranks, messag
 def test_a_plain_config_under_mpiexec_is_refused_once(tmp_path):
     result = mpiexec(2, *bench_args(CONFIGS / "db-2.toml"), timeout=120)
     assert result.returncode == 2
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    lines = [line for line in program_lines(result.stderr) if line.strip()]
     assert len(lines) == 1 and "places no part on a node" in lines[0], result.stderr
+
+
+def test_a_cluster_config_without_mpiexec_leaves_no_shared_memory():
+    """A singleton (one rank, no launcher) refuses a 4-rank config; Open MPI's would leave its 16 MiB
+    segment in /dev/shm even on this clean exit (no launcher cleans up), unless the rank unlinked it
+    (``comm.forget_mpi_shared_memory_names``). Open MPI's empty session folder
+    (``ompi.HOST.UID/jf.0/JOB``) stays: no memory, and not checked."""
+    before = mpi_segments()
+    out = {k: v for k, v in env().items() if not k.startswith(("PMI_", "OMPI_COMM_", "PMIX_", "SLURM_"))}
+    result = subprocess.run([sys.executable, *bench_args(CONFIGS / "cluster-db-4.toml", 1)], cwd=REPO, env=out,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "1 rank (0) started" in result.stderr, result.stderr
+    assert not mpi_segments() - before, f"left in /dev/shm: {sorted(mpi_segments() - before)}"
