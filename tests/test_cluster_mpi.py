@@ -11,8 +11,10 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -197,10 +199,14 @@ def bench_args(config: Path, frames: int = 6, *extra: str) -> list[str]:
             "--warmup", "1", *extra]
 
 
+SIGNALS = {"kill": int(signal.SIGKILL), "segv": int(signal.SIGSEGV)}
+
+
 @pytest.mark.parametrize("kind, flags, names", [
     ("hang", (), "rank 1 sent no status for frame 3 within 4 s"),
     ("raise", (), "rank 1: frame 3: injected fault"),
-    ("kill", (), None),  # hydra ends the others at once and names a pid
+    ("kill", (), None),  # hydra ends the others at once and names a pid; rank 0's watcher names the rank
+    ("segv", (), None),
 ])
 def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kind, flags, names, tmp_path, cache_dir):
     mark = f"{os.getpid()}-{kind}-{len(flags)}"
@@ -215,10 +221,15 @@ def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kin
     output = result.stdout + result.stderr
     if names is not None:
         assert names in result.stderr, output[-2000:]
-    else:  # hydra ends every rank at once (its report gives a pid); rank 0's start-up line maps pids to ranks
-        assert "BAD TERMINATION" in output and "signal 9" in output, output[-2000:]
-        assert any(line.startswith("parrender: cluster: rank 0 = pid ") and "rank 1 = pid " in line
-                   for line in result.stderr.splitlines()), result.stderr
+        assert "ended without a word" not in result.stderr, result.stderr  # it said why: the watcher stays quiet
+    else:  # hydra ends every rank at once (its report gives a pid); rank 0's watcher names the rank of that pid
+        assert "BAD TERMINATION" in output and f"signal {SIGNALS[kind]}" in output, output[-2000:]
+        pids = [re.findall(r"rank (\d+) = pid (\d+)", line) for line in result.stderr.splitlines()
+                if line.startswith("parrender: cluster: rank 0 = pid ")]
+        assert len(pids) == 1 and len(pids[0]) == 2, result.stderr
+        named = [line for line in result.stderr.splitlines() if "ended without a word" in line]
+        assert named == [f"parrender: cluster: rank 1 (pid {dict(pids[0])['1']} on {socket.gethostname()}) "
+                         "ended without a word (killed by a signal?); stopping every rank"], result.stderr
     assert elapsed < 60, f"took {elapsed:.1f} s"
     assert "Traceback" not in result.stderr, result.stderr[-2000:]
     assert_nothing_left(mark, segments_before=segments)  # MPI_Abort and SIGKILL leave no named segment

@@ -1,7 +1,8 @@
 """The control messages of a cluster run, each received before a deadline (MPI detects no failure).
 
 Per frame rank 0 sends every rank a command (``Frame``: the frame's number and camera, or ``Stop``)
-and every rank answers with a ``Status`` (its part rendered, with its figures). A message that is
+and every rank answers with a ``Status`` (its part rendered, with its figures); before the first
+frame rank 0 may send a ``Watch`` (where its host's watcher listens: ``cluster.watch``). A message that is
 not there by its deadline raises :class:`RankTimeout` naming the rank it waited for; the caller
 stops its own part and aborts the job (``comm.abort``), so a rank that died or hangs ends the run
 within the timeout instead of leaving the others blocked for ever.
@@ -51,6 +52,14 @@ class Stop:
     interrupted: bool = False
 
 
+@dataclass(frozen=True)
+class Watch:
+    """Rank 0's note, once before the frames: its host's watcher listens at ``address``
+    (``cluster.watch``), where a rank says a word before it ends knowingly."""
+
+    address: str
+
+
 @dataclass
 class Status:
     """A rank's answer: frame ``number`` rendered; its part's figures and the previous frame's compositing."""
@@ -70,6 +79,8 @@ def _encode(message) -> dict:
                 "camera": dataclasses.asdict(message.camera)}
     if isinstance(message, Stop):
         return {"kind": "stop", "interrupted": message.interrupted}
+    if isinstance(message, Watch):
+        return {"kind": "watch", "address": message.address}
     previous = message.previous_composite
     return {"kind": "status", "rank": message.rank, "number": message.number, "render_s": message.render_s,
             "depth_s": message.depth_s, "info": message.info,
@@ -85,6 +96,8 @@ def _decode(data: dict):
         return Frame(data["number"], camera, data["measured"])
     if data["kind"] == "stop":
         return Stop(data["interrupted"])
+    if data["kind"] == "watch":
+        return Watch(str(data["address"]))
     from parrender.cluster.compositing.image import CompositeStats
 
     previous = data["previous_composite"]
@@ -138,7 +151,7 @@ class Control:
             pause = min(POLL_MAX_S, pause * 2)
 
     def command(self, message) -> None:
-        """Rank 0: send ``message`` (a ``Frame`` or ``Stop``) to every other rank."""
+        """Rank 0: send ``message`` (a ``Frame``, ``Stop`` or ``Watch``) to every other rank."""
         _pack(message, self._out)
         requests = [self.comm.Isend(self._out, dest=r, tag=TAG_FRAME) for r in range(1, self.size)]
         for req in requests:  # a small message is buffered eagerly: this returns at once

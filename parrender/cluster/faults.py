@@ -3,7 +3,8 @@
 ``PARRENDER_RANK_FAULT`` is ``rank=R,frame=F,kind=K`` (read by every rank when its run starts):
 at the start of frame ``F`` (0 = the first frame, warm-up included) rank ``R``
 
-``kill``   SIGKILLs itself (a crashed node: MPI sees the process vanish);
+``kill``   SIGKILLs itself (a crashed node, the OOM killer: MPI sees the process vanish);
+``segv``   SIGSEGVs itself (a crash in native code: it vanishes too, by another signal);
 ``hang``   sleeps for ever in Python (a stuck node: nothing is sent, nothing fails);
 ``raise``  raises ``InjectedRankFault`` (an error the rank reports itself).
 """
@@ -16,7 +17,7 @@ import time
 from dataclasses import dataclass
 
 RANK_FAULT_ENV = "PARRENDER_RANK_FAULT"
-RANK_FAULT_KINDS = ("kill", "hang", "raise")
+RANK_FAULT_KINDS = ("kill", "segv", "hang", "raise")
 
 
 class InjectedRankFault(RuntimeError):
@@ -57,6 +58,9 @@ def check_rank_fault(fault: RankFault | None, rank: int, frame: int) -> None:
         return
     if fault.kind == "kill":
         os.kill(os.getpid(), signal.SIGKILL)
+    elif fault.kind == "segv":
+        signal.signal(signal.SIGSEGV, signal.SIG_DFL)  # no faulthandler report: a native crash says nothing
+        os.kill(os.getpid(), signal.SIGSEGV)
     elif fault.kind == "hang":
         while True:
             time.sleep(3600)

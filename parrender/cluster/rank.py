@@ -8,8 +8,10 @@ rank's figures of every frame without an extra round.
 
 Any failure stops this rank's part (its workers and shared memory) first and then aborts the whole
 job with one line naming the rank (``MPI_Abort``: the only way to end ranks blocked in MPI calls):
-a rank whose part raised reports itself; a rank that died or hangs is named by the rank that waited
-for it (``RankTimeout``), or, inside compositing, by the watchdog.
+a rank whose part raised reports itself; a rank that hangs is named by the rank that waited for it
+(``RankTimeout``), or, inside compositing, by the watchdog. A rank killed by a signal is named by
+rank 0's watcher (``cluster.watch``): MPICH's hydra SIGKILLs the others within milliseconds, before
+any deadline; every rank therefore tells the watcher when it ends knowingly.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from parrender.cluster.control import Control, Frame, RankTimeout, Status, Stop, Watchdog
+from parrender.cluster.control import Control, Frame, RankTimeout, Status, Stop, Watch, Watchdog
 from parrender.cluster.faults import check_rank_fault, rank_fault
+from parrender.cluster.watch import join, leave, say, start_watcher
 
 INTERRUPTED_EXIT = 130
 FAILED_EXIT = 2
@@ -81,6 +84,7 @@ class RankLoop:
     # -- failure ---------------------------------------------------------------------------------
     def fail(self, message: str, code: int = FAILED_EXIT) -> None:
         """Stop this rank's part, then end every rank with ``code`` after printing ``message``."""
+        say("abort")  # first: the watcher then knows that the ranks ending after this are hydra's cleanup
         self.renderer.close()
         if message:
             self.comm.abort(code, f"parrender: error: {message}")
@@ -132,6 +136,9 @@ class RankLoop:
             # MPI launchers report a vanished rank by its pid and host: this line says which rank that was
             print("parrender: cluster: " + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}"
                                                      for i in run.rank_info), file=sys.stderr, flush=True)
+            watcher = start_watcher(run.rank_info)
+            if watcher is not None:
+                self.control.command(Watch(watcher))
             previous: ClusterFrame | None = None
             for number in range(warmup + frames):
                 measured = number >= warmup
@@ -167,6 +174,7 @@ class RankLoop:
                 for r, status in statuses.items():
                     previous.ranks[r].composite = status.previous_composite
             run.complete = True
+            leave()  # the ranks end now, knowingly (after Ctrl-C, end_interrupted says so instead)
         except KeyboardInterrupt:
             run.interrupted = True
         except RankTimeout as exc:
@@ -198,8 +206,12 @@ class RankLoop:
             previous = None
             while True:
                 command = self.control.next_command()
+                if isinstance(command, Watch):
+                    join(command.address, self.rank)
+                    continue
                 if isinstance(command, Stop):
                     self.control.report(Status(self.rank, -1, previous_composite=previous))
+                    leave()
                     break
                 image = self._render(command.camera, command.number)
                 mine = self.renderer.last
