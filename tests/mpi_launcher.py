@@ -78,15 +78,16 @@ def program_lines(stderr: str) -> list[str]:
     return out
 
 
-def reports_killed_rank(output: str, rank: int) -> bool:
-    """Whether the launcher's output says a rank was killed by SIGKILL (signal 9).
+def reports_killed_rank(output: str, rank: int, signal_number: int = 9) -> bool:
+    """Whether the launcher's output says a rank was killed by a signal (default SIGKILL, 9).
 
     hydra: ``BAD TERMINATION OF ONE OF YOUR APPLICATION PROCESSES ... PID 1234 ... signal 9``, naming the
     pid (rank 0's start-up line maps pids to ranks). Open MPI: ``prterun noticed that process rank R
     with PID P on node H exited on signal 9 (Killed)``, naming the rank (P is sometimes 0)."""
     if is_open_mpi():
-        return re.search(rf"process rank {rank} with PID \d+ on node \S+ exited on\s+signal 9\b", output) is not None
-    return "BAD TERMINATION" in output and "signal 9" in output
+        pattern = rf"process rank {rank} with PID \d+ on node \S+ exited on\s+signal {signal_number}\b"
+        return re.search(pattern, output) is not None
+    return "BAD TERMINATION" in output and f"signal {signal_number}" in output
 
 
 SEGMENT_PATTERNS = ("mpich_shm_*", "sm_segment.*", "vader_segment.*")
