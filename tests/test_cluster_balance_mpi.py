@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import test_cluster_mpi
+from mpi_launcher import program_lines
 from test_cluster_mpi import CONFIGS, mpiexec
 
 pytestmark = test_cluster_mpi.pytestmark  # skipped without mpi4py or mpiexec, as those launches are
@@ -108,7 +109,7 @@ def test_a_balance_the_ranks_do_not_run_is_one_line_on_rank_0_saying_what_they_d
                     "children = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]\n")
     result = mpiexec(2, *bench_args(path), timeout=120)
     assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    lines = [line for line in program_lines(result.stderr) if line.strip()]
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("parrender: error: ") and "compound.children[1]: a nested compound" in lines[0]
     assert "one task on its own rank" in lines[0], lines[0]

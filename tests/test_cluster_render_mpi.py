@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
 
+from mpi_launcher import program_lines  # noqa: E402
 from test_cluster_mpi import CONFIGS, MODEL, MPIEXEC, REPO, env, mpiexec  # noqa: E402
 
 pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)")
@@ -55,6 +56,6 @@ def test_bad_render_requests_are_one_line_on_rank_0_only(extra, message, tmp_pat
     result = mpiexec(2, *render_args(*extra, "-o", str(tmp_path / "x.png")), timeout=120,
                      extra_env={"PARRENDER_CACHE_DIR": str(tmp_path / "cache")})
     assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    lines = [line for line in program_lines(result.stderr) if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("parrender: error: ") and message in lines[0], result.stderr
     assert not (tmp_path / "x.png").exists()
