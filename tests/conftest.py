@@ -69,3 +69,14 @@ def cached_model(tmp_path_factory, spec: str, params=None):
     from parrender.mesh.tree import BuildParams
 
     return load_model(spec, params or BuildParams(), cache_dir=tmp_path_factory.mktemp("cache"))
+
+
+def egl_or_skip():
+    """A fresh EGL context of this process, or a skip with the reason (module fixtures that want a
+    context of their own, not the shared ``ctx``)."""
+    from parrender.render.context import ContextError, create_context
+
+    try:
+        return create_context()
+    except ContextError as exc:
+        pytest.skip(f"no EGL: {exc}")

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import cached_model
+from conftest import cached_model, egl_or_skip
 
 from parrender.config import COMPOSITING, load_config, parse_config, shipped_config_dir
 from parrender.measure.quality import image_error
@@ -31,16 +31,6 @@ SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
 def with_strategy(config, strategy: str):
     """``config`` composited by ``strategy``."""
     return dataclasses.replace(config, engine=dataclasses.replace(config.engine, compositing=strategy))
-
-
-def egl_or_skip():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        ctx = create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-    return ctx
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import cached_model
+from conftest import cached_model, egl_or_skip
 
 from parrender.config import COMPOSITING, ConfigError, load_config, parse_config, shipped_config_dir
 from parrender.decomp.compound import compile_plan
@@ -244,12 +244,7 @@ def model(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def gl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        return create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
+    return egl_or_skip()
 
 
 @pytest.fixture(scope="module")

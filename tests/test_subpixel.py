@@ -12,8 +12,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import cached_model
-from test_pixel import warm_lattice_kernel
+import test_pixel
 
 from parrender.config import COMPOSITING, ConfigError, load_config, parse_config, shipped_config_dir
 from parrender.decomp.compound import compile_plan
@@ -87,29 +86,8 @@ def test_average_rounds_half_up_per_channel():
 # ---------------------------------------------------------------------------------- the engine
 
 
-@pytest.fixture(scope="module")
-def model(tmp_path_factory):
-    from parrender.mesh.tree import BuildParams
-
-    warm_lattice_kernel()
-    return cached_model(tmp_path_factory, "synth:torus_knot:20000", BuildParams(max_leaf_triangles=1000))
-
-
-@pytest.fixture(scope="module")
-def gl():
-    from parrender.render.context import ContextError, create_context
-
-    try:
-        return create_context()
-    except ContextError as exc:
-        pytest.skip(f"no EGL: {exc}")
-
-
-@pytest.fixture(scope="module")
-def camera():
-    from parrender.render.camera import spin_camera
-
-    return spin_camera(40)
+# the same model (warm lattice kernel), context and camera as the pixel tests, one instance per module
+model, gl, camera = test_pixel.model, test_pixel.gl, test_pixel.camera
 
 
 def jittered_average(model, camera, gl, size, n, settings):
