@@ -167,11 +167,6 @@ def _print_samples(result, idle: bool) -> None:
 def _write_outputs(args, result) -> None:
     """The ``--json`` and ``--csv`` files of a run (complete or not)."""
     from parrender.measure.bench_text import write_csv
-    from parrender.measure.run import command_line, write_json
+    from parrender.measure.run import write_outputs
 
-    if args.json is not None:
-        write_json(args.json, result.to_json(command_line()))
-        print(f"\nwrote {args.json}")
-    if args.csv is not None:
-        write_csv(args.csv, result)
-        print(f"wrote {args.csv}")
+    write_outputs(result, args.json, args.csv, write_csv)

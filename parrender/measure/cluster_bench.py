@@ -262,7 +262,7 @@ def run_cluster_bench(request: BenchRequest) -> int:
 
     from parrender.cluster.rank import RankLoop
     from parrender.measure.benchmark import model_info
-    from parrender.measure.run import command_line, write_json
+    from parrender.measure.run import write_outputs
 
     config = request.config
     with started(config, request.size, request.settings, request.load_model) as setup:
@@ -278,12 +278,7 @@ def run_cluster_bench(request: BenchRequest) -> int:
             frames_requested=request.frames, warmup=request.warmup, camera=camera_desc, run=run,
         )  # fmt: skip
         print(format_report(result))
-        if request.json is not None:
-            write_json(request.json, result.to_json(command_line()))
-            print(f"\nwrote {request.json}")
-        if request.csv is not None:
-            write_csv(request.csv, result)
-            print(f"wrote {request.csv}")
+        write_outputs(result, request.json, request.csv, write_csv)
         if run.interrupted:
             print("parrender: interrupted", file=sys.stderr)
             sys.stdout.flush()

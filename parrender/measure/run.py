@@ -131,3 +131,15 @@ def write_json(path, doc: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n")
     os.replace(tmp, path)
+
+
+def write_outputs(result, json_path, csv_path, write_csv) -> None:
+    """A run's ``--json`` (``result.to_json`` with this command line) and ``--csv`` (``write_csv(path,
+    result)``) files, where asked, each announced on stdout."""
+    if json_path is not None:
+        write_json(json_path, result.to_json(command_line()))
+        print(f"\nwrote {json_path}")
+    if csv_path is not None:
+        write_csv(csv_path, result)
+        print(f"wrote {csv_path}")
+
