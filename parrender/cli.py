@@ -39,8 +39,19 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from parrender.render.context import ContextError
     from parrender.render.devices import DeviceError
 
-    return (PlyError, ConfigError, CacheError, EngineError, CameraPathError, ContextError, DeviceError,
-            FileNotFoundError, PermissionError, IsADirectoryError, ValueError)
+    return (
+        PlyError,
+        ConfigError,
+        CacheError,
+        EngineError,
+        CameraPathError,
+        ContextError,
+        DeviceError,
+        FileNotFoundError,
+        PermissionError,
+        IsADirectoryError,
+        ValueError,
+    )
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
@@ -116,7 +127,7 @@ def _run_command(argv: list[str] | None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         os.close(devnull)
         return 141
-    except Exception as exc:  # noqa: BLE001 - filtered just below
+    except Exception as exc:
         if os.environ.get("PARRENDER_DEBUG") or not isinstance(exc, expected_errors()):
             raise
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

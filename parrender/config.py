@@ -172,18 +172,33 @@ class BalanceSettings:
             if key != "target_fps" or value is not None:
                 object.__setattr__(self, key, _dfr_check(key, value))
         if self.mode not in BALANCE_MODES:
-            raise ConfigError(f"balance.mode: must be one of {', '.join(repr(m) for m in BALANCE_MODES)}, got {self.mode!r}")
-        if isinstance(self.damping, bool) or not (isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0):
+            raise ConfigError(
+                f"balance.mode: must be one of {', '.join(repr(m) for m in BALANCE_MODES)}, got {self.mode!r}"
+            )
+        if isinstance(self.damping, bool) or not (
+            isinstance(self.damping, (int, float)) and 0.0 <= self.damping <= 1.0
+        ):
             raise ConfigError(f"balance.damping: must be in [0, 1], got {self.damping!r}")
-        if isinstance(self.boundary, bool) or not isinstance(self.boundary, int) or not 1 <= self.boundary <= MAX_BALANCE_BOUNDARY:
-            raise ConfigError(f"balance.boundary: must be an integer in [1, {MAX_BALANCE_BOUNDARY}], got {self.boundary!r}")
+        if (
+            isinstance(self.boundary, bool)
+            or not isinstance(self.boundary, int)
+            or not 1 <= self.boundary <= MAX_BALANCE_BOUNDARY
+        ):
+            raise ConfigError(
+                f"balance.boundary: must be an integer in [1, {MAX_BALANCE_BOUNDARY}], got {self.boundary!r}"
+            )
         if isinstance(self.resistance, bool) or not (
             isinstance(self.resistance, (int, float)) and 0.0 <= self.resistance <= MAX_BALANCE_BOUNDARY
         ):
-            raise ConfigError(f"balance.resistance: must be in [0, {MAX_BALANCE_BOUNDARY}], got {self.resistance!r}")
+            raise ConfigError(
+                f"balance.resistance: must be in [0, {MAX_BALANCE_BOUNDARY}], got {self.resistance!r}"
+            )
         if self.usage is not None and not (
-            self.usage and all(isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) and u > 0
-                               for u in self.usage)
+            self.usage
+            and all(
+                isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) and u > 0
+                for u in self.usage
+            )
         ):
             raise ConfigError(f"balance.usage: must be a list of positive numbers, got {self.usage!r}")
 
@@ -205,7 +220,11 @@ NODE_BALANCE_KEYS = {f.name for f in dataclasses.fields(BalanceSettings)} - set(
 
 def _dfr_check(key: str, value) -> float:
     """``value`` of the DFR key ``key`` checked by the controller's own rule; a ``ConfigError`` naming the key."""
-    check = {"target_fps": dfr.check_target_fps, "dfr_damping": dfr.check_damping, "min_scale": dfr.check_min_scale}[key]
+    check = {
+        "target_fps": dfr.check_target_fps,
+        "dfr_damping": dfr.check_damping,
+        "min_scale": dfr.check_min_scale,
+    }[key]
     try:
         return check(value)
     except ValueError as exc:
@@ -276,7 +295,9 @@ def _read_cluster(reader: _Reader, raw: Any) -> ClusterSettings:
         compositing=compositing,
         k=reader.integer(table, "k", "cluster", ClusterSettings.k, 2, CLUSTER_MAX_K),
         interlace=reader.boolean(table, "interlace", "cluster", ClusterSettings.interlace),
-        frame_timeout_s=reader.number(table, "frame_timeout_s", "cluster", ClusterSettings.frame_timeout_s, 0.1, 3600.0),
+        frame_timeout_s=reader.number(
+            table, "frame_timeout_s", "cluster", ClusterSettings.frame_timeout_s, 0.1, 3600.0
+        ),
     )
 
 
@@ -298,25 +319,35 @@ class Config:
     def __post_init__(self) -> None:
         if self.balance.target_fps is not None and self.balance.min_scale > self.engine.resolution_scale:
             # resolution_scale is DFR's largest scale: a range from above it to below it is empty
-            raise ConfigError(f"{self.source}: balance.min_scale: {self.balance.min_scale:g} is above "
-                              f"engine.resolution_scale {self.engine.resolution_scale:g}, DFR's largest scale")
+            raise ConfigError(
+                f"{self.source}: balance.min_scale: {self.balance.min_scale:g} is above "
+                f"engine.resolution_scale {self.engine.resolution_scale:g}, DFR's largest scale"
+            )
         # here and not in the reader, so that a --balance flag replacing the mode is checked too
         for path, own in self.node_balance_tables():
             if own.mode == "tiles" and self.balance.mode != "tiles":
-                raise ConfigError(f"{self.source}: {path}.balance.mode: the tile queue cuts the root compound: "
-                                  "set mode = 'tiles' in the top-level [balance] table")
+                raise ConfigError(
+                    f"{self.source}: {path}.balance.mode: the tile queue cuts the root compound: "
+                    "set mode = 'tiles' in the top-level [balance] table"
+                )
         if self.balance.mode == "none":
             return
         if not _has_balanced_compound(self.compound):
-            raise ConfigError(f"{self.source}: balance.mode: {self.balance.mode!r} balances "
-                              f"{' and '.join(repr(m) for m in BALANCED_MODES)} compounds, and this config has none")
+            raise ConfigError(
+                f"{self.source}: balance.mode: {self.balance.mode!r} balances "
+                f"{' and '.join(repr(m) for m in BALANCED_MODES)} compounds, and this config has none"
+            )
         if self.balance.mode == "tiles" and not _tile_queue_root(self.compound):
-            raise ConfigError(f"{self.source}: balance.mode: 'tiles' cuts the root compound, which must be "
-                              f"{' or '.join(repr(m) for m in tiles.TILE_MODES)} with two or more worker children "
-                              "(no nested compounds)")
+            raise ConfigError(
+                f"{self.source}: balance.mode: 'tiles' cuts the root compound, which must be "
+                f"{' or '.join(repr(m) for m in tiles.TILE_MODES)} with two or more worker children "
+                "(no nested compounds)"
+            )
         if self.balance.usage is not None and len(self.balance.usage) != self.worker_count():
-            raise ConfigError(f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
-                              f"{self.worker_count()} workers")
+            raise ConfigError(
+                f"{self.source}: balance.usage: {len(self.balance.usage)} weights for "
+                f"{self.worker_count()} workers"
+            )
 
     def worker_count(self) -> int:
         """Number of worker processes the compound tree needs."""
@@ -337,8 +368,10 @@ class Config:
         """This config with every compound balanced by ``mode``: the top-level ``[balance]`` and each
         compound's own table (``--balance MODE`` overrides all nodes); their other keys stay."""
         if mode not in BALANCE_MODES:
-            raise ConfigError(f"{self.source}: balance.mode: must be one of "
-                              f"{', '.join(repr(m) for m in BALANCE_MODES)}, got {mode!r}")
+            raise ConfigError(
+                f"{self.source}: balance.mode: must be one of "
+                f"{', '.join(repr(m) for m in BALANCE_MODES)}, got {mode!r}"
+            )
 
         def walk(node):
             if not isinstance(node, CompoundSpec):
@@ -346,8 +379,9 @@ class Config:
             own = node.balance if node.balance is None else dataclasses.replace(node.balance, mode=mode)
             return dataclasses.replace(node, children=tuple(walk(c) for c in node.children), balance=own)
 
-        return dataclasses.replace(self, balance=dataclasses.replace(self.balance, mode=mode),
-                                   compound=walk(self.compound))
+        return dataclasses.replace(
+            self, balance=dataclasses.replace(self.balance, mode=mode), compound=walk(self.compound)
+        )
 
     def balances(self) -> bool:
         """Whether any compound's equalizer moves its split (a mode other than ``"none"``, its own or inherited)."""
@@ -365,14 +399,19 @@ class Config:
 def _has_balanced_compound(node: CompoundSpec | TaskSpec) -> bool:
     """Whether a compound the load equalizer can split lies in the tree under ``node``."""
     return isinstance(node, CompoundSpec) and (
-        (node.mode in BALANCED_MODES and len(node.children) > 1) or any(_has_balanced_compound(c) for c in node.children)
+        (node.mode in BALANCED_MODES and len(node.children) > 1)
+        or any(_has_balanced_compound(c) for c in node.children)
     )
 
 
 def _tile_queue_root(node: CompoundSpec | TaskSpec) -> bool:
     """Whether the tile queue can cut ``node``: a ``2d`` or ``db`` compound of two or more worker tasks."""
-    return (isinstance(node, CompoundSpec) and node.mode in tiles.TILE_MODES and len(node.children) > 1
-            and all(isinstance(c, TaskSpec) for c in node.children))
+    return (
+        isinstance(node, CompoundSpec)
+        and node.mode in tiles.TILE_MODES
+        and len(node.children) > 1
+        and all(isinstance(c, TaskSpec) for c in node.children)
+    )
 
 
 def available_memory_bytes() -> int:
@@ -410,15 +449,21 @@ class _Reader:
             raise self.fail(path, f"expected a table, got {type(value).__name__}")
         unknown = sorted(set(value) - allowed)
         if unknown:
-            raise self.fail(join_path(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            raise self.fail(
+                join_path(path, unknown[0]), f"unknown key (allowed: {', '.join(sorted(allowed))})"
+            )
         return value
 
-    def choice(self, table: dict, key: str, path: str, choices: tuple[str, ...], default: str | None) -> str | None:
+    def choice(
+        self, table: dict, key: str, path: str, choices: tuple[str, ...], default: str | None
+    ) -> str | None:
         if key not in table:
             return default
         value = table[key]
         if not isinstance(value, str) or value not in choices:
-            raise self.fail(join_path(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+            raise self.fail(
+                join_path(path, key), f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}"
+            )
         return value
 
     def knob_values(self, table: dict, entries: tuple[knobs.Knob, ...]) -> dict:
@@ -440,7 +485,9 @@ class _Reader:
             raise self.fail(join_path(path, key), f"must be true or false, got {value!r}")
         return value
 
-    def number(self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float) -> float | None:
+    def number(
+        self, table: dict, key: str, path: str, default: float | None, lo: float, hi: float
+    ) -> float | None:
         if key not in table:
             return default
         value = table[key]
@@ -460,7 +507,9 @@ class _Reader:
             raise self.fail(join_path(path, key), f"must be in [{lo}, {hi}], got {value}")
         return value
 
-    def numbers(self, table: dict, key: str, path: str, count: int, lo: float, hi: float) -> tuple[float, ...] | None:
+    def numbers(
+        self, table: dict, key: str, path: str, count: int, lo: float, hi: float
+    ) -> tuple[float, ...] | None:
         if key not in table:
             return None
         value = table[key]
@@ -495,7 +544,11 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     size = None
     if "size" in output:
         raw = output["size"]
-        if not (isinstance(raw, list) and len(raw) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in raw)):
+        if not (
+            isinstance(raw, list)
+            and len(raw) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) for v in raw)
+        ):
             raise reader.fail("output.size", f"must be [width, height] integers, got {raw!r}")
         if not (1 <= raw[0] <= 16384 and 1 <= raw[1] <= 16384):
             raise reader.fail("output.size", f"width and height must be in [1, 16384], got {raw!r}")
@@ -515,11 +568,21 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     else:
         lp_threads = reader.integer(raw_engine, "lp_num_threads", "engine", None, 0, 256)
     engine = EngineSettings(
-        compositing=reader.choice(raw_engine, "compositing", "engine", COMPOSITING, EngineSettings.compositing),
-        frame_timeout_s=reader.number(raw_engine, "frame_timeout_s", "engine", EngineSettings.frame_timeout_s, 0.01, 3600.0),
-        startup_timeout_s=reader.number(raw_engine, "startup_timeout_s", "engine", EngineSettings.startup_timeout_s, 1.0, 3600.0),
-        on_worker_failure=reader.choice(raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, EngineSettings.on_worker_failure),
-        max_restarts=reader.integer(raw_engine, "max_restarts", "engine", EngineSettings.max_restarts, 0, 1000),
+        compositing=reader.choice(
+            raw_engine, "compositing", "engine", COMPOSITING, EngineSettings.compositing
+        ),
+        frame_timeout_s=reader.number(
+            raw_engine, "frame_timeout_s", "engine", EngineSettings.frame_timeout_s, 0.01, 3600.0
+        ),
+        startup_timeout_s=reader.number(
+            raw_engine, "startup_timeout_s", "engine", EngineSettings.startup_timeout_s, 1.0, 3600.0
+        ),
+        on_worker_failure=reader.choice(
+            raw_engine, "on_worker_failure", "engine", FAILURE_POLICIES, EngineSettings.on_worker_failure
+        ),
+        max_restarts=reader.integer(
+            raw_engine, "max_restarts", "engine", EngineSettings.max_restarts, 0, 1000
+        ),
         lp_num_threads=lp_threads,
         **reader.knob_values(raw_engine, knobs.ENGINE_KNOBS),
     )
@@ -532,8 +595,11 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
         raise reader.fail("compound", "missing: every config needs a [compound] table")
     compound = _attach_balance(reader, top["compound"], read_compound(reader, top["compound"]), balance)
     # node keys alone make a cluster config too (with the [cluster] defaults): see cluster.config
-    cluster = _read_cluster(reader, top["cluster"]) if "cluster" in top else (
-        ClusterSettings() if names_nodes(compound) else None)
+    cluster = (
+        _read_cluster(reader, top["cluster"])
+        if "cluster" in top
+        else (ClusterSettings() if names_nodes(compound) else None)
+    )
     config = Config(
         name=name, compound=compound, size=size, eye_layout=eye_layout, eye_base=eye_base,
         engine=engine, render=render, balance=balance, source=source, cluster=cluster,
@@ -545,8 +611,13 @@ def parse_config(data: dict, source: str = "<memory>") -> Config:
     return config
 
 
-def _read_balance(reader: _Reader, raw: Any, path: str = "balance", inherited: BalanceSettings | None = None,
-                  tasks: int | None = None) -> BalanceSettings:
+def _read_balance(
+    reader: _Reader,
+    raw: Any,
+    path: str = "balance",
+    inherited: BalanceSettings | None = None,
+    tasks: int | None = None,
+) -> BalanceSettings:
     """A balance table at ``path``: the top-level ``[balance]`` (``inherited`` None: the defaults), or a
     compound's own (``inherited``: the settings it inherits, ``tasks``: how many workers it holds, the
     length its ``usage`` must have). Types and ranges are checked here, so each error names the file
@@ -557,8 +628,10 @@ def _read_balance(reader: _Reader, raw: Any, path: str = "balance", inherited: B
     if node and isinstance(raw, dict):
         for key in DFR_KEYS:
             if key in raw:
-                raise reader.fail(join_path(path, key), "DFR sets the whole frame's resolution: give it in the "
-                                  "top-level [balance] table")
+                raise reader.fail(
+                    join_path(path, key),
+                    "DFR sets the whole frame's resolution: give it in the top-level [balance] table",
+                )
     table = reader.table(raw, path, allowed)
     # a compound's usage weighs its own workers: the list it inherits counts another set of workers
     defaults = BalanceSettings() if not node else dataclasses.replace(inherited, usage=None)
@@ -584,8 +657,13 @@ def _read_balance(reader: _Reader, raw: Any, path: str = "balance", inherited: B
     )
 
 
-def _attach_balance(reader: _Reader, raw: Any, node: CompoundSpec | TaskSpec, inherited: BalanceSettings,
-                    path: str = "compound") -> CompoundSpec | TaskSpec:
+def _attach_balance(
+    reader: _Reader,
+    raw: Any,
+    node: CompoundSpec | TaskSpec,
+    inherited: BalanceSettings,
+    path: str = "compound",
+) -> CompoundSpec | TaskSpec:
     """``node`` (read from the ``[compound]`` table ``raw``) with every compound's own ``balance``
     table read into its ``balance`` field, inheriting from its nearest ancestor's (the top-level
     ``[balance]`` at the root). ``read_compound`` has checked that only compounds carry one."""
@@ -595,13 +673,17 @@ def _attach_balance(reader: _Reader, raw: Any, node: CompoundSpec | TaskSpec, in
     if "balance" in raw:
         own = _read_balance(reader, raw["balance"], join_path(path, "balance"), inherited, count_tasks(node))
         if own.mode != "none" and not _has_balanced_compound(node):
-            raise reader.fail(join_path(join_path(path, "balance"), "mode"),
-                              f"{own.mode!r} balances {' and '.join(repr(m) for m in BALANCED_MODES)} compounds "
-                              "of two or more children, and this compound has none")
+            raise reader.fail(
+                join_path(join_path(path, "balance"), "mode"),
+                f"{own.mode!r} balances {' and '.join(repr(m) for m in BALANCED_MODES)} compounds "
+                "of two or more children, and this compound has none",
+            )
     below = inherited if own is None else own
     raw_children = raw.get("children") if isinstance(raw.get("children"), list) else [{}] * len(node.children)
-    children = tuple(_attach_balance(reader, r, c, below, join_path(join_path(path, "children"), i))
-                     for i, (r, c) in enumerate(zip(raw_children, node.children)))
+    children = tuple(
+        _attach_balance(reader, r, c, below, join_path(join_path(path, "children"), i))
+        for i, (r, c) in enumerate(zip(raw_children, node.children))
+    )
     if own is None and children == node.children:
         return node
     return dataclasses.replace(node, children=children, balance=own)

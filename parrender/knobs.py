@@ -165,7 +165,11 @@ class Count(Knob):
 
     def check(self, value: Any) -> int:
         """``value`` as an int when it is a whole number inside the range (bools and floats are not)."""
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not self.lo <= value <= self.hi:
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, numbers.Integral)
+            or not self.lo <= value <= self.hi
+        ):
             raise ValueError(f"must be a whole number from {self.lo} to {self.hi}, got {value!r}")
         return int(value)
 
@@ -174,8 +178,9 @@ class Count(Knob):
         try:
             return self.check(int(text))
         except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a whole number from {self.lo} to {self.hi}, "
-                                             f"got {text!r}") from None
+            raise argparse.ArgumentTypeError(
+                f"must be a whole number from {self.lo} to {self.hi}, got {text!r}"
+            ) from None
 
     def cli_options(self) -> dict:
         """``type=`` the range check."""

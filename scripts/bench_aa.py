@@ -20,12 +20,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender.commands.args import parse_size  # noqa: E402
-from parrender.measure.quality import image_error, pooled_error  # noqa: E402
-from parrender.mesh.model import load_model  # noqa: E402
-from parrender.render.accumulate import Accumulator, render_accumulated  # noqa: E402
-from parrender.render.camera import fit_distance, spin_camera  # noqa: E402
-from parrender.render.single import render_frame  # noqa: E402
+from parrender.commands.args import parse_size
+from parrender.measure.quality import image_error, pooled_error
+from parrender.mesh.model import load_model
+from parrender.render.accumulate import Accumulator, render_accumulated
+from parrender.render.camera import fit_distance, spin_camera
+from parrender.render.single import render_frame
 
 COUNTS = (1, 2, 4, 8, 16, 32, 64)
 
@@ -61,15 +61,19 @@ def main() -> None:
                 per_frame.append(time.perf_counter() - t0)
                 errors[n].append(image_error(image, truth))
             times[n].append(float(np.median(per_frame)))
-    print(f"{model.name} ({tree.triangle_count:,} triangles), {args.size[0]}x{args.size[1]}, one context, "
-          f"{args.frames} cameras, {args.rounds} interleaved rounds, truth {args.truth} samples")
+    print(
+        f"{model.name} ({tree.triangle_count:,} triangles), {args.size[0]}x{args.size[1]}, one context, "
+        f"{args.frames} cameras, {args.rounds} interleaved rounds, truth {args.truth} samples"
+    )
     print(f"{'N':>4} {'ms/frame':>9} {'x N=1':>6} {'PSNR dB':>8} {'% off > 4':>9} {'max diff':>8}")
     base = float(np.median(times[1]))
     for n in COUNTS:
         ms = float(np.median(times[n]))
         err = pooled_error(errors[n])
-        print(f"{n:>4} {ms * 1e3:>9.1f} {ms / base:>6.2f} {err.psnr:>8.2f} {100 * err.off_fraction:>9.3f} "
-              f"{err.max_diff:>8}")
+        print(
+            f"{n:>4} {ms * 1e3:>9.1f} {ms / base:>6.2f} {err.psnr:>8.2f} {100 * err.off_fraction:>9.3f} "
+            f"{err.max_diff:>8}"
+        )
     acc = Accumulator((args.size[1], args.size[0], 4))
     frame = truths[0]
     add, res = [], []
@@ -82,8 +86,10 @@ def main() -> None:
         res.append(time.perf_counter() - t1)
         if acc.count >= 16:
             acc.reset()
-    print(f"accumulator at {args.size[0]}x{args.size[1]}: add {1e3 * np.median(add):.2f} ms, "
-          f"resolve {1e3 * np.median(res):.2f} ms (medians of 20)")
+    print(
+        f"accumulator at {args.size[0]}x{args.size[1]}: add {1e3 * np.median(add):.2f} ms, "
+        f"resolve {1e3 * np.median(res):.2f} ms (medians of 20)"
+    )
 
 
 if __name__ == "__main__":

@@ -31,10 +31,18 @@ sys.path.insert(0, str(REPO))
 
 def bench(command: list[str], out: Path) -> dict:
     """Run one benchmark command writing ``out``; its JSON document."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p))
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+    )
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    done = subprocess.run(command + ["--json", str(out)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                          stderr=subprocess.PIPE, text=True)
+    done = subprocess.run(
+        command + ["--json", str(out)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     if done.returncode != 0:
         sys.stderr.write(done.stderr)
         raise SystemExit(f"bench_cluster_engine: {' '.join(command)} failed ({done.returncode})")
@@ -52,12 +60,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--strategies", default=",".join(STRATEGIES))
     args = parser.parse_args(argv)
-    mpiexec = shutil.which("mpiexec", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    mpiexec = shutil.which(
+        "mpiexec", path=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    )
     if mpiexec is None:
         print("bench_cluster: no mpiexec: pip install 'parrender[mpi]'", file=sys.stderr)
         return 2
     strategies = args.strategies.split(",")
-    common = ([args.model] if args.model else []) + ["--size", args.size, "--frames", str(args.frames), "--warmup", "3"]
+    common = ([args.model] if args.model else []) + [
+        "--size",
+        args.size,
+        "--frames",
+        str(args.frames),
+        "--warmup",
+        "3",
+    ]
     engine_ms: list[float] = []
     ranks_ms: dict[str, list[float]] = {s: [] for s in strategies}
     traffic: dict[str, list[tuple[float, float, float]]] = {s: [] for s in strategies}
@@ -69,29 +86,53 @@ def main(argv: list[str] | None = None) -> int:
             configs[name] = tmp / f"cluster-db-2-{name}.toml"
             configs[name].write_text(base.replace('compositing = "radix-k"', f'compositing = "{name}"'))
         for r in range(args.rounds):
-            doc = bench([sys.executable, "-m", "parrender.cli", "bench", "-c", "db-2", *common], tmp / "engine.json")
+            doc = bench(
+                [sys.executable, "-m", "parrender.cli", "bench", "-c", "db-2", *common], tmp / "engine.json"
+            )
             engine_ms.append(doc["summary"]["stages_ms"]["composite"]["median"])
             line = [f"round {r + 1}: engine db-2 composite {engine_ms[-1]:.2f} ms"]
             # the strategies' order turns every round, so none always runs right after the engine
-            for name in strategies[r % len(strategies):] + strategies[:r % len(strategies)]:
-                doc = bench([mpiexec, "-n", "2", sys.executable, "-m", "parrender.cli", "bench", "-c",
-                             str(configs[name]), *common], tmp / "ranks.json")
+            for name in strategies[r % len(strategies) :] + strategies[: r % len(strategies)]:
+                doc = bench(
+                    [
+                        mpiexec,
+                        "-n",
+                        "2",
+                        sys.executable,
+                        "-m",
+                        "parrender.cli",
+                        "bench",
+                        "-c",
+                        str(configs[name]),
+                        *common,
+                    ],
+                    tmp / "ranks.json",
+                )
                 summary = doc["summary"]
                 ranks_ms[name].append(summary["composite_ms"]["median"])
                 rank0 = summary["ranks"][0]
-                traffic[name].append((rank0["bytes_sent_median"], rank0["bytes_received_median"],
-                                      rank0["compression_ratio_median"] or float("nan")))
+                traffic[name].append(
+                    (
+                        rank0["bytes_sent_median"],
+                        rank0["bytes_received_median"],
+                        rank0["compression_ratio_median"] or float("nan"),
+                    )
+                )
                 line.append(f"{name} {ranks_ms[name][-1]:.2f} ms")
             print(", ".join(line), flush=True)
     engine = float(np.median(engine_ms))
     print(f"\n{args.size}, {args.frames} frames, {args.rounds} interleaved rounds; medians over the rounds")
-    print(f"{'run':<28} {'composite ms':>12} {'x engine':>9} {'rank 0 sent KiB':>16} {'recv KiB':>9} {'RLE x':>6}")
+    print(
+        f"{'run':<28} {'composite ms':>12} {'x engine':>9} {'rank 0 sent KiB':>16} {'recv KiB':>9} {'RLE x':>6}"
+    )
     print(f"{'engine db-2 (shared memory)':<28} {engine:>12.2f} {1.0:>9.2f}")
     for name in strategies:
         ms = float(np.median(ranks_ms[name]))
         sent, recv, ratio = (float(np.median([t[i] for t in traffic[name]])) for i in range(3))
-        print(f"{'2 ranks ' + name:<28} {ms:>12.2f} {ms / engine:>9.2f} {sent / 1024:>16,.1f} {recv / 1024:>9,.1f} "
-              f"{ratio:>6.1f}")
+        print(
+            f"{'2 ranks ' + name:<28} {ms:>12.2f} {ms / engine:>9.2f} {sent / 1024:>16,.1f} {recv / 1024:>9,.1f} "
+            f"{ratio:>6.1f}"
+        )
     return 0
 
 

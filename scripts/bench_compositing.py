@@ -33,11 +33,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender.parallel.compositing.direct_send import split_rows  # noqa: E402
-from parrender.parallel.compositing.kernels import quantize_depth_unorm16  # noqa: E402
-from parrender.parallel.compositing.tables import CompositeTables, composite  # noqa: E402
-from parrender.parallel.compositing.upscale import upscale, upscale_tables  # noqa: E402
-from parrender.parallel.pixels import pack_rgba  # noqa: E402
+from parrender.parallel.compositing.direct_send import split_rows
+from parrender.parallel.compositing.kernels import quantize_depth_unorm16
+from parrender.parallel.compositing.tables import CompositeTables, composite
+from parrender.parallel.compositing.upscale import upscale, upscale_tables
+from parrender.parallel.pixels import pack_rgba
 
 
 def median_times(fns, repeats: int) -> list[float]:
@@ -94,8 +94,12 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=1920)
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--repeats", type=int, default=15)
-    p.add_argument("--depth", choices=("float32", "uint16", "both"), default="both",
-                   help="depth layer dtype of the DB cases (default both)")
+    p.add_argument(
+        "--depth",
+        choices=("float32", "uint16", "both"),
+        default="both",
+        help="depth layer dtype of the DB cases (default both)",
+    )
     args = p.parse_args(argv)
     W, H, R = args.width, args.height, args.repeats
     if R < 5:
@@ -103,24 +107,35 @@ def main(argv=None) -> None:
     rng = np.random.default_rng(1)
     bg = pack_rgba(0, 0, 0, 255)
     out = np.zeros((H, W), dtype=np.uint32)
-    print(f"frame {W}x{H}, median of {R} runs after warm-up; {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f} (other processes skew the 2-thread figures)")
-    print("GB/s = bytes the kernel must read / time; memcpy = np.copyto of that many bytes (reads and "
-          "writes them)")
-    print(f"{'case':<24}{'MB':>6}{'kernel ms':>10}{'GB/s':>7}{'memcpy':>8}{'ratio':>7}"
-          f"{'2thr ms':>9}{'speedup':>8}{'memcpy 2thr':>12}")
+    print(
+        f"frame {W}x{H}, median of {R} runs after warm-up; {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f} (other processes skew the 2-thread figures)"
+    )
+    print(
+        "GB/s = bytes the kernel must read / time; memcpy = np.copyto of that many bytes (reads and "
+        "writes them)"
+    )
+    print(
+        f"{'case':<24}{'MB':>6}{'kernel ms':>10}{'GB/s':>7}{'memcpy':>8}{'ratio':>7}"
+        f"{'2thr ms':>9}{'speedup':>8}{'memcpy 2thr':>12}"
+    )
 
     def report(name, nbytes, fn_rows):
         mc = memcpy_rows_fn(nbytes)
-        t1, tm, t2, tm2 = median_times([
-            lambda: fn_rows(None),
-            lambda: mc(None, H),
-            threaded(fn_rows, H),
-            threaded(lambda rows: mc(rows, H), H),
-        ], R)
+        t1, tm, t2, tm2 = median_times(
+            [
+                lambda: fn_rows(None),
+                lambda: mc(None, H),
+                threaded(fn_rows, H),
+                threaded(lambda rows: mc(rows, H), H),
+            ],
+            R,
+        )
         k, m = gbs(nbytes, t1), gbs(nbytes, tm)
-        print(f"{name:<24}{nbytes / 1e6:>6.0f}{t1 * 1e3:>10.2f}{k:>7.2f}{m:>8.2f}{k / m:>7.0%}"
-              f"{t2 * 1e3:>9.2f}{t1 / t2:>7.2f}x{tm / tm2:>11.2f}x")
+        print(
+            f"{name:<24}{nbytes / 1e6:>6.0f}{t1 * 1e3:>10.2f}{k:>7.2f}{m:>8.2f}{k / m:>7.0%}"
+            f"{t2 * 1e3:>9.2f}{t1 / t2:>7.2f}x{tm / tm2:>11.2f}x"
+        )
 
     dtypes = ("float32", "uint16") if args.depth == "both" else (args.depth,)
     for K in (2, 4, 8):

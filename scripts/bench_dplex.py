@@ -26,18 +26,43 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_bench(model: str, config: str, size: str, frames: int, warmup: int, extra: list[str], out: Path) -> dict:
+def run_bench(
+    model: str, config: str, size: str, frames: int, warmup: int, extra: list[str], out: Path
+) -> dict:
     """One ``parrender bench`` run in a fresh process; its figures from the JSON it writes."""
-    cmd = [sys.executable, "-m", "parrender.cli", "bench", model, "-c", config, "--size", size,
-           "--frames", str(frames), "--warmup", str(warmup), "--json", str(out), *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "parrender.cli",
+        "bench",
+        model,
+        "-c",
+        config,
+        "--size",
+        size,
+        "--frames",
+        str(frames),
+        "--warmup",
+        str(warmup),
+        "--json",
+        str(out),
+        *extra,
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if proc.returncode != 0:
-        raise SystemExit(f"bench_dplex: {config}: bench exited {proc.returncode}: {proc.stderr.strip()[-400:]}")
+        raise SystemExit(
+            f"bench_dplex: {config}: bench exited {proc.returncode}: {proc.stderr.strip()[-400:]}"
+        )
     doc = json.loads(out.read_text())
     s = doc["summary"]
-    return {"throughput_fps": s["throughput_fps"], "latency_median_ms": s["latency_ms"]["median"],
-            "latency_p95_ms": s["latency_ms"]["p95"], "jitter_ms": s["jitter_ms"],
-            "in_flight": doc["frames_in_flight"], "workers": doc["config"]["workers"]}
+    return {
+        "throughput_fps": s["throughput_fps"],
+        "latency_median_ms": s["latency_ms"]["median"],
+        "latency_p95_ms": s["latency_ms"]["p95"],
+        "jitter_ms": s["jitter_ms"],
+        "in_flight": doc["frames_in_flight"],
+        "workers": doc["config"]["workers"],
+    }
 
 
 def main(argv=None) -> int:
@@ -58,17 +83,29 @@ def main(argv=None) -> int:
         for r in range(args.rounds):
             figures = {}
             for i, config in enumerate(configs):
-                figures[config] = run_bench(args.model, config, args.size, args.frames, args.warmup, extra,
-                                            Path(tmp) / f"r{r}-c{i}.json")
+                figures[config] = run_bench(
+                    args.model,
+                    config,
+                    args.size,
+                    args.frames,
+                    args.warmup,
+                    extra,
+                    Path(tmp) / f"r{r}-c{i}.json",
+                )
                 f = figures[config]
                 ratio = f["throughput_fps"] / figures[configs[0]]["throughput_fps"]
                 jitter = "-" if f["jitter_ms"] is None else f"{f['jitter_ms']:.2f}"
-                print(f"round {r + 1}  {config:<18} throughput {f['throughput_fps']:7.2f} FPS ({ratio:4.2f}x)  "
-                      f"latency {f['latency_median_ms']:7.1f} / p95 {f['latency_p95_ms']:7.1f} ms  "
-                      f"jitter {jitter} ms", flush=True)
+                print(
+                    f"round {r + 1}  {config:<18} throughput {f['throughput_fps']:7.2f} FPS ({ratio:4.2f}x)  "
+                    f"latency {f['latency_median_ms']:7.1f} / p95 {f['latency_p95_ms']:7.1f} ms  "
+                    f"jitter {jitter} ms",
+                    flush=True,
+                )
             rounds.append(figures)
-    print(f"\nmedians over {args.rounds} rounds ({args.model}, {args.size}, {args.frames} frames after "
-          f"{args.warmup} warm-up):")
+    print(
+        f"\nmedians over {args.rounds} rounds ({args.model}, {args.size}, {args.frames} frames after "
+        f"{args.warmup} warm-up):"
+    )
     summary = {}
     for config in configs:
         per = [rnd[config] for rnd in rounds]
@@ -82,11 +119,17 @@ def main(argv=None) -> int:
         }
         s = summary[config]
         jitter = "-" if s["jitter_ms"] is None else f"{s['jitter_ms']:.2f}"
-        print(f"  {config:<18} throughput {s['throughput_fps']:7.2f} FPS  ratio to {configs[0]} "
-              f"{s['throughput_ratio']:4.2f}x  latency {s['latency_median_ms']:7.1f} ms  jitter {jitter} ms")
+        print(
+            f"  {config:<18} throughput {s['throughput_fps']:7.2f} FPS  ratio to {configs[0]} "
+            f"{s['throughput_ratio']:4.2f}x  latency {s['latency_median_ms']:7.1f} ms  jitter {jitter} ms"
+        )
     if args.json is not None:
-        args.json.write_text(json.dumps({"args": vars(args) | {"json": str(args.json)}, "rounds": rounds,
-                                         "summary": summary}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {"args": vars(args) | {"json": str(args.json)}, "rounds": rounds, "summary": summary},
+                indent=2,
+            )
+        )
     return 0
 
 

@@ -77,8 +77,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--shading", default="phong", choices=["flat", "gouraud", "phong"])
     ap.add_argument("--view", default="both", choices=["whole", "close", "both"])
-    ap.add_argument("--leaf-triangles", type=int, default=None,
-                    help="kd-tree leaf cap (default eqPly's 21845); small caps mean many leaves, i.e. many draws")
+    ap.add_argument(
+        "--leaf-triangles",
+        type=int,
+        default=None,
+        help="kd-tree leaf cap (default eqPly's 21845); small caps mean many leaves, i.e. many draws",
+    )
     args = ap.parse_args(argv)
 
     from parrender.mesh.model import load_model
@@ -87,11 +91,15 @@ def main(argv=None) -> int:
     from parrender.render.context import context_info, create_context
 
     t = time.perf_counter()
-    params = BuildParams() if args.leaf_triangles is None else BuildParams(max_leaf_triangles=args.leaf_triangles)
+    params = (
+        BuildParams() if args.leaf_triangles is None else BuildParams(max_leaf_triangles=args.leaf_triangles)
+    )
     loaded = load_model(args.model, params)
     tree = loaded.tree
-    print(f"model {loaded.name}: {tree.triangle_count:,} triangles, {tree.vertex_count:,} vertices, "
-          f"{tree.leaf_count} leaves (load {time.perf_counter() - t:.2f} s, cache hit {loaded.cache_hit})")
+    print(
+        f"model {loaded.name}: {tree.triangle_count:,} triangles, {tree.vertex_count:,} vertices, "
+        f"{tree.leaf_count} leaves (load {time.perf_counter() - t:.2f} s, cache hit {loaded.cache_hit})"
+    )
     ctx = create_context()
     info = context_info(ctx)
     print(f"GL: {info['renderer']} | {info['version']} | software={info['software']}")
@@ -100,19 +108,25 @@ def main(argv=None) -> int:
         cameras += [spin_camera(i * 15, 360) for i in range(4)]
     if args.view in ("close", "both"):
         cameras += [Camera.orbit(30 + 20 * i, 10, 1.0, target=(0.2, 0.3, 0.0)) for i in range(4)]
-    print(f"size {args.size[0]}x{args.size[1]}, shading {args.shading}, {args.frames} frames, view {args.view}")
-    print(f"{'mode':<12} {'upload s':>9} {'cull ms':>8} {'draw ms':>9} {'(mean)':>8} {'cpu ms':>8} "
-          f"{'read ms':>8} {'Mtri/s':>7} {'leaves':>7} {'tris/frame':>11}")
+    print(
+        f"size {args.size[0]}x{args.size[1]}, shading {args.shading}, {args.frames} frames, view {args.view}"
+    )
+    print(
+        f"{'mode':<12} {'upload s':>9} {'cull ms':>8} {'draw ms':>9} {'(mean)':>8} {'cpu ms':>8} "
+        f"{'read ms':>8} {'Mtri/s':>7} {'leaves':>7} {'tris/frame':>11}"
+    )
     modes = ("indirect", "base_vertex")
     out, uploads = run_modes(ctx, tree, modes, args.shading, cameras, args.size, args.frames)
     for mode in modes:
         o = out[mode]
         draw_med = statistics.median(o["draw"])
         tris = statistics.mean(o["tris"])
-        print(f"{mode:<12} {uploads[mode]:9.2f} {1e3 * statistics.median(o['cull']):8.2f} {1e3 * draw_med:9.1f} "
-              f"{1e3 * statistics.mean(o['draw']):8.1f} {1e3 * statistics.median(o['cpu']):8.1f} "
-              f"{1e3 * statistics.median(o['read']):8.2f} {tris / draw_med / 1e6:7.1f} "
-              f"{statistics.mean(o['leaves']):7.1f} {tris:11,.0f}")
+        print(
+            f"{mode:<12} {uploads[mode]:9.2f} {1e3 * statistics.median(o['cull']):8.2f} {1e3 * draw_med:9.1f} "
+            f"{1e3 * statistics.mean(o['draw']):8.1f} {1e3 * statistics.median(o['cpu']):8.1f} "
+            f"{1e3 * statistics.median(o['read']):8.2f} {tris / draw_med / 1e6:7.1f} "
+            f"{statistics.mean(o['leaves']):7.1f} {tris:11,.0f}"
+        )
     print(f"load average during the run: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     return 0
 

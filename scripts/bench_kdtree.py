@@ -30,11 +30,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from parrender.mesh import synth  # noqa: E402
-from parrender.mesh.geometry import choose_normals, normalize  # noqa: E402
-from parrender.mesh.kdtree import build_kdtree, default_threads  # noqa: E402
-from parrender.mesh.mesh import Mesh  # noqa: E402
-from parrender.mesh.tree import BuildParams  # noqa: E402
+from parrender.mesh import synth
+from parrender.mesh.geometry import choose_normals, normalize
+from parrender.mesh.kdtree import build_kdtree, default_threads
+from parrender.mesh.mesh import Mesh
+from parrender.mesh.tree import BuildParams
 
 DEFAULT_MODEL = ROOT.parent / "shared" / "models" / "happy_scans_2m.ply"
 
@@ -71,7 +71,7 @@ def _read_model(path: Path) -> tuple[Mesh, str]:
         from parrender.mesh.ply import read_ply
 
         return read_ply(path), "parrender.mesh.ply.read_ply"
-    except Exception as exc:  # the project reader may not exist yet or may reject the file
+    except Exception as exc:  # noqa: BLE001 - the project reader may not exist yet or may reject the file
         import plyfile
 
         print(f"  (read_ply unavailable: {type(exc).__name__}: {exc}; using plyfile)")
@@ -90,7 +90,10 @@ def _prepare(mesh: Mesh) -> tuple[tuple, dict[str, float]]:
     t = time.perf_counter()
     normals = choose_normals(mesh, positions, mesh.triangles)
     t_normals = time.perf_counter() - t
-    return (positions, mesh.triangles, normals, mesh.colors, norm), {"normalize": t_norm, "normals": t_normals}
+    return (positions, mesh.triangles, normals, mesh.colors, norm), {
+        "normalize": t_norm,
+        "normals": t_normals,
+    }
 
 
 def _time_build(args: tuple, params: BuildParams, runs: int, threads: int | None = None):

@@ -48,20 +48,27 @@ def generated_mesh(peer: Path, triangles: int) -> Path:
     """The peer folder's ``make_mesh.py`` mesh of ``triangles`` triangles, written on first use."""
     maker = peer.parent / "make_mesh.py"
     if not maker.is_file():
-        raise SystemExit(f"bench_peer: {maker} not found (needed to generate the peer meshes; or pass --mesh)")
+        raise SystemExit(
+            f"bench_peer: {maker} not found (needed to generate the peer meshes; or pass --mesh)"
+        )
     out = mesh_dir() / f"peer-mesh-{triangles}.ply"
     if not out.is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_suffix(".tmp.ply")
-        subprocess.run([sys.executable, str(maker), str(triangles), str(tmp)], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [sys.executable, str(maker), str(triangles), str(tmp)], check=True, stdout=subprocess.DEVNULL
+        )
         os.replace(tmp, out)
     return out
 
 
 def run_peer(peer: Path, mesh: Path, size: tuple[int, int], frames: int) -> float:
     """FPS of one peer run."""
-    proc = subprocess.run([sys.executable, str(peer), str(mesh), str(size[0]), str(size[1]), str(frames)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, str(peer), str(mesh), str(size[0]), str(size[1]), str(frames)],
+        capture_output=True,
+        text=True,
+    )
     if proc.returncode != 0:
         raise SystemExit(f"bench_peer: the peer failed: {proc.stderr.strip().splitlines()[-1:]}")
     return float(json.loads(proc.stdout.strip().splitlines()[-1])["fps"])
@@ -73,9 +80,24 @@ def run_parrender(mesh: Path, run: str, shading: str, size: tuple[int, int], fra
         out = Path(tmp) / "bench.json"
         target, *flags = shlex.split(run)
         mode = (["--no-engine"] if target == "no-engine" else ["-c", target]) + flags
-        cmd = [sys.executable, "-m", "parrender.cli", "bench", str(mesh), *mode, "--frames", str(frames),
-               "--size", f"{size[0]}x{size[1]}", "--shading", shading, "--view", SAME_COVERAGE_VIEW,
-               "--json", str(out)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            str(mesh),
+            *mode,
+            "--frames",
+            str(frames),
+            "--size",
+            f"{size[0]}x{size[1]}",
+            "--shading",
+            shading,
+            "--view",
+            SAME_COVERAGE_VIEW,
+            "--json",
+            str(out),
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise SystemExit(f"bench_peer: {' '.join(cmd)} failed: {proc.stderr.strip()}")
@@ -86,15 +108,23 @@ def main(argv=None) -> int:
     """Run the interleaved comparison and print the table."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("peer", nargs="?", default=str(DEFAULT_PEER), help="peer script (default: %(default)s)")
-    ap.add_argument("--triangles", type=int, nargs="+", default=[1_000_000, 100_000],
-                    help="make_mesh.py triangle counts (default: 1000000 100000)")
+    ap.add_argument(
+        "--triangles",
+        type=int,
+        nargs="+",
+        default=[1_000_000, 100_000],
+        help="make_mesh.py triangle counts (default: 1000000 100000)",
+    )
     ap.add_argument("--mesh", nargs="+", default=None, help="PLY files instead of generated meshes")
     ap.add_argument("--size", default="1280x720")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--runs", default="no-engine,single,db-2,2d-2",
-                    help="comma-separated: no-engine or a config name, each optionally followed by bench flags "
-                         "(e.g. 'db-2 --no-cull-closed')")
+    ap.add_argument(
+        "--runs",
+        default="no-engine,single,db-2,2d-2",
+        help="comma-separated: no-engine or a config name, each optionally followed by bench flags "
+        "(e.g. 'db-2 --no-cull-closed')",
+    )
     ap.add_argument("--shading", default="phong,gouraud", help="comma-separated shading modes for parrender")
     ap.add_argument("--json", default=None, help="write every round's figures here")
     args = ap.parse_args(argv)
@@ -117,8 +147,10 @@ def main(argv=None) -> int:
                 row[f"{run} {shading}"].append(fps)
                 line.append(f"{run} {shading} {fps:.2f} ({fps / peer_fps:.2f}x)")
             print(" | ".join(line), flush=True)
-    print(f"\nmedians over {args.rounds} rounds ({args.size}, {args.frames} frames; ratio = median of the "
-          "per-round ratios to the peer)")
+    print(
+        f"\nmedians over {args.rounds} rounds ({args.size}, {args.frames} frames; ratio = median of the "
+        "per-round ratios to the peer)"
+    )
     print(f"{'mesh':24s} {'run':24s} {'FPS':>8s} {'x peer':>8s}")
     for mesh, row in results.items():
         peer_fps = row["peer"]
@@ -127,10 +159,22 @@ def main(argv=None) -> int:
             if key == "peer":
                 continue
             ratios = [v / p for v, p in zip(values, peer_fps)]
-            print(f"{Path(mesh).name:24s} {key:24s} {statistics.median(values):8.2f} {statistics.median(ratios):8.2f}")
+            print(
+                f"{Path(mesh).name:24s} {key:24s} {statistics.median(values):8.2f} {statistics.median(ratios):8.2f}"
+            )
     if args.json:
-        Path(args.json).write_text(json.dumps({"size": args.size, "frames": args.frames, "rounds": args.rounds,
-                                               "peer": str(peer), "results": results}, indent=1))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "size": args.size,
+                    "frames": args.frames,
+                    "rounds": args.rounds,
+                    "peer": str(peer),
+                    "results": results,
+                },
+                indent=1,
+            )
+        )
     return 0
 
 

@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from parrender.mesh.ply import read_ply  # noqa: E402
+from parrender.mesh.ply import read_ply
 
 
 def _interleaved(fns: dict, runs: int) -> dict:
@@ -83,8 +83,13 @@ print(t1 - t, t2 - t1)
 def cold_call(path: Path, cache_dir: str) -> tuple[float, float]:
     """(import seconds, first read_ply seconds) in a fresh interpreter with the given cache."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-    out = subprocess.run([sys.executable, "-c", _COLD.format(root=str(ROOT), path=str(path))],
-                         env=env, capture_output=True, text=True, check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", _COLD.format(root=str(ROOT), path=str(path))],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     return float(out[0]), float(out[1])
 
 
@@ -101,14 +106,15 @@ def main() -> int:
             print(f"missing {p}", file=sys.stderr)
             return 1
 
-    print(f"median of {args.runs} interleaved runs per figure (ascii: {max(3, args.runs // 2)}), after one warm-up")
+    print(
+        f"median of {args.runs} interleaved runs per figure (ascii: {max(3, args.runs // 2)}), after one warm-up"
+    )
     ok = True
 
     m = read_ply(binary)
     pos, tri = plyfile_arrays(binary, 3)
     assert np.array_equal(m.positions, pos) and np.array_equal(m.triangles, tri)
-    t = _interleaved({"ours": lambda: read_ply(binary), "fast": lambda: plyfile_arrays(binary, 3)},
-                     args.runs)
+    t = _interleaved({"ours": lambda: read_ply(binary), "fast": lambda: plyfile_arrays(binary, 3)}, args.runs)
     ours, theirs_fast = t["ours"], t["fast"]
     # plain plyfile walks 2M faces in Python (~10 s): one run is enough to make the point
     theirs_plain = _once(lambda: plyfile_arrays(binary, None))
@@ -117,8 +123,10 @@ def main() -> int:
     print(f"  parrender read_ply                          {ours * 1e3:9.1f} ms")
     print(f"  plyfile mmap + known_list_len + arrays      {theirs_fast * 1e3:9.1f} ms")
     print(f"  plyfile mmap (plain) + arrays, single run   {theirs_plain * 1e3:9.1f} ms")
-    print(f"  ratio ours / plyfile-fastest                {ratio:9.2f}x   (target <= 1.25x)"
-          f"  {'OK' if ratio <= 1.25 else 'MISSED'}")
+    print(
+        f"  ratio ours / plyfile-fastest                {ratio:9.2f}x   (target <= 1.25x)"
+        f"  {'OK' if ratio <= 1.25 else 'MISSED'}"
+    )
     print(f"  speedup vs plyfile plain mmap               {theirs_plain / ours:9.1f}x")
     ok &= ratio <= 1.25
 
@@ -137,19 +145,25 @@ def main() -> int:
     print(f"ascii {ascii_.name} ({m.vertex_count} vertices, {m.triangle_count} triangles)")
     print(f"  parrender read_ply                          {ours * 1e3:9.1f} ms")
     print(f"  plyfile read + arrays                       {theirs * 1e3:9.1f} ms")
-    print(f"  speedup                                     {speedup:9.1f}x   (target >= 5x)"
-          f"  {'OK' if speedup >= 5 else 'MISSED'}")
+    print(
+        f"  speedup                                     {speedup:9.1f}x   (target >= 5x)"
+        f"  {'OK' if speedup >= 5 else 'MISSED'}"
+    )
     ok &= speedup >= 5
 
     with tempfile.TemporaryDirectory() as cache:
         for label, path in (("binary", binary), ("ascii", ascii_)):
             imp, first = cold_call(path, cache)
-            print(f"cold {label:6s} empty numba cache: import {imp * 1e3:7.0f} ms, first read_ply "
-                  f"{first * 1e3:7.0f} ms (JIT compile)")
+            print(
+                f"cold {label:6s} empty numba cache: import {imp * 1e3:7.0f} ms, first read_ply "
+                f"{first * 1e3:7.0f} ms (JIT compile)"
+            )
         for label, path in (("binary", binary), ("ascii", ascii_)):
             imp, first = cold_call(path, cache)
-            print(f"cold {label:6s} filled numba cache: import {imp * 1e3:6.0f} ms, first read_ply "
-                  f"{first * 1e3:7.0f} ms")
+            print(
+                f"cold {label:6s} filled numba cache: import {imp * 1e3:6.0f} ms, first read_ply "
+                f"{first * 1e3:7.0f} ms"
+            )
     return 0 if ok else 2
 
 

@@ -50,9 +50,25 @@ def balance_table(entry: str, mode: str) -> str | None:
 
 def run_one(args, config_path: Path, path: str, out: Path) -> dict:
     """One ``bench`` run; its JSON."""
-    cmd = [sys.executable, "-m", "parrender.cli", "bench", *([args.model] if args.model else []), "-c", str(config_path),
-           "--size", args.size, "--frames", str(args.frames), "--warmup", str(args.warmup),
-           "--camera-path", str(ROOT / "configs" / "paths" / f"{path}.path"), "--json", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "parrender.cli",
+        "bench",
+        *([args.model] if args.model else []),
+        "-c",
+        str(config_path),
+        "--size",
+        args.size,
+        "--frames",
+        str(args.frames),
+        "--warmup",
+        str(args.warmup),
+        "--camera-path",
+        str(ROOT / "configs" / "paths" / f"{path}.path"),
+        "--json",
+        str(out),
+    ]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"bench_tiles: {' '.join(cmd)} failed:\n{proc.stderr}")
@@ -80,8 +96,11 @@ def main(argv=None) -> int:
             text = (ROOT / "configs" / f"{name}.toml").read_text()
             if "[balance]" in text:
                 raise SystemExit(f"bench_tiles: configs/{name}.toml has a [balance] table already")
-            mode = next(line.split("=")[1].strip().strip('"') for line in text.splitlines()
-                        if line.strip().startswith("mode"))
+            mode = next(
+                line.split("=")[1].strip().strip('"')
+                for line in text.splitlines()
+                if line.strip().startswith("mode")
+            )
             for entry in args.runs:
                 table = balance_table(entry, mode)
                 if table is not None:
@@ -94,15 +113,26 @@ def main(argv=None) -> int:
                     doc = run_one(args, config_path, path, tmp / "run.json")
                     summary = doc["summary"]
                     chunks = [f["chunks"] for f in doc["frames"] if f.get("chunks") is not None]
-                    record = {"round": r, "fps": summary["fps_median"], "imbalance": summary["imbalance_median"],
-                              "chunks": chunks}
+                    record = {
+                        "round": r,
+                        "fps": summary["fps_median"],
+                        "imbalance": summary["imbalance_median"],
+                        "chunks": chunks,
+                    }
                     results.setdefault((path, name, entry), []).append(record)
-                    print(f"round {r + 1} {path} {name} {entry}: {record['fps']:.2f} FPS, "
-                          f"imbalance {record['imbalance']:.2f}", flush=True)
+                    print(
+                        f"round {r + 1} {path} {name} {entry}: {record['fps']:.2f} FPS, "
+                        f"imbalance {record['imbalance']:.2f}",
+                        flush=True,
+                    )
     print()
-    print(f"{args.size}, {args.frames} frames after {args.warmup} warm-up, {args.rounds} interleaved rounds; "
-          "FPS of the median frame; ratio = median of per-round ratios to the first entry")
-    print("| path | config | balance | FPS per round | FPS median | ratio | imbalance | chunks/frame, worker shares |")
+    print(
+        f"{args.size}, {args.frames} frames after {args.warmup} warm-up, {args.rounds} interleaved rounds; "
+        "FPS of the median frame; ratio = median of per-round ratios to the first entry"
+    )
+    print(
+        "| path | config | balance | FPS per round | FPS median | ratio | imbalance | chunks/frame, worker shares |"
+    )
     print("|---|---|---|---|---:|---:|---:|---|")
     for path in args.paths:
         for name in args.configs:
@@ -119,10 +149,15 @@ def main(argv=None) -> int:
                 frames = [c for x in runs for c in x["chunks"]]
                 if frames:
                     total = frames[0] and sum(frames[0])
-                    shares = [statistics.median(c[i] / max(sum(c), 1) for c in frames) for i in range(len(frames[0]))]
+                    shares = [
+                        statistics.median(c[i] / max(sum(c), 1) for c in frames)
+                        for i in range(len(frames[0]))
+                    ]
                     chunk_text = f"{total}, " + " / ".join(f"{s:.2f}" for s in shares)
-                print(f"| {path} | {name} | {entry} | {' / '.join(f'{v:.2f}' for v in fps)} | "
-                      f"{statistics.median(fps):.2f} | {ratio:.2f}x | {imbalance:.2f} | {chunk_text} |")
+                print(
+                    f"| {path} | {name} | {entry} | {' / '.join(f'{v:.2f}' for v in fps)} | "
+                    f"{statistics.median(fps):.2f} | {ratio:.2f}x | {imbalance:.2f} | {chunk_text} |"
+                )
     if args.json:
         Path(args.json).write_text(json.dumps({" ".join(k): v for k, v in results.items()}, indent=1))
     return 0

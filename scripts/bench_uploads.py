@@ -28,12 +28,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from parrender.commands.args import parse_size  # noqa: E402
-from parrender.commands.cameras import camera_sequence  # noqa: E402
-from parrender.config import resolve_config  # noqa: E402
-from parrender.measure.benchmark import run_benchmark  # noqa: E402
-from parrender.mesh.model import load_model  # noqa: E402
-from parrender.render.renderer import RenderSettings  # noqa: E402
+from parrender.commands.args import parse_size
+from parrender.commands.cameras import camera_sequence
+from parrender.config import resolve_config
+from parrender.measure.benchmark import run_benchmark
+from parrender.mesh.model import load_model
+from parrender.render.renderer import RenderSettings
 
 MB = 2**20
 
@@ -75,7 +75,9 @@ def main(argv=None) -> int:
     parser.add_argument("-c", "--config", default="db-2")
     parser.add_argument("--model", default=None, help="model source (default: the default model)")
     parser.add_argument("--size", type=parse_size, default=(1280, 720))
-    parser.add_argument("--paths", nargs="+", default=sorted(str(p) for p in (ROOT / "configs" / "paths").glob("*.path")))
+    parser.add_argument(
+        "--paths", nargs="+", default=sorted(str(p) for p in (ROOT / "configs" / "paths").glob("*.path"))
+    )
     parser.add_argument("--policies", nargs="+", default=["all", "range"])
     parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--warmup", type=int, default=5)
@@ -90,13 +92,22 @@ def main(argv=None) -> int:
         order = args.policies if r % 2 == 0 else args.policies[::-1]
         for path in args.paths:
             for policy in order:
-                figures = measure(model, config, args.size, dataclasses.replace(settings[policy]), path,
-                                  args.frames, args.warmup)
+                figures = measure(
+                    model,
+                    config,
+                    args.size,
+                    dataclasses.replace(settings[policy]),
+                    path,
+                    args.frames,
+                    args.warmup,
+                )
                 runs.setdefault((path, policy), []).append(figures)
                 # each run's row as it ends: an interrupted study still leaves its figures
                 print(f"round {r + 1}: " + _row(path, policy, figures), flush=True)
-    print(f"\n{args.config}, {model.name} ({model.tree.leaf_count} leaves), {args.size[0]}x{args.size[1]}, balance "
-          f"load, {args.frames} frames after {args.warmup}, medians of {args.rounds} interleaved rounds")
+    print(
+        f"\n{args.config}, {model.name} ({model.tree.leaf_count} leaves), {args.size[0]}x{args.size[1]}, balance "
+        f"load, {args.frames} frames after {args.warmup}, medians of {args.rounds} interleaved rounds"
+    )
     print(_row("path", "policy", {k: k for k in KEYS}))
     print("|" + "---|" * (len(KEYS) + 2))
     for (path, policy), figures in runs.items():
@@ -104,16 +115,30 @@ def main(argv=None) -> int:
     return 0
 
 
-KEYS = ("fps", "worst_ms", "p95_ms", "startup_upload_ms", "startup_gpu_mb", "startup_resident_mb", "reuploads",
-        "reupload_ms", "reupload_max_ms", "reupload_mb", "resident_max_mb")
+KEYS = (
+    "fps",
+    "worst_ms",
+    "p95_ms",
+    "startup_upload_ms",
+    "startup_gpu_mb",
+    "startup_resident_mb",
+    "reuploads",
+    "reupload_ms",
+    "reupload_max_ms",
+    "reupload_mb",
+    "resident_max_mb",
+)
 """The printed figures, in column order (``measure``'s keys)."""
 
 
 def _row(path: str, policy: str, figures: dict) -> str:
     """One Markdown table row of ``figures`` (numbers to two decimals)."""
     cells = [figures[k] for k in KEYS]
-    return (f"| {Path(path).stem} | {policy} | "
-            + " | ".join(f"{c:.2f}" if isinstance(c, float) else str(c) for c in cells) + " |")
+    return (
+        f"| {Path(path).stem} | {policy} | "
+        + " | ".join(f"{c:.2f}" if isinstance(c, float) else str(c) for c in cells)
+        + " |"
+    )
 
 
 if __name__ == "__main__":

@@ -29,9 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender import knobs  # noqa: E402
-from parrender.cluster.comm import MPICommunicator, MPIUnavailable  # noqa: E402
-from parrender.cluster.compositing import STRATEGIES, RankImage  # noqa: E402
+from parrender import knobs
+from parrender.cluster.comm import MPICommunicator, MPIUnavailable
+from parrender.cluster.compositing import STRATEGIES, RankImage
 
 MB = 1e6
 
@@ -41,13 +41,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("model", nargs="?", default=None, help="model (default: the built-in asteroid)")
     p.add_argument("--size", default="1920x1080", help="frame WxH (default 1920x1080)")
-    p.add_argument("--frames", type=int, default=5, help="frames (camera spin steps of 30 degrees), default 5")
+    p.add_argument(
+        "--frames", type=int, default=5, help="frames (camera spin steps of 30 degrees), default 5"
+    )
     p.add_argument("--strategies", default=",".join(STRATEGIES), help="comma-separated strategy names")
     p.add_argument("--k", type=int, default=None, help="radix-k's target k (default: the strategy's)")
     p.add_argument("--depth", choices=("float32", "uint16"), default="float32", help="depth transferred")
     p.add_argument("--no-lossy", action="store_true", help="skip the JPEG gather levels")
-    p.add_argument("--interlace", action="store_true",
-                   help="also run every strategy with interlaced images (rows named 'NAME+interlace')")
+    p.add_argument(
+        "--interlace",
+        action="store_true",
+        help="also run every strategy with interlaced images (rows named 'NAME+interlace')",
+    )
     p.add_argument("--json", default=None, help="write every rank's per-frame stats here (rank 0)")
     args = p.parse_args(argv)
     try:
@@ -109,8 +114,8 @@ def kernel_baseline(images: list[RankImage], repeats: int = 5):
     color = np.zeros((n, size), np.uint32)
     depth = np.zeros((n, size), images[0].depth.dtype)
     for i, (im, (x, y, rw, rh)) in enumerate(zip(images, rois)):
-        color[i, :rw * rh] = im.color[y:y + rh, x:x + rw].reshape(-1)
-        depth[i, :rw * rh] = im.depth[y:y + rh, x:x + rw].reshape(-1)
+        color[i, : rw * rh] = im.color[y : y + rh, x : x + rw].reshape(-1)
+        depth[i, : rw * rh] = im.depth[y : y + rh, x : x + rw].reshape(-1)
     tables = CompositeTables.from_lists([(0, 0, w, h)], [list(range(n))], out_shape=(h, w))
     slots = np.arange(n, dtype=np.int64)
     out = np.zeros((h, w), np.uint32)
@@ -149,7 +154,9 @@ def main(argv=None) -> int:
     lossy_records: dict[str, list] = {q: [] for q in lossy}
     baseline, compress = [], []
     exact = {label: True for label, _, _ in runs}
-    frame_out = np.empty((args.size[1], args.size[0]), np.uint32) if me == 0 else None  # reused, as a frame loop does
+    frame_out = (
+        np.empty((args.size[1], args.size[0]), np.uint32) if me == 0 else None
+    )  # reused, as a frame loop does
     for frame in range(args.frames):
         image = render_part(comm, model, args.size, frame, args.depth)
         everything = comm.gather_object(image)
@@ -160,7 +167,9 @@ def main(argv=None) -> int:
         quiet_barrier(comm)
         for label, name, extra in runs:
             quiet_barrier(comm)
-            out, stats = STRATEGIES[name].composite(comm, image, 0, out=frame_out, **options.get(name, {}), **extra)
+            out, stats = STRATEGIES[name].composite(
+                comm, image, 0, out=frame_out, **options.get(name, {}), **extra
+            )
             if me == 0:
                 exact[label] &= bool(np.array_equal(out, reference))
             records[label].append(comm.gather_object(stats))
@@ -183,12 +192,16 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
     raw = records[args.strategies[0]][0][0].raw_bytes
     bound = 2 * (1 - 1 / n)
     pixels = args.size[0] * args.size[1]
-    print(f"{n} ranks, {args.size[0]}x{args.size[1]}, depth {args.depth}, {args.frames} frames, "
-          f"image-size {raw / MB:.2f} MB (colour + depth), model {args.model or 'default (asteroid-500k)'}")
+    print(
+        f"{n} ranks, {args.size[0]}x{args.size[1]}, depth {args.depth}, {args.frames} frames, "
+        f"image-size {raw / MB:.2f} MB (colour + depth), model {args.model or 'default (asteroid-500k)'}"
+    )
     print()
-    print("| strategy | ms median (slowest rank) | sent MB/rank max | recv MB/rank max | exchanged image-sizes "
-          "max (measured) | dense pattern: sent / sent + recv image-sizes max | bound 2(1-1/N) | messages/rank max "
-          "| gather MB to root | exact |")
+    print(
+        "| strategy | ms median (slowest rank) | sent MB/rank max | recv MB/rank max | exchanged image-sizes "
+        "max (measured) | dense pattern: sent / sent + recv image-sizes max | bound 2(1-1/N) | messages/rank max "
+        "| gather MB to root | exact |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for name, frames in records.items():
         ms = statistics.median(max(s.seconds for s in f) for f in frames) * 1e3
@@ -197,24 +210,32 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
         exch = statistics.median(max(s.image_sizes_exchanged for s in f) for f in frames)
         base_name = name.split("+")[0]
         opts = {"k": args.k} if args.k and base_name == "radix-k" else {}
-        s_, r_, m_ = STRATEGIES[base_name].schedule(n, pixels, **opts).traffic()
+        s_, r_, _m = STRATEGIES[base_name].schedule(n, pixels, **opts).traffic()
         gather = statistics.median(sum(s.gather_bytes_received for s in f) for f in frames)
         msgs = max(max(s.messages for s in f) for f in frames)
-        print(f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {s_.max():.3f} / {(s_ + r_).max():.3f} | "
-              f"{bound:.3f} | {msgs} | {gather / MB:.3f} | {'yes' if exact[name] else 'NO'} |")
+        print(
+            f"| {name} | {ms:.2f} | {sent / MB:.3f} | {recv / MB:.3f} | {exch:.3f} | {s_.max():.3f} / {(s_ + r_).max():.3f} | "
+            f"{bound:.3f} | {msgs} | {gather / MB:.3f} | {'yes' if exact[name] else 'NO'} |"
+        )
     print()
-    print("| strategy | busy ms (not waiting) | encode ms | split + merge ms | decode ms (root) | "
-          "waiting for other ranks ms |")
+    print(
+        "| strategy | busy ms (not waiting) | encode ms | split + merge ms | decode ms (root) | "
+        "waiting for other ranks ms |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for name, frames in records.items():
         # each: the median over frames of the largest rank's value
         busy = statistics.median(max(s.seconds - s.wait_s for s in f) for f in frames) * 1e3
-        cols = [statistics.median(max(getattr(s, k) for s in f) for f in frames) * 1e3
-                for k in ("encode_s", "merge_s", "decode_s", "wait_s")]
+        cols = [
+            statistics.median(max(getattr(s, k) for s in f) for f in frames) * 1e3
+            for k in ("encode_s", "merge_s", "decode_s", "wait_s")
+        ]
         print(f"| {name} | {busy:.2f} | " + " | ".join(f"{c:.2f}" for c in cols) + " |")
     print()
-    print(f"shared-memory engine kernel, same {n} layers (ROI-packed, one thread): "
-          f"{statistics.median(baseline):.2f} ms")
+    print(
+        f"shared-memory engine kernel, same {n} layers (ROI-packed, one thread): "
+        f"{statistics.median(baseline):.2f} ms"
+    )
     print()
     print("| rank | active pixels % | raw MB | RLE MB | compression ratio |")
     print("|---:|---:|---:|---:|---:|")
@@ -224,14 +245,19 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
         enc_b = statistics.median(c[rank][1] for c in compress)
         act = statistics.median(c[rank][2] for c in compress)
         ratios.append(raw_b / enc_b)
-        print(f"| {rank} | {100 * act / pixels:.1f} | {raw_b / MB:.2f} | {enc_b / MB:.3f} | {raw_b / enc_b:.1f}x |")
+        print(
+            f"| {rank} | {100 * act / pixels:.1f} | {raw_b / MB:.2f} | {enc_b / MB:.3f} | {raw_b / enc_b:.1f}x |"
+        )
     print(f"smallest compression ratio: {min(ratios):.1f}x")
     if lossy_records:
         print()
         print("| gather (radix-k) | gather MB to root | max diff | PSNR dB | % px off >= 5 | IceT rule |")
         print("|---|---:|---:|---:|---:|---|")
-        lossless = statistics.median(sum(s.gather_bytes_received for s in f) for f in records.get("radix-k", []))\
-            if "radix-k" in records else float("nan")
+        lossless = (
+            statistics.median(sum(s.gather_bytes_received for s in f) for f in records.get("radix-k", []))
+            if "radix-k" in records
+            else float("nan")
+        )
         print(f"| lossless | {lossless / MB:.3f} | 0 | inf | 0.000 | yes |")
         for level, rows in lossy_records.items():
             gb = statistics.median(sum(s.gather_bytes_received for s in g) for g, _ in rows)
@@ -239,11 +265,19 @@ def report(args, n, records, exact, baseline, compress, lossy_records) -> None:
             psnr = min(e.psnr for _, e in rows)
             off = max(e.off_fraction for _, e in rows)
             ok = all(e.passes_icet_rule for _, e in rows)
-            print(f"| {level} | {gb / MB:.3f} | {md} | {psnr:.1f} | {100 * off:.3f} | {'yes' if ok else 'no'} |")
+            print(
+                f"| {level} | {gb / MB:.3f} | {md} | {psnr:.1f} | {100 * off:.3f} | {'yes' if ok else 'no'} |"
+            )
     if args.json:
-        doc = {"ranks": n, "size": list(args.size), "depth": args.depth, "model": args.model,
-               "strategies": {name: [[vars(s) for s in f] for f in frames] for name, frames in records.items()},
-               "kernel_ms": baseline, "exact": exact}
+        doc = {
+            "ranks": n,
+            "size": list(args.size),
+            "depth": args.depth,
+            "model": args.model,
+            "strategies": {name: [[vars(s) for s in f] for f in frames] for name, frames in records.items()},
+            "kernel_ms": baseline,
+            "exact": exact,
+        }
         Path(args.json).write_text(json.dumps(doc, indent=1))
 
 

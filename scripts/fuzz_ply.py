@@ -74,22 +74,106 @@ SMALL_MODELS = ("bunny_res4.ply", "box_mixed_faces.ply", "suzanne_quads.ply", "s
 MEMORY_FACTOR = 64
 MEMORY_SLACK = 1 << 20
 
-PLY_TYPES = ("char", "uchar", "short", "ushort", "int", "uint", "float", "double",
-             "int8", "uint8", "int16", "uint16", "int32", "uint32", "float32", "float64")
+PLY_TYPES = (
+    "char",
+    "uchar",
+    "short",
+    "ushort",
+    "int",
+    "uint",
+    "float",
+    "double",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "float32",
+    "float64",
+)
 BAD_TYPES = ("flaot", "int64", "uint64", "float16", "", "list", "string", "int32x", "UCHAR")
-COUNT_VALUES = ("0", "1", "2", "3", "255", "65536", "2147483647", "2147483648", "4294967295",
-                "4294967296", "9223372036854775807", "9223372036854775808", "18446744073709551617",
-                "1" + "0" * 30, "9" * 400, "9" * 5000, "0" * 30 + "7", "-1", "-2147483648", "abc",
-                "1e3", "0x10", "3.0", "+5", "", "1_000",
-                "\xb2", "\xb9\xb2")  # latin-1 superscripts: str.isdigit() says yes, int() says no
-FORMAT_LINES = ("format ascii 1.0", "format binary_little_endian 1.0", "format binary_big_endian 1.0",
-                "format binary_middle_endian 1.0", "format ascii 2.0", "format ascii 1",
-                "format ascii nan", "format ascii inf", "format ascii", "format ascii 1.0 extra",
-                "format binary_little_endian 1e0", "format")
-ASCII_TOKENS = ("-1", "0", "1", "2", "255", "256", "65535", "4294967296", "-2147483649", "1e400",
-                "-1e400", "1e-400", "nan", "-inf", "inf", "infinity", "NaN", "abc", "3.5", "3.0",
-                "9" * 400, "1" + "0" * 30, "0." + "1" * 40, "1" * 20 + "e-22", "0x1F", "+", "-",
-                ".", "e5", "1e", "1e+", "--1", "1.2.3", "\x00", "\xff")
+COUNT_VALUES = (
+    "0",
+    "1",
+    "2",
+    "3",
+    "255",
+    "65536",
+    "2147483647",
+    "2147483648",
+    "4294967295",
+    "4294967296",
+    "9223372036854775807",
+    "9223372036854775808",
+    "18446744073709551617",
+    "1" + "0" * 30,
+    "9" * 400,
+    "9" * 5000,
+    "0" * 30 + "7",
+    "-1",
+    "-2147483648",
+    "abc",
+    "1e3",
+    "0x10",
+    "3.0",
+    "+5",
+    "",
+    "1_000",
+    "\xb2",
+    "\xb9\xb2",
+)  # latin-1 superscripts: str.isdigit() says yes, int() says no
+FORMAT_LINES = (
+    "format ascii 1.0",
+    "format binary_little_endian 1.0",
+    "format binary_big_endian 1.0",
+    "format binary_middle_endian 1.0",
+    "format ascii 2.0",
+    "format ascii 1",
+    "format ascii nan",
+    "format ascii inf",
+    "format ascii",
+    "format ascii 1.0 extra",
+    "format binary_little_endian 1e0",
+    "format",
+)
+ASCII_TOKENS = (
+    "-1",
+    "0",
+    "1",
+    "2",
+    "255",
+    "256",
+    "65535",
+    "4294967296",
+    "-2147483649",
+    "1e400",
+    "-1e400",
+    "1e-400",
+    "nan",
+    "-inf",
+    "inf",
+    "infinity",
+    "NaN",
+    "abc",
+    "3.5",
+    "3.0",
+    "9" * 400,
+    "1" + "0" * 30,
+    "0." + "1" * 40,
+    "1" * 20 + "e-22",
+    "0x1F",
+    "+",
+    "-",
+    ".",
+    "e5",
+    "1e",
+    "1e+",
+    "--1",
+    "1.2.3",
+    "\x00",
+    "\xff",
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -116,18 +200,33 @@ class Seed:
     @property
     def body(self) -> bytes:
         """The bytes after the header."""
-        return self.data[self.header_length:]
+        return self.data[self.header_length :]
 
 
-_SIZES = {"char": 1, "uchar": 1, "short": 2, "ushort": 2, "int": 4, "uint": 4, "float": 4, "double": 8,
-          "int8": 1, "uint8": 1, "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float32": 4,
-          "float64": 8}
+_SIZES = {
+    "char": 1,
+    "uchar": 1,
+    "short": 2,
+    "ushort": 2,
+    "int": 4,
+    "uint": 4,
+    "float": 4,
+    "double": 8,
+    "int8": 1,
+    "uint8": 1,
+    "int16": 2,
+    "uint16": 2,
+    "int32": 4,
+    "uint32": 4,
+    "float32": 4,
+    "float64": 8,
+}
 
 
 def _split(name: str, data: bytes) -> Seed:
     """Split a valid PLY file into a Seed (the header is parsed here, independently of the reader)."""
     first = data.index(b"ply") + 3
-    term = b"\r\n" if data[first:first + 2] == b"\r\n" else data[first:first + 1]
+    term = b"\r\n" if data[first : first + 2] == b"\r\n" else data[first : first + 1]
     if term not in (b"\r\n", b"\n", b"\r"):
         raise ValueError(f"{name}: no line terminator after 'ply'")
     lines, ends, pos = [], [], 0
@@ -163,7 +262,9 @@ def _split(name: str, data: bytes) -> Seed:
                         signed = not p[1].startswith("u")
                         if r < 8:
                             seed.list_counts.append((pos, cs, signed))
-                        n = int.from_bytes(data[pos:pos + cs], "big" if seed.big else "little", signed=signed)
+                        n = int.from_bytes(
+                            data[pos : pos + cs], "big" if seed.big else "little", signed=signed
+                        )
                         pos += cs + max(n, 0) * _SIZES[p[2]]
                     else:
                         pos += _SIZES[p[0]]
@@ -192,19 +293,38 @@ def _hand_polygons(fmt: str) -> bytes:
     polys = [[0, 1, 2], [2, 3, 4, 5], [5, 6, 7, 8, 0], [1, 3, 5, 7, 8, 4], [8, 7, 6]]
     extra = [[1, 2], [], [3, 4, 5]]
     strips = [[-1, 0, 1, 2, 3, 3, 4, 5, -1, 6], [7, 8, 0, -1, -1]]
-    header = ["ply", f"format {fmt} 1.0", "comment hand-built polygons", "obj_info fuzz seed",
-              "element material 2", "property uchar id", "property list uchar short tags",
-              f"element vertex {nv}", "property double x", "property double y", "property double z",
-              "property float diffuse_red", "property float diffuse_green", "property float diffuse_blue",
-              "property int16 confidence",
-              f"element face {len(polys)}", "property list ushort uint vertex_index", "property uchar flags",
-              f"element edge {len(extra)}", "property list int uint8 items",
-              f"element tristrips {len(strips)}", "property list uint8 int vertex_indices", "end_header"]
+    header = [
+        "ply",
+        f"format {fmt} 1.0",
+        "comment hand-built polygons",
+        "obj_info fuzz seed",
+        "element material 2",
+        "property uchar id",
+        "property list uchar short tags",
+        f"element vertex {nv}",
+        "property double x",
+        "property double y",
+        "property double z",
+        "property float diffuse_red",
+        "property float diffuse_green",
+        "property float diffuse_blue",
+        "property int16 confidence",
+        f"element face {len(polys)}",
+        "property list ushort uint vertex_index",
+        "property uchar flags",
+        f"element edge {len(extra)}",
+        "property list int uint8 items",
+        f"element tristrips {len(strips)}",
+        "property list uint8 int vertex_indices",
+        "end_header",
+    ]
     out = [("\n".join(header) + "\n").encode()]
     if fmt == "ascii":
         out.append(b"0 2 7 -7\n1 0\n")
         for p, c in zip(pos, col):
-            out.append((" ".join(f"{v:.17g}" for v in p) + " " + " ".join(f"{v:.9g}" for v in c) + " -3\n").encode())
+            out.append(
+                (" ".join(f"{v:.17g}" for v in p) + " " + " ".join(f"{v:.9g}" for v in c) + " -3\n").encode()
+            )
         for k, poly in enumerate(polys):
             out.append(f"{len(poly)} {' '.join(map(str, poly))} {k}\n".encode())
         for items in extra + strips:
@@ -230,17 +350,20 @@ def generated_seeds(directory: Path) -> list[Seed]:
     # a 4 x 4 vertex grid: 18 triangles, with normals and RGBA colors
     u, v = np.meshgrid(np.arange(4.0), np.arange(4.0))
     positions = np.column_stack([u.ravel(), v.ravel(), np.sin(u.ravel() + v.ravel())])
-    quads = np.array([[r * 4 + c, r * 4 + c + 1, (r + 1) * 4 + c + 1, (r + 1) * 4 + c]
-                      for r in range(3) for c in range(3)])
+    quads = np.array(
+        [[r * 4 + c, r * 4 + c + 1, (r + 1) * 4 + c + 1, (r + 1) * 4 + c] for r in range(3) for c in range(3)]
+    )
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
     normals = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (16, 1))
-    colors = np.column_stack([np.arange(16) * 16, np.full(16, 200), np.arange(16)[::-1] * 8,
-                              np.arange(16) * 10]).astype(np.uint8)
+    colors = np.column_stack(
+        [np.arange(16) * 16, np.full(16, 200), np.arange(16)[::-1] * 8, np.arange(16) * 10]
+    ).astype(np.uint8)
     seeds = []
     for fmt in ("ascii", "binary_little_endian", "binary_big_endian"):
         path = directory / f"grid_{fmt}.ply"
-        write_ply(path, positions, triangles, normals=normals, colors=colors, comments=["fuzz seed"],
-                  format=fmt)
+        write_ply(
+            path, positions, triangles, normals=normals, colors=colors, comments=["fuzz seed"], format=fmt
+        )
         seeds.append(_split(path.name, path.read_bytes()))
         seeds.append(_split(f"polygons_{fmt}.ply", _hand_polygons(fmt)))
     return seeds
@@ -280,7 +403,7 @@ def _blocks(lines: list[bytes]) -> tuple[list[bytes], list[list[bytes]], list[by
     if not els:
         return lines[:end], [], lines[end:]
     blocks = [lines[a:b] for a, b in zip(els, els[1:] + [end])]
-    return lines[:els[0]], blocks, lines[end:]
+    return lines[: els[0]], blocks, lines[end:]
 
 
 def mut_flip(rng, seed, seeds):
@@ -375,9 +498,27 @@ def mut_structure(rng, seed, seeds):
     elif op == 4 and props:  # rename a property
         i = int(rng.choice(props))
         toks = lines[i].split()
-        toks[-1] = str(rng.choice(["x", "y", "z", "nx", "red", "alpha", "vertex_indices", "vertex_index",
-                                   "vertex_indices\0n", "x\0n", "diffuse_red", "", "é", "x y",
-                                   "\x01"])).encode("latin-1")
+        toks[-1] = str(
+            rng.choice(
+                [
+                    "x",
+                    "y",
+                    "z",
+                    "nx",
+                    "red",
+                    "alpha",
+                    "vertex_indices",
+                    "vertex_index",
+                    "vertex_indices\0n",
+                    "x\0n",
+                    "diffuse_red",
+                    "",
+                    "é",
+                    "x y",
+                    "\x01",
+                ]
+            )
+        ).encode("latin-1")
         lines[i] = b" ".join(toks)
         what = f"rename on line {i + 1}: {lines[i]!r}"
     elif op == 5 and props:  # move a property into another element
@@ -396,9 +537,23 @@ def mut_structure(rng, seed, seeds):
         what = f"element renamed: {lines[i]!r}"
     elif op == 7:  # junk line somewhere in the header
         i = int(rng.integers(1, len(lines)))
-        junk = bytes(rng.choice([b"frobnicate 3", b"element", b"property", b"property float",
-                                 b"comment \xff\xfe", b"end_header", b"ply", b"\x00\x01", b"   ",
-                                 b"property list uchar int", b"element vertex 1 2"]))
+        junk = bytes(
+            rng.choice(
+                [
+                    b"frobnicate 3",
+                    b"element",
+                    b"property",
+                    b"property float",
+                    b"comment \xff\xfe",
+                    b"end_header",
+                    b"ply",
+                    b"\x00\x01",
+                    b"   ",
+                    b"property list uchar int",
+                    b"element vertex 1 2",
+                ]
+            )
+        )
         lines.insert(i, junk)
         what = f"insert {junk!r} at line {i + 1}"
     elif op == 8:  # end_header removed or mangled
@@ -425,7 +580,7 @@ def mut_list_count(rng, seed, seeds):
         off, size, signed = seed.list_counts[int(rng.integers(0, len(seed.list_counts)))]
         top = (1 << (8 * size)) - 1
         value = int(rng.choice([0, 1, 2, 3, 4, 255, top, top // 2, top // 2 + 1, 65535, -1]))
-        data[off:off + size] = _count_bytes(value, size, signed, seed.big)
+        data[off : off + size] = _count_bytes(value, size, signed, seed.big)
         where.append((off, value))
     return f"list counts {where}", bytes(data)
 
@@ -448,7 +603,7 @@ def mut_ascii_token(rng, seed, seeds):
 
 def mut_splice(rng, seed, seeds):
     other = seeds[int(rng.integers(0, len(seeds)))]
-    return f"header of {seed.name} + body of {other.name}", seed.data[:seed.header_length] + other.body
+    return f"header of {seed.name} + body of {other.name}", seed.data[: seed.header_length] + other.body
 
 
 GROW_SIZES = (100, 2000, 20000)
@@ -485,8 +640,18 @@ def mut_grow(rng, seed, seeds, sizes=GROW_SIZES):
     return what, _header(seed, lines)
 
 
-MUTATORS = (mut_flip, mut_truncate, mut_count, mut_type, mut_format, mut_structure, mut_list_count,
-            mut_ascii_token, mut_splice, mut_grow)
+MUTATORS = (
+    mut_flip,
+    mut_truncate,
+    mut_count,
+    mut_type,
+    mut_format,
+    mut_structure,
+    mut_list_count,
+    mut_ascii_token,
+    mut_splice,
+    mut_grow,
+)
 
 
 def random_input(rng, seeds: list[Seed], mutators=MUTATORS) -> tuple[str, bytes]:
@@ -503,8 +668,9 @@ def random_input(rng, seeds: list[Seed], mutators=MUTATORS) -> tuple[str, bytes]
             current = None  # already too broken to parse as a seed: only byte-level mutations
         if current is None:
             fn = mut_flip if rng.random() < 0.5 else mut_truncate
-            current = Seed(seed.name, data, seed.term, [], [], min(seed.header_length, len(data)), seed.binary,
-                           seed.big)
+            current = Seed(
+                seed.name, data, seed.term, [], [], min(seed.header_length, len(data)), seed.binary, seed.big
+            )
         label, data = fn(rng, current, seeds)
         labels.append(label)
     return f"{seed.name}: " + " | ".join(labels), data
@@ -518,10 +684,13 @@ def systematic_inputs(seeds: list[Seed]):
     for seed in seeds:
         for k, end in enumerate(seed.line_ends):
             yield f"{seed.name}: truncate after header line {k + 1}", seed.data[:end]
-            yield f"{seed.name}: truncate before the terminator of header line {k + 1}", seed.data[:end - len(seed.term)]
-        yield f"{seed.name}: truncate mid-line 2", seed.data[:seed.line_ends[0] + 3]
+            yield (
+                f"{seed.name}: truncate before the terminator of header line {k + 1}",
+                seed.data[: end - len(seed.term)],
+            )
+        yield f"{seed.name}: truncate mid-line 2", seed.data[: seed.line_ends[0] + 3]
         for k in range(1, len(seed.lines)):
-            lines = seed.lines[:k] + seed.lines[k + 1:]
+            lines = seed.lines[:k] + seed.lines[k + 1 :]
             yield f"{seed.name}: delete header line {k + 1}", _header(seed, lines)
         for i in _elements(seed.lines):
             for value in COUNT_VALUES:
@@ -531,22 +700,34 @@ def systematic_inputs(seeds: list[Seed]):
                 yield f"{seed.name}: line {i + 1} count -> {_show(value)}", _header(seed, lines)
         for i in _elements(seed.lines):
             # the element keeps its count but loses its properties: records of zero bytes
-            end = next((k for k in range(i + 1, len(seed.lines)) if not seed.lines[k].startswith(b"property")),
-                       len(seed.lines) - 1)
+            end = next(
+                (k for k in range(i + 1, len(seed.lines)) if not seed.lines[k].startswith(b"property")),
+                len(seed.lines) - 1,
+            )
             for value in ("0", "5", "9223372036854775808", "18446744073709551617"):
-                lines = seed.lines[:i] + [b" ".join(seed.lines[i].split()[:2] + [value.encode()])] + seed.lines[end:]
-                yield f"{seed.name}: element on line {i + 1} without properties, count {value}", _header(seed, lines)
+                lines = (
+                    seed.lines[:i]
+                    + [b" ".join(seed.lines[i].split()[:2] + [value.encode()])]
+                    + seed.lines[end:]
+                )
+                yield (
+                    f"{seed.name}: element on line {i + 1} without properties, count {value}",
+                    _header(seed, lines),
+                )
         for i in _properties(seed.lines):
             toks = seed.lines[i].split()
             if toks[1] == b"list":
                 # a scalar whose name is the reader's internal name for this list's count field
-                lines = seed.lines[:i + 1] + [b"property uchar " + toks[-1] + b"\0n"] + seed.lines[i + 1:]
-                yield f"{seed.name}: property {toks[-1].decode('latin-1')}\\0n after line {i + 1}", _header(seed, lines)
+                lines = seed.lines[: i + 1] + [b"property uchar " + toks[-1] + b"\0n"] + seed.lines[i + 1 :]
+                yield (
+                    f"{seed.name}: property {toks[-1].decode('latin-1')}\\0n after line {i + 1}",
+                    _header(seed, lines),
+                )
         for off, size, signed in seed.list_counts[:4]:
             top = (1 << (8 * size)) - 1
             for value in sorted({0, 1, 2, 255, top, top // 2 + 1}):
                 data = bytearray(seed.data)
-                data[off:off + size] = _count_bytes(value, size, signed, seed.big)
+                data[off : off + size] = _count_bytes(value, size, signed, seed.big)
                 yield f"{seed.name}: list count at {off} -> {value}", bytes(data)
 
 
@@ -594,8 +775,8 @@ def _compiled_signatures(kernels: list) -> int:
 
 def _read_measured(read_ply, PlyError, path: Path):
     """(mesh, status, detail, seconds, peak bytes, PlyWarnings issued) of one read."""
-    import tracemalloc
     import traceback
+    import tracemalloc
     import warnings
 
     from parrender.mesh.ply import PlyWarning
@@ -628,7 +809,9 @@ def _child(conn, workdir: str, boundscheck: bool) -> None:
     """Read every input sent over ``conn``; answer (status, detail, seconds, peak bytes, compiled)."""
     if boundscheck:
         os.environ["NUMBA_BOUNDSCHECK"] = "1"
-        os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), "parrender-fuzz-numba-boundscheck")
+        os.environ["NUMBA_CACHE_DIR"] = os.path.join(
+            tempfile.gettempdir(), "parrender-fuzz-numba-boundscheck"
+        )
     import tracemalloc
 
     from parrender.mesh import ply
@@ -700,7 +883,9 @@ class Runner:
 
     def _start(self) -> None:
         parent, child = self.ctx.Pipe()
-        self.proc = self.ctx.Process(target=_child, args=(child, str(self.workdir), self.boundscheck), daemon=True)
+        self.proc = self.ctx.Process(
+            target=_child, args=(child, str(self.workdir), self.boundscheck), daemon=True
+        )
         self.proc.start()
         child.close()
         self.conn = parent
@@ -725,13 +910,16 @@ class Runner:
             self.conn.send(data)
             if not self.conn.poll(self.timeout):
                 self._stop()
-                return Result(label, len(data), "hang", f"no answer within {self.timeout} s",
-                              time.perf_counter() - t, 0)
+                return Result(
+                    label, len(data), "hang", f"no answer within {self.timeout} s", time.perf_counter() - t, 0
+                )
             status, detail, seconds, peak, compiled, warned = self.conn.recv()
         except (EOFError, OSError, BrokenPipeError):
             code = self.proc.exitcode if self.proc is not None else None
             self._stop()
-            return Result(label, len(data), "crash", f"child died (exit code {code})", time.perf_counter() - t, 0)
+            return Result(
+                label, len(data), "crash", f"child died (exit code {code})", time.perf_counter() - t, 0
+            )
         if status in ("ok", "PlyError") and peak > MEMORY_FACTOR * len(data) + MEMORY_SLACK:
             detail = f"allocated {peak} bytes for a {len(data)}-byte file ({status}: {detail})"
             status = "memory"
@@ -785,9 +973,18 @@ class Summary:
         return max(self.results, key=lambda r: r.peak / (MEMORY_FACTOR * r.size + MEMORY_SLACK))
 
 
-def fuzz(iterations: int, seed: int = 0, time_budget: float | None = None, timeout: float = 10.0,
-         models: Path | None = SHARED_MODELS, boundscheck: bool = True, systematic: bool = True,
-         save: Path | None = None, progress=None, grow_sizes=GROW_SIZES) -> Summary:
+def fuzz(
+    iterations: int,
+    seed: int = 0,
+    time_budget: float | None = None,
+    timeout: float = 10.0,
+    models: Path | None = SHARED_MODELS,
+    boundscheck: bool = True,
+    systematic: bool = True,
+    save: Path | None = None,
+    progress=None,
+    grow_sizes=GROW_SIZES,
+) -> Summary:
     """Run the systematic pass and ``iterations`` random mutations; return the results.
 
     ``time_budget`` (seconds) stops the run early, after the systematic pass at the earliest if
@@ -850,36 +1047,65 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=5000, help="random mutations after the systematic pass")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--time-budget", type=float, default=None, help="stop after this many seconds")
-    ap.add_argument("--timeout", type=float, default=10.0, help="seconds one read may take before it counts as a hang")
+    ap.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds one read may take before it counts as a hang"
+    )
     ap.add_argument("--models", type=Path, default=SHARED_MODELS, help="folder with the small real models")
     ap.add_argument("--save", type=Path, default=Path("fuzz-failures"), help="folder for failing inputs")
     ap.add_argument("--no-boundscheck", action="store_true", help="run the kernels as compiled normally")
     ap.add_argument("--no-systematic", action="store_true", help="only the random mutations")
     args = ap.parse_args(argv)
-    s = fuzz(args.iterations, args.seed, args.time_budget, args.timeout, args.models, not args.no_boundscheck,
-             not args.no_systematic, args.save, progress=lambda m: print(m, flush=True))
+    s = fuzz(
+        args.iterations,
+        args.seed,
+        args.time_budget,
+        args.timeout,
+        args.models,
+        not args.no_boundscheck,
+        not args.no_systematic,
+        args.save,
+        progress=lambda m: print(m, flush=True),
+    )
     n = len(s.results)
-    print(f"inputs: {n} ({s.systematic} systematic, {n - s.systematic} random, seed {args.seed}) "
-          f"in {s.elapsed:.1f} s, bounds checks {'off' if args.no_boundscheck else 'on'}")
-    print(f"kernel specializations compiled during the run: {sum(r.compiled for r in s.results)} "
-          "(those reads measured a second time)")
-    print(f"ok: {s.count('ok')} ({sum(r.warned > 0 for r in s.results)} with a PlyWarning)  "
-          f"PlyError: {s.count('PlyError')}  failures: {len(s.failures)} "
-          + " ".join(f"{k}: {s.count(k)}" for k in ("error", "warning", "invalid", "memory", "hang", "crash") if s.count(k)))
+    print(
+        f"inputs: {n} ({s.systematic} systematic, {n - s.systematic} random, seed {args.seed}) "
+        f"in {s.elapsed:.1f} s, bounds checks {'off' if args.no_boundscheck else 'on'}"
+    )
+    print(
+        f"kernel specializations compiled during the run: {sum(r.compiled for r in s.results)} "
+        "(those reads measured a second time)"
+    )
+    print(
+        f"ok: {s.count('ok')} ({sum(r.warned > 0 for r in s.results)} with a PlyWarning)  "
+        f"PlyError: {s.count('PlyError')}  failures: {len(s.failures)} "
+        + " ".join(
+            f"{k}: {s.count(k)}"
+            for k in ("error", "warning", "invalid", "memory", "hang", "crash")
+            if s.count(k)
+        )
+    )
     w = s.worst_time
     print(f"worst time: {w.seconds * 1e3:.1f} ms ({w.size} bytes; {w.label})")
     w = s.worst_ratio
-    print(f"worst allocation ratio: {w.peak / max(w.size, 1):.1f}x ({w.peak} bytes peak for {w.size} bytes; {w.label})")
+    print(
+        f"worst allocation ratio: {w.peak / max(w.size, 1):.1f}x ({w.peak} bytes peak for {w.size} bytes; {w.label})"
+    )
     w = s.worst_ratio_from(16384)
     if w is not None:
-        print(f"worst allocation ratio among inputs of 16 KiB or more: {w.peak / w.size:.1f}x "
-              f"({w.peak} bytes peak for {w.size} bytes; {w.label})")
+        print(
+            f"worst allocation ratio among inputs of 16 KiB or more: {w.peak / w.size:.1f}x "
+            f"({w.peak} bytes peak for {w.size} bytes; {w.label})"
+        )
     w = s.worst_bound_use
     bound = MEMORY_FACTOR * w.size + MEMORY_SLACK
-    print(f"closest to the allocation bound ({MEMORY_FACTOR}x size + {MEMORY_SLACK >> 20} MiB): "
-          f"{100 * w.peak / bound:.1f}% ({w.peak} of {bound} bytes; {w.label})")
+    print(
+        f"closest to the allocation bound ({MEMORY_FACTOR}x size + {MEMORY_SLACK >> 20} MiB): "
+        f"{100 * w.peak / bound:.1f}% ({w.peak} of {bound} bytes; {w.label})"
+    )
     for r in s.failures[:20]:
-        print(f"FAIL {r.status}: {r.label}\n    {(r.detail or '').strip().splitlines()[-1] if r.detail else ''}")
+        print(
+            f"FAIL {r.status}: {r.label}\n    {(r.detail or '').strip().splitlines()[-1] if r.detail else ''}"
+        )
     if s.failures:
         print(f"{len(s.failures)} failing inputs saved to {args.save}/")
     return 1 if s.failures else 0

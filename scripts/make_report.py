@@ -28,8 +28,10 @@ def compare_arguments(output: Path, frames: int, size: str, extra: list[str]) ->
     """The ``parrender compare`` argument list for the standard report (the dragon only if present)."""
     # the baseline first, so every table reads from it
     # cluster configs run across MPI ranks; on one machine they repeat the plain configs they mirror
-    configs = sorted((p.stem for p in (ROOT / "configs").glob("*.toml") if load_config(p).cluster is None),
-                     key=lambda name: (name != "single", name))
+    configs = sorted(
+        (p.stem for p in (ROOT / "configs").glob("*.toml") if load_config(p).cluster is None),
+        key=lambda name: (name != "single", name),
+    )
     if not configs:
         raise SystemExit(f"make_report: no configs in {ROOT / 'configs'}")
     models = ["default"]
@@ -39,8 +41,21 @@ def compare_arguments(output: Path, frames: int, size: str, extra: list[str]) ->
     else:
         print(f"make_report: {dragon} not found; the report covers the default model only", file=sys.stderr)
     # the speed-vs-accuracy section: every knob on the default model through db-2
-    return ["compare", *models, "-c", *configs, "--frames", str(frames), "--size", size, "-o", str(output),
-            "--trade", "db-2", *extra]
+    return [
+        "compare",
+        *models,
+        "-c",
+        *configs,
+        "--frames",
+        str(frames),
+        "--size",
+        size,
+        "-o",
+        str(output),
+        "--trade",
+        "db-2",
+        *extra,
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,9 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     extra: list[str] = []
     if "--" in argv:
         cut = argv.index("--")
-        argv, extra = argv[:cut], argv[cut + 1:]
+        argv, extra = argv[:cut], argv[cut + 1 :]
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("-o", "--output", type=Path, default=ROOT / "report", help="report folder (default report/)")
+    parser.add_argument(
+        "-o", "--output", type=Path, default=ROOT / "report", help="report folder (default report/)"
+    )
     parser.add_argument("--frames", type=int, default=60, help="measured frames per config (default 60)")
     parser.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT (default 1280x720)")
     parser.add_argument("--dry-run", action="store_true", help="print the command instead of running it")

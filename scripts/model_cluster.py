@@ -43,8 +43,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from parrender.cluster import model  # noqa: E402
-from parrender.cluster.compositing import STRATEGIES  # noqa: E402
+from parrender.cluster import model
+from parrender.cluster.compositing import STRATEGIES
 
 SIZES = {"1080p": (1920, 1080), "4k": (3840, 2160), "64mp": (8192, 8192)}
 NODES = (2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
@@ -69,8 +69,9 @@ def measure_costs(repeats: int = 7) -> model.PixelCosts:
     h, w = 1080, 1920
     color = rng.integers(0, 2**32, (h, w), dtype=np.uint32)
     yy, xx = np.mgrid[0:h, 0:w]
-    depth = np.where((xx - w / 2) ** 2 + (yy - h / 2) ** 2 < (0.4 * h) ** 2, rng.uniform(0, 0.9, (h, w)),
-                     1.0).astype(np.float32)
+    depth = np.where(
+        (xx - w / 2) ** 2 + (yy - h / 2) ** 2 < (0.4 * h) ** 2, rng.uniform(0, 0.9, (h, w)), 1.0
+    ).astype(np.float32)
     full = rng.uniform(0, 0.9, (h, w)).astype(np.float32)
     roi = (0, 0, w, h)
 
@@ -96,21 +97,40 @@ def measure_costs(repeats: int = 7) -> model.PixelCosts:
     return model.PixelCosts(t_enc / (h * w), t_merge / (2 * h * w), t_dec / (h * w))
 
 
-def predict_table(name: str, nodes: int, size: tuple[int, int], network: model.Network, bpp: int,
-                  coverage: float, costs: model.PixelCosts, interlace: bool) -> model.Prediction:
+def predict_table(
+    name: str,
+    nodes: int,
+    size: tuple[int, int],
+    network: model.Network,
+    bpp: int,
+    coverage: float,
+    costs: model.PixelCosts,
+    interlace: bool,
+) -> model.Prediction:
     """One cell of the scaling table: ``nodes`` kd-tree parts of a box covering ``coverage``."""
     w, h = size
     sched = STRATEGIES[name].schedule(nodes, w * h)
-    return model.predict(sched, model.block_footprints(nodes, w, h, coverage, "kd"), costs, network, bpp, interlace)
+    return model.predict(
+        sched, model.block_footprints(nodes, w, h, coverage, "kd"), costs, network, bpp, interlace
+    )
 
 
-def predict_kendall(costs: model.PixelCosts, network: model.Network = BLUE_GENE_P, bpp: int = 16,
-                    order: str = "row", interlace: bool = True, dense: bool = False) -> model.Prediction:
+def predict_kendall(
+    costs: model.PixelCosts,
+    network: model.Network = BLUE_GENE_P,
+    bpp: int = 16,
+    order: str = "row",
+    interlace: bool = True,
+    dense: bool = False,
+) -> model.Prediction:
     """The check's run (see the module docstring), with one assumption changed where asked."""
     w, h = KENDALL_SIZE
     sched = STRATEGIES["radix-k"].schedule(KENDALL_RANKS, w * h)
-    fp = (model.dense_footprints(KENDALL_RANKS, w, h) if dense
-          else model.block_footprints(KENDALL_RANKS, w, h, 1.0, order, KENDALL_GRID))
+    fp = (
+        model.dense_footprints(KENDALL_RANKS, w, h)
+        if dense
+        else model.block_footprints(KENDALL_RANKS, w, h, 1.0, order, KENDALL_GRID)
+    )
     return model.predict(sched, fp, costs, network, bpp, interlace)
 
 
@@ -119,15 +139,21 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--bandwidth", type=float, default=1.25e9, help="link bytes/s (default 1.25e9: 10 GbE)")
     p.add_argument("--latency", type=float, default=1e-5, help="seconds per message (default 1e-5)")
-    p.add_argument("--coverage", type=float, default=0.2,
-                   help="share of the frame the model covers (default 0.2: the default model at 1080p)")
+    p.add_argument(
+        "--coverage",
+        type=float,
+        default=0.2,
+        help="share of the frame the model covers (default 0.2: the default model at 1080p)",
+    )
     p.add_argument("--depth", choices=("float32", "uint16"), default="float32", help="depth transferred")
     p.add_argument("--sizes", default="1080p,4k,64mp", help=f"comma-separated of {', '.join(SIZES)}")
     p.add_argument("--nodes", default=",".join(map(str, NODES)), help="comma-separated node counts (2-4096)")
     p.add_argument("--bgp-slowdown", type=float, default=8.0, help="per-pixel cost factor for Blue Gene/P")
     p.add_argument("--plot", default=None, help="write the scaling plot (PNG) here")
     which = p.add_mutually_exclusive_group()
-    which.add_argument("--check-only", action="store_true", help="only the check against the published figure")
+    which.add_argument(
+        "--check-only", action="store_true", help="only the check against the published figure"
+    )
     which.add_argument("--no-check", action="store_true", help="only the table")
     args = p.parse_args(argv)
     if args.bandwidth <= 0 or args.latency < 0 or not 0 < args.coverage <= 1 or args.bgp_slowdown <= 0:
@@ -149,27 +175,42 @@ def print_table(args, costs: model.PixelCosts) -> dict:
     """The scaling table per frame size; returns the predictions by (size, nodes)."""
     network = model.Network(args.bandwidth, args.latency)
     bpp = 4 + (4 if args.depth == "float32" else 2)
-    print(f"link {args.bandwidth / 1e9:.3g} GB/s, {args.latency * 1e6:.3g} us per message, one rank per node on a "
-          f"switch, coverage {args.coverage:g}, {bpp} bytes per active pixel (colour + {args.depth} depth)")
+    print(
+        f"link {args.bandwidth / 1e9:.3g} GB/s, {args.latency * 1e6:.3g} us per message, one rank per node on a "
+        f"switch, coverage {args.coverage:g}, {bpp} bytes per active pixel (colour + {args.depth} depth)"
+    )
     print()
     names = list(STRATEGIES)
     results = {}
     for size_name in args.sizes:
         size = SIZES[size_name]
-        print(f"**{size_name}** ({size[0]}x{size[1]}): predicted ms to a distributed image (+ gather to root); "
-              "radix-k's most bytes sent by one rank, and its worst round's imbalance (most pixels received by "
-              "one rank over the mean) in frame order / interlaced")
+        print(
+            f"**{size_name}** ({size[0]}x{size[1]}): predicted ms to a distributed image (+ gather to root); "
+            "radix-k's most bytes sent by one rank, and its worst round's imbalance (most pixels received by "
+            "one rank over the mean) in frame order / interlaced"
+        )
         print()
-        print("| nodes | " + " | ".join(names) + " | radix-k interlaced | radix-k MB sent/rank | radix-k imbalance |")
+        print(
+            "| nodes | "
+            + " | ".join(names)
+            + " | radix-k interlaced | radix-k MB sent/rank | radix-k imbalance |"
+        )
         print("|---:|" + "---:|" * (len(names) + 3))
         for n in args.nodes:
-            preds = {name: predict_table(name, n, size, network, bpp, args.coverage, costs, False) for name in names}
+            preds = {
+                name: predict_table(name, n, size, network, bpp, args.coverage, costs, False)
+                for name in names
+            }
             preds[INTERLACED] = predict_table("radix-k", n, size, network, bpp, args.coverage, costs, True)
             results[(size_name, n)] = preds
             cells = [f"{p.composite * 1e3:.2f} (+{p.gather * 1e3:.1f})" for p in preds.values()]
-            worst = [max((r.imbalance for r in preds[k].rounds), default=1.0) for k in ("radix-k", INTERLACED)]
-            print(f"| {n} | " + " | ".join(cells) + f" | {preds['radix-k'].max_sent_bytes / 1e6:.3f} | "
-                  f"{worst[0]:.1f} / {worst[1]:.1f} |")
+            worst = [
+                max((r.imbalance for r in preds[k].rounds), default=1.0) for k in ("radix-k", INTERLACED)
+            ]
+            print(
+                f"| {n} | " + " | ".join(cells) + f" | {preds['radix-k'].max_sent_bytes / 1e6:.3f} | "
+                f"{worst[0]:.1f} / {worst[1]:.1f} |"
+            )
         print()
     return results
 
@@ -180,28 +221,40 @@ def check(costs: model.PixelCosts, slowdown: float) -> bool:
     central = predict_kendall(bgp)
     ratio = central.composite / PUBLISHED_SECONDS
     ok = 1 / CHECK_FACTOR <= ratio <= CHECK_FACTOR
-    print(f"check against Kendall et al. (EGPGV 2010): radix-k, {KENDALL_RANKS} ranks, 64 MP in "
-          f"{PUBLISHED_SECONDS} s on Blue Gene/P (assumptions: scripts/model_cluster.py's docstring)")
-    print(f"  predicted {central.composite:.3f} s to a distributed image, {ratio:.2f}x the published figure: "
-          + ("within" if ok else "NOT within") + f" a factor of {CHECK_FACTOR:g}")
-    print("  rounds (ms on the critical path / of it the torus links' contention):",
-          ", ".join(f"{r.seconds * 1e3:.1f}/{r.contention * 1e3:.1f}" for r in central.rounds))
+    print(
+        f"check against Kendall et al. (EGPGV 2010): radix-k, {KENDALL_RANKS} ranks, 64 MP in "
+        f"{PUBLISHED_SECONDS} s on Blue Gene/P (assumptions: scripts/model_cluster.py's docstring)"
+    )
+    print(
+        f"  predicted {central.composite:.3f} s to a distributed image, {ratio:.2f}x the published figure: "
+        + ("within" if ok else "NOT within")
+        + f" a factor of {CHECK_FACTOR:g}"
+    )
+    print(
+        "  rounds (ms on the critical path / of it the torus links' contention):",
+        ", ".join(f"{r.seconds * 1e3:.1f}/{r.contention * 1e3:.1f}" for r in central.rounds),
+    )
     print("  one assumption changed at a time:")
     variants = [
-        ("RGBA8 pixels (4 bytes)", dict(bpp=4)),
-        ("pieces cut in frame order (no load balancing)", dict(interlace=False)),
-        ("blocks in kd-tree order", dict(order="kd")),
-        ("a 16x16x32 torus", dict(network=replace(BLUE_GENE_P, torus=(16, 16, 32)))),
-        ("no link contention (a full-bisection network)", dict(network=replace(BLUE_GENE_P, torus=None))),
-        ("one rank per node (32K nodes on a switch)", dict(network=replace(BLUE_GENE_P, ranks_per_node=1, torus=None))),
-        ("every rank covering the frame (dense)", dict(dense=True)),
+        ("RGBA8 pixels (4 bytes)", {"bpp": 4}),
+        ("pieces cut in frame order (no load balancing)", {"interlace": False}),
+        ("blocks in kd-tree order", {"order": "kd"}),
+        ("a 16x16x32 torus", {"network": replace(BLUE_GENE_P, torus=(16, 16, 32))}),
+        ("no link contention (a full-bisection network)", {"network": replace(BLUE_GENE_P, torus=None)}),
+        (
+            "one rank per node (32K nodes on a switch)",
+            {"network": replace(BLUE_GENE_P, ranks_per_node=1, torus=None)},
+        ),
+        ("every rank covering the frame (dense)", {"dense": True}),
     ]
     for label, change in variants:
         p = predict_kendall(bgp, **change)
         print(f"    {label}: {p.composite:.3f} s ({p.composite / PUBLISHED_SECONDS:.2f}x)")
     for factor in (slowdown / 2, slowdown * 2):
         p = predict_kendall(costs.scaled(factor))
-        print(f"    per-pixel costs x{factor:g}: {p.composite:.3f} s ({p.composite / PUBLISHED_SECONDS:.2f}x)")
+        print(
+            f"    per-pixel costs x{factor:g}: {p.composite:.3f} s ({p.composite / PUBLISHED_SECONDS:.2f}x)"
+        )
     return ok
 
 
@@ -209,8 +262,10 @@ def main(argv=None) -> int:
     """Print the table and the check; write the plot."""
     args = parse_args(argv)
     costs = measure_costs()
-    print(f"per-pixel costs measured here: encode {costs.encode * 1e9:.2f} ns/px scanned, merge "
-          f"{costs.merge * 1e9:.2f} ns/px walked, decode {costs.decode * 1e9:.2f} ns/px")
+    print(
+        f"per-pixel costs measured here: encode {costs.encode * 1e9:.2f} ns/px scanned, merge "
+        f"{costs.merge * 1e9:.2f} ns/px walked, decode {costs.decode * 1e9:.2f} ns/px"
+    )
     print()
     if not args.check_only:
         results = print_table(args, costs)
@@ -231,8 +286,12 @@ def plot(args, names, results) -> None:
     fig, axes = plt.subplots(1, len(args.sizes), figsize=(5 * len(args.sizes), 4), squeeze=False)
     for ax, size_name in zip(axes[0], args.sizes):
         for name in names:
-            ax.plot(args.nodes, [results[(size_name, n)][name].composite * 1e3 for n in args.nodes], marker="o",
-                    label=name)
+            ax.plot(
+                args.nodes,
+                [results[(size_name, n)][name].composite * 1e3 for n in args.nodes],
+                marker="o",
+                label=name,
+            )
         ax.set_xscale("log", base=2)
         ax.set_yscale("log")
         ax.set_xlabel("nodes")

@@ -23,10 +23,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from parrender.commands.args import parse_size  # noqa: E402
-from parrender.mesh.model import load_model  # noqa: E402
-from parrender.render.camera import frame_matrices, load_camera_path  # noqa: E402
-from parrender.render.culling import cull  # noqa: E402
+from parrender.commands.args import parse_size
+from parrender.mesh.model import load_model
+from parrender.render.camera import frame_matrices, load_camera_path
+from parrender.render.culling import cull
 
 CELL_PIXELS = 20
 
@@ -59,9 +59,13 @@ def frame_stats(tree, camera, size: tuple[int, int]) -> dict:
 def main(argv=None) -> int:
     """Print the per-frame table of each path."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("paths", nargs="*", type=Path, help="camera path files (default: configs/paths/*.path)")
+    parser.add_argument(
+        "paths", nargs="*", type=Path, help="camera path files (default: configs/paths/*.path)"
+    )
     parser.add_argument("--model", default=None, help="model (default: the built-in default model)")
-    parser.add_argument("--size", type=parse_size, default=(1280, 720), help="WIDTHxHEIGHT (default 1280x720)")
+    parser.add_argument(
+        "--size", type=parse_size, default=(1280, 720), help="WIDTHxHEIGHT (default 1280x720)"
+    )
     parser.add_argument("--step", type=int, default=10, help="print every N-th frame (default 10)")
     args = parser.parse_args(argv)
     if args.step < 1:
@@ -71,12 +75,16 @@ def main(argv=None) -> int:
     for path_file in paths:
         path = load_camera_path(path_file)
         print(f"\n{path_file.name}: {path.loop_frames} frames a loop, {tree.leaf_count} leaves")
-        print(f"{'frame':>5} {'coverage':>8} {'centre x':>8} {'centre y':>8} {'left %':>6} {'kept':>4} {'db 1st/2nd':>10}")
+        print(
+            f"{'frame':>5} {'coverage':>8} {'centre x':>8} {'centre y':>8} {'left %':>6} {'kept':>4} {'db 1st/2nd':>10}"
+        )
         for frame in range(0, path.loop_frames, args.step):
             s = frame_stats(tree, path.camera_at(frame), args.size)
             split = f"{s['kept_first_half']}/{s['kept'] - s['kept_first_half']}"
-            print(f"{frame:5d} {s['coverage']:8.3f} {s['centre'][0]:8.3f} {s['centre'][1]:8.3f} "
-                  f"{100 * s['left_share']:6.1f} {s['kept']:4d} {split:>10}")
+            print(
+                f"{frame:5d} {s['coverage']:8.3f} {s['centre'][0]:8.3f} {s['centre'][1]:8.3f} "
+                f"{100 * s['left_share']:6.1f} {s['kept']:4d} {split:>10}"
+            )
     return 0
 
 

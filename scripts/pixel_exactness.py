@@ -34,25 +34,30 @@ def main() -> None:
         m = frame_matrices(cam, model.tree, W, H)
         r.render(m, size=(W, H))
         full, _ = r.read()
-        for (sx, sy) in ((2, 1), (1, 2), (2, 2), (3, 3)):
-            for (px, py) in ((0, 0), (sx - 1, sy - 1)):
+        for sx, sy in ((2, 1), (1, 2), (2, 2), (3, 3)):
+            for px, py in ((0, 0), (sx - 1, sy - 1)):
                 cw, ch = -(-(W - px) // sx), -(-(H - py) // sy)
                 # x: window u = (ndc + 1) W / 2, compact c = (u - px - 0.5) / sx + 0.5, ndc' = 2 c / cw - 1
-                ax = W / (sx * cw); bx = (2.0 / cw) * ((W / 2 - px - 0.5) / sx + 0.5) - 1
+                ax = W / (sx * cw)
+                bx = (2.0 / cw) * ((W / 2 - px - 0.5) / sx + 0.5) - 1
                 # y (NDC before the renderer's flip, +1 = the top row): v = (1 - ndc) H / 2, likewise
-                ay = H / (sy * ch); by = 1 - (2.0 / ch) * ((H / 2 - py - 0.5) / sy + 0.5)
+                ay = H / (sy * ch)
+                by = 1 - (2.0 / ch) * ((H / 2 - py - 0.5) / sy + 0.5)
                 M = np.eye(4)
                 M[0, 0], M[0, 3] = ax, bx
                 M[1, 1], M[1, 3] = ay, by
-                mc = dataclasses.replace(m, projection=M @ m.projection, full_projection=None, full_size=None,
-                                         size=(cw, ch))
+                mc = dataclasses.replace(
+                    m, projection=M @ m.projection, full_projection=None, full_size=None, size=(cw, ch)
+                )
                 r.render(mc, size=(cw, ch))
                 compact, _ = r.read()
                 ref = full[py::sy, px::sx]
                 d = np.abs(compact.astype(int) - ref.astype(int)).max(axis=2)
                 lit = (ref[..., :3].max(axis=2) > 0).sum()
-                print(f"deg {deg} stride {sx}x{sy} offset {px},{py}: {int((d > 0).sum())} of {lit} lit pixels differ, "
-                      f"{int((d > 8).sum())} by more than 8, max {d.max()}")
+                print(
+                    f"deg {deg} stride {sx}x{sy} offset {px},{py}: {int((d > 0).sum())} of {lit} lit pixels differ, "
+                    f"{int((d > 8).sum())} by more than 8, max {d.max()}"
+                )
 
 
 if __name__ == "__main__":

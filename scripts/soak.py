@@ -104,10 +104,12 @@ class Probe:
             fps = f"{(self.frame - previous.frame) / (self.time - previous.time):6.1f} fps"
         workers = " ".join(_mb(w.get("VmRSS", 0)).strip() for w in self.workers)
         total = self.master.get("VmRSS", 0) + sum(w.get("VmRSS", 0) for w in self.workers)
-        return (f"frame {self.frame:6d} {fps:>10}  master {_mb(self.master.get('VmRSS', 0))} MB "
-                f"(anon {_mb(self.master.get('RssAnon', 0)).strip()})  workers [{workers}] MB  "
-                f"total {_mb(total)} MB  engine shm {len(self.shm)} seg {_mb(self.shm_bytes).strip()} MB  "
-                f"/dev/shm used {_mb(self.dev_shm).strip()} MB")
+        return (
+            f"frame {self.frame:6d} {fps:>10}  master {_mb(self.master.get('VmRSS', 0))} MB "
+            f"(anon {_mb(self.master.get('RssAnon', 0)).strip()})  workers [{workers}] MB  "
+            f"total {_mb(total)} MB  engine shm {len(self.shm)} seg {_mb(self.shm_bytes).strip()} MB  "
+            f"/dev/shm used {_mb(self.dev_shm).strip()} MB"
+        )
 
 
 def growth(first: Probe, last: Probe) -> list[tuple[str, int, int]]:
@@ -127,8 +129,11 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
     from parrender.render.camera import spin_camera
 
     config = resolve_config(name)
-    print(f"== {config.name}: {config.worker_count()} workers, {size[0]}x{size[1]}, {frames} frames, "
-          f"model {model.name} ({model.tree.triangle_count} triangles)", flush=True)
+    print(
+        f"== {config.name}: {config.worker_count()} workers, {size[0]}x{size[1]}, {frames} frames, "
+        f"model {model.name} ({model.tree.triangle_count} triangles)",
+        flush=True,
+    )
     probes: list[Probe] = []
     t0 = time.perf_counter()
     with open_engine(config, model, size, settings) as engine:
@@ -148,8 +153,10 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
         print("too few reports to measure growth (raise --frames or lower --every)")
         return False
     first, last = probes[0], probes[-1]
-    print(f"growth from frame {first.frame} to frame {last.frame} ({elapsed:.0f} s in all, "
-          f"{restarts} worker restarts):")
+    print(
+        f"growth from frame {first.frame} to frame {last.frame} ({elapsed:.0f} s in all, "
+        f"{restarts} worker restarts):"
+    )
     for what, a, b in growth(first, last):
         change = (b - a) / a if a else 0.0
         bad = change > tolerance
@@ -159,8 +166,10 @@ def soak_config(name: str, model, size, frames: int, every: int, tolerance: floa
     time.sleep(0.2)
     alive = [pid for pid in pids if os.path.exists(f"/proc/{pid}") and _not_zombie(pid)]
     leftover = bool(segment_holders(segment))
-    print(f"  after close: {len(alive)} worker processes alive, segment {segment} "
-          f"{'STILL PRESENT' if leftover else 'removed'}")
+    print(
+        f"  after close: {len(alive)} worker processes alive, segment {segment} "
+        f"{'STILL PRESENT' if leftover else 'removed'}"
+    )
     return ok and not alive and not leftover
 
 
@@ -178,8 +187,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=10000, help="frames per config")
     ap.add_argument("--configs", default="db-2,2d-2", help="comma-separated config names or paths")
     ap.add_argument("--size", default="320x180", help="WIDTHxHEIGHT")
-    ap.add_argument("--model", default="synth:blob:100k", help="model source (load_model): 'default', synth:..., a PLY")
-    ap.add_argument("--every", type=int, default=1000, help="frames between reports (the first one is the baseline)")
+    ap.add_argument(
+        "--model", default="synth:blob:100k", help="model source (load_model): 'default', synth:..., a PLY"
+    )
+    ap.add_argument(
+        "--every", type=int, default=1000, help="frames between reports (the first one is the baseline)"
+    )
     ap.add_argument("--tolerance", type=float, default=0.05, help="allowed growth, as a fraction")
     args = ap.parse_args(argv)
     try:
@@ -195,7 +208,9 @@ def main(argv=None) -> int:
     model = load_model(None if args.model == "default" else args.model)
     ok = True
     for name in [c.strip() for c in args.configs.split(",") if c.strip()]:
-        ok &= soak_config(name, model, (width, height), args.frames, args.every, args.tolerance, RenderSettings())
+        ok &= soak_config(
+            name, model, (width, height), args.frames, args.every, args.tolerance, RenderSettings()
+        )
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 

@@ -48,8 +48,15 @@ def main(argv: list[str]) -> int:
             config = base.with_balance_mode(mode)
             settings = config.render.apply(RenderSettings())
             with started(config, (width, height), settings, load) as setup:
-                loop = RankLoop(setup.comm, setup.renderer, setup.strategy, setup.options, 30.0, 120.0,
-                                balancer=balancer_for(config, setup))
+                loop = RankLoop(
+                    setup.comm,
+                    setup.renderer,
+                    setup.strategy,
+                    setup.options,
+                    30.0,
+                    120.0,
+                    balancer=balancer_for(config, setup),
+                )
                 if setup.comm.rank != 0:
                     loop.follow()
                     continue
@@ -59,10 +66,21 @@ def main(argv: list[str]) -> int:
 
                 run = loop.drive(frames, warmup, camera_at, on_image=save)
                 assert run.complete
-                runs.append({"mode": mode, "round": round_, "frames": [
-                    {"render_s": [r.render_s for r in f.ranks],
-                     "shares": None if f.shares is None else [[list(s.viewport), list(s.db_range)] for s in f.shares]}
-                    for f in run.frames]})
+                runs.append(
+                    {
+                        "mode": mode,
+                        "round": round_,
+                        "frames": [
+                            {
+                                "render_s": [r.render_s for r in f.ranks],
+                                "shares": None
+                                if f.shares is None
+                                else [[list(s.viewport), list(s.db_range)] for s in f.shares],
+                            }
+                            for f in run.frames
+                        ],
+                    }
+                )
     if runs:
         (out / "runs.json").write_text(json.dumps(runs))
         with open(out / "cameras.pkl", "wb") as f:

@@ -47,8 +47,9 @@ def main(argv: list[str]) -> int:
             with started(config, (width, height), settings, load) as setup:
                 for name in strategies.split(","):
                     strategy = STRATEGIES[name]
-                    loop = RankLoop(setup.comm, setup.renderer, strategy, strategy_options(strategy, config),
-                                    30.0, 120.0)
+                    loop = RankLoop(
+                        setup.comm, setup.renderer, strategy, strategy_options(strategy, config), 30.0, 120.0
+                    )
                     if setup.comm.rank != 0:
                         loop.follow()
                         continue

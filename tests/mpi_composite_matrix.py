@@ -17,10 +17,10 @@ import numpy as np
 # this checkout's package and the tests' helpers, whatever is installed (the script runs as a file)
 sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).resolve().parent)]
 
-from mpi_images import MODES, reference_frame, synthetic_ranks  # noqa: E402
+from mpi_images import MODES, reference_frame, synthetic_ranks
 
-from parrender.cluster.comm import MPICommunicator  # noqa: E402
-from parrender.cluster.compositing import STRATEGIES, RankImage, roi_of  # noqa: E402
+from parrender.cluster.comm import MPICommunicator
+from parrender.cluster.compositing import STRATEGIES, RankImage, roi_of
 
 H, W = 47, 61  # odd sizes: pieces start and end mid-row
 
@@ -28,10 +28,18 @@ H, W = 47, 61  # odd sizes: pieces start and end mid-row
 def synthetic_cases(comm, passed, failed):
     """Every strategy x mode x depth dtype, and a few options, on synthetic images."""
     n = comm.size
-    cases = [(name, mode, dtype, {}) for name in sorted(STRATEGIES) for mode in MODES
-             for dtype in (np.float32, np.uint16)]
-    cases += [("radix-k", "db", np.uint16, {"k": 2}), ("radix-k", "2d-db", np.float32, {"k": 3}),
-              ("binary-swap", "2d-db", np.uint16, {"interlace": True}), ("radix-k", "db", np.float32, {"interlace": True})]
+    cases = [
+        (name, mode, dtype, {})
+        for name in sorted(STRATEGIES)
+        for mode in MODES
+        for dtype in (np.float32, np.uint16)
+    ]
+    cases += [
+        ("radix-k", "db", np.uint16, {"k": 2}),
+        ("radix-k", "2d-db", np.float32, {"k": 3}),
+        ("binary-swap", "2d-db", np.uint16, {"interlace": True}),
+        ("radix-k", "db", np.float32, {"interlace": True}),
+    ]
     for index, (name, mode, dtype, options) in enumerate(cases):
         label = f"{name}{options or ''}/{mode}/{np.dtype(dtype).name}"
         root = index % n  # every rank takes a turn as root
@@ -97,8 +105,12 @@ def gl_case(comm, passed, failed, skipped):
 def _roi_contains(outer, inner) -> bool:
     if inner[2] == 0 or inner[3] == 0:
         return True
-    return (outer[0] <= inner[0] and outer[1] <= inner[1] and inner[0] + inner[2] <= outer[0] + outer[2]
-            and inner[1] + inner[3] <= outer[1] + outer[3])
+    return (
+        outer[0] <= inner[0]
+        and outer[1] <= inner[1]
+        and inner[0] + inner[2] <= outer[0] + outer[2]
+        and inner[1] + inner[3] <= outer[1] + outer[3]
+    )
 
 
 def main() -> int:
@@ -111,11 +123,14 @@ def main() -> int:
         synthetic_cases(comm, passed, failed)
         if "--gl" in sys.argv[1:]:
             gl_case(comm, passed, failed, skipped)
-    except Exception:
+    except Exception:  # noqa: BLE001
         # one rank failing would leave the others waiting: end them all with the traceback
         comm.abort(3, f"rank {comm.rank}: " + traceback.format_exc())
     if comm.rank == 0:
-        print(json.dumps({"ranks": comm.size, "passed": passed, "failed": failed, "skipped": skipped}), flush=True)
+        print(
+            json.dumps({"ranks": comm.size, "passed": passed, "failed": failed, "skipped": skipped}),
+            flush=True,
+        )
     return 1 if failed else 0
 
 

@@ -57,8 +57,18 @@ def reference_frame(images: list[RankImage]) -> np.ndarray:
     n = len(images)
     out = np.zeros((h, w), np.uint32)
     composite_reference(
-        out, np.stack([im.color.reshape(-1) for im in images]), np.stack([im.depth.reshape(-1) for im in images]),
-        np.array([[0, 0, w, h]], np.int64), np.zeros((1, 2), np.int64), np.array([0xFFFFFFFF], np.uint32),
-        np.array([0, n], np.int64), np.arange(n, dtype=np.int64), np.arange(n, dtype=np.int64),
-        np.array([[0, 0, w, h]] * n, np.int64), BG, 0, h)
+        out,
+        np.stack([im.color.reshape(-1) for im in images]),
+        np.stack([im.depth.reshape(-1) for im in images]),
+        np.array([[0, 0, w, h]], np.int64),
+        np.zeros((1, 2), np.int64),
+        np.array([0xFFFFFFFF], np.uint32),
+        np.array([0, n], np.int64),
+        np.arange(n, dtype=np.int64),
+        np.arange(n, dtype=np.int64),
+        np.array([[0, 0, w, h]] * n, np.int64),
+        BG,
+        0,
+        h,
+    )
     return out

@@ -23,14 +23,16 @@ OPEN_MPI_ROOT_ENV = {"OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONF
 """Open MPI's mpiexec refuses to start as root without both (``--allow-run-as-root``)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def mpi_library() -> str:
     """``MPI_Get_library_version`` of the MPI mpi4py loads in this interpreter ('' when it cannot say).
 
     Asked in a fresh process without ``MPI_Init`` (an Open MPI singleton would leave its segment
     behind, and the test process must not start MPI)."""
-    code = ("import mpi4py; mpi4py.rc.initialize = mpi4py.rc.finalize = False; "
-            "from mpi4py import MPI; print(MPI.Get_library_version())")
+    code = (
+        "import mpi4py; mpi4py.rc.initialize = mpi4py.rc.finalize = False; "
+        "from mpi4py import MPI; print(MPI.Get_library_version())"
+    )
     try:
         result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     except (OSError, subprocess.TimeoutExpired):
@@ -111,5 +113,6 @@ def mpi_session_dirs() -> set[str]:
 
 def mpi_leftovers() -> set[str]:
     """:func:`mpi_segments` and :func:`mpi_session_dirs` together (compare a set taken before a run)."""
-    return {f"/dev/shm/{name}" for name in mpi_segments()} | {f"{tempfile.gettempdir()}/{name}"
-                                                               for name in mpi_session_dirs()}
+    return {f"/dev/shm/{name}" for name in mpi_segments()} | {
+        f"{tempfile.gettempdir()}/{name}" for name in mpi_session_dirs()
+    }

@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cached_model
 
 from parrender import knobs
 from parrender.cli import main
 from parrender.render import accumulate, samples
 from parrender.render.accumulate import Accumulator, IdleAA, average, resolve, same_camera
 from parrender.render.camera import Camera, load_camera_path
-
-from conftest import cached_model
 
 HOLD_PATH = Path(__file__).resolve().parents[1] / "configs" / "paths" / "hold.path"
 SIZE = (64, 48)
@@ -75,7 +74,7 @@ def test_idle_aa_accumulates_while_still_and_restarts_on_a_change():
         assert idle.begin(still) == offsets[k]
         idle.add(frames[k])
         assert idle.count == k + 1
-        assert np.array_equal(idle.image(), average(frames[:k + 1]))
+        assert np.array_equal(idle.image(), average(frames[: k + 1]))
     assert idle.done and idle.begin(still) is None  # final: nothing more to render
     assert np.array_equal(idle.image(), average(frames))
     with pytest.raises(RuntimeError):
@@ -108,7 +107,9 @@ def test_the_aa_knob():
 
     with pytest.raises(ConfigError, match=r"render\.aa"):
         parse_config({"render": {"aa": 0}, "compound": {"mode": "db", "workers": 2}}, "t.toml")
-    assert parse_config({"render": {"aa": 8}, "compound": {"mode": "db", "workers": 2}}, "t.toml").render.aa == 8
+    assert (
+        parse_config({"render": {"aa": 8}, "compound": {"mode": "db", "workers": 2}}, "t.toml").render.aa == 8
+    )
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -136,12 +137,15 @@ def _one_context(model, camera, n):
     from parrender.render.single import render_frame
 
     image, _ = accumulate.render_accumulated(
-        lambda j: render_frame(model.tree, camera, size=SIZE, jitter=j).color, n)
+        lambda j: render_frame(model.tree, camera, size=SIZE, jitter=j).color, n
+    )
     return image.copy()
 
 
-@pytest.mark.parametrize("config_name, balance", [("single", None), ("2d-2", None), ("db-2", None),
-                                                  ("2d-2", "tiles"), ("db-2", "tiles")])
+@pytest.mark.parametrize(
+    "config_name, balance",
+    [("single", None), ("2d-2", None), ("db-2", None), ("2d-2", "tiles"), ("db-2", "tiles")],
+)
 def test_engine_aa_equals_one_context_accumulation(egl, model, config_name, balance):
     from parrender.config import resolve_config
     from parrender.measure.antialias import AntiAliased
@@ -188,8 +192,24 @@ def test_idle_aa_in_one_context_reaches_the_full_average(egl, model):
 def test_bench_idle_aa_reports_the_samples(egl, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("PARRENDER_CACHE_DIR", str(tmp_path / "cache"))
     out = tmp_path / "b.json"
-    argv = ["bench", "synth:sphere:2000", "--no-engine", "--size", "64x48", "--frames", "6", "--warmup", "0",
-            "--aa", "4", "--idle-aa", "--camera-path", str(HOLD_PATH), "--json", str(out)]
+    argv = [
+        "bench",
+        "synth:sphere:2000",
+        "--no-engine",
+        "--size",
+        "64x48",
+        "--frames",
+        "6",
+        "--warmup",
+        "0",
+        "--aa",
+        "4",
+        "--idle-aa",
+        "--camera-path",
+        str(HOLD_PATH),
+        "--json",
+        str(out),
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "idle anti-aliasing (up to 4 samples)" in text and "3 of 6 had all 4; 4 rendered a sample" in text

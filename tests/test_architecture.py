@@ -72,7 +72,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
                 state[path.pop()] = 2
                 stack.pop()
             elif state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             elif not state.get(nxt):
                 state[nxt] = 1
                 path.append(nxt)
@@ -112,10 +112,17 @@ def test_only_the_command_line_imports_the_commands():
 def test_the_knob_registry_stays_light():
     # config loading imports the registry: it must not pull in numba or moderngl
     registry = ast.parse((ROOT / "knobs.py").read_text())
-    imported = {alias.name.split(".")[0] for node in ast.walk(registry) if isinstance(node, ast.Import)
-                for alias in node.names}
-    imported |= {node.module.split(".")[0] for node in ast.walk(registry)
-                 if isinstance(node, ast.ImportFrom) and node.module}
+    imported = {
+        alias.name.split(".")[0]
+        for node in ast.walk(registry)
+        if isinstance(node, ast.Import)
+        for alias in node.names
+    }
+    imported |= {
+        node.module.split(".")[0]
+        for node in ast.walk(registry)
+        if isinstance(node, ast.ImportFrom) and node.module
+    }
     assert not imported & {"numba", "moderngl", "numpy", PACKAGE}, imported
 
 
@@ -137,12 +144,21 @@ def test_cluster_sits_beside_parallel():
     # nothing under it imports cluster, and cluster never imports measuring or command code
     graph = import_graph()
     below = ("parallel", "render", "decomp", "mesh", "balance", "knobs", "config", "fileio", "text")
-    upward = sorted(f"{name} imports {target}" for name, targets in graph.items()
-                    if name.startswith(f"{PACKAGE}.cluster") for target in targets
-                    if target != PACKAGE and not target.startswith(f"{PACKAGE}.cluster")
-                    and not any(target == f"{PACKAGE}.{b}" or target.startswith(f"{PACKAGE}.{b}.") for b in below))
+    upward = sorted(
+        f"{name} imports {target}"
+        for name, targets in graph.items()
+        if name.startswith(f"{PACKAGE}.cluster")
+        for target in targets
+        if target != PACKAGE
+        and not target.startswith(f"{PACKAGE}.cluster")
+        and not any(target == f"{PACKAGE}.{b}" or target.startswith(f"{PACKAGE}.{b}.") for b in below)
+    )
     assert not upward, "; ".join(upward)
-    downward = sorted(f"{name} imports {target}" for name, targets in graph.items()
-                      if any(name == f"{PACKAGE}.{b}" or name.startswith(f"{PACKAGE}.{b}.") for b in below)
-                      for target in targets if target.startswith(f"{PACKAGE}.cluster"))
+    downward = sorted(
+        f"{name} imports {target}"
+        for name, targets in graph.items()
+        if any(name == f"{PACKAGE}.{b}" or name.startswith(f"{PACKAGE}.{b}.") for b in below)
+        for target in targets
+        if target.startswith(f"{PACKAGE}.cluster")
+    )
     assert not downward, "; ".join(downward)

@@ -33,7 +33,7 @@ def root_of(plan) -> Share:
 
 def tile_times(shares, field: np.ndarray) -> list[float]:
     """Busy time per tile: the field summed over it."""
-    return [float(field[y:y + h, x:x + w].sum()) for x, y, w, h in (s.viewport for s in shares)]
+    return [float(field[y : y + h, x : x + w].sum()) for x, y, w, h in (s.viewport for s in shares)]
 
 
 def leaf_times(shares, cost: np.ndarray, starts: np.ndarray) -> list[float]:
@@ -101,7 +101,7 @@ def test_db_converges_within_ten_frames_after_a_jump():
 def coverage(shares, size=(W, H)) -> np.ndarray:
     count = np.zeros((size[1], size[0]), dtype=np.int64)
     for x, y, w, h in (s.viewport for s in shares):
-        count[y:y + h, x:x + w] += 1
+        count[y : y + h, x : x + w] += 1
     return count
 
 
@@ -133,7 +133,7 @@ def test_shares_always_partition_the_screen_and_the_leaves(seed):
 
 def test_damping_blends_the_old_split_with_the_measured_one():
     plan = plan_of("2d", 2)
-    left, right = plan.shares
+    _left, _right = plan.shares
     root = root_of(plan)
     field = np.ones((H, W))
     field[:, : W // 4] = 3.0
@@ -161,14 +161,16 @@ def test_resistance_holds_a_small_move_and_lets_a_large_one_through():
 
 def test_boundary_snaps_the_split():
     plan = plan_of("2d", 2)
-    shares = balance_shares(plan.shares, [1.3, 1.0], dataclasses.replace(LOAD, boundary=16), "2d", root_of(plan))
+    shares = balance_shares(
+        plan.shares, [1.3, 1.0], dataclasses.replace(LOAD, boundary=16), "2d", root_of(plan)
+    )
     assert shares[0].viewport[2] % 16 == 0 and shares[0].viewport[2] < W // 2
 
 
 def test_usage_weights_set_each_workers_part_of_the_time():
     plan = plan_of("2d", 2)
     settings = dataclasses.replace(LOAD, usage=(1.0, 3.0), damping=0.0)
-    shares, history = run_2d(plan.shares, np.ones((H, W)), 6, settings)
+    shares, _history = run_2d(plan.shares, np.ones((H, W)), 6, settings)
     times = tile_times(shares, np.ones((H, W)))
     assert times[1] / times[0] == pytest.approx(3.0, rel=0.02)
 
@@ -182,14 +184,20 @@ def test_degenerate_inputs_keep_the_shares_sound():
     assert balance_shares(single.shares, [1.0], LOAD, "2d", root_of(single)) == single.shares
     # a worker with an empty share (it reported nothing) gets pixels back
     left, right = plan.shares
-    empty = (dataclasses.replace(left, viewport=(0, 0, 0, 0)), dataclasses.replace(right, viewport=(0, 0, W, H)))
+    empty = (
+        dataclasses.replace(left, viewport=(0, 0, 0, 0)),
+        dataclasses.replace(right, viewport=(0, 0, W, H)),
+    )
     moved = balance_shares(empty, [None, 1.0], dataclasses.replace(LOAD, damping=0.0), "2d", root)
     assert moved[0].viewport[2] == W // 2 and (coverage(moved) == 1).all()
     # one leaf: one range draws it, the other nothing, and both stay valid
     db = plan_of("db", 2)
     ranges = balance_shares(db.shares, [1.0, 0.0], LOAD, "db", root_of(db), np.array([0.0]))
     db.with_shares(ranges)
-    assert sorted(leaf_block(np.array([0.0]), r.db_range) for r in ranges) in ([(0, 0), (0, 1)], [(0, 1), (1, 1)])
+    assert sorted(leaf_block(np.array([0.0]), r.db_range) for r in ranges) in (
+        [(0, 0), (0, 1)],
+        [(0, 1), (1, 1)],
+    )
     with pytest.raises(ValueError, match="busy times"):
         balance_shares(plan.shares, [1.0], LOAD, "2d", root)
 
@@ -207,8 +215,15 @@ def test_balance_config_is_checked_key_by_key():
         with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as err:
             parse_config({**base, "balance": {"mode": "load", **table}})
         assert "\n" not in str(err.value)
-    with pytest.raises(ConfigError, match=r"balance\.mode: 'load' balances '2d' and 'db' compounds, and this config has none"):
-        parse_config({"balance": {"mode": "load"}, "compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}})
+    with pytest.raises(
+        ConfigError, match=r"balance\.mode: 'load' balances '2d' and 'db' compounds, and this config has none"
+    ):
+        parse_config(
+            {
+                "balance": {"mode": "load"},
+                "compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]},
+            }
+        )
     with pytest.raises(ConfigError, match="balance.damping"):
         BalanceSettings(damping=-0.1)
 
@@ -237,7 +252,9 @@ def test_balance_flags_replace_the_mode_and_refuse_what_cannot_balance():
     assert args.freeze_balance
     assert apply_balance_arguments(resolve_config("db-2"), args).balance.mode == "load"
     assert apply_balance_arguments(resolve_config("db-2"), parser.parse_args([])).balance.mode == "none"
-    assert apply_balance_arguments(resolve_config("eye-db-4"), args).balance.mode == "load"  # its db compounds
+    assert (
+        apply_balance_arguments(resolve_config("eye-db-4"), args).balance.mode == "load"
+    )  # its db compounds
     with pytest.raises(ConfigError, match=r"eye-2\.toml: balance\.mode: .* and this config has none"):
         apply_balance_arguments(resolve_config("eye-2"), args)
 
@@ -268,12 +285,14 @@ def test_nested_compounds_balance_each_node_and_stay_a_partition(name):
     for _ in range(11):
         times = nested_times(shares, field, cost, starts)
         history.append(times)
-        shares = balance_tree(node, Share(eye.eye, 0, (0, 0, *eye.size)), shares, times, LOAD, starts, plan.shares)
+        shares = balance_tree(
+            node, Share(eye.eye, 0, (0, 0, *eye.size)), shares, times, LOAD, starts, plan.shares
+        )
         plan.with_shares(shares)  # tiles cover every pixel, ranges partition [0, 1) under every pixel
     if name == "eye-db-4":
         # an eye compound moves nothing: each eye keeps its image, its two workers split its range
         assert [s.viewport for s in shares] == [s.viewport for s in plan.shares]
-        assert all(imbalance(history[10][i:i + 2]) < 1.10 for i in (0, 2))
+        assert all(imbalance(history[10][i : i + 2]) < 1.10 for i in (0, 2))
     else:  # converged within 10 frames: tiles against tiles, and the ranges inside each tile
         assert imbalance(history[0]) > 3
         assert imbalance(history[10]) < 1.10, history[10]

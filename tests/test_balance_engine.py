@@ -111,6 +111,8 @@ def test_bench_json_records_each_frames_shares_and_balance(tmp_path):
     assert doc["config"]["balance"] == {"mode": "load", "damping": 0.5, "boundary": 1, "resistance": 0.0,
                                         "usage": None, "frozen": True}  # fmt: skip
     frames = doc["frames"]
-    assert all(len(f["shares"]) == 2 and f["imbalance"] >= 1.0 and 0.0 <= f["idle_share"] < 1.0 for f in frames)
+    assert all(
+        len(f["shares"]) == 2 and f["imbalance"] >= 1.0 and 0.0 <= f["idle_share"] < 1.0 for f in frames
+    )
     assert len({tuple(f["shares"][0]["viewport"]) for f in frames}) == 1  # frozen
     assert doc["summary"]["imbalance_median"] >= 1.0

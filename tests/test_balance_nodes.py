@@ -7,17 +7,19 @@ import argparse
 
 import numpy as np
 import pytest
+from test_balance import even_starts, imbalance, nested_times, off_centre_field
 
 from parrender.balance.load import BalanceNode, LoadEqualizer, balance_tree, equalizer_for, task_weights
 from parrender.config import BalanceSettings, ConfigError, parse_config
 from parrender.decomp.compound import compile_plan
 from parrender.decomp.share import Share
-from test_balance import even_starts, imbalance, nested_times, off_centre_field
 
 W, H = 320, 180
 
 
-def nested(first: dict | None = None, second: dict | None = None, root: dict | None = None, top: dict | None = None):
+def nested(
+    first: dict | None = None, second: dict | None = None, root: dict | None = None, top: dict | None = None
+):
     """A ``2d`` of two ``db`` pairs; each part may carry a balance table."""
     children = []
     for table in (first, second):
@@ -35,15 +37,29 @@ def nested(first: dict | None = None, second: dict | None = None, root: dict | N
 
 
 def test_node_tables_inherit_from_the_nearest_ancestor():
-    config = parse_config(nested(first={"damping": 0.9}, second={"mode": "none"}, root={"boundary": 4},
-                                 top={"mode": "load", "damping": 0.2, "resistance": 3}))
+    config = parse_config(
+        nested(
+            first={"damping": 0.9},
+            second={"mode": "none"},
+            root={"boundary": 4},
+            top={"mode": "load", "damping": 0.2, "resistance": 3},
+        )
+    )
     node = BalanceNode.of(config.compound, config.balance)
     first, second = node.children
-    assert (node.settings.mode, node.settings.damping, node.settings.boundary, node.settings.resistance) == \
-        ("load", 0.2, 4, 3.0)
+    assert (node.settings.mode, node.settings.damping, node.settings.boundary, node.settings.resistance) == (
+        "load",
+        0.2,
+        4,
+        3.0,
+    )
     # the first pair: its own damping, the root's boundary, the top's resistance
-    assert (first.settings.mode, first.settings.damping, first.settings.boundary, first.settings.resistance) == \
-        ("load", 0.9, 4, 3.0)
+    assert (
+        first.settings.mode,
+        first.settings.damping,
+        first.settings.boundary,
+        first.settings.resistance,
+    ) == ("load", 0.9, 4, 3.0)
     assert (second.settings.mode, second.settings.damping, second.settings.boundary) == ("none", 0.2, 4)
     assert config.balances()
 
@@ -79,8 +95,18 @@ def test_bad_node_tables_are_one_line_errors_naming_the_key_path(data, where):
 
 
 def test_an_eye_compound_passes_its_table_on():
-    config = parse_config({"compound": {"mode": "eye", "balance": {"mode": "load", "damping": 0.7}, "children": [
-        {"eye": "left", "mode": "db", "workers": 2}, {"eye": "right", "mode": "db", "workers": 2}]}})
+    config = parse_config(
+        {
+            "compound": {
+                "mode": "eye",
+                "balance": {"mode": "load", "damping": 0.7},
+                "children": [
+                    {"eye": "left", "mode": "db", "workers": 2},
+                    {"eye": "right", "mode": "db", "workers": 2},
+                ],
+            }
+        }
+    )
     node = BalanceNode.of(config.compound, config.balance)
     assert [c.settings.damping for c in node.children] == [0.7, 0.7]
     assert config.balances()
@@ -97,8 +123,9 @@ def test_balance_flag_overrides_every_node():
     assert [c.settings.mode for c in node.walk()] == ["load", "load", "load"]
     assert node.children[0].settings.damping == 0.9  # the node's other keys stay
     with pytest.raises(ConfigError, match="balance.mode"):
-        parse_config({"compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}}
-                     ).with_balance_mode("load")
+        parse_config(
+            {"compound": {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}}
+        ).with_balance_mode("load")
 
 
 def run_nested(config, frames: int = 11):
@@ -107,8 +134,13 @@ def run_nested(config, frames: int = 11):
     starts = even_starts(256)
     cost = np.ones(256)
     cost[:64] = 6.0
-    equalizer = LoadEqualizer(config.balance, BalanceNode.of(config.compound, config.balance),
-                              Share("mono", 0, (0, 0, W, H)), plan.shares, starts)
+    equalizer = LoadEqualizer(
+        config.balance,
+        BalanceNode.of(config.compound, config.balance),
+        Share("mono", 0, (0, 0, W, H)),
+        plan.shares,
+        starts,
+    )
     history = []
     for _ in range(frames):
         times = nested_times(equalizer.shares, off_centre_field(), cost, starts)
@@ -145,7 +177,7 @@ def test_node_usage_weighs_that_nodes_workers():
     config = parse_config(nested(first={"usage": [1, 3]}, top={"mode": "load", "usage": [1, 1, 2, 2]}))
     node = BalanceNode.of(config.compound, config.balance)
     assert task_weights(node, config.balance.usage).tolist() == [1.0, 3.0, 2.0, 2.0]
-    _, shares, history = run_nested(config, 20)
+    _, _shares, history = run_nested(config, 20)
     first = history[-1][:2]
     assert first[1] / first[0] == pytest.approx(3.0, rel=0.15)  # the second worker takes three times the work
 
@@ -156,8 +188,15 @@ def test_node_tables_leave_balance_tree_without_settings_as_before():
     plan = compile_plan(config, (W, H))
     node = BalanceNode.of(config.compound)
     assert node.settings is None
-    shares = balance_tree(node, Share("mono", 0, (0, 0, W, H)), plan.shares, [4.0, 1.0, 1.0, 1.0],
-                          BalanceSettings(mode="load"), even_starts(64), plan.shares)
+    shares = balance_tree(
+        node,
+        Share("mono", 0, (0, 0, W, H)),
+        plan.shares,
+        [4.0, 1.0, 1.0, 1.0],
+        BalanceSettings(mode="load"),
+        even_starts(64),
+        plan.shares,
+    )
     assert shares != plan.shares
     plan.with_shares(shares)
 
@@ -167,7 +206,9 @@ def test_bench_json_lists_the_node_tables():
 
     info = balance_info(parse_config(nested(second={"mode": "none", "damping": 0.8}, top={"mode": "load"})))
     assert info["mode"] == "load"
-    assert [(n["path"], n["mode"], n["damping"]) for n in info["nodes"]] == [("compound.children[1]", "none", 0.8)]
+    assert [(n["path"], n["mode"], n["damping"]) for n in info["nodes"]] == [
+        ("compound.children[1]", "none", 0.8)
+    ]
     assert "target_fps" not in info["nodes"][0]
     assert "nodes" not in balance_info(parse_config(nested(top={"mode": "load"})))
 

@@ -8,8 +8,8 @@ import json
 
 import pytest
 
-from parrender.measure.benchmark import BenchResult, upload_summary
 from parrender.measure.bench_text import format_report
+from parrender.measure.benchmark import BenchResult, upload_summary
 from parrender.measure.stats import TaskFrameStats
 from parrender.measure.summary import FrameRecord
 from parrender.mesh.tree import BuildParams
@@ -40,8 +40,14 @@ def test_start_up_upload_follows_the_policy_and_the_budget(model):
     assert initial_leaves(tree, half, RenderSettings(leaf_budget_mb=whole_mb * 1.1)) == (0, tree.leaf_count)
 
 
-@pytest.mark.parametrize("settings", [RenderSettings(), RenderSettings(position_format="unorm16", normal_format="oct8"),
-                                      RenderSettings(shading="flat", normal_format="oct16")])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        RenderSettings(),
+        RenderSettings(position_format="unorm16", normal_format="oct8"),
+        RenderSettings(shading="flat", normal_format="oct16"),
+    ],
+)
 def test_upload_bytes_is_what_the_renderer_allocates(ctx, model, settings):
     from parrender.render.renderer import Renderer
 
@@ -49,7 +55,11 @@ def test_upload_bytes_is_what_the_renderer_allocates(ctx, model, settings):
     for first, end in ((0, tree.leaf_count), (2, 5), (3, 3)):
         renderer = Renderer(ctx, tree, settings, leaf_range=(first, end))
         try:
-            assert renderer.bytes_for(first, end) == renderer.gpu_bytes == upload_bytes(tree, settings, first, end)
+            assert (
+                renderer.bytes_for(first, end)
+                == renderer.gpu_bytes
+                == upload_bytes(tree, settings, first, end)
+            )
         finally:
             renderer.release()
 
@@ -59,8 +69,16 @@ def worker_state(ctx, model, settings, db_range):
     from parrender.parallel.worker import WorkerSpec, _State
     from parrender.render.renderer import Renderer
 
-    spec = WorkerSpec(index=0, task=None, depth_slot=-1, cache_path=str(model.cache_path), cache_file_id=None,
-                      layout=None, settings=settings, lp_num_threads=1)
+    spec = WorkerSpec(
+        index=0,
+        task=None,
+        depth_slot=-1,
+        cache_path=str(model.cache_path),
+        cache_file_id=None,
+        layout=None,
+        settings=settings,
+        lp_num_threads=1,
+    )
     held = initial_leaves(model.tree, db_range, settings)
     return _State(spec, None, model.tree, Renderer(ctx, model.tree, settings, leaf_range=held), ctx, {})
 
@@ -98,20 +116,51 @@ def fake_result(with_upload: bool, scales=(1.0, 1.0)) -> BenchResult:
     for i, scale in enumerate(scales):
         workers = [TaskFrameStats(busy=0.01, draw=0.01, triangles=5), TaskFrameStats(busy=0.012, draw=0.012)]
         if with_upload and i == 1:
-            workers[1] = dataclasses.replace(workers[1], upload=0.004, upload_bytes=3 * 2**20,
-                                             resident_bytes=200 * 2**20)
+            workers[1] = dataclasses.replace(
+                workers[1], upload=0.004, upload_bytes=3 * 2**20, resident_bytes=200 * 2**20
+            )
         frames.append(FrameRecord(i, 0.02, FrameTimings(i + 1, total=0.02, workers=workers, scale=scale)))
-    info = [{"leaf_range": (0, 4), "gpu_bytes": 2**20, "resident_bytes": 150 * 2**20, "startup": {"upload_s": 0.002}},
-            {"leaf_range": (4, 8), "gpu_bytes": 2**20, "resident_bytes": 150 * 2**20, "startup": {"upload_s": 0.003}}]
+    info = [
+        {
+            "leaf_range": (0, 4),
+            "gpu_bytes": 2**20,
+            "resident_bytes": 150 * 2**20,
+            "startup": {"upload_s": 0.002},
+        },
+        {
+            "leaf_range": (4, 8),
+            "gpu_bytes": 2**20,
+            "resident_bytes": 150 * 2**20,
+            "startup": {"upload_s": 0.003},
+        },
+    ]
     balance = {"mode": "load", "frozen": False}
     if len(set(scales)) > 1:
         balance["target_fps"] = 30.0
-    config = {"name": "db-2", "mode": "db", "workers": 2, "compositing": "serial", "balance": balance,
-              "tasks": [{"index": i, "eye": "mono", "viewport": [0, 0, 8, 8], "db_range": [i / 2, (i + 1) / 2]}
-                        for i in range(2)]}
-    return BenchResult(config=config, model={"name": "m", "triangles": 10, "leaves": 8, "load_s": 0.1},
-                       settings={"shading": "phong"}, size=(8, 8), frames_requested=len(scales), warmup=0,
-                       camera="spin", engine=True, frames=frames, worker_info=info, complete=True)
+    config = {
+        "name": "db-2",
+        "mode": "db",
+        "workers": 2,
+        "compositing": "serial",
+        "balance": balance,
+        "tasks": [
+            {"index": i, "eye": "mono", "viewport": [0, 0, 8, 8], "db_range": [i / 2, (i + 1) / 2]}
+            for i in range(2)
+        ],
+    }
+    return BenchResult(
+        config=config,
+        model={"name": "m", "triangles": 10, "leaves": 8, "load_s": 0.1},
+        settings={"shading": "phong"},
+        size=(8, 8),
+        frames_requested=len(scales),
+        warmup=0,
+        camera="spin",
+        engine=True,
+        frames=frames,
+        worker_info=info,
+        complete=True,
+    )
 
 
 def test_re_uploads_reach_the_summary_the_json_and_the_text():

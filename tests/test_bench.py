@@ -12,7 +12,7 @@ import pytest
 
 from parrender.cli import main
 from parrender.commands import bench as bench_command
-from parrender.measure import benchmark, bench_text, summary
+from parrender.measure import bench_text, benchmark, summary
 from parrender.measure.run import Progress
 from parrender.measure.stats import TaskFrameStats
 from parrender.measure.summary import FrameRecord
@@ -21,8 +21,18 @@ MODEL = "synth:sphere:2000"
 SIZE = "64x48"
 FRAMES = 3
 EQPLY_LINE = re.compile(r"^\d+\.\d ms for \d+ frames @ \d+\.\d\d FPS$")
-FRAME_KEYS = {"frame_id", "frame", "wall", "total", "send", "render_wait", "composite", "assemble", "sync", "workers"}
-
+FRAME_KEYS = {
+    "frame_id",
+    "frame",
+    "wall",
+    "total",
+    "send",
+    "render_wait",
+    "composite",
+    "assemble",
+    "sync",
+    "workers",
+}
 
 
 @pytest.fixture(autouse=True)

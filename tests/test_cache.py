@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from faulty_io import FailingFile
 
 from parrender import fileio
 from parrender.mesh import cache
 from parrender.mesh.cache import CacheError, Expect, load_tree, open_cache, read_header, save_tree
 from parrender.mesh.tree import BuildParams, KdTree, Normalization
-from faulty_io import FailingFile
 
 
 def make_tree(
@@ -59,7 +59,9 @@ def make_tree(
     )  # fmt: skip
 
 
-def make_wide_tree(leaf_vertices: list[int], leaf_triangles: list[int], seed: int = 0, colors: bool = True) -> KdTree:
+def make_wide_tree(
+    leaf_vertices: list[int], leaf_triangles: list[int], seed: int = 0, colors: bool = True
+) -> KdTree:
     """A valid balanced tree over the given leaves (preorder, halving the leaf list at every node)."""
     rng = np.random.default_rng(seed)
     nv, nt = np.asarray(leaf_vertices, np.int64), np.asarray(leaf_triangles, np.int64)
@@ -82,7 +84,7 @@ def make_wide_tree(leaf_vertices: list[int], leaf_triangles: list[int], seed: in
 
     build(0, n_leaves)
     n = len(left)
-    i32 = lambda v: np.asarray(v, np.int32)  # noqa: E731
+    i32 = lambda v: np.asarray(v, np.int32)
     lo = rng.random((n, 3)).astype(np.float32)
     v_total, t_total = int(nv.sum()), int(nt.sum())
     # leaf-local indices below each leaf's vertex count
@@ -260,12 +262,24 @@ def test_header_json_invalid(saved):
 @pytest.mark.parametrize(
     "edit",
     [
-        lambda h: {**h, "arrays": [{**e, "dtype": "|O"} if e["name"] == "positions" else e for e in h["arrays"]]},
-        lambda h: {**h, "arrays": [{**e, "shape": [99, 3]} if e["name"] == "positions" else e for e in h["arrays"]]},
+        lambda h: {
+            **h,
+            "arrays": [{**e, "dtype": "|O"} if e["name"] == "positions" else e for e in h["arrays"]],
+        },
+        lambda h: {
+            **h,
+            "arrays": [{**e, "shape": [99, 3]} if e["name"] == "positions" else e for e in h["arrays"]],
+        },
         lambda h: {**h, "arrays": [{**e, "offset": 8} if e["name"] == "normals" else e for e in h["arrays"]]},
         lambda h: {**h, "arrays": [e for e in h["arrays"] if e["name"] != "indices"]},
-        lambda h: {**h, "arrays": [{**e, "name": "evil"} if e["name"] == "node_lo" else e for e in h["arrays"]]},
-        lambda h: {**h, "arrays": [{**e, "name": "node_lo"} if e["name"] == "node_hi" else e for e in h["arrays"]]},
+        lambda h: {
+            **h,
+            "arrays": [{**e, "name": "evil"} if e["name"] == "node_lo" else e for e in h["arrays"]],
+        },
+        lambda h: {
+            **h,
+            "arrays": [{**e, "name": "node_lo"} if e["name"] == "node_hi" else e for e in h["arrays"]],
+        },
         lambda h: {k: v for k, v in h.items() if k != "params"},
         lambda h: {**h, "params": {"max_leaf_triangles": 0, "axis_rule": "longest", "min_depth": 3}},
         lambda h: [1, 2, 3],
@@ -341,11 +355,17 @@ def test_atomic_failure_keeps_old_cache(tmp_path, monkeypatch, where):
     exc: type[BaseException] = KeyboardInterrupt if where == "interrupt" else OSError
     if where in ("write", "interrupt"):
         real_fdopen = os.fdopen
-        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 8, exc))
+        monkeypatch.setattr(
+            fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 8, exc)
+        )
     elif where == "fsync":
-        monkeypatch.setattr(fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
+        monkeypatch.setattr(
+            fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure"))
+        )
     else:
-        monkeypatch.setattr(fileio.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace")))
+        monkeypatch.setattr(
+            fileio.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace"))
+        )
     with pytest.raises(exc, match="injected"):
         save_tree(path, make_tree(seed=5), SOURCE)
     monkeypatch.undo()
@@ -444,7 +464,9 @@ def test_leaf_range_views_small(saved):
     path, tree = saved
     loaded = load_tree(path)
     whole = cache.leaf_range_views(loaded, 0, 2)
-    assert np.array_equal(whole["positions"], tree.positions) and np.array_equal(whole["indices"], tree.indices)
+    assert np.array_equal(whole["positions"], tree.positions) and np.array_equal(
+        whole["indices"], tree.indices
+    )
     second = cache.leaf_range_views(loaded, 1, 2)
     assert second["index_base"] == 6 and np.array_equal(second["triangle_ids"], tree.triangle_ids[2:])
     assert cache.leaf_range_views(loaded, 1, 1)["positions"].shape == (0, 3)

@@ -70,84 +70,175 @@ def _set(index, value):
 # (array, edit, expected message): each edit leaves everything else of the tree valid
 FORGERIES = {
     "index past its leaf's vertex count": (
-        "indices", _set(lambda t: int(t.leaf_index_start[5]) + 7, lambda t: int(t.leaf_vertex_count[5])),
-        r"invalid array indices \(index (\d+) at position \d+ exceeds leaf 5's \1 vertices\)"),
+        "indices",
+        _set(lambda t: int(t.leaf_index_start[5]) + 7, lambda t: int(t.leaf_vertex_count[5])),
+        r"invalid array indices \(index (\d+) at position \d+ exceeds leaf 5's \1 vertices\)",
+    ),
     "index into the next leaf's vertices": (
-        "indices", _set(lambda t: int(t.leaf_index_start[0]), lambda t: int(t.leaf_vertex_count[0]) + 3),
-        r"invalid array indices \(index \d+ at position 0 exceeds leaf 0's"),
+        "indices",
+        _set(lambda t: int(t.leaf_index_start[0]), lambda t: int(t.leaf_vertex_count[0]) + 3),
+        r"invalid array indices \(index \d+ at position 0 exceeds leaf 0's",
+    ),
     "index past every vertex (last leaf)": (
-        "indices", _set(lambda t: -1, lambda t: 65535), r"invalid array indices \(index 65535 at position"),
+        "indices",
+        _set(lambda t: -1, lambda t: 65535),
+        r"invalid array indices \(index 65535 at position",
+    ),
     "leaf_vertex_start past V": (
-        "leaf_vertex_start", _set(lambda t: -1, lambda t: t.vertex_count + 10),
-        r"invalid array leaf_vertex_start \(leaf \d+ starts at \d+, expected"),
+        "leaf_vertex_start",
+        _set(lambda t: -1, lambda t: t.vertex_count + 10),
+        r"invalid array leaf_vertex_start \(leaf \d+ starts at \d+, expected",
+    ),
     "leaf_vertex_start not starting at 0": (
-        "leaf_vertex_start", _set(lambda t: 0, lambda t: 1), r"invalid array leaf_vertex_start \(leaf 0 starts at 1"),
+        "leaf_vertex_start",
+        _set(lambda t: 0, lambda t: 1),
+        r"invalid array leaf_vertex_start \(leaf 0 starts at 1",
+    ),
     "leaf_index_start overlapping the previous leaf": (
-        "leaf_index_start", _set(lambda t: 3, lambda t: int(t.leaf_index_start[3]) - 3),
-        r"invalid array leaf_index_start \(leaf 3 "),
+        "leaf_index_start",
+        _set(lambda t: 3, lambda t: int(t.leaf_index_start[3]) - 3),
+        r"invalid array leaf_index_start \(leaf 3 ",
+    ),
     "negative vertex count": (
-        "leaf_vertex_count", _set(lambda t: 2, lambda t: -1),
-        r"invalid array leaf_vertex_count \(leaf 2 has count -1: must be >= 0"),
+        "leaf_vertex_count",
+        _set(lambda t: 2, lambda t: -1),
+        r"invalid array leaf_vertex_count \(leaf 2 has count -1: must be >= 0",
+    ),
     "negative index count": (
-        "leaf_index_count", _set(lambda t: 4, lambda t: -3), r"invalid array leaf_index_count \(leaf 4 has count -3"),
+        "leaf_index_count",
+        _set(lambda t: 4, lambda t: -3),
+        r"invalid array leaf_index_count \(leaf 4 has count -3",
+    ),
     "index count not whole triangles": (
-        "leaf_index_count", _set(lambda t: 4, lambda t: int(t.leaf_index_count[4]) - 1),
-        r"invalid array leaf_index_count \(leaf 4 .* multiple of 3"),
+        "leaf_index_count",
+        _set(lambda t: 4, lambda t: int(t.leaf_index_count[4]) - 1),
+        r"invalid array leaf_index_count \(leaf 4 .* multiple of 3",
+    ),
     "more than 65535 vertices in a leaf": (
-        "leaf_vertex_count", _set(lambda t: 0, lambda t: 70000),
-        r"invalid array leaf_vertex_count \(leaf 0 .*<= 65535"),
+        "leaf_vertex_count",
+        _set(lambda t: 0, lambda t: 70000),
+        r"invalid array leaf_vertex_count \(leaf 0 .*<= 65535",
+    ),
     "leaf counts short of the arrays": (
-        "leaf_vertex_count", _set(lambda t: -1, lambda t: int(t.leaf_vertex_count[-1]) - 1),
-        r"invalid array leaf_vertex_count \(leaves hold \d+ vertex entries, the array has"),
+        "leaf_vertex_count",
+        _set(lambda t: -1, lambda t: int(t.leaf_vertex_count[-1]) - 1),
+        r"invalid array leaf_vertex_count \(leaves hold \d+ vertex entries, the array has",
+    ),
     "node_left out of range": (
-        "node_left", _set(lambda t: 0, lambda t: t.node_count + 5), r"invalid array node_left \(node 0 has left child"),
+        "node_left",
+        _set(lambda t: 0, lambda t: t.node_count + 5),
+        r"invalid array node_left \(node 0 has left child",
+    ),
     "node_left backwards (cycle to the root)": (
-        "node_left", _set(lambda t: _inner(t, 3), lambda t: 0), r"invalid array node_left \(node \d+ has left child 0"),
+        "node_left",
+        _set(lambda t: _inner(t, 3), lambda t: 0),
+        r"invalid array node_left \(node \d+ has left child 0",
+    ),
     "node_right backwards (self loop)": (
-        "node_right", _set(lambda t: 0, lambda t: 0), r"invalid array node_right \(node 0 has right child 0"),
+        "node_right",
+        _set(lambda t: 0, lambda t: 0),
+        r"invalid array node_right \(node 0 has right child 0",
+    ),
     "node_right shared with the left child (a DAG)": (
-        "node_right", _set(lambda t: 0, lambda t: 1), r"invalid array node_right \(node 0 has right child 1"),
+        "node_right",
+        _set(lambda t: 0, lambda t: 1),
+        r"invalid array node_right \(node 0 has right child 1",
+    ),
     "node_right out of range": (
-        "node_right", _set(lambda t: _inner(t, 2), lambda t: 2**31 - 1), r"invalid array node_right"),
+        "node_right",
+        _set(lambda t: _inner(t, 2), lambda t: 2**31 - 1),
+        r"invalid array node_right",
+    ),
     "one child missing": (
-        "node_right", _set(lambda t: _inner(t, 1), lambda t: -1), r"invalid array node_right \(node \d+ has children"),
+        "node_right",
+        _set(lambda t: _inner(t, 1), lambda t: -1),
+        r"invalid array node_right \(node \d+ has children",
+    ),
     "a leaf turned into an inner node": (
-        "node_left", _set(lambda t: int(t.leaf_node[-1]), lambda t: int(t.leaf_node[-1]) + 1), r"invalid array node_"),
+        "node_left",
+        _set(lambda t: int(t.leaf_node[-1]), lambda t: int(t.leaf_node[-1]) + 1),
+        r"invalid array node_",
+    ),
     "node_end past n": (
-        "node_end", _set(lambda t: 1, lambda t: t.node_count + 1), r"invalid array node_end \(node 1 has subtree end"),
+        "node_end",
+        _set(lambda t: 1, lambda t: t.node_count + 1),
+        r"invalid array node_end \(node 1 has subtree end",
+    ),
     "leaf_node naming an inner node": (
-        "leaf_node", _set(lambda t: 3, lambda t: 0), r"invalid array leaf_node \(leaf 3 is node 0"),
+        "leaf_node",
+        _set(lambda t: 3, lambda t: 0),
+        r"invalid array leaf_node \(leaf 3 is node 0",
+    ),
     "leaf_node out of range": (
-        "leaf_node", _set(lambda t: 0, lambda t: -7), r"invalid array leaf_node \(leaf 0 is node -7"),
+        "leaf_node",
+        _set(lambda t: 0, lambda t: -7),
+        r"invalid array leaf_node \(leaf 0 is node -7",
+    ),
     "node_leaf_start inconsistent with leaf_node": (
-        "node_leaf_start", _set(lambda t: int(t.leaf_node[6]), lambda t: 7), r"invalid array node_leaf_start"),
+        "node_leaf_start",
+        _set(lambda t: int(t.leaf_node[6]), lambda t: 7),
+        r"invalid array node_leaf_start",
+    ),
     "node_leaf_end past L": (
-        "node_leaf_end", _set(lambda t: 0, lambda t: t.leaf_count + 1), r"invalid array node_leaf_end \(node 0 says"),
+        "node_leaf_end",
+        _set(lambda t: 0, lambda t: t.leaf_count + 1),
+        r"invalid array node_leaf_end \(node 0 says",
+    ),
     "NaN in node_lo": (
-        "node_lo", _set(lambda t: (4, 1), lambda t: np.nan), r"invalid array node_lo \(non-finite value at node 4"),
+        "node_lo",
+        _set(lambda t: (4, 1), lambda t: np.nan),
+        r"invalid array node_lo \(non-finite value at node 4",
+    ),
     "infinite node_hi": (
-        "node_hi", _set(lambda t: (0, 2), lambda t: np.inf), r"invalid array node_hi \(non-finite value at node 0"),
+        "node_hi",
+        _set(lambda t: (0, 2), lambda t: np.inf),
+        r"invalid array node_hi \(non-finite value at node 0",
+    ),
     "NaN node_center": (
-        "node_center", _set(lambda t: (2, 0), lambda t: np.nan), r"invalid array node_center"),
+        "node_center",
+        _set(lambda t: (2, 0), lambda t: np.nan),
+        r"invalid array node_center",
+    ),
     "negative radius": (
-        "node_radius", _set(lambda t: 3, lambda t: -1.0),
-        r"invalid array node_radius \(negative radius -1.0 at node 3"),
+        "node_radius",
+        _set(lambda t: 3, lambda t: -1.0),
+        r"invalid array node_radius \(negative radius -1.0 at node 3",
+    ),
     "node_range beyond 1": (
-        "node_range", _set(lambda t: (2, 1), lambda t: 1.5), r"invalid array node_range \(node 2 has range"),
+        "node_range",
+        _set(lambda t: (2, 1), lambda t: 1.5),
+        r"invalid array node_range \(node 2 has range",
+    ),
     "node_range reversed": (
-        "node_range", _set(lambda t: 2, lambda t: [0.5, 0.25]), r"invalid array node_range \(node 2"),
+        "node_range",
+        _set(lambda t: 2, lambda t: [0.5, 0.25]),
+        r"invalid array node_range \(node 2",
+    ),
     "NaN node_range": (
-        "node_range", _set(lambda t: (1, 0), lambda t: np.nan), r"invalid array node_range \(node 1"),
+        "node_range",
+        _set(lambda t: (1, 0), lambda t: np.nan),
+        r"invalid array node_range \(node 1",
+    ),
     "leaf ranges out of order": (
-        "node_range", _set(lambda t: int(t.leaf_node[2]), lambda t: [0.0, float(t.node_range[t.leaf_node[2], 1])]),
-        r"invalid array node_range \(leaf 2 starts at 0.0, before leaf 1"),
+        "node_range",
+        _set(lambda t: int(t.leaf_node[2]), lambda t: [0.0, float(t.node_range[t.leaf_node[2], 1])]),
+        r"invalid array node_range \(leaf 2 starts at 0.0, before leaf 1",
+    ),
     "negative triangle id": (
-        "triangle_ids", _set(lambda t: 17, lambda t: -1), r"invalid array triangle_ids \(id -1 at position 17 is "),
+        "triangle_ids",
+        _set(lambda t: 17, lambda t: -1),
+        r"invalid array triangle_ids \(id -1 at position 17 is ",
+    ),
     "triangle id past the source": (
-        "triangle_ids", _set(lambda t: -1, lambda t: t.triangle_count),
-        r"invalid array triangle_ids \(id \d+ at position \d+ is outside \[0, \d+\)\)"),
+        "triangle_ids",
+        _set(lambda t: -1, lambda t: t.triangle_count),
+        r"invalid array triangle_ids \(id \d+ at position \d+ is outside \[0, \d+\)\)",
+    ),
 }
-TABLE_ARRAYS = {"indices", "triangle_ids"}  # checked by validate_leaf_geometry; everything else by validate_tables
+TABLE_ARRAYS = {
+    "indices",
+    "triangle_ids",
+}  # checked by validate_leaf_geometry; everything else by validate_tables
 
 
 def _forge(tmp_path: Path, tree: KdTree, forgery: str, source: dict | None = None) -> Path:
@@ -246,19 +337,35 @@ def _entry(h: dict, name: str) -> dict:
 
 
 HEADER_FORGERIES = {
-    "offset past the file end": (lambda h: _with(h, "normals", offset=h["data_size"] + 64), "offset .* out of range"),
-    "offset not aligned": (lambda h: _with(h, "normals", offset=_entry(h, "normals")["offset"] + 4), "out of range"),
-    "arrays overlapping": (lambda h: _with(h, "normals", offset=_entry(h, "positions")["offset"]),
-                           "array normals at offset \\d+ overlaps array positions"),
+    "offset past the file end": (
+        lambda h: _with(h, "normals", offset=h["data_size"] + 64),
+        "offset .* out of range",
+    ),
+    "offset not aligned": (
+        lambda h: _with(h, "normals", offset=_entry(h, "normals")["offset"] + 4),
+        "out of range",
+    ),
+    "arrays overlapping": (
+        lambda h: _with(h, "normals", offset=_entry(h, "positions")["offset"]),
+        "array normals at offset \\d+ overlaps array positions",
+    ),
     "indices aliased onto the positions' tail": (
-        lambda h: _with(h, "indices", offset=_entry(h, "normals")["offset"] - 64), "overlaps array positions"),
-    "float offset": (lambda h: _with(h, "normals", offset=float(_entry(h, "normals")["offset"])),
-                     "offset: expected an integer"),
-    "string shape": (lambda h: _with(h, "node_radius", shape=[str(_entry(h, "node_radius")["shape"][0])]),
-                     "shape: expected an integer"),
+        lambda h: _with(h, "indices", offset=_entry(h, "normals")["offset"] - 64),
+        "overlaps array positions",
+    ),
+    "float offset": (
+        lambda h: _with(h, "normals", offset=float(_entry(h, "normals")["offset"])),
+        "offset: expected an integer",
+    ),
+    "string shape": (
+        lambda h: _with(h, "node_radius", shape=[str(_entry(h, "node_radius")["shape"][0])]),
+        "shape: expected an integer",
+    ),
     "boolean data size": (lambda h: {**h, "data_size": True}, "data_size: expected an integer"),
-    "nbytes larger than the shape": (lambda h: _with(h, "triangle_ids", nbytes=_entry(h, "triangle_ids")["nbytes"] + 4),
-                                     "does not match"),
+    "nbytes larger than the shape": (
+        lambda h: _with(h, "triangle_ids", nbytes=_entry(h, "triangle_ids")["nbytes"] + 4),
+        "does not match",
+    ),
 }
 
 
@@ -307,7 +414,9 @@ def test_load_model_rebuilds_a_forged_cache(tmp_path, reference, forgery, verify
     path, source = first.cache_path, read_header(first.cache_path).source
     del first
     name, edit, pattern = FORGERIES[forgery]
-    save_tree(path, _edit(reference, name, edit), source)  # same identity and producer: only the content is bad
+    save_tree(
+        path, _edit(reference, name, edit), source
+    )  # same identity and producer: only the content is bad
     with pytest.warns(CacheWarning, match="rebuilding corrupt kd-tree cache: .*" + pattern):
         m = load_model(SPEC, PARAMS, cache_dir=tmp_path, verify=verify)
     assert not m.cache_hit and _same_tree(m.tree, reference)

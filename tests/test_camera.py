@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -27,7 +28,7 @@ from parrender.render.camera import (
 
 def _split(n: int, k: int) -> list[tuple[int, int]]:
     edges = np.linspace(0, n, k + 1).round().astype(int)
-    return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    return [(int(a), int(b - a)) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def _to_pixels(proj: np.ndarray, points_eye: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -68,7 +69,9 @@ def test_camera_validates():
 def test_model_matrix_order():
     # Rx(90) @ Rz(90): z-rotation first, then x
     m = Camera(model_rotation_deg=(90, 0, 90)).model_matrix()
-    np.testing.assert_allclose(m[:3, :3] @ [1, 0, 0], euler_matrix((90, 0, 0))[:3, :3] @ [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        m[:3, :3] @ [1, 0, 0], euler_matrix((90, 0, 0))[:3, :3] @ [0, 1, 0], atol=1e-12
+    )
 
 
 def test_frustum_matrix_maps_corners_to_ndc_cube():
@@ -90,8 +93,14 @@ def test_frustum_matrix_maps_corners_to_ndc_cube():
 
 
 @settings(max_examples=40, deadline=None)
-@given(w=st.integers(1, 400), h=st.integers(1, 300), nx=st.integers(1, 9), ny=st.integers(1, 9),
-       ortho=st.booleans(), eye=st.floats(-0.1, 0.1))
+@given(
+    w=st.integers(1, 400),
+    h=st.integers(1, 300),
+    nx=st.integers(1, 9),
+    ny=st.integers(1, 9),
+    ortho=st.booleans(),
+    eye=st.floats(-0.1, 0.1),
+)
 def test_sub_frusta_tile_the_frustum_exactly(w, h, nx, ny, ortho, eye):
     cam = Camera.orbit(20, 10, projection="orthographic" if ortho else "perspective")
     full = frame_frustum(cam, w, h, 0.5 if not ortho else -1.0, 5.0, eye=eye)
@@ -139,7 +148,9 @@ def test_frame_matrices_tile_shares_near_far_and_matches_sub_frustum():
     tile = frame_matrices(cam, sphere, 160, 90, viewport=(40, 10, 30, 50))
     assert (tile.near, tile.far) == (full.near, full.far)
     np.testing.assert_array_equal(tile.view, full.view)
-    np.testing.assert_array_equal(tile.projection, sub_frustum(full.frustum, 160, 90, (40, 10, 30, 50)).matrix())
+    np.testing.assert_array_equal(
+        tile.projection, sub_frustum(full.frustum, 160, 90, (40, 10, 30, 50)).matrix()
+    )
     np.testing.assert_array_equal(tile.full_projection, full.projection)
     assert tile.size == (30, 50) and tile.full_size == (160, 90) and tile.viewport == (40, 10, 30, 50)
 
@@ -220,11 +231,16 @@ def _write(tmp_path, text):
 
 
 def test_camera_path_parsing_and_interpolation(tmp_path):
-    path = load_camera_path(_write(tmp_path, "10 20 30\n"
-                                   "0  0 0 -3   0 0 0\n"
-                                   "# a comment line\n"
-                                   "10 1 0 -3   90 0 0\n"
-                                   "10 1 2 -3   90 0 30  # trailing comment\n"))
+    path = load_camera_path(
+        _write(
+            tmp_path,
+            "10 20 30\n"
+            "0  0 0 -3   0 0 0\n"
+            "# a comment line\n"
+            "10 1 0 -3   90 0 0\n"
+            "10 1 2 -3   90 0 30  # trailing comment\n",
+        )
+    )
     assert path.model_rotation_deg == (10.0, 20.0, 30.0)
     np.testing.assert_array_equal(path.frames, [1, 11, 21])  # counts of 0 count as 1, like eqPly
     assert path.loop_frames == 20
@@ -249,15 +265,18 @@ def test_camera_path_single_step_is_static(tmp_path):
     np.testing.assert_allclose(path.camera_at(3).view_matrix() @ [0, 0, 0, 1], [0, 0, -2, 1], atol=1e-12)
 
 
-@pytest.mark.parametrize("text, line, fragment", [
-    ("0 0 0\n1 0 0 -3 0 0 0\n1 0 x -3 0 0 0\n", 3, "not a number"),
-    ("0 0 0\n1 0 0 -3 0 0 0\n1 0 0\n", 3, "incomplete step"),
-    ("0 0 0\n-2 0 0 -3 0 0 0\n", 2, "non-negative integer"),
-    ("0 0 0\n1.5 0 0 -3 0 0 0\n", 2, "non-negative integer"),
-    ("0 0\n", 1, "pre-rotation"),
-    ("0 0 0\n", 1, "no camera steps"),
-    ("0 0 0\n1 0 0 nan 0 0 0\n", 2, "finite"),
-])
+@pytest.mark.parametrize(
+    "text, line, fragment",
+    [
+        ("0 0 0\n1 0 0 -3 0 0 0\n1 0 x -3 0 0 0\n", 3, "not a number"),
+        ("0 0 0\n1 0 0 -3 0 0 0\n1 0 0\n", 3, "incomplete step"),
+        ("0 0 0\n-2 0 0 -3 0 0 0\n", 2, "non-negative integer"),
+        ("0 0 0\n1.5 0 0 -3 0 0 0\n", 2, "non-negative integer"),
+        ("0 0\n", 1, "pre-rotation"),
+        ("0 0 0\n", 1, "no camera steps"),
+        ("0 0 0\n1 0 0 nan 0 0 0\n", 2, "finite"),
+    ],
+)
 def test_camera_path_errors_name_file_and_line(tmp_path, text, line, fragment):
     p = _write(tmp_path, text)
     with pytest.raises(CameraPathError) as info:

@@ -11,8 +11,13 @@ def test_closed_stdout_pipe_is_quiet():
     # `parrender info | head -1`: the reader leaves early; no traceback, exit 141 like other tools
     read_end, write_end = os.pipe()
     os.close(read_end)
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "info", "synth:sphere:500", "--no-cache"],
-                          stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "parrender.cli", "info", "synth:sphere:500", "--no-cache"],
+        stdout=write_end,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=120,
+    )
     os.close(write_end)
     assert "Traceback" not in proc.stderr, proc.stderr
     assert proc.returncode == 141
@@ -22,8 +27,12 @@ def test_info_reports_whether_the_surface_is_closed():
     import json
 
     def surface(model):
-        proc = subprocess.run([sys.executable, "-m", "parrender.cli", "info", model, "--no-cache", "--json"],
-                              capture_output=True, text=True, timeout=120)
+        proc = subprocess.run(
+            [sys.executable, "-m", "parrender.cli", "info", model, "--no-cache", "--json"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr
         return json.loads(proc.stdout)["surface"]
 
@@ -32,8 +41,9 @@ def test_info_reports_whether_the_surface_is_closed():
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True,
-                          timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True, timeout=120, **kw
+    )
 
 
 def test_non_finite_view_is_a_plain_one_line_error():
@@ -64,10 +74,12 @@ def test_cache_warnings_are_one_line(tmp_path):
 
 def test_unwritable_outputs_fail_before_the_run(tmp_path):
     missing = tmp_path / "no" / "such" / "run.json"
-    for args, flag in ((["bench", "synth:sphere:500", "--frames", "1", "--json", str(missing)], "--json"),
-                       (["bench", "synth:sphere:500", "--frames", "1", "--csv", str(tmp_path)], "--csv"),
-                       (["render", "synth:sphere:500", "-o", str(missing)], "-o"),
-                       (["trade", "synth:sphere:500", "-c", "single", "--json", str(missing)], "--json")):
+    for args, flag in (
+        (["bench", "synth:sphere:500", "--frames", "1", "--json", str(missing)], "--json"),
+        (["bench", "synth:sphere:500", "--frames", "1", "--csv", str(tmp_path)], "--csv"),
+        (["render", "synth:sphere:500", "-o", str(missing)], "-o"),
+        (["trade", "synth:sphere:500", "-c", "single", "--json", str(missing)], "--json"),
+    ):
         proc = _cli(*args)
         assert proc.returncode == 2, proc.stderr
         assert proc.stderr.startswith(f"parrender: error: {flag} "), proc.stderr

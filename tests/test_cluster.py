@@ -3,6 +3,7 @@ composited depth, and the one-line errors (no mpi4py, ranks not started)."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -28,18 +29,26 @@ def config_of(compound: str, extra: str = ""):
 
 
 def test_node_keys_are_inherited_and_the_root_defaults_to_rank_0():
-    config = config_of("mode = '2d'\n[[compound.children]]\nmode = 'db'\nnode = 2\nworkers = 2\n"
-                       "[[compound.children]]\nmode = 'db'\nchildren = [{}, { node = 1 }]\n")
+    config = config_of(
+        "mode = '2d'\n[[compound.children]]\nmode = 'db'\nnode = 2\nworkers = 2\n"
+        "[[compound.children]]\nmode = 'db'\nchildren = [{}, { node = 1 }]\n"
+    )
     nodes = task_nodes(config.compound)
     assert [n.rank for n in nodes] == [2, 2, 0, 1]
-    assert [n.path for n in nodes] == ["compound.children[0].node", "compound.children[0].node", "compound",
-                                       "compound.children[1].children[1].node"]
+    assert [n.path for n in nodes] == [
+        "compound.children[0].node",
+        "compound.children[0].node",
+        "compound",
+        "compound.children[1].children[1].node",
+    ]
     assert config.cluster is not None  # node keys alone make a cluster config
 
 
 def test_a_config_without_nodes_or_cluster_table_is_not_a_cluster_config():
     assert config_of("mode = 'db'\nworkers = 2").cluster is None
-    assert config_of("mode = 'db'\nworkers = 2", "[cluster]\ncompositing = 'binary-swap'\nk = 4").cluster.k == 4
+    assert (
+        config_of("mode = 'db'\nworkers = 2", "[cluster]\ncompositing = 'binary-swap'\nk = 4").cluster.k == 4
+    )
 
 
 def test_cluster_interlace_is_off_by_default_and_reaches_the_strategy_options():
@@ -64,30 +73,69 @@ def test_bench_json_and_text_record_whether_interlacing_was_on():
 
     lines = {}
     for flag in ("false", "true"):
-        config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
-                           f"[cluster]\ncompositing = 'binary-swap'\ninterlace = {flag}")
+        config = config_of(
+            "mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
+            f"[cluster]\ncompositing = 'binary-swap'\ninterlace = {flag}",
+        )
         plan = compile_plan(config, (64, 32))
-        setup = SimpleNamespace(plan=plan, comm=SimpleNamespace(size=2), strategy_name="binary-swap", ranks=(0, 1),
-                                options=strategy_options(STRATEGIES["binary-swap"], config))
+        setup = SimpleNamespace(
+            plan=plan,
+            comm=SimpleNamespace(size=2),
+            strategy_name="binary-swap",
+            ranks=(0, 1),
+            options=strategy_options(STRATEGIES["binary-swap"], config),
+        )
         info = config_info(config, setup)
         assert info["options"]["interlace"] is (flag == "true")
-        result = ClusterBenchResult(config=info, model={}, settings={}, size=(64, 32), ranks=2, frames_requested=0,
-                                    warmup=0, camera="", run=ClusterRun())
+        result = ClusterBenchResult(
+            config=info,
+            model={},
+            settings={},
+            size=(64, 32),
+            ranks=2,
+            frames_requested=0,
+            warmup=0,
+            camera="",
+            run=ClusterRun(),
+        )
         lines[flag] = format_report(result).splitlines()[1]
     assert lines["false"].startswith("config t over 2 ranks (db), compositing binary-swap, depth")
     assert lines["true"].startswith("config t over 2 ranks (db), compositing binary-swap interlaced, depth")
 
 
-@pytest.mark.parametrize("compound, extra, message", [
-    ("mode = 'db'\nchildren = [{ node = 'x' }, {}]", "", "t.toml: compound.children[0].node: must be an integer, got 'x'"),
-    ("mode = 'db'\nchildren = [{ node = -1 }, {}]", "", "compound.children[0].node: must be in [0, 65535], got -1"),
-    ("mode = 'db'\nnode = 1.5\nworkers = 2", "", "compound.node: must be an integer, got 1.5"),
-    ("mode = 'db'\nworkers = 2", "[cluster]\nk = 1", "t.toml: cluster.k: must be in [2, 1024], got 1"),
-    ("mode = 'db'\nworkers = 2", "[cluster]\nranks = 3", "t.toml: cluster.ranks: unknown key"),
-    ("mode = 'db'\nworkers = 2", "[cluster]\ninterlace = 1", "t.toml: cluster.interlace: must be true or false, got 1"),
-    ("mode = 'db'\nworkers = 2", "[cluster]\ninterlace = 'yes'", "t.toml: cluster.interlace: must be true or false, got 'yes'"),
-    ("mode = 'db'\nworkers = 2", "[cluster]\nframe_timeout_s = 0", "cluster.frame_timeout_s: must be in [0.1, 3600.0]"),
-])
+@pytest.mark.parametrize(
+    "compound, extra, message",
+    [
+        (
+            "mode = 'db'\nchildren = [{ node = 'x' }, {}]",
+            "",
+            "t.toml: compound.children[0].node: must be an integer, got 'x'",
+        ),
+        (
+            "mode = 'db'\nchildren = [{ node = -1 }, {}]",
+            "",
+            "compound.children[0].node: must be in [0, 65535], got -1",
+        ),
+        ("mode = 'db'\nnode = 1.5\nworkers = 2", "", "compound.node: must be an integer, got 1.5"),
+        ("mode = 'db'\nworkers = 2", "[cluster]\nk = 1", "t.toml: cluster.k: must be in [2, 1024], got 1"),
+        ("mode = 'db'\nworkers = 2", "[cluster]\nranks = 3", "t.toml: cluster.ranks: unknown key"),
+        (
+            "mode = 'db'\nworkers = 2",
+            "[cluster]\ninterlace = 1",
+            "t.toml: cluster.interlace: must be true or false, got 1",
+        ),
+        (
+            "mode = 'db'\nworkers = 2",
+            "[cluster]\ninterlace = 'yes'",
+            "t.toml: cluster.interlace: must be true or false, got 'yes'",
+        ),
+        (
+            "mode = 'db'\nworkers = 2",
+            "[cluster]\nframe_timeout_s = 0",
+            "cluster.frame_timeout_s: must be in [0.1, 3600.0]",
+        ),
+    ],
+)
 def test_bad_node_and_cluster_keys_name_the_file_and_key(compound, extra, message):
     with pytest.raises(ConfigError) as info:
         config_of(compound, extra)
@@ -100,13 +148,17 @@ def test_ranks_not_started_are_refused_naming_the_key_and_the_count():
     check_ranks("t.toml", nodes, 4)
     with pytest.raises(ValueError) as info:
         check_ranks("t.toml", nodes, 2)
-    assert str(info.value) == ("t.toml: compound.children[2].node: rank 3 does not exist: 2 ranks (0-1) started, "
-                               "and the config names 3 ranks (0, 1, 3): start it with mpiexec -n 4")
+    assert str(info.value) == (
+        "t.toml: compound.children[2].node: rank 3 does not exist: 2 ranks (0-1) started, "
+        "and the config names 3 ranks (0, 1, 3): start it with mpiexec -n 4"
+    )
 
 
 def test_a_part_plan_keeps_the_rank_s_tasks_with_depth_and_covers_the_frame():
-    config = config_of("mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
-                       "[[compound.children]]\nmode = 'db'\nnode = 1\nworkers = 2\n")
+    config = config_of(
+        "mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
+        "[[compound.children]]\nmode = 'db'\nnode = 1\nworkers = 2\n"
+    )
     plan = compile_plan(config, (64, 32))
     ranks = tuple(n.rank for n in task_nodes(config.compound))
     part = rank_part(plan, ranks, 1)
@@ -145,16 +197,23 @@ def run_cli(*args: str, front: Path | None = None) -> subprocess.CompletedProces
     """``parrender ARGS`` in a fresh process outside any MPI launcher (``front``: a folder put first on the path)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PMI_", "OMPI_", "PMIX_", "SLURM_"))}
     env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (front, REPO, env.get("PYTHONPATH")) if p)
-    return subprocess.run([sys.executable, "-m", "parrender.cli", *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "parrender.cli", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def test_without_mpi4py_a_cluster_config_fails_in_one_line_saying_what_to_install(tmp_path):
     fake = tmp_path / "mpi4py"
     fake.mkdir()
     (fake / "__init__.py").write_text("raise ImportError('mpi4py is not installed')\n")
-    result = run_cli("bench", "synth:sphere:2000", "-c", "configs/cluster-db-4.toml", "--frames", "1",
-                     front=tmp_path)
+    result = run_cli(
+        "bench", "synth:sphere:2000", "-c", "configs/cluster-db-4.toml", "--frames", "1", front=tmp_path
+    )
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "pip install 'parrender[mpi]'" in lines[0], result.stderr
@@ -166,30 +225,44 @@ def test_a_cluster_config_started_without_mpiexec_says_how_to_start_it():
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
-    assert "configs/cluster-db-4.toml: compound.children[1].node: rank 1 does not exist: 1 rank (0) started" in lines[0]
+    assert (
+        "configs/cluster-db-4.toml: compound.children[1].node: rank 1 does not exist: 1 rank (0) started"
+        in lines[0]
+    )
     assert "mpiexec -n 4" in lines[0]
 
 
-@pytest.mark.parametrize("compound, path, mode", [
-    ("mode = 'pixel'\nchildren = [{ node = 0 }, { node = 1 }]", "compound", "pixel"),
-    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'subpixel', workers = 2 }]",
-     "compound.children[1]", "subpixel"),
-])
+@pytest.mark.parametrize(
+    "compound, path, mode",
+    [
+        ("mode = 'pixel'\nchildren = [{ node = 0 }, { node = 1 }]", "compound", "pixel"),
+        (
+            "mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'subpixel', workers = 2 }]",
+            "compound.children[1]",
+            "subpixel",
+        ),
+    ],
+)
 def test_pixel_and_subpixel_compounds_are_refused_across_ranks(compound, path, mode):
-    from parrender.cluster.launch import check_cluster_config
-
     import re
 
-    with pytest.raises(ValueError, match=re.escape(f"t.toml: {path}.mode: a '{mode}' compound does not run across ranks")):
+    from parrender.cluster.launch import check_cluster_config
+
+    with pytest.raises(
+        ValueError, match=re.escape(f"t.toml: {path}.mode: a '{mode}' compound does not run across ranks")
+    ):
         check_cluster_config(config_of(compound))
 
 
 # -- the load equalizer between ranks (cluster.balance) -------------------------------------------
-@pytest.mark.parametrize("compound", [
-    "mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
-    "mode = '2d'\nchildren = [{ node = 0 }, { node = 1 }, { node = 2 }, { node = 3 }]",
-    "mode = 'db'\nchildren = [{ node = 1 }, { node = 0 }, { node = 2 }]",
-])
+@pytest.mark.parametrize(
+    "compound",
+    [
+        "mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
+        "mode = '2d'\nchildren = [{ node = 0 }, { node = 1 }, { node = 2 }, { node = 3 }]",
+        "mode = 'db'\nchildren = [{ node = 1 }, { node = 0 }, { node = 2 }]",
+    ],
+)
 def test_a_flat_root_of_one_task_per_rank_may_balance_across_ranks(compound):
     from parrender.cluster.launch import check_cluster_config
 
@@ -197,17 +270,34 @@ def test_a_flat_root_of_one_task_per_rank_may_balance_across_ranks(compound):
     check_cluster_config(config_of(compound + "\nbalance = { mode = 'load', damping = 0.3 }"))
 
 
-@pytest.mark.parametrize("compound, extra, message", [
-    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'",
-     "t.toml: compound.children[1].node: rank 0 also runs compound.children[0] (a local engine part"),
-    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]", "[balance]\nmode = 'load'",
-     "t.toml: compound.children[1]: a nested compound is not balanced across ranks"),
-    ("mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
-     "[[compound.children]]\nnode = 2\n", "[balance]\nmode = 'load'",
-     "t.toml: compound.children[0]: a nested compound is not balanced across ranks"),
-    ("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]", "[balance]\nmode = 'tiles'",
-     "t.toml: balance.mode: the tile queue does not run across ranks"),
-])
+@pytest.mark.parametrize(
+    "compound, extra, message",
+    [
+        (
+            "mode = 'db'\nchildren = [{ node = 0 }, { node = 0 }, { node = 1 }]",
+            "[balance]\nmode = 'load'",
+            "t.toml: compound.children[1].node: rank 0 also runs compound.children[0] (a local engine part",
+        ),
+        (
+            "mode = 'db'\nchildren = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]",
+            "[balance]\nmode = 'load'",
+            "t.toml: compound.children[1]: a nested compound is not balanced across ranks",
+        ),
+        (
+            (
+                "mode = '2d'\n[[compound.children]]\nmode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]\n"
+                "[[compound.children]]\nnode = 2\n"
+            ),
+            "[balance]\nmode = 'load'",
+            "t.toml: compound.children[0]: a nested compound is not balanced across ranks",
+        ),
+        (
+            "mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]",
+            "[balance]\nmode = 'tiles'",
+            "t.toml: balance.mode: the tile queue does not run across ranks",
+        ),
+    ],
+)
 def test_what_does_not_balance_across_ranks_is_one_line_saying_what_does(compound, extra, message):
     from parrender.cluster.balance import SUPPORTED
     from parrender.cluster.launch import check_cluster_config
@@ -219,13 +309,16 @@ def test_what_does_not_balance_across_ranks_is_one_line_saying_what_does(compoun
 
 
 def test_a_frame_command_carries_the_moved_shares_exactly():
+    import json
+
     from parrender.cluster.control import Frame, _decode, _encode
     from parrender.decomp.share import Share
     from parrender.render.camera import spin_camera
 
-    import json
-
-    shares = (Share("mono", 0, (0, 0, 64, 32), (0.0, 0.1 + 0.2)), Share("mono", 0, (0, 0, 64, 32), (0.1 + 0.2, 1.0)))
+    shares = (
+        Share("mono", 0, (0, 0, 64, 32), (0.0, 0.1 + 0.2)),
+        Share("mono", 0, (0, 0, 64, 32), (0.1 + 0.2, 1.0)),
+    )
     for frame in (Frame(3, spin_camera(5), True, shares), Frame(4, spin_camera(6), False)):
         back = _decode(json.loads(json.dumps(_encode(frame))))
         assert back == frame
@@ -239,8 +332,15 @@ def test_the_shares_of_the_most_tasks_a_config_may_have_fit_one_frame_command():
 
     worst = Share("right", 1, (16383, 16383, 16383, 16383), (0.12345678901234568, 0.9876543210987654))
     long = -1.2345678901234567
-    camera = Camera((long,) * 3, (-long,) * 3, (long, -long, long), 44.44444444444444, "orthographic",
-                    2.3456789012345678, (-123.45678901234568,) * 3)
+    camera = Camera(
+        (long,) * 3,
+        (-long,) * 3,
+        (long, -long, long),
+        44.44444444444444,
+        "orthographic",
+        2.3456789012345678,
+        (-123.45678901234568,) * 3,
+    )
     frame = Frame(123456, camera, True, (worst,) * HARD_MAX_WORKERS)
     assert _unpack(_pack(frame, np.zeros(MESSAGE_BYTES, np.uint8))) == frame
 
@@ -257,7 +357,9 @@ def test_rank_balancer_evens_db_ranks_whose_even_split_is_unbalanced():
 
     from parrender.cluster.balance import RankBalancer, imbalance
 
-    config = config_of("mode = 'db'\nchildren = [{ node = 2 }, { node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'")
+    config = config_of(
+        "mode = 'db'\nchildren = [{ node = 2 }, { node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'"
+    )
     plan = compile_plan(config, (64, 32))
     tree = SimpleNamespace(leaf_starts=np.arange(64) / 64.0)
     cost = np.where(np.arange(64) < 32, 0.0001, 0.004)  # the first half nearly culled
@@ -274,7 +376,7 @@ def test_rank_balancer_evens_db_ranks_whose_even_split_is_unbalanced():
         balancer.observe({rank: times[t] for t, rank in enumerate((2, 0, 1))})  # by rank, as the statuses say
     final = balancer.shares
     assert final[0].db_range[0] == 0.0 and final[-1].db_range[1] == 1.0
-    assert all(a.db_range[1] == b.db_range[0] for a, b in zip(final, final[1:]))
+    assert all(a.db_range[1] == b.db_range[0] for a, b in itertools.pairwise(final))
     assert final[0].db_range[1] > 0.5  # the cheap half went to the first task
     assert first > 1.5 and ratios[-1] < 1.2, ratios
     # once settled (a split sits on a leaf start: the next move rounds back), no shares go out
@@ -289,7 +391,9 @@ def test_a_task_part_takes_its_own_moved_share_and_an_engine_part_refuses():
 
     config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }, { node = 1 }]")
     plan = compile_plan(config, (64, 32))
-    moved = tuple(dataclasses.replace(s, db_range=r) for s, r in zip(plan.shares, ((0, .5), (.5, .75), (.75, 1))))
+    moved = tuple(
+        dataclasses.replace(s, db_range=r) for s, r in zip(plan.shares, ((0, 0.5), (0.5, 0.75), (0.75, 1)))
+    )
     task = PartRenderer(rank_part(plan, (0, 1, 1), 0), config, None, None, 0, "float32")
     assert task.share == plan.shares[0]
     task.apply_shares(moved)
@@ -311,19 +415,52 @@ def test_cluster_bench_reports_the_render_imbalance_and_the_final_split():
 
     config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]", "[balance]\nmode = 'load'")
     plan = compile_plan(config, (64, 32))
-    setup = SimpleNamespace(plan=plan, comm=SimpleNamespace(size=3), strategy_name="binary-swap", ranks=(0, 1),
-                            options=strategy_options(STRATEGIES["binary-swap"], config))
+    setup = SimpleNamespace(
+        plan=plan,
+        comm=SimpleNamespace(size=3),
+        strategy_name="binary-swap",
+        ranks=(0, 1),
+        options=strategy_options(STRATEGIES["binary-swap"], config),
+    )
     import dataclasses
 
     moved = tuple(dataclasses.replace(s, db_range=r) for s, r in zip(plan.shares, ((0.0, 0.75), (0.75, 1.0))))
-    frames = [ClusterFrame(0, 0.01, 0.004, 0.0, 0.001, [RankFrameStats(0, 0.001), RankFrameStats(1, 0.003),
-                                                        RankFrameStats(2, 0.0)], plan.shares),
-              ClusterFrame(1, 0.01, 0.002, 0.0, 0.001, [RankFrameStats(0, 0.002), RankFrameStats(1, 0.002),
-                                                        RankFrameStats(2, 0.0)], moved)]
-    run = ClusterRun(frames, [{"rank": 0, "kind": "task"}, {"rank": 1, "kind": "task"}, {"rank": 2, "kind": "empty"}],
-                     complete=True)
-    result = ClusterBenchResult(config=config_info(config, setup), model={}, settings={}, size=(64, 32), ranks=3,
-                                frames_requested=2, warmup=0, camera="", run=run)
+    frames = [
+        ClusterFrame(
+            0,
+            0.01,
+            0.004,
+            0.0,
+            0.001,
+            [RankFrameStats(0, 0.001), RankFrameStats(1, 0.003), RankFrameStats(2, 0.0)],
+            plan.shares,
+        ),
+        ClusterFrame(
+            1,
+            0.01,
+            0.002,
+            0.0,
+            0.001,
+            [RankFrameStats(0, 0.002), RankFrameStats(1, 0.002), RankFrameStats(2, 0.0)],
+            moved,
+        ),
+    ]
+    run = ClusterRun(
+        frames,
+        [{"rank": 0, "kind": "task"}, {"rank": 1, "kind": "task"}, {"rank": 2, "kind": "empty"}],
+        complete=True,
+    )
+    result = ClusterBenchResult(
+        config=config_info(config, setup),
+        model={},
+        settings={},
+        size=(64, 32),
+        ranks=3,
+        frames_requested=2,
+        warmup=0,
+        camera="",
+        run=run,
+    )
     doc = result.to_json([])
     assert doc["config"]["balance"] == "load"
     assert [f["render_imbalance"] for f in doc["frames"]] == [1.5, 1.0]  # rank 2 composites only: not counted

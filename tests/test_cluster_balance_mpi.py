@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import test_cluster_mpi
 from mpi_launcher import program_lines
 from test_cluster_mpi import CONFIGS, mpiexec
@@ -40,9 +39,12 @@ def twod_2(tmp_path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("which, ranks", [("cluster-db-2", 2), ("gen-2d-2", 2), ("cluster-db-4", 4),
-                                          ("cluster-2d-4", 4)])
-def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_exact(which, ranks, tmp_path, ctx):
+@pytest.mark.parametrize(
+    "which, ranks", [("cluster-db-2", 2), ("gen-2d-2", 2), ("cluster-db-4", 4), ("cluster-2d-4", 4)]
+)
+def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_exact(
+    which, ranks, tmp_path, ctx
+):
     from parrender.config import load_config
     from parrender.decomp.compound import compile_plan
     from parrender.measure.quality import image_error
@@ -56,8 +58,20 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
     out = tmp_path / "frames"
     out.mkdir()
     cache = tmp_path / "cache"
-    result = mpiexec(ranks, str(DRIVER), str(out), MODEL, str(cache), f"{SIZE[0]}x{SIZE[1]}", str(FRAMES), str(WARMUP),
-                     str(ROUNDS), str(config_path), str(camera_path), timeout=400)
+    result = mpiexec(
+        ranks,
+        str(DRIVER),
+        str(out),
+        MODEL,
+        str(cache),
+        f"{SIZE[0]}x{SIZE[1]}",
+        str(FRAMES),
+        str(WARMUP),
+        str(ROUNDS),
+        str(config_path),
+        str(camera_path),
+        timeout=400,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     runs = json.loads((out / "runs.json").read_text())
     assert [r["mode"] for r in runs] == ["none", "load"] * ROUNDS
@@ -75,10 +89,17 @@ def test_balancing_between_ranks_evens_their_render_times_and_keeps_every_frame_
             split = [s[0][1][1] if config.compound.mode == "db" else s[0][0][2] for s in shares]
             even = planned[0][1][1] if config.compound.mode == "db" else planned[0][0][2]
             # DB: the first task's range (in the culled half) grows; 2D: the first (loaded) tile narrows
-            assert (np.median(split) > even) if config.compound.mode == "db" else (np.median(split) < even), split
+            assert (np.median(split) > even) if config.compound.mode == "db" else (np.median(split) < even), (
+                split
+            )
 
     def imbalance(mode):
-        ratios = [max(f["render_s"]) / np.mean(f["render_s"]) for r in runs if r["mode"] == mode for f in r["frames"]]
+        ratios = [
+            max(f["render_s"]) / np.mean(f["render_s"])
+            for r in runs
+            if r["mode"] == mode
+            for f in r["frames"]
+        ]
         return float(np.median(ratios))
 
     unbalanced, balanced = imbalance("none"), imbalance("load")
@@ -105,8 +126,10 @@ def test_a_balance_the_ranks_do_not_run_is_one_line_on_rank_0_saying_what_they_d
     from test_cluster_mpi import bench_args
 
     path = tmp_path / "nested.toml"
-    path.write_text("name = 'nested'\n[balance]\nmode = 'load'\n[compound]\nmode = 'db'\n"
-                    "children = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]\n")
+    path.write_text(
+        "name = 'nested'\n[balance]\nmode = 'load'\n[compound]\nmode = 'db'\n"
+        "children = [{ node = 0 }, { node = 1, mode = 'db', workers = 2 }]\n"
+    )
     result = mpiexec(2, *bench_args(path), timeout=120)
     assert result.returncode == 2, result.stderr
     lines = [line for line in program_lines(result.stderr) if line.strip()]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from mpi_images import BG, reference_frame, synthetic_ranks
 
 from parrender import knobs
 from parrender.cluster import sparse
@@ -13,12 +14,12 @@ from parrender.cluster.compositing import STRATEGIES, RankImage
 from parrender.cluster.compositing.radix_k import choose_k
 from parrender.measure.quality import image_error
 
-from mpi_images import BG, reference_frame, synthetic_ranks
 
 def composite_threads(name: str, images: list[RankImage], root: int = 0, **options):
     """Run a strategy on one in-process rank per image; (root's frame, every rank's stats)."""
-    results = run_threads(len(images), lambda comm: STRATEGIES[name].composite(comm, images[comm.rank], root,
-                                                                              **options))
+    results = run_threads(
+        len(images), lambda comm: STRATEGIES[name].composite(comm, images[comm.rank], root, **options)
+    )
     frames = [f for f, _ in results]
     assert all(f is None for i, f in enumerate(frames) if i != root)
     return frames[root], [s for _, s in results]
@@ -183,16 +184,24 @@ def test_interlacing_evens_out_the_pieces():
     color = np.full((h, w), 7, np.uint32)
     bounds = [h * w * i // n for i in range(n + 1)]
     plain = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16)), bounds)]
-    mixed = [p.active for p in sparse.split(sparse.encode(color, depth, (0, 16, w, 16),
-                                                          row_order=sparse.interlace_order(h)), bounds)]
+    mixed = [
+        p.active
+        for p in sparse.split(
+            sparse.encode(color, depth, (0, 16, w, 16), row_order=sparse.interlace_order(h)), bounds
+        )
+    ]
     assert plain == [0, 16 * w, 0, 0] and mixed == [4 * w] * 4
 
 
 def test_root_writes_into_the_buffer_it_is_given():
     images = synthetic_ranks(3, 19, 23, "2d-db", np.float32, seed=4)
     out = np.zeros((19, 23), np.uint32)
-    results = run_threads(3, lambda comm: STRATEGIES["binary-swap"].composite(
-        comm, images[comm.rank], 1, out=out if comm.rank == 1 else None))
+    results = run_threads(
+        3,
+        lambda comm: STRATEGIES["binary-swap"].composite(
+            comm, images[comm.rank], 1, out=out if comm.rank == 1 else None
+        ),
+    )
     assert results[1][0] is out and np.array_equal(out, reference_frame(images))
     with pytest.raises(ValueError, match="out must be"):
         composite_threads("direct-send", images[:1], out=np.zeros((19, 23), np.uint16))
@@ -210,8 +219,15 @@ def test_full_images_stay_within_the_traffic_target():
     n = 4
     h, w = 32, 48
     rng = np.random.default_rng(0)
-    images = [RankImage(rng.integers(0, 2**32, (h, w), dtype=np.uint32), rng.uniform(0, 0.9, (h, w)).astype(np.float32),
-                        (0, 0, w, h), BG) for _ in range(n)]
+    images = [
+        RankImage(
+            rng.integers(0, 2**32, (h, w), dtype=np.uint32),
+            rng.uniform(0, 0.9, (h, w)).astype(np.float32),
+            (0, 0, w, h),
+            BG,
+        )
+        for _ in range(n)
+    ]
     for name in ("binary-swap", "radix-k"):
         _, stats = composite_threads(name, images)
         header_slack = 256 / images[0].raw_bytes * 4

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from mpi_launcher import launcher_env
 
 HERE = Path(__file__).resolve().parent
@@ -42,9 +41,15 @@ def run_matrix(ranks: int, *args: str) -> dict:
     """Launch the matrix on ``ranks`` ranks; rank 0's JSON summary (the whole group is killed on a timeout)."""
     mpiexec = mpiexec_or_skip()
     env = launcher_env(dict(os.environ, LP_NUM_THREADS="1", PYTHONUNBUFFERED="1"))
-    proc = subprocess.Popen([mpiexec, "-n", str(ranks), sys.executable, str(SCRIPT), *args], cwd=HERE.parent,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        [mpiexec, "-n", str(ranks), sys.executable, str(SCRIPT), *args],
+        cwd=HERE.parent,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, err = proc.communicate(timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:

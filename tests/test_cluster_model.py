@@ -24,8 +24,15 @@ def test_pixels_of_a_rectangle_in_a_range_match_brute_force(interlace):
     order, inverse = model.row_order(height, interlace)
     n = 1500
     x0, y0 = rng.integers(0, width, n), rng.integers(0, height, n)
-    rects = np.stack([x0, np.minimum(x0 + rng.integers(0, width, n), width),
-                      y0, np.minimum(y0 + rng.integers(0, height, n), height)], axis=1)
+    rects = np.stack(
+        [
+            x0,
+            np.minimum(x0 + rng.integers(0, width, n), width),
+            y0,
+            np.minimum(y0 + rng.integers(0, height, n), height),
+        ],
+        axis=1,
+    )
     lo = rng.integers(0, width * height, n)
     hi = np.minimum(lo + rng.integers(0, width * height, n), width * height)
     got = model.count_in_range(rects, lo, hi, width, order, inverse)
@@ -33,7 +40,7 @@ def test_pixels_of_a_rectangle_in_a_range_match_brute_force(interlace):
     x, y = position % width, order[position // width]
     for i in range(n):
         inside = (x >= rects[i, 0]) & (x < rects[i, 1]) & (y >= rects[i, 2]) & (y < rects[i, 3])
-        assert got[i] == inside[lo[i]:hi[i]].sum()
+        assert got[i] == inside[lo[i] : hi[i]].sum()
 
 
 def brute_force_received(schedule, footprints, interlace):
@@ -58,7 +65,7 @@ def brute_force_received(schedule, footprints, interlace):
                         received[keeper] += piece.sum()
                     union |= piece
                 after[keeper] = union
-            for m in g.ranks[g.keepers:]:
+            for m in g.ranks[g.keepers :]:
                 after[m] = np.zeros(schedule.pixels, bool)
         masks = after
         rounds.append(received)
@@ -87,8 +94,10 @@ def test_dense_bytes_are_the_schedule_traffic_plus_headers_and_runs(name):
     width, height, bpp = 64, 40, 8
     for ranks in (2, 3, 4, 8, 16):
         sched = STRATEGIES[name].schedule(ranks, width * height)
-        p = model.predict(sched, model.dense_footprints(ranks, width, height), FREE, model.Network(1e9, 0.0), bpp)
-        sent, recv, msgs = sched.traffic(width * height * bpp)
+        p = model.predict(
+            sched, model.dense_footprints(ranks, width, height), FREE, model.Network(1e9, 0.0), bpp
+        )
+        sent, _recv, msgs = sched.traffic(width * height * bpp)
         overhead = msgs * (model.MESSAGE_HEADER_BYTES + model.RUN_BYTES * (height + 2))
         assert (p.sent_bytes >= sent - 1e-6).all() and (p.sent_bytes <= sent + overhead + 1e-6).all()
         assert (p.messages == msgs).all()
@@ -98,14 +107,18 @@ def test_dense_bytes_are_the_schedule_traffic_plus_headers_and_runs(name):
 def test_latency_counts_messages_and_bandwidth_counts_bytes():
     width, height = 256, 256
     dense = model.dense_footprints(64, width, height)
-    direct = model.predict(STRATEGIES["direct-send"].schedule(64, width * height), dense, FREE,
-                           model.Network(np.inf, 1e-3), 8)
+    direct = model.predict(
+        STRATEGIES["direct-send"].schedule(64, width * height), dense, FREE, model.Network(np.inf, 1e-3), 8
+    )
     assert direct.composite == pytest.approx(63e-3)
-    swap = model.predict(STRATEGIES["binary-swap"].schedule(64, width * height), dense, FREE,
-                         model.Network(np.inf, 1e-3), 8)
+    swap = model.predict(
+        STRATEGIES["binary-swap"].schedule(64, width * height), dense, FREE, model.Network(np.inf, 1e-3), 8
+    )
     assert swap.composite == pytest.approx(6e-3)
     two = model.dense_footprints(2, width, height)
-    slow = model.predict(STRATEGIES["binary-swap"].schedule(2, width * height), two, FREE, model.Network(1e6, 0.0), 8)
+    slow = model.predict(
+        STRATEGIES["binary-swap"].schedule(2, width * height), two, FREE, model.Network(1e6, 0.0), 8
+    )
     wire = width * height / 2 * 8 + model.MESSAGE_HEADER_BYTES + model.RUN_BYTES * height / 2
     assert slow.composite == pytest.approx(wire / 1e6, rel=1e-3)
 
@@ -128,15 +141,22 @@ def test_a_slow_rank_delays_the_ranks_that_wait_for_it():
     rects = fp.rects.copy()
     rects[1:] = (0, 0, 0, 0)  # only rank 0 has pixels: only its encode takes time
     costs = model.PixelCosts(1e-3, 0.0, 0.0)
-    p = model.predict(STRATEGIES["binary-swap"].schedule(4, width * height), model.Footprints(width, height, rects),
-                      costs, model.Network(np.inf, 0.0), 8)
+    p = model.predict(
+        STRATEGIES["binary-swap"].schedule(4, width * height),
+        model.Footprints(width, height, rects),
+        costs,
+        model.Network(np.inf, 0.0),
+        8,
+    )
     area = (rects[0, 1] - rects[0, 0]) * (rects[0, 3] - rects[0, 2])
     assert p.encode == pytest.approx(area * 1e-3)
     assert p.composite == pytest.approx(area * 1e-3)  # every later round waits for rank 0, none adds
 
 
 def test_kd_order_places_siblings_next_to_each_other():
-    assert model.grid_for(8) == (2, 2, 2) and model.grid_for(12) == (3, 2, 2) and model.grid_for(5) == (5, 1, 1)
+    assert (
+        model.grid_for(8) == (2, 2, 2) and model.grid_for(12) == (3, 2, 2) and model.grid_for(5) == (5, 1, 1)
+    )
     coords = model.block_order((4, 2, 2), "kd")
     assert len({tuple(c) for c in coords}) == 16
     assert set(coords[:8, 0]) == {0, 1} and set(coords[8:, 0]) == {2, 3}  # the first split halves x
@@ -156,18 +176,23 @@ def test_the_script_checks_itself_against_the_published_figure():
 
 
 def test_the_script_prints_a_table_for_the_nodes_asked(tmp_path):
-    result = run_script("--sizes", "1080p", "--nodes", "2,8", "--no-check", "--plot", str(tmp_path / "model.png"))
+    result = run_script(
+        "--sizes", "1080p", "--nodes", "2,8", "--no-check", "--plot", str(tmp_path / "model.png")
+    )
     assert result.returncode == 0, result.stdout + result.stderr
-    rows = [line for line in result.stdout.splitlines() if line.startswith("| 2 |") or line.startswith("| 8 |")]
+    rows = [line for line in result.stdout.splitlines() if line.startswith(("| 2 |", "| 8 |"))]
     assert len(rows) == 2 and all(line.count("|") == len(STRATEGIES) + 5 for line in rows)
     assert (tmp_path / "model.png").stat().st_size > 0 and "check against" not in result.stdout
 
 
-@pytest.mark.parametrize("args, message", [
-    (("--nodes", "1"), "--nodes: each must be 2 to 4096"),
-    (("--sizes", "8k"), "--sizes: expected names from"),
-    (("--coverage", "0"), "--coverage in (0, 1]"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("--nodes", "1"), "--nodes: each must be 2 to 4096"),
+        (("--sizes", "8k"), "--sizes: expected names from"),
+        (("--coverage", "0"), "--coverage in (0, 1]"),
+    ],
+)
 def test_bad_arguments_are_one_line_errors(args, message):
     result = run_script(*args)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr

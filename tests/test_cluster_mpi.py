@@ -23,15 +23,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from mpi_launcher import is_open_mpi, launcher_env, mpi_leftovers, mpi_segments, program_lines, reports_killed_rank
+from mpi_launcher import (
+    is_open_mpi,
+    launcher_env,
+    mpi_leftovers,
+    mpi_segments,
+    program_lines,
+    reports_killed_rank,
+)
 from procs import process_alive
 
 pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
 
 BIN = Path(sys.executable).parent
 MPIEXEC = shutil.which("mpiexec", path=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}")
-pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)")
+pytestmark = pytest.mark.skipif(
+    MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)"
+)
 
 REPO = Path(__file__).resolve().parents[1]
 CTRL_C_WRITES_RESULTS = MPIEXEC is not None and not is_open_mpi()
@@ -61,18 +69,27 @@ def env() -> dict:
     return launcher_env(out)
 
 
-def mpiexec(n: int, *args: str, timeout: float = 240, extra_env: dict | None = None,
-            flags: tuple[str, ...] = ()) -> subprocess.CompletedProcess:
+def mpiexec(
+    n: int, *args: str, timeout: float = 240, extra_env: dict | None = None, flags: tuple[str, ...] = ()
+) -> subprocess.CompletedProcess:
     """``mpiexec [flags] -n n python ARGS`` from the repository root; stdout and stderr captured."""
-    return subprocess.run([MPIEXEC, *flags, "-n", str(n), sys.executable, *args], cwd=REPO,
-                          env={**env(), **(extra_env or {})}, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [MPIEXEC, *flags, "-n", str(n), sys.executable, *args],
+        cwd=REPO,
+        env={**env(), **(extra_env or {})},
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 # -- configs of every shape for any rank count ---------------------------------------------------
 def db_config(n: int) -> str:
     """DB over n ranks; with 3 ranks the middle one runs a local engine of 2 workers on its range."""
-    children = ", ".join("{ node = 1, mode = 'db', workers = 2 }" if n == 3 and r == 1 else f"{{ node = {r} }}"
-                         for r in range(n))
+    children = ", ".join(
+        "{ node = 1, mode = 'db', workers = 2 }" if n == 3 and r == 1 else f"{{ node = {r} }}"
+        for r in range(n)
+    )
     return f"name = 'gen-db-{n}'\n[cluster]\n[compound]\nmode = 'db'\nchildren = [{children}]\n"
 
 
@@ -85,7 +102,7 @@ def twod_config(n: int) -> str:
 def twod_db_config(n: int) -> str:
     """Two tiles, each DB: over ranks split between the tiles, or (a tile with one rank) that rank's
     local engine of 2 workers."""
-    halves = [list(range(0, (n + 1) // 2)), list(range((n + 1) // 2, n))]
+    halves = [list(range((n + 1) // 2)), list(range((n + 1) // 2, n))]
     text = f"name = 'gen-2d-db-{n}'\n[compound]\nmode = '2d'\n"
     for ranks in halves:
         text += "[[compound.children]]\nmode = 'db'\n"
@@ -98,8 +115,9 @@ def twod_db_config(n: int) -> str:
 
 def db_interlace_config(n: int) -> str:
     """:func:`db_config` with ``[cluster] interlace = true`` (IceT's image interlacing, from the config)."""
-    return db_config(n).replace(f"name = 'gen-db-{n}'\n[cluster]\n",
-                                f"name = 'gen-db-interlace-{n}'\n[cluster]\ninterlace = true\n")
+    return db_config(n).replace(
+        f"name = 'gen-db-{n}'\n[cluster]\n", f"name = 'gen-db-interlace-{n}'\n[cluster]\ninterlace = true\n"
+    )
 
 
 LAUNCHES = {
@@ -108,7 +126,12 @@ LAUNCHES = {
     4: ["cluster-db-4", "cluster-2d-4", "cluster-2d-db-4"],
     5: ["gen:db", "gen:2d", "gen:2d-db", "cluster-db-4"],  # rank 4 of cluster-db-4 has no part
 }
-GENERATORS = {"db": db_config, "2d": twod_config, "2d-db": twod_db_config, "db-interlace": db_interlace_config}
+GENERATORS = {
+    "db": db_config,
+    "2d": twod_config,
+    "2d-db": twod_db_config,
+    "db-interlace": db_interlace_config,
+}
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +160,18 @@ def test_every_config_strategy_and_depth_equals_the_single_context_reference(ran
     out = tmp_path / "frames"
     out.mkdir()
     names = strategies()
-    result = mpiexec(ranks, str(DRIVER), str(out), MODEL, str(cache_dir), f"{SIZE[0]}x{SIZE[1]}", str(FRAMES),
-                     ",".join(names), ",".join(DEPTHS), *map(str, paths))
+    result = mpiexec(
+        ranks,
+        str(DRIVER),
+        str(out),
+        MODEL,
+        str(cache_dir),
+        f"{SIZE[0]}x{SIZE[1]}",
+        str(FRAMES),
+        ",".join(names),
+        ",".join(DEPTHS),
+        *map(str, paths),
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     cameras = pickle.loads((out / "cameras.pkl").read_bytes())
     model = load_model(MODEL, cache_dir=cache_dir)
@@ -156,8 +189,10 @@ def test_every_config_strategy_and_depth_equals_the_single_context_reference(ran
                     error = image_error(image, reference)
                     checked += 1
                     if not error.passes_icet_rule:
-                        failures.append(f"{config.name} {depth} {name} frame {index}: max diff {error.max_diff}, "
-                                        f"{error.off_fraction:.2%} off")
+                        failures.append(
+                            f"{config.name} {depth} {name} frame {index}: max diff {error.max_diff}, "
+                            f"{error.off_fraction:.2%} off"
+                        )
     assert checked == len(paths) * len(cameras) * len(DEPTHS) * len(names)
     assert not failures, "; ".join(failures)
 
@@ -191,54 +226,93 @@ def assert_nothing_left(mark: str, grace_s: float = 10.0, segments_before: set[s
         deadline = time.monotonic() + grace_s  # the launcher removes its session folder as it exits
         while mpi_leftovers() - segments_before and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not mpi_leftovers() - segments_before, f"left behind: {sorted(mpi_leftovers() - segments_before)}"
+        assert not mpi_leftovers() - segments_before, (
+            f"left behind: {sorted(mpi_leftovers() - segments_before)}"
+        )
 
 
 def cluster_config(tmp_path, timeout_s: float, body: str = "") -> Path:
     """DB over 2 ranks, each a local engine of 2 workers (so workers and shared memory exist on every rank)."""
     path = tmp_path / "faulty.toml"
-    path.write_text(f"name = 'faulty'\n[cluster]\nframe_timeout_s = {timeout_s}\n[engine]\nframe_timeout_s = {timeout_s}\n"
-                    "[compound]\nmode = 'db'\nchildren = [{ node = 0, mode = 'db', workers = 2 }, "
-                    "{ node = 1, mode = 'db', workers = 2 }]\n" + body)
+    path.write_text(
+        f"name = 'faulty'\n[cluster]\nframe_timeout_s = {timeout_s}\n[engine]\nframe_timeout_s = {timeout_s}\n"
+        "[compound]\nmode = 'db'\nchildren = [{ node = 0, mode = 'db', workers = 2 }, "
+        "{ node = 1, mode = 'db', workers = 2 }]\n" + body
+    )
     return path
 
 
 def bench_args(config: Path, frames: int = 6, *extra: str) -> list[str]:
-    return ["-m", "parrender.cli", "bench", MODEL, "-c", str(config), "--size", "128x96", "--frames", str(frames),
-            "--warmup", "1", *extra]
+    return [
+        "-m",
+        "parrender.cli",
+        "bench",
+        MODEL,
+        "-c",
+        str(config),
+        "--size",
+        "128x96",
+        "--frames",
+        str(frames),
+        "--warmup",
+        "1",
+        *extra,
+    ]
 
 
 SIGNALS = {"kill": int(signal.SIGKILL), "segv": int(signal.SIGSEGV)}
 
 
-@pytest.mark.parametrize("kind, flags, names", [
-    ("hang", (), "rank 1 sent no status for frame 3 within 4 s"),
-    ("raise", (), "rank 1: frame 3: injected fault"),
-    ("kill", (), None),  # hydra ends the others at once and names a pid; rank 0's watcher names the rank
-    ("segv", (), None),
-])
-def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(kind, flags, names, tmp_path, cache_dir):
+@pytest.mark.parametrize(
+    "kind, flags, names",
+    [
+        ("hang", (), "rank 1 sent no status for frame 3 within 4 s"),
+        ("raise", (), "rank 1: frame 3: injected fault"),
+        ("kill", (), None),  # hydra ends the others at once and names a pid; rank 0's watcher names the rank
+        ("segv", (), None),
+    ],
+)
+def test_a_rank_that_dies_or_hangs_ends_every_rank_in_bounded_time_naming_it(
+    kind, flags, names, tmp_path, cache_dir
+):
     mark = f"{os.getpid()}-{kind}-{len(flags)}"
     config = cluster_config(tmp_path, 4.0)
     segments = mpi_leftovers()
     t0 = time.monotonic()
-    result = mpiexec(2, *bench_args(config), timeout=120, flags=flags, extra_env={
-        "PARRENDER_RANK_FAULT": "rank=1,frame=3,kind=" + kind, "PARRENDER_TEST_MARK": mark,
-        "PARRENDER_CACHE_DIR": str(cache_dir)})
+    result = mpiexec(
+        2,
+        *bench_args(config),
+        timeout=120,
+        flags=flags,
+        extra_env={
+            "PARRENDER_RANK_FAULT": "rank=1,frame=3,kind=" + kind,
+            "PARRENDER_TEST_MARK": mark,
+            "PARRENDER_CACHE_DIR": str(cache_dir),
+        },
+    )
     elapsed = time.monotonic() - t0
     assert result.returncode != 0
     output = result.stdout + result.stderr
     if names is not None:
         assert names in result.stderr, output[-2000:]
-        assert "ended without a word" not in result.stderr, result.stderr  # it said why: the watcher stays quiet
+        assert "ended without a word" not in result.stderr, (
+            result.stderr
+        )  # it said why: the watcher stays quiet
     else:  # the launcher ends every rank at once (hydra's report gives a pid); rank 0's watcher names the rank
         assert reports_killed_rank(output, 1, SIGNALS[kind]), output[-2000:]
-        pids = [re.findall(r"rank (\d+) = pid (\d+)", line) for line in result.stderr.splitlines()
-                if line.startswith("parrender: cluster: rank 0 = pid ")]
+        pids = [
+            re.findall(r"rank (\d+) = pid (\d+)", line)
+            for line in result.stderr.splitlines()
+            if line.startswith("parrender: cluster: rank 0 = pid ")
+        ]
         assert len(pids) == 1 and len(pids[0]) == 2, result.stderr
         named = [line for line in result.stderr.splitlines() if "ended without a word" in line]
-        assert named == [f"parrender: cluster: rank 1 (pid {dict(pids[0])['1']} on {socket.gethostname()}) "
-                         "ended without a word (killed by a signal?); stopping every rank"], result.stderr
+        assert named == [
+            (
+                f"parrender: cluster: rank 1 (pid {dict(pids[0])['1']} on {socket.gethostname()}) "
+                "ended without a word (killed by a signal?); stopping every rank"
+            )
+        ], result.stderr
     assert elapsed < 60, f"took {elapsed:.1f} s"
     assert "Traceback" not in result.stderr, result.stderr[-2000:]
     assert_nothing_left(mark, segments_before=segments)  # MPI_Abort and SIGKILL leave no named segment
@@ -251,14 +325,23 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
     written = tmp_path / "run.json"
     segments = mpi_leftovers()
     with open(log, "w") as err:
-        proc = subprocess.Popen([MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000, "--json", str(written))],
-                                cwd=REPO,
-                                env={**env(), "PARRENDER_TEST_MARK": mark, "PARRENDER_CACHE_DIR": str(cache_dir)},
-                                stdout=subprocess.DEVNULL, stderr=err, text=True, start_new_session=True)
+        proc = subprocess.Popen(
+            [MPIEXEC, "-n", "2", sys.executable, *bench_args(config, 100000, "--json", str(written))],
+            cwd=REPO,
+            env={**env(), "PARRENDER_TEST_MARK": mark, "PARRENDER_CACHE_DIR": str(cache_dir)},
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            text=True,
+            start_new_session=True,
+        )
     try:
         # frames run once rank 0 has heard from every rank (its start-up line)
         deadline = time.monotonic() + 90
-        while "parrender: cluster: " not in log.read_text() and time.monotonic() < deadline and proc.poll() is None:
+        while (
+            "parrender: cluster: " not in log.read_text()
+            and time.monotonic() < deadline
+            and proc.poll() is None
+        ):
             time.sleep(0.2)
         assert proc.poll() is None, log.read_text()[-2000:]
         time.sleep(6.0)  # past the warm-up frame (the first composite loads the sparse kernels)
@@ -283,14 +366,31 @@ def test_ctrl_c_on_mpiexec_ends_every_rank_and_worker(tmp_path, cache_dir):
 
 
 # -- bad configs: one line on rank 0, exit 2 -------------------------------------------------------
-@pytest.mark.parametrize("compound, ranks, message", [
-    ("children = [{ node = 0 }, { node = 'one' }]", 2, "compound.children[1].node: must be an integer, got 'one'"),
-    ("children = [{ node = 0 }, { node = 7 }]", 4, "compound.children[1].node: rank 7 does not exist: 4 ranks (0-3)"),
-    ("children = [{ node = 0 }, { node = 1 }, { node = 2 }]", 2,
-     "compound.children[2].node: rank 2 does not exist: 2 ranks (0-1) started, and the config names 3 ranks"),
-    ("children = [{ node = 0 }, { node = 1 }]\n[cluster]\ninterlace = 'yes'", 2,
-     "bad.toml: cluster.interlace: must be true or false, got 'yes'"),
-])
+@pytest.mark.parametrize(
+    "compound, ranks, message",
+    [
+        (
+            "children = [{ node = 0 }, { node = 'one' }]",
+            2,
+            "compound.children[1].node: must be an integer, got 'one'",
+        ),
+        (
+            "children = [{ node = 0 }, { node = 7 }]",
+            4,
+            "compound.children[1].node: rank 7 does not exist: 4 ranks (0-3)",
+        ),
+        (
+            "children = [{ node = 0 }, { node = 1 }, { node = 2 }]",
+            2,
+            "compound.children[2].node: rank 2 does not exist: 2 ranks (0-1) started, and the config names 3 ranks",
+        ),
+        (
+            "children = [{ node = 0 }, { node = 1 }]\n[cluster]\ninterlace = 'yes'",
+            2,
+            "bad.toml: cluster.interlace: must be true or false, got 'yes'",
+        ),
+    ],
+)
 def test_bad_cluster_configs_are_one_line_on_rank_0_only(compound, ranks, message, tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text(f"name = 'bad'\n[compound]\nmode = 'db'\n{compound}\n")
@@ -315,7 +415,13 @@ def test_a_cluster_config_without_mpiexec_leaves_no_shared_memory():
     (``ompi.HOST.UID/jf.0/JOB``) stays: no memory, and not checked."""
     before = mpi_segments()
     out = {k: v for k, v in env().items() if not k.startswith(("PMI_", "OMPI_COMM_", "PMIX_", "SLURM_"))}
-    result = subprocess.run([sys.executable, *bench_args(CONFIGS / "cluster-db-4.toml", 1)], cwd=REPO, env=out,
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, *bench_args(CONFIGS / "cluster-db-4.toml", 1)],
+        cwd=REPO,
+        env=out,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2 and "1 rank (0) started" in result.stderr, result.stderr
     assert not mpi_segments() - before, f"left in /dev/shm: {sorted(mpi_segments() - before)}"

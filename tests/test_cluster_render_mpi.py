@@ -11,10 +11,12 @@ import pytest
 
 pytest.importorskip("mpi4py", reason="mpi4py is not installed (pip install 'parrender[mpi]')")
 
-from mpi_launcher import program_lines  # noqa: E402
-from test_cluster_mpi import CONFIGS, MODEL, MPIEXEC, REPO, env, mpiexec  # noqa: E402
+from mpi_launcher import program_lines
+from test_cluster_mpi import CONFIGS, MODEL, MPIEXEC, REPO, env, mpiexec
 
-pytestmark = pytest.mark.skipif(MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)")
+pytestmark = pytest.mark.skipif(
+    MPIEXEC is None, reason="no mpiexec (pip install 'parrender[mpi]' ships mpich's)"
+)
 SIZE = "200x120"
 
 
@@ -32,15 +34,32 @@ def read_png(path):
 def test_render_across_ranks_equals_one_context(config, tmp_path):
     ranks = 2 if config.endswith("-2") else 4
     cache = {"PARRENDER_CACHE_DIR": str(tmp_path / "cache")}
-    single = subprocess.run([sys.executable, *render_args("-o", str(tmp_path / "one.png"))], cwd=REPO,
-                            env={**env(), **cache}, capture_output=True, text=True, timeout=240)
+    single = subprocess.run(
+        [sys.executable, *render_args("-o", str(tmp_path / "one.png"))],
+        cwd=REPO,
+        env={**env(), **cache},
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert single.returncode == 0, single.stderr
-    result = mpiexec(ranks, *render_args("-c", str(CONFIGS / f"{config}.toml"), "-o", str(tmp_path / "ranks.png"),
-                                         "--frame", "5"), extra_env=cache)
+    result = mpiexec(
+        ranks,
+        *render_args(
+            "-c", str(CONFIGS / f"{config}.toml"), "-o", str(tmp_path / "ranks.png"), "--frame", "5"
+        ),
+        extra_env=cache,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert f"{ranks} ranks" in result.stdout and result.stdout.count("wrote ") == 1, result.stdout
-    rotated = subprocess.run([sys.executable, *render_args("-o", str(tmp_path / "one-turned.png"), "--frame", "5")],
-                             cwd=REPO, env={**env(), **cache}, capture_output=True, text=True, timeout=240)
+    rotated = subprocess.run(
+        [sys.executable, *render_args("-o", str(tmp_path / "one-turned.png"), "--frame", "5")],
+        cwd=REPO,
+        env={**env(), **cache},
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert rotated.returncode == 0, rotated.stderr
     across, alone = read_png(tmp_path / "ranks.png"), read_png(tmp_path / "one-turned.png")
     assert across.shape == alone.shape == (120, 200, 4)
@@ -48,14 +67,26 @@ def test_render_across_ranks_equals_one_context(config, tmp_path):
     assert (across != read_png(tmp_path / "one.png")).any()  # the camera reached the ranks
 
 
-@pytest.mark.parametrize("extra, message", [
-    (("-c", "cluster-db-2", "--demo-colors"), "--demo-colors does not apply to cluster config 'cluster-db-2'"),
-    (("-c", "db-2"), "places no part on a node"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (
+            ("-c", "cluster-db-2", "--demo-colors"),
+            "--demo-colors does not apply to cluster config 'cluster-db-2'",
+        ),
+        (("-c", "db-2"), "places no part on a node"),
+    ],
+)
 def test_bad_render_requests_are_one_line_on_rank_0_only(extra, message, tmp_path):
-    result = mpiexec(2, *render_args(*extra, "-o", str(tmp_path / "x.png")), timeout=120,
-                     extra_env={"PARRENDER_CACHE_DIR": str(tmp_path / "cache")})
+    result = mpiexec(
+        2,
+        *render_args(*extra, "-o", str(tmp_path / "x.png")),
+        timeout=120,
+        extra_env={"PARRENDER_CACHE_DIR": str(tmp_path / "cache")},
+    )
     assert result.returncode == 2, result.stderr
     lines = [line for line in program_lines(result.stderr) if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("parrender: error: ") and message in lines[0], result.stderr
+    assert len(lines) == 1 and lines[0].startswith("parrender: error: ") and message in lines[0], (
+        result.stderr
+    )
     assert not (tmp_path / "x.png").exists()

@@ -62,16 +62,29 @@ child.wait()
 
 def rank_0(story: str) -> tuple[int, str]:
     """Rank 1's pid and rank 0's stderr (read to its end: the watcher's end included)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)}
-    result = subprocess.run([sys.executable, "-c", RANK_0, story, RANK_1], capture_output=True, text=True, timeout=60,
-                            env=env, cwd=REPO)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p),
+    }
+    result = subprocess.run(
+        [sys.executable, "-c", RANK_0, story, RANK_1],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        cwd=REPO,
+    )
     return int(result.stdout.split()[0]), result.stderr
 
 
 def test_a_rank_killed_first_is_named():
     pid, stderr = rank_0("rank 1 killed")
-    assert stderr.splitlines() == [f"parrender: cluster: rank 1 (pid {pid} on {socket.gethostname()}) ended "
-                                   "without a word (killed by a signal?); stopping every rank"], stderr
+    assert stderr.splitlines() == [
+        (
+            f"parrender: cluster: rank 1 (pid {pid} on {socket.gethostname()}) ended "
+            "without a word (killed by a signal?); stopping every rank"
+        )
+    ], stderr
 
 
 def test_rank_0_killed_is_named_too():
@@ -86,9 +99,15 @@ def test_ranks_that_end_knowingly_leave_the_watcher_quiet(story):
 
 
 def test_ranks_on_other_hosts_are_listed_with_the_pid_left_to_the_launcher():
-    ranks = [{"rank": 0, "pid": 10, "host": "a"}, {"rank": 1, "pid": 11, "host": "a"},
-             {"rank": 2, "pid": 12, "host": "b"}, {"rank": 3, "pid": 13, "host": "b"}]
+    ranks = [
+        {"rank": 0, "pid": 10, "host": "a"},
+        {"rank": 1, "pid": 11, "host": "a"},
+        {"rank": 2, "pid": 12, "host": "b"},
+        {"rank": 3, "pid": 13, "host": "b"},
+    ]
     line = vanished_line(1, ranks)
-    assert line.startswith("parrender: cluster: rank 1 (pid 11 on a) was the first rank on a to end, without a word")
+    assert line.startswith(
+        "parrender: cluster: rank 1 (pid 11 on a) was the first rank on a to end, without a word"
+    )
     assert "b: rank 2 = pid 12, rank 3 = pid 13" in line and "the launcher's report names the pid" in line
     assert "\n" not in line

@@ -3,6 +3,7 @@ tables, and the strategies' row ownership."""
 
 from __future__ import annotations
 
+import itertools
 import pickle
 import subprocess
 import sys
@@ -20,7 +21,13 @@ from parrender.parallel.compositing.kernels import composite_rows
 from parrender.parallel.compositing.reference import composite_reference
 from parrender.parallel.compositing.registry import STRATEGIES
 from parrender.parallel.compositing.tables import CompositeTables, FrameComposite, composite
-from parrender.parallel.pixels import ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK, FULL_MASK, pack_rgba, unpack_rgba
+from parrender.parallel.pixels import (
+    ANAGLYPH_LEFT_MASK,
+    ANAGLYPH_RIGHT_MASK,
+    FULL_MASK,
+    pack_rgba,
+    unpack_rgba,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 BG = int(pack_rgba(10, 20, 30, 255))
@@ -35,8 +42,21 @@ def run_both(tables, out0, color, depth, slots, rois, bg=BG, rows=None):
     want = out0.copy()
     r0, r1 = (0, out0.shape[0]) if rows is None else rows
     d = np.zeros((0, 1), np.float32) if depth is None else depth
-    composite_reference(want, color, d, tables.rects, tables.offsets, tables.masks, tables.task_ptr,
-                        tables.tasks, slots, rois, bg, r0, r1)
+    composite_reference(
+        want,
+        color,
+        d,
+        tables.rects,
+        tables.offsets,
+        tables.masks,
+        tables.task_ptr,
+        tables.tasks,
+        slots,
+        rois,
+        bg,
+        r0,
+        r1,
+    )
     return got, want
 
 
@@ -44,7 +64,7 @@ def pack_layer(full_image: np.ndarray, roi, size: int, fill) -> np.ndarray:
     """Pack the ROI of an eye-sized image into a slot of ``size`` entries, garbage after it."""
     x, y, w, h = roi
     slot = np.full(size, fill, dtype=full_image.dtype)
-    slot[:w * h] = full_image[y:y + h, x:x + w].ravel()
+    slot[: w * h] = full_image[y : y + h, x : x + w].ravel()
     return slot
 
 
@@ -77,12 +97,17 @@ def scenes(draw):
     rects, offsets, masks, tasks = [], [], [], []
     for eye in range(eyes):
         xs, ys = draw(cuts(W)), draw(cuts(H))
-        for y0, y1 in zip(ys, ys[1:]):
-            for x0, x1 in zip(xs, xs[1:]):
+        for y0, y1 in itertools.pairwise(ys):
+            for x0, x1 in itertools.pairwise(xs):
                 rects.append((x0, y0, x1 - x0, y1 - y0))
                 offsets.append((eye * W, 0) if layout == "side-by-side" else (0, 0))
-                masks.append({"mono": FULL_MASK, "side-by-side": FULL_MASK,
-                              "anaglyph": (ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK)[eye]}[layout])
+                masks.append(
+                    {
+                        "mono": FULL_MASK,
+                        "side-by-side": FULL_MASK,
+                        "anaglyph": (ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK)[eye],
+                    }[layout]
+                )
                 kind = draw(st.sampled_from(["depth", "copy", "none"]))
                 if kind == "copy" and copy_tasks:
                     tasks.append([draw(st.sampled_from(copy_tasks))])
@@ -98,8 +123,15 @@ def scenes(draw):
     # Optionally shift everything inside the larger output.
     dx, dy = draw(st.integers(0, out_w - used_w)), draw(st.integers(0, out_h - H))
     offsets = [(ox + dx, oy + dy) for ox, oy in offsets]
-    tables = CompositeTables.from_lists(rects, tasks, offsets, masks, n_tasks=T, out_shape=(out_h, out_w),
-                                        task_depth_slot=[-1 if not d else 0 for d in has_depth])
+    tables = CompositeTables.from_lists(
+        rects,
+        tasks,
+        offsets,
+        masks,
+        n_tasks=T,
+        out_shape=(out_h, out_w),
+        task_depth_slot=[-1 if not d else 0 for d in has_depth],
+    )
 
     rois = []
     for _ in range(T):
@@ -165,7 +197,7 @@ def test_row_splits_in_any_order_equal_one_call(scene, data):
     H = out0.shape[0]
     inner = data.draw(st.lists(st.integers(0, H), max_size=4))
     edges = sorted({0, H, *inner})
-    bands = list(zip(edges, edges[1:]))
+    bands = list(itertools.pairwise(edges))
     order = data.draw(st.permutations(bands))
     split = out0.copy()
     for band in order:
@@ -182,10 +214,15 @@ def full_frame_db(W, H, depths, colors):
     """K full-frame depth layers in one region covering a W x H image."""
     K = len(depths)
     tables = CompositeTables.from_lists([(0, 0, W, H)], [list(range(K))], out_shape=(H, W))
-    color = np.stack([np.full(W * H, c, np.uint32) if np.isscalar(c) else np.asarray(c, np.uint32).ravel()
-                      for c in colors])
-    depth = np.stack([np.full(W * H, d, np.float32) if np.isscalar(d) else np.asarray(d, np.float32).ravel()
-                      for d in depths])
+    color = np.stack(
+        [np.full(W * H, c, np.uint32) if np.isscalar(c) else np.asarray(c, np.uint32).ravel() for c in colors]
+    )
+    depth = np.stack(
+        [
+            np.full(W * H, d, np.float32) if np.isscalar(d) else np.asarray(d, np.float32).ravel()
+            for d in depths
+        ]
+    )
     rois = np.tile([0, 0, W, H], (K, 1))
     return tables, color, depth, np.arange(K), rois
 
@@ -247,8 +284,9 @@ def test_2d_tile_assembly_copies_each_tile():
     img = rng.integers(0, 2**32, size=(H, W), dtype=np.uint32)
     xs, ys = split_rows(W, 2), split_rows(H, 3)
     rects = [(x0, y0, x1 - x0, y1 - y0) for (y0, y1) in ys for (x0, x1) in xs]
-    tables = CompositeTables.from_lists(rects, [[i] for i in range(len(rects))], out_shape=(H, W),
-                                        task_depth_slot=[-1] * len(rects))
+    tables = CompositeTables.from_lists(
+        rects, [[i] for i in range(len(rects))], out_shape=(H, W), task_depth_slot=[-1] * len(rects)
+    )
     S = max(w * h for (_, _, w, h) in rects)
     color = np.stack([pack_layer(img, r, S, 0) for r in rects])
     out = np.zeros((H, W), np.uint32)
@@ -276,8 +314,13 @@ def test_side_by_side_offsets():
     W, H = 5, 4
     rng = np.random.default_rng(5)
     left, right = (rng.integers(0, 2**32, size=(H, W), dtype=np.uint32) for _ in range(2))
-    tables = CompositeTables.from_lists([(0, 0, W, H), (0, 0, W, H)], [[0], [1]], [(0, 0), (W, 0)],
-                                        out_shape=(H, 2 * W), task_depth_slot=[-1, -1])
+    tables = CompositeTables.from_lists(
+        [(0, 0, W, H), (0, 0, W, H)],
+        [[0], [1]],
+        [(0, 0), (W, 0)],
+        out_shape=(H, 2 * W),
+        task_depth_slot=[-1, -1],
+    )
     color = np.stack([left.ravel(), right.ravel()])
     out = np.zeros((H, 2 * W), np.uint32)
     composite(tables, out, color, None, [-1, -1], [(0, 0, W, H)] * 2, BG)
@@ -289,8 +332,13 @@ def test_anaglyph_masks_merge_channels():
     W, H = 4, 3
     L = int(pack_rgba(200, 1, 2, 255))
     R = int(pack_rgba(3, 150, 160, 7))
-    tables = CompositeTables.from_lists([(0, 0, W, H), (0, 0, W, H)], [[0], [1]], [(0, 0), (0, 0)],
-                                        [ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK], out_shape=(H, W))
+    tables = CompositeTables.from_lists(
+        [(0, 0, W, H), (0, 0, W, H)],
+        [[0], [1]],
+        [(0, 0), (0, 0)],
+        [ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK],
+        out_shape=(H, W),
+    )
     color = np.array([[L] * (W * H), [R] * (W * H)], np.uint32)
     depth = np.zeros((2, W * H), np.float32)
     out = np.zeros((H, W), np.uint32)
@@ -307,8 +355,9 @@ def test_mask_preserves_other_channels_of_prior_output():
     W, H = 3, 2
     tables = CompositeTables.from_lists([(0, 0, W, H)], [[]], masks=[0x0000FF00], out_shape=(H, W))
     out = np.full((H, W), 0x11223344, np.uint32)
-    composite(tables, out, np.zeros((0, 1), np.uint32), None, np.zeros(0, np.int64), np.zeros((0, 4)),
-              0xAABBCCDD)
+    composite(
+        tables, out, np.zeros((0, 1), np.uint32), None, np.zeros(0, np.int64), np.zeros((0, 4)), 0xAABBCCDD
+    )
     assert np.all(out == 0x1122CC44)
 
 
@@ -339,8 +388,21 @@ def test_raw_kernel_entry_point():
     W, H = 4, 2
     tables, color, depth, slots, rois = full_frame_db(W, H, [0.5, 0.25], [1, 2])
     out = np.zeros((H, W), np.uint32)
-    composite_rows(out, color, depth, tables.rects, tables.offsets, tables.masks, tables.task_ptr,
-                   tables.tasks, slots.astype(np.int64), rois.astype(np.int64), np.uint32(BG), 0, H)
+    composite_rows(
+        out,
+        color,
+        depth,
+        tables.rects,
+        tables.offsets,
+        tables.masks,
+        tables.task_ptr,
+        tables.tasks,
+        slots.astype(np.int64),
+        rois.astype(np.int64),
+        np.uint32(BG),
+        0,
+        H,
+    )
     assert np.all(out == 2)
 
 
@@ -355,8 +417,12 @@ def test_tables_validation():
     with pytest.raises(ValueError, match="overlap"):
         CompositeTables.from_lists([(0, 0, 4, 4), (2, 2, 4, 4)], [[0], [1]], out_shape=(8, 8))
     # Overlap with disjoint masks is the anaglyph case and is fine.
-    CompositeTables.from_lists([(0, 0, 4, 4), (0, 0, 4, 4)], [[0], [1]],
-                               masks=[ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK], out_shape=(4, 4))
+    CompositeTables.from_lists(
+        [(0, 0, 4, 4), (0, 0, 4, 4)],
+        [[0], [1]],
+        masks=[ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK],
+        out_shape=(4, 4),
+    )
     with pytest.raises(ValueError, match="no depth"):
         CompositeTables.from_lists([(0, 0, 4, 4)], [[0, 1]], task_depth_slot=[-1, 0])
     with pytest.raises(ValueError, match="task indices"):
@@ -368,13 +434,19 @@ def test_tables_validation():
     t = CompositeTables.from_lists([(0, 0, 4, 4)], [[1, 0]])
     assert t.n_tasks == 2 and list(t.region_task_list(0)) == [1, 0] and t.n_regions == 1
     assert not t.rects.flags.writeable
-    assert list(t.kernel_arrays()) == ["region_rects", "region_offsets", "region_masks", "region_task_ptr",
-                                       "region_tasks"]
+    assert list(t.kernel_arrays()) == [
+        "region_rects",
+        "region_offsets",
+        "region_masks",
+        "region_task_ptr",
+        "region_tasks",
+    ]
 
 
 def test_tables_pickle_round_trip_stays_read_only():
-    t = CompositeTables.from_lists([(0, 0, 4, 4), (0, 0, 4, 4)], [[0, 1], [2]], [(0, 0), (4, 0)],
-                                   out_shape=(4, 8))
+    t = CompositeTables.from_lists(
+        [(0, 0, 4, 4), (0, 0, 4, 4)], [[0, 1], [2]], [(0, 0), (4, 0)], out_shape=(4, 8)
+    )
     u = pickle.loads(pickle.dumps(t))
     for name in ("rects", "offsets", "masks", "task_ptr", "tasks"):
         np.testing.assert_array_equal(getattr(u, name), getattr(t, name))
@@ -393,8 +465,10 @@ def test_two_threads_on_row_halves_equal_one_call():
     whole = np.zeros((H, W), np.uint32)
     composite(tables, whole, color, depth, np.arange(K), rois, BG)
     out = np.zeros((H, W), np.uint32)
-    ths = [threading.Thread(target=composite, args=(tables, out, color, depth, np.arange(K), rois, BG, band))
-           for band in split_rows(H, 2)]
+    ths = [
+        threading.Thread(target=composite, args=(tables, out, color, depth, np.arange(K), rois, BG, band))
+        for band in split_rows(H, 2)
+    ]
     for t in ths:
         t.start()
     for t in ths:
@@ -430,11 +504,11 @@ def test_pack_and_split_helpers():
         pack_rgba(256, 0, 0)
     assert split_rows(10, 3) == [(0, 3), (3, 6), (6, 10)]
     assert split_rows(2, 4) == [(0, 0), (0, 1), (1, 1), (1, 2)]
-    for h in range(0, 20):
+    for h in range(20):
         for n in range(1, 6):
             bands = split_rows(h, n)
             assert bands[0][0] == 0 and bands[-1][1] == h
-            assert all(a[1] == b[0] for a, b in zip(bands, bands[1:]))
+            assert all(a[1] == b[0] for a, b in itertools.pairwise(bands))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import pytest
@@ -35,8 +36,10 @@ def coverage(plan):
             if t.share.eye_index == eye_index:
                 x, y, tw, th = t.share.viewport
                 (sx, sy), (px, py) = t.share.pixel_stride, t.share.pixel_offset
-                tile = acc[y:y + th, x:x + tw]
-                tile[(py - y) % sy::sy, (px - x) % sx::sx] += (t.share.db_range[1] - t.share.db_range[0]) / groups
+                tile = acc[y : y + th, x : x + tw]
+                tile[(py - y) % sy :: sy, (px - x) % sx :: sx] += (
+                    t.share.db_range[1] - t.share.db_range[0]
+                ) / groups
         out.append(acc)
     return out
 
@@ -44,7 +47,7 @@ def coverage(plan):
 def test_shipped_configs_exist():
     names = {p.stem for p in SHIPPED}
     assert {"single", "2d-2", "2d-4", "db-2", "db-4", "eye-2"} <= names
-    assert any("-db-" in n or n.startswith("eye-db") or n.startswith("2d-db") for n in names), "a nested compound"
+    assert any("-db-" in n or n.startswith(("eye-db", "2d-db")) for n in names), "a nested compound"
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
@@ -75,13 +78,15 @@ def _check_full_coverage(config, size):
         for r in plan.regions:
             if r.eye_index == eye_index:
                 x, y, w, h = r.rect
-                hits[y:y + h, x:x + w] += 1
+                hits[y : y + h, x : x + w] += 1
         assert (hits == 1).all()
 
 
 def test_depth_only_where_composited():
     assert not any(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "2d-4.toml")).tasks)
-    assert not any(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "eye-2.toml")).tasks)
+    assert not any(
+        t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "eye-2.toml")).tasks
+    )
     assert all(t.needs_depth for t in compile_plan(load_config(shipped_config_dir() / "db-2.toml")).tasks)
     assert compile_plan(load_config(shipped_config_dir() / "single.toml")).mode == "single"
 
@@ -90,7 +95,7 @@ def test_db_ranges_partition_exactly():
     plan = compile_plan(parse_config({"compound": {"mode": "db", "workers": 3}}))
     ranges = [t.share.db_range for t in plan.tasks]
     assert ranges[0][0] == 0.0 and ranges[-1][1] == 1.0
-    assert all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(ranges))
 
 
 def test_even_grid_prefers_square_tiles():
@@ -108,8 +113,14 @@ def test_even_grid_prefers_square_tiles():
         ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.6]}, {range = [0.5, 1.0]}]\n", "overlap"),
         ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.4]}, {range = [0.5, 1.0]}]\n", "gap"),
         ("[compound]\nmode = 'db'\nchildren = [{range = [0.0, 0.5]}, {}]\n", "compound.children[1]"),
-        ("[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.6, 1]}, {viewport = [0.5, 0, 0.5, 1]}]\n", "overlap"),
-        ("[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.5, 1]}, {viewport = [0.5, 0, 0.4, 1]}]\n", "cover"),
+        (
+            "[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.6, 1]}, {viewport = [0.5, 0, 0.5, 1]}]\n",
+            "overlap",
+        ),
+        (
+            "[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 0.5, 1]}, {viewport = [0.5, 0, 0.4, 1]}]\n",
+            "cover",
+        ),
         ("[compound]\nmode = '2d'\nchildren = [{range = [0, 1]}]\n", "compound.children[0].range"),
         ("[compound]\nmode = 'eye'\nworkers = 3\n", "compound.workers"),
         ("[compound]\nmode = 'db'\nworkers = 2\n[engine]\ncompositing = 'magic'\n", "engine.compositing"),
@@ -136,18 +147,43 @@ def test_missing_config_file(tmp_path):
         load_config(tmp_path / "absent.toml")
 
 
-toml_scalars = st.one_of(st.integers(-5, 70), st.floats(-2, 2, allow_nan=False), st.text(max_size=6), st.booleans())
+toml_scalars = st.one_of(
+    st.integers(-5, 70), st.floats(-2, 2, allow_nan=False), st.text(max_size=6), st.booleans()
+)
 toml_values = st.recursive(
     toml_scalars,
-    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(
-        ["mode", "workers", "children", "range", "viewport", "eye", "device", "grid", "size", "compositing", "x"]),
-        inner, max_size=4)),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4),
+        st.dictionaries(
+            st.sampled_from(
+                [
+                    "mode",
+                    "workers",
+                    "children",
+                    "range",
+                    "viewport",
+                    "eye",
+                    "device",
+                    "grid",
+                    "size",
+                    "compositing",
+                    "x",
+                ]
+            ),
+            inner,
+            max_size=4,
+        ),
+    ),
     max_leaves=12,
 )
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.dictionaries(st.sampled_from(["name", "output", "engine", "render", "compound", "junk"]), toml_values, max_size=4))
+@given(
+    st.dictionaries(
+        st.sampled_from(["name", "output", "engine", "render", "compound", "junk"]), toml_values, max_size=4
+    )
+)
 def test_fuzzed_documents_raise_only_config_error(doc):
     try:
         config = parse_config(doc, "fuzz.toml")
@@ -164,14 +200,33 @@ def test_config_name_with_control_characters_is_echoed_escaped(tmp_path):
     import subprocess
     import sys
 
-    path = write(tmp_path, 'name = "evil\\u001b[31mRED\\nline2\\u0007"\n[compound]\nmode = "db"\nworkers = 2\n')
+    path = write(
+        tmp_path, 'name = "evil\\u001b[31mRED\\nline2\\u0007"\n[compound]\nmode = "db"\nworkers = 2\n'
+    )
     config = load_config(path)
     assert config.name == "evil\\x1b[31mRED\\nline2\\x07" and config.name.isprintable()
     out_json = tmp_path / "b.json"
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:500", "-c", str(path),
-                           "--frames", "2", "--size", "32x24", "--json", str(out_json)],
-                          capture_output=True, text=True, timeout=300,
-                          env=dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache")))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            "synth:sphere:500",
+            "-c",
+            str(path),
+            "--frames",
+            "2",
+            "--size",
+            "32x24",
+            "--json",
+            str(out_json),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache")),
+    )
     assert proc.returncode == 0, proc.stderr
     assert "\x1b" not in proc.stdout + proc.stderr and "\x07" not in proc.stdout + proc.stderr
     assert "evil\\x1b[31mRED\\nline2\\x07" in proc.stdout
@@ -182,12 +237,15 @@ def test_config_name_with_control_characters_is_echoed_escaped(tmp_path):
 
 def test_region_operations_follow_the_compounds():
     from parrender.decomp.share import CompositeOp
-
     from parrender.parallel.pipeline import is_dplex
 
     configs = {p.stem: load_config(p) for p in SHIPPED}
     # a dplex root has no frame plan of its own (test_shipped_configs_compile_to_full_coverage checks its children)
-    ops = {name: {r.op for r in compile_plan(c, (64, 48)).regions} for name, c in configs.items() if not is_dplex(c)}
+    ops = {
+        name: {r.op for r in compile_plan(c, (64, 48)).regions}
+        for name, c in configs.items()
+        if not is_dplex(c)
+    }
     assert ops["2d-4"] == ops["eye-2"] == ops["single"] == {CompositeOp.COPY}
     assert ops["db-2"] == ops["2d-db-4"] == ops["eye-db-4"] == {CompositeOp.DEPTH_MIN}
 
@@ -229,9 +287,16 @@ def test_compositing_choices_come_from_the_strategy_registry_without_numba():
     import subprocess
     import sys
 
-    code = ("import sys; import parrender.config as c; "
-            "from parrender.parallel.compositing.registry import STRATEGIES; "
-            "print(c.COMPOSITING == tuple(STRATEGIES), 'numba' in sys.modules, 'moderngl' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=Path(__file__).resolve().parents[1])
+    code = (
+        "import sys; import parrender.config as c; "
+        "from parrender.parallel.compositing.registry import STRATEGIES; "
+        "print(c.COMPOSITING == tuple(STRATEGIES), 'numba' in sys.modules, 'moderngl' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert out.stdout.split() == ["True", "False", "False"], out.stderr

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -62,7 +64,10 @@ def test_zooming_in_culls_more(blob_tree):
     tree = blob_tree
     counts = []
     for distance in (4.0, 1.8, 1.2, 0.6):
-        res = cull(tree, frame_matrices(Camera.orbit(30, 10, distance, target=(0.3, 0.0, 0.0)), tree, 64, 64).view_proj)
+        res = cull(
+            tree,
+            frame_matrices(Camera.orbit(30, 10, distance, target=(0.3, 0.0, 0.0)), tree, 64, 64).view_proj,
+        )
         counts.append((res.leaf_count, res.culled))
     drawn = [c[0] for c in counts]
     assert drawn[0] == tree.leaf_count
@@ -90,11 +95,11 @@ def test_every_leaf_drawn_exactly_once_across_db_splits(blob_tree, cam):
         if trial % 3 == 0:  # split points exactly on leaf borders are the delicate case
             cuts = np.sort(rng.choice(leaf_starts, k - 1))
         bounds = np.r_[0.0, cuts, 1.0]
-        parts = [cull(tree, vp, (a, b)).leaf_ids for a, b in zip(bounds[:-1], bounds[1:])]
+        parts = [cull(tree, vp, (a, b)).leaf_ids for a, b in itertools.pairwise(bounds)]
         merged = np.concatenate(parts)
         assert len(merged) == len(np.unique(merged)), "a leaf was drawn by two ranges"
         np.testing.assert_array_equal(np.sort(merged), whole)
-        for (a, b), ids in zip(zip(bounds[:-1], bounds[1:]), parts):
+        for (a, b), ids in zip(itertools.pairwise(bounds), parts):
             s = leaf_starts[ids]
             assert np.all((s >= a) & (s < b))  # eqPly's rule: the range holding the leaf's start
 
@@ -138,7 +143,7 @@ def test_screen_roi_tight_empty_and_behind_eye(blob_tree):
     w, h = 200, 100
     m = frame_matrices(Camera.orbit(0, 0, 8.0), tree, w, h)
     res = cull(tree, m.view_proj)
-    x, y, rw, rh = screen_roi(tree, res.leaf_ids, m.view_proj, w, h)
+    _x, _y, rw, rh = screen_roi(tree, res.leaf_ids, m.view_proj, w, h)
     assert 0 < rw * rh < w * h / 2  # far away: a small rectangle, not the viewport
     assert screen_roi(tree, np.zeros(0, np.int32), m.view_proj, w, h) == (0, 0, 0, 0)
     inside = frame_matrices(Camera.orbit(0, 0, 0.2), tree, w, h)

@@ -16,9 +16,24 @@ def _render(tmp_path, *args) -> np.ndarray:
     from PIL import Image
 
     out = tmp_path / f"{len(list(tmp_path.iterdir()))}.png"
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "render", "synth:sphere:4000", "--size", "96x64",
-                           "-o", str(out), *args], capture_output=True, text=True, timeout=300,
-                          env=dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache")))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "render",
+            "synth:sphere:4000",
+            "--size",
+            "96x64",
+            "-o",
+            str(out),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache")),
+    )
     assert proc.returncode == 0, proc.stderr
     return np.asarray(Image.open(out).convert("RGB")).astype(np.float64)
 

@@ -36,8 +36,14 @@ def _env(**changes) -> dict:
 
 
 def _cli(*args, env=None, cwd=None, timeout=180):
-    return subprocess.run([sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True,
-                          env=env or _env(), cwd=cwd, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "parrender.cli", *args],
+        capture_output=True,
+        text=True,
+        env=env or _env(),
+        cwd=cwd,
+        timeout=timeout,
+    )
 
 
 def _one_error_line(proc) -> str:
@@ -88,8 +94,16 @@ def test_devices_json_parses(egl):
     doc = json.loads(proc.stdout)
     assert doc["schema"] == "parrender-devices" and doc["devices"]
     first = doc["devices"][0]
-    assert set(first) >= {"index", "extensions", "drm_device", "drm_render_node", "cuda_device", "gl", "software",
-                          "usable"}
+    assert set(first) >= {
+        "index",
+        "extensions",
+        "drm_device",
+        "drm_render_node",
+        "cuda_device",
+        "gl",
+        "software",
+        "usable",
+    }
     assert isinstance(first["extensions"], list) and first["gl"]["renderer"]
 
 
@@ -157,8 +171,17 @@ def test_render_require_gpu_exits_2_naming_llvmpipe(ctx, software, tmp_path):
     if not software:
         pytest.skip("a GPU renders here")
     out = tmp_path / "x.png"
-    proc = _cli("render", "synth:sphere:2000", "-o", str(out), "--size", "64x48", "--require-gpu", cwd=tmp_path,
-                env=_env(PARRENDER_CACHE_DIR=str(tmp_path)))
+    proc = _cli(
+        "render",
+        "synth:sphere:2000",
+        "-o",
+        str(out),
+        "--size",
+        "64x48",
+        "--require-gpu",
+        cwd=tmp_path,
+        env=_env(PARRENDER_CACHE_DIR=str(tmp_path)),
+    )
     line = _one_error_line(proc)
     assert "llvmpipe" in line and "--require-gpu" in line
     assert not out.exists()
@@ -167,9 +190,23 @@ def test_render_require_gpu_exits_2_naming_llvmpipe(ctx, software, tmp_path):
 def test_bench_engine_require_gpu_exits_2_naming_llvmpipe(ctx, software, tmp_path):
     if not software:
         pytest.skip("a GPU renders here")
-    proc = _cli("bench", "synth:sphere:2000", "-c", "db-2", "--frames", "1", "--warmup", "0", "--size", "64x48",
-                "--require-gpu", "--json", str(tmp_path / "b.json"), cwd=tmp_path,
-                env=_env(PARRENDER_CACHE_DIR=str(tmp_path)))
+    proc = _cli(
+        "bench",
+        "synth:sphere:2000",
+        "-c",
+        "db-2",
+        "--frames",
+        "1",
+        "--warmup",
+        "0",
+        "--size",
+        "64x48",
+        "--require-gpu",
+        "--json",
+        str(tmp_path / "b.json"),
+        cwd=tmp_path,
+        env=_env(PARRENDER_CACHE_DIR=str(tmp_path)),
+    )
     line = _one_error_line(proc)
     assert "llvmpipe" in line and "worker" in line
     assert not (tmp_path / "b.json").exists()
@@ -218,8 +255,11 @@ def small_model(tmp_path_factory):
     from parrender.mesh.model import load_model
     from parrender.mesh.tree import BuildParams
 
-    return load_model("synth:sphere:2000", BuildParams(max_leaf_triangles=500),
-                      cache_dir=tmp_path_factory.mktemp("devices-cache"))
+    return load_model(
+        "synth:sphere:2000",
+        BuildParams(max_leaf_triangles=500),
+        cache_dir=tmp_path_factory.mktemp("devices-cache"),
+    )
 
 
 @pytest.mark.parametrize("device", [None, 0], ids=["no-device-key", "device-0"])

@@ -30,7 +30,9 @@ def exact_scale(target_fps: float, fixed: float, per_pixel_full: float) -> float
     return math.sqrt((1.0 / target_fps - fixed) / per_pixel_full)
 
 
-def run(controller: DFRController, frames: int, fixed: float, per_pixel_full: float, noise=None) -> np.ndarray:
+def run(
+    controller: DFRController, frames: int, fixed: float, per_pixel_full: float, noise=None
+) -> np.ndarray:
     """The scales of ``frames`` consecutive frames (the first is the controller's starting scale)."""
     scales = [controller.scale]
     for i in range(frames - 1):

@@ -4,6 +4,7 @@ every frame. Config and share-carrying tests run everywhere; engine tests need E
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -25,8 +26,11 @@ EASY_FPS = 0.5  # every frame here runs far faster than two seconds
 
 def dfr_config(name: str, target_fps: float, mode: str = "none", **engine):
     base = resolve_config(name)
-    return dataclasses.replace(base, balance=BalanceSettings(mode=mode, target_fps=target_fps),
-                               engine=dataclasses.replace(base.engine, **engine))
+    return dataclasses.replace(
+        base,
+        balance=BalanceSettings(mode=mode, target_fps=target_fps),
+        engine=dataclasses.replace(base.engine, **engine),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -35,7 +39,9 @@ def dfr_config(name: str, target_fps: float, mode: str = "none", **engine):
 
 
 def _parse(balance: dict, **engine):
-    return parse_config({"balance": balance, "engine": engine, "compound": {"mode": "2d", "workers": 2}}, "dfr.toml")
+    return parse_config(
+        {"balance": balance, "engine": engine, "compound": {"mode": "2d", "workers": 2}}, "dfr.toml"
+    )
 
 
 def test_dfr_keys_parse_with_defaults_and_dfr_stays_off_without_a_target():
@@ -72,7 +78,7 @@ def _coverage(plan, shares) -> list[np.ndarray]:
         for s in shares:
             if s.eye_index == index:
                 x, y, w, h = s.viewport
-                grid[y:y + h, x:x + w] += s.db_range[1] - s.db_range[0]
+                grid[y : y + h, x : x + w] += s.db_range[1] - s.db_range[0]
         grids.append(grid)
     return grids
 
@@ -94,9 +100,15 @@ def test_rescaled_edges_round_half_up_and_may_empty_a_tile():
     full, small = compile_plan(config, (128, 96)), compile_plan(config, (5, 3))
     left, right = full.shares
     # a balancer's uneven split: the edge at 64 of 128 lands at 2.5 of 5 -> 3; one at 12 -> 0.47 -> 0
-    split = (dataclasses.replace(left, viewport=(0, 0, 64, 96)), dataclasses.replace(right, viewport=(64, 0, 64, 96)))
+    split = (
+        dataclasses.replace(left, viewport=(0, 0, 64, 96)),
+        dataclasses.replace(right, viewport=(64, 0, 64, 96)),
+    )
     assert [s.viewport for s in rescale_shares(split, full, small)] == [(0, 0, 3, 3), (3, 0, 2, 3)]
-    split = (dataclasses.replace(left, viewport=(0, 0, 12, 96)), dataclasses.replace(right, viewport=(12, 0, 116, 96)))
+    split = (
+        dataclasses.replace(left, viewport=(0, 0, 12, 96)),
+        dataclasses.replace(right, viewport=(12, 0, 116, 96)),
+    )
     assert [s.viewport for s in rescale_shares(split, full, small)] == [(0, 0, 0, 3), (0, 0, 5, 3)]
 
 
@@ -122,7 +134,9 @@ def expected_frame(engine, model, camera, ctx, render_size) -> np.ndarray:
     from parrender.parallel.engine import render_reference
 
     low_plan = compile_plan(engine.config, render_size)
-    low = render_reference(low_plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=ctx)
+    low = render_reference(
+        low_plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=ctx
+    )
     full = engine.output_plan
     if render_size == full.output_size:
         return low
@@ -154,7 +168,9 @@ def run_frames(engine, model, ctx, frames: int):
 @pytest.mark.parametrize("name, mode, compositing", [
     ("2d-2", "load", "direct-send"), ("db-2", "none", "serial"), ("2d-db-4", "load", "serial"), ("eye-2", "none", "serial"),
 ])  # fmt: skip
-def test_unreachable_target_falls_to_min_scale_and_an_easy_one_returns_to_full_size(name, mode, compositing, model, ctx):
+def test_unreachable_target_falls_to_min_scale_and_an_easy_one_returns_to_full_size(
+    name, mode, compositing, model, ctx
+):
     from parrender.parallel.engine import Engine
 
     config = dfr_config(name, UNREACHABLE_FPS, mode, compositing=compositing)
@@ -163,7 +179,7 @@ def test_unreachable_target_falls_to_min_scale_and_an_easy_one_returns_to_full_s
         assert engine.layout.output_size == SIZE  # laid out for the full size: every scale fits
         falling = run_frames(engine, model, ctx, FRAMES)
         scales = [s for s, _ in falling]
-        assert scales[0] == 1.0 and all(b <= a for a, b in zip(scales, scales[1:]))
+        assert scales[0] == 1.0 and all(b <= a for a, b in itertools.pairwise(scales))
         assert scales[-3:] == [low] * 3  # at the floor, and held there
         assert engine.plan.output_size == scaled_size(config, SIZE, low)
         if engine.equalizer is not None:  # the balanced shares follow the render size
@@ -203,13 +219,32 @@ def test_bench_json_records_each_frames_scale_and_bad_targets_exit_2(tmp_path):
     env = {**os.environ, "PARRENDER_CACHE_DIR": str(tmp_path)}
     bad = tmp_path / "bad.toml"
     bad.write_text('[compound]\nmode = "2d"\nworkers = 2\n[balance]\ntarget_fps = 0\n')
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:2000", "-c", str(bad),
-                           "--frames", "2", "--size", "96x64"], capture_output=True, text=True, timeout=300, env=env)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            "synth:sphere:2000",
+            "-c",
+            str(bad),
+            "--frames",
+            "2",
+            "--size",
+            "96x64",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert proc.returncode == 2
     assert "balance.target_fps" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
     good = tmp_path / "dfr.toml"
-    good.write_text(f'[compound]\nmode = "2d"\nworkers = 2\n[balance]\ntarget_fps = {UNREACHABLE_FPS:g}\nmin_scale = 0.5\n')
+    good.write_text(
+        f'[compound]\nmode = "2d"\nworkers = 2\n[balance]\ntarget_fps = {UNREACHABLE_FPS:g}\nmin_scale = 0.5\n'
+    )
     out = tmp_path / "bench.json"
     proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:2000", "-c", str(good),
                            "--frames", "6", "--warmup", "0", "--size", "96x64", "--json", str(out)],
@@ -217,7 +252,10 @@ def test_bench_json_records_each_frames_scale_and_bad_targets_exit_2(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert doc["schema_version"] == 3
-    assert doc["config"]["balance"]["target_fps"] == UNREACHABLE_FPS and doc["config"]["balance"]["min_scale"] == 0.5
+    assert (
+        doc["config"]["balance"]["target_fps"] == UNREACHABLE_FPS
+        and doc["config"]["balance"]["min_scale"] == 0.5
+    )
     frames = doc["frames"]
     assert frames[0]["scale"] == 1.0 and frames[0]["render_size"] == [96, 64]
     assert frames[-1]["scale"] == 0.5 and frames[-1]["render_size"] == [48, 32]

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import process_alive
+from test_faults import MEASURED, children_of, mapped_segment, segment_exists, wait_until
 
 from parrender.balance.framerate import SLOWDOWN, FramerateEqualizer
 from parrender.config import ConfigError, load_config, parse_config, resolve_config
@@ -23,8 +25,6 @@ from parrender.decomp.modes.dplex import child_for_frame, schedule
 from parrender.parallel.engine import Engine, EngineError, WorkerError, render_reference
 from parrender.parallel.faults import FAULT_ENV
 from parrender.parallel.pipeline import Pipeline, open_engine
-from procs import process_alive
-from test_faults import MEASURED, children_of, mapped_segment, segment_exists, wait_until
 
 MODEL = "synth:sphere:2000"
 SIZE = (64, 48)
@@ -79,8 +79,11 @@ def test_defaults_and_explicit_schedules():
     config = resolve_config("dplex-2")
     assert schedule(config.compound) == [(2, 0), (2, 1)]
     assert [child_for_frame(schedule(config.compound), f) for f in range(5)] == [0, 1, 0, 1, 0]
-    uneven = parse_config(dplex_config(child("period = 2\nphase = 0") + child("period = 4\nphase = 1")
-                                       + child("period = 4\nphase = 3")))
+    uneven = parse_config(
+        dplex_config(
+            child("period = 2\nphase = 0") + child("period = 4\nphase = 1") + child("period = 4\nphase = 3")
+        )
+    )
     slots = schedule(uneven.compound)
     assert [child_for_frame(slots, f) for f in range(8)] == [0, 1, 0, 2, 0, 1, 0, 2]
     nested = resolve_config("dplex-db-4")
@@ -113,21 +116,32 @@ def test_bad_period_and_phase_are_one_line_config_errors(children, key, words):
 def test_dplex_keys_elsewhere_are_refused(tmp_path):
     import tomllib
 
-    for text, key in (('[compound]\nmode = "db"\n[[compound.children]]\nperiod = 2\n[[compound.children]]\n',
-                       "compound.children[0].phase"),
-                      ('[compound]\nmode = "dplex"\nworkers = 2\nframerate = 1\n', "compound.framerate"),
-                      ('[compound]\nmode = "db"\nworkers = 2\nframerate = true\n', "compound.framerate")):
+    for text, key in (
+        (
+            '[compound]\nmode = "db"\n[[compound.children]]\nperiod = 2\n[[compound.children]]\n',
+            "compound.children[0].phase",
+        ),
+        ('[compound]\nmode = "dplex"\nworkers = 2\nframerate = 1\n', "compound.framerate"),
+        ('[compound]\nmode = "db"\nworkers = 2\nframerate = true\n', "compound.framerate"),
+    ):
         with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
             parse_config(tomllib.loads(text), "bad.toml")
     # not below the root: compile_plan refuses it for a non-dplex root, the pipeline for a dplex one
     from parrender.decomp.compound import compile_plan
 
-    inner = parse_config(tomllib.loads('[compound]\nmode = "db"\n[[compound.children]]\nmode = "dplex"\n'
-                                       'workers = 2\n[[compound.children]]\n'), "bad.toml")
+    inner = parse_config(
+        tomllib.loads(
+            '[compound]\nmode = "db"\n[[compound.children]]\nmode = "dplex"\n'
+            "workers = 2\n[[compound.children]]\n"
+        ),
+        "bad.toml",
+    )
     with pytest.raises(ConfigError, match="allowed only at the root"):
         compile_plan(inner)
     twice = parse_config(dplex_config(child('mode = "dplex"\nworkers = 2') + child("")), "bad.toml")
-    with pytest.raises(ConfigError, match=r"compound.children\[0\]: a 'dplex' compound is allowed only at the root"):
+    with pytest.raises(
+        ConfigError, match=r"compound.children\[0\]: a 'dplex' compound is allowed only at the root"
+    ):
         Pipeline(twice, model=None)
 
 
@@ -153,8 +167,13 @@ def test_framerate_equalizer_paces_at_the_smoothed_interval():
 @pytest.mark.parametrize("name_or_children", ["dplex-2", "dplex-db-4", "uneven"])
 def test_frames_come_back_in_order_each_the_single_context_frame_of_its_camera(egl, model, name_or_children):
     if name_or_children == "uneven":
-        config = parse_config(dplex_config(child("period = 2\nphase = 0") + child("period = 4\nphase = 1\n"
-                                                 'mode = "2d"\nworkers = 2') + child("period = 4\nphase = 3")))
+        config = parse_config(
+            dplex_config(
+                child("period = 2\nphase = 0")
+                + child('period = 4\nphase = 1\nmode = "2d"\nworkers = 2')
+                + child("period = 4\nphase = 3")
+            )
+        )
         expected = [0, 1, 0, 2, 0, 1, 0, 2]
     else:
         config = resolve_config(name_or_children)
@@ -216,7 +235,9 @@ def test_paced_pipeline_renders_the_same_frames(egl, model):
         assert engine.pacer.frozen
     assert phases == [0, 1] * 3
     for image, camera in zip(images, views):
-        assert np.array_equal(image, render_reference(engine.output_plan, model.tree, camera, engine.settings))
+        assert np.array_equal(
+            image, render_reference(engine.output_plan, model.tree, camera, engine.settings)
+        )
 
 
 # -- failures ---------------------------------------------------------------------------------------
@@ -257,7 +278,9 @@ def test_restart_in_one_phase_keeps_every_frame_right(egl, model, monkeypatch):
     assert restarts == 1 and [(e["phase"], e["worker"], e["frame_id"]) for e in events] == [(1, 1, 2)]
     assert phases == [0, 1] * 3
     for image, camera in zip(images, views):
-        assert np.array_equal(image, render_reference(engine.output_plan, model.tree, camera, engine.settings))
+        assert np.array_equal(
+            image, render_reference(engine.output_plan, model.tree, camera, engine.settings)
+        )
 
 
 # -- the benchmark ----------------------------------------------------------------------------------
@@ -269,8 +292,9 @@ def test_bench_reports_throughput_latency_and_jitter(egl, model, tmp_path):
     views = cameras(12)
     results = {}
     for name in ("single", "dplex-2"):
-        results[name] = run_benchmark(model, resolve_config(name), SIZE, RenderSettings(), 8, 2,
-                                      lambda f: views[f + 2], "views")
+        results[name] = run_benchmark(
+            model, resolve_config(name), SIZE, RenderSettings(), 8, 2, lambda f: views[f + 2], "views"
+        )
     single, dplex = (results[n] for n in ("single", "dplex-2"))
     assert single.frames_in_flight == 1 and dplex.frames_in_flight == 2
     for result in results.values():
@@ -305,8 +329,17 @@ def test_compare_report_shows_throughput_and_latency(egl, model, tmp_path):
     from parrender.render.renderer import RenderSettings
 
     views = cameras(12)
-    doc = compare([(model, 0.0)], [resolve_config("dplex-2")], SIZE, RenderSettings(), 4, 2,
-                  lambda m: (lambda f: views[f + 2], "views"), 3, tmp_path)
+    doc = compare(
+        [(model, 0.0)],
+        [resolve_config("dplex-2")],
+        SIZE,
+        RenderSettings(),
+        4,
+        2,
+        lambda m: (lambda f: views[f + 2], "views"),
+        3,
+        tmp_path,
+    )
     runs = {r["config"]["name"]: r for r in doc["models"][0]["runs"]}
     assert set(runs) == {"single", "dplex-2"}
     for run in runs.values():
@@ -314,8 +347,9 @@ def test_compare_report_shows_throughput_and_latency(egl, model, tmp_path):
         assert run["latency_ms"] == pytest.approx(run["summary"]["latency_ms"]["median"])
         assert run["image_error"]["max_diff"] == 0
     assert runs["single"]["speedup"] == pytest.approx(1.0)
-    assert runs["dplex-2"]["speedup"] == pytest.approx(runs["dplex-2"]["throughput_fps"]
-                                                       / runs["single"]["throughput_fps"])
+    assert runs["dplex-2"]["speedup"] == pytest.approx(
+        runs["dplex-2"]["throughput_fps"] / runs["single"]["throughput_fps"]
+    )
     paths = write_report(doc, tmp_path)
     html, md = paths["html"].read_text(), paths["md"].read_text()
     assert "throughput FPS" in html and "latency ms" in html and "throughput FPS" in md
@@ -325,15 +359,38 @@ def test_compare_report_shows_throughput_and_latency(egl, model, tmp_path):
 
 
 # -- stopping a pipelined bench ---------------------------------------------------------------------
-@pytest.mark.parametrize("sig, code, word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
+@pytest.mark.parametrize(
+    "sig, code, word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")]
+)
 def test_stopping_a_pipelined_bench_leaves_nothing_behind(egl, cache_dir, tmp_path, sig, code, word):
     out_json = tmp_path / "partial.json"
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
     pty_master, pty_slave = pty.openpty()
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "dplex-db-4", "--frames",
-                             "1000000", "--warmup", "1", "--size", "64x48", "--json", str(out_json)], env=env,
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=pty_slave, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            MODEL,
+            "-c",
+            "dplex-db-4",
+            "--frames",
+            "1000000",
+            "--warmup",
+            "1",
+            "--size",
+            "64x48",
+            "--json",
+            str(out_json),
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=pty_slave,
+        start_new_session=True,
+    )
     os.close(pty_slave)
     err = bytearray()
     measuring = threading.Event()

@@ -7,6 +7,7 @@ against one context rendering each eye image whole), and move shares between fra
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import signal
 import time
@@ -14,12 +15,12 @@ import time
 import numpy as np
 import pytest
 from conftest import cached_model, egl_or_skip
+from procs import process_alive
 
 from parrender.config import COMPOSITING, load_config, parse_config, shipped_config_dir
 from parrender.measure.quality import image_error
 from parrender.parallel.engine import Engine, WorkerError, render_reference
 from parrender.render.renderer import RenderSettings
-from procs import process_alive
 
 RANGE_UPLOAD = RenderSettings(leaf_upload="range")
 """Workers that upload their own leaves at start (``leaf_upload = "range"``), for the tests of that path."""
@@ -70,9 +71,8 @@ def assert_icet_rule(image, reference, exact=False):
 @pytest.mark.parametrize("strategy", COMPOSITING)
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
 def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
-    from parrender.render.renderer import RenderSettings
-
     from parrender.parallel.pipeline import open_engine
+    from parrender.render.renderer import RenderSettings
 
     config = with_strategy(load_config(path), strategy)
     settings = RenderSettings()
@@ -95,9 +95,15 @@ def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
 def test_random_splits_match_reference(seed, strategy, model, camera, gl):
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.uniform(0.05, 0.95, size=2))
-    db = {"mode": "db", "children": [{"range": [0.0, cuts[0]]}, {"range": [cuts[0], cuts[1]]}, {"range": [cuts[1], 1.0]}]}
+    db = {
+        "mode": "db",
+        "children": [{"range": [0.0, cuts[0]]}, {"range": [cuts[0], cuts[1]]}, {"range": [cuts[1], 1.0]}],
+    }
     x = float(np.round(rng.uniform(0.1, 0.9), 3))
-    tiles = {"mode": "2d", "children": [{"viewport": [0.0, 0.0, x, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}]}
+    tiles = {
+        "mode": "2d",
+        "children": [{"viewport": [0.0, 0.0, x, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}],
+    }
     for doc in ({"compound": db}, {"compound": tiles}):
         config = parse_config({**doc, "engine": {"compositing": strategy}})
         with Engine(config, model, size=SIZE) as engine:
@@ -119,11 +125,16 @@ def test_db_split_moves_between_frames_without_restarting(strategy, model, camer
         pids = [info["pid"] for info in engine.worker_info]
         images, triangles = {}, {}
         for cut in (0.5, 0.3, 0.7, 0.5):
-            moved = [dataclasses.replace(first, db_range=(0.0, cut)), dataclasses.replace(second, db_range=(cut, 1.0))]
+            moved = [
+                dataclasses.replace(first, db_range=(0.0, cut)),
+                dataclasses.replace(second, db_range=(cut, 1.0)),
+            ]
             images[cut] = engine.render_with_shares(camera, moved)
             triangles[cut] = [w.triangles for w in engine.last_timings.workers]
         with pytest.raises(ValueError, match="partition"):  # a gap in the ranges: refused, the engine runs on
-            engine.render_with_shares(camera, [dataclasses.replace(second, db_range=(0.6, 1.0)), second][::-1])
+            engine.render_with_shares(
+                camera, [dataclasses.replace(second, db_range=(0.6, 1.0)), second][::-1]
+            )
         again = engine.render(camera)
         assert engine.restarts == 0 and [info["pid"] for info in engine.worker_info] == pids
     # at 0.3 worker 1 draws leaves below 0.5 it did not upload at start, at 0.7 worker 0 those above
@@ -147,11 +158,15 @@ def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl):
         assert left.viewport == (0, 0, width // 2, height)
         images = []
         for edge in (29, 71, 1):
-            moved = [dataclasses.replace(left, viewport=(0, 0, edge, height)),
-                     dataclasses.replace(right, viewport=(edge, 0, width - edge, height))]
+            moved = [
+                dataclasses.replace(left, viewport=(0, 0, edge, height)),
+                dataclasses.replace(right, viewport=(edge, 0, width - edge, height)),
+            ]
             images.append(engine.render_with_shares(camera, moved))
             assert engine.last_timings.workers[1].roi_pixels > 0
-        with pytest.raises(ValueError, match="copies pixels"):  # overlapping tiles have no depth to compose by
+        with pytest.raises(
+            ValueError, match="copies pixels"
+        ):  # overlapping tiles have no depth to compose by
             engine.render_with_shares(camera, [dataclasses.replace(left, viewport=(0, 0, 60, height)), right])
         engine.render(camera)
     reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
@@ -168,7 +183,7 @@ def test_db_workers_upload_only_their_share(model, gl):
     assert sum(uploaded) == tree.triangle_count
     assert all(0 < u < tree.triangle_count for u in uploaded)
     assert leaf_ranges[0][0] == 0 and leaf_ranges[-1][1] == tree.leaf_count
-    assert all(a[1] == b[0] for a, b in zip(leaf_ranges, leaf_ranges[1:]))
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(leaf_ranges))
 
 
 def test_2d_has_no_depth_and_db_has_depth(model):
@@ -241,7 +256,6 @@ def test_killed_worker_is_reported_and_cleaned_up(model, camera):
     assert not segment_alive(name)
 
 
-
 def test_llvmpipe_threads_per_worker_never_zero():
     from parrender.parallel.engine import lp_threads_per_worker
 
@@ -257,7 +271,9 @@ def test_a_plan_that_does_not_fit_in_memory_is_refused_before_starting(model, mo
     from parrender.parallel.engine import Engine, EngineError
 
     monkeypatch.setattr(config_module, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
-    with pytest.raises(EngineError, match=r"^2 workers at 8192x8192 need about .* GiB .* 1\.0 GiB available$"):
+    with pytest.raises(
+        EngineError, match=r"^2 workers at 8192x8192 need about .* GiB .* 1\.0 GiB available$"
+    ):
         Engine(resolve_config("db-2"), model, size=(8192, 8192))
     Engine(resolve_config("db-2"), model, size=(64, 48)).close()  # a small frame still fits
 

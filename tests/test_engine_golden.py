@@ -24,14 +24,16 @@ SIZE = (96, 64)
 SHIPPED = sorted(shipped_config_dir().glob("*.toml"))
 
 
-
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
     from parrender.mesh.model import load_model
     from parrender.mesh.tree import BuildParams
 
-    return load_model("synth:torus_knot:12000", BuildParams(max_leaf_triangles=500),
-                      cache_dir=tmp_path_factory.mktemp("golden-cache"))
+    return load_model(
+        "synth:torus_knot:12000",
+        BuildParams(max_leaf_triangles=500),
+        cache_dir=tmp_path_factory.mktemp("golden-cache"),
+    )
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
@@ -58,5 +60,7 @@ def test_engine_golden(path, model, golden_tolerance):
     diff = np.abs(expected.astype(np.int16) - image.astype(np.int16)).max(axis=2)
     threshold, max_bad = golden_tolerance
     bad = float(np.mean(diff > threshold))
-    assert bad <= max_bad, f"{path.stem}: {bad:.3%} of pixels differ by more than {threshold} (max {diff.max()})"
+    assert bad <= max_bad, (
+        f"{path.stem}: {bad:.3%} of pixels differ by more than {threshold} (max {diff.max()})"
+    )
     assert (image[..., :3].max(axis=2) > 0).mean() > 0.05  # something was drawn

@@ -14,6 +14,7 @@ decomposition itself. Tests that need EGL skip when no context can be created.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -32,7 +33,6 @@ SIZE = (64, 48)
 
 
 # --------------------------------------------------------------------------- helpers
-
 
 
 def checked_matrices(cam, tree, width, height, viewport=None):
@@ -68,7 +68,7 @@ def assert_icet(image, reference, max_bad=0.001):
 
 def split(n: int, k: int) -> list[tuple[int, int]]:
     edges = np.linspace(0, n, k + 1).round().astype(int)
-    return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    return [(int(a), int(b - a)) for a, b in itertools.pairwise(edges) if b > a]
 
 
 def assert_tiles_match(tree, cam, size, xs, ys, settings=None):
@@ -80,8 +80,8 @@ def assert_tiles_match(tree, cam, size, xs, ys, settings=None):
     for x, tw in xs:
         for y, th in ys:
             tile = render(tree, cam, size, settings, viewport=(x, y, tw, th))
-            color[y:y + th, x:x + tw] = tile.color
-            depth[y:y + th, x:x + tw] = tile.depth
+            color[y : y + th, x : x + tw] = tile.color
+            depth[y : y + th, x : x + tw] = tile.depth
     np.testing.assert_array_equal(color, full.color)
     np.testing.assert_array_equal(depth, full.depth)
     return full
@@ -124,6 +124,7 @@ def join(*parts):
 
 
 # --------------------------------------------------------------------------- far offsets and scales
+
 
 def _shrunk(mesh: Mesh) -> Mesh:
     return dataclasses.replace(mesh, positions=mesh.positions * 5e-4)
@@ -205,7 +206,9 @@ def test_scaled_model_renders_the_same(ctx, scale):
 
 
 def test_one_triangle_model(ctx):
-    mesh = Mesh(np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, 1.0, 0.0]]), np.array([[0, 1, 2]], np.int32))
+    mesh = Mesh(
+        np.array([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, 1.0, 0.0]]), np.array([[0, 1, 2]], np.int32)
+    )
     tree = build_kdtree_from_mesh(mesh)  # default params: min_depth 3 never splits a single triangle
     assert (tree.node_count, tree.leaf_count, tree.triangle_count) == (1, 1, 1)
     np.testing.assert_allclose(tree.normals, [[0, 0, 1]] * 3, atol=1e-7)
@@ -222,10 +225,14 @@ def test_one_triangle_model(ctx):
 
 DEGENERATE = {
     # every triangle has zero area
-    "collinear": lambda: Mesh(np.column_stack([np.linspace(-1, 1, 30), np.linspace(0, 2, 30), np.zeros(30)]),
-                              np.arange(30, dtype=np.int32).reshape(10, 3)),
-    "repeated-vertex": lambda: Mesh(np.array([[0.0, 0, 0], [1, 2, 3], [-1, 0.5, 2]]),
-                                    np.array([[0, 0, 1], [1, 1, 1], [2, 0, 2], [1, 2, 1]], np.int32)),
+    "collinear": lambda: Mesh(
+        np.column_stack([np.linspace(-1, 1, 30), np.linspace(0, 2, 30), np.zeros(30)]),
+        np.arange(30, dtype=np.int32).reshape(10, 3),
+    ),
+    "repeated-vertex": lambda: Mesh(
+        np.array([[0.0, 0, 0], [1, 2, 3], [-1, 0.5, 2]]),
+        np.array([[0, 0, 1], [1, 1, 1], [2, 0, 2], [1, 2, 1]], np.int32),
+    ),
     "one-point": lambda: Mesh(np.full((4, 3), 1e9), np.array([[0, 1, 2], [1, 2, 3], [3, 3, 3]], np.int32)),
 }
 
@@ -373,9 +380,11 @@ def test_camera_a_hair_from_its_target():
     assert np.all(np.isfinite(look_at((0, 0, 3), (0, 0, 0), (0, 1e-300, 0))))
 
 
-@pytest.mark.parametrize("cam", [Camera(position=(0, 0, 3), target=(0, 0, 6)),
-                                 Camera(position=(1.5, 0.2, 0.1), target=(5, 0.3, 0.2))],
-                         ids=["behind", "edge-looking-out"])
+@pytest.mark.parametrize(
+    "cam",
+    [Camera(position=(0, 0, 3), target=(0, 0, 6)), Camera(position=(1.5, 0.2, 0.1), target=(5, 0.3, 0.2))],
+    ids=["behind", "edge-looking-out"],
+)
 def test_looking_away_draws_nothing(ctx, knot, cam):
     settings = RenderSettings(background=(0.2, 0.4, 0.6, 1.0))
     frame = render(knot, cam, settings=settings)
@@ -385,12 +394,17 @@ def test_looking_away_draws_nothing(ctx, knot, cam):
     assert np.all(frame.color == np.array([51, 102, 153, 255], np.uint8))
 
 
-@pytest.mark.parametrize("narrow_fov, wide_fov, factor, distance, narrow_size", [
-    (1.0, 2 * math.degrees(math.atan(10 * math.tan(math.radians(0.5)))), 10, 137.5, (64, 48)),
-    (2 * math.degrees(math.atan(math.tan(math.radians(85.0)) / 8)), 170.0, 8, 1.0, (32, 24)),
-], ids=["1deg", "170deg"])
-def test_extreme_fov_matches_the_centre_crop_of_a_wider_view(ctx, knot, narrow_fov, wide_fov, factor, distance,
-                                                             narrow_size):
+@pytest.mark.parametrize(
+    "narrow_fov, wide_fov, factor, distance, narrow_size",
+    [
+        (1.0, 2 * math.degrees(math.atan(10 * math.tan(math.radians(0.5)))), 10, 137.5, (64, 48)),
+        (2 * math.degrees(math.atan(math.tan(math.radians(85.0)) / 8)), 170.0, 8, 1.0, (32, 24)),
+    ],
+    ids=["1deg", "170deg"],
+)
+def test_extreme_fov_matches_the_centre_crop_of_a_wider_view(
+    ctx, knot, narrow_fov, wide_fov, factor, distance, narrow_size
+):
     # The centre (w, h) crop of a k*w x k*h frame whose tan(fov/2) is k times larger sees exactly
     # the narrow frame's window: the same rays, up to rounding of the window edges.
     w, h = narrow_size
@@ -399,7 +413,7 @@ def test_extreme_fov_matches_the_centre_crop_of_a_wider_view(ctx, knot, narrow_f
     narrow = assert_culling_conservative(knot, narrow_cam, narrow_size)
     wide = render(knot, wide_cam, (factor * w, factor * h))
     x0, y0 = (factor - 1) * w // 2, (factor - 1) * h // 2
-    crop = wide.color[y0:y0 + h, x0:x0 + w]
+    crop = wide.color[y0 : y0 + h, x0 : x0 + w]
     assert covered(narrow) > 0.1
     assert_icet(narrow.color, crop, max_bad=0.005)  # 0.5 %: a few edge pixels of a small frame
     assert_tiles_match(knot, narrow_cam, narrow_size, split(w, 3), split(h, 2))
@@ -443,7 +457,9 @@ def test_tall_aspect_1x4096(ctx, knot):
     ys = np.flatnonzero(full.depth[:, 0] < 1)
     lo = max(int(ys.min()) - 2, 1)
     hi = lo + 40
-    assert_tiles_match(knot, cam, (1, 4096), [(0, 1)], [(0, lo)] + [(y, 1) for y in range(lo, hi)] + [(hi, 4096 - hi)])
+    assert_tiles_match(
+        knot, cam, (1, 4096), [(0, 1)], [(0, lo)] + [(y, 1) for y in range(lo, hi)] + [(hi, 4096 - hi)]
+    )
 
 
 def test_one_pixel_output(ctx, sphere_tree):
@@ -464,8 +480,9 @@ def test_one_pixel_output(ctx, sphere_tree):
 
 def _tree_with_leaves(n_leaves: int):
     mesh = synth.sphere(2000)
-    return build_kdtree_from_mesh(mesh, BuildParams(max_leaf_triangles=math.ceil(mesh.triangle_count / n_leaves),
-                                                    min_depth=0))
+    return build_kdtree_from_mesh(
+        mesh, BuildParams(max_leaf_triangles=math.ceil(mesh.triangle_count / n_leaves), min_depth=0)
+    )
 
 
 def _leaf_owners(plan, tree):
@@ -486,8 +503,9 @@ def test_near_contiguous_db_ranges_still_draw_every_leaf_once(gap):
     tree = _tree_with_leaves(4)
     cut = float(tree.node_range[tree.leaf_node[2], 0])  # a leaf starts exactly here
     # the config check accepts ranges that gap or overlap by up to 1e-12, children in any order
-    config = parse_config({"compound": {"mode": "db", "children": [
-        {"range": [cut + gap, 1.0]}, {"range": [0.0, cut]}]}})
+    config = parse_config(
+        {"compound": {"mode": "db", "children": [{"range": [cut + gap, 1.0]}, {"range": [0.0, cut]}]}}
+    )
     plan = compile_plan(config, (8, 8))
     assert plan.tasks[0].share.db_range[0] == plan.tasks[1].share.db_range[1]
     np.testing.assert_array_equal(_leaf_owners(plan, tree), 1)
@@ -499,8 +517,14 @@ def test_near_contiguous_viewports_neither_gap_nor_overlap(nudge):
     from parrender.decomp.compound import compile_plan
 
     x = 0.25 + nudge
-    config = parse_config({"compound": {"mode": "2d", "children": [
-        {"viewport": [0.0, 0.0, 0.25, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}]}})
+    config = parse_config(
+        {
+            "compound": {
+                "mode": "2d",
+                "children": [{"viewport": [0.0, 0.0, 0.25, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}],
+            }
+        }
+    )
     for width in (2, 4, 6, 1000):
         plan = compile_plan(config, (width, 3))
         a, b = plan.tasks[0].share.viewport, plan.tasks[1].share.viewport
@@ -515,10 +539,11 @@ def test_tiny_db_ranges_and_more_workers_than_leaves_plan():
     tree = _tree_with_leaves(2)
     assert tree.leaf_count == 2
     edges = [0.0, 1e-9, 0.5, 0.5 + 1e-9, 1.0 - 1e-9, 1.0]
-    config = parse_config({"compound": {"mode": "db", "children": [
-        {"range": [a, b]} for a, b in zip(edges[:-1], edges[1:])]}})
+    config = parse_config(
+        {"compound": {"mode": "db", "children": [{"range": [a, b]} for a, b in itertools.pairwise(edges)]}}
+    )
     plan = compile_plan(config, (8, 8))
-    assert [t.share.db_range for t in plan.tasks] == list(zip(edges[:-1], edges[1:]))
+    assert [t.share.db_range for t in plan.tasks] == list(itertools.pairwise(edges))
     np.testing.assert_array_equal(_leaf_owners(plan, tree), 1)
 
 
@@ -542,8 +567,11 @@ def two_leaf_model(tmp_path_factory):
     mesh = synth.torus_knot(2000)
     assert mesh.triangle_count % 2 == 0  # so that the second leaf starts at exactly 0.5
     write_ply(folder / "knot.ply", mesh)
-    model = load_model(folder / "knot.ply", BuildParams(max_leaf_triangles=mesh.triangle_count // 2, min_depth=0),
-                       cache_dir=folder)
+    model = load_model(
+        folder / "knot.ply",
+        BuildParams(max_leaf_triangles=mesh.triangle_count // 2, min_depth=0),
+        cache_dir=folder,
+    )
     np.testing.assert_array_equal(model.tree.node_range[model.tree.leaf_node, 0], [0.0, 0.5])
     return model
 
@@ -552,14 +580,18 @@ def test_engine_tiny_db_ranges_more_workers_than_leaves_and_looking_away(ctx, tm
     from parrender.parallel.engine import Engine, render_reference
 
     # 3 workers, 2 leaves (starting at 0 and 0.5), the first range 1e-9 wide: worker 1 owns no leaf
-    config = _write_config(tmp_path, "tiny-ranges", """
+    config = _write_config(
+        tmp_path,
+        "tiny-ranges",
+        """
 name = "tiny-ranges"
 [engine]
 compositing = "serial"
 [compound]
 mode = "db"
 children = [{ range = [0.0, 1e-9] }, { range = [1e-9, 0.5] }, { range = [0.5, 1.0] }]
-""")
+""",
+    )
     model, tree = two_leaf_model, two_leaf_model.tree
     # workers upload only their ranges' leaves (the default uploads the whole tree)
     settings = RenderSettings(background=(0.2, 0.4, 0.6, 1.0), leaf_upload="range")
@@ -588,13 +620,17 @@ def test_engine_one_pixel_wide_and_empty_tiles(ctx, tmp_path, two_leaf_model):
     from parrender.parallel.engine import Engine, render_reference
 
     # a 2x3 output cut into 3 columns: widths 1, 0, 1 (the middle tile has no pixels at all)
-    config = _write_config(tmp_path, "pixel-tiles", """
+    config = _write_config(
+        tmp_path,
+        "pixel-tiles",
+        """
 name = "pixel-tiles"
 [compound]
 mode = "2d"
 workers = 3
 grid = [3, 1]
-""")
+""",
+    )
     cam = Camera.orbit(30, 20, 1.5)
     with Engine(config, two_leaf_model, size=(2, 3)) as engine:
         widths = [t.share.viewport[2] for t in engine.plan.tasks]
@@ -625,13 +661,17 @@ def coplanar_model(tmp_path_factory):
     folder = tmp_path_factory.mktemp("coplanar")
     mesh = join(quad_grid(-1.0, -0.6, 0.3, 0.6, 0.0, 1, RED), quad_grid(-0.3, -0.6, 1.0, 0.6, 0.0, 1, GREEN))
     write_ply(folder / "coplanar.ply", mesh)
-    model = load_model(folder / "coplanar.ply", BuildParams(max_leaf_triangles=1, min_depth=0), cache_dir=folder)
+    model = load_model(
+        folder / "coplanar.ply", BuildParams(max_leaf_triangles=1, min_depth=0), cache_dir=folder
+    )
     tree = model.tree
     leaf_of_triangle = np.repeat(np.arange(tree.leaf_count), tree.leaf_index_count // 3)
     source = tree.triangle_ids
     starts = tree.node_range[tree.leaf_node, 0]
     assert tree.leaf_count == 4
-    assert np.all(starts[leaf_of_triangle[source < 2]] < 0.5) and np.all(starts[leaf_of_triangle[source >= 2]] >= 0.5)
+    assert np.all(starts[leaf_of_triangle[source < 2]] < 0.5) and np.all(
+        starts[leaf_of_triangle[source >= 2]] >= 0.5
+    )
     return model
 
 
@@ -643,7 +683,7 @@ def _overlap_mask(tree, cam, size):
     # pixel centres whose ray meets z = 0 inside both quads (|x| < 0.3 - margin, |y| < 0.6 - margin)
     m = frame_matrices(cam, tree, *size)
     inv = np.linalg.inv(m.full_projection @ m.view)
-    ys, xs = np.mgrid[0:size[1], 0:size[0]] + 0.5
+    ys, xs = np.mgrid[0 : size[1], 0 : size[0]] + 0.5
     ndc = np.stack([2 * xs / size[0] - 1, 1 - 2 * ys / size[1]], axis=-1)
 
     def unproject(z):
@@ -675,15 +715,22 @@ def test_coplanar_ties_across_db_workers_are_deterministic(ctx, tmp_path, coplan
     np.testing.assert_array_equal(left.depth[overlap], right.depth[overlap])
     assert np.all(left.depth[overlap] < 1.0)
 
-    reversed_ranges = _write_config(tmp_path, "db-2-reversed", """
+    reversed_ranges = _write_config(
+        tmp_path,
+        "db-2-reversed",
+        """
 name = "db-2-reversed"
 [compound]
 mode = "db"
 children = [{ range = [0.5, 1.0] }, { range = [0.0, 0.5] }]
-""")
+""",
+    )
     tree_order = RenderSettings(draw_order="tree")
-    for config, winner, settings in ((resolve_config("db-2"), 0, tree_order), (reversed_ranges, 1, tree_order),
-                                     (resolve_config("db-2"), 0, RenderSettings())):
+    for config, winner, settings in (
+        (resolve_config("db-2"), 0, tree_order),
+        (reversed_ranges, 1, tree_order),
+        (resolve_config("db-2"), 0, RenderSettings()),
+    ):
         images = {}
         with Engine(config, coplanar_model, size=size, settings=settings) as engine:
             for cam in (FRONT, OBLIQUE, FRONT, OBLIQUE, FRONT):
@@ -694,7 +741,9 @@ children = [{ range = [0.5, 1.0] }, { range = [0.0, 0.5] }]
                 np.testing.assert_array_equal(frame, frames[0])
         front = images[id(FRONT)][0]
         # the earlier worker wins a tie: worker 0 holds red under db-2, green when reversed
-        assert np.all(_dominant(front[overlap]) == winner), np.unique(_dominant(front[overlap]), return_counts=True)
+        assert np.all(_dominant(front[overlap]) == winner), np.unique(
+            _dominant(front[overlap]), return_counts=True
+        )
         if winner == 0 and settings.draw_order == "tree":
             # db-2's worker order is the kd-tree order, which the single context also draws in
             # under draw_order 'tree' (front to back, one context keeps whichever leaf is nearer)

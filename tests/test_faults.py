@@ -21,17 +21,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import process_alive
 
 from parrender.config import ConfigError, load_config
 from parrender.parallel.engine import Engine, WorkerError
 from parrender.parallel.faults import FAULT_ENV, FAULT_EXIT_CODE, Fault, parse_faults
-from procs import process_alive
 
 MODEL = "synth:sphere:2000"
 SIZE = (64, 48)
 REPO = Path(__file__).resolve().parent.parent
 DETECTION_BOUND_S = 5.0  # the issue asks for 2 s; the margin absorbs a loaded 2-core machine
-
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +57,6 @@ def write_config(tmp_path, engine: str, compound: str = 'mode = "db"\nworkers = 
     path = tmp_path / "faults.toml"
     path.write_text(f'name = "faults"\n[engine]\n{engine}\n[compound]\n{compound}\n')
     return path
-
 
 
 def segment_exists(label: str) -> bool:
@@ -107,8 +105,11 @@ def test_engine_failure_settings_are_validated(tmp_path):
     config = load_config(write_config(tmp_path, 'on_worker_failure = "restart"\nmax_restarts = 5'))
     assert config.engine.on_worker_failure == "restart" and config.engine.max_restarts == 5
     assert load_config(write_config(tmp_path, "")).engine.max_restarts == 3
-    for engine, key in (('on_worker_failure = "retry"', "engine.on_worker_failure"),
-                        ("max_restarts = -1", "engine.max_restarts"), ('max_restarts = "3"', "engine.max_restarts")):
+    for engine, key in (
+        ('on_worker_failure = "retry"', "engine.on_worker_failure"),
+        ("max_restarts = -1", "engine.max_restarts"),
+        ('max_restarts = "3"', "engine.max_restarts"),
+    ):
         with pytest.raises(ConfigError, match=key) as err:
             load_config(write_config(tmp_path, engine))
         assert "faults.toml" in str(err.value)
@@ -146,7 +147,9 @@ def test_hung_worker_trips_frame_timeout(egl, model, tmp_path, monkeypatch):
     config = load_config(write_config(tmp_path, "frame_timeout_s = 1"))
     engine = Engine(config, model, size=SIZE).start()
     pids, segment = [w["pid"] for w in engine.worker_info], engine.memory.name
-    with pytest.raises(WorkerError, match=r"timed out after 1 s waiting for 'done' of frame 1 from worker 0 "):
+    with pytest.raises(
+        WorkerError, match=r"timed out after 1 s waiting for 'done' of frame 1 from worker 0 "
+    ):
         engine.render(cameras()[0])
     assert engine._closed, "a failed frame stops the engine"
     assert_nothing_left(pids, segment)
@@ -301,11 +304,18 @@ def test_bench_reports_restarts(egl, model, cache_dir, tmp_path, monkeypatch, ca
     doc = json.loads(out_json.read_text())
     assert doc["complete"] is True and doc["restarts"] == 1
     assert doc["restart_events"][0]["worker"] == 0 and doc["restart_events"][0]["exitcode"] == -11
-    assert [rec["restarts"] for rec in doc["frames"]] == [0, 1, 0, 0]  # frame 3 of the engine: measured frame 1
+    assert [rec["restarts"] for rec in doc["frames"]] == [
+        0,
+        1,
+        0,
+        0,
+    ]  # frame 3 of the engine: measured frame 1
     assert not mp.active_children()
 
 
-def test_bench_keeps_the_frames_measured_before_a_worker_died(egl, model, cache_dir, tmp_path, monkeypatch, capsys):
+def test_bench_keeps_the_frames_measured_before_a_worker_died(
+    egl, model, cache_dir, tmp_path, monkeypatch, capsys
+):
     from parrender.cli import main
 
     monkeypatch.setenv("PARRENDER_CACHE_DIR", str(cache_dir))
@@ -316,7 +326,9 @@ def test_bench_keeps_the_frames_measured_before_a_worker_died(egl, model, cache_
     err = capsys.readouterr().err
     assert rc == 2
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("parrender: error: worker 1 ") and "SIGSEGV" in lines[0], err
+    assert len(lines) == 1 and lines[0].startswith("parrender: error: worker 1 ") and "SIGSEGV" in lines[0], (
+        err
+    )
     doc = json.loads(out_json.read_text())
     assert doc["complete"] is False and doc["frames_measured"] == 3 and "worker 1" in doc["failure"]
     assert len(out_csv.read_text().splitlines()) == 1 + 3
@@ -345,7 +357,7 @@ def mapped_segment(pid: int) -> str | None:
         maps = Path(f"/proc/{pid}/maps").read_text()
     except OSError:
         return None
-    match = re.search(r"/memfd:(parrender-[0-9a-f-]+) \(deleted\)$", maps, re.M)
+    match = re.search(r"/memfd:(parrender-[0-9a-f-]+) \(deleted\)$", maps, re.MULTILINE)
     return match.group(1) if match else None
 
 
@@ -399,8 +411,14 @@ def test_killed_master_takes_its_workers_and_segment_along(egl, cache_dir, tmp_p
     script = MASTER_SCRIPT.format(model=MODEL, config=str(config), size=SIZE, env=FAULT_ENV)
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
-    master = subprocess.Popen([sys.executable, "-c", script], env=env, cwd=REPO, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
+    master = subprocess.Popen(
+        [sys.executable, "-c", script],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     pids: list[int] = []
     try:
         line = master.stdout.readline()
@@ -423,7 +441,9 @@ def test_killed_master_takes_its_workers_and_segment_along(egl, cache_dir, tmp_p
             if process_alive(pid):
                 os.kill(pid, signal.SIGKILL)  # the test failed: leave no hung worker (it holds our pipes)
         master.communicate(timeout=10)
-    print(f"after SIGKILL of the master: workers gone in {workers_gone} s, segments gone within {total:.3f} s")
+    print(
+        f"after SIGKILL of the master: workers gone in {workers_gone} s, segments gone within {total:.3f} s"
+    )
     assert workers_gone is not None and workers_gone < DETECTION_BOUND_S, f"still running: {survivors}"
     assert segments_gone is not None and total < 2 * DETECTION_BOUND_S, total
 
@@ -431,8 +451,9 @@ def test_killed_master_takes_its_workers_and_segment_along(egl, cache_dir, tmp_p
 MEASURED = re.compile(rb"frames +\[[# ]*\] [1-9][0-9]*/")  # the progress bar once a frame is measured
 
 
-def interrupt_cli(args: list[str], workers: int, cache_dir,
-                  sig: int = signal.SIGINT) -> tuple[subprocess.CompletedProcess, list[int], str]:
+def interrupt_cli(
+    args: list[str], workers: int, cache_dir, sig: int = signal.SIGINT
+) -> tuple[subprocess.CompletedProcess, list[int], str]:
     """Run ``parrender ARGS``, send ``sig`` (Ctrl-C's SIGINT) to its process group once it has
     measured a frame; (result, worker pids, segment).
 
@@ -441,8 +462,14 @@ def interrupt_cli(args: list[str], workers: int, cache_dir,
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
     pty_master, pty_slave = pty.openpty()
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", *args], env=env, cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=pty_slave, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "parrender.cli", *args],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=pty_slave,
+        start_new_session=True,
+    )
     os.close(pty_slave)
     err = bytearray()
     measuring = threading.Event()
@@ -520,7 +547,9 @@ def test_ctrl_c_during_compare_writes_an_incomplete_report(egl, cache_dir, tmp_p
     assert_nothing_left(pids, segment)
 
 
-@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+@pytest.mark.parametrize(
+    "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
 def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, word):
     # Ctrl-C (or SIGTERM) the moment the workers exist, while their interpreters still import numpy
     # and numba: they must leave the signal to the master (no traceback per worker, no worker
@@ -528,10 +557,29 @@ def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, wor
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
     for _ in range(2):
-        proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
-                                 "1000000", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
-        def workers_started() -> bool:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "parrender.cli",
+                "bench",
+                MODEL,
+                "-c",
+                "db-2",
+                "--frames",
+                "1000000",
+                "--size",
+                "64x48",
+            ],
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+
+        def workers_started(proc=proc) -> bool:
             found = 0
             for pid in children_of(proc.pid):
                 try:
@@ -561,9 +609,26 @@ def test_a_group_kill_leaves_no_shared_memory(egl, cache_dir, model):
     before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
-                             "1000000", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            MODEL,
+            "-c",
+            "db-2",
+            "--frames",
+            "1000000",
+            "--size",
+            "64x48",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         pids, segment = engine_workers(proc.pid, 2)
         assert segment_exists(segment)
@@ -584,11 +649,29 @@ def test_killing_the_resource_tracker_is_harmless(egl, cache_dir):
     # does not depend on it, so its death changes nothing (no KeyError traceback at exit)
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(cache_dir))
     env.pop(FAULT_ENV, None)
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "bench", MODEL, "-c", "db-2", "--frames",
-                             "40", "--size", "64x48"], env=env, cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            MODEL,
+            "-c",
+            "db-2",
+            "--frames",
+            "40",
+            "--size",
+            "64x48",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
-        pids, _ = engine_workers(proc.pid, 2)
+        _pids, _ = engine_workers(proc.pid, 2)
         trackers = []
         for pid in children_of(proc.pid):
             try:
@@ -599,7 +682,7 @@ def test_killing_the_resource_tracker_is_harmless(egl, cache_dir):
         assert trackers, "no resource tracker found to kill"
         for pid in trackers:
             os.kill(pid, signal.SIGKILL)
-        out, err = proc.communicate(timeout=120)
+        _out, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -616,7 +699,9 @@ def test_named_segments_of_dead_masters_are_reclaimed(egl, model):
 
     if not SHM_DIR.is_dir():
         pytest.skip("no /dev/shm")
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
     dead_pid = int(dead.stdout)
     orphan = SHM_DIR / f"parrender-{os.getuid()}-{dead_pid}-12345-00cc"
     live = SHM_DIR / f"parrender-{os.getuid()}-{os.getpid()}-{process_start_time(os.getpid())}-00aa"

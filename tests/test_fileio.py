@@ -7,10 +7,10 @@ import stat
 
 import numpy as np
 import pytest
+from faulty_io import FailingFile
 
 from parrender import fileio
 from parrender.mesh.ply import read_ply, write_ply
-from faulty_io import FailingFile
 
 
 def _names(folder) -> list[str]:
@@ -38,10 +38,9 @@ def test_replaces_whole_with_ordinary_permissions(tmp_path, monkeypatch, durable
 def test_failure_or_interrupt_leaves_the_old_file_and_no_temp(tmp_path, exc):
     target = tmp_path / "a.bin"
     target.write_bytes(b"old")
-    with pytest.raises(exc):
-        with fileio.atomic_write(target, durable=True) as f:
-            f.write(b"half")
-            raise exc("injected")
+    with pytest.raises(exc), fileio.atomic_write(target, durable=True) as f:
+        f.write(b"half")
+        raise exc("injected")
     assert target.read_bytes() == b"old"
     assert _names(tmp_path) == ["a.bin"]
 
@@ -52,12 +51,16 @@ def test_write_ply_failure_keeps_the_old_file(tmp_path, monkeypatch, where):
     write_ply(path, np.eye(3), np.array([[0, 1, 2]]))
     before = path.read_bytes()
     if where == "replace":
-        monkeypatch.setattr(fileio.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace")))
+        monkeypatch.setattr(
+            fileio.os, "replace", lambda a, b: (_ for _ in ()).throw(OSError("injected replace"))
+        )
     else:
         exc = KeyboardInterrupt if where == "interrupt" else OSError
         real_fdopen = os.fdopen
         # the second write is the body, after the header
-        monkeypatch.setattr(fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 2, exc))
+        monkeypatch.setattr(
+            fileio.os, "fdopen", lambda fd, *a, **k: FailingFile(real_fdopen(fd, *a, **k), 2, exc)
+        )
     with pytest.raises((OSError, KeyboardInterrupt), match="injected"):
         write_ply(path, np.eye(3) * 2, np.array([[0, 1, 2]]))
     monkeypatch.undo()

@@ -78,11 +78,17 @@ def _engine_config(**engine):
 
 def test_config_keys_parse_and_default():
     default = _engine_config()
-    assert (default.engine.depth_transfer, default.engine.resolution_scale, default.engine.upscale_filter) == (
-        "float32", 1.0, "bilinear")
+    assert (
+        default.engine.depth_transfer,
+        default.engine.resolution_scale,
+        default.engine.upscale_filter,
+    ) == ("float32", 1.0, "bilinear")
     cfg = _engine_config(depth_transfer="unorm16", resolution_scale=0.5, upscale_filter="nearest")
     assert (cfg.engine.depth_transfer, cfg.engine.resolution_scale, cfg.engine.upscale_filter) == (
-        "unorm16", 0.5, "nearest")
+        "unorm16",
+        0.5,
+        "nearest",
+    )
     assert _engine_config(resolution_scale=1).engine.resolution_scale == 1.0
 
 
@@ -98,8 +104,12 @@ def test_config_rejects_bad_values_naming_the_key(key, value):
 
 def test_engine_settings_built_in_code_reject_bad_knobs():
     base = resolve_config("db-2")
-    for change, key in (({"depth_transfer": "f16"}, "depth_transfer"), ({"resolution_scale": 0.0}, "resolution_scale"),
-                        ({"upscale_filter": "x"}, "upscale_filter"), ({"resolution_scale": "1"}, "resolution_scale")):
+    for change, key in (
+        ({"depth_transfer": "f16"}, "depth_transfer"),
+        ({"resolution_scale": 0.0}, "resolution_scale"),
+        ({"upscale_filter": "x"}, "upscale_filter"),
+        ({"resolution_scale": "1"}, "resolution_scale"),
+    ):
         with pytest.raises(ConfigError, match=rf"^engine\.{key}: "):
             dataclasses.replace(base.engine, **change)
     assert dataclasses.replace(base.engine, resolution_scale=1).resolution_scale == 1.0  # canonical float
@@ -124,8 +134,11 @@ def test_command_line_flags_override_the_config_and_show_in_the_bench_record(tmp
         ["--depth-transfer", "unorm16", "--resolution-scale", "0.75", "--upscale-filter", "nearest"]
     )
     changed = apply_engine_arguments(config, args)
-    assert (changed.engine.depth_transfer, changed.engine.resolution_scale, changed.engine.upscale_filter) == (
-        "unorm16", 0.75, "nearest")
+    assert (
+        changed.engine.depth_transfer,
+        changed.engine.resolution_scale,
+        changed.engine.upscale_filter,
+    ) == ("unorm16", 0.75, "nearest")
     assert changed.engine.compositing == config.engine.compositing
     info = config_info(changed, Engine(changed, Model(), size=(1280, 720)))
     assert info["depth_transfer"] == "unorm16" and info["resolution_scale"] == 0.75
@@ -211,11 +224,13 @@ def _random_db_scene(rng, K, W, H, ties: bool):
         depth = rng.random(size=(K, W * H), dtype=np.float32)
         depth[:, ::7] = 1.0
     # partial ROIs so the kernel's scratch paths (not only the full-row shortcuts) run
-    rois = np.array([[0, 0, W, H]] + [[k, k % H, W - 2 * k, H - (k % H)] for k in range(1, K)], dtype=np.int64)
+    rois = np.array(
+        [[0, 0, W, H]] + [[k, k % H, W - 2 * k, H - (k % H)] for k in range(1, K)], dtype=np.int64
+    )
     packed = np.empty_like(depth)
     for k in range(K):
         x, y, w, h = rois[k]
-        packed[k, :w * h] = depth[k].reshape(H, W)[y:y + h, x:x + w].ravel()
+        packed[k, : w * h] = depth[k].reshape(H, W)[y : y + h, x : x + w].ravel()
     return tables, color, packed, np.arange(K, dtype=np.int64), rois
 
 
@@ -261,8 +276,17 @@ def test_uint16_ties_keep_the_earlier_task_and_far_plane_is_background():
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("src_size, dst_size", [((64, 48), (128, 96)), ((96, 72), (128, 96)), ((7, 5), (23, 11)),
-                                                ((1, 1), (9, 4)), ((3, 1), (10, 6)), ((16, 9), (16, 9))])
+@pytest.mark.parametrize(
+    "src_size, dst_size",
+    [
+        ((64, 48), (128, 96)),
+        ((96, 72), (128, 96)),
+        ((7, 5), (23, 11)),
+        ((1, 1), (9, 4)),
+        ((3, 1), (10, 6)),
+        ((16, 9), (16, 9)),
+    ],
+)
 @pytest.mark.parametrize("bilinear", [True, False])
 def test_upscale_kernel_equals_numpy(src_size, dst_size, bilinear):
     rng = np.random.default_rng(sum(src_size) + sum(dst_size))
@@ -320,7 +344,6 @@ def test_upscale_tables_validation():
 # ----------------------------------------------------------------------------------------------
 
 
-
 @pytest.fixture(scope="module")
 def model(tmp_path_factory, ctx):
     return cached_model(tmp_path_factory, "synth:sphere:2000")
@@ -342,7 +365,9 @@ def reference(engine, model, camera, ctx, plan=None):
     from parrender.parallel.engine import render_reference
 
     plan = plan or engine.output_plan
-    return render_reference(plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=ctx)
+    return render_reference(
+        plan, model.tree, camera, engine.settings, eye_base=engine.config.eye_base, ctx=ctx
+    )
 
 
 def test_engine_unorm16_depth_db2_matches_reference(model, camera, ctx):
@@ -392,7 +417,7 @@ def test_engine_half_scale_is_the_upscaled_half_size_render(name, compositing, m
     assert image.shape == (SIZE[1], SIZE[0], 4)
     expected = np.empty((SIZE[1], SIZE[0]), np.uint32)
     for (sx, sy, sw, sh), (dx, dy, dw, dh) in upscale_pairs(engine.plan, engine.output_plan):
-        expected[dy:dy + dh, dx:dx + dw] = numpy_upscale(low[sy:sy + sh, sx:sx + sw], dw, dh)
+        expected[dy : dy + dh, dx : dx + dw] = numpy_upscale(low[sy : sy + sh, sx : sx + sw], dw, dh)
     np.testing.assert_array_equal(as_pixels(image), expected)
     if name == "2d-2":
         assert image_error(image, full).psnr > HALF_SCALE_MIN_PSNR

@@ -8,7 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from parrender.mesh.geometry import FALLBACK_NORMAL, choose_normals, normalize, valid_normal_mask, vertex_normals
+from parrender.mesh.geometry import (
+    FALLBACK_NORMAL,
+    choose_normals,
+    normalize,
+    valid_normal_mask,
+    vertex_normals,
+)
 from parrender.mesh.mesh import Mesh
 
 # --------------------------------------------------------------------------- normalize

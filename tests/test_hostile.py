@@ -43,8 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_MODELS = ROOT.parent / "shared" / "models"
 
 sys.path.insert(0, str(ROOT / "scripts"))
-import fuzz_ply  # noqa: E402  (the fuzzer lives in scripts/, it is not part of the package)
-
+import fuzz_ply
 
 # --------------------------------------------------------------------------------------------
 # PLY: a short run of the mutation fuzzer
@@ -60,7 +59,13 @@ def test_fuzzer_short_run_only_reads_or_raises_ply_error():
     report = "\n".join(f"{r.status}: {r.label}\n{(r.detail or '')[-600:]}" for r in summary.failures[:10])
     assert not summary.failures, report
     labels = [r.label for r in summary.results]
-    for needle in ("truncate after header line", "count ->", "list count at", "without properties", "\\0n after"):
+    for needle in (
+        "truncate after header line",
+        "count ->",
+        "list count at",
+        "without properties",
+        "\\0n after",
+    ):
         assert any(needle in label for label in labels), needle
     assert summary.count("ok") > 0 and summary.count("PlyError") > 0
     assert len(summary.results) == summary.systematic + 300
@@ -100,8 +105,14 @@ def test_fuzzer_attributes_hangs_crashes_and_broken_meshes(tmp_path):
 # PLY: regressions the fuzzer found
 
 
-HEAD = ["ply", "format binary_little_endian 1.0", "element vertex 3", "property float x", "property float y",
-        "property float z"]
+HEAD = [
+    "ply",
+    "format binary_little_endian 1.0",
+    "element vertex 3",
+    "property float x",
+    "property float y",
+    "property float z",
+]
 FACE = ["element face 1", "property list uchar int vertex_indices"]
 VERTS = np.eye(3, dtype="<f4").tobytes()
 ONE_FACE = bytes([3]) + np.array([0, 1, 2], "<i4").tobytes()
@@ -160,8 +171,17 @@ def test_many_properties_still_checked_for_duplicates(tmp_path):
 
 
 def test_float_color_overflow_is_silent(tmp_path):
-    lines = ["ply", "format ascii 1.0", "element vertex 3", "property float x", "property float y", "property float z",
-             "property double red", "property double green", "property double blue"]
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        "element vertex 3",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property double red",
+        "property double green",
+        "property double blue",
+    ]
     path = _ply(tmp_path, lines, b"0 0 0 1e300 -1e300 inf\n1 0 0 nan 0 0\n0 1 0 1 1 1\n")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -263,8 +283,15 @@ def _regions(path: Path) -> dict[str, int]:
     """One offset inside every field of the prefix, the header JSON and every array."""
     header = read_header(path)
     hlen = struct.unpack_from("<Q", path.read_bytes(), 16)[0]
-    regions = {"magic": 3, "version": 8, "header crc": 13, "header length": 16, "header start": 24,
-               "header middle": 24 + hlen // 2, "header end": 24 + hlen - 1}
+    regions = {
+        "magic": 3,
+        "version": 8,
+        "header crc": 13,
+        "header length": 16,
+        "header start": 24,
+        "header middle": 24 + hlen // 2,
+        "header end": 24 + hlen - 1,
+    }
     for e in header.arrays:
         if e.nbytes:
             regions[f"array {e.name}"] = header.data_start + e.offset + e.nbytes // 2
@@ -291,10 +318,15 @@ def test_truncated_or_extended_cache_rebuilds(ply, where):
     raw = path.read_bytes()
     header = read_header(path)
     middle = next(e for e in header.arrays if e.name == "positions")
-    cut = {"prefix": 20, "header": 24 + (header.data_start - 24) // 2, "data start": header.data_start,
-           "arrays": header.data_start + middle.offset + 5, "last byte": len(raw) - 1}
+    cut = {
+        "prefix": 20,
+        "header": 24 + (header.data_start - 24) // 2,
+        "data start": header.data_start,
+        "arrays": header.data_start + middle.offset + 5,
+        "last byte": len(raw) - 1,
+    }
     tmp = path.with_suffix(".damaged")
-    tmp.write_bytes(raw + b"\0" if where == "appended" else raw[:cut[where]])
+    tmp.write_bytes(raw + b"\0" if where == "appended" else raw[: cut[where]])
     os.replace(tmp, path)  # as a copy tool would leave it
     _rebuilt(ply, reference, match="corrupt")
 
@@ -343,12 +375,12 @@ def _rewrite_header(path: Path, edit, arrays: dict[str, bytes] | None = None) ->
     raw = bytearray(path.read_bytes())
     hlen = struct.unpack_from("<Q", raw, 16)[0]
     data_start = (24 + hlen + 63) // 64 * 64
-    header = json.loads(raw[24:24 + hlen])
+    header = json.loads(raw[24 : 24 + hlen])
     for name, payload in (arrays or {}).items():
         e = next(e for e in header["arrays"] if e["name"] == name)
         start = data_start + e["offset"]
-        raw[start:start + len(payload)] = payload
-        e["crc32"] = zlib.crc32(bytes(raw[start:start + e["nbytes"]]))
+        raw[start : start + len(payload)] = payload
+        e["crc32"] = zlib.crc32(bytes(raw[start : start + e["nbytes"]]))
     new = edit(header)
     hbytes = new if isinstance(new, bytes) else json.dumps(new, separators=(",", ":")).encode()
     if len(hbytes) <= data_start - 24:
@@ -356,8 +388,11 @@ def _rewrite_header(path: Path, edit, arrays: dict[str, bytes] | None = None) ->
         body = raw[data_start:]
     else:  # a bigger header moves the data; the forged offsets stay relative to it
         body = bytes((-(24 + len(hbytes))) % 64) + raw[data_start:]
-    path.write_bytes(struct.pack("<8sIIQ", b"PRKDTREE", cache.FORMAT_VERSION, zlib.crc32(hbytes), len(hbytes))
-                     + hbytes + body)
+    path.write_bytes(
+        struct.pack("<8sIIQ", b"PRKDTREE", cache.FORMAT_VERSION, zlib.crc32(hbytes), len(hbytes))
+        + hbytes
+        + body
+    )
 
 
 def _arrays(h, name, **changes):
@@ -371,10 +406,15 @@ FORGED = {
     "shape product wraps int64": lambda h: _arrays(h, "node_radius", shape=[2**32, 2**32, 1], nbytes=0),
     "shape beyond int64": lambda h: _arrays(h, "node_radius", shape=[2**70], nbytes=0),
     "float64 positions": lambda h: _arrays(
-        h, "positions", dtype="<f8",
-        shape=[next(e for e in h["arrays"] if e["name"] == "positions")["nbytes"] // 24, 3]),
+        h,
+        "positions",
+        dtype="<f8",
+        shape=[next(e for e in h["arrays"] if e["name"] == "positions")["nbytes"] // 24, 3],
+    ),
     "leaf table shorter than the nodes'": lambda h: _arrays(h, "node_right", shape=[1], nbytes=4),
-    "NaN scale": lambda h: json.dumps({**h, "normalization": {"center": [0, 0, 0], "scale": math.nan}}).encode(),
+    "NaN scale": lambda h: json.dumps(
+        {**h, "normalization": {"center": [0, 0, 0], "scale": math.nan}}
+    ).encode(),
     "object dtype": lambda h: _arrays(h, "positions", dtype="|O"),
 }
 
@@ -408,8 +448,11 @@ def test_pickle_payload_in_a_cache_is_data_never_code(ply, tmp_path):
     path = load_model(ply).cache_path
     original = path.read_bytes()
     # 1. the payload over the positions, checksums untouched: corrupt, rebuilt
-    start = read_header(path).data_start + next(e for e in read_header(path).arrays if e.name == "positions").offset
-    path.write_bytes(original[:start] + payload + original[start + len(payload):])
+    start = (
+        read_header(path).data_start
+        + next(e for e in read_header(path).arrays if e.name == "positions").offset
+    )
+    path.write_bytes(original[:start] + payload + original[start + len(payload) :])
     _rebuilt(ply, reference, match="corrupt.*checksum mismatch at array positions")
     # 2. declared an object array, checksums forged to match: refused by the dtype check
     _rewrite_header(path, lambda h: _arrays(h, "positions", dtype="|O"), arrays={"positions": payload})
@@ -418,7 +461,7 @@ def test_pickle_payload_in_a_cache_is_data_never_code(ply, tmp_path):
     #    back as plain float32 numbers; nothing is ever unpickled
     _rewrite_header(path, lambda h: h, arrays={"positions": payload})
     m = load_model(ply)
-    assert m.cache_hit and m.tree.positions.reshape(-1).view(np.uint8)[:len(payload)].tobytes() == payload
+    assert m.cache_hit and m.tree.positions.reshape(-1).view(np.uint8)[: len(payload)].tobytes() == payload
     assert not marker.exists()
     pickle.loads(payload)  # the payload was live all along
     assert marker.is_dir()
@@ -426,8 +469,14 @@ def test_pickle_payload_in_a_cache_is_data_never_code(ply, tmp_path):
 
 def test_nothing_in_the_package_unpickles():
     # the cache is raw little-endian arrays behind a JSON header; keep it that way
-    patterns = [r"\bpickle\.loads?\(", r"allow_pickle\s*=\s*True", r"\b(np|numpy)\.load\(", r"\bmarshal\.loads?\(",
-                r"^\s*import (shelve|dill|joblib)", r"\bUnpickler\b"]
+    patterns = [
+        r"\bpickle\.loads?\(",
+        r"allow_pickle\s*=\s*True",
+        r"\b(np|numpy)\.load\(",
+        r"\bmarshal\.loads?\(",
+        r"^\s*import (shelve|dill|joblib)",
+        r"\bUnpickler\b",
+    ]
     hits = []
     for path in sorted((ROOT / "parrender").rglob("*.py")):
         for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
@@ -440,20 +489,72 @@ def test_nothing_in_the_package_unpickles():
 # Configs: fuzzed TOML text and mutated shipped configs raise ConfigError and nothing else
 
 
-KEYS = ["name", "description", "output", "engine", "render", "compound", "size", "eye_layout", "eye_base",
-        "compositing", "frame_timeout_s", "startup_timeout_s", "on_worker_failure", "lp_num_threads", "mode",
-        "workers", "children", "viewport", "range", "eye", "device", "grid", "shading", "depth_format",
-        "backface_cull", "draw_mode", "junk", "ключ"]
-STRINGS = ["db", "2d", "eye", "left", "right", "serial", "direct-send", "auto", "anaglyph", "fail", "phong",
-           "depth24", "indirect", "", "<script>", "x" * 300]
+KEYS = [
+    "name",
+    "description",
+    "output",
+    "engine",
+    "render",
+    "compound",
+    "size",
+    "eye_layout",
+    "eye_base",
+    "compositing",
+    "frame_timeout_s",
+    "startup_timeout_s",
+    "on_worker_failure",
+    "lp_num_threads",
+    "mode",
+    "workers",
+    "children",
+    "viewport",
+    "range",
+    "eye",
+    "device",
+    "grid",
+    "shading",
+    "depth_format",
+    "backface_cull",
+    "draw_mode",
+    "junk",
+    "ключ",
+]
+STRINGS = [
+    "db",
+    "2d",
+    "eye",
+    "left",
+    "right",
+    "serial",
+    "direct-send",
+    "auto",
+    "anaglyph",
+    "fail",
+    "phong",
+    "depth24",
+    "indirect",
+    "",
+    "<script>",
+    "x" * 300,
+]
 scalars = st.one_of(
-    st.integers(-3, 70), st.integers(), st.sampled_from([10**400, -(10**400), 2**63, 2**64]),
-    st.floats(), st.floats(0, 1), st.sampled_from(STRINGS), st.text(max_size=8), st.booleans(),
-    st.datetimes(), st.dates(), st.times(),
+    st.integers(-3, 70),
+    st.integers(),
+    st.sampled_from([10**400, -(10**400), 2**63, 2**64]),
+    st.floats(),
+    st.floats(0, 1),
+    st.sampled_from(STRINGS),
+    st.text(max_size=8),
+    st.booleans(),
+    st.datetimes(),
+    st.dates(),
+    st.times(),
 )
 values = st.recursive(
     scalars,
-    lambda inner: st.one_of(st.lists(inner, max_size=5), st.dictionaries(st.sampled_from(KEYS), inner, max_size=5)),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=5), st.dictionaries(st.sampled_from(KEYS), inner, max_size=5)
+    ),
     max_leaves=25,
 )
 
@@ -471,7 +572,11 @@ def toml_value(v) -> str:
     if isinstance(v, list):
         return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(str(k), ensure_ascii=False)} = {toml_value(x)}" for k, x in v.items()) + "}"
+        return (
+            "{"
+            + ", ".join(f"{json.dumps(str(k), ensure_ascii=False)} = {toml_value(x)}" for k, x in v.items())
+            + "}"
+        )
     return v.isoformat()  # datetime, date, time
 
 
@@ -554,13 +659,16 @@ def test_mutated_shipped_configs_raise_only_config_error(scratch, name, data):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.sampled_from(sorted(SHIPPED)), st.lists(st.tuples(st.floats(0, 1), st.binary(max_size=4)), max_size=4),
-       st.floats(0, 1))
+@given(
+    st.sampled_from(sorted(SHIPPED)),
+    st.lists(st.tuples(st.floats(0, 1), st.binary(max_size=4)), max_size=4),
+    st.floats(0, 1),
+)
 def test_byte_mutated_shipped_configs_raise_only_config_error(scratch, name, edits, keep):
     data = bytearray((shipped_config_dir() / f"{name}.toml").read_bytes())
     for where, new in edits:
         i = int(where * len(data))
-        data[i:i + 1] = new
+        data[i : i + 1] = new
     path = scratch / f"bytes-{name}.toml"
     path.write_bytes(bytes(data[: max(1, int(keep * len(data)))]))
     _load_only_config_error(path)
@@ -574,13 +682,22 @@ BASE = "[compound]\nmode = 'db'\nworkers = 2\n"
     [
         ("[engine]\nframe_timeout_s = " + "9" * 400 + "\n" + BASE, "engine.frame_timeout_s"),  # OverflowError
         ("[output]\neye_base = 1" + "0" * 320 + "\n" + BASE, "output.eye_base"),
-        ("[compound]\nmode = 'db'\nchildren = [{range = [0, 1" + "0" * 400 + "]}]\n", "compound.children[0].range"),
+        (
+            "[compound]\nmode = 'db'\nchildren = [{range = [0, 1" + "0" * 400 + "]}]\n",
+            "compound.children[0].range",
+        ),
         ("[compound]\nmode = '2d'\nchildren = [{viewport = [0, 0, 1, 1" + "0" * 400 + "]}]\n", "viewport"),
         ("[engine]\nmax_restarts = " + "9" * 5000 + "\n" + BASE, "invalid TOML"),  # int() digit limit
         ("x = " + "[" * 50000 + "]" * 50000 + "\n" + BASE, "nest too deeply"),  # RecursionError in tomllib
         ("compound = " + "{mode = 'db', children = [" * 2000 + "{}" + "]}" * 2000 + "\n", "nest too deeply"),
-        ("[compound]\nmode = 'db'\nchildren = [" + "{mode = 'db', children = [" * 40 + "{}" + "]}" * 40 + "]\n",
-         "deeper than"),
+        (
+            "[compound]\nmode = 'db'\nchildren = ["
+            + "{mode = 'db', children = [" * 40
+            + "{}"
+            + "]}" * 40
+            + "]\n",
+            "deeper than",
+        ),
         ("[compound]\nmode = '2d'\nchildren = [" + ", ".join(["{}"] * 5000) + "]\n", "5000 children"),
     ],
 )
@@ -597,8 +714,11 @@ def test_config_path_to_fifo_device_or_huge_file(tmp_path):
     os.mkfifo(fifo)
     huge = tmp_path / "huge.toml"
     huge.write_bytes(b"# " + b"x" * (2 << 20) + b"\n" + BASE.encode())
-    for path, where in ((fifo, "not a regular file"), (Path("/dev/zero"), "not a regular file"),
-                        (huge, "larger than")):
+    for path, where in (
+        (fifo, "not a regular file"),
+        (Path("/dev/zero"), "not a regular file"),
+        (huge, "larger than"),
+    ):
         with pytest.raises(ConfigError, match=where):
             resolve_config(str(path))
 
@@ -630,9 +750,11 @@ def test_shared_memory_segments_are_anonymous_and_private():
             except FileNotFoundError:
                 continue
             if target.startswith("/memfd:parrender"):
-                mine[int(fd)] = target[len("/memfd:"):].removesuffix(" (deleted)")
+                mine[int(fd)] = target[len("/memfd:") :].removesuffix(" (deleted)")
         assert set(mine.values()) == set(labels)
-        assert not any(os.get_inheritable(fd) for fd in mine), "a segment descriptor leaks into unrelated children"
+        assert not any(os.get_inheritable(fd) for fd in mine), (
+            "a segment descriptor leaks into unrelated children"
+        )
     finally:
         for m in segments:
             m.close()
@@ -643,13 +765,14 @@ def test_error_messages_do_not_repeat_a_huge_hostile_line(tmp_path):
     from parrender.mesh.ply import PlyError, read_ply
 
     path = tmp_path / "long.ply"
-    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x " + b"y " * 500_000
-                     + b"\nend_header\n0\n")
+    path.write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x " + b"y " * 500_000 + b"\nend_header\n0\n"
+    )
     with pytest.raises(PlyError) as info:
         read_ply(path)
     assert len(str(info.value)) < 1000 and "characters in all" in str(info.value)
     cfg = tmp_path / "long.toml"
-    cfg.write_text("[compound]\nmode = \"db\"\nworkers = " + "9" * 4000 + "\n")
+    cfg.write_text('[compound]\nmode = "db"\nworkers = ' + "9" * 4000 + "\n")
     with pytest.raises(ConfigError) as info:
         load_config(cfg)
     assert len(str(info.value)) < 1000 and str(cfg) in str(info.value) and "characters cut" in str(info.value)
@@ -662,15 +785,25 @@ def test_escape_codes_from_a_ply_file_name_and_comment_are_echoed_escaped(tmp_pa
     import sys
 
     path = tmp_path / "evil\x1b[31mred.ply"
-    path.write_bytes(b"ply\nformat ascii 1.0\ncomment hi \x1b]0;owned\x07 there\nelement vertex 3\n"
-                     b"property float x\nproperty float y\nproperty float z\nelement face 1\n"
-                     b"property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    path.write_bytes(
+        b"ply\nformat ascii 1.0\ncomment hi \x1b]0;owned\x07 there\nelement vertex 3\n"
+        b"property float x\nproperty float y\nproperty float z\nelement face 1\n"
+        b"property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"
+    )
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache"))
     outputs = []
-    for args in (["info", str(path)], ["info", str(path)],  # built, then from the cache
-                 ["bench", str(path), "--no-engine", "--frames", "1", "--size", "16x16"]):
-        proc = subprocess.run([sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True,
-                              timeout=300, env=env)
+    for args in (
+        ["info", str(path)],
+        ["info", str(path)],  # built, then from the cache
+        ["bench", str(path), "--no-engine", "--frames", "1", "--size", "16x16"],
+    ):
+        proc = subprocess.run(
+            [sys.executable, "-m", "parrender.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
         assert proc.returncode == 0, proc.stderr
         assert "\x1b" not in proc.stdout + proc.stderr and "\x07" not in proc.stdout, proc.stdout
         assert "evil\\x1b[31mred" in proc.stdout

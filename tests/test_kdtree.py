@@ -81,7 +81,9 @@ def check_tree(tree: KdTree, positions, triangles, normals, colors, params: Buil
     tri_counts = tree.leaf_index_count // 3
     assert np.array_equal(tree.leaf_index_count % 3, np.zeros(n_leaves, dtype=np.int32))
     assert np.array_equal(tree.leaf_index_start, np.concatenate([[0], np.cumsum(tree.leaf_index_count)[:-1]]))
-    assert np.array_equal(tree.leaf_vertex_start, np.concatenate([[0], np.cumsum(tree.leaf_vertex_count)[:-1]]))
+    assert np.array_equal(
+        tree.leaf_vertex_start, np.concatenate([[0], np.cumsum(tree.leaf_vertex_count)[:-1]])
+    )
     assert tree.leaf_vertex_count.sum() == tree.vertex_count
     assert tree.leaf_index_count.sum() == 3 * m
 
@@ -142,7 +144,9 @@ def check_tree(tree: KdTree, positions, triangles, normals, colors, params: Buil
         assert np.array_equal(tree.node_lo[i], verts.min(axis=0))
         assert np.array_equal(tree.node_hi[i], verts.max(axis=0))
         center = tree.node_center[i].astype(np.float64)
-        assert np.allclose(center, (tree.node_lo[i].astype(np.float64) + tree.node_hi[i]) / 2, rtol=0, atol=1e-6)
+        assert np.allclose(
+            center, (tree.node_lo[i].astype(np.float64) + tree.node_hi[i]) / 2, rtol=0, atol=1e-6
+        )
         dist = np.linalg.norm(verts.astype(np.float64) - center, axis=1)
         assert dist.max() <= float(tree.node_radius[i])
         # containment also when a consumer computes in float32
@@ -284,7 +288,7 @@ def test_synth_models_default_params(name, axis_rule):
     mesh = synth.SYNTH_MODELS[name](3000, seed=1)
     params = BuildParams(max_leaf_triangles=200, axis_rule=axis_rule)
     tree = build_kdtree_from_mesh(mesh, params)
-    p32, norm = normalize(mesh.positions)
+    p32, _norm = normalize(mesh.positions)
     normals = vertex_normals(p32, mesh.triangles)
     check_tree(tree, p32, mesh.triangles, normals, mesh.colors, params)
     assert tree.has_colors == (mesh.colors is not None)
@@ -350,8 +354,8 @@ def test_leaf_boxes_are_one_computation_for_the_tree_and_the_quantizer():
     lo, hi = vertex_run_boxes(tree.positions, tree.leaf_vertex_start, tree.leaf_vertex_count)
     for leaf in (0, tree.leaf_count // 2, tree.leaf_count - 1):  # against a plain min/max
         s, n = int(tree.leaf_vertex_start[leaf]), int(tree.leaf_vertex_count[leaf])
-        assert np.array_equal(lo[leaf], tree.positions[s:s + n].min(axis=0))
-        assert np.array_equal(hi[leaf], tree.positions[s:s + n].max(axis=0))
+        assert np.array_equal(lo[leaf], tree.positions[s : s + n].min(axis=0))
+        assert np.array_equal(hi[leaf], tree.positions[s : s + n].max(axis=0))
     assert np.array_equal(np.asarray(tree.node_lo)[tree.leaf_node], lo)
     assert np.array_equal(np.asarray(tree.node_hi)[tree.leaf_node], hi)
     assert np.array_equal(leaf_boxes(tree.positions, tree.leaf_vertex_start, tree.leaf_vertex_count)[0], lo)

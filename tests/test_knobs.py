@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -33,8 +34,6 @@ from parrender.render.renderer import Renderer, RenderSettings
 
 CAM = Camera.orbit(30, 20, 3.2)
 SIZE = (128, 96)
-
-
 
 
 @pytest.fixture(scope="module")
@@ -89,9 +88,15 @@ def test_settings_defaults_and_validation():
     s = RenderSettings()
     assert (s.position_format, s.normal_format, s.min_leaf_pixels) == ("float32", "float32", 0.0)
     assert RenderSettings(min_leaf_pixels=2).min_leaf_pixels == 2.0
-    for bad in ({"position_format": "unorm8"}, {"normal_format": "oct4"}, {"min_leaf_pixels": -1.0},
-                {"min_leaf_pixels": float("nan")}, {"min_leaf_pixels": float("inf")}, {"min_leaf_pixels": True},
-                {"min_leaf_pixels": "2"}):
+    for bad in (
+        {"position_format": "unorm8"},
+        {"normal_format": "oct4"},
+        {"min_leaf_pixels": -1.0},
+        {"min_leaf_pixels": float("nan")},
+        {"min_leaf_pixels": float("inf")},
+        {"min_leaf_pixels": True},
+        {"min_leaf_pixels": "2"},
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             RenderSettings(**bad)
     assert Q.POSITION_FORMATS is knobs.POSITION_FORMATS and Q.NORMAL_FORMATS is knobs.NORMAL_FORMATS
@@ -110,11 +115,14 @@ def test_unorm16_positions_within_half_a_step(knot, flat_tree):
         extent = np.zeros_like(lo, dtype=np.float64)
         for leaf in range(tree.leaf_count):  # reference box from the leaf's own vertices (test only)
             s, n = tree.leaf_vertex_start[leaf], tree.leaf_vertex_count[leaf]
-            extent[leaf] = p[s:s + n].max(axis=0) - p[s:s + n].min(axis=0)
+            extent[leaf] = p[s : s + n].max(axis=0) - p[s : s + n].min(axis=0)
         # extent / 65535 / 2 per axis, plus the float32 decode's two roundings (half an ulp of
         # q * step and of the sum: at most one ulp of the largest magnitude in the box)
         largest = np.maximum(np.abs(lo.astype(np.float64)), np.abs(lo + extent)) + extent
-        bound = extent[vertex_leaf] / 65535 / 2 * (1 + 2**-22) + np.spacing(largest.astype(np.float32))[vertex_leaf]
+        bound = (
+            extent[vertex_leaf] / 65535 / 2 * (1 + 2**-22)
+            + np.spacing(largest.astype(np.float32))[vertex_leaf]
+        )
         assert np.all(err <= bound), f"worst {np.max(err / bound):.3f} of the bound"
         assert np.all(np.isfinite(drawn))
         assert np.max(err / (extent[vertex_leaf] / 131070 + 1e-30)) > 0.5  # the bound is nearly reached
@@ -135,11 +143,15 @@ def test_max_position_error_in_model_units(knot, flat_tree):
     mesh = synth.terrain(4000, seed=2)
     pos = mesh.positions.copy()
     pos[:, 2] = 0.0
-    unit = build_kdtree_from_mesh(dataclasses.replace(mesh, positions=pos), BuildParams(max_leaf_triangles=300))
+    unit = build_kdtree_from_mesh(
+        dataclasses.replace(mesh, positions=pos), BuildParams(max_leaf_triangles=300)
+    )
     ratio = Q.max_position_error(flat_tree, "unorm16") / Q.max_position_error(unit, "unorm16")
     assert ratio == pytest.approx(1000.0, rel=0.05)
     _, _, _, drawn = _decoded_positions(flat_tree)
-    world_err = np.abs(flat_tree.normalization.to_world(drawn) - flat_tree.normalization.to_world(flat_tree.positions))
+    world_err = np.abs(
+        flat_tree.normalization.to_world(drawn) - flat_tree.normalization.to_world(flat_tree.positions)
+    )
     measured = Q.max_position_error(flat_tree, "unorm16")
     assert np.linalg.norm(world_err, axis=1).max() == pytest.approx(measured, rel=1e-6)
     with pytest.raises(ValueError, match="position_format"):
@@ -153,8 +165,21 @@ def test_max_position_error_in_model_units(knot, flat_tree):
 def test_octahedral_normals_within_the_angular_bound(knot, fmt):
     rng = np.random.default_rng(7)
     rand = rng.normal(size=(50000, 3))
-    special = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [1, 1, 1],
-                        [-1, -1, -1], [1, -1, -1e-9], [3e-20, 0, -1e-19]], dtype=np.float64)
+    special = np.array(
+        [
+            [1, 0, 0],
+            [-1, 0, 0],
+            [0, 1, 0],
+            [0, -1, 0],
+            [0, 0, 1],
+            [0, 0, -1],
+            [1, 1, 1],
+            [-1, -1, -1],
+            [1, -1, -1e-9],
+            [3e-20, 0, -1e-19],
+        ],
+        dtype=np.float64,
+    )
     normals = np.concatenate([rand / np.linalg.norm(rand, axis=1)[:, None], special, knot.normals])
     codes = Q.encode_octahedral(normals, fmt)
     assert codes.dtype == Q.OCT_DTYPE[fmt] and codes.shape == (len(normals), 2)
@@ -198,7 +223,7 @@ def test_defaults_upload_the_float32_arrays_verbatim(ctx, knot):
     r = Renderer(ctx, knot, RenderSettings())
     data = r._vbo.read()
     n = knot.vertex_count
-    assert data[:12 * n] == knot.positions.tobytes() and data[12 * n:24 * n] == knot.normals.tobytes()
+    assert data[: 12 * n] == knot.positions.tobytes() and data[12 * n : 24 * n] == knot.normals.tobytes()
     assert r._leaf_vbo is None and r.bytes_per_vertex == 24
     r.release()
     # and the compact record is exactly what quantize computes
@@ -207,7 +232,9 @@ def test_defaults_upload_the_float32_arrays_verbatim(ctx, knot):
     codes, lo, step, _ = _decoded_positions(knot)
     np.testing.assert_array_equal(record[:, :3], codes[:, :3])
     np.testing.assert_array_equal(record.view(np.int8)[:, 6:8], Q.encode_octahedral(knot.normals, "oct8"))
-    np.testing.assert_array_equal(np.frombuffer(r._leaf_vbo.read(), np.float32).reshape(-1, 6), np.hstack([lo, step]))
+    np.testing.assert_array_equal(
+        np.frombuffer(r._leaf_vbo.read(), np.float32).reshape(-1, 6), np.hstack([lo, step])
+    )
     r.release()
 
 
@@ -219,7 +246,9 @@ def test_unorm16_render_draws_the_numpy_decoded_positions(ctx, software, knot, s
     # multiply-add; a GPU may round one ulp differently)
     _, _, _, drawn = _decoded_positions(knot)
     as_float = _render(dataclasses.replace(knot, positions=drawn), settings=RenderSettings(shading=shading))
-    packed = _render(knot, settings=RenderSettings(shading=shading, position_format="unorm16", draw_mode=draw_mode))
+    packed = _render(
+        knot, settings=RenderSettings(shading=shading, position_format="unorm16", draw_mode=draw_mode)
+    )
     assert _close(packed.color, as_float.color, software, max_bad_sw=0.0)
     assert np.abs(packed.depth - as_float.depth).max() < (1e-7 if software else 1e-5)
 
@@ -254,8 +283,11 @@ KNOB_PSNR = [
 ]
 
 
-@pytest.mark.parametrize("settings,min_psnr", KNOB_PSNR,
-                         ids=[f"{s.shading}-{s.position_format}-{s.normal_format}" for s, _ in KNOB_PSNR])
+@pytest.mark.parametrize(
+    "settings,min_psnr",
+    KNOB_PSNR,
+    ids=[f"{s.shading}-{s.position_format}-{s.normal_format}" for s, _ in KNOB_PSNR],
+)
 def test_knob_images_stay_close_to_full_precision(ctx, knot, settings, min_psnr):
     ref = _render(knot, settings=RenderSettings(shading=settings.shading))
     got = _render(knot, settings=settings)
@@ -268,8 +300,11 @@ def test_knob_images_stay_close_to_full_precision(ctx, knot, settings, min_psnr)
 def test_flat_leaf_boxes_render(ctx, software, flat_tree):
     cam = Camera.orbit(20, 50, 3.0, model_rotation_deg=(-90, 0, 0))
     ref = _render(flat_tree, cam, settings=RenderSettings(shading="flat"))
-    got = _render(flat_tree, cam, settings=RenderSettings(shading="flat", position_format="unorm16",
-                                                             normal_format="oct8"))
+    got = _render(
+        flat_tree,
+        cam,
+        settings=RenderSettings(shading="flat", position_format="unorm16", normal_format="oct8"),
+    )
     assert (ref.depth < 1).mean() > 0.2
     assert _psnr(got.color, ref.color) > 40.0 and np.all(np.isfinite(got.depth))
 
@@ -286,7 +321,7 @@ def test_db_workers_upload_compact_slices_that_composite_exactly(ctx, fine_blob,
     starts = tree.node_range[tree.leaf_node, 0]
     bounds = np.r_[0.0, cuts, 1.0]
     color, depth = None, None
-    for a, b in zip(bounds[:-1], bounds[1:]):
+    for a, b in itertools.pairwise(bounds):
         first, end = int(np.searchsorted(starts, a)), int(np.searchsorted(starts, b))
         r = Renderer(ctx, tree, settings, leaf_range=(first, end))
         r.render(m, db_range=(a, b))
@@ -310,7 +345,9 @@ def test_gpu_bytes_shrink_as_the_formats_say(ctx, knot):
         for shading in ("phong", "flat"):
             for pf in Q.POSITION_FORMATS:
                 for nf in Q.NORMAL_FORMATS:
-                    r = Renderer(ctx, tree, RenderSettings(shading=shading, position_format=pf, normal_format=nf))
+                    r = Renderer(
+                        ctx, tree, RenderSettings(shading=shading, position_format=pf, normal_format=nf)
+                    )
                     per_vertex = Q.vertex_bytes(pf, nf, tree.has_colors, with_normals=shading != "flat")
                     boxes = 24 * tree.leaf_count if pf == "unorm16" else 0
                     assert r.bytes_per_vertex == per_vertex
@@ -322,7 +359,9 @@ def test_gpu_bytes_shrink_as_the_formats_say(ctx, knot):
         colors = 4 * tree.vertex_count if tree.has_colors else 0
         assert sizes["phong", "unorm16", "oct16"] - colors <= (full - colors) / 2 + 24 * tree.leaf_count
         assert sizes["phong", "unorm16", "oct8"] - colors <= (full - colors) / 3 + 24 * tree.leaf_count
-        assert sizes["flat", "float32", "oct8"] == sizes["flat", "float32", "float32"]  # flat uploads no normals
+        assert (
+            sizes["flat", "float32", "oct8"] == sizes["flat", "float32", "float32"]
+        )  # flat uploads no normals
 
 
 # --------------------------------------------------------------------------- small-feature culling
@@ -340,7 +379,10 @@ def test_min_leaf_pixels_zero_draws_what_frustum_culling_draws(ctx, fine_blob):
     plain = cull(tree, m.view_proj)
     with_zero = cull(tree, m.view_proj, small=test)
     np.testing.assert_array_equal(with_zero.leaf_ids, plain.leaf_ids)
-    assert with_zero.small_count == 0 and (with_zero.visited, with_zero.culled) == (plain.visited, plain.culled)
+    assert with_zero.small_count == 0 and (with_zero.visited, with_zero.culled) == (
+        plain.visited,
+        plain.culled,
+    )
     res = _render(tree, cam, settings=RenderSettings(min_leaf_pixels=0.0)).result
     np.testing.assert_array_equal(res.cull.leaf_ids, plain.leaf_ids)
     assert res.small_leaves_dropped == 0 == res.small_triangles_dropped
@@ -353,8 +395,10 @@ def test_min_leaf_pixels_drops_exactly_the_small_visible_leaves(ctx, fine_blob, 
     visible = cull(tree, frame_matrices(cam, tree, *SIZE).view_proj).leaf_ids
     previous = -1
     for k in (1.0, 2.0, 4.0, 8.0):
-        m, test = _small_test(tree, cam, k)
-        diameters = test.projected_diameters(tree.node_center[tree.leaf_node], tree.node_radius[tree.leaf_node])
+        _m, test = _small_test(tree, cam, k)
+        diameters = test.projected_diameters(
+            tree.node_center[tree.leaf_node], tree.node_radius[tree.leaf_node]
+        )
         expected_small = visible[diameters[visible] < k]
         res = _render(tree, cam, settings=RenderSettings(min_leaf_pixels=k)).result
         np.testing.assert_array_equal(res.cull.small_leaf_ids, expected_small)
@@ -395,7 +439,7 @@ def test_db_split_with_min_leaf_pixels_composites_to_the_single_frame(ctx, fine_
     full = _render(tree, cam, settings=settings)
     assert 0 < full.result.small_leaves_dropped < tree.leaf_count
     bounds = np.r_[0.0, cuts, 1.0]
-    parts = [_render(tree, cam, settings=settings, db_range=(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    parts = [_render(tree, cam, settings=settings, db_range=(a, b)) for a, b in itertools.pairwise(bounds)]
     assert sum(p.result.small_leaves_dropped for p in parts) == full.result.small_leaves_dropped
     assert sum(p.result.leaf_count for p in parts) == full.result.leaf_count
     color, depth = parts[0].color.copy(), parts[0].depth.copy()
@@ -419,7 +463,7 @@ def test_tiles_with_min_leaf_pixels_assemble_to_the_full_frame(ctx, fine_blob):
     for x, tw in ((0, 50), (50, w - 50)):
         for y, th in ((0, 37), (37, h - 37)):
             tile = _render(tree, cam, settings=settings, viewport=(x, y, tw, th))
-            color[y:y + th, x:x + tw] = tile.color
+            color[y : y + th, x : x + tw] = tile.color
             dropped.update(tile.result.cull.small_leaf_ids.tolist())
     np.testing.assert_array_equal(color, full.color)
     # tiles drop every leaf the frame drops (tile culling may also see leaves the frame culls)
@@ -433,17 +477,35 @@ def test_tiles_with_min_leaf_pixels_assemble_to_the_full_frame(ctx, fine_blob):
 def test_config_render_knobs(tmp_path):
     from parrender.config import load_config
 
-    config = parse_config({"render": {"position_format": "unorm16", "normal_format": "oct8", "min_leaf_pixels": 2},
-                           "compound": {"mode": "db", "workers": 2}}, "k.toml")
-    assert (config.render.position_format, config.render.normal_format, config.render.min_leaf_pixels) == \
-        ("unorm16", "oct8", 2.0)
+    config = parse_config(
+        {
+            "render": {"position_format": "unorm16", "normal_format": "oct8", "min_leaf_pixels": 2},
+            "compound": {"mode": "db", "workers": 2},
+        },
+        "k.toml",
+    )
+    assert (config.render.position_format, config.render.normal_format, config.render.min_leaf_pixels) == (
+        "unorm16",
+        "oct8",
+        2.0,
+    )
     settings = config.render.apply(RenderSettings())
-    assert (settings.position_format, settings.normal_format, settings.min_leaf_pixels) == ("unorm16", "oct8", 2.0)
+    assert (settings.position_format, settings.normal_format, settings.min_leaf_pixels) == (
+        "unorm16",
+        "oct8",
+        2.0,
+    )
     plain = parse_config({"compound": {"mode": "db", "workers": 2}})
     assert plain.render.apply(RenderSettings()) == RenderSettings()
-    for key, value in (("position_format", "float16"), ("normal_format", "oct12"), ("normal_format", 8),
-                       ("min_leaf_pixels", -1), ("min_leaf_pixels", "4"), ("min_leaf_pixels", True),
-                       ("min_leaf_pixels", 1e9)):
+    for key, value in (
+        ("position_format", "float16"),
+        ("normal_format", "oct12"),
+        ("normal_format", 8),
+        ("min_leaf_pixels", -1),
+        ("min_leaf_pixels", "4"),
+        ("min_leaf_pixels", True),
+        ("min_leaf_pixels", 1e9),
+    ):
         path = tmp_path / "bad.toml"
         text = f'{key} = "{value}"' if isinstance(value, str) else f"{key} = {str(value).lower()}"
         path.write_text(f"[render]\n{text}\n[compound]\nmode = 'db'\nworkers = 2\n")
@@ -457,12 +519,18 @@ def test_command_line_knobs():
 
     parser = argparse.ArgumentParser()
     add_render_arguments(parser)
-    args = parser.parse_args(["--position-format", "unorm16", "--normal-format", "oct16", "--min-leaf-pixels", "1.5"])
+    args = parser.parse_args(
+        ["--position-format", "unorm16", "--normal-format", "oct16", "--min-leaf-pixels", "1.5"]
+    )
     s = render_settings_from_args(args)
     assert (s.position_format, s.normal_format, s.min_leaf_pixels) == ("unorm16", "oct16", 1.5)
     assert render_settings_from_args(parser.parse_args([])) == RenderSettings()
-    for bad in (["--min-leaf-pixels", "-1"], ["--min-leaf-pixels", "inf"], ["--min-leaf-pixels", "x"],
-                ["--normal-format", "oct4"]):
+    for bad in (
+        ["--min-leaf-pixels", "-1"],
+        ["--min-leaf-pixels", "inf"],
+        ["--min-leaf-pixels", "x"],
+        ["--normal-format", "oct4"],
+    ):
         with pytest.raises(SystemExit):
             parser.parse_args(bad)
 
@@ -509,7 +577,9 @@ def test_every_knob_is_a_flag_and_a_checked_config_key(knob, tmp_path):
             parser.parse_args([knob.flag, str(_bad_value(knob))])
     path = tmp_path / "k.toml"
     bad = _bad_value(knob)
-    path.write_text(f"[{knob.section}]\n{knob.name} = {bad!r}\n[compound]\nmode = 'db'\nworkers = 2\n".replace("'", '"'))
+    path.write_text(
+        f"[{knob.section}]\n{knob.name} = {bad!r}\n[compound]\nmode = 'db'\nworkers = 2\n".replace("'", '"')
+    )
     with pytest.raises(ConfigError, match=rf"k\.toml: {knob.section}\.{knob.name}: "):
         load_config(path)
     good = parse_config({knob.section: {knob.name: value}, "compound": {"mode": "db", "workers": 2}})

@@ -33,7 +33,8 @@ def write_ply(path: Path, triangles: int = 3000, seed: int = 0) -> Path:
     face = np.empty(mesh.triangle_count, dtype=[("vertex_indices", "i4", (3,))])
     face["vertex_indices"] = mesh.triangles
     PlyData(
-        [PlyElement.describe(vertex, "vertex"), PlyElement.describe(face, "face")], comments=["made by test_model"]
+        [PlyElement.describe(vertex, "vertex"), PlyElement.describe(face, "face")],
+        comments=["made by test_model"],
     ).write(str(path))
     return path
 
@@ -243,14 +244,18 @@ def test_unrecorded_cache_is_verified_once(ply, isolated_cache):
 def test_truncated_or_garbage_cache_rebuilds(ply, damage):
     m = load_model(ply)
     raw = m.cache_path.read_bytes()
-    m.cache_path.write_bytes({"truncate": raw[: len(raw) - 100], "garbage": os.urandom(4096), "empty": b""}[damage])
+    m.cache_path.write_bytes(
+        {"truncate": raw[: len(raw) - 100], "garbage": os.urandom(4096), "empty": b""}[damage]
+    )
     with pytest.warns(CacheWarning, match="corrupt"):
         assert not load_model(ply, verify="header").cache_hit
     assert load_model(ply, verify="header").cache_hit
 
 
 def test_failed_write_leaves_no_temp_and_still_returns(ply, monkeypatch):
-    monkeypatch.setattr(fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure")))
+    monkeypatch.setattr(
+        fileio.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("injected fsync failure"))
+    )
     with pytest.warns(CacheWarning, match="cannot write"):
         m = load_model(ply, cache_dir=ply.parent)
     assert m.cache_path is None and m.tree.triangle_count > 0
@@ -296,14 +301,22 @@ def test_files_without_triangles_are_refused_naming_what_they_hold(tmp_path):
     from parrender.mesh.model import load_model
 
     cloud = tmp_path / "cloud.ply"
-    cloud.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-                     "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
-    with pytest.raises(ValueError, match=r"cloud\.ply: 3 vertices and no triangles to draw \(elements: vertex \(3\)\)"):
+    cloud.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n"
+    )
+    with pytest.raises(
+        ValueError, match=r"cloud\.ply: 3 vertices and no triangles to draw \(elements: vertex \(3\)\)"
+    ):
         load_model(cloud, cache=False)
     # a Stanford range scan: a range_grid element and no faces (the element is named, not dropped silently)
     scan = tmp_path / "scan.ply"
-    scan.write_text("ply\nformat ascii 1.0\nobj_info num_cols 2\nobj_info num_rows 2\nelement vertex 3\n"
-                    "property float x\nproperty float y\nproperty float z\nelement range_grid 4\n"
-                    "property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n1 0\n1 1\n1 2\n0\n")
-    with pytest.raises(ValueError, match=r"scan\.ply: 3 vertices .* \(elements: vertex \(3\), range_grid \(4\)\)"):
+    scan.write_text(
+        "ply\nformat ascii 1.0\nobj_info num_cols 2\nobj_info num_rows 2\nelement vertex 3\n"
+        "property float x\nproperty float y\nproperty float z\nelement range_grid 4\n"
+        "property list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n1 0\n1 1\n1 2\n0\n"
+    )
+    with pytest.raises(
+        ValueError, match=r"scan\.ply: 3 vertices .* \(elements: vertex \(3\), range_grid \(4\)\)"
+    ):
         load_model(scan, cache=False)

@@ -10,6 +10,7 @@ bounding sphere gives the model's on-screen centre.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -110,13 +111,15 @@ def test_zoom_side_grows_and_moves_off_centre(tree):
     covs = [coverage(view_proj(path, f, tree), tree) for f in frames]
     xs = [float(sphere_centre_ndc(view_proj(path, f, tree), tree)[0]) for f in frames]
     # the first frame is the fitted framing of the default spin: the sphere fills the view's height
-    assert np.linalg.norm(path.translations[0]) == pytest.approx(fit_distance(tree, SIZE[0] / SIZE[1]), abs=0.01)
+    assert np.linalg.norm(path.translations[0]) == pytest.approx(
+        fit_distance(tree, SIZE[0] / SIZE[1]), abs=0.01
+    )
     assert abs(xs[0]) < 0.01
     # over the zoom the model covers more of the screen at every sampled frame, ending at over 3x
-    assert all(b > a for a, b in zip(covs, covs[1:])), covs
+    assert all(b > a for a, b in itertools.pairwise(covs)), covs
     assert covs[-1] > 0.8 and covs[-1] > 3.0 * covs[0], covs
     # and its centre moves steadily away from the screen's centre, far to the left
-    assert all(b < a for a, b in zip(xs, xs[1:])), xs
+    assert all(b < a for a, b in itertools.pairwise(xs)), xs
     assert xs[-1] < -0.7
     # an even left/right split now sees very different loads: far more of the model on the left half
     vp = view_proj(path, end, tree)
@@ -160,8 +163,10 @@ def test_fly_past_crosses_the_screen(tree):
     assert kept_leaves(view_proj(path, 0, tree), tree) < tree.leaf_count // 4
     assert kept_leaves(view_proj(path, end // 2, tree), tree) == tree.leaf_count
     # and the way back crosses again, right to left
-    back = [sphere_centre_ndc(view_proj(path, f, tree), tree)[0] for f in (end, (end + path.loop_frames) // 2,
-                                                                           path.loop_frames - 1)]
+    back = [
+        sphere_centre_ndc(view_proj(path, f, tree), tree)[0]
+        for f in (end, (end + path.loop_frames) // 2, path.loop_frames - 1)
+    ]
     assert back[0] > 1.0 and abs(back[1]) < 0.05 and back[2] < -1.0
 
 
@@ -212,8 +217,21 @@ def test_bench_runs_each_path(name, egl, tree, cache_dir, tmp_path, capsys, monk
     monkeypatch.setenv("PARRENDER_CACHE_DIR", str(cache_dir))  # the default model's tree, already built
     out_json = tmp_path / "run.json"
     path = PATHS_DIR / f"{name}.path"
-    rc = main(["bench", "--camera-path", str(path), "--frames", "5", "--warmup", "1", "--size", "160x90",
-               "--json", str(out_json)])
+    rc = main(
+        [
+            "bench",
+            "--camera-path",
+            str(path),
+            "--frames",
+            "5",
+            "--warmup",
+            "1",
+            "--size",
+            "160x90",
+            "--json",
+            str(out_json),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0, out
     assert " ms for 5 frames @ " in out

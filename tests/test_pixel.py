@@ -21,7 +21,12 @@ from parrender.decomp.share import CompositeOp, Share, lattices_meet
 def pixel_compound(kernel, size=None, **extra):
     """A config document: a pixel compound of the ``kernel = (w, h)`` lattices, explicit children."""
     w, h = kernel
-    doc = {"compound": {"mode": "pixel", "children": [{"pixel": [x, y, w, h]} for y in range(h) for x in range(w)]}}
+    doc = {
+        "compound": {
+            "mode": "pixel",
+            "children": [{"pixel": [x, y, w, h]} for y in range(h) for x in range(w)],
+        }
+    }
     doc["compound"].update(extra)
     if size is not None:
         doc["output"] = {"size": list(size)}
@@ -55,7 +60,9 @@ def test_pixel_key_only_under_a_pixel_compound_and_kernels_must_fit():
         parse_config({"compound": {"mode": "db", "children": [{"pixel": [0, 0, 1, 1]}]}}, "p.toml")
     # a kernel wider than the output is refused at the config's own size ...
     config = parse_config(pixel_compound((5, 1), size=(4, 3)), "p.toml")
-    with pytest.raises(ConfigError, match=r"p.toml: compound.children: at 4x3, a 5 x 1 pixel kernel does not fit"):
+    with pytest.raises(
+        ConfigError, match=r"p.toml: compound.children: at 4x3, a 5 x 1 pixel kernel does not fit"
+    ):
         compile_plan(config)
     with pytest.raises(ConfigError, match="does not fit"):
         compile_plan(parse_config(pixel_compound((1, 4), size=(4, 3)), "p.toml"))
@@ -70,7 +77,10 @@ def test_lattice_arithmetic_of_odd_areas():
     assert share.lattice_span(0, 3, 6) == (2, 5) and share.lattice_span(1, 1, 5) == (0, 2)
     assert share.compact_size() == (3, 2) and not share.is_empty
     assert Share("mono", 0, (0, 0, 1, 4), pixel_stride=(2, 1), pixel_offset=(1, 0)).is_empty
-    a, b = (Share("mono", 0, (0, 0, 8, 8), pixel_stride=s, pixel_offset=o) for s, o in (((2, 1), (0, 0)), ((4, 1), (2, 0))))
+    a, b = (
+        Share("mono", 0, (0, 0, 8, 8), pixel_stride=s, pixel_offset=o)
+        for s, o in (((2, 1), (0, 0)), ((4, 1), (2, 0)))
+    )
     assert lattices_meet(a, b) and not lattices_meet(a, dataclasses.replace(b, pixel_offset=(1, 0)))
 
 
@@ -91,11 +101,32 @@ def test_kernels_compose_with_the_parents_lattice_and_area():
 
 
 def test_pixel_plans_transfer_depth_only_where_lattices_meet():
-    pixel_of_db = compile_plan(parse_config({"compound": {"mode": "pixel", "children": [
-        {"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2}, {"pixel": [1, 0, 2, 1]}]}}), (8, 4))
+    pixel_of_db = compile_plan(
+        parse_config(
+            {
+                "compound": {
+                    "mode": "pixel",
+                    "children": [
+                        {"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2},
+                        {"pixel": [1, 0, 2, 1]},
+                    ],
+                }
+            }
+        ),
+        (8, 4),
+    )
     assert [t.needs_depth for t in pixel_of_db.tasks] == [True, True, False]
-    db_of_pixel = compile_plan(parse_config({"compound": {"mode": "db", "children": [
-        {"mode": "pixel", "workers": 2}, {"mode": "pixel", "workers": 2}]}}), (8, 4))
+    db_of_pixel = compile_plan(
+        parse_config(
+            {
+                "compound": {
+                    "mode": "db",
+                    "children": [{"mode": "pixel", "workers": 2}, {"mode": "pixel", "workers": 2}],
+                }
+            }
+        ),
+        (8, 4),
+    )
     assert all(t.needs_depth for t in db_of_pixel.tasks)
     assert {r.op for r in db_of_pixel.regions} == {CompositeOp.DEPTH_MIN}
 
@@ -123,8 +154,10 @@ def test_random_nestings_compile_or_refuse_in_one_line():
     def node(depth):
         if depth > 2 or rng.random() < 0.3:
             return {}
-        return {"mode": rng.choice(["2d", "db", "pixel", "subpixel"]),
-                "children": [node(depth + 1) for _ in range(rng.randint(1, 3))]}
+        return {
+            "mode": rng.choice(["2d", "db", "pixel", "subpixel"]),
+            "children": [node(depth + 1) for _ in range(rng.randint(1, 3))],
+        }
 
     compiled = 0
     for _ in range(600):
@@ -161,7 +194,9 @@ def random_lattice_frame(rng, depth_dtype, kind="depth"):
         strides[:] = (3, 2)
         offsets = np.array([(x, y) for y in range(2) for x in range(3)])
     lattice = np.concatenate([strides, offsets], axis=1)
-    groups = {"depth": rng.integers(0, 3, size=T), "groups": np.arange(T), "interleave": np.zeros(T, int)}[kind]
+    groups = {"depth": rng.integers(0, 3, size=T), "groups": np.arange(T), "interleave": np.zeros(T, int)}[
+        kind
+    ]
     rects = [(0, 0, 17, 11), (17, 0, 13, 11), (0, 11, 30, 9)]
     tasks = [sorted(rng.choice(T, size=rng.integers(1, T + 1), replace=False).tolist()) for _ in rects]
     color = rng.integers(0, 2**32, size=(T, S), dtype=np.uint64).astype(np.uint32)
@@ -173,8 +208,16 @@ def random_lattice_frame(rng, depth_dtype, kind="depth"):
     for t in range(T):
         w, h = int(rng.integers(0, 20)), int(rng.integers(0, 20))
         rois[t] = (rng.integers(-2, 10), rng.integers(-2, 10), w, h)
-    tables = CompositeTables.from_lists(rects, tasks, offsets=[(3, 2)] * 3, masks=[0xFFFFFFFF, 0x00FF00FF, 0xFFFFFFFF],
-                                        n_tasks=T, out_shape=(24, 36), lattice=lattice, groups=groups)
+    tables = CompositeTables.from_lists(
+        rects,
+        tasks,
+        offsets=[(3, 2)] * 3,
+        masks=[0xFFFFFFFF, 0x00FF00FF, 0xFFFFFFFF],
+        n_tasks=T,
+        out_shape=(24, 36),
+        lattice=lattice,
+        groups=groups,
+    )
     slots = np.arange(T, dtype=np.int64) if kind == "depth" else np.full(T, -1, dtype=np.int64)
     return tables, color, depth, slots, rois
 
@@ -192,8 +235,23 @@ def test_lattice_kernel_matches_its_numpy_statement(seed, kind, depth_dtype):
     rects, offsets, masks, ptr, tasks, local, _, lattice = split.lattice
     out = rng.integers(0, 2**32, size=(24, 36), dtype=np.uint64).astype(np.uint32)
     expected = out.copy()
-    composite_lattice_reference(expected, color, depth, rects, offsets, masks, ptr, tasks, local, lattice, slots,
-                                rois, 0xFF102030, 0, 24)
+    composite_lattice_reference(
+        expected,
+        color,
+        depth,
+        rects,
+        offsets,
+        masks,
+        ptr,
+        tasks,
+        local,
+        lattice,
+        slots,
+        rois,
+        0xFF102030,
+        0,
+        24,
+    )
     # regions of one unstrided group run the other kernel
     composite_reference(expected, color, depth, *split.classic, slots, rois, 0xFF102030, 0, 24)
     composite(tables, out, color, depth, slots, rois, background=0xFF102030, rows=(0, 10))
@@ -225,12 +283,27 @@ def warm_lattice_kernel():
 
     from parrender.parallel.compositing.tables import FrameComposite
 
-    plan = compile_plan(parse_config({"compound": {"mode": "pixel", "children": [
-        {"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2}, {"pixel": [1, 0, 2, 1]}]}}), (8, 4))
+    plan = compile_plan(
+        parse_config(
+            {
+                "compound": {
+                    "mode": "pixel",
+                    "children": [
+                        {"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2},
+                        {"pixel": [1, 0, 2, 1]},
+                    ],
+                }
+            }
+        ),
+        (8, 4),
+    )
     job = FrameComposite.for_plan(plan, 0)
     for dtype in ("float32", "uint16"):
-        memory = types.SimpleNamespace(output=np.zeros((4, 8), np.uint32), layers_color=np.zeros((3, 32), np.uint32),
-                                       layers_depth=np.zeros((2, 32), dtype))
+        memory = types.SimpleNamespace(
+            output=np.zeros((4, 8), np.uint32),
+            layers_color=np.zeros((3, 32), np.uint32),
+            layers_depth=np.zeros((2, 32), dtype),
+        )
         job.run(memory, np.zeros((3, 4), np.int64), (0, 4))
 
 
@@ -297,12 +370,25 @@ def test_pixel_and_db_nest_both_ways(depth_transfer, model, camera, gl):
     from parrender.measure.quality import image_error
 
     engine = {"depth_transfer": depth_transfer}
-    for doc in ({"compound": {"mode": "pixel", "children": [{"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2},
-                                                           {"pixel": [1, 0, 2, 1]}]}},
-                {"compound": {"mode": "db", "children": [{"mode": "pixel", "workers": 2},
-                                                        {"mode": "pixel", "children": [{"pixel": [0, 0, 1, 2]},
-                                                                                       {"pixel": [0, 1, 1, 2]}]}]}}):
-        image, reference, _ = engine_and_reference({**doc, "engine": engine}, model, camera, gl, (75, 49),
-                                                   "direct-send")
+    for doc in (
+        {
+            "compound": {
+                "mode": "pixel",
+                "children": [{"pixel": [0, 0, 2, 1], "mode": "db", "workers": 2}, {"pixel": [1, 0, 2, 1]}],
+            }
+        },
+        {
+            "compound": {
+                "mode": "db",
+                "children": [
+                    {"mode": "pixel", "workers": 2},
+                    {"mode": "pixel", "children": [{"pixel": [0, 0, 1, 2]}, {"pixel": [0, 1, 1, 2]}]},
+                ],
+            }
+        },
+    ):
+        image, reference, _ = engine_and_reference(
+            {**doc, "engine": engine}, model, camera, gl, (75, 49), "direct-send"
+        )
         # depth compositing breaks exact depth ties between leaves otherwise than one context: IceT's rule
         assert image_error(image, reference).passes_icet_rule

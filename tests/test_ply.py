@@ -13,11 +13,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 plyfile = pytest.importorskip("plyfile")
-from plyfile import PlyData, PlyElement  # noqa: E402
+from plyfile import PlyData, PlyElement
+from test_ply_layouts import strip_reference
 
-from parrender.mesh.mesh import Mesh  # noqa: E402
-from parrender.mesh.ply import PlyError, read_ply, read_ply_header, write_ply  # noqa: E402
-from test_ply_layouts import strip_reference  # noqa: E402  (a plain-loop reference)
+from parrender.mesh.mesh import Mesh
+from parrender.mesh.ply import PlyError, read_ply, read_ply_header, write_ply
 
 MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 MODEL_FILES = sorted(MODELS.glob("*.ply")) if MODELS.is_dir() else []
@@ -54,8 +54,11 @@ def _reference(path: Path, uniform_faces: int | None = None) -> dict:
     v = ply["vertex"]
     names = v.data.dtype.names
     ref = {"positions": np.column_stack([np.asarray(v[c], np.float64) for c in "xyz"])}
-    ref["normals"] = (np.column_stack([np.asarray(v[c], np.float32) for c in ("nx", "ny", "nz")])
-                      if {"nx", "ny", "nz"} <= set(names) else None)
+    ref["normals"] = (
+        np.column_stack([np.asarray(v[c], np.float32) for c in ("nx", "ny", "nz")])
+        if {"nx", "ny", "nz"} <= set(names)
+        else None
+    )
     cols = None
     for prefix in ("", "diffuse_"):
         if all(prefix + c in names for c in ("red", "green", "blue")):
@@ -141,17 +144,22 @@ def test_box_mixed_header_info():
 
 
 def _polys(rng, nverts, nfaces, sizes):
-    return [rng.choice(nverts, size=int(rng.choice(sizes)), replace=False).astype(np.int64)
-            for _ in range(nfaces)]
+    return [
+        rng.choice(nverts, size=int(rng.choice(sizes)), replace=False).astype(np.int64) for _ in range(nfaces)
+    ]
 
 
 def _extra_elements():
-    mat = np.array([(1, 2, 3, 0.5), (4, 5, 6, 0.25)],
-                   dtype=[("ambient_red", "u1"), ("ambient_green", "u1"), ("ambient_blue", "u1"),
-                          ("shine", "f8")])
+    mat = np.array(
+        [(1, 2, 3, 0.5), (4, 5, 6, 0.25)],
+        dtype=[("ambient_red", "u1"), ("ambient_green", "u1"), ("ambient_blue", "u1"), ("shine", "f8")],
+    )
     strips = np.empty(3, dtype=[("vertex_indices", object), ("flag", "i2")])
-    strips["vertex_indices"] = [np.arange(5, dtype=np.int32), np.arange(1, dtype=np.int32),
-                                np.arange(8, dtype=np.int32)]
+    strips["vertex_indices"] = [
+        np.arange(5, dtype=np.int32),
+        np.arange(1, dtype=np.int32),
+        np.arange(8, dtype=np.int32),
+    ]
     strips["flag"] = [1, -2, 3]
     edge = np.empty(2, dtype=[("w", "f4"), ("ids", object), ("k", "u2"), ("more", object)])
     edge["w"] = [1.5, 2.5]
@@ -160,23 +168,39 @@ def _extra_elements():
     edge["more"] = [np.array([0.5], np.float64), np.array([1.0, 2.0, 3.0], np.float64)]
     return [
         PlyElement.describe(mat, "material"),
-        PlyElement.describe(strips, "tristrips", len_types={"vertex_indices": "i4"},
-                            val_types={"vertex_indices": "i4"}),
-        PlyElement.describe(edge, "edge", len_types={"ids": "u1", "more": "u2"},
-                            val_types={"ids": "u1", "more": "f8"}),
+        PlyElement.describe(
+            strips, "tristrips", len_types={"vertex_indices": "i4"}, val_types={"vertex_indices": "i4"}
+        ),
+        PlyElement.describe(
+            edge, "edge", len_types={"ids": "u1", "more": "u2"}, val_types={"ids": "u1", "more": "f8"}
+        ),
     ]
 
 
-def _make(tmp_path: Path, *, fmt: str, xyz: str = "f4", count: str = "u1", index: str = "i4",
-          sizes=(3,), colors: str | None = None, alpha: bool = False, normals: bool = False,
-          extras: str | None = None, face_list: str = "vertex_indices", nverts: int = 40,
-          nfaces: int = 30, seed: int = 0, face_extra: bool = False) -> Path:
+def _make(
+    tmp_path: Path,
+    *,
+    fmt: str,
+    xyz: str = "f4",
+    count: str = "u1",
+    index: str = "i4",
+    sizes=(3,),
+    colors: str | None = None,
+    alpha: bool = False,
+    normals: bool = False,
+    extras: str | None = None,
+    face_list: str = "vertex_indices",
+    nverts: int = 40,
+    nfaces: int = 30,
+    seed: int = 0,
+    face_extra: bool = False,
+) -> Path:
     rng = np.random.default_rng(seed)
     fields = [(c, xyz) for c in "xyz"] + [("confidence", "f4")]
     if normals:
         fields += [(c, "f4") for c in ("nx", "ny", "nz")]
     if colors:
-        fields += [(c, colors) for c in ("red", "green", "blue", "alpha")[:4 if alpha else 3]]
+        fields += [(c, colors) for c in ("red", "green", "blue", "alpha")[: 4 if alpha else 3]]
     v = np.empty(nverts, dtype=fields)
     info = np.iinfo(xyz) if np.dtype(xyz).kind in "iu" else None
     for c in "xyz":
@@ -186,7 +210,7 @@ def _make(tmp_path: Path, *, fmt: str, xyz: str = "f4", count: str = "u1", index
         for c in ("nx", "ny", "nz"):
             v[c] = rng.normal(size=nverts)
     if colors:
-        for c in ("red", "green", "blue", "alpha")[:4 if alpha else 3]:
+        for c in ("red", "green", "blue", "alpha")[: 4 if alpha else 3]:
             v[c] = rng.integers(0, 256, nverts) if colors == "u1" else rng.uniform(-0.1, 1.1, nverts)
     ffields = [(face_list, object)] + ([("flags", "i2"), ("tex", object)] if face_extra else [])
     f = np.empty(nfaces, dtype=ffields)
@@ -199,37 +223,57 @@ def _make(tmp_path: Path, *, fmt: str, xyz: str = "f4", count: str = "u1", index
     vert = PlyElement.describe(v, "vertex")
     face = PlyElement.describe(f, "face", len_types=len_types, val_types=val_types)
     ex = _extra_elements()
-    order = {None: [vert, face], "before": ex + [vert, face], "between": [vert] + ex + [face],
-             "after": [vert, face] + ex, "everywhere": [ex[0], vert, ex[1], face, ex[2]]}[extras]
+    order = {
+        None: [vert, face],
+        "before": ex + [vert, face],
+        "between": [vert] + ex + [face],
+        "after": [vert, face] + ex,
+        "everywhere": [ex[0], vert, ex[1], face, ex[2]],
+    }[extras]
     text = fmt == "ascii"
     byte_order = {"ascii": "=", "le": "<", "be": ">"}[fmt]
     path = tmp_path / f"gen_{fmt}.ply"
-    PlyData(order, text=text, byte_order=byte_order, comments=["generated", "second comment"],
-            obj_info=["by test_ply"]).write(str(path))
+    PlyData(
+        order,
+        text=text,
+        byte_order=byte_order,
+        comments=["generated", "second comment"],
+        obj_info=["by test_ply"],
+    ).write(str(path))
     return path
 
 
 FORMATS = ["ascii", "le", "be"]
 VARIANTS = {
-    **{f"xyz_{t}": dict(xyz=t) for t in ("f4", "f8", "i1", "u1", "i2", "u2", "i4", "u4")},
-    **{f"count_{c}_index_{i}": dict(count=c, index=i)
-       for c, i in [("u1", "i4"), ("u1", "u4"), ("i1", "i2"), ("u2", "u2"), ("i2", "i1"),
-                    ("i4", "u1"), ("u4", "i4"), ("u1", "u2")]},
-    "colors_u1": dict(colors="u1"),
-    "colors_u1_alpha_normals": dict(colors="u1", alpha=True, normals=True),
-    "colors_f4": dict(colors="f4"),
-    "colors_f8_alpha": dict(colors="f8", alpha=True),
-    "quads": dict(sizes=(4,)),
-    "polygons": dict(sizes=(3, 4, 5, 6, 9)),
-    "mixed_tri_quad": dict(sizes=(3, 4)),
-    "vertex_index_name": dict(face_list="vertex_index", sizes=(3, 4)),
-    "extras_before": dict(extras="before"),
-    "extras_between": dict(extras="between", sizes=(3, 4)),
-    "extras_after": dict(extras="after", colors="u1"),
-    "extras_everywhere_polys": dict(extras="everywhere", sizes=(3, 5), count="u2", index="u4"),
-    "face_extra_props_fixed": dict(face_extra=True),
-    "face_extra_props_polys": dict(face_extra=True, sizes=(3, 4, 7)),
-    "no_faces": dict(nfaces=0),
+    **{f"xyz_{t}": {"xyz": t} for t in ("f4", "f8", "i1", "u1", "i2", "u2", "i4", "u4")},
+    **{
+        f"count_{c}_index_{i}": {"count": c, "index": i}
+        for c, i in [
+            ("u1", "i4"),
+            ("u1", "u4"),
+            ("i1", "i2"),
+            ("u2", "u2"),
+            ("i2", "i1"),
+            ("i4", "u1"),
+            ("u4", "i4"),
+            ("u1", "u2"),
+        ]
+    },
+    "colors_u1": {"colors": "u1"},
+    "colors_u1_alpha_normals": {"colors": "u1", "alpha": True, "normals": True},
+    "colors_f4": {"colors": "f4"},
+    "colors_f8_alpha": {"colors": "f8", "alpha": True},
+    "quads": {"sizes": (4,)},
+    "polygons": {"sizes": (3, 4, 5, 6, 9)},
+    "mixed_tri_quad": {"sizes": (3, 4)},
+    "vertex_index_name": {"face_list": "vertex_index", "sizes": (3, 4)},
+    "extras_before": {"extras": "before"},
+    "extras_between": {"extras": "between", "sizes": (3, 4)},
+    "extras_after": {"extras": "after", "colors": "u1"},
+    "extras_everywhere_polys": {"extras": "everywhere", "sizes": (3, 5), "count": "u2", "index": "u4"},
+    "face_extra_props_fixed": {"face_extra": True},
+    "face_extra_props_polys": {"face_extra": True, "sizes": (3, 4, 7)},
+    "no_faces": {"nfaces": 0},
 }
 
 
@@ -255,11 +299,13 @@ def test_point_cloud_without_face_element(tmp_path):
 
 
 def test_diffuse_colors_and_crlf_ascii(tmp_path):
-    body = ("ply\r\nformat ascii 1.0\r\ncomment crlf\r\nelement vertex 3\r\nproperty float x\r\n"
-            "property float y\r\nproperty float z\r\nproperty uchar diffuse_red\r\n"
-            "property uchar diffuse_green\r\nproperty uchar diffuse_blue\r\nelement face 1\r\n"
-            "property list uchar int vertex_indices\r\nend_header\r\n"
-            "0 0 0 255 0 0\r\n1 0 0 0 255 0\r\n\r\n0 1 0 0 0 255\r\n3 0 1 2\r\n\r\n  \r\n")
+    body = (
+        "ply\r\nformat ascii 1.0\r\ncomment crlf\r\nelement vertex 3\r\nproperty float x\r\n"
+        "property float y\r\nproperty float z\r\nproperty uchar diffuse_red\r\n"
+        "property uchar diffuse_green\r\nproperty uchar diffuse_blue\r\nelement face 1\r\n"
+        "property list uchar int vertex_indices\r\nend_header\r\n"
+        "0 0 0 255 0 0\r\n1 0 0 0 255 0\r\n\r\n0 1 0 0 0 255\r\n3 0 1 2\r\n\r\n  \r\n"
+    )
     p = tmp_path / "crlf.ply"
     p.write_bytes(body.encode())
     m = read_ply(p)
@@ -271,13 +317,33 @@ def test_diffuse_colors_and_crlf_ascii(tmp_path):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # plyfile's own float32 overflow
 def test_ascii_float_parsing_exact(tmp_path):
     # long mantissas and extreme exponents take the slow path; results must equal float()
-    toks = ["0.1", "-0.0", "1e-5", "123456789012345678901234567890", "4.9e-324", "1.7976931348623157e308",
-            "+2.5E+3", ".5", "5.", "0.30000000000000004", "2.2250738585072014e-308", "1e22", "1e23",
-            "9007199254740993", "3.14159265358979323846264338327950288"]
+    toks = [
+        "0.1",
+        "-0.0",
+        "1e-5",
+        "123456789012345678901234567890",
+        "4.9e-324",
+        "1.7976931348623157e308",
+        "+2.5E+3",
+        ".5",
+        "5.",
+        "0.30000000000000004",
+        "2.2250738585072014e-308",
+        "1e22",
+        "1e23",
+        "9007199254740993",
+        "3.14159265358979323846264338327950288",
+    ]
     n = len(toks)
     lines = [f"{t} {t} {t} {t}" for t in toks]
-    text = ("ply\nformat ascii 1.0\nelement vertex %d\nproperty double x\nproperty double y\n"
-            "property double z\nproperty float w\nend_header\n" % n) + "\n".join(lines) + "\n"
+    text = (
+        (
+            f"ply\nformat ascii 1.0\nelement vertex {n}\nproperty double x\nproperty double y\n"
+            "property double z\nproperty float w\nend_header\n"
+        )
+        + "\n".join(lines)
+        + "\n"
+    )
     p = tmp_path / "floats.ply"
     p.write_text(text)
     m = read_ply(p)
@@ -299,8 +365,16 @@ def test_writer_readable_by_plyfile(tmp_path, fmt, ptype):
     normals = rng.normal(size=(25, 3)).astype(np.float32)
     colors = rng.integers(0, 256, size=(25, 4)).astype(np.uint8)
     p = tmp_path / "w.ply"
-    write_ply(p, pos, tris, normals=normals, colors=colors, comments=["hi", "obj_info made here"],
-              format=fmt, position_type=ptype)
+    write_ply(
+        p,
+        pos,
+        tris,
+        normals=normals,
+        colors=colors,
+        comments=["hi", "obj_info made here"],
+        format=fmt,
+        position_type=ptype,
+    )
     ref = _reference(p)
     want = pos.astype(np.float32).astype(np.float64) if ptype == "float32" else pos
     np.testing.assert_array_equal(ref["positions"], want)
@@ -315,8 +389,12 @@ def test_writer_readable_by_plyfile(tmp_path, fmt, ptype):
 
 
 def test_writer_mesh_and_float_colors(tmp_path):
-    mesh = Mesh(positions=np.eye(3), triangles=np.array([[0, 1, 2]], np.int32),
-                colors=np.array([[0.0, 0.5, 1.0]] * 3), name="m")
+    mesh = Mesh(
+        positions=np.eye(3),
+        triangles=np.array([[0, 1, 2]], np.int32),
+        colors=np.array([[0.0, 0.5, 1.0]] * 3),
+        name="m",
+    )
     p = tmp_path / "m.ply"
     write_ply(p, mesh)
     m = read_ply(p)
@@ -337,17 +415,21 @@ def _meshes(draw):
     coord = _finite32 if ptype == "float32" else _finite64
     pos = np.array(draw(st.lists(st.tuples(coord, coord, coord), min_size=n, max_size=n)), np.float64)
     m = draw(st.integers(0, 40))
-    tris = np.array(draw(st.lists(st.tuples(*[st.integers(0, n - 1)] * 3), min_size=m, max_size=m)),
-                    np.int64).reshape(m, 3)
+    tris = np.array(
+        draw(st.lists(st.tuples(*[st.integers(0, n - 1)] * 3), min_size=m, max_size=m)), np.int64
+    ).reshape(m, 3)
     normals = None
     if draw(st.booleans()):
-        normals = np.array(draw(st.lists(st.tuples(_finite32, _finite32, _finite32), min_size=n,
-                                         max_size=n)), np.float32)
+        normals = np.array(
+            draw(st.lists(st.tuples(_finite32, _finite32, _finite32), min_size=n, max_size=n)), np.float32
+        )
     colors = None
     if draw(st.booleans()):
         k = draw(st.sampled_from([3, 4]))
-        colors = np.array(draw(st.lists(st.lists(st.integers(0, 255), min_size=k, max_size=k),
-                                        min_size=n, max_size=n)), np.uint8)
+        colors = np.array(
+            draw(st.lists(st.lists(st.integers(0, 255), min_size=k, max_size=k), min_size=n, max_size=n)),
+            np.uint8,
+        )
     fmt = draw(st.sampled_from(["binary_little_endian", "binary_big_endian", "ascii"]))
     return pos, tris, normals, colors, fmt, ptype
 
@@ -371,7 +453,7 @@ def test_roundtrip_property(case):
         assert m.colors is None
     else:
         want = np.full((len(pos), 4), 255, np.uint8)
-        want[:, :colors.shape[1]] = colors
+        want[:, : colors.shape[1]] = colors
         np.testing.assert_array_equal(m.colors, want)
 
 
@@ -385,18 +467,34 @@ def _ascii(tmp_path, header_lines, body, name="bad.ply"):
     return p
 
 
-HDR = ["ply", "format ascii 1.0", "element vertex 3", "property float x", "property float y",
-       "property float z", "element face 1", "property list uchar int vertex_indices", "end_header"]
+HDR = [
+    "ply",
+    "format ascii 1.0",
+    "element vertex 3",
+    "property float x",
+    "property float y",
+    "property float z",
+    "element face 1",
+    "property list uchar int vertex_indices",
+    "end_header",
+]
 GOOD_VERTS = b"0 0 0\n1 0 0\n0 1 0\n"  # lines 10-12
 
 
-def _bin(tmp_path, verts, faces, *, header=None, name="bad_bin.ply", fmt="binary_little_endian",
-         tail=b""):
+def _bin(tmp_path, verts, faces, *, header=None, name="bad_bin.ply", fmt="binary_little_endian", tail=b""):
     """A binary file: verts (float32 triples) and faces (lists of int32, uchar count)."""
     bo = "<" if fmt == "binary_little_endian" else ">"
-    hdr = header or ["ply", f"format {fmt} 1.0", f"element vertex {len(verts)}", "property float x",
-                     "property float y", "property float z", f"element face {len(faces)}",
-                     "property list uchar int vertex_indices", "end_header"]
+    hdr = header or [
+        "ply",
+        f"format {fmt} 1.0",
+        f"element vertex {len(verts)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        f"element face {len(faces)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     head = ("\n".join(hdr) + "\n").encode()
     body = b"".join(struct.pack(bo + "3f", *v) for v in verts)
     vend = len(head) + len(body)
@@ -426,7 +524,7 @@ def test_bad_truncated_binary(tmp_path):
     p.write_bytes(data[:-3])
     e = _raises(p, "truncated", "byte offset")
     assert vend <= e.offset < len(data) - 3
-    p.write_bytes(data[:h + 20])  # inside the vertices
+    p.write_bytes(data[: h + 20])  # inside the vertices
     _raises(p, "truncated", "byte offset")
     # mixed list lengths take the numba walker; truncate inside the second polygon
     p, h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 1, 2, 3]], name="var.ply")
@@ -453,28 +551,42 @@ def test_bad_huge_count_fails_fast(tmp_path):
     p = _ascii(tmp_path, hdr, GOOD_VERTS + b"3 0 1 2\n")
     t = time.perf_counter()
     _raises(p, "1000000000000000", "line 3")
-    bhdr = ["ply", "format binary_little_endian 1.0", "element vertex 1000000000000000",
-            "property float x", "property float y", "property float z", "end_header"]
+    bhdr = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "element vertex 1000000000000000",
+        "property float x",
+        "property float y",
+        "property float z",
+        "end_header",
+    ]
     pb, _, _ = _bin(tmp_path, VERTS, [], header=bhdr, name="huge.ply")
     _raises(pb, "1000000000000000", "line 3")
-    bhdr = ["ply", "format binary_little_endian 1.0", "element vertex 4", "property float x",
-            "property float y", "property float z", "element face 999999999999",
-            "property list uchar int vertex_indices", "end_header"]
+    bhdr = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "element vertex 4",
+        "property float x",
+        "property float y",
+        "property float z",
+        "element face 999999999999",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     pb, _, _ = _bin(tmp_path, VERTS, [[0, 1, 2]], header=bhdr, name="huge2.ply")
     _raises(pb, "999999999999", "line 7")
     assert time.perf_counter() - t < 2.0
 
 
 def test_bad_index_out_of_range_or_negative(tmp_path):
-    p, h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 2, 4]])
+    p, _h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 2, 4]])
     e = _raises(p, "face 1", "vertex index 4", "byte offset")
     assert e.offset == vend + 13 + 1 + 8
-    p, h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [-1, 2, 3]], name="neg.ply")
+    p, _h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [-1, 2, 3]], name="neg.ply")
     e = _raises(p, "negative vertex index -1", "face 1")
     assert e.offset == vend + 13 + 1
     # big-endian and variable-length (numba) paths
-    p, h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 2, 3, 9]], name="var.ply",
-                      fmt="binary_big_endian")
+    p, _h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 2, 3, 9]], name="var.ply", fmt="binary_big_endian")
     e = _raises(p, "vertex index 9", "face 1")
     assert e.offset == vend + 13 + 1 + 12
     p = _ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 3\n")
@@ -484,11 +596,12 @@ def test_bad_index_out_of_range_or_negative(tmp_path):
 
 
 def test_bad_nonfinite_coordinates(tmp_path):
-    p, h, vend = _bin(tmp_path, VERTS[:2] + [(0, float("nan"), 0)] + VERTS[3:], [[0, 1, 2]])
+    p, h, _vend = _bin(tmp_path, VERTS[:2] + [(0, float("nan"), 0)] + VERTS[3:], [[0, 1, 2]])
     e = _raises(p, "vertex 2", "non-finite y", "byte offset")
     assert e.offset == h + 2 * 12 + 4
-    p, h, vend = _bin(tmp_path, [(0, 0, float("inf"))] + VERTS[1:], [[0, 1, 2]], name="be.ply",
-                      fmt="binary_big_endian")
+    p, h, _vend = _bin(
+        tmp_path, [(0, 0, float("inf"))] + VERTS[1:], [[0, 1, 2]], name="be.ply", fmt="binary_big_endian"
+    )
     _raises(p, "vertex 0", "non-finite z")
     p = _ascii(tmp_path, HDR, b"0 0 0\n1 nan 0\n0 1 0\n3 0 1 2\n")
     _raises(p, "vertex 1", "non-finite", "line 11")
@@ -497,10 +610,10 @@ def test_bad_nonfinite_coordinates(tmp_path):
 
 
 def test_bad_short_face(tmp_path):
-    p, h, vend = _bin(tmp_path, VERTS, [[0, 1]])
+    p, _h, vend = _bin(tmp_path, VERTS, [[0, 1]])
     e = _raises(p, "2 indices", "at least 3", "byte offset")
     assert e.offset == vend
-    p, h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 1, 2, 3], [1, 2]], name="var.ply")
+    p, _h, vend = _bin(tmp_path, VERTS, [[0, 1, 2], [0, 1, 2, 3], [1, 2]], name="var.ply")
     e = _raises(p, "face 2 has 2 indices")
     assert e.offset == vend + 13 + 17
     p = _ascii(tmp_path, HDR, GOOD_VERTS + b"2 0 1\n")
@@ -571,10 +684,10 @@ def test_bad_version(tmp_path):
 
 
 def test_bad_ascii_garbage_numbers(tmp_path):
-    _raises(_ascii(tmp_path, HDR, b"0 0 0\n1 abc 0\n0 1 0\n3 0 1 2\n"), "malformed number 'abc'",
-            "'y'", "line 11")
-    _raises(_ascii(tmp_path, HDR, b"0 0 0\n1 0 0\n0 1 0x1F\n3 0 1 2\n"), "malformed number '0x1F'",
-            "line 12")
+    _raises(
+        _ascii(tmp_path, HDR, b"0 0 0\n1 abc 0\n0 1 0\n3 0 1 2\n"), "malformed number 'abc'", "'y'", "line 11"
+    )
+    _raises(_ascii(tmp_path, HDR, b"0 0 0\n1 0 0\n0 1 0x1F\n3 0 1 2\n"), "malformed number '0x1F'", "line 12")
     _raises(_ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 2z\n"), "malformed number '2z'", "line 13")
     _raises(_ascii(tmp_path, HDR, GOOD_VERTS + b"3 0 1 2 7\n"), "extra value '7'", "line 13")
     _raises(_ascii(tmp_path, HDR, GOOD_VERTS + b"300 0 1 2\n"), "out of range for uint8", "line 13")
@@ -667,7 +780,7 @@ def _no_mapping(path):
 
 @pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
 def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, monkeypatch, fmt):
-    import parrender.config as config
+    from parrender import config
     from parrender.mesh.ply import reader
     from parrender.mesh.synth import sphere
 
@@ -681,25 +794,33 @@ def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, mo
         read_ply(path)
     message = str(info.value)
     assert "\n" not in message
-    assert message.startswith(f"{path}: {mesh.vertex_count:,} vertices and about {mesh.triangle_count:,} "
-                              f"triangles need about {need / 2**20:.1f} MiB to read; this machine has "
-                              f"{(need - 1) / 2**20:.1f} MiB available")
+    assert message.startswith(
+        f"{path}: {mesh.vertex_count:,} vertices and about {mesh.triangle_count:,} "
+        f"triangles need about {need / 2**20:.1f} MiB to read; this machine has "
+        f"{(need - 1) / 2**20:.1f} MiB available"
+    )
     monkeypatch.undo()
     monkeypatch.setattr(config, "available_memory_bytes", lambda: need)  # exactly enough
     assert read_ply(path).triangle_count == mesh.triangle_count
 
 
 def test_strip_triangles_are_estimated_from_the_bytes_the_element_holds(tmp_path, monkeypatch):
-    import parrender.config as config
+    from parrender import config
 
     strip = np.arange(10_000, dtype="<i4")  # one strip: 9,998 triangles
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 10000\nproperty float x\n"
-              "property float y\nproperty float z\nelement tristrips 1\n"
-              "property list int int vertex_indices\nend_header\n").encode()
+    header = (
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 10000\nproperty float x\n"
+        b"property float y\nproperty float z\nelement tristrips 1\n"
+        b"property list int int vertex_indices\nend_header\n"
+    )
     rng = np.random.default_rng(0)
     path = tmp_path / "strip.ply"
-    path.write_bytes(header + rng.random((10_000, 3)).astype("<f4").tobytes()
-                     + struct.pack("<i", strip.size) + strip.tobytes())
+    path.write_bytes(
+        header
+        + rng.random((10_000, 3)).astype("<f4").tobytes()
+        + struct.pack("<i", strip.size)
+        + strip.tobytes()
+    )
     assert read_ply(path).triangle_count == 9_998
     monkeypatch.setattr(config, "available_memory_bytes", lambda: 1000)
     with pytest.raises(PlyError, match=r"10,000 vertices and about 9,998 triangles need about"):
@@ -707,7 +828,7 @@ def test_strip_triangles_are_estimated_from_the_bytes_the_element_holds(tmp_path
 
 
 def test_load_model_refuses_what_it_could_read_but_not_build(tmp_path, monkeypatch):
-    import parrender.config as config
+    from parrender import config
     from parrender.mesh.budget import BUILD_BYTES_PER_TRIANGLE
     from parrender.mesh.model import load_model
     from parrender.mesh.synth import sphere
@@ -719,5 +840,7 @@ def test_load_model_refuses_what_it_could_read_but_not_build(tmp_path, monkeypat
     monkeypatch.setattr(config, "available_memory_bytes", lambda: read_need + mesh.triangle_count * 100)
     assert read_ply(path).triangle_count == mesh.triangle_count  # reading alone fits
     build_need = read_need + mesh.triangle_count * BUILD_BYTES_PER_TRIANGLE
-    with pytest.raises(PlyError, match=rf"^{path}: .* need about {build_need / 2**20:.1f} MiB to read and build; "):
+    with pytest.raises(
+        PlyError, match=rf"^{path}: .* need about {build_need / 2**20:.1f} MiB to read and build; "
+    ):
         load_model(path, cache=False)

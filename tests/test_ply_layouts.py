@@ -8,7 +8,9 @@ shares no code with them.
 
 from __future__ import annotations
 
+import functools
 import json
+import operator
 import os
 import subprocess
 import sys
@@ -18,34 +20,71 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from parrender.mesh.ply import (PlyError, PlyWarning, read_ply, read_ply_header, unused_parts,
-                                write_ply)
+from parrender.mesh.ply import PlyError, PlyWarning, read_ply, read_ply_header, unused_parts, write_ply
 
 FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
-_NP = {"char": "i1", "uchar": "u1", "short": "i2", "ushort": "u2", "int": "i4", "uint": "u4",
-       "float": "f4", "double": "f8", "int8": "i1", "uint8": "u1", "int16": "i2", "uint16": "u2",
-       "int32": "i4", "uint32": "u4"}
+_NP = {
+    "char": "i1",
+    "uchar": "u1",
+    "short": "i2",
+    "ushort": "u2",
+    "int": "i4",
+    "uint": "u4",
+    "float": "f4",
+    "double": "f8",
+    "int8": "i1",
+    "uint8": "u1",
+    "int16": "i2",
+    "uint16": "u2",
+    "int32": "i4",
+    "uint32": "u4",
+}
 
 
-def _write(path: Path, fmt: str, verts, *, strips=None, faces=None, count: str = "uchar",
-           index: str = "int", name: str = "vertex_indices", strips_first: bool = False,
-           strip_flag: bool = False, vertex_extra: bool = False, tail: bytes = b"") -> Path:
+def _write(
+    path: Path,
+    fmt: str,
+    verts,
+    *,
+    strips=None,
+    faces=None,
+    count: str = "uchar",
+    index: str = "int",
+    name: str = "vertex_indices",
+    strips_first: bool = False,
+    strip_flag: bool = False,
+    vertex_extra: bool = False,
+    tail: bytes = b"",
+) -> Path:
     """A PLY written here (independently of write_ply): float x/y/z vertices (plus ``confidence``
     with ``vertex_extra``), then a face and/or a tristrips element with the given list types
     (a scalar ``flag`` after the strip list with ``strip_flag``)."""
     # float32 values first, so that ascii text and binary hold exactly the same numbers
     verts = np.asarray(verts, np.float64).astype(np.float32).astype(np.float64)
     bo = {"binary_big_endian": ">"}.get(fmt, "<")
-    head = ["ply", f"format {fmt} 1.0", f"element vertex {len(verts)}", "property float x",
-            "property float y", "property float z"] + (["property float confidence"] if vertex_extra else [])
+    head = [
+        "ply",
+        f"format {fmt} 1.0",
+        f"element vertex {len(verts)}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ] + (["property float confidence"] if vertex_extra else [])
     blocks = []  # (header lines, records: [(list, scalar or None)])
     if faces is not None:
-        blocks.append(([f"element face {len(faces)}", f"property list uchar int {name}"],
-                       [(f, None, "uchar", "int") for f in faces]))
+        blocks.append(
+            (
+                [f"element face {len(faces)}", f"property list uchar int {name}"],
+                [(f, None, "uchar", "int") for f in faces],
+            )
+        )
     if strips is not None:
         lines = [f"element tristrips {len(strips)}", f"property list {count} {index} {name}"]
         lines += ["property short flag"] if strip_flag else []
-        block = (lines, [(s, (k * 7 - 3) if strip_flag else None, count, index) for k, s in enumerate(strips)])
+        block = (
+            lines,
+            [(s, (k * 7 - 3) if strip_flag else None, count, index) for k, s in enumerate(strips)],
+        )
         blocks.insert(0 if strips_first else len(blocks), block)
     header = head + [line for b in blocks for line in b[0]] + ["end_header"]
     out = [("\n".join(header) + "\n").encode()]
@@ -58,7 +97,9 @@ def _write(path: Path, fmt: str, verts, *, strips=None, faces=None, count: str =
     for _, records in blocks:
         for lst, flag, ct, it in records:
             if fmt == "ascii":
-                text = " ".join([str(len(lst))] + [str(int(v)) for v in lst] + ([str(flag)] if flag is not None else []))
+                text = " ".join(
+                    [str(len(lst))] + [str(int(v)) for v in lst] + ([str(flag)] if flag is not None else [])
+                )
                 out.append((text + "\n").encode())
             else:
                 out.append(np.array([len(lst)], bo + _NP[ct]).tobytes())
@@ -81,7 +122,7 @@ def strip_reference(lists) -> np.ndarray:
                 strip.append(v)
                 continue
             for i in range(len(strip) - 2):
-                a, b, c = strip[i:i + 3]
+                a, b, c = strip[i : i + 3]
                 t = (a, b, c) if i % 2 == 0 else (b, a, c)
                 if len(set(t)) == 3:
                     out.append(t)
@@ -113,16 +154,25 @@ EDGE_STRIPS = [
     [4],
     [4, 5],
     [0, 1, -1, 2, 3, 4, -1, -1, 5, 6, 7, 8],
-    [0, 1, 2, 2, 3, 4, 5, 5, 6, 6, 7, 8],   # joints: repeated vertices give degenerate triangles
+    [0, 1, 2, 2, 3, 4, 5, 5, 6, 6, 7, 8],  # joints: repeated vertices give degenerate triangles
     [1, 1, 1, 2, -1, 3, 3],
     [8, 7, 6, 5, 4, 3, 2, 1, 0],
-    [2, 4, 2, 4, 6],   # (2,4,2), (2,4,4)... repeated in other positions
+    [2, 4, 2, 4, 6],  # (2,4,2), (2,4,4)... repeated in other positions
 ]
 
 
 @pytest.mark.parametrize("fmt", FORMATS)
-@pytest.mark.parametrize("count,index", [("uchar", "int"), ("int", "int"), ("ushort", "short"),
-                                         ("char", "char"), ("uint", "int32"), ("int16", "int8")])
+@pytest.mark.parametrize(
+    "count,index",
+    [
+        ("uchar", "int"),
+        ("int", "int"),
+        ("ushort", "short"),
+        ("char", "char"),
+        ("uint", "int32"),
+        ("int16", "int8"),
+    ],
+)
 def test_strips_match_the_definition(tmp_path, fmt, count, index):
     verts = np.random.default_rng(0).normal(size=(9, 3))
     p = _write(tmp_path / "s.ply", fmt, verts, strips=EDGE_STRIPS, count=count, index=index)
@@ -145,8 +195,15 @@ def test_random_strips_with_extra_property_and_vertex_index_name(tmp_path, fmt):
         s = rng.integers(-1, nv, size=int(rng.integers(0, 40)))
         s[rng.random(s.size) < 0.1] = -1
         strips.append(s.tolist())
-    p = _write(tmp_path / "r.ply", fmt, rng.normal(size=(nv, 3)), strips=strips, name="vertex_index",
-               count="ushort", strip_flag=True)
+    p = _write(
+        tmp_path / "r.ply",
+        fmt,
+        rng.normal(size=(nv, 3)),
+        strips=strips,
+        name="vertex_index",
+        count="ushort",
+        strip_flag=True,
+    )
     np.testing.assert_array_equal(_read_quiet(p).triangles, strip_reference(strips))
 
 
@@ -160,8 +217,10 @@ def test_unsigned_indices_have_no_restart(tmp_path, fmt):
 
 def _grid_strips(w: int, h: int):
     """Row strips of a w x h vertex grid (top, bottom interleaved) and the same triangles as a list."""
-    rows = [np.column_stack([r * w + np.arange(w), (r + 1) * w + np.arange(w)]).ravel().tolist()
-            for r in range(h - 1)]
+    rows = [
+        np.column_stack([r * w + np.arange(w), (r + 1) * w + np.arange(w)]).ravel().tolist()
+        for r in range(h - 1)
+    ]
     tris = []
     for r in range(h - 1):
         for c in range(w - 1):
@@ -179,7 +238,7 @@ def test_grid_strips_equal_the_same_mesh_as_faces(tmp_path, fmt, layout):
     if layout == "record_per_row":
         strips = rows
     elif layout == "restarts":
-        strips = [sum(([-1] + r for r in rows), [])[1:]]
+        strips = [functools.reduce(operator.iadd, ([-1] + r for r in rows), [])[1:]]
     else:
         # one strip: each row joined to the next by repeating its last and the next row's first
         # index (rows have an even length, so the next row keeps the winding)
@@ -204,8 +263,14 @@ def test_grid_strips_equal_the_same_mesh_as_faces(tmp_path, fmt, layout):
 def test_faces_and_strips_together_faces_first(tmp_path, fmt, strips_first):
     faces = [[0, 1, 2], [1, 2, 3, 4]]
     strips = [[4, 3, 2, 1, -1, 0, 2, 4]]
-    p = _write(tmp_path / "both.ply", fmt, np.random.default_rng(2).normal(size=(5, 3)), faces=faces,
-               strips=strips, strips_first=strips_first)
+    p = _write(
+        tmp_path / "both.ply",
+        fmt,
+        np.random.default_rng(2).normal(size=(5, 3)),
+        faces=faces,
+        strips=strips,
+        strips_first=strips_first,
+    )
     want = np.concatenate([[[0, 1, 2], [1, 2, 3], [1, 3, 4]], strip_reference(strips)])
     np.testing.assert_array_equal(_read_quiet(p).triangles, want)
 
@@ -238,12 +303,26 @@ def test_strip_index_errors_name_file_and_place(tmp_path):
 
 
 def test_strip_element_held_to_the_face_rules(tmp_path):
-    base = ["ply", "format ascii 1.0", "element vertex 3", "property float x", "property float y",
-            "property float z", "element tristrips 1"]
+    base = [
+        "ply",
+        "format ascii 1.0",
+        "element vertex 3",
+        "property float x",
+        "property float y",
+        "property float z",
+        "element tristrips 1",
+    ]
     body = "0 0 0\n1 0 0\n0 1 0\n"
-    cases = [(["property list uchar float vertex_indices"], "3 0 1 2\n", "tristrips indices have non-integer type", 8),
-             (["property int vertex_indices"], "0\n", "tristrips property 'vertex_indices' must be a list", 8),
-             (["property list uchar int other"], "3 0 1 2\n", "tristrips element has no 'vertex_indices'", 7)]
+    cases = [
+        (
+            ["property list uchar float vertex_indices"],
+            "3 0 1 2\n",
+            "tristrips indices have non-integer type",
+            8,
+        ),
+        (["property int vertex_indices"], "0\n", "tristrips property 'vertex_indices' must be a list", 8),
+        (["property list uchar int other"], "3 0 1 2\n", "tristrips element has no 'vertex_indices'", 7),
+    ]
     for extra, records, message, line in cases:
         p = tmp_path / "t.ply"
         p.write_text("\n".join(base + extra + ["end_header"]) + "\n" + body + records)
@@ -262,8 +341,9 @@ def test_one_record_holding_a_large_grid_as_strips(tmp_path):
     w, h = 300, 200
     rows, tris = _grid_strips(w, h)
     strip = np.concatenate([np.r_[r, -1] for r in rows])[:-1]
-    p = _write(tmp_path / "big.ply", "binary_little_endian", _grid(w, h), strips=[strip.tolist()],
-               count="int")
+    p = _write(
+        tmp_path / "big.ply", "binary_little_endian", _grid(w, h), strips=[strip.tolist()], count="int"
+    )
     np.testing.assert_array_equal(_read_quiet(p).triangles, tris)
 
 
@@ -277,7 +357,10 @@ def test_trailing_bytes_warn_alike_in_every_format(tmp_path, fmt):
     clean = _write(tmp_path / "c.ply", fmt, verts, faces=[[0, 1, 2]])
     size = clean.stat().st_size
     padding = b"\n \t\r\n" + (b"\0\0\0" if fmt != "ascii" else b"")
-    assert _read_quiet(_write(tmp_path / "pad.ply", fmt, verts, faces=[[0, 1, 2]], tail=padding)).triangle_count == 1
+    assert (
+        _read_quiet(_write(tmp_path / "pad.ply", fmt, verts, faces=[[0, 1, 2]], tail=padding)).triangle_count
+        == 1
+    )
     p = _write(tmp_path / "junk.ply", fmt, verts, faces=[[0, 1, 2]], tail=b"\n\nEXTRA data\n")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -286,7 +369,9 @@ def test_trailing_bytes_warn_alike_in_every_format(tmp_path, fmt):
     (w,) = [c.message for c in caught]
     assert isinstance(w, PlyWarning) and isinstance(w, UserWarning)
     assert w.offset == size + 2 and w.path == str(p)
-    assert str(w).startswith(f"{p}: ignored 11 trailing bytes after the last element, starting 'EXTRA data\\n'")
+    assert str(w).startswith(
+        f"{p}: ignored 11 trailing bytes after the last element, starting 'EXTRA data\\n'"
+    )
     assert f"byte offset {size + 2})" in str(w)
     if fmt == "ascii":
         # body lines: 3 vertices, 1 face, 2 empty lines, then the junk
@@ -302,22 +387,58 @@ def test_trailing_bytes_warn_alike_in_every_format(tmp_path, fmt):
 
 def test_unused_parts_from_the_header(tmp_path):
     p = tmp_path / "u.ply"
-    p.write_text("\n".join([
-        "ply", "format ascii 1.0", "element vertex 1", "property float x", "property float y",
-        "property float z", "property float confidence", "property float nx", "property float ny",
-        "property uchar red", "property uchar green", "property uchar blue", "property uchar diffuse_red",
-        "property uchar diffuse_green", "property uchar diffuse_blue", "property uchar alpha",
-        "element edge 12", "property int vertex1", "property int vertex2",
-        "element face 0", "property list uchar int vertex_indices", "property list uchar int vertex_index",
-        "property uchar flags", "element tristrips 0", "property list int int vertex_indices",
-        "property float weight", "element material 1", "property uchar ambient_red", "end_header",
-        "0 0 0 1 0 0 1 2 3 4 5 6 7"] + ["0 1"] * 12 + ["9"]) + "\n")
+    p.write_text(
+        "\n".join(
+            [
+                "ply",
+                "format ascii 1.0",
+                "element vertex 1",
+                "property float x",
+                "property float y",
+                "property float z",
+                "property float confidence",
+                "property float nx",
+                "property float ny",
+                "property uchar red",
+                "property uchar green",
+                "property uchar blue",
+                "property uchar diffuse_red",
+                "property uchar diffuse_green",
+                "property uchar diffuse_blue",
+                "property uchar alpha",
+                "element edge 12",
+                "property int vertex1",
+                "property int vertex2",
+                "element face 0",
+                "property list uchar int vertex_indices",
+                "property list uchar int vertex_index",
+                "property uchar flags",
+                "element tristrips 0",
+                "property list int int vertex_indices",
+                "property float weight",
+                "element material 1",
+                "property uchar ambient_red",
+                "end_header",
+                "0 0 0 1 0 0 1 2 3 4 5 6 7",
+            ]
+            + ["0 1"] * 12
+            + ["9"]
+        )
+        + "\n"
+    )
     unused = unused_parts(read_ply_header(p))
     assert [(e.name, e.count) for e in unused.elements] == [("edge", 12), ("material", 1)]
     assert [(el, q.name) for el, q in unused.properties] == [
-        ("vertex", "confidence"), ("vertex", "nx"), ("vertex", "ny"), ("vertex", "diffuse_red"),
-        ("vertex", "diffuse_green"), ("vertex", "diffuse_blue"), ("face", "vertex_index"), ("face", "flags"),
-        ("tristrips", "weight")]
+        ("vertex", "confidence"),
+        ("vertex", "nx"),
+        ("vertex", "ny"),
+        ("vertex", "diffuse_red"),
+        ("vertex", "diffuse_green"),
+        ("vertex", "diffuse_blue"),
+        ("face", "vertex_index"),
+        ("face", "flags"),
+        ("tristrips", "weight"),
+    ]
     assert unused
     m = read_ply(p)  # the reader agrees: red/green/blue/alpha are the colors it used
     np.testing.assert_array_equal(m.colors, [[1, 2, 3, 7]])
@@ -328,21 +449,46 @@ def test_unused_parts_from_the_header(tmp_path):
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True,
-                          timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "parrender.cli", *args], capture_output=True, text=True, timeout=120, **kw
+    )
 
 
 def _extras_ply(tmp_path: Path) -> Path:
     """A small mesh with vertex properties and elements the reader skips."""
     p = tmp_path / "extras.ply"
-    p.write_text("\n".join([
-        "ply", "format ascii 1.0", "element vertex 4", "property float x", "property float y",
-        "property float z", "property float confidence", "property float intensity",
-        "element face 2", "property list uchar int vertex_indices", "property uchar flags",
-        "element edge 12", "property int vertex1", "property int vertex2",
-        "element material 1", "property uchar id", "end_header",
-        "0 0 0 1 1", "1 0 0 1 1", "0 1 0 1 1", "1 1 1 1 1", "3 0 1 2 0", "3 1 3 2 0"]
-        + ["0 1"] * 12 + ["5"]) + "\n")
+    p.write_text(
+        "\n".join(
+            [
+                "ply",
+                "format ascii 1.0",
+                "element vertex 4",
+                "property float x",
+                "property float y",
+                "property float z",
+                "property float confidence",
+                "property float intensity",
+                "element face 2",
+                "property list uchar int vertex_indices",
+                "property uchar flags",
+                "element edge 12",
+                "property int vertex1",
+                "property int vertex2",
+                "element material 1",
+                "property uchar id",
+                "end_header",
+                "0 0 0 1 1",
+                "1 0 0 1 1",
+                "0 1 0 1 1",
+                "1 1 1 1 1",
+                "3 0 1 2 0",
+                "3 1 3 2 0",
+            ]
+            + ["0 1"] * 12
+            + ["5"]
+        )
+        + "\n"
+    )
     return p
 
 
@@ -353,8 +499,10 @@ def test_info_lists_what_was_skipped_also_on_a_cache_hit(tmp_path):
         proc = _cli("info", str(p), env=env)
         assert proc.returncode == 0, proc.stderr
         (line,) = [ln for ln in proc.stdout.splitlines() if ln.startswith("skipped")]
-        assert line == ("skipped      elements edge (12), material (1); vertex properties confidence, intensity; "
-                        "face properties flags"), line
+        assert line == (
+            "skipped      elements edge (12), material (1); vertex properties confidence, intensity; "
+            "face properties flags"
+        ), line
         assert f"({'hit' if hit else 'built'}" in proc.stdout
         proc = _cli("info", str(p), "--json", env=env)
         assert proc.returncode == 0, proc.stderr
@@ -362,9 +510,12 @@ def test_info_lists_what_was_skipped_also_on_a_cache_hit(tmp_path):
         assert info["cache"]["hit"] and info["drawable"] and info["source_triangles"] == 2
         assert info["skipped"] == {
             "elements": [{"name": "edge", "count": 12}, {"name": "material", "count": 1}],
-            "properties": [{"element": "vertex", "name": "confidence", "type": "float32"},
-                           {"element": "vertex", "name": "intensity", "type": "float32"},
-                           {"element": "face", "name": "flags", "type": "uint8"}]}
+            "properties": [
+                {"element": "vertex", "name": "confidence", "type": "float32"},
+                {"element": "vertex", "name": "intensity", "type": "float32"},
+                {"element": "face", "name": "flags", "type": "uint8"},
+            ],
+        }
 
 
 def test_info_lists_nothing_when_nothing_is_skipped(tmp_path):
@@ -379,24 +530,62 @@ def test_info_lists_nothing_when_nothing_is_skipped(tmp_path):
 
 
 def test_info_warns_in_one_line_about_trailing_bytes(tmp_path):
-    p = _write(tmp_path / "junk.ply", "binary_little_endian", np.eye(3), faces=[[0, 1, 2]], tail=b"\0\0GARBAGE")
+    p = _write(
+        tmp_path / "junk.ply", "binary_little_endian", np.eye(3), faces=[[0, 1, 2]], tail=b"\0\0GARBAGE"
+    )
     proc = _cli("info", str(p), "--no-cache")
     assert proc.returncode == 0, proc.stderr
     offset = p.stat().st_size - 7
-    assert proc.stderr == (f"parrender: warning: {p}: ignored 7 trailing bytes after the last element, "
-                           f"starting 'GARBAGE' (at byte offset {offset})\n"), proc.stderr
+    assert proc.stderr == (
+        f"parrender: warning: {p}: ignored 7 trailing bytes after the last element, "
+        f"starting 'GARBAGE' (at byte offset {offset})\n"
+    ), proc.stderr
 
 
 POINT_CLOUDS = {
-    "cloud": ["element vertex 3", "property float x", "property float y", "property float z",
-              "property float intensity", "end_header", "0 0 0 1", "2 0 -1 1", "0 3 0.5 1"],
-    "no_faces": ["element vertex 3", "property float x", "property float y", "property float z",
-                 "property float intensity", "element face 0", "property list uchar int vertex_indices",
-                 "end_header", "0 0 0 1", "2 0 -1 1", "0 3 0.5 1"],
-    "range_grid": ["obj_info num_cols 2", "obj_info num_rows 2", "element range_grid 4",
-                   "property list uchar int vertex_indices", "element vertex 3", "property float x",
-                   "property float y", "property float z", "property float intensity", "end_header",
-                   "1 0", "1 1", "0", "1 2", "0 0 0 1", "2 0 -1 1", "0 3 0.5 1"],
+    "cloud": [
+        "element vertex 3",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property float intensity",
+        "end_header",
+        "0 0 0 1",
+        "2 0 -1 1",
+        "0 3 0.5 1",
+    ],
+    "no_faces": [
+        "element vertex 3",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property float intensity",
+        "element face 0",
+        "property list uchar int vertex_indices",
+        "end_header",
+        "0 0 0 1",
+        "2 0 -1 1",
+        "0 3 0.5 1",
+    ],
+    "range_grid": [
+        "obj_info num_cols 2",
+        "obj_info num_rows 2",
+        "element range_grid 4",
+        "property list uchar int vertex_indices",
+        "element vertex 3",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property float intensity",
+        "end_header",
+        "1 0",
+        "1 1",
+        "0",
+        "1 2",
+        "0 0 0 1",
+        "2 0 -1 1",
+        "0 3 0.5 1",
+    ],
 }
 
 
@@ -418,15 +607,21 @@ def test_info_describes_a_file_with_nothing_to_draw(tmp_path, kind):
     assert info["drawable"] is False and info["source_vertices"] == 3 and info["source_triangles"] == 0
     assert info["world_bounds"] == [[0, 0, -1], [2, 3, 0.5]]
     assert [e["name"] for e in info["elements"]] == [e.name for e in read_ply_header(p).elements]
-    assert [e["name"] for e in info["skipped"]["elements"]] == (["range_grid"] if kind == "range_grid" else [])
+    assert [e["name"] for e in info["skipped"]["elements"]] == (
+        ["range_grid"] if kind == "range_grid" else []
+    )
     assert not list(tmp_path.glob("*.prcache"))  # nothing was built, nothing cached
     # render and bench still refuse, in the one line that names what the file holds
-    for args in (["render", str(p), "-o", str(tmp_path / "x.png")],
-                 ["bench", str(p), "--frames", "1", "--no-engine"]):
+    for args in (
+        ["render", str(p), "-o", str(tmp_path / "x.png")],
+        ["bench", str(p), "--frames", "1", "--no-engine"],
+    ):
         proc = _cli(*args)
         assert proc.returncode == 2, (args, proc.stderr)
         (line,) = proc.stderr.strip().splitlines()
-        assert line.startswith(f"parrender: error: {p}: 3 vertices and no triangles to draw (elements: "), line
+        assert line.startswith(f"parrender: error: {p}: 3 vertices and no triangles to draw (elements: "), (
+            line
+        )
         assert not (tmp_path / "x.png").exists()
 
 

@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def first_commands() -> list[str]:
     text = (ROOT / "README.md").read_text()
-    block = re.search(r"```sh\n(.*?)```", text, re.S)
+    block = re.search(r"```sh\n(.*?)```", text, re.DOTALL)
     assert block, "README.md must open with a sh code block"
     return [line for line in block.group(1).splitlines() if line.strip()]
 

@@ -13,6 +13,7 @@ rule is relaxed to 1 % of pixels differing by more than 8 (different rasterizer 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import subprocess
 import sys
@@ -32,8 +33,6 @@ from parrender.render.renderer import Renderer, RenderSettings
 GOLDEN_DIR = Path(__file__).parent / "golden"
 UPDATE_GOLDEN = os.environ.get("PARRENDER_UPDATE_GOLDEN") == "1"
 PARAMS = BuildParams(max_leaf_triangles=400)
-
-
 
 
 def _tree(name, triangles, seed=0):
@@ -58,7 +57,7 @@ def _render(tree, cam, size, settings=None, **kw):
 
 def _split(n, k):
     edges = np.linspace(0, n, k + 1).round().astype(int)
-    return [(int(a), int(b - a)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    return [(int(a), int(b - a)) for a, b in itertools.pairwise(edges) if b > a]
 
 
 TERRAIN_CAM = Camera.orbit(30, 40, 3.0, model_rotation_deg=(-90, 0, 0))  # terrain faces +z: make it face up
@@ -69,7 +68,12 @@ CAM = Camera.orbit(30, 20, 3.2)
 GOLDEN = {
     "sphere_phong": ("sphere", CAM, (96, 64), RenderSettings(shading="phong")),
     "torus_knot_gouraud": ("torus_knot", CAM, (128, 96), RenderSettings(shading="gouraud")),
-    "terrain_flat_colors": ("terrain", TERRAIN_CAM, (128, 96), RenderSettings(shading="flat", color_mode="model")),
+    "terrain_flat_colors": (
+        "terrain",
+        TERRAIN_CAM,
+        (128, 96),
+        RenderSettings(shading="flat", color_mode="model"),
+    ),
 }
 
 
@@ -93,7 +97,9 @@ def test_golden(ctx, golden_tolerance, trees, name):
     diff = np.abs(expected.astype(np.int16) - color.astype(np.int16)).max(axis=2)
     threshold, max_bad = golden_tolerance
     bad = float(np.mean(diff > threshold))
-    assert bad <= max_bad, f"{name}: {bad:.3%} of pixels differ by more than {threshold} (max diff {diff.max()})"
+    assert bad <= max_bad, (
+        f"{name}: {bad:.3%} of pixels differ by more than {threshold} (max diff {diff.max()})"
+    )
     assert (color[..., :3].max(axis=2) > 0).mean() > 0.1  # something was drawn
 
 
@@ -116,8 +122,8 @@ def test_tiles_assemble_to_the_full_frame_exactly(ctx, trees, shading, tiling):
         for y, th in _split(h, tiling[1]):
             tile = _render(tree, cam, (w, h), settings, viewport=(x, y, tw, th))
             assert tile.color.shape == (th, tw, 4)
-            color[y:y + th, x:x + tw] = tile.color
-            depth[y:y + th, x:x + tw] = tile.depth
+            color[y : y + th, x : x + tw] = tile.color
+            depth[y : y + th, x : x + tw] = tile.depth
     np.testing.assert_array_equal(color, full.color)
     np.testing.assert_array_equal(depth, full.depth)
 
@@ -132,17 +138,20 @@ def test_tile_with_tile_sized_framebuffer_fallback_is_close(ctx, trees):
     x, y, tw, th = 30, 10, 40, 37
     r.render(frame_matrices(CAM, tree, w, h, viewport=(x, y, tw, th)))
     color, depth = r.read()
-    diff = np.abs(color.astype(int) - full.color[y:y + th, x:x + tw]).max(axis=2)
+    diff = np.abs(color.astype(int) - full.color[y : y + th, x : x + tw]).max(axis=2)
     assert np.mean(diff > 2) < 0.01
-    assert np.abs(depth - full.depth[y:y + th, x:x + tw])[diff <= 2].max() < 1e-4
+    assert np.abs(depth - full.depth[y : y + th, x : x + tw])[diff <= 2].max() < 1e-4
     r.release()
 
 
 # --------------------------------------------------------------------------- culling and DB ranges
 
 
-@pytest.mark.parametrize("cam", [CAM, Camera.orbit(60, 10, 1.1, target=(0.3, 0, 0)), Camera.orbit(200, -30, 0.4)],
-                         ids=["whole", "close", "inside"])
+@pytest.mark.parametrize(
+    "cam",
+    [CAM, Camera.orbit(60, 10, 1.1, target=(0.3, 0, 0)), Camera.orbit(200, -30, 0.4)],
+    ids=["whole", "close", "inside"],
+)
 def test_culling_is_conservative(ctx, trees, cam):
     tree = trees["blob"]
     on = _render(tree, cam, (96, 64))
@@ -175,7 +184,7 @@ def test_db_ranges_composite_to_the_full_frame(ctx, trees, cuts):
     cam = Camera.orbit(75, 25, 2.4)
     full = _render(tree, cam, (96, 64))
     bounds = np.r_[0.0, cuts, 1.0]
-    parts = [_render(tree, cam, (96, 64), db_range=(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    parts = [_render(tree, cam, (96, 64), db_range=(a, b)) for a, b in itertools.pairwise(bounds)]
     assert sum(p.result.leaf_count for p in parts) == full.result.leaf_count
     color, depth = _zcomposite(parts)
     np.testing.assert_array_equal(depth, full.depth)
@@ -234,13 +243,17 @@ def test_far_offset_model_renders_the_same(ctx):
 @pytest.fixture(scope="module")
 def marker_tree():
     """A blue square with a red bar at the top and a green bar on the right (all facing +z)."""
+
     def quad(x0, y0, x1, y1, z, rgb):
         p = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], dtype=np.float64)
         c = np.tile(np.array([*rgb, 255], dtype=np.uint8), (4, 1))
         return p, np.array([[0, 1, 2], [0, 2, 3]]), c
 
-    parts = [quad(-1, -1, 1, 1, 0.0, (0, 0, 255)), quad(-0.9, 0.6, 0.9, 0.9, 0.05, (255, 0, 0)),
-             quad(0.6, -0.3, 0.9, 0.3, 0.05, (0, 255, 0))]
+    parts = [
+        quad(-1, -1, 1, 1, 0.0, (0, 0, 255)),
+        quad(-0.9, 0.6, 0.9, 0.9, 0.05, (255, 0, 0)),
+        quad(0.6, -0.3, 0.9, 0.3, 0.05, (0, 255, 0)),
+    ]
     pos = np.concatenate([p for p, _, _ in parts])
     tris = np.concatenate([t + 4 * i for i, (_, t, _) in enumerate(parts)]).astype(np.int32)
     cols = np.concatenate([c for _, _, c in parts])
@@ -279,8 +292,8 @@ def test_read_into_roi_and_foreign_buffers(ctx, trees):
     cbuf = bytearray(w * h * 4)
     dbuf = np.zeros(w * h + 5, dtype=np.float32)  # bigger than needed is fine
     r.read_into(memoryview(cbuf), dbuf, roi=res.roi)
-    np.testing.assert_array_equal(np.frombuffer(cbuf, np.uint8).reshape(h, w, 4), color[y:y + h, x:x + w])
-    np.testing.assert_array_equal(dbuf[:w * h].reshape(h, w), depth[y:y + h, x:x + w])
+    np.testing.assert_array_equal(np.frombuffer(cbuf, np.uint8).reshape(h, w, 4), color[y : y + h, x : x + w])
+    np.testing.assert_array_equal(dbuf[: w * h].reshape(h, w), depth[y : y + h, x : x + w])
     with pytest.raises(ValueError):
         r.read_into(bytearray(10), roi=res.roi)
     with pytest.raises(ValueError):
@@ -302,8 +315,8 @@ def test_tile_roi_is_relative_to_the_tile(ctx, trees):
     assert x + rw <= tw and y + rh <= th
     buf = np.zeros((rh, rw, 4), np.uint8)
     r.read_into(buf, roi=res.roi)
-    np.testing.assert_array_equal(buf, full.color[y0 + y:y0 + y + rh, x0 + x:x0 + x + rw])
-    covered = full.depth[y0:y0 + th, x0:x0 + tw] < 1
+    np.testing.assert_array_equal(buf, full.color[y0 + y : y0 + y + rh, x0 + x : x0 + x + rw])
+    covered = full.depth[y0 : y0 + th, x0 : x0 + tw] < 1
     ys, xs = np.nonzero(covered)
     assert xs.min() >= x and xs.max() < x + rw and ys.min() >= y and ys.max() < y + rh
     r.release()
@@ -387,7 +400,9 @@ def test_shader_variants_carry_only_what_is_drawn(ctx, trees):
         r.release()
 
 
-@pytest.mark.parametrize("cam", [CAM, Camera.orbit(200, -30, 2.0), Camera.orbit(60, 10, 0.6)], ids=["whole", "near", "inside"])
+@pytest.mark.parametrize(
+    "cam", [CAM, Camera.orbit(200, -30, 2.0), Camera.orbit(60, 10, 0.6)], ids=["whole", "near", "inside"]
+)
 def test_closed_models_skip_back_faces_without_changing_the_image(ctx, trees, cam):
     from parrender.render.single import render_frame
 
@@ -430,8 +445,10 @@ def test_lighting_never_clips_large_regions(ctx, trees):
 
 def test_backface_culling_and_two_sided_lighting(ctx, trees):
     sphere = trees["sphere"]
-    np.testing.assert_array_equal(_render(sphere, CAM, (64, 48), RenderSettings(backface_cull=True)).color,
-                                  _render(sphere, CAM, (64, 48)).color)  # closed surface: no difference
+    np.testing.assert_array_equal(
+        _render(sphere, CAM, (64, 48), RenderSettings(backface_cull=True)).color,
+        _render(sphere, CAM, (64, 48)).color,
+    )  # closed surface: no difference
     terrain = trees["terrain"]
     below = Camera.orbit(30, -40, 3.0, model_rotation_deg=(-90, 0, 0))
     two_sided = _render(terrain, below, (96, 64), RenderSettings(color_mode="white"))
@@ -449,7 +466,9 @@ def test_color_modes(ctx, trees):
     terrain = trees["terrain"]
     model = _render(terrain, TERRAIN_CAM, (64, 48)).color
     white = _render(terrain, TERRAIN_CAM, (64, 48), RenderSettings(color_mode="white")).color
-    demo = _render(terrain, TERRAIN_CAM, (64, 48), RenderSettings(color_mode="demo", demo_color=(0.0, 1.0, 0.0))).color
+    demo = _render(
+        terrain, TERRAIN_CAM, (64, 48), RenderSettings(color_mode="demo", demo_color=(0.0, 1.0, 0.0))
+    ).color
     drawn = white[..., 0] > 0
     assert np.any(model[drawn, 0] != model[drawn, 1])  # colored
     np.testing.assert_array_equal(white[drawn, 0], white[drawn, 1])  # grey
@@ -479,7 +498,7 @@ def test_orthographic(ctx, trees):
     f = _render(trees["sphere"], cam, (64, 64))
     covered = f.depth < 1
     # the unit sphere seen orthographically: a disc of diameter ~2/2.4 of the image
-    assert covered.mean() == pytest.approx(np.pi * (64 / 2.4) ** 2 / 64 ** 2, rel=0.05)
+    assert covered.mean() == pytest.approx(np.pi * (64 / 2.4) ** 2 / 64**2, rel=0.05)
 
 
 # --------------------------------------------------------------------------- context
@@ -495,7 +514,7 @@ def test_context_error_is_one_clear_line(monkeypatch):
     import moderngl
 
     def broken(**kwargs):
-        raise Exception("eglInitialize failed\n(0x3001)")
+        raise Exception("eglInitialize failed\n(0x3001)")  # noqa: TRY002 - what glcontext raises
 
     monkeypatch.setattr(moderngl, "create_context", broken)
     with pytest.raises(ContextError) as info:
@@ -511,8 +530,10 @@ def test_missing_device_index_is_a_context_error(ctx):
 
 
 def test_no_gl_at_import_time():
-    code = ("import sys, parrender.render.context, parrender.render.camera, parrender.render.culling, "
-            "parrender.render.renderer, parrender.render.single; "
-            "bad = [m for m in ('moderngl', 'glcontext') if m in sys.modules]; "
-            "assert not bad, bad")
+    code = (
+        "import sys, parrender.render.context, parrender.render.camera, parrender.render.culling, "
+        "parrender.render.renderer, parrender.render.single; "
+        "bad = [m for m in ('moderngl', 'glcontext') if m in sys.modules]; "
+        "assert not bad, bad"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

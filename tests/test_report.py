@@ -20,7 +20,6 @@ SIZE = ["--size", "64x48", "--frames", "3", "--warmup", "1", "--picture-frame", 
 HOSTILE_COMMENT = '<script>alert("x")</script>'
 
 
-
 @pytest.fixture(autouse=True)
 def cache_dir(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("PARRENDER_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "report-cache"))

@@ -76,11 +76,22 @@ def test_each_balanceable_config_runs_static_then_balanced(paired):
     assert doc["schema_version"] == compare.SCHEMA_VERSION == 3
     runs = doc["models"][0]["runs"]
     assert [r["config"]["name"] for r in runs] == [
-        "single", "2d-2 (static)", "2d-2 (balanced)", "db-2 (static)", "db-2 (balanced)", "eye-2"]
+        "single",
+        "2d-2 (static)",
+        "2d-2 (balanced)",
+        "db-2 (static)",
+        "db-2 (balanced)",
+        "eye-2",
+    ]
     assert [r["config"]["balance"]["mode"] for r in runs] == ["none", "none", "load", "none", "load", "none"]
     assert [r.get("pair") for r in runs] == [
-        None, {"config": "2d-2", "side": "static"}, {"config": "2d-2", "side": "balanced"},
-        {"config": "db-2", "side": "static"}, {"config": "db-2", "side": "balanced"}, None]
+        None,
+        {"config": "2d-2", "side": "static"},
+        {"config": "2d-2", "side": "balanced"},
+        {"config": "db-2", "side": "static"},
+        {"config": "db-2", "side": "balanced"},
+        None,
+    ]
     for run in runs:
         assert run["complete"] and len(run["frames"]) == FRAMES
         assert run["image_error"]["passes_icet_rule"], (run["config"]["name"], run["image_error"])
@@ -104,15 +115,20 @@ def test_split_series_has_a_value_per_frame_and_moves_when_balanced(paired):
             if pair.axis == "db":
                 assert list(got.split) == [f["shares"][0]["db_range"][1] for f in frames]
             else:
-                assert list(got.split) == [f["shares"][0]["viewport"][0] + f["shares"][0]["viewport"][2]
-                                           for f in frames]
+                assert list(got.split) == [
+                    f["shares"][0]["viewport"][0] + f["shares"][0]["viewport"][2] for f in frames
+                ]
                 widths = [sum(s["viewport"][2] for s in f["shares"]) for f in frames]
                 assert widths == [WIDTH] * FRAMES, "the two tiles still cover the width"
             assert got.fps_median == runs[got.run]["summary"]["fps_median"]
             assert got.imbalance_median == runs[got.run]["summary"]["imbalance_median"]
     two_d, db = pairs
-    assert set(two_d.static.split) == {WIDTH / 2} and set(db.static.split) == {0.5}, "static: the plan's split"
-    assert len(set(two_d.balanced.split)) > 1, "the zoom moves the model to one side: the balanced cut follows"
+    assert set(two_d.static.split) == {WIDTH / 2} and set(db.static.split) == {0.5}, (
+        "static: the plan's split"
+    )
+    assert len(set(two_d.balanced.split)) > 1, (
+        "the zoom moves the model to one side: the balanced cut follows"
+    )
     assert all(0.0 < v < 1.0 for v in db.balanced.split)
 
 
@@ -139,16 +155,18 @@ def test_report_shows_both_plots_and_the_table_row_of_each_pair(paired):
         assert row == balance_cells(pair)
         assert float(row[1]) == pytest.approx(pair.static.fps_median, abs=0.01)
         assert float(row[2]) == pytest.approx(pair.balanced.fps_median, abs=0.01)
-        assert float(row[3].rstrip("x")) == pytest.approx(pair.balanced.fps_median / pair.static.fps_median, abs=0.01)
+        assert float(row[3].rstrip("x")) == pytest.approx(
+            pair.balanced.fps_median / pair.static.fps_median, abs=0.01
+        )
     md = (out / "summary.md").read_text()
     for name in ("2d-2", "db-2"):
-        assert re.search(rf"^\| {name} \| [0-9.]+ \| [0-9.]+ \| [0-9.]+x \|", md, re.M), name
+        assert re.search(rf"^\| {name} \| [0-9.]+ \| [0-9.]+ \| [0-9.]+x \|", md, re.MULTILINE), name
     for data in pairs:
         assert f"]({data['plots']['split']})" in md and f"]({data['plots']['busy']})" in md
 
 
 def test_pair_names_are_escaped(paired):
-    _, out, doc = paired
+    _, _out, doc = paired
     doc = json.loads(json.dumps(doc))
     doc["models"][0]["balance_pairs"][0]["config"] = HOSTILE + "]("
     text = render_html(doc)
@@ -161,10 +179,18 @@ def test_pair_names_are_escaped(paired):
 
 def test_ratio_is_balanced_over_static():
     def side(fps, imbalance, idle):
-        return BalanceSide(run="x", split=(1.0,), busy_ms=((1.0,), (2.0,)), fps_median=fps,
-                           imbalance_median=imbalance, idle_share_median=idle)
+        return BalanceSide(
+            run="x",
+            split=(1.0,),
+            busy_ms=((1.0,), (2.0,)),
+            fps_median=fps,
+            imbalance_median=imbalance,
+            idle_share_median=idle,
+        )
 
-    pair = BalancePair(config="c", mode="2d", axis="x", static=side(10.0, 2.0, 0.0), balanced=side(15.0, 1.0, None))
+    pair = BalancePair(
+        config="c", mode="2d", axis="x", static=side(10.0, 2.0, 0.0), balanced=side(15.0, 1.0, None)
+    )
     assert pair.ratio("fps_median") == pytest.approx(1.5)
     assert pair.ratio("imbalance_median") == pytest.approx(0.5)
     assert pair.ratio("idle_share_median") is None

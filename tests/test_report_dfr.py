@@ -34,8 +34,25 @@ def report(egl, tmp_path_factory):
     mp_env = pytest.MonkeyPatch()
     mp_env.setenv("PARRENDER_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "report-cache"))
     try:
-        rc = main(["compare", MODEL, "-c", "db-2", str(config), "--size", "64x48", "--frames", str(FRAMES),
-                   "--warmup", "1", "--picture-frame", "2", "-o", str(out)])
+        rc = main(
+            [
+                "compare",
+                MODEL,
+                "-c",
+                "db-2",
+                str(config),
+                "--size",
+                "64x48",
+                "--frames",
+                str(FRAMES),
+                "--warmup",
+                "1",
+                "--picture-frame",
+                "2",
+                "-o",
+                str(out),
+            ]
+        )
     finally:
         mp_env.undo()
     return rc, out, json.loads((out / "results.json").read_text())

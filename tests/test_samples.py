@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from parrender.render.camera import Camera, frame_matrices
-from parrender.render.samples import MAX_SAMPLES, sample_offsets
-from parrender.render.single import render_frame
 from parrender.mesh import synth
 from parrender.mesh.kdtree import build_kdtree_from_mesh
 from parrender.mesh.tree import BuildParams
+from parrender.render.camera import Camera, frame_matrices
+from parrender.render.samples import MAX_SAMPLES, sample_offsets
+from parrender.render.single import render_frame
 
 pytest.importorskip("moderngl")
 

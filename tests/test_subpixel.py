@@ -46,10 +46,18 @@ def test_bad_worker_counts_are_config_errors(workers):
 
 def test_averaging_inside_depth_compositing_or_averaging_is_refused():
     for outer in ("db", "subpixel"):
-        doc = {"compound": {"mode": outer, "children": [{"mode": "subpixel", "workers": 2}, {"mode": "subpixel", "workers": 2}]}}
+        doc = {
+            "compound": {
+                "mode": outer,
+                "children": [{"mode": "subpixel", "workers": 2}, {"mode": "subpixel", "workers": 2}],
+            }
+        }
         config = parse_config(doc, "s.toml")
-        with pytest.raises(ConfigError, match=r"s.toml: compound.children\[0\]: an averaging 'subpixel' compound "
-                                              r"cannot lie inside"):
+        with pytest.raises(
+            ConfigError,
+            match=r"s.toml: compound.children\[0\]: an averaging 'subpixel' compound "
+            r"cannot lie inside",
+        ):
             compile_plan(config, (16, 8))
 
 
@@ -75,8 +83,9 @@ def test_average_rounds_half_up_per_channel():
     rgba[:, 0] = [[0, 1, 255, 1], [0, 1, 255, 2], [1, 0, 255, 2]]
     rgba[0, 1, 0], rgba[1, 1, 0] = 1, 2
     color = np.ascontiguousarray(rgba).view(np.uint32).reshape(3, 2)
-    tables = CompositeTables.from_lists([(0, 0, 1, 1), (1, 0, 1, 1)], [[0, 1, 2], [0, 1]], n_tasks=3,
-                                        groups=[0, 1, 2])
+    tables = CompositeTables.from_lists(
+        [(0, 0, 1, 1), (1, 0, 1, 1)], [[0, 1, 2], [0, 1]], n_tasks=3, groups=[0, 1, 2]
+    )
     rois = np.array([[0, 0, 2, 1]] * 3)
     out = np.zeros((1, 2), dtype=np.uint32)
     composite(tables, out, color, None, [-1, -1, -1], rois)
@@ -97,7 +106,9 @@ def jittered_average(model, camera, gl, size, n, settings):
 
     total = np.zeros((size[1], size[0], 4), dtype=np.uint32)
     for offset in sample_offsets(n):
-        total += render_frame(model.tree, camera, size=size, settings=settings, ctx=gl, jitter=tuple(offset)).color
+        total += render_frame(
+            model.tree, camera, size=size, settings=settings, ctx=gl, jitter=tuple(offset)
+        ).color
     return ((total + n // 2) // n).astype(np.uint8)
 
 
@@ -112,7 +123,9 @@ def render(config, model, camera, size, strategy):
 @pytest.mark.parametrize("strategy", COMPOSITING)
 def test_subpixel_4_is_the_average_of_the_jittered_frames(strategy, model, camera, gl):
     size = (83, 59)
-    image, settings = render(load_config(shipped_config_dir() / "subpixel-4.toml"), model, camera, size, strategy)
+    image, settings = render(
+        load_config(shipped_config_dir() / "subpixel-4.toml"), model, camera, size, strategy
+    )
     expected = jittered_average(model, camera, gl, size, 4, settings)
     assert np.array_equal(image, expected)
     # and it is anti-aliased: not the centre sample's frame
@@ -122,8 +135,14 @@ def test_subpixel_4_is_the_average_of_the_jittered_frames(strategy, model, camer
 def test_subpixel_of_2d_and_of_pixel_is_the_same_average(model, camera, gl):
     size = (61, 45)
     for child in ({"mode": "2d", "workers": 2}, {"mode": "pixel", "workers": 2}):
-        config = parse_config({"compound": {"mode": "subpixel", "children": [dict(child, subpixel=[0, 2]),
-                                                                             dict(child, subpixel=[1, 2])]}})
+        config = parse_config(
+            {
+                "compound": {
+                    "mode": "subpixel",
+                    "children": [dict(child, subpixel=[0, 2]), dict(child, subpixel=[1, 2])],
+                }
+            }
+        )
         image, settings = render(config, model, camera, size, "direct-send")
         assert np.array_equal(image, jittered_average(model, camera, gl, size, 2, settings)), child
 
@@ -131,7 +150,9 @@ def test_subpixel_of_2d_and_of_pixel_is_the_same_average(model, camera, gl):
 def test_pixel_of_subpixel_and_2d_of_subpixel(model, camera, gl):
     size = (61, 45)
     for outer in ("pixel", "2d"):
-        config = parse_config({"compound": {"mode": outer, "children": [{"mode": "subpixel", "workers": 2}] * 2}})
+        config = parse_config(
+            {"compound": {"mode": outer, "children": [{"mode": "subpixel", "workers": 2}] * 2}}
+        )
         image, settings = render(config, model, camera, size, "serial")
         assert np.array_equal(image, jittered_average(model, camera, gl, size, 2, settings)), outer
 
@@ -140,6 +161,8 @@ def test_subpixel_of_db_is_the_average_within_icet_rule(model, camera, gl):
     from parrender.measure.quality import image_error
 
     size = (61, 45)
-    image, settings = render(load_config(shipped_config_dir() / "subpixel-db-4.toml"), model, camera, size, "serial")
+    image, settings = render(
+        load_config(shipped_config_dir() / "subpixel-db-4.toml"), model, camera, size, "serial"
+    )
     # depth compositing breaks exact depth ties between leaves otherwise than one context
     assert image_error(image, jittered_average(model, camera, gl, size, 2, settings)).passes_icet_rule

@@ -85,7 +85,11 @@ def test_terrain_faces_up_with_colors():
     p = mesh.positions[mesh.triangles]
     nz = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])[:, 2]
     assert (nz > 0).all()
-    assert mesh.colors is not None and mesh.colors.dtype == np.uint8 and mesh.colors.shape == (mesh.vertex_count, 4)
+    assert (
+        mesh.colors is not None
+        and mesh.colors.dtype == np.uint8
+        and mesh.colors.shape == (mesh.vertex_count, 4)
+    )
     assert (mesh.colors[:, 3] == 255).all()
     low = mesh.positions[:, 2] < np.quantile(mesh.positions[:, 2], 0.05)
     assert mesh.colors[low, 2].mean() > mesh.colors[low, 1].mean()  # lowest ground is water-blue
@@ -134,7 +138,9 @@ def _normal_variation(mesh: Mesh, rounds=(1, 4, 16)) -> dict[int, float]:
     n, done, out = faces, 0, {}
     for k in rounds:
         for _ in range(k - done):
-            vertex = np.stack([np.bincount(t.ravel(), np.repeat(n[:, c], 3), mesh.vertex_count) for c in range(3)], 1)
+            vertex = np.stack(
+                [np.bincount(t.ravel(), np.repeat(n[:, c], 3), mesh.vertex_count) for c in range(3)], 1
+            )
             n = vertex[t].sum(axis=1)
             n /= np.linalg.norm(n, axis=1, keepdims=True)
         done = k
@@ -176,7 +182,9 @@ def test_asteroid_bounded_star_shaped(seed):
     r = np.linalg.norm(mesh.positions, axis=1)
     assert 0.3 < r.min() and r.max() < 1.8
     extent = np.ptp(mesh.positions, axis=0)
-    assert 2.3 < extent[0] < 3.4 and extent[0] > 1.5 * extent[1] and extent[1] >= extent[2] * 0.95  # lobes along x
+    assert (
+        2.3 < extent[0] < 3.4 and extent[0] > 1.5 * extent[1] and extent[1] >= extent[2] * 0.95
+    )  # lobes along x
     # star-shaped around the origin: every face sees the origin from its back (radial displacement
     # of a sphere with r > 0), so no part of the surface folds over another
     centroids = mesh.positions[mesh.triangles].mean(axis=1)
@@ -276,9 +284,12 @@ def test_is_synth_spec():
 
 
 def test_a_count_the_machine_cannot_hold_is_refused_before_allocating(monkeypatch):
-    import parrender.config as config
+    from parrender import config
 
     monkeypatch.setattr(config, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
-    with pytest.raises(ValueError, match=r"synth:sphere:10000000: 10,000,000 triangles need about 4\.7 GiB .* 1\.0 GiB available"):
+    with pytest.raises(
+        ValueError,
+        match=r"synth:sphere:10000000: 10,000,000 triangles need about 4\.7 GiB .* 1\.0 GiB available",
+    ):
         synth.parse_synth_spec("synth:sphere:10000000")
     assert synth.parse_synth_spec("synth:sphere:1000").triangle_count > 0  # small ones still build

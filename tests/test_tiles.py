@@ -10,23 +10,30 @@ import sys
 import numpy as np
 import pytest
 
-from parrender.balance.tiles import (MAX_CHUNKS, chunks_for, leaf_chunks, tile_grid)
+from parrender.balance.tiles import MAX_CHUNKS, chunks_for, leaf_chunks, tile_grid
 from parrender.config import ConfigError, parse_config
 from parrender.mesh.tree import leaf_block
 from parrender.parallel.tilequeue import TileQueue
 
 
 # -- chunking -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("region,size", [((0, 0, 1280, 720), (320, 180)), ((7, 3, 101, 57), (16, 10)),
-                                         ((0, 0, 5, 5), (64, 64)), ((10, 20, 33, 1), (1, 1))])
+@pytest.mark.parametrize(
+    "region,size",
+    [
+        ((0, 0, 1280, 720), (320, 180)),
+        ((7, 3, 101, 57), (16, 10)),
+        ((0, 0, 5, 5), (64, 64)),
+        ((10, 20, 33, 1), (1, 1)),
+    ],
+)
 def test_tiles_cover_the_region_exactly_once_in_row_major_order(region, size):
     x, y, w, h = region
     tiles = tile_grid(region, size)
     cover = np.zeros((y + h + 1, x + w + 1), dtype=np.int64)
     for tx, ty, tw, th in tiles:
         assert 0 < tw <= size[0] and 0 < th <= size[1]
-        cover[ty:ty + th, tx:tx + tw] += 1
-    assert (cover[y:y + h, x:x + w] == 1).all() and cover.sum() == w * h
+        cover[ty : ty + th, tx : tx + tw] += 1
+    assert (cover[y : y + h, x : x + w] == 1).all() and cover.sum() == w * h
     order = tiles[:, 1] * (x + w) + tiles[:, 0]
     assert (np.diff(order) > 0).all()  # rows top-down, left to right within a row
 
@@ -147,8 +154,9 @@ def test_the_tile_copy_tables_take_each_tile_from_its_owners_slot():
     from parrender.parallel.tiling import tile_composite
 
     chunks = chunks_for("2d", (0, 0, 10, 6), (0.0, 1.0), np.zeros(1), (4, 4), 1)
-    base = CompositeTables.from_lists([tuple(r) for r in chunks.rects], [[0]] * chunks.count, n_tasks=2,
-                                      out_shape=(6, 10))
+    base = CompositeTables.from_lists(
+        [tuple(r) for r in chunks.rects], [[0]] * chunks.count, n_tasks=2, out_shape=(6, 10)
+    )
     owners = np.array([1, 0, 1, 0, 0, 1])
     job = tile_composite(chunks, owners, base, np.full(2, -1), 0)
     assert job.tables.tasks.tolist() == owners.tolist() and not job.tables.tasks.flags.writeable
@@ -161,7 +169,7 @@ def test_the_tile_copy_tables_take_each_tile_from_its_owners_slot():
     job.run(Memory, np.array([[0, 0, 10, 6]] * 2, dtype=np.int64), (0, 6))
     expected = np.zeros((6, 10), np.uint32)
     for (x, y, w, h), owner in zip(chunks.rects, owners):
-        expected[y:y + h, x:x + w] = 100 if owner == 0 else 200
+        expected[y : y + h, x : x + w] = 100 if owner == 0 else 200
     assert np.array_equal(Memory.output, expected)
     with pytest.raises(ValueError):
         tile_composite(chunks, np.array([0, 1, 2, 0, 0, 1]), base, np.full(2, -1), 0)
@@ -178,18 +186,48 @@ def test_tile_knobs_are_read_and_kept():
     assert db.balance.leaves_per_chunk == 3
 
 
-@pytest.mark.parametrize("balance,compound,message", [
-    ({"mode": "tiles", "tile_size": [0, 10]}, None, "t.toml: balance.tile_size: width and height must be in"),
-    ({"mode": "tiles", "tile_size": [10]}, None, "t.toml: balance.tile_size: must be [width, height] integers"),
-    ({"mode": "tiles", "tile_size": "big"}, None, "t.toml: balance.tile_size: must be [width, height]"),
-    ({"mode": "tiles", "tile_size": [1.5, 2]}, None, "t.toml: balance.tile_size: must be [width, height]"),
-    ({"mode": "tiles", "leaves_per_chunk": 0}, None, "t.toml: balance.leaves_per_chunk: must be an integer in"),
-    ({"mode": "tiles", "leaves_per_chunk": True}, None, "t.toml: balance.leaves_per_chunk: must be an integer"),
-    ({"mode": "tiles"}, {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]}, "t.toml: balance.mode"),
-    ({"mode": "tiles"}, {"mode": "2d", "children": [{"mode": "db", "workers": 2}, {}]},
-     "t.toml: balance.mode: 'tiles' cuts the root compound"),
-    ({"mode": "tiling"}, None, "t.toml: balance.mode"),
-])
+@pytest.mark.parametrize(
+    "balance,compound,message",
+    [
+        (
+            {"mode": "tiles", "tile_size": [0, 10]},
+            None,
+            "t.toml: balance.tile_size: width and height must be in",
+        ),
+        (
+            {"mode": "tiles", "tile_size": [10]},
+            None,
+            "t.toml: balance.tile_size: must be [width, height] integers",
+        ),
+        ({"mode": "tiles", "tile_size": "big"}, None, "t.toml: balance.tile_size: must be [width, height]"),
+        (
+            {"mode": "tiles", "tile_size": [1.5, 2]},
+            None,
+            "t.toml: balance.tile_size: must be [width, height]",
+        ),
+        (
+            {"mode": "tiles", "leaves_per_chunk": 0},
+            None,
+            "t.toml: balance.leaves_per_chunk: must be an integer in",
+        ),
+        (
+            {"mode": "tiles", "leaves_per_chunk": True},
+            None,
+            "t.toml: balance.leaves_per_chunk: must be an integer",
+        ),
+        (
+            {"mode": "tiles"},
+            {"mode": "eye", "children": [{"eye": "left"}, {"eye": "right"}]},
+            "t.toml: balance.mode",
+        ),
+        (
+            {"mode": "tiles"},
+            {"mode": "2d", "children": [{"mode": "db", "workers": 2}, {}]},
+            "t.toml: balance.mode: 'tiles' cuts the root compound",
+        ),
+        ({"mode": "tiling"}, None, "t.toml: balance.mode"),
+    ],
+)
 def test_bad_tile_settings_are_one_line_config_errors(balance, compound, message):
     with pytest.raises(ConfigError) as err:
         config(balance, compound)
@@ -199,14 +237,36 @@ def test_bad_tile_settings_are_one_line_config_errors(balance, compound, message
 def test_the_cli_says_a_bad_tile_knob_in_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[balance]\nmode = "tiles"\ntile_size = [64, -1]\n[compound]\nmode = "2d"\nworkers = 2\n')
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:100", "-c", str(bad),
-                           "--frames", "1"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:100", "-c", str(bad), "--frames", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "bad.toml" in lines[0] and "balance.tile_size" in lines[0], proc.stderr
 
 
 def test_balance_tiles_on_the_command_line_is_checked_against_the_config(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "parrender.cli", "bench", "synth:sphere:100", "-c", "eye-2",
-                           "--balance", "tiles", "--frames", "1"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "balance.mode" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "bench",
+            "synth:sphere:100",
+            "-c",
+            "eye-2",
+            "--balance",
+            "tiles",
+            "--frames",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        proc.returncode == 2 and "balance.mode" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    )

@@ -40,13 +40,18 @@ def tile_config(mode: str, workers: int = 2, compositing: str = "direct-send", *
                          "compound": {"mode": mode, "workers": workers}})  # fmt: skip
 
 
-@pytest.mark.parametrize("mode,workers,compositing,knob", [
-    ("2d", 2, "direct-send", {"tile_size": [32, 24]}),
-    ("2d", 3, "serial", {"tile_size": [50, 90]}),
-    ("db", 2, "direct-send", {"leaves_per_chunk": 2}),
-    ("db", 3, "serial", {"leaves_per_chunk": 5}),
-])
-def test_every_tile_frame_equals_the_reference_and_draws_each_chunk_once(mode, workers, compositing, knob, model, ctx):
+@pytest.mark.parametrize(
+    "mode,workers,compositing,knob",
+    [
+        ("2d", 2, "direct-send", {"tile_size": [32, 24]}),
+        ("2d", 3, "serial", {"tile_size": [50, 90]}),
+        ("db", 2, "direct-send", {"leaves_per_chunk": 2}),
+        ("db", 3, "serial", {"leaves_per_chunk": 5}),
+    ],
+)
+def test_every_tile_frame_equals_the_reference_and_draws_each_chunk_once(
+    mode, workers, compositing, knob, model, ctx
+):
     config = tile_config(mode, workers, compositing, **knob)
     with Engine(config, model, size=SIZE) as engine:
         plan = engine.plan

@@ -16,7 +16,6 @@ MODEL = "synth:sphere:2000"
 ARGS = ["--size", "64x48", "--frames", "2", "--warmup", "1"]
 
 
-
 @pytest.fixture(autouse=True)
 def cache_dir(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("PARRENDER_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "trade-cache"))
@@ -43,7 +42,9 @@ def test_trade_json_table_and_plot(egl, tmp_path, capsys):
     assert full["speedup"] == pytest.approx(1.0) and full["max_position_error"] == 0.0
     assert full["vertex_bytes"] > 0 and full["transfer_bytes_per_frame"] > 0
     half = by_name["scale 0.5"]
-    assert half["error"]["max_diff"] > 0 and half["transfer_bytes_per_frame"] < full["transfer_bytes_per_frame"]
+    assert (
+        half["error"]["max_diff"] > 0 and half["transfer_bytes_per_frame"] < full["transfer_bytes_per_frame"]
+    )
     quant = by_name["positions unorm16"]
     assert 0.0 < quant["max_position_error"] and quant["vertex_bytes"] < full["vertex_bytes"]
     assert by_name["flat"]["error"]["max_diff"] > 0
@@ -97,8 +98,14 @@ def test_full_precision_unpins_the_config_and_sets_every_traded_knob():
     from parrender.config import parse_config
     from parrender.render.renderer import RenderSettings
 
-    config = parse_config({"render": {"shading": "flat", "readback": "pbo"}, "engine": {"resolution_scale": 0.5,
-                           "upscale_filter": "nearest"}, "compound": {"mode": "db", "workers": 2}}, "t.toml")
+    config = parse_config(
+        {
+            "render": {"shading": "flat", "readback": "pbo"},
+            "engine": {"resolution_scale": 0.5, "upscale_filter": "nearest"},
+            "compound": {"mode": "db", "workers": 2},
+        },
+        "t.toml",
+    )
     render, full = trade.full_precision(RenderSettings(draw_mode="base_vertex"), config)
     for knob in knobs.TRADED:
         owner = render if knob.section == knobs.RENDER else full.engine
@@ -114,8 +121,23 @@ def test_knob_flags_are_refused(capsys):
 
 def test_compare_includes_the_trade_section(egl, tmp_path):
     out = tmp_path / "report"
-    argv = ["compare", MODEL, "-c", "db-2", *ARGS, "--picture-frame", "1", "-o", str(out),
-            "--trade", "db-2", "--trade-frames", "1", "--trade-setting", "scale 0.5"]
+    argv = [
+        "compare",
+        MODEL,
+        "-c",
+        "db-2",
+        *ARGS,
+        "--picture-frame",
+        "1",
+        "-o",
+        str(out),
+        "--trade",
+        "db-2",
+        "--trade-frames",
+        "1",
+        "--trade-setting",
+        "scale 0.5",
+    ]
     assert main(argv) == 0
     doc = json.loads((out / "results.json").read_text())
     assert [s["name"] for s in doc["trade"]["settings"]] == ["full precision", "scale 0.5"]

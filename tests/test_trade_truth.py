@@ -23,9 +23,15 @@ def cache_dir(tmp_path_factory, monkeypatch):
 
 
 def _entry(name, ms, psnr):
-    return {"name": name, "knob": "k", "render": {}, "engine": {}, "frame_ms_median": ms,
-            "error": {"max_diff": 0, "psnr": psnr, "off_fraction": 0.0},
-            "error_truth": {"max_diff": 1, "psnr": psnr, "off_fraction": 0.0}}
+    return {
+        "name": name,
+        "knob": "k",
+        "render": {},
+        "engine": {},
+        "frame_ms_median": ms,
+        "error": {"max_diff": 0, "psnr": psnr, "off_fraction": 0.0},
+        "error_truth": {"max_diff": 1, "psnr": psnr, "off_fraction": 0.0},
+    }
 
 
 def _doc(entries):
@@ -33,17 +39,28 @@ def _doc(entries):
 
 
 def test_pareto_front():
-    entries = [_entry("a", 10.0, 30.0), _entry("b", 20.0, 40.0), _entry("c", 25.0, 35.0),  # c: b beats it
-               _entry("d", 5.0, 20.0), _entry("e", 10.0, 29.0),  # e: a is as fast and more accurate
-               _entry("f", 50.0, None),  # identical to the truth: infinitely accurate
-               {"name": "n/a", "knob": "k", "not_applicable": "why"}]
+    entries = [
+        _entry("a", 10.0, 30.0),
+        _entry("b", 20.0, 40.0),
+        _entry("c", 25.0, 35.0),  # c: b beats it
+        _entry("d", 5.0, 20.0),
+        _entry("e", 10.0, 29.0),  # e: a is as fast and more accurate
+        _entry("f", 50.0, None),  # identical to the truth: infinitely accurate
+        {"name": "n/a", "knob": "k", "not_applicable": "why"},
+    ]
     assert trade.pareto_front(entries) == [True, True, False, True, False, True, False]
     assert trade.pareto_front([_entry("x", 1.0, 9.0), _entry("y", 1.0, 9.0)]) == [True, True]  # ties stay
 
 
 def test_recommend():
-    doc = _doc([_entry("slow exact", 100.0, 50.0), _entry("mid", 40.0, 38.0), _entry("fast", 10.0, 25.0),
-                _entry("fast too", 10.0, 26.0)])
+    doc = _doc(
+        [
+            _entry("slow exact", 100.0, 50.0),
+            _entry("mid", 40.0, 38.0),
+            _entry("fast", 10.0, 25.0),
+            _entry("fast too", 10.0, 26.0),
+        ]
+    )
     assert trade.recommend(doc, target_ms=50)["name"] == "mid"
     assert trade.recommend(doc, target_ms=10)["name"] == "fast too"  # most accurate within the time
     assert trade.recommend(doc, target_ms=1000)["name"] == "slow exact"
@@ -72,8 +89,13 @@ def test_table_and_plot_mark_the_front(tmp_path):
     entries = [_entry("a", 10.0, 30.0), _entry("b", 20.0, 25.0)]
     for e in entries:
         e.update(speedup=1.0, vertex_bytes=1, transfer_bytes_per_frame=1, max_position_error=0.0)
-    doc = {"settings": entries, "model": {"name": "m"}, "config": {"name": "c"}, "size": [4, 4],
-           "ground_truth": {"samples": 64}}
+    doc = {
+        "settings": entries,
+        "model": {"name": "m"},
+        "config": {"name": "c"},
+        "size": [4, 4],
+        "ground_truth": {"samples": 64},
+    }
     for e, front in zip(entries, trade.pareto_front(entries)):
         e["pareto"] = front
     rows = trade_rows(doc)
@@ -87,11 +109,30 @@ def test_table_and_plot_mark_the_front(tmp_path):
 
 def test_trade_with_ground_truth_aa_and_dfr_rows(egl, tmp_path, capsys):
     out_json = tmp_path / "t.json"
-    argv = ["trade", MODEL, "-c", "2d-2", *ARGS, "--json", str(out_json), "--plot", str(tmp_path / "t.png"),
-            "--setting", "aa 4", "--setting", "scale 0.5", "--setting", "DFR 2x", "--target-ms", "1e6"]
+    argv = [
+        "trade",
+        MODEL,
+        "-c",
+        "2d-2",
+        *ARGS,
+        "--json",
+        str(out_json),
+        "--plot",
+        str(tmp_path / "t.png"),
+        "--setting",
+        "aa 4",
+        "--setting",
+        "scale 0.5",
+        "--setting",
+        "DFR 2x",
+        "--target-ms",
+        "1e6",
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "ground truth: 16 jittered samples" in text and "recommended (most accurate within 1e+06 ms" in text
+    assert (
+        "ground truth: 16 jittered samples" in text and "recommended (most accurate within 1e+06 ms" in text
+    )
     doc = json.loads(out_json.read_text())
     assert doc["schema_version"] == trade.SCHEMA_VERSION == 3
     by_name = {s["name"]: s for s in doc["settings"]}
@@ -113,16 +154,37 @@ def test_trade_with_ground_truth_aa_and_dfr_rows(egl, tmp_path, capsys):
 
 def test_nothing_qualifies_is_one_line_error_after_the_table(egl, tmp_path, capsys):
     out_json = tmp_path / "t.json"
-    argv = ["trade", MODEL, "-c", "single", *ARGS, "--setting", "flat", "--min-psnr", "500", "--json", str(out_json)]
+    argv = [
+        "trade",
+        MODEL,
+        "-c",
+        "single",
+        *ARGS,
+        "--setting",
+        "flat",
+        "--min-psnr",
+        "500",
+        "--json",
+        str(out_json),
+    ]
     assert main(argv) == 2
     captured = capsys.readouterr()
     assert "flat" in captured.out and out_json.is_file()  # the figures are kept
     err = captured.err.strip()
-    assert err.startswith("parrender: error: --min-psnr 500: no setting reached") and len(err.splitlines()) == 1
+    assert (
+        err.startswith("parrender: error: --min-psnr 500: no setting reached") and len(err.splitlines()) == 1
+    )
 
 
-@pytest.mark.parametrize("extra", [["--target-ms", "10", "--min-psnr", "30"], ["--target-ms", "-1"],
-                                   ["--min-psnr", "nan"], ["--truth-samples", "0"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--target-ms", "10", "--min-psnr", "30"],
+        ["--target-ms", "-1"],
+        ["--min-psnr", "nan"],
+        ["--truth-samples", "0"],
+    ],
+)
 def test_bad_recommendation_arguments(extra, capsys):
     with pytest.raises(SystemExit) as exc:
         raise SystemExit(main(["trade", MODEL, *extra]))

@@ -59,8 +59,25 @@ def test_tune_writes_a_loadable_config_naming_a_measured_candidate(tuned):
 def test_tuned_config_loads_in_bench(tuned, tmp_path, capsys):
     _, out, _ = tuned
     bench_json = tmp_path / "bench.json"
-    assert main(["bench", MODEL, "-c", str(out), "--size", SIZE, "--frames", "2", "--warmup", "1",
-                 "--json", str(bench_json)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                MODEL,
+                "-c",
+                str(out),
+                "--size",
+                SIZE,
+                "--frames",
+                "2",
+                "--warmup",
+                "1",
+                "--json",
+                str(bench_json),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(bench_json.read_text())
     assert doc["config"]["source"] == str(out)
     assert doc["config"]["balance"]["mode"] == load_config(out).balance.mode
@@ -76,11 +93,15 @@ def test_tune_json_holds_every_candidates_rounds(tuned):
     refused = {f"{u['name']}+{u['balance']}" for u in doc["not_balanceable"]}
     assert "single+load" in refused and "eye-2+load" in refused
     shipped = {p.stem for p in shipped_config_dir().glob("*.toml") if load_config(p).cluster is None}
-    every = {s for s in shipped} | {f"{s}+{mode}" for s in shipped for mode in BALANCE_MODES if mode != "none"}
+    every = {s for s in shipped} | {
+        f"{s}+{mode}" for s in shipped for mode in BALANCE_MODES if mode != "none"
+    }
     assert set(plan["candidates"]) | set(plan["left_out"]) | refused == every
     for cand in doc["candidates"]:
         rounds = [r["round"] for r in cand["rounds"]]
-        assert rounds == sorted(set(rounds)) and all(0 <= r < plan["rounds_run"] <= tune.ROUNDS for r in rounds)
+        assert rounds == sorted(set(rounds)) and all(
+            0 <= r < plan["rounds_run"] <= tune.ROUNDS for r in rounds
+        )
         for run in cand["rounds"]:
             assert run["label"] == cand["label"]
             assert run["frames"] == plan["frames"] and run["fps_median"] > 0 and run["wall_s"] > 0
@@ -154,22 +175,45 @@ def test_balanced_config_text_sets_the_mode_and_keeps_the_compound():
     # the load equalizer moves 2d and db compounds: a root of one task, eyes, lattices or samples has
     # nothing to move; the tile queue cuts a flat 2d or db root only
     assert {(u.name, u.balance) for u in refused} == {
-        ("single", "load"), ("eye-2", "load"), ("pixel-2", "load"), ("subpixel-4", "load"),
-        ("single", "tiles"), ("eye-2", "tiles"), ("2d-db-4", "tiles"), ("eye-db-4", "tiles"),
-        ("pixel-2", "tiles"), ("subpixel-4", "tiles"), ("2d-pixel-4", "tiles"), ("subpixel-db-4", "tiles"),
-        ("dplex-2", "load"), ("dplex-2-paced", "load"), ("dplex-2", "tiles"), ("dplex-2-paced", "tiles"),
-        ("dplex-db-4", "tiles")}
+        ("single", "load"),
+        ("eye-2", "load"),
+        ("pixel-2", "load"),
+        ("subpixel-4", "load"),
+        ("single", "tiles"),
+        ("eye-2", "tiles"),
+        ("2d-db-4", "tiles"),
+        ("eye-db-4", "tiles"),
+        ("pixel-2", "tiles"),
+        ("subpixel-4", "tiles"),
+        ("2d-pixel-4", "tiles"),
+        ("subpixel-db-4", "tiles"),
+        ("dplex-2", "load"),
+        ("dplex-2-paced", "load"),
+        ("dplex-2", "tiles"),
+        ("dplex-2-paced", "tiles"),
+        ("dplex-db-4", "tiles"),
+    }
 
 
 class FakeRun:
     """What ``run_tune`` reads of a ``BenchResult``: the frame-time medians, startup and how it ended."""
 
     def __init__(self, frame_ms: float, interrupted: bool = False):
-        self.frame_ms, self.interrupted, self.complete, self.startup_s = frame_ms, interrupted, not interrupted, 0.01
+        self.frame_ms, self.interrupted, self.complete, self.startup_s = (
+            frame_ms,
+            interrupted,
+            not interrupted,
+            0.01,
+        )
 
     def summary(self) -> dict:
-        return {"frames": 5, "frame_ms": {"median": self.frame_ms}, "fps_median": 1000.0 / self.frame_ms,
-                "imbalance_median": 1.0, "idle_share_median": 0.0}
+        return {
+            "frames": 5,
+            "frame_ms": {"median": self.frame_ms},
+            "fps_median": 1000.0 / self.frame_ms,
+            "imbalance_median": 1.0,
+            "idle_share_median": 0.0,
+        }
 
 
 def test_ctrl_c_stops_with_what_was_measured(tmp_path, capsys, monkeypatch):
@@ -183,7 +227,10 @@ def test_ctrl_c_stops_with_what_was_measured(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr("parrender.measure.benchmark.run_benchmark", fake_run_benchmark)
     out, doc_path = tmp_path / "tuned.toml", tmp_path / "t.json"
-    assert main(["tune", MODEL, "--size", SIZE, "--budget", "1000", "-o", str(out), "--json", str(doc_path)]) == 130
+    assert (
+        main(["tune", MODEL, "--size", SIZE, "--budget", "1000", "-o", str(out), "--json", str(doc_path)])
+        == 130
+    )
     assert len(calls) == 4 and calls[0] == "probe"
     doc = json.loads(doc_path.read_text())
     assert doc["interrupted"] is True and doc["complete"] is False
@@ -210,7 +257,10 @@ def test_ctrl_c_between_runs_keeps_the_runs_before_it(tmp_path, capsys, monkeypa
     monkeypatch.setattr("parrender.measure.benchmark.run_benchmark", fake_run_benchmark)
     doc_path = tmp_path / "t.json"
     out = tmp_path / "tuned.toml"
-    assert main(["tune", MODEL, "--size", SIZE, "--budget", "1000", "-o", str(out), "--json", str(doc_path)]) == 130
+    assert (
+        main(["tune", MODEL, "--size", SIZE, "--budget", "1000", "-o", str(out), "--json", str(doc_path)])
+        == 130
+    )
     doc = json.loads(doc_path.read_text())
     assert doc["interrupted"] is True
     assert [len(c["rounds"]) for c in doc["candidates"][:3]] == [1, 1, 0]

@@ -19,12 +19,22 @@ import numpy as np
 import pytest
 
 aiohttp = pytest.importorskip("aiohttp", reason="the view needs aiohttp (pip install -e '.[view]')")
-from aiohttp.test_utils import TestClient, TestServer  # noqa: E402
+from aiohttp.test_utils import TestClient, TestServer
+from conftest import cached_model
 
-from conftest import cached_model  # noqa: E402
-from parrender.view.protocol import (MAX_FRAME_BYTES, MAX_MESSAGE_BYTES, Ack, Key, Pointer, ProtocolError,  # noqa: E402
-                                     SelectConfig, Wheel, parse_message, unpack_frame)
-from parrender.view.trackball import MAX_DISTANCE, MIN_DISTANCE, Trackball  # noqa: E402
+from parrender.view.protocol import (
+    MAX_FRAME_BYTES,
+    MAX_MESSAGE_BYTES,
+    Ack,
+    Key,
+    Pointer,
+    ProtocolError,
+    SelectConfig,
+    Wheel,
+    parse_message,
+    unpack_frame,
+)
+from parrender.view.trackball import MAX_DISTANCE, MIN_DISTANCE, Trackball
 
 MODEL = "synth:sphere:2000"
 SIZE = (64, 48)
@@ -34,29 +44,43 @@ TIMEOUT = 30.0
 
 # -- protocol ---------------------------------------------------------------------------------------
 def test_valid_messages_parse_into_their_types():
-    assert parse_message('{"type":"pointer","action":"move","x":3.5,"y":4,"buttons":1,"seq":7}') == \
-        Pointer("move", 3.5, 4.0, 1, 7)
+    assert parse_message('{"type":"pointer","action":"move","x":3.5,"y":4,"buttons":1,"seq":7}') == Pointer(
+        "move", 3.5, 4.0, 1, 7
+    )
     assert parse_message('{"type":"wheel","dy":-100,"seq":1}') == Wheel(-100.0, 1)
     assert parse_message('{"type":"key","key":" ","seq":2}') == Key(" ", 2)
     assert parse_message('{"type":"config","name":"db-2"}') == SelectConfig("db-2")
     assert parse_message('{"type":"ack","frame":3,"latency_ms":null}') == Ack(3, None)
 
 
-@pytest.mark.parametrize("text", [
-    "not json", "[1, 2]", '"pointer"', "{}", '{"type": "launch"}', '{"type": 5}',
-    '{"type":"pointer","action":"move","x":1,"y":2,"buttons":1}',  # no seq
-    '{"type":"pointer","action":"move","x":"1","y":2,"buttons":1,"seq":1}',  # a string coordinate
-    '{"type":"pointer","action":"move","x":1,"y":2,"buttons":true,"seq":1}',  # bool is no count
-    '{"type":"pointer","action":"fly","x":1,"y":2,"buttons":1,"seq":1}',
-    '{"type":"pointer","action":"move","x":NaN,"y":2,"buttons":1,"seq":1}',
-    '{"type":"pointer","action":"move","x":1e300,"y":2,"buttons":1,"seq":1}',
-    '{"type":"pointer","action":"move","x":1,"y":2,"buttons":64,"seq":1}',
-    '{"type":"wheel","dy":Infinity,"seq":1}', '{"type":"wheel","dy":1,"seq":-1}',
-    '{"type":"key","key":"x","seq":1}', '{"type":"key","key":"ss","seq":1}',
-    '{"type":"key","key":"s","seq":1,"file":"/etc/passwd"}',  # unknown key
-    '{"type":"config","name":""}', '{"type":"config","name":"' + "a" * 65 + '"}', '{"type":"config","name":["db-2"]}',
-    '{"type":"ack","frame":1.5,"latency_ms":null}', "[" * 5000 + "]" * 5000,
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "not json",
+        "[1, 2]",
+        '"pointer"',
+        "{}",
+        '{"type": "launch"}',
+        '{"type": 5}',
+        '{"type":"pointer","action":"move","x":1,"y":2,"buttons":1}',  # no seq
+        '{"type":"pointer","action":"move","x":"1","y":2,"buttons":1,"seq":1}',  # a string coordinate
+        '{"type":"pointer","action":"move","x":1,"y":2,"buttons":true,"seq":1}',  # bool is no count
+        '{"type":"pointer","action":"fly","x":1,"y":2,"buttons":1,"seq":1}',
+        '{"type":"pointer","action":"move","x":NaN,"y":2,"buttons":1,"seq":1}',
+        '{"type":"pointer","action":"move","x":1e300,"y":2,"buttons":1,"seq":1}',
+        '{"type":"pointer","action":"move","x":1,"y":2,"buttons":64,"seq":1}',
+        '{"type":"wheel","dy":Infinity,"seq":1}',
+        '{"type":"wheel","dy":1,"seq":-1}',
+        '{"type":"key","key":"x","seq":1}',
+        '{"type":"key","key":"ss","seq":1}',
+        '{"type":"key","key":"s","seq":1,"file":"/etc/passwd"}',  # unknown key
+        '{"type":"config","name":""}',
+        '{"type":"config","name":"' + "a" * 65 + '"}',
+        '{"type":"config","name":["db-2"]}',
+        '{"type":"ack","frame":1.5,"latency_ms":null}',
+        "[" * 5000 + "]" * 5000,
+    ],
+)
 def test_malformed_messages_are_refused_with_a_reason(text):
     with pytest.raises(ProtocolError) as info:
         parse_message(text)
@@ -179,10 +203,22 @@ async def ack(ws, header: dict) -> None:
 
 
 async def drag(ws, seq0: int, steps: int, dx: float = 5.0) -> int:
-    await ws.send_str(json.dumps({"type": "pointer", "action": "down", "x": 10, "y": 10, "buttons": 1, "seq": seq0}))
+    await ws.send_str(
+        json.dumps({"type": "pointer", "action": "down", "x": 10, "y": 10, "buttons": 1, "seq": seq0})
+    )
     for i in range(1, steps + 1):
-        await ws.send_str(json.dumps({"type": "pointer", "action": "move", "x": 10 + dx * i, "y": 10, "buttons": 1,
-                                      "seq": seq0 + i}))
+        await ws.send_str(
+            json.dumps(
+                {
+                    "type": "pointer",
+                    "action": "move",
+                    "x": 10 + dx * i,
+                    "y": 10,
+                    "buttons": 1,
+                    "seq": seq0 + i,
+                }
+            )
+        )
     return seq0 + steps
 
 
@@ -200,9 +236,17 @@ def test_an_orbit_changes_the_camera_and_yields_a_new_frame(host):
             hello = await next_text(ws, "hello")
             assert hello["configs"] == ["broken", "db-2", "single"] and hello["size"] == list(SIZE)
             assert hello["help"] is False and hello["help_lines"][0] == "left drag: orbit (trackball)"
-            assert any(line.startswith("i: idle anti-aliasing") for line in hello["help_lines"]) and " " in hello["keys"]
+            assert (
+                any(line.startswith("i: idle anti-aliasing") for line in hello["help_lines"])
+                and " " in hello["keys"]
+            )
             header, image = await next_frame(ws)
-            assert (header["format"], header["width"], header["height"], header["config"]) == ("jpeg", 64, 48, "db-2")
+            assert (header["format"], header["width"], header["height"], header["config"]) == (
+                "jpeg",
+                64,
+                48,
+                "db-2",
+            )
             assert len(header["workers"]) == 2 and header["workers"][0]["draw"] > 0
             (session,) = server.sessions
             before = session.trackball.camera()
@@ -210,10 +254,14 @@ def test_an_orbit_changes_the_camera_and_yields_a_new_frame(host):
             await asyncio.sleep(0.2)
             await ack(ws, header)
             moved, moved_image = await next_frame(ws)
-            if moved["seq"] != last:  # the frame rendered ahead while the first was in flight, then the newest
+            if (
+                moved["seq"] != last
+            ):  # the frame rendered ahead while the first was in flight, then the newest
                 await ack(ws, moved)
                 moved, moved_image = await next_frame(ws)
-            assert moved["frame"] <= header["frame"] + 2 and moved["seq"] == last  # the moves folded into 1-2 frames
+            assert (
+                moved["frame"] <= header["frame"] + 2 and moved["seq"] == last
+            )  # the moves folded into 1-2 frames
             assert session.trackball.camera().position != before.position
             assert np.abs(decode(moved_image) - decode(image)).max() > 30, "the sphere turned: shading moved"
             await ws.close()
@@ -233,7 +281,11 @@ def test_a_pause_sends_the_same_frame_as_lossless_png(host):
             header, jpeg = await next_frame(ws)
             await ack(ws, header)
             still, png = await next_frame(ws)
-            assert still["format"] == "png" and still["quality"] is None and still["frame"] == header["frame"] + 1
+            assert (
+                still["format"] == "png"
+                and still["quality"] is None
+                and still["frame"] == header["frame"] + 1
+            )
             (session,) = server.sessions
             assert np.array_equal(decode(png), session.last_image.image[..., :3])
             assert np.abs(decode(jpeg) - decode(png)).mean() < 8  # the JPEG was the same picture
@@ -262,7 +314,9 @@ def test_a_slow_client_gets_one_frame_in_flight_and_no_queue(host):
                 await asyncio.sleep(0.05)
             await asyncio.sleep(0.5)
             assert session.frame == 1 and session.in_flight, "nothing more is sent while a frame is in flight"
-            assert session.prepared is not None and session.prepared.seq < last, "one frame was rendered ahead"
+            assert session.prepared is not None and session.prepared.seq < last, (
+                "one frame was rendered ahead"
+            )
             with pytest.raises(asyncio.TimeoutError):
                 await asyncio.wait_for(ws.receive(), 0.3)
             await ack(ws, header)
@@ -291,9 +345,14 @@ def test_bad_messages_are_dropped_and_the_server_keeps_serving(host, caplog):
             header, _ = await next_frame(ws)
             (session,) = server.sessions
             camera = session.trackball.camera()
-            for bad in ["not json", "[]", '{"type":"pointer","action":"move","x":"a","y":1,"buttons":1,"seq":1}',
-                        '{"type":"config","name":"../../etc/passwd"}', '{"type":"key","key":"s","seq":1,"x":1}',
-                        "x" * (MAX_MESSAGE_BYTES * 4)]:
+            for bad in [
+                "not json",
+                "[]",
+                '{"type":"pointer","action":"move","x":"a","y":1,"buttons":1,"seq":1}',
+                '{"type":"config","name":"../../etc/passwd"}',
+                '{"type":"key","key":"s","seq":1,"x":1}',
+                "x" * (MAX_MESSAGE_BYTES * 4),
+            ]:
                 await ws.send_str(bad)
             await ws.send_bytes(b"\x00" * 100)
             error = await next_text(ws, "error")  # the unknown config name is answered, never opened
@@ -308,8 +367,10 @@ def test_bad_messages_are_dropped_and_the_server_keeps_serving(host, caplog):
             # beyond the WebSocket's own limit the connection closes; the server does not
             ws = await client.ws_connect("/ws")
             await ws.send_str("x" * (MAX_FRAME_BYTES + 1))
-            while (await asyncio.wait_for(ws.receive(), TIMEOUT)).type not in (aiohttp.WSMsgType.CLOSE,
-                                                                                aiohttp.WSMsgType.CLOSED):
+            while (await asyncio.wait_for(ws.receive(), TIMEOUT)).type not in (
+                aiohttp.WSMsgType.CLOSE,
+                aiohttp.WSMsgType.CLOSED,
+            ):
                 pass
             ws = await client.ws_connect("/ws")
             await next_frame(ws)
@@ -368,7 +429,9 @@ def test_the_token_is_required_on_every_request_and_origin_and_host_are_checked(
         client = await client_for(serve(host))
         try:
             assert (await client.get("/")).status == 200
-            assert (await client.get("/", headers={"Host": "evil.example:8000"})).status == 403  # DNS rebinding
+            assert (
+                await client.get("/", headers={"Host": "evil.example:8000"})
+            ).status == 403  # DNS rebinding
             assert (await client.get("/nothing")).status == 404
             assert (await client.get("/../configs/db-2.toml")).status in (403, 404)
             with pytest.raises(aiohttp.WSServerHandshakeError) as info:
@@ -474,30 +537,60 @@ def test_a_config_switch_starts_in_the_background_and_a_failed_one_keeps_the_old
 
 # -- the command --------------------------------------------------------------------------------------
 def cli(*args, timeout=60):
-    return subprocess.run([sys.executable, "-m", "parrender.cli", "view", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "parrender.cli", "view", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--host", "0.0.0.0"], "--host 0.0.0.0: serving beyond this machine needs --token"),
-    (["--token", "short"], "--token: must be 16 to 128 characters"),
-    (["-c", "nonesuch"], "nonesuch: no such config file"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--host", "0.0.0.0"], "--host 0.0.0.0: serving beyond this machine needs --token"),
+        (["--token", "short"], "--token: must be 16 to 128 characters"),
+        (["-c", "nonesuch"], "nonesuch: no such config file"),
+    ],
+)
 def test_bad_command_lines_are_one_line_and_exit_2(args, message):
     result = cli(MODEL, *args)
     assert result.returncode == 2, result.stderr
-    assert result.stderr.strip().splitlines() == [f"parrender: error: {result.stderr.split('error: ', 1)[1].strip()}"]
+    assert result.stderr.strip().splitlines() == [
+        f"parrender: error: {result.stderr.split('error: ', 1)[1].strip()}"
+    ]
     assert message in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+@pytest.mark.parametrize(
+    "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
 def test_ctrl_c_and_sigterm_stop_the_view_and_leave_nothing(egl, tmp_path, sig, code, word):
     from test_faults import engine_workers, process_alive, segment_exists
 
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "view", MODEL, "-c", "db-2", "--size", "64x48",
-                             "--port", "0"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "view",
+            MODEL,
+            "-c",
+            "db-2",
+            "--size",
+            "64x48",
+            "--port",
+            "0",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         line = proc.stdout.readline()
         match = re.search(r"serving (http://127\.0\.0\.1:(\d+)/)", line)
@@ -595,9 +688,27 @@ def test_sigterm_while_a_new_engine_starts_leaves_neither_engine_behind(egl, tmp
     from test_faults import engine_workers, process_alive
 
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-m", "parrender.cli", "view", MODEL, "-c", "db-2", "--size", "64x48",
-                             "--port", "0"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "parrender.cli",
+            "view",
+            MODEL,
+            "-c",
+            "db-2",
+            "--size",
+            "64x48",
+            "--port",
+            "0",
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         match = re.search(r"serving http://127\.0\.0\.1:(\d+)/", proc.stdout.readline())
         assert match

@@ -91,8 +91,14 @@ def check_max_scale(max_scale, min_scale: float) -> float:
     return value
 
 
-def next_scale(scale, fps, target_fps: float, damping: float = DEFAULT_DAMPING,
-               min_scale: float = DEFAULT_MIN_SCALE, max_scale: float = 1.0):
+def next_scale(
+    scale,
+    fps,
+    target_fps: float,
+    damping: float = DEFAULT_DAMPING,
+    min_scale: float = DEFAULT_MIN_SCALE,
+    max_scale: float = 1.0,
+):
     """The next frame's resolution scale after a frame at ``scale`` ran at ``fps`` (see the module docstring).
 
     ``scale`` and ``fps`` broadcast against each other (numpy arrays or numbers): one call can
@@ -132,8 +138,14 @@ class DFRController:
     Parameters are checked here, once, so a bad config value fails before any frame runs.
     """
 
-    def __init__(self, target_fps: float, damping: float = DEFAULT_DAMPING,
-                 min_scale: float = DEFAULT_MIN_SCALE, scale: float = 1.0, max_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        target_fps: float,
+        damping: float = DEFAULT_DAMPING,
+        min_scale: float = DEFAULT_MIN_SCALE,
+        scale: float = 1.0,
+        max_scale: float = 1.0,
+    ) -> None:
         self.target_fps = check_target_fps(target_fps)
         self.damping = check_damping(damping)
         self.min_scale = check_min_scale(min_scale)
@@ -154,7 +166,9 @@ class DFRController:
 
     def update(self, fps: float) -> float:
         """Feed the rate of the frame just rendered at ``scale``; returns (and keeps) the next frame's scale."""
-        self._scale = next_scale(self._scale, fps, self.target_fps, self.damping, self.min_scale, self.max_scale)
+        self._scale = next_scale(
+            self._scale, fps, self.target_fps, self.damping, self.min_scale, self.max_scale
+        )
         return self._scale
 
     def update_frame_time(self, seconds: float) -> float:
@@ -165,5 +179,7 @@ class DFRController:
         return self.update(math.inf if t == 0.0 else 1.0 / t)  # NaN stays NaN
 
     def __repr__(self) -> str:
-        return (f"DFRController(target_fps={self.target_fps:g}, damping={self.damping:g}, "
-                f"min_scale={self.min_scale:g}, max_scale={self.max_scale:g}, scale={self._scale:.6g})")
+        return (
+            f"DFRController(target_fps={self.target_fps:g}, damping={self.damping:g}, "
+            f"min_scale={self.min_scale:g}, max_scale={self.max_scale:g}, scale={self._scale:.6g})"
+        )

@@ -111,14 +111,18 @@ class _Leaves:
         self.starts = np.asarray(leaf_starts, dtype=np.float64)
         self.root_range = root.db_range
         self.root = leaf_block(self.starts, root.db_range)
-        blocks = np.array([leaf_block(self.starts, s.db_range) for s in shares], dtype=np.int64).reshape(-1, 2)
+        blocks = np.array([leaf_block(self.starts, s.db_range) for s in shares], dtype=np.int64).reshape(
+            -1, 2
+        )
         self.first, self.end = blocks[:, 0], blocks[:, 1]
         counts = self.end - self.first
         self.live = counts > 0
         # every leaf index of every block, and the per-leaf time of its block, in one scatter
         leaves = np.repeat(self.first - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
         self.cost = np.zeros(len(self.starts), dtype=np.float64)
-        np.add.at(self.cost, leaves, np.repeat(np.where(self.live, times / np.maximum(counts, 1), 0.0), counts))
+        np.add.at(
+            self.cost, leaves, np.repeat(np.where(self.live, times / np.maximum(counts, 1), 0.0), counts)
+        )
         self.cost += COST_FLOOR * times.sum() / max(self.root[1] - self.root[0], 1)
 
     def extent(self, region) -> tuple[int, int, int]:
@@ -127,7 +131,7 @@ class _Leaves:
 
     def cumulative(self, region, axis: int) -> np.ndarray:
         """Estimated cost of the region's leaves before each leaf index ``first .. end``."""
-        return np.concatenate(([0.0], np.cumsum(self.cost[region[0]:region[1]])))
+        return np.concatenate(([0.0], np.cumsum(self.cost[region[0] : region[1]])))
 
     def old_split(self, region, axis: int, left: Sequence[int]) -> int:
         """Where the left tasks' old blocks ended (the region's start when they had no leaf)."""
@@ -160,7 +164,7 @@ def _divide(space, region, tasks: list[int], usage: np.ndarray, settings: Balanc
     if len(tasks) == 1:
         out[tasks[0]] = region
         return
-    left, right = tasks[: len(tasks) // 2], tasks[len(tasks) // 2:]
+    left, right = tasks[: len(tasks) // 2], tasks[len(tasks) // 2 :]
     axis, lo, hi = space.extent(region)
     at = lo
     if hi > lo:
@@ -176,9 +180,16 @@ def _divide(space, region, tasks: list[int], usage: np.ndarray, settings: Balanc
     _divide(space, second, right, usage, settings, out)
 
 
-def balance_shares(shares: Sequence[Share], busy: Sequence[float | None], settings: BalanceSettings, mode: str,
-                   root: Share, leaf_starts: np.ndarray | None = None, usage: Sequence[float] | None = None,
-                   measured: Sequence[Share] | None = None) -> tuple[Share, ...]:
+def balance_shares(
+    shares: Sequence[Share],
+    busy: Sequence[float | None],
+    settings: BalanceSettings,
+    mode: str,
+    root: Share,
+    leaf_starts: np.ndarray | None = None,
+    usage: Sequence[float] | None = None,
+    measured: Sequence[Share] | None = None,
+) -> tuple[Share, ...]:
     """The next frame's shares of one compound's children, from their current ``shares`` and the
     ``busy`` seconds each took in the last complete frame (None: it had nothing to do).
 
@@ -193,7 +204,9 @@ def balance_shares(shares: Sequence[Share], busy: Sequence[float | None], settin
     measured = shares if measured is None else tuple(measured)
     times = _busy_times(busy)
     if not len(times) == len(shares) == len(measured):
-        raise ValueError(f"{len(times)} busy times and {len(measured)} measured shares for {len(shares)} shares")
+        raise ValueError(
+            f"{len(times)} busy times and {len(measured)} measured shares for {len(shares)} shares"
+        )
     if len(shares) < 2 or times.sum() <= 0.0:
         return shares
     usage = usage if usage is not None else settings.usage
@@ -241,7 +254,9 @@ class BalanceNode:
         def walk(node: CompoundSpec, inherited: BalanceSettings | None) -> BalanceNode:
             own = inherited if node.balance is None else node.balance
             below = None if own is None else dataclasses.replace(own, usage=None)
-            children = tuple(next(numbers) if isinstance(c, TaskSpec) else walk(c, below) for c in node.children)
+            children = tuple(
+                next(numbers) if isinstance(c, TaskSpec) else walk(c, below) for c in node.children
+            )
             return cls(node.mode, children, own)
 
         return walk(compound, settings)
@@ -258,7 +273,9 @@ def task_weights(node: BalanceNode, usage: Sequence[float] | None = None) -> np.
     """Each task's weight (its part of the work): ``usage`` (one per task of ``node``, default all 1),
     replaced under every compound whose settings give their own ``usage`` (the innermost wins)."""
     tasks = node.tasks
-    weights = np.ones(max(tasks, default=-1) + 1) if usage is None else np.asarray(usage, dtype=np.float64).copy()
+    weights = (
+        np.ones(max(tasks, default=-1) + 1) if usage is None else np.asarray(usage, dtype=np.float64).copy()
+    )
     for sub in node.walk():
         if sub.settings is not None and sub.settings.usage is not None:
             weights[list(sub.tasks)] = sub.settings.usage
@@ -272,8 +289,11 @@ def _envelope(shares: Sequence[Share], tasks: Sequence[int]) -> Share:
     live = [s.viewport for s in held if not s.is_empty] or [held[0].viewport]
     x0, y0 = min(v[0] for v in live), min(v[1] for v in live)
     x1, y1 = max(v[0] + v[2] for v in live), max(v[1] + v[3] for v in live)
-    return dataclasses.replace(held[0], viewport=(x0, y0, x1 - x0, y1 - y0),
-                               db_range=(min(s.db_range[0] for s in held), max(s.db_range[1] for s in held)))
+    return dataclasses.replace(
+        held[0],
+        viewport=(x0, y0, x1 - x0, y1 - y0),
+        db_range=(min(s.db_range[0] for s in held), max(s.db_range[1] for s in held)),
+    )
 
 
 def _extent(mode: str, share: Share) -> float:
@@ -317,9 +337,17 @@ def _move(shares: list[Share], tasks: Sequence[int], mode: str, old: Share, new:
             shares[t] = dataclasses.replace(shares[t], db_range=(f(a), f(b)))
 
 
-def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy: Sequence[float | None],
-                 settings: BalanceSettings, leaf_starts: np.ndarray | None, plan_shares: Sequence[Share],
-                 measured: Sequence[Share] | None = None, weights: np.ndarray | None = None) -> tuple[Share, ...]:
+def balance_tree(
+    node: BalanceNode,
+    region: Share,
+    shares: Sequence[Share],
+    busy: Sequence[float | None],
+    settings: BalanceSettings,
+    leaf_starts: np.ndarray | None,
+    plan_shares: Sequence[Share],
+    measured: Sequence[Share] | None = None,
+    weights: np.ndarray | None = None,
+) -> tuple[Share, ...]:
     """The next frame's shares of every task under ``node`` (which holds ``region``), every ``2d``
     and ``db`` compound balanced on its own, top-down (Equalizer's nested load equalizers).
 
@@ -345,8 +373,16 @@ def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy
     parts = [_envelope(shares, g) for g in groups]
     # a child compound empty in the plan (more tiles than pixels) has no division of its tasks to
     # carry into a part it might get: such a compound keeps its plan split
-    movable = own.mode == "load" and node.mode in BALANCED_MODES and len(children) > 1 and all(
-        _extent(node.mode, _envelope(plan_shares, g)) > 0 for c, g in zip(children, groups) if not isinstance(c, int))
+    movable = (
+        own.mode == "load"
+        and node.mode in BALANCED_MODES
+        and len(children) > 1
+        and all(
+            _extent(node.mode, _envelope(plan_shares, g)) > 0
+            for c, g in zip(children, groups)
+            if not isinstance(c, int)
+        )
+    )
     if movable:
         moved = balance_shares(parts, [times[list(g)].sum() for g in groups], own, node.mode, region, leaf_starts,
                                usage=[weights[list(g)].sum() for g in groups],
@@ -363,7 +399,9 @@ def balance_tree(node: BalanceNode, region: Share, shares: Sequence[Share], busy
         parts = moved
     for child, part in zip(children, parts):
         if not isinstance(child, int):
-            shares = list(balance_tree(child, part, shares, busy, settings, leaf_starts, plan_shares, measured, weights))
+            shares = list(
+                balance_tree(child, part, shares, busy, settings, leaf_starts, plan_shares, measured, weights)
+            )
     return tuple(shares)
 
 
@@ -373,8 +411,14 @@ class LoadEqualizer:
     ``frozen`` holds the shares where they are (eqPly's ``f`` key); ``observe`` then changes nothing.
     """
 
-    def __init__(self, settings: BalanceSettings, node: BalanceNode, root: Share, shares: Sequence[Share],
-                 leaf_starts: np.ndarray | None = None):
+    def __init__(
+        self,
+        settings: BalanceSettings,
+        node: BalanceNode,
+        root: Share,
+        shares: Sequence[Share],
+        leaf_starts: np.ndarray | None = None,
+    ):
         """Start from ``shares`` (the plan's) of the tasks under ``node``, which holds ``root``;
         ``settings`` serve the nodes that carry none."""
         self.settings = settings
@@ -389,8 +433,16 @@ class LoadEqualizer:
     def observe(self, busy: Sequence[float | None]) -> None:
         """Take the busy seconds of the frame just rendered with ``shares``; move them for the next."""
         if not self.frozen:
-            self.shares = balance_tree(self.node, self.root, self.shares, busy, self.settings, self.leaf_starts,
-                                       self.plan_shares, weights=self.weights)
+            self.shares = balance_tree(
+                self.node,
+                self.root,
+                self.shares,
+                busy,
+                self.settings,
+                self.leaf_starts,
+                self.plan_shares,
+                weights=self.weights,
+            )
 
 
 def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
@@ -401,5 +453,6 @@ def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
         return None
     eye = plan.eyes[0]
     root = Share(eye.eye, 0, (0, 0, *eye.size))
-    return LoadEqualizer(config.balance, BalanceNode.of(config.compound, config.balance), root, plan.shares,
-                         tree.leaf_starts)
+    return LoadEqualizer(
+        config.balance, BalanceNode.of(config.compound, config.balance), root, plan.shares, tree.leaf_starts
+    )

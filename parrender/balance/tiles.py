@@ -79,8 +79,11 @@ def near_order(chunk_near: np.ndarray) -> np.ndarray:
 
 def check_tile_size(value) -> tuple[int, int]:
     """``value`` as a ``(width, height)`` of positive integers up to ``MAX_TILE_SIDE``; ``ValueError`` saying what is wrong."""
-    if not (isinstance(value, (list, tuple)) and len(value) == 2
-            and all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+    if not (
+        isinstance(value, (list, tuple))
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
         raise ValueError(f"must be [width, height] integers, got {value!r}")
     if not all(1 <= v <= MAX_TILE_SIDE for v in value):
         raise ValueError(f"width and height must be in [1, {MAX_TILE_SIDE}], got {list(value)!r}")
@@ -108,7 +111,9 @@ def tile_grid(region: tuple[int, int, int, int], tile_size: tuple[int, int]) -> 
     return np.stack([gx, gy, np.minimum(gx + tw, x + w) - gx, np.minimum(gy + th, y + h) - gy], axis=1)
 
 
-def leaf_chunks(leaf_starts: np.ndarray, first: int, end: int, leaves_per_chunk: int) -> tuple[np.ndarray, np.ndarray]:
+def leaf_chunks(
+    leaf_starts: np.ndarray, first: int, end: int, leaves_per_chunk: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Leaf block ``[first, end)`` cut into blocks of about ``leaves_per_chunk`` leaves: their
     ``(first, end)`` blocks (N, 2) int64 and DB ranges (N, 2) float64.
 
@@ -137,8 +142,14 @@ def leaf_chunks(leaf_starts: np.ndarray, first: int, end: int, leaves_per_chunk:
     return blocks, ranges
 
 
-def chunks_for(mode: str, viewport: tuple[int, int, int, int], db_range: tuple[float, float], leaf_starts: np.ndarray,
-               tile_size: tuple[int, int], leaves_per_chunk: int) -> TileChunks:
+def chunks_for(
+    mode: str,
+    viewport: tuple[int, int, int, int],
+    db_range: tuple[float, float],
+    leaf_starts: np.ndarray,
+    tile_size: tuple[int, int],
+    leaves_per_chunk: int,
+) -> TileChunks:
     """The chunks of a compound of ``mode`` holding ``viewport`` (eye pixels) and ``db_range``."""
     if mode not in TILE_MODES:
         raise ValueError(f"the tile queue cuts {' and '.join(TILE_MODES)} compounds, not {mode!r}")
@@ -153,6 +164,9 @@ def chunks_for(mode: str, viewport: tuple[int, int, int, int], db_range: tuple[f
         blocks, ranges = leaf_chunks(starts, *leaf_block(starts, db_range), leaves_per_chunk)
         rects = np.tile(np.asarray(viewport, dtype=np.int64), (len(blocks), 1))
     if len(rects) > MAX_CHUNKS:
-        raise ValueError(f"{len(rects)} chunks a frame, more than the queue's {MAX_CHUNKS}: use larger chunks")
-    return TileChunks(mode, rects.astype(np.int64).reshape(-1, 4), ranges.reshape(-1, 2), blocks.reshape(-1, 2))
-
+        raise ValueError(
+            f"{len(rects)} chunks a frame, more than the queue's {MAX_CHUNKS}: use larger chunks"
+        )
+    return TileChunks(
+        mode, rects.astype(np.int64).reshape(-1, 4), ranges.reshape(-1, 2), blocks.reshape(-1, 2)
+    )

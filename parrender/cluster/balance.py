@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
-SUPPORTED = ("balance.mode = 'load' moves shares between ranks only for a flat '2d' or 'db' root compound "
-             "whose children are each one task on its own rank")
+SUPPORTED = (
+    "balance.mode = 'load' moves shares between ranks only for a flat '2d' or 'db' root compound "
+    "whose children are each one task on its own rank"
+)
 """What the refusals say is supported."""
 
 
@@ -39,20 +41,28 @@ def check_rank_balance(config) -> None:
         raise ValueError(f"{source}: balance.mode: the tile queue does not run across ranks; {SUPPORTED}")
     if not config.balances():
         return
-    where = "compound.balance.mode" if isinstance(root, CompoundSpec) and root.balance is not None else "balance.mode"
+    where = (
+        "compound.balance.mode"
+        if isinstance(root, CompoundSpec) and root.balance is not None
+        else "balance.mode"
+    )
     if not isinstance(root, CompoundSpec) or root.mode not in ("2d", "db"):
         kind = "a single task" if not isinstance(root, CompoundSpec) else f"a {root.mode!r} compound"
         raise ValueError(f"{source}: {where}: the root is {kind}; {SUPPORTED}")
     for i, child in enumerate(root.children):
         if not isinstance(child, TaskSpec):
-            raise ValueError(f"{source}: compound.children[{i}]: a nested compound is not balanced across ranks; "
-                             f"{SUPPORTED}")
+            raise ValueError(
+                f"{source}: compound.children[{i}]: a nested compound is not balanced across ranks; "
+                f"{SUPPORTED}"
+            )
     seen: dict[int, int] = {}
     for i, node in enumerate(task_nodes(root)):
         if node.rank in seen:
-            raise ValueError(f"{source}: compound.children[{i}].node: rank {node.rank} also runs "
-                             f"compound.children[{seen[node.rank]}] (a local engine part is not balanced across "
-                             f"ranks); {SUPPORTED}")
+            raise ValueError(
+                f"{source}: compound.children[{i}].node: rank {node.rank} also runs "
+                f"compound.children[{seen[node.rank]}] (a local engine part is not balanced across "
+                f"ranks); {SUPPORTED}"
+            )
         seen[node.rank] = i
 
 

@@ -315,8 +315,9 @@ class _Mailboxes:
             except queue.Empty:
                 waited += 0.05
                 if waited >= self.timeout_s:
-                    raise TimeoutError(f"rank {dest}: no message from rank {source} tag {tag} "
-                                       f"within {self.timeout_s:g} s") from None
+                    raise TimeoutError(
+                        f"rank {dest}: no message from rank {source} tag {tag} within {self.timeout_s:g} s"
+                    ) from None
 
     def check(self) -> None:
         if self.aborted is not None:
@@ -366,8 +367,10 @@ class ThreadCommunicator(Communicator):
         msg = self._world.get(source, self.rank, tag)
         target = array.reshape(-1).view(np.uint8)
         if len(msg) != target.size:
-            raise ValueError(f"rank {self.rank}: message from {source} tag {tag} has {len(msg)} bytes, "
-                             f"buffer {target.size}")
+            raise ValueError(
+                f"rank {self.rank}: message from {source} tag {tag} has {len(msg)} bytes, "
+                f"buffer {target.size}"
+            )
         target[:] = np.frombuffer(msg, np.uint8)
 
     def isend(self, array: np.ndarray, dest: int, tag: int) -> Request:
@@ -444,7 +447,7 @@ def run_threads(size: int, fn: Callable[[Communicator], Any], timeout_s: float =
     def body(rank: int) -> None:
         try:
             results[rank] = fn(ThreadCommunicator(world, rank))
-        except BaseException as exc:  # re-raised in the caller
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
             errors[rank] = exc
             if world.aborted is None:
                 world.aborted = (1, f"rank {rank} failed: {exc!r}")

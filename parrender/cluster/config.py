@@ -50,9 +50,11 @@ def check_ranks(source: str, nodes: tuple[TaskNode, ...], size: int) -> None:
     for n in nodes:
         if n.rank >= size:
             started = "1 rank (0)" if size == 1 else f"{size} ranks (0-{size - 1})"
-            raise ValueError(f"{source}: {n.path}: rank {n.rank} does not exist: {started} started, and the config "
-                             f"names {len(named)} rank{'s' if len(named) > 1 else ''} "
-                             f"({', '.join(map(str, named))}): start it with mpiexec -n {named[-1] + 1}")
+            raise ValueError(
+                f"{source}: {n.path}: rank {n.rank} does not exist: {started} started, and the config "
+                f"names {len(named)} rank{'s' if len(named) > 1 else ''} "
+                f"({', '.join(map(str, named))}): start it with mpiexec -n {named[-1] + 1}"
+            )
 
 
 def check_strategy(config) -> str:
@@ -62,6 +64,8 @@ def check_strategy(config) -> str:
 
     name = config.cluster.compositing or DEFAULT_STRATEGY
     if name not in STRATEGIES:
-        raise ValueError(f"{config.source}: cluster.compositing: must be one of "
-                         f"{', '.join(repr(n) for n in STRATEGIES)}, got {name!r}")
+        raise ValueError(
+            f"{config.source}: cluster.compositing: must be one of "
+            f"{', '.join(repr(n) for n in STRATEGIES)}, got {name!r}"
+        )
     return name

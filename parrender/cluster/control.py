@@ -44,7 +44,9 @@ class Frame:
     number: int
     camera: object
     measured: bool
-    shares: tuple | None = None  # every task's Share from this frame on (the load equalizer moved them); None: as before
+    shares: tuple | None = (
+        None  # every task's Share from this frame on (the load equalizer moved them); None: as before
+    )
 
 
 @dataclass(frozen=True)
@@ -77,17 +79,27 @@ class Status:
 def _encode(message) -> dict:
     """A control message as plain JSON data."""
     if isinstance(message, Frame):
-        return {"kind": "frame", "number": message.number, "measured": message.measured,
-                "camera": dataclasses.asdict(message.camera),
-                "shares": None if message.shares is None else [dataclasses.asdict(s) for s in message.shares]}
+        return {
+            "kind": "frame",
+            "number": message.number,
+            "measured": message.measured,
+            "camera": dataclasses.asdict(message.camera),
+            "shares": None if message.shares is None else [dataclasses.asdict(s) for s in message.shares],
+        }
     if isinstance(message, Stop):
         return {"kind": "stop", "interrupted": message.interrupted}
     if isinstance(message, Watch):
         return {"kind": "watch", "address": message.address}
     previous = message.previous_composite
-    return {"kind": "status", "rank": message.rank, "number": message.number, "render_s": message.render_s,
-            "depth_s": message.depth_s, "info": message.info,
-            "previous_composite": None if previous is None else dataclasses.asdict(previous)}
+    return {
+        "kind": "status",
+        "rank": message.rank,
+        "number": message.number,
+        "render_s": message.render_s,
+        "depth_s": message.depth_s,
+        "info": message.info,
+        "previous_composite": None if previous is None else dataclasses.asdict(previous),
+    }
 
 
 def _tuples(fields: dict) -> dict:
@@ -114,8 +126,14 @@ def _decode(data: dict):
     from parrender.cluster.compositing.image import CompositeStats
 
     previous = data["previous_composite"]
-    return Status(data["rank"], data["number"], data["render_s"], data["depth_s"],
-                  None if previous is None else CompositeStats(**previous), data["info"])
+    return Status(
+        data["rank"],
+        data["number"],
+        data["render_s"],
+        data["depth_s"],
+        None if previous is None else CompositeStats(**previous),
+        data["info"],
+    )
 
 
 def _pack(message, buf: np.ndarray) -> np.ndarray:
@@ -123,13 +141,13 @@ def _pack(message, buf: np.ndarray) -> np.ndarray:
     if len(data) + 8 > buf.size:
         raise ValueError(f"control message of {len(data)} bytes exceeds {buf.size - 8}")
     buf[:8] = np.frombuffer(np.int64(len(data)).tobytes(), np.uint8)
-    buf[8:8 + len(data)] = np.frombuffer(data, np.uint8)
+    buf[8 : 8 + len(data)] = np.frombuffer(data, np.uint8)
     return buf
 
 
 def _unpack(buf: np.ndarray):
     n = int(buf[:8].view(np.int64)[0])
-    return _decode(json.loads(buf[8:8 + n].tobytes()))
+    return _decode(json.loads(buf[8 : 8 + n].tobytes()))
 
 
 class Control:
@@ -158,8 +176,10 @@ class Control:
                     req.Cancel()
                 late = sorted(pending)
                 names = ", ".join(map(str, late))
-                raise RankTimeout(f"rank {names} sent no {what} within {self.timeout_s:g} s "
-                                  f"(it died or hangs; cluster.frame_timeout_s)")
+                raise RankTimeout(
+                    f"rank {names} sent no {what} within {self.timeout_s:g} s "
+                    f"(it died or hangs; cluster.frame_timeout_s)"
+                )
             time.sleep(pause)
             pause = min(POLL_MAX_S, pause * 2)
 

@@ -43,7 +43,9 @@ def parse_rank_fault(text: str | None) -> RankFault | None:
     except (KeyError, ValueError):
         raise ValueError(f"{RANK_FAULT_ENV}: expected rank=R,frame=F,kind=K, got {text!r}") from None
     if fault.kind not in RANK_FAULT_KINDS:
-        raise ValueError(f"{RANK_FAULT_ENV}: kind must be one of {', '.join(RANK_FAULT_KINDS)}, got {fault.kind!r}")
+        raise ValueError(
+            f"{RANK_FAULT_ENV}: kind must be one of {', '.join(RANK_FAULT_KINDS)}, got {fault.kind!r}"
+        )
     return fault
 
 

@@ -20,8 +20,12 @@ from dataclasses import dataclass
 
 from parrender.cluster.config import check_ranks, check_strategy, task_nodes
 
-RANK_VARIABLES = (("PMI_RANK", "PMI_SIZE"), ("OMPI_COMM_WORLD_RANK", "OMPI_COMM_WORLD_SIZE"),
-                  ("PMIX_RANK", None), ("SLURM_PROCID", "SLURM_NTASKS"))
+RANK_VARIABLES = (
+    ("PMI_RANK", "PMI_SIZE"),
+    ("OMPI_COMM_WORLD_RANK", "OMPI_COMM_WORLD_SIZE"),
+    ("PMIX_RANK", None),
+    ("SLURM_PROCID", "SLURM_NTASKS"),
+)
 """Where MPICH's hydra, Open MPI, PMIx launchers and Slurm's srun say which rank a process is."""
 
 
@@ -83,7 +87,7 @@ def quiet_off_root(function, *args) -> int:
         return function(*args)
     try:
         return function(*args)
-    except Exception:  # noqa: BLE001 - rank 0 runs the same code on the same input and says what is wrong
+    except Exception:
         if _running or os.environ.get("PARRENDER_DEBUG"):
             raise
         if _launcher_ends_job_on_failed_exit():
@@ -95,9 +99,11 @@ def refuse_mpi_for_plain_config(config) -> None:
     """A config without nodes started as several ranks would run the whole benchmark once per rank."""
     launched = launched_rank()
     if config.cluster is None and launched is not None and (launched[1] or 1) > 1:
-        raise ValueError(f"{config.source}: this config places no part on a node (no [cluster] table and no "
-                         f"'node' key), so each of the {launched[1]} ranks would run it whole: run it without "
-                         "mpiexec, or use a cluster config (configs/cluster-*.toml)")
+        raise ValueError(
+            f"{config.source}: this config places no part on a node (no [cluster] table and no "
+            f"'node' key), so each of the {launched[1]} ranks would run it whole: run it without "
+            "mpiexec, or use a cluster config (configs/cluster-*.toml)"
+        )
 
 
 def check_cluster_config(config) -> None:
@@ -113,12 +119,16 @@ def check_cluster_config(config) -> None:
     sampled = _lattice_or_sample_compound(config.compound)
     if sampled is not None:
         path, mode = sampled
-        raise ValueError(f"{source}: {path}.mode: a {mode!r} compound does not run across ranks (a rank renders "
-                         "its part with neither pixel lattices nor sub-pixel samples, and ranks composite by depth "
-                         "alone); keep it out of cluster configs")
+        raise ValueError(
+            f"{source}: {path}.mode: a {mode!r} compound does not run across ranks (a rank renders "
+            "its part with neither pixel lattices nor sub-pixel samples, and ranks composite by depth "
+            "alone); keep it out of cluster configs"
+        )
     if config.eye_layout == "anaglyph":
-        raise ValueError(f"{source}: output.eye_layout: ranks are composited by depth, and anaglyph eyes share "
-                         "pixels through channel masks; use 'side-by-side'")
+        raise ValueError(
+            f"{source}: output.eye_layout: ranks are composited by depth, and anaglyph eyes share "
+            "pixels through channel masks; use 'side-by-side'"
+        )
 
 
 def _lattice_or_sample_compound(node, path: str = "compound") -> tuple[str, str] | None:
@@ -129,8 +139,14 @@ def _lattice_or_sample_compound(node, path: str = "compound") -> tuple[str, str]
         return None
     if node.mode in ("pixel", "subpixel"):
         return path, node.mode
-    return next((found for i, child in enumerate(node.children)
-                 if (found := _lattice_or_sample_compound(child, f"{path}.children[{i}]")) is not None), None)
+    return next(
+        (
+            found
+            for i, child in enumerate(node.children)
+            if (found := _lattice_or_sample_compound(child, f"{path}.children[{i}]")) is not None
+        ),
+        None,
+    )
 
 
 def world():
@@ -228,4 +244,3 @@ def started(config, size, settings, load_model):
         yield setup
     finally:
         setup.renderer.close()
-

@@ -172,8 +172,14 @@ def block_order(grid: tuple[int, int, int], order: str) -> np.ndarray:
     return coords
 
 
-def block_footprints(ranks: int, width: int, height: int, coverage: float = 1.0, order: str = "kd",
-                     grid: tuple[int, int, int] | None = None) -> Footprints:
+def block_footprints(
+    ranks: int,
+    width: int,
+    height: int,
+    coverage: float = 1.0,
+    order: str = "kd",
+    grid: tuple[int, int, int] | None = None,
+) -> Footprints:
     """The screen rectangles of ``ranks`` blocks of a box seen face-on and centred, whose projection
     covers ``coverage`` of the frame (the same share of width and height); block ``rank`` is the
     rank's part (:func:`block_order`). Parts one behind the other share a rectangle."""
@@ -182,7 +188,7 @@ def block_footprints(ranks: int, width: int, height: int, coverage: float = 1.0,
     gx, gy, gz = grid or grid_for(ranks)
     if gx * gy * gz != ranks:
         raise ValueError(f"grid {grid} does not hold {ranks} parts")
-    side = coverage ** 0.5
+    side = coverage**0.5
     bw, bh = width * side, height * side
     left, top = (width - bw) / 2, (height - bh) / 2
     xs = np.round(left + bw * np.arange(gx + 1) / gx).astype(np.int64)
@@ -228,8 +234,9 @@ def _count_one(x0, x1, y0, y1, a, b, width, order, inverse):
 @nb.njit(cache=True, nogil=True)
 def _count_kernel(rects, lo, hi, width, order, inverse, out):
     for i in range(rects.shape[0]):
-        out[i] = _count_one(rects[i, 0], rects[i, 1], rects[i, 2], rects[i, 3], lo[i], hi[i], width, order,
-                            inverse)[0]
+        out[i] = _count_one(
+            rects[i, 0], rects[i, 1], rects[i, 2], rects[i, 3], lo[i], hi[i], width, order, inverse
+        )[0]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -240,8 +247,17 @@ def _pair_kernel(rects, lo, hi, holds, senders, piece_lo, piece_hi, width, order
             counts[i] = 0
             runs[i] = 0
             continue
-        counts[i], runs[i] = _count_one(rects[r, 0], rects[r, 1], rects[r, 2], rects[r, 3], max(piece_lo[i], lo[r]),
-                                        min(piece_hi[i], hi[r]), width, order, inverse)
+        counts[i], runs[i] = _count_one(
+            rects[r, 0],
+            rects[r, 1],
+            rects[r, 2],
+            rects[r, 3],
+            max(piece_lo[i], lo[r]),
+            min(piece_hi[i], hi[r]),
+            width,
+            order,
+            inverse,
+        )
 
 
 def row_order(height: int, interlace: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -252,13 +268,21 @@ def row_order(height: int, interlace: bool) -> tuple[np.ndarray, np.ndarray]:
     return order.astype(np.int64), inverse
 
 
-def count_in_range(rects: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: int,
-                   order: np.ndarray, inverse: np.ndarray) -> np.ndarray:
+def count_in_range(
+    rects: np.ndarray, lo: np.ndarray, hi: np.ndarray, width: int, order: np.ndarray, inverse: np.ndarray
+) -> np.ndarray:
     """Per query i: the pixels of rectangle ``rects[i]`` at flattened positions ``[lo[i], hi[i])``
     of a frame ``width`` wide whose row slots hold the rows ``order`` (:func:`row_order`)."""
     out = np.empty(len(lo), np.int64)
-    _count_kernel(np.ascontiguousarray(rects, np.int64), np.asarray(lo, np.int64), np.asarray(hi, np.int64),
-                  int(width), order, inverse, out)
+    _count_kernel(
+        np.ascontiguousarray(rects, np.int64),
+        np.asarray(lo, np.int64),
+        np.asarray(hi, np.int64),
+        int(width),
+        order,
+        inverse,
+        out,
+    )
     return out
 
 
@@ -326,8 +350,13 @@ class _Holdings:
         rects = footprints.rects.astype(np.int64).copy()
         n = len(rects)
         area = np.maximum(rects[:, 1] - rects[:, 0], 0) * np.maximum(rects[:, 3] - rects[:, 2], 0)
-        return cls(rects, np.zeros(n, np.int64), np.full(n, footprints.pixels, np.int64), np.ones(n, bool),
-                   encode_cost * area.astype(float))
+        return cls(
+            rects,
+            np.zeros(n, np.int64),
+            np.full(n, footprints.pixels, np.int64),
+            np.ones(n, bool),
+            encode_cost * area.astype(float),
+        )
 
 
 @dataclass(frozen=True)
@@ -351,15 +380,21 @@ class _Pairs:
             m = np.asarray(g.ranks, np.int64)
             bounds = np.asarray(g.bounds, np.int64)
             senders.append(np.tile(m, g.keepers))
-            keepers.append(np.repeat(m[:g.keepers], len(m)))
+            keepers.append(np.repeat(m[: g.keepers], len(m)))
             piece_lo.append(np.repeat(bounds[:-1], len(m)))
             piece_hi.append(np.repeat(bounds[1:], len(m)))
             members.append(m)
-            kept.append(m[:g.keepers])
+            kept.append(m[: g.keepers])
         sizes = np.array([len(m) for m in members])
-        return cls(np.concatenate(senders), np.concatenate(keepers), np.concatenate(piece_lo),
-                   np.concatenate(piece_hi), np.concatenate(members),
-                   np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64), np.concatenate(kept))
+        return cls(
+            np.concatenate(senders),
+            np.concatenate(keepers),
+            np.concatenate(piece_lo),
+            np.concatenate(piece_hi),
+            np.concatenate(members),
+            np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64),
+            np.concatenate(kept),
+        )
 
 
 def _hand_over(held: _Holdings, groups, pairs: _Pairs, work: np.ndarray, width: int, interlace: bool) -> None:
@@ -371,11 +406,21 @@ def _hand_over(held: _Holdings, groups, pairs: _Pairs, work: np.ndarray, width: 
     for gi, g in enumerate(groups):
         members = np.asarray(g.ranks, np.int64)
         had = members[old_holds[members]]
-        box = (np.array([old_rects[had, 0].min(), old_rects[had, 1].max(), old_rects[had, 2].min(),
-                         old_rects[had, 3].max()]) if had.size else np.zeros(4, np.int64))
+        box = (
+            np.array(
+                [
+                    old_rects[had, 0].min(),
+                    old_rects[had, 1].max(),
+                    old_rects[had, 2].min(),
+                    old_rects[had, 3].max(),
+                ]
+            )
+            if had.size
+            else np.zeros(4, np.int64)
+        )
         held.finish[members] = starts[gi] + work[members]
         held.holds[members] = False
-        for j, r in enumerate(members[:g.keepers]):
+        for j, r in enumerate(members[: g.keepers]):
             held.holds[r] = had.size > 0
             held.rects[r] = box
             held.lo[r], held.hi[r] = g.bounds[j], g.bounds[j + 1]
@@ -385,8 +430,14 @@ def _hand_over(held: _Holdings, groups, pairs: _Pairs, work: np.ndarray, width: 
         held.rects[k, 3] = np.minimum(held.rects[k, 3], (held.hi[k] + width - 1) // width)
 
 
-def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, network: Network,
-            bytes_per_pixel: float, interlace: bool = False) -> Prediction:
+def predict(
+    schedule: Schedule,
+    footprints: Footprints,
+    costs: PixelCosts,
+    network: Network,
+    bytes_per_pixel: float,
+    interlace: bool = False,
+) -> Prediction:
     """Play ``schedule`` over ``footprints`` (see the module docstring)."""
     ranks = schedule.ranks
     if footprints.rects.shape != (ranks, 4) or footprints.pixels != schedule.pixels:
@@ -407,8 +458,20 @@ def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, netwo
         s, kp = pairs.senders, pairs.keepers
         counts = np.empty(len(s), np.int64)
         runs = np.empty(len(s), np.int64)  # one run of active pixels per row slot that has any
-        _pair_kernel(held.rects, held.lo, held.hi, held.holds, s, pairs.piece_lo, pairs.piece_hi, width, order,
-                     inverse, counts, runs)
+        _pair_kernel(
+            held.rects,
+            held.lo,
+            held.hi,
+            held.holds,
+            s,
+            pairs.piece_lo,
+            pairs.piece_hi,
+            width,
+            order,
+            inverse,
+            counts,
+            runs,
+        )
         wire = s != kp
         msg_bytes = np.where(wire, counts * bytes_per_pixel + runs * RUN_BYTES + MESSAGE_HEADER_BYTES, 0.0)
         send_b, recv_b = np.bincount(s, msg_bytes, ranks), np.bincount(kp, msg_bytes, ranks)
@@ -425,13 +488,15 @@ def predict(schedule: Schedule, footprints: Footprints, costs: PixelCosts, netwo
             contention = float((load / (2 * nodes * network.bandwidth)).max())
         partners = np.maximum(send_m, recv_m)
         comm = network.latency * partners + np.maximum(
-            np.maximum(send_b, recv_b) / network.rank_bandwidth(partners), contention)
+            np.maximum(send_b, recv_b) / network.rank_bandwidth(partners), contention
+        )
         work = comm + costs.merge * _merge_walk(counts, kp, pairs.piece_hi - pairs.piece_lo, ranks)
 
         before = float(held.finish.max())
         _hand_over(held, groups, pairs, work, width, interlace)
-        rounds.append(Round(float(held.finish.max()) - before, float(msg_bytes.sum()), contention, recv_px,
-                            pairs.kept))
+        rounds.append(
+            Round(float(held.finish.max()) - before, float(msg_bytes.sum()), contention, recv_px, pairs.kept)
+        )
     composite = float(held.finish.max())
 
     owners = np.array([p[0] for p in schedule.pieces if p[0] != 0], np.int64)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
+from typing import Self
 
 import numpy as np
 
@@ -52,7 +53,9 @@ def part_plan(plan: Plan, tasks: tuple[int, ...]) -> Plan:
     plan's output covers the whole frame, as the engine's kernel expects.
     """
     renumber = {old: new for new, old in enumerate(tasks)}
-    kept = tuple(dataclasses.replace(plan.tasks[old], index=new, needs_depth=True) for new, old in enumerate(tasks))
+    kept = tuple(
+        dataclasses.replace(plan.tasks[old], index=new, needs_depth=True) for new, old in enumerate(tasks)
+    )
     regions = []
     for region in plan.regions:
         mine = tuple(renumber[t] for t in region.tasks if t in renumber)
@@ -102,7 +105,7 @@ class PartRenderer:
         self.startup_s = 0.0
         self.last = PartTimings()
 
-    def __enter__(self) -> PartRenderer:
+    def __enter__(self) -> Self:
         self.start()
         return self
 
@@ -115,8 +118,13 @@ class PartRenderer:
         if self.part.kind == "engine":
             from parrender.parallel.engine import Engine
 
-            self.engine = Engine(self.config, self.model, size=self.part.plan.output_size, settings=self.settings,
-                                 plan=self.part.plan)
+            self.engine = Engine(
+                self.config,
+                self.model,
+                size=self.part.plan.output_size,
+                settings=self.settings,
+                plan=self.part.plan,
+            )
             self.engine.start()
         self.startup_s = time.perf_counter() - t0
 
@@ -137,7 +145,9 @@ class PartRenderer:
         tasks, in plan order: the load equalizer between ranks); this rank keeps its task's. Only a
         task part takes a moved share (``cluster.balance``); an empty part has none."""
         if self.part.kind == "engine":
-            raise ValueError("a rank running a local engine does not take shares from the equalizer between ranks")
+            raise ValueError(
+                "a rank running a local engine does not take shares from the equalizer between ranks"
+            )
         if self.part.kind == "task":
             self.share = shares[self.part.tasks[0]]
 
@@ -179,9 +189,16 @@ class PartRenderer:
 
         share = self.share
         eye = self.part.plan.eyes[share.eye_index]
-        frame = render_frame(self.model.tree, camera, size=eye.size, settings=self.settings,
-                             viewport=share.viewport, eye=share.eye, db_range=share.db_range,
-                             eye_base=self.config.eye_base)
+        frame = render_frame(
+            self.model.tree,
+            camera,
+            size=eye.size,
+            settings=self.settings,
+            viewport=share.viewport,
+            eye=share.eye,
+            db_range=share.db_range,
+            eye_base=self.config.eye_base,
+        )
         t0 = time.perf_counter()
         x, y, w, h = frame.result.roi  # tile pixels; outside it the tile is background
         vx, vy = share.viewport[:2]
@@ -191,16 +208,16 @@ class PartRenderer:
         self.depth.fill(self.far)
         if w > 0 and h > 0:
             tile = np.ascontiguousarray(frame.color).view(np.uint32).reshape(frame.color.shape[:2])
-            self.color[y0:y0 + h, x0:x0 + w] = tile[y:y + h, x:x + w]
-            depth = frame.depth[y:y + h, x:x + w]
+            self.color[y0 : y0 + h, x0 : x0 + w] = tile[y : y + h, x : x + w]
+            depth = frame.depth[y : y + h, x : x + w]
             if self.depth_dtype == np.uint16:
                 from parrender.parallel.compositing.kernels import quantize_depth_unorm16
 
                 quantized = np.empty(depth.size, np.uint16)
                 quantize_depth_unorm16(np.ascontiguousarray(depth).reshape(-1), quantized)
-                self.depth[y0:y0 + h, x0:x0 + w] = quantized.reshape(h, w)
+                self.depth[y0 : y0 + h, x0 : x0 + w] = quantized.reshape(h, w)
             else:
-                self.depth[y0:y0 + h, x0:x0 + w] = depth
+                self.depth[y0 : y0 + h, x0 : x0 + w] = depth
         return (x0, y0, max(w, 0), max(h, 0)) if w > 0 and h > 0 else (0, 0, 0, 0), time.perf_counter() - t0
 
 

@@ -71,8 +71,16 @@ class RankLoop:
     the strategy and its options, and the frame timeout; on rank 0 ``balancer`` (a
     ``cluster.balance.RankBalancer``, None: the shares stay) moves the tasks' shares between frames."""
 
-    def __init__(self, comm, renderer, strategy, options: dict, timeout_s: float, startup_timeout_s: float,
-                 balancer=None):
+    def __init__(
+        self,
+        comm,
+        renderer,
+        strategy,
+        options: dict,
+        timeout_s: float,
+        startup_timeout_s: float,
+        balancer=None,
+    ):
         self.comm = comm
         self.rank = comm.rank
         self.size = comm.size
@@ -97,8 +105,10 @@ class RankLoop:
             self.comm.mpi_comm.Abort(code)
 
     def _watchdog_expired(self, label: str) -> None:
-        self.fail(f"rank {self.rank}: {label} did not finish within {self.watchdog.timeout_s:g} s "
-                  "(a rank stopped during compositing; cluster.frame_timeout_s)")
+        self.fail(
+            f"rank {self.rank}: {label} did not finish within {self.watchdog.timeout_s:g} s "
+            "(a rank stopped during compositing; cluster.frame_timeout_s)"
+        )
 
     def _composite(self, image, number: int):
         self.watchdog.arm(f"compositing frame {number}")
@@ -120,13 +130,22 @@ class RankLoop:
         except KeyboardInterrupt:
             raise
         except Exception as exc:  # noqa: BLE001 - any failure of the part ends the job, naming this rank
-            self.fail(f"rank {self.rank}: frame {number}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+            self.fail(
+                f"rank {self.rank}: frame {number}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+            )
 
     def _startup_info(self) -> dict:
         part = self.renderer.part
-        return {"rank": self.rank, "pid": os.getpid(), "host": socket.gethostname(), "kind": part.kind,
-                "tasks": list(part.tasks), "startup_s": self.renderer.startup_s,
-                "workers": len(self.renderer.worker_pids), "worker_pids": self.renderer.worker_pids}
+        return {
+            "rank": self.rank,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "kind": part.kind,
+            "tasks": list(part.tasks),
+            "startup_s": self.renderer.startup_s,
+            "workers": len(self.renderer.worker_pids),
+            "worker_pids": self.renderer.worker_pids,
+        }
 
     # -- rank 0 ----------------------------------------------------------------------------------
     def drive(self, frames: int, warmup: int, camera_at, on_image=None, progress=None) -> ClusterRun:
@@ -140,8 +159,12 @@ class RankLoop:
             self.control.timeout_s = timeout
             run.rank_info = [self._startup_info()] + [statuses[r].info for r in sorted(statuses)]
             # MPI launchers report a vanished rank by its pid and host: this line says which rank that was
-            print("parrender: cluster: " + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}"
-                                                     for i in run.rank_info), file=sys.stderr, flush=True)
+            print(
+                "parrender: cluster: "
+                + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}" for i in run.rank_info),
+                file=sys.stderr,
+                flush=True,
+            )
             watcher = start_watcher(run.rank_info)
             if watcher is not None:
                 self.control.command(Watch(watcher))
@@ -150,8 +173,11 @@ class RankLoop:
                 measured = number >= warmup
                 index = number - warmup
                 if progress is not None:
-                    progress.update("frames " if measured else "warm-up", index if measured else number,
-                                    frames if measured else warmup)
+                    progress.update(
+                        "frames " if measured else "warm-up",
+                        index if measured else number,
+                        frames if measured else warmup,
+                    )
                 camera = camera_at(index)
                 t0 = time.perf_counter()
                 shares = None if self.balancer is None else self.balancer.take()
@@ -166,10 +192,17 @@ class RankLoop:
                     for r, status in statuses.items():
                         previous.ranks[r].composite = status.previous_composite
                 mine = self.renderer.last
-                record = ClusterFrame(index, t3 - t0, t1 - t0, t2 - t1, t3 - t2,
-                                      [RankFrameStats(0, mine.render, mine.depth, stats)]
-                                      + [RankFrameStats(r, statuses[r].render_s, statuses[r].depth_s)
-                                         for r in sorted(statuses)])
+                record = ClusterFrame(
+                    index,
+                    t3 - t0,
+                    t1 - t0,
+                    t2 - t1,
+                    t3 - t2,
+                    [RankFrameStats(0, mine.render, mine.depth, stats)]
+                    + [
+                        RankFrameStats(r, statuses[r].render_s, statuses[r].depth_s) for r in sorted(statuses)
+                    ],
+                )
                 if self.balancer is not None:  # the next frame's shares, from this one's render times
                     record.shares = self.balancer.shares
                     self.balancer.observe({r.rank: r.render_s for r in record.ranks})
@@ -192,10 +225,9 @@ class RankLoop:
         finally:
             if progress is not None:
                 progress.clear()
-        if run.interrupted:
-            # the frame whose compositing was cut short has no figures from the others: drop it
-            if run.frames and any(r.composite is None for r in run.frames[-1].ranks):
-                run.frames.pop()
+        # the frame whose compositing was cut short has no figures from the others: drop it
+        if run.interrupted and run.frames and any(r.composite is None for r in run.frames[-1].ranks):
+            run.frames.pop()
         self.watchdog.close()
         return run
 

@@ -79,7 +79,7 @@ class SparseImage:
         at = 8 * _HEADER
         for part in (self.runs, self.color, self.depth):
             n = part.nbytes
-            out[at:at + n] = part.reshape(-1).view(np.uint8)
+            out[at : at + n] = part.reshape(-1).view(np.uint8)
             at += n
         return out
 
@@ -92,14 +92,21 @@ class SparseImage:
         magic, start, end, n_runs, n_active, itemsize = (int(v) for v in buf[: 8 * _HEADER].view(np.int64))
         dtype = {4: np.float32, 2: np.uint16}.get(itemsize)
         expected = 8 * _HEADER + 8 * n_runs + 4 * n_active + itemsize * n_active if dtype else -1
-        if magic != _MAGIC or dtype is None or n_runs < 0 or n_active < 0 or end < start or buf.size != expected:
+        if (
+            magic != _MAGIC
+            or dtype is None
+            or n_runs < 0
+            or n_active < 0
+            or end < start
+            or buf.size != expected
+        ):
             raise ValueError("message is not a sparse image (bad header or size)")
         at = 8 * _HEADER
-        runs = buf[at:at + 8 * n_runs].view(np.int32).reshape(n_runs, 2)
+        runs = buf[at : at + 8 * n_runs].view(np.int32).reshape(n_runs, 2)
         at += 8 * n_runs
-        color = buf[at:at + 4 * n_active].view(np.uint32)
+        color = buf[at : at + 4 * n_active].view(np.uint32)
         at += 4 * n_active
-        depth = buf[at:at + itemsize * n_active].view(dtype)
+        depth = buf[at : at + itemsize * n_active].view(dtype)
         return cls(start, end, runs, color, depth)
 
     def check(self) -> None:
@@ -170,10 +177,10 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, order, 
             while e < seg_b and depth[e + off] < far:
                 e += 1
             m = e - z
-            dc = out_c[n_act:n_act + m]
-            dd = out_d[n_act:n_act + m]
-            sc = color[z + off:e + off]
-            sd = depth[z + off:e + off]
+            dc = out_c[n_act : n_act + m]
+            dd = out_d[n_act : n_act + m]
+            sc = color[z + off : e + off]
+            sd = depth[z + off : e + off]
             for j in range(m):
                 dc[j] = sc[j]
             for j in range(m):
@@ -189,8 +196,14 @@ def _encode_kernel(color, depth, width, start, end, rx, ry, rw, rh, far, order, 
     return n_runs, n_act
 
 
-def encode(color: np.ndarray, depth: np.ndarray, roi: tuple[int, int, int, int], start: int = 0,
-           end: int | None = None, row_order: np.ndarray | None = None) -> SparseImage:
+def encode(
+    color: np.ndarray,
+    depth: np.ndarray,
+    roi: tuple[int, int, int, int],
+    start: int = 0,
+    end: int | None = None,
+    row_order: np.ndarray | None = None,
+) -> SparseImage:
     """Run-length encode pixels ``[start, end)`` of a dense (H, W) frame, reading only inside ``roi``.
 
     ``color`` uint32 and ``depth`` float32/uint16 of the same shape; ``roi = (x, y, w, h)`` must hold
@@ -214,8 +227,9 @@ def encode(color: np.ndarray, depth: np.ndarray, roi: tuple[int, int, int, int],
     out_c = np.empty(cap_px, np.uint32)
     out_d = np.empty(cap_px, depth.dtype)
     order = _order_or_identity(row_order, h)
-    n_runs, n_act = _encode_kernel(color.reshape(-1), depth.reshape(-1), w, start, end, x0, y0, rw, rh, far,
-                                   order, runs, out_c, out_d)
+    n_runs, n_act = _encode_kernel(
+        color.reshape(-1), depth.reshape(-1), w, start, end, x0, y0, rw, rh, far, order, runs, out_c, out_d
+    )
     # views, not copies: the untouched tail of the worst-case buffers was never faulted in
     return SparseImage(start, end, runs[:n_runs], out_c[:n_act], out_d[:n_act])
 
@@ -273,9 +287,16 @@ def split(image: SparseImage, bounds) -> list[SparseImage]:
     run_ptr = np.empty(k + 1, np.int64)
     px_ptr = np.empty(k + 1, np.int64)
     _split_kernel(image.runs, b, image.start, run_ptr, px_ptr, out_runs)
-    return [SparseImage(int(b[i]), int(b[i + 1]), out_runs[run_ptr[i]:run_ptr[i + 1]],
-                        image.color[px_ptr[i]:px_ptr[i + 1]], image.depth[px_ptr[i]:px_ptr[i + 1]])
-            for i in range(k)]
+    return [
+        SparseImage(
+            int(b[i]),
+            int(b[i + 1]),
+            out_runs[run_ptr[i] : run_ptr[i + 1]],
+            image.color[px_ptr[i] : px_ptr[i + 1]],
+            image.depth[px_ptr[i] : px_ptr[i + 1]],
+        )
+        for i in range(k)
+    ]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -354,13 +375,13 @@ def _merge_kernel(ra, ca, da, rb, cb, db, out_runs, out_c, out_d):
                 out_runs[0, 0] = 0
                 out_runs[0, 1] = 0
                 n_out = 1
-            oc = out_c[n_px:n_px + n]
-            od = out_d[n_px:n_px + n]
+            oc = out_c[n_px : n_px + n]
+            od = out_d[n_px : n_px + n]
             if a_act and b_act:
-                sca = ca[pa:pa + n]
-                sda = da[pa:pa + n]
-                scb = cb[pb:pb + n]
-                sdb = db[pb:pb + n]
+                sca = ca[pa : pa + n]
+                sda = da[pa : pa + n]
+                scb = cb[pb : pb + n]
+                sdb = db[pb : pb + n]
                 for j in range(n):
                     dA = sda[j]
                     dB = sdb[j]
@@ -372,9 +393,9 @@ def _merge_kernel(ra, ca, da, rb, cb, db, out_runs, out_c, out_d):
                     oc[j] = cA
                     od[j] = dA
             elif a_act:
-                _copy_pixels(oc, od, ca[pa:pa + n], da[pa:pa + n])
+                _copy_pixels(oc, od, ca[pa : pa + n], da[pa : pa + n])
             else:
-                _copy_pixels(oc, od, cb[pb:pb + n], db[pb:pb + n])
+                _copy_pixels(oc, od, cb[pb : pb + n], db[pb : pb + n])
             out_runs[n_out - 1, 1] += n
             cur_active[0] += n
             n_px += n
@@ -401,8 +422,9 @@ def merge(front: SparseImage, back: SparseImage) -> SparseImage:
     cap = min(front.active + back.active, front.pixels)
     out_c = np.empty(cap, np.uint32)
     out_d = np.empty(cap, front.depth.dtype)
-    n_runs, n_px = _merge_kernel(front.runs, front.color, front.depth, back.runs, back.color, back.depth,
-                                 out_runs, out_c, out_d)
+    n_runs, n_px = _merge_kernel(
+        front.runs, front.color, front.depth, back.runs, back.color, back.depth, out_runs, out_c, out_d
+    )
     return SparseImage(front.start, front.end, out_runs[:n_runs], out_c[:n_px], out_d[:n_px])
 
 
@@ -413,13 +435,13 @@ def _decode_kernel(runs, color, out, start, background):
     a = 0
     for r in range(runs.shape[0]):
         ina = runs[r, 0]
-        dst = out[p:p + ina]
+        dst = out[p : p + ina]
         for j in range(ina):
             dst[j] = background
         p += ina
         ac = runs[r, 1]
-        dst = out[p:p + ac]
-        src = color[a:a + ac]
+        dst = out[p : p + ac]
+        src = color[a : a + ac]
         for j in range(ac):
             dst[j] = src[j]
         p += ac

@@ -67,9 +67,13 @@ def start_watcher(rank_info: list[dict]) -> str | None:
         ranks = [{key: info[key] for key in ("rank", "pid", "host")} for info in rank_info]
         table = {"inbox": inbox, "pipes": {str(read_end): rank_info[0]["rank"]}, "ranks": ranks}
         # its own session: out of the process groups hydra kills, and out of the terminal's Ctrl-C
-        watcher = subprocess.Popen([sys.executable, "-m", "parrender.cluster.watch", json.dumps(table)],
-                                   stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, pass_fds=(inbox, read_end),
-                                   start_new_session=True)
+        watcher = subprocess.Popen(
+            [sys.executable, "-m", "parrender.cluster.watch", json.dumps(table)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            pass_fds=(inbox, read_end),
+            start_new_session=True,
+        )
         # up before any rank joins (a rank killed before the watcher reads its pipe could not be ordered)
         with watcher.stdout:
             select.select([watcher.stdout], [], [], READY_S)
@@ -146,11 +150,15 @@ def vanished_line(rank: int, rank_info: list[dict]) -> str:
             elsewhere.setdefault(info["host"], []).append(info)
     if not elsewhere:
         return f"{gone} ended without a word (killed by a signal?); stopping every rank"
-    where = "; ".join(f"{other}: " + ", ".join(f"rank {i['rank']} = pid {i['pid']}" for i in infos)
-                      for other, infos in elsewhere.items())
-    return (f"{gone} was the first rank on {host} to end, without a word (killed by a signal, or stopped "
-            f"because a rank on another host ended); ranks elsewhere, which {host} cannot watch ({where}): "
-            "the launcher's report names the pid that ended first; stopping every rank")
+    where = "; ".join(
+        f"{other}: " + ", ".join(f"rank {i['rank']} = pid {i['pid']}" for i in infos)
+        for other, infos in elsewhere.items()
+    )
+    return (
+        f"{gone} was the first rank on {host} to end, without a word (killed by a signal, or stopped "
+        f"because a rank on another host ended); ranks elsewhere, which {host} cannot watch ({where}): "
+        "the launcher's report names the pid that ended first; stopping every rank"
+    )
 
 
 def watch(table: dict, ready=lambda: None) -> str | None:

@@ -23,8 +23,10 @@ MAX_SIDE = 16384
 """Largest output width or height."""
 DEFAULT_FRAMES = 100
 DEFAULT_WARMUP = 3
-REQUIRE_GPU_HELP = ("refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
-                    "timings then measure the CPU, not a GPU")
+REQUIRE_GPU_HELP = (
+    "refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
+    "timings then measure the CPU, not a GPU"
+)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -59,7 +61,9 @@ def parse_view(text: str) -> tuple[float, float, float]:
     try:
         a, e, d = (float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected AZIMUTH,ELEVATION,DISTANCE, got {printable(text)!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected AZIMUTH,ELEVATION,DISTANCE, got {printable(text)!r}"
+        ) from None
     if not all(math.isfinite(v) for v in (a, e, d)):
         raise argparse.ArgumentTypeError(f"expected finite numbers, got {printable(text)!r}")
     if d <= 0:
@@ -83,7 +87,9 @@ def check_writable(path, flag: str, directory: bool = False) -> None:
         while not probe.exists() and probe != probe.parent:
             probe = probe.parent
         if not os.access(probe, os.W_OK | os.X_OK):
-            raise ValueError(f"{flag} {printable(str(target))}: cannot create or write there ({probe} is not writable)")
+            raise ValueError(
+                f"{flag} {printable(str(target))}: cannot create or write there ({probe} is not writable)"
+            )
         return
     if target.is_dir():
         raise ValueError(f"{flag} {printable(str(target))}: is a folder, expected a file name")
@@ -99,9 +105,15 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """The model argument and the kd-tree build options shared by every command that takes a model."""
     parser.add_argument("model", nargs="?", default=None, help=MODEL_HELP)
     parser.add_argument("--leaf-triangles", type=int, default=None, help="kd-tree leaf cap (default 21845)")
-    parser.add_argument("--axis-rule", choices=("longest", "rotate"), default=None,
-                        help="kd-tree split axis: longest box side (default) or rotating x, y, z")
-    parser.add_argument("--no-cache", action="store_true", help="build the tree without reading or writing the cache")
+    parser.add_argument(
+        "--axis-rule",
+        choices=("longest", "rotate"),
+        default=None,
+        help="kd-tree split axis: longest box side (default) or rotating x, y, z",
+    )
+    parser.add_argument(
+        "--no-cache", action="store_true", help="build the tree without reading or writing the cache"
+    )
 
 
 def build_params(args):
@@ -178,13 +190,20 @@ def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) 
     ``--freeze-balance`` (the split moves during the warm-up only)."""
     from parrender.config import BALANCE_MODES
 
-    parser.add_argument("--balance", choices=BALANCE_MODES, default=None,
-                        help="load balancing of the root compound: none (the config's static split), load "
-                             "(Equalizer's load equalizer, from each frame's worker times) or tiles (the tile "
-                             "queue: workers pull screen tiles or kd-tree chunks each frame); default: the config's")
+    parser.add_argument(
+        "--balance",
+        choices=BALANCE_MODES,
+        default=None,
+        help="load balancing of the root compound: none (the config's static split), load "
+        "(Equalizer's load equalizer, from each frame's worker times) or tiles (the tile "
+        "queue: workers pull screen tiles or kd-tree chunks each frame); default: the config's",
+    )
     if freeze:
-        parser.add_argument("--freeze-balance", action="store_true",
-                            help="balance during the warm-up frames, then hold that split for the measured ones")
+        parser.add_argument(
+            "--freeze-balance",
+            action="store_true",
+            help="balance during the warm-up frames, then hold that split for the measured ones",
+        )
 
 
 def apply_balance_arguments(config, args):
@@ -199,14 +218,23 @@ def apply_balance_arguments(config, args):
 # -- runs ----------------------------------------------------------------------------------------
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """Frame count, warm-up, size and every knob's flag: what bench, compare and trade runs share."""
-    parser.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
-                        help=f"frames to measure (default {DEFAULT_FRAMES})")
-    parser.add_argument("--warmup", type=int, default=DEFAULT_WARMUP,
-                        help=f"frames rendered before measuring (JIT, shader and cache warm-up; default {DEFAULT_WARMUP})")
+    parser.add_argument(
+        "--frames", type=int, default=DEFAULT_FRAMES, help=f"frames to measure (default {DEFAULT_FRAMES})"
+    )
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=DEFAULT_WARMUP,
+        help=f"frames rendered before measuring (JIT, shader and cache warm-up; default {DEFAULT_WARMUP})",
+    )
     from parrender.decomp.compound import DEFAULT_SIZE
 
-    parser.add_argument("--size", type=parse_size, default=None,
-                        help=f"WIDTHxHEIGHT (default: the config's size, else {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument(
+        "--size",
+        type=parse_size,
+        default=None,
+        help=f"WIDTHxHEIGHT (default: the config's size, else {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})",
+    )
     add_render_arguments(parser)
     add_knob_arguments(parser, knobs.ENGINE)
 
@@ -227,8 +255,13 @@ def check_run_arguments(args) -> None:
 # -- camera --------------------------------------------------------------------------------------
 def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
     """Camera selection shared by render, bench, compare and trade."""
-    parser.add_argument("--view", type=parse_view, default=None, metavar="AZ,EL,DIST",
-                        help="orbit camera: azimuth and elevation in degrees, distance in model radii")
+    parser.add_argument(
+        "--view",
+        type=parse_view,
+        default=None,
+        metavar="AZ,EL,DIST",
+        help="orbit camera: azimuth and elevation in degrees, distance in model radii",
+    )
     parser.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
     parser.add_argument("--frame", type=int, default=0, help="frame of the camera path or spin (default 0)")
 

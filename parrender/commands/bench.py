@@ -14,10 +14,18 @@ import sys
 from pathlib import Path
 
 from parrender import knobs
-from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
-                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments,
-                                     check_run_arguments, given_knobs, load_model_showing_progress,
-                                     render_settings_from_args)
+from parrender.commands.args import (
+    add_balance_arguments,
+    add_camera_arguments,
+    add_model_arguments,
+    add_run_arguments,
+    apply_balance_arguments,
+    apply_engine_arguments,
+    check_run_arguments,
+    given_knobs,
+    load_model_showing_progress,
+    render_settings_from_args,
+)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.summary import OVERHEAD_DEFINITION
 
@@ -52,19 +60,35 @@ def register(subparsers) -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )  # fmt: skip
     add_model_arguments(parser)
-    parser.add_argument("-c", "--config", default=None,
-                        help="decomposition config (file or shipped name, e.g. db-2; default single)")
+    parser.add_argument(
+        "-c",
+        "--config",
+        default=None,
+        help="decomposition config (file or shipped name, e.g. db-2; default single)",
+    )
     add_run_arguments(parser)
     add_balance_arguments(parser)
     add_camera_arguments(parser)
-    parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
-    parser.add_argument("--no-engine", action="store_true",
-                        help="render in this process with one context (no workers) to show the engine's cost")
-    parser.add_argument("--idle-aa", action="store_true",
-                        help="idle anti-aliasing: one jittered sample a frame, accumulated up to --aa N while "
-                             "the camera holds still (a camera change restarts; see configs/paths/hold.path)")
-    parser.add_argument("--json", type=Path, default=None, help="write every frame's timings and the run's identity")
-    parser.add_argument("--csv", type=Path, default=None, help="write one row per frame (IceT SimpleTiming style)")
+    parser.add_argument(
+        "--demo-colors", action="store_true", help="tint each worker's part with its own colour"
+    )
+    parser.add_argument(
+        "--no-engine",
+        action="store_true",
+        help="render in this process with one context (no workers) to show the engine's cost",
+    )
+    parser.add_argument(
+        "--idle-aa",
+        action="store_true",
+        help="idle anti-aliasing: one jittered sample a frame, accumulated up to --aa N while "
+        "the camera holds still (a camera change restarts; see configs/paths/hold.path)",
+    )
+    parser.add_argument(
+        "--json", type=Path, default=None, help="write every frame's timings and the run's identity"
+    )
+    parser.add_argument(
+        "--csv", type=Path, default=None, help="write one row per frame (IceT SimpleTiming style)"
+    )
     return parser
 
 
@@ -94,12 +118,16 @@ def _run(args) -> int:
         flags = ", ".join(knobs.BY_NAME[name].flag for name in engine_only)
         raise ValueError(f"--no-engine renders in this process: {flags} apply only to the engine")
     if args.no_engine and config.worker_count() != 1:
-        raise ValueError(f"--no-engine renders the whole frame in one context; it cannot run config "
-                         f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single")
+        raise ValueError(
+            f"--no-engine renders the whole frame in one context; it cannot run config "
+            f"{config.name!r} ({config.worker_count()} workers): drop -c or use -c single"
+        )
     size = output_size(config, args.size)
     settings = render_settings_from_args(args)
     if args.idle_aa and (args.aa if args.aa is not None else config.render.apply(settings).aa) < 2:
-        raise ValueError("--idle-aa accumulates up to --aa N samples while the camera holds: give --aa 2 or more")
+        raise ValueError(
+            "--idle-aa accumulates up to --aa N samples while the camera holds: give --aa 2 or more"
+        )
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     refuse_mpi_for_plain_config(config)
     if config.cluster is not None:
@@ -133,11 +161,17 @@ def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
     """A cluster config: this process is one MPI rank of the run (``cluster.launch``)."""
     from parrender.measure.cluster_bench import BenchRequest, run_cluster_bench
 
-    for flag, given in (("--no-engine", args.no_engine), ("--demo-colors", args.demo_colors),
-                        ("--freeze-balance", args.freeze_balance), ("--idle-aa", args.idle_aa),
-                        ("--aa N > 1", config.render.apply(settings).aa > 1)):
+    for flag, given in (
+        ("--no-engine", args.no_engine),
+        ("--demo-colors", args.demo_colors),
+        ("--freeze-balance", args.freeze_balance),
+        ("--idle-aa", args.idle_aa),
+        ("--aa N > 1", config.render.apply(settings).aa > 1),
+    ):
         if given:
-            raise ValueError(f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)")
+            raise ValueError(
+                f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)"
+            )
     return run_cluster_bench(BenchRequest(
         config, size, settings, args.frames, args.warmup,
         load_model=lambda: load_model_showing_progress(args, progress),
@@ -156,12 +190,16 @@ def _print_samples(result, idle: bool) -> None:
     counts = sample_counts(result.frames)
     if idle:
         full = sum(1 for n in counts["samples"] if n >= aa)
-        print(f"idle anti-aliasing (up to {aa} samples): displayed frames had median {counts['median']:g} samples "
-              f"(min {counts['min']}, max {counts['max']}); {full} of {len(result.frames)} had all {aa}; "
-              f"{counts['rendered_frames']} rendered a sample")
+        print(
+            f"idle anti-aliasing (up to {aa} samples): displayed frames had median {counts['median']:g} samples "
+            f"(min {counts['min']}, max {counts['max']}); {full} of {len(result.frames)} had all {aa}; "
+            f"{counts['rendered_frames']} rendered a sample"
+        )
     else:
-        print(f"anti-aliasing: every displayed frame averages {counts['median']:g} jittered samples "
-              "(frame and stage times are per displayed frame)")
+        print(
+            f"anti-aliasing: every displayed frame averages {counts['median']:g} jittered samples "
+            "(frame and stage times are per displayed frame)"
+        )
 
 
 def _write_outputs(args, result) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 
 def read_camera_path(args):
@@ -27,7 +27,9 @@ def camera_from_args(args, tree=None, camera_path=None):
     return spin_camera(args.frame, distance=fit_distance(tree, args.size[0] / args.size[1]))
 
 
-def camera_sequence(camera_path=None, view=None, start: int = 0, fit=None) -> tuple[Callable[[int], object], str]:
+def camera_sequence(
+    camera_path=None, view=None, start: int = 0, fit=None
+) -> tuple[Callable[[int], object], str]:
     """``(frame -> Camera, description)``: the eqPly spin, a spin from ``view``, or a camera path.
 
     Frame numbers may be negative (warm-up frames run before frame 0), so the measured frames are
@@ -35,23 +37,33 @@ def camera_sequence(camera_path=None, view=None, start: int = 0, fit=None) -> tu
     distance where the model's bounding sphere fills the view (``camera.fit_distance``); ``view``
     and camera paths keep their own distances.
     """
-    from parrender.render.camera import (DEFAULT_DISTANCE, Camera, CameraPath, fit_distance, load_camera_path,
-                                         spin_camera)
+    from parrender.render.camera import (
+        DEFAULT_DISTANCE,
+        Camera,
+        CameraPath,
+        fit_distance,
+        load_camera_path,
+        spin_camera,
+    )
 
     first = f", first frame {start}" if start else ""
     if camera_path is not None:
         # a loaded path is used as it is: callers that check the file early do not read it twice
         path = camera_path if isinstance(camera_path, CameraPath) else load_camera_path(camera_path)
         camera_path = path.source
-        return (lambda f: path.camera_at(start + f)), f"path {camera_path} ({path.loop_frames} frames a loop{first})"
+        return (
+            lambda f: path.camera_at(start + f)
+        ), f"path {camera_path} ({path.loop_frames} frames a loop{first})"
     if view is not None:
         azimuth, elevation, distance = view
         return (
-            lambda f: Camera.orbit(azimuth + (start + f) % 360, elevation, distance)
-        ), f"spin from azimuth {azimuth:g}, elevation {elevation:g}, distance {distance:g}, 1 deg a frame{first}"
+            (lambda f: Camera.orbit(azimuth + (start + f) % 360, elevation, distance)),
+            f"spin from azimuth {azimuth:g}, elevation {elevation:g}, distance {distance:g}, 1 deg a frame{first}",
+        )
     if fit is None:
         return (lambda f: spin_camera(start + f)), f"spin, 1 deg a frame{first}"
     tree, (width, height) = fit
     distance = fit_distance(tree, width / height) if tree is not None else DEFAULT_DISTANCE
-    return (lambda f: spin_camera(start + f, distance=distance)), \
-        f"spin at distance {distance:.4g} (bounding sphere fitted to the view), 1 deg a frame{first}"
+    return (
+        lambda f: spin_camera(start + f, distance=distance)
+    ), f"spin at distance {distance:.4g} (bounding sphere fitted to the view), 1 deg a frame{first}"

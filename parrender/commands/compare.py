@@ -16,9 +16,17 @@ import sys
 import time
 from pathlib import Path
 
-from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
-                                     add_run_arguments, apply_balance_arguments, apply_engine_arguments, check_run_arguments, load_model_from_args,
-                                     render_settings_from_args)
+from parrender.commands.args import (
+    add_balance_arguments,
+    add_camera_arguments,
+    add_model_arguments,
+    add_run_arguments,
+    apply_balance_arguments,
+    apply_engine_arguments,
+    check_run_arguments,
+    load_model_from_args,
+    render_settings_from_args,
+)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_PICTURE_FRAME
 from parrender.measure.summary import OVERHEAD_DEFINITION
@@ -44,24 +52,55 @@ def register(subparsers) -> argparse.ArgumentParser:
             action.nargs = "*"
             action.default = []
             action.help = "PLY files or synth specs (default: the built-in model)"
-    parser.add_argument("-c", "--config", action="extend", nargs="+", required=True, metavar="CONFIG",
-                        help=f"configs to compare (files or shipped names); {BASELINE} is added as the baseline")
+    parser.add_argument(
+        "-c",
+        "--config",
+        action="extend",
+        nargs="+",
+        required=True,
+        metavar="CONFIG",
+        help=f"configs to compare (files or shipped names); {BASELINE} is added as the baseline",
+    )
     add_run_arguments(parser)
     add_balance_arguments(parser)
-    parser.add_argument("--balance-pairs", action="store_true",
-                        help="run each config that has a 2d or db compound twice, static (balance none) and "
-                             "balanced (balance load), and compare the two in the report")
+    parser.add_argument(
+        "--balance-pairs",
+        action="store_true",
+        help="run each config that has a 2d or db compound twice, static (balance none) and "
+        "balanced (balance load), and compare the two in the report",
+    )
     add_camera_arguments(parser)
-    parser.add_argument("--picture-frame", type=int, default=DEFAULT_PICTURE_FRAME,
-                        help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})")
-    parser.add_argument("-o", "--output", type=Path, default=Path("report"), help="report folder (default report/)")
-    parser.add_argument("--trade", nargs="?", const="db-2", default=None, metavar="CONFIG",
-                        help="add the speed-vs-accuracy section (parrender trade) for the first model and CONFIG "
-                             "(default db-2)")
-    parser.add_argument("--trade-frames", type=int, default=DEFAULT_TRADE_FRAMES,
-                        help=f"frames per trade setting (default {DEFAULT_TRADE_FRAMES})")
-    parser.add_argument("--trade-setting", action="append", default=None, metavar="NAME",
-                        help="only these trade settings (repeatable; see parrender trade --help)")
+    parser.add_argument(
+        "--picture-frame",
+        type=int,
+        default=DEFAULT_PICTURE_FRAME,
+        help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})",
+    )
+    parser.add_argument(
+        "-o", "--output", type=Path, default=Path("report"), help="report folder (default report/)"
+    )
+    parser.add_argument(
+        "--trade",
+        nargs="?",
+        const="db-2",
+        default=None,
+        metavar="CONFIG",
+        help="add the speed-vs-accuracy section (parrender trade) for the first model and CONFIG "
+        "(default db-2)",
+    )
+    parser.add_argument(
+        "--trade-frames",
+        type=int,
+        default=DEFAULT_TRADE_FRAMES,
+        help=f"frames per trade setting (default {DEFAULT_TRADE_FRAMES})",
+    )
+    parser.add_argument(
+        "--trade-setting",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="only these trade settings (repeatable; see parrender trade --help)",
+    )
     parser.set_defaults(frames=DEFAULT_FRAMES)
     return parser
 
@@ -79,7 +118,10 @@ def run(args) -> int:
     if args.balance_pairs and args.balance is not None:
         raise ValueError("--balance-pairs runs each config with both balance modes: leave out --balance")
     progress = Progress()
-    configs = [apply_balance_arguments(apply_engine_arguments(resolve_config(name), args), args) for name in args.config]
+    configs = [
+        apply_balance_arguments(apply_engine_arguments(resolve_config(name), args), args)
+        for name in args.config
+    ]
     if args.balance_pairs and all(paired_configs(c)[0][1] is None for c in configs):
         raise ValueError("--balance-pairs: none of the configs has a 2d or db compound to balance")
     settings = render_settings_from_args(args)
@@ -89,7 +131,9 @@ def run(args) -> int:
     models = []
     try:
         for spec in args.model or [None]:
-            progress.status(f"loading {spec or 'the default model'} (building the kd-tree if it is not cached)...")
+            progress.status(
+                f"loading {spec or 'the default model'} (building the kd-tree if it is not cached)..."
+            )
             one = copy.copy(args)
             one.model = spec
             t0 = time.perf_counter()
@@ -104,16 +148,37 @@ def run(args) -> int:
     def cameras(model):
         return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
 
-    doc = compare(models, configs, size, settings, args.frames, args.warmup, cameras, args.picture_frame,
-                  out_dir, progress, freeze_balance=args.freeze_balance, balance_pairs=args.balance_pairs)
+    doc = compare(
+        models,
+        configs,
+        size,
+        settings,
+        args.frames,
+        args.warmup,
+        cameras,
+        args.picture_frame,
+        out_dir,
+        progress,
+        freeze_balance=args.freeze_balance,
+        balance_pairs=args.balance_pairs,
+    )
     if args.trade is not None and doc["complete"]:
         from parrender.measure.trade import SETTINGS as TRADE_SETTINGS
         from parrender.measure.trade import run_trade, settings_by_name
 
         trade_config = resolve_config(args.trade)
         chosen = settings_by_name(args.trade_setting) if args.trade_setting else list(TRADE_SETTINGS)
-        doc["trade"] = run_trade(models[0][0], trade_config, size, settings, args.trade_frames, args.warmup,
-                                 *cameras(models[0][0]), chosen, progress=progress)
+        doc["trade"] = run_trade(
+            models[0][0],
+            trade_config,
+            size,
+            settings,
+            args.trade_frames,
+            args.warmup,
+            *cameras(models[0][0]),
+            chosen,
+            progress=progress,
+        )
         if not doc["trade"]["complete"]:
             doc["complete"] = False
     paths = write_report(doc, out_dir)

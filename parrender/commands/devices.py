@@ -18,7 +18,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "from a context made on each in a fresh process.",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    parser.add_argument("--no-gl", action="store_true", help="only ask EGL; create no GL context (no renderer strings)")
+    parser.add_argument(
+        "--no-gl", action="store_true", help="only ask EGL; create no GL context (no renderer strings)"
+    )
     return parser
 
 

@@ -16,8 +16,11 @@ SURFACE_NAMES = {0: "open", 1: "closed", -1: "closed (wound clockwise)"}
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``info`` to the command line."""
-    parser = subparsers.add_parser("info", help="model, kd-tree and cache statistics",
-                                   description="Load (or build and cache) a model and print its statistics.")
+    parser = subparsers.add_parser(
+        "info",
+        help="model, kd-tree and cache statistics",
+        description="Load (or build and cache) a model and print its statistics.",
+    )
     add_model_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print JSON instead of text")
     return parser
@@ -62,8 +65,11 @@ def run(args) -> int:
             "vertex_duplication": tree.vertex_count / max(model.source_vertices, 1),
         },
         "timings_s": model.timings,
-        "cache": {"path": str(model.cache_path) if model.cache_path else None, "hit": model.cache_hit,
-                  "verified": model.verified},
+        "cache": {
+            "path": str(model.cache_path) if model.cache_path else None,
+            "hit": model.cache_hit,
+            "verified": model.verified,
+        },
         "content_hash": model.content_hash,
         "comments": model.comments,
         "skipped": _skipped_json(_ply_header(model.source)),
@@ -73,22 +79,32 @@ def run(args) -> int:
         return 0
     t = info["tree"]
     print(f"model        {info['model']}  ({printable(info['source'])})")
-    print(f"source       {model.source_vertices:,} vertices, {model.source_triangles:,} triangles"
-          f"{', colors' if tree.has_colors else ''}, {info['surface']} surface"
-          f"{' (back faces skipped when seen from outside)' if tree.closed_surface else ''}")
-    print(f"tree         {tree.vertex_count:,} vertices ({t['vertex_duplication']:.3f}x, duplicated at leaf borders), "
-          f"{tree.triangle_count:,} triangles")
+    print(
+        f"source       {model.source_vertices:,} vertices, {model.source_triangles:,} triangles"
+        f"{', colors' if tree.has_colors else ''}, {info['surface']} surface"
+        f"{' (back faces skipped when seen from outside)' if tree.closed_surface else ''}"
+    )
+    print(
+        f"tree         {tree.vertex_count:,} vertices ({t['vertex_duplication']:.3f}x, duplicated at leaf borders), "
+        f"{tree.triangle_count:,} triangles"
+    )
     print(f"bounds       min {_fmt3(lo)}  max {_fmt3(hi)}")
     print(f"normalized   center {_fmt3(tree.normalization.center)}  scale {tree.normalization.scale:.9g}")
-    print(f"kd-tree      {t['nodes']} nodes, {t['leaves']} leaves, depth {t['depth']}, axis {t['axis_rule']}, "
-          f"leaf cap {t['max_leaf_triangles']:,} triangles")
+    print(
+        f"kd-tree      {t['nodes']} nodes, {t['leaves']} leaves, depth {t['depth']}, axis {t['axis_rule']}, "
+        f"leaf cap {t['max_leaf_triangles']:,} triangles"
+    )
     for label, key in (("leaf tris", "leaf_triangles"), ("leaf verts", "leaf_vertices")):
         s = t[key]
-        print(f"{label:<12} min {s['min']:,}  median {s['median']:,.0f}  mean {s['mean']:,.1f}  max {s['max']:,}")
+        print(
+            f"{label:<12} min {s['min']:,}  median {s['median']:,.0f}  mean {s['mean']:,.1f}  max {s['max']:,}"
+        )
     times = "  ".join(f"{k.removesuffix('_s')} {v * 1000:.1f} ms" for k, v in model.timings.items())
     print(f"timings      {times}")
     hit = "hit" if model.cache_hit else "built"
-    print(f"cache        {model.cache_path or 'disabled'} ({hit}{', verified ' + model.verified if model.verified else ''})")
+    print(
+        f"cache        {model.cache_path or 'disabled'} ({hit}{', verified ' + model.verified if model.verified else ''})"
+    )
     _print_skipped(info["skipped"])
     for comment in model.comments[:5]:
         print(f"comment      {printable(comment)}")
@@ -118,8 +134,10 @@ def _skipped_json(header) -> dict:
     unused = unused_parts(header)
     return {
         "elements": [{"name": e.name, "count": e.count} for e in unused.elements],
-        "properties": [{"element": el, "name": p.name, "type": ("list " if p.is_list else "") + p.type}
-                       for el, p in unused.properties],
+        "properties": [
+            {"element": el, "name": p.name, "type": ("list " if p.is_list else "") + p.type}
+            for el, p in unused.properties
+        ],
     }
 
 
@@ -162,8 +180,10 @@ def _info_without_triangles(args, error) -> int:
         return 0
     used = ", ".join(f"{e.name} ({e.count:,})" for e in header.elements if e.name not in skipped_names)
     print(f"model        {info['model']}  ({printable(info['source'])})")
-    print(f"source       {mesh.vertex_count:,} vertices, no triangles: nothing to draw "
-          "(render and bench need triangles: faces or tristrips)")
+    print(
+        f"source       {mesh.vertex_count:,} vertices, no triangles: nothing to draw "
+        "(render and bench need triangles: faces or tristrips)"
+    )
     print(f"used         {printable(used, 2000)}")
     if lo is not None:
         print(f"bounds       min {_fmt3(lo)}  max {_fmt3(hi)}")
@@ -179,8 +199,12 @@ def _stats(values) -> dict:
     values = np.asarray(values)
     if values.size == 0:
         return {"min": 0, "median": 0, "mean": 0.0, "max": 0}
-    return {"min": int(values.min()), "median": float(np.median(values)), "mean": float(values.mean()),
-            "max": int(values.max())}
+    return {
+        "min": int(values.min()),
+        "median": float(np.median(values)),
+        "mean": float(values.mean()),
+        "max": int(values.max()),
+    }
 
 
 def _fmt3(v) -> str:

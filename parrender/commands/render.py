@@ -5,9 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from parrender.commands.args import (add_balance_arguments, add_camera_arguments, add_model_arguments,
-                                     add_render_arguments, apply_balance_arguments, check_writable,
-                                     load_model_from_args, parse_size, render_settings_from_args)
+from parrender.commands.args import (
+    add_balance_arguments,
+    add_camera_arguments,
+    add_model_arguments,
+    add_render_arguments,
+    apply_balance_arguments,
+    check_writable,
+    load_model_from_args,
+    parse_size,
+    render_settings_from_args,
+)
 from parrender.commands.cameras import camera_from_args, read_camera_path
 
 NAME = "render"
@@ -21,15 +29,28 @@ def register(subparsers) -> argparse.ArgumentParser:
     """Add ``render`` to the command line."""
     from parrender.decomp.compound import DEFAULT_SIZE
 
-    parser = subparsers.add_parser("render", help="render one frame to a PNG",
-                                   description="Render one frame, in-process, or through the engine with -c CONFIG.")
+    parser = subparsers.add_parser(
+        "render",
+        help="render one frame to a PNG",
+        description="Render one frame, in-process, or through the engine with -c CONFIG.",
+    )
     add_model_arguments(parser)
     parser.add_argument("-o", "--output", type=Path, default=Path("frame.png"), help="PNG to write")
-    parser.add_argument("-c", "--config", default=None, help="decomposition config (file or shipped name, e.g. db-2)")
-    parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE,
-                        help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
-    parser.add_argument("--depth", type=Path, default=None, help="also write the depth buffer as .npy (no -c)")
-    parser.add_argument("--demo-colors", action="store_true", help="tint each worker's part with its own colour")
+    parser.add_argument(
+        "-c", "--config", default=None, help="decomposition config (file or shipped name, e.g. db-2)"
+    )
+    parser.add_argument(
+        "--size",
+        type=parse_size,
+        default=DEFAULT_SIZE,
+        help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})",
+    )
+    parser.add_argument(
+        "--depth", type=Path, default=None, help="also write the depth buffer as .npy (no -c)"
+    )
+    parser.add_argument(
+        "--demo-colors", action="store_true", help="tint each worker's part with its own colour"
+    )
     add_camera_arguments(parser)
     add_render_arguments(parser)
     # one frame: the balancer settles over BALANCE_SETTLE_FRAMES of the same camera first, so
@@ -72,9 +93,12 @@ def _run(args) -> int:
         if settings.aa > 1:
             if args.depth is not None:
                 raise ValueError("--depth writes one sample's depth: it cannot go with --aa > 1")
-            color, _ = render_accumulated(lambda jitter: render_frame(model.tree, camera, size=args.size,
-                                                                      settings=settings, jitter=jitter).color,
-                                          settings.aa)
+            color, _ = render_accumulated(
+                lambda jitter: (
+                    render_frame(model.tree, camera, size=args.size, settings=settings, jitter=jitter).color
+                ),
+                settings.aa,
+            )
             write_png(args.output, color)
             print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel)")
             return 0
@@ -82,7 +106,9 @@ def _run(args) -> int:
         write_png(args.output, frame.color)
         if args.depth is not None:
             np.save(args.depth, frame.depth)
-        print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)")
+        print(
+            f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)"
+        )
         return 0
     from parrender.measure.antialias import AntiAliased
     from parrender.parallel.pipeline import open_engine
@@ -98,9 +124,11 @@ def _run(args) -> int:
         image = target.render(camera)
         timings = target.last_timings
     write_png(args.output, image)
-    print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
-          f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
-          f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)")
+    print(
+        f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
+        f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
+        f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)"
+    )
     return 0
 
 
@@ -119,10 +147,15 @@ def _render_across_ranks(args, config, camera_path) -> int:
     from parrender.render.single import write_png
 
     settings = render_settings_from_args(args)
-    for flag, given in (("--depth", args.depth is not None), ("--demo-colors", args.demo_colors),
-                        ("--aa N > 1", config.render.apply(settings).aa > 1)):
+    for flag, given in (
+        ("--depth", args.depth is not None),
+        ("--demo-colors", args.demo_colors),
+        ("--aa N > 1", config.render.apply(settings).aa > 1),
+    ):
         if given:
-            raise ValueError(f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)")
+            raise ValueError(
+                f"{flag} does not apply to cluster config {config.name!r} (its parts run on MPI ranks)"
+            )
 
     def load():
         t0 = time.perf_counter()
@@ -130,15 +163,28 @@ def _render_across_ranks(args, config, camera_path) -> int:
 
     size = output_size(config, args.size)
     with started(config, size, settings, load) as setup:
-        balancer = balancer_for(config, setup)  # the load equalizer between ranks settles first, as the engine's
-        loop = RankLoop(setup.comm, setup.renderer, setup.strategy, setup.options, config.cluster.frame_timeout_s,
-                        config.engine.startup_timeout_s, balancer=balancer)
+        balancer = balancer_for(
+            config, setup
+        )  # the load equalizer between ranks settles first, as the engine's
+        loop = RankLoop(
+            setup.comm,
+            setup.renderer,
+            setup.strategy,
+            setup.options,
+            config.cluster.frame_timeout_s,
+            config.engine.startup_timeout_s,
+            balancer=balancer,
+        )
         if setup.comm.rank != 0:
             return loop.follow()
         camera = camera_from_args(args, setup.model.tree, camera_path)
         frames = []
-        run = loop.drive(1, BALANCE_SETTLE_FRAMES if balancer is not None else 0, lambda index: camera,
-                         on_image=lambda index, image: frames.append(image.copy()))
+        run = loop.drive(
+            1,
+            BALANCE_SETTLE_FRAMES if balancer is not None else 0,
+            lambda index: camera,
+            on_image=lambda index, image: frames.append(image.copy()),
+        )
         if run.interrupted or not frames:
             print("parrender: interrupted", file=sys.stderr)
             sys.stdout.flush()
@@ -146,6 +192,8 @@ def _render_across_ranks(args, config, camera_path) -> int:
             return INTERRUPTED_EXIT
         height, width = frames[0].shape
         write_png(args.output, frames[0].view(np.uint8).reshape(height, width, 4))
-        print(f"wrote {args.output} ({width}x{height}, config {config.name}, {setup.comm.size} ranks, "
-              f"{setup.strategy_name} between them, frame {run.frames[0].wall * 1000:.1f} ms)")
+        print(
+            f"wrote {args.output} ({width}x{height}, config {config.name}, {setup.comm.size} ranks, "
+            f"{setup.strategy_name} between them, frame {run.frames[0].wall * 1000:.1f} ms)"
+        )
     return 0

@@ -14,9 +14,16 @@ import sys
 from pathlib import Path
 
 from parrender import knobs
-from parrender.commands.args import (add_camera_arguments, add_model_arguments, add_run_arguments,
-                                     apply_engine_arguments, check_run_arguments, given_knobs,
-                                     load_model_showing_progress, render_settings_from_args)
+from parrender.commands.args import (
+    add_camera_arguments,
+    add_model_arguments,
+    add_run_arguments,
+    apply_engine_arguments,
+    check_run_arguments,
+    given_knobs,
+    load_model_showing_progress,
+    render_settings_from_args,
+)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.trade import DEFAULT_FRAMES, FULL, GROUND_TRUTH_SAMPLES, SETTINGS
 
@@ -57,15 +64,35 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("-c", "--config", default="db-2", help="decomposition config (default db-2)")
     add_run_arguments(parser)
     add_camera_arguments(parser)
-    parser.add_argument("--setting", action="append", default=None, metavar="NAME",
-                        help="measure only these settings (repeatable; full precision is always measured)")
-    parser.add_argument("--truth-samples", type=_truth_samples, default=GROUND_TRUTH_SAMPLES, metavar="N",
-                        help=f"jittered samples a pixel of the ground truth (default {GROUND_TRUTH_SAMPLES})")
+    parser.add_argument(
+        "--setting",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="measure only these settings (repeatable; full precision is always measured)",
+    )
+    parser.add_argument(
+        "--truth-samples",
+        type=_truth_samples,
+        default=GROUND_TRUTH_SAMPLES,
+        metavar="N",
+        help=f"jittered samples a pixel of the ground truth (default {GROUND_TRUTH_SAMPLES})",
+    )
     pick = parser.add_mutually_exclusive_group()
-    pick.add_argument("--target-ms", type=_positive, default=None, metavar="T",
-                      help="recommend the most accurate setting (PSNR vs the ground truth) within T ms a frame")
-    pick.add_argument("--min-psnr", type=_positive, default=None, metavar="P",
-                      help="recommend the fastest setting with PSNR >= P dB against the ground truth")
+    pick.add_argument(
+        "--target-ms",
+        type=_positive,
+        default=None,
+        metavar="T",
+        help="recommend the most accurate setting (PSNR vs the ground truth) within T ms a frame",
+    )
+    pick.add_argument(
+        "--min-psnr",
+        type=_positive,
+        default=None,
+        metavar="P",
+        help="recommend the fastest setting with PSNR >= P dB against the ground truth",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the settings' figures and errors")
     parser.add_argument("--plot", type=Path, default=None, help="write the time-vs-error scatter plot (PNG)")
     parser.set_defaults(frames=DEFAULT_FRAMES)
@@ -84,27 +111,48 @@ def run(args) -> int:
     check_run_arguments(args)
     given = [knobs.BY_NAME[name].flag for name in given_knobs(args, knobs.TRADED)]
     if given:
-        raise ValueError(f"trade sets the knobs itself, starting from full precision; drop {', '.join(given)} "
-                         "(use --setting NAME to choose settings)")
+        raise ValueError(
+            f"trade sets the knobs itself, starting from full precision; drop {', '.join(given)} "
+            "(use --setting NAME to choose settings)"
+        )
     chosen = settings_by_name(args.setting) if args.setting else list(SETTINGS)
-    config = apply_engine_arguments(resolve_config(args.config), args)  # the knobs trade leaves (upscale filter)
+    config = apply_engine_arguments(
+        resolve_config(args.config), args
+    )  # the knobs trade leaves (upscale filter)
     size = output_size(config, args.size)
     settings = render_settings_from_args(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     progress = Progress()
     model, _ = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
-    doc = run_trade(model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc, chosen, progress,
-                    truth_samples=args.truth_samples)
-    print(f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
-          f"{doc['size'][0]}x{doc['size'][1]}, {args.frames} frames")
+    doc = run_trade(
+        model,
+        config,
+        size,
+        settings,
+        args.frames,
+        args.warmup,
+        camera_at,
+        camera_desc,
+        chosen,
+        progress,
+        truth_samples=args.truth_samples,
+    )
+    print(
+        f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
+        f"{doc['size'][0]}x{doc['size'][1]}, {args.frames} frames"
+    )
     if doc["reference"]:
-        print(f"reference: full-precision single context, {doc['reference']['frame_ms_median']:.1f} ms a frame "
-              f"in-process; speedup is against '{FULL}' through the same config")
+        print(
+            f"reference: full-precision single context, {doc['reference']['frame_ms_median']:.1f} ms a frame "
+            f"in-process; speedup is against '{FULL}' through the same config"
+        )
     if doc["ground_truth"]:
         truth = doc["ground_truth"]
-        print(f"ground truth: {truth['samples']} jittered samples a pixel in one context "
-              f"({truth['frame_ms']:.0f} ms a frame); '*' marks the Pareto front against it")
+        print(
+            f"ground truth: {truth['samples']} jittered samples a pixel in one context "
+            f"({truth['frame_ms']:.0f} ms a frame); '*' marks the Pareto front against it"
+        )
     print(trade_text_table(doc))
     failure = None
     if doc["complete"] and (args.target_ms is not None or args.min_psnr is not None):
@@ -115,8 +163,10 @@ def run(args) -> int:
         else:
             rec = doc["recommendation"]
             psnr = "inf" if rec["psnr_truth"] is None else f"{rec['psnr_truth']:.1f}"
-            print(f"\nrecommended ({rec['criterion']}): {rec['name']!r}, {rec['frame_ms_median']:.1f} ms a frame, "
-                  f"{psnr} dB against the ground truth")
+            print(
+                f"\nrecommended ({rec['criterion']}): {rec['name']!r}, {rec['frame_ms_median']:.1f} ms a frame, "
+                f"{psnr} dB against the ground truth"
+            )
     if args.json is not None:
         write_json(args.json, doc)
         print(f"\nwrote {args.json}")

@@ -7,8 +7,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from parrender.commands.args import (add_model_arguments, check_writable, load_model_showing_progress, parse_size,
-                                     parse_view)
+from parrender.commands.args import (
+    add_model_arguments,
+    check_writable,
+    load_model_showing_progress,
+    parse_size,
+    parse_view,
+)
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.tune import BASELINE, DEFAULT_BUDGET_S, ROUNDS, WARMUP
 
@@ -41,16 +46,35 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_model_arguments(parser)
     from parrender.decomp.compound import DEFAULT_SIZE
 
-    parser.add_argument("--size", type=parse_size, default=DEFAULT_SIZE,
-                        help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})")
+    parser.add_argument(
+        "--size",
+        type=parse_size,
+        default=DEFAULT_SIZE,
+        help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})",
+    )
     cameras = parser.add_mutually_exclusive_group()
     cameras.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
-    cameras.add_argument("--view", type=parse_view, default=None, metavar="AZ,EL,DIST",
-                         help="spin from this orbit camera: azimuth and elevation in degrees, distance in model radii")
-    parser.add_argument("--budget", type=float, default=DEFAULT_BUDGET_S, metavar="SECONDS",
-                        help=f"wall time for the whole study, probe included (default {DEFAULT_BUDGET_S:g})")
-    parser.add_argument("-o", "--output", type=Path, default=DEFAULT_OUTPUT,
-                        help=f"the chosen config (default {DEFAULT_OUTPUT})")
+    cameras.add_argument(
+        "--view",
+        type=parse_view,
+        default=None,
+        metavar="AZ,EL,DIST",
+        help="spin from this orbit camera: azimuth and elevation in degrees, distance in model radii",
+    )
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=DEFAULT_BUDGET_S,
+        metavar="SECONDS",
+        help=f"wall time for the whole study, probe included (default {DEFAULT_BUDGET_S:g})",
+    )
+    parser.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=DEFAULT_OUTPUT,
+        help=f"the chosen config (default {DEFAULT_OUTPUT})",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the plan and every candidate's rounds")
     return parser
 
@@ -72,11 +96,24 @@ def run(args) -> int:
     progress = Progress()
     model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, 0, fit=(model.tree, args.size))
-    result = run_tune(model, args.size, RenderSettings(), camera_at, camera_desc, args.budget,
-                      shipped_config_dir(), progress=progress, load_s=load_s)
-    print(f"{model.name}  ({model.source_triangles:,} triangles), {args.size[0]}x{args.size[1]}, {camera_desc}")
-    print(f"{result.plan.frames} frames after {result.plan.warmup} of warm-up, {result.rounds_run} interleaved "
-          f"round(s) ({result.plan.rounds} planned), {result.elapsed_s:.1f} s of a {result.budget_s:g} s budget")
+    result = run_tune(
+        model,
+        args.size,
+        RenderSettings(),
+        camera_at,
+        camera_desc,
+        args.budget,
+        shipped_config_dir(),
+        progress=progress,
+        load_s=load_s,
+    )
+    print(
+        f"{model.name}  ({model.source_triangles:,} triangles), {args.size[0]}x{args.size[1]}, {camera_desc}"
+    )
+    print(
+        f"{result.plan.frames} frames after {result.plan.warmup} of warm-up, {result.rounds_run} interleaved "
+        f"round(s) ({result.plan.rounds} planned), {result.elapsed_s:.1f} s of a {result.budget_s:g} s budget"
+    )
     print(text_table(result))
     best = result.best()
     if best is not None:
@@ -84,14 +121,18 @@ def run(args) -> int:
     if args.json is not None:
         from parrender.measure.benchmark import model_info
 
-        write_json(args.json, result.to_json(command_line(), model_info(model, load_s), args.size, camera_desc))
+        write_json(
+            args.json, result.to_json(command_line(), model_info(model, load_s), args.size, camera_desc)
+        )
         print(f"wrote {args.json}")
     if result.interrupted:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
     if best is None:
-        raise ValueError("no candidate was measured against single within the budget: nothing to recommend "
-                         "(raise --budget)")
+        raise ValueError(
+            "no candidate was measured against single within the budget: nothing to recommend "
+            "(raise --budget)"
+        )
     return 0
 
 
@@ -102,11 +143,15 @@ def _write_config(args, result, best, model, camera_desc: str) -> None:
     figures = next(f for f in result.figures() if f.label == best.label)
     ratios = ", ".join(f"{r:.2f}" for r in figures.ratios)
     comment = [
-        f"parrender tune {result.started}: {best.label} was the fastest of {len(result.plan.candidates)} "
-        f"candidates measured{' (interrupted)' if result.interrupted else ''}",
+        (
+            f"parrender tune {result.started}: {best.label} was the fastest of {len(result.plan.candidates)} "
+            f"candidates measured{' (interrupted)' if result.interrupted else ''}"
+        ),
         f"model {model.name} ({model.source_triangles:,} triangles), {args.size[0]}x{args.size[1]}, {camera_desc}",
-        f"{figures.ratio_median:.2f}x {BASELINE} (median of per-round FPS ratios: {ratios}); "
-        f"{result.plan.frames} frames after {result.plan.warmup} of warm-up per run",
+        (
+            f"{figures.ratio_median:.2f}x {BASELINE} (median of per-round FPS ratios: {ratios}); "
+            f"{result.plan.frames} frames after {result.plan.warmup} of warm-up per run"
+        ),
     ]
     args.output.write_text(tuned_config_text(best, comment))
     print(f"recommended {best.label}: {figures.ratio_median:.2f}x {BASELINE}; wrote {args.output}")

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from parrender.commands.args import (add_model_arguments, add_render_arguments, bounded, load_model_from_args,
-                                     parse_size, render_settings_from_args)
+from parrender.commands.args import (
+    add_model_arguments,
+    add_render_arguments,
+    bounded,
+    load_model_from_args,
+    parse_size,
+    render_settings_from_args,
+)
 
 NAME = "view"
 RENDERS = True
@@ -15,7 +21,10 @@ DEFAULT_MEASURE_S = 10.0
 
 
 def _quality(text: str) -> int:
-    from parrender.view.encode import MAX_JPEG_QUALITY, MIN_JPEG_QUALITY  # the view's modules load only when it runs
+    from parrender.view.encode import (
+        MAX_JPEG_QUALITY,
+        MIN_JPEG_QUALITY,
+    )  # the view's modules load only when it runs
 
     return bounded(int, MIN_JPEG_QUALITY, MAX_JPEG_QUALITY, "an integer")(text)
 
@@ -29,23 +38,51 @@ def register(subparsers) -> argparse.ArgumentParser:
     from parrender.view.encode import DEFAULT_JPEG_QUALITY
 
     parser = subparsers.add_parser(
-        "view", help="watch and steer the engine live in a browser",
+        "view",
+        help="watch and steer the engine live in a browser",
         description="Start the engine and a web server with one page: frames stream over a WebSocket; "
-                    "drag to orbit, right/middle drag to pan, wheel to zoom, h for the keys.")
+        "drag to orbit, right/middle drag to pan, wheel to zoom, h for the keys.",
+    )
     add_model_arguments(parser)
-    parser.add_argument("-c", "--config", default="db-2", help="first decomposition (file or shipped name; default db-2)")
-    parser.add_argument("--size", type=parse_size, default=DEFAULT_VIEW_SIZE,
-                        help=f"frame WIDTHxHEIGHT (default {DEFAULT_VIEW_SIZE[0]}x{DEFAULT_VIEW_SIZE[1]})")
-    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; others need --token)")
-    parser.add_argument("--port", type=_port, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free one)")
-    parser.add_argument("--token", nargs="?", const="random", default=None,
-                        help="require this token on every request (no value: a random one, printed in the URL)")
-    parser.add_argument("--jpeg-quality", type=_quality, default=DEFAULT_JPEG_QUALITY,
-                        help=f"JPEG quality of moving frames (default {DEFAULT_JPEG_QUALITY}; q / Q change it live)")
-    parser.add_argument("--measure", type=_seconds, nargs="?", const=DEFAULT_MEASURE_S, default=None, metavar="SECONDS",
-                        help="measure instead of serving: drag headless Chromium over the page for SECONDS "
-                             f"(default {DEFAULT_MEASURE_S:g}) and print event-to-displayed-frame latency, "
-                             "frame rate and JPEG encode times")
+    parser.add_argument(
+        "-c", "--config", default="db-2", help="first decomposition (file or shipped name; default db-2)"
+    )
+    parser.add_argument(
+        "--size",
+        type=parse_size,
+        default=DEFAULT_VIEW_SIZE,
+        help=f"frame WIDTHxHEIGHT (default {DEFAULT_VIEW_SIZE[0]}x{DEFAULT_VIEW_SIZE[1]})",
+    )
+    parser.add_argument(
+        "--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; others need --token)"
+    )
+    parser.add_argument(
+        "--port", type=_port, default=DEFAULT_PORT, help=f"port (default {DEFAULT_PORT}; 0: any free one)"
+    )
+    parser.add_argument(
+        "--token",
+        nargs="?",
+        const="random",
+        default=None,
+        help="require this token on every request (no value: a random one, printed in the URL)",
+    )
+    parser.add_argument(
+        "--jpeg-quality",
+        type=_quality,
+        default=DEFAULT_JPEG_QUALITY,
+        help=f"JPEG quality of moving frames (default {DEFAULT_JPEG_QUALITY}; q / Q change it live)",
+    )
+    parser.add_argument(
+        "--measure",
+        type=_seconds,
+        nargs="?",
+        const=DEFAULT_MEASURE_S,
+        default=None,
+        metavar="SECONDS",
+        help="measure instead of serving: drag headless Chromium over the page for SECONDS "
+        f"(default {DEFAULT_MEASURE_S:g}) and print event-to-displayed-frame latency, "
+        "frame rate and JPEG encode times",
+    )
     add_render_arguments(parser)
     return parser
 
@@ -101,15 +138,20 @@ def run(args) -> int:
     token = new_token() if args.token == "random" else args.token
     check_token(token)
     if args.host not in LOOPBACK and token is None:
-        raise ValueError(f"--host {args.host}: serving beyond this machine needs --token (a random one: --token alone)")
+        raise ValueError(
+            f"--host {args.host}: serving beyond this machine needs --token (a random one: --token alone)"
+        )
     configs, first = menu_configs(args.config)
     model = load_model_from_args(args)
     settings = render_settings_from_args(args)
     choice = EngineChoice(config=first, shading=settings.shading, demo=settings.color_mode == "demo")
     setup_logging()
     host = EngineHost(model, args.size, settings, configs, choice, make_engine)
-    options = ViewOptions(token=token, jpeg_quality=args.jpeg_quality,
-                          distance=fit_distance(model.tree, args.size[0] / args.size[1]))
+    options = ViewOptions(
+        token=token,
+        jpeg_quality=args.jpeg_quality,
+        distance=fit_distance(model.tree, args.size[0] / args.size[1]),
+    )
     try:
         host.start()
         if args.measure is None:

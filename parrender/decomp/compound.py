@@ -103,7 +103,9 @@ class Plan:
         check_pixel_owners(regions, shares, groups)
         lacking = sorted(depth_tasks(regions, shares, groups) - set(self.depth_tasks))
         if lacking:
-            raise ValueError(f"task {lacking[0]} shares pixels with other tasks, but its plan transfers no depth for it")
+            raise ValueError(
+                f"task {lacking[0]} shares pixels with other tasks, but its plan transfers no depth for it"
+            )
         tasks = tuple(dataclasses.replace(t, share=s) for t, s in zip(self.tasks, shares))
         return dataclasses.replace(self, tasks=tasks, regions=regions)
 
@@ -113,8 +115,10 @@ def _check_share(task: Task, share: Share, eyes: tuple[EyeImage, ...]) -> None:
     if not isinstance(share, Share):
         raise ValueError(f"{where}: expected a Share, got {type(share).__name__}")
     if (share.eye, share.eye_index) != (task.share.eye, task.share.eye_index):
-        raise ValueError(f"{where}: eye {share.eye!r} ({share.eye_index}), but the task renders "
-                         f"{task.share.eye!r} ({task.share.eye_index})")
+        raise ValueError(
+            f"{where}: eye {share.eye!r} ({share.eye_index}), but the task renders "
+            f"{task.share.eye!r} ({task.share.eye_index})"
+        )
     x, y, w, h = share.viewport
     width, height = eyes[share.eye_index].size
     if min(x, y, w, h) < 0 or x + w > width or y + h > height:
@@ -122,18 +126,26 @@ def _check_share(task: Task, share: Share, eyes: tuple[EyeImage, ...]) -> None:
     start, end = share.db_range
     if not 0.0 <= start <= end <= 1.0:
         raise ValueError(f"{where}: range {share.db_range} is not inside [0, 1]")
-    if (share.pixel_stride, share.pixel_offset, share.jitter) != (task.share.pixel_stride, task.share.pixel_offset,
-                                                                  task.share.jitter):
+    if (share.pixel_stride, share.pixel_offset, share.jitter) != (
+        task.share.pixel_stride,
+        task.share.pixel_offset,
+        task.share.jitter,
+    ):
         # they are the compound's structure, not a balancer's to move
-        raise ValueError(f"{where}: pixel stride {share.pixel_stride}, offset {share.pixel_offset} and jitter "
-                         f"{share.jitter} differ from the plan's {task.share.pixel_stride}, "
-                         f"{task.share.pixel_offset} and {task.share.jitter}")
+        raise ValueError(
+            f"{where}: pixel stride {share.pixel_stride}, offset {share.pixel_offset} and jitter "
+            f"{share.jitter} differ from the plan's {task.share.pixel_stride}, "
+            f"{task.share.pixel_offset} and {task.share.jitter}"
+        )
 
 
 def _owners(x: int, y: int, tasks, shares) -> list[int]:
     """The tasks of ``tasks`` whose pixel lattice holds eye pixel ``(x, y)``."""
-    return [t for t in tasks if all((v - shares[t].pixel_offset[k]) % shares[t].pixel_stride[k] == 0
-                                    for k, v in enumerate((x, y)))]
+    return [
+        t
+        for t in tasks
+        if all((v - shares[t].pixel_offset[k]) % shares[t].pixel_stride[k] == 0 for k, v in enumerate((x, y)))
+    ]
 
 
 def check_pixel_owners(regions, shares, groups) -> None:
@@ -169,7 +181,7 @@ def depth_tasks(regions, shares, groups) -> set[int]:
     need: set[int] = set()
     for region in regions:
         for i, a in enumerate(region.tasks):
-            for b in region.tasks[i + 1:]:
+            for b in region.tasks[i + 1 :]:
                 if groups[a] == groups[b] and lattices_meet(shares[a], shares[b]):
                     need |= {a, b}
     return need
@@ -261,8 +273,19 @@ def compile_plan(config: Config, size: tuple[int, int] | None = None) -> Plan:
     # at the config's own size a kernel that cannot fit is a mistake; scaled plans (resolution_scale,
     # DFR) and other sizes leave the children it misses empty
     strict = (width, height) == output_size(config)
-    _walk(config, root, Share(eyes[0].eye, 0, (0, 0, *eyes[0].size)), eyes, "compound", (), found,
-          itertools.count(), -1, itertools.count(), strict)
+    _walk(
+        config,
+        root,
+        Share(eyes[0].eye, 0, (0, 0, *eyes[0].size)),
+        eyes,
+        "compound",
+        (),
+        found,
+        itertools.count(),
+        -1,
+        itertools.count(),
+        strict,
+    )
     shares = tuple(share for share, _, _, _ in found)
     lineages = tuple(lineage for _, _, lineage, _ in found)
     groups = tuple(group for _, _, _, group in found)
@@ -288,8 +311,19 @@ def _summary(node: CompoundSpec | TaskSpec) -> str:
     return node.mode + ("/" + "+".join(sorted(inner)) if inner else "")
 
 
-def _walk(config: Config, node, share: Share, eyes, path: str, lineage: Lineage, out: list, numbers,
-          group: int, group_numbers, strict: bool) -> None:
+def _walk(
+    config: Config,
+    node,
+    share: Share,
+    eyes,
+    path: str,
+    lineage: Lineage,
+    out: list,
+    numbers,
+    group: int,
+    group_numbers,
+    strict: bool,
+) -> None:
     """Depth-first: each mode hands its children their shares of its own."""
     if isinstance(node, TaskSpec):
         out.append((share, node.device, lineage, group))
@@ -303,8 +337,10 @@ def _walk(config: Config, node, share: Share, eyes, path: str, lineage: Lineage,
         above = {op for _, op in lineage} & {CompositeOp.DEPTH_MIN, CompositeOp.AVERAGE}
         if above:
             outer = "a 'db'" if CompositeOp.DEPTH_MIN in above else "another averaging"
-            raise ConfigError(f"{config.source}: {path}: an averaging '{mode.name}' compound cannot lie inside "
-                              f"{outer} compound (put the db inside it, or give the outer one more children)")
+            raise ConfigError(
+                f"{config.source}: {path}: an averaging '{mode.name}' compound cannot lie inside "
+                f"{outer} compound (put the db inside it, or give the outer one more children)"
+            )
     check_fits = getattr(mode, "check_fits", None)
     why = check_fits(node, share) if strict and check_fits is not None and not share.is_empty else None
     if why is not None:
@@ -312,5 +348,16 @@ def _walk(config: Config, node, share: Share, eyes, path: str, lineage: Lineage,
         raise ConfigError(f"{config.source}: {path}.children: at {width}x{height}, {why}")
     below = lineage + ((next(numbers), mode.op),)
     for i, (child, part) in enumerate(zip(node.children, mode.divide(node, share, eyes))):
-        _walk(config, child, part, eyes, f"{path}.children[{i}]", below, out, numbers,
-              next(group_numbers) if averaging else group, group_numbers, strict)
+        _walk(
+            config,
+            child,
+            part,
+            eyes,
+            f"{path}.children[{i}]",
+            below,
+            out,
+            numbers,
+            next(group_numbers) if averaging else group,
+            group_numbers,
+            strict,
+        )

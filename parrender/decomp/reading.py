@@ -25,8 +25,12 @@ MAX_COMPOUND_DEPTH = 32
 _COMMON_KEYS = ("mode", "workers", "children", "device", "balance", "node")
 """Keys of any node; ``balance`` (a compound's own balance table) is read by ``config``, which owns
 its settings type, after the tree is read."""
-_NODE_KEYS = (set(_COMMON_KEYS) | {m.child_key for m in MODES.values()} | {k for m in MODES.values() for k in m.place_keys}
-              | {k for m in MODES.values() for k in m.own_keys})
+_NODE_KEYS = (
+    set(_COMMON_KEYS)
+    | {m.child_key for m in MODES.values()}
+    | {k for m in MODES.values() for k in m.place_keys}
+    | {k for m in MODES.values() for k in m.own_keys}
+)
 
 
 def read_compound(reader, value: Any, path: str = "compound") -> CompoundSpec | TaskSpec:
@@ -34,7 +38,9 @@ def read_compound(reader, value: Any, path: str = "compound") -> CompoundSpec | 
     return _read_node(reader, value, path, None)
 
 
-def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: int = 0) -> CompoundSpec | TaskSpec:
+def _read_node(
+    reader, value: Any, path: str, parent_mode: str | None, depth: int = 0
+) -> CompoundSpec | TaskSpec:
     if depth > MAX_COMPOUND_DEPTH:
         raise reader.fail(path, f"compounds nest deeper than {MAX_COMPOUND_DEPTH} levels")
     table = reader.table(value, path, _NODE_KEYS)
@@ -44,8 +50,10 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
         if given is None:
             continue
         if parent_mode != mode.name:
-            raise reader.fail(join_path(path, mode.child_key),
-                              f"only children of a '{mode.name}' compound take {mode.child_key_phrase}")
+            raise reader.fail(
+                join_path(path, mode.child_key),
+                f"only children of a '{mode.name}' compound take {mode.child_key_phrase}",
+            )
         place = given
     name = reader.choice(table, "mode", path, tuple(MODES), None)
     rank = reader.integer(table, "node", path, None, 0, MAX_NODE)  # an MPI rank: see cluster.config
@@ -75,8 +83,11 @@ def _read_node(reader, value: Any, path: str, parent_mode: str | None, depth: in
             raise reader.fail(join_path(path, "children"), "must be a non-empty array of tables")
         if len(raw_children) > HARD_MAX_WORKERS:
             # each child needs a worker at least; checked now, before the quadratic tiling check
-            raise reader.fail(join_path(path, "children"), f"{len(raw_children)} children, more than the "
-                              f"{HARD_MAX_WORKERS} workers any machine may start")
+            raise reader.fail(
+                join_path(path, "children"),
+                f"{len(raw_children)} children, more than the "
+                f"{HARD_MAX_WORKERS} workers any machine may start",
+            )
         children = tuple(
             _read_node(reader, child, join_path(join_path(path, "children"), i), name, depth + 1)
             for i, child in enumerate(raw_children)

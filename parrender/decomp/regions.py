@@ -7,6 +7,7 @@ common ancestor): one task is copied, several are combined by that compound's ``
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 from parrender.decomp.share import CompositeOp, EyeImage, Share
@@ -25,17 +26,23 @@ class Region:
     op: CompositeOp
 
 
-def cut_regions(eyes: tuple[EyeImage, ...], shares: tuple[Share, ...], lineages: tuple[Lineage, ...]) -> tuple[Region, ...]:
+def cut_regions(
+    eyes: tuple[EyeImage, ...], shares: tuple[Share, ...], lineages: tuple[Lineage, ...]
+) -> tuple[Region, ...]:
     """The regions of every eye image; ``ValueError`` when a pixel is covered by no task, or when
     tasks overlap under a compound that copies pixels."""
     regions: list[Region] = []
     for eye_index, eye in enumerate(eyes):
         live = [i for i, s in enumerate(shares) if s.eye_index == eye_index and not s.is_empty]
         rects = {i: shares[i].viewport for i in live}
-        xs = sorted({0, eye.size[0]} | {rects[i][0] for i in live} | {rects[i][0] + rects[i][2] for i in live})
-        ys = sorted({0, eye.size[1]} | {rects[i][1] for i in live} | {rects[i][1] + rects[i][3] for i in live})
-        for y0, y1 in zip(ys, ys[1:]):
-            for x0, x1 in zip(xs, xs[1:]):
+        xs = sorted(
+            {0, eye.size[0]} | {rects[i][0] for i in live} | {rects[i][0] + rects[i][2] for i in live}
+        )
+        ys = sorted(
+            {0, eye.size[1]} | {rects[i][1] for i in live} | {rects[i][1] + rects[i][3] for i in live}
+        )
+        for y0, y1 in itertools.pairwise(ys):
+            for x0, x1 in itertools.pairwise(xs):
                 covering = tuple(
                     i for i in live
                     if rects[i][0] <= x0 and x1 <= rects[i][0] + rects[i][2]
@@ -46,7 +53,9 @@ def cut_regions(eyes: tuple[EyeImage, ...], shares: tuple[Share, ...], lineages:
                     raise ValueError(f"{where} are covered by no task")
                 op = _operation(covering, lineages)
                 if op is None:
-                    raise ValueError(f"{where} are covered by tasks {list(covering)} whose compound copies pixels")
+                    raise ValueError(
+                        f"{where} are covered by tasks {list(covering)} whose compound copies pixels"
+                    )
                 regions.append(Region(eye_index, (x0, y0, x1 - x0, y1 - y0), covering, op))
     return tuple(regions)
 

@@ -80,8 +80,10 @@ class Share:
 def lattices_meet(a: Share, b: Share) -> bool:
     """Whether the pixel lattices of ``a`` and ``b`` share a point (they meet wherever their
     viewports overlap): per axis, the offsets agree modulo the strides' gcd."""
-    return all((a.pixel_offset[k] - b.pixel_offset[k]) % math.gcd(a.pixel_stride[k], b.pixel_stride[k]) == 0
-               for k in (0, 1))
+    return all(
+        (a.pixel_offset[k] - b.pixel_offset[k]) % math.gcd(a.pixel_stride[k], b.pixel_stride[k]) == 0
+        for k in (0, 1)
+    )
 
 
 @dataclass(frozen=True)

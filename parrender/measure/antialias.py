@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from typing import Self
 
 import numpy as np
 
@@ -84,7 +85,7 @@ class AntiAliased(OneFrameInFlight):
         self.target.start()
         return self
 
-    def __enter__(self) -> AntiAliased:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -121,8 +122,13 @@ class AntiAliased(OneFrameInFlight):
             out = idle.image(copy=copy)
             last = self.last_timings
             self.last_timings = dataclasses.replace(
-                last, total=time.perf_counter() - t0, samples=idle.count, restarts=0,
-                workers=[None] * len(last.workers), **{key: 0.0 for key in FRAME_TIME_FIELDS})
+                last,
+                total=time.perf_counter() - t0,
+                samples=idle.count,
+                restarts=0,
+                workers=[None] * len(last.workers),
+                **{key: 0.0 for key in FRAME_TIME_FIELDS},
+            )
             return out
         image = self.target.render(camera, copy=False, jitter=jitter)
         part = self.target.last_timings
@@ -138,5 +144,10 @@ def sample_counts(frames) -> dict:
     rendered = sum(1 for rec in frames if any(w is not None for w in rec.timings.workers))
     if not counts:
         return {"samples": [], "median": None, "min": None, "max": None, "rendered_frames": 0}
-    return {"samples": counts, "median": float(np.median(counts)), "min": min(counts), "max": max(counts),
-            "rendered_frames": rendered}
+    return {
+        "samples": counts,
+        "median": float(np.median(counts)),
+        "min": min(counts),
+        "max": max(counts),
+        "rendered_frames": rendered,
+    }

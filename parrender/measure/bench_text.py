@@ -5,8 +5,15 @@ from __future__ import annotations
 import csv
 
 from parrender.measure.benchmark import BenchResult
-from parrender.measure.summary import (STAGE_LABELS, STAGES, WORKER_COLUMNS, WORKER_STAGES, eqply_line, stage_series,
-                                      stats_ms)
+from parrender.measure.summary import (
+    STAGE_LABELS,
+    STAGES,
+    WORKER_COLUMNS,
+    WORKER_STAGES,
+    eqply_line,
+    stage_series,
+    stats_ms,
+)
 
 CSV_COLUMNS = (
     "frame", "config", "mode", "workers", "width", "height", "total_ms", "wall_ms", "interval_ms", "phase", "send_ms", "cull_ms",
@@ -42,16 +49,23 @@ def format_report(result: BenchResult) -> str:
     balanced = ""
     if balance.get("mode", "none") != "none":
         balanced = f", balance {balance['mode']}{' (frozen after warm-up)' if balance.get('frozen') else ''}"
-    lines.append(f"config     {cfg['name']}  ({cfg['mode']}, {where}, compositing {cfg['compositing']}{balanced})")
+    lines.append(
+        f"config     {cfg['name']}  ({cfg['mode']}, {where}, compositing {cfg['compositing']}{balanced})"
+    )
     lines.append(f"model      {mdl['name']}  ({mdl['triangles']:,} triangles, {mdl['leaves']} leaves)")
-    lines.append(f"output     {result.size[0]}x{result.size[1]}, {result.settings.get('shading')} shading, "
-                 f"camera {result.camera}")
+    lines.append(
+        f"output     {result.size[0]}x{result.size[1]}, {result.settings.get('shading')} shading, "
+        f"camera {result.camera}"
+    )
     renderer = result.gl.get("renderer", "?")
     lines.append(f"GL         {renderer}")
     hit = "cache hit" if mdl.get("cache_hit") else "built"
-    lines.append(f"model load {mdl['load_s']:.2f} s ({hit})    "
-                 f"{'engine start-up' if result.engine else 'context'} {result.startup_s:.2f} s    "
-                 f"warm-up {result.warmup} frames" + (f"    worker restarts {result.restarts}" if result.engine else ""))
+    lines.append(
+        f"model load {mdl['load_s']:.2f} s ({hit})    "
+        f"{'engine start-up' if result.engine else 'context'} {result.startup_s:.2f} s    "
+        f"warm-up {result.warmup} frames"
+        + (f"    worker restarts {result.restarts}" if result.engine else "")
+    )
     if not s["frames"]:
         lines.append("")
         lines.append("no frames measured")
@@ -70,22 +84,32 @@ def format_report(result: BenchResult) -> str:
         lines.append(f"{'FPS (median frame)':<{LABEL_W}}{fps:>11.2f}")
     lines.extend(delivery_lines(s, result.frames_in_flight))
     if overhead is not None:
-        lines.append(f"{'overhead':<{LABEL_W}}{overhead * 100:>10.1f}%   (time outside the slowest worker's draw)")
+        lines.append(
+            f"{'overhead':<{LABEL_W}}{overhead * 100:>10.1f}%   (time outside the slowest worker's draw)"
+        )
     if s["imbalance_median"] is not None:
-        lines.append(f"{'imbalance (median)':<{LABEL_W}}{s['imbalance_median']:>11.3f}   (max / min worker busy)")
+        lines.append(
+            f"{'imbalance (median)':<{LABEL_W}}{s['imbalance_median']:>11.3f}   (max / min worker busy)"
+        )
     if s["idle_share_median"] is not None:
-        lines.append(f"{'idle share (median)':<{LABEL_W}}{s['idle_share_median'] * 100:>10.1f}%   "
-                     "(worker time spent waiting for the slowest)")
+        lines.append(
+            f"{'idle share (median)':<{LABEL_W}}{s['idle_share_median'] * 100:>10.1f}%   "
+            "(worker time spent waiting for the slowest)"
+        )
     scales = [rec.timings.scale for rec in result.frames if getattr(rec.timings, "scale", None) is not None]
     if "target_fps" in balance or (scales and min(scales) < 1.0):
         # DFR moves the scale every frame; a fixed resolution_scale shows as one value
         dfr = f"DFR toward {balance['target_fps']:g} FPS, " if "target_fps" in balance else ""
-        lines.append(f"{'resolution scale (median)':<{LABEL_W}}{s['scale_median']:>11.3f}   "
-                     f"({dfr}min {min(scales):.3f}, max {max(scales):.3f})")
+        lines.append(
+            f"{'resolution scale (median)':<{LABEL_W}}{s['scale_median']:>11.3f}   "
+            f"({dfr}min {min(scales):.3f}, max {max(scales):.3f})"
+        )
     if result.ping_s:
         ping = stats_ms(result.ping_s)
-        lines.append(f"{'ping (all workers)':<{LABEL_W}}{_ms(ping['median']):>11}{_ms(ping['p95']):>10}"
-                     f"   (bare message round trip, {len(result.ping_s)} rounds)")
+        lines.append(
+            f"{'ping (all workers)':<{LABEL_W}}{_ms(ping['median']):>11}{_ms(ping['p95']):>10}"
+            f"   (bare message round trip, {len(result.ping_s)} rounds)"
+        )
     lines.append("")
     tasks = cfg.get("tasks") or []
     task_label = "task"
@@ -115,17 +139,23 @@ def upload_lines(uploads: list[dict]) -> list[str]:
     """The workers' leaf uploads (``benchmark.upload_summary``): at start-up, and re-uploads during the
     measured frames (a DB worker whose balanced range grew past the leaves it held)."""
     mb = 2.0**20
-    lines = [f"{'worker':<8}{'leaves held':>13}{'start-up upload':>17}{'GPU MB held':>13}{'resident MB':>13}"
-             f"{'re-uploads':>12}{'re-upload ms':>14}{'re-upload MB':>14}{'max resident MB':>17}"]
+    lines = [
+        (
+            f"{'worker':<8}{'leaves held':>13}{'start-up upload':>17}{'GPU MB held':>13}{'resident MB':>13}"
+            f"{'re-uploads':>12}{'re-upload ms':>14}{'re-upload MB':>14}{'max resident MB':>17}"
+        )
+    ]
     for u in uploads:
         held = u["leaf_range"]
         held = f"[{held[0]}, {held[1]})" if len(held) == 2 else "-"
         start = "-" if u["startup_upload_s"] is None else f"{u['startup_upload_s'] * 1000:.1f} ms"
         gpu = "-" if u["gpu_bytes_last"] is None else f"{u['gpu_bytes_last'] / mb:.1f}"
         resident = "-" if not u["startup_resident_bytes"] else f"{u['startup_resident_bytes'] / mb:.0f}"
-        lines.append(f"{u['index']:<8}{held:>13}{start:>17}{gpu:>13}{resident:>13}{u['reuploads']:>12}"
-                     f"{u['reupload_s'] * 1000:>14.1f}{u['reupload_bytes'] / mb:>14.1f}"
-                     f"{(u['resident_bytes_max'] or 0) / mb:>17.0f}")
+        lines.append(
+            f"{u['index']:<8}{held:>13}{start:>17}{gpu:>13}{resident:>13}{u['reuploads']:>12}"
+            f"{u['reupload_s'] * 1000:>14.1f}{u['reupload_bytes'] / mb:>14.1f}"
+            f"{(u['resident_bytes_max'] or 0) / mb:>17.0f}"
+        )
     return lines
 
 
@@ -133,16 +163,21 @@ def delivery_lines(s: dict, in_flight: int) -> list[str]:
     """Throughput, latency and the intervals' jitter (``summary.delivery_summary``) as report lines."""
     lines = []
     if s.get("throughput_fps"):
-        lines.append(f"{'throughput (FPS)':<{LABEL_W}}{s['throughput_fps']:>11.2f}   "
-                     f"(frames delivered per second, {in_flight} in flight)")
+        lines.append(
+            f"{'throughput (FPS)':<{LABEL_W}}{s['throughput_fps']:>11.2f}   "
+            f"(frames delivered per second, {in_flight} in flight)"
+        )
     latency = s.get("latency_ms") or {}
     if latency.get("median") is not None:
-        lines.append(f"{'latency':<{LABEL_W}}{_ms(latency['median']):>11}{_ms(latency['p95']):>10}   "
-                     "(submit to image)")
+        lines.append(
+            f"{'latency':<{LABEL_W}}{_ms(latency['median']):>11}{_ms(latency['p95']):>10}   (submit to image)"
+        )
     if in_flight > 1 and s.get("jitter_ms") is not None:
         interval = s["interval_ms"]
-        lines.append(f"{'interval':<{LABEL_W}}{_ms(interval['median']):>11}{_ms(interval['p95']):>10}   "
-                     f"(between deliveries; jitter {s['jitter_ms']:.2f} ms std dev)")
+        lines.append(
+            f"{'interval':<{LABEL_W}}{_ms(interval['median']):>11}{_ms(interval['p95']):>10}   "
+            f"(between deliveries; jitter {s['jitter_ms']:.2f} ms std dev)"
+        )
     return lines
 
 
@@ -153,8 +188,14 @@ def csv_rows(result: BenchResult) -> list[dict]:
     rows = []
     for i, rec in enumerate(result.frames):
         workers = rec.workers()
-        row = {"frame": rec.frame, "config": cfg["name"], "mode": cfg["mode"], "workers": cfg["workers"],
-               "width": result.size[0], "height": result.size[1]}
+        row = {
+            "frame": rec.frame,
+            "config": cfg["name"],
+            "mode": cfg["mode"],
+            "workers": cfg["workers"],
+            "width": result.size[0],
+            "height": result.size[1],
+        }
         for key in ("total", "send", "render_wait") + STAGES:
             row[f"{key}_ms"] = f"{series[key][i] * 1000:.4f}"
         row["wall_ms"] = f"{series['frame'][i] * 1000:.4f}"

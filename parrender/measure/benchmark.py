@@ -16,8 +16,16 @@ from dataclasses import dataclass, field
 from parrender import knobs
 from parrender.config import DFR_KEYS, TILE_KEYS
 from parrender.measure.run import Progress, machine_info, plain
-from parrender.measure.summary import (INTERVAL_DEFINITION, JITTER_DEFINITION, LATENCY_DEFINITION,
-                                      OVERHEAD_DEFINITION, THROUGHPUT_DEFINITION, FrameRecord, stats_ms, summarize)
+from parrender.measure.summary import (
+    INTERVAL_DEFINITION,
+    JITTER_DEFINITION,
+    LATENCY_DEFINITION,
+    OVERHEAD_DEFINITION,
+    THROUGHPUT_DEFINITION,
+    FrameRecord,
+    stats_ms,
+    summarize,
+)
 
 SCHEMA = "parrender-bench"
 # 2: "failure" (the worker failure that ended a run early); settings gained readback, draw_order, cull_closed
@@ -103,8 +111,12 @@ class BenchResult:
             "workers": self.worker_info,
             "overhead_definition": OVERHEAD_DEFINITION,
             "frames_in_flight": self.frames_in_flight,
-            "delivery_definitions": {"latency": LATENCY_DEFINITION, "interval": INTERVAL_DEFINITION,
-                                     "throughput": THROUGHPUT_DEFINITION, "jitter": JITTER_DEFINITION},
+            "delivery_definitions": {
+                "latency": LATENCY_DEFINITION,
+                "interval": INTERVAL_DEFINITION,
+                "throughput": THROUGHPUT_DEFINITION,
+                "jitter": JITTER_DEFINITION,
+            },
             "summary": self.summary(),
             "frames": self.frames_json(),
         }
@@ -116,21 +128,30 @@ def upload_summary(frames: list[FrameRecord], worker_info: list[dict]) -> list[d
     resident size after one), so upload policies compare on one record."""
     out = []
     for i, info in enumerate(worker_info):
-        uploads = [rec.timings.workers[i] for rec in frames if i < len(rec.timings.workers)
-                   and rec.timings.workers[i] is not None and rec.timings.workers[i].upload_bytes > 0]
-        out.append({
-            "index": i,
-            "leaf_range": list(info.get("leaf_range", ())),
-            "startup_upload_s": info.get("startup", {}).get("upload_s"),
-            "startup_gpu_bytes": info.get("gpu_bytes"),
-            "startup_resident_bytes": info.get("resident_bytes"),
-            "reuploads": len(uploads),
-            "reupload_s": float(sum(w.upload for w in uploads)),
-            "reupload_bytes": int(sum(w.upload_bytes for w in uploads)),
-            "reupload_max_s": float(max((w.upload for w in uploads), default=0.0)),
-            "gpu_bytes_last": int(uploads[-1].upload_bytes) if uploads else info.get("gpu_bytes"),
-            "resident_bytes_max": max([info.get("resident_bytes") or 0] + [w.resident_bytes for w in uploads]),
-        })
+        uploads = [
+            rec.timings.workers[i]
+            for rec in frames
+            if i < len(rec.timings.workers)
+            and rec.timings.workers[i] is not None
+            and rec.timings.workers[i].upload_bytes > 0
+        ]
+        out.append(
+            {
+                "index": i,
+                "leaf_range": list(info.get("leaf_range", ())),
+                "startup_upload_s": info.get("startup", {}).get("upload_s"),
+                "startup_gpu_bytes": info.get("gpu_bytes"),
+                "startup_resident_bytes": info.get("resident_bytes"),
+                "reuploads": len(uploads),
+                "reupload_s": float(sum(w.upload for w in uploads)),
+                "reupload_bytes": int(sum(w.upload_bytes for w in uploads)),
+                "reupload_max_s": float(max((w.upload for w in uploads), default=0.0)),
+                "gpu_bytes_last": int(uploads[-1].upload_bytes) if uploads else info.get("gpu_bytes"),
+                "resident_bytes_max": max(
+                    [info.get("resident_bytes") or 0] + [w.resident_bytes for w in uploads]
+                ),
+            }
+        )
     return out
 
 
@@ -173,9 +194,13 @@ def config_info(config, engine) -> dict:
         "lp_num_threads": None,  # filled in once the engine has chosen
         "balance": {**balance_info(config), "frozen": False},
         "tasks": [
-            {"index": t.index, "eye": t.share.eye, "viewport": list(t.share.viewport),
-             "db_range": list(t.share.db_range),
-             "needs_depth": t.needs_depth}
+            {
+                "index": t.index,
+                "eye": t.share.eye,
+                "viewport": list(t.share.viewport),
+                "db_range": list(t.share.db_range),
+                "needs_depth": t.needs_depth,
+            }
             for t in plan.tasks
         ],
     }
@@ -192,9 +217,17 @@ def balance_info(config) -> dict:
     if config.balance.mode != "tiles":
         for key in TILE_KEYS:
             del table[key]
-    nodes = [{"path": path, **{k: v for k, v in plain(dataclasses.asdict(own)).items()
-                               if k not in DFR_KEYS and k not in TILE_KEYS}}
-             for path, own in config.node_balance_tables()]
+    nodes = [
+        {
+            "path": path,
+            **{
+                k: v
+                for k, v in plain(dataclasses.asdict(own)).items()
+                if k not in DFR_KEYS and k not in TILE_KEYS
+            },
+        }
+        for path, own in config.node_balance_tables()
+    ]
     if nodes:
         table["nodes"] = nodes
     return table
@@ -202,15 +235,37 @@ def balance_info(config) -> dict:
 
 def in_process_config_info(config) -> dict:
     """The JSON description of the in-process path (``--no-engine``)."""
-    return {"name": "no-engine", "mode": "in-process", "workers": 0, "compositing": "none",
-            "source": config.source, "lp_num_threads": None, "balance": {"mode": "none", "frozen": False},
-            "tasks": []}
+    return {
+        "name": "no-engine",
+        "mode": "in-process",
+        "workers": 0,
+        "compositing": "none",
+        "source": config.source,
+        "lp_num_threads": None,
+        "balance": {"mode": "none", "frozen": False},
+        "tasks": [],
+    }
 
 
-def run_benchmark(model, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
-                  *, engine: bool = True, demo_colors: bool = False, progress: Progress | None = None,
-                  load_s: float = 0.0, after=None, label: str = "", freeze_balance: bool = False,
-                  idle_aa: bool = False) -> BenchResult:
+def run_benchmark(
+    model,
+    config,
+    size,
+    settings,
+    frames: int,
+    warmup: int,
+    camera_at,
+    camera_desc: str,
+    *,
+    engine: bool = True,
+    demo_colors: bool = False,
+    progress: Progress | None = None,
+    load_s: float = 0.0,
+    after=None,
+    label: str = "",
+    freeze_balance: bool = False,
+    idle_aa: bool = False,
+) -> BenchResult:
     """Start the engine (or the in-process target), run ``warmup`` then ``frames`` frames, and stop.
 
     ``camera_at(frame)`` gives each frame's camera (warm-up frames are ``-warmup .. -1``).
@@ -248,7 +303,7 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     result = BenchResult(
         config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
         frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
-        started=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        started=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         frames_in_flight=int(getattr(target, "frames_in_flight", 1)),
     )  # fmt: skip
     try:
@@ -267,7 +322,9 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
                 result.config["balance"]["frozen"] = True
 
             freezing = engine and freeze_balance and (target.equalizer is not None or target.dfr is not None)
-            _run_frames(target, result, warmup, frames, camera_at, progress, prefix, freeze if freezing else None)
+            _run_frames(
+                target, result, warmup, frames, camera_at, progress, prefix, freeze if freezing else None
+            )
             if engine:
                 # the bare message round trip to every worker: the floor under "sync wait"
                 result.ping_s = target.ping(PING_ROUNDS)
@@ -290,8 +347,9 @@ def run_benchmark(model, config, size, settings, frames: int, warmup: int, camer
     return result
 
 
-def _run_frames(target, result: BenchResult, warmup: int, frames: int, camera_at, progress: Progress, prefix: str,
-                freeze) -> None:
+def _run_frames(
+    target, result: BenchResult, warmup: int, frames: int, camera_at, progress: Progress, prefix: str, freeze
+) -> None:
     """Warm-up then measured frames through ``target``, ``result.frames_in_flight`` of them submitted
     at a time (one: submit, collect, as ``render`` does); each measured frame is recorded with its
     latency (submit to image) and, with several in flight, its interval since the previous delivery.
@@ -322,7 +380,9 @@ def _run_frames(target, result: BenchResult, warmup: int, frames: int, camera_at
         now = time.perf_counter()
         if n >= warmup:
             interval = None if depth == 1 or last_delivery is None else now - last_delivery
-            result.frames.append(FrameRecord(n - warmup, now - submitted_at.pop(n), target.last_timings, interval))
+            result.frames.append(
+                FrameRecord(n - warmup, now - submitted_at.pop(n), target.last_timings, interval)
+            )
         else:
             submitted_at.pop(n)
         last_delivery = now

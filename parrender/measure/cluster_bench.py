@@ -17,7 +17,6 @@ import dataclasses
 import datetime as _dt
 import math
 import sys
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +29,12 @@ from parrender.measure.summary import stats_ms
 SCHEMA = "parrender-cluster-bench"
 SCHEMA_VERSION = 1
 STAGES = ("wall", "render", "status_wait", "composite")
-STAGE_LABELS = {"wall": "frame", "render": "rank 0 part", "status_wait": "wait for ranks", "composite": "composite"}
+STAGE_LABELS = {
+    "wall": "frame",
+    "render": "rank 0 part",
+    "status_wait": "wait for ranks",
+    "composite": "composite",
+}
 
 
 def _composite_fields(stats) -> dict:
@@ -48,10 +52,16 @@ def frame_json(frame, rendering: list[int] | None = None) -> dict:
     """One ``ClusterFrame`` as its JSON record (``rendering``: the ranks with a part, for the imbalance;
     the tasks' shares when the load equalizer moves them)."""
     out = {
-        "frame": frame.index, "wall_s": frame.wall, "render_s": frame.render, "status_wait_s": frame.status_wait,
-        "composite_s": frame.composite, "render_imbalance": frame_imbalance(frame, rendering),
-        "ranks": [{"rank": r.rank, "render_s": r.render_s, "depth_s": r.depth_s, **_composite_fields(r.composite)}
-                  for r in frame.ranks],
+        "frame": frame.index,
+        "wall_s": frame.wall,
+        "render_s": frame.render,
+        "status_wait_s": frame.status_wait,
+        "composite_s": frame.composite,
+        "render_imbalance": frame_imbalance(frame, rendering),
+        "ranks": [
+            {"rank": r.rank, "render_s": r.render_s, "depth_s": r.depth_s, **_composite_fields(r.composite)}
+            for r in frame.ranks
+        ],
     }
     if frame.shares is not None:
         out["shares"] = [share_json(s) for s in frame.shares]
@@ -74,16 +84,18 @@ def per_rank(frames, size: int) -> list[dict]:
             return float(np.median(values)) if len(values) else None
 
         ratios = [c.compression_ratio for c in comp if math.isfinite(c.compression_ratio)]
-        out.append({
-            "rank": rank,
-            "render_ms": stats_ms([r.render_s for r in rows]),
-            "composite_ms": stats_ms([c.seconds for c in comp]),
-            "bytes_sent_median": median([c.bytes_sent + c.gather_bytes_sent for c in comp]),
-            "bytes_received_median": median([c.bytes_received + c.gather_bytes_received for c in comp]),
-            "messages_median": median([c.messages + c.gather_messages for c in comp]),
-            "compression_ratio_median": median(ratios),
-            "image_sizes_exchanged_median": median([c.image_sizes_exchanged for c in comp]),
-        })
+        out.append(
+            {
+                "rank": rank,
+                "render_ms": stats_ms([r.render_s for r in rows]),
+                "composite_ms": stats_ms([c.seconds for c in comp]),
+                "bytes_sent_median": median([c.bytes_sent + c.gather_bytes_sent for c in comp]),
+                "bytes_received_median": median([c.bytes_received + c.gather_bytes_received for c in comp]),
+                "messages_median": median([c.messages + c.gather_messages for c in comp]),
+                "compression_ratio_median": median(ratios),
+                "image_sizes_exchanged_median": median([c.image_sizes_exchanged for c in comp]),
+            }
+        )
     return out
 
 
@@ -95,9 +107,11 @@ def summary(frames, size: int, rendering: list[int] | None = None) -> dict:
     ratios = [r for r in (frame_imbalance(f, rendering) for f in frames) if r is not None]
     final = next((f.shares for f in reversed(frames) if f.shares is not None), None)
     return {
-        "render_imbalance": {"median": float(np.median(ratios)) if ratios else None,
-                             "p95": float(np.percentile(ratios, 95)) if ratios else None,
-                             "max": float(max(ratios)) if ratios else None},
+        "render_imbalance": {
+            "median": float(np.median(ratios)) if ratios else None,
+            "p95": float(np.percentile(ratios, 95)) if ratios else None,
+            "max": float(max(ratios)) if ratios else None,
+        },
         "final_shares": None if final is None else [share_json(s) for s in final],
         "frames": len(frames),
         "wall_total_ms": total * 1000.0,
@@ -122,7 +136,8 @@ class ClusterBenchResult:
     camera: str
     run: object  # cluster.rank.ClusterRun
     started: str = dataclasses.field(
-        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+        default_factory=lambda: _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    )
 
     def rendering(self) -> list[int]:
         """The ranks with a part to render (the others only composite)."""
@@ -135,14 +150,25 @@ class ClusterBenchResult:
     def to_json(self, command_line: list[str] | None = None) -> dict:
         """The JSON document (schema ``parrender-cluster-bench``)."""
         return {
-            "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "complete": self.run.complete,
-            "interrupted": self.run.interrupted, "started": self.started,
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "complete": self.run.complete,
+            "interrupted": self.run.interrupted,
+            "started": self.started,
             "command_line": list(command_line if command_line is not None else sys.argv),
             "units": "seconds (keys ending in _ms: milliseconds; bytes as sent on the wire)",
-            "machine": machine_info({}), "config": self.config, "model": self.model, "settings": self.settings,
-            "size": list(self.size), "ranks": self.ranks, "rank_info": plain(self.run.rank_info),
-            "frames_requested": self.frames_requested, "frames_measured": len(self.run.frames),
-            "warmup": self.warmup, "camera": self.camera, "summary": self.summary(),
+            "machine": machine_info({}),
+            "config": self.config,
+            "model": self.model,
+            "settings": self.settings,
+            "size": list(self.size),
+            "ranks": self.ranks,
+            "rank_info": plain(self.run.rank_info),
+            "frames_requested": self.frames_requested,
+            "frames_measured": len(self.run.frames),
+            "warmup": self.warmup,
+            "camera": self.camera,
+            "summary": self.summary(),
             "frames": [frame_json(f, self.rendering()) for f in self.run.frames],
         }
 
@@ -162,18 +188,25 @@ def format_report(result: ClusterBenchResult) -> str:
     cfg = result.config
     lines = [
         f"{s['wall_total_ms']:.1f} ms for {s['frames']} frames @ {fps:.2f} FPS",
-        f"config {cfg['name']} over {result.ranks} ranks ({cfg['mode']}), compositing {cfg['compositing']}"
-        f"{' k=' + str(cfg['options']['k']) if 'k' in cfg['options'] else ''}"
-        f"{' interlaced' if cfg['options'].get('interlace') else ''}, depth {cfg['depth_transfer']}, "
-        f"{result.size[0]}x{result.size[1]}",
+        (
+            f"config {cfg['name']} over {result.ranks} ranks ({cfg['mode']}), compositing {cfg['compositing']}"
+            f"{' k=' + str(cfg['options']['k']) if 'k' in cfg['options'] else ''}"
+            f"{' interlaced' if cfg['options'].get('interlace') else ''}, depth {cfg['depth_transfer']}, "
+            f"{result.size[0]}x{result.size[1]}"
+        ),
         "",
         f"{'stage':<16} {'median / p95 ms':>18}",
     ]
     for stage in STAGES:
         lines.append(f"{STAGE_LABELS[stage]:<16} {_ms(s[stage + '_ms']):>18}")
     lines += ["", _balance_line(cfg, s)]
-    lines += ["", f"{'rank':>4} {'part':<7} {'tasks':<10} {'render ms':>16} {'composite ms':>16} {'sent KiB':>10} "
-                  f"{'recv KiB':>10} {'msgs':>5} {'RLE x':>6}"]
+    lines += [
+        "",
+        (
+            f"{'rank':>4} {'part':<7} {'tasks':<10} {'render ms':>16} {'composite ms':>16} {'sent KiB':>10} "
+            f"{'recv KiB':>10} {'msgs':>5} {'RLE x':>6}"
+        ),
+    ]
     info = {i.get("rank"): i for i in result.run.rank_info}
     for row in s["ranks"]:
         part = info.get(row["rank"], {})
@@ -183,8 +216,11 @@ def format_report(result: ClusterBenchResult) -> str:
             f"{_ms(row['render_ms']):>16} {_ms(row['composite_ms']):>16} {_kib(row['bytes_sent_median']):>10} "
             f"{_kib(row['bytes_received_median']):>10} "
             f"{'-' if row['messages_median'] is None else int(row['messages_median']):>5} "
-            f"{'-' if ratio is None else f'{ratio:.1f}':>6}")
-    lines.append("(per rank: medians over the frames; bytes and messages of compositing and the gather to rank 0)")
+            f"{'-' if ratio is None else f'{ratio:.1f}':>6}"
+        )
+    lines.append(
+        "(per rank: medians over the frames; bytes and messages of compositing and the gather to rank 0)"
+    )
     return "\n".join(lines)
 
 
@@ -192,7 +228,8 @@ def _balance_line(cfg: dict, s: dict) -> str:
     """The render-time imbalance between ranks and, when balanced, the final split."""
     spread = s["render_imbalance"]
     text = "render imbalance between ranks (max / mean): " + (
-        "-" if spread["median"] is None else f"median {spread['median']:.2f}, p95 {spread['p95']:.2f}")
+        "-" if spread["median"] is None else f"median {spread['median']:.2f}, p95 {spread['p95']:.2f}"
+    )
     text += f"; balance {cfg.get('balance', 'none')}"
     final = s["final_shares"]
     if final is not None:
@@ -206,8 +243,17 @@ def _balance_line(cfg: dict, s: dict) -> str:
 
 def write_csv(path, result: ClusterBenchResult) -> None:
     """One row per frame per rank."""
-    fields = ["frame", "rank", "wall_ms", "render_ms", "composite_ms", "bytes_sent", "bytes_received", "messages",
-              "compression_ratio"]
+    fields = [
+        "frame",
+        "rank",
+        "wall_ms",
+        "render_ms",
+        "composite_ms",
+        "bytes_sent",
+        "bytes_received",
+        "messages",
+        "compression_ratio",
+    ]
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(fields)
@@ -215,14 +261,19 @@ def write_csv(path, result: ClusterBenchResult) -> None:
             for r in frame.ranks:
                 c = r.composite
                 ratio = c.compression_ratio if c is not None else None
-                writer.writerow([
-                    frame.index, r.rank, f"{frame.wall * 1000:.3f}", f"{r.render_s * 1000:.3f}",
-                    "" if c is None else f"{c.seconds * 1000:.3f}",
-                    "" if c is None else c.bytes_sent + c.gather_bytes_sent,
-                    "" if c is None else c.bytes_received + c.gather_bytes_received,
-                    "" if c is None else c.messages + c.gather_messages,
-                    "" if ratio is None or not math.isfinite(ratio) else f"{ratio:.3f}",
-                ])
+                writer.writerow(
+                    [
+                        frame.index,
+                        r.rank,
+                        f"{frame.wall * 1000:.3f}",
+                        f"{r.render_s * 1000:.3f}",
+                        "" if c is None else f"{c.seconds * 1000:.3f}",
+                        "" if c is None else c.bytes_sent + c.gather_bytes_sent,
+                        "" if c is None else c.bytes_received + c.gather_bytes_received,
+                        "" if c is None else c.messages + c.gather_messages,
+                        "" if ratio is None or not math.isfinite(ratio) else f"{ratio:.3f}",
+                    ]
+                )
 
 
 @dataclass
@@ -245,13 +296,25 @@ class BenchRequest:
 def config_info(config, setup: ClusterSetup) -> dict:
     """The JSON description of the cluster config as run."""
     return {
-        "name": config.name, "source": config.source, "mode": setup.plan.mode, "ranks": setup.comm.size,
-        "compositing": setup.strategy_name, "options": dict(setup.options),
-        "depth_transfer": config.engine.depth_transfer, "frame_timeout_s": config.cluster.frame_timeout_s,
+        "name": config.name,
+        "source": config.source,
+        "mode": setup.plan.mode,
+        "ranks": setup.comm.size,
+        "compositing": setup.strategy_name,
+        "options": dict(setup.options),
+        "depth_transfer": config.engine.depth_transfer,
+        "frame_timeout_s": config.cluster.frame_timeout_s,
         "balance": "load" if config.balances() else "none",
-        "tasks": [{"index": t.index, "node": setup.ranks[t.index], "eye": t.share.eye,
-                   "viewport": list(t.share.viewport), "db_range": list(t.share.db_range)}
-                  for t in setup.plan.tasks],
+        "tasks": [
+            {
+                "index": t.index,
+                "node": setup.ranks[t.index],
+                "eye": t.share.eye,
+                "viewport": list(t.share.viewport),
+                "db_range": list(t.share.db_range),
+            }
+            for t in setup.plan.tasks
+        ],
     }
 
 
@@ -266,8 +329,15 @@ def run_cluster_bench(request: BenchRequest) -> int:
 
     config = request.config
     with started(config, request.size, request.settings, request.load_model) as setup:
-        loop = RankLoop(setup.comm, setup.renderer, setup.strategy, setup.options, config.cluster.frame_timeout_s,
-                        config.engine.startup_timeout_s, balancer=balancer_for(config, setup))
+        loop = RankLoop(
+            setup.comm,
+            setup.renderer,
+            setup.strategy,
+            setup.options,
+            config.cluster.frame_timeout_s,
+            config.engine.startup_timeout_s,
+            balancer=balancer_for(config, setup),
+        )
         if setup.comm.rank != 0:
             return loop.follow()
         camera_at, camera_desc = request.cameras(setup.model)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import itertools
 import math
 import re
 from dataclasses import dataclass, field
@@ -73,9 +74,23 @@ def paired_configs(config) -> list[tuple[object, dict | None]]:
     return out
 
 
-def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: int, camera_at, camera_desc: str,
-             picture_frame: int, image_dir: Path, stem: str, progress: Progress, label: str,
-             freeze_balance: bool = False) -> dict:
+def run_pair(
+    model,
+    load_s: float,
+    config,
+    size,
+    settings,
+    frames: int,
+    warmup: int,
+    camera_at,
+    camera_desc: str,
+    picture_frame: int,
+    image_dir: Path,
+    stem: str,
+    progress: Progress,
+    label: str,
+    freeze_balance: bool = False,
+) -> dict:
     """Benchmark one (model, config), then render its picture, demo picture and diff heatmap
     (``freeze_balance``: see ``run_benchmark``; the demo picture's own engine shows the plan's split).
 
@@ -91,7 +106,9 @@ def run_pair(model, load_s: float, config, size, settings, frames: int, warmup: 
     def pictures_while_running(engine) -> None:
         progress.status(f"{label} picture and reference...")
         image = engine.render(camera, copy=True)
-        reference = render_reference(engine.output_plan, model.tree, camera, engine.settings, eye_base=config.eye_base)
+        reference = render_reference(
+            engine.output_plan, model.tree, camera, engine.settings, eye_base=config.eye_base
+        )
         heat, top = diff_heatmap(image, reference)
         write_image(image_dir / f"{stem}-frame.png", image)
         write_image(image_dir / f"{stem}-diff.png", heat)
@@ -164,12 +181,18 @@ class BalanceSide:
     def of_run(cls, run: dict, axis: str) -> BalanceSide:
         """The side a ``results.json`` run entry measured (its frames need not be complete)."""
         frames = run["frames"]
-        busy = np.array([[0.0 if w is None else w["busy"] for w in f["workers"]] for f in frames],
-                        dtype=np.float64).reshape(len(frames), -1)
+        busy = np.array(
+            [[0.0 if w is None else w["busy"] for w in f["workers"]] for f in frames], dtype=np.float64
+        ).reshape(len(frames), -1)
         s = run["summary"]
-        return cls(run=run["config"]["name"], split=tuple(split_series(frames, axis).tolist()),
-                   busy_ms=tuple(map(tuple, (busy.T * 1000.0).tolist())), fps_median=s["fps_median"],
-                   imbalance_median=s["imbalance_median"], idle_share_median=s["idle_share_median"])
+        return cls(
+            run=run["config"]["name"],
+            split=tuple(split_series(frames, axis).tolist()),
+            busy_ms=tuple(map(tuple, (busy.T * 1000.0).tolist())),
+            fps_median=s["fps_median"],
+            imbalance_median=s["imbalance_median"],
+            idle_share_median=s["idle_share_median"],
+        )
 
 
 @dataclass(frozen=True)
@@ -200,10 +223,23 @@ class BalancePair:
     @classmethod
     def from_json(cls, data: dict) -> BalancePair:
         """The pair ``to_json`` wrote."""
-        sides = {k: BalanceSide(**{**data[k], "split": tuple(data[k]["split"]),
-                                   "busy_ms": tuple(map(tuple, data[k]["busy_ms"]))}) for k in PAIR_SIDES}
-        return cls(config=data["config"], mode=data["mode"], axis=data["axis"], plots=dict(data.get("plots", {})),
-                   **sides)
+        sides = {
+            k: BalanceSide(
+                **{
+                    **data[k],
+                    "split": tuple(data[k]["split"]),
+                    "busy_ms": tuple(map(tuple, data[k]["busy_ms"])),
+                }
+            )
+            for k in PAIR_SIDES
+        }
+        return cls(
+            config=data["config"],
+            mode=data["mode"],
+            axis=data["axis"],
+            plots=dict(data.get("plots", {})),
+            **sides,
+        )
 
 
 DFR_COLUMNS = ("config", "target FPS", "FPS median", "scale median", "scale min / max", "picture scale",
@@ -222,7 +258,9 @@ class DFRRun:
     fps_median: float | None
     scale_median: float | None
     picture_scale: float | None  # the scale the picture frame rendered at
-    psnr: float | None  # of the picture frame against the full-resolution reference (None: identical or no picture)
+    psnr: (
+        float | None
+    )  # of the picture frame against the full-resolution reference (None: identical or no picture)
     off_fraction: float | None
 
     @classmethod
@@ -232,10 +270,16 @@ class DFRRun:
         if target is None:
             return None
         err = run.get("image_error") or {}
-        return cls(run=run["config"]["name"], target_fps=float(target),
-                   scale=tuple(float(f.get("scale", 1.0)) for f in run["frames"]),
-                   fps_median=run["summary"]["fps_median"], scale_median=run["summary"].get("scale_median"),
-                   picture_scale=run.get("picture_scale"), psnr=err.get("psnr"), off_fraction=err.get("bad_fraction"))
+        return cls(
+            run=run["config"]["name"],
+            target_fps=float(target),
+            scale=tuple(float(f.get("scale", 1.0)) for f in run["frames"]),
+            fps_median=run["summary"]["fps_median"],
+            scale_median=run["summary"].get("scale_median"),
+            picture_scale=run.get("picture_scale"),
+            psnr=err.get("psnr"),
+            off_fraction=err.get("bad_fraction"),
+        )
 
     def cells(self) -> list[str]:
         """The run's row, in ``DFR_COLUMNS`` order."""
@@ -245,8 +289,16 @@ class DFRRun:
 
         spread = f"{min(self.scale):.3f} / {max(self.scale):.3f}" if self.scale else "-"
         psnr = "inf" if self.psnr is None and self.off_fraction is not None else num(self.psnr, ".1f")
-        return [self.run, f"{self.target_fps:g}", num(self.fps_median, ".2f"), num(self.scale_median, ".3f"), spread,
-                num(self.picture_scale, ".3f"), psnr, num(self.off_fraction, ".3f", 100.0)]
+        return [
+            self.run,
+            f"{self.target_fps:g}",
+            num(self.fps_median, ".2f"),
+            num(self.scale_median, ".3f"),
+            spread,
+            num(self.picture_scale, ".3f"),
+            psnr,
+            num(self.off_fraction, ".3f", 100.0),
+        ]
 
     def to_json(self) -> dict:
         """Plain data for ``results.json``."""
@@ -285,15 +337,29 @@ def pairs_of(runs: list[dict]) -> list[BalancePair]:
     with measured frames (an interrupted compare may leave the balanced side out)."""
     static, balanced = PAIR_SIDES
     pairs = []
-    for first, second in zip(runs, runs[1:]):
+    for first, second in itertools.pairwise(runs):
         tags = first.get("pair"), second.get("pair")
-        if not (tags[0] and tags[1] and tags[0]["side"] == static and tags[1]["side"] == balanced
-                and tags[0]["config"] == tags[1]["config"] and first["frames"] and second["frames"]):
+        if not (
+            tags[0]
+            and tags[1]
+            and tags[0]["side"] == static
+            and tags[1]["side"] == balanced
+            and tags[0]["config"] == tags[1]["config"]
+            and first["frames"]
+            and second["frames"]
+        ):
             continue
         mode = first["config"]["mode"]
         axis = split_axis(mode, first["frames"])
-        pairs.append(BalancePair(config=tags[0]["config"], mode=mode, axis=axis,
-                                 static=BalanceSide.of_run(first, axis), balanced=BalanceSide.of_run(second, axis)))
+        pairs.append(
+            BalancePair(
+                config=tags[0]["config"],
+                mode=mode,
+                axis=axis,
+                static=BalanceSide.of_run(first, axis),
+                balanced=BalanceSide.of_run(second, axis),
+            )
+        )
     return pairs
 
 
@@ -302,8 +368,12 @@ def delivery_figures(summary: dict) -> dict:
     a summary from before time-multiplexing gives eqPly's mean FPS and the frame time instead."""
     latency = summary.get("latency_ms") or summary["frame_ms"]
     throughput = summary["throughput_fps"] if "throughput_fps" in summary else summary.get("fps_mean")
-    return {"throughput_fps": throughput, "latency_ms": latency["median"], "latency_p95_ms": latency["p95"],
-            "jitter_ms": summary.get("jitter_ms")}
+    return {
+        "throughput_fps": throughput,
+        "latency_ms": latency["median"],
+        "latency_p95_ms": latency["p95"],
+        "jitter_ms": summary.get("jitter_ms"),
+    }
 
 
 def add_derived(entry: dict) -> None:
@@ -321,12 +391,25 @@ def add_derived(entry: dict) -> None:
         fps = run["throughput_fps"]
         run["speedup"] = (fps / base_fps) if (base_fps and fps) else None
     entry["balance_pairs"] = [p.to_json() for p in pairs_of(runs)]
-    entry["dfr_runs"] = [d.to_json() for d in (DFRRun.of_run(r) for r in runs if r["frames"]) if d is not None]
+    entry["dfr_runs"] = [
+        d.to_json() for d in (DFRRun.of_run(r) for r in runs if r["frames"]) if d is not None
+    ]
 
 
-def compare(models: list, configs: list, size, settings, frames: int, warmup: int, cameras,
-            picture_frame: int, out_dir: Path, progress: Progress | None = None, freeze_balance: bool = False,
-            balance_pairs: bool = False) -> dict:
+def compare(
+    models: list,
+    configs: list,
+    size,
+    settings,
+    frames: int,
+    warmup: int,
+    cameras,
+    picture_frame: int,
+    out_dir: Path,
+    progress: Progress | None = None,
+    freeze_balance: bool = False,
+    balance_pairs: bool = False,
+) -> dict:
     """Run every (model, config) pair and return the ``results.json`` document (not yet written).
 
     ``models`` holds ``(LoadedModel, load_s)`` pairs; ``cameras(model)`` gives that model's
@@ -345,7 +428,7 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "complete": False,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "command_line": command_line(),
         "machine": machine_info(),
         "size": list(size) if size else None,
@@ -370,8 +453,23 @@ def compare(models: list, configs: list, size, settings, frames: int, warmup: in
             done += 1
             label = f"[{done}/{total}] {model.name} {config.name}"
             stem = f"m{mi}-c{ci}-{slug(model.name, 24)}-{slug(config.name, 24)}"
-            run = run_pair(model, load_s, config, size, settings, frames, warmup, camera_at, camera_desc,
-                           picture_frame, image_dir, stem, progress, label, freeze_balance)
+            run = run_pair(
+                model,
+                load_s,
+                config,
+                size,
+                settings,
+                frames,
+                warmup,
+                camera_at,
+                camera_desc,
+                picture_frame,
+                image_dir,
+                stem,
+                progress,
+                label,
+                freeze_balance,
+            )
             if pair:
                 run["pair"] = pair
             entry["runs"].append(run)

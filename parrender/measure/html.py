@@ -11,8 +11,16 @@ import html
 from parrender.measure.compare import BASELINE, DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD
 from parrender.measure.summary import IDLE_DEFINITION, IMBALANCE_DEFINITION, OVERHEAD_DEFINITION
-from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, TRADE_COLUMNS, balance_cells,
-                                     compare_cells, stage_cells, trade_rows)
+from parrender.measure.tables import (
+    BALANCE_COLUMNS,
+    COMPARE_COLUMNS,
+    STAGE_COLUMNS,
+    TRADE_COLUMNS,
+    balance_cells,
+    compare_cells,
+    stage_cells,
+    trade_rows,
+)
 
 
 def esc(value) -> str:
@@ -43,22 +51,32 @@ def _img(src: str, alt: str) -> str:
 def render_html(doc: dict) -> str:
     """``index.html``: self-contained (inline CSS, no scripts, relative image paths), every string escaped."""
     m = doc["machine"]
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-             "<title>parrender decomposition comparison</title>", f"<style>{CSS}</style></head><body>",
-             "<h1>parrender decomposition comparison</h1>"]
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        "<title>parrender decomposition comparison</title>",
+        f"<style>{CSS}</style></head><body>",
+        "<h1>parrender decomposition comparison</h1>",
+    ]
     gl = m["gl"].get("renderer", "?")
     size = "x".join(map(str, doc["size"])) if doc["size"] else "each config's own size"
     parts.append('<p class="meta">')
-    parts.append(f"{esc(m['cpu_model'])}, {esc(m['cores'])} cores ({esc(m['usable_cores'])} usable), "
-                 f"GL {esc(gl)}; {esc(m['platform'])}<br>")
-    parts.append(f"output {esc(size)}, {esc(doc['frames'])} measured frames after {esc(doc['warmup'])} warm-up "
-                 f"frames, camera: {esc(doc['camera'])}; created {esc(doc['created'])}<br>")
+    parts.append(
+        f"{esc(m['cpu_model'])}, {esc(m['cores'])} cores ({esc(m['usable_cores'])} usable), "
+        f"GL {esc(gl)}; {esc(m['platform'])}<br>"
+    )
+    parts.append(
+        f"output {esc(size)}, {esc(doc['frames'])} measured frames after {esc(doc['warmup'])} warm-up "
+        f"frames, camera: {esc(doc['camera'])}; created {esc(doc['created'])}<br>"
+    )
     parts.append(f"command: <code>{esc(' '.join(doc['command_line']))}</code><br>")
-    parts.append(f"overhead = {esc(OVERHEAD_DEFINITION)}; speedup = median FPS / median FPS of "
-                 f"<code>{esc(BASELINE)}</code>{' (added as the baseline)' if doc['baseline_added'] else ''}; "
-                 f"image error: frame {esc(doc['picture_frame'])} against the single-context reference, a pixel "
-                 f"is off when a channel differs by &ge; {OFF_THRESHOLD} (IceT; red above "
-                 f"{ICET_BAD_FRACTION * 100:g}% of the pixels).<br>")
+    parts.append(
+        f"overhead = {esc(OVERHEAD_DEFINITION)}; speedup = median FPS / median FPS of "
+        f"<code>{esc(BASELINE)}</code>{' (added as the baseline)' if doc['baseline_added'] else ''}; "
+        f"image error: frame {esc(doc['picture_frame'])} against the single-context reference, a pixel "
+        f"is off when a channel differs by &ge; {OFF_THRESHOLD} (IceT; red above "
+        f"{ICET_BAD_FRACTION * 100:g}% of the pixels).<br>"
+    )
     parts.append('data: <a href="results.json">results.json</a>, <a href="summary.md">summary.md</a></p>')
     if not doc["complete"]:
         parts.append('<p class="bad"><b>Incomplete:</b> interrupted before every run finished.</p>')
@@ -71,81 +89,144 @@ def render_html(doc: dict) -> str:
 
 
 def _trade_section(trade: dict) -> list[str]:
-    out = [f"<h2>Speed vs accuracy: {esc(trade['model']['name'])}, {esc(trade['config']['name'])}</h2>",
-           '<p class="meta">Each knob changed alone from full precision (plus the defaults and the combinations), '
-           f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
-           "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
-           f"{OFF_THRESHOLD} or more); the truth columns against the "
-           f"{esc((trade.get('ground_truth') or {}).get('samples', '?'))}-sample anti-aliased ground truth, on which "
-           "the Pareto front (*) is drawn; speedup = median frame time of full precision through the same config / "
-           "the setting's.</p>"]
+    out = [
+        f"<h2>Speed vs accuracy: {esc(trade['model']['name'])}, {esc(trade['config']['name'])}</h2>",
+        (
+            '<p class="meta">Each knob changed alone from full precision (plus the defaults and the combinations), '
+            f"{esc(trade['frames'])} frames at {esc('x'.join(map(str, trade['size'])))}; error against the "
+            "full-precision single-context reference over every frame (a pixel is off when a channel differs by "
+            f"{OFF_THRESHOLD} or more); the truth columns against the "
+            f"{esc((trade.get('ground_truth') or {}).get('samples', '?'))}-sample anti-aliased ground truth, on which "
+            "the Pareto front (*) is drawn; speedup = median frame time of full precision through the same config / "
+            "the setting's.</p>"
+        ),
+    ]
     if not trade.get("complete"):
         out.append('<p class="bad"><b>Incomplete:</b> interrupted.</p>')
-    out.append("<table><thead><tr>" + "".join(
-        f'<th class="t">{esc(c)}</th>' if i < 2 else f"<th>{esc(c)}</th>" for i, c in enumerate(TRADE_COLUMNS)
-    ) + "</tr></thead><tbody>")
+    out.append(
+        "<table><thead><tr>"
+        + "".join(
+            f'<th class="t">{esc(c)}</th>' if i < 2 else f"<th>{esc(c)}</th>"
+            for i, c in enumerate(TRADE_COLUMNS)
+        )
+        + "</tr></thead><tbody>"
+    )
     for row in trade_rows(trade):
-        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i < 2 else f"<td>{esc(c)}</td>"
-                                    for i, c in enumerate(row)) + "</tr>")
+        out.append(
+            "<tr>"
+            + "".join(
+                f'<td class="t">{esc(c)}</td>' if i < 2 else f"<td>{esc(c)}</td>" for i, c in enumerate(row)
+            )
+            + "</tr>"
+        )
     out.append("</tbody></table>")
     if trade.get("plot"):
-        out.append('<div class="plots">' + _img(trade["plot"], "frame time against image error per setting") + "</div>")
+        out.append(
+            '<div class="plots">'
+            + _img(trade["plot"], "frame time against image error per setting")
+            + "</div>"
+        )
     return out
 
 
 def _balance_section(model_name: str, pairs: list[BalancePair]) -> list[str]:
-    out = ["<h3>Static vs balanced</h3>",
-           '<p class="meta">Each config run with its static split (balance none) and then with the load '
-           f"equalizer (balance load); ratio = balanced / static; imbalance = {esc(IMBALANCE_DEFINITION)}; "
-           f"idle share = {esc(IDLE_DEFINITION)}. Split position: the far edge of the first task's tile (2D, "
-           "pixels) or the end of its kd-tree range (DB).</p>"]
-    out.append("<table><thead><tr>" + "".join(
-        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(BALANCE_COLUMNS)
-    ) + "</tr></thead><tbody>")
+    out = [
+        "<h3>Static vs balanced</h3>",
+        (
+            '<p class="meta">Each config run with its static split (balance none) and then with the load '
+            f"equalizer (balance load); ratio = balanced / static; imbalance = {esc(IMBALANCE_DEFINITION)}; "
+            f"idle share = {esc(IDLE_DEFINITION)}. Split position: the far edge of the first task's tile (2D, "
+            "pixels) or the end of its kd-tree range (DB).</p>"
+        ),
+    ]
+    out.append(
+        "<table><thead><tr>"
+        + "".join(
+            f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>"
+            for i, c in enumerate(BALANCE_COLUMNS)
+        )
+        + "</tr></thead><tbody>"
+    )
     for pair in pairs:
-        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
-                                    for i, c in enumerate(balance_cells(pair))) + "</tr>")
+        out.append(
+            "<tr>"
+            + "".join(
+                f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                for i, c in enumerate(balance_cells(pair))
+            )
+            + "</tr>"
+        )
     out.append("</tbody></table>")
     for pair in pairs:
         if pair.plots:
             out.append('<div class="plots">')
-            out.append(_img(pair.plots["split"], f"{model_name}, {pair.config}: split position, static and balanced"))
-            out.append(_img(pair.plots["busy"], f"{model_name}, {pair.config}: worker busy time, static and balanced"))
+            out.append(
+                _img(pair.plots["split"], f"{model_name}, {pair.config}: split position, static and balanced")
+            )
+            out.append(
+                _img(
+                    pair.plots["busy"], f"{model_name}, {pair.config}: worker busy time, static and balanced"
+                )
+            )
             out.append("</div>")
     return out
 
 
 def _dfr_section(model_name: str, runs: list[DFRRun], plot: str | None) -> list[str]:
-    out = ["<h3>Dynamic frame resolution</h3>",
-           '<p class="meta">Runs with <code>[balance] target_fps</code>: the resolution scale DFR chose per frame '
-           "(median, smallest and largest over the measured frames), and the picture frame's scale and its error "
-           "against the full-resolution single-context reference: the detail the lower scale gave up. Any scale "
-           "below 1 loses detail, so these runs rarely pass IceT's rule.</p>"]
-    out.append("<table><thead><tr>" + "".join(
-        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(DFR_COLUMNS)
-    ) + "</tr></thead><tbody>")
+    out = [
+        "<h3>Dynamic frame resolution</h3>",
+        (
+            '<p class="meta">Runs with <code>[balance] target_fps</code>: the resolution scale DFR chose per frame '
+            "(median, smallest and largest over the measured frames), and the picture frame's scale and its error "
+            "against the full-resolution single-context reference: the detail the lower scale gave up. Any scale "
+            "below 1 loses detail, so these runs rarely pass IceT's rule.</p>"
+        ),
+    ]
+    out.append(
+        "<table><thead><tr>"
+        + "".join(
+            f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>"
+            for i, c in enumerate(DFR_COLUMNS)
+        )
+        + "</tr></thead><tbody>"
+    )
     for run in runs:
-        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
-                                    for i, c in enumerate(run.cells())) + "</tr>")
+        out.append(
+            "<tr>"
+            + "".join(
+                f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                for i, c in enumerate(run.cells())
+            )
+            + "</tr>"
+        )
     out.append("</tbody></table>")
     if plot:
-        out.append('<div class="plots">' + _img(plot, f"{model_name}: DFR resolution scale per frame") + "</div>")
+        out.append(
+            '<div class="plots">' + _img(plot, f"{model_name}: DFR resolution scale per frame") + "</div>"
+        )
     return out
 
 
 def _model_section(entry: dict) -> list[str]:
     mdl = entry["model"]
     out = [f"<h2>{esc(mdl['name'])}</h2>", '<p class="meta">']
-    out.append(f"source <code>{esc(mdl['source'])}</code>, {mdl['triangles']:,} triangles, "
-               f"{esc(mdl['leaves'])} kd-tree leaves")
+    out.append(
+        f"source <code>{esc(mdl['source'])}</code>, {mdl['triangles']:,} triangles, "
+        f"{esc(mdl['leaves'])} kd-tree leaves"
+    )
     if mdl.get("content_hash"):
         out.append(f", <code>{esc(mdl['content_hash'][:23])}</code>")
     for comment in mdl.get("comments", [])[:8]:
         out.append(f"<br>comment: {esc(comment)}")
     out.append("</p>")
-    out.append("<table><thead><tr>" + "".join(
-        f'<th class="t">{esc(c)}</th>' if i < 4 else f"<th>{esc(c)}</th>" for i, c in enumerate(COMPARE_COLUMNS)
-    ) + "</tr></thead><tbody>")
+    out.append(
+        "<table><thead><tr>"
+        + "".join(
+            f'<th class="t">{esc(c)}</th>' if i < 4 else f"<th>{esc(c)}</th>"
+            for i, c in enumerate(COMPARE_COLUMNS)
+        )
+        + "</tr></thead><tbody>"
+    )
     for run in entry["runs"]:
         cells = compare_cells(run)
         err = run.get("image_error")
@@ -157,34 +238,53 @@ def _model_section(entry: dict) -> list[str]:
         row_cls = ' class="base"' if run["config"]["name"] == BASELINE else ""
         out.append(f"<tr{row_cls}>" + "".join(tds) + "</tr>")
     out.append("</tbody></table>")
-    out.append('<table><thead><tr>' + "".join(
-        f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>" for i, c in enumerate(STAGE_COLUMNS)
-    ) + "</tr></thead><tbody>")
+    out.append(
+        "<table><thead><tr>"
+        + "".join(
+            f'<th class="t">{esc(c)}</th>' if i == 0 else f"<th>{esc(c)}</th>"
+            for i, c in enumerate(STAGE_COLUMNS)
+        )
+        + "</tr></thead><tbody>"
+    )
     for run in entry["runs"]:
         cells = stage_cells(run)
-        out.append("<tr>" + "".join(f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
-                                    for i, c in enumerate(cells)) + "</tr>")
+        out.append(
+            "<tr>"
+            + "".join(
+                f'<td class="t">{esc(c)}</td>' if i == 0 else f"<td>{esc(c)}</td>"
+                for i, c in enumerate(cells)
+            )
+            + "</tr>"
+        )
     out.append("</tbody></table>")
     plots = entry.get("plots", {})
     if plots:
         out.append('<div class="plots">')
-        for key, alt in (("fps", "FPS per config"), ("stages", "time per stage"),
-                         ("delivery", "throughput and latency per config"), ("scaling", "scaling")):
+        for key, alt in (
+            ("fps", "FPS per config"),
+            ("stages", "time per stage"),
+            ("delivery", "throughput and latency per config"),
+            ("scaling", "scaling"),
+        ):
             if key in plots:
                 out.append(_img(plots[key], f"{mdl['name']}: {alt}"))
         out.append("</div>")
     if entry["balance_pairs"]:
         out.extend(_balance_section(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]]))
     if entry.get("dfr_runs"):
-        out.extend(_dfr_section(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]], plots.get("dfr")))
+        out.extend(
+            _dfr_section(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]], plots.get("dfr"))
+        )
     out.append('<div class="grid">')
     for run in entry["runs"]:
         cfg = run["config"]
         images = run.get("images", {})
         out.append('<div class="run">')
         plural = "" if cfg["workers"] == 1 else "s"
-        out.append(f"<h3>{esc(cfg['name'])} <small>({esc(cfg['mode'])}, {esc(cfg['workers'])} worker{plural}, "
-                   f"{esc(cfg['compositing'])})</small></h3>")
+        out.append(
+            f"<h3>{esc(cfg['name'])} <small>({esc(cfg['mode'])}, {esc(cfg['workers'])} worker{plural}, "
+            f"{esc(cfg['compositing'])})</small></h3>"
+        )
         captions = {
             "frame": f"frame {run.get('picture_frame')} as rendered",
             "demo": "decomposition: each worker's part in its own colour",

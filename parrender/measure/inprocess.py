@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Self
 
 import numpy as np
 
@@ -63,7 +64,7 @@ class InProcessTarget(OneFrameInFlight):
         self.gl = context_info(self.ctx)
         return self
 
-    def __enter__(self) -> InProcessTarget:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -79,15 +80,23 @@ class InProcessTarget(OneFrameInFlight):
         self._frame_id += 1
         t0 = time.perf_counter()
         width, height = self.size
-        result = self.renderer.render(frame_matrices(camera, self.tree, width, height, jitter=jitter), size=self.size)
+        result = self.renderer.render(
+            frame_matrices(camera, self.tree, width, height, jitter=jitter), size=self.size
+        )
         self.renderer.read_into(self._color)
         total = time.perf_counter() - t0
         t = result.timings
         cull, clear, draw = (float(t.get(k, 0.0)) for k in ("cull", "clear", "draw"))
         _, _, w, h = result.roi
         worker = TaskFrameStats(
-            cull=cull, clear=clear, draw=draw, readback=max(0.0, total - cull - clear - draw), busy=total,
-            leaves=int(result.leaf_count), triangles=int(result.triangle_count), roi_pixels=int(w * h),
+            cull=cull,
+            clear=clear,
+            draw=draw,
+            readback=max(0.0, total - cull - clear - draw),
+            busy=total,
+            leaves=int(result.leaf_count),
+            triangles=int(result.triangle_count),
+            roi_pixels=int(w * h),
         )
         self.last_timings = FrameTimings(self._frame_id, total=total, render_wait=total, workers=[worker])
         return self._color.copy() if copy else self._color

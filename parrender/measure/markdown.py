@@ -7,8 +7,15 @@ import html
 from parrender.measure.compare import DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import OFF_THRESHOLD
 from parrender.measure.summary import OVERHEAD_DEFINITION
-from parrender.measure.tables import (BALANCE_COLUMNS, COMPARE_COLUMNS, STAGE_COLUMNS, balance_cells, compare_cells,
-                                     stage_cells, trade_markdown_table)
+from parrender.measure.tables import (
+    BALANCE_COLUMNS,
+    COMPARE_COLUMNS,
+    STAGE_COLUMNS,
+    balance_cells,
+    compare_cells,
+    stage_cells,
+    trade_markdown_table,
+)
 
 
 def _md(text: str) -> str:
@@ -30,14 +37,22 @@ def _balance_markdown(model_name: str, pairs: list[BalancePair]) -> list[str]:
     for pair in pairs:
         if pair.plots:
             out.append("")
-            out += [f"![{_md_alt(f'{model_name}, {pair.config}: {what}')}]({_md(pair.plots[key])})"
-                    for key, what in (("split", "split position"), ("busy", "worker busy time"))]
+            out += [
+                f"![{_md_alt(f'{model_name}, {pair.config}: {what}')}]({_md(pair.plots[key])})"
+                for key, what in (("split", "split position"), ("busy", "worker busy time"))
+            ]
     return out
 
 
 def _dfr_markdown(model_name: str, runs: list[DFRRun], plot: str | None) -> list[str]:
-    out = ["", "Dynamic frame resolution (scale per frame; the picture frame's error against the full-resolution "
-           "reference):", ""]
+    out = [
+        "",
+        (
+            "Dynamic frame resolution (scale per frame; the picture frame's error against the full-resolution "
+            "reference):"
+        ),
+        "",
+    ]
     out.append("| " + " | ".join(DFR_COLUMNS) + " |")
     out.append("|---|" + "---:|" * (len(DFR_COLUMNS) - 1))
     for run in runs:
@@ -51,12 +66,18 @@ def summary_markdown(doc: dict) -> str:
     """``summary.md``: the machine, the settings and one table per model."""
     m = doc["machine"]
     out = ["# parrender decomposition comparison", ""]
-    out.append(f"- machine: {_md(m['cpu_model'])}, {m['cores']} cores, GL {_md(m['gl'].get('renderer', '?'))}")
-    out.append(f"- size {_md('x'.join(map(str, doc['size'] or ['config'])))}, {doc['frames']} frames "
-               f"(+{doc['warmup']} warm-up), camera: {_md(doc['camera'])}; created {_md(doc['created'])}")
+    out.append(
+        f"- machine: {_md(m['cpu_model'])}, {m['cores']} cores, GL {_md(m['gl'].get('renderer', '?'))}"
+    )
+    out.append(
+        f"- size {_md('x'.join(map(str, doc['size'] or ['config'])))}, {doc['frames']} frames "
+        f"(+{doc['warmup']} warm-up), camera: {_md(doc['camera'])}; created {_md(doc['created'])}"
+    )
     out.append(f"- overhead = {_md(OVERHEAD_DEFINITION)}")
-    out.append(f"- image error: against the single-context reference of frame {doc['picture_frame']}; "
-               f"a pixel is off when a channel differs by >= {OFF_THRESHOLD}")
+    out.append(
+        f"- image error: against the single-context reference of frame {doc['picture_frame']}; "
+        f"a pixel is off when a channel differs by >= {OFF_THRESHOLD}"
+    )
     if not doc["complete"]:
         out.append("- **incomplete**: interrupted before every run finished")
     for entry in doc["models"]:
@@ -66,10 +87,19 @@ def summary_markdown(doc: dict) -> str:
         out.append("|" + "|".join("---" if i < 4 else "---:" for i in range(len(COMPARE_COLUMNS))) + "|")
         for run in entry["runs"]:
             out.append("| " + " | ".join(_md(c) for c in compare_cells(run)) + " |")
-        out += ["", "Throughput: frames delivered per second; latency: median ms from a frame's submit to its "
-                "image (one frame in flight: its frame time; dplex keeps several in flight).", ""]
+        out += [
+            "",
+            (
+                "Throughput: frames delivered per second; latency: median ms from a frame's submit to its "
+                "image (one frame in flight: its frame time; dplex keeps several in flight)."
+            ),
+            "",
+        ]
         if entry.get("plots", {}).get("delivery"):
-            out += [f"![{_md_alt(mdl['name'] + ': throughput and latency')}]({_md(entry['plots']['delivery'])})", ""]
+            out += [
+                f"![{_md_alt(mdl['name'] + ': throughput and latency')}]({_md(entry['plots']['delivery'])})",
+                "",
+            ]
         out += ["", "Median per stage (worker stages: the slowest worker):", ""]
         out.append("| " + " | ".join(STAGE_COLUMNS) + " |")
         out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))
@@ -78,12 +108,22 @@ def summary_markdown(doc: dict) -> str:
         if entry["balance_pairs"]:
             out += _balance_markdown(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]])
         if entry.get("dfr_runs"):
-            out += _dfr_markdown(mdl["name"], [DFRRun.from_json(d) for d in entry["dfr_runs"]],
-                                 entry.get("plots", {}).get("dfr"))
+            out += _dfr_markdown(
+                mdl["name"],
+                [DFRRun.from_json(d) for d in entry["dfr_runs"]],
+                entry.get("plots", {}).get("dfr"),
+            )
     trade = doc.get("trade")
     if trade:
-        out += ["", f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}", "",
+        out += [
+            "",
+            f"## Speed vs accuracy: {_md(trade['model']['name'])}, {_md(trade['config']['name'])}",
+            "",
+            (
                 "Each knob changed alone from full precision; error against the full-precision single-context "
-                "reference over every frame; speedup against full precision through the same config.", ""]
+                "reference over every frame; speedup against full precision through the same config."
+            ),
+            "",
+        ]
         out.append(trade_markdown_table(trade))
     return "\n".join(out) + "\n"

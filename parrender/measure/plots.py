@@ -36,7 +36,9 @@ def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
     names = [mpl_text(r["config"]["name"]) for r in runs]
     fps = [r["fps_median"] or 0.0 for r in runs]
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(runs) + 1.2), dpi=100)
-    bars = ax.barh(names, fps, color=["#7f7f7f" if r["config"]["name"] == BASELINE else "#2c7fb8" for r in runs])
+    bars = ax.barh(
+        names, fps, color=["#7f7f7f" if r["config"]["name"] == BASELINE else "#2c7fb8" for r in runs]
+    )
     ax.invert_yaxis()
     ax.bar_label(bars, labels=[f"{v:.1f}" for v in fps], padding=3, fontsize=8)
     ax.set_xlabel("frames per second (median frame)")
@@ -57,7 +59,9 @@ def plot_delivery(path: Path, model_name: str, runs: list[dict]) -> None:
     for r, x, y in zip(runs, latency, fps):
         base = r["config"]["name"] == BASELINE
         ax.scatter([x], [y], color="#7f7f7f" if base else "#2c7fb8", zorder=3)
-        ax.annotate(mpl_text(r["config"]["name"]), (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.annotate(
+            mpl_text(r["config"]["name"]), (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8
+        )
     if latency.max(initial=0.0) > 0:
         xs = np.linspace(max(latency[latency > 0].min() * 0.7, 1e-3), latency.max() * 1.3, 100)
         ax.plot(xs, 1000.0 / xs, "--", color="#bdbdbd", lw=1, label="one frame in flight (1000 / latency)")
@@ -81,8 +85,9 @@ def plot_stages(path: Path, model_name: str, runs: list[dict]) -> None:
     left = np.zeros(len(runs))
     for key in STAGES + ("other",):
         if key == "other":
-            values = np.array([max(0.0, (r["summary"]["frame_ms"]["median"] or 0.0) - used)
-                               for r, used in zip(runs, left)])
+            values = np.array(
+                [max(0.0, (r["summary"]["frame_ms"]["median"] or 0.0) - used) for r, used in zip(runs, left)]
+            )
         else:
             values = np.array([r["summary"]["stages_ms"][key]["median"] or 0.0 for r in runs])
         ax.barh(names, values, left=left, color=STAGE_COLORS[key], label=STAGE_LABELS.get(key, key))
@@ -111,8 +116,13 @@ def plot_scaling(path: Path, model_name: str, runs: list[dict]) -> bool:
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     top = max(counts)
     if base:
-        ax.plot([1, top], [base["fps_median"], base["fps_median"] * top], "--", color="#bdbdbd",
-                label="linear from single")
+        ax.plot(
+            [1, top],
+            [base["fps_median"], base["fps_median"] * top],
+            "--",
+            color="#bdbdbd",
+            label="linear from single",
+        )
     for mode, points in sorted(by_mode.items()):
         points = sorted(points)
         if base:
@@ -131,9 +141,16 @@ def plot_scaling(path: Path, model_name: str, runs: list[dict]) -> bool:
     return True
 
 
-SPLIT_LABELS = {"x": "first cut, x (pixels)", "y": "first cut, y (pixels)", "db": "first range end (of [0, 1))"}
+SPLIT_LABELS = {
+    "x": "first cut, x (pixels)",
+    "y": "first cut, y (pixels)",
+    "db": "first range end (of [0, 1))",
+}
 """The split plot's axis label, by the pair's ``axis``."""
-SIDE_STYLES = {"static": dict(color="#7f7f7f", linestyle="--"), "balanced": dict(color="#2c7fb8", linestyle="-")}
+SIDE_STYLES = {
+    "static": {"color": "#7f7f7f", "linestyle": "--"},
+    "balanced": {"color": "#2c7fb8", "linestyle": "-"},
+}
 """How each side of a balance pair is drawn in its split plot."""
 
 
@@ -178,7 +195,12 @@ def plot_dfr_scale(path: Path, model_name: str, runs: list[DFRRun]) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=100)
     for run in runs:
-        ax.plot(np.arange(len(run.scale)), run.scale, marker=".", label=mpl_text(f"{run.run} (target {run.target_fps:g} FPS)"))
+        ax.plot(
+            np.arange(len(run.scale)),
+            run.scale,
+            marker=".",
+            label=mpl_text(f"{run.run} (target {run.target_fps:g} FPS)"),
+        )
     ax.set_xlabel("measured frame")
     ax.set_ylabel("resolution scale (1 = full size)")
     ax.set_ylim(0.0, 1.05)
@@ -216,13 +238,28 @@ def plot_trade(path: Path, doc: dict) -> None:
             ax.annotate(mpl_text(s["name"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
     front = sorted((s for s in measured if s.get("pareto")), key=lambda s: s["frame_ms_median"])
     if front:
-        ax.plot([x_of(s) for s in front], [s["frame_ms_median"] for s in front], color="black", lw=1,
-                ls="--", zorder=2, label="Pareto front")
+        ax.plot(
+            [x_of(s) for s in front],
+            [s["frame_ms_median"] for s in front],
+            color="black",
+            lw=1,
+            ls="--",
+            zorder=2,
+            label="Pareto front",
+        )
     rec = doc.get("recommendation")
     chosen = [s for s in measured if rec and s["name"] == rec["name"]]
     if chosen:
-        ax.scatter([x_of(chosen[0])], [chosen[0]["frame_ms_median"]], s=200, facecolors="none", edgecolors="red",
-                   lw=1.5, zorder=4, label=mpl_text(f"recommended ({rec['criterion']})"))
+        ax.scatter(
+            [x_of(chosen[0])],
+            [chosen[0]["frame_ms_median"]],
+            s=200,
+            facecolors="none",
+            edgecolors="red",
+            lw=1.5,
+            zorder=4,
+            label=mpl_text(f"recommended ({rec['criterion']})"),
+        )
     if rec and rec.get("target_ms") is not None:
         ax.axhline(rec["target_ms"], color="red", lw=0.8, ls=":", zorder=1)
     if rec and rec.get("min_psnr") is not None and math.isfinite(rec["min_psnr"]):
@@ -231,8 +268,12 @@ def plot_trade(path: Path, doc: dict) -> None:
     ax.set_xlabel(f"PSNR against the {truth}-sample ground truth (dB; higher is more accurate)")
     ax.set_yscale("log")  # aa N costs N frames: a linear axis squeezes every other setting into a line
     ax.set_ylabel("frame time, median (ms, log)")
-    ax.set_title(mpl_text(f"{doc['model']['name']}, {doc['config']['name']}, "
-                          f"{doc['size'][0]}x{doc['size'][1]}: time vs error"))
+    ax.set_title(
+        mpl_text(
+            f"{doc['model']['name']}, {doc['config']['name']}, "
+            f"{doc['size'][0]}x{doc['size'][1]}: time vs error"
+        )
+    )
     ax.grid(True, alpha=0.3, zorder=0)
     ax.legend(fontsize=6, loc="best")
     fig.tight_layout()

@@ -8,8 +8,16 @@ from parrender.measure.compare import BalancePair, DFRRun
 from parrender.measure.html import render_html
 from parrender.measure.images import slug
 from parrender.measure.markdown import summary_markdown
-from parrender.measure.plots import (plot_balance_busy, plot_balance_split, plot_delivery, plot_dfr_scale, plot_fps, plot_scaling,
-                                     plot_stages, plot_trade)
+from parrender.measure.plots import (
+    plot_balance_busy,
+    plot_balance_split,
+    plot_delivery,
+    plot_dfr_scale,
+    plot_fps,
+    plot_scaling,
+    plot_stages,
+    plot_trade,
+)
 from parrender.measure.run import write_json
 
 
@@ -21,8 +29,11 @@ def make_plots(doc: dict, out_dir: Path) -> None:
             continue
         name = entry["model"]["name"]
         stem = f"m{mi}-{slug(name, 24)}"
-        plots = {"fps": f"images/{stem}-fps.png", "stages": f"images/{stem}-stages.png",
-                 "delivery": f"images/{stem}-delivery.png"}
+        plots = {
+            "fps": f"images/{stem}-fps.png",
+            "stages": f"images/{stem}-stages.png",
+            "delivery": f"images/{stem}-delivery.png",
+        }
         plot_fps(out_dir / plots["fps"], name, runs)
         plot_delivery(out_dir / plots["delivery"], name, runs)
         plot_stages(out_dir / plots["stages"], name, runs)

@@ -142,4 +142,3 @@ def write_outputs(result, json_path, csv_path, write_csv) -> None:
     if csv_path is not None:
         write_csv(csv_path, result)
         print(f"wrote {csv_path}")
-

@@ -34,14 +34,20 @@ STAGE_LABELS = {
 SERIES = ("total", "send", "render_wait") + STAGES
 """The per-frame series besides the wall time: the engine's own figures, then the stages."""
 WORKER_COLUMNS = ("cull", "draw", "readback", "composite", "busy")
-OVERHEAD_DEFINITION = "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
-LATENCY_DEFINITION = "time from a frame's submit (its camera) to its image; with one frame in flight its frame time"
+OVERHEAD_DEFINITION = (
+    "1 - median(slowest worker's draw) / median(frame): share of a frame spent outside drawing"
+)
+LATENCY_DEFINITION = (
+    "time from a frame's submit (its camera) to its image; with one frame in flight its frame time"
+)
 INTERVAL_DEFINITION = "time between the delivery of a frame and of the frame before it"
 THROUGHPUT_DEFINITION = "frames delivered / their summed intervals (frames per second)"
 JITTER_DEFINITION = "standard deviation of the intervals between delivered frames"
 IMBALANCE_DEFINITION = "max / min busy (draw start to readback end) over the tasks that drew, per frame"
-IDLE_DEFINITION = ("mean over the tasks of (slowest busy - own busy) / slowest busy, per frame (a task with "
-                   "nothing to do idles the whole frame): the share of worker time spent waiting")
+IDLE_DEFINITION = (
+    "mean over the tasks of (slowest busy - own busy) / slowest busy, per frame (a task with "
+    "nothing to do idles the whole frame): the share of worker time spent waiting"
+)
 
 
 def frame_balance(workers: list, tasks: list[int] | None = None) -> tuple[float | None, float | None]:
@@ -119,8 +125,13 @@ def stats_ms(values) -> dict:
     if values.size == 0:
         return {"median": None, "p95": None, "min": None, "max": None, "mean": None}
     ms = values * 1000.0
-    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "min": float(ms.min()),
-            "max": float(ms.max()), "mean": float(ms.mean())}
+    return {
+        "median": float(np.median(ms)),
+        "p95": float(np.percentile(ms, 95)),
+        "min": float(ms.min()),
+        "max": float(ms.max()),
+        "mean": float(ms.mean()),
+    }
 
 
 def summarize(frames: list[FrameRecord]) -> dict:
@@ -154,8 +165,11 @@ def summarize(frames: list[FrameRecord]) -> dict:
         summary["overhead"] = max(0.0, 1.0 - summary["stages_ms"]["draw"]["median"] / frame_ms["median"])
     worker_count = max((len(rec.timings.workers) for rec in frames), default=0)
     for i in range(worker_count):
-        per = [rec.timings.workers[i] for rec in frames
-               if i < len(rec.timings.workers) and rec.timings.workers[i] is not None]
+        per = [
+            rec.timings.workers[i]
+            for rec in frames
+            if i < len(rec.timings.workers) and rec.timings.workers[i] is not None
+        ]
         entry = {"index": i, "frames": len(per)}
         for key in WORKER_COLUMNS:
             entry[key] = stats_ms([float(getattr(w, key)) for w in per])

@@ -8,12 +8,18 @@ from parrender.measure.summary import STAGE_LABELS, STAGES
 COMPARE_COLUMNS = ("config", "workers", "mode", "strategy", "FPS median", "p95 frame ms", "throughput FPS",
                    "latency ms", "speedup", "overhead %",
                    "max diff", "PSNR dB", "% px off")  # fmt: skip
-STAGE_COLUMNS = ("config", "frame ms") + tuple(f"{STAGE_LABELS[k]} ms" for k in STAGES) + ("start-up s", "ping ms")
-BALANCE_FIGURES = (("FPS", "fps_median", 1.0, ".2f"), ("imbalance", "imbalance_median", 1.0, ".3f"),
-                   ("idle %", "idle_share_median", 100.0, ".1f"))
+STAGE_COLUMNS = (
+    ("config", "frame ms") + tuple(f"{STAGE_LABELS[k]} ms" for k in STAGES) + ("start-up s", "ping ms")
+)
+BALANCE_FIGURES = (
+    ("FPS", "fps_median", 1.0, ".2f"),
+    ("imbalance", "imbalance_median", 1.0, ".3f"),
+    ("idle %", "idle_share_median", 100.0, ".1f"),
+)
 """The figures of a balance pair's row: label, ``BalanceSide`` field, display scale, format."""
-BALANCE_COLUMNS = ("config",) + tuple(f"{label} {part}" for label, *_ in BALANCE_FIGURES
-                                      for part in ("static", "balanced", "ratio"))
+BALANCE_COLUMNS = ("config",) + tuple(
+    f"{label} {part}" for label, *_ in BALANCE_FIGURES for part in ("static", "balanced", "ratio")
+)
 TRADE_COLUMNS = ("setting", "knob", "ms median", "speedup", "vertex MB", "transfer MB/frame", "max diff",
                  "PSNR dB", "% off > 4", "PSNR truth dB", "% off truth", "pareto", "max pos err")  # fmt: skip
 """``max diff``, ``PSNR dB`` and ``% off > 4``: against the full-precision aliased reference; the
@@ -49,8 +55,13 @@ def stage_cells(run: dict) -> list[str]:
         return "-" if value is None else f"{value:.2f}"
 
     ping = (s.get("ping_ms") or {}).get("median")
-    return [run["config"]["name"], ms(s["frame_ms"]["median"]),
-            *(ms(s["stages_ms"][k]["median"]) for k in STAGES), f"{run['startup_s']:.2f}", ms(ping)]
+    return [
+        run["config"]["name"],
+        ms(s["frame_ms"]["median"]),
+        *(ms(s["stages_ms"][k]["median"]) for k in STAGES),
+        f"{run['startup_s']:.2f}",
+        ms(ping),
+    ]
 
 
 def balance_cells(pair: BalancePair) -> list[str]:
@@ -97,7 +108,9 @@ def trade_rows(doc: dict) -> list[list[str]]:
     rows = []
     for s in doc["settings"]:
         if "not_applicable" in s:
-            rows.append([s["name"], s["knob"], "n/a: " + s["not_applicable"]] + [""] * (len(TRADE_COLUMNS) - 3))
+            rows.append(
+                [s["name"], s["knob"], "n/a: " + s["not_applicable"]] + [""] * (len(TRADE_COLUMNS) - 3)
+            )
             continue
         err, truth = s["error"], s.get("error_truth")
         rows.append([
@@ -114,7 +127,10 @@ def trade_rows(doc: dict) -> list[list[str]]:
 def trade_text_table(doc: dict) -> str:
     """The trade table as aligned text."""
     rows = [list(TRADE_COLUMNS)] + trade_rows(doc)
-    widths = [max(len(r[i]) for r in rows if len(r) > i and not r[i].startswith("n/a")) for i in range(len(TRADE_COLUMNS))]
+    widths = [
+        max(len(r[i]) for r in rows if len(r) > i and not r[i].startswith("n/a"))
+        for i in range(len(TRADE_COLUMNS))
+    ]
     lines = []
     for r in rows:
         if len(r) > 2 and r[2].startswith("n/a"):

@@ -91,14 +91,21 @@ COMBINATIONS: tuple[Setting, ...] = (
 
 
 DFR_SETTINGS: tuple[Setting, ...] = tuple(
-    Setting(f"DFR {speedup:g}x", DFR_LABEL, dfr_speedup=speedup) for speedup in (1.5, 2.0))
+    Setting(f"DFR {speedup:g}x", DFR_LABEL, dfr_speedup=speedup) for speedup in (1.5, 2.0)
+)
 """DFR toward 1.5x and 2x the full-precision frame rate: measured after the resolution rows."""
 
 
 def _all_settings() -> tuple[Setting, ...]:
-    chosen = [make_setting(FULL, "reference", {}),
-              make_setting("defaults", "defaults", {k.name: k.default for k in knobs.TRADED if k.default != k.full})]
-    chosen += [make_setting(name, k.trade_label, {k.name: value}) for k in knobs.TRADED for name, value in k.trade]
+    chosen = [
+        make_setting(FULL, "reference", {}),
+        make_setting(
+            "defaults", "defaults", {k.name: k.default for k in knobs.TRADED if k.default != k.full}
+        ),
+    ]
+    chosen += [
+        make_setting(name, k.trade_label, {k.name: value}) for k in knobs.TRADED for name, value in k.trade
+    ]
     for combo in COMBINATIONS:
         same = [i for i, s in enumerate(chosen) if s.knob == combo.knob]
         chosen.insert(same[-1] + 1 if same else len(chosen), combo)
@@ -129,9 +136,12 @@ def full_precision(settings, config):
     from parrender.config import RenderOverrides
 
     full = {k.name: k.full for k in knobs.TRADED}
-    render = dataclasses.replace(settings, **{k: v for k, v in full.items() if knobs.BY_NAME[k].section == knobs.RENDER})
-    engine = dataclasses.replace(config.engine, **{k: v for k, v in full.items()
-                                                   if knobs.BY_NAME[k].section == knobs.ENGINE})
+    render = dataclasses.replace(
+        settings, **{k: v for k, v in full.items() if knobs.BY_NAME[k].section == knobs.RENDER}
+    )
+    engine = dataclasses.replace(
+        config.engine, **{k: v for k, v in full.items() if knobs.BY_NAME[k].section == knobs.ENGINE}
+    )
     # a config's pinned render values would silently undo the knob under study: unpin them all
     return render, dataclasses.replace(config, engine=engine, render=RenderOverrides())
 
@@ -147,8 +157,11 @@ def error_json(error: ImageError | None) -> dict:
     """A setting's pooled error as ``trade`` JSON records it (psnr null: identical images)."""
     if error is None:
         return {"max_diff": None, "psnr": None, "off_fraction": None}
-    return {"max_diff": error.max_diff, "psnr": None if math.isinf(error.psnr) else error.psnr,
-            "off_fraction": error.off_fraction}
+    return {
+        "max_diff": error.max_diff,
+        "psnr": None if math.isinf(error.psnr) else error.psnr,
+        "off_fraction": error.off_fraction,
+    }
 
 
 def transfer_bytes(plan, worker_stats: list, depth_bytes: int) -> int:
@@ -180,8 +193,10 @@ def pareto_front(entries: list[dict]) -> list[bool]:
         if p is None:
             front.append(False)
             continue
-        dominated = any(q is not None and j != i and q[0] <= p[0] and q[1] >= p[1] and (q[0] < p[0] or q[1] > p[1])
-                        for j, q in enumerate(points))
+        dominated = any(
+            q is not None and j != i and q[0] <= p[0] and q[1] >= p[1] and (q[0] < p[0] or q[1] > p[1])
+            for j, q in enumerate(points)
+        )
         front.append(not dominated)
     return front
 
@@ -204,25 +219,47 @@ def recommend(doc: dict, target_ms: float | None = None, min_psnr: float | None 
         within = [e for e in measured if e["frame_ms_median"] <= target_ms]
         if not within:
             fastest = min(measured, key=lambda e: e["frame_ms_median"], default=None)
-            best = "" if fastest is None else f" (the fastest, {fastest['name']!r}, took {fastest['frame_ms_median']:.1f} ms)"
-            raise ValueError(f"--target-ms {target_ms:g}: no setting rendered within {target_ms:g} ms a frame{best}")
+            best = (
+                ""
+                if fastest is None
+                else f" (the fastest, {fastest['name']!r}, took {fastest['frame_ms_median']:.1f} ms)"
+            )
+            raise ValueError(
+                f"--target-ms {target_ms:g}: no setting rendered within {target_ms:g} ms a frame{best}"
+            )
         chosen = max(within, key=lambda e: (_truth_psnr(e), -e["frame_ms_median"]))
         criterion = f"most accurate within {target_ms:g} ms a frame"
     else:
         good = [e for e in measured if _truth_psnr(e) >= min_psnr]
         if not good:
             best = max(measured, key=_truth_psnr, default=None)
-            most = "" if best is None else f" (the most accurate, {best['name']!r}, reached {_truth_psnr(best):.1f} dB)"
-            raise ValueError(f"--min-psnr {min_psnr:g}: no setting reached {min_psnr:g} dB against the "
-                             f"{doc['ground_truth']['samples']}-sample ground truth{most}")
+            most = (
+                ""
+                if best is None
+                else f" (the most accurate, {best['name']!r}, reached {_truth_psnr(best):.1f} dB)"
+            )
+            raise ValueError(
+                f"--min-psnr {min_psnr:g}: no setting reached {min_psnr:g} dB against the "
+                f"{doc['ground_truth']['samples']}-sample ground truth{most}"
+            )
         chosen = min(good, key=lambda e: (e["frame_ms_median"], -_truth_psnr(e)))
         criterion = f"fastest with PSNR >= {min_psnr:g} dB against the ground truth"
-    return {"criterion": criterion, "target_ms": target_ms, "min_psnr": min_psnr, "name": chosen["name"],
-            "frame_ms_median": chosen["frame_ms_median"], "psnr_truth": chosen["error_truth"]["psnr"],
-            "render": chosen["render"], "engine": chosen["engine"], "dfr_speedup": chosen.get("dfr_speedup")}
+    return {
+        "criterion": criterion,
+        "target_ms": target_ms,
+        "min_psnr": min_psnr,
+        "name": chosen["name"],
+        "frame_ms_median": chosen["frame_ms_median"],
+        "psnr_truth": chosen["error_truth"]["psnr"],
+        "render": chosen["render"],
+        "engine": chosen["engine"],
+        "dfr_speedup": chosen.get("dfr_speedup"),
+    }
 
 
-def _truth_frames(plan, tree, camera_at, settings, eye_base: float, frames: int, samples: int, progress) -> list:
+def _truth_frames(
+    plan, tree, camera_at, settings, eye_base: float, frames: int, samples: int, progress
+) -> list:
     """The ground truth of every frame: ``samples`` jittered full-precision references averaged."""
     from parrender.parallel.engine import render_reference
     from parrender.render.accumulate import render_accumulated
@@ -231,15 +268,28 @@ def _truth_frames(plan, tree, camera_at, settings, eye_base: float, frames: int,
     for i in range(frames):
         progress.update(f"ground truth ({samples} samples)", i, frames)
         image, _ = render_accumulated(
-            lambda jitter: render_reference(plan, tree, camera_at(i), settings, eye_base=eye_base, jitter=jitter),
-            samples)
+            lambda jitter, i=i: render_reference(
+                plan, tree, camera_at(i), settings, eye_base=eye_base, jitter=jitter
+            ),
+            samples,
+        )
         truths.append(image.copy())
     return truths
 
 
-def run_trade(model, config, size, base_settings, frames: int, warmup: int, camera_at, camera_desc: str,
-              chosen: list[Setting] | None = None, progress: Progress | None = None,
-              truth_samples: int = GROUND_TRUTH_SAMPLES) -> dict:
+def run_trade(
+    model,
+    config,
+    size,
+    base_settings,
+    frames: int,
+    warmup: int,
+    camera_at,
+    camera_desc: str,
+    chosen: list[Setting] | None = None,
+    progress: Progress | None = None,
+    truth_samples: int = GROUND_TRUTH_SAMPLES,
+) -> dict:
     """Measure every setting of ``chosen`` (default: all) on ``config``; returns the ``trade`` document.
 
     Ctrl-C stops the study: the document then has ``complete: False`` and the finished settings.
@@ -256,7 +306,7 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
     plan, ref_settings = full_engine.output_plan, full_engine.settings
     doc = {
         "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "complete": False,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "command_line": command_line(), "machine": machine_info(),
         "model": model_info(model, 0.0), "config": {"name": config.name, "mode": plan.mode,
                                                     "workers": plan.worker_count},
@@ -270,22 +320,37 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
         for i in range(frames):
             progress.update("reference", i, frames)
             t0 = time.perf_counter()
-            references.append(render_reference(plan, model.tree, camera_at(i), ref_settings, eye_base=config.eye_base))
+            references.append(
+                render_reference(plan, model.tree, camera_at(i), ref_settings, eye_base=config.eye_base)
+            )
             t_ref.append(time.perf_counter() - t0)
-        doc["reference"] = {"renderer": "single context, in-process", "frame_ms_median": 1e3 * float(np.median(t_ref)),
-                            "settings": plain(dataclasses.asdict(ref_settings))}
+        doc["reference"] = {
+            "renderer": "single context, in-process",
+            "frame_ms_median": 1e3 * float(np.median(t_ref)),
+            "settings": plain(dataclasses.asdict(ref_settings)),
+        }
         t0 = time.perf_counter()
-        truths = _truth_frames(plan, model.tree, camera_at, ref_settings, config.eye_base, frames, truth_samples,
-                               progress)
-        doc["ground_truth"] = {"renderer": f"single context, in-process, {truth_samples} jittered samples a pixel "
-                                           "averaged (render.accumulate)", "samples": truth_samples,
-                               "frame_ms": 1e3 * (time.perf_counter() - t0) / max(frames, 1),
-                               "reference_error": error_json(pooled_error(
-                                   [image_error(r, t) for r, t in zip(references, truths)]))}
+        truths = _truth_frames(
+            plan, model.tree, camera_at, ref_settings, config.eye_base, frames, truth_samples, progress
+        )
+        doc["ground_truth"] = {
+            "renderer": f"single context, in-process, {truth_samples} jittered samples a pixel "
+            "averaged (render.accumulate)",
+            "samples": truth_samples,
+            "frame_ms": 1e3 * (time.perf_counter() - t0) / max(frames, 1),
+            "reference_error": error_json(
+                pooled_error([image_error(r, t) for r, t in zip(references, truths)])
+            ),
+        }
         base_ms = None
         for n, setting in enumerate(chosen):
             label = f"[{n + 1}/{len(chosen)}] {setting.name}"
-            entry = {"name": setting.name, "knob": setting.knob, "render": setting.render, "engine": setting.engine}
+            entry = {
+                "name": setting.name,
+                "knob": setting.knob,
+                "render": setting.render,
+                "engine": setting.engine,
+            }
             if setting.dfr_speedup is not None:
                 entry["dfr_speedup"] = setting.dfr_speedup
             reason = applicable(setting, plan)
@@ -296,12 +361,16 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
                 doc["settings"].append(entry)
                 continue
             render = dataclasses.replace(full_render, **setting.render)
-            run_config = dataclasses.replace(full_config, engine=dataclasses.replace(full_config.engine, **setting.engine))
+            run_config = dataclasses.replace(
+                full_config, engine=dataclasses.replace(full_config.engine, **setting.engine)
+            )
             settle = warmup
             if setting.dfr_speedup is not None:
                 entry["target_fps"] = setting.dfr_speedup * 1e3 / base_ms
-                run_config = dataclasses.replace(run_config, balance=dataclasses.replace(
-                    run_config.balance, target_fps=entry["target_fps"]))
+                run_config = dataclasses.replace(
+                    run_config,
+                    balance=dataclasses.replace(run_config.balance, target_fps=entry["target_fps"]),
+                )
                 settle = max(warmup, DFR_SETTLE_FRAMES)
             progress.status(f"{label}: starting the engine...")
             times, errors, truth_errors, transfers, scales = [], [], [], [], []
@@ -320,7 +389,9 @@ def run_trade(model, config, size, base_settings, frames: int, warmup: int, came
                     truth_errors.append(image_error(image, truths[i]))
                     transfers.append(transfer_bytes(engine.plan, target.last_timings.workers, depth_bytes))
                     scales.append(target.last_timings.scale)
-                vertex_bytes = sum(int(w.get("vertex_bytes", w.get("gpu_bytes", 0))) for w in engine.worker_info)
+                vertex_bytes = sum(
+                    int(w.get("vertex_bytes", w.get("gpu_bytes", 0))) for w in engine.worker_info
+                )
             median_ms = 1e3 * float(np.median(times))
             if setting.name == FULL:
                 base_ms = median_ms

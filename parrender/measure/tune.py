@@ -15,9 +15,10 @@ import math
 import statistics
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 from parrender.measure.run import Progress
 
@@ -85,7 +86,9 @@ def shipped_candidates(config_dir: Path) -> tuple[list[Candidate], list[Unbalanc
 
     paths = sorted(config_dir.glob("*.toml"), key=lambda p: (p.stem != BASELINE, p.stem))
     if not paths or paths[0].stem != BASELINE:
-        raise ValueError(f"{config_dir}: no {BASELINE}.toml among the shipped configs: nothing to compare with")
+        raise ValueError(
+            f"{config_dir}: no {BASELINE}.toml among the shipped configs: nothing to compare with"
+        )
     candidates, refused = [], []
     for path in paths:
         base = load_config(path)
@@ -143,6 +146,7 @@ def plan_runs(candidates: list[Candidate], probe: Probe, budget_s: float) -> Tun
     ``MIN_FRAMES`` and ``MAX_FRAMES``); when even one round of minimum runs does not fit, the last
     candidates are left out. A ``ValueError`` when not even ``single`` and one candidate fit.
     """
+
     def cost(chosen, frames):
         return sum(probe.run_estimate_s(c, frames, WARMUP) for c in chosen)
 
@@ -155,11 +159,19 @@ def plan_runs(candidates: list[Candidate], probe: Probe, budget_s: float) -> Tun
             per_frame = cost(chosen, MIN_FRAMES + 1) - cost(chosen, MIN_FRAMES)
             spare = budget_s / rounds - cost(chosen, MIN_FRAMES)
             frames = MAX_FRAMES if per_frame <= 0 else min(MAX_FRAMES, MIN_FRAMES + int(spare // per_frame))
-            return TunePlan(frames, WARMUP, rounds, tuple(chosen), tuple(candidates[count:]),
-                            rounds * cost(chosen, frames))
+            return TunePlan(
+                frames,
+                WARMUP,
+                rounds,
+                tuple(chosen),
+                tuple(candidates[count:]),
+                rounds * cost(chosen, frames),
+            )
     need = cost(candidates[:2], MIN_FRAMES)
-    raise ValueError(f"--budget {budget_s:.3g} s (after a {probe.wall_s:.2f} s probe) is too small: one run of "
-                     f"{candidates[0].label} and {candidates[1].label} needs about {need:.2f} s")
+    raise ValueError(
+        f"--budget {budget_s:.3g} s (after a {probe.wall_s:.2f} s probe) is too small: one run of "
+        f"{candidates[0].label} and {candidates[1].label} needs about {need:.2f} s"
+    )
 
 
 @dataclass(frozen=True)
@@ -177,14 +189,25 @@ class RunFigures:
     complete: bool
 
     @classmethod
-    def of(cls, round_index: int, label: str, wall_s: float, result) -> "RunFigures":
+    def of(cls, round_index: int, label: str, wall_s: float, result) -> RunFigures:
         """The figures of a ``BenchResult``."""
         summary = result.summary()
         frame_ms = summary["frame_ms"]["median"] if summary["frames"] else None
         # with several frames in flight (dplex) a frame's time is its latency, not the rate frames come at
-        fps = summary["throughput_fps"] if getattr(result, "frames_in_flight", 1) > 1 else summary["fps_median"]
-        return cls(round_index, label, summary["frames"], wall_s, fps, frame_ms,
-                   summary["imbalance_median"], summary["idle_share_median"], result.complete)
+        fps = (
+            summary["throughput_fps"] if getattr(result, "frames_in_flight", 1) > 1 else summary["fps_median"]
+        )
+        return cls(
+            round_index,
+            label,
+            summary["frames"],
+            wall_s,
+            fps,
+            frame_ms,
+            summary["imbalance_median"],
+            summary["idle_share_median"],
+            result.complete,
+        )
 
 
 @dataclass(frozen=True)
@@ -199,8 +222,13 @@ class CandidateFigures:
 
     def to_json(self) -> dict:
         """The JSON record of the candidate's measurements."""
-        return {"label": self.label, "ratio_median": self.ratio_median, "ratios": list(self.ratios),
-                "fps_median": self.fps_median, "rounds": [dataclasses.asdict(r) for r in self.runs]}
+        return {
+            "label": self.label,
+            "ratio_median": self.ratio_median,
+            "ratios": list(self.ratios),
+            "fps_median": self.fps_median,
+            "rounds": [dataclasses.asdict(r) for r in self.runs],
+        }
 
 
 @dataclass
@@ -220,8 +248,9 @@ class TuneResult:
     @property
     def complete(self) -> bool:
         """Every planned run was measured."""
-        return not self.interrupted and len([r for r in self.runs if r.complete]) >= \
-            self.plan.rounds * len(self.plan.candidates)
+        return not self.interrupted and len([r for r in self.runs if r.complete]) >= self.plan.rounds * len(
+            self.plan.candidates
+        )
 
     @property
     def rounds_run(self) -> int:
@@ -230,15 +259,23 @@ class TuneResult:
 
     def figures(self) -> list[CandidateFigures]:
         """Per candidate of the plan (in plan order): runs, ratios to single and medians."""
-        base = {r.round: r.fps_median for r in self.runs if r.label == BASELINE and r.complete and r.fps_median}
+        base = {
+            r.round: r.fps_median for r in self.runs if r.label == BASELINE and r.complete and r.fps_median
+        }
         out = []
         for cand in self.plan.candidates:
             runs = tuple(r for r in self.runs if r.label == cand.label)
             good = [r for r in runs if r.complete and r.fps_median]
             ratios = tuple(r.fps_median / base[r.round] for r in good if r.round in base)
-            out.append(CandidateFigures(
-                cand.label, runs, ratios, statistics.median(ratios) if ratios else None,
-                statistics.median(r.fps_median for r in good) if good else None))
+            out.append(
+                CandidateFigures(
+                    cand.label,
+                    runs,
+                    ratios,
+                    statistics.median(ratios) if ratios else None,
+                    statistics.median(r.fps_median for r in good) if good else None,
+                )
+            )
         return out
 
     def best(self) -> Candidate | None:
@@ -253,16 +290,29 @@ class TuneResult:
         """The JSON document: plan, probe, every candidate's rounds, skips and the recommendation."""
         best = self.best()
         return {
-            "schema": SCHEMA, "schema_version": SCHEMA_VERSION, "complete": self.complete,
-            "interrupted": self.interrupted, "started": self.started, "command_line": list(command_line),
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "complete": self.complete,
+            "interrupted": self.interrupted,
+            "started": self.started,
+            "command_line": list(command_line),
             "units": "seconds (keys ending in _ms: milliseconds)",
-            "model": model, "size": list(size), "camera": camera, "budget_s": self.budget_s,
-            "elapsed_s": self.elapsed_s, "baseline": BASELINE,
+            "model": model,
+            "size": list(size),
+            "camera": camera,
+            "budget_s": self.budget_s,
+            "elapsed_s": self.elapsed_s,
+            "baseline": BASELINE,
             "probe": dataclasses.asdict(self.probe),
-            "plan": {"frames": self.plan.frames, "warmup": self.plan.warmup, "rounds": self.plan.rounds,
-                     "estimate_s": self.plan.estimate_s, "rounds_run": self.rounds_run,
-                     "candidates": [c.label for c in self.plan.candidates],
-                     "left_out": [c.label for c in self.plan.left_out]},
+            "plan": {
+                "frames": self.plan.frames,
+                "warmup": self.plan.warmup,
+                "rounds": self.plan.rounds,
+                "estimate_s": self.plan.estimate_s,
+                "rounds_run": self.rounds_run,
+                "candidates": [c.label for c in self.plan.candidates],
+                "left_out": [c.label for c in self.plan.left_out],
+            },
             "not_balanceable": [dataclasses.asdict(u) for u in self.refused],
             "skipped": dict(self.skipped),
             "candidates": [f.to_json() for f in self.figures()],
@@ -270,8 +320,17 @@ class TuneResult:
         }
 
 
-def run_tune(model, size, settings, camera_at: Callable, camera_desc: str, budget_s: float,
-             config_dir: Path, progress: Progress | None = None, load_s: float = 0.0) -> TuneResult:
+def run_tune(
+    model,
+    size,
+    settings,
+    camera_at: Callable,
+    camera_desc: str,
+    budget_s: float,
+    config_dir: Path,
+    progress: Progress | None = None,
+    load_s: float = 0.0,
+) -> TuneResult:
     """Probe, plan and run the interleaved rounds within ``budget_s`` (from the probe's start).
 
     A run is not started when the time so far plus its estimate (its own last run once it has one)
@@ -285,10 +344,21 @@ def run_tune(model, size, settings, camera_at: Callable, camera_desc: str, budge
     candidates, refused = shipped_candidates(config_dir)
     if len(candidates) < 2:
         raise ValueError(f"{config_dir}: only {BASELINE} is shipped: nothing to compare it with")
-    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     t_start = time.perf_counter()
-    probe_result = run_benchmark(model, candidates[0].config, size, settings, PROBE_FRAMES, PROBE_WARMUP,
-                                 camera_at, camera_desc, progress=progress, load_s=load_s, label="probe")
+    probe_result = run_benchmark(
+        model,
+        candidates[0].config,
+        size,
+        settings,
+        PROBE_FRAMES,
+        PROBE_WARMUP,
+        camera_at,
+        camera_desc,
+        progress=progress,
+        load_s=load_s,
+        label="probe",
+    )
     probe_wall = time.perf_counter() - t_start
     if probe_result.interrupted:
         raise KeyboardInterrupt
@@ -303,10 +373,11 @@ def run_tune(model, size, settings, camera_at: Callable, camera_desc: str, budge
     stop = False
     try:
         for rnd in range(ROUNDS):
-            if rnd >= plan.rounds:
-                # a round beyond the plan runs only if the runs as measured show it fits whole
-                if stop or time.perf_counter() - t_start + sum(last_wall.values()) > budget_s:
-                    break
+            # a round beyond the plan runs only if the runs as measured show it fits whole
+            if rnd >= plan.rounds and (
+                stop or time.perf_counter() - t_start + sum(last_wall.values()) > budget_s
+            ):
+                break
             order = plan.candidates if rnd % 2 == 0 else plan.candidates[::-1]
             for cand in order:
                 if cand.label in failed:
@@ -320,9 +391,18 @@ def run_tune(model, size, settings, camera_at: Callable, camera_desc: str, budge
                     continue
                 t0 = time.perf_counter()
                 try:
-                    run = run_benchmark(model, cand.config, size, settings, plan.frames, plan.warmup,
-                                        camera_at, camera_desc, progress=progress,
-                                        label=f"round {rnd + 1} {cand.label}")
+                    run = run_benchmark(
+                        model,
+                        cand.config,
+                        size,
+                        settings,
+                        plan.frames,
+                        plan.warmup,
+                        camera_at,
+                        camera_desc,
+                        progress=progress,
+                        label=f"round {rnd + 1} {cand.label}",
+                    )
                 except WorkerError as exc:
                     # one failing config does not end the study: it drops out, the others go on
                     failed.add(cand.label)
@@ -349,13 +429,21 @@ def text_table(result: TuneResult) -> str:
     for f in figures:
         good = [r for r in f.runs if r.complete]
         imb = [r.imbalance_median for r in good if r.imbalance_median is not None]
-        rows.append((f.label, f"{f.fps_median:.2f}" if f.fps_median else "-",
-                     f"{f.ratio_median:.2f}x" if f.ratio_median is not None else "-",
-                     ", ".join(f"{r:.2f}" for r in f.ratios) or "-",
-                     f"{statistics.median(imb):.2f}" if imb else "-", str(len(good))))
+        rows.append(
+            (
+                f.label,
+                f"{f.fps_median:.2f}" if f.fps_median else "-",
+                f"{f.ratio_median:.2f}x" if f.ratio_median is not None else "-",
+                ", ".join(f"{r:.2f}" for r in f.ratios) or "-",
+                f"{statistics.median(imb):.2f}" if imb else "-",
+                str(len(good)),
+            )
+        )
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
-             for row in rows]
+    lines = [
+        "  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
+        for row in rows
+    ]
     lines.insert(1, "  ".join("-" * w for w in widths))
     for label, why in result.skipped.items():
         lines.append(f"skipped {label}: {why}")
@@ -389,7 +477,9 @@ def _set_balance_mode(text: str, mode: str, path: Path) -> str:
     try:
         start = next(i for i, line in enumerate(lines) if line.strip() == "[balance]")
     except StopIteration:
-        raise ValueError(f"{path}: its balance table is not a [balance] header: cannot set the mode") from None
+        raise ValueError(
+            f"{path}: its balance table is not a [balance] header: cannot set the mode"
+        ) from None
     end = next((i for i in range(start + 1, len(lines)) if lines[i].lstrip().startswith("[")), len(lines))
-    body = [line for line in lines[start + 1:end] if not line.split("=")[0].strip() == "mode"]
-    return "\n".join(lines[:start + 1] + [f'mode = "{mode}"'] + body + lines[end:]) + "\n"
+    body = [line for line in lines[start + 1 : end] if line.split("=")[0].strip() != "mode"]
+    return "\n".join(lines[: start + 1] + [f'mode = "{mode}"'] + body + lines[end:]) + "\n"

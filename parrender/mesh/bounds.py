@@ -38,10 +38,8 @@ def _run_boxes(positions, starts, counts, lo, hi):
         for v in range(s + 1, s + n):
             for a in range(3):
                 p = positions[v, a]
-                if p < lo[run, a]:
-                    lo[run, a] = p
-                if p > hi[run, a]:
-                    hi[run, a] = p
+                lo[run, a] = min(lo[run, a], p)
+                hi[run, a] = max(hi[run, a], p)
 
 
 def vertex_run_boxes(positions, starts, counts) -> tuple[np.ndarray, np.ndarray]:
@@ -98,14 +96,14 @@ def _node_bounds(positions, left, right, leaf_node, leaf_lo, leaf_hi, leaf_verte
             dy = np.float64(positions[v, 1]) - fy
             dz = np.float64(positions[v, 2]) - fz
             q = dx * dx + dy * dy + dz * dz
-            if q > r2:
-                r2 = q
+            r2 = max(r2, q)
         radius[node] = np.float32(np.sqrt(r2) * (1.0 + radius_pad))
     return lo, hi, center, radius
 
 
-def node_bounds(positions, left, right, leaf_node, leaf_vertex_start, leaf_vertex_count, node_leaf_start,
-                node_leaf_end) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def node_bounds(
+    positions, left, right, leaf_node, leaf_vertex_start, leaf_vertex_count, node_leaf_start, node_leaf_end
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Float32 ``(lo, hi, center, radius)`` of every node of a tree in preorder (see the module
     docstring): leaf boxes from their vertex runs, inner boxes from their children's, spheres
     from the vertices under each node."""

@@ -43,7 +43,6 @@ from .geometry import closed_surface
 from .leaves import leaf_vertices, order_leaf_triangles
 from .tree import BuildParams, KdTree, Normalization
 
-
 # --------------------------------------------------------------------------- kernels
 
 
@@ -296,9 +295,6 @@ def _split_nodes(perm, keys, okeys, tri_lo, tri_hi, nodes, tri_start, tri_count,
         _select(keys, perm, okeys, (axis + 2) % 3, s, e - 1, s + n // 2)
 
 
-
-
-
 def tree_shape(n_triangles: int, params: BuildParams) -> dict[str, np.ndarray]:
     """The node layout for ``n_triangles`` under ``params`` (independent of geometry).
 
@@ -307,7 +303,17 @@ def tree_shape(n_triangles: int, params: BuildParams) -> dict[str, np.ndarray]:
     """
     if n_triangles < 1:
         raise ValueError("a kd-tree needs at least one triangle")
-    names = ("tri_start", "tri_count", "depth", "left", "right", "node_end", "leaf_start", "leaf_end", "leaf_node")
+    names = (
+        "tri_start",
+        "tri_count",
+        "depth",
+        "left",
+        "right",
+        "node_end",
+        "leaf_start",
+        "leaf_end",
+        "leaf_node",
+    )
     arrays = _tree_shape(int(n_triangles), int(params.max_leaf_triangles), int(params.min_depth))
     return dict(zip(names, arrays))
 
@@ -362,7 +368,9 @@ def _check_inputs(positions, triangles, normals, colors):
     n_vertices = positions.shape[0]
     triangles = np.asarray(triangles)
     if triangles.ndim != 2 or triangles.shape[1] != 3 or not np.issubdtype(triangles.dtype, np.integer):
-        raise ValueError(f"triangles must be integers of shape (M, 3), got {triangles.dtype} {triangles.shape}")
+        raise ValueError(
+            f"triangles must be integers of shape (M, 3), got {triangles.dtype} {triangles.shape}"
+        )
     if triangles.shape[0] == 0:
         raise ValueError("cannot build a kd-tree for a mesh without triangles")
     if triangles.shape[0] >= 2**31:
@@ -375,7 +383,9 @@ def _check_inputs(positions, triangles, normals, colors):
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != (n_vertices, 4) or colors.dtype != np.uint8:
-            raise ValueError(f"colors must be uint8 of shape ({n_vertices}, 4), got {colors.dtype} {colors.shape}")
+            raise ValueError(
+                f"colors must be uint8 of shape ({n_vertices}, 4), got {colors.dtype} {colors.shape}"
+            )
         colors = np.ascontiguousarray(colors)
     if triangles.dtype not in (np.int32, np.int64):
         triangles = triangles.astype(np.int64)

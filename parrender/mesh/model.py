@@ -204,7 +204,13 @@ def _identity(src: _Source, st: os.stat_result | None, content_hash: str | None)
     if src.kind == "synth":
         return {"kind": "synth", "spec": src.spec}
     assert st is not None
-    return {"kind": "ply", "path": src.spec, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": content_hash}
+    return {
+        "kind": "ply",
+        "path": src.spec,
+        "size": st.st_size,
+        "mtime_ns": st.st_mtime_ns,
+        "sha256": content_hash,
+    }
 
 
 def _identity_keys(src: _Source, source_check: SourceCheck) -> tuple[str, ...]:
@@ -277,8 +283,10 @@ def _no_triangles(path: Path, mesh, header=None) -> str:
 
     header = read_ply_header(path) if header is None else header
     elements = ", ".join(f"{e.name} ({e.count:,})" for e in header.elements)
-    return (f"{path}: {mesh.vertex_count:,} vertices and no triangles to draw (elements: {elements or 'none'}); "
-            "parrender renders triangle meshes (faces or tristrips), not point clouds")
+    return (
+        f"{path}: {mesh.vertex_count:,} vertices and no triangles to draw (elements: {elements or 'none'}); "
+        "parrender renders triangle meshes (faces or tristrips), not point clouds"
+    )
 
 
 def _build(mesh, params: BuildParams, timings: dict[str, float]) -> KdTree:
@@ -335,8 +343,13 @@ def _cached_metadata(path: Path, info: dict[str, Any]) -> tuple[str, int, int, l
     name, comments = info.get("name", "model"), info.get("comments", [])
     triangles, vertices, sha = info.get("triangles", -1), info.get("vertices", -1), info.get("sha256")
     counts_ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (triangles, vertices))
-    if not (isinstance(name, str) and counts_ok and isinstance(comments, list)
-            and all(isinstance(c, str) for c in comments) and (sha is None or isinstance(sha, str))):
+    if not (
+        isinstance(name, str)
+        and counts_ok
+        and isinstance(comments, list)
+        and all(isinstance(c, str) for c in comments)
+        and (sha is None or isinstance(sha, str))
+    ):
         raise CacheError(path, "header JSON invalid", "source section has values of the wrong type")
     return name, triangles, vertices, comments, sha
 
@@ -415,7 +428,9 @@ def load_model(
             name, triangles, vertices, comments, cached_hash = meta
             if src.kind == "ply" and content_hash is None:
                 content_hash = cached_hash
-            log.info("kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"])
+            log.info(
+                "kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"]
+            )
             return LoadedModel(
                 tree=hit.tree, name=printable(name, 200), source=src.spec, source_triangles=triangles,
                 source_vertices=vertices, timings=timings, cache_path=path, cache_hit=True, comments=comments,
@@ -440,7 +455,9 @@ def load_model(
             from parrender.mesh.ply import read_ply_header
 
             raise NoTrianglesError(src.path, mesh, read_ply_header(src.path))
-        name = printable(getattr(mesh, "name", None) or src.path.stem, 200)  # a file name may hold escape codes
+        name = printable(
+            getattr(mesh, "name", None) or src.path.stem, 200
+        )  # a file name may hold escape codes
         after = src.path.stat()
         unchanged = (after.st_size, after.st_mtime_ns) == (st.st_size, st.st_mtime_ns)
     else:
@@ -465,7 +482,9 @@ def load_model(
         return loaded
     if not unchanged:
         # The file changed while we read it: the hash may not describe what we built from.
-        warnings.warn(f"{src.spec} changed while being read; not caching its kd-tree", CacheWarning, stacklevel=2)
+        warnings.warn(
+            f"{src.spec} changed while being read; not caching its kd-tree", CacheWarning, stacklevel=2
+        )
         return loaded
     written = _save_with_fallback(path, src, params, cache_dir, tree, info, timings)
     if written is None:

@@ -84,7 +84,9 @@ def _grid_quads(rows: int, cols: int, wrap_cols: bool, wrap_rows: bool = False) 
     return t
 
 
-def _plane_wave_noise(points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, octaves: int) -> np.ndarray:
+def _plane_wave_noise(
+    points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, octaves: int
+) -> np.ndarray:
     """Smooth pseudo-random scalar field at ``points`` (N, D): sums of random plane waves, ~[-1, 1].
 
     Each octave doubles the frequency and halves the amplitude (fBm-like); vectorized as one
@@ -339,7 +341,9 @@ def _hash_unit(h: np.ndarray, k: int) -> np.ndarray:
     return (mixed >> _U32(8)).astype(np.float64) * (1.0 / (1 << 24))
 
 
-def _value_noise(points: np.ndarray, cell: float, salt: int, octaves: int = 1, gain: float = 0.5) -> np.ndarray:
+def _value_noise(
+    points: np.ndarray, cell: float, salt: int, octaves: int = 1, gain: float = 0.5
+) -> np.ndarray:
     """fBm of hash-lattice value noise at ``points`` (N, 3), float64 in about [-1, 1].
 
     Octave ``o`` has lattice spacing ``cell / 2**o`` and weight ``gain**o``; values at the lattice
@@ -406,7 +410,9 @@ def _times3(v: np.ndarray, m: np.ndarray) -> np.ndarray:
     return np.einsum("ij,jk->ik", v, m)
 
 
-def _waves(points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, octaves: int = 1) -> np.ndarray:
+def _waves(
+    points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, octaves: int = 1
+) -> np.ndarray:
     """Like :func:`_plane_wave_noise` (sums of random plane waves, ~[-1, 1]), one wave at a time
     without BLAS (see :func:`_times3`); float32 sines, float64 sum."""
     pts = points.astype(np.float32)
@@ -425,7 +431,9 @@ def _waves(points: np.ndarray, rng: np.random.Generator, waves: int, f0: float, 
     return out / sum(0.5**o for o in range(octaves))
 
 
-def _craters(points: np.ndarray, rng: np.random.Generator, cell: float, share: float, depth: float) -> np.ndarray:
+def _craters(
+    points: np.ndarray, rng: np.random.Generator, cell: float, share: float, depth: float
+) -> np.ndarray:
     """Radial displacement of one level of bowl craters with raised rims at ``points`` (N, 3) float32.
 
     Space is cut into cubes of side ``cell`` (randomly rotated and shifted); a cube holds a crater
@@ -521,7 +529,11 @@ def asteroid(triangles: int = DEFAULT_TRIANGLES, seed: int = 0) -> Mesh:
     for cell, share, depth in _CRATER_LEVELS:
         r += _craters(p32, rng, cell, share, depth)
     h = np.sqrt(2.0 * _ASTEROID_AREA / triangles)
-    r += 0.4 * min(h, 0.03) * _value_noise(_times3(p0, _random_rotation(rng)), 2.0 * h, salts[1], octaves=2, gain=0.6)
+    r += (
+        0.4
+        * min(h, 0.03)
+        * _value_noise(_times3(p0, _random_rotation(rng)), 2.0 * h, salts[1], octaves=2, gain=0.6)
+    )
     r = np.maximum(r, 0.25 * base)
     return _mesh(unit * r[:, None], tris, _name("asteroid", triangles, s=seed or None))
 
@@ -624,10 +636,14 @@ def parse_synth_spec(spec: str) -> Mesh:
     if parts[0].lower() == "synth":
         parts = parts[1:]
     if not parts or not parts[0]:
-        raise ValueError(f"synthetic model spec {spec!r} names no model; choose one of {sorted(SYNTH_MODELS)}")
+        raise ValueError(
+            f"synthetic model spec {spec!r} names no model; choose one of {sorted(SYNTH_MODELS)}"
+        )
     name = parts[0].lower()
     if name not in SYNTH_MODELS:
-        raise ValueError(f"unknown synthetic model {parts[0]!r} in {spec!r}; choose one of {sorted(SYNTH_MODELS)}")
+        raise ValueError(
+            f"unknown synthetic model {parts[0]!r} in {spec!r}; choose one of {sorted(SYNTH_MODELS)}"
+        )
     fn = SYNTH_MODELS[name]
     allowed = [p for p in inspect.signature(fn).parameters if p != "triangles"]
     kwargs: dict[str, int] = {}
@@ -637,7 +653,9 @@ def parse_synth_spec(spec: str) -> Mesh:
             key, _, value = part.partition("=")
             key = key.strip()
             if key not in allowed and key != "triangles":
-                raise ValueError(f"unknown option {key!r} for {name} in {spec!r}; allowed: {['triangles'] + allowed}")
+                raise ValueError(
+                    f"unknown option {key!r} for {name} in {spec!r}; allowed: {['triangles'] + allowed}"
+                )
             try:
                 parsed = _parse_int(value)
             except ValueError:

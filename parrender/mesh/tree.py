@@ -47,7 +47,9 @@ class Normalization:
 
     def to_world(self, normalized: np.ndarray) -> np.ndarray:
         """Map normalized coordinates back to world coordinates, in float64."""
-        return np.asarray(normalized, dtype=np.float64) / self.scale + np.asarray(self.center, dtype=np.float64)
+        return np.asarray(normalized, dtype=np.float64) / self.scale + np.asarray(
+            self.center, dtype=np.float64
+        )
 
     def to_normalized(self, world: np.ndarray) -> np.ndarray:
         """Map world coordinates to normalized coordinates, in float64."""
@@ -179,5 +181,7 @@ assert {f.name for f in fields(KdTree)} >= set(KdTree.ARRAY_FIELDS)
 def leaf_block(leaf_starts: np.ndarray, db_range: tuple[float, float]) -> tuple[int, int]:
     """``KdTree.leaf_block`` from the leaves' range starts alone (what a balancer holds of a tree)."""
     first = int(np.searchsorted(leaf_starts, db_range[0], side="left"))
-    end = int(np.searchsorted(leaf_starts, db_range[1], side="left")) if db_range[1] < 1.0 else len(leaf_starts)
+    end = (
+        int(np.searchsorted(leaf_starts, db_range[1], side="left")) if db_range[1] < 1.0 else len(leaf_starts)
+    )
     return first, max(first, end)

@@ -65,6 +65,7 @@ import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
+from typing import Self
 
 import numpy as np
 
@@ -85,7 +86,14 @@ from parrender.parallel.transport.base import Transport
 from parrender.parallel.transport.local import LocalTransport
 from parrender.parallel.worker import WorkerSpec
 
-__all__ = ["Engine", "EngineError", "FrameTimings", "WorkerError", "lp_threads_per_worker", "render_reference"]
+__all__ = [
+    "Engine",
+    "EngineError",
+    "FrameTimings",
+    "WorkerError",
+    "lp_threads_per_worker",
+    "render_reference",
+]
 
 
 @dataclass
@@ -143,8 +151,12 @@ class _FrameJobs:
     def for_plan(cls, plan: Plan, background: int) -> _FrameJobs:
         """Build the compositing of ``plan``'s regions."""
         combining = tuple(op for op in CompositeOp if op is not CompositeOp.COPY)
-        return cls(plan, FrameComposite.for_plan(plan, background), FrameComposite.for_plan(plan, background, combining),
-                   FrameComposite.for_plan(plan, background, CompositeOp.COPY))
+        return cls(
+            plan,
+            FrameComposite.for_plan(plan, background),
+            FrameComposite.for_plan(plan, background, combining),
+            FrameComposite.for_plan(plan, background, CompositeOp.COPY),
+        )
 
 
 @dataclass(frozen=True)
@@ -178,8 +190,15 @@ class Engine:
     ``restart_events`` says which, when (engine frame id), why and how long the replacement took.
     """
 
-    def __init__(self, config: Config, model, size: tuple[int, int] | None = None, settings=None,
-                 transport: Transport | None = None, plan: Plan | None = None):
+    def __init__(
+        self,
+        config: Config,
+        model,
+        size: tuple[int, int] | None = None,
+        settings=None,
+        transport: Transport | None = None,
+        plan: Plan | None = None,
+    ):
         """``transport`` carries the workers and their frame buffers (default: local processes and
         shared memory, ``LocalTransport``); the supervisor and the strategies work with any.
         ``plan`` replaces the config's compiled plan (a cluster rank's part of a larger compound,
@@ -194,26 +213,40 @@ class Engine:
         self.output_plan: Plan = plan if plan is not None else compile_plan(config, size)
         self.depth_dtype = _depth_slot_dtype(config)
         if config.engine.compositing not in STRATEGIES:
-            raise ConfigError(f"{config.source}: engine.compositing: must be one of "
-                              f"{', '.join(repr(c) for c in STRATEGIES)}, got {config.engine.compositing!r}")
+            raise ConfigError(
+                f"{config.source}: engine.compositing: must be one of "
+                f"{', '.join(repr(c) for c in STRATEGIES)}, got {config.engine.compositing!r}"
+            )
         self.strategy = STRATEGIES[config.engine.compositing]
         self.settings = config.render.apply(settings or RenderSettings())
         self.background = color_pixel(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
         balance = config.balance
         # resolution_scale is DFR's first and largest scale (the config checked min_scale <= it)
-        self.dfr: DFRController | None = None if balance.target_fps is None else DFRController(
-            balance.target_fps, balance.dfr_damping, balance.min_scale, scale=config.engine.resolution_scale,
-            max_scale=config.engine.resolution_scale)
+        self.dfr: DFRController | None = (
+            None
+            if balance.target_fps is None
+            else DFRController(
+                balance.target_fps,
+                balance.dfr_damping,
+                balance.min_scale,
+                scale=config.engine.resolution_scale,
+                max_scale=config.engine.resolution_scale,
+            )
+        )
         self._scale_frozen = False
         self._sized: dict[tuple[int, int], _SizedFrame] = {}  # by render size; see the module docstring
         self.scale = self.dfr.scale if self.dfr is not None else config.engine.resolution_scale
         self.plan: Plan = self._sized_frame(self._render_size(self.scale)).jobs.plan
         self.upscaling = self.plan.output_size != self.output_plan.output_size
         if model.cache_path is None:
-            raise EngineError("the engine's workers map the kd-tree cache file, and this model was loaded without one "
-                              "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c")
+            raise EngineError(
+                "the engine's workers map the kd-tree cache file, and this model was loaded without one "
+                "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c"
+            )
         # under DFR the buffers fit the full size, so that any frame's scale fits them
-        self.layout = BufferLayout.for_plan(self.output_plan if self.dfr is not None else self.plan, self.depth_dtype)
+        self.layout = BufferLayout.for_plan(
+            self.output_plan if self.dfr is not None else self.plan, self.depth_dtype
+        )
         _check_footprint(self.output_plan if self.dfr is not None else self.plan, self.layout)
         self.lp_num_threads = (
             config.engine.lp_num_threads
@@ -265,7 +298,9 @@ class Engine:
         if not full:
             from parrender.parallel.compositing.upscale import upscale_tables
 
-            tables = upscale_tables(upscale_pairs(plan, self.output_plan), plan.output_size, self.output_plan.output_size)
+            tables = upscale_tables(
+                upscale_pairs(plan, self.output_plan), plan.output_size, self.output_plan.output_size
+            )
         sized = _SizedFrame(_FrameJobs.for_plan(plan, self.background), tables)
         first = next(iter(self._sized.values()), sized)
         if not np.array_equal(sized.jobs.all.depth_slots, first.jobs.all.depth_slots):
@@ -300,7 +335,7 @@ class Engine:
         return self._supervisor.restart_events
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def __enter__(self) -> Engine:
+    def __enter__(self) -> Self:
         self.start()
         return self
 
@@ -317,7 +352,9 @@ class Engine:
             self.transport.open(self.layout)
             if self.tiles is not None:  # the queue's memfd goes to every worker (and replacement) at spawn
                 queue = self.tiles.open()
-                self._supervisor.specs[:] = [dataclasses.replace(s, tile_queue=queue) for s in self._supervisor.specs]
+                self._supervisor.specs[:] = [
+                    dataclasses.replace(s, tile_queue=queue) for s in self._supervisor.specs
+                ]
             self._supervisor.start()
         except BaseException:
             self.close()
@@ -415,8 +452,10 @@ class Engine:
     def freeze_balance(self, frozen: bool = True) -> None:
         """Hold the balanced shares and the DFR scale where they are (``frozen``) or let them move again."""
         if self.equalizer is None and self.dfr is None:
-            raise EngineError("this engine does not balance (its config's balance.mode is 'none' "
-                              "and it sets no balance.target_fps)")
+            raise EngineError(
+                "this engine does not balance (its config's balance.mode is 'none' "
+                "and it sets no balance.target_fps)"
+            )
         if self.equalizer is not None:
             self.equalizer.frozen = frozen
         self._scale_frozen = frozen
@@ -441,8 +480,9 @@ class Engine:
         self._moved = _FrameJobs.for_plan(self.plan.with_shares(shares), self.background)
         return self._moved
 
-    def _send_draws(self, camera, jobs: _FrameJobs, t0: float, balanced: bool, scaled: bool,
-                    jitter=(0.0, 0.0)) -> _Pending:
+    def _send_draws(
+        self, camera, jobs: _FrameJobs, t0: float, balanced: bool, scaled: bool, jitter=(0.0, 0.0)
+    ) -> _Pending:
         """Every live task's ``Draw`` of the next frame, sent; what ``_finish`` needs to complete it."""
         from parrender.render.camera import frame_matrices
 
@@ -457,8 +497,15 @@ class Engine:
         if self.tiles is not None:
             # every worker pulls chunks of the whole eye image (a mono root: the config checked it)
             eye = plan.eyes[0]
-            matrices = frame_matrices(camera, self.tree, eye.size[0], eye.size[1], eye=eye.eye,
-                                      eye_base=self.config.eye_base, jitter=jitter)
+            matrices = frame_matrices(
+                camera,
+                self.tree,
+                eye.size[0],
+                eye.size[1],
+                eye=eye.eye,
+                eye_base=self.config.eye_base,
+                jitter=jitter,
+            )
             tile_frame = self.tiles.begin(frame_id, plan, matrices.view)
             live = [t.index for t in plan.tasks]
             draws = {index: Draw(frame_id, matrices, shares, tiles=tile_frame) for index in live}
@@ -475,8 +522,18 @@ class Engine:
                 draws[index] = Draw(frame_id, matrices, shares)
         for index in live:
             supervisor.deliver(index, draws[index])
-        return _Pending(frame_id, jobs, live, draws, t0, time.perf_counter(), restarts_before, balanced, scaled,
-                        tile_frame)
+        return _Pending(
+            frame_id,
+            jobs,
+            live,
+            draws,
+            t0,
+            time.perf_counter(),
+            restarts_before,
+            balanced,
+            scaled,
+            tile_frame,
+        )
 
     def _finish(self, pending: _Pending, copy: bool) -> np.ndarray:
         """Wait for the pending frame's draws, composite it, time it (``last_timings``), return its output."""
@@ -503,13 +560,17 @@ class Engine:
                 raise EngineError(f"frame {frame_id}: {exc}") from None
             timings.chunks = [len(replies[i].chunks) if i in replies else 0 for i in range(plan.worker_count)]
             timings.chunk_owners = owners.tolist()
-            if chunks.mode == "2d":  # each tile copied from its owner's slot (the plan's 2D regions have no depth)
+            if (
+                chunks.mode == "2d"
+            ):  # each tile copied from its owner's slot (the plan's 2D regions have no depth)
                 tile_copy = self.tiles.jobs_2d(plan, chunks, owners, jobs.all.depth_slots, self.background)
                 jobs = dataclasses.replace(jobs, all=tile_copy, copy=tile_copy)
         workers, height = plan.worker_count, plan.output_size[1]
         if self.strategy.worker_round(workers, height):
-            rounds = {i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))
-                      for i in range(workers)}
+            rounds = {
+                i: Composite(frame_id, jobs.all, rois, self.strategy.worker_rows(i, workers, height))
+                for i in range(workers)
+            }
             composited = supervisor.broadcast(rounds, Composited, frame_id, timeout)
             timings.composite = time.perf_counter() - t_done
             for index, reply in composited.items():
@@ -553,8 +614,15 @@ class Engine:
         from parrender.parallel.compositing.upscale import upscale_rows
 
         t0 = time.perf_counter()
-        upscale_rows(self._final, self.memory.output, tables["upscale_src_rects"], tables["upscale_dst_rects"],
-                     self.config.engine.upscale_filter == "bilinear", 0, self._final.shape[0])
+        upscale_rows(
+            self._final,
+            self.memory.output,
+            tables["upscale_src_rects"],
+            tables["upscale_dst_rects"],
+            self.config.engine.upscale_filter == "bilinear",
+            0,
+            self._final.shape[0],
+        )
         return time.perf_counter() - t0
 
     def composited_depth(self, out: np.ndarray) -> np.ndarray:
@@ -569,7 +637,9 @@ class Engine:
         self._check_open()
         plan = self._frame.plan
         offsets = [plan.eyes[t.share.eye_index].offset for t in plan.tasks]
-        return composite_depth(out, self.memory.layers_depth, self._frame.all.depth_slots, self.last_rois, offsets)
+        return composite_depth(
+            out, self.memory.layers_depth, self._frame.all.depth_slots, self.last_rois, offsets
+        )
 
     def ping(self, rounds: int = 100) -> list[float]:
         """Round-trip times (s) of an empty message to every worker and back: the bare sync cost per frame."""
@@ -590,9 +660,10 @@ class Engine:
         task = self._frame.plan.tasks[index]
         share = task.share
         device = "" if task.device is None else f", EGL device {task.device}"
-        return (f"worker {index} (eye {share.eye}, viewport {share.viewport}, "
-                f"range [{share.db_range[0]:.6g}, {share.db_range[1]:.6g}){device})")
-
+        return (
+            f"worker {index} (eye {share.eye}, viewport {share.viewport}, "
+            f"range [{share.db_range[0]:.6g}, {share.db_range[1]:.6g}){device})"
+        )
 
 
 FRAMEBUFFER_BYTES_PER_PIXEL = 8
@@ -609,10 +680,12 @@ def _check_footprint(plan: Plan, layout: BufferLayout) -> None:
     available = available_memory_bytes()
     if need > available:
         width, height = plan.output_size
-        raise EngineError(f"{plan.worker_count} workers at {width}x{height} need about {need / 2**30:,.1f} GiB "
-                          f"(shared memory {layout.nbytes / 2**30:,.1f} GiB, {framebuffer / 2**30:,.2f} GiB of "
-                          f"framebuffer and {MEMORY_PER_WORKER_BYTES / 2**20:.0f} MiB of process per worker); "
-                          f"this machine has {available / 2**30:,.1f} GiB available")
+        raise EngineError(
+            f"{plan.worker_count} workers at {width}x{height} need about {need / 2**30:,.1f} GiB "
+            f"(shared memory {layout.nbytes / 2**30:,.1f} GiB, {framebuffer / 2**30:,.2f} GiB of "
+            f"framebuffer and {MEMORY_PER_WORKER_BYTES / 2**20:.0f} MiB of process per worker); "
+            f"this machine has {available / 2**30:,.1f} GiB available"
+        )
 
 
 def _depth_slot_dtype(config: Config) -> str:
@@ -620,8 +693,9 @@ def _depth_slot_dtype(config: Config) -> str:
     return "uint16" if config.engine.depth_transfer == "unorm16" else "float32"
 
 
-def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None,
-                     jitter=(0.0, 0.0)) -> np.ndarray:
+def render_reference(
+    plan: Plan, tree, camera, settings, eye_base: float = 0.05, ctx=None, jitter=(0.0, 0.0)
+) -> np.ndarray:
     """The single-context reference of what ``plan`` outputs: each eye image rendered whole, then placed.
 
     Mono plans give exactly ``single.render_frame``; stereo plans are placed side by side or merged
@@ -633,19 +707,29 @@ def render_reference(plan: Plan, tree, camera, settings, eye_base: float = 0.05,
     from parrender.render.single import render_frame
 
     width, height = plan.output_size
-    out = np.full((height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32)
+    out = np.full(
+        (height, width), color_pixel(getattr(settings, "background", (0, 0, 0, 1))), dtype=np.uint32
+    )
     for index, eye in enumerate(plan.eyes):
         jitters = sorted({t.share.jitter for t in plan.tasks if t.share.eye_index == index}) or [(0.0, 0.0)]
         total = np.zeros((eye.size[1], eye.size[0], 4), dtype=np.uint32)
         for sample in jitters:
-            frame = render_frame(tree, camera, size=eye.size, settings=settings, ctx=ctx, eye=eye.eye,
-                                 eye_base=eye_base, jitter=(sample[0] + jitter[0], sample[1] + jitter[1]))
+            frame = render_frame(
+                tree,
+                camera,
+                size=eye.size,
+                settings=settings,
+                ctx=ctx,
+                eye=eye.eye,
+                eye_base=eye_base,
+                jitter=(sample[0] + jitter[0], sample[1] + jitter[1]),
+            )
             total += frame.color
         n = len(jitters)
         mean = ((total + n // 2) // n).astype(np.uint8)
         pixels = np.ascontiguousarray(mean).view(np.uint32).reshape(eye.size[1], eye.size[0])
         ox, oy = eye.offset
-        target = out[oy:oy + eye.size[1], ox:ox + eye.size[0]]
+        target = out[oy : oy + eye.size[1], ox : ox + eye.size[0]]
         mask = np.uint32(eye.mask)
         target[...] = (target & ~mask) | (pixels & mask)
     return out.view(np.uint8).reshape(height, width, 4)

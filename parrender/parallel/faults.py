@@ -84,7 +84,9 @@ def parse_faults(text: str) -> list[Fault]:
         for item in filter(None, (part.strip() for part in entry.split(","))):
             key, sep, value = (x.strip() for x in item.partition("="))
             if not sep or key not in keys:
-                raise ValueError(f"{FAULT_ENV}: {item!r} in {entry!r} is not KEY=VALUE with KEY one of {', '.join(keys)}")
+                raise ValueError(
+                    f"{FAULT_ENV}: {item!r} in {entry!r} is not KEY=VALUE with KEY one of {', '.join(keys)}"
+                )
             fields[key] = value
         for key in ("worker", "kind"):
             if key not in fields:
@@ -100,8 +102,10 @@ def parse_faults(text: str) -> list[Fault]:
             raw_generation = fields.get("generation", "0")
             generation = None if raw_generation == "any" else int(raw_generation)
         except ValueError:
-            raise ValueError(f"{FAULT_ENV}: worker, frame and generation take integers (generation also 'any'), "
-                             f"got {entry!r}") from None
+            raise ValueError(
+                f"{FAULT_ENV}: worker, frame and generation take integers (generation also 'any'), "
+                f"got {entry!r}"
+            ) from None
         faults.append(Fault(worker=worker, kind=kind, phase=phase, frame=frame, generation=generation))
     return faults
 

@@ -41,6 +41,7 @@ import dataclasses
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import Self
 
 from parrender.balance.framerate import FramerateEqualizer
 from parrender.config import Config, ConfigError
@@ -49,7 +50,7 @@ from parrender.decomp.modes import dplex
 from parrender.decomp.nodes import CompoundSpec, count_tasks
 from parrender.parallel.engine import Engine, EngineError, FrameTimings, WorkerError
 
-__all__ = ["Pipeline", "open_engine", "is_dplex", "child_configs"]
+__all__ = ["Pipeline", "child_configs", "is_dplex", "open_engine"]
 
 
 def is_dplex(config: Config) -> bool:
@@ -81,8 +82,10 @@ def child_configs(config: Config) -> list[Phase]:
     root = config.compound
     slots = dplex.schedule(root)
     if config.balance.target_fps is not None:
-        raise ConfigError(f"{config.source}: balance.target_fps: dynamic frame resolution is not supported under "
-                          "a 'dplex' root (each phase's frame time is not the delivered frame rate)")
+        raise ConfigError(
+            f"{config.source}: balance.target_fps: dynamic frame resolution is not supported under "
+            "a 'dplex' root (each phase's frame time is not the delivered frame rate)"
+        )
     engine = config.engine  # lp_num_threads: each child's own rule (see the module docstring)
     phases, first = [], 0
     for k, (child, (period, phase)) in enumerate(zip(root.children, slots)):
@@ -92,17 +95,32 @@ def child_configs(config: Config) -> list[Phase]:
         count = count_tasks(child)
         balance = config.balance
         if balance.usage is not None:
-            balance = dataclasses.replace(balance, usage=balance.usage[first:first + count])
+            balance = dataclasses.replace(balance, usage=balance.usage[first : first + count])
         try:
-            child_config = Config(name=f"{config.name}[{k}]", compound=child, size=config.size,
-                                  eye_layout=config.eye_layout, eye_base=config.eye_base, engine=engine,
-                                  render=config.render, balance=balance, source=config.source)
+            child_config = Config(
+                name=f"{config.name}[{k}]",
+                compound=child,
+                size=config.size,
+                eye_layout=config.eye_layout,
+                eye_base=config.eye_base,
+                engine=engine,
+                render=config.render,
+                balance=balance,
+                source=config.source,
+            )
         except ConfigError:
             # the config has something to balance, but not in this child: it runs static
-            child_config = Config(name=f"{config.name}[{k}]", compound=child, size=config.size,
-                                  eye_layout=config.eye_layout, eye_base=config.eye_base, engine=engine,
-                                  render=config.render, balance=dataclasses.replace(balance, mode="none", usage=None),
-                                  source=config.source)
+            child_config = Config(
+                name=f"{config.name}[{k}]",
+                compound=child,
+                size=config.size,
+                eye_layout=config.eye_layout,
+                eye_base=config.eye_base,
+                engine=engine,
+                render=config.render,
+                balance=dataclasses.replace(balance, mode="none", usage=None),
+                source=config.source,
+            )
         phases.append(Phase(child_config, period, phase, first))
         first += count
     return phases
@@ -123,8 +141,10 @@ class Pipeline:
         first = self.engines[0]
         for k, engine in enumerate(self.engines[1:], start=1):
             if [e.eye for e in engine.output_plan.eyes] != [e.eye for e in first.output_plan.eyes]:
-                raise ConfigError(f"{config.source}: compound.children[{k}]: renders other eye images than "
-                                  "children[0]; every phase must output the same frame")
+                raise ConfigError(
+                    f"{config.source}: compound.children[{k}]: renders other eye images than "
+                    "children[0]; every phase must output the same frame"
+                )
         self.frames_in_flight = len(self.engines)
         self.settings = first.settings
         self.lp_num_threads = max(e.lp_num_threads for e in self.engines)
@@ -172,7 +192,7 @@ class Pipeline:
         return [{**ev, "phase": k} for k, e in enumerate(self.engines) for ev in e.restart_events]
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def __enter__(self) -> Pipeline:
+    def __enter__(self) -> Self:
         self.start()
         return self
 
@@ -200,7 +220,7 @@ class Pipeline:
         for engine in self.engines:
             try:
                 engine.close()
-            except BaseException as exc:  # the others are still closed; the first error is raised after
+            except BaseException as exc:  # noqa: BLE001 - the others are still closed; the first error is raised after
                 errors.append(exc)
         self._queue.clear()
         self._ready.clear()
@@ -211,7 +231,9 @@ class Pipeline:
         """Hold the balancing children's shares (and the pacer's interval) where they are."""
         balancing = [e for e in self.engines if e.equalizer is not None]
         if not balancing and self.pacer is None:
-            raise EngineError("this pipeline does not balance (no child has a load equalizer, and framerate is off)")
+            raise EngineError(
+                "this pipeline does not balance (no child has a load equalizer, and framerate is off)"
+            )
         for engine in balancing:
             engine.freeze_balance(frozen)
         if self.pacer is not None:
@@ -251,9 +273,9 @@ class Pipeline:
         until the next ``collect``); ``last_timings`` is its child's timings on global task indices."""
         self._check_open()
         if self._ready:
-            frame, child, image, timings = self._ready.popleft()
+            _frame, child, image, timings = self._ready.popleft()
         elif self._queue:
-            frame, child, image, timings = self._collect_oldest()
+            _frame, child, image, timings = self._collect_oldest()
         else:
             raise EngineError("no frame in flight: submit() one first")
         if self.pacer is not None:
@@ -277,20 +299,28 @@ class Pipeline:
             return step()
         except WorkerError as exc:
             self.close()
-            raise WorkerError(f"dplex phase {child} (compound.children[{child}]): {exc}", exc.worker,
-                              exc.exitcode) from exc
+            raise WorkerError(
+                f"dplex phase {child} (compound.children[{child}]): {exc}", exc.worker, exc.exitcode
+            ) from exc
 
     def _global_timings(self, child: int, timings: FrameTimings) -> FrameTimings:
         """A child's frame timings with its tasks placed among all the pipeline's tasks (others None)."""
         first = self.phases[child].first_task
         total = self.output_plan.worker_count
         workers = [None] * total
-        workers[first:first + len(timings.workers)] = timings.workers
-        shares = [{"viewport": list(t.share.viewport), "db_range": list(t.share.db_range)}
-                  for t in self.output_plan.tasks]
-        shares[first:first + len(timings.shares)] = timings.shares
-        return dataclasses.replace(timings, workers=workers, shares=shares, phase=child,
-                                   phase_tasks=list(range(first, first + len(timings.workers))))
+        workers[first : first + len(timings.workers)] = timings.workers
+        shares = [
+            {"viewport": list(t.share.viewport), "db_range": list(t.share.db_range)}
+            for t in self.output_plan.tasks
+        ]
+        shares[first : first + len(timings.shares)] = timings.shares
+        return dataclasses.replace(
+            timings,
+            workers=workers,
+            shares=shares,
+            phase=child,
+            phase_tasks=list(range(first, first + len(timings.workers))),
+        )
 
     def _check_open(self) -> None:
         if self._closed:

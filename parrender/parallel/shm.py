@@ -243,7 +243,9 @@ class FrameMemory:
         height, width = (int(v) for v in shape)
         full_w, full_h = self.layout.output_size
         if not (0 < width and 0 < height and width * height <= full_w * full_h):
-            raise ValueError(f"an output of {width}x{height} does not fit the {full_w}x{full_h} output buffer")
+            raise ValueError(
+                f"an output of {width}x{height} does not fit the {full_w}x{full_h} output buffer"
+            )
         if self.output.shape != (height, width):
             self.output = np.ndarray((height, width), np.uint32, self.segment.buf, self.layout.output_offset)
         return self.output

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import signal
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from parrender.parallel.messages import Failed, Ready
 from parrender.parallel.transport.base import STOP_GRACE_S, Died, Transport, WorkerGone
@@ -79,8 +79,9 @@ class Supervisor:
         try:
             self.transport.send(index, message)
         except WorkerGone as gone:
-            raise WorkerError(f"{self.describe(index)} is gone (exit code {exit_text(gone.exitcode)})",
-                              index, gone.exitcode) from None
+            raise WorkerError(
+                f"{self.describe(index)} is gone (exit code {exit_text(gone.exitcode)})", index, gone.exitcode
+            ) from None
 
     def _recover(self, index: int, failure: str, exitcode: int | None) -> None:
         """Replace the failed worker ``index`` when the policy allows another restart; else raise ``failure``."""
@@ -88,8 +89,12 @@ class Supervisor:
         if settings.on_worker_failure != "restart":
             raise WorkerError(failure, index, exitcode)
         if self.restarts >= settings.max_restarts:
-            raise WorkerError(f"{failure}; not restarted: this engine already replaced {self.restarts} "
-                              f"worker(s) (max_restarts = {settings.max_restarts})", index, exitcode)
+            raise WorkerError(
+                f"{failure}; not restarted: this engine already replaced {self.restarts} "
+                f"worker(s) (max_restarts = {settings.max_restarts})",
+                index,
+                exitcode,
+            )
         t0 = time.perf_counter()
         self.restarts += 1
         spec = dataclasses.replace(self.specs[index], generation=self.specs[index].generation + 1)
@@ -143,20 +148,28 @@ class Supervisor:
                 index = event.index
                 message = None if isinstance(event, Died) else event.message
                 if message is not None and not isinstance(message, (Failed, reply)):
-                    raise WorkerError(f"{self.describe(index)} sent {message.kind!r} "
-                                      f"(frame {message.frame_id}) while '{kind}'{of_frame} was expected", index)
+                    raise WorkerError(
+                        f"{self.describe(index)} sent {message.kind!r} "
+                        f"(frame {message.frame_id}) while '{kind}'{of_frame} was expected",
+                        index,
+                    )
                 if isinstance(message, reply):
                     if frame_id is not None and message.frame_id != frame_id:
-                        raise WorkerError(f"{self.describe(index)} sent '{kind}' of frame {message.frame_id} "
-                                          f"while '{kind}'{of_frame} was expected", index)
+                        raise WorkerError(
+                            f"{self.describe(index)} sent '{kind}' of frame {message.frame_id} "
+                            f"while '{kind}'{of_frame} was expected",
+                            index,
+                        )
                     replies[index] = message
                     pending.discard(index)
                     continue
                 # a worker exits right after reporting an error; a dead one is reaped
                 exitcode = self.transport.exitcode(index, STOP_GRACE_S)
                 if message is None:  # end of file or a dead process: the worker is gone
-                    failure = (f"{self.describe(index)} died with exit code {exit_text(exitcode)} "
-                               f"while the master waited for '{kind}'{of_frame}")
+                    failure = (
+                        f"{self.describe(index)} died with exit code {exit_text(exitcode)} "
+                        f"while the master waited for '{kind}'{of_frame}"
+                    )
                 else:
                     failure = f"{self.describe(index)} {message.text} (exit code {exit_text(exitcode)})"
                 fail(index, failure, exitcode)

@@ -47,8 +47,15 @@ def tile_matrices(full, rect) -> object:
     vp = tuple(int(v) for v in rect)
     frustum = sub_frustum(full.frustum, width, height, vp)
     projection = jitter_projection(frustum.matrix(), full.jitter, (vp[2], vp[3]))
-    return dataclasses.replace(full, projection=projection, frustum=frustum, size=(vp[2], vp[3]), viewport=vp,
-                               full_size=(width, height), full_projection=full.projection)
+    return dataclasses.replace(
+        full,
+        projection=projection,
+        frustum=frustum,
+        size=(vp[2], vp[3]),
+        viewport=vp,
+        full_size=(width, height),
+        full_projection=full.projection,
+    )
 
 
 def _chunk_order(queue: TileQueue, task: int, frame_id: int, order: np.ndarray):
@@ -73,8 +80,11 @@ def draw_chunks(state, spec, message, demo_color, depth_scratch, faults) -> Draw
     stats = TaskFrameStats()
     drawn: list[int] = []
     width, height = full.size
-    renderer = state.renderer_for((float(tiles.ranges[:, 0].min()), float(tiles.ranges[:, 1].max()))) \
-        if tiles.count else state.renderer
+    renderer = (
+        state.renderer_for((float(tiles.ranges[:, 0].min()), float(tiles.ranges[:, 1].max())))
+        if tiles.count
+        else state.renderer
+    )
     union = [width, height, 0, 0]  # x0, y0, x1, y1 of the DB chunks' ROIs
     if tiles.mode == "2d":
         slot = state.memory.layers_color[spec.index, : width * height].reshape(height, width)
@@ -84,20 +94,29 @@ def draw_chunks(state, spec, message, demo_color, depth_scratch, faults) -> Draw
     for chunk in _chunk_order(queue, spec.index, frame_id, message.tiles.order):
         if tiles.mode == "2d":
             x, y, w, h = (int(v) for v in tiles.rects[chunk])
-            result = renderer.render(tile_matrices(full, (x, y, w, h)), size=(w, h),
-                                     db_range=tuple(tiles.ranges[chunk]), demo_color=demo_color)
+            result = renderer.render(
+                tile_matrices(full, (x, y, w, h)),
+                size=(w, h),
+                db_range=tuple(tiles.ranges[chunk]),
+                demo_color=demo_color,
+            )
             t_read = time.perf_counter()
             if result.leaf_count:
                 pixels = scratch[: w * h]
                 renderer.read_into(pixels.view(np.uint8))
-                slot[y:y + h, x:x + w] = pixels.reshape(h, w)
+                slot[y : y + h, x : x + w] = pixels.reshape(h, w)
             else:  # nothing in this tile: the background, without a readback
-                slot[y:y + h, x:x + w] = background
+                slot[y : y + h, x : x + w] = background
             stats.readback += time.perf_counter() - t_read
             stats.roi_pixels += w * h
         else:
-            result = renderer.render(full, size=(width, height), db_range=tuple(tiles.ranges[chunk]),
-                                     demo_color=demo_color, clear=not drawn)
+            result = renderer.render(
+                full,
+                size=(width, height),
+                db_range=tuple(tiles.ranges[chunk]),
+                demo_color=demo_color,
+                clear=not drawn,
+            )
             rx, ry, rw, rh = result.roi
             if rw and rh:
                 union = [min(union[0], rx), min(union[1], ry), max(union[2], rx + rw), max(union[3], ry + rh)]
@@ -144,8 +163,9 @@ def _read_depth_chunks(renderer, memory, spec, roi, depth_scratch) -> float | No
     return time.perf_counter() - t0
 
 
-def tile_composite(chunks: TileChunks, owners: np.ndarray, base: CompositeTables, depth_slots,
-                   background: int) -> FrameComposite:
+def tile_composite(
+    chunks: TileChunks, owners: np.ndarray, base: CompositeTables, depth_slots, background: int
+) -> FrameComposite:
     """The region tables of a 2D tile frame: one region per tile, copied from its owner's slot.
 
     ``base`` holds the same tiles, validated once for the size (:meth:`TileScheduler.tables`); only
@@ -153,7 +173,9 @@ def tile_composite(chunks: TileChunks, owners: np.ndarray, base: CompositeTables
     validation's all-pairs overlap test.
     """
     owners = np.asarray(owners, dtype=np.int64)
-    if owners.shape != (chunks.count,) or (owners.size and (owners.min() < 0 or owners.max() >= base.n_tasks)):
+    if owners.shape != (chunks.count,) or (
+        owners.size and (owners.min() < 0 or owners.max() >= base.n_tasks)
+    ):
         raise ValueError(f"owners must be {chunks.count} task indices in [0, {base.n_tasks})")
     return FrameComposite(base.with_tasks(owners), depth_slots, background)
 
@@ -180,14 +202,25 @@ class TileScheduler:
         eye = plan.eyes[0]
         key = tuple(eye.size)
         if key not in self._sized:
-            chunks = chunks_for(self.mode, (0, 0, *eye.size), (0.0, 1.0), self.leaf_starts,
-                                self.settings.tile_size, self.settings.leaves_per_chunk)
+            chunks = chunks_for(
+                self.mode,
+                (0, 0, *eye.size),
+                (0.0, 1.0),
+                self.leaf_starts,
+                self.settings.tile_size,
+                self.settings.leaves_per_chunk,
+            )
             tables = None
             if self.mode == "2d":
                 width, height = plan.output_size
                 tables = CompositeTables.from_lists(
-                    [tuple(r) for r in chunks.rects], [[0]] * chunks.count, [eye.offset] * chunks.count,
-                    [eye.mask] * chunks.count, n_tasks=len(plan.tasks), out_shape=(height, width))
+                    [tuple(r) for r in chunks.rects],
+                    [[0]] * chunks.count,
+                    [eye.offset] * chunks.count,
+                    [eye.mask] * chunks.count,
+                    n_tasks=len(plan.tasks),
+                    out_shape=(height, width),
+                )
             self._sized[key] = (chunks, tables)
         return self._sized[key]
 
@@ -222,17 +255,27 @@ class TileScheduler:
         owners = np.full(chunks.count, -1, dtype=np.int64)
         for index, reply in replies.items():
             drawn = np.asarray(reply.chunks, dtype=np.int64)
-            if drawn.size and (drawn.min() < 0 or drawn.max() >= chunks.count or np.any(owners[drawn] >= 0)
-                               or len(np.unique(drawn)) != drawn.size):
-                raise RuntimeError(f"tile queue: worker {index} reports chunks another worker drew, or none that exist")
+            if drawn.size and (
+                drawn.min() < 0
+                or drawn.max() >= chunks.count
+                or np.any(owners[drawn] >= 0)
+                or len(np.unique(drawn)) != drawn.size
+            ):
+                raise RuntimeError(
+                    f"tile queue: worker {index} reports chunks another worker drew, or none that exist"
+                )
             owners[drawn] = index
         missing = np.flatnonzero(owners < 0)
         if missing.size:
-            raise RuntimeError(f"tile queue: {missing.size} of {chunks.count} chunks drawn by no worker "
-                               f"(first: {int(missing[0])})")
+            raise RuntimeError(
+                f"tile queue: {missing.size} of {chunks.count} chunks drawn by no worker "
+                f"(first: {int(missing[0])})"
+            )
         return owners
 
-    def jobs_2d(self, plan, chunks: TileChunks, owners: np.ndarray, depth_slots, background: int) -> FrameComposite:
+    def jobs_2d(
+        self, plan, chunks: TileChunks, owners: np.ndarray, depth_slots, background: int
+    ) -> FrameComposite:
         """The copy regions of a 2D tile frame (every tile from its owner's slot)."""
         return tile_composite(chunks, owners, self._for(plan)[1], depth_slots, background)
 

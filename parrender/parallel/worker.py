@@ -64,10 +64,16 @@ class WorkerSpec:
     layout: object  # parallel.shm.BufferLayout
     settings: object  # render.renderer.RenderSettings
     lp_num_threads: int
-    segment: object = None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
+    segment: object = (
+        None  # parallel.shm.Segment, set by the transport (its descriptor is handed over at spawn)
+    )
     generation: int = 0  # 0 for the original worker, n for its n-th replacement
-    die_with_spawning_thread: bool = False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
-    tile_queue: object = None  # parallel.tilequeue.TileQueue under [balance] mode = "tiles" (its memfd goes at spawn)
+    die_with_spawning_thread: bool = (
+        False  # the master spawned it from its main thread: PR_SET_PDEATHSIG is safe
+    )
+    tile_queue: object = (
+        None  # parallel.tilequeue.TileQueue under [balance] mode = "tiles" (its memfd goes at spawn)
+    )
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
@@ -234,7 +240,7 @@ class _State:
         if self.ctx is not None:
             try:
                 self.ctx.release()
-            except Exception:  # noqa: BLE001 - best effort at exit
+            except Exception:  # noqa: BLE001, S110 - best effort at exit
                 pass
         self.memory.close()
 
@@ -249,7 +255,9 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
     memory = FrameMemory(spec.segment, spec.layout)
     t_import = time.perf_counter()
     # The master verified this file; the worker checks only that it is that very file, intact in length.
-    tree = load_tree(spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header")
+    tree = load_tree(
+        spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header"
+    )
     leaf_range = initial_leaves(tree, spec.task.share.db_range, spec.settings)
     # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)
     validate_leaf_geometry(tree, *leaf_range, path=spec.cache_path)
@@ -292,8 +300,11 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
     memory = state.memory
     # unorm16 depth transfer: GL reads float32 here (its fastest path for DEPTH32F, measured), and one
     # pass quantises it into the uint16 slot
-    depth_scratch = (np.empty(spec.layout.slot_pixels, np.float32)
-                     if spec.depth_slot >= 0 and spec.layout.depth_dtype == "uint16" else None)
+    depth_scratch = (
+        np.empty(spec.layout.slot_pixels, np.float32)
+        if spec.depth_slot >= 0 and spec.layout.depth_dtype == "uint16"
+        else None
+    )
     # under color_mode 'demo' each task shows its own colour, so the decomposition is visible
     demo_color = spec.task.demo_color if spec.settings.color_mode == "demo" else None
     while True:
@@ -309,7 +320,9 @@ def _serve(spec: WorkerSpec, state: _State, conn, faults: list[Fault]) -> bool:
                     conn.send(draw_chunks(state, spec, message, demo_color, depth_scratch, faults))
                     continue
                 renderer = state.renderer_for(share.db_range)
-                stats, roi = _render(renderer, memory, spec, share, message.matrices, demo_color, depth_scratch)
+                stats, roi = _render(
+                    renderer, memory, spec, share, message.matrices, demo_color, depth_scratch
+                )
                 stats.upload, stats.upload_bytes, stats.resident_bytes = state.take_upload()
             except Exception as exc:  # noqa: BLE001 - reported, then the worker exits
                 _send(conn, Failed(frame_id, f"failed in frame {frame_id}: {_describe(exc)}"))
@@ -380,9 +393,13 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
             quantize = time.perf_counter() - t_q
     t_read = time.perf_counter()
     stats = TaskFrameStats(
-        cull=result.timings.get("cull", 0.0), draw=result.timings.get("draw", t_draw - t0),
-        readback=t_read - t_draw, busy=t_read - t0, leaves=int(result.leaf_count),
-        triangles=int(result.triangle_count), roi_pixels=int(pixels),
+        cull=result.timings.get("cull", 0.0),
+        draw=result.timings.get("draw", t_draw - t0),
+        readback=t_read - t_draw,
+        busy=t_read - t0,
+        leaves=int(result.leaf_count),
+        triangles=int(result.triangle_count),
+        roi_pixels=int(pixels),
         quantize=quantize if depth_scratch is not None else None,
     )
     return stats, (x, y, w, h)

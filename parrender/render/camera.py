@@ -17,9 +17,9 @@ Conventions
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -76,7 +76,14 @@ def translation_matrix(offset) -> np.ndarray:
 def euler_matrix(rotation_deg) -> np.ndarray:
     """4x4 rotation ``Rx(x) @ Ry(y) @ Rz(z)`` for Euler angles in degrees."""
     ax, ay, az = np.radians(np.asarray(rotation_deg, dtype=np.float64))
-    cx, sx, cy, sy, cz, sz = math.cos(ax), math.sin(ax), math.cos(ay), math.sin(ay), math.cos(az), math.sin(az)
+    cx, sx, cy, sy, cz, sz = (
+        math.cos(ax),
+        math.sin(ax),
+        math.cos(ay),
+        math.sin(ay),
+        math.cos(az),
+        math.sin(az),
+    )
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
@@ -170,7 +177,7 @@ class Camera:
         target=(0.0, 0.0, 0.0),
         fov_y_deg: float = DEFAULT_FOV_Y_DEG,
         **kwargs,
-    ) -> "Camera":
+    ) -> Camera:
         """A camera on a sphere around ``target``: azimuth about +Y (0 = on +Z), elevation towards +Y.
 
         The up vector is the sphere's local "north", so the poles (elevation +-90) stay well defined.
@@ -182,8 +189,13 @@ class Camera:
         direction = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
         up = np.array([-math.sin(el) * math.sin(az), math.cos(el), -math.sin(el) * math.cos(az)])
         tgt = np.asarray(_vec3(target, "target"))
-        return cls(position=tuple(tgt + distance * direction), target=tuple(tgt), up=tuple(up),
-                   fov_y_deg=fov_y_deg, **kwargs)
+        return cls(
+            position=tuple(tgt + distance * direction),
+            target=tuple(tgt),
+            up=tuple(up),
+            fov_y_deg=fov_y_deg,
+            **kwargs,
+        )
 
 
 # --------------------------------------------------------------------------- frusta
@@ -238,8 +250,13 @@ def _sphere_of(tree_or_sphere) -> tuple[np.ndarray, float]:
     return np.asarray(_vec3(center, "sphere center")), float(radius)
 
 
-def fit_near_far(view_matrix, sphere_center, sphere_radius, orthographic: bool = False,
-                 min_near_ratio: float = MIN_NEAR_RATIO) -> tuple[float, float]:
+def fit_near_far(
+    view_matrix,
+    sphere_center,
+    sphere_radius,
+    orthographic: bool = False,
+    min_near_ratio: float = MIN_NEAR_RATIO,
+) -> tuple[float, float]:
     """Near/far planes that just enclose a bounding sphere as seen through ``view_matrix``.
 
     The planes are ``d -+ r`` (``d`` = the sphere centre's distance along the view axis, ``r`` the
@@ -274,8 +291,15 @@ def fit_near_far(view_matrix, sphere_center, sphere_radius, orthographic: bool =
     return max(near, far * min_near_ratio), far
 
 
-def frame_frustum(camera: Camera, width: int, height: int, near: float, far: float,
-                  eye: float = 0.0, focal_distance: float | None = None) -> Frustum:
+def frame_frustum(
+    camera: Camera,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    eye: float = 0.0,
+    focal_distance: float | None = None,
+) -> Frustum:
     """The full-frame frustum of ``camera`` for a ``width`` x ``height`` output.
 
     ``eye`` is the eye's offset along the camera's x axis (stereo, see ``stereo_eye``): the window
@@ -371,9 +395,17 @@ class FrameMatrices:
         return self.projection @ self.view
 
 
-def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, viewport=None,
-                   eye: str = "mono", eye_base: float = DEFAULT_EYE_BASE,
-                   focal_distance: float | None = None, jitter=(0.0, 0.0)) -> FrameMatrices:
+def frame_matrices(
+    camera: Camera,
+    tree_or_sphere,
+    width: int,
+    height: int,
+    viewport=None,
+    eye: str = "mono",
+    eye_base: float = DEFAULT_EYE_BASE,
+    focal_distance: float | None = None,
+    jitter=(0.0, 0.0),
+) -> FrameMatrices:
     """The matrices of one frame (``viewport=None``) or of one tile of it, for one eye.
 
     ``tree_or_sphere`` is a KdTree (its root's bounding sphere is used) or ``(center, radius)``.
@@ -409,11 +441,22 @@ def frame_matrices(camera: Camera, tree_or_sphere, width: int, height: int, view
     peak = max(float(np.abs(m).max()) for m in (view, projection, full_projection))
     if not peak <= MAX_GL_COORDINATE:  # also catches NaN
         distance = math.hypot(*(view[:3, :3] @ center + view[:3, 3]))  # hypot: no overflow at 1e300
-        raise ValueError(f"the camera is {distance:.3g} model units from the model's centre: its matrices "
-                         f"would overflow GL's float32 (limit {MAX_GL_COORDINATE:g}); move the camera closer")
-    return FrameMatrices(view=view, projection=projection, near=near, far=far, frustum=frustum,
-                         size=size, viewport=vp, full_size=(width, height), full_projection=full_projection,
-                         jitter=(dx, dy))
+        raise ValueError(
+            f"the camera is {distance:.3g} model units from the model's centre: its matrices "
+            f"would overflow GL's float32 (limit {MAX_GL_COORDINATE:g}); move the camera closer"
+        )
+    return FrameMatrices(
+        view=view,
+        projection=projection,
+        near=near,
+        far=far,
+        frustum=frustum,
+        size=size,
+        viewport=vp,
+        full_size=(width, height),
+        full_projection=full_projection,
+        jitter=(dx, dy),
+    )
 
 
 def jitter_projection(projection: np.ndarray, jitter, size) -> np.ndarray:
@@ -447,8 +490,13 @@ def fit_distance(tree_or_sphere, aspect: float = 1.0, fov_y_deg: float = DEFAULT
     return radius / math.sin(min(half_y, half_x)) + float(np.linalg.norm(center))
 
 
-def spin_camera(frame: int, frames_per_turn: int = 360, distance: float = DEFAULT_DISTANCE,
-                elevation: float = 20.0, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> Camera:
+def spin_camera(
+    frame: int,
+    frames_per_turn: int = 360,
+    distance: float = DEFAULT_DISTANCE,
+    elevation: float = 20.0,
+    fov_y_deg: float = DEFAULT_FOV_Y_DEG,
+) -> Camera:
     """The default animation: orbit the model once every ``frames_per_turn`` frames.
 
     Front ends pass ``distance = fit_distance(tree, aspect)`` so the model fills the view;
@@ -456,8 +504,9 @@ def spin_camera(frame: int, frames_per_turn: int = 360, distance: float = DEFAUL
     """
     if frames_per_turn <= 0:
         raise ValueError(f"frames_per_turn must be > 0, got {frames_per_turn}")
-    return Camera.orbit(360.0 * (frame % frames_per_turn) / frames_per_turn, elevation, distance,
-                        fov_y_deg=fov_y_deg)
+    return Camera.orbit(
+        360.0 * (frame % frames_per_turn) / frames_per_turn, elevation, distance, fov_y_deg=fov_y_deg
+    )
 
 
 class CameraPathError(ValueError):
@@ -515,8 +564,13 @@ class CameraPath:
         focal = float(np.dot(-position, forward))
         if focal <= 1e-9:
             focal = max(float(np.linalg.norm(position)), 1.0)
-        return Camera(position=tuple(position), target=tuple(position + focal * forward), up=tuple(basis[1]),
-                      fov_y_deg=self.fov_y_deg, model_rotation_deg=self.model_rotation_deg)
+        return Camera(
+            position=tuple(position),
+            target=tuple(position + focal * forward),
+            up=tuple(basis[1]),
+            fov_y_deg=self.fov_y_deg,
+            model_rotation_deg=self.model_rotation_deg,
+        )
 
 
 def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
@@ -553,21 +607,28 @@ def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
     body = numbers[3:]
     if len(body) % 7:
         lineno = body[len(body) // 7 * 7][1]
-        raise CameraPathError(f"{path}:{lineno}: incomplete step: expected 7 numbers "
-                              f"(frames, position x y z, rotation x y z), got {len(body) % 7}")
+        raise CameraPathError(
+            f"{path}:{lineno}: incomplete step: expected 7 numbers "
+            f"(frames, position x y z, rotation x y z), got {len(body) % 7}"
+        )
     frames, trans, rots = [], [], []
     total = 0
     for s in range(0, len(body), 7):
-        vals = [v for v, _ in body[s:s + 7]]
+        vals = [v for v, _ in body[s : s + 7]]
         lineno = body[s][1]
         if vals[0] < 0 or vals[0] != int(vals[0]):
-            raise CameraPathError(f"{path}:{lineno}: frame count must be a non-negative integer, got {vals[0]:g}")
+            raise CameraPathError(
+                f"{path}:{lineno}: frame count must be a non-negative integer, got {vals[0]:g}"
+            )
         total += max(int(vals[0]), 1)
         frames.append(total)
         trans.append(vals[1:4])
         rots.append([-vals[5], vals[4], vals[6]])
-    return CameraPath(model_rotation_deg=tuple(v for v, _ in numbers[:3]),
-                      frames=np.asarray(frames, dtype=np.int64),
-                      translations=np.asarray(trans, dtype=np.float64),
-                      rotations_deg=np.asarray(rots, dtype=np.float64),
-                      fov_y_deg=fov_y_deg, source=str(path))
+    return CameraPath(
+        model_rotation_deg=tuple(v for v, _ in numbers[:3]),
+        frames=np.asarray(frames, dtype=np.int64),
+        translations=np.asarray(trans, dtype=np.float64),
+        rotations_deg=np.asarray(rots, dtype=np.float64),
+        fov_y_deg=fov_y_deg,
+        source=str(path),
+    )

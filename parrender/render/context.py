@@ -114,7 +114,7 @@ def create_context(device_index: int | None = None):
     try:
         with _device_index_env(kwargs.get("device_index")):
             ctx = moderngl.create_context(**kwargs)
-    except Exception as exc:  # glcontext raises bare Exceptions with driver messages
+    except Exception as exc:  # noqa: BLE001 - glcontext raises bare Exceptions with driver messages
         msg = " ".join(str(exc).split()) or type(exc).__name__
         from_env = os.environ.get(DEVICE_INDEX_ENV, "") if device_index is None else ""
         if device_index is not None:
@@ -126,9 +126,13 @@ def create_context(device_index: int | None = None):
         version = f"{MIN_GL_VERSION // 100}.{MIN_GL_VERSION // 10 % 10}"
         if where and "found" in msg and "device" in msg:
             # the drivers work, the index does not: installing packages would not help
-            raise ContextError(f"cannot create an EGL OpenGL {version} core context{where} ({msg}); "
-                               "choose an existing EGL device index") from None
-        raise ContextError(f"cannot create an EGL OpenGL {version} core context{where} ({msg}): {INSTALL_HINT}") from None
+            raise ContextError(
+                f"cannot create an EGL OpenGL {version} core context{where} ({msg}); "
+                "choose an existing EGL device index"
+            ) from None
+        raise ContextError(
+            f"cannot create an EGL OpenGL {version} core context{where} ({msg}): {INSTALL_HINT}"
+        ) from None
     if gpu_required():
         try:
             check_gpu(context_info(ctx), "" if device_index is None else f" on EGL device {device_index}")

@@ -17,6 +17,7 @@ PLANE_EPSILON = 1e-5
 """A box counts as outside a plane only beyond this distance (normalized model units, model spans 2):
 float32 vertex transforms in GL can place a vertex a hair inside where float64 says outside."""
 
+
 @dataclass(frozen=True, eq=False)
 class CullResult:
     """The leaves to draw, ascending, plus statistics.
@@ -79,7 +80,9 @@ class SmallFeatureTest:
         r = np.asarray(node_radius, dtype=np.float64)
         w_near = c @ self.w_row[:3] + self.w_row[3] - r * np.linalg.norm(self.w_row[:3])
         with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(w_near > 0.0, r * self.pixels_per_radius / np.where(w_near > 0.0, w_near, 1.0), np.inf)
+            return np.where(
+                w_near > 0.0, r * self.pixels_per_radius / np.where(w_near > 0.0, w_near, 1.0), np.inf
+            )
 
 
 def frustum_planes(view_proj) -> np.ndarray:
@@ -97,16 +100,39 @@ def frustum_planes(view_proj) -> np.ndarray:
 @njit(cache=True, nogil=True, inline="always")
 def _too_small(node, node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px):
     r = np.float64(node_radius[node])
-    w_near = (w_row[0] * node_center[node, 0] + w_row[1] * node_center[node, 1] + w_row[2] * node_center[node, 2]
-              + w_row[3] - r * w_norm)
+    w_near = (
+        w_row[0] * node_center[node, 0]
+        + w_row[1] * node_center[node, 1]
+        + w_row[2] * node_center[node, 2]
+        + w_row[3]
+        - r * w_norm
+    )
     # same expression as SmallFeatureTest.projected_diameters < min_px, without the division
     return w_near > 0.0 and r * pixels_per_radius < min_px * w_near
 
 
 @njit(cache=True, nogil=True)
-def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
-                 planes, r0, r1, eps, out, leaf_node, node_center, node_radius, w_row, pixels_per_radius,
-                 min_px, small_out):
+def _cull_kernel(
+    node_lo,
+    node_hi,
+    node_range,
+    node_left,
+    node_right,
+    node_leaf_start,
+    node_leaf_end,
+    planes,
+    r0,
+    r1,
+    eps,
+    out,
+    leaf_node,
+    node_center,
+    node_radius,
+    w_row,
+    pixels_per_radius,
+    min_px,
+    small_out,
+):
     n_nodes = node_lo.shape[0]
     if n_nodes == 0:
         return 0, 0, 0, 0, 0
@@ -175,8 +201,9 @@ def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_
         if fully and ns >= r0 and ne <= r1:
             # whole subtree visible and inside the range: emit its leaf block without descending
             for leaf in range(node_leaf_start[node], node_leaf_end[node]):
-                if test_small and _too_small(leaf_node[leaf], node_center, node_radius, w_row, w_norm,
-                                             pixels_per_radius, min_px):
+                if test_small and _too_small(
+                    leaf_node[leaf], node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px
+                ):
                     small_out[small] = leaf
                     small += 1
                 else:
@@ -185,8 +212,9 @@ def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_
         elif is_leaf:
             # eqPly's rule: a leaf straddling a range border belongs to the range holding its start
             if ns >= r0 and ns < r1:
-                if test_small and _too_small(node, node_center, node_radius, w_row, w_norm, pixels_per_radius,
-                                             min_px):
+                if test_small and _too_small(
+                    node, node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px
+                ):
                     small_out[small] = node_leaf_start[node]
                     small += 1
                 else:
@@ -203,10 +231,24 @@ def _cull_kernel(node_lo, node_hi, node_range, node_left, node_right, node_leaf_
     return count, visited, culled, skipped, small
 
 
-def cull_arrays(node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end,
-                leaf_count: int, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True, *,
-                small: SmallFeatureTest | None = None, leaf_node=None, node_center=None,
-                node_radius=None) -> CullResult:
+def cull_arrays(
+    node_lo,
+    node_hi,
+    node_range,
+    node_left,
+    node_right,
+    node_leaf_start,
+    node_leaf_end,
+    leaf_count: int,
+    view_proj,
+    db_range=(0.0, 1.0),
+    frustum_cull: bool = True,
+    *,
+    small: SmallFeatureTest | None = None,
+    leaf_node=None,
+    node_center=None,
+    node_radius=None,
+) -> CullResult:
     """``cull`` on plain node arrays (what a worker holding only shared-memory arrays calls).
 
     ``frustum_cull=False`` keeps every leaf of the DB range (the reference for conservativeness tests).
@@ -236,14 +278,33 @@ def cull_arrays(node_lo, node_hi, node_range, node_left, node_right, node_leaf_s
         w_row = np.zeros(4, dtype=np.float64)
         ppr, min_px = 0.0, 0.0
     count, visited, culled, skipped, n_small = _cull_kernel(
-        node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end, planes, r0, r1,
-        PLANE_EPSILON, out, leaf_node, node_center, node_radius, w_row, ppr, min_px, small_out)
+        node_lo,
+        node_hi,
+        node_range,
+        node_left,
+        node_right,
+        node_leaf_start,
+        node_leaf_end,
+        planes,
+        r0,
+        r1,
+        PLANE_EPSILON,
+        out,
+        leaf_node,
+        node_center,
+        node_radius,
+        w_row,
+        ppr,
+        min_px,
+        small_out,
+    )
     small_ids = small_out[:n_small].copy()  # ascending: emitted in the same DFS order as leaf_ids
     return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped), small_ids)
 
 
-def cull(tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True,
-         small: SmallFeatureTest | None = None) -> CullResult:
+def cull(
+    tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True, small: SmallFeatureTest | None = None
+) -> CullResult:
     """The leaves of ``tree`` to draw for ``view_proj`` (4x4 float64, projection @ view) and a DB range.
 
     Explicit stack walk over the preorder nodes: nodes whose range holds no leaf start in
@@ -254,10 +315,23 @@ def cull(tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True,
     drops, among the leaves left, those whose bounding sphere projects too small (see
     ``SmallFeatureTest``); they are listed in ``small_leaf_ids``.
     """
-    return cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
-                       tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, view_proj, db_range,
-                       frustum_cull, small=small, leaf_node=tree.leaf_node, node_center=tree.node_center,
-                       node_radius=tree.node_radius)
+    return cull_arrays(
+        tree.node_lo,
+        tree.node_hi,
+        tree.node_range,
+        tree.node_left,
+        tree.node_right,
+        tree.node_leaf_start,
+        tree.node_leaf_end,
+        tree.leaf_count,
+        view_proj,
+        db_range,
+        frustum_cull,
+        small=small,
+        leaf_node=tree.leaf_node,
+        node_center=tree.node_center,
+        node_radius=tree.node_radius,
+    )
 
 
 @njit(cache=True, nogil=True)

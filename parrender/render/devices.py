@@ -127,29 +127,45 @@ def query_egl_devices() -> DeviceListing:
     # EGL_NO_DISPLAY: client extensions (EGL 1.5 / EGL_EXT_client_extensions); NULL on old EGLs
     raw = egl.eglQueryString(None, EGL_EXTENSIONS)
     client = raw.decode(errors="replace").split() if raw else []
-    query_devices = _proc(egl, "eglQueryDevicesEXT", ctypes.c_uint, ctypes.c_int,
-                          ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_int))
+    query_devices = _proc(
+        egl,
+        "eglQueryDevicesEXT",
+        ctypes.c_uint,
+        ctypes.c_int,
+        ctypes.POINTER(ctypes.c_void_p),
+        ctypes.POINTER(ctypes.c_int),
+    )
     if query_devices is None or not ({"EGL_EXT_device_enumeration", "EGL_EXT_device_base"} & set(client)):
         from parrender.render.context import INSTALL_HINT
 
-        raise DeviceError(f"{name} offers no EGL_EXT_device_enumeration (eglQueryDevicesEXT), so no EGL driver "
-                          f"that lists devices is installed: {INSTALL_HINT}")
+        raise DeviceError(
+            f"{name} offers no EGL_EXT_device_enumeration (eglQueryDevicesEXT), so no EGL driver "
+            f"that lists devices is installed: {INSTALL_HINT}"
+        )
     count = ctypes.c_int(0)
     if query_devices(0, None, ctypes.byref(count)) != EGL_TRUE:
         raise DeviceError(f"eglQueryDevicesEXT failed (EGL error 0x{_egl_error(egl):x})")
     if count.value <= 0:
-        raise DeviceError(f"{name} lists no EGL devices: no GPU driver and no Mesa software device is installed")
+        raise DeviceError(
+            f"{name} lists no EGL devices: no GPU driver and no Mesa software device is installed"
+        )
     handles = (ctypes.c_void_p * count.value)()
     if query_devices(count.value, handles, ctypes.byref(count)) != EGL_TRUE:
         raise DeviceError(f"eglQueryDevicesEXT failed (EGL error 0x{_egl_error(egl):x})")
     query_string = _proc(egl, "eglQueryDeviceStringEXT", ctypes.c_char_p, ctypes.c_void_p, ctypes.c_int)
-    query_attrib = _proc(egl, "eglQueryDeviceAttribEXT", ctypes.c_uint, ctypes.c_void_p, ctypes.c_int,
-                         ctypes.POINTER(ctypes.c_ssize_t))
+    query_attrib = _proc(
+        egl,
+        "eglQueryDeviceAttribEXT",
+        ctypes.c_uint,
+        ctypes.c_void_p,
+        ctypes.c_int,
+        ctypes.POINTER(ctypes.c_ssize_t),
+    )
     devices = []
     for index in range(count.value):
         handle = handles[index]
 
-        def string(attribute: int) -> str | None:
+        def string(attribute: int, handle=handle) -> str | None:
             if query_string is None:
                 return None
             value = query_string(handle, attribute)
@@ -245,7 +261,7 @@ def _probe_main(index: int) -> int:
                 ctx = moderngl.create_context(standalone=True, backend="egl", device_index=index)
             doc["gl"] = context_info(ctx)
             ctx.release()
-        except Exception:  # noqa: BLE001 - the first error already says why the device is unusable
+        except Exception:  # noqa: BLE001, S110 - the first error already says why the device is unusable
             pass
     else:
         doc["gl"] = context_info(ctx)
@@ -286,7 +302,9 @@ def format_listing(listing: DeviceListing) -> str:
         renderer = (d.gl or {}).get("renderer") or d.egl_renderer or "-"
         version = (d.gl or {}).get("version") or "-"
         cuda = "-" if d.cuda_device is None else str(d.cuda_device)
-        rows.append((str(d.index), kind, renderer, version, d.drm_device or "-", d.drm_render_node or "-", cuda))
+        rows.append(
+            (str(d.index), kind, renderer, version, d.drm_device or "-", d.drm_render_node or "-", cuda)
+        )
     widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
     for row in rows:
         lines.append("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip())

@@ -66,8 +66,12 @@ def normal_bytes(position_format: str, normal_format: str) -> int:
     return 0 if position_format == "unorm16" else 2
 
 
-def vertex_bytes(position_format: str = "float32", normal_format: str = "float32", has_colors: bool = False,
-                 with_normals: bool = True) -> int:
+def vertex_bytes(
+    position_format: str = "float32",
+    normal_format: str = "float32",
+    has_colors: bool = False,
+    with_normals: bool = True,
+) -> int:
     """GPU bytes per vertex: position + normal (when drawn) + RGBA8 color (when the model has colors)."""
     size = position_bytes(position_format)
     if with_normals:
@@ -124,8 +128,14 @@ def quantize_positions(positions, leaf_vertex_start, leaf_vertex_count, lo=None,
     if lo is None or step is None:
         lo, step = leaf_boxes(positions, starts, counts)
     out = np.zeros((positions.shape[0], 4), dtype=np.uint16)
-    _quantize_kernel(positions, starts, counts, np.ascontiguousarray(lo, np.float32),
-                     np.ascontiguousarray(step, np.float32), out)
+    _quantize_kernel(
+        positions,
+        starts,
+        counts,
+        np.ascontiguousarray(lo, np.float32),
+        np.ascontiguousarray(step, np.float32),
+        out,
+    )
     return out
 
 

@@ -43,7 +43,7 @@ from __future__ import annotations
 import time
 import weakref
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 
 import numpy as np
@@ -53,8 +53,15 @@ from parrender import knobs
 from .camera import FrameMatrices
 from .context import make_current
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
-from .quantize import (OCT_MAX, encode_octahedral, leaf_boxes, normal_bytes,
-                       position_bytes, quantize_positions, vertex_bytes)
+from .quantize import (
+    OCT_MAX,
+    encode_octahedral,
+    leaf_boxes,
+    normal_bytes,
+    position_bytes,
+    quantize_positions,
+    vertex_bytes,
+)
 
 _GL_RENDERBUFFER = 0x8D41
 _GL_DEPTH_COMPONENT32F = 0x8CAC
@@ -143,7 +150,7 @@ class DrawResult:
     small_triangles_dropped: int = 0
 
 
-@lru_cache(maxsize=None)
+@cache
 def _shader_source(name: str) -> str:
     text = resources.files("parrender.render").joinpath("shaders", name).read_text()
     out = []
@@ -156,8 +163,9 @@ def _shader_source(name: str) -> str:
     return "\n".join(out)
 
 
-def _program_sources(shading: str, position_format: str = "float32", normal_format: str = "float32",
-                     vertex_color: bool = False) -> dict[str, str]:
+def _program_sources(
+    shading: str, position_format: str = "float32", normal_format: str = "float32", vertex_color: bool = False
+) -> dict[str, str]:
     header = f"#version 430 core\n#define SHADING_{shading.upper()} 1\n"
     if position_format == "unorm16":
         header += "#define POSITION_UNORM16 1\n"
@@ -165,16 +173,23 @@ def _program_sources(shading: str, position_format: str = "float32", normal_form
         header += f"#define NORMAL_OCT 1\n#define NORMAL_OCT_MAX {OCT_MAX[normal_format]:.1f}\n"
     if vertex_color:
         header += "#define VERTEX_COLOR 1\n"
-    src = {"vertex_shader": header + _shader_source("mesh.vert.glsl"),
-           "fragment_shader": header + _shader_source("mesh.frag.glsl")}
+    src = {
+        "vertex_shader": header + _shader_source("mesh.vert.glsl"),
+        "fragment_shader": header + _shader_source("mesh.frag.glsl"),
+    }
     return src
 
 
-_PROGRAMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_PROGRAMS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _program(ctx, shading: str, position_format: str = "float32", normal_format: str = "float32",
-             vertex_color: bool = False):
+def _program(
+    ctx,
+    shading: str,
+    position_format: str = "float32",
+    normal_format: str = "float32",
+    vertex_color: bool = False,
+):
     # programs are per context and immutable: share them between the renderers of one context
     programs = _PROGRAMS.setdefault(ctx, {})
     key = (shading, position_format, normal_format, vertex_color)
@@ -191,13 +206,25 @@ def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
     """GPU bytes of the leaves ``first .. end`` of ``tree`` under ``settings`` (the ``gpu_bytes`` of a
     ``Renderer`` holding them): its vertices, uint16 indices, and under unorm16 positions the
     24-byte box of each leaf."""
-    per_vertex = vertex_bytes(settings.position_format, settings.normal_format,
-                              tree.colors is not None and settings.color_mode == "model", settings.shading != "flat")
+    per_vertex = vertex_bytes(
+        settings.position_format,
+        settings.normal_format,
+        tree.colors is not None and settings.color_mode == "model",
+        settings.shading != "flat",
+    )
     boxes = 24 * max(end - first, 1) if settings.position_format == "unorm16" else 0
     if end <= first:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
         return per_vertex + 4 + boxes
-    vertices = int(tree.leaf_vertex_start[end - 1]) + int(tree.leaf_vertex_count[end - 1]) - int(tree.leaf_vertex_start[first])
-    indices = int(tree.leaf_index_start[end - 1]) + int(tree.leaf_index_count[end - 1]) - int(tree.leaf_index_start[first])
+    vertices = (
+        int(tree.leaf_vertex_start[end - 1])
+        + int(tree.leaf_vertex_count[end - 1])
+        - int(tree.leaf_vertex_start[first])
+    )
+    indices = (
+        int(tree.leaf_index_start[end - 1])
+        + int(tree.leaf_index_count[end - 1])
+        - int(tree.leaf_index_start[first])
+    )
     return per_vertex * vertices + 2 * indices + boxes
 
 
@@ -223,8 +250,13 @@ class Renderer:
         make_current(ctx)
         # a shader variant carries only what this model and these settings draw with
         self.uses_vertex_colors = tree.colors is not None and self.settings.color_mode == "model"
-        self._program = _program(ctx, self.settings.shading, self.settings.position_format,
-                                 self.settings.normal_format, self.uses_vertex_colors)
+        self._program = _program(
+            ctx,
+            self.settings.shading,
+            self.settings.position_format,
+            self.settings.normal_format,
+            self.uses_vertex_colors,
+        )
         self._upload(first, end)
         self._indirect = None
         self._pbos = [None, None]  # colour, depth: pixel-buffer objects of the 'pbo' readback
@@ -291,7 +323,9 @@ class Renderer:
             else:
                 self._vbo.write(encode_octahedral(normals, nrm_fmt), offset=pos_bytes)
         if v1 > v0 and has_colors:
-            self._vbo.write(np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8), offset=pos_bytes + nrm_bytes)
+            self._vbo.write(
+                np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8), offset=pos_bytes + nrm_bytes
+            )
         self._ibo = ctx.buffer(reserve=max(2 * (i1 - i0), 4))
         if i1 > i0:
             self._ibo.write(np.ascontiguousarray(tree.indices[i0:i1], dtype=np.uint16), offset=0)
@@ -308,12 +342,16 @@ class Renderer:
             bindings.append(("in_color", self._vbo, "4f1", pos_bytes + nrm_bytes, 4, 0))
         if self._leaf_vbo is not None:
             # one element per leaf, fetched at the draw command's baseInstance (= the leaf's index here)
-            bindings += [("in_leaf_lo", self._leaf_vbo, "3f", 0, 24, 1),
-                         ("in_leaf_step", self._leaf_vbo, "3f", 12, 24, 1)]
+            bindings += [
+                ("in_leaf_lo", self._leaf_vbo, "3f", 0, 24, 1),
+                ("in_leaf_step", self._leaf_vbo, "3f", 12, 24, 1),
+            ]
         for name, buffer, fmt, offset, stride, divisor in bindings:
             if name not in prog:
                 continue  # optimized out (e.g. colors under color_mode 'white' on some drivers)
-            self._vao.bind(prog[name].location, "f", buffer, fmt, offset=offset, stride=stride, divisor=divisor)
+            self._vao.bind(
+                prog[name].location, "f", buffer, fmt, offset=offset, stride=stride, divisor=divisor
+            )
         self.has_colors = has_colors
         self.bytes_per_vertex = pos_stride + nrm_stride + (4 if has_colors else 0)
         # vertex data on the GPU: attributes plus the per-leaf boxes unorm16 decodes with
@@ -359,8 +397,10 @@ class Renderer:
         gl.glGetRenderbufferParameteriv(_GL_RENDERBUFFER, _GL_RENDERBUFFER_INTERNAL_FORMAT, ctypes.byref(fmt))
         gl.glBindRenderbuffer(_GL_RENDERBUFFER, 0)
         if fmt.value != _GL_DEPTH_COMPONENT32F:
-            raise RuntimeError(f"the GL driver refused a DEPTH32F renderbuffer (got format {fmt.value:#x}); "
-                               "use RenderSettings(depth_format='depth24')")
+            raise RuntimeError(
+                f"the GL driver refused a DEPTH32F renderbuffer (got format {fmt.value:#x}); "
+                "use RenderSettings(depth_format='depth24')"
+            )
 
     @property
     def size(self) -> tuple[int, int]:
@@ -384,10 +424,23 @@ class Renderer:
     def visible_leaves(self, matrices: FrameMatrices, db_range=(0.0, 1.0)) -> CullResult:
         """Cull for ``matrices`` and the DB range, restricted to this renderer's leaf range."""
         tree = self.tree
-        res = cull_arrays(tree.node_lo, tree.node_hi, tree.node_range, tree.node_left, tree.node_right,
-                          tree.node_leaf_start, tree.node_leaf_end, tree.leaf_count, matrices.view_proj, db_range,
-                          self.settings.frustum_cull, small=self.small_feature_test(matrices),
-                          leaf_node=tree.leaf_node, node_center=tree.node_center, node_radius=tree.node_radius)
+        res = cull_arrays(
+            tree.node_lo,
+            tree.node_hi,
+            tree.node_range,
+            tree.node_left,
+            tree.node_right,
+            tree.node_leaf_start,
+            tree.node_leaf_end,
+            tree.leaf_count,
+            matrices.view_proj,
+            db_range,
+            self.settings.frustum_cull,
+            small=self.small_feature_test(matrices),
+            leaf_node=tree.leaf_node,
+            node_center=tree.node_center,
+            node_radius=tree.node_radius,
+        )
         first, end = self.leaf_range
         ids, small = res.leaf_ids, res.small_leaf_ids
         if first > 0 or end < tree.leaf_count:
@@ -440,11 +493,19 @@ class Renderer:
         # region of the full frame. The Y flip makes the tile's top-origin y GL's y. Beyond the
         # driver's size limits it falls back to a tile-sized framebuffer and the tile projection.
         vp, full = matrices.viewport, matrices.full_size
-        if vp is not None and full is not None and matrices.full_projection is not None and (w, h) == (vp[2], vp[3]):
+        if (
+            vp is not None
+            and full is not None
+            and matrices.full_projection is not None
+            and (w, h) == (vp[2], vp[3])
+        ):
             max_w, max_h = self._size_limits()
             if full[0] <= max_w and full[1] <= max_h:
-                return np.asarray(matrices.full_projection, dtype=np.float64), (int(full[0]), int(full[1])), \
-                    (int(vp[0]), int(vp[1]))
+                return (
+                    np.asarray(matrices.full_projection, dtype=np.float64),
+                    (int(full[0]), int(full[1])),
+                    (int(vp[0]), int(vp[1])),
+                )
         return np.asarray(matrices.projection, dtype=np.float64), (w, h), (0, 0)
 
     def _size_limits(self) -> tuple[int, int]:
@@ -455,8 +516,9 @@ class Renderer:
             self._limits = (min(int(dims[0]), rb), min(int(dims[1]), rb))
         return self._limits
 
-    def render(self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None,
-               clear: bool = True) -> DrawResult:
+    def render(
+        self, matrices: FrameMatrices, size=None, db_range=(0.0, 1.0), demo_color=None, clear: bool = True
+    ) -> DrawResult:
         """Cull, clear and draw one task; returns what was drawn and the timings.
 
         ``size`` defaults to ``matrices.size``; the framebuffer is resized when it changes.
@@ -478,7 +540,9 @@ class Renderer:
         t0 = time.perf_counter()
         culled = self.visible_leaves(matrices, db_range)
         ids = culled.leaf_ids
-        commands = self._cmd_table[ids if settings.draw_order == "tree" else self._front_to_back(ids, matrices.view)]
+        commands = self._cmd_table[
+            ids if settings.draw_order == "tree" else self._front_to_back(ids, matrices.view)
+        ]
         commands = commands[commands[:, 0] > 0]
         tree = self.tree
         roi = screen_roi_arrays(tree.node_lo, tree.node_hi, tree.leaf_node, ids, matrices.view_proj, w, h)
@@ -533,9 +597,16 @@ class Renderer:
         triangles = int(commands[:, 0].sum()) // 3 if len(commands) else 0
         small = culled.small_leaf_ids
         small_triangles = int(self.tree.leaf_index_count[small].sum()) // 3 if culled.small_count else 0
-        return DrawResult(leaf_count=int(len(ids)), triangle_count=triangles, roi=roi, timings=timings,
-                          cull=culled, size=(w, h), small_leaves_dropped=culled.small_count,
-                          small_triangles_dropped=small_triangles)
+        return DrawResult(
+            leaf_count=len(ids),
+            triangle_count=triangles,
+            roi=roi,
+            timings=timings,
+            cull=culled,
+            size=(w, h),
+            small_leaves_dropped=culled.small_count,
+            small_triangles_dropped=small_triangles,
+        )
 
     # ------------------------------------------------------------------ readback
 
@@ -579,13 +650,17 @@ class Renderer:
             staged = []
             for slot, (out, components, attachment, dtype, nbytes) in enumerate(reads):
                 pbo = self._pbo(slot, nbytes)
-                self._fbo.read_into(pbo, viewport=rect, components=components, attachment=attachment, dtype=dtype)
+                self._fbo.read_into(
+                    pbo, viewport=rect, components=components, attachment=attachment, dtype=dtype
+                )
                 staged.append((pbo, out, nbytes))
             for pbo, out, nbytes in staged:
                 pbo.read_into(out, size=nbytes)
         else:
             for out, components, attachment, dtype, _ in reads:
-                self._fbo.read_into(out, viewport=rect, components=components, attachment=attachment, dtype=dtype)
+                self._fbo.read_into(
+                    out, viewport=rect, components=components, attachment=attachment, dtype=dtype
+                )
         self.last_timings = dict(self.last_timings, readback=time.perf_counter() - t0)
 
     def read_lattice_into(self, color_out, depth_out, rect, stride) -> None:
@@ -635,8 +710,17 @@ class Renderer:
     def release(self) -> None:
         """Free the GL objects (buffers, vertex array, framebuffer)."""
         make_current(self.ctx)
-        for obj in (self._vao, self._vbo, self._leaf_vbo, self._ibo, self._indirect, self._fbo, self._color_rb,
-                    self._depth_rb, *self._pbos):
+        for obj in (
+            self._vao,
+            self._vbo,
+            self._leaf_vbo,
+            self._ibo,
+            self._indirect,
+            self._fbo,
+            self._color_rb,
+            self._depth_rb,
+            *self._pbos,
+        ):
             if obj is not None:
                 obj.release()
         self._fbo = self._indirect = self._color_rb = self._depth_rb = None

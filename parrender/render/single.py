@@ -57,9 +57,18 @@ def _renderer_for(ctx, tree, settings: RenderSettings) -> Renderer:
     return renderer
 
 
-def render_frame(tree, camera: Camera, size=(640, 480), settings: RenderSettings | None = None, ctx=None,
-                 viewport=None, eye: str = "mono", db_range=(0.0, 1.0), eye_base: float = DEFAULT_EYE_BASE,
-                 jitter=(0.0, 0.0)) -> Frame:
+def render_frame(
+    tree,
+    camera: Camera,
+    size=(640, 480),
+    settings: RenderSettings | None = None,
+    ctx=None,
+    viewport=None,
+    eye: str = "mono",
+    db_range=(0.0, 1.0),
+    eye_base: float = DEFAULT_EYE_BASE,
+    jitter=(0.0, 0.0),
+) -> Frame:
     """Render ``tree`` seen by ``camera`` into a ``size = (w, h)`` frame and read it back.
 
     ``viewport = (x, y, w, h)`` (pixels of the full frame, y from the top) renders only that tile
@@ -71,8 +80,9 @@ def render_frame(tree, camera: Camera, size=(640, 480), settings: RenderSettings
     settings = settings if settings is not None else RenderSettings()
     ctx = default_context() if ctx is None else ctx
     width, height = int(size[0]), int(size[1])
-    matrices = frame_matrices(camera, tree, width, height, viewport=viewport, eye=eye, eye_base=eye_base,
-                              jitter=jitter)
+    matrices = frame_matrices(
+        camera, tree, width, height, viewport=viewport, eye=eye, eye_base=eye_base, jitter=jitter
+    )
     renderer = _renderer_for(ctx, tree, settings)
     result = renderer.render(matrices, size=matrices.size, db_range=db_range)
     color, depth = renderer.read()

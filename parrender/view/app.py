@@ -6,7 +6,7 @@ import asyncio
 import logging
 import signal
 import sys
-from typing import Awaitable, Callable
+from collections.abc import Awaitable, Callable
 
 from aiohttp import web
 
@@ -39,8 +39,13 @@ def url_of(bind: str, port: int, token: str | None) -> str:
     return f"http://{name}:{port}/" + (f"?token={token}" if token else "")
 
 
-async def serve(host: EngineHost, options: ViewOptions, bind: str, port: int,
-                until: Callable[[ViewServer, str], Awaitable[None]] | None = None) -> None:
+async def serve(
+    host: EngineHost,
+    options: ViewOptions,
+    bind: str,
+    port: int,
+    until: Callable[[ViewServer, str], Awaitable[None]] | None = None,
+) -> None:
     """Serve the view on ``bind``:``port`` (0: any free port) until Ctrl-C / SIGTERM, or until
     ``until(server, url)`` returns. A port that cannot be bound is a one-line ``ValueError``.
 
@@ -60,7 +65,9 @@ async def serve(host: EngineHost, options: ViewOptions, bind: str, port: int,
         try:
             await site.start()
         except OSError as exc:
-            raise ValueError(f"--host {bind} --port {port}: cannot listen there ({exc.strerror or exc})") from None
+            raise ValueError(
+                f"--host {bind} --port {port}: cannot listen there ({exc.strerror or exc})"
+            ) from None
         actual = runner.addresses[0][1] if runner.addresses else port
         url = url_of(bind, actual, options.token)
         if until is None:

@@ -18,6 +18,7 @@ import shutil
 import signal
 import subprocess
 import tempfile
+from typing import Self
 
 import aiohttp
 
@@ -50,18 +51,32 @@ class Browser:
         if path is None:
             raise RuntimeError("no Chromium browser on PATH (apt-get install chromium)")
         profile = tempfile.mkdtemp(prefix="parrender-chromium-")
-        args = [path, "--headless=new", "--remote-debugging-port=0", f"--user-data-dir={profile}",
-                f"--window-size={width},{height}", "--force-device-scale-factor=1", "--no-first-run",
-                "--no-default-browser-check", "--disable-gpu", "--disable-extensions", "--mute-audio",
-                "--disable-background-timer-throttling", "--disable-renderer-backgrounding", "about:blank"]
+        args = [
+            path,
+            "--headless=new",
+            "--remote-debugging-port=0",
+            f"--user-data-dir={profile}",
+            f"--window-size={width},{height}",
+            "--force-device-scale-factor=1",
+            "--no-first-run",
+            "--no-default-browser-check",
+            "--disable-gpu",
+            "--disable-extensions",
+            "--mute-audio",
+            "--disable-background-timer-throttling",
+            "--disable-renderer-backgrounding",
+            "about:blank",
+        ]
         if os.geteuid() == 0:
             args.insert(1, "--no-sandbox")  # Chromium refuses to run its sandbox as root
-        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+        proc = subprocess.Popen(  # noqa: ASYNC220 - Popen returns at once; the wait runs in an executor
+            args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+        )
         session = None
         try:
-            address = await asyncio.wait_for(asyncio.get_running_loop().run_in_executor(None, _read_address, proc),
-                                             START_TIMEOUT_S)
+            address = await asyncio.wait_for(
+                asyncio.get_running_loop().run_in_executor(None, _read_address, proc), START_TIMEOUT_S
+            )
             session = aiohttp.ClientSession()
             ws = await session.ws_connect(address, max_msg_size=0)
             browser = cls(proc, profile, session, ws)
@@ -97,7 +112,9 @@ class Browser:
 
     async def evaluate(self, expression: str):
         """The value of a JavaScript expression in the page (awaited if it is a promise)."""
-        result = await self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        result = await self.call(
+            "Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True
+        )
         if "exceptionDetails" in result:
             raise RuntimeError(f"page: {result['exceptionDetails'].get('text')}")
         return result["result"].get("value")
@@ -116,10 +133,19 @@ class Browser:
 
     async def mouse(self, kind: str, x: float, y: float, button: str = "left", buttons: int = 1) -> None:
         """One mouse event (``mousePressed`` / ``mouseMoved`` / ``mouseReleased``) at page pixel (x, y)."""
-        await self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button=button, buttons=buttons,
-                        clickCount=1 if kind != "mouseMoved" else 0)
+        await self.call(
+            "Input.dispatchMouseEvent",
+            type=kind,
+            x=x,
+            y=y,
+            button=button,
+            buttons=buttons,
+            clickCount=1 if kind != "mouseMoved" else 0,
+        )
 
-    async def drag(self, x0: float, y0: float, x1: float, y1: float, steps: int = 10, delay: float = 0.0) -> None:
+    async def drag(
+        self, x0: float, y0: float, x1: float, y1: float, steps: int = 10, delay: float = 0.0
+    ) -> None:
         """A left-button drag from (x0, y0) to (x1, y1) in ``steps`` moves."""
         await self.mouse("mousePressed", x0, y0)
         for i in range(1, steps + 1):
@@ -131,8 +157,11 @@ class Browser:
 
     async def screenshot(self, x: int, y: int, width: int, height: int) -> bytes:
         """PNG of the page rectangle (CSS pixels, device scale 1)."""
-        result = await self.call("Page.captureScreenshot", format="png",
-                                 clip={"x": x, "y": y, "width": width, "height": height, "scale": 1})
+        result = await self.call(
+            "Page.captureScreenshot",
+            format="png",
+            clip={"x": x, "y": y, "width": width, "height": height, "scale": 1},
+        )
         return base64.b64decode(result["data"])
 
     async def close(self) -> None:
@@ -143,7 +172,7 @@ class Browser:
         finally:
             _stop(self.proc, self.profile)
 
-    async def __aenter__(self) -> Browser:
+    async def __aenter__(self) -> Self:
         return self
 
     async def __aexit__(self, *exc) -> None:

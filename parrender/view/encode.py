@@ -9,9 +9,10 @@ carrying the library (it needs a system ``libturbojpeg``). So ``simplejpeg`` whe
 
 from __future__ import annotations
 
+import functools
 import io
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -36,8 +37,9 @@ def _pillow_jpeg(image: np.ndarray, quality: int) -> bytes:
 def _simplejpeg(image: np.ndarray, quality: int) -> bytes:
     import simplejpeg
 
-    return simplejpeg.encode_jpeg(np.ascontiguousarray(image), quality=int(quality), colorspace="RGBA",
-                                  colorsubsampling="420")
+    return simplejpeg.encode_jpeg(
+        np.ascontiguousarray(image), quality=int(quality), colorspace="RGBA", colorsubsampling="420"
+    )
 
 
 def _available_jpeg() -> dict[str, Callable[[np.ndarray, int], bytes]]:
@@ -69,9 +71,11 @@ def encode_png(image: np.ndarray) -> bytes:
     return out.getvalue()
 
 
-def time_encoders(image: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY, rounds: int = 9) -> dict[str, tuple[float, int]]:
+def time_encoders(
+    image: np.ndarray, quality: int = DEFAULT_JPEG_QUALITY, rounds: int = 9
+) -> dict[str, tuple[float, int]]:
     """Median encode seconds and bytes of each installed encoder on ``image``, interleaved round by round."""
-    encoders = {f"jpeg {name}": (lambda fn: lambda: fn(image, quality))(fn) for name, fn in JPEG_ENCODERS.items()}
+    encoders = {f"jpeg {name}": functools.partial(fn, image, quality) for name, fn in JPEG_ENCODERS.items()}
     encoders["png"] = lambda: encode_png(image)
     times: dict[str, list[float]] = {name: [] for name in encoders}
     sizes: dict[str, int] = {}

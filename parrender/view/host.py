@@ -16,9 +16,9 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -63,8 +63,15 @@ def _balances(engine) -> bool:
 class EngineHost:
     """The serving engine, its thread, and the background start of the next one."""
 
-    def __init__(self, model, size: tuple[int, int], settings, configs: dict, choice: EngineChoice,
-                 make_engine: Callable):
+    def __init__(
+        self,
+        model,
+        size: tuple[int, int],
+        settings,
+        configs: dict,
+        choice: EngineChoice,
+        make_engine: Callable,
+    ):
         """``configs``: shipped config name -> ``Config`` (what the menu offers); ``settings``: the
         ``RenderSettings`` every engine starts from (``choice`` sets its shading and colour mode)."""
         self.model = model
@@ -87,8 +94,11 @@ class EngineHost:
     def _build(self, choice: EngineChoice):
         """Construct and start an engine for ``choice`` (runs on the start thread)."""
         config = self.configs[choice.config]
-        settings = dataclasses.replace(self.settings, shading=choice.shading,
-                                       color_mode="demo" if choice.demo else self.settings.color_mode)
+        settings = dataclasses.replace(
+            self.settings,
+            shading=choice.shading,
+            color_mode="demo" if choice.demo else self.settings.color_mode,
+        )
         engine = self._make_engine(config, self.model, self.size, settings)
         with self._lock:
             self._alive.add(engine)  # close() closes it whatever happens to the coroutine that wanted it
@@ -117,12 +127,22 @@ class EngineHost:
             if self._closed:
                 return
             if self._starting is not None:
-                self._notify({"type": "error", "text": f"{self._starting.config} is still starting; try again when it is up"})
+                self._notify(
+                    {
+                        "type": "error",
+                        "text": f"{self._starting.config} is still starting; try again when it is up",
+                    }
+                )
                 return
             self._starting = choice
         loop = asyncio.get_running_loop()
-        self._notify({"type": "status", "text": f"starting {choice.config} ({choice.shading}"
-                      f"{', demo colours' if choice.demo else ''}) ..."})
+        self._notify(
+            {
+                "type": "status",
+                "text": f"starting {choice.config} ({choice.shading}"
+                f"{', demo colours' if choice.demo else ''}) ...",
+            }
+        )
         try:
             engine = await loop.run_in_executor(self._start_thread, self._build, choice)
         except Exception as exc:  # noqa: BLE001 - any failure keeps the old engine; the page shows why
@@ -160,8 +180,9 @@ class EngineHost:
     async def render(self, camera, jitter=(0.0, 0.0)) -> RenderedFrame:
         """Render ``camera`` on the engine thread (frames of all sessions queue there, one at a time);
         ``jitter`` moves the sample points (idle anti-aliasing, ``render.accumulate.IdleAA``)."""
-        return await asyncio.get_running_loop().run_in_executor(self._render_thread, self._render, camera,
-                                                                tuple(jitter))
+        return await asyncio.get_running_loop().run_in_executor(
+            self._render_thread, self._render, camera, tuple(jitter)
+        )
 
     def _freeze(self, frozen: bool) -> None:
         self._engine.freeze_balance(frozen)  # raises for an engine that does not balance

@@ -18,7 +18,9 @@ class KeyAction:
 
 
 KEY_TABLE: dict[str, KeyAction] = {
-    "s": KeyAction("statistics overlay on/off (per-worker draw / readback / composite, frame rate)", "toggle_overlay"),
+    "s": KeyAction(
+        "statistics overlay on/off (per-worker draw / readback / composite, frame rate)", "toggle_overlay"
+    ),
     "d": KeyAction("demo colours on/off (each worker's part in its own colour)", "toggle_demo"),
     "f": KeyAction("freeze load balancing", "freeze_balance"),
     "F": KeyAction("unfreeze load balancing", "unfreeze_balance"),
@@ -27,8 +29,10 @@ KEY_TABLE: dict[str, KeyAction] = {
     "r": KeyAction("cycle shading (phong, flat, gouraud)", "cycle_shading"),
     "q": KeyAction("lower JPEG quality", "lower_quality"),
     "Q": KeyAction("raise JPEG quality", "raise_quality"),
-    "i": KeyAction(f"idle anti-aliasing on/off ({IDLE_AA_SAMPLES} samples while the camera holds still)",
-                   "idle_antialiasing"),
+    "i": KeyAction(
+        f"idle anti-aliasing on/off ({IDLE_AA_SAMPLES} samples while the camera holds still)",
+        "idle_antialiasing",
+    ),
     "h": KeyAction("help on/off", "toggle_help"),
 }
 """Every key of the view, once: the page's help and the protocol's accepted keys come from it."""
@@ -37,5 +41,6 @@ KEY_TABLE: dict[str, KeyAction] = {
 def help_lines() -> list[str]:
     """The help text, one line per key, plus the mouse."""
     names = {" ": "space"}
-    return (["left drag: orbit (trackball)", "right or middle drag: pan", "wheel: zoom"]
-            + [f"{names.get(key, key)}: {action.help}" for key, action in KEY_TABLE.items()])
+    return ["left drag: orbit (trackball)", "right or middle drag: pan", "wheel: zoom"] + [
+        f"{names.get(key, key)}: {action.help}" for key, action in KEY_TABLE.items()
+    ]

@@ -34,7 +34,9 @@ def _percentile(values, q: float) -> float:
 async def measure_view(host: EngineHost, options: ViewOptions, seconds: float, port: int = 0) -> dict:
     """Serve on a free loopback port, drag a headless browser for ``seconds``, print and return the figures."""
     if find_browser() is None:
-        raise ValueError("--measure drives headless Chromium, and there is none on PATH (apt-get install chromium)")
+        raise ValueError(
+            "--measure drives headless Chromium, and there is none on PATH (apt-get install chromium)"
+        )
     figures: dict = {}
 
     async def scenario(server: ViewServer, url: str) -> None:
@@ -43,8 +45,10 @@ async def measure_view(host: EngineHost, options: ViewOptions, seconds: float, p
         try:
             await browser.goto(url)
             await browser.wait_for("window.parrenderView && window.parrenderView.frames > 0", 60.0)
-            rect = await browser.evaluate("(() => { const r = document.getElementById('frame').getBoundingClientRect();"
-                                          " return [r.left, r.top, r.width, r.height]; })()")
+            rect = await browser.evaluate(
+                "(() => { const r = document.getElementById('frame').getBoundingClientRect();"
+                " return [r.left, r.top, r.width, r.height]; })()"
+            )
             session = next(iter(server.sessions))
             cx, cy = rect[0] + rect[2] / 2, rect[1] + rect[3] / 2
             radius = min(rect[2], rect[3]) / 4
@@ -58,17 +62,23 @@ async def measure_view(host: EngineHost, options: ViewOptions, seconds: float, p
                     measured_from = (session.frames_displayed, len(session.latencies), time.monotonic())
                 angle = step * 0.05
                 step += 1
-                await browser.mouse("mouseMoved", cx + radius * math.cos(angle), cy + radius * math.sin(angle))
+                await browser.mouse(
+                    "mouseMoved", cx + radius * math.cos(angle), cy + radius * math.sin(angle)
+                )
                 await asyncio.sleep(MOVE_INTERVAL_S)
             frames0, latencies0, t0 = measured_from
             elapsed = time.monotonic() - t0
             await browser.mouse("mouseReleased", cx, cy, buttons=0)
             latencies = list(session.latencies)[latencies0:]
-            engine_ms = list(session.engine_ms)[-(session.frames_displayed - frames0):] or list(session.engine_ms)
+            engine_ms = list(session.engine_ms)[-(session.frames_displayed - frames0) :] or list(
+                session.engine_ms
+            )
             figures.update(
-                frames=session.frames_displayed - frames0, seconds=elapsed,
+                frames=session.frames_displayed - frames0,
+                seconds=elapsed,
                 fps=(session.frames_displayed - frames0) / elapsed,
-                latency_median_ms=_percentile(latencies, 50), latency_p95_ms=_percentile(latencies, 95),
+                latency_median_ms=_percentile(latencies, 50),
+                latency_p95_ms=_percentile(latencies, 95),
                 engine_frame_median_ms=_percentile(engine_ms, 50),
                 moves=step,
             )
@@ -78,11 +88,15 @@ async def measure_view(host: EngineHost, options: ViewOptions, seconds: float, p
 
     await serve(host, options, "127.0.0.1", port, until=scenario)
     width, height = host.size
-    print(f"view: {width}x{height}, config {host.choice.config}, {host.choice.shading}, JPEG {encode.JPEG_ENCODER} "
-          f"q{options.jpeg_quality}, headless Chromium dragged for {figures['seconds']:.1f} s "
-          f"({figures['moves']} mouse moves)")
+    print(
+        f"view: {width}x{height}, config {host.choice.config}, {host.choice.shading}, JPEG {encode.JPEG_ENCODER} "
+        f"q{options.jpeg_quality}, headless Chromium dragged for {figures['seconds']:.1f} s "
+        f"({figures['moves']} mouse moves)"
+    )
     print(f"  displayed frames      {figures['frames']} ({figures['fps']:.2f} FPS)")
-    print(f"  event -> displayed    median {figures['latency_median_ms']:.1f} ms, p95 {figures['latency_p95_ms']:.1f} ms")
+    print(
+        f"  event -> displayed    median {figures['latency_median_ms']:.1f} ms, p95 {figures['latency_p95_ms']:.1f} ms"
+    )
     print(f"  engine frame          median {figures['engine_frame_median_ms']:.1f} ms")
     for name, (secs, size) in figures["encoders"].items():
         print(f"  encode {name:<16}median {secs * 1000:.1f} ms, {size / 1024:.0f} KiB")

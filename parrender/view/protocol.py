@@ -25,7 +25,6 @@ import json
 import math
 import struct
 from dataclasses import dataclass
-from typing import Union
 
 from parrender.view.keys import KEY_TABLE
 
@@ -88,7 +87,7 @@ class Ack:
     latency_ms: float | None
 
 
-Message = Union[Pointer, Wheel, Key, SelectConfig, Ack]
+Message = Pointer | Wheel | Key | SelectConfig | Ack
 
 _FIELDS: dict[str, dict[str, tuple[type, ...]]] = {
     "pointer": {"action": (str,), "x": (int, float), "y": (int, float), "buttons": (int,), "seq": (int,)},
@@ -143,8 +142,13 @@ def parse_message(data: str | bytes) -> Message:
             raise ProtocolError(f"pointer.action: must be one of {', '.join(POINTER_ACTIONS)}")
         if not 0 <= doc["buttons"] <= 31:
             raise ProtocolError("pointer.buttons: must be a DOM button mask in [0, 31]")
-        return Pointer(doc["action"], _number(doc["x"], "pointer.x", MAX_COORDINATE),
-                       _number(doc["y"], "pointer.y", MAX_COORDINATE), int(doc["buttons"]), _count(doc["seq"], "pointer.seq"))
+        return Pointer(
+            doc["action"],
+            _number(doc["x"], "pointer.x", MAX_COORDINATE),
+            _number(doc["y"], "pointer.y", MAX_COORDINATE),
+            int(doc["buttons"]),
+            _count(doc["seq"], "pointer.seq"),
+        )
     if kind == "wheel":
         return Wheel(_number(doc["dy"], "wheel.dy", MAX_COORDINATE), _count(doc["seq"], "wheel.seq"))
     if kind == "key":
@@ -157,8 +161,10 @@ def parse_message(data: str | bytes) -> Message:
             raise ProtocolError(f"config.name: must be 1 to {MAX_NAME} characters")
         return SelectConfig(name)
     latency = doc["latency_ms"]
-    return Ack(_count(doc["frame"], "ack.frame"),
-               None if latency is None else _number(latency, "ack.latency_ms", 3_600_000.0))
+    return Ack(
+        _count(doc["frame"], "ack.frame"),
+        None if latency is None else _number(latency, "ack.latency_ms", 3_600_000.0),
+    )
 
 
 @dataclass(frozen=True)
@@ -201,4 +207,4 @@ def pack_frame(header: FrameHeader, image: bytes) -> bytes:
 def unpack_frame(data: bytes) -> tuple[dict, bytes]:
     """The header (as plain data) and the image bytes of one frame message (tests and ``measure``)."""
     (length,) = _LENGTH.unpack_from(data)
-    return json.loads(data[4:4 + length]), data[4 + length:]
+    return json.loads(data[4 : 4 + length]), data[4 + length :]

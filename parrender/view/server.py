@@ -93,8 +93,13 @@ class _Limiter:
         self.reason = reason
         now = time.monotonic()
         if now - self.logged >= LOG_INTERVAL_S:
-            log.warning("%s: dropped %d message%s (last: %s)", self.peer, self.dropped,
-                        "" if self.dropped == 1 else "s", printable(reason, 200))
+            log.warning(
+                "%s: dropped %d message%s (last: %s)",
+                self.peer,
+                self.dropped,
+                "" if self.dropped == 1 else "s",
+                printable(reason, 200),
+            )
             self.logged, self.dropped = now, 0
 
 
@@ -128,13 +133,18 @@ class ViewServer:
         if token is not None:
             given = request.query.get("token", "")
             if not hmac.compare_digest(given.encode(), token.encode()):
-                log.warning("%s: refused %s (missing or wrong token)", request.remote, printable(request.path, 100))
+                log.warning(
+                    "%s: refused %s (missing or wrong token)", request.remote, printable(request.path, 100)
+                )
                 raise web.HTTPForbidden(text="missing or wrong token\n")
         else:
             name = request.host.rsplit(":", 1)[0] if not request.host.endswith("]") else request.host
             if name not in LOOPBACK_NAMES:
-                log.warning("%s: refused Host %s (not loopback; serve other names with --token)", request.remote,
-                            printable(request.host, 100))
+                log.warning(
+                    "%s: refused Host %s (not loopback; serve other names with --token)",
+                    request.remote,
+                    printable(request.host, 100),
+                )
                 raise web.HTTPForbidden(text="this server answers loopback names only\n")
         return await handler(request)
 
@@ -156,8 +166,11 @@ class ViewServer:
 
     async def _websocket(self, request: web.Request) -> web.StreamResponse:
         if not self._origin_ok(request):
-            log.warning("%s: refused a WebSocket from Origin %s", request.remote,
-                        printable(request.headers.get("Origin", ""), 100))
+            log.warning(
+                "%s: refused a WebSocket from Origin %s",
+                request.remote,
+                printable(request.headers.get("Origin", ""), 100),
+            )
             raise web.HTTPForbidden(text="cross-origin WebSocket refused\n")
         if len(self.sessions) >= MAX_CLIENTS:
             raise web.HTTPServiceUnavailable(text=f"at most {MAX_CLIENTS} viewers at once\n")
@@ -177,8 +190,16 @@ class ViewServer:
         session = Session(self.host, send_bytes, send_json, self.options.jpeg_quality, self.options.distance)
         self.sessions.add(session)
         log.info("%s connected (%d viewing)", peer, len(self.sessions))
-        await send_json({"type": "hello", "configs": sorted(self.host.configs), "keys": sorted(KEY_TABLE),
-                         "help_lines": help_lines(), "size": list(self.host.size), **session.state()})
+        await send_json(
+            {
+                "type": "hello",
+                "configs": sorted(self.host.configs),
+                "keys": sorted(KEY_TABLE),
+                "help_lines": help_lines(),
+                "size": list(self.host.size),
+                **session.state(),
+            }
+        )
         frames = asyncio.create_task(self._frames(session, peer))
         try:
             async for msg in ws:
@@ -217,7 +238,7 @@ class ViewServer:
             log.warning("%s: frames stopped: %s", peer, one_line(exc))
             try:
                 await session.send_json({"type": "error", "text": f"frames stopped: {one_line(exc)}"})
-            except Exception:  # noqa: BLE001 - the connection may be gone already
+            except Exception:  # noqa: BLE001, S110 - the connection may be gone already
                 pass
 
     def _engine_message(self, message: dict) -> None:
@@ -238,5 +259,8 @@ class ViewServer:
             session.close()
 
 
-_NO_CACHE = {"Cache-Control": "no-store", "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer"}
-
+_NO_CACHE = {
+    "Cache-Control": "no-store",
+    "X-Content-Type-Options": "nosniff",
+    "Referrer-Policy": "no-referrer",
+}

@@ -19,14 +19,24 @@ import asyncio
 import collections
 import logging
 import time
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, replace
-from typing import Awaitable, Callable
 
+from parrender.render.accumulate import IdleAA
 from parrender.view import encode
 from parrender.view.host import EngineHost, RenderedFrame, next_shading, one_line
-from parrender.render.accumulate import IdleAA
 from parrender.view.keys import IDLE_AA_SAMPLES, KEY_TABLE
-from parrender.view.protocol import Ack, FrameHeader, Key, Message, Pointer, SelectConfig, Wheel, WorkerBar, pack_frame
+from parrender.view.protocol import (
+    Ack,
+    FrameHeader,
+    Key,
+    Message,
+    Pointer,
+    SelectConfig,
+    Wheel,
+    WorkerBar,
+    pack_frame,
+)
 from parrender.view.trackball import Trackball
 
 log = logging.getLogger("parrender.view")
@@ -56,8 +66,14 @@ class PreparedFrame:
 class Session:
     """One WebSocket client. ``send_bytes`` / ``send_json`` write to it (awaitable)."""
 
-    def __init__(self, host: EngineHost, send_bytes: Callable[[bytes], Awaitable[None]],
-                 send_json: Callable[[dict], Awaitable[None]], jpeg_quality: int, distance: float):
+    def __init__(
+        self,
+        host: EngineHost,
+        send_bytes: Callable[[bytes], Awaitable[None]],
+        send_json: Callable[[dict], Awaitable[None]],
+        jpeg_quality: int,
+        distance: float,
+    ):
         self.host = host
         self._send_bytes = send_bytes
         self.send_json = send_json
@@ -151,10 +167,18 @@ class Session:
     def state(self) -> dict:
         """The session's visible state (the page mirrors it: overlay, help, quality...)."""
         choice = self.host.choice
-        return {"overlay": self.overlay, "help": self.help, "quality": self.quality, "config": choice.config,
-                "shading": choice.shading, "demo": choice.demo, "orthographic": self.trackball.orthographic,
-                "balance_frozen": self.host.balance_frozen, "idle_aa": self.idle is not None,
-                "samples": 0 if self.idle is None else self.idle.count}
+        return {
+            "overlay": self.overlay,
+            "help": self.help,
+            "quality": self.quality,
+            "config": choice.config,
+            "shading": choice.shading,
+            "demo": choice.demo,
+            "orthographic": self.trackball.orthographic,
+            "balance_frozen": self.host.balance_frozen,
+            "idle_aa": self.idle is not None,
+            "samples": 0 if self.idle is None else self.idle.count,
+        }
 
     async def toggle_overlay(self) -> None:
         """``s``."""
@@ -251,7 +275,7 @@ class Session:
             if timeout != 0.0:
                 try:
                     await asyncio.wait_for(self._wake.wait(), timeout)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
                 self._wake.clear()
             if self._closed:
@@ -272,7 +296,13 @@ class Session:
 
     def _still_due_in(self) -> float | None:
         """Seconds until the PNG still is due (0: now); None when none is due (moving, sent, or in flight)."""
-        if self.in_flight or self.dirty or self.prepared is not None or self.still_sent or self.last_image is None:
+        if (
+            self.in_flight
+            or self.dirty
+            or self.prepared is not None
+            or self.still_sent
+            or self.last_image is None
+        ):
             return None
         return max(0.0, self.last_input + STILL_SECONDS - time.monotonic())
 
@@ -297,7 +327,9 @@ class Session:
         refined = replace(rendered, image=self.idle.image())
         final = self.idle.done
         self.still_sent = final
-        await self._send(await self._encode(refined, seq, "png" if final else "jpeg", None if final else self.quality))
+        await self._send(
+            await self._encode(refined, seq, "png" if final else "jpeg", None if final else self.quality)
+        )
 
     async def _prepare(self) -> None:
         """Render and encode the current state into ``prepared`` (at most one frame waits there)."""
@@ -324,16 +356,31 @@ class Session:
     async def _send(self, prepared: PreparedFrame) -> None:
         rendered, timings = prepared.rendered, prepared.rendered.timings
         bars = tuple(
-            WorkerBar(draw=w.draw * 1000.0, readback=w.readback * 1000.0, composite=w.composite * 1000.0,
-                      busy=w.busy * 1000.0)
-            for w in (getattr(timings, "workers", None) or []) if w is not None
+            WorkerBar(
+                draw=w.draw * 1000.0,
+                readback=w.readback * 1000.0,
+                composite=w.composite * 1000.0,
+                busy=w.busy * 1000.0,
+            )
+            for w in (getattr(timings, "workers", None) or [])
+            if w is not None
         )
         height, width = rendered.image.shape[:2]
         self.frame += 1
-        header = FrameHeader(frame=self.frame, seq=prepared.seq, format=prepared.format, width=width, height=height,
-                             quality=prepared.quality, config=rendered.choice.config, shading=rendered.choice.shading,
-                             frame_ms=float(getattr(timings, "total", 0.0)) * 1000.0, encode_ms=prepared.encode_ms,
-                             fps=self.fps(), workers=bars)
+        header = FrameHeader(
+            frame=self.frame,
+            seq=prepared.seq,
+            format=prepared.format,
+            width=width,
+            height=height,
+            quality=prepared.quality,
+            config=rendered.choice.config,
+            shading=rendered.choice.shading,
+            frame_ms=float(getattr(timings, "total", 0.0)) * 1000.0,
+            encode_ms=prepared.encode_ms,
+            fps=self.fps(),
+            workers=bars,
+        )
         self.in_flight = True
         self.last_image = rendered  # what the page shows next: the still re-encodes it
         self.last_sent_format = prepared.format

@@ -80,7 +80,7 @@ class Trackball:
         """Zoom by a wheel's ``deltaY`` (positive: away)."""
         # one event moves at most MAX_NOTCHES: a hostile delta must not overflow the power
         notches = min(max(float(wheel_delta) / 100.0, -MAX_NOTCHES), MAX_NOTCHES)
-        factor = ZOOM_PER_NOTCH ** notches
+        factor = ZOOM_PER_NOTCH**notches
         self.distance = min(max(self.distance * factor, MIN_DISTANCE), MAX_DISTANCE)
 
     def view_height(self) -> float:
@@ -91,6 +91,13 @@ class Trackball:
         """The ``Camera`` of this state (orthographic: the same height at the target as perspective)."""
         back, up = self.rotation[:, 2], self.rotation[:, 1]
         position = self.target + back * self.distance
-        extra = {"projection": "orthographic", "ortho_height": self.view_height()} if self.orthographic else {}
-        return Camera(position=tuple(position), target=tuple(self.target), up=tuple(up), fov_y_deg=self.fov_y_deg,
-                      **extra)
+        extra = (
+            {"projection": "orthographic", "ortho_height": self.view_height()} if self.orthographic else {}
+        )
+        return Camera(
+            position=tuple(position),
+            target=tuple(self.target),
+            up=tuple(up),
+            fov_y_deg=self.fov_y_deg,
+            **extra,
+        )

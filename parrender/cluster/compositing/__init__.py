@@ -7,7 +7,16 @@ their schedules, ``lossy`` the JPEG gather, ``registry`` the names.
 
 from parrender.cluster.compositing.base import Strategy
 from parrender.cluster.compositing.image import CompositeStats, RankImage, roi_of
-from parrender.cluster.compositing.schedule import Group, Schedule
 from parrender.cluster.compositing.registry import DEFAULT_STRATEGY, STRATEGIES
+from parrender.cluster.compositing.schedule import Group, Schedule
 
-__all__ = ["STRATEGIES", "DEFAULT_STRATEGY", "CompositeStats", "Group", "RankImage", "Schedule", "Strategy", "roi_of"]
+__all__ = [
+    "DEFAULT_STRATEGY",
+    "STRATEGIES",
+    "CompositeStats",
+    "Group",
+    "RankImage",
+    "Schedule",
+    "Strategy",
+    "roi_of",
+]

@@ -25,7 +25,16 @@ from parrender.cluster.compositing.image import CompositeStats, RankImage, roi_o
 from parrender.cluster.compositing.schedule import Group, Schedule, even_bounds, radix_schedule
 
 # the interface as first committed defined these here; they stay importable from this module
-__all__ = ["CompositeStats", "Group", "RankImage", "Schedule", "Strategy", "even_bounds", "radix_schedule", "roi_of"]
+__all__ = [
+    "CompositeStats",
+    "Group",
+    "RankImage",
+    "Schedule",
+    "Strategy",
+    "even_bounds",
+    "radix_schedule",
+    "roi_of",
+]
 
 
 class Strategy(abc.ABC):
@@ -38,8 +47,9 @@ class Strategy(abc.ABC):
     def schedule(self, ranks: int, pixels: int, **options) -> Schedule:
         """The rounds for ``ranks`` ranks and a frame of ``pixels`` pixels."""
 
-    def composite(self, comm: Communicator, image: RankImage, root: int = 0, **options
-                  ) -> tuple[np.ndarray | None, CompositeStats]:
+    def composite(
+        self, comm: Communicator, image: RankImage, root: int = 0, **options
+    ) -> tuple[np.ndarray | None, CompositeStats]:
         """Composite every rank's ``image`` (a collective: every rank calls it with its own).
 
         Root gets the (H, W) uint32 frame (depth-min over all ranks, ties to the lower rank, the

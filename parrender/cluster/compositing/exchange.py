@@ -16,8 +16,8 @@ import numpy as np
 from parrender import knobs
 from parrender.cluster import sparse
 from parrender.cluster.comm import Communicator, Request
-from parrender.cluster.compositing.lossy import decode_piece, encode_piece
 from parrender.cluster.compositing.image import CompositeStats, RankImage
+from parrender.cluster.compositing.lossy import decode_piece, encode_piece
 from parrender.cluster.compositing.schedule import Schedule
 
 ROUND_TAG = 7100
@@ -26,9 +26,16 @@ GATHER_TAG = 7099
 """Tag of the final pieces sent to root."""
 
 
-def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: int = 0,
-        color_transfer: str | None = None, out: np.ndarray | None = None, interlace: bool = False
-        ) -> tuple[np.ndarray | None, CompositeStats]:
+def run(
+    comm: Communicator,
+    image: RankImage,
+    sched: Schedule,
+    name: str,
+    root: int = 0,
+    color_transfer: str | None = None,
+    out: np.ndarray | None = None,
+    interlace: bool = False,
+) -> tuple[np.ndarray | None, CompositeStats]:
     """Run ``sched`` for this rank's ``image``; root returns the frame (see ``Strategy.composite``)."""
     transfer = knobs.BY_NAME["color_transfer"].default if color_transfer is None else color_transfer
     try:
@@ -41,8 +48,14 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
         raise ValueError(f"out must be a C-contiguous {image.shape} uint32 array")
     t_start = time.perf_counter()
     me = comm.rank
-    stats = CompositeStats(rank=me, strategy=name, ranks=comm.size, raw_bytes=image.raw_bytes,
-                           rounds=len(sched.rounds), color_transfer=transfer)
+    stats = CompositeStats(
+        rank=me,
+        strategy=name,
+        ranks=comm.size,
+        raw_bytes=image.raw_bytes,
+        rounds=len(sched.rounds),
+        color_transfer=transfer,
+    )
     h, w = image.shape
 
     t0 = time.perf_counter()
@@ -102,13 +115,24 @@ def run(comm: Communicator, image: RankImage, sched: Schedule, name: str, root: 
     return frame, stats
 
 
-def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankImage, transfer: str,
-            stats: CompositeStats, width: int, out: np.ndarray | None) -> np.ndarray | None:
+def _gather(
+    comm: Communicator,
+    held,
+    sched: Schedule,
+    root: int,
+    image: RankImage,
+    transfer: str,
+    stats: CompositeStats,
+    width: int,
+    out: np.ndarray | None,
+) -> np.ndarray | None:
     me = comm.rank
     quality = knobs.JPEG_QUALITY.get(transfer)
     if me != root:
         if held is not None:
-            data = held.to_bytes() if quality is None else encode_piece(held, width, image.background, quality)
+            data = (
+                held.to_bytes() if quality is None else encode_piece(held, width, image.background, quality)
+            )
             t0 = time.perf_counter()
             comm.send_bytes(data, root, GATHER_TAG)  # blocks until root takes it (rendezvous)
             stats.wait_s += time.perf_counter() - t0
@@ -132,7 +156,9 @@ def _gather(comm: Communicator, held, sched: Schedule, root: int, image: RankIma
         else:
             piece_start, piece_end = decode_piece(data, frame, image.background)
             if (piece_start, piece_end) != (start, end):
-                raise ValueError(f"rank {owner} sent pixels [{piece_start}, {piece_end}), expected [{start}, {end})")
+                raise ValueError(
+                    f"rank {owner} sent pixels [{piece_start}, {piece_end}), expected [{start}, {end})"
+                )
         stats.decode_s += time.perf_counter() - t0
     return frame
 

@@ -24,10 +24,14 @@ class RankImage:
 
     def __post_init__(self) -> None:
         if self.color.dtype != np.uint32 or self.color.ndim != 2:
-            raise ValueError(f"RankImage.color must be (H, W) uint32, got {self.color.shape} {self.color.dtype}")
+            raise ValueError(
+                f"RankImage.color must be (H, W) uint32, got {self.color.shape} {self.color.dtype}"
+            )
         if self.depth.shape != self.color.shape or self.depth.dtype not in (np.float32, np.uint16):
-            raise ValueError(f"RankImage.depth must be {self.color.shape} float32 or uint16, got "
-                             f"{self.depth.shape} {self.depth.dtype}")
+            raise ValueError(
+                f"RankImage.depth must be {self.color.shape} float32 or uint16, got "
+                f"{self.depth.shape} {self.depth.dtype}"
+            )
         if len(self.roi) != 4 or min(self.roi[2], self.roi[3]) < 0:
             raise ValueError(f"RankImage.roi must be (x, y, w, h) with w, h >= 0, got {self.roi}")
 
@@ -49,7 +53,7 @@ def roi_of(depth: np.ndarray) -> tuple[int, int, int, int]:
     rows = np.flatnonzero(active.any(axis=1))
     if rows.size == 0:
         return (0, 0, 0, 0)
-    cols = np.flatnonzero(active[rows[0]:rows[-1] + 1].any(axis=0))
+    cols = np.flatnonzero(active[rows[0] : rows[-1] + 1].any(axis=0))
     return (int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
 
 

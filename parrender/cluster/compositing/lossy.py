@@ -33,8 +33,9 @@ def encode_piece(piece: sparse.SparseImage, width: int, background: int, quality
         Image.fromarray(np.ascontiguousarray(rgb), "RGB").save(buf, format="JPEG", quality=int(quality))
         jpeg = buf.getvalue()
     header = np.array([piece.start, piece.end, piece.runs.shape[0], width], np.int64)
-    return np.concatenate([header.view(np.uint8), piece.runs.reshape(-1).view(np.uint8),
-                           np.frombuffer(jpeg, np.uint8)])
+    return np.concatenate(
+        [header.view(np.uint8), piece.runs.reshape(-1).view(np.uint8), np.frombuffer(jpeg, np.uint8)]
+    )
 
 
 def decode_piece(data, frame: np.ndarray, background: int) -> tuple[int, int]:
@@ -43,8 +44,8 @@ def decode_piece(data, frame: np.ndarray, background: int) -> tuple[int, int]:
     start, end, n_runs, width = (int(v) for v in buf[: 8 * _HEADER].view(np.int64))
     if width != frame.shape[1] or not 0 <= start <= end <= frame.size or n_runs < 0:
         raise ValueError("message is not a JPEG piece of this frame (bad header)")
-    runs = buf[8 * _HEADER:8 * _HEADER + 8 * n_runs].view(np.int32).reshape(n_runs, 2)
-    jpeg = buf[8 * _HEADER + 8 * n_runs:]
+    runs = buf[8 * _HEADER : 8 * _HEADER + 8 * n_runs].view(np.int32).reshape(n_runs, 2)
+    jpeg = buf[8 * _HEADER + 8 * n_runs :]
     row0 = start // width
     rows = (-(-end // width) - row0) if end > start else 0
     lengths = runs.astype(np.int64).reshape(-1)
@@ -63,5 +64,5 @@ def decode_piece(data, frame: np.ndarray, background: int) -> tuple[int, int]:
         rgba[:, 3] = 255
         band = rgba.view(np.uint32).reshape(-1)
         off = start - row0 * width
-        seg[active] = band[off:off + (end - start)][active]
+        seg[active] = band[off : off + (end - start)][active]
     return start, end

@@ -35,7 +35,9 @@ class RadixK(Strategy):
     """Rounds of direct-send within groups of about k ranks."""
 
     name = "radix-k"
-    help = f"rounds of direct-send in groups of k ranks (option k, default {DEFAULT_K}; remainders as radix-kr)"
+    help = (
+        f"rounds of direct-send in groups of k ranks (option k, default {DEFAULT_K}; remainders as radix-kr)"
+    )
 
     def schedule(self, ranks: int, pixels: int, k: int = DEFAULT_K, **options) -> Schedule:
         """The rounds for the target group size ``k`` (at least 2)."""

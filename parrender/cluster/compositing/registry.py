@@ -6,9 +6,7 @@ configs can offer the names.
 
 from __future__ import annotations
 
-import parrender.cluster.compositing.binary_swap as binary_swap
-import parrender.cluster.compositing.direct_send as direct_send
-import parrender.cluster.compositing.radix_k as radix_k
+from parrender.cluster.compositing import binary_swap, direct_send, radix_k
 from parrender.cluster.compositing.base import Strategy
 
 STRATEGIES: dict[str, Strategy] = {s.STRATEGY.name: s.STRATEGY for s in (direct_send, binary_swap, radix_k)}

@@ -77,8 +77,13 @@ def even_bounds(lo: int, hi: int, k: int) -> tuple[int, ...]:
     return tuple(lo + (n * i) // k for i in range(k + 1))
 
 
-def radix_schedule(ranks: int, pixels: int, choose_k, members: tuple[int, ...] | None = None,
-                   before: tuple[tuple[Group, ...], ...] = ()) -> Schedule:
+def radix_schedule(
+    ranks: int,
+    pixels: int,
+    choose_k,
+    members: tuple[int, ...] | None = None,
+    before: tuple[tuple[Group, ...], ...] = (),
+) -> Schedule:
     """Radix-k with IceT's radix-kr remainders: ``choose_k(n)`` picks each round's k for n ranks.
 
     Round structure (as IceT's radix-kr): the n ranks holding one range form ``n // k`` groups of k
@@ -93,10 +98,10 @@ def radix_schedule(ranks: int, pixels: int, choose_k, members: tuple[int, ...] |
     while any(len(s) > 1 for s, _, _ in sets):
         groups = []
         next_sets = []
-        for members, lo, hi in sets:
-            n = len(members)
+        for holders, lo, hi in sets:
+            n = len(holders)
             if n == 1:
-                next_sets.append((members, lo, hi))
+                next_sets.append((holders, lo, hi))
                 continue
             k = choose_k(n)
             if not 2 <= k <= n:
@@ -105,9 +110,9 @@ def radix_schedule(ranks: int, pixels: int, choose_k, members: tuple[int, ...] |
             bounds = even_bounds(lo, hi, k)
             for gi in range(m):
                 stop = (gi + 1) * k if gi < m - 1 else n
-                groups.append(Group(members[gi * k:stop], k, bounds))
+                groups.append(Group(holders[gi * k : stop], k, bounds))
             for j in range(k):
-                next_sets.append((tuple(members[gi * k + j] for gi in range(m)), bounds[j], bounds[j + 1]))
+                next_sets.append((tuple(holders[gi * k + j] for gi in range(m)), bounds[j], bounds[j + 1]))
         rounds.append(tuple(groups))
         sets = next_sets
     pieces = tuple(sorted(((s[0], lo, hi) for s, lo, hi in sets), key=lambda p: p[1]))

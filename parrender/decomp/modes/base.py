@@ -62,8 +62,10 @@ class Mode(ABC):
         given = [child.place is not None for child in node.children]
         if any(given) and not all(given):
             missing = given.index(False)
-            raise reader.fail(join_path(join_path(path, "children"), missing),
-                              f"'{self.child_key}' is given for some siblings but not this one")
+            raise reader.fail(
+                join_path(join_path(path, "children"), missing),
+                f"'{self.child_key}' is given for some siblings but not this one",
+            )
         if all(given):
             self.check_places(reader, [child.place for child in node.children], join_path(path, "children"))
 

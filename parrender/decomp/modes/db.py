@@ -7,6 +7,7 @@ split). A leaf is drawn by the range holding its start, so a partition draws eve
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from typing import Any
 
 from parrender.decomp.modes.base import Mode, join_path
@@ -53,7 +54,7 @@ class DB(Mode):
         ranges = sorted(places)
         if abs(ranges[0][0]) > RANGE_TOLERANCE or abs(ranges[-1][1] - 1.0) > RANGE_TOLERANCE:
             raise reader.fail(path, f"ranges must cover [0, 1], they cover [{ranges[0][0]}, {ranges[-1][1]}]")
-        for (_, end), (start, _) in zip(ranges, ranges[1:]):
+        for (_, end), (start, _) in itertools.pairwise(ranges):
             if abs(end - start) > RANGE_TOLERANCE:
                 kind = "overlap" if start < end else "leave a gap"
                 raise reader.fail(path, f"ranges {kind} at {min(start, end)}..{max(start, end)}")

@@ -77,16 +77,20 @@ class Dplex(Mode):
         slots = schedule(node)
         for i, (period, phase) in enumerate(slots):
             if phase >= period:
-                raise reader.fail(join_path(join_path(children, i), "phase"),
-                                  f"must be in [0, period) = [0, {period}), got {phase}")
+                raise reader.fail(
+                    join_path(join_path(children, i), "phase"),
+                    f"must be in [0, period) = [0, {period}), got {phase}",
+                )
         # residue classes a mod p and b mod q share a frame iff a = b mod gcd(p, q)
         for i, (p, a) in enumerate(slots):
             for j in range(i):
                 q, b = slots[j]
                 if (a - b) % math.gcd(p, q) == 0:
                     first = next(a + p * t for t in range(q) if (a + p * t) % q == b)
-                    raise reader.fail(join_path(join_path(children, i), "phase"),
-                                      f"frame {first} would be rendered by both children[{j}] and children[{i}]")
+                    raise reader.fail(
+                        join_path(join_path(children, i), "phase"),
+                        f"frame {first} would be rendered by both children[{j}] and children[{i}]",
+                    )
         # disjoint classes cover every frame iff their densities 1/p sum to 1
         covered = sum((Fraction(1, p) for p, _ in slots), Fraction(0))
         if covered != 1:
@@ -94,13 +98,17 @@ class Dplex(Mode):
             span = min(math.lcm(*(p for p, _ in slots)), GAP_SCAN_FRAMES)
             first = next((f for f in range(span) if not any(f % p == a for p, a in slots)), None)
             which = f"frame {first}" if first is not None else "some frames"
-            raise reader.fail(children, f"no child renders {which} (the periods and phases leave "
-                                        f"{1 - covered} of the frames out)")
+            raise reader.fail(
+                children,
+                f"no child renders {which} (the periods and phases leave {1 - covered} of the frames out)",
+            )
 
     def divide(self, node: CompoundSpec, share: Share, eyes: tuple[EyeImage, ...]) -> list[Share]:
         """Never called: a dplex compound is not one frame's plan but one pipeline per child."""
-        raise ValueError("a 'dplex' compound has no single-frame plan: each child is compiled and run on its own "
-                         "(parallel.pipeline.open_engine)")
+        raise ValueError(
+            "a 'dplex' compound has no single-frame plan: each child is compiled and run on its own "
+            "(parallel.pipeline.open_engine)"
+        )
 
 
 def schedule(node: CompoundSpec) -> list[tuple[int, int]]:
@@ -109,7 +117,9 @@ def schedule(node: CompoundSpec) -> list[tuple[int, int]]:
     out = []
     for i, child in enumerate(node.children):
         place = child.place if isinstance(child.place, DplexPlace) else DplexPlace()
-        out.append((count if place.period is None else place.period, i if place.phase is None else place.phase))
+        out.append(
+            (count if place.period is None else place.period, i if place.phase is None else place.phase)
+        )
     return out
 
 

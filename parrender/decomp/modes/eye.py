@@ -33,7 +33,9 @@ class Eye(Mode):
     def check_count(self, reader, params: Any, path: str, count: int, from_workers: bool) -> None:
         """``workers`` must be 2 (the children's count is checked with their eyes)."""
         if from_workers and count != 2:
-            raise reader.fail(join_path(path, "workers"), "an 'eye' compound has exactly 2 workers (left, right)")
+            raise reader.fail(
+                join_path(path, "workers"), "an 'eye' compound has exactly 2 workers (left, right)"
+            )
 
     def even_children(self, count: int) -> tuple[TaskSpec, ...]:
         """One worker per eye."""
@@ -50,8 +52,10 @@ class Eye(Mode):
         """Side by side (the left half, the right half) or anaglyph (both whole, masked)."""
         if layout == "side-by-side":
             half = width // 2
-            return (EyeImage("left", (half, height), (0, 0), FULL_MASK),
-                    EyeImage("right", (width - half, height), (half, 0), FULL_MASK))
+            return (
+                EyeImage("left", (half, height), (0, 0), FULL_MASK),
+                EyeImage("right", (width - half, height), (half, 0), FULL_MASK),
+            )
         return tuple(EyeImage(e, (width, height), (0, 0), ANAGLYPH_MASKS[e]) for e in EYES)
 
     def min_width(self, layout: str) -> tuple[int, str]:

@@ -54,14 +54,16 @@ class Pixel(Mode):
         strides = {(w, h) for _, _, w, h in places}
         if len(strides) > 1:
             raise reader.fail(path, f"the children's pixel kernels differ in [w, h]: {sorted(strides)}")
-        (w, h), = strides
+        ((w, h),) = strides
         if w * h != len(places):
             raise reader.fail(path, f"a {w} x {h} pixel kernel needs {w * h} children, got {len(places)}")
         seen: dict[tuple[int, int], int] = {}
         for i, (x, y, _, _) in enumerate(places):
             if (x, y) in seen:
-                raise reader.fail(join_path(join_path(path, i), "pixel"),
-                                  f"offset [{x}, {y}] is also child {seen[(x, y)]}'s")
+                raise reader.fail(
+                    join_path(join_path(path, i), "pixel"),
+                    f"offset [{x}, {y}] is also child {seen[(x, y)]}'s",
+                )
             seen[(x, y)] = i
 
     def divide(self, node: CompoundSpec, share: Share, eyes: tuple[EyeImage, ...]) -> list[Share]:
@@ -85,10 +87,12 @@ class Pixel(Mode):
     def check_fits(self, node: CompoundSpec, share: Share) -> str | None:
         """Why ``node``'s kernel does not fit ``share``'s area (None: it fits)."""
         columns, rows = share.compact_size()
-        x, y, w, h = _places(node)[0]
+        _x, _y, w, h = _places(node)[0]
         if w > columns or h > rows:
-            return (f"a {w} x {h} pixel kernel does not fit the {columns} x {rows} pixels of its area "
-                    "(some children would render nothing)")
+            return (
+                f"a {w} x {h} pixel kernel does not fit the {columns} x {rows} pixels of its area "
+                "(some children would render nothing)"
+            )
         return None
 
 

@@ -63,8 +63,9 @@ class Subpixel(Mode):
         seen: dict[int, int] = {}
         for i, (index, _) in enumerate(places):
             if index in seen:
-                raise reader.fail(join_path(join_path(path, i), "subpixel"),
-                                  f"index {index} is also child {seen[index]}'s")
+                raise reader.fail(
+                    join_path(join_path(path, i), "subpixel"), f"index {index} is also child {seen[index]}'s"
+                )
             seen[index] = i
 
     def divide(self, node: CompoundSpec, share: Share, eyes: tuple[EyeImage, ...]) -> list[Share]:
@@ -72,8 +73,10 @@ class Subpixel(Mode):
         (children without a ``subpixel`` key: sample k of their count)."""
         places = _places(node)
         offsets = sample_offsets(places[0][1])
-        return [dataclasses.replace(share, jitter=(float(offsets[index][0]), float(offsets[index][1])))
-                for index, _ in places]
+        return [
+            dataclasses.replace(share, jitter=(float(offsets[index][0]), float(offsets[index][1])))
+            for index, _ in places
+        ]
 
 
 def _places(node: CompoundSpec) -> list[tuple[int, int]]:

@@ -74,8 +74,10 @@ class TwoD(Mode):
         if viewport is not None:
             x, y, w, h = viewport
             if w <= 0 or h <= 0 or x + w > 1.0 + 1e-9 or y + h > 1.0 + 1e-9:
-                raise reader.fail(join_path(path, "viewport"),
-                                  f"[x, y, w, h] must lie inside [0, 1] with w, h > 0, got {list(viewport)}")
+                raise reader.fail(
+                    join_path(path, "viewport"),
+                    f"[x, y, w, h] must lie inside [0, 1] with w, h > 0, got {list(viewport)}",
+                )
         return viewport
 
     def read_params(self, reader, table: dict, path: str) -> Any:
@@ -83,9 +85,10 @@ class TwoD(Mode):
         if "grid" not in table:
             return None
         raw = table["grid"]
-        if not (isinstance(raw, list) and len(raw) == 2
-                and all(is_integer(v) and v >= 1 for v in raw)):
-            raise reader.fail(join_path(path, "grid"), f"must be [columns, rows] of positive integers, got {raw!r}")
+        if not (isinstance(raw, list) and len(raw) == 2 and all(is_integer(v) and v >= 1 for v in raw)):
+            raise reader.fail(
+                join_path(path, "grid"), f"must be [columns, rows] of positive integers, got {raw!r}"
+            )
         return (raw[0], raw[1])
 
     def check_count(self, reader, params: Any, path: str, count: int, from_workers: bool) -> None:
@@ -116,7 +119,9 @@ class TwoD(Mode):
             fracs = [c.place for c in children]
         else:
             cols, rows = node.params or even_grid(len(children), w, h)
-            fracs = [((i % cols) / cols, (i // cols) / rows, 1.0 / cols, 1.0 / rows) for i in range(len(children))]
+            fracs = [
+                ((i % cols) / cols, (i // cols) / rows, 1.0 / cols, 1.0 / rows) for i in range(len(children))
+            ]
         # each tile edge as a (start, end) fraction pair per axis, near-equal edges snapped to one value
         x_edges = [(fx, min(fx + fw, 1.0)) for fx, _, fw, _ in fracs]
         y_edges = [(fy, min(fy + fh, 1.0)) for _, fy, _, fh in fracs]

@@ -11,8 +11,19 @@ Modules, one job each
 ``validate``  the content checks every load runs (the tables, the leaf geometry).
 """
 
-from .format import (ALIGN, FORMAT_VERSION, MAGIC, ArrayEntry, CacheError, CacheHeader, CacheWarning, Expect,
-                     Verify, file_id, producer_info)
+from .format import (
+    ALIGN,
+    FORMAT_VERSION,
+    MAGIC,
+    ArrayEntry,
+    CacheError,
+    CacheHeader,
+    CacheWarning,
+    Expect,
+    Verify,
+    file_id,
+    producer_info,
+)
 from .header import check_expect, read_header
 from .load import LoadedCache, leaf_range_views, load_tree, open_cache
 from .validate import validate_leaf_geometry, validate_tables

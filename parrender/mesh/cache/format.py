@@ -191,4 +191,3 @@ def crc_many(arrays: list[np.ndarray]) -> list[int]:
         return [crc(a) for a in arrays]
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(crc, arrays))
-

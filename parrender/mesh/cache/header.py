@@ -8,6 +8,7 @@ producer, build parameters and source identity.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -19,8 +20,21 @@ import numpy as np
 
 from parrender.mesh.tree import BuildParams, KdTree, Normalization
 
-from .format import (ALIGN, ARRAY_SPECS, FORMAT_VERSION, MAGIC, MAX_HEADER, OPTIONAL_ARRAYS, PREFIX, ArrayEntry,
-                     CacheError, CacheHeader, Expect, align, producer_info)
+from .format import (
+    ALIGN,
+    ARRAY_SPECS,
+    FORMAT_VERSION,
+    MAGIC,
+    MAX_HEADER,
+    OPTIONAL_ARRAYS,
+    PREFIX,
+    ArrayEntry,
+    CacheError,
+    CacheHeader,
+    Expect,
+    align,
+    producer_info,
+)
 
 
 def read_header(path: str | os.PathLike) -> CacheHeader:
@@ -48,7 +62,9 @@ def read_header_from(f, path: Path, size: int) -> CacheHeader:
     if magic != MAGIC:
         raise CacheError(path, "bad magic", repr(magic))
     if version != FORMAT_VERSION:
-        raise CacheError(path, "version mismatch", f"file has format {version}, expected {FORMAT_VERSION}", stale=True)
+        raise CacheError(
+            path, "version mismatch", f"file has format {version}, expected {FORMAT_VERSION}", stale=True
+        )
     if hlen > MAX_HEADER or PREFIX.size + hlen > size:
         raise CacheError(path, "truncated", f"header length {hlen} exceeds file size {size}")
     hbytes = f.read(hlen)
@@ -89,13 +105,20 @@ def _decode_header(path: Path, raw: dict[str, Any], data_start: int) -> CacheHea
         if dt.kind not in "biuf" or dt.str != str(e["dtype"]) or dt.str[0] not in "<|":
             raise CacheError(path, "header JSON invalid", f"array {name}: unsupported dtype {e['dtype']!r}")
         shape = tuple(_int(s, f"array {name}: shape") for s in e["shape"])
-        offset, nbytes = _int(e["offset"], f"array {name}: offset"), _int(e["nbytes"], f"array {name}: nbytes")
+        offset, nbytes = (
+            _int(e["offset"], f"array {name}: offset"),
+            _int(e["nbytes"], f"array {name}: nbytes"),
+        )
         # math.prod in Python integers: np.prod in int64 wraps, and a wrapped product of 0 would pass
         if any(s < 0 for s in shape) or nbytes != math.prod(shape) * dt.itemsize:
-            raise CacheError(path, "header JSON invalid", f"array {name}: shape {shape} does not match {nbytes} bytes")
+            raise CacheError(
+                path, "header JSON invalid", f"array {name}: shape {shape} does not match {nbytes} bytes"
+            )
         if offset < 0 or offset % ALIGN or offset + nbytes > data_size:
             raise CacheError(path, "header JSON invalid", f"array {name}: offset {offset} out of range")
-        arrays.append(ArrayEntry(name, dt.str, shape, offset, nbytes, _int(e["crc32"], f"array {name}: crc32")))
+        arrays.append(
+            ArrayEntry(name, dt.str, shape, offset, nbytes, _int(e["crc32"], f"array {name}: crc32"))
+        )
     missing = allowed - OPTIONAL_ARRAYS - seen
     if missing:
         raise CacheError(path, "header JSON invalid", f"missing arrays {sorted(missing)}")
@@ -135,7 +158,7 @@ def _int(value: Any, what: str) -> int:
 def _check_no_overlap(path: Path, arrays: list[ArrayEntry]) -> None:
     """No two arrays share a byte: otherwise a write-once file could alias, say, indices onto positions."""
     placed = sorted((e for e in arrays if e.nbytes), key=lambda e: e.offset)
-    for before, after in zip(placed, placed[1:]):
+    for before, after in itertools.pairwise(placed):
         if after.offset < before.offset + before.nbytes:
             raise CacheError(path, "header JSON invalid", f"array {after.name} at offset {after.offset} overlaps "
                              f"array {before.name} ({before.offset}..{before.offset + before.nbytes})")  # fmt: skip
@@ -154,7 +177,11 @@ def _check_array_shapes(path: Path, arrays: list[ArrayEntry]) -> None:
                 if size != dim:
                     raise CacheError(path, "header JSON invalid", f"array {e.name}: shape {list(e.shape)}")
             elif sizes.setdefault(dim, size) != size:
-                raise CacheError(path, "header JSON invalid", f"array {e.name}: {dim} = {size}, other arrays say {sizes[dim]}")
+                raise CacheError(
+                    path,
+                    "header JSON invalid",
+                    f"array {e.name}: {dim} = {size}, other arrays say {sizes[dim]}",
+                )
     if "I" in sizes and "T" in sizes and sizes["I"] != 3 * sizes["T"]:
         raise CacheError(path, "header JSON invalid", f"{sizes['I']} indices for {sizes['T']} triangles")
 
@@ -164,9 +191,13 @@ def check_expect(path: str | os.PathLike, header: CacheHeader, expect: Expect) -
     if expect.producer:
         current = producer_info()
         if header.producer != current:
-            raise CacheError(path, "producer mismatch", f"file by {header.producer}, running {current}", stale=True)
+            raise CacheError(
+                path, "producer mismatch", f"file by {header.producer}, running {current}", stale=True
+            )
     if expect.params is not None and header.params != expect.params:
-        raise CacheError(path, "param mismatch", f"file built with {header.params}, wanted {expect.params}", stale=True)
+        raise CacheError(
+            path, "param mismatch", f"file built with {header.params}, wanted {expect.params}", stale=True
+        )
     if expect.source is not None:
         diff = {k: (header.source.get(k), v) for k, v in expect.source.items() if header.source.get(k) != v}
         if diff:

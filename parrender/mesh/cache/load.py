@@ -37,9 +37,10 @@ are C-contiguous, so handing them to a GPU upload copies nothing on the way.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ def open_cache(
     """
     path = Path(path)
     try:
-        f = open(path, "rb")
+        f = open(path, "rb")  # noqa: SIM115 - its errors are told apart here; the with below closes it
     except FileNotFoundError:
         raise CacheError(path, "missing") from None
     except OSError as e:
@@ -138,7 +139,9 @@ def _verify_arrays(path: Path, header: CacheHeader, views: dict[str, np.ndarray]
     values = crc_many([views[e.name] for e in header.arrays])
     for e, value in zip(header.arrays, values):
         if value != e.crc32:
-            raise CacheError(path, f"checksum mismatch at array {e.name}", f"crc32 {value:#010x} != {e.crc32:#010x}")
+            raise CacheError(
+                path, f"checksum mismatch at array {e.name}", f"crc32 {value:#010x} != {e.crc32:#010x}"
+            )
 
 
 def leaf_range_views(tree: KdTree, leaf_start: int, leaf_end: int) -> dict[str, np.ndarray]:

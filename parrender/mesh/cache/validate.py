@@ -87,7 +87,9 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
     # min/max propagate NaN, and NaN fails the comparison: no separate finiteness test needed
     if not (ranges.min() >= 0.0 and ranges.max() <= 1.0) or (r0 > r1).any():
         at = _first(~((r0 >= 0.0) & (r0 <= r1) & (r1 <= 1.0)))
-        raise _bad(path, "node_range", f"node {at} has range {ranges[at].tolist()}, not 0 <= start <= end <= 1")
+        raise _bad(
+            path, "node_range", f"node {at} has range {ranges[at].tolist()}, not 0 <= start <= end <= 1"
+        )
 
     # Preorder: node i's subtree is [i, node_end[i]); an inner node's left child is i + 1 and its
     # right child starts where the left subtree ends. Checking exactly that (rather than "children
@@ -99,7 +101,11 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
     is_leaf = left == -1
     at = _first(is_leaf != (right == -1))
     if at >= 0:
-        raise _bad(path, "node_right", f"node {at} has children {left[at]} and {right[at]}: both or neither must be -1")
+        raise _bad(
+            path,
+            "node_right",
+            f"node {at} has children {left[at]} and {right[at]}: both or neither must be -1",
+        )
     at = _first((end <= ids) | (end > n))
     if at >= 0:
         raise _bad(path, "node_end", f"node {at} has subtree end {end[at]}, outside ({at}, {n}]")
@@ -122,7 +128,11 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
     # inner nodes now have 0 < right < n; leaves' -1 is clipped to 0 and masked
     at = _first(inner & (end != end.take(right, mode="clip")))
     if at >= 0:
-        raise _bad(path, "node_end", f"node {at} has subtree end {end[at]}, its right child's ends at {end[right[at]]}")
+        raise _bad(
+            path,
+            "node_end",
+            f"node {at} has subtree end {end[at]}, its right child's ends at {end[right[at]]}",
+        )
 
     # Leaves are numbered in preorder, so the leaves under node i are those among nodes [i, end[i]).
     leaf_ids = np.flatnonzero(is_leaf)
@@ -131,7 +141,9 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
         raise _bad(path, "leaf_node", f"{n_leaves} leaves listed, the node table has {leaf_ids.shape[0]}")
     at = _first(leaf_node != leaf_ids)
     if at >= 0:
-        raise _bad(path, "leaf_node", f"leaf {at} is node {leaf_node[at]}, expected node {leaf_ids[at]} in preorder")
+        raise _bad(
+            path, "leaf_node", f"leaf {at} is node {leaf_node[at]}, expected node {leaf_ids[at]} in preorder"
+        )
     upto = np.cumsum(is_leaf, dtype=np.int32)  # leaves among nodes [0, i]
     leaf_start = upto - is_leaf
     leaf_end = upto.take(end - 1)  # end is in (i, n], so end - 1 is a node id
@@ -144,7 +156,9 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
     starts = r0[leaf_ids]
     at = _first(starts[1:] < starts[:-1])
     if at >= 0:
-        raise _bad(path, "node_range", f"leaf {at + 1} starts at {starts[at + 1]}, before leaf {at} ({starts[at]})")
+        raise _bad(
+            path, "node_range", f"leaf {at + 1} starts at {starts[at + 1]}, before leaf {at} ({starts[at]})"
+        )
 
     # Per-leaf runs: counts bounded first, so their int64 prefix sums cannot overflow and every
     # start that equals a prefix sum lies in [0, total].
@@ -159,7 +173,9 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
         at = _first(bad)
         if at >= 0:
             rule = f"<= {limit}" if limit is not None else f"a multiple of {multiple}"
-            raise _bad(path, f"leaf_{kind}_count", f"leaf {at} has count {counts[at]}: must be >= 0 and {rule}")
+            raise _bad(
+                path, f"leaf_{kind}_count", f"leaf {at} has count {counts[at]}: must be >= 0 and {rule}"
+            )
         ends = np.cumsum(counts, dtype=np.int64)
         want = ends - counts  # each run starts where the previous one ends, the first at 0
         got = np.asarray(getattr(tree, f"leaf_{kind}_start"))
@@ -168,7 +184,9 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
             raise _bad(path, f"leaf_{kind}_start", f"leaf {at} starts at {got[at]}, expected {want[at]}, "
                        "where the previous leaf ends")  # fmt: skip
         if ends[-1] != total:
-            raise _bad(path, f"leaf_{kind}_count", f"leaves hold {ends[-1]} {kind} entries, the array has {total}")
+            raise _bad(
+                path, f"leaf_{kind}_count", f"leaves hold {ends[-1]} {kind} entries, the array has {total}"
+            )
 
 
 _INT32_END = 1 << 31
@@ -222,4 +240,3 @@ def validate_leaf_geometry(
         pos = _first((ids < 0) | (ids >= bound))
         rule = f"outside [0, {bound})" if source_triangles is not None else "negative"
         raise _bad(path, "triangle_ids", f"id {ids[pos]} at position {i0 // 3 + pos} is {rule}")
-

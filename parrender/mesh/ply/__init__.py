@@ -45,12 +45,12 @@ from .reader import read_ply
 from .writer import write_ply
 
 __all__ = [
-    "PlyError",
-    "PlyWarning",
-    "PlyHeader",
     "PlyElementInfo",
+    "PlyError",
+    "PlyHeader",
     "PlyPropertyInfo",
     "PlyUnused",
+    "PlyWarning",
     "read_ply",
     "read_ply_header",
     "unused_parts",

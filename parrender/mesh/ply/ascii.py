@@ -26,8 +26,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .errors import (E_EXTRA, E_FEW, E_INDEX, E_NEGCOUNT, E_NONFINITE, E_NOTINT, E_NUM, E_RANGE,
-                     E_SHORT, E_TRUNC, PlyError, index_message)
+from .errors import (
+    E_EXTRA,
+    E_FEW,
+    E_INDEX,
+    E_NEGCOUNT,
+    E_NONFINITE,
+    E_NOTINT,
+    E_NUM,
+    E_RANGE,
+    E_SHORT,
+    E_TRUNC,
+    PlyError,
+    index_message,
+)
 from .header import PlyElementInfo, PlyHeader
 from .layout import MeshLayout, PlyBody
 
@@ -171,7 +183,7 @@ def _parse_float(buf, s, e):
     else:
         exact = False
         if -300 < exp10 < 300:
-            v = v * 10.0 ** exp10
+            v = v * 10.0**exp10
         else:
             v = 0.0  # far out of float range: only the Python fallback gets this right
     return 0, -v if neg else v, exact
@@ -195,7 +207,6 @@ def _grow_rows(a, n):
     return b
 
 
-
 @njit(cache=True)
 def _ascii_skip_ws(buf, pos, line):
     n = buf.shape[0]
@@ -217,8 +228,7 @@ def _ascii_skip_ws(buf, pos, line):
 
 
 @njit(cache=True)
-def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, cap, strip, nverts, out,
-                   err):
+def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, cap, strip, nverts, out, err):
     """Parse ``count`` ascii records from ``pos`` (file line ``line``).
 
     Scalars with ``dest[p] >= 0`` go to ``out[:, dest[p]]`` rounded to their declared type; the
@@ -241,7 +251,9 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
     for r in range(count):
         pos, line = _ascii_skip_ws(buf, pos, line)
         if pos >= n:
-            err[0] = E_TRUNC; err[1] = line; err[2] = r
+            err[0] = E_TRUNC
+            err[1] = line
+            err[2] = r
             return pos, line, tris, ntri, fb, nfb
         for p in range(nprop):
             nitems = 1
@@ -251,7 +263,11 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                 while pos < n and _is_sp(buf[pos]):
                     pos += 1
                 if pos >= n or _is_eol(buf[pos]):
-                    err[0] = E_FEW; err[1] = line; err[2] = r; err[3] = p; err[4] = j
+                    err[0] = E_FEW
+                    err[1] = line
+                    err[2] = r
+                    err[3] = p
+                    err[4] = j
                     return pos, line, tris, ntri, fb, nfb
                 s = pos
                 while pos < n and not (_is_sp(buf[pos]) or _is_eol(buf[pos])):
@@ -261,7 +277,12 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                 if t >= 6:
                     st, v, exact = _parse_float(buf, s, e)
                     if st != 0:
-                        err[0] = E_NUM; err[1] = line; err[2] = r; err[3] = p; err[5] = s; err[6] = e
+                        err[0] = E_NUM
+                        err[1] = line
+                        err[2] = r
+                        err[3] = p
+                        err[5] = s
+                        err[6] = e
                         return pos, line, tris, ntri, fb, nfb
                     keep = (not is_list) and dest[p] >= 0
                     if keep:
@@ -271,12 +292,20 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                         if not exact:
                             if nfb == fb.shape[0]:
                                 fb = _grow_rows(fb, nfb)
-                            fb[nfb, 0] = r; fb[nfb, 1] = dest[p]; fb[nfb, 2] = s
-                            fb[nfb, 3] = e; fb[nfb, 4] = line; fb[nfb, 5] = t
+                            fb[nfb, 0] = r
+                            fb[nfb, 1] = dest[p]
+                            fb[nfb, 2] = s
+                            fb[nfb, 3] = e
+                            fb[nfb, 4] = line
+                            fb[nfb, 5] = t
                             nfb += 1
                         elif finite[p] and not np.isfinite(v):
-                            err[0] = E_NONFINITE; err[1] = line; err[2] = r; err[3] = p
-                            err[5] = s; err[6] = e
+                            err[0] = E_NONFINITE
+                            err[1] = line
+                            err[2] = r
+                            err[3] = p
+                            err[5] = s
+                            err[6] = e
                             return pos, line, tris, ntri, fb, nfb
                         out[r, dest[p]] = v
                 else:
@@ -284,19 +313,37 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                     if st == 1:
                         st2, v, exact = _parse_float(buf, s, e)
                         err[0] = E_NOTINT if st2 == 0 else E_NUM
-                        err[1] = line; err[2] = r; err[3] = p; err[4] = j; err[5] = s; err[6] = e
+                        err[1] = line
+                        err[2] = r
+                        err[3] = p
+                        err[4] = j
+                        err[5] = s
+                        err[6] = e
                         return pos, line, tris, ntri, fb, nfb
                     if st == 2 or iv < _INT_LO[t] or iv > _INT_HI[t]:
-                        err[0] = E_RANGE; err[1] = line; err[2] = r; err[3] = p; err[4] = j
-                        err[5] = s; err[6] = e
+                        err[0] = E_RANGE
+                        err[1] = line
+                        err[2] = r
+                        err[3] = p
+                        err[4] = j
+                        err[5] = s
+                        err[6] = e
                         return pos, line, tris, ntri, fb, nfb
                     if is_list and j == -1:
                         nitems = iv
                         if iv < 0:
-                            err[0] = E_NEGCOUNT; err[1] = line; err[2] = r; err[3] = p; err[4] = iv
+                            err[0] = E_NEGCOUNT
+                            err[1] = line
+                            err[2] = r
+                            err[3] = p
+                            err[4] = iv
                             return pos, line, tris, ntri, fb, nfb
                         if p == cap and iv < 3 and not strip:
-                            err[0] = E_SHORT; err[1] = line; err[2] = r; err[3] = p; err[4] = iv
+                            err[0] = E_SHORT
+                            err[1] = line
+                            err[2] = r
+                            err[3] = p
+                            err[4] = iv
                             return pos, line, tris, ntri, fb, nfb
                         k = 0  # every record starts a new strip
                     elif is_list:
@@ -304,8 +351,13 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                             if iv == -1:
                                 k = 0
                             elif iv < 0 or iv >= nverts:
-                                err[0] = E_INDEX; err[1] = line; err[2] = r; err[3] = p
-                                err[4] = iv; err[5] = s; err[6] = e
+                                err[0] = E_INDEX
+                                err[1] = line
+                                err[2] = r
+                                err[3] = p
+                                err[4] = iv
+                                err[5] = s
+                                err[6] = e
                                 return pos, line, tris, ntri, fb, nfb
                             else:
                                 if k >= 2 and a != b and b != iv and a != iv:
@@ -324,8 +376,13 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
                                 k += 1
                         elif p == cap:
                             if iv < 0 or iv >= nverts:
-                                err[0] = E_INDEX; err[1] = line; err[2] = r; err[3] = p
-                                err[4] = iv; err[5] = s; err[6] = e
+                                err[0] = E_INDEX
+                                err[1] = line
+                                err[2] = r
+                                err[3] = p
+                                err[4] = iv
+                                err[5] = s
+                                err[6] = e
                                 return pos, line, tris, ntri, fb, nfb
                             if j == 0:
                                 a = iv
@@ -350,7 +407,11 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
             s = pos
             while pos < n and not (_is_sp(buf[pos]) or _is_eol(buf[pos])):
                 pos += 1
-            err[0] = E_EXTRA; err[1] = line; err[2] = r; err[5] = s; err[6] = pos
+            err[0] = E_EXTRA
+            err[1] = line
+            err[2] = r
+            err[5] = s
+            err[6] = pos
             return pos, line, tris, ntri, fb, nfb
         if pos < n:
             if buf[pos] == 13 and pos + 1 < n and buf[pos + 1] == 10:
@@ -360,9 +421,8 @@ def _ascii_element(buf, pos, line, count, pkind, ptype, pctype, dest, finite, ca
     return pos, line, tris, ntri, fb, nfb
 
 
-
 def _token(buf, s, e) -> str:
-    t = bytes(buf[s:min(e, s + 40)]).decode("latin-1")
+    t = bytes(buf[s : min(e, s + 40)]).decode("latin-1")
     return t + ("..." if e - s > 40 else "")
 
 
@@ -373,11 +433,14 @@ def _ascii_error(h: PlyHeader, el: PlyElementInfo, err, buf) -> PlyError:
     where = f"element {el.name!r} record {rec}"
     is_list = el.properties[prop].is_list if el.properties else False
     if code == E_TRUNC:
-        what = (f"unexpected end of file: element {el.name!r} declares {el.count} records but "
-                f"only {rec} are present")
+        what = (
+            f"unexpected end of file: element {el.name!r} declares {el.count} records but "
+            f"only {rec} are present"
+        )
     elif code == E_FEW:
-        what = (f"line ends early: {where} lacks property {pname!r}"
-                + (f" (list item {val})" if is_list and val >= 0 else ""))
+        what = f"line ends early: {where} lacks property {pname!r}" + (
+            f" (list item {val})" if is_list and val >= 0 else ""
+        )
     elif code == E_EXTRA:
         what = f"extra value {tok!r} at the end of {where}"
     elif code == E_NUM:
@@ -414,16 +477,15 @@ def read_ascii(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody:
             continue
         pkind, _, pctype, ptype = el.kernel_tables()
         is_vertex = el is lay.vertex
-        dest = np.array([lay.columns.get(p.name, -1) if is_vertex else -1 for p in el.properties],
-                        np.int64)
-        finite = np.array([is_vertex and p.name in ("x", "y", "z") for p in el.properties],
-                          np.bool_)
+        dest = np.array([lay.columns.get(p.name, -1) if is_vertex else -1 for p in el.properties], np.int64)
+        finite = np.array([is_vertex and p.name in ("x", "y", "z") for p in el.properties], np.bool_)
         strip = el is lay.strips
         cap = lay.face_list if el is lay.face else (lay.strip_list if strip else -1)
         out = np.empty((el.count, len(lay.columns)) if is_vertex else (0, 0), np.float64)
         err = np.zeros(8, np.int64)
-        pos, line, t, nt, fb, nfb = _ascii_element(buf, pos, line, el.count, pkind, ptype, pctype,
-                                                   dest, finite, cap, strip, nverts, out, err)
+        pos, line, t, nt, fb, nfb = _ascii_element(
+            buf, pos, line, el.count, pkind, ptype, pctype, dest, finite, cap, strip, nverts, out, err
+        )
         if err[0]:
             raise _ascii_error(h, el, err, buf)
         for r, col, s, e, ln, typ in fb[:nfb].tolist():
@@ -433,8 +495,11 @@ def read_ascii(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody:
                 with np.errstate(over="ignore"):
                     v = float(np.float32(v))
             if col < 3 and not np.isfinite(v):
-                raise PlyError(path, f"vertex {r} has a non-finite {'xyz'[col]} coordinate "
-                               f"{_token(buf, s, e)!r}", line=ln)
+                raise PlyError(
+                    path,
+                    f"vertex {r} has a non-finite {'xyz'[col]} coordinate {_token(buf, s, e)!r}",
+                    line=ln,
+                )
             out[r, col] = v
         if is_vertex:
             vals = out

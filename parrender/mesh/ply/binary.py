@@ -51,11 +51,19 @@ def _rd_int(buf, p, code, big):
             v -= 65536
     else:
         if big:
-            v = ((np.int64(buf[p]) << 24) | (np.int64(buf[p + 1]) << 16)
-                 | (np.int64(buf[p + 2]) << 8) | np.int64(buf[p + 3]))
+            v = (
+                (np.int64(buf[p]) << 24)
+                | (np.int64(buf[p + 1]) << 16)
+                | (np.int64(buf[p + 2]) << 8)
+                | np.int64(buf[p + 3])
+            )
         else:
-            v = (np.int64(buf[p]) | (np.int64(buf[p + 1]) << 8)
-                 | (np.int64(buf[p + 2]) << 16) | (np.int64(buf[p + 3]) << 24))
+            v = (
+                np.int64(buf[p])
+                | (np.int64(buf[p + 1]) << 8)
+                | (np.int64(buf[p + 2]) << 16)
+                | (np.int64(buf[p + 3]) << 24)
+            )
         if code == 4 and v >= 2147483648:
             v -= 4294967296
     return v
@@ -80,7 +88,11 @@ def _bin_strip(buf, pos, c, it, isz, big, nverts, r, p, fill, tris, ntri, err):
             k = 0
             continue
         if v < 0 or v >= nverts:
-            err[0] = E_INDEX; err[1] = q; err[2] = r; err[3] = p; err[4] = v
+            err[0] = E_INDEX
+            err[1] = q
+            err[2] = r
+            err[3] = p
+            err[4] = v
             return ntri
         if k >= 2 and a != b and b != v and a != v:
             if fill:
@@ -114,25 +126,42 @@ def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, f
         for p in range(nprop):
             if pkind[p] == 0:
                 if pos + psize[p] > n:
-                    err[0] = E_TRUNC; err[1] = pos; err[2] = r; err[3] = p
+                    err[0] = E_TRUNC
+                    err[1] = pos
+                    err[2] = r
+                    err[3] = p
                     return pos, ntri
                 pos += psize[p]
                 continue
             cs = _SIZE[pctype[p]]
             if pos + cs > n:
-                err[0] = E_TRUNC; err[1] = pos; err[2] = r; err[3] = p
+                err[0] = E_TRUNC
+                err[1] = pos
+                err[2] = r
+                err[3] = p
                 return pos, ntri
             c = _rd_int(buf, pos, pctype[p], big)
             if c < 0:
-                err[0] = E_NEGCOUNT; err[1] = pos; err[2] = r; err[3] = p; err[4] = c
+                err[0] = E_NEGCOUNT
+                err[1] = pos
+                err[2] = r
+                err[3] = p
+                err[4] = c
                 return pos, ntri
             if p == cap and c < 3 and not strip:
-                err[0] = E_SHORT; err[1] = pos; err[2] = r; err[3] = p; err[4] = c
+                err[0] = E_SHORT
+                err[1] = pos
+                err[2] = r
+                err[3] = p
+                err[4] = c
                 return pos, ntri
             pos += cs
             isz = psize[p]
             if pos + c * isz > n:
-                err[0] = E_TRUNC; err[1] = pos; err[2] = r; err[3] = p
+                err[0] = E_TRUNC
+                err[1] = pos
+                err[2] = r
+                err[3] = p
                 return pos, ntri
             if p == cap and strip:
                 ntri = _bin_strip(buf, pos, c, pitype[p], isz, big, nverts, r, p, fill, tris, ntri, err)
@@ -144,16 +173,28 @@ def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, f
                     a = _rd_int(buf, pos, it, big)
                     b = _rd_int(buf, pos + isz, it, big)
                     if a < 0 or a >= nverts:
-                        err[0] = E_INDEX; err[1] = pos; err[2] = r; err[3] = p; err[4] = a
+                        err[0] = E_INDEX
+                        err[1] = pos
+                        err[2] = r
+                        err[3] = p
+                        err[4] = a
                         return pos, ntri
                     if b < 0 or b >= nverts:
-                        err[0] = E_INDEX; err[1] = pos + isz; err[2] = r; err[3] = p; err[4] = b
+                        err[0] = E_INDEX
+                        err[1] = pos + isz
+                        err[2] = r
+                        err[3] = p
+                        err[4] = b
                         return pos, ntri
                     for j in range(2, c):
                         q = pos + j * isz
                         v = _rd_int(buf, q, it, big)
                         if v < 0 or v >= nverts:
-                            err[0] = E_INDEX; err[1] = q; err[2] = r; err[3] = p; err[4] = v
+                            err[0] = E_INDEX
+                            err[1] = q
+                            err[2] = r
+                            err[3] = p
+                            err[4] = v
                             return pos, ntri
                         tris[ntri, 0] = a
                         tris[ntri, 1] = b
@@ -164,7 +205,6 @@ def _bin_walk(buf, pos, count, pkind, psize, pctype, pitype, big, cap, nverts, f
                     ntri += c - 2
             pos += c * isz
     return pos, ntri
-
 
 
 _BINARY_PADDING = np.zeros(256, np.bool_)
@@ -180,7 +220,6 @@ def _skip_table(buf, pos, table):
     return pos
 
 
-
 @njit(cache=True)
 def _minmax_i32(a):
     # one pass instead of separate min() and max()
@@ -189,10 +228,8 @@ def _minmax_i32(a):
     flat = a.reshape(-1)
     for k in range(flat.shape[0]):
         v = np.int64(flat[k])
-        if v < lo:
-            lo = v
-        if v > hi:
-            hi = v
+        lo = min(lo, v)
+        hi = max(hi, v)
     return lo, hi
 
 
@@ -226,13 +263,10 @@ def _gather_faces(cnt, raw, expected, out):
             return i, lo, hi
         for j in range(c):
             v = np.int64(raw[i, j])
-            if v < lo:
-                lo = v
-            if v > hi:
-                hi = v
+            lo = min(lo, v)
+            hi = max(hi, v)
             out[i, j] = v
     return -1, lo, hi
-
 
 
 def _bin_error(h: PlyHeader, el: PlyElementInfo, err: np.ndarray) -> PlyError:
@@ -249,7 +283,6 @@ def _bin_error(h: PlyHeader, el: PlyElementInfo, err: np.ndarray) -> PlyError:
     else:
         what = f"bad data in element {el.name!r} record {rec} (code {code})"
     return PlyError(h.path, what, offset=off)
-
 
 
 def _fixed_dtype(el: PlyElementInfo, bo: str, counts: list[int]) -> np.dtype:
@@ -274,8 +307,9 @@ def _first_counts(buf, pos, el: PlyElementInfo, big: bool) -> list[int] | None:
             cs = CANON[p.count_type][2]
             if pos + cs > n:
                 return None
-            c = int.from_bytes(bytes(buf[pos:pos + cs]), "big" if big else "little",
-                               signed=p.count_type.startswith("int"))
+            c = int.from_bytes(
+                bytes(buf[pos : pos + cs]), "big" if big else "little", signed=p.count_type.startswith("int")
+            )
             if c < 0:
                 return None
             counts.append(c)
@@ -325,21 +359,22 @@ def read_binary(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody
     tris = strip_tris = np.empty((0, 3), idx_dtype)
     for el in h.elements:
         if el is lay.face and lay.face_list >= 0:
-            tris, pos = _read_binary_faces(path, h, el, lay.face_list, buf, pos, big, nverts,
-                                           idx_dtype)
+            tris, pos = _read_binary_faces(path, h, el, lay.face_list, buf, pos, big, nverts, idx_dtype)
             continue
         if el is lay.strips and lay.strip_list >= 0:
-            strip_tris, pos = _read_binary_strips(h, el, lay.strip_list, buf, pos, big, nverts,
-                                                  idx_dtype)
+            strip_tris, pos = _read_binary_strips(h, el, lay.strip_list, buf, pos, big, nverts, idx_dtype)
             continue
         view = _try_fixed(buf, pos, el, bo, big)
         if el is lay.vertex:
             if view is None:
                 dt = _fixed_dtype(el, bo, [])
                 rec = (buf.shape[0] - pos) // max(dt.itemsize, 1)
-                raise PlyError(path, f"truncated: the vertex element needs {el.count * dt.itemsize} "
-                               f"bytes but the file ends after vertex {rec}",
-                               offset=pos + rec * dt.itemsize)
+                raise PlyError(
+                    path,
+                    f"truncated: the vertex element needs {el.count * dt.itemsize} "
+                    f"bytes but the file ends after vertex {rec}",
+                    offset=pos + rec * dt.itemsize,
+                )
             vert, vert_pos = view, pos
             pos += el.count * view.dtype.itemsize
             continue
@@ -348,8 +383,22 @@ def read_binary(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody
             continue
         err = np.zeros(8, np.int64)
         pkind, psize, pctype, pitype = el.kernel_tables()
-        pos, _ = _bin_walk(buf, pos, el.count, pkind, psize, pctype, pitype, big, -1, nverts, False,
-                           False, np.empty((0, 3), np.int32), err)
+        pos, _ = _bin_walk(
+            buf,
+            pos,
+            el.count,
+            pkind,
+            psize,
+            pctype,
+            pitype,
+            big,
+            -1,
+            nverts,
+            False,
+            False,
+            np.empty((0, 3), np.int32),
+            err,
+        )
         if err[0]:
             raise _bin_error(h, el, err)
         pos = int(pos)
@@ -371,8 +420,11 @@ def read_binary(path, h: PlyHeader, lay: MeshLayout, buf: np.ndarray) -> PlyBody
             bad = int(rows[0]) if rows.size else -1
     if bad >= 0:
         c = "xyz"[int(np.flatnonzero(~np.isfinite(positions[bad]))[0])]
-        raise PlyError(path, f"vertex {bad} has a non-finite {c} coordinate ({positions[bad].tolist()})",
-                       offset=vert_pos + bad * vert.dtype.itemsize + vert.dtype.fields[c][1])
+        raise PlyError(
+            path,
+            f"vertex {bad} has a non-finite {c} coordinate ({positions[bad].tolist()})",
+            offset=vert_pos + bad * vert.dtype.itemsize + vert.dtype.fields[c][1],
+        )
     normals = None
     if lay.normals:
         normals = np.empty((nverts, 3), np.float32)
@@ -416,22 +468,30 @@ def _read_binary_faces(path, h, el, k, buf, pos, big, nverts, idx_dtype):
             mismatch, lo, hi = _gather_faces(view[cname], raw, c, idx)
             fixed = mismatch < 0
         else:
-            fixed = all((view[p.name + "\0n"] == n).all()
-                        for p, n in zip([q for q in el.properties if q.is_list], counts))
+            fixed = all(
+                (view[p.name + "\0n"] == n).all()
+                for p, n in zip([q for q in el.properties if q.is_list], counts)
+            )
             if fixed:
                 if prop.type == "uint32" and nverts < 2**31 and raw.max() >= nverts:
                     # values >= 2**31 would wrap in the cast below; report them unwrapped
                     j = int(np.flatnonzero(raw.reshape(-1) >= nverts)[0])
-                    raise _index_error(path, nverts, j // c, int(raw.reshape(-1)[j]),
-                                       base + (j // c) * stride + (j % c) * isz)
+                    raise _index_error(
+                        path,
+                        nverts,
+                        j // c,
+                        int(raw.reshape(-1)[j]),
+                        base + (j // c) * stride + (j % c) * isz,
+                    )
                 idx[:] = raw
                 lo, hi = _minmax_i32(idx)
         if fixed:
             if lo < 0 or hi >= nverts:
                 flat = raw.reshape(-1).astype(np.int64)
                 j = int(np.flatnonzero((flat < 0) | (flat >= nverts))[0])
-                raise _index_error(path, nverts, j // c, int(flat[j]),
-                                   base + (j // c) * stride + (j % c) * isz)
+                raise _index_error(
+                    path, nverts, j // c, int(flat[j]), base + (j // c) * stride + (j % c) * isz
+                )
             end = pos + el.count * stride
             if c == 3:
                 return idx, end
@@ -472,4 +532,3 @@ def _read_binary_strips(h, el, k, buf, pos, big, nverts, idx_dtype):
     if err[0]:
         raise _bin_error(h, el, err)
     return tris, int(end)
-

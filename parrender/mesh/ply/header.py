@@ -132,7 +132,7 @@ def read_ply_header(path) -> PlyHeader:
             # opening a FIFO blocks until someone writes to it; a directory or device is no PLY
             raise PlyError(path_s, "not a regular file")
         size = st.st_size
-        f = open(path, "rb")
+        f = open(path, "rb")  # noqa: SIM115 - its errors are told apart here; the with below closes it
     except OSError as e:
         raise PlyError(path_s, f"cannot open: {e.strerror or e}") from None
     with f:
@@ -142,11 +142,11 @@ def read_ply_header(path) -> PlyHeader:
         i = 3
         while i < len(data) and data[i] in b" \t":
             i += 1
-        if data[i:i + 2] == b"\r\n":
+        if data[i : i + 2] == b"\r\n":
             term = b"\r\n"
-        elif data[i:i + 1] == b"\n":
+        elif data[i : i + 1] == b"\n":
             term = b"\n"
-        elif data[i:i + 1] == b"\r":
+        elif data[i : i + 1] == b"\r":
             term = b"\r"
         else:
             raise PlyError(path_s, f"not a PLY file: first line starts with {data[:16]!r}", line=1)
@@ -164,8 +164,11 @@ def read_ply_header(path) -> PlyHeader:
             if j < 0:
                 # the header may go on beyond what was read; read more, but never without bound
                 if len(data) >= size or len(data) >= _MAX_HEADER:
-                    raise PlyError(path_s, "missing end_header: the header never ends "
-                                   f"(read {len(data)} bytes, {lineno} lines)", line=lineno + 1)
+                    raise PlyError(
+                        path_s,
+                        f"missing end_header: the header never ends (read {len(data)} bytes, {lineno} lines)",
+                        line=lineno + 1,
+                    )
                 more = f.read(min(len(data), _MAX_HEADER - len(data)))
                 if not more:
                     raise PlyError(path_s, "missing end_header", line=lineno + 1)
@@ -180,7 +183,7 @@ def read_ply_header(path) -> PlyHeader:
                 continue
             kw = toks[0]
             if kw == "comment" or kw == "obj_info":
-                rest = text.strip()[len(kw):].strip()
+                rest = text.strip()[len(kw) :].strip()
                 (comments if kw == "comment" else obj_info).append(rest)
                 continue
             if kw == "format":
@@ -189,15 +192,19 @@ def read_ply_header(path) -> PlyHeader:
                 if len(toks) != 3:
                     raise PlyError(path_s, f"malformed format line {text.strip()!r}", line=lineno)
                 if toks[1] not in FORMATS:
-                    raise PlyError(path_s, f"unknown format {toks[1]!r} (expected one of "
-                                   f"{', '.join(FORMATS)})", line=lineno)
+                    raise PlyError(
+                        path_s,
+                        f"unknown format {toks[1]!r} (expected one of {', '.join(FORMATS)})",
+                        line=lineno,
+                    )
                 try:
                     ok = float(toks[2]) == 1.0
                 except ValueError:
                     ok = False
                 if not ok:
-                    raise PlyError(path_s, f"unsupported PLY version {toks[2]!r} (only 1.0 exists)",
-                                   line=lineno)
+                    raise PlyError(
+                        path_s, f"unsupported PLY version {toks[2]!r} (only 1.0 exists)", line=lineno
+                    )
                 fmt, version = toks[1], toks[2]
                 continue
             if fmt is None and kw != "end_header":
@@ -208,12 +215,17 @@ def read_ply_header(path) -> PlyHeader:
                 name, cnt = toks[1], toks[2]
                 if not (cnt.isascii() and cnt.isdigit()):  # int() refuses '²', isdigit() does not
                     shown = repr(cnt) if len(cnt) <= 40 else f"{cnt[:40]!r}... ({len(cnt)} characters)"
-                    raise PlyError(path_s, f"element {name!r} count {shown} is not a non-negative "
-                                   "integer", line=lineno)
+                    raise PlyError(
+                        path_s, f"element {name!r} count {shown} is not a non-negative integer", line=lineno
+                    )
                 if len(cnt.lstrip("0")) > 19:
                     # no file holds 10**19 records, and int() refuses more than 4300 digits
-                    raise PlyError(path_s, f"element {name!r} count {cnt[:24]}... ({len(cnt)} digits) "
-                                   "is larger than any file can hold", line=lineno)
+                    raise PlyError(
+                        path_s,
+                        f"element {name!r} count {cnt[:24]}... ({len(cnt)} digits) "
+                        "is larger than any file can hold",
+                        line=lineno,
+                    )
                 if name in names:
                     raise PlyError(path_s, f"duplicate element {name!r}", line=lineno)
                 names.add(name)
@@ -225,27 +237,33 @@ def read_ply_header(path) -> PlyHeader:
                 props = elements[-1][2]
                 if len(toks) >= 2 and toks[1] == "list":
                     if len(toks) != 5:
-                        raise PlyError(path_s, f"malformed list property line {text.strip()!r}",
-                                       line=lineno)
+                        raise PlyError(path_s, f"malformed list property line {text.strip()!r}", line=lineno)
                     ct = _canon_type(path_s, toks[2], lineno, "list count")
                     it = _canon_type(path_s, toks[3], lineno, "list item")
                     if ct.startswith("float"):
-                        raise PlyError(path_s, f"non-integer list count type {toks[2]!r} for "
-                                       f"property {toks[4]!r}", line=lineno)
+                        raise PlyError(
+                            path_s,
+                            f"non-integer list count type {toks[2]!r} for property {toks[4]!r}",
+                            line=lineno,
+                        )
                     prop = PlyPropertyInfo(toks[4], it, ct, lineno)
                 else:
                     if len(toks) != 3:
-                        raise PlyError(path_s, f"malformed property line {text.strip()!r}",
-                                       line=lineno)
-                    prop = PlyPropertyInfo(toks[2], _canon_type(path_s, toks[1], lineno, "property"),
-                                           None, lineno)
+                        raise PlyError(path_s, f"malformed property line {text.strip()!r}", line=lineno)
+                    prop = PlyPropertyInfo(
+                        toks[2], _canon_type(path_s, toks[1], lineno, "property"), None, lineno
+                    )
                 if prop.name in elements[-1][4]:
-                    raise PlyError(path_s, f"duplicate property {prop.name!r} in element "
-                                   f"{elements[-1][0]!r}", line=lineno)
+                    raise PlyError(
+                        path_s,
+                        f"duplicate property {prop.name!r} in element {elements[-1][0]!r}",
+                        line=lineno,
+                    )
                 if any(ord(ch) < 32 for ch in prop.name):
                     # a NUL could collide with the reader's own list count fields ('name\0n')
-                    raise PlyError(path_s, f"property name {prop.name!r} contains a control "
-                                   "character", line=lineno)
+                    raise PlyError(
+                        path_s, f"property name {prop.name!r} contains a control character", line=lineno
+                    )
                 elements[-1][4].add(prop.name)
                 props.append(prop)
                 continue
@@ -266,4 +284,3 @@ def read_ply_header(path) -> PlyHeader:
         file_size=size,
         line_ending=term.decode(),
     )
-

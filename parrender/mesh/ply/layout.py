@@ -44,8 +44,9 @@ def _index_list(p: str, el: PlyElementInfo | None) -> int:
     k = next((k for want in FACE_LISTS for k, prop in enumerate(el.properties) if prop.name == want), -1)
     if k < 0:
         if el.count:
-            raise PlyError(p, f"{el.name} element has no 'vertex_indices' or 'vertex_index' property",
-                           line=el.line)
+            raise PlyError(
+                p, f"{el.name} element has no 'vertex_indices' or 'vertex_index' property", line=el.line
+            )
         return -1
     prop = el.properties[k]
     if not prop.is_list:
@@ -63,8 +64,11 @@ def mesh_layout(h: PlyHeader) -> MeshLayout:
         raise PlyError(p, "no 'vertex' element in the header (missing x/y/z)", line=h.header_lines)
     for prop in v.properties:
         if prop.is_list:
-            raise PlyError(p, f"vertex property {prop.name!r} is a list; vertex properties must be "
-                           "scalars", line=prop.line)
+            raise PlyError(
+                p,
+                f"vertex property {prop.name!r} is a list; vertex properties must be scalars",
+                line=prop.line,
+            )
     missing = [c for c in "xyz" if v.prop(c) is None]
     if missing:
         raise PlyError(p, f"vertex element lacks {'/'.join(missing)}", line=v.line)
@@ -117,8 +121,13 @@ def unused_parts(header: PlyHeader) -> PlyUnused:
             used[el.name] = {el.properties[k].name} if k >= 0 else set()
     return PlyUnused(
         elements=tuple(e for e in header.elements if e.name not in used),
-        properties=tuple((e.name, q) for e in header.elements if e.name in used
-                         for q in e.properties if q.name not in used[e.name]),
+        properties=tuple(
+            (e.name, q)
+            for e in header.elements
+            if e.name in used
+            for q in e.properties
+            if q.name not in used[e.name]
+        ),
     )
 
 

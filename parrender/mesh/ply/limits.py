@@ -39,10 +39,14 @@ def check_capacity(h: PlyHeader) -> None:
         need += el.count * per - (1 if (not h.is_binary and el.count and per) else 0)
         if need > avail:
             unit = "bytes" if h.is_binary else "characters"
-            raise PlyError(h.path, f"truncated, or a count the file cannot hold: element {el.name!r} "
-                           f"declares {el.count} records, which with the elements before it need "
-                           f"at least {need} {unit}, but only {avail} bytes follow the header",
-                           line=el.line, offset=h.file_size if h.is_binary else None)
+            raise PlyError(
+                h.path,
+                f"truncated, or a count the file cannot hold: element {el.name!r} "
+                f"declares {el.count} records, which with the elements before it need "
+                f"at least {need} {unit}, but only {avail} bytes follow the header",
+                line=el.line,
+                offset=h.file_size if h.is_binary else None,
+            )
 
 
 def triangle_estimate(h: PlyHeader, lay: MeshLayout) -> int:
@@ -77,5 +81,7 @@ def check_memory(h: PlyHeader, lay: MeshLayout, need: int, doing: str) -> None:
     ``doing`` says what for (``"to read"``). One line: the file, its counts, the estimate, the limit."""
     refusal = memory_refusal(need, doing)
     if refusal:
-        raise PlyError(h.path, f"{lay.vertex.count:,} vertices and about {triangle_estimate(h, lay):,} "
-                       f"triangles {refusal}")
+        raise PlyError(
+            h.path,
+            f"{lay.vertex.count:,} vertices and about {triangle_estimate(h, lay):,} triangles {refusal}",
+        )

@@ -86,10 +86,16 @@ def _warn_trailing(h: PlyHeader, buf: np.ndarray, start: int, line: int | None) 
     n = buf.shape[0] - start
     if n <= 0:
         return
-    sample = bytes(buf[start:start + 20]).decode("latin-1") + ("..." if n > 20 else "")
-    warnings.warn(PlyWarning(h.path, f"ignored {n:,} trailing byte{'s' if n != 1 else ''} after the "
-                             f"last element, starting {sample!r}", line=line, offset=start),
-                  stacklevel=3)
+    sample = bytes(buf[start : start + 20]).decode("latin-1") + ("..." if n > 20 else "")
+    warnings.warn(
+        PlyWarning(
+            h.path,
+            f"ignored {n:,} trailing byte{'s' if n != 1 else ''} after the last element, starting {sample!r}",
+            line=line,
+            offset=start,
+        ),
+        stacklevel=3,
+    )
 
 
 def read_ply(path, *, reserve_bytes_per_triangle: int = 0) -> Mesh:
@@ -120,8 +126,15 @@ def read_ply(path, *, reserve_bytes_per_triangle: int = 0) -> Mesh:
     _warn_trailing(h, buf, body.tail_offset, body.tail_line)
     colors = None
     if body.color_columns is not None:
-        colors = _to_uint8_colors(body.color_columns, [lay.vertex.prop(c).type for c in lay.colors],
-                                  lay.vertex.count)
+        colors = _to_uint8_colors(
+            body.color_columns, [lay.vertex.prop(c).type for c in lay.colors], lay.vertex.count
+        )
     comments = list(h.comments) + [f"obj_info {o}" for o in h.obj_info]
-    return Mesh(positions=body.positions, triangles=_faces_then_strips(body.faces, body.strips),
-                normals=body.normals, colors=colors, name=Path(path).stem, comments=comments)
+    return Mesh(
+        positions=body.positions,
+        triangles=_faces_then_strips(body.faces, body.strips),
+        normals=body.normals,
+        colors=colors,
+        name=Path(path).stem,
+        comments=comments,
+    )

@@ -33,8 +33,16 @@ ALIASES = {
 }
 """Every type name a header may use -> its canonical name."""
 
-PLY_NAME = {"int8": "char", "uint8": "uchar", "int16": "short", "uint16": "ushort",
-            "int32": "int", "uint32": "uint", "float32": "float", "float64": "double"}
+PLY_NAME = {
+    "int8": "char",
+    "uint8": "uchar",
+    "int16": "short",
+    "uint16": "ushort",
+    "int32": "int",
+    "uint32": "uint",
+    "float32": "float",
+    "float64": "double",
+}
 """Canonical name -> the PLY 1.0 spelling the writer uses."""
 
 FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")

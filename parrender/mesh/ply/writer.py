@@ -9,8 +9,17 @@ from ..mesh import Mesh
 from .types import ALIASES, CANON, FORMATS, PLY_NAME
 
 
-def write_ply(path, mesh_or_positions, triangles=None, *, normals=None, colors=None, comments=None,
-              format: str = "binary_little_endian", position_type: str = "float32") -> None:
+def write_ply(
+    path,
+    mesh_or_positions,
+    triangles=None,
+    *,
+    normals=None,
+    colors=None,
+    comments=None,
+    format: str = "binary_little_endian",
+    position_type: str = "float32",
+) -> None:
     """Write a triangle mesh as PLY.
 
     ``mesh_or_positions`` is a ``Mesh`` or an (N, 3) position array (then ``triangles`` is the
@@ -73,7 +82,7 @@ def write_ply(path, mesh_or_positions, triangles=None, *, normals=None, colors=N
     if normals is not None:
         vfields += [(c, bo + "f4") for c in ("nx", "ny", "nz")]
     if colors is not None:
-        vfields += [(c, "u1") for c in ("red", "green", "blue", "alpha")[:colors.shape[1]]]
+        vfields += [(c, "u1") for c in ("red", "green", "blue", "alpha")[: colors.shape[1]]]
     vdt = np.dtype(vfields)
     vert = np.empty(n, vdt)
     for k, c in enumerate("xyz"):
@@ -82,7 +91,7 @@ def write_ply(path, mesh_or_positions, triangles=None, *, normals=None, colors=N
         for k, c in enumerate(("nx", "ny", "nz")):
             vert[c] = normals[:, k]
     if colors is not None:
-        for k, c in enumerate(("red", "green", "blue", "alpha")[:colors.shape[1]]):
+        for k, c in enumerate(("red", "green", "blue", "alpha")[: colors.shape[1]]):
             vert[c] = colors[:, k]
 
     lines = ["ply", f"format {format} 1.0"]
@@ -93,8 +102,7 @@ def write_ply(path, mesh_or_positions, triangles=None, *, normals=None, colors=N
         else:
             lines.append(f"comment {c}" if c else "comment")
     lines.append(f"element vertex {n}")
-    lines += [f"property {PLY_NAME[ALIASES[dt.base.name]]} {name}"
-              for name, (dt, _) in vdt.fields.items()]
+    lines += [f"property {PLY_NAME[ALIASES[dt.base.name]]} {name}" for name, (dt, _) in vdt.fields.items()]
     lines.append(f"element face {tris.shape[0]}")
     lines.append(f"property list uchar {PLY_NAME[itype]} vertex_indices")
     lines.append("end_header")
@@ -116,13 +124,13 @@ def write_ply(path, mesh_or_positions, triangles=None, *, normals=None, colors=N
 def _write_ascii_body(f, vert: np.ndarray, tris: np.ndarray) -> None:
     """Vertex records (floats with round-trip precision) and triangle records, in chunks."""
     fmts = []
-    for name, (dt, _) in vert.dtype.fields.items():
+    for dt, _ in vert.dtype.fields.values():
         fmts.append("%d" if dt.kind == "u" else ("%.9g" if dt.itemsize == 4 else "%.17g"))
     row = " ".join(fmts) + "\n"
     cols = [vert[name].tolist() for name in vert.dtype.names]
     chunk = 65536
     for s in range(0, vert.shape[0], chunk):
-        part = list(zip(*(c[s:s + chunk] for c in cols)))
+        part = list(zip(*(c[s : s + chunk] for c in cols)))
         f.write("".join(row % r for r in part).encode())
     for s in range(0, tris.shape[0], chunk):
-        f.write("".join("3 %d %d %d\n" % tuple(t) for t in tris[s:s + chunk].tolist()).encode())
+        f.write("".join("3 {} {} {}\n".format(*t) for t in tris[s : s + chunk].tolist()).encode())

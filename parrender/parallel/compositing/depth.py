@@ -36,7 +36,9 @@ def composite_depth(out: np.ndarray, layers_depth: np.ndarray, depth_slots, rois
         ox, oy = offsets[t]
         x0, y0 = x + ox, y + oy
         if x0 < 0 or y0 < 0 or x0 + w > width or y0 + h > height or w * h > layers_depth.shape[1]:
-            raise ValueError(f"task {t}'s ROI {x, y, w, h} does not fit the {width}x{height} output or its slot")
-        target = out[y0:y0 + h, x0:x0 + w]
-        np.minimum(target, layers_depth[slot, :w * h].reshape(h, w), out=target)
+            raise ValueError(
+                f"task {t}'s ROI {x, y, w, h} does not fit the {width}x{height} output or its slot"
+            )
+        target = out[y0 : y0 + h, x0 : x0 + w]
+        np.minimum(target, layers_depth[slot, : w * h].reshape(h, w), out=target)
     return out

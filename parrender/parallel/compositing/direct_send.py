@@ -34,5 +34,4 @@ class DirectSend(CompositingStrategy):
         return NO_ROWS
 
 
-
 STRATEGY = DirectSend()

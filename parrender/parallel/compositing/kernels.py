@@ -178,9 +178,21 @@ def _last_direct(dst, sc, sd, col, dep, mask, inv, full):
 
 
 @nb.njit(cache=True, nogil=True)
-def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets, region_masks,
-                   region_task_ptr, region_tasks, task_depth_slot, rois, background, row_start,
-                   row_end):
+def composite_rows(
+    out,
+    layers_color,
+    layers_depth,
+    region_rects,
+    region_offsets,
+    region_masks,
+    region_task_ptr,
+    region_tasks,
+    task_depth_slot,
+    rois,
+    background,
+    row_start,
+    row_end,
+):
     """Composite output rows ``[row_start, row_end)`` of every region into ``out`` (in place).
 
     Arguments are the plain arrays described in the module docstring: ``out`` (H, W) uint32,
@@ -202,11 +214,9 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
     max_w = 0
     max_k = 0
     for r in range(n_regions):
-        if region_rects[r, 2] > max_w:
-            max_w = region_rects[r, 2]
+        max_w = max(max_w, region_rects[r, 2])
         k = region_task_ptr[r + 1] - region_task_ptr[r]
-        if k > max_k:
-            max_k = k
+        max_k = max(max_k, k)
     sc = np.empty(max_w, dtype=np.uint32)
     sd = np.empty(max_w, dtype=layers_depth.dtype)
     act_t = np.empty(max_k, dtype=np.int64)
@@ -258,7 +268,7 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                 n += 1
 
             if n == 0:
-                _fill(outrow[x0:x0 + rw], bg, mask, inv, full)
+                _fill(outrow[x0 : x0 + rw], bg, mask, inv, full)
                 continue
 
             t = act_t[0]
@@ -267,12 +277,12 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                 a = act_a[0]
                 b = act_b[0]
                 s0 = (y - rois[t, 1]) * rois[t, 2] + (rx + a - rois[t, 0])
-                _fill(outrow[x0:x0 + a], bg, mask, inv, full)
-                _copy(outrow[x0 + a:x0 + b], layers_color[t, s0:s0 + b - a], mask, inv, full)
-                _fill(outrow[x0 + b:x0 + rw], bg, mask, inv, full)
+                _fill(outrow[x0 : x0 + a], bg, mask, inv, full)
+                _copy(outrow[x0 + a : x0 + b], layers_color[t, s0 : s0 + b - a], mask, inv, full)
+                _fill(outrow[x0 + b : x0 + rw], bg, mask, inv, full)
                 continue
 
-            dst = outrow[x0:x0 + rw]
+            dst = outrow[x0 : x0 + rw]
             scr = sc[:rw]
             sdr = sd[:rw]
             written = False
@@ -281,8 +291,8 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                 a = act_a[j]
                 b = act_b[j]
                 s0 = (y - rois[t, 1]) * rois[t, 2] + (rx + a - rois[t, 0])
-                col = layers_color[t, s0:s0 + b - a]
-                dep = layers_depth[task_depth_slot[t], s0:s0 + b - a]
+                col = layers_color[t, s0 : s0 + b - a]
+                dep = layers_depth[task_depth_slot[t], s0 : s0 + b - a]
                 covers = a == 0 and b == rw
                 last = j == n - 1
                 if j == 0:
@@ -304,7 +314,6 @@ def composite_rows(out, layers_color, layers_depth, region_rects, region_offsets
                 _copy(dst, scr, mask, inv, full)
 
 
-
 AVERAGE_MAX_GROUPS = 256
 """Most sample groups one pixel averages: their 8-bit channel sums must fit 16 bits (256 * 255)."""
 
@@ -313,14 +322,33 @@ AVERAGE_MAX_GROUPS = 256
 def _spread(c):
     # RGBA8 in a uint32 to four 16-bit lanes of a uint64: up to 256 pixels add without carries
     c = np.uint64(c)
-    return ((c & np.uint64(0xFF)) | ((c & np.uint64(0xFF00)) << np.uint64(8))
-            | ((c & np.uint64(0xFF0000)) << np.uint64(16)) | ((c & np.uint64(0xFF000000)) << np.uint64(24)))
+    return (
+        (c & np.uint64(0xFF))
+        | ((c & np.uint64(0xFF00)) << np.uint64(8))
+        | ((c & np.uint64(0xFF0000)) << np.uint64(16))
+        | ((c & np.uint64(0xFF000000)) << np.uint64(24))
+    )
 
 
 @nb.njit(cache=True, nogil=True)
-def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region_offsets, region_masks,
-                           region_task_ptr, region_tasks, region_groups, region_group_count, task_lattice,
-                           task_depth_slot, rois, background, row_start, row_end):
+def composite_lattice_rows(
+    out,
+    layers_color,
+    layers_depth,
+    region_rects,
+    region_offsets,
+    region_masks,
+    region_task_ptr,
+    region_tasks,
+    region_groups,
+    region_group_count,
+    task_lattice,
+    task_depth_slot,
+    rois,
+    background,
+    row_start,
+    row_end,
+):
     """Composite output rows ``[row_start, row_end)`` of pixel-lattice and sample-group regions.
 
     As :func:`composite_rows`, plus: ``task_lattice`` (T, 4) int64 ``(sx, sy, px, py)``: task t owns
@@ -353,7 +381,7 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
     # exact reciprocals: floor(x * ceil(2^32 / n) / 2^32) == x // n for x < 2^17, n <= 256
     recip = np.zeros(max_g + 1, dtype=np.uint64)
     for n in range(1, max_g + 1):
-        recip[n] = np.uint64((2 ** 32 + n - 1) // n)
+        recip[n] = np.uint64((2**32 + n - 1) // n)
     lane = np.uint64(0xFFFF)
     r0 = max(row_start, 0)
     r1 = min(row_end, out.shape[0])
@@ -382,7 +410,7 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                 scatter = False
         for orow in range(y_lo, y_hi):
             y = orow - oy
-            dst = out[orow, x0:x0 + rw]
+            dst = out[orow, x0 : x0 + rw]
             if scatter:
                 _fill(dst, bg, mask, inv, full)
                 for k in range(k0, k1):
@@ -406,7 +434,7 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                         continue
                     s0 = (j - ty) * tw + (a - tx)
                     c0 = px + a * sx - rx
-                    col = layers_color[t, s0:s0 + b - a]
+                    col = layers_color[t, s0 : s0 + b - a]
                     if full:
                         for n in range(b - a):
                             dst[c0 + n * sx] = col[n]
@@ -427,8 +455,13 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                     if region_groups[k] == g:
                         members += 1
                         only = region_tasks[k]
-                if (n_groups > 1 and members == 1 and task_lattice[only, 0] == 1 and task_lattice[only, 1] == 1
-                        and task_depth_slot[only] < 0):
+                if (
+                    n_groups > 1
+                    and members == 1
+                    and task_lattice[only, 0] == 1
+                    and task_lattice[only, 1] == 1
+                    and task_depth_slot[only] < 0
+                ):
                     t = only
                     tx = rois[t, 0]
                     ty = rois[t, 1]
@@ -446,7 +479,7 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                         sums[i] += spread_bg
                     if a < b:
                         s0 = (y - ty) * tw + (rx + a - tx)
-                        col = layers_color[t, s0:s0 + b - a]
+                        col = layers_color[t, s0 : s0 + b - a]
                         seg = sums[a:b]
                         for n in range(b - a):
                             seg[n] += _spread(col[n])
@@ -491,13 +524,13 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                         continue
                     s0 = (j - ty) * tw + (a - tx)
                     c0 = px + a * sx - rx
-                    col = layers_color[t, s0:s0 + b - a]
+                    col = layers_color[t, s0 : s0 + b - a]
                     slot = task_depth_slot[t]
                     if slot < 0:
                         for n in range(b - a):
                             gc[c0 + n * sx] = col[n]
                     else:
-                        dep = layers_depth[slot, s0:s0 + b - a]
+                        dep = layers_depth[slot, s0 : s0 + b - a]
                         for n in range(b - a):
                             c = c0 + n * sx
                             d = dep[n]
@@ -531,7 +564,9 @@ def composite_lattice_rows(out, layers_color, layers_depth, region_rects, region
                     green = ((((s >> np.uint64(16)) & lane) + half) * m) >> np.uint64(32)
                     blue = ((((s >> np.uint64(32)) & lane) + half) * m) >> np.uint64(32)
                     alpha = ((((s >> np.uint64(48)) & lane) + half) * m) >> np.uint64(32)
-                    v = np.uint32(red | (green << np.uint64(8)) | (blue << np.uint64(16)) | (alpha << np.uint64(24)))
+                    v = np.uint32(
+                        red | (green << np.uint64(8)) | (blue << np.uint64(16)) | (alpha << np.uint64(24))
+                    )
                 dst[i] = (dst[i] & inv) | (v & mask)
 
 
@@ -560,4 +595,3 @@ def quantize_depth_unorm16(src, dst):
         q = min(q, top)
         q = q if d < one else far
         dst[i] = np.uint16(q)
-

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
@@ -20,7 +20,6 @@ from parrender.parallel.pixels import DEPTH_DTYPES, FULL_MASK
 
 KERNEL_ARGUMENTS = ("region_rects", "region_offsets", "region_masks", "region_task_ptr", "region_tasks")
 """The kernel's names of the region tables, in call order (see :meth:`CompositeTables.kernel_arrays`)."""
-
 
 
 def frozen(a: np.ndarray) -> np.ndarray:
@@ -58,7 +57,7 @@ class CompositeTables:
     out_shape: tuple[int, int] | None = None
     lattice: np.ndarray | None = None
     groups: np.ndarray | None = None
-    split: "_Split | None" = field(default=None, init=False, repr=False)
+    split: _Split | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         rects = np.asarray(self.rects)
@@ -94,13 +93,19 @@ class CompositeTables:
             nonempty = (rects[:, 2] > 0) & (rects[:, 3] > 0)
             if np.any(bad & nonempty):
                 r = int(np.flatnonzero(bad & nonempty)[0])
-                raise ValueError(f"region {r} placed at x {out_x0[r]}..{out_x1[r]}, "
-                                 f"y {out_y0[r]}..{out_y1[r]} outside the {W}x{H} output")
+                raise ValueError(
+                    f"region {r} placed at x {out_x0[r]}..{out_x1[r]}, "
+                    f"y {out_y0[r]}..{out_y1[r]} outside the {W}x{H} output"
+                )
             object.__setattr__(self, "out_shape", (H, W))
         # Overlapping placed regions must not share channels: otherwise the result would depend on
         # region order and concurrent row owners would race on the same bytes.
-        ov = ((out_x0[:, None] < out_x1[None, :]) & (out_x0[None, :] < out_x1[:, None])
-              & (out_y0[:, None] < out_y1[None, :]) & (out_y0[None, :] < out_y1[:, None]))
+        ov = (
+            (out_x0[:, None] < out_x1[None, :])
+            & (out_x0[None, :] < out_x1[:, None])
+            & (out_y0[:, None] < out_y1[None, :])
+            & (out_y0[None, :] < out_y1[:, None])
+        )
         np.fill_diagonal(ov, False)
         shared = (masks.astype(np.uint64)[:, None] & masks.astype(np.uint64)[None, :]) != 0
         if np.any(ov & shared):
@@ -116,9 +121,14 @@ class CompositeTables:
             lattice = np.asarray(self.lattice)
             if lattice.shape != (n_tasks, 4):
                 raise ValueError(f"lattice must be ({n_tasks}, 4), got shape {lattice.shape}")
-            if n_tasks and (np.any(lattice[:, :2] < 1) or np.any(lattice[:, 2:] < 0)
-                            or np.any(lattice[:, 2:] >= lattice[:, :2])):
-                raise ValueError("lattice rows must be (sx, sy, px, py) with strides >= 1 and 0 <= offset < stride")
+            if n_tasks and (
+                np.any(lattice[:, :2] < 1)
+                or np.any(lattice[:, 2:] < 0)
+                or np.any(lattice[:, 2:] >= lattice[:, :2])
+            ):
+                raise ValueError(
+                    "lattice rows must be (sx, sy, px, py) with strides >= 1 and 0 <= offset < stride"
+                )
             object.__setattr__(self, "lattice", frozen(lattice.astype(np.int64)))
         if self.groups is not None:
             groups = np.asarray(self.groups)
@@ -140,7 +150,7 @@ class CompositeTables:
         task_depth_slot: Sequence[int] | None = None,
         lattice: Sequence[Sequence[int]] | None = None,
         groups: Sequence[int] | None = None,
-    ) -> "CompositeTables":
+    ) -> CompositeTables:
         """Build tables from per-region lists: ``rects[r] = (x, y, w, h)``, ``tasks[r]`` = task
         indices in worker order, ``offsets[r] = (ox, oy)`` (default (0, 0)), ``masks[r]`` (default
         :data:`FULL_MASK`).
@@ -178,10 +188,24 @@ class CompositeTables:
         # is rebuilt read-only without checking again (the checks would cost more than the frame's
         # whole message). Read-only matters: writable arrays would be another numba signature, and
         # a worker would compile afresh instead of loading the cached kernel.
-        return (_rebuilt, (type(self), dict(rects=self.rects, offsets=self.offsets, masks=self.masks,
-                                            task_ptr=self.task_ptr, tasks=self.tasks, n_tasks=self.n_tasks,
-                                            out_shape=self.out_shape, lattice=self.lattice, groups=self.groups,
-                                            split=self.split)))
+        return (
+            _rebuilt,
+            (
+                type(self),
+                {
+                    "rects": self.rects,
+                    "offsets": self.offsets,
+                    "masks": self.masks,
+                    "task_ptr": self.task_ptr,
+                    "tasks": self.tasks,
+                    "n_tasks": self.n_tasks,
+                    "out_shape": self.out_shape,
+                    "lattice": self.lattice,
+                    "groups": self.groups,
+                    "split": self.split,
+                },
+            ),
+        )
 
     def with_tasks(self, tasks: np.ndarray) -> CompositeTables:
         """These tables with the regions' task list replaced by ``tasks`` (the same length; the caller
@@ -207,7 +231,7 @@ class CompositeTables:
 
     def region_task_list(self, r: int) -> np.ndarray:
         """Tasks contributing to region ``r``, in compositing order."""
-        return self.tasks[self.task_ptr[r]:self.task_ptr[r + 1]]
+        return self.tasks[self.task_ptr[r] : self.task_ptr[r + 1]]
 
     def check_depth_rule(self, task_depth_slot: Sequence[int] | np.ndarray) -> None:
         """Raise ValueError unless every task without depth (slot -1) is the only task of each
@@ -222,17 +246,25 @@ class CompositeTables:
         bad = (slots[self.tasks] < 0) & (counts[region_of] > 1) & ~self.split.general[region_of]
         if np.any(bad):
             k = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"task {int(self.tasks[k])} has no depth but shares region {int(region_of[k])} "
-                             "with other tasks")
+            raise ValueError(
+                f"task {int(self.tasks[k])} has no depth but shares region {int(region_of[k])} "
+                "with other tasks"
+            )
         # lattice regions: a task without depth may share the region, not a pixel of its sample group
         for r in np.flatnonzero(self.split.general):
             tasks = self.region_task_list(int(r))
             for i, a in enumerate(tasks):
-                for b in tasks[i + 1:]:
-                    if (slots[a] < 0 or slots[b] < 0) and self._same_group(a, b) and self._lattices_meet(a, b):
+                for b in tasks[i + 1 :]:
+                    if (
+                        (slots[a] < 0 or slots[b] < 0)
+                        and self._same_group(a, b)
+                        and self._lattices_meet(a, b)
+                    ):
                         lacking = int(a if slots[a] < 0 else b)
-                        raise ValueError(f"task {lacking} has no depth but shares pixels of region {int(r)} "
-                                         "with another task of its sample group")
+                        raise ValueError(
+                            f"task {lacking} has no depth but shares pixels of region {int(r)} "
+                            "with another task of its sample group"
+                        )
 
     def _same_group(self, a: int, b: int) -> bool:
         return self.groups is None or self.groups[a] == self.groups[b]
@@ -269,43 +301,61 @@ class _Split:
             # no strides and one sample group: every region is classic, without a walk over them (the
             # tile queue derives the split again every frame)
             return cls(frozen(general), whole, None)
-        strided = (np.zeros(tables.n_tasks, dtype=bool) if tables.lattice is None
-                   else np.any(tables.lattice[:, :2] != 1, axis=1))
+        strided = (
+            np.zeros(tables.n_tasks, dtype=bool)
+            if tables.lattice is None
+            else np.any(tables.lattice[:, :2] != 1, axis=1)
+        )
         local = np.zeros(tasks.size, dtype=np.int64)
         count = np.ones(R, dtype=np.int64)
         for r in range(R):
-            members = tasks[ptr[r]:ptr[r + 1]]
+            members = tasks[ptr[r] : ptr[r + 1]]
             if tables.groups is not None and members.size:
                 _, inverse = np.unique(tables.groups[members], return_inverse=True)
-                local[ptr[r]:ptr[r + 1]] = inverse
+                local[ptr[r] : ptr[r + 1]] = inverse
                 count[r] = int(inverse.max()) + 1
             general[r] = bool(np.any(strided[members])) or count[r] > 1
         if np.any(count > AVERAGE_MAX_GROUPS):
             raise ValueError(f"a region averages more than {AVERAGE_MAX_GROUPS} sample groups")
         if not general.any():
             return cls(frozen(general), whole, None)
-        return cls(frozen(general), _subset(tables, ~general), _subset(tables, general) + (
-            frozen(np.concatenate([local[ptr[r]:ptr[r + 1]] for r in np.flatnonzero(general)])),
-            frozen(count[general]),
-            tables.lattice if tables.lattice is not None else frozen(np.tile(np.array([1, 1, 0, 0]), (tables.n_tasks, 1))),
-        ))
+        return cls(
+            frozen(general),
+            _subset(tables, ~general),
+            _subset(tables, general)
+            + (
+                frozen(np.concatenate([local[ptr[r] : ptr[r + 1]] for r in np.flatnonzero(general)])),
+                frozen(count[general]),
+                tables.lattice
+                if tables.lattice is not None
+                else frozen(np.tile(np.array([1, 1, 0, 0]), (tables.n_tasks, 1))),
+            ),
+        )
 
 
 def _rebuilt_split(general, classic, lattice) -> _Split:
     """A ``_Split`` from unpickled arrays, made read-only."""
-    return _Split(frozen(general), tuple(frozen(a) for a in classic),
-                  None if lattice is None else tuple(frozen(a) for a in lattice))
+    return _Split(
+        frozen(general),
+        tuple(frozen(a) for a in classic),
+        None if lattice is None else tuple(frozen(a) for a in lattice),
+    )
 
 
 def _subset(tables: CompositeTables, keep: np.ndarray) -> tuple:
     """(rects, offsets, masks, task_ptr, tasks) of the regions ``keep`` selects."""
     rows = np.flatnonzero(keep)
-    lists = [tables.tasks[tables.task_ptr[r]:tables.task_ptr[r + 1]] for r in rows]
+    lists = [tables.tasks[tables.task_ptr[r] : tables.task_ptr[r + 1]] for r in rows]
     ptr = np.zeros(rows.size + 1, dtype=np.int64)
     ptr[1:] = np.cumsum([len(t) for t in lists])
     flat = np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, dtype=np.int64)
-    return (frozen(tables.rects[rows]), frozen(tables.offsets[rows]), frozen(tables.masks[rows]), frozen(ptr),
-            frozen(flat))
+    return (
+        frozen(tables.rects[rows]),
+        frozen(tables.offsets[rows]),
+        frozen(tables.masks[rows]),
+        frozen(ptr),
+        frozen(flat),
+    )
 
 
 def _rebuilt(cls, fields: dict):
@@ -317,8 +367,13 @@ def _rebuilt(cls, fields: dict):
 
 
 def _check_inputs(tables: CompositeTables, out, layers_color, layers_depth, task_depth_slot, rois):
-    if not (isinstance(out, np.ndarray) and out.dtype == np.uint32 and out.ndim == 2
-            and out.flags.c_contiguous and out.flags.writeable):
+    if not (
+        isinstance(out, np.ndarray)
+        and out.dtype == np.uint32
+        and out.ndim == 2
+        and out.flags.c_contiguous
+        and out.flags.writeable
+    ):
         raise ValueError("out must be a writeable C-contiguous (H, W) uint32 array")
     if tables.out_shape is not None and out.shape != tables.out_shape:
         raise ValueError(f"out has shape {out.shape}, tables were built for {tables.out_shape}")
@@ -331,11 +386,20 @@ def _check_inputs(tables: CompositeTables, out, layers_color, layers_depth, task
         if np.any(bad & nonempty):
             raise ValueError(f"a region is placed outside the {W}x{H} output")
     T = tables.n_tasks
-    if not (isinstance(layers_color, np.ndarray) and layers_color.dtype == np.uint32
-            and layers_color.ndim == 2 and layers_color.flags.c_contiguous and layers_color.shape[0] == T):
+    if not (
+        isinstance(layers_color, np.ndarray)
+        and layers_color.dtype == np.uint32
+        and layers_color.ndim == 2
+        and layers_color.flags.c_contiguous
+        and layers_color.shape[0] == T
+    ):
         raise ValueError(f"layers_color must be a C-contiguous ({T}, S) uint32 array")
-    if not (isinstance(layers_depth, np.ndarray) and layers_depth.dtype.name in DEPTH_DTYPES
-            and layers_depth.ndim == 2 and layers_depth.flags.c_contiguous):
+    if not (
+        isinstance(layers_depth, np.ndarray)
+        and layers_depth.dtype.name in DEPTH_DTYPES
+        and layers_depth.ndim == 2
+        and layers_depth.flags.c_contiguous
+    ):
         raise ValueError("layers_depth must be a C-contiguous (D, S) float32 or uint16 array")
     if task_depth_slot.shape != (T,):
         raise ValueError(f"task_depth_slot must have shape ({T},)")
@@ -385,18 +449,56 @@ def composite(
     run_kernel(tables, out, layers_color, layers_depth, task_depth_slot, rois, background, r0, r1)
 
 
-def run_kernel(tables: CompositeTables, out, layers_color, layers_depth, task_depth_slot, rois, background: int,
-               row_start: int, row_end: int) -> None:
+def run_kernel(
+    tables: CompositeTables,
+    out,
+    layers_color,
+    layers_depth,
+    task_depth_slot,
+    rois,
+    background: int,
+    row_start: int,
+    row_end: int,
+) -> None:
     """The kernel call itself, on inputs already checked: the one place its arguments are spelled out."""
     split = tables.split
     rects, offsets, masks, task_ptr, tasks = split.classic
     if rects.shape[0]:
-        composite_rows(out, layers_color, layers_depth, rects, offsets, masks, task_ptr, tasks, task_depth_slot, rois,
-                       np.uint32(background), row_start, row_end)
+        composite_rows(
+            out,
+            layers_color,
+            layers_depth,
+            rects,
+            offsets,
+            masks,
+            task_ptr,
+            tasks,
+            task_depth_slot,
+            rois,
+            np.uint32(background),
+            row_start,
+            row_end,
+        )
     if split.lattice is not None:
         rects, offsets, masks, task_ptr, tasks, groups, group_count, lattice = split.lattice
-        composite_lattice_rows(out, layers_color, layers_depth, rects, offsets, masks, task_ptr, tasks, groups,
-                               group_count, lattice, task_depth_slot, rois, np.uint32(background), row_start, row_end)
+        composite_lattice_rows(
+            out,
+            layers_color,
+            layers_depth,
+            rects,
+            offsets,
+            masks,
+            task_ptr,
+            tasks,
+            groups,
+            group_count,
+            lattice,
+            task_depth_slot,
+            rois,
+            np.uint32(background),
+            row_start,
+            row_end,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -418,8 +520,13 @@ class FrameComposite:
 
     def __reduce__(self):
         # see CompositeTables.__reduce__
-        return (_rebuilt, (type(self), dict(tables=self.tables, depth_slots=self.depth_slots,
-                                            background=self.background)))
+        return (
+            _rebuilt,
+            (
+                type(self),
+                {"tables": self.tables, "depth_slots": self.depth_slots, "background": self.background},
+            ),
+        )
 
     @classmethod
     def for_plan(cls, plan, background: int, op=None) -> FrameComposite:
@@ -451,6 +558,15 @@ class FrameComposite:
         if self.tables.n_regions == 0 or rows[0] >= rows[1]:
             return 0.0
         t0 = time.perf_counter()
-        run_kernel(self.tables, memory.output, memory.layers_color, memory.layers_depth, self.depth_slots, rois,
-                   self.background, rows[0], rows[1])
+        run_kernel(
+            self.tables,
+            memory.output,
+            memory.layers_color,
+            memory.layers_depth,
+            self.depth_slots,
+            rois,
+            self.background,
+            rows[0],
+            rows[1],
+        )
         return time.perf_counter() - t0

@@ -8,6 +8,7 @@ import numpy as np
 
 from parrender.parallel.compositing.tables import frozen
 
+
 @nb.njit(cache=True, nogil=True)
 def _axis_table(n_dst, n_src, bilinear, i0, i1, w):
     # Destination pixel x samples the source at u = (x + 0.5) * n_src / n_dst - 0.5 (pixel centres
@@ -92,8 +93,8 @@ def upscale_rows(dst, src, src_rects, dst_rects, bilinear, row_start, row_end):
         if not bilinear:
             for oy in range(y_lo, y_hi):
                 y = ((2 * (oy - dy) + 1) * sh) // (2 * dh)
-                srow = src[sy + y, sx:sx + sw]
-                drow = dst[oy, dx:dx + dw]
+                srow = src[sy + y, sx : sx + sw]
+                drow = dst[oy, dx : dx + dw]
                 for x in range(dw):
                     drow[x] = srow[xi0[x]]
             continue
@@ -116,7 +117,7 @@ def upscale_rows(dst, src, src_rects, dst_rects, bilinear, row_start, row_end):
                 b0 = 1
             else:
                 b0 = 1 if tags[0] == y1 else 0  # keep y1 if it is already filtered
-                _horizontal(rows[b0], src[sy + y0, sx:sx + sw], g0, g1, xi0, xi1, wa4, wb4)
+                _horizontal(rows[b0], src[sy + y0, sx : sx + sw], g0, g1, xi0, xi1, wa4, wb4)
                 tags[b0] = y0
             if y1 == y0:
                 b1 = b0
@@ -124,9 +125,9 @@ def upscale_rows(dst, src, src_rects, dst_rects, bilinear, row_start, row_end):
                 b1 = 1 - b0
             else:
                 b1 = 1 - b0
-                _horizontal(rows[b1], src[sy + y1, sx:sx + sw], g0, g1, xi0, xi1, wa4, wb4)
+                _horizontal(rows[b1], src[sy + y1, sx : sx + sw], g0, g1, xi0, xi1, wa4, wb4)
                 tags[b1] = y1
-            _vertical(dst[oy, dx:dx + dw].view(np.uint8), rows[b0], rows[b1], v & 255)
+            _vertical(dst[oy, dx : dx + dw].view(np.uint8), rows[b0], rows[b1], v & 255)
 
 
 def upscale_tables(pairs, src_size: tuple[int, int], dst_size: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -152,8 +153,9 @@ def upscale_tables(pairs, src_size: tuple[int, int], dst_size: tuple[int, int]) 
     return {"upscale_src_rects": frozen(src), "upscale_dst_rects": frozen(dst)}
 
 
-def upscale(dst: np.ndarray, src: np.ndarray, tables: dict, bilinear: bool = True,
-            rows: tuple[int, int] | None = None) -> None:
+def upscale(
+    dst: np.ndarray, src: np.ndarray, tables: dict, bilinear: bool = True, rows: tuple[int, int] | None = None
+) -> None:
     """Checked entry to :func:`upscale_rows`: ``tables`` from :func:`upscale_tables`, ``rows`` of ``dst``."""
     for name, a in (("dst", dst), ("src", src)):
         if not (isinstance(a, np.ndarray) and a.dtype == np.uint32 and a.ndim == 2 and a.flags.c_contiguous):
@@ -167,4 +169,3 @@ def upscale(dst: np.ndarray, src: np.ndarray, tables: dict, bilinear: bool = Tru
             raise ValueError(f"a {name} rectangle lies outside the {a.shape[1]}x{a.shape[0]} image")
     r0, r1 = (0, dst.shape[0]) if rows is None else (int(rows[0]), int(rows[1]))
     upscale_rows(dst, src, src_rects, dst_rects, bool(bilinear), r0, r1)
-

@@ -42,7 +42,9 @@ class LocalTransport(Transport):
     def open(self, layout) -> FrameMemory:
         """Create the shared segment; from now on the finalizer owns it and the workers."""
         self.memory = FrameMemory.create(layout)
-        self._finalizer = weakref.finalize(self, _cleanup, self.processes, self.conns, self.memory, self._retired)
+        self._finalizer = weakref.finalize(
+            self, _cleanup, self.processes, self.conns, self.memory, self._retired
+        )
         return self.memory
 
     def start(self, index: int, spec) -> None:
@@ -54,12 +56,16 @@ class LocalTransport(Transport):
             old.join(STOP_GRACE_S)
             self.conns[index].close()
         # The kernel's parent-death signal follows the spawning *thread*: safe only from the main thread.
-        spec = dataclasses.replace(spec, segment=self.memory.segment,
-                                   die_with_spawning_thread=threading.current_thread() is threading.main_thread())
+        spec = dataclasses.replace(
+            spec,
+            segment=self.memory.segment,
+            die_with_spawning_thread=threading.current_thread() is threading.main_thread(),
+        )
         ctx = mp.get_context("spawn")
         parent_conn, child_conn = ctx.Pipe(duplex=True)
-        process = ctx.Process(target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}",
-                              daemon=True)
+        process = ctx.Process(
+            target=worker_main, args=(spec, child_conn), name=f"parrender-worker-{index}", daemon=True
+        )
         try:
             with _stop_signals_blocked_in_children():
                 process.start()
@@ -144,8 +150,11 @@ def _stop_signals_blocked_in_children():
     """
     main = threading.current_thread() is threading.main_thread()
     deferred: list[int] = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: deferred.append(signum)) for sig in STOP_SIGNALS} \
-        if main else {}
+    previous = (
+        {sig: signal.signal(sig, lambda signum, frame: deferred.append(signum)) for sig in STOP_SIGNALS}
+        if main
+        else {}
+    )
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, set(STOP_SIGNALS))
     try:
         yield
