@@ -72,32 +72,25 @@ def parse_view(text: str) -> tuple[float, float, float]:
 
 
 def check_writable(path, flag: str, directory: bool = False) -> None:
-    """Refuse, before any work, an output ``path`` that cannot be written (``ValueError``, one line).
+    """Refuse, before any work, an output ``path`` that cannot be written (``fileio.OutputError``, a
+    ``ValueError``: one line, exit 2).
 
-    A file needs an existing, writable folder and must not be a folder itself; an output folder
-    (``directory``) is created later, so its nearest existing ancestor must be writable.
+    The same rule the writer applies (``fileio.check_output``): a file must be absent or a regular
+    file (never a symlink, device, FIFO or folder) in an existing, writable folder. An output
+    folder (``directory``: a report folder) is checked with its own entries
+    (``measure.report.check_report_dir``): it may not exist yet, but ``images`` in it must be a
+    folder and ``results.json`` etc. regular files.
     """
     if path is None:
         return
-    target = Path(path)
     if directory:
-        if target.exists() and not target.is_dir():
-            raise ValueError(f"{flag} {printable(str(target))}: exists and is not a folder")
-        probe = target
-        while not probe.exists() and probe != probe.parent:
-            probe = probe.parent
-        if not os.access(probe, os.W_OK | os.X_OK):
-            raise ValueError(
-                f"{flag} {printable(str(target))}: cannot create or write there ({probe} is not writable)"
-            )
+        from parrender.measure.report import check_report_dir
+
+        check_report_dir(Path(path), flag)
         return
-    if target.is_dir():
-        raise ValueError(f"{flag} {printable(str(target))}: is a folder, expected a file name")
-    folder = target.parent if str(target.parent) else Path(".")
-    if not folder.is_dir():
-        raise ValueError(f"{flag} {printable(str(target))}: folder {printable(str(folder))} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK) or (target.exists() and not os.access(target, os.W_OK)):
-        raise ValueError(f"{flag} {printable(str(target))}: not writable")
+    from parrender import fileio
+
+    fileio.check_output(path, flag)
 
 
 # -- model ---------------------------------------------------------------------------------------

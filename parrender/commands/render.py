@@ -68,11 +68,12 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-    import numpy as np
 
     from parrender.render.accumulate import render_accumulated
     from parrender.render.single import render_frame, write_png
 
+    if args.depth is not None and args.depth.suffix != ".npy":
+        args.depth = args.depth.with_name(args.depth.name + ".npy")  # the name np.save would have used
     check_writable(args.output, "-o")
     check_writable(args.depth, "--depth")
     if args.balance is not None and args.config is None:
@@ -105,7 +106,9 @@ def _run(args) -> int:
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
         if args.depth is not None:
-            np.save(args.depth, frame.depth)
+            from parrender import fileio
+
+            fileio.write_npy(args.depth, frame.depth)
         print(
             f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)"
         )

@@ -153,5 +153,7 @@ def _write_config(args, result, best, model, camera_desc: str) -> None:
             f"{result.plan.frames} frames after {result.plan.warmup} of warm-up per run"
         ),
     ]
-    args.output.write_text(tuned_config_text(best, comment))
+    from parrender import fileio
+
+    fileio.write_text(args.output, tuned_config_text(best, comment))
     print(f"recommended {best.label}: {figures.ratio_median:.2f}x {BASELINE}; wrote {args.output}")

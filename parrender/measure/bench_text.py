@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 
 from parrender.measure.benchmark import BenchResult
 from parrender.measure.summary import (
@@ -209,7 +210,10 @@ def csv_rows(result: BenchResult) -> list[dict]:
 
 def write_csv(path, result: BenchResult) -> None:
     """Write one CSV row per measured frame, with a header (columns: ``CSV_COLUMNS``)."""
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
-        writer.writeheader()
-        writer.writerows(csv_rows(result))
+    from parrender import fileio
+
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=CSV_COLUMNS)
+    writer.writeheader()
+    writer.writerows(csv_rows(result))
+    fileio.write_text(path, text.getvalue())

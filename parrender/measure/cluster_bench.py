@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime as _dt
+import io
 import math
 import sys
 from dataclasses import dataclass
@@ -254,26 +255,29 @@ def write_csv(path, result: ClusterBenchResult) -> None:
         "messages",
         "compression_ratio",
     ]
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(fields)
-        for frame in result.run.frames:
-            for r in frame.ranks:
-                c = r.composite
-                ratio = c.compression_ratio if c is not None else None
-                writer.writerow(
-                    [
-                        frame.index,
-                        r.rank,
-                        f"{frame.wall * 1000:.3f}",
-                        f"{r.render_s * 1000:.3f}",
-                        "" if c is None else f"{c.seconds * 1000:.3f}",
-                        "" if c is None else c.bytes_sent + c.gather_bytes_sent,
-                        "" if c is None else c.bytes_received + c.gather_bytes_received,
-                        "" if c is None else c.messages + c.gather_messages,
-                        "" if ratio is None or not math.isfinite(ratio) else f"{ratio:.3f}",
-                    ]
-                )
+    from parrender import fileio
+
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(fields)
+    for frame in result.run.frames:
+        for r in frame.ranks:
+            c = r.composite
+            ratio = c.compression_ratio if c is not None else None
+            writer.writerow(
+                [
+                    frame.index,
+                    r.rank,
+                    f"{frame.wall * 1000:.3f}",
+                    f"{r.render_s * 1000:.3f}",
+                    "" if c is None else f"{c.seconds * 1000:.3f}",
+                    "" if c is None else c.bytes_sent + c.gather_bytes_sent,
+                    "" if c is None else c.bytes_received + c.gather_bytes_received,
+                    "" if c is None else c.messages + c.gather_messages,
+                    "" if ratio is None or not math.isfinite(ratio) else f"{ratio:.3f}",
+                ]
+            )
+    fileio.write_text(path, text.getvalue())
 
 
 @dataclass

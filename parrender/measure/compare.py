@@ -420,8 +420,9 @@ def compare(
     (``paired_configs``), and each model entry's ``balance_pairs`` holds their ``BalancePair``.
     """
     progress = progress or Progress(enabled=False)
-    image_dir = out_dir / "images"
-    image_dir.mkdir(parents=True, exist_ok=True)
+    from parrender.measure.report import make_report_dirs
+
+    image_dir = make_report_dirs(out_dir)
     configs, added = with_baseline(list(configs))
     runs_of = [one for c in configs for one in (paired_configs(c) if balance_pairs else [(c, None)])]
     doc = {

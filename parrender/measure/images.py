@@ -9,11 +9,11 @@ import numpy as np
 
 
 def write_image(path: Path, rgba: np.ndarray) -> None:
-    """Write an (H, W, 3|4) uint8 image as PNG, opaque (the report shows frames on white)."""
-    from PIL import Image
+    """Write an (H, W, 3|4) uint8 image as PNG, opaque (the report shows frames on white), through
+    the one output writer (``fileio.write_png``)."""
+    from parrender import fileio
 
-    arr = np.ascontiguousarray(rgba[..., :3], dtype=np.uint8)
-    Image.fromarray(arr, "RGB").save(str(path))
+    fileio.write_png(path, np.ascontiguousarray(rgba[..., :3], dtype=np.uint8))
 
 
 def slug(text: str, limit: int = 40) -> str:

@@ -20,6 +20,14 @@ def mpl_text(text: str) -> str:
     return str(text).replace("$", r"\$")
 
 
+def save_figure(fig, path: Path) -> None:
+    """Write ``fig`` to ``path`` through the one output writer (rendered in memory, then replaced
+    atomically: ``fileio.write_figure``)."""
+    from parrender import fileio
+
+    fileio.write_figure(path, fig)
+
+
 def pyplot():
     """``matplotlib.pyplot`` on the Agg backend."""
     import matplotlib
@@ -45,7 +53,7 @@ def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
     ax.set_title(mpl_text(f"{model_name}: frame rate"), fontsize=10)
     ax.margins(x=0.15)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -73,7 +81,7 @@ def plot_delivery(path: Path, model_name: str, runs: list[dict]) -> None:
     ax.set_xlim(left=0)
     ax.margins(x=0.2, y=0.2)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -97,7 +105,7 @@ def plot_stages(path: Path, model_name: str, runs: list[dict]) -> None:
     ax.set_title(mpl_text(f"{model_name}: where the frame time goes"), fontsize=10)
     ax.legend(fontsize=7, ncol=7, loc="upper center", bbox_to_anchor=(0.5, -0.22), frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -136,7 +144,7 @@ def plot_scaling(path: Path, model_name: str, runs: list[dict]) -> bool:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return True
 
@@ -167,7 +175,7 @@ def plot_balance_split(path: Path, model_name: str, pair: BalancePair) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -186,7 +194,7 @@ def plot_balance_busy(path: Path, model_name: str, pair: BalancePair) -> None:
     axes[0][-1].legend(fontsize=7)
     fig.suptitle(mpl_text(f"{model_name}, {pair.config}: worker busy time"), fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -208,7 +216,7 @@ def plot_dfr_scale(path: Path, model_name: str, runs: list[DFRRun]) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -277,5 +285,5 @@ def plot_trade(path: Path, doc: dict) -> None:
     ax.grid(True, alpha=0.3, zorder=0)
     ax.legend(fontsize=6, loc="best")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)

@@ -57,13 +57,36 @@ def make_plots(doc: dict, out_dir: Path) -> None:
         plot_trade(out_dir / trade["plot"], trade)
 
 
+REPORT_FILES = ("index.html", "results.json", "summary.md")
+"""The files a report folder holds at its top (``fileio.check_output_dir`` checks them before a run)."""
+REPORT_FOLDERS = ("images",)
+"""The folders inside a report folder."""
+
+
+def check_report_dir(out_dir: Path, what: str = "-o") -> None:
+    """Refuse, before any run, a report folder whose own entries could not be written (one line)."""
+    from parrender import fileio
+
+    fileio.check_output_dir(out_dir, files=REPORT_FILES, folders=REPORT_FOLDERS, what=what)
+
+
+def make_report_dirs(out_dir: Path) -> Path:
+    """Create ``out_dir`` and ``out_dir/images`` (checked first; one-line errors); returns the images folder."""
+    from parrender import fileio
+
+    check_report_dir(out_dir)
+    fileio.make_output_dir(out_dir)
+    return fileio.make_output_dir(out_dir / "images")
+
+
 def write_report(doc: dict, out_dir: Path) -> dict[str, Path]:
     """Draw the plots and write ``index.html``, ``results.json`` and ``summary.md``; returns their paths."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "images").mkdir(exist_ok=True)
+    from parrender import fileio
+
+    make_report_dirs(out_dir)
     make_plots(doc, out_dir)
     paths = {"html": out_dir / "index.html", "json": out_dir / "results.json", "md": out_dir / "summary.md"}
     write_json(paths["json"], doc)
-    paths["md"].write_text(summary_markdown(doc))
-    paths["html"].write_text(render_html(doc), encoding="utf-8")
+    fileio.write_text(paths["md"], summary_markdown(doc))
+    fileio.write_text(paths["html"], render_html(doc))
     return paths

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -126,11 +125,11 @@ def json_default(value):
 
 
 def write_json(path, doc: dict) -> None:
-    """Write ``doc`` as strict JSON (no NaN), atomically: a partial file never replaces a good one."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, allow_nan=False, default=json_default) + "\n")
-    os.replace(tmp, path)
+    """Write ``doc`` as strict JSON (no NaN) through the one output writer (``fileio.write_json``):
+    checked, atomic and durable; a partial file never replaces a good one."""
+    from parrender import fileio
+
+    fileio.write_json(path, doc, default=json_default)
 
 
 def write_outputs(result, json_path, csv_path, write_csv) -> None:

@@ -90,10 +90,8 @@ def render_frame(
 
 
 def write_png(path, color) -> None:
-    """Write an (h, w, 4) or (h, w, 3) uint8 top-down image as PNG."""
-    from PIL import Image
+    """Write an (h, w, 4) or (h, w, 3) uint8 top-down image as PNG (``fileio.write_png``: checked,
+    atomic, durable)."""
+    from parrender import fileio
 
-    arr = np.ascontiguousarray(color, dtype=np.uint8)
-    if arr.ndim != 3 or arr.shape[2] not in (3, 4):
-        raise ValueError(f"expected an (h, w, 3|4) uint8 image, got shape {arr.shape}")
-    Image.fromarray(arr, "RGBA" if arr.shape[2] == 4 else "RGB").save(str(path))
+    fileio.write_png(path, color)
