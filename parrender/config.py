@@ -727,18 +727,93 @@ def single_config() -> Config:
 
 
 def resolve_config(name_or_path: str | Path | None) -> Config:
-    """A config by path, or by the name of a shipped one (``db-2`` means ``configs/db-2.toml``)."""
+    """A config by path, or by the name of a shipped one (``db-2`` means the package's ``configs/db-2.toml``).
+
+    A model given where a config goes (``render -c my.ply``) is refused with a line saying where
+    models go; ``compare``'s ``-c`` takes several configs, and the models among them count as
+    models (``models_among``, applied by ``commands.args.models_given_as_configs``).
+    """
     if name_or_path is None:
         return load_config(shipped_config_path("single"))
+    if looks_like_model(name_or_path):
+        raise ConfigError(
+            f"{printable(str(name_or_path))}: a model, not a config: give the model before -c "
+            f"(parrender COMMAND MODEL -c CONFIG)"
+        )
     path = Path(name_or_path)
     if path.exists() or path.suffix == ".toml" or os.sep in str(name_or_path):
         return load_config(path)
     return load_config(shipped_config_path(str(name_or_path)))
 
 
+PLY_MAGIC = b"ply"
+"""The first bytes of every PLY file (the format's header line)."""
+MODEL_SUFFIX = ".ply"
+
+
+def looks_like_model(value: str | Path) -> bool:
+    """True when ``value`` names a model rather than a config: a ``synth:`` spec, a name ending in
+    ``.ply`` (whether or not the file exists: the model loader then says it is missing), or an
+    existing regular file that starts as a PLY does (``ply`` then a line end)."""
+    text = str(value)
+    if text.startswith("synth:") or Path(text).suffix.lower() == MODEL_SUFFIX:
+        return True
+    path = Path(text)
+    try:
+        if not path.is_file():  # a FIFO or a device is nobody's model: never opened here
+            return False
+        with path.open("rb") as f:
+            head = f.read(len(PLY_MAGIC) + 1)
+    except OSError:
+        return False
+    return head[: len(PLY_MAGIC)] == PLY_MAGIC and head[len(PLY_MAGIC) :] in (b"\n", b"\r")
+
+
+def models_among(values) -> tuple[list, list]:
+    """Split ``-c`` values into ``(configs, models)``: ``compare -c db-2 2d-2 my.ply`` means the
+    configs db-2 and 2d-2 and the model my.ply (``looks_like_model``)."""
+    configs, models = [], []
+    for value in values:
+        (models if looks_like_model(value) else configs).append(value)
+    return configs, models
+
+
+SHIPPED_DATA = "configs"
+"""The package folder holding the shipped configs (``*.toml``) and, in ``paths/``, the camera paths;
+the repository's top-level ``configs`` is a link to it."""
+
+
+def shipped_data_dir() -> Path:
+    """The package's folder of shipped configs and camera paths, found through ``importlib.resources``
+    (the same folder for a wheel install and an editable one)."""
+    from importlib.resources import files
+
+    folder = files("parrender").joinpath(SHIPPED_DATA)
+    # parrender installs as plain files (a wheel unpacks, an editable install points at the source),
+    # so the resource is a real folder that Path globbing and os.open can use
+    return Path(str(folder))
+
+
 def shipped_config_dir() -> Path:
-    """The folder of shipped configs: the repository's ``configs/`` (the package installs editable)."""
-    return Path(__file__).resolve().parent.parent / "configs"
+    """The folder of shipped configs (``shipped_data_dir``)."""
+    return shipped_data_dir()
+
+
+def shipped_paths_dir() -> Path:
+    """The folder of shipped camera paths (``paths/`` of ``shipped_data_dir``)."""
+    return shipped_data_dir() / "paths"
+
+
+def shipped_camera_path(name: str) -> Path:
+    """Path of a shipped camera path by name (``fly-past`` means ``paths/fly-past.path``); a
+    ``ConfigError`` lists the shipped names when unknown."""
+    path = shipped_paths_dir() / f"{name}.path"
+    if not path.is_file():
+        names = ", ".join(sorted(p.stem for p in shipped_paths_dir().glob("*.path")))
+        raise ConfigError(
+            f"{printable(name)}: no such camera path file, and not a shipped path (shipped: {names})"
+        )
+    return path
 
 
 def shipped_config_path(name: str) -> Path:
@@ -746,5 +821,7 @@ def shipped_config_path(name: str) -> Path:
     path = shipped_config_dir() / f"{name}.toml"
     if not path.exists():
         names = ", ".join(sorted(p.stem for p in shipped_config_dir().glob("*.toml")))
-        raise ConfigError(f"{name}: no such config file, and not a shipped config (shipped: {names})")
+        raise ConfigError(
+            f"{printable(name)}: no such config file, and not a shipped config (shipped: {names})"
+        )
     return path

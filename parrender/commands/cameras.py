@@ -9,7 +9,20 @@ def read_camera_path(args):
     """The ``--camera-path`` file, loaded (None without one); read once, before the model, so a bad file fails first."""
     from parrender.render.camera import load_camera_path
 
-    return load_camera_path(args.camera_path) if args.camera_path is not None else None
+    return load_camera_path(camera_path_file(args.camera_path)) if args.camera_path is not None else None
+
+
+def camera_path_file(value):
+    """The file ``--camera-path`` names: a path, or the name of a shipped path (``fly-past``), as
+    ``-c`` takes a file or a shipped config's name."""
+    from pathlib import Path
+
+    from parrender.config import shipped_camera_path
+
+    path = Path(value)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path
+    return shipped_camera_path(str(value))
 
 
 def camera_from_args(args, tree=None, camera_path=None):
