@@ -1,8 +1,8 @@
-"""The ``parrender`` command line: ``info``, ``render``, ``bench``, ``compare``, ``trade`` and ``devices``.
+"""The ``parrender`` command line: the parser built from ``parrender.commands.COMMANDS``, and dispatch.
 
 Every expected failure (bad PLY, bad config, no EGL, a worker dying) prints one line
-``parrender: error: ...`` and exits 2; Ctrl-C exits 130, SIGTERM 143 (both after writing partial results). Set ``PARRENDER_DEBUG=1`` for tracebacks.
-The subcommands live in ``parrender.commands``; this module builds the parser from them and dispatches.
+``parrender: error: ...`` and exits 2; Ctrl-C exits 130, SIGTERM 143 (both after writing partial
+results, each with one line on stderr). Set ``PARRENDER_DEBUG=1`` for tracebacks.
 """
 
 from __future__ import annotations
@@ -13,14 +13,28 @@ import sys
 
 from parrender.text import printable
 
+DESCRIPTION = (
+    "parrender: a parallel polygon renderer. PLY meshes go into a balanced kd-tree; frames are split "
+    "across worker processes (sort-first tiles, sort-last kd-tree ranges, stereo, pixel and time "
+    "decompositions) and composited."
+)
+EPILOG = (
+    "Run 'parrender COMMAND --help' for a command's options. A model goes before -c "
+    "(parrender bench MODEL -c db-2); shipped configs: parrender/configs/ (single, 2d-2, db-2, ...). "
+    "PARRENDER_DEBUG=1 shows tracebacks."
+)
+
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every subcommand of ``parrender.commands``."""
+    """The argument parser with every subcommand of ``parrender.commands``; ``parrender --help``
+    lists each command with its one-line summary (its ``help``)."""
+    from parrender import __version__
     from parrender.commands import COMMANDS
     from parrender.commands.args import add_require_gpu_argument
 
-    parser = argparse.ArgumentParser(prog="parrender", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    parser = argparse.ArgumentParser(prog="parrender", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"parrender {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, title="commands")
     for command in COMMANDS:
         command_parser = command.register(sub)
         if command.RENDERS:
@@ -76,19 +90,25 @@ class _Termination:
 
     The handler raises ``KeyboardInterrupt``, so every command's interrupt path (stop the workers,
     release shared memory, write the partial results with ``complete: false``) runs unchanged;
-    ``main`` then reports 143 instead of 130.
+    ``main`` then reports 143 instead of 130, and the one line on stderr says ``terminated``
+    (``parrender.stopping``).
     """
 
     def __init__(self) -> None:
         self.received = False
 
     def __call__(self, signum, frame) -> None:
+        from parrender import stopping
+
         self.received = True
+        stopping.mark_terminated()
         raise KeyboardInterrupt
 
     def exit_code(self, code: int) -> int:
+        from parrender import stopping
+
         if self.received and code == 130:
-            print("parrender: terminated", file=sys.stderr)
+            stopping.report_stopped()  # unless the command reported the stop itself
             return 143
         return code
 
@@ -97,6 +117,9 @@ def _run(argv: list[str] | None) -> int:
     import signal
     import threading
 
+    from parrender import stopping
+
+    stopping.reset()
     termination = _Termination()
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, termination)
@@ -108,17 +131,20 @@ def _run(argv: list[str] | None) -> int:
 
 
 def _run_command(argv: list[str] | None) -> int:
-    from parrender.commands.args import apply_require_gpu
+    from parrender.commands.args import apply_require_gpu, models_given_as_configs
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        models_given_as_configs(args)
         apply_require_gpu(args)
         code = args.func(args)
         sys.stdout.flush()  # a closed pipe shows up here, not in the interpreter's exit
         return code
     except KeyboardInterrupt:
-        print("parrender: interrupted", file=sys.stderr)
+        from parrender.stopping import report_stopped
+
+        report_stopped()
         return 130
     except BrokenPipeError:
         # the reader went away (``parrender info | head``): stop quietly, as cat does; point stdout

@@ -23,6 +23,15 @@ MAX_SIDE = 16384
 """Largest output width or height."""
 DEFAULT_FRAMES = 100
 DEFAULT_WARMUP = 3
+VIEW_DISTANCE = (
+    "distance from the model's centre in normalized model units, in which the model's longest side "
+    "spans 2 (without --view the camera stands where the bounding sphere just fills the view: "
+    "2.6 to 4.5 at 16:9, as bench prints)"
+)
+"""What ``--view``'s distance means, written once: the mesh is normalized so its bounding box is
+centred on the origin with the longest side from -1 to 1 (``mesh.geometry.normalization_for``),
+and the orbit camera stands that far from the origin (``render.camera.Camera.orbit``)."""
+VIEW_HELP = f"orbit camera AZIMUTH,ELEVATION,DISTANCE: azimuth and elevation in degrees, {VIEW_DISTANCE}"
 REQUIRE_GPU_HELP = (
     "refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
     "timings then measure the CPU, not a GPU"
@@ -57,7 +66,7 @@ def bounded(number, lo, hi, expected: str, unit: str = ""):
 
 
 def parse_view(text: str) -> tuple[float, float, float]:
-    """Parse ``azimuth,elevation,distance`` (degrees, degrees, model radii)."""
+    """Parse ``azimuth,elevation,distance`` (degrees, degrees, ``VIEW_DISTANCE``)."""
     try:
         a, e, d = (float(v) for v in text.split(","))
     except ValueError:
@@ -107,6 +116,26 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-cache", action="store_true", help="build the tree without reading or writing the cache"
     )
+
+
+def models_given_as_configs(args) -> None:
+    """Apply the "model after -c" rule: where ``-c`` takes several configs (``compare -c db-2 2d-2
+    my.ply``), the values that name models (``config.looks_like_model``: a ``.ply`` name, a
+    ``synth:`` spec, a file that starts as a PLY) are the command's models, after those given
+    before ``-c``. A command with one ``-c`` value refuses a model there (``config.resolve_config``).
+    """
+    from parrender.config import models_among
+
+    configs = getattr(args, "config", None)
+    if not isinstance(configs, list) or not isinstance(getattr(args, "model", None), list):
+        return
+    args.config, models = models_among(configs)
+    args.model = [*args.model, *models]
+    if not args.config:
+        raise ValueError(
+            "-c: no config given, only models (" + ", ".join(printable(m) for m in models) + "): "
+            "give the models first, then -c CONFIG..."
+        )
 
 
 def build_params(args):
@@ -253,7 +282,7 @@ def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
         type=parse_view,
         default=None,
         metavar="AZ,EL,DIST",
-        help="orbit camera: azimuth and elevation in degrees, distance in model radii",
+        help=VIEW_HELP,
     )
     parser.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
     parser.add_argument("--frame", type=int, default=0, help="frame of the camera path or spin (default 0)")

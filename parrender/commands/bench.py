@@ -10,7 +10,6 @@ no shared memory, no compositing) so that the engine's own cost shows.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from parrender import knobs
@@ -28,6 +27,7 @@ from parrender.commands.args import (
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.summary import OVERHEAD_DEFINITION
+from parrender.stopping import report_stopped
 
 NAME = "bench"
 RENDERS = True
@@ -152,7 +152,7 @@ def _run(args) -> int:
     _print_samples(result, args.idle_aa)
     _write_outputs(args, result)
     if result.interrupted:
-        print("parrender: interrupted", file=sys.stderr)
+        report_stopped()
         return INTERRUPTED_EXIT
     return 0
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import sys
 import time
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from parrender.commands.args import (
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_PICTURE_FRAME
 from parrender.measure.summary import OVERHEAD_DEFINITION
+from parrender.stopping import report_stopped
 
 NAME = "compare"
 RENDERS = True
@@ -141,7 +141,7 @@ def run(args) -> int:
             models.append((model, time.perf_counter() - t0))
     except KeyboardInterrupt:
         progress.clear()
-        print("parrender: interrupted", file=sys.stderr)
+        report_stopped()
         return 130
     progress.clear()
 
@@ -192,6 +192,6 @@ def run(args) -> int:
         print()
     print(f"wrote {paths['html']}, {paths['json'].name}, {paths['md'].name}")
     if not doc["complete"]:
-        print("parrender: interrupted (report holds the finished runs)", file=sys.stderr)
+        report_stopped("report holds the finished runs")
         return 130
     return 0

@@ -17,6 +17,7 @@ from parrender.commands.args import (
     render_settings_from_args,
 )
 from parrender.commands.cameras import camera_from_args, read_camera_path
+from parrender.stopping import report_stopped
 
 NAME = "render"
 RENDERS = True
@@ -189,7 +190,7 @@ def _render_across_ranks(args, config, camera_path) -> int:
             on_image=lambda index, image: frames.append(image.copy()),
         )
         if run.interrupted or not frames:
-            print("parrender: interrupted", file=sys.stderr)
+            report_stopped()
             sys.stdout.flush()
             loop.end_interrupted()
             return INTERRUPTED_EXIT

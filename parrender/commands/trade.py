@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 from parrender import knobs
@@ -26,6 +25,7 @@ from parrender.commands.args import (
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.trade import DEFAULT_FRAMES, FULL, GROUND_TRUTH_SAMPLES, SETTINGS
+from parrender.stopping import report_stopped
 
 NAME = "trade"
 RENDERS = True
@@ -174,7 +174,7 @@ def run(args) -> int:
         plot_trade(args.plot, doc)
         print(f"wrote {args.plot}")
     if not doc["complete"]:
-        print("parrender: interrupted", file=sys.stderr)
+        report_stopped()
         return 130
     if failure is not None:
         raise failure

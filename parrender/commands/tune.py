@@ -4,10 +4,10 @@ the fastest for this model, size and camera as a config file (``measure.tune`` r
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from parrender.commands.args import (
+    VIEW_HELP,
     add_model_arguments,
     check_writable,
     load_model_showing_progress,
@@ -16,6 +16,7 @@ from parrender.commands.args import (
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
 from parrender.measure.tune import BASELINE, DEFAULT_BUDGET_S, ROUNDS, WARMUP
+from parrender.stopping import report_stopped
 
 NAME = "tune"
 RENDERS = True
@@ -59,7 +60,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         type=parse_view,
         default=None,
         metavar="AZ,EL,DIST",
-        help="spin from this orbit camera: azimuth and elevation in degrees, distance in model radii",
+        help=f"spin from this {VIEW_HELP}",
     )
     parser.add_argument(
         "--budget",
@@ -126,7 +127,7 @@ def run(args) -> int:
         )
         print(f"wrote {args.json}")
     if result.interrupted:
-        print("parrender: interrupted", file=sys.stderr)
+        report_stopped()
         return INTERRUPTED_EXIT
     if best is None:
         raise ValueError(

@@ -26,6 +26,7 @@ from parrender.cluster.balance import balancer_for, imbalance, share_json
 from parrender.cluster.launch import ClusterSetup, started
 from parrender.measure.run import machine_info, plain
 from parrender.measure.summary import stats_ms
+from parrender.stopping import report_stopped
 
 SCHEMA = "parrender-cluster-bench"
 SCHEMA_VERSION = 1
@@ -354,7 +355,7 @@ def run_cluster_bench(request: BenchRequest) -> int:
         print(format_report(result))
         write_outputs(result, request.json, request.csv, write_csv)
         if run.interrupted:
-            print("parrender: interrupted", file=sys.stderr)
+            report_stopped()
             sys.stdout.flush()
             loop.end_interrupted()
         return 0
