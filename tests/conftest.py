@@ -3,8 +3,26 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
+
+TEST_MODELS_ENV = "PARRENDER_TEST_MODELS"
+"""The models folder the tests read real scans from, when it is not ``../shared/models`` beside the clone."""
+
+
+def models_dir() -> Path:
+    """The folder of real PLY models for the tests: ``$PARRENDER_TEST_MODELS`` when set (a leading
+    ``~`` expanded), else ``shared/models`` beside the repository. Tests that need a model skip
+    when it is not there."""
+    given = os.environ.get(TEST_MODELS_ENV, "").strip()
+    if given:
+        return Path(given).expanduser()
+    return Path(__file__).resolve().parents[1].parent / "shared" / "models"
+
+
+MODELS = models_dir()
+"""``models_dir()``, read once when the tests are collected."""
 
 GOLDEN_TOLERANCES = {
     # (threshold, max_bad): a pixel is off when a channel differs by more than threshold; the image

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import MODELS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -40,7 +41,7 @@ from parrender.mesh.ply import PlyError, read_ply, write_ply
 from parrender.mesh.synth import sphere
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED_MODELS = ROOT.parent / "shared" / "models"
+SHARED_MODELS = MODELS
 
 sys.path.insert(0, str(ROOT / "scripts"))
 import fuzz_ply

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import MODELS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -318,7 +317,7 @@ def test_int64_triangles_and_float64_positions_are_accepted():
         assert np.array_equal(arr, getattr(b, name)), name
 
 
-REAL_MODEL = Path(__file__).resolve().parents[1].parent / "shared" / "models" / "bunny_res2.ply"
+REAL_MODEL = MODELS / "bunny_res2.ply"
 
 
 @pytest.mark.skipif(not REAL_MODEL.exists(), reason="shared models not available")

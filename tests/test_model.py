@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import MODELS
 
 from parrender import fileio
 from parrender.mesh import cache, model, synth
@@ -18,7 +19,7 @@ from parrender.mesh.cache import CacheWarning, load_tree, read_header
 from parrender.mesh.model import cache_path_for, load_model
 from parrender.mesh.tree import BuildParams
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "models"
+SHARED = MODELS
 SPEC = "synth:sphere:3000"
 
 

@@ -13,13 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 plyfile = pytest.importorskip("plyfile")
+from conftest import MODELS
 from plyfile import PlyData, PlyElement
 from test_ply_layouts import strip_reference
 
 from parrender.mesh.mesh import Mesh
 from parrender.mesh.ply import PlyError, read_ply, read_ply_header, write_ply
 
-MODELS = Path(__file__).resolve().parents[1].parent / "shared" / "models"
 MODEL_FILES = sorted(MODELS.glob("*.ply")) if MODELS.is_dir() else []
 
 

@@ -21,6 +21,8 @@ from parrender.stopping import report_stopped
 
 NAME = "render"
 RENDERS = True
+DEFAULT_OUTPUT = Path("frame.png")
+"""The PNG written without ``-o`` (in the current folder); the line printed says so."""
 BALANCE_SETTLE_FRAMES = 10
 """Frames of the same camera rendered before the written one when the config balances: the load
 equalizer's tests converge within 10 frames, so the picture shows the settled split."""
@@ -36,7 +38,13 @@ def register(subparsers) -> argparse.ArgumentParser:
         description="Render one frame, in-process, or through the engine with -c CONFIG.",
     )
     add_model_arguments(parser)
-    parser.add_argument("-o", "--output", type=Path, default=Path("frame.png"), help="PNG to write")
+    parser.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=None,
+        help=f"PNG to write (default: {DEFAULT_OUTPUT} in the current folder); the path written is printed",
+    )
     parser.add_argument(
         "-c", "--config", default=None, help="decomposition config (file or shipped name, e.g. db-2)"
     )
@@ -68,11 +76,21 @@ def run(args) -> int:
     return quiet_off_root(_run, args)
 
 
-def _run(args) -> int:
+def wrote_line(args, details: str) -> str:
+    """The line ``render`` prints once the PNG is written: its path (absolute when ``-o`` was left
+    out, with a note that it is the default) and ``details`` of the frame."""
+    if args.output_is_default:
+        return f"wrote {args.output.absolute()} ({details}; the default output: -o PATH writes elsewhere)"
+    return f"wrote {args.output} ({details})"
 
+
+def _run(args) -> int:
     from parrender.render.accumulate import render_accumulated
     from parrender.render.single import render_frame, write_png
 
+    args.output_is_default = args.output is None
+    if args.output_is_default:
+        args.output = DEFAULT_OUTPUT
     if args.depth is not None and args.depth.suffix != ".npy":
         args.depth = args.depth.with_name(args.depth.name + ".npy")  # the name np.save would have used
     check_writable(args.output, "-o")
@@ -102,7 +120,7 @@ def _run(args) -> int:
                 settings.aa,
             )
             write_png(args.output, color)
-            print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel)")
+            print(wrote_line(args, f"{args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel"))
             return 0
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
@@ -111,7 +129,9 @@ def _run(args) -> int:
 
             fileio.write_npy(args.depth, frame.depth)
         print(
-            f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)"
+            wrote_line(
+                args, f"{args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn"
+            )
         )
         return 0
     from parrender.measure.antialias import AntiAliased
@@ -129,9 +149,12 @@ def _run(args) -> int:
         timings = target.last_timings
     write_png(args.output, image)
     print(
-        f"wrote {args.output} ({args.size[0]}x{args.size[1]}, config {config.name}, "
-        f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
-        f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)"
+        wrote_line(
+            args,
+            f"{args.size[0]}x{args.size[1]}, config {config.name}, {engine.plan.worker_count} workers, "
+            f"{timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
+            f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s",
+        )
     )
     return 0
 
@@ -197,7 +220,10 @@ def _render_across_ranks(args, config, camera_path) -> int:
         height, width = frames[0].shape
         write_png(args.output, frames[0].view(np.uint8).reshape(height, width, 4))
         print(
-            f"wrote {args.output} ({width}x{height}, config {config.name}, {setup.comm.size} ranks, "
-            f"{setup.strategy_name} between them, frame {run.frames[0].wall * 1000:.1f} ms)"
+            wrote_line(
+                args,
+                f"{width}x{height}, config {config.name}, {setup.comm.size} ranks, "
+                f"{setup.strategy_name} between them, frame {run.frames[0].wall * 1000:.1f} ms",
+            )
         )
     return 0

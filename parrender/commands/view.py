@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from parrender.commands.args import (
     add_model_arguments,
     add_render_arguments,
     bounded,
+    check_writable,
     load_model_from_args,
     parse_size,
     render_settings_from_args,
@@ -72,7 +74,16 @@ def register(subparsers) -> argparse.ArgumentParser:
         default=DEFAULT_JPEG_QUALITY,
         help=f"JPEG quality of moving frames (default {DEFAULT_JPEG_QUALITY}; q / Q change it live)",
     )
-    parser.add_argument(
+    shots = parser.add_mutually_exclusive_group()
+    shots.add_argument(
+        "--screenshot",
+        type=Path,
+        default=None,
+        metavar="PNG",
+        help="take a picture instead of serving: headless Chromium opens the page, waits until the "
+        "first frame is painted, and the header bar and frame are written to PNG",
+    )
+    shots.add_argument(
         "--measure",
         type=_seconds,
         nargs="?",
@@ -101,7 +112,6 @@ def make_engine(config, model, size, settings):
 def menu_configs(first: str) -> tuple[dict, str]:
     """The config menu (shipped configs by name, plus ``first`` when it is a file) and ``first``'s entry in it."""
     import warnings
-    from pathlib import Path
 
     from parrender.config import ConfigError, load_config, resolve_config, shipped_config_dir
     from parrender.text import printable
@@ -141,6 +151,7 @@ def run(args) -> int:
         raise ValueError(
             f"--host {args.host}: serving beyond this machine needs --token (a random one: --token alone)"
         )
+    check_writable(args.screenshot, "--screenshot")
     configs, first = menu_configs(args.config)
     model = load_model_from_args(args)
     settings = render_settings_from_args(args)
@@ -154,7 +165,12 @@ def run(args) -> int:
     )
     try:
         host.start()
-        if args.measure is None:
+        if args.screenshot is not None:
+            from parrender.view.screenshot import screenshot_view
+
+            width, height = asyncio.run(screenshot_view(host, options, args.screenshot))
+            print(f"wrote {args.screenshot} ({width}x{height}: the page with its first frame)")
+        elif args.measure is None:
             asyncio.run(serve(host, options, args.host, args.port))
         else:
             from parrender.view.measure import measure_view

@@ -1,0 +1,63 @@
+"""``view --screenshot``: the page as a browser shows it, taken by the view's own headless Chromium.
+
+A headless browser pointed at the view by hand takes its picture when the page has loaded, before
+the first frame has come over the WebSocket (the shot shows the header bar alone). Here the
+browser (``view.cdp``) opens the page on a free loopback port, waits until the page has drawn the
+lossless still of the first view (a PNG frame, after the moving JPEG ones) and the browser has
+painted it, then captures the header bar and the frame and writes the PNG.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from parrender import fileio
+from parrender.view.app import serve
+from parrender.view.cdp import Browser, find_browser
+from parrender.view.host import EngineHost
+from parrender.view.server import ViewOptions, ViewServer
+
+FIRST_FRAME_TIMEOUT_S = 120.0
+"""How long the page may take to show its first still (engine start-up and JIT warm-up included)."""
+STILL_SHOWN = (
+    "window.parrenderView && window.parrenderView.last && window.parrenderView.last.format === 'png'"
+)
+"""True once the page has drawn a lossless still (``view.js`` counts a frame after drawing it)."""
+PAINTED = "new Promise((done) => requestAnimationFrame(() => requestAnimationFrame(() => done(true))))"
+"""Resolves after two animation frames: the canvas drawn by then is on screen, so in the capture."""
+PAGE_BOX = (
+    "(() => { const r = document.getElementById('stage').getBoundingClientRect();"
+    " return [Math.ceil(r.right), Math.ceil(r.bottom)]; })()"
+)
+"""Width and height of the page down to the frame's bottom edge (header bar and frame)."""
+MARGIN = (40, 120)
+"""Browser window beyond the frame size: room for the header bar, so nothing is cut."""
+
+
+async def screenshot_view(
+    host: EngineHost, options: ViewOptions, path: Path, timeout: float = FIRST_FRAME_TIMEOUT_S
+) -> tuple[int, int]:
+    """Serve the view on a free loopback port, take the page's picture once its first still is
+    painted, write it to ``path`` (PNG) and return its size (width, height)."""
+    if find_browser() is None:
+        raise ValueError(
+            "--screenshot drives headless Chromium, and there is none on PATH (apt-get install chromium)"
+        )
+    taken: list[tuple[int, int]] = []
+
+    async def scenario(server: ViewServer, url: str) -> None:
+        width, height = host.size
+        browser = await Browser.launch(width + MARGIN[0], height + MARGIN[1])
+        try:
+            await browser.goto(url)
+            await browser.wait_for(STILL_SHOWN, timeout)
+            await browser.evaluate(PAINTED)
+            box_width, box_height = await browser.evaluate(PAGE_BOX)
+            png = await browser.screenshot(0, 0, box_width, box_height)
+        finally:
+            await browser.close()
+        fileio.write_bytes(path, png)
+        taken.append((box_width, box_height))
+
+    await serve(host, options, "127.0.0.1", 0, until=scenario)
+    return taken[0]
