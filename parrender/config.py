@@ -14,8 +14,9 @@ A config says *who renders what* (the compound tree, after Equalizer) and a few 
 
 ``[engine]`` keys: ``compositing`` (``serial`` | ``direct-send``), ``frame_timeout_s``,
 ``startup_timeout_s``, ``lp_num_threads`` (an integer or ``"auto"``), ``on_worker_failure`` and
-``max_restarts``: under ``"fail"`` (the default) a worker that dies, hangs past the frame timeout or
-reports an error raises ``WorkerError``; under ``"restart"`` the engine replaces it and redoes its
+``max_restarts``: under ``"fail"`` (the default) a worker that dies, hangs past the frame timeout (the
+first frame, still start-up, has the start-up timeout: a fresh install compiles the workers' kernels
+in it) or reports an error raises ``WorkerError``; under ``"restart"`` the engine replaces it and redoes its
 part of the frame, at most ``max_restarts`` times (default 3) over the engine's life.
 Frame-level speed/accuracy knobs: ``depth_transfer`` (``"float32"``, the default, or ``"unorm16"``:
 DB workers hand their depth to compositing quantised to 16 bits, half the bytes),

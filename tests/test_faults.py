@@ -142,15 +142,19 @@ def test_fail_policy_names_worker_task_and_exit_code(kind, exit_text, egl, model
     assert_nothing_left(pids, segment)
 
 
-def test_hung_worker_trips_frame_timeout(egl, model, tmp_path, monkeypatch):
-    monkeypatch.setenv(FAULT_ENV, "worker=0,frame=1,kind=hang")
-    config = load_config(write_config(tmp_path, "frame_timeout_s = 1"))
+@pytest.mark.parametrize("frame, waited", [(1, 20), (2, 1)])
+def test_hung_worker_trips_frame_timeout(egl, model, tmp_path, monkeypatch, frame, waited):
+    # the first frame is start-up (a fresh install compiles the workers' kernels in it): it may take
+    # the start-up timeout; every later frame the frame timeout
+    monkeypatch.setenv(FAULT_ENV, f"worker=0,frame={frame},kind=hang")
+    config = load_config(write_config(tmp_path, "frame_timeout_s = 1\nstartup_timeout_s = 20"))
     engine = Engine(config, model, size=SIZE).start()
     pids, segment = [w["pid"] for w in engine.worker_info], engine.memory.name
     with pytest.raises(
-        WorkerError, match=r"timed out after 1 s waiting for 'done' of frame 1 from worker 0 "
+        WorkerError, match=rf"timed out after {waited} s waiting for 'done' of frame {frame} from worker 0 "
     ):
-        engine.render(cameras()[0])
+        for camera in cameras()[:frame]:
+            engine.render(camera)
     assert engine._closed, "a failed frame stops the engine"
     assert_nothing_left(pids, segment)
 

@@ -542,6 +542,10 @@ class Engine:
         supervisor.frame_id = frame_id
         timings = FrameTimings(frame_id)
         plan, memory, timeout = jobs.plan, self.memory, self.config.engine.frame_timeout_s
+        if frame_id == 1:
+            # the first frame is still start-up: after a fresh install nothing is in numba's cache, so
+            # the workers compile their culling and compositing kernels while drawing and compositing it
+            timeout = max(timeout, self.config.engine.startup_timeout_s)
         shares = plan.shares
         replies = supervisor.collect(Drawn, frame_id, pending.live, timeout, resend=pending.draws)
         t_done = time.perf_counter()
