@@ -151,7 +151,11 @@ def run(args) -> int:
         raise ValueError(
             f"--host {args.host}: serving beyond this machine needs --token (a random one: --token alone)"
         )
-    check_writable(args.screenshot, "--screenshot")
+    if args.screenshot is not None:
+        from parrender.view.screenshot import require_browser
+
+        check_writable(args.screenshot, "--screenshot")
+        require_browser()  # before the model loads and the engine starts
     configs, first = menu_configs(args.config)
     model = load_model_from_args(args)
     settings = render_settings_from_args(args)

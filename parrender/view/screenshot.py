@@ -34,15 +34,21 @@ MARGIN = (40, 120)
 """Browser window beyond the frame size: room for the header bar, so nothing is cut."""
 
 
+NO_BROWSER = "--screenshot drives headless Chromium, and there is none on PATH (apt-get install chromium)"
+
+
+def require_browser() -> None:
+    """Refuse (a one-line ``ValueError``) when there is no Chromium to take the picture with."""
+    if find_browser() is None:
+        raise ValueError(NO_BROWSER)
+
+
 async def screenshot_view(
     host: EngineHost, options: ViewOptions, path: Path, timeout: float = FIRST_FRAME_TIMEOUT_S
 ) -> tuple[int, int]:
     """Serve the view on a free loopback port, take the page's picture once its first still is
     painted, write it to ``path`` (PNG) and return its size (width, height)."""
-    if find_browser() is None:
-        raise ValueError(
-            "--screenshot drives headless Chromium, and there is none on PATH (apt-get install chromium)"
-        )
+    require_browser()
     taken: list[tuple[int, int]] = []
 
     async def scenario(server: ViewServer, url: str) -> None:
