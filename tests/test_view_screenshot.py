@@ -52,5 +52,7 @@ def test_screenshot_shows_the_header_and_the_first_frame(egl, tmp_path):
     height, width, _ = image.shape
     assert width >= SIZE[0] and height > SIZE[1], "the header bar above the frame"
     frame = image[height - SIZE[1] :, : SIZE[0]]  # the frame ends the page's bottom edge
+    page = np.array([0x11, 0x11, 0x11])  # view.css: the page background, never the frame's
+    assert not (frame == page).all(axis=(1, 2)).any(), "part of the frame is not painted"
     lit = (frame.max(axis=2) > 20).mean()
     assert 0.05 < lit < 0.95 and frame.std() > 10, f"the frame is blank or flat ({lit:.1%} lit)"

@@ -27,7 +27,7 @@ PAINTED = "new Promise((done) => requestAnimationFrame(() => requestAnimationFra
 """Resolves after two animation frames: the canvas drawn by then is on screen, so in the capture."""
 PAGE_BOX = (
     "(() => { const r = document.getElementById('stage').getBoundingClientRect();"
-    " return [Math.ceil(r.right), Math.ceil(r.bottom)]; })()"
+    " return [Math.round(r.right), Math.round(r.bottom)]; })()"
 )
 """Width and height of the page down to the frame's bottom edge (header bar and frame)."""
 MARGIN = (40, 120)
@@ -53,8 +53,18 @@ async def screenshot_view(
 
     async def scenario(server: ViewServer, url: str) -> None:
         width, height = host.size
-        browser = await Browser.launch(width + MARGIN[0], height + MARGIN[1])
+        window = (width + MARGIN[0], height + MARGIN[1])
+        browser = await Browser.launch(*window)
         try:
+            # the viewport of a headless window is smaller than the window by the browser's own
+            # bars, and what lies outside the viewport is not painted: fix the viewport's size
+            await browser.call(
+                "Emulation.setDeviceMetricsOverride",
+                width=window[0],
+                height=window[1],
+                deviceScaleFactor=1,
+                mobile=False,
+            )
             await browser.goto(url)
             await browser.wait_for(STILL_SHOWN, timeout)
             await browser.evaluate(PAINTED)
