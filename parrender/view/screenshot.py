@@ -43,6 +43,14 @@ def require_browser() -> None:
         raise ValueError(NO_BROWSER)
 
 
+async def viewport(browser: Browser, width: int, height: int) -> None:
+    """Set the page's viewport to ``width`` x ``height``: a headless window's viewport is smaller
+    than the window by the browser's own bars, and nothing outside the viewport is painted."""
+    await browser.call(
+        "Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False
+    )
+
+
 async def screenshot_view(
     host: EngineHost, options: ViewOptions, path: Path, timeout: float = FIRST_FRAME_TIMEOUT_S
 ) -> tuple[int, int]:
@@ -56,19 +64,14 @@ async def screenshot_view(
         window = (width + MARGIN[0], height + MARGIN[1])
         browser = await Browser.launch(*window)
         try:
-            # the viewport of a headless window is smaller than the window by the browser's own
-            # bars, and what lies outside the viewport is not painted: fix the viewport's size
-            await browser.call(
-                "Emulation.setDeviceMetricsOverride",
-                width=window[0],
-                height=window[1],
-                deviceScaleFactor=1,
-                mobile=False,
-            )
+            await viewport(browser, *window)
             await browser.goto(url)
             await browser.wait_for(STILL_SHOWN, timeout)
-            await browser.evaluate(PAINTED)
             box_width, box_height = await browser.evaluate(PAGE_BOX)
+            if box_height > window[1]:  # a narrow window wraps the header bar onto more lines
+                await viewport(browser, window[0], box_height)
+                box_width, box_height = await browser.evaluate(PAGE_BOX)
+            await browser.evaluate(PAINTED)
             png = await browser.screenshot(0, 0, box_width, box_height)
         finally:
             await browser.close()
