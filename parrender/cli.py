@@ -18,11 +18,19 @@ DESCRIPTION = (
     "across worker processes (sort-first tiles, sort-last kd-tree ranges, stereo, pixel and time "
     "decompositions) and composited."
 )
+HELP_WIDTH = 78
 EPILOG = (
     "Run 'parrender COMMAND --help' for a command's options. A model goes before -c "
-    "(parrender bench MODEL -c db-2); shipped configs: parrender/configs/ (single, 2d-2, db-2, ...). "
-    "PARRENDER_DEBUG=1 shows tracebacks."
+    "(parrender bench MODEL -c db-2). Shipped configs (-c NAME): {configs}. Shipped camera paths "
+    "(--camera-path NAME): {paths}. PARRENDER_DEBUG=1 shows tracebacks."
 )
+
+
+def _wrapped(text: str) -> str:
+    """``text`` filled to the help's width, never breaking a name at its hyphen (``cluster-db-2x2``)."""
+    import textwrap
+
+    return textwrap.fill(text, HELP_WIDTH, break_on_hyphens=False)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,8 +39,18 @@ def build_parser() -> argparse.ArgumentParser:
     from parrender import __version__
     from parrender.commands import COMMANDS
     from parrender.commands.args import add_require_gpu_argument
+    from parrender.config import shipped_config_dir, shipped_paths_dir
 
-    parser = argparse.ArgumentParser(prog="parrender", description=DESCRIPTION, epilog=EPILOG)
+    epilog = EPILOG.format(
+        configs=", ".join(sorted(p.stem for p in shipped_config_dir().glob("*.toml"))),
+        paths=", ".join(sorted(p.stem for p in shipped_paths_dir().glob("*.path"))),
+    )
+    parser = argparse.ArgumentParser(
+        prog="parrender",
+        description=_wrapped(DESCRIPTION),
+        epilog=_wrapped(epilog),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"parrender {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, title="commands")
     for command in COMMANDS:

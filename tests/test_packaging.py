@@ -123,6 +123,10 @@ def test_top_level_help_lists_every_command_with_its_summary_in_plain_text(capsy
     for name, summary in summaries.items():
         assert f"{name} {summary}" in text, name
     assert "`" not in text, "reST markup in the help"
+    from parrender.config import shipped_config_dir
+
+    for config in shipped_config_dir().glob("*.toml"):
+        assert re.search(rf"[ (]{re.escape(config.stem)}[,.]", text), f"{config.stem} not named"
 
 
 def test_the_view_distance_is_defined_once_and_true(capsys):

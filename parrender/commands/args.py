@@ -32,6 +32,7 @@ VIEW_DISTANCE = (
 centred on the origin with the longest side from -1 to 1 (``mesh.geometry.normalization_for``),
 and the orbit camera stands that far from the origin (``render.camera.Camera.orbit``)."""
 VIEW_HELP = f"orbit camera AZIMUTH,ELEVATION,DISTANCE: azimuth and elevation in degrees, {VIEW_DISTANCE}"
+CAMERA_PATH_HELP = "eqPly camera path file, or a shipped path's name (fly-past; parrender --help lists them)"
 REQUIRE_GPU_HELP = (
     "refuse to run (exit 2) when a context is a software rasterizer (llvmpipe, softpipe, ...): "
     "timings then measure the CPU, not a GPU"
@@ -284,7 +285,7 @@ def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="AZ,EL,DIST",
         help=VIEW_HELP,
     )
-    parser.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
+    parser.add_argument("--camera-path", type=Path, default=None, help=CAMERA_PATH_HELP)
     parser.add_argument("--frame", type=int, default=0, help="frame of the camera path or spin (default 0)")
 
 

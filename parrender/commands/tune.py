@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from parrender.commands.args import (
+    CAMERA_PATH_HELP,
     VIEW_HELP,
     add_model_arguments,
     check_writable,
@@ -54,7 +55,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         help=f"WIDTHxHEIGHT (default {DEFAULT_SIZE[0]}x{DEFAULT_SIZE[1]})",
     )
     cameras = parser.add_mutually_exclusive_group()
-    cameras.add_argument("--camera-path", type=Path, default=None, help="eqPly camera path file")
+    cameras.add_argument("--camera-path", type=Path, default=None, help=CAMERA_PATH_HELP)
     cameras.add_argument(
         "--view",
         type=parse_view,
