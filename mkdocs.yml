@@ -1,0 +1,58 @@
+site_name: parrender
+site_description: A parallel polygon renderer in Python after eqPly
+docs_dir: docs
+strict: true
+exclude_docs: |
+  _incoming/
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+  links:
+    not_found: warn
+    anchors: warn
+    unrecognized_links: warn
+nav:
+  - Home: index.md
+  - Commands:
+      - Overview and inputs: commands.md
+      - info: info.md
+      - render: render.md
+      - bench: bench.md
+      - compare: compare.md
+      - trade: trade.md
+      - tune: tune.md
+      - view: view.md
+      - devices: devices.md
+  - Configs and compounds:
+      - Configs: configs.md
+      - Decompositions: decompositions.md
+      - Anti-aliasing: anti-aliasing.md
+      - Knob reference: knobs.md
+  - Load balancing:
+      - Load equalizer: load-balancing.md
+      - Tile queue: tile-queue.md
+      - Dynamic frame resolution: dfr.md
+  - Beyond one machine:
+      - MPI ranks: mpi.md
+      - Compositing between ranks: mpi-compositing.md
+  - Inside parrender:
+      - Architecture: architecture.md
+      - Extending: extending.md
+      - Development: development.md
+  - Measurements: measurements.md
