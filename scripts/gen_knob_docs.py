@@ -119,7 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         current = PAGE.read_text() if PAGE.exists() else ""
         if current != text:
-            print(f"{PAGE.relative_to(ROOT)} is out of date: run python scripts/gen_knob_docs.py", file=sys.stderr)
+            print(
+                f"{PAGE.relative_to(ROOT)} is out of date: run python scripts/gen_knob_docs.py",
+                file=sys.stderr,
+            )
             return 1
         return 0
     PAGE.write_text(text)

@@ -1,6 +1,6 @@
 """Make docs/picture.png: a frame of the default model and two of its decompositions in demo colours.
 
-Each panel is a real ``parrender render`` run (one context, then ``db-2`` and ``2d-2`` with
+Each panel is a real ``parrender render`` run (one context, then ``db-4`` and ``2d-4`` with
 ``--demo-colors``), so the picture shows what the code draws today whenever it is rerun:
 
     python scripts/make_picture.py                  # docs/picture.png, three 480x270 panels
@@ -20,16 +20,18 @@ from PIL import Image, ImageDraw
 ROOT = Path(__file__).resolve().parents[1]
 PANELS = (
     ("one context", []),
-    ("db-2: kd-tree halves, depth-composited", ["-c", "db-2", "--demo-colors"]),
-    ("2d-2: screen tiles", ["-c", "2d-2", "--demo-colors"]),
+    ("db-4: kd-tree ranges, depth-composited", ["-c", "db-4", "--demo-colors"]),
+    ("2d-4: 2x2 screen tiles", ["-c", "2d-4", "--demo-colors"]),
 )
+FRAME = "40"
+"""Frame of the default spin (one degree a frame): turned, so the kd-tree blocks show in depth."""
 LABEL_HEIGHT = 22
 
 
 def render_panel(args: list[str], size: str, out: Path, model: str | None) -> Image.Image:
     """One ``parrender render`` of the model to ``out``, read back as an RGB image."""
     cmd = [sys.executable, "-m", "parrender.cli", "render", *([model] if model else [])]
-    cmd += [*args, "--size", size, "-o", str(out)]  # the default camera: the model fills the view
+    cmd += [*args, "--size", size, "--frame", FRAME, "-o", str(out)]
     done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
     if done.returncode != 0:  # render has printed its one-line reason on stderr
         raise SystemExit(f"make_picture: {' '.join(cmd[2:])} failed (exit {done.returncode})")
