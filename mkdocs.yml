@@ -6,6 +6,7 @@ exclude_docs: |
   _incoming/
 theme:
   name: material
+  font: false        # system fonts: the site loads nothing from other hosts
   features:
     - navigation.sections
     - navigation.top
