@@ -32,6 +32,7 @@ nav:
   - Home: index.md
   - Commands:
       - Overview and inputs: commands.md
+      - Command-line reference: cli.md
       - info: info.md
       - render: render.md
       - bench: bench.md

@@ -87,3 +87,39 @@ def test_site_builds_strictly(tmp_path):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "site" / "knobs" / "index.html").is_file()
+
+
+def test_cli_page_is_what_the_parser_generates():
+    gen = load_script("gen_cli_docs")
+    committed = (ROOT / "docs" / "cli.md").read_text()
+    assert committed == gen.render_page(), "docs/cli.md is stale: run python scripts/gen_cli_docs.py"
+
+
+def test_cli_page_names_every_command_and_option():
+    from parrender.cli import build_parser
+
+    gen = load_script("gen_cli_docs")
+    parser = build_parser()
+    page = gen.render_page(parser)
+    for name, sub in gen.subcommands(parser).items():
+        assert f"## {name}\n" in page
+        for action in sub._actions:
+            if action.dest == "help":
+                continue
+            # knob flags link to the knob reference under their positive spelling
+            options = (
+                [knobs.BY_NAME[action.dest].flag] if action.dest in knobs.BY_NAME else action.option_strings
+            )
+            for option in options:
+                assert option in page, f"{name} {option} missing from docs/cli.md"
+
+
+def test_cli_page_follows_a_new_option():
+    from parrender.cli import build_parser
+
+    gen = load_script("gen_cli_docs")
+    parser = build_parser()
+    before = gen.render_page(parser)
+    gen.subcommands(parser)["info"].add_argument("--test-only-flag", help="a flag for this test")
+    after = gen.render_page(parser)
+    assert "--test-only-flag" in after and "--test-only-flag" not in before
