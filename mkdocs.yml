@@ -30,6 +30,7 @@ validation:
     unrecognized_links: warn
 nav:
   - Home: index.md
+  - Install: install.md
   - Commands:
       - Overview and inputs: commands.md
       - Command-line reference: cli.md
