@@ -196,13 +196,17 @@ class BalanceSettings:
         if self.usage is not None and not (
             self.usage
             and all(
-                isinstance(u, (int, float)) and not isinstance(u, bool) and math.isfinite(u) and u > 0
+                isinstance(u, (int, float)) and not isinstance(u, bool) and 0 < u <= MAX_USAGE_WEIGHT
                 for u in self.usage
             )
         ):
-            raise ConfigError(f"balance.usage: must be a list of positive numbers, got {self.usage!r}")
+            raise ConfigError(
+                f"balance.usage: must be a list of positive numbers up to {MAX_USAGE_WEIGHT:g}, got {self.usage!r}"
+            )
 
 
+MAX_USAGE_WEIGHT = 1e6
+"""Largest ``[balance] usage`` weight: the weights are summed, so unbounded ones overflow to inf."""
 MAX_BALANCE_BOUNDARY = 16384
 """Largest ``boundary`` and ``resistance``: the largest output side, in pixels."""
 
@@ -641,7 +645,7 @@ def _read_balance(
         value = table["usage"]
         if not isinstance(value, list) or not value:
             raise reader.fail(where, f"must be a list of positive numbers, one per worker, got {value!r}")
-        usage = reader.numbers(table, "usage", path, len(value), 0.0, math.inf)
+        usage = reader.numbers(table, "usage", path, len(value), 0.0, MAX_USAGE_WEIGHT)
         if min(usage) <= 0:
             raise reader.fail(where, f"weights must be positive, got {list(usage)}")
         if tasks is not None and len(usage) != tasks:

@@ -384,6 +384,10 @@ def load_model(
     if src.kind == "ply":
         assert src.path is not None
         st = src.path.stat()  # a missing model is the caller's error: FileNotFoundError
+        if not stat_mod.S_ISREG(st.st_mode):  # hashing a FIFO would wait for a writer for ever
+            from parrender.mesh.ply.errors import PlyError
+
+            raise PlyError(src.path, "not a regular file")
         if source_check == "hash" or not cache:
             t = time.perf_counter()
             content_hash = hash_file(src.path)

@@ -17,6 +17,8 @@ Conventions
 from __future__ import annotations
 
 import math
+import os
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -573,6 +575,34 @@ class CameraPath:
         )
 
 
+MAX_CAMERA_PATH_BYTES = 1 << 20
+"""Largest camera path file read (as for configs): eqPly's paths are a few kilobytes."""
+MAX_CAMERA_PATH_STEPS = 65536
+"""Most steps of one camera path (each holds 7 numbers in memory several times over while it loads)."""
+MAX_CAMERA_STEP_FRAMES = 1_000_000_000
+"""Largest frame count of one step; with at most ``MAX_CAMERA_PATH_STEPS`` steps the total stays far
+inside int64 (a count of 2**63 or more would overflow it)."""
+
+
+def _read_camera_path_text(path: Path) -> str:
+    """The text of the camera path file ``path``: a regular file of at most ``MAX_CAMERA_PATH_BYTES``
+    bytes of UTF-8, or a ``CameraPathError`` saying which limit it breaks."""
+    try:
+        # O_NONBLOCK: opening a FIFO must not wait for a writer (it is then refused as not regular)
+        with os.fdopen(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise CameraPathError(f"{path}: cannot read camera path (not a regular file)")
+            raw = f.read(MAX_CAMERA_PATH_BYTES + 1)
+    except OSError as exc:
+        raise CameraPathError(f"{path}: cannot read camera path ({exc.strerror or exc})") from None
+    if len(raw) > MAX_CAMERA_PATH_BYTES:
+        raise CameraPathError(f"{path}: larger than {MAX_CAMERA_PATH_BYTES} bytes; not a camera path")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CameraPathError(f"{path}: not a text camera path (byte {exc.start} is not UTF-8)") from None
+
+
 def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
     """Read an eqPly camera path file.
 
@@ -584,12 +614,7 @@ def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
     Errors name the file and line.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CameraPathError(f"{path}: cannot read camera path ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise CameraPathError(f"{path}: not a text camera path (byte {exc.start} is not UTF-8)") from None
+    text = _read_camera_path_text(path)
     numbers: list[tuple[float, int]] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         for token in line.split("#", 1)[0].split():
@@ -600,6 +625,10 @@ def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
             if not math.isfinite(value):
                 raise CameraPathError(f"{path}:{lineno}: not a finite number: {token!r}")
             numbers.append((value, lineno))
+            if len(numbers) > 3 + 7 * MAX_CAMERA_PATH_STEPS:
+                raise CameraPathError(
+                    f"{path}:{lineno}: more than {MAX_CAMERA_PATH_STEPS} camera steps; not a camera path"
+                )
     if len(numbers) < 3:
         raise CameraPathError(f"{path}:1: expected the model pre-rotation (3 numbers) first")
     if len(numbers) == 3:
@@ -616,9 +645,10 @@ def load_camera_path(path, fov_y_deg: float = DEFAULT_FOV_Y_DEG) -> CameraPath:
     for s in range(0, len(body), 7):
         vals = [v for v, _ in body[s : s + 7]]
         lineno = body[s][1]
-        if vals[0] < 0 or vals[0] != int(vals[0]):
+        if not 0 <= vals[0] <= MAX_CAMERA_STEP_FRAMES or vals[0] != int(vals[0]):
             raise CameraPathError(
-                f"{path}:{lineno}: frame count must be a non-negative integer, got {vals[0]:g}"
+                f"{path}:{lineno}: frame count must be a non-negative integer up to {MAX_CAMERA_STEP_FRAMES}, "
+                f"got {vals[0]:g}"
             )
         total += max(int(vals[0]), 1)
         frames.append(total)
