@@ -10,10 +10,15 @@ from collections.abc import Awaitable, Callable
 
 from aiohttp import web
 
-from parrender.view.host import EngineHost
+from parrender.text import printable
+from parrender.view.gate import Gate
+from parrender.view.host import EngineHost, one_line
 from parrender.view.server import ViewOptions, ViewServer
+from parrender.view.throttle import ThrottledLog
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+LIBRARY_LOGGERS = ("aiohttp", "asyncio")
+"""Loggers of the libraries under the view, whose records go through ``_LibraryLines``."""
 
 
 class _LineFormatter(logging.Formatter):
@@ -22,8 +27,27 @@ class _LineFormatter(logging.Formatter):
         return prefix + record.getMessage()
 
 
+class _LibraryLines(logging.Handler):
+    """aiohttp's and asyncio's own records (a malformed request's traceback, a failed accept) as the
+    view's warnings: one line each, at most one a second per logger (``throttle``)."""
+
+    def __init__(self, view_log: logging.Logger):
+        super().__init__()
+        self.throttle = ThrottledLog(view_log)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage().strip().splitlines()[0] if record.getMessage().strip() else ""
+            if record.exc_info and record.exc_info[1] is not None:
+                text = f"{text}: {one_line(record.exc_info[1])}" if text else one_line(record.exc_info[1])
+            self.throttle.warning(record.name, f"{record.name}: {printable(text, 300)}")
+        except Exception:  # noqa: BLE001 - logging must never raise into the server
+            self.handleError(record)
+
+
 def setup_logging() -> None:
-    """The view's log lines on stderr (``parrender view: ...``, warnings as the CLI prints them)."""
+    """The view's log lines on stderr (``parrender view: ...``, warnings as the CLI prints them);
+    aiohttp's and asyncio's records become throttled one-line warnings there too."""
     log = logging.getLogger("parrender.view")
     if not log.handlers:
         handler = logging.StreamHandler(sys.stderr)
@@ -31,6 +55,11 @@ def setup_logging() -> None:
         log.addHandler(handler)
         log.setLevel(logging.INFO)
         log.propagate = False
+        for name in LIBRARY_LOGGERS:
+            library = logging.getLogger(name)
+            library.addHandler(_LibraryLines(log))
+            library.setLevel(logging.WARNING)
+            library.propagate = False
 
 
 def url_of(bind: str, port: int, token: str | None) -> str:
@@ -60,16 +89,16 @@ async def serve(
     stop = asyncio.Event()
     restore = _take_stop_signals(received, stop)
     await runner.setup()
+    gate = Gate(runner.server, options.limits)
     try:
-        site = web.TCPSite(runner, bind, port)
         try:
-            await site.start()
+            await gate.start(bind, port)
         except OSError as exc:
             raise ValueError(
                 f"--host {bind} --port {port}: cannot listen there ({exc.strerror or exc})"
             ) from None
-        actual = runner.addresses[0][1] if runner.addresses else port
-        url = url_of(bind, actual, options.token)
+        server.gate = gate
+        url = url_of(bind, gate.port, options.token)
         if until is None:
             print(f"parrender view: serving {url} (Ctrl-C stops)", flush=True)
             await stop.wait()
@@ -84,6 +113,7 @@ async def serve(
             else:
                 work.result()
     finally:
+        await gate.close()
         await runner.cleanup()
         restore()
     if received:

@@ -5,6 +5,9 @@ The engine is blocking (``render`` waits for the workers), so every call on it r
 demo colours: all of them are fixed when workers start) starts on a second thread while the old
 one keeps rendering; only when it is ready is it swapped in on the engine thread and the old one
 closed there. A start that fails leaves the old engine serving and reports the error's one line.
+An engine that stops by itself (a worker died, and the engine closed) is replaced on the engine
+thread by a new one for the same choice before the next frame; the viewers hear it once (restarted,
+or could not restart: then the next try waits ``RESTART_INTERVAL_S``), never once per input.
 
 The host talks to an engine through ``render(camera[, jitter=])``, ``freeze_balance(frozen)``,
 ``last_timings`` and ``close()`` only, and builds engines through ``make_engine(config, model,
@@ -16,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -55,6 +59,21 @@ def one_line(exc: BaseException) -> str:
     return printable(text, 300)
 
 
+RESTART_INTERVAL_S = 5.0
+"""After a failed restart, the next is tried on the first frame at least this many seconds later."""
+
+
+class EngineDown(RuntimeError):
+    """The engine stopped and no new one runs yet (the message says why)."""
+
+
+def _engine_stopped(exc: BaseException) -> bool:
+    """Whether ``exc`` from a frame means the engine itself stopped (a worker died: it closed itself)."""
+    from parrender.parallel.supervisor import EngineError  # the view loads the engine's modules lazily
+
+    return isinstance(exc, EngineError)
+
+
 def _balances(engine) -> bool:
     """Whether ``engine`` moves shares or resolution between frames (only then is there anything to freeze)."""
     return getattr(engine, "equalizer", None) is not None or getattr(engine, "dfr", None) is not None
@@ -88,6 +107,10 @@ class EngineHost:
         self._alive: set = set()  # every engine constructed and not yet closed
         self._closed = False
         self.balance_frozen = False
+        self._stopped: str | None = None  # why the serving engine stopped (None: it runs)
+        self._next_restart = 0.0  # time.monotonic() before which no restart is tried
+        self._loop: asyncio.AbstractEventLoop | None = None  # the loop the listeners live on
+        self.restarts = 0  # engines restarted after they stopped
         self.listeners: list[Callable[[dict], None]] = []  # called on the event loop with status messages
 
     # -- engines -----------------------------------------------------------------------------------
@@ -162,6 +185,7 @@ class EngineHost:
     def _swap(self, engine, choice: EngineChoice) -> None:
         """Put ``engine`` in service and close the old one (on the engine thread, between frames)."""
         old, self._engine, self.choice = self._engine, engine, choice
+        self._stopped = None
         if old is not None:
             self._retire(old)
 
@@ -172,17 +196,62 @@ class EngineHost:
 
     # -- frames and balance ------------------------------------------------------------------------
     def _render(self, camera, jitter) -> RenderedFrame:
+        if self._stopped is not None:
+            self._revive()
+        try:
+            return self._render_once(camera, jitter)
+        except Exception as exc:
+            if not _engine_stopped(exc):
+                raise
+            self._stopped = one_line(exc)
+            self._next_restart = 0.0  # the first restart at once
+        self._revive()
+        return self._render_once(camera, jitter)
+
+    def _render_once(self, camera, jitter) -> RenderedFrame:
         engine = self._engine
         # copy=True: the frame stays valid after the next one starts
         image = engine.render(camera, jitter=jitter) if jitter != (0.0, 0.0) else engine.render(camera)
         return RenderedFrame(image, engine.last_timings, self.choice)
 
+    def _revive(self) -> None:
+        """The engine stopped (a worker died): start a new one for the same choice (on the engine
+        thread, between frames), at most once per ``RESTART_INTERVAL_S``; ``EngineDown`` until one runs.
+        The viewers hear once that it stopped and once that it runs again (or could not start)."""
+        now = time.monotonic()
+        if now < self._next_restart:
+            raise EngineDown(f"the engine stopped ({self._stopped}); the next restart is in a few seconds")
+        self._next_restart = now + RESTART_INTERVAL_S
+        old, self._engine = self._engine, None
+        if old is not None:
+            self._retire(old)
+        try:
+            engine = self._build(self.choice)
+        except Exception as exc:  # noqa: BLE001 - said once per attempt; the next frame after the interval retries
+            text = (
+                f"the engine stopped ({self._stopped}) and could not restart: {one_line(exc)}; "
+                f"retrying every {RESTART_INTERVAL_S:g} s"
+            )
+            self._notify_from_thread({"type": "error", "text": text})
+            raise EngineDown(text) from None
+        self._engine = engine
+        self.restarts += 1
+        self._notify_from_thread(
+            {"type": "status", "text": f"the engine stopped ({self._stopped}); restarted it"}
+        )
+        self._stopped = None
+
+    def _notify_from_thread(self, message: dict) -> None:
+        loop = self._loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self._notify, message)
+
     async def render(self, camera, jitter=(0.0, 0.0)) -> RenderedFrame:
         """Render ``camera`` on the engine thread (frames of all sessions queue there, one at a time);
-        ``jitter`` moves the sample points (idle anti-aliasing, ``render.accumulate.IdleAA``)."""
-        return await asyncio.get_running_loop().run_in_executor(
-            self._render_thread, self._render, camera, tuple(jitter)
-        )
+        ``jitter`` moves the sample points (idle anti-aliasing, ``render.accumulate.IdleAA``). An
+        engine that stopped (a worker died) is restarted there first (``_revive``)."""
+        self._loop = asyncio.get_running_loop()
+        return await self._loop.run_in_executor(self._render_thread, self._render, camera, tuple(jitter))
 
     def _freeze(self, frozen: bool) -> None:
         self._engine.freeze_balance(frozen)  # raises for an engine that does not balance

@@ -99,14 +99,23 @@ _FIELDS: dict[str, dict[str, tuple[type, ...]]] = {
 
 
 def _number(value, name: str, limit: float) -> float:
-    value = float(value)
+    """``value`` (a JSON int or float) as a float within +-``limit``, or ``ProtocolError``.
+
+    JSON integers have no size limit: one beyond float range must not reach ``float()`` (an
+    ``OverflowError``), so an int is bounded as an int first."""
+    if isinstance(value, int) and not -limit <= value <= limit:
+        raise ProtocolError(f"{name}: must be a finite number within +-{limit:g}")
+    try:
+        value = float(value)
+    except (OverflowError, ValueError):
+        raise ProtocolError(f"{name}: must be a finite number within +-{limit:g}") from None
     if not math.isfinite(value) or abs(value) > limit:
         raise ProtocolError(f"{name}: must be a finite number within +-{limit:g}")
     return value
 
 
 def _count(value, name: str) -> int:
-    if not 0 <= value <= MAX_SEQ:
+    if not isinstance(value, int) or not 0 <= value <= MAX_SEQ:
         raise ProtocolError(f"{name}: must be an integer in [0, 2**53)")
     return int(value)
 
@@ -119,7 +128,10 @@ def parse_message(data: str | bytes) -> Message:
         raise ProtocolError(f"message of {len(data)} characters: longer than {MAX_MESSAGE_BYTES}")
     try:
         doc = json.loads(data, parse_constant=lambda name: math.nan)  # NaN / Infinity then fail as non-finite
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (
+        ValueError,
+        RecursionError,
+    ) as exc:  # JSONDecodeError, and int literals beyond Python's digit limit
         raise ProtocolError(f"not JSON ({str(exc)[:80]})") from None
     if not isinstance(doc, dict):
         raise ProtocolError(f"expected a JSON object, got {type(doc).__name__}")

@@ -22,15 +22,17 @@ import logging
 import re
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from aiohttp import WSMsgType, web
 
 from parrender.text import printable
+from parrender.view.gate import ConnectionLimits
 from parrender.view.host import EngineHost
 from parrender.view.keys import KEY_TABLE, help_lines
 from parrender.view.protocol import MAX_FRAME_BYTES, ProtocolError, parse_message
 from parrender.view.session import Session
+from parrender.view.throttle import LOG_INTERVAL_S, ThrottledLog
 
 log = logging.getLogger("parrender.view")
 
@@ -42,8 +44,6 @@ BURST = 600.0
 rate (60-240 Hz) plus one ack per frame; a flood beyond that is dropped."""
 MAX_CLIENTS = 8
 """WebSockets served at once; each renders its own frames through the one engine."""
-LOG_INTERVAL_S = 1.0
-"""At most one log line per connection per interval for dropped messages (a flood must not flood the log)."""
 TOKEN_PATTERN = re.compile(r"[A-Za-z0-9_-]{16,128}")
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
 
@@ -61,11 +61,13 @@ def check_token(token: str | None) -> None:
 
 @dataclass(frozen=True)
 class ViewOptions:
-    """How the server serves: the token (None: loopback only), the first JPEG quality, the orbit distance."""
+    """How the server serves: the token (None: loopback only), the first JPEG quality, the orbit
+    distance, and the limits on connections before their request is in (``gate``)."""
 
     token: str | None
     jpeg_quality: int
     distance: float
+    limits: ConnectionLimits = field(default_factory=ConnectionLimits)
 
 
 class _Limiter:
@@ -116,6 +118,8 @@ class ViewServer:
         self.options = options
         self.files = _static_files()
         self.sessions: set[Session] = set()
+        self.refusals = ThrottledLog(log)  # refused requests: at most one line a second per kind
+        self.gate = None  # the serving Gate (app.serve sets it)
         self._notices: set[asyncio.Task] = set()  # sends in progress (held so they are not collected mid-way)
         self.app = web.Application(middlewares=[self._guard], client_max_size=MAX_FRAME_BYTES)
         self.app.router.add_get("/", self._page)
@@ -128,25 +132,46 @@ class ViewServer:
     # -- HTTP --------------------------------------------------------------------------------------
     @web.middleware
     async def _guard(self, request: web.Request, handler):
-        """The token on every request; without one, loopback Host names only."""
+        """The token on every request; without one, loopback Host names only. Every answer but a
+        WebSocket closes its connection, so each request head is read under the gate's timeout."""
+        response = self._refusal(request)
+        if response is None:
+            try:
+                response = await handler(request)
+            except web.HTTPException as exc:
+                response = web.Response(status=exc.status, text=exc.text, headers=_NO_CACHE)
+        if not isinstance(response, web.WebSocketResponse):
+            response.force_close()
+        return response
+
+    def _refuse(self, kind: str, text: str, status: int, body: str) -> web.Response:
+        self.refusals.warning(kind, text)
+        return web.Response(status=status, text=body, headers=_NO_CACHE)
+
+    def _refusal(self, request: web.Request) -> web.Response | None:
+        """The answer to a request without the token (or, without one, with a foreign Host); None: serve it."""
         token = self.options.token
         if token is not None:
             given = request.query.get("token", "")
             if not hmac.compare_digest(given.encode(), token.encode()):
-                log.warning(
-                    "%s: refused %s (missing or wrong token)", request.remote, printable(request.path, 100)
+                return self._refuse(
+                    "token",
+                    f"{request.remote}: refused {printable(request.path, 100)} (missing or wrong token)",
+                    403,
+                    "missing or wrong token\n",
                 )
-                raise web.HTTPForbidden(text="missing or wrong token\n")
-        else:
-            name = request.host.rsplit(":", 1)[0] if not request.host.endswith("]") else request.host
-            if name not in LOOPBACK_NAMES:
-                log.warning(
-                    "%s: refused Host %s (not loopback; serve other names with --token)",
-                    request.remote,
-                    printable(request.host, 100),
-                )
-                raise web.HTTPForbidden(text="this server answers loopback names only\n")
-        return await handler(request)
+            return None
+        host = request.headers.get("Host", "")
+        name = host.rsplit(":", 1)[0] if not host.endswith("]") else host
+        if name not in LOOPBACK_NAMES:
+            return self._refuse(
+                "host",
+                f"{request.remote}: refused Host {printable(host, 100) or '(none)'} "
+                "(not loopback; serve other names with --token)",
+                403,
+                "this server answers loopback names only\n",
+            )
+        return None
 
     def _suffix(self) -> str:
         return f"?token={self.options.token}" if self.options.token else ""
@@ -166,14 +191,20 @@ class ViewServer:
 
     async def _websocket(self, request: web.Request) -> web.StreamResponse:
         if not self._origin_ok(request):
-            log.warning(
-                "%s: refused a WebSocket from Origin %s",
-                request.remote,
-                printable(request.headers.get("Origin", ""), 100),
+            return self._refuse(
+                "origin",
+                f"{request.remote}: refused a WebSocket from Origin "
+                f"{printable(request.headers.get('Origin', ''), 100)}",
+                403,
+                "cross-origin WebSocket refused\n",
             )
-            raise web.HTTPForbidden(text="cross-origin WebSocket refused\n")
         if len(self.sessions) >= MAX_CLIENTS:
-            raise web.HTTPServiceUnavailable(text=f"at most {MAX_CLIENTS} viewers at once\n")
+            return self._refuse(
+                "full",
+                f"{request.remote}: refused a WebSocket: {MAX_CLIENTS} viewers already",
+                503,
+                f"at most {MAX_CLIENTS} viewers at once\n",
+            )
         ws = web.WebSocketResponse(max_msg_size=MAX_FRAME_BYTES, heartbeat=30.0)
         await ws.prepare(request)
         peer = f"viewer {request.remote}"

@@ -37,6 +37,7 @@ from parrender.view.protocol import (
     WorkerBar,
     pack_frame,
 )
+from parrender.view.throttle import ThrottledLog
 from parrender.view.trackball import Trackball
 
 log = logging.getLogger("parrender.view")
@@ -47,6 +48,8 @@ FPS_WINDOW_S = 1.0
 """The overlay's frame rate counts the frames displayed over this last stretch of time."""
 LEFT, RIGHT, MIDDLE = 1, 2, 4
 """DOM ``buttons`` bits."""
+FAILURES = ThrottledLog(log)
+"""Failed frames of every session: a dead engine under a stream of input costs one line a second."""
 LATENCY_SAMPLES = 10_000
 """Latencies kept per session for ``view --measure`` (a bounded ring)."""
 
@@ -100,6 +103,7 @@ class Session:
         self.frames_displayed = 0
         self.engine_ms: collections.deque[float] = collections.deque(maxlen=LATENCY_SAMPLES)
         self.idle: IdleAA | None = None  # idle anti-aliasing (``i``): None while off
+        self.last_error = ""  # the failed frame's reason the page was told last ("": the last frame worked)
 
     # -- input -------------------------------------------------------------------------------------
     def _changed(self, seq: int | None = None) -> None:
@@ -317,8 +321,7 @@ class Session:
         try:
             rendered = await self.host.render(camera, jitter)
         except Exception as exc:  # noqa: BLE001 - as in _prepare: the page shows why
-            log.warning("frame failed: %s", one_line(exc))
-            await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
+            await self._frame_failed(exc)
             self.still_sent = True
             return
         if self.dirty or self.idle is None:  # input came while it rendered: that view is gone
@@ -331,6 +334,15 @@ class Session:
             await self._encode(refined, seq, "png" if final else "jpeg", None if final else self.quality)
         )
 
+    async def _frame_failed(self, exc: Exception) -> None:
+        """A frame failed: logged at most once a second for all sessions together (``FAILURES``);
+        the page hears each new reason once (the next input retries)."""
+        text = f"frame failed: {one_line(exc)}"
+        FAILURES.warning("frame", text)
+        if text != self.last_error:
+            self.last_error = text
+            await self.send_json({"type": "error", "text": text, **self.state()})
+
     async def _prepare(self) -> None:
         """Render and encode the current state into ``prepared`` (at most one frame waits there)."""
         self.dirty = False
@@ -338,9 +350,9 @@ class Session:
         try:
             rendered = await self.host.render(self.trackball.camera())
         except Exception as exc:  # noqa: BLE001 - a failed frame (a worker died) is shown; the next input retries
-            log.warning("frame failed: %s", one_line(exc))
-            await self.send_json({"type": "error", "text": f"frame failed: {one_line(exc)}", **self.state()})
+            await self._frame_failed(exc)
             return
+        self.last_error = ""
         self.engine_ms.append(float(getattr(rendered.timings, "total", 0.0)) * 1000.0)
         self.prepared = await self._encode(rendered, seq, "jpeg", quality)
 
