@@ -37,6 +37,14 @@ class RankTimeout(RuntimeError):
     """A rank did not send what it had to within the frame timeout; the message names it."""
 
 
+class RankTerminated(RuntimeError):
+    """Rank 0 heard from another rank that it received SIGTERM (its ``Status`` says ``terminated``)."""
+
+
+class StopRequested(RuntimeError):
+    """A rank other than 0 received SIGTERM while it waited for rank 0's next command."""
+
+
 @dataclass(frozen=True)
 class Frame:
     """Rank 0's command: render frame ``number`` (``measured``: it counts; warm-up frames do not)."""
@@ -74,6 +82,7 @@ class Status:
     depth_s: float = 0.0
     previous_composite: object = None  # the CompositeStats of the frame before (None for the first)
     info: dict = field(default_factory=dict)  # start-up figures, sent with the first status
+    terminated: bool = False  # the rank received SIGTERM: rank 0 is to write what it has and end the job
 
 
 def _encode(message) -> dict:
@@ -99,6 +108,7 @@ def _encode(message) -> dict:
         "depth_s": message.depth_s,
         "info": message.info,
         "previous_composite": None if previous is None else dataclasses.asdict(previous),
+        "terminated": message.terminated,
     }
 
 
@@ -133,6 +143,7 @@ def _decode(data: dict):
         data["depth_s"],
         None if previous is None else CompositeStats(**previous),
         data["info"],
+        bool(data.get("terminated", False)),
     )
 
 
@@ -160,9 +171,11 @@ class Control:
         self.timeout_s = float(timeout_s)
         self._out = np.zeros(MESSAGE_BYTES, np.uint8)
         self._in = [np.zeros(MESSAGE_BYTES, np.uint8) for _ in range(self.size)]
+        self.stop_requested = False  # set by a SIGTERM handler: a wait for a command ends (StopRequested)
 
-    def _wait(self, requests: dict, what: str) -> None:
-        """Poll ``{rank: request}`` until all complete; ``RankTimeout`` naming the missing ranks at the deadline."""
+    def _wait(self, requests: dict, what: str, stoppable: bool = False) -> None:
+        """Poll ``{rank: request}`` until all complete; ``RankTimeout`` naming the missing ranks at the
+        deadline; with ``stoppable``, ``StopRequested`` as soon as ``stop_requested`` is set."""
         deadline = time.monotonic() + self.timeout_s
         pause = POLL_MIN_S
         pending = dict(requests)
@@ -171,6 +184,10 @@ class Control:
                 del pending[rank]
             if not pending:
                 return
+            if stoppable and self.stop_requested:
+                for req in pending.values():
+                    req.Cancel()
+                raise StopRequested(f"{what}: stopped by SIGTERM")
             if time.monotonic() > deadline:
                 for req in pending.values():
                     req.Cancel()
@@ -193,8 +210,19 @@ class Control:
     def next_command(self):
         """Other ranks: rank 0's next command, before the deadline."""
         buf = self._in[0]
-        self._wait({0: self.comm.Irecv(buf, source=0, tag=TAG_FRAME)}, "frame command")
+        self._wait({0: self.comm.Irecv(buf, source=0, tag=TAG_FRAME)}, "frame command", stoppable=True)
         return _unpack(buf)
+
+    def report_terminated(self, rank: int) -> list:
+        """Other ranks, after SIGTERM: tell rank 0 in place of the next status, and take the command
+        rank 0 may be sending meanwhile (a large message waits for its receive: without one, rank 0
+        would block in ``command`` and never read the status). Returns the pending requests: the
+        caller polls nothing and waits for rank 0 to end the job."""
+        _pack(Status(rank, -1, terminated=True), self._out)
+        return [
+            self.comm.Irecv(self._in[0], source=0, tag=TAG_FRAME),
+            self.comm.Isend(self._out, dest=0, tag=TAG_STATUS),
+        ]
 
     def report(self, status: Status) -> None:
         """Other ranks: send this rank's status to rank 0."""
@@ -205,7 +233,11 @@ class Control:
         """Rank 0: every other rank's status for frame ``number``, before the deadline."""
         requests = {r: self.comm.Irecv(self._in[r], source=r, tag=TAG_STATUS) for r in range(1, self.size)}
         self._wait(requests, f"status for frame {number}")
-        return {r: _unpack(self._in[r]) for r in requests}
+        statuses = {r: _unpack(self._in[r]) for r in requests}
+        stopped = sorted(r for r, status in statuses.items() if status.terminated)
+        if stopped:
+            raise RankTerminated(f"rank {', '.join(map(str, stopped))} received SIGTERM")
+        return statuses
 
 
 class Watchdog:

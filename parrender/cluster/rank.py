@@ -12,6 +12,13 @@ a rank whose part raised reports itself; a rank that hangs is named by the rank 
 (``RankTimeout``), or, inside compositing, by the watchdog. A rank killed by a signal is named by
 rank 0's watcher (``cluster.watch``): MPICH's hydra SIGKILLs the others within milliseconds, before
 any deadline; every rank therefore tells the watcher when it ends knowingly.
+
+SIGTERM (what ``timeout`` and batch schedulers send; MPICH's mpiexec passes it on to every rank)
+ends the job with status 143 after rank 0 has written what was measured, whichever rank gets it:
+rank 0 stops at once (as on Ctrl-C), writes, and aborts the job with 143; any other rank finishes
+the frame it is in, tells rank 0 in place of its next status (``Status.terminated``), and waits for
+rank 0 to do the same (ending the job itself with 143 only if rank 0 does not within the frame
+timeout plus ``TERMINATE_GRACE_S``). Ctrl-C is rank 0's alone (the others ignore SIGINT).
 """
 
 from __future__ import annotations
@@ -25,12 +32,26 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from parrender.cluster.control import Control, Frame, RankTimeout, Status, Stop, Watch, Watchdog
+from parrender.cluster.control import (
+    Control,
+    Frame,
+    RankTerminated,
+    RankTimeout,
+    Status,
+    Stop,
+    StopRequested,
+    Watch,
+    Watchdog,
+)
 from parrender.cluster.faults import check_rank_fault, rank_fault
 from parrender.cluster.watch import join, leave, say, start_watcher
 
 INTERRUPTED_EXIT = 130
+TERMINATED_EXIT = 143
 FAILED_EXIT = 2
+TERMINATE_GRACE_S = 10.0
+"""A rank other than 0 that received SIGTERM waits this long past the frame timeout for rank 0 to
+write its results and end the job, before it ends the job itself."""
 
 
 @dataclass
@@ -92,6 +113,7 @@ class RankLoop:
         self.fault = rank_fault()
         self.watchdog = Watchdog(timeout_s, self._watchdog_expired)
         self.balancer = balancer
+        self.terminated = False  # SIGTERM reached this rank, or (rank 0) another rank said so
 
     # -- failure ---------------------------------------------------------------------------------
     def fail(self, message: str, code: int = FAILED_EXIT) -> None:
@@ -153,6 +175,7 @@ class RankLoop:
         (H, W) uint32 frame. Ctrl-C ends the run early (``interrupted``); the caller then calls
         :meth:`end_interrupted` once it has written what was measured."""
         run = ClusterRun()
+        restore = _take_sigterm(self._rank0_sigterm)
         try:
             self.control.timeout_s, timeout = self.startup_timeout_s, self.control.timeout_s
             statuses = self.control.statuses(-1)
@@ -220,9 +243,12 @@ class RankLoop:
             leave()  # the ranks end now, knowingly (after Ctrl-C, end_interrupted says so instead)
         except KeyboardInterrupt:
             run.interrupted = True
+        except RankTerminated:  # another rank received SIGTERM: end as if this one had
+            run.interrupted = self.terminated = True
         except RankTimeout as exc:
             self.fail(str(exc))
         finally:
+            restore()
             if progress is not None:
                 progress.clear()
         # the frame whose compositing was cut short has no figures from the others: drop it
@@ -232,8 +258,31 @@ class RankLoop:
         return run
 
     def end_interrupted(self) -> None:
-        """After Ctrl-C: stop this rank's part, then end every rank (those blocked in MPI included)."""
-        self.fail("", INTERRUPTED_EXIT)
+        """After Ctrl-C or SIGTERM: stop this rank's part, then end every rank (those blocked in MPI
+        included) with 130, or 143 after SIGTERM to any rank (said as ``parrender: terminated``)."""
+        if self.terminated:
+            print("parrender: terminated", file=sys.stderr, flush=True)
+        self.fail("", TERMINATED_EXIT if self.terminated else INTERRUPTED_EXIT)
+
+    def _rank0_sigterm(self, previous, signum, frame) -> None:
+        self.terminated = True
+        if callable(previous):
+            previous(signum, frame)  # the command line's handler: KeyboardInterrupt, and 143 noted
+        raise KeyboardInterrupt
+
+    def _follower_sigterm(self, previous, signum, frame) -> None:
+        self.terminated = self.control.stop_requested = True  # acted on between frames (follow)
+
+    def _hand_over_termination(self) -> None:
+        """A rank other than 0 received SIGTERM: tell rank 0 in place of a status, then wait for it to
+        write its results and end every rank; end them itself if rank 0 does not in time."""
+        requests = self.control.report_terminated(self.rank)
+        deadline = time.monotonic() + self.control.timeout_s + TERMINATE_GRACE_S
+        while time.monotonic() < deadline:  # rank 0's MPI_Abort ends this process during the wait
+            for request in requests:
+                request.Test()  # progress for the sends and receives under way
+            time.sleep(0.01)
+        self.fail("", TERMINATED_EXIT)
 
     # -- other ranks -----------------------------------------------------------------------------
     def follow(self) -> int:
@@ -243,10 +292,13 @@ class RankLoop:
         rank 0 must write what was measured before it ends the others (``end_interrupted``)."""
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+        restore = _take_sigterm(self._follower_sigterm)
         try:
             self.control.report(Status(self.rank, -1, info=self._startup_info()))
             previous = None
             while True:
+                if self.control.stop_requested:
+                    raise StopRequested("SIGTERM between frames")
                 command = self.control.next_command()
                 if isinstance(command, Watch):
                     join(command.address, self.rank)
@@ -260,9 +312,23 @@ class RankLoop:
                 self.control.report(Status(self.rank, command.number, mine.render, mine.depth, previous))
                 _, stats = self._composite(image, command.number)
                 previous = dataclasses.replace(stats) if stats is not None else None
+        except StopRequested:
+            self._hand_over_termination()
         except KeyboardInterrupt:
             self.fail("", INTERRUPTED_EXIT)
         except RankTimeout as exc:
             self.fail(f"rank {self.rank}: {exc}")
+        finally:
+            restore()
         self.watchdog.close()
         return 0
+
+
+def _take_sigterm(handler):
+    """Route SIGTERM to ``handler(previous, signum, frame)`` (``previous``: the handler it replaces)
+    while a run's frames go; returns what puts ``previous`` back. Off the main thread: nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda signum, frame: handler(previous, signum, frame))
+    return lambda: signal.signal(signal.SIGTERM, previous)
