@@ -150,6 +150,23 @@ async def half_open(port: int, peer: str, delay: float, counters: Counters, stop
             await asyncio.sleep(delay)
 
 
+async def flood(port: int, count: int, peers: int, delay: float, stats: Path) -> None:
+    """``count`` half-open connections from ``peers`` addresses, for ever; ``[held, reopened]`` in
+    ``stats`` every second."""
+    counters = Counters(0)
+    stop = asyncio.Event()
+    addresses = [f"127.0.0.{2 + k}" for k in range(peers)]
+    tasks = [
+        asyncio.ensure_future(half_open(port, addresses[k % peers], delay, counters, stop))
+        for k in range(count)
+    ]
+    while True:
+        await asyncio.sleep(1.0)
+        stats.write_text(json.dumps([counters.held, counters.reopened]))
+        if all(t.done() for t in tasks):
+            return
+
+
 async def probe(port: int) -> float | None:
     """Seconds a well-formed request for the page took to be answered (None: not within the deadline)."""
     t0 = time.perf_counter()
@@ -167,11 +184,13 @@ async def soak(args, port: int, server: subprocess.Popen, log_path: Path) -> boo
     counters = Counters(args.clients)
     stop = asyncio.Event()
     tasks = [asyncio.ensure_future(viewer(i, port, counters, stop)) for i in range(args.clients)]
-    peers = [f"127.0.0.{2 + k}" for k in range(args.peers)]
-    tasks += [
-        asyncio.ensure_future(half_open(port, peers[k % len(peers)], args.reopen_delay, counters, stop))
-        for k in range(args.half_open)
-    ]
+    # the flood runs in a process of its own, as an attacker would: its thousands of connections
+    # must not slow down the loop that probes and views
+    stats_path = Path(tempfile.mkstemp(prefix="soak-view-flood-", suffix=".json")[1])
+    flooder = await asyncio.create_subprocess_exec(
+        sys.executable, __file__, "--flood", str(port), "--flood-stats", str(stats_path),
+        "--half-open", str(args.half_open), "--peers", str(args.peers), "--reopen-delay", str(args.reopen_delay),
+    )  # fmt: skip
     rows = []
     t0 = time.monotonic()
     previous_frames = [0] * args.clients
@@ -183,6 +202,10 @@ async def soak(args, port: int, server: subprocess.Popen, log_path: Path) -> boo
             pids = [server.pid, *descendants(server.pid)]
             rss = sum(vm_rss(p) for p in pids)
             log_size = log_path.stat().st_size
+            try:
+                counters.held, counters.reopened = json.loads(stats_path.read_text() or "[0, 0]")
+            except (OSError, ValueError):
+                pass
             frames = [a - b for a, b in zip(counters.frames, previous_frames)]
             previous_frames = list(counters.frames)
             rows.append((answered, rss, log_size, frames, time.monotonic() - t0))
@@ -200,6 +223,9 @@ async def soak(args, port: int, server: subprocess.Popen, log_path: Path) -> boo
                 break
     finally:
         stop.set()
+        flooder.terminate()
+        await flooder.wait()
+        stats_path.unlink(missing_ok=True)
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -252,9 +278,16 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--log", type=Path, default=None, help="where the view's stderr goes (default: a temp file)"
     )
+    ap.add_argument("--flood", type=int, default=None, help=argparse.SUPPRESS)  # the flood process: its port
+    ap.add_argument("--flood-stats", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.flood is not None:
+        soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, args.half_open + 256), hard))
+        asyncio.run(flood(args.flood, args.half_open, args.peers, args.reopen_delay, args.flood_stats))
+        return 0
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    need = args.half_open + args.clients * 4 + 256
+    need = args.half_open + 256  # the flood process's
     if hard != resource.RLIM_INFINITY and hard < need:
         ap.error(f"--half-open {args.half_open} needs {need} file descriptors; the hard limit is {hard}")
     log_path = args.log or Path(tempfile.mkstemp(prefix="soak-view-", suffix=".log")[1])
@@ -268,7 +301,7 @@ def main(argv=None) -> int:
         server = subprocess.Popen(
             command, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True, start_new_session=True
         )
-    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, need), hard))
+    resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))  # the flood process raises its own
     try:
         line = server.stdout.readline()
         match = re.search(r"serving http://127\.0\.0\.1:(\d+)/", line)

@@ -15,6 +15,9 @@ failed ``accept()`` (``EMFILE``), several thousand lines a second, while nobody 
   ``max_pending`` in all: a new connection over either cap closes the oldest pending one (of that
   peer, or of all), so a flood of half-open connections cannot keep a well-formed client out: its
   head comes right behind its connection and is handed on at once.
+* A connection's first bytes are read right after its ``accept()``: a well-formed client has sent
+  its whole head by then (it waited in the listen queue), so it goes on at once and never sits
+  among the pending ones a flood pushes out.
 * Once the head is in, the connection is handed to aiohttp's protocol (``transport.set_protocol``)
   with the bytes read so far, and the guard is out of the way. The server answers one request per
   HTTP connection (``ViewServer`` closes each after its response), so every request head of the
@@ -47,7 +50,9 @@ MAX_HEAD_BYTES = 32768
 ACCEPT_BACKOFF_MIN_S = 0.01
 ACCEPT_BACKOFF_MAX_S = 1.0
 """Pauses of the accept loop while the process is out of file descriptors (doubling)."""
-LISTEN_BACKLOG = 512
+LISTEN_BACKLOG = 4096
+"""Connections the kernel queues before their accept (Linux caps it at net.core.somaxconn): a flood
+that outruns the accept loop fills it, and then new connections wait for SYN retries."""
 RESOURCE_ERRNOS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
 """``accept()`` failures that say the process or machine is out of something, not the peer."""
 
@@ -72,20 +77,27 @@ class ConnectionLimits:
 class _HeadGuard(asyncio.Protocol):
     """A connection's protocol until its request head is in; then aiohttp's (``Gate.handler_factory``)."""
 
-    def __init__(self, gate: Gate, peer: str):
+    def __init__(self, gate: Gate, peer: str, early: bytes | None = None):
         self.gate = gate
         self.peer = peer
         self.transport: asyncio.Transport | None = None
         self.buffer = bytearray()
+        self.early = early  # bytes read at the accept, before the transport existed
         self.timer: asyncio.TimerHandle | None = None
         self.done = False  # handed on, or closed
 
     def connection_made(self, transport) -> None:
         self.transport = transport
+        if self.early and self.early.find(b"\r\n\r\n") >= 0:
+            self.buffer += self.early
+            self.gate.hand_on(self)
+            return
         self.timer = asyncio.get_running_loop().call_later(
             self.gate.limits.header_timeout_s, self.gate.expire, self
         )
         self.gate.enter(self)
+        if self.early:
+            self.data_received(self.early)
 
     def data_received(self, data: bytes) -> None:
         if self.done:
@@ -187,7 +199,18 @@ class Gate:
             peer = address[0] if isinstance(address, tuple) else str(address)
             try:
                 conn.setblocking(False)
-                await loop.connect_accepted_socket(lambda peer=peer: _HeadGuard(self, peer), sock=conn)
+                try:
+                    # what came while the connection waited to be accepted: a well-formed client's
+                    # whole head, as a rule, which then goes on at once and never waits among the pending
+                    early = conn.recv(MAX_HEAD_BYTES + 1)
+                except BlockingIOError:
+                    early = None
+                if early == b"":  # gone already
+                    conn.close()
+                    continue
+                await loop.connect_accepted_socket(
+                    lambda peer=peer, early=early: _HeadGuard(self, peer, early), sock=conn
+                )
             except OSError as exc:  # reset before the transport was made
                 conn.close()
                 self.throttle.warning("setup", f"{peer}: connection failed at once ({exc.strerror or exc})")
@@ -249,7 +272,7 @@ class Gate:
     def hand_on(self, guard: _HeadGuard) -> None:
         """The head is in: aiohttp's protocol takes the connection with the bytes read so far."""
         guard.done = True
-        self.leave(guard)
+        self.leave(guard)  # (a head read at the accept never entered the pending ones: nothing to leave)
         self.handed_on += 1
         handler = self.handler_factory()
         transport = guard.transport
