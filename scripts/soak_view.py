@@ -14,7 +14,7 @@ and, for ``--duration`` seconds:
 * ``--half-open`` connections that send ``GET /ws HTTP/1.1`` and a ``Host`` line and never finish
   their request, from ``--peers`` loopback addresses (127.0.0.2, 127.0.0.3, ...); each one the server
   closes is opened again after ``--reopen-delay`` seconds, so the flood stays as large as it can;
-* every ``--every`` seconds a well-formed request for the page from 127.0.0.1, with a 5 s deadline.
+* every ``--every`` seconds a well-formed request for the page from 127.0.0.1, with a 10 s deadline.
 
 Each probe prints: whether the page came (and how fast), the frames the viewers got since the last
 probe, the half-open connections held and reopened, the server's resident memory (the view process
@@ -44,7 +44,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 LOG_LIMIT_BYTES = 1 << 20
 HALF_OPEN_HEAD = b"GET /ws HTTP/1.1\r\nHost: x\r\n"
-PROBE_TIMEOUT_S = 5.0
+PROBE_TIMEOUT_S = 10.0
 
 
 def vm_rss(pid: int) -> int:

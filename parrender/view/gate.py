@@ -50,7 +50,7 @@ MAX_HEAD_BYTES = 32768
 ACCEPT_BACKOFF_MIN_S = 0.01
 ACCEPT_BACKOFF_MAX_S = 1.0
 """Pauses of the accept loop while the process is out of file descriptors (doubling)."""
-LISTEN_BACKLOG = 4096
+LISTEN_BACKLOG = 1024
 """Connections the kernel queues before their accept (Linux caps it at net.core.somaxconn): a flood
 that outruns the accept loop fills it, and then new connections wait for SYN retries."""
 RESOURCE_ERRNOS = frozenset({errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM})
