@@ -306,3 +306,53 @@ def test_an_engine_that_cannot_restart_costs_one_log_line_a_second_not_one_per_i
     assert 1 <= len(errors) <= 3, errors  # the page hears each new reason once
     assert "could not restart: no workers today" in errors[0]["text"]
     assert engine_host.factory.calls <= 3, f"restarts are tried at most every {RESTART_INTERVAL_S:g} s"
+
+
+def test_a_message_whose_handling_fails_is_dropped_and_the_connection_stays(engine_host, monkeypatch, caplog):
+    import json
+
+    import aiohttp
+    from aiohttp.test_utils import TestClient, TestServer
+
+    from parrender.view.protocol import Wheel, unpack_frame
+    from parrender.view.server import ViewOptions, ViewServer
+    from parrender.view.session import Session
+
+    handle = Session.handle
+
+    async def failing(self, message):
+        if isinstance(message, Wheel):
+            raise OverflowError("math range error")
+        await handle(self, message)
+
+    monkeypatch.setattr(Session, "handle", failing)
+    server = ViewServer(engine_host, ViewOptions(token=None, jpeg_quality=80, distance=3.0))
+
+    async def next_frame(ws) -> dict:
+        while True:
+            msg = await asyncio.wait_for(ws.receive(), WAIT_S)
+            if msg.type == aiohttp.WSMsgType.BINARY:
+                return unpack_frame(msg.data)[0]
+            assert msg.type == aiohttp.WSMsgType.TEXT, msg
+
+    async def scenario():
+        client = TestClient(TestServer(server.app, host="127.0.0.1"))
+        await client.start_server()
+        try:
+            ws = await client.ws_connect("/ws")
+            header = await next_frame(ws)
+            await ws.send_str(json.dumps({"type": "ack", "frame": header["frame"], "latency_ms": None}))
+            for seq in range(1, 6):
+                await ws.send_str(json.dumps({"type": "wheel", "dy": 1.0, "seq": seq}))
+            await ws.send_str('{"type":"key","key":" ","seq":9}')
+            while header["seq"] != 9:  # the connection still serves: the reset camera's frame comes
+                await ws.send_str(json.dumps({"type": "ack", "frame": header["frame"], "latency_ms": None}))
+                header = await next_frame(ws)
+            await ws.close()
+        finally:
+            await client.close()
+
+    with caplog.at_level(logging.WARNING, logger="parrender.view"):
+        asyncio.run(asyncio.wait_for(scenario(), 120))
+    failed = [r.getMessage() for r in caplog.records if "wheel failed: math range error" in r.getMessage()]
+    assert 1 <= len(failed) <= 2, failed  # five failures, logged at most once a second

@@ -28,7 +28,7 @@ from aiohttp import WSMsgType, web
 
 from parrender.text import printable
 from parrender.view.gate import ConnectionLimits
-from parrender.view.host import EngineHost
+from parrender.view.host import EngineHost, one_line
 from parrender.view.keys import KEY_TABLE, help_lines
 from parrender.view.protocol import MAX_FRAME_BYTES, ProtocolError, parse_message
 from parrender.view.session import Session
@@ -247,7 +247,10 @@ class ViewServer:
                 except ProtocolError as exc:
                     limiter.drop(str(exc))
                     continue
-                await session.handle(message)
+                try:
+                    await session.handle(message)
+                except Exception as exc:  # noqa: BLE001 - one message's failure must not end the connection
+                    limiter.drop(f"{type(message).__name__.lower()} failed: {one_line(exc)}")
         finally:
             session.close()
             self.sessions.discard(session)
@@ -264,8 +267,6 @@ class ViewServer:
         except (ConnectionResetError, asyncio.CancelledError):
             pass
         except Exception as exc:  # noqa: BLE001 - a failed frame is reported to that viewer; the server stays up
-            from parrender.view.host import one_line
-
             log.warning("%s: frames stopped: %s", peer, one_line(exc))
             try:
                 await session.send_json({"type": "error", "text": f"frames stopped: {one_line(exc)}"})
