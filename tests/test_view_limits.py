@@ -205,11 +205,33 @@ def test_refused_requests_are_logged_at_most_once_a_second_with_a_count(served):
         refused += 1
     answer = fetch(server.port, b"GET / HTTP/1.1\r\n\r\n")  # no Host at all
     assert answer.split(b" ", 2)[1] == b"400", answer[:200]
+    time.sleep(2.5)  # the counts still held are written once their second has passed
     log = server.stop()
     lines = [line for line in log.splitlines() if "refused Host" in line]
-    assert 1 <= len(lines) <= 3, log[-3000:]
-    assert any("more since the last such line" in line for line in lines), log[-3000:]
-    assert "Traceback" not in log and len(log.splitlines()) <= 6, log[-3000:]
+    assert 2 <= len(lines) <= 4, log[-3000:]
+    counted = sum(
+        int(n) for n in re.findall(r"\((?:and )?(\d+) (?:more|like it) since the last such line\)", log)
+    )
+    logged = sum(1 for line in lines if "like it since" not in line)  # lines that were one refusal each
+    assert logged + counted == refused, log[-3000:]  # every refusal is in the log, as a line or a count
+    assert "Missing 'Host' header" in log  # aiohttp's own refusal: one line, the reason in it
+    assert "Traceback" not in log and len(log.splitlines()) <= 7, log[-3000:]
+
+
+def test_a_throttled_log_writes_what_it_held_once_its_interval_has_passed(caplog):
+    from parrender.view.throttle import ThrottledLog
+
+    log = logging.getLogger("parrender.view.test-throttle")
+    throttle = ThrottledLog(log, interval_s=0.2)
+    with caplog.at_level(logging.WARNING, logger=log.name):
+        assert [throttle.warning("k", f"event {n}") for n in range(5)] == [True, False, False, False, False]
+        assert throttle.flush() == 0  # within the interval: still held
+        time.sleep(0.3)
+        assert throttle.flush() == 1 and throttle.flush() == 0
+    assert [r.getMessage() for r in caplog.records] == [
+        "event 0",
+        "event 4 (4 like it since the last such line)",
+    ]
 
 
 # -- a dead engine --------------------------------------------------------------------------------------

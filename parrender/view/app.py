@@ -12,9 +12,9 @@ from aiohttp import web
 
 from parrender.text import printable
 from parrender.view.gate import Gate
-from parrender.view.host import EngineHost, one_line
+from parrender.view.host import EngineHost
 from parrender.view.server import ViewOptions, ViewServer
-from parrender.view.throttle import ThrottledLog
+from parrender.view.throttle import LOG_INTERVAL_S, ThrottledLog, flush_all
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 LIBRARY_LOGGERS = ("aiohttp", "asyncio")
@@ -39,7 +39,8 @@ class _LibraryLines(logging.Handler):
         try:
             text = record.getMessage().strip().splitlines()[0] if record.getMessage().strip() else ""
             if record.exc_info and record.exc_info[1] is not None:
-                text = f"{text}: {one_line(record.exc_info[1])}" if text else one_line(record.exc_info[1])
+                reason = " ".join(str(record.exc_info[1]).split()) or type(record.exc_info[1]).__name__
+                text = f"{text}: {reason}" if text else reason
             self.throttle.warning(record.name, f"{record.name}: {printable(text, 300)}")
         except Exception:  # noqa: BLE001 - logging must never raise into the server
             self.handleError(record)
@@ -90,6 +91,7 @@ async def serve(
     restore = _take_stop_signals(received, stop)
     await runner.setup()
     gate = Gate(runner.server, options.limits)
+    flusher = None
     try:
         try:
             await gate.start(bind, port)
@@ -98,6 +100,7 @@ async def serve(
                 f"--host {bind} --port {port}: cannot listen there ({exc.strerror or exc})"
             ) from None
         server.gate = gate
+        flusher = asyncio.ensure_future(_flush_logs())
         url = url_of(bind, gate.port, options.token)
         if until is None:
             print(f"parrender view: serving {url} (Ctrl-C stops)", flush=True)
@@ -113,11 +116,20 @@ async def serve(
             else:
                 work.result()
     finally:
+        if flusher is not None:
+            flusher.cancel()
         await gate.close()
         await runner.cleanup()
         restore()
     if received:
         signal.raise_signal(received[0])  # the command line's handler: KeyboardInterrupt, exit 130 / 143
+
+
+async def _flush_logs() -> None:
+    """Once a second, the counts the throttled logs still hold (``throttle.flush_all``)."""
+    while True:
+        await asyncio.sleep(LOG_INTERVAL_S)
+        flush_all()
 
 
 def _take_stop_signals(received: list[int], stop: asyncio.Event) -> Callable[[], None]:
