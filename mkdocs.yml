@@ -57,5 +57,6 @@ nav:
   - Inside parrender:
       - Architecture: architecture.md
       - Extending: extending.md
+      - "Reliability: bounded inputs": reliability-limits.md
       - Development: development.md
   - Measurements: measurements.md
