@@ -98,6 +98,9 @@ class LoadedModel:
     # cache.file_id of the mapped file: give it to workers as Expect(file_id=...) so that they
     # map exactly this version of the cache.
     cache_file_id: tuple[int, int, int, int] | None = None
+    # The open descriptor of that very file (cache.CacheFile), held as long as the model: workers
+    # map it through this, never through cache_path, which another process may have replaced.
+    cache_file: Any = None
 
 
 @dataclass(frozen=True)
@@ -319,14 +322,16 @@ def _read_candidates(primary: Path, src: _Source, params: BuildParams, cache_dir
 
 
 def _save_with_fallback(path: Path, src: _Source, params: BuildParams, cache_dir, tree: KdTree,
-                        info: dict[str, Any], timings: dict[str, float]) -> Path | None:  # fmt: skip
+                        info: dict[str, Any], timings: dict[str, float], held: list[int]) -> Path | None:  # fmt: skip
     candidates = _read_candidates(path, src, params, cache_dir)
     for candidate in candidates:
         t = time.perf_counter()
         try:
             candidate.parent.mkdir(parents=True, exist_ok=True)
-            save_tree(candidate, tree, info)
+            save_tree(candidate, tree, info, on_written=lambda fd: held.append(os.dup(fd)))
         except OSError as e:
+            while held:  # a descriptor kept before a failed rename names no file of ours
+                os.close(held.pop())
             warnings.warn(f"cannot write kd-tree cache {candidate}: {e}", CacheWarning, stacklevel=3)
             continue
         timings["cache_write_s"] = time.perf_counter() - t
@@ -435,6 +440,7 @@ def load_model(
                 tree=hit.tree, name=printable(name, 200), source=src.spec, source_triangles=triangles,
                 source_vertices=vertices, timings=timings, cache_path=path, cache_hit=True, comments=comments,
                 content_hash=content_hash, verified=hit.verified, cache_file_id=file_id(hit.stat),
+                cache_file=hit.file,
             )  # fmt: skip
 
     t = time.perf_counter()
@@ -486,23 +492,29 @@ def load_model(
             f"{src.spec} changed while being read; not caching its kd-tree", CacheWarning, stacklevel=2
         )
         return loaded
-    written = _save_with_fallback(path, src, params, cache_dir, tree, info, timings)
+    held: list[int] = []  # the descriptor of the very file this build wrote
+    written = _save_with_fallback(path, src, params, cache_dir, tree, info, timings, held)
     if written is None:
         return loaded
     # Serve the mapped file, not the build's heap arrays, so a fresh build behaves exactly like a
-    # later cache hit (and workers forked/spawned later map the same pages). Another process may
-    # have replaced the file meanwhile with its own equivalent build; that is fine.
+    # later cache hit (and workers spawned later map the same pages). It is mapped through the
+    # descriptor kept while writing: another process may have renamed its own build over the name
+    # since, and this run must use the file it built from start to end.
     t = time.perf_counter()
     try:
-        fresh = open_cache(written, None, "header")
+        fresh = open_cache(written, None, "header", fd=held[0])
     except CacheError as e:
         msg = f"kd-tree cache just written is unreadable, using the in-memory tree: {e}"
         warnings.warn(msg, CacheWarning, stacklevel=2)
         return loaded
+    finally:
+        for fd in held:
+            os.close(fd)
     timings["cache_load_s"] = time.perf_counter() - t
     _write_stamp(_stamp_path(written, cache_dir), written, fresh.stat)
     loaded.tree = fresh.tree
     loaded.cache_path = written
     loaded.verified = "header"
     loaded.cache_file_id = file_id(fresh.stat)
+    loaded.cache_file = fresh.file
     return loaded

@@ -265,6 +265,7 @@ class Engine:
             WorkerSpec(
                 index=task.index, task=task, depth_slot=int(depth_slots[task.index]),
                 cache_path=str(model.cache_path), cache_file_id=getattr(model, "cache_file_id", None),
+                cache_file=getattr(model, "cache_file", None),
                 layout=self.layout, settings=self.settings, lp_num_threads=self.lp_num_threads,
             )
             for task in self.plan.tasks

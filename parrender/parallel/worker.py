@@ -74,6 +74,9 @@ class WorkerSpec:
     tile_queue: object = (
         None  # parallel.tilequeue.TileQueue under [balance] mode = "tiles" (its memfd goes at spawn)
     )
+    cache_file: object = (
+        None  # mesh.cache.CacheFile: the master's open cache file (its descriptor goes at spawn)
+    )
 
 
 def leaf_share(tree, db_range: tuple[float, float]) -> tuple[int, int]:
@@ -254,9 +257,11 @@ def _start(spec: WorkerSpec, faults: list[Fault]) -> _State:
 
     memory = FrameMemory(spec.segment, spec.layout)
     t_import = time.perf_counter()
-    # The master verified this file; the worker checks only that it is that very file, intact in length.
+    # The master verified this file; the worker maps it through the master's descriptor (the
+    # name may hold another process's rebuild by now) and checks that it is that very file.
+    fd = spec.cache_file.fileno() if spec.cache_file is not None else None
     tree = load_tree(
-        spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header"
+        spec.cache_path, expect=Expect(producer=False, file_id=spec.cache_file_id), verify="header", fd=fd
     )
     leaf_range = initial_leaves(tree, spec.task.share.db_range, spec.settings)
     # the pinned load skips the index pass the master ran; re-check just this worker's share (cheap)

@@ -25,7 +25,7 @@ from .format import (
     producer_info,
 )
 from .header import check_expect, read_header
-from .load import LoadedCache, leaf_range_views, load_tree, open_cache
+from .load import CacheFile, LoadedCache, leaf_range_views, load_tree, open_cache
 from .validate import validate_leaf_geometry, validate_tables
 from .write import save_tree
 
@@ -35,6 +35,7 @@ __all__ = [
     "MAGIC",
     "ArrayEntry",
     "CacheError",
+    "CacheFile",
     "CacheHeader",
     "CacheWarning",
     "Expect",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
@@ -16,7 +17,13 @@ from parrender.mesh.tree import KdTree
 from .format import FORMAT_VERSION, MAGIC, PREFIX, align, crc_many, little_endian, producer_info
 
 
-def save_tree(path: str | os.PathLike, tree: KdTree, source_info: dict[str, Any]) -> int:
+def save_tree(
+    path: str | os.PathLike,
+    tree: KdTree,
+    source_info: dict[str, Any],
+    *,
+    on_written: Callable[[int], None] | None = None,
+) -> int:
     """Write ``tree`` to ``path`` atomically; return the file size in bytes.
 
     ``source_info`` must be JSON-serializable; it is stored verbatim as the header's ``source``
@@ -26,6 +33,10 @@ def save_tree(path: str | os.PathLike, tree: KdTree, source_info: dict[str, Any]
     renamed): concurrent writers of the same cache each produce a complete file and the last
     rename wins; readers see either the old or a new complete file. Nothing is left behind on an
     error. A cache is never modified in place, and is writable by its owner only.
+
+    ``on_written`` is called with the new file's descriptor once every byte is written, before the
+    rename: a caller that ``os.dup``-s it holds the very file it wrote, whatever another process
+    renames over ``path`` afterwards.
     """
     items = [(name, little_endian(np.asarray(array))) for name, array in tree.array_items()]
     arrays = [a for _, a in items]
@@ -66,4 +77,7 @@ def save_tree(path: str | os.PathLike, tree: KdTree, source_info: dict[str, Any]
             if a.nbytes:
                 f.write(memoryview(a).cast("B"))
             pos = target + a.nbytes
+        if on_written is not None:
+            f.flush()
+            on_written(f.fileno())
     return data_start + data_size
