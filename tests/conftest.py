@@ -3,8 +3,21 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 import pytest
+
+# kd-tree caches go to the user cache folder unless told otherwise: point every test (and every
+# process a test starts, which inherits the environment) at a throw-away folder instead, so the
+# suite never writes into ~/.cache/parrender nor reads a cache a user built.
+_SESSION_CACHE = tempfile.mkdtemp(prefix="parrender-test-cache-")
+os.environ["PARRENDER_CACHE_DIR"] = _SESSION_CACHE
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
 
 GOLDEN_TOLERANCES = {
     # (threshold, max_bad): a pixel is off when a channel differs by more than threshold; the image

@@ -60,12 +60,15 @@ def assert_same_tree(a, b) -> None:
     assert a.normalization == b.normalization and a.params == b.params
 
 
-def test_ply_miss_then_hit_next_to_model(ply):
+def test_ply_miss_then_hit_in_the_user_cache(ply, isolated_cache):
     with warnings.catch_warnings():
         warnings.simplefilter("error", CacheWarning)
         first = load_model(ply)
         second = load_model(str(ply))
-    assert first.cache_path == ply.parent / "ball.ply.prcache" == second.cache_path
+    assert first.cache_path == cache_path_for(ply) == second.cache_path
+    assert first.cache_path.parent == isolated_cache and sorted(p.name for p in ply.parent.iterdir()) == [
+        "ball.ply"
+    ]
     assert not first.cache_hit and second.cache_hit
     assert set(first.timings) == set(second.timings) == set(model.TIMING_KEYS)
     assert all(first.timings[k] > 0 for k in model.TIMING_KEYS)
@@ -118,24 +121,6 @@ def test_read_only_model_dir_uses_user_cache(ply, isolated_cache):
         ply.parent.chmod(0o755)
 
 
-def test_write_refused_falls_back_to_user_cache(ply, isolated_cache, monkeypatch):
-    # A directory that looks writable but is not (read-only mount): save next to it fails.
-    real_save = model.save_tree
-
-    def save(path, tree, info):
-        if Path(path).parent == ply.parent:
-            raise OSError(30, "Read-only file system")
-        return real_save(path, tree, info)
-
-    monkeypatch.setattr(model, "save_tree", save)
-    with pytest.warns(CacheWarning, match="cannot write"):
-        m = load_model(ply)
-    assert m.cache_path.parent == isolated_cache
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", CacheWarning)
-        assert load_model(ply).cache_hit  # found in the fallback location, no rebuild
-
-
 @pytest.mark.skipif(not (SHARED / "bunny_res4.ply").exists(), reason="shared models absent")
 def test_shared_models_cache_in_user_dir(isolated_cache):
     before = sorted(p.name for p in SHARED.iterdir())
@@ -184,9 +169,10 @@ def test_same_size_content_change_detected(ply):
     ply.write_bytes(bytes(data))
     os.utime(ply, ns=(st.st_atime_ns, st.st_mtime_ns))  # even with the old mtime restored
     assert ply.stat().st_size == st.st_size and ply.stat().st_mtime_ns == st.st_mtime_ns
-    with pytest.warns(CacheWarning, match="stale.*source mismatch.*sha256"):
-        m = load_model(ply)
-    assert not m.cache_hit and m.content_hash != first.content_hash
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CacheWarning)
+        m = load_model(ply)  # other content, so another cache (keyed by content): a plain miss
+    assert not m.cache_hit and m.content_hash != first.content_hash and m.cache_path != first.cache_path
     assert load_model(ply).cache_hit
 
 

@@ -107,6 +107,14 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-cache", action="store_true", help="build the tree without reading or writing the cache"
     )
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="keep the kd-tree cache in DIR (default: $PARRENDER_CACHE_DIR, else $XDG_CACHE_HOME/parrender "
+        "or ~/.cache/parrender); never beside the model unless DIR is its folder",
+    )
 
 
 def build_params(args):
@@ -125,7 +133,9 @@ def load_model_from_args(args):
     """Load (or build and cache) the model the arguments name."""
     from parrender.mesh.model import load_model
 
-    return load_model(args.model, build_params(args), cache=not args.no_cache)
+    return load_model(
+        args.model, build_params(args), cache=not args.no_cache, cache_dir=getattr(args, "cache_dir", None)
+    )
 
 
 def load_model_showing_progress(args, progress) -> tuple:

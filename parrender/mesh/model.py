@@ -12,23 +12,37 @@ anything else
 Pipeline: read/generate -> normalize (float64) -> normals -> ``build_kdtree`` -> ``save_tree``;
 or, on a cache hit, ``open_cache`` (memory-mapped, zero copy).
 
-Cache location (first that applies)
------------------------------------
-1. ``cache_dir`` argument, then the ``PARRENDER_CACHE_DIR`` environment variable: every cache goes
-   there, named ``<stem>-<hash of absolute source path>[.<params>].prcache`` (PLY) or
-   ``synth-<spec>-<hash of spec>[.<params>].prcache`` (synthetic).
-2. A PLY in a writable directory: next to the model, ``<model file name>[.<params>].prcache``
-   (``bunny.ply`` -> ``bunny.ply.prcache``; ``.gitignore`` ignores ``*.prcache``).
-3. Otherwise (read-only model directory such as ``../shared/models/``, and all synthetic models):
-   the user cache directory ``$XDG_CACHE_HOME/parrender`` or ``~/.cache/parrender``, named as in 1.
+Cache location
+--------------
+Every cache goes to one folder, the *cache root*: the ``cache_dir`` argument (``--cache-dir DIR``),
+else the ``PARRENDER_CACHE_DIR`` environment variable, else the user cache folder
+``$XDG_CACHE_HOME/parrender`` or ``~/.cache/parrender``. Nothing is ever written beside a model
+unless its folder is named as the cache root. A cache is keyed by the model's *content*:
+
+* a PLY: ``<file name>-<first 16 hex digits of the SHA-256 of its bytes>[.<params>].prcache``, so a
+  model copied or moved elsewhere finds its cache, and an edited model gets a new one. Under
+  ``source_check="hash"`` (the default) the hash is computed on every load anyway (to check the
+  cache's identity); under ``source_check="stat"`` it is remembered in ``<cache root>/hashes/``
+  keyed by the file's device, inode, size, mtime and ctime, and computed again only when one of
+  them changes.
+* a synthetic model: ``synth-<spec>-<hash of the spec>[.<params>].prcache``.
 
 ``[.<params>]`` is empty for the default :class:`BuildParams` and a short hash of the parameters
 otherwise, so trees built with different parameters coexist instead of evicting each other; the
 header records the parameters too and is checked on load.
 
-"Writable" means both ``os.access`` and a permission bit allow writing: root passes ``os.access``
-everywhere, and the permission bits are how a directory says "do not write here". If writing next
-to the model fails anyway (read-only mount), the user cache directory is used.
+A cache root that is not a folder, cannot be created, is read-only or full gives one
+:class:`~parrender.mesh.cache.CacheWarning` naming the folder; the run still works, on a *private
+copy*: the tree is written to a temporary file that is unlinked at once and used through its open
+descriptor (engine workers need a file to map), so nothing is left behind.
+
+Concurrency
+-----------
+Any number of processes may build, read and replace one cache at once. A build writes a temp file
+created exclusively (``mkstemp``) and renames it into place (``fileio.atomic_write``), so the name
+always holds some complete cache; a load keeps the descriptor of the file it validated (or the one
+it wrote) in ``LoadedModel.cache_file``, and the engine's workers map that very file through it,
+so a run uses one file from start to end whatever is renamed over the name meanwhile.
 
 Validity
 --------
@@ -49,13 +63,13 @@ recorded as verified (its checksums were computed from the bytes written). ``"fu
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import logging
 import mmap
 import os
 import re
-import stat as stat_mod
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -128,24 +142,12 @@ def user_cache_dir() -> Path:
     return (Path(base) if base else Path.home() / ".cache") / "parrender"
 
 
-def _override_dir(cache_dir: str | os.PathLike | None) -> Path | None:
+def cache_root(cache_dir: str | os.PathLike | None = None) -> Path:
+    """The folder kd-tree caches go to: ``cache_dir``, else ``$PARRENDER_CACHE_DIR``, else :func:`user_cache_dir`."""
     if cache_dir is not None:
-        return Path(cache_dir)
+        return Path(cache_dir).expanduser()
     env = os.environ.get(ENV_CACHE_DIR)
-    return Path(env) if env else None
-
-
-def _cache_root(cache_dir: str | os.PathLike | None) -> Path:
-    return _override_dir(cache_dir) or user_cache_dir()
-
-
-def _dir_writable(directory: Path) -> bool:
-    try:
-        st = directory.stat()
-    except OSError:
-        return False
-    any_write_bit = stat_mod.S_IWUSR | stat_mod.S_IWGRP | stat_mod.S_IWOTH
-    return os.access(directory, os.W_OK | os.X_OK) and bool(st.st_mode & any_write_bit)
+    return Path(env).expanduser() if env else user_cache_dir()
 
 
 def _params_suffix(params: BuildParams) -> str:
@@ -159,11 +161,11 @@ def _short_hash(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8", "surrogateescape")).hexdigest()[:16]
 
 
-def _keyed_name(src: _Source, params: BuildParams) -> str:
+def _keyed_name(src: _Source, params: BuildParams, content_hash: str | None) -> str:
     if src.kind == "ply":
-        assert src.path is not None
+        assert src.path is not None and content_hash is not None
         stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", src.path.name)[:64]
-        return f"{stem}-{_short_hash(src.spec)}{_params_suffix(params)}{CACHE_SUFFIX}"
+        return f"{stem}-{content_hash.split(':')[-1][:16]}{_params_suffix(params)}{CACHE_SUFFIX}"
     label = re.sub(r"[^A-Za-z0-9_.-]+", "_", src.spec)[:64]
     return f"synth-{label}-{_short_hash(src.spec)}{_params_suffix(params)}{CACHE_SUFFIX}"
 
@@ -172,17 +174,18 @@ def cache_path_for(
     source: str | os.PathLike | None,
     params: BuildParams = BuildParams(),
     cache_dir: str | os.PathLike | None = None,
+    content_hash: str | None = None,
 ) -> Path:
-    """Where :func:`load_model` keeps the cache for ``source`` built with ``params`` (see module docstring)."""
+    """Where :func:`load_model` keeps the cache for ``source`` built with ``params`` (module docstring).
+
+    For a PLY the name holds its content hash: ``content_hash`` (``hash_file``'s result) or, when
+    not given, the file is hashed here.
+    """
     src = _resolve(source)
-    override = _override_dir(cache_dir)
-    if override is not None:
-        return override / _keyed_name(src, params)
-    if src.kind == "ply":
+    if src.kind == "ply" and content_hash is None:
         assert src.path is not None
-        if _dir_writable(src.path.parent):
-            return src.path.parent / f"{src.path.name}{_params_suffix(params)}{CACHE_SUFFIX}"
-    return user_cache_dir() / _keyed_name(src, params)
+        content_hash = hash_file(src.path)
+    return cache_root(cache_dir) / _keyed_name(src, params, content_hash)
 
 
 # --------------------------------------------------------------------------- identity
@@ -201,6 +204,31 @@ def hash_file(path: str | os.PathLike) -> str:
             return "sha256:" + hashlib.sha256(b"").hexdigest()
         with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
             return "sha256:" + hashlib.sha256(m).hexdigest()
+
+
+def _remembered_hash(path: Path, st: os.stat_result, root: Path) -> str:
+    """``hash_file(path)``, remembered in ``root/hashes/`` under the file's stat (``source_check="stat"``).
+
+    Keyed by device, inode, size, mtime and ctime: rewriting, replacing or editing the file changes
+    at least one of them (ctime cannot be set back), so a remembered hash is the file's own.
+    """
+    memo = root / "hashes" / (_short_hash(str(path)) + ".json")
+    recorded = _read_stamp(memo)
+    current = _stamp_of(st)
+    if (
+        recorded is not None
+        and all(recorded.get(k) == v for k, v in current.items())
+        and isinstance(recorded.get("sha256"), str)
+    ):
+        return recorded["sha256"]
+    content_hash = hash_file(path)
+    try:  # best effort, like the verification stamps
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(memo, durable=False) as f:
+            f.write(json.dumps({"path": str(path), **current, "sha256": content_hash}).encode())
+    except OSError as e:
+        log.debug("could not remember the hash of %s: %s", path, e)
+    return content_hash
 
 
 def _identity(src: _Source, st: os.stat_result | None, content_hash: str | None) -> dict[str, Any]:
@@ -228,7 +256,7 @@ def _identity_keys(src: _Source, source_check: SourceCheck) -> tuple[str, ...]:
 
 
 def _stamp_path(cache_path: Path, cache_dir: str | os.PathLike | None) -> Path:
-    return _cache_root(cache_dir) / "verified" / (_short_hash(str(cache_path.absolute())) + ".json")
+    return cache_root(cache_dir) / "verified" / (_short_hash(str(cache_path.absolute())) + ".json")
 
 
 def _stamp_of(st: os.stat_result) -> dict[str, int]:
@@ -306,37 +334,51 @@ def _build(mesh, params: BuildParams, timings: dict[str, float]) -> KdTree:
     return tree
 
 
-def _fallback_path(src: _Source, params: BuildParams, cache_dir, primary: Path) -> Path | None:
-    # Only without an override: an explicit cache directory that fails should fail loudly.
-    if _override_dir(cache_dir) is not None:
+def _save(path: Path, tree: KdTree, info: dict[str, Any], held: list[int]) -> None:
+    """Write the cache at ``path``, appending to ``held`` a descriptor of the very file written."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_tree(path, tree, info, on_written=lambda fd: held.append(os.dup(fd)))
+    except BaseException:
+        while held:  # a descriptor kept before a failed rename names no file of ours
+            os.close(held.pop())
+        raise
+
+
+def _why_unwritable(e: OSError) -> str:
+    """What a failed cache write says about its folder, in a few words."""
+    if not e.errno:
+        return f"cannot write there ({e})"
+    reason = os.strerror(e.errno)
+    if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"not writable ({reason})"
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"full ({reason})"
+    return f"cannot write there ({reason})"
+
+
+def _save_private(tree: KdTree, info: dict[str, Any], name: str, held: list[int]) -> Path | None:
+    """Write the cache to a temporary file, unlinked at once and kept through ``held`` (None: failed too)."""
+    import tempfile
+
+    try:
+        folder = Path(tempfile.mkdtemp(prefix="parrender-cache-"))
+    except OSError as e:
+        log.debug("no private kd-tree cache either: %s", e)
         return None
-    fallback = user_cache_dir() / _keyed_name(src, params)
-    return None if fallback == primary else fallback
-
-
-def _read_candidates(primary: Path, src: _Source, params: BuildParams, cache_dir) -> list[Path]:
-    # A PLY dir that looked writable but refused the write (read-only mount) leaves its cache in
-    # the user cache dir: look there too, or every run would rebuild.
-    fallback = _fallback_path(src, params, cache_dir, primary)
-    return [primary] if fallback is None else [primary, fallback]
-
-
-def _save_with_fallback(path: Path, src: _Source, params: BuildParams, cache_dir, tree: KdTree,
-                        info: dict[str, Any], timings: dict[str, float], held: list[int]) -> Path | None:  # fmt: skip
-    candidates = _read_candidates(path, src, params, cache_dir)
-    for candidate in candidates:
-        t = time.perf_counter()
-        try:
-            candidate.parent.mkdir(parents=True, exist_ok=True)
-            save_tree(candidate, tree, info, on_written=lambda fd: held.append(os.dup(fd)))
-        except OSError as e:
-            while held:  # a descriptor kept before a failed rename names no file of ours
-                os.close(held.pop())
-            warnings.warn(f"cannot write kd-tree cache {candidate}: {e}", CacheWarning, stacklevel=3)
-            continue
-        timings["cache_write_s"] = time.perf_counter() - t
-        return candidate
-    return None
+    path = folder / name
+    try:
+        _save(path, tree, info, held)
+    except OSError as e:
+        log.debug("no private kd-tree cache either: %s", e)
+        return None
+    finally:
+        for leftover in (path, folder):
+            try:
+                leftover.unlink() if leftover is path else leftover.rmdir()
+            except OSError:
+                pass
+    return path
 
 
 def _cached_metadata(path: Path, info: dict[str, Any]) -> tuple[str, int, int, list[str], str | None]:
@@ -389,14 +431,17 @@ def load_model(
     if src.kind == "ply":
         assert src.path is not None
         st = src.path.stat()  # a missing model is the caller's error: FileNotFoundError
+        t = time.perf_counter()
         if source_check == "hash" or not cache:
-            t = time.perf_counter()
             content_hash = hash_file(src.path)
-            timings["hash_s"] = time.perf_counter() - t
+        else:
+            content_hash = _remembered_hash(src.path, st, cache_root(cache_dir))
+        timings["hash_s"] = time.perf_counter() - t
     identity = _identity(src, st, content_hash)
 
-    path = cache_path_for(source, params, cache_dir) if cache else None
-    if path is not None:
+    root = cache_root(cache_dir) if cache else None
+    path = root / _keyed_name(src, params, content_hash) if root is not None else None
+    if path is not None and root.is_dir():
 
         def chooser(candidate: Path):
             def choose(file_st: os.stat_result) -> str:
@@ -412,17 +457,13 @@ def load_model(
         expect = Expect(params=params, source={k: identity[k] for k in _identity_keys(src, source_check)})
         t = time.perf_counter()
         hit, problem = None, None
-        for candidate in _read_candidates(path, src, params, cache_dir):
-            try:
-                hit = open_cache(candidate, expect, chooser(candidate))
-                meta = _cached_metadata(candidate, hit.header.source)
-            except CacheError as e:
-                hit = None
-                if e.reason != "missing" and problem is None:
-                    problem = e
-                continue
-            path = candidate
-            break
+        try:
+            hit = open_cache(path, expect, chooser(path))
+            meta = _cached_metadata(path, hit.header.source)
+        except CacheError as e:
+            hit = None
+            if e.reason != "missing":
+                problem = e
         if hit is None and problem is not None:
             kind = "stale" if problem.stale else "corrupt"
             warnings.warn(f"rebuilding {kind} kd-tree cache: {problem}", CacheWarning, stacklevel=2)
@@ -430,9 +471,7 @@ def load_model(
             timings["cache_load_s"] = time.perf_counter() - t
             if hit.verified == "full" and verify == "auto":
                 _write_stamp(_stamp_path(path, cache_dir), path, hit.stat)
-            name, triangles, vertices, comments, cached_hash = meta
-            if src.kind == "ply" and content_hash is None:
-                content_hash = cached_hash
+            name, triangles, vertices, comments, _ = meta
             log.info(
                 "kd-tree cache hit %s (%s check, %.1f ms)", path, hit.verified, 1e3 * timings["cache_load_s"]
             )
@@ -448,13 +487,6 @@ def load_model(
         from parrender.mesh.ply import read_ply
 
         assert src.path is not None
-        if content_hash is None:
-            # source_check="stat" skipped hashing for the hit test; the header still records a hash.
-            t_hash = time.perf_counter()
-            content_hash = hash_file(src.path)
-            timings["hash_s"] = time.perf_counter() - t_hash
-            identity["sha256"] = content_hash
-            t = time.perf_counter()
         mesh = read_ply(src.path, reserve_bytes_per_triangle=BUILD_BYTES_PER_TRIANGLE)
         timings["read_s"] = time.perf_counter() - t
         if mesh.triangle_count == 0:
@@ -493,7 +525,7 @@ def load_model(
         )
         return loaded
     held: list[int] = []  # the descriptor of the very file this build wrote
-    written = _save_with_fallback(path, src, params, cache_dir, tree, info, timings, held)
+    written = _keep(path, root, tree, info, timings, held)
     if written is None:
         return loaded
     # Serve the mapped file, not the build's heap arrays, so a fresh build behaves exactly like a
@@ -511,10 +543,43 @@ def load_model(
         for fd in held:
             os.close(fd)
     timings["cache_load_s"] = time.perf_counter() - t
-    _write_stamp(_stamp_path(written, cache_dir), written, fresh.stat)
     loaded.tree = fresh.tree
-    loaded.cache_path = written
-    loaded.verified = "header"
     loaded.cache_file_id = file_id(fresh.stat)
     loaded.cache_file = fresh.file
+    if written != path:  # a private copy: gone from every folder, held by its descriptor only
+        return loaded
+    _write_stamp(_stamp_path(written, cache_dir), written, fresh.stat)
+    loaded.cache_path = written
+    loaded.verified = "header"
     return loaded
+
+
+def _keep(path: Path, root: Path, tree: KdTree, info: dict[str, Any], timings: dict[str, float],
+          held: list[int]) -> Path | None:  # fmt: skip
+    """Write the cache at ``path``; where the cache root refuses it, one warning and a private copy.
+
+    Returns the path written (``path``, or the private copy's, already unlinked), or None when no
+    file could be written at all; ``held`` gets the descriptor of the file written.
+    """
+    t = time.perf_counter()
+    problem = None
+    if root.exists() and not root.is_dir():
+        problem = "is not a folder"
+    else:
+        try:
+            _save(path, tree, info, held)
+        except OSError as e:
+            problem = _why_unwritable(e)
+    if problem is None:
+        timings["cache_write_s"] = time.perf_counter() - t
+        return path
+    private = _save_private(tree, info, path.name, held)
+    then = "this run uses a private copy" if private is not None else "this run goes without a cache file"
+    warnings.warn(
+        f"kd-tree cache folder {printable(str(root))}: {problem}; {then} "
+        f"(set {ENV_CACHE_DIR} or --cache-dir to a writable folder to keep it)",
+        CacheWarning,
+        stacklevel=3,
+    )
+    timings["cache_write_s"] = time.perf_counter() - t
+    return private

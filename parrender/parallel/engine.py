@@ -238,10 +238,12 @@ class Engine:
         self.scale = self.dfr.scale if self.dfr is not None else config.engine.resolution_scale
         self.plan: Plan = self._sized_frame(self._render_size(self.scale)).jobs.plan
         self.upscaling = self.plan.output_size != self.output_plan.output_size
-        if model.cache_path is None:
+        cache_file = getattr(model, "cache_file", None)
+        if model.cache_path is None and cache_file is None:
             raise EngineError(
                 "the engine's workers map the kd-tree cache file, and this model was loaded without one "
-                "(--no-cache, or load_model(cache=False)): keep the cache, or use bench --no-engine or render without -c"
+                "(--no-cache, load_model(cache=False), or no cache file could be written: see the warning "
+                "above): keep the cache, or use bench --no-engine or render without -c"
             )
         # under DFR the buffers fit the full size, so that any frame's scale fits them
         self.layout = BufferLayout.for_plan(
@@ -264,8 +266,8 @@ class Engine:
         specs = [
             WorkerSpec(
                 index=task.index, task=task, depth_slot=int(depth_slots[task.index]),
-                cache_path=str(model.cache_path), cache_file_id=getattr(model, "cache_file_id", None),
-                cache_file=getattr(model, "cache_file", None),
+                cache_path=str(model.cache_path or cache_file.path), cache_file=cache_file,
+                cache_file_id=getattr(model, "cache_file_id", None),
                 layout=self.layout, settings=self.settings, lp_num_threads=self.lp_num_threads,
             )
             for task in self.plan.tasks
