@@ -16,7 +16,7 @@ from mounts import fill, small_tmpfs
 
 from parrender.mesh import model, synth
 from parrender.mesh.cache import CacheWarning
-from parrender.mesh.model import cache_path_for, cache_root, load_model
+from parrender.mesh.model import cache_path_for, load_model
 from parrender.mesh.ply import write_ply
 
 
@@ -49,13 +49,13 @@ def _cli(*args, env=None):
 
 
 def test_the_root_is_the_argument_then_the_variable_then_the_user_cache(tmp_path, monkeypatch, no_override):
-    assert cache_root() == no_override
+    assert model.cache_root() == no_override
     monkeypatch.delenv("XDG_CACHE_HOME")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    assert cache_root() == tmp_path / "home" / ".cache" / "parrender"
+    assert model.cache_root() == tmp_path / "home" / ".cache" / "parrender"
     monkeypatch.setenv(model.ENV_CACHE_DIR, str(tmp_path / "env"))
-    assert cache_root() == tmp_path / "env"
-    assert cache_root(tmp_path / "arg") == tmp_path / "arg"
+    assert model.cache_root() == tmp_path / "env"
+    assert model.cache_root(tmp_path / "arg") == tmp_path / "arg"
 
 
 def test_never_beside_the_model_and_keyed_by_content(ply, tmp_path, no_override):
