@@ -74,8 +74,12 @@ def test_engine_maps_the_file_its_master_validated_after_another_process_replace
         with Engine(config, model, size=SIZE) as engine:
             again = engine.render(camera)
         assert np.array_equal(again, first)
-    # the next run picks up what the name holds now
-    assert load_model(SPEC, cache_dir=tmp_path).cache_hit == (replacement == SPEC)
+    # the next run picks up what the name holds now: the equivalent build, or (another model's) a rebuild
+    if replacement == SPEC:
+        assert load_model(SPEC, cache_dir=tmp_path).cache_hit
+    else:
+        with pytest.warns(cache.CacheWarning, match="stale.*source mismatch"):
+            assert not load_model(SPEC, cache_dir=tmp_path).cache_hit
 
 
 def test_the_file_handed_over_outlives_its_name(tmp_path):
