@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -23,6 +25,17 @@ def models_dir() -> Path:
 
 MODELS = models_dir()
 """``models_dir()``, read once when the tests are collected."""
+
+# kd-tree caches go to the user cache folder unless told otherwise: point every test (and every
+# process a test starts, which inherits the environment) at a throw-away folder instead, so the
+# suite never writes into ~/.cache/parrender nor reads a cache a user built.
+_SESSION_CACHE = tempfile.mkdtemp(prefix="parrender-test-cache-")
+os.environ["PARRENDER_CACHE_DIR"] = _SESSION_CACHE
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+
 
 GOLDEN_TOLERANCES = {
     # (threshold, max_bad): a pixel is off when a channel differs by more than threshold; the image
