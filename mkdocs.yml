@@ -57,6 +57,7 @@ nav:
   - Inside parrender:
       - Architecture: architecture.md
       - Extending: extending.md
+      - "Reliability: files and the cache": reliability-files.md
       - "Reliability: bounded inputs": reliability-limits.md
       - Development: development.md
   - Measurements: measurements.md
