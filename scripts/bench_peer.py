@@ -4,7 +4,7 @@ Usage::
 
     python scripts/bench_peer.py [PEER_SCRIPT] [--triangles 1000000 100000] [--mesh M.ply ...]
         [--size 1280x720] [--frames 30] [--rounds 3] [--runs no-engine,single,db-2,2d-2]
-        [--shading phong,gouraud] [--json out.json]
+        [--shading phong,gouraud] [--camera peer|view] [--json out.json]
 
 ``PEER_SCRIPT`` defaults to ``../shared/peers/peer_moderngl.py`` (relative to the repository
 root); the meshes are that folder's ``make_mesh.py`` output for each ``--triangles`` count
@@ -15,8 +15,17 @@ root); the meshes are that folder's ``make_mesh.py`` output for each ``--triangl
 process, so every ratio compares runs taken back to back (A B A B across rounds). The peer's
 figure is its own FPS (frames over the wall time of one revolution); parrender's is eqPly's FPS
 line (frames over their summed wall time), both after warm-up. Coverage: the peer frames the
-bounding sphere in a 30-degree view; ``--view 0,0,2.613`` puts parrender's 45-degree camera at
-the distance that gives the same coverage.
+bounding sphere (about the bounding-box centre, to the farthest vertex) in a 30-degree view and
+turns the model by 360/FRAMES degrees a frame, one revolution over the measured frames.
+
+``--camera peer`` (the default) gives parrender the same frames: its 45-degree camera orbits the
+box centre by the peer's angles (``Camera.orbit(-360 i / FRAMES)``, the inverse of the peer's model
+turn) at ``r / sin(22.5 deg)``, with ``r`` the peer's radius in parrender's normalized units (the
+box's longest half-side is 1). Each run then goes through ``measure.benchmark.run_benchmark`` in a
+child process, with the configuration, settings and flags parsed by ``parrender bench``'s own
+parser. ``--camera view`` runs ``parrender bench --view 0,0,2.613`` instead (1 degree a frame from
+azimuth 0): the same coverage only where the farthest vertex is at the longest half-side (a sphere,
+a cube's face centres do not count), otherwise a closer camera, and a 30-degree arc, not a turn.
 
 Prints per round each run's FPS and its ratio to that round's peer, then the medians.
 """
@@ -25,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import statistics
@@ -74,17 +84,64 @@ def run_peer(peer: Path, mesh: Path, size: tuple[int, int], frames: int) -> floa
     return float(json.loads(proc.stdout.strip().splitlines()[-1])["fps"])
 
 
-def run_parrender(mesh: Path, run: str, shading: str, size: tuple[int, int], frames: int) -> float:
-    """eqPly FPS of one ``parrender bench`` run (``run``: ``no-engine`` or a config, then any bench flags)."""
+def peer_distance(peer: Path, mesh: Path) -> float:
+    """parrender's orbit distance (normalized units) that frames ``mesh`` as the peer does: the peer's
+    bounding sphere (box centre to the farthest vertex, its own reader) over the box's longest half-side
+    (parrender's unit), at ``r / sin(22.5 deg)`` for the 45-degree view."""
+    import numpy as np
+
+    sys.path.insert(0, str(peer.parent))
+    import common  # the peer folder's helpers: its PLY reader and bounding sphere
+
+    positions, _, _ = common.read_ply_numpy(str(mesh))
+    _, radius = common.bounding_sphere(positions)
+    lo, hi = positions.min(axis=0).astype(np.float64), positions.max(axis=0).astype(np.float64)
+    half = float((hi * 0.5 - lo * 0.5).max())
+    return (radius / half) / math.sin(math.radians(22.5))
+
+
+def peer_cameras(distance: float, frames: int):
+    """frame -> the parrender camera of the peer's frame: the orbit that undoes its model turn."""
+    from parrender.render.camera import Camera
+
+    return lambda f: Camera.orbit(-360.0 * f / frames, 0.0, distance)
+
+
+def child_run(argv: list[str]) -> int:
+    """``--child DISTANCE FRAMES -- BENCH ARGS``: one run with the peer's cameras; prints its eqPly FPS."""
+    from parrender.cli import build_parser
+    from parrender.commands.args import (
+        apply_engine_arguments,
+        load_model_from_args,
+        render_settings_from_args,
+    )
+    from parrender.config import resolve_config
+    from parrender.decomp.compound import output_size
+    from parrender.measure.benchmark import run_benchmark
+
+    distance, frames = float(argv[0]), int(argv[1])
+    args = build_parser().parse_args(["bench", *argv[3:]])
+    config = apply_engine_arguments(resolve_config(args.config), args)
+    size = output_size(config, args.size)
+    model = load_model_from_args(args)
+    result = run_benchmark(
+        model, config, size, render_settings_from_args(args), frames, args.warmup,
+        peer_cameras(distance, frames), f"the peer's turn at distance {distance:.4g}", engine=not args.no_engine,
+    )  # fmt: skip
+    print(json.dumps({"fps": result.summary()["fps_mean"], "distance": distance}))
+    return 0
+
+
+def run_parrender(
+    mesh: Path, run: str, shading: str, size: tuple[int, int], frames: int, distance: float | None = None
+) -> float:
+    """eqPly FPS of one run (``run``: ``no-engine`` or a config, then any bench flags): with the peer's
+    cameras at ``distance`` (a child of this script), or ``parrender bench --view`` when it is None."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         target, *flags = shlex.split(run)
         mode = (["--no-engine"] if target == "no-engine" else ["-c", target]) + flags
-        cmd = [
-            sys.executable,
-            "-m",
-            "parrender.cli",
-            "bench",
+        common = [
             str(mesh),
             *mode,
             "--frames",
@@ -93,14 +150,17 @@ def run_parrender(mesh: Path, run: str, shading: str, size: tuple[int, int], fra
             f"{size[0]}x{size[1]}",
             "--shading",
             shading,
-            "--view",
-            SAME_COVERAGE_VIEW,
-            "--json",
-            str(out),
         ]
+        if distance is not None:
+            cmd = [sys.executable, __file__, "--child", repr(distance), str(frames), "--", *common]
+        else:
+            cmd = [sys.executable, "-m", "parrender.cli", "bench", *common, "--view", SAME_COVERAGE_VIEW]
+            cmd += ["--json", str(out)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise SystemExit(f"bench_peer: {' '.join(cmd)} failed: {proc.stderr.strip()}")
+        if distance is not None:
+            return float(json.loads(proc.stdout.strip().splitlines()[-1])["fps"])
         return float(json.loads(out.read_text())["summary"]["fps_mean"])
 
 
@@ -126,7 +186,16 @@ def main(argv=None) -> int:
         "(e.g. 'db-2 --no-cull-closed')",
     )
     ap.add_argument("--shading", default="phong,gouraud", help="comma-separated shading modes for parrender")
+    ap.add_argument(
+        "--camera",
+        choices=("peer", "view"),
+        default="peer",
+        help="peer: parrender renders the peer's frames (default); view: bench --view 0,0,2.613",
+    )
     ap.add_argument("--json", default=None, help="write every round's figures here")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--child"]:
+        return child_run(argv[1:])
     args = ap.parse_args(argv)
     peer = Path(args.peer).resolve()
     if not peer.is_file():
@@ -135,6 +204,10 @@ def main(argv=None) -> int:
     size = (width, height)
     meshes = [Path(m) for m in args.mesh] if args.mesh else [generated_mesh(peer, n) for n in args.triangles]
     variants = [(run, shading) for run in args.runs.split(",") for shading in args.shading.split(",")]
+    distances = {m: peer_distance(peer, m) if args.camera == "peer" else None for m in meshes}
+    for mesh, distance in distances.items():
+        if distance is not None:
+            print(f"{mesh.name}: the peer's framing is parrender's orbit distance {distance:.4f}", flush=True)
     results: dict = {str(m): {"peer": [], **{f"{r} {s}": [] for r, s in variants}} for m in meshes}
     for round_no in range(1, args.rounds + 1):
         for mesh in meshes:
@@ -143,7 +216,7 @@ def main(argv=None) -> int:
             row["peer"].append(peer_fps)
             line = [f"round {round_no} {mesh.name}: peer {peer_fps:.2f}"]
             for run, shading in variants:
-                fps = run_parrender(mesh, run, shading, size, args.frames)
+                fps = run_parrender(mesh, run, shading, size, args.frames, distances[mesh])
                 row[f"{run} {shading}"].append(fps)
                 line.append(f"{run} {shading} {fps:.2f} ({fps / peer_fps:.2f}x)")
             print(" | ".join(line), flush=True)
@@ -170,6 +243,8 @@ def main(argv=None) -> int:
                     "frames": args.frames,
                     "rounds": args.rounds,
                     "peer": str(peer),
+                    "camera": args.camera,
+                    "distances": {str(m): d for m, d in distances.items()},
                     "results": results,
                 },
                 indent=1,

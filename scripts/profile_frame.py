@@ -7,7 +7,9 @@ Usage::
         [--env KEY=VALUE ...] [--json out.json]
 
 Each target runs in a fresh child process (as ``bench_peer.py`` runs them), renders ``--warmup``
-then ``--frames`` frames of the ``--view`` spin (1 degree a frame), and reports per frame:
+then ``--frames`` frames, and reports per frame. The frames are the peer's (one model revolution
+over ``--frames``, framed by the peer's bounding sphere: ``bench_peer.py --camera peer``), or with
+``--camera view`` the ``--view`` spin (1 degree a frame):
 
 * **wall time per stage**: the frame, and the stages the engine records (``FrameTimings``: send,
   render wait, composite, assemble, sync; each task's ``TaskFrameStats``: cull, clear, draw,
@@ -255,7 +257,7 @@ def child_peer(args) -> dict:
     counters = Counters(ctx)
     frame(0.0, counters)
     counts = counters.figures()
-    depth = np.frombuffer(fbo.read(attachment=-1, dtype="f4"), np.float32)
+    depth = np.frombuffer(fbo.read(components=1, attachment=-1, dtype="f4"), np.float32)
     rows["triangles drawn"] = len(faces)
     rows["vertices uploaded"] = len(pos)
     rows.update(counts)
@@ -332,7 +334,15 @@ def child_parrender(args) -> dict:
     size = output_size(config, args.size)
     model = load_model(args.model)
     settings = RenderSettings(shading=args.shading)
-    camera_at, _ = camera_sequence(None, args.view, 0, fit=(model.tree, size))
+    if args.camera == "peer":
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        import bench_peer
+
+        camera_at = bench_peer.peer_cameras(
+            bench_peer.peer_distance(Path(args.peer), Path(args.model)), args.frames
+        )
+    else:
+        camera_at, _ = camera_sequence(None, args.view, 0, fit=(model.tree, size))
     from parrender.measure.inprocess import InProcessTarget
     from parrender.parallel.pipeline import open_engine
 
@@ -472,6 +482,12 @@ def parse_args(argv=None):
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--peer", default=str(DEFAULT_PEER))
+    ap.add_argument(
+        "--camera",
+        choices=("peer", "view"),
+        default="peer",
+        help="peer: parrender draws the peer's frames (bench_peer.py's cameras; default); view: the --view spin",
+    )
     ap.add_argument("--env", action="append", default=[], help="KEY=VALUE for every child process")
     ap.add_argument("--json", default=None)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -505,8 +521,13 @@ def main(argv=None) -> int:
         results[target] = rows
     load = os.getloadavg()
     print(
-        f"{Path(args.model).name} {args.size[0]}x{args.size[1]} --view {','.join(f'{v:g}' for v in args.view)} "
-        f"--shading {args.shading}, {args.frames} frames after {args.warmup} warm-up; "
+        f"{Path(args.model).name} {args.size[0]}x{args.size[1]} "
+        + (
+            f"--view {','.join(f'{v:g}' for v in args.view)} "
+            if args.camera == "view"
+            else "the peer's frames "
+        )
+        + f"--shading {args.shading}, {args.frames} frames after {args.warmup} warm-up; "
         f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}"
     )
     print(table(results))
