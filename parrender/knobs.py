@@ -46,6 +46,7 @@ JPEG_QUALITY = {"jpeg95": 95, "jpeg85": 85, "jpeg70": 70}
 """The JPEG levels of ``color_transfer``: name -> Pillow quality."""
 COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
 LEAF_UPLOADS = ("all", "range")
+MAX_DRAW_BATCHES = 64
 MAX_LEAF_BUDGET_MB = 1e6
 """Largest ``leaf_budget_mb``: about 1 TB (the default 0 sizes the budget from the available memory)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
@@ -231,6 +232,8 @@ KNOBS: tuple[Knob, ...] = (
            help="cull back faces (default off: scans are open surfaces)"),
     Choice("draw_mode", RENDER, "indirect", choices=DRAW_MODES,
            help="one multi-draw-indirect call for all visible leaves (default) or one draw per leaf"),
+    Count("draw_batches", RENDER, 1, lo=1, hi=MAX_DRAW_BATCHES,
+          help="split the visible leaves' draw into N batches with a flush after each (default 1: one draw)"),
     Choice("readback", RENDER, "direct", choices=READBACK_MODES,
            help="pixels straight into shared memory (default) or through pixel-buffer objects"),
     Choice("leaf_upload", RENDER, "all", choices=LEAF_UPLOADS,

@@ -40,6 +40,7 @@ All GL state lives here. Decisions:
 
 from __future__ import annotations
 
+import itertools
 import time
 import weakref
 from dataclasses import dataclass, field
@@ -51,7 +52,7 @@ import numpy as np
 from parrender import knobs
 
 from .camera import FrameMatrices
-from .context import make_current
+from .context import make_current, raw_gl
 from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
 from .quantize import (
     OCT_MAX,
@@ -100,6 +101,9 @@ class RenderSettings:
     ``leaf_budget_mb`` say which leaves an engine worker holds (``parallel.worker``): 'all' the
     whole tree, 'range' its DB range's, grown on demand; the budget caps the GPU bytes of what it
     holds (over it, only the range's own leaves; 0: an eighth of the memory available at start).
+    ``draw_batches`` splits the visible leaves' draw into that many draws (in the same order) with a
+    ``glFlush`` after each but the last: llvmpipe then rasterizes one batch's binned scene while the
+    calling thread bins the next; the pixels are the one draw's, bit for bit.
     """
 
     shading: str = "phong"
@@ -120,6 +124,7 @@ class RenderSettings:
     aa: int = 1  # samples per displayed frame: the frame loops accumulate them (render.accumulate)
     leaf_upload: str = "all"
     leaf_budget_mb: float = 0.0
+    draw_batches: int = 1
 
     def __post_init__(self) -> None:
         knobs.check_fields(self, knobs.RENDER_KNOBS)
@@ -584,7 +589,15 @@ class Renderer:
                 self._indirect = ctx.buffer(reserve=max(data.nbytes, 20 * 64), dynamic=True)
             self._indirect.write(data)
             if settings.draw_mode == "indirect":
-                self._vao.render_indirect(self._indirect, moderngl.TRIANGLES, count=len(data))
+                # batches: a flush after each hands the binned scene to the rasterizer threads while
+                # this thread goes on binning the next (llvmpipe); the draws and their order are unchanged
+                bounds = np.linspace(0, len(data), min(settings.draw_batches, len(data)) + 1).astype(int)
+                for a, b in itertools.pairwise(bounds):
+                    self._vao.render_indirect(
+                        self._indirect, moderngl.TRIANGLES, count=int(b - a), first=int(a)
+                    )
+                    if b < len(data):
+                        raw_gl().glFlush()  # moderngl exposes finish, not flush
             else:
                 for i in range(len(data)):
                     self._vao.render_indirect(self._indirect, moderngl.TRIANGLES, count=1, first=i)
