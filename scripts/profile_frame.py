@@ -7,7 +7,8 @@ Usage::
         [--env KEY=VALUE ...] [--json out.json]
 
 Each target runs in a fresh child process (as ``bench_peer.py`` runs them), renders ``--warmup``
-then ``--frames`` frames, and reports per frame. The frames are the peer's (one model revolution
+then ``--frames`` frames, and reports per frame. A parrender target is ``no-engine`` or a config,
+optionally followed by render knobs: ``single+draw_batches=8+draw_order=tree``. The frames are the peer's (one model revolution
 over ``--frames``, framed by the peer's bounding sphere: ``bench_peer.py --camera peer``), or with
 ``--camera view`` the ``--view`` spin (1 degree a frame):
 
@@ -320,6 +321,24 @@ def _count_frame(tree, settings, camera, size, engine_like) -> dict:
     return totals
 
 
+def render_overrides(items: list[str]) -> dict:
+    """``["draw_batches=8", ...]`` as RenderSettings fields, each value parsed by its knob's flag parser."""
+    from parrender import knobs
+
+    out = {}
+    for item in items:
+        name, _, text = item.partition("=")
+        knob = knobs.BY_NAME.get(name)
+        if knob is None or knob.section != knobs.RENDER:
+            raise SystemExit(f"profile_frame: {name!r} is not a render knob")
+        parse = knob.cli_options().get("type")
+        if isinstance(knob, knobs.Switch):
+            out[name] = text.lower() in ("1", "true", "yes", "on")
+        else:
+            out[name] = parse(text) if parse is not None else text
+    return out
+
+
 def child_parrender(args) -> dict:
     """``--no-engine`` (one context in this process) or an engine config's frames."""
     from parrender.commands.cameras import camera_sequence
@@ -328,12 +347,12 @@ def child_parrender(args) -> dict:
     from parrender.mesh.model import load_model
     from parrender.render.renderer import RenderSettings
 
-    target = args.child
+    target, *overrides = args.child.split("+")
     no_engine = target == "no-engine"
     config = resolve_config(None if no_engine else target)
     size = output_size(config, args.size)
     model = load_model(args.model)
-    settings = RenderSettings(shading=args.shading)
+    settings = RenderSettings(shading=args.shading, **render_overrides(overrides))
     if args.camera == "peer":
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         import bench_peer
@@ -413,6 +432,19 @@ def derived_rows(rows: dict) -> None:
     shaded = rows.get("GL fragment shader invocations")
     if shaded and passes:
         rows["fragments shaded / depth passes"] = shaded / passes
+    # what a quiet 2-core machine could at best do with this work: both cores busy, or the busiest
+    # thread's own time (each process's main thread runs its draw's vertex work and binning serially)
+    threads = []
+    for key, value in rows.items():
+        if key.startswith("cpu ") and key.endswith(" main ms"):
+            threads.append(value)
+        elif key.startswith("cpu ") and key.endswith(" rasterizers ms"):
+            counts = rows.get(key.replace(" rasterizers ms", " threads main/rasterizers/other"), "0/0/0")
+            n = int(counts.split("/")[1])
+            threads.append(value / n if n else 0.0)
+    if threads and "cpu total ms" in rows:
+        rows["busiest thread ms"] = max(threads)
+        rows["2-core bound ms (max(cpu total / 2, busiest))"] = max(rows["cpu total ms"] / 2, max(threads))
     vs, tris = rows.get("GL vertex shader invocations"), rows.get("triangles drawn")
     if vs and tris:
         rows["vertex shader runs / triangle"] = vs / tris
@@ -428,6 +460,8 @@ _SECTIONS = (
     "cpu w",
     "cpu total",
     "cores",
+    "busiest",
+    "2-core",
     "triangles",
     "leaves",
     "vertices",
