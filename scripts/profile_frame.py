@@ -489,9 +489,11 @@ def table(results: dict[str, dict]) -> str:
     keys.sort(key=_section)  # stable: within a group, the order of first appearance
     names = list(results)
     width = max(len(k) for k in keys) + 2
-    lines = [f"{'figure (per frame)':{width}s}" + "".join(f"{n:>16s}" for n in names)]
+    cols = [max(14, len(n)) + 2 for n in names]
+    lines = [f"{'figure (per frame)':{width}s}" + "".join(f"{n:>{c}s}" for n, c in zip(names, cols))]
     for key in keys:
-        lines.append(f"{key:{width}s}" + "".join(f"{_format(results[n].get(key)):>16s}" for n in names))
+        cells = (f"{_format(results[n].get(key)):>{c}s}" for n, c in zip(names, cols))
+        lines.append(f"{key:{width}s}" + "".join(cells))
     return "\n".join(lines)
 
 

@@ -58,7 +58,8 @@ def test_table_has_a_column_per_target_and_a_cell_per_row(profile):
     assert len(body) == len(keys)
     for line in body:
         # the figure's name, then exactly one cell per target (a figure a target lacks shows '-')
-        assert len(line[-16 * len(targets) :].split()) == len(targets), line
+        words = line.split()
+        assert " ".join(words[: -len(targets)]) in keys, line
 
 
 def test_every_triangle_is_drawn_once_and_the_decompositions_cover_the_same_pixels(profile):
