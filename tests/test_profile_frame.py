@@ -95,3 +95,28 @@ def test_cpu_rows_add_up_per_process_and_name_the_rasterizer_threads(profile):
         # each worker is one llvmpipe context with LP_NUM_THREADS rasterizer threads beside its main thread
         assert (main, rasterizers) == (1, db["lp_num_threads per worker"])
         assert db[f"{worker} draw ms"] > 0
+
+
+def test_ab_renderer_prints_a_row_per_variant(tmp_path, egl_module):
+    if not PEER.is_file():
+        pytest.skip("the peer's helpers frame the cameras; ../shared/peers is missing")
+    from parrender.mesh import synth
+    from parrender.mesh.ply.writer import write_ply
+
+    mesh = tmp_path / "sphere.ply"
+    write_ply(mesh, synth.sphere(TRIANGLES))
+    env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp_path / "cache"))
+    variants = ["default", "draw_order=tree", "draw_batches=3+depth_format=depth24"]
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "ab_renderer.py"), str(mesh), *variants,
+         "--frames", "2", "--size", "96x64", "--peer", str(PEER)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rows = {line.split()[0]: line.split()[1:] for line in proc.stdout.strip().splitlines()[2:]}
+    assert list(rows) == variants
+    first_speed = float(rows["default"][1])
+    assert first_speed == 1.0  # the first variant against itself
+    for cells in rows.values():
+        wall, _, main, rast, total = (float(c) for c in cells)
+        assert wall > 0 and main > 0 and total == pytest.approx(main + rast, abs=0.11)
