@@ -540,18 +540,29 @@ def main(argv=None) -> int:
         rows = child_peer(args) if args.child == "peer" else child_parrender(args)
         print(json.dumps(rows))
         return 0
+    targets = args.targets.split(",")
+    needs = [] if args.model.startswith("synth:") else [(Path(args.model), "model")]
+    if "peer" in targets or args.camera == "peer":
+        needs.append((Path(args.peer), "peer script"))
+    for path, what in needs:
+        if not path.is_file():
+            print(f"profile_frame: error: {path}: {what} not found", file=sys.stderr)
+            return 2
     env = dict(os.environ)
     for item in args.env:
-        key, _, value = item.partition("=")
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"profile_frame: error: --env {item!r}: expected KEY=VALUE", file=sys.stderr)
+            return 2
         env[key] = value
     results = {}
-    for target in args.targets.split(","):
+    for target in targets:
         cmd = [sys.executable, __file__, *(argv if argv is not None else sys.argv[1:]), "--child", target]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
-            tail = proc.stderr.strip().splitlines()[-3:]
-            print(f"profile_frame: {target} failed: {' / '.join(tail)}", file=sys.stderr)
-            return 1
+            tail = (proc.stderr.strip().splitlines() or ["(no message)"])[-1]
+            print(f"profile_frame: error: {args.model}: target {target} failed: {tail}", file=sys.stderr)
+            return 2
         rows = json.loads(proc.stdout.strip().splitlines()[-1])
         derived_rows(rows)
         results[target] = rows

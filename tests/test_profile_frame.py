@@ -120,3 +120,12 @@ def test_ab_renderer_prints_a_row_per_variant(tmp_path, egl_module):
     for cells in rows.values():
         wall, _, main, rast, total = (float(c) for c in cells)
         assert wall > 0 and main > 0 and total == pytest.approx(main + rast, abs=0.11)
+
+
+def test_a_missing_model_is_one_line_and_exit_2(tmp_path):
+    missing = tmp_path / "nothing.ply"
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), str(missing), "--targets", "no-engine"], capture_output=True, text=True
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"profile_frame: error: {missing}: model not found"
