@@ -60,4 +60,6 @@ nav:
       - "Reliability: files and the cache": reliability-files.md
       - "Reliability: bounded inputs": reliability-limits.md
       - Development: development.md
-  - Measurements: measurements.md
+  - Measurements:
+      - Measurements: measurements.md
+      - Open scans: open-scans.md
