@@ -26,7 +26,8 @@ DB workers hand their depth to compositing quantised to 16 bits, half the bytes)
 ``[render]`` keys pin render settings (see ``render.renderer.RenderSettings``): ``shading``,
 ``depth_format``, ``backface_cull``, ``draw_mode``, and the speed-vs-accuracy knobs
 ``position_format`` (``float32`` | ``unorm16``), ``normal_format`` (``float32`` | ``oct16`` |
-``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf), ``readback``
+``oct8``), ``min_leaf_pixels`` (a number in [0, 16384]; 0 keeps every leaf), ``lod_error`` (pixels
+in [0, 16384]: the detail cut, ``render.culling.LodCut``; 0 draws full detail), ``readback``
 (``direct`` | ``pbo``), ``draw_order`` (``front-to-back`` | ``tree``) and ``cull_closed`` (a boolean).
 Both knob lists, their choices and ranges come from ``parrender.knobs``.
 

@@ -48,6 +48,8 @@ COLOR_TRANSFERS = ("lossless", *JPEG_QUALITY)
 LEAF_UPLOADS = ("all", "range")
 MAX_LEAF_BUDGET_MB = 1e6
 """Largest ``leaf_budget_mb``: about 1 TB (the default 0 sizes the budget from the available memory)."""
+MAX_LOD_ERROR = 16384.0
+"""Largest ``lod_error``: the largest output side (beyond it the coarsest level is drawn anyway)."""
 MAX_MIN_LEAF_PIXELS = 16384.0
 """Largest ``min_leaf_pixels``: the largest output side (beyond it every leaf goes anyway)."""
 
@@ -213,6 +215,12 @@ KNOBS: tuple[Knob, ...] = (
           trade=(("cull leaves < 1 px", 1.0), ("cull leaves < 2 px", 2.0), ("cull leaves < 4 px", 4.0)),
           trade_label="small leaves",
           help="skip leaves whose bounding sphere projects under K pixels (default 0: none)"),
+    Range("lod_error", RENDER, 0.0, lo=0.0, hi=MAX_LOD_ERROR, metavar="PX", full=0.0,
+          trade=(("detail 0.5 px", 0.5), ("detail 1 px", 1.0), ("detail 2 px", 2.0), ("detail 4 px", 4.0),
+                 ("detail 8 px", 8.0)),
+          trade_label="level of detail",
+          help="draw each part of the model at the coarsest level of detail whose geometric error projects to at "
+               "most PX pixels (default 0: full detail)"),
     Choice("position_format", RENDER, "float32", choices=POSITION_FORMATS, full="float32",
            trade=(("positions unorm16", "unorm16"),), trade_label="vertex quantization",
            help="vertex positions: float32 (default) or 16 bits relative to each leaf's box"),

@@ -415,7 +415,8 @@ def build_kdtree(
     ends up in exactly one leaf; ``triangle_ids`` maps tree order back to source ids.
 
     ``threads`` (default: the CPUs available) parallelizes the median splits level by level for
-    meshes of at least :data:`PARALLEL_MIN_TRIANGLES`; the tree is identical for any value.
+    meshes of at least :data:`PARALLEL_MIN_TRIANGLES`, and the detail hierarchy (``params.lod``,
+    ``lod.build_lod``) depth by depth; the tree is identical for any value.
 
     Raises ``ValueError`` on malformed input, an empty triangle list or non-finite positions.
     """
@@ -449,7 +450,7 @@ def build_kdtree(
     ranges = leaf_ranges(leaf_tri_start, n_tri)
     node_range = np.stack([ranges[shape["leaf_start"], 0], ranges[shape["leaf_end"] - 1, 1]], axis=1)
 
-    return KdTree(
+    tree = KdTree(
         node_lo=node_lo,
         node_hi=node_hi,
         node_center=node_center,
@@ -474,6 +475,11 @@ def build_kdtree(
         params=params,
         closed_surface=closed_surface(positions, triangles),
     )
+    if params.lod:
+        from .lod import build_lod
+
+        tree = build_lod(tree, threads=threads)
+    return tree
 
 
 def build_kdtree_from_mesh(mesh, params: BuildParams | None = None) -> KdTree:

@@ -63,6 +63,7 @@ class BuildParams:
     max_leaf_triangles: int = DEFAULT_MAX_LEAF_TRIANGLES
     axis_rule: str = "longest"  # "longest" (eqPly since 2009) or "rotate" (x, y, z by depth: the 2007 thesis)
     min_depth: int = 3  # eqPly forces depth >= 3 so DB splits have at least 8 leaves to share
+    lod: bool = True  # build the detail hierarchy (``lod.py``): a simplified surface on every inner node
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_leaf_triangles <= DEFAULT_MAX_LEAF_TRIANGLES:
@@ -73,6 +74,8 @@ class BuildParams:
             raise ValueError(f"axis_rule must be 'longest' or 'rotate', got {self.axis_rule!r}")
         if not 0 <= self.min_depth <= 20:
             raise ValueError(f"min_depth must be in [0, 20], got {self.min_depth}")
+        if not isinstance(self.lod, bool):
+            raise ValueError(f"lod must be true or false, got {self.lod!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,12 +111,25 @@ class KdTree:
     # geometry.closed_surface of the source mesh: 0 open, +1 closed and wound counter-clockwise
     # seen from outside, -1 closed and wound clockwise (back faces of a closed model never show)
     closed_surface: int = 0
+    # --- detail hierarchy (``lod.py``; all None on a tree built without it), n nodes, W/J its vertices/indices
+    node_error: np.ndarray | None = None  # (n,) float32, conservative geometric error (normalized units)
+    node_lod_vertex_start: np.ndarray | None = None  # (n,) int64 into lod_positions
+    node_lod_vertex_count: np.ndarray | None = None  # (n,) int32, <= 65535; 0 for leaves
+    node_lod_index_start: np.ndarray | None = None  # (n,) int64 into lod_indices
+    node_lod_index_count: np.ndarray | None = None  # (n,) int32, 3 * triangles; 0: none (the cut descends)
+    lod_positions: np.ndarray | None = None  # (W, 3) float32
+    lod_normals: np.ndarray | None = None  # (W, 3) float32
+    lod_colors: np.ndarray | None = None  # (W, 4) uint8, only when the model has colors
+    lod_indices: np.ndarray | None = None  # (J,) uint16, node-local
+    lod_build_s: float = 0.0  # seconds the hierarchy took to build (provenance, shown by ``info``)
 
     ARRAY_FIELDS = (
         "node_lo", "node_hi", "node_center", "node_radius", "node_range", "node_left", "node_right",
         "node_end", "node_leaf_start", "node_leaf_end", "leaf_node", "leaf_vertex_start",
         "leaf_vertex_count", "leaf_index_start", "leaf_index_count", "positions", "normals", "colors",
-        "indices", "triangle_ids",
+        "indices", "triangle_ids", "node_error", "node_lod_vertex_start", "node_lod_vertex_count",
+        "node_lod_index_start", "node_lod_index_count", "lod_positions", "lod_normals", "lod_colors",
+        "lod_indices",
     )  # fmt: skip
 
     @property
@@ -140,6 +156,11 @@ class KdTree:
     def has_colors(self) -> bool:
         """True when the model carries per-vertex colors."""
         return self.colors is not None
+
+    @property
+    def has_lod(self) -> bool:
+        """True when the tree carries the detail hierarchy (``lod.py``)."""
+        return self.node_error is not None
 
     @property
     def leaf_starts(self) -> np.ndarray:

@@ -1,4 +1,13 @@
-"""View-frustum and DB-range culling over the kd-tree, and the drawn leaves' screen region.
+"""View-frustum and DB-range culling over the kd-tree, the detail cut, and the drawn leaves' screen region.
+
+The detail cut (``LodCut``, with ``lod_error`` > 0 on a tree that has the hierarchy of
+``mesh.lod``): walking down, a node whose error projects to at most ``lod_error`` pixels is drawn
+as itself (its simplified surface) and its subtree is not entered. The decision is made from the
+*full* frame's view, projection and size (never a tile's or a DB range's), so every task of a
+frame picks the same cut; frustum culling then drops the cut nodes a task cannot see. Under DB a
+cut node is drawn by the range that holds its first leaf's start (eqPly's rule for a straddling
+leaf, applied to the node): exactly once over any partition of [0, 1). Draw items are numbered
+``leaf`` for a leaf and ``leaf_count + node`` for a coarse node (``item_nodes``).
 
 The kernels are numba functions over plain arrays (no KdTree inside numba); small Python wrappers
 unpack the tree. Culling is conservative: a rejected node's box lies entirely outside one frustum
@@ -20,7 +29,8 @@ float32 vertex transforms in GL can place a vertex a hair inside where float64 s
 
 @dataclass(frozen=True, eq=False)
 class CullResult:
-    """The leaves to draw, ascending, plus statistics.
+    """The draw items (leaves, and under the detail cut ``leaf_count + node`` for a coarse node), in
+    walk order (leaves ascending), plus statistics.
 
     ``visited``: nodes popped from the stack; ``culled``: nodes rejected by the frustum;
     ``range_skipped``: nodes rejected because no leaf under them starts in the DB range;
@@ -32,6 +42,7 @@ class CullResult:
     culled: int
     range_skipped: int = 0
     small_leaf_ids: np.ndarray | None = None  # int32, ascending: visible leaves dropped as too small
+    lod_count: int = 0  # items that are coarse nodes (ids >= leaf_count)
 
     @property
     def leaf_count(self) -> int:
@@ -83,6 +94,43 @@ class SmallFeatureTest:
             return np.where(
                 w_near > 0.0, r * self.pixels_per_radius / np.where(w_near > 0.0, w_near, 1.0), np.inf
             )
+
+
+@dataclass(frozen=True, eq=False)
+class LodCut:
+    """The detail cut of a frame: draw a node coarse when its error projects to <= ``lod_error`` pixels.
+
+    A node's error ``e`` (normalized model units) projects to ``e s / w_near`` pixels, with the
+    projection rules of ``SmallFeatureTest`` (``w_near`` the clip w of the nearest point of the
+    node's bounding sphere, ``s`` the pixels per eye unit at w = 1 along the finer axis, from the
+    full frame); a sphere reaching the eye plane never goes coarse.
+    """
+
+    lod_error: float
+    w_row: np.ndarray  # (4,) float64: the 4th row of full_projection @ view
+    pixels_per_unit: float  # s * (eye units per model unit)
+
+    @classmethod
+    def for_frame(cls, lod_error: float, view, full_projection, full_size) -> LodCut:
+        """The cut for a frame: ``view`` and ``full_projection`` (4x4, float64) and ``full_size`` (w, h)."""
+        small = SmallFeatureTest.for_frame(lod_error, view, full_projection, full_size)
+        return cls(float(lod_error), small.w_row, small.pixels_per_radius / 2.0)
+
+    def projected_errors(self, node_center, node_radius, node_error) -> np.ndarray:
+        """Each node's error in pixels on screen (inf where its sphere reaches the eye plane)."""
+        c = np.asarray(node_center, dtype=np.float64)
+        r = np.asarray(node_radius, dtype=np.float64)
+        w_near = c @ self.w_row[:3] + self.w_row[3] - r * np.linalg.norm(self.w_row[:3])
+        e = np.asarray(node_error, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(
+                w_near > 0.0, e * self.pixels_per_unit / np.where(w_near > 0.0, w_near, 1.0), np.inf
+            )
+
+
+def item_nodes(leaf_node: np.ndarray, node_count: int) -> np.ndarray:
+    """(L + n,) int32: the node of every draw item id (leaf ``l`` -> ``leaf_node[l]``, ``L + k`` -> k)."""
+    return np.concatenate([np.asarray(leaf_node, dtype=np.int32), np.arange(node_count, dtype=np.int32)])
 
 
 def frustum_planes(view_proj) -> np.ndarray:
@@ -231,6 +279,114 @@ def _cull_kernel(
     return count, visited, culled, skipped, small
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _coarse_enough(node, node_center, node_radius, node_error, w_row, w_norm, ppu, lod_px):
+    r = np.float64(node_radius[node])
+    w_near = (
+        w_row[0] * node_center[node, 0]
+        + w_row[1] * node_center[node, 1]
+        + w_row[2] * node_center[node, 2]
+        + w_row[3]
+        - r * w_norm
+    )
+    # same expression as LodCut.projected_errors <= lod_px, without the division
+    return w_near > 0.0 and np.float64(node_error[node]) * ppu <= lod_px * w_near
+
+
+@njit(cache=True, nogil=True)
+def _cut_kernel(
+    node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, planes, r0, r1, eps, out,
+    node_center, node_radius, w_row, pixels_per_radius, min_px, small_out, node_error, lod_index_count,
+    lod_w_row, ppu, lod_px, leaf_count,
+):  # fmt: skip
+    # The walk of _cull_kernel with the detail cut: no block shortcut (a fully visible subtree may
+    # still hold coarse nodes), and a coarse node is an item of its own.
+    n_nodes = node_lo.shape[0]
+    if n_nodes == 0:
+        return 0, 0, 0, 0, 0, 0
+    test_small = min_px > 0.0
+    w_norm = math.sqrt(w_row[0] * w_row[0] + w_row[1] * w_row[1] + w_row[2] * w_row[2])
+    lod_norm = math.sqrt(lod_w_row[0] ** 2 + lod_w_row[1] ** 2 + lod_w_row[2] ** 2)
+    stack = np.empty(n_nodes + 1, dtype=np.int64)
+    inside = np.empty(n_nodes + 1, dtype=np.bool_)
+    stack[0] = 0
+    inside[0] = False
+    top = 1
+    count = visited = culled = skipped = small = coarse = 0
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        fully = inside[top]
+        visited += 1
+        ns = node_range[node, 0]
+        ne = node_range[node, 1]
+        if ns >= r1 or ne <= r0:
+            skipped += 1
+            continue
+        if not fully:
+            outside = False
+            fully = True
+            for p in range(6):
+                a = planes[p, 0]
+                b = planes[p, 1]
+                c = planes[p, 2]
+                far_d = planes[p, 3]
+                near_d = planes[p, 3]
+                if a >= 0.0:
+                    far_d += a * node_hi[node, 0]
+                    near_d += a * node_lo[node, 0]
+                else:
+                    far_d += a * node_lo[node, 0]
+                    near_d += a * node_hi[node, 0]
+                if b >= 0.0:
+                    far_d += b * node_hi[node, 1]
+                    near_d += b * node_lo[node, 1]
+                else:
+                    far_d += b * node_lo[node, 1]
+                    near_d += b * node_hi[node, 1]
+                if c >= 0.0:
+                    far_d += c * node_hi[node, 2]
+                    near_d += c * node_lo[node, 2]
+                else:
+                    far_d += c * node_lo[node, 2]
+                    near_d += c * node_hi[node, 2]
+                if far_d < -eps:
+                    outside = True
+                    break
+                if near_d < eps:
+                    fully = False
+            if outside:
+                culled += 1
+                continue
+        is_leaf = node_left[node] < 0
+        as_item = is_leaf or (
+            lod_index_count[node] > 0
+            and _coarse_enough(node, node_center, node_radius, node_error, lod_w_row, lod_norm, ppu, lod_px)
+        )
+        if as_item:
+            # the range holding the item's first leaf start draws it (eqPly's rule for a straddling leaf)
+            if ns >= r0 and ns < r1:
+                item = node_leaf_start[node] if is_leaf else leaf_count + node
+                if test_small and _too_small(
+                    node, node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px
+                ):
+                    small_out[small] = item
+                    small += 1
+                else:
+                    out[count] = item
+                    count += 1
+                    if not is_leaf:
+                        coarse += 1
+        else:
+            stack[top] = node_right[node]
+            inside[top] = fully
+            top += 1
+            stack[top] = node_left[node]
+            inside[top] = fully
+            top += 1
+    return count, visited, culled, skipped, small, coarse
+
+
 def cull_arrays(
     node_lo,
     node_hi,
@@ -248,13 +404,23 @@ def cull_arrays(
     leaf_node=None,
     node_center=None,
     node_radius=None,
+    lod: LodCut | None = None,
+    node_error=None,
+    node_lod_index_count=None,
 ) -> CullResult:
     """``cull`` on plain node arrays (what a worker holding only shared-memory arrays calls).
 
     ``frustum_cull=False`` keeps every leaf of the DB range (the reference for conservativeness tests).
     ``small`` (with ``min_pixels > 0``) also drops the visible leaves it finds too small; it needs
-    ``leaf_node``, ``node_center`` and ``node_radius``.
+    ``leaf_node``, ``node_center`` and ``node_radius``. ``lod`` (with ``lod_error > 0``) applies the
+    detail cut (module docstring); it needs ``node_center``, ``node_radius``, ``node_error`` and
+    ``node_lod_index_count`` too, and the items it returns may be coarse nodes.
     """
+    if lod is not None and lod.lod_error > 0.0:
+        return _cull_with_cut(
+            node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, leaf_count, view_proj,
+            db_range, frustum_cull, small, node_center, node_radius, lod, node_error, node_lod_index_count,
+        )  # fmt: skip
     r0, r1 = float(db_range[0]), float(db_range[1])
     if not (0.0 <= r0 <= r1 <= 1.0):
         raise ValueError(f"db_range must satisfy 0 <= start <= end <= 1, got {tuple(db_range)}")
@@ -302,8 +468,48 @@ def cull_arrays(
     return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped), small_ids)
 
 
+def _cull_with_cut(
+    node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, leaf_count, view_proj, db_range,
+    frustum_cull, small, node_center, node_radius, lod, node_error, node_lod_index_count,
+) -> CullResult:  # fmt: skip
+    r0, r1 = float(db_range[0]), float(db_range[1])
+    if not (0.0 <= r0 <= r1 <= 1.0):
+        raise ValueError(f"db_range must satisfy 0 <= start <= end <= 1, got {tuple(db_range)}")
+    if node_center is None or node_radius is None or node_error is None or node_lod_index_count is None:
+        raise ValueError("the detail cut needs node_center, node_radius, node_error and node_lod_index_count")
+    n_nodes = int(np.asarray(node_lo).shape[0])
+    out = np.empty(max(n_nodes, 1), dtype=np.int32)
+    small_out = np.empty_like(out)
+    if frustum_cull:
+        planes = frustum_planes(view_proj)
+    else:
+        planes = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (6, 1))
+    if small is not None and small.min_pixels > 0.0:
+        w_row, ppr, min_px = (
+            np.ascontiguousarray(small.w_row, np.float64),
+            float(small.pixels_per_radius),
+            float(small.min_pixels),
+        )
+    else:
+        w_row, ppr, min_px = np.zeros(4, dtype=np.float64), 0.0, 0.0
+    count, visited, culled, skipped, n_small, coarse = _cut_kernel(
+        node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, planes, r0, r1, PLANE_EPSILON,
+        out, node_center, node_radius, w_row, ppr, min_px, small_out, node_error, node_lod_index_count,
+        np.ascontiguousarray(lod.w_row, np.float64), float(lod.pixels_per_unit), float(lod.lod_error),
+        int(leaf_count),
+    )  # fmt: skip
+    return CullResult(
+        out[:count].copy(), int(visited), int(culled), int(skipped), small_out[:n_small].copy(), int(coarse)
+    )
+
+
 def cull(
-    tree, view_proj, db_range=(0.0, 1.0), frustum_cull: bool = True, small: SmallFeatureTest | None = None
+    tree,
+    view_proj,
+    db_range=(0.0, 1.0),
+    frustum_cull: bool = True,
+    small: SmallFeatureTest | None = None,
+    lod: LodCut | None = None,
 ) -> CullResult:
     """The leaves of ``tree`` to draw for ``view_proj`` (4x4 float64, projection @ view) and a DB range.
 
@@ -313,8 +519,11 @@ def cull(
     descend). A leaf that straddles a range border is drawn only by the range that holds its
     start, so for any split of [0, 1) into ranges every leaf is drawn exactly once. ``small``
     drops, among the leaves left, those whose bounding sphere projects too small (see
-    ``SmallFeatureTest``); they are listed in ``small_leaf_ids``.
+    ``SmallFeatureTest``); they are listed in ``small_leaf_ids``. ``lod`` applies the detail cut
+    (module docstring) on a tree with the hierarchy.
     """
+    if lod is not None and lod.lod_error > 0.0 and not tree.has_lod:
+        lod = None  # a tree without the hierarchy draws full detail
     return cull_arrays(
         tree.node_lo,
         tree.node_hi,
@@ -331,6 +540,9 @@ def cull(
         leaf_node=tree.leaf_node,
         node_center=tree.node_center,
         node_radius=tree.node_radius,
+        lod=lod,
+        node_error=tree.node_error,
+        node_lod_index_count=tree.node_lod_index_count,
     )
 
 

@@ -49,10 +49,11 @@ from importlib import resources
 import numpy as np
 
 from parrender import knobs
+from parrender.mesh.lod import draw_geometry, draw_geometry_sizes
 
 from .camera import FrameMatrices
 from .context import make_current
-from .culling import CullResult, SmallFeatureTest, cull_arrays, screen_roi_arrays
+from .culling import CullResult, LodCut, SmallFeatureTest, cull_arrays, item_nodes, screen_roi_arrays
 from .quantize import (
     OCT_MAX,
     encode_octahedral,
@@ -120,6 +121,7 @@ class RenderSettings:
     aa: int = 1  # samples per displayed frame: the frame loops accumulate them (render.accumulate)
     leaf_upload: str = "all"
     leaf_budget_mb: float = 0.0
+    lod_error: float = 0.0  # the detail cut's pixels (render.culling.LodCut); 0 draws every leaf
 
     def __post_init__(self) -> None:
         knobs.check_fields(self, knobs.RENDER_KNOBS)
@@ -212,20 +214,11 @@ def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
         tree.colors is not None and settings.color_mode == "model",
         settings.shading != "flat",
     )
-    boxes = 24 * max(end - first, 1) if settings.position_format == "unorm16" else 0
-    if end <= first:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
+    geo = draw_geometry_sizes(tree, first, end, settings.lod_error > 0.0)
+    boxes = 24 * max(geo[2], 1) if settings.position_format == "unorm16" else 0
+    if geo[2] == 0:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
         return per_vertex + 4 + boxes
-    vertices = (
-        int(tree.leaf_vertex_start[end - 1])
-        + int(tree.leaf_vertex_count[end - 1])
-        - int(tree.leaf_vertex_start[first])
-    )
-    indices = (
-        int(tree.leaf_index_start[end - 1])
-        + int(tree.leaf_index_count[end - 1])
-        - int(tree.leaf_index_start[first])
-    )
-    return per_vertex * vertices + 2 * indices + boxes
+    return per_vertex * geo[0] + 2 * geo[1] + boxes
 
 
 class Renderer:
@@ -247,6 +240,8 @@ class Renderer:
         if not 0 <= first <= end <= tree.leaf_count:
             raise ValueError(f"leaf_range {leaf_range} outside [0, {tree.leaf_count}]")
         self.leaf_range = (first, end)
+        # the detail cut needs the hierarchy's nodes uploaded too: only when it is on and the tree has one
+        self.uses_lod = self.settings.lod_error > 0.0 and tree.has_lod
         make_current(ctx)
         # a shader variant carries only what this model and these settings draw with
         self.uses_vertex_colors = tree.colors is not None and self.settings.color_mode == "model"
@@ -277,14 +272,8 @@ class Renderer:
 
     def _upload(self, first: int, end: int) -> None:
         tree, ctx = self.tree, self.ctx
-        if end > first:
-            v0 = int(tree.leaf_vertex_start[first])
-            v1 = int(tree.leaf_vertex_start[end - 1]) + int(tree.leaf_vertex_count[end - 1])
-            i0 = int(tree.leaf_index_start[first])
-            i1 = int(tree.leaf_index_start[end - 1]) + int(tree.leaf_index_count[end - 1])
-        else:
-            v0 = v1 = i0 = i1 = 0
-        self._v0, self._i0 = v0, i0
+        geo = draw_geometry(tree, first, end, self.uses_lod)
+        v0, v1, i0, i1 = 0, geo.positions.shape[0], 0, geo.indices.shape[0]
         self.uploaded_vertices = v1 - v0
         self.uploaded_triangles = (i1 - i0) // 3
         nv = max(self.uploaded_vertices, 1)  # GL buffers must not be empty
@@ -302,11 +291,11 @@ class Renderer:
         col_bytes = 4 * nv if has_colors else 0
         self._vbo = ctx.buffer(reserve=pos_bytes + nrm_bytes + col_bytes)
         self._leaf_vbo = None
-        positions, normals = tree.positions[v0:v1], tree.normals[v0:v1]
+        positions, normals = geo.positions, geo.normals
         if pos_fmt == "unorm16":
-            # leaf-relative starts: the slice's own vertex numbering; the box depends on the leaf only
-            starts = tree.leaf_vertex_start[first:end] - v0
-            counts = tree.leaf_vertex_count[first:end]
+            # item-relative starts: the slice's own vertex numbering; the box depends on the item only
+            starts = geo.vertex_start
+            counts = geo.vertex_count
             lo, step = leaf_boxes(positions, starts, counts)
             record = quantize_positions(positions, starts, counts, lo, step)
             if normal_in_record:
@@ -323,12 +312,10 @@ class Renderer:
             else:
                 self._vbo.write(encode_octahedral(normals, nrm_fmt), offset=pos_bytes)
         if v1 > v0 and has_colors:
-            self._vbo.write(
-                np.ascontiguousarray(tree.colors[v0:v1], dtype=np.uint8), offset=pos_bytes + nrm_bytes
-            )
+            self._vbo.write(np.ascontiguousarray(geo.colors, dtype=np.uint8), offset=pos_bytes + nrm_bytes)
         self._ibo = ctx.buffer(reserve=max(2 * (i1 - i0), 4))
         if i1 > i0:
-            self._ibo.write(np.ascontiguousarray(tree.indices[i0:i1], dtype=np.uint16), offset=0)
+            self._ibo.write(np.ascontiguousarray(geo.indices, dtype=np.uint16), offset=0)
         self._vao = ctx.vertex_array(self._program, [], index_buffer=self._ibo, index_element_size=2)
         # (name, buffer, format, offset, stride, divisor). Integer formats are bound raw (moderngl
         # 5.13's VertexArray.bind rejects normalize=True): the shader scales them
@@ -357,14 +344,21 @@ class Renderer:
         # vertex data on the GPU: attributes plus the per-leaf boxes unorm16 decodes with
         self.vertex_buffer_bytes = int(self._vbo.size + (self._leaf_vbo.size if self._leaf_vbo else 0))
         self.gpu_bytes = self.vertex_buffer_bytes + int(self._ibo.size)
-        # per-leaf draw parameters relative to the uploaded slices, for building commands
-        leaves = np.arange(first, end)
-        self._cmd_table = np.zeros((tree.leaf_count, 5), dtype=np.uint32)
-        self._cmd_table[leaves, 0] = tree.leaf_index_count[first:end]
-        self._cmd_table[leaves, 1] = 1
-        self._cmd_table[leaves, 2] = tree.leaf_index_start[first:end] - i0
-        self._cmd_table[leaves, 3] = tree.leaf_vertex_start[first:end] - v0
-        self._cmd_table[leaves, 4] = leaves - first  # baseInstance: the leaf's row of the leaf-box buffer
+        # per-item draw parameters relative to the uploaded slices, for building commands
+        items = geo.items
+        self._cmd_table = np.zeros((geo.item_space, 5), dtype=np.uint32)
+        self._cmd_table[items, 0] = geo.index_count
+        self._cmd_table[items, 1] = 1
+        self._cmd_table[items, 2] = geo.index_start
+        self._cmd_table[items, 3] = geo.vertex_start
+        self._cmd_table[items, 4] = np.arange(
+            items.shape[0]
+        )  # baseInstance: the item's row of the box buffer
+        self._held = np.zeros(geo.item_space, dtype=bool)  # the items this renderer can draw
+        self._held[items] = True
+        self._item_node = item_nodes(tree.leaf_node, tree.node_count)[: geo.item_space]
+        self._item_triangles = np.zeros(geo.item_space, dtype=np.int64)
+        self._item_triangles[items] = geo.index_count // 3
 
     # ------------------------------------------------------------------ framebuffer
 
@@ -421,6 +415,17 @@ class Renderer:
             raise ValueError("min_leaf_pixels needs matrices with a size")
         return SmallFeatureTest.for_frame(k, matrices.view, full_proj, full_size)
 
+    def lod_cut(self, matrices: FrameMatrices) -> LodCut | None:
+        """The ``lod_error`` detail cut for this frame (None when it is off or the tree has no
+        hierarchy), from the *full* frame like ``small_feature_test``."""
+        if not self.uses_lod:
+            return None
+        full_proj = matrices.full_projection if matrices.full_projection is not None else matrices.projection
+        full_size = matrices.full_size if matrices.full_size is not None else matrices.size
+        if full_size is None:
+            raise ValueError("lod_error needs matrices with a size")
+        return LodCut.for_frame(self.settings.lod_error, matrices.view, full_proj, full_size)
+
     def visible_leaves(self, matrices: FrameMatrices, db_range=(0.0, 1.0)) -> CullResult:
         """Cull for ``matrices`` and the DB range, restricted to this renderer's leaf range."""
         tree = self.tree
@@ -440,14 +445,18 @@ class Renderer:
             leaf_node=tree.leaf_node,
             node_center=tree.node_center,
             node_radius=tree.node_radius,
+            lod=self.lod_cut(matrices),
+            node_error=tree.node_error,
+            node_lod_index_count=tree.node_lod_index_count,
         )
         first, end = self.leaf_range
         ids, small = res.leaf_ids, res.small_leaf_ids
         if first > 0 or end < tree.leaf_count:
-            # a DB worker never draws (nor counts) leaves it did not upload
-            ids = ids[(ids >= first) & (ids < end)]
-            small = small[(small >= first) & (small < end)]
-        return CullResult(ids, res.visited, res.culled, res.range_skipped, small)
+            # a DB worker never draws (nor counts) items it did not upload
+            ids = ids[self._held[ids]]
+            small = small[self._held[small]]
+        lod_count = int((ids >= tree.leaf_count).sum()) if self.uses_lod else 0
+        return CullResult(ids, res.visited, res.culled, res.range_skipped, small, lod_count)
 
     def skipped_faces(self, matrices: FrameMatrices) -> str | None:
         """'back' or 'front': the faces GL skips for this frame (None: it draws both sides).
@@ -478,7 +487,7 @@ class Renderer:
         frame draws its leaves in the single context's relative order.
         """
         tree = self.tree
-        nodes = tree.leaf_node[ids]
+        nodes = self._item_node[ids]
         view = np.asarray(view, dtype=np.float64)
         centers = np.asarray(tree.node_center[nodes], dtype=np.float64)
         near = -(centers @ view[2, :3] + view[2, 3]) - tree.node_radius[nodes]
@@ -545,7 +554,7 @@ class Renderer:
         ]
         commands = commands[commands[:, 0] > 0]
         tree = self.tree
-        roi = screen_roi_arrays(tree.node_lo, tree.node_hi, tree.leaf_node, ids, matrices.view_proj, w, h)
+        roi = screen_roi_arrays(tree.node_lo, tree.node_hi, self._item_node, ids, matrices.view_proj, w, h)
         t1 = time.perf_counter()
 
         projection, fb_size, origin = self._draw_setup(matrices, w, h)
@@ -596,7 +605,7 @@ class Renderer:
         self.last_timings = timings
         triangles = int(commands[:, 0].sum()) // 3 if len(commands) else 0
         small = culled.small_leaf_ids
-        small_triangles = int(self.tree.leaf_index_count[small].sum()) // 3 if culled.small_count else 0
+        small_triangles = int(self._item_triangles[small].sum()) if culled.small_count else 0
         return DrawResult(
             leaf_count=len(ids),
             triangle_count=triangles,

@@ -36,16 +36,19 @@ from typing import Any, Literal
 
 import numpy as np
 
+from parrender.mesh.lod import LOD_ARRAY_FIELDS
 from parrender.mesh.tree import BuildParams, Normalization
 
 MAGIC = b"PRKDTREE"
-FORMAT_VERSION = 2  # 2: the header records closed_surface
+FORMAT_VERSION = 3  # 2: the header records closed_surface; 3: the detail hierarchy (mesh/lod.py)
 ALIGN = 64
 PREFIX = struct.Struct("<8sIIQ")  # magic, version, header crc32, header length
 MAX_HEADER = 64 << 20  # a sane bound, so a garbage length cannot make us allocate gigabytes
-OPTIONAL_ARRAYS = frozenset({"colors"})
+OPTIONAL_ARRAYS = frozenset({"colors", *LOD_ARRAY_FIELDS})
+"""Arrays a cache may lack: colours (a model without them) and the detail hierarchy (a tree built
+without it; ``validate.py`` requires all of it or none)."""
 # dtype and shape of every array, in the sizes n (nodes), L (leaves), V (vertices), T (triangles)
-# and I (= 3T, indices): checked from the header alone, so that even a file with valid checksums
+# I (= 3T, indices), W and J (the detail hierarchy's vertices and indices): checked from the header alone, so that even a file with valid checksums
 # cannot hand the renderer float64 positions or a leaf table shorter than the node table.
 ARRAY_SPECS = {
     "node_lo": ("<f4", ("n", 3)), "node_hi": ("<f4", ("n", 3)), "node_center": ("<f4", ("n", 3)),
@@ -55,11 +58,25 @@ ARRAY_SPECS = {
     "leaf_vertex_count": ("<i4", ("L",)), "leaf_index_start": ("<i8", ("L",)),
     "leaf_index_count": ("<i4", ("L",)), "positions": ("<f4", ("V", 3)), "normals": ("<f4", ("V", 3)),
     "colors": ("|u1", ("V", 4)), "indices": ("<u2", ("I",)), "triangle_ids": ("<i4", ("T",)),
+    "node_error": ("<f4", ("n",)), "node_lod_vertex_start": ("<i8", ("n",)),
+    "node_lod_vertex_count": ("<i4", ("n",)), "node_lod_index_start": ("<i8", ("n",)),
+    "node_lod_index_count": ("<i4", ("n",)), "lod_positions": ("<f4", ("W", 3)), "lod_normals": ("<f4", ("W", 3)),
+    "lod_colors": ("|u1", ("W", 4)), "lod_indices": ("<u2", ("J",)),
 }  # fmt: skip
 # Sources whose code determines the bytes of a built tree (a folder: every module in it): an edit
 # to any of them invalidates caches even when nobody remembered to bump the package version (the
 # usual case during development).
-_FINGERPRINT_SOURCES = ("tree.py", "kdtree.py", "leaves.py", "bounds.py", "geometry.py", "synth.py", "ply")
+_FINGERPRINT_SOURCES = (
+    "tree.py",
+    "kdtree.py",
+    "leaves.py",
+    "bounds.py",
+    "geometry.py",
+    "synth.py",
+    "ply",
+    "lod.py",
+    "lod_simplify.py",
+)
 
 Verify = Literal["full", "header"]
 
@@ -109,6 +126,7 @@ class CacheHeader:
     arrays: tuple[ArrayEntry, ...]
     data_start: int
     data_size: int
+    lod_build_s: float = 0.0  # seconds the detail hierarchy took to build (0: none, or not recorded)
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
 
 

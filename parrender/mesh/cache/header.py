@@ -140,12 +140,20 @@ def _decode_header(path: Path, raw: dict[str, Any], data_start: int) -> CacheHea
         params=BuildParams(**raw["params"]),
         normalization=Normalization(center=center, scale=scale),  # type: ignore[arg-type]
         closed_surface=int(closed),
+        lod_build_s=_seconds(raw.get("lod_build_s", 0.0)),
         source=dict(raw["source"]),
         arrays=tuple(arrays),
         data_start=data_start,
         data_size=data_size,
         raw=raw,
     )
+
+
+def _seconds(value: Any) -> float:
+    """A recorded duration: a finite, non-negative JSON number."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"lod_build_s must be a non-negative number of seconds, got {value!r}")
+    return float(value)
 
 
 def _int(value: Any, what: str) -> int:

@@ -121,6 +121,7 @@ def open_cache(
         normalization=header.normalization,
         params=header.params,
         closed_surface=header.closed_surface,
+        lod_build_s=header.lod_build_s,
     )
     validate_tables(tree, path)
     if expect is None or expect.file_id is None:

@@ -188,6 +188,90 @@ def validate_tables(tree: KdTree, path: str | os.PathLike = "<tree>") -> None:
                 path, f"leaf_{kind}_count", f"leaves hold {ends[-1]} {kind} entries, the array has {total}"
             )
 
+    _validate_lod_tables(tree, path, is_leaf)
+
+
+def _validate_lod_tables(tree: KdTree, path, is_leaf: np.ndarray) -> None:
+    """The detail hierarchy: all of it or none; errors finite, >= 0, 0 on leaves and never below a
+    child's; per-node runs that tile the hierarchy's arrays in node order, empty on leaves, at most
+    65535 vertices and the leaf cap in whole triangles per node."""
+    from parrender.mesh.lod import LOD_ARRAY_FIELDS
+
+    present = {name for name in LOD_ARRAY_FIELDS if getattr(tree, name) is not None}
+    want = set(LOD_ARRAY_FIELDS) - (set() if tree.colors is not None else {"lod_colors"})
+    if not present:
+        return
+    if present != want:
+        missing = sorted(want - present) or sorted(present - want)
+        raise _bad(path, missing[0], f"the detail hierarchy is incomplete: {sorted(want ^ present)}")
+    n = tree.node_count
+    err = np.asarray(tree.node_error)
+    if not np.isfinite(err).all() or err.min() < 0:
+        at = _first(~(np.isfinite(err) & (err >= 0)))
+        raise _bad(path, "node_error", f"node {at} has error {err[at]}: must be finite and >= 0")
+    at = _first(is_leaf & (err != 0))
+    if at >= 0:
+        raise _bad(path, "node_error", f"leaf node {at} has error {err[at]}: a leaf is the source itself")
+    left, right = np.asarray(tree.node_left), np.asarray(tree.node_right)
+    inner = np.flatnonzero(~is_leaf)
+    bad = (err[inner] < err[left[inner]]) | (err[inner] < err[right[inner]])
+    at = _first(bad)
+    if at >= 0:
+        nd = int(inner[at])
+        raise _bad(path, "node_error", f"node {nd} has error {err[nd]}, below a child's "
+                   f"({err[left[nd]]}, {err[right[nd]]}): errors must not decrease upward")  # fmt: skip
+    cap = int(tree.params.max_leaf_triangles)
+    for kind, array, limit, multiple in (("vertex", tree.lod_positions, MAX_LEAF_VERTICES, 1),
+                                         ("index", tree.lod_indices, 3 * cap, 3)):  # fmt: skip
+        counts = np.asarray(getattr(tree, f"node_lod_{kind}_count"))
+        bad = (counts < 0) | (counts > limit) | (counts % multiple != 0) | (is_leaf & (counts != 0))
+        at = _first(bad)
+        if at >= 0:
+            raise _bad(path, f"node_lod_{kind}_count", f"node {at} has count {counts[at]}: must be in "
+                       f"[0, {limit}], a multiple of {multiple}, and 0 on a leaf")  # fmt: skip
+        ends = np.cumsum(counts, dtype=np.int64)
+        got = np.asarray(getattr(tree, f"node_lod_{kind}_start"))
+        at = _first(got != ends - counts)
+        if at >= 0:
+            raise _bad(path, f"node_lod_{kind}_start", f"node {at} starts at {got[at]}, expected "
+                       f"{(ends - counts)[at]}, where the previous node's run ends")  # fmt: skip
+        total = int(np.asarray(array).shape[0])
+        if (ends[-1] if n else 0) != total:
+            raise _bad(
+                path, f"node_lod_{kind}_count", f"nodes hold {ends[-1]} {kind} entries, the array has {total}"
+            )
+    vc, ic = np.asarray(tree.node_lod_vertex_count), np.asarray(tree.node_lod_index_count)
+    at = _first((vc == 0) != (ic == 0))
+    if at >= 0:
+        raise _bad(path, "node_lod_index_count", f"node {at} has {vc[at]} vertices and {ic[at]} indices")
+    for name in ("lod_positions", "lod_normals"):
+        values = np.asarray(getattr(tree, name))
+        if values.size and not np.isfinite(values).all():
+            raise _bad(path, name, "non-finite value")
+
+
+def validate_lod_geometry(tree: KdTree, leaf_start: int, leaf_end: int, path="<tree>") -> None:
+    """Every hierarchy index of the nodes whose first leaf lies in ``[leaf_start, leaf_end)`` (the
+    nodes a DB worker holding those leaves draws) is below its node's vertex count."""
+    if tree.node_error is None:
+        return
+    first_leaf = np.asarray(tree.node_leaf_start)
+    n0 = int(np.searchsorted(first_leaf, leaf_start, side="left"))
+    n1 = int(np.searchsorted(first_leaf, leaf_end, side="left"))
+    counts = np.asarray(tree.node_lod_index_count[n0:n1], np.int64)
+    nonempty = np.flatnonzero(counts)
+    if nonempty.size == 0:
+        return
+    starts = np.asarray(tree.node_lod_index_start[n0:n1], np.int64)
+    i0, i1 = int(starts[nonempty[0]]), int(starts[nonempty[-1]] + counts[nonempty[-1]])
+    indices = np.asarray(tree.lod_indices, np.uint16)[i0:i1]
+    largest = np.maximum.reduceat(indices, starts[nonempty] - i0)
+    vertices = np.asarray(tree.node_lod_vertex_count[n0:n1], np.int64)[nonempty]
+    at = _first(largest >= vertices)
+    if at >= 0:
+        raise _bad(path, "lod_indices", f"node {n0 + int(nonempty[at])} has index {largest[at]}, "
+                   f"beyond its {vertices[at]} vertices")  # fmt: skip
+
 
 _INT32_END = 1 << 31
 
@@ -214,6 +298,7 @@ def validate_leaf_geometry(
     leaf_end = tree.leaf_count if leaf_end is None else leaf_end
     if not 0 <= leaf_start <= leaf_end <= tree.leaf_count:
         raise ValueError(f"leaf range [{leaf_start}, {leaf_end}) outside [0, {tree.leaf_count}]")
+    validate_lod_geometry(tree, leaf_start, leaf_end, path)
     counts = np.asarray(tree.leaf_index_count[leaf_start:leaf_end], np.int64)
     starts = np.asarray(tree.leaf_index_start[leaf_start:leaf_end], np.int64)
     nonempty = np.flatnonzero(counts)

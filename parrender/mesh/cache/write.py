@@ -47,6 +47,7 @@ def save_tree(path: str | os.PathLike, tree: KdTree, source_info: dict[str, Any]
             "scale": float(tree.normalization.scale),
         },
         "closed_surface": int(tree.closed_surface),
+        "lod_build_s": float(tree.lod_build_s),
         "source": source_info,
         "counts": {"nodes": tree.node_count, "leaves": tree.leaf_count, "triangles": tree.triangle_count,
                    "vertices": tree.vertex_count},
