@@ -105,7 +105,7 @@ def main() -> None:
                 follows = "yes (input vertices)"
             else:
                 # a border vertex is kept when some output vertex sits exactly on it
-                view = lambda a: np.ascontiguousarray(a).view(np.dtype((np.void, 12))).ravel()  # noqa: E731
+                view = lambda a: np.ascontiguousarray(a).view(np.dtype((np.void, 12))).ravel()
                 kept = 1.0 if border.size == 0 else np.isin(view(positions[border]), view(out_p)).mean()
                 follows = "no (new vertices)"
             emax, emean = one_sided_error(positions, surface_samples(out_p, out_t)) if len(out_t) else (0, 0)

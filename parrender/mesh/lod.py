@@ -26,8 +26,8 @@ measured reduction this leaves is in docs/lod.md.)
 Errors: a node's error is meshoptimizer's reported absolute error for its own step plus the
 largest of its children's (a leaf's is 0): never below any descendant's, so the cut is monotone
 up the tree. A node whose simplification cannot get under the leaf cap (too much of it locked)
-gets no geometry (index count 0); the cut then descends through it, and its ancestors have none
-either.
+gets no geometry (index count 0) and the cut descends through it; its reduced surface is still
+its parent's input, where its split border is interior and can go.
 
 Parallelism: nodes of one depth are independent; each depth runs on a thread pool (the
 simplifier is a C call that releases the GIL, and numpy releases it in the sorts and gathers).
@@ -130,9 +130,6 @@ def _simplify_node(tree, node, children, ids, cap, normal_weight) -> _NodeGeomet
 
     weld, pos_id, pos_leaves, seam = ids
     a, b = children
-    error = max(a.error, b.error)
-    if not (a.ok and b.ok):
-        return _NodeGeometry(np.empty(0, np.int64), np.empty(0, np.uint32), error, False)
     origin = np.concatenate([a.origin, b.origin])
     tris = np.concatenate([a.indices, b.indices + np.uint32(a.origin.shape[0])])
     # weld the children's copies of one vertex (a leaf border duplicates it)
@@ -148,17 +145,16 @@ def _simplify_node(tree, node, children, ids, cap, normal_weight) -> _NodeGeomet
     normals = np.asarray(tree.normals)[rep] if normal_weight > 0.0 else None
     out, own = simplify(local, positions, lock.astype(np.uint8), target, normals=normals,
                         normal_weight=normal_weight)  # fmt: skip
-    n_out = out.shape[0] // 3
-    if n_out > cap or not np.isfinite(own):
-        return _NodeGeometry(np.empty(0, np.int64), np.empty(0, np.uint32), error, False)
+    error = max(a.error, b.error) + (max(float(own), 0.0) if np.isfinite(own) else 0.0)
     # compact the kept vertices, numbered in order of first use (as a leaf numbers its own)
     used, first_use = np.unique(out, return_index=True)
     by_use = used[np.argsort(first_use, kind="stable")]
     remap = np.empty(rep.shape[0], dtype=np.uint32)
     remap[by_use] = np.arange(by_use.shape[0], dtype=np.uint32)
-    if by_use.shape[0] > MAX_LEAF_VERTICES:
-        return _NodeGeometry(np.empty(0, np.int64), np.empty(0, np.uint32), error, False)
-    return _NodeGeometry(rep[by_use], remap[out], error + max(float(own), 0.0), True)
+    # Over the cap (too much of it locked: the borders of a small region), the node is not drawable,
+    # but its reduced surface is still its parent's input: there its split border is interior.
+    ok = out.shape[0] // 3 <= cap and by_use.shape[0] <= MAX_LEAF_VERTICES and np.isfinite(own)
+    return _NodeGeometry(rep[by_use], remap[out], error, bool(ok))
 
 
 def default_threads() -> int:
