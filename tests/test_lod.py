@@ -98,7 +98,7 @@ def test_every_inner_node_holds_a_capped_simplified_surface(knot):
         leaf0, leaf1 = tree.node_leaf_start[node], tree.node_leaf_end[node]
         v0 = int(tree.leaf_vertex_start[leaf0])
         v1 = int(tree.leaf_vertex_start[leaf1 - 1] + tree.leaf_vertex_count[leaf1 - 1])
-        rows = lambda p, n: np.concatenate([p, n], axis=1).view(np.dtype((np.void, 24))).ravel()  # noqa: E731
+        rows = lambda p, n: np.concatenate([p, n], axis=1).view(np.dtype((np.void, 24))).ravel()
         mine = rows(tree.lod_positions[w0 : w0 + wc], tree.lod_normals[w0 : w0 + wc])
         subtree = rows(tree.positions[v0:v1], tree.normals[v0:v1])
         assert np.isin(mine, subtree).all()
@@ -131,7 +131,7 @@ def test_any_cut_of_a_closed_model_stays_closed(knot, seed):
 def test_colours_follow_the_simplified_vertices(colored):
     tree = colored
     assert tree.lod_colors is not None and tree.lod_colors.shape == (tree.lod_positions.shape[0], 4)
-    key = lambda p: np.ascontiguousarray(p).view(np.dtype((np.void, 12))).ravel()  # noqa: E731
+    key = lambda p: np.ascontiguousarray(p).view(np.dtype((np.void, 12))).ravel()
     src = dict(zip(key(tree.positions).tolist(), map(tuple, np.asarray(tree.colors))))
     got = [src[k] for k in key(tree.lod_positions).tolist()]
     np.testing.assert_array_equal(np.array(got, np.uint8), tree.lod_colors)
