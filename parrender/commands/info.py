@@ -64,6 +64,7 @@ def run(args) -> int:
             "leaf_vertices": _stats(verts),
             "vertex_duplication": tree.vertex_count / max(model.source_vertices, 1),
         },
+        "lod": _lod_json(tree),
         "timings_s": model.timings,
         "cache": {
             "path": str(model.cache_path) if model.cache_path else None,
@@ -99,6 +100,7 @@ def run(args) -> int:
         print(
             f"{label:<12} min {s['min']:,}  median {s['median']:,.0f}  mean {s['mean']:,.1f}  max {s['max']:,}"
         )
+    _print_lod(info["lod"])
     times = "  ".join(f"{k.removesuffix('_s')} {v * 1000:.1f} ms" for k, v in model.timings.items())
     print(f"timings      {times}")
     hit = "hit" if model.cache_hit else "built"
@@ -109,6 +111,41 @@ def run(args) -> int:
     for comment in model.comments[:5]:
         print(f"comment      {printable(comment)}")
     return 0
+
+
+def _lod_json(tree) -> dict | None:
+    """The detail hierarchy (``mesh.lod``): per depth nodes, triangles and largest error, its build
+    time and rate, and the bytes it adds (None for a tree without one)."""
+    from parrender.mesh.lod import leaf_geometry_bytes, level_table, lod_bytes
+
+    if not tree.has_lod:
+        return None
+    extra, leaves = lod_bytes(tree), leaf_geometry_bytes(tree)
+    build_s = float(tree.lod_build_s)
+    return {
+        "levels": level_table(tree),
+        "build_s": build_s,
+        "source_triangles_per_s": tree.triangle_count / build_s if build_s > 0 else None,
+        "extra_bytes": extra,
+        "extra_ratio": extra / leaves if leaves else 0.0,
+    }
+
+
+def _print_lod(lod: dict | None) -> None:
+    if lod is None:
+        print("detail       none (built without the hierarchy)")
+        return
+    rate = lod["source_triangles_per_s"]
+    print(
+        f"detail       {len(lod['levels'])} levels, built in {lod['build_s'] * 1000:.0f} ms"
+        f"{f' ({rate / 1e6:.2f}M source triangles/s)' if rate else ''}, {lod['extra_bytes']:,} extra bytes "
+        f"({lod['extra_ratio']:.2f}x the leaf geometry)"
+    )
+    for row in lod["levels"]:
+        print(
+            f"  depth {row['depth']:<3} {row['nodes']:>5} nodes ({row['with_geometry']} drawable) "
+            f"{row['triangles']:>12,} triangles  error <= {row['max_error']:.3g}"
+        )
 
 
 def _ply_header(source: str):
