@@ -47,6 +47,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from .tree import MAX_LEAF_VERTICES, KdTree
@@ -72,38 +73,76 @@ class LodStats:
         return self.source_triangles / self.build_s if self.build_s > 0 else float("inf")
 
 
+@nb.njit(cache=True, nogil=True)
+def _group_rows(words):
+    # Rows of equal uint32 words get one id, numbered in order of first appearance: an
+    # open-addressing hash table of row indices (O(rows), no sort).
+    n, k = words.shape
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    table = np.full(size, -1, dtype=np.int64)
+    ids = np.empty(n, dtype=np.int64)
+    next_id = 0
+    for i in range(n):
+        h = np.uint64(0xCBF29CE484222325)
+        for j in range(k):
+            h = (h ^ np.uint64(words[i, j])) * np.uint64(0x100000001B3)
+        h ^= h >> np.uint64(29)
+        slot = np.int64(h & np.uint64(size - 1))
+        while True:
+            r = table[slot]
+            if r < 0:
+                table[slot] = i
+                ids[i] = next_id
+                next_id += 1
+                break
+            same = True
+            for j in range(k):
+                if words[r, j] != words[i, j]:
+                    same = False
+                    break
+            if same:
+                ids[i] = ids[r]
+                break
+            slot = (slot + 1) & (size - 1)
+    return ids, next_id
+
+
+@nb.njit(cache=True, nogil=True)
+def _position_facts(pos_id, weld, n_pos, leaf_vertex_count):
+    # per position: first and last leaf holding it, and whether distinct vertices share it (a seam)
+    lo = np.full(n_pos, np.iinfo(np.int64).max, dtype=np.int64)
+    hi = np.full(n_pos, -1, dtype=np.int64)
+    first_weld = np.full(n_pos, -1, dtype=np.int64)
+    seam = np.zeros(n_pos, dtype=np.bool_)
+    v = 0
+    for leaf in range(leaf_vertex_count.shape[0]):
+        for _ in range(leaf_vertex_count[leaf]):
+            p = pos_id[v]
+            lo[p] = min(lo[p], leaf)
+            hi[p] = max(hi[p], leaf)
+            if first_weld[p] < 0:
+                first_weld[p] = weld[v]
+            elif first_weld[p] != weld[v]:
+                seam[p] = True
+            v += 1
+    return lo, hi, seam
+
+
 def _vertex_ids(tree: KdTree) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per leaf vertex: its weld id (exact vertex identity), its position id; per position id the
-    first and last leaf holding it, and whether vertices with different attributes share it."""
+    """Per leaf vertex: its weld id (exact vertex identity: position, normal and colour bytes) and
+    its position id; per position id the first and last leaf holding it, and whether vertices with
+    different attributes share it (a seam)."""
     n = tree.vertex_count
     pos = np.ascontiguousarray(tree.positions, dtype=np.float32).view(np.uint32).reshape(n, 3)
     nrm = np.ascontiguousarray(tree.normals, dtype=np.float32).view(np.uint32).reshape(n, 3)
-    keys = [pos[:, 2], pos[:, 1], pos[:, 0]]
-    order = np.lexsort(keys)
-    sp = pos[order]
-    new_pos = np.ones(n, dtype=bool)
-    new_pos[1:] = (sp[1:] != sp[:-1]).any(axis=1)
-    pos_id = np.empty(n, dtype=np.int64)
-    pos_id[order] = np.cumsum(new_pos) - 1
-    attrs = [nrm[:, 2], nrm[:, 1], nrm[:, 0]]
+    pos_id, n_pos = _group_rows(pos)
+    parts = [pos, nrm]
     if tree.colors is not None:
-        attrs = [np.ascontiguousarray(tree.colors).view(np.uint32).reshape(n), *attrs]
-    worder = np.lexsort([*attrs, pos_id])
-    w_pos = pos_id[worder]
-    w_att = np.stack([a[worder] for a in attrs], axis=1)
-    new_w = np.ones(n, dtype=bool)
-    new_w[1:] = (w_pos[1:] != w_pos[:-1]) | (w_att[1:] != w_att[:-1]).any(axis=1)
-    weld = np.empty(n, dtype=np.int64)
-    weld[worder] = np.cumsum(new_w) - 1
-    # a position with more than one distinct vertex on it: a seam
-    n_pos = int(pos_id.max()) + 1 if n else 0
-    welds_per_pos = np.bincount(w_pos[new_w], minlength=n_pos)
-    seam = welds_per_pos > 1
-    leaf_of = np.repeat(np.arange(tree.leaf_count, dtype=np.int64), np.asarray(tree.leaf_vertex_count))
-    lo = np.full(n_pos, np.iinfo(np.int64).max)
-    hi = np.full(n_pos, -1, dtype=np.int64)
-    np.minimum.at(lo, pos_id, leaf_of)
-    np.maximum.at(hi, pos_id, leaf_of)
+        parts.append(np.ascontiguousarray(tree.colors).view(np.uint32).reshape(n, 1))
+    weld, _ = _group_rows(np.ascontiguousarray(np.concatenate(parts, axis=1)))
+    lo, hi, seam = _position_facts(pos_id, weld, n_pos, np.asarray(tree.leaf_vertex_count, np.int64))
     return weld, pos_id, np.stack([lo, hi], axis=1), seam
 
 
