@@ -135,6 +135,30 @@ class EngineRun:
             eng.__exit__(None, None, None)
 
 
+def survey(args) -> int:
+    """Image error of each ``--errors`` value against full detail on every PLY next to the model
+    (the default view, one context): the figures that decide ``lod_error``'s default."""
+    from parrender.mesh.model import load_model
+    from parrender.render.camera import fit_distance, spin_camera
+
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    errors = [float(v) for v in args.errors.split(",")]
+    for ply in sorted(Path(args.model).parent.glob("*.ply")):
+        model = load_model(str(ply))
+        run = SingleRun(model, (w, h), [0.0, *errors])
+        camera = spin_camera(0, distance=fit_distance(model.tree, w / h))
+        ref_c, ref_d, ref_r = run.frame(0.0, camera)
+        for e in errors:
+            c, d, r = run.frame(e, camera)
+            q = image_figures(c, ref_c, ref_d >= 1.0, d >= 1.0)
+            verdict = "ok" if q["off"] <= 0.001 and q["holes"] == 0 else "FAILS"
+            print(f"{ply.name}: lod {e:g}: {100 * q['off']:.3f}% off, PSNR {q['psnr']:.1f} dB, {q['holes']} holes, "
+                  f"{r.triangle_count} of {ref_r.triangle_count} triangles ({r.cull.lod_count} coarse nodes): "
+                  f"{verdict}", flush=True)  # fmt: skip
+        run.close()
+    return 0
+
+
 def main() -> int:
     """Parse the flags, run the rounds, print and optionally save the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -147,7 +171,14 @@ def main() -> int:
     ap.add_argument("--path", default=None, help="a camera path to walk (single context)")
     ap.add_argument("--path-step", type=int, default=10)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--survey",
+        action="store_true",
+        help="instead: every PLY in the model's folder, default view, image error only (single context)",
+    )
     args = ap.parse_args()
+    if args.survey:
+        return survey(args)
 
     from parrender.mesh.model import load_model
     from parrender.render.camera import fit_distance, load_camera_path, spin_camera
@@ -201,7 +232,9 @@ def main() -> int:
                 q = quality[e]
                 result[e] = {"fps_ratio_median": statistics.median(ratios[e]),
                              "fps_median": statistics.median(fps[e]), **q}  # fmt: skip
-                extra = f", {q['triangles']} triangles ({q['coarse']} coarse nodes)" if "triangles" in q else ""
+                extra = (
+                    f", {q['triangles']} triangles ({q['coarse']} coarse nodes)" if "triangles" in q else ""
+                )
                 print(f"{run_name} lod {e:g}: {result[e]['fps_ratio_median']:.2f}x the FPS of lod 0 (median of "
                       f"{args.rounds}), {100 * q['off']:.3f}% pixels off, PSNR {q['psnr']:.1f} dB, "
                       f"{q['holes']} hole pixels{extra}", flush=True)  # fmt: skip

@@ -161,7 +161,12 @@ def test_layout(saved):
     assert magic == b"PRKDTREE" and version == cache.FORMAT_VERSION
     header = json.loads(raw[24 : 24 + hlen])
     assert zlib.crc32(raw[24 : 24 + hlen]) == hcrc
-    assert header["params"] == {"max_leaf_triangles": 21845, "axis_rule": "longest", "min_depth": 3, "lod": True}
+    assert header["params"] == {
+        "max_leaf_triangles": 21845,
+        "axis_rule": "longest",
+        "min_depth": 3,
+        "lod": True,
+    }
     data_start = (24 + hlen + 63) // 64 * 64
     for e in header["arrays"]:
         assert e["dtype"][0] in "<|"

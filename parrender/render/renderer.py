@@ -32,7 +32,10 @@ All GL state lives here. Decisions:
   ``lo``/``step``, an instanced attribute), ``normal_format='oct16'|'oct8'`` as octahedral snorm
   pairs (see ``quantize``); ``min_leaf_pixels`` drops leaves whose bounding sphere projects
   smaller than that many pixels (``culling.SmallFeatureTest``, judged on the full frame so every
-  DB part and tile agrees). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
+  DB part and tile agrees); ``lod_error`` draws, per branch of the tree, the coarsest node of the
+  detail hierarchy whose error projects to at most that many pixels (``culling.LodCut``, also
+  judged on the full frame; the coarse nodes a renderer holds are uploaded after its leaves, as
+  draw items ``leaf_count + node``, see ``mesh.lod.draw_geometry``). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
   (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn
   with). Flat shading takes face normals from the positions' screen derivatives, so no normals
   are uploaded for it.

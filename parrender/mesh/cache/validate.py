@@ -13,11 +13,16 @@ every load validates the content, whatever the verify mode, in two parts:
   leaf list and blocks; per-leaf vertex and index runs that tile ``positions`` and ``indices``
   exactly, at most 65535 vertices and whole triangles per leaf), with finite boxes and spheres and
   DB ranges in [0, 1]. It reads O(nodes + leaves) bytes, all at the start of the data, and runs
-  on every load.
+  on every load. The detail hierarchy (``mesh/lod.py``), when present, is checked the same way:
+  all of its arrays or none, errors finite, >= 0, 0 on leaves and never below a child's (the cut
+  relies on that), per-node runs tiling its arrays with at most 65535 vertices and the leaf cap in
+  whole triangles per node, empty on leaves.
 * :func:`validate_leaf_geometry`: every uint16 index below its own leaf's vertex count (so an index
   cannot reach another leaf's vertices, nor past the uploaded buffer), and triangle ids in range.
   It reads all of ``indices`` and ``triangle_ids``, in one vectorised reduction per array, and runs
-  on every load except a pinned one (``Expect(file_id=...)``).
+  on every load except a pinned one (``Expect(file_id=...)``). It also checks the hierarchy's indices of the nodes whose
+  first leaf lies in the range (``validate_lod_geometry``): the coarse nodes a DB worker holding
+  those leaves uploads.
 
 Why the geometry pass runs on header-only loads too: header-only mode exists to skip checksums,
 which a forger defeats anyway, not to skip safety; and the pass is cheap next to what a load leads
