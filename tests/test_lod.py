@@ -332,3 +332,24 @@ def test_the_knob_is_in_config_and_command_line():
         parse_config({"compound": {"mode": "2d", "workers": 1}, "render": {"lod_error": -1}})
     with pytest.raises(ValueError, match="lod_error"):
         RenderSettings(lod_error=float("nan"))
+
+
+def test_info_shows_the_hierarchy():
+    import json
+    import subprocess
+    import sys
+
+    def info(*extra):
+        proc = subprocess.run([sys.executable, "-m", "parrender.cli", "info", "synth:sphere:20000", "--no-cache",
+                               *extra], capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+
+    text = info()
+    assert "detail       " in text and "levels, built in" in text and "extra bytes" in text
+    data = json.loads(info("--json"))
+    lod = data["lod"]
+    assert [r["depth"] for r in lod["levels"]] == list(range(len(lod["levels"])))
+    assert lod["levels"][-1]["triangles"] == data["tree_triangles"]  # min_depth 3: all 8 leaves at depth 3
+    assert lod["levels"][0]["triangles"] < data["tree_triangles"] / 4
+    assert lod["build_s"] > 0 and 0 < lod["extra_ratio"] < 1.2
