@@ -288,9 +288,10 @@ def test_lod_error_draws_fewer_triangles_and_stays_close(ctx, knot):
     assert 0 < errors[0] < errors[2]  # the image error grows with the knob
 
 
+@pytest.mark.parametrize("position_format", ["float32", "unorm16"])
 @pytest.mark.parametrize("cuts", [(0.5,), (0.2, 0.45, 0.8)])
-def test_db_split_with_lod_error_composites_to_the_single_frame(ctx, knot, cuts):
-    settings = RenderSettings(lod_error=2.0)
+def test_db_split_with_lod_error_composites_to_the_single_frame(ctx, knot, cuts, position_format):
+    settings = RenderSettings(lod_error=2.0, position_format=position_format)
     cam = Camera.orbit(40, 20, 4.0)
     full = _render(knot, cam, settings=settings)
     assert full.result.cull.lod_count > 0
