@@ -35,8 +35,8 @@ All GL state lives here. Decisions:
   DB part and tile agrees); ``lod_error`` draws, per branch of the tree, the coarsest node of the
   detail hierarchy whose error projects to at most that many pixels (``culling.LodCut``, also
   judged on the full frame; the coarse nodes a renderer holds are uploaded after its leaves, as
-  draw items ``leaf_count + node``, see ``mesh.lod.draw_geometry``). Vertex bytes: float32/float32 24, unorm16/oct16 12, unorm16/oct8 8
-  (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn
+  draw items ``leaf_count + node``, see ``mesh.lod.draw_geometry``). Vertex bytes: float32/float32
+  24, unorm16/oct16 12, unorm16/oct8 8 (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn
   with). Flat shading takes face normals from the positions' screen derivatives, so no normals
   are uploaded for it.
 """
@@ -354,9 +354,8 @@ class Renderer:
         self._cmd_table[items, 1] = 1
         self._cmd_table[items, 2] = geo.index_start
         self._cmd_table[items, 3] = geo.vertex_start
-        self._cmd_table[items, 4] = np.arange(
-            items.shape[0]
-        )  # baseInstance: the item's row of the box buffer
+        # baseInstance: the item's row of the box buffer
+        self._cmd_table[items, 4] = np.arange(items.shape[0])
         self._held = np.zeros(geo.item_space, dtype=bool)  # the items this renderer can draw
         self._held[items] = True
         self._item_node = item_nodes(tree.leaf_node, tree.node_count)[: geo.item_space]
