@@ -36,8 +36,8 @@ All GL state lives here. Decisions:
   detail hierarchy whose error projects to at most that many pixels (``culling.LodCut``, also
   judged on the full frame; the coarse nodes a renderer holds are uploaded after its leaves, as
   draw items ``leaf_count + node``, see ``mesh.lod.draw_geometry``). Vertex bytes: float32/float32
-  24, unorm16/oct16 12, unorm16/oct8 8 (the oct8 normal lives in the position record's padding), plus 4 for colors (only when drawn
-  with). Flat shading takes face normals from the positions' screen derivatives, so no normals
+  24, unorm16/oct16 12, unorm16/oct8 8 (the oct8 normal lives in the position record's padding),
+  plus 4 for colors (only when drawn with). Flat shading takes face normals from the positions' screen derivatives, so no normals
   are uploaded for it.
 """
 
