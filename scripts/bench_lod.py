@@ -5,6 +5,8 @@ Usage::
 
     python scripts/bench_lod.py [MODEL] [--size 1280x720] [--errors 1] [--runs single,db-2]
         [--frames 5] [--rounds 3] [--path configs/paths/fly-in.path --path-step 10] [--json out.json]
+    python scripts/bench_lod.py --survey [--errors 0.5,1]     # every PLY next to MODEL: image error only
+    python scripts/bench_lod.py [MODEL] --build-rate [--rounds 2]  # the hierarchy's build rate
 
 For each run (``single``: one in-process context; a config name such as ``db-2``: the engine
 with that shipped config) every round renders ``--frames`` frames of the default view (the
@@ -135,6 +137,31 @@ class EngineRun:
             eng.__exit__(None, None, None)
 
 
+def build_rate(args) -> int:
+    """Wall and CPU seconds of ``build_lod`` on the model's tree, threads 1 and 2 interleaved over
+    ``--rounds`` rounds after a warm-up; source triangles per second of each (median)."""
+    from parrender.mesh.lod import build_lod
+    from parrender.mesh.model import load_model
+
+    tree = load_model(args.model).tree
+    build_lod(tree, threads=1)  # warm-up: numba kernels loaded, pages faulted in
+    rates: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+    for rnd in range(args.rounds):
+        for threads in (1, 2):
+            c0, w0 = time.process_time(), time.perf_counter()
+            build_lod(tree, threads=threads)
+            wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            rates[threads].append((wall, cpu))
+            print(f"round {rnd} threads {threads}: wall {wall:.2f} s, cpu {cpu:.2f} s", flush=True)
+    n = tree.triangle_count
+    for threads, rows in rates.items():
+        wall = statistics.median(r[0] for r in rows)
+        cpu = statistics.median(r[1] for r in rows)
+        print(f"threads {threads}: {n / wall / 1e6:.2f}M source triangles/s wall, {n / cpu / 1e6:.2f}M per CPU second "
+              f"({n} triangles, median of {args.rounds})")  # fmt: skip
+    return 0
+
+
 def survey(args) -> int:
     """Image error of each ``--errors`` value against full detail on every PLY next to the model
     (the default view, one context): the figures that decide ``lod_error``'s default."""
@@ -176,9 +203,16 @@ def main() -> int:
         action="store_true",
         help="instead: every PLY in the model's folder, default view, image error only (single context)",
     )
+    ap.add_argument(
+        "--build-rate",
+        action="store_true",
+        help="instead: time the hierarchy's build on the model's tree, 1 and 2 threads interleaved",
+    )
     args = ap.parse_args()
     if args.survey:
         return survey(args)
+    if args.build_rate:
+        return build_rate(args)
 
     from parrender.mesh.model import load_model
     from parrender.render.camera import fit_distance, load_camera_path, spin_camera
