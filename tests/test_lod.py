@@ -354,3 +354,42 @@ def test_info_shows_the_hierarchy():
     assert lod["levels"][-1]["triangles"] == data["tree_triangles"]  # min_depth 3: all 8 leaves at depth 3
     assert lod["levels"][0]["triangles"] < data["tree_triangles"] / 4
     assert lod["build_s"] > 0 and 0 < lod["extra_ratio"] < 1.2
+
+
+def _point_triangle_distance(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N,) distance from each point (N, 3) to the nearest of the triangles (M, 3, 3), float64."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    n = np.cross(ab, ac)
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-300
+    ap = p[:, None, :] - a[None]
+    d1, d2 = (ab[None] * ap).sum(-1), (ac[None] * ap).sum(-1)
+    bp = p[:, None, :] - b[None]
+    d3, d4 = (ab[None] * bp).sum(-1), (ac[None] * bp).sum(-1)
+    cp = p[:, None, :] - c[None]
+    d5, d6 = (ab[None] * cp).sum(-1), (ac[None] * cp).sum(-1)
+    # the projection lies inside when all three barycentric numerators are >= 0 (Ericson)
+    inside = (d3 * d6 - d5 * d4 >= 0) & (d5 * d2 - d1 * d6 >= 0) & (d1 * d4 - d3 * d2 >= 0)
+    plane = np.abs((ap * n[None]).sum(-1))
+
+    def segment(p0, p1):
+        d = p1 - p0
+        t = np.clip(((p[:, None, :] - p0[None]) * d[None]).sum(-1) / ((d * d).sum(-1)[None] + 1e-300), 0, 1)
+        return np.linalg.norm(p[:, None, :] - (p0[None] + t[..., None] * d[None]), axis=-1)
+
+    edges = np.minimum(np.minimum(segment(a, b), segment(b, c)), segment(c, a))
+    return np.where(inside, plane, edges).min(axis=1)
+
+
+def test_the_stored_error_bounds_the_deviation(knot):
+    # every source vertex under a node lies within the node's error of its simplified surface
+    tree = knot
+    rng = np.random.default_rng(0)
+    for node in np.flatnonzero((tree.node_left >= 0) & (tree.node_lod_index_count > 0)):
+        tri = _node_triangles(tree, int(node)).astype(np.float64)
+        l0, l1 = tree.node_leaf_start[node], tree.node_leaf_end[node]
+        v0 = int(tree.leaf_vertex_start[l0])
+        v1 = int(tree.leaf_vertex_start[l1 - 1] + tree.leaf_vertex_count[l1 - 1])
+        pts = np.asarray(tree.positions[v0:v1], np.float64)
+        pts = pts[rng.choice(pts.shape[0], min(pts.shape[0], 400), replace=False)]
+        assert _point_triangle_distance(pts, tri).max() <= float(tree.node_error[node]), node

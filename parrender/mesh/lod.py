@@ -23,9 +23,10 @@ locked too, so a seam cannot open inside a node either. What stays locked is onl
 the node's own region: a kd split plane is locked below the split and simplified above it. (The
 measured reduction this leaves is in docs/lod.md.)
 
-Errors: a node's error is meshoptimizer's reported absolute error for its own step plus the
-largest of its children's (a leaf's is 0): never below any descendant's, so the cut is monotone
-up the tree. A node whose simplification cannot get under the leaf cap (too much of it locked)
+Errors: a node's error is meshoptimizer's reported absolute error for its own step, times
+``ERROR_MARGIN`` (the reported error is an estimate; the margin makes it bound the measured
+deviation), plus the largest of its children's (a leaf's is 0): never below any descendant's, so
+the cut is monotone up the tree. A node whose simplification cannot get under the leaf cap (too much of it locked)
 gets no geometry (index count 0) and the cut descends through it; its reduced surface is still
 its parent's input, where its split border is interior and can go.
 
@@ -184,7 +185,7 @@ def _simplify_node(tree, node, children, ids, cap, normal_weight) -> _NodeGeomet
     normals = np.asarray(tree.normals)[rep] if normal_weight > 0.0 else None
     out, own = simplify(local, positions, lock.astype(np.uint8), target, normals=normals,
                         normal_weight=normal_weight)  # fmt: skip
-    error = max(a.error, b.error) + (max(float(own), 0.0) if np.isfinite(own) else 0.0)
+    error = max(a.error, b.error) + ERROR_MARGIN * (max(float(own), 0.0) if np.isfinite(own) else 0.0)
     # compact the kept vertices, numbered in order of first use (as a leaf numbers its own)
     used, first_use = np.unique(out, return_index=True)
     by_use = used[np.argsort(first_use, kind="stable")]
@@ -203,6 +204,12 @@ def default_threads() -> int:
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
 
+
+ERROR_MARGIN = 2.0
+"""Factor on meshoptimizer's reported error of each step. Its error is a quadric estimate, not a
+bound: the largest distance from a node's source vertices to its simplified surface was measured
+up to 1.7x the summed reported errors (``tests/test_lod.py::test_the_stored_error_bounds_the_deviation``,
+docs/lod.md); with this margin the stored error bounds it on every node measured."""
 
 NORMAL_WEIGHT = 0.0
 """Weight of the normals in the simplifier's metric (0: positions alone decide; the reported error
