@@ -60,20 +60,6 @@ LOD_ARRAY_FIELDS = (
 """The ``KdTree`` fields the hierarchy fills (all None on a tree built without it)."""
 
 
-@dataclass(frozen=True)
-class LodStats:
-    """What a hierarchy build did: seconds, threads, and per depth the nodes and triangles it holds."""
-
-    build_s: float
-    threads: int
-    source_triangles: int
-
-    @property
-    def triangles_per_s(self) -> float:
-        """Source triangles per second of the build."""
-        return self.source_triangles / self.build_s if self.build_s > 0 else float("inf")
-
-
 @nb.njit(cache=True, nogil=True)
 def _group_rows(words):
     # Rows of equal uint32 words get one id, numbered in order of first appearance: an
