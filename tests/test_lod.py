@@ -288,17 +288,24 @@ def test_lod_error_draws_fewer_triangles_and_stays_close(ctx, knot):
     assert 0 < errors[0] < errors[2]  # the image error grows with the knob
 
 
-@pytest.mark.parametrize("position_format", ["float32", "unorm16"])
+@pytest.mark.parametrize(
+    "extra",
+    [{}, {"position_format": "unorm16"}, {"min_leaf_pixels": 30.0}],
+    ids=["plain", "unorm16", "small"],
+)
 @pytest.mark.parametrize("cuts", [(0.5,), (0.2, 0.45, 0.8)])
-def test_db_split_with_lod_error_composites_to_the_single_frame(ctx, knot, cuts, position_format):
-    settings = RenderSettings(lod_error=2.0, position_format=position_format)
+def test_db_split_with_lod_error_composites_to_the_single_frame(ctx, knot, cuts, extra):
+    settings = RenderSettings(lod_error=2.0, **extra)
     cam = Camera.orbit(40, 20, 4.0)
     full = _render(knot, cam, settings=settings)
     assert full.result.cull.lod_count > 0
+    if "min_leaf_pixels" in extra:
+        assert full.result.small_leaves_dropped > 0  # small-feature culling drops some items too
     bounds = np.r_[0.0, cuts, 1.0]
     parts = [_render(knot, cam, settings=settings, db_range=(a, b)) for a, b in itertools.pairwise(bounds)]
     assert sum(p.result.leaf_count for p in parts) == full.result.leaf_count
     assert sum(p.result.triangle_count for p in parts) == full.result.triangle_count
+    assert sum(p.result.small_triangles_dropped for p in parts) == full.result.small_triangles_dropped
     color, depth = parts[0].color.copy(), parts[0].depth.copy()
     for p in parts[1:]:
         closer = p.depth < depth
