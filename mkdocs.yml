@@ -46,6 +46,7 @@ nav:
       - Configs: configs.md
       - Decompositions: decompositions.md
       - Anti-aliasing: anti-aliasing.md
+      - Level of detail: lod.md
       - Knob reference: knobs.md
   - Load balancing:
       - Load equalizer: load-balancing.md
