@@ -121,6 +121,10 @@ def rotation(items: Sequence, round_index: int) -> list:
     return list(items[k:]) + list(items[:k])
 
 
+def _or_empty(values):
+    return [] if values is None else values
+
+
 def _finite(values) -> np.ndarray:
     array = np.asarray([v for v in values if v is not None], dtype=np.float64)
     return array[np.isfinite(array)]
@@ -170,7 +174,7 @@ def estimate(round_medians, frames_of_one_round=None) -> Estimate | None:
     rounds = _finite(round_medians)
     if rounds.size >= 2:
         return Estimate(float(np.median(rounds)), median_interval(rounds, OVER_ROUNDS))
-    frames = _finite(frames_of_one_round if frames_of_one_round is not None else [])
+    frames = _finite(_or_empty(frames_of_one_round))
     if frames.size:
         return Estimate(float(np.median(frames)), median_interval(frames, OVER_FRAMES))
     if rounds.size:
@@ -197,7 +201,7 @@ def ratio_estimate(
     ]
     if len(ratios) >= 2:
         return Estimate(float(np.median(ratios)), median_interval(ratios, OVER_ROUNDS))
-    a, b = _finite(setting_frames or []), _finite(baseline_frames or [])
+    a, b = _finite(_or_empty(setting_frames)), _finite(_or_empty(baseline_frames))
     if a.size >= 2 and b.size >= 2 and np.median(b) > 0:
         value = float(np.median(a) / np.median(b))
         if np.all(a == a[0]) and np.all(b == b[0]):
@@ -216,7 +220,7 @@ def independent_ratio(numerator_rounds, denominator_rounds, numerator_frames=Non
     a, b = _finite(numerator_rounds), _finite(denominator_rounds)
     over = OVER_ROUNDS
     if a.size < 2 or b.size < 2:
-        a, b = _finite(numerator_frames or []), _finite(denominator_frames or [])
+        a, b = _finite(_or_empty(numerator_frames)), _finite(_or_empty(denominator_frames))
         over = OVER_FRAMES
     if a.size < 2 or b.size < 2 or np.median(b) <= 0:
         return None
@@ -266,7 +270,7 @@ def _fps_of(frames_ms) -> np.ndarray:
 
 
 def _round_median(frames_ms) -> float | None:
-    sample = _finite(frames_ms or [])
+    sample = _finite(_or_empty(frames_ms))
     return float(np.median(sample)) if sample.size else None
 
 
