@@ -107,7 +107,7 @@ def test_bench_json_records_each_frames_shares_and_balance(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "imbalance (median)" in proc.stdout and "balance load (frozen after warm-up)" in proc.stdout
     doc = json.loads(out.read_text())
-    assert doc["schema_version"] == 3
+    assert doc["schema_version"] >= 3
     assert doc["config"]["balance"] == {"mode": "load", "damping": 0.5, "boundary": 1, "resistance": 0.0,
                                         "usage": None, "frozen": True}  # fmt: skip
     frames = doc["frames"]

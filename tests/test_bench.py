@@ -91,7 +91,9 @@ def test_bench_engine_json_csv_and_eqply_line(egl, tmp_path, capsys):
     rc, out = run_cli(["bench", MODEL, "-c", "db-2", "--frames", str(FRAMES), "--warmup", "1", "--size", SIZE,
                        "--json", str(out_json), "--csv", str(out_csv)], capsys)  # fmt: skip
     assert rc == 0
-    first = out.splitlines()[0]
+    lines = out.splitlines()
+    assert lines[0].startswith("verdict: db-2 renders at ") and "95% CI" in lines[0], lines[0]
+    first = lines[2]
     assert EQPLY_LINE.match(first), first
     for label in ("cull", "draw", "readback", "sync wait", "composite", "assemble", "overhead", "engine start-up",
                   "model load"):  # fmt: skip
@@ -111,7 +113,7 @@ def test_bench_no_engine(egl, tmp_path, capsys):
     rc, out = run_cli(["bench", MODEL, "--no-engine", "--frames", str(FRAMES), "--warmup", "1", "--size", SIZE,
                        "--json", str(out_json), "--csv", str(out_csv)], capsys)  # fmt: skip
     assert rc == 0
-    assert EQPLY_LINE.match(out.splitlines()[0])
+    assert EQPLY_LINE.match(out.splitlines()[2])
     doc = json.loads(out_json.read_text())
     check_document(doc, FRAMES, complete=True, workers=0)
     assert doc["engine"] is False and doc["config"]["mode"] == "in-process"

@@ -251,7 +251,7 @@ def test_bench_json_records_each_frames_scale_and_bad_targets_exit_2(tmp_path):
                           capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
-    assert doc["schema_version"] == 3
+    assert doc["schema_version"] >= 3
     assert (
         doc["config"]["balance"]["target_fps"] == UNREACHABLE_FPS
         and doc["config"]["balance"]["min_scale"] == 0.5

@@ -301,7 +301,7 @@ def test_bench_reports_throughput_latency_and_jitter(egl, model, tmp_path):
         doc = result.to_json([])
         s = doc["summary"]
         frames = doc["frames"]
-        assert doc["frames_measured"] == 8 and doc["schema_version"] == 3
+        assert doc["frames_measured"] == 8 and doc["schema_version"] >= 3
         latencies = [f["latency"] for f in frames]
         assert latencies == [f["wall"] for f in frames]
         assert s["latency_ms"]["median"] == pytest.approx(1000 * float(np.median(latencies)))

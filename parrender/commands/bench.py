@@ -27,11 +27,15 @@ from parrender.commands.args import (
     render_settings_from_args,
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
+from parrender.commands.repeat import add_junit_argument, add_rounds_argument, check_rounds_arguments
+from parrender.measure.baseline import DEFAULT_MAX_SLOWDOWN, parse_share
 from parrender.measure.summary import OVERHEAD_DEFINITION
 
 NAME = "bench"
 RENDERS = True
 INTERRUPTED_EXIT = 130
+REGRESSION_EXIT = 1
+DEFAULT_ROUNDS = 1
 
 EPILOG = f"""\
 figures:
@@ -48,6 +52,11 @@ All statistics are medians and 95th percentiles over the measured frames, never 
 The camera spins one degree a frame (eqPly's default); --view sets the spin's start and
 distance, --camera-path replays an eqPly path, --frame offsets the first frame.
 Ctrl-C stops the run, writes what was measured (JSON "complete": false) and exits 130.
+
+--rounds N runs the benchmark N times, each in a fresh engine; the verdict's 95% interval is a
+bootstrap of the median over the rounds (one round: over its frames, which share the machine's
+state and so understate the noise). --baseline OLD.json compares with an earlier run: the frame
+time's change with its interval, exit 1 when slower beyond both --max-slowdown and the noise.
 """
 
 
@@ -83,6 +92,24 @@ def register(subparsers) -> argparse.ArgumentParser:
         help="idle anti-aliasing: one jittered sample a frame, accumulated up to --aa N while "
         "the camera holds still (a camera change restarts; see configs/paths/hold.path)",
     )
+    add_rounds_argument(parser, DEFAULT_ROUNDS)
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        metavar="OLD.json",
+        help="compare with an earlier bench --json of the same model, config, size and settings; "
+        "exit 1 when this run is slower beyond both --max-slowdown and the noise",
+    )
+    parser.add_argument(
+        "--max-slowdown",
+        type=parse_share,
+        default=DEFAULT_MAX_SLOWDOWN,
+        metavar="SHARE",
+        help=f"slowdown against --baseline that fails the run, when beyond noise too (e.g. 5%% or 0.05; "
+        f"default {DEFAULT_MAX_SLOWDOWN * 100:g}%%)",
+    )
+    add_junit_argument(parser)
     parser.add_argument(
         "--json", type=Path, default=None, help="write every frame's timings and the run's identity"
     )
@@ -105,13 +132,16 @@ def _run(args) -> int:
     from parrender.cluster.launch import refuse_mpi_for_plain_config
     from parrender.config import resolve_config
     from parrender.decomp.compound import output_size
+    from parrender.measure.baseline import load_baseline
     from parrender.measure.bench_text import format_report
-    from parrender.measure.benchmark import run_benchmark
+    from parrender.measure.benchmark import assess, combine_rounds, planted_slowdown, run_benchmark
+    from parrender.measure.noise import machine_state, warn_if_busy
     from parrender.measure.run import Progress
     from parrender.parallel.engine import WorkerError
 
     progress = Progress()
     check_run_arguments(args)
+    check_rounds_arguments(args)
     config = apply_balance_arguments(apply_engine_arguments(resolve_config(args.config), args), args)
     engine_only = given_knobs(args, knobs.ENGINE_KNOBS)
     if args.no_engine and engine_only:
@@ -133,28 +163,89 @@ def _run(args) -> int:
     if config.cluster is not None:
         return _run_cluster(args, config, size, settings, camera_path, progress)
 
+    base_doc = load_baseline(args.baseline) if args.baseline is not None else None
+    planted_slowdown()  # a bad test-aid value fails before the model loads
     model, load_s = load_model_showing_progress(args, progress)
     camera_at, camera_desc = camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
+    if base_doc is not None:
+        _refuse_other_baseline(args, base_doc, model, config, size, settings, load_s)
+    rounds = []
+    before = machine_state()
     try:
-        result = run_benchmark(
-            model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
-            engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
-            freeze_balance=args.freeze_balance, idle_aa=args.idle_aa,
-        )  # fmt: skip
+        for r in range(args.rounds):
+            result = run_benchmark(
+                model, config, size, settings, args.frames, args.warmup, camera_at, camera_desc,
+                engine=not args.no_engine, demo_colors=args.demo_colors, progress=progress, load_s=load_s,
+                freeze_balance=args.freeze_balance, idle_aa=args.idle_aa,
+                label=f"round {r + 1}/{args.rounds}" if args.rounds > 1 else "",
+            )  # fmt: skip
+            rounds.append(result)
+            if result.interrupted:
+                break
     except WorkerError as exc:
         # a worker died mid-run: keep what was measured, as Ctrl-C does, then fail with its message
         # (a run that never measured a frame, e.g. one whose workers failed to start, writes nothing)
         partial = getattr(exc, "partial_result", None)
         if partial is not None and partial.frames:
-            _write_outputs(args, partial)
+            rounds.append(partial)
+        if rounds:
+            combined = combine_rounds(rounds, args.rounds)
+            assess(combined, before, machine_state(), base_doc, str(args.baseline), args.max_slowdown)
+            _write_outputs(args, combined)
         raise
+    result = combine_rounds(rounds, args.rounds)
+    assess(result, before, machine_state(), base_doc, str(args.baseline), args.max_slowdown)
     print(format_report(result))
     _print_samples(result, args.idle_aa)
     _write_outputs(args, result)
+    warn_if_busy(result.noise)
+    regressed = bool(result.baseline and result.baseline["regressed"])
+    if args.junit is not None:
+        _write_junit(args.junit, result)
     if result.interrupted:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
+    if regressed:
+        print(f"parrender: regression: {result.baseline['text']}", file=sys.stderr)
+        return REGRESSION_EXIT
     return 0
+
+
+def _refuse_other_baseline(args, base_doc, model, config, size, settings, load_s) -> None:
+    """Refuse (one line, before any frame) a baseline of another model, config, size or settings."""
+    from parrender.measure.baseline import mismatch
+    from parrender.measure.benchmark import model_info, prepare_target
+
+    _, out_size, described, run_settings = prepare_target(
+        model, config, size, settings, engine=not args.no_engine, demo_colors=args.demo_colors,
+        idle_aa=args.idle_aa,
+    )  # fmt: skip
+    here = {
+        "model": model_info(model, load_s),
+        "config": described,
+        "size": list(out_size),
+        "settings": run_settings,
+    }
+    why = mismatch(here, base_doc)
+    if why is not None:
+        raise ValueError(f"{args.baseline}: not a baseline of this run: {why}")
+
+
+def _write_junit(path, result) -> None:
+    """The run's verdict (and its baseline check) as JUnit XML."""
+    from parrender.measure.junit import Case, write_junit
+
+    name = result.config.get("name", "run")
+    base = result.baseline
+    case = Case(
+        name=f"{name} vs {Path(base['baseline']).name}" if base else f"{name}",
+        classname=f"parrender.bench.{result.model.get('name', 'model')}",
+        time_s=sum(rec.wall for rec in result.frames),
+        output=result.verdict["text"] if result.verdict else "",
+        failure=base["text"] if base and base["regressed"] else None,
+    )
+    write_junit(path, "parrender bench", [case])
+    print(f"wrote {path}")
 
 
 def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
@@ -167,6 +258,9 @@ def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
         ("--freeze-balance", args.freeze_balance),
         ("--idle-aa", args.idle_aa),
         ("--aa N > 1", config.render.apply(settings).aa > 1),
+        ("--rounds N > 1", args.rounds > 1),
+        ("--baseline", args.baseline is not None),
+        ("--junit", args.junit is not None),
     ):
         if given:
             raise ValueError(

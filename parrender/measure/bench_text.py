@@ -44,7 +44,10 @@ def format_report(result: BenchResult) -> str:
     """The text printed after a run: eqPly's line, the run's identity, the stage and worker tables."""
     s = result.summary()
     cfg, mdl = result.config, result.model
-    lines = [eqply_line(s), ""]
+    lines = []
+    if result.verdict:
+        lines += [f"verdict: {result.verdict['text']}", ""]
+    lines += [eqply_line(s), ""]
     where = f"{cfg['workers']} worker{'' if cfg['workers'] == 1 else 's'}" if result.engine else "no engine"
     balance = cfg.get("balance") or {}
     balanced = ""
@@ -130,10 +133,46 @@ def format_report(result: BenchResult) -> str:
     if s.get("uploads"):
         lines.append("")
         lines.extend(upload_lines(s["uploads"]))
+    lines.extend(rounds_lines(result))
     if not result.complete:
         lines.append("")
-        lines.append(f"incomplete: {len(result.frames)} of {result.frames_requested} frames measured")
+        requested = result.frames_requested * max(1, result.rounds_requested)
+        lines.append(f"incomplete: {len(result.frames)} of {requested} frames measured")
     return "\n".join(lines)
+
+
+def rounds_lines(result: BenchResult) -> list[str]:
+    """The repeated rounds (each in a fresh engine), the interval's basis and the machine's noise."""
+    lines = []
+    st = result.statistics
+    if st and st.get("fps"):
+        fps = st["fps"]
+        interval = fps.get("interval")
+        lines.append("")
+        rounds = [f"{1000.0 / m:.2f}" if m else "-" for m in st["round_frame_ms"]]
+        lines.append(
+            f"{'rounds':<{LABEL_W}}{len(result.rounds or [0]):>11}   (each in a fresh engine; FPS per round: "
+            f"{', '.join(rounds)})"
+        )
+        if interval:
+            lines.append(
+                f"{'FPS, 95% CI':<{LABEL_W}}{interval['low']:>11.2f}{interval['high']:>10.2f}   "
+                f"(bootstrap of the median over {interval['n']} {interval['over']})"
+            )
+        if st.get("spread") is not None:
+            what = "rounds' range" if st["spread_over"] == "rounds" else "frames' interquartile range"
+            lines.append(f"{'spread':<{LABEL_W}}{st['spread'] * 100:>10.1f}%   ({what} / median)")
+    nz = result.noise
+    if nz:
+        load = [x for x in (nz.get("load_before"), nz.get("load_after")) if x]
+        if load:
+            lines.append(
+                f"{'load average':<{LABEL_W}}{load[0][0]:>11.2f}{load[-1][0]:>10.2f}   (before / after, "
+                f"{nz['cores']} usable cores{'; busy' if nz['busy'] else ''})"
+            )
+    if result.baseline:
+        lines.append(f"{'baseline':<{LABEL_W}}   {result.baseline['text']}")
+    return lines
 
 
 def upload_lines(uploads: list[dict]) -> list[str]:

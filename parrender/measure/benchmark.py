@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -42,8 +43,30 @@ SCHEMA = "parrender-bench"
 #    "latency" (= "wall") and "interval" (null with one frame in flight: read it as "wall"), "phase"
 #    and "phase_tasks" (null outside dplex); the summary's "throughput_fps", "latency_ms",
 #    "interval_ms" and "jitter_ms"; the run's "frames_in_flight" and "delivery_definitions"
-SCHEMA_VERSION = 3
+# 4: repeated rounds (``--rounds``): "rounds_requested", "rounds" (each round's frame times and
+#    start-up), every frame's "round", "statistics" (``statistics.SettingFigures``: median, 95%
+#    intervals, spread), "noise" (``noise.NoiseRecord``), "verdict" and, against a baseline file,
+#    "baseline" (``baseline.BaselineCheck``); version 2 and 3 files are still read as baselines
+SCHEMA_VERSION = 4
 PING_ROUNDS = 20
+PLANTED_SLOWDOWN_ENV = "PARRENDER_PLANTED_SLOWDOWN"
+"""A test aid, off by default: a share (``0.3``) of each frame's own time slept after it is collected
+and inside its measured time, so every frame is that much slower whatever the model, machine or
+config (``scripts/check_baseline.py`` plants a 30% slowdown with it to prove ``--baseline`` sees one)."""
+
+
+def planted_slowdown() -> float:
+    """The share ``PARRENDER_PLANTED_SLOWDOWN`` asks for (0: unset); ``ValueError`` for a bad value."""
+    raw = os.environ.get(PLANTED_SLOWDOWN_ENV, "").strip()
+    if not raw:
+        return 0.0
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"{PLANTED_SLOWDOWN_ENV}={raw!r}: expected a share such as 0.3") from None
+    if not (0.0 <= value <= 100.0):
+        raise ValueError(f"{PLANTED_SLOWDOWN_ENV}={raw!r}: expected a share from 0 to 100")
+    return value
 
 
 @dataclass
@@ -71,6 +94,20 @@ class BenchResult:
     restarts: int = 0  # workers the engine replaced (on_worker_failure = "restart")
     restart_events: list[dict] = field(default_factory=list)
     frames_in_flight: int = 1  # frames the loop kept submitted (a dplex pipeline's child count)
+    # repeated rounds (``combine_rounds``): what each round measured, and each frame's round
+    rounds_requested: int = 1
+    rounds: list[dict] = field(default_factory=list)
+    frame_rounds: list[int] = field(default_factory=list)
+    statistics: dict | None = None  # ``statistics.SettingFigures.to_json``
+    noise: dict | None = None  # ``noise.NoiseRecord.to_json``
+    verdict: dict | None = None  # ``{"text": ..., "sentences": [...]}``
+    baseline: dict | None = None  # ``baseline.BaselineCheck.to_json``
+
+    def rounds_ms(self) -> list[list[float]]:
+        """Each round's frame times in ms (one round when the run was not repeated)."""
+        if self.rounds:
+            return [list(r["frames_ms"]) for r in self.rounds]
+        return [[1000.0 * rec.wall for rec in self.frames]]
 
     def summary(self) -> dict:
         """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
@@ -80,8 +117,11 @@ class BenchResult:
         return summary
 
     def frames_json(self) -> list[dict]:
-        """Every measured frame as its JSON record."""
-        return [rec.to_json() for rec in self.frames]
+        """Every measured frame as its JSON record (with its ``round`` when the run was repeated)."""
+        records = [rec.to_json() for rec in self.frames]
+        for record, r in zip(records, self.frame_rounds):
+            record["round"] = r
+        return records
 
     def to_json(self, command_line: list[str] | None = None) -> dict:
         """The JSON document: schema, run identity, every frame and the summary."""
@@ -117,9 +157,46 @@ class BenchResult:
                 "throughput": THROUGHPUT_DEFINITION,
                 "jitter": JITTER_DEFINITION,
             },
+            "rounds_requested": self.rounds_requested,
+            "rounds": self.rounds or [_round_json(0, self)],
+            "statistics": self.statistics,
+            "noise": self.noise,
+            "verdict": self.verdict,
+            "baseline": self.baseline,
             "summary": self.summary(),
             "frames": self.frames_json(),
         }
+
+
+def _round_json(index: int, result: BenchResult) -> dict:
+    return {
+        "round": index,
+        "complete": result.complete,
+        "startup_s": result.startup_s,
+        "frames_ms": [1000.0 * rec.wall for rec in result.frames],
+    }
+
+
+def combine_rounds(results: list[BenchResult], requested: int) -> BenchResult:
+    """One ``BenchResult`` of ``results`` (one per round, in order, each from its own engine): every
+    round's frames in ``frames`` (``frame_rounds`` says whose), the rounds' own figures in
+    ``rounds``; complete when all ``requested`` rounds completed. The identity, machine and worker
+    figures are the first round's (the rounds share config, model and settings)."""
+    first = results[0]
+    combined = dataclasses.replace(
+        first,
+        frames=[rec for r in results for rec in r.frames],
+        frame_rounds=[i for i, r in enumerate(results) for _ in r.frames],
+        rounds=[_round_json(i, r) for i, r in enumerate(results)],
+        rounds_requested=requested,
+        complete=len(results) == requested and all(r.complete for r in results),
+        interrupted=any(r.interrupted for r in results),
+        failure=next((r.failure for r in results if r.failure), None),
+        restarts=sum(r.restarts for r in results),
+        restart_events=[e for r in results for e in r.restart_events],
+        ping_s=[p for r in results for p in r.ping_s],
+    )
+    return combined
 
 
 def upload_summary(frames: list[FrameRecord], worker_info: list[dict]) -> list[dict]:
@@ -247,6 +324,34 @@ def in_process_config_info(config) -> dict:
     }
 
 
+def prepare_target(model, config, size, settings, *, engine=True, demo_colors=False, idle_aa=False):
+    """The target a run renders through, constructed but not started (nothing is spawned), with
+    what the run's JSON records of it: ``(target, output size, config as run, settings as run)``.
+    A baseline check compares these before any frame is rendered."""
+    from parrender.measure.inprocess import InProcessTarget
+    from parrender.parallel.pipeline import open_engine
+
+    if demo_colors:  # each engine task then shows its own colour
+        settings = dataclasses.replace(settings, color_mode="demo")
+    # constructing spawns nothing: the plan and the settings as run are read off the target
+    if engine:
+        target = open_engine(config, model, size=size, settings=settings)
+        out_size = target.output_plan.output_size
+        described = config_info(config, target)
+        run_settings = dict(plain(dataclasses.asdict(target.settings)), **engine_knobs_info(config, target))
+    else:
+        target = InProcessTarget(model.tree, size, settings)
+        out_size = target.size
+        described = in_process_config_info(config)
+        run_settings = plain(dataclasses.asdict(target.settings))
+    if idle_aa or target.settings.aa > 1:
+        from parrender.measure.antialias import AntiAliased
+
+        target = AntiAliased(target, target.settings.aa, idle=idle_aa)
+        run_settings["idle_aa"] = idle_aa
+    return target, out_size, described, run_settings
+
+
 def run_benchmark(
     model,
     config,
@@ -276,30 +381,13 @@ def run_benchmark(
     ``idle_aa`` adds one per frame while the camera holds (``measure.antialias``). Ctrl-C anywhere stops the run cleanly: the result comes back with
     ``interrupted=True`` and ``complete=False`` holding the frames measured so far.
     """
-    from parrender.measure.inprocess import InProcessTarget
     from parrender.parallel.engine import WorkerError
-    from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     prefix = f"{label} " if label else ""
-    if demo_colors:  # each engine task then shows its own colour
-        settings = dataclasses.replace(settings, color_mode="demo")
-    # constructing spawns nothing: the plan and the settings as run are read off the target
-    if engine:
-        target = open_engine(config, model, size=size, settings=settings)
-        out_size = target.output_plan.output_size
-        described = config_info(config, target)
-        run_settings = dict(plain(dataclasses.asdict(target.settings)), **engine_knobs_info(config, target))
-    else:
-        target = InProcessTarget(model.tree, size, settings)
-        out_size = target.size
-        described = in_process_config_info(config)
-        run_settings = plain(dataclasses.asdict(target.settings))
-    if idle_aa or target.settings.aa > 1:
-        from parrender.measure.antialias import AntiAliased
-
-        target = AntiAliased(target, target.settings.aa, idle=idle_aa)
-        run_settings["idle_aa"] = idle_aa
+    target, out_size, described, run_settings = prepare_target(
+        model, config, size, settings, engine=engine, demo_colors=demo_colors, idle_aa=idle_aa
+    )
     result = BenchResult(
         config=described, model=model_info(model, load_s), settings=run_settings, size=out_size,
         frames_requested=frames, warmup=warmup, camera=camera_desc, engine=engine, demo_colors=demo_colors,
@@ -359,6 +447,7 @@ def _run_frames(
     delivered, and then no measured frame is submitted before it, so every one renders frozen.
     """
     depth = result.frames_in_flight
+    slowdown = planted_slowdown()
     total = warmup + frames
     submitted_at: dict[int, float] = {}
     submitted = 0
@@ -378,6 +467,9 @@ def _run_frames(
             progress.update(f"{prefix}frames ", n - warmup, frames)
         target.collect(copy=False)
         now = time.perf_counter()
+        if slowdown:
+            time.sleep(slowdown * (now - submitted_at[n]))
+            now = time.perf_counter()
         if n >= warmup:
             interval = None if depth == 1 or last_delivery is None else now - last_delivery
             result.frames.append(
@@ -389,3 +481,35 @@ def _run_frames(
         if freeze is not None and n == warmup - 1:
             freeze()
     progress.update(f"{prefix}frames ", frames, frames)
+
+
+def stage_medians(summary: dict) -> dict:
+    """A run's median ms per stage and of the frame (``summary()``'s ``stages_ms`` and ``frame_ms``)."""
+    stages = {k: v["median"] for k, v in (summary.get("stages_ms") or {}).items()}
+    stages["frame"] = (summary.get("frame_ms") or {}).get("median")
+    return stages
+
+
+def assess(result: BenchResult, before: dict, after: dict, base_doc: dict | None = None,
+           base_name: str = "baseline", max_slowdown: float = 0.05) -> None:  # fmt: skip
+    """Fill ``result``'s statistics (over its rounds), noise record, baseline check (against
+    ``base_doc``, a bench document; None: none) and verdict; ``before``/``after``:
+    ``noise.machine_state()`` around the rounds."""
+    from parrender.measure import baseline as baselines
+    from parrender.measure.noise import judge
+    from parrender.measure.statistics import setting_figures
+    from parrender.measure.verdict import bench_verdict
+
+    name = result.config.get("name", "run")
+    figures = setting_figures(name, result.rounds_ms())
+    record = judge(before, after, {name: figures.spread}, figures.spread_over)
+    result.statistics = figures.to_json()
+    result.noise = record.to_json()
+    check = None
+    if base_doc is not None:
+        check = baselines.check(result.rounds_ms(), baselines.rounds_ms(base_doc), max_slowdown, base_name)
+        result.baseline = check.to_json()
+    summary = summarize(result.frames)
+    result.verdict = bench_verdict(
+        name, figures, stage_medians(summary), None if check is None else check.text()
+    ).to_json()

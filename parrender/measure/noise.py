@@ -16,6 +16,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
+BUSY_WARNING = "parrender: warning: busy machine, figures may be unreliable: "
 SPREAD_THRESHOLD = 0.25
 """Rounds of one setting further apart than this share of their median: the machine moved under the run."""
 FRAME_SPREAD_THRESHOLD = 0.25
@@ -96,7 +97,7 @@ class NoiseRecord:
         """The one warning line for a busy machine (None when it was not)."""
         if not self.busy:
             return None
-        return "parrender: warning: busy machine, figures may be unreliable: " + "; ".join(self.reasons)
+        return BUSY_WARNING + "; ".join(self.reasons)
 
 
 def judge(before: dict, after: dict, spreads: dict[str, float | None], over: str = "rounds") -> NoiseRecord:
@@ -128,3 +129,12 @@ def warn(record: NoiseRecord, stream=None) -> None:
     line = record.warning()
     if line:
         print(line, file=stream or sys.stderr)
+
+
+def warn_if_busy(record_json: dict | None, stream=None) -> None:
+    """Print the one warning line of a recorded study (``NoiseRecord.to_json``) that found the machine busy."""
+    if record_json and record_json.get("busy"):
+        print(
+            BUSY_WARNING + "; ".join(record_json["reasons"]),
+            file=stream or sys.stderr,
+        )

@@ -189,3 +189,35 @@ def simplest_within_noise(contenders: list[Contender], baseline: str) -> tuple[C
             f"the simplest config within noise of it, which is recommended instead."
         )
     return pick, verdict
+
+
+FRAME_STAGES = ("cull", "draw", "readback", "sync", "composite", "assemble", "upscale")
+
+
+def largest_stage(stages_ms: dict) -> tuple[str, float] | None:
+    """The stage with the largest median and its share of the median frame (None: no frame)."""
+    frame = stages_ms.get("frame") or 0.0
+    shares = {s: (stages_ms.get(s) or 0.0) / frame for s in FRAME_STAGES if frame > 0}
+    if not shares:
+        return None
+    stage = max(shares, key=shares.get)
+    return stage, shares[stage]
+
+
+def bench_verdict(
+    name: str, figures: SettingFigures, stages_ms: dict, baseline_text: str | None = None
+) -> Verdict:
+    """The verdict of one bench run: its FPS with the interval, the stage that takes most of its
+    frame, and the change against a baseline where one was given (``baseline.BaselineCheck.text``)."""
+    verdict = Verdict(fastest=name)
+    if figures.fps is None:
+        verdict.sentences.append(f"{name}: no frames measured.")
+        return verdict
+    first = f"{name} renders at {_ci(figures.fps, ' FPS')}"
+    stage = largest_stage(stages_ms)
+    if stage is not None:
+        first += f"; {STAGE_NAMES.get(stage[0], stage[0])} takes {stage[1] * 100:.0f}% of its median frame"
+    verdict.sentences.append(first + ".")
+    if baseline_text:
+        verdict.sentences.append(baseline_text[0].upper() + baseline_text[1:] + ".")
+    return verdict
