@@ -535,7 +535,7 @@ def test_ctrl_c_during_compare_writes_an_incomplete_report(egl, cache_dir, tmp_p
     out_dir = tmp_path / "report"
     result, pids, segment = interrupt_cli(
         ["compare", MODEL, "-c", "db-2", "--frames", "1000000", "--warmup", "1", "--size", "64x48",
-         "-o", str(out_dir)], 1, cache_dir)  # single, the baseline, runs first  # fmt: skip
+         "--rounds", "1", "-o", str(out_dir)], 1, cache_dir)  # single, the baseline, runs first  # fmt: skip
     assert result.returncode == 130, result.stderr
     assert "Traceback" not in result.stderr, result.stderr
     doc = json.loads((out_dir / "results.json").read_text())

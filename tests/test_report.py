@@ -16,7 +16,7 @@ from parrender.measure.html import esc
 from parrender.measure.images import slug
 
 MODEL = "synth:sphere:2000"
-SIZE = ["--size", "64x48", "--frames", "3", "--warmup", "1", "--picture-frame", "5"]
+SIZE = ["--size", "64x48", "--frames", "3", "--warmup", "1", "--picture-frame", "5", "--rounds", "1"]
 HOSTILE_COMMENT = '<script>alert("x")</script>'
 
 

@@ -22,7 +22,7 @@ MODEL = "synth:sphere:2000"
 FRAMES = 6
 WIDTH, HEIGHT = 64, 48
 PATH = str(Path(__file__).resolve().parents[1] / "configs" / "paths" / "zoom-side.path")
-ARGS = ["--size", f"{WIDTH}x{HEIGHT}", "--frames", str(FRAMES), "--warmup", "1", "--picture-frame", "2",
+ARGS = ["--size", f"{WIDTH}x{HEIGHT}", "--frames", str(FRAMES), "--warmup", "1", "--picture-frame", "2", "--rounds", "1",
         "--camera-path", PATH]  # fmt: skip
 HOSTILE = '<script>alert("x")</script>'
 
@@ -73,7 +73,7 @@ class Tables(HTMLParser):
 def test_each_balanceable_config_runs_static_then_balanced(paired):
     rc, _, doc = paired
     assert rc == 0
-    assert doc["schema_version"] == compare.SCHEMA_VERSION == 3
+    assert doc["schema_version"] == compare.SCHEMA_VERSION >= 3
     runs = doc["models"][0]["runs"]
     assert [r["config"]["name"] for r in runs] == [
         "single",

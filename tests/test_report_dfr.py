@@ -49,6 +49,8 @@ def report(egl, tmp_path_factory):
                 "1",
                 "--picture-frame",
                 "2",
+                "--rounds",
+                "1",
                 "-o",
                 str(out),
             ]

@@ -129,6 +129,8 @@ def test_compare_includes_the_trade_section(egl, tmp_path):
         *ARGS,
         "--picture-frame",
         "1",
+        "--rounds",
+        "1",
         "-o",
         str(out),
         "--trade",

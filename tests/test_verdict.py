@@ -41,7 +41,7 @@ def test_clear_winner_is_named_with_its_interval():
     ]
     v = verdict.compare_verdict(cs, "single")
     assert v.fastest == "db-2" and v.within_noise == [] and v.losses == {}
-    assert v.text().startswith("db-2 is the fastest at 2.0")
+    assert v.text().startswith("db-2 is the fastest: 2.0")
     assert "95% CI" in v.text() and "over 5 rounds" in v.text()
 
 

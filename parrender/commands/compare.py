@@ -28,7 +28,9 @@ from parrender.commands.args import (
     render_settings_from_args,
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
-from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_PICTURE_FRAME
+from parrender.commands.repeat import add_junit_argument, add_rounds_argument, check_rounds_arguments
+from parrender.measure.baseline import DEFAULT_MAX_SLOWDOWN, parse_share
+from parrender.measure.compare import BASELINE, DEFAULT_FRAMES, DEFAULT_ROUNDS
 from parrender.measure.summary import OVERHEAD_DEFINITION
 
 NAME = "compare"
@@ -43,7 +45,9 @@ def register(subparsers) -> argparse.ArgumentParser:
         description="Benchmark every config on every model (single is added as the baseline) and write "
                     "index.html, results.json and summary.md. Give the models first, then -c CONFIG...",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=f"overhead = {OVERHEAD_DEFINITION}\nspeedup  = median FPS / median FPS of {BASELINE}",
+        epilog=f"overhead = {OVERHEAD_DEFINITION}\nspeedup  = median over rounds of (FPS / FPS of {BASELINE} "
+               "in the same round), with its 95%% bootstrap interval (one round: ratio of the medians, "
+               "interval over the frames)",
     )  # fmt: skip
     add_model_arguments(parser)
     for action in parser._actions:
@@ -73,9 +77,26 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument(
         "--picture-frame",
         type=int,
-        default=DEFAULT_PICTURE_FRAME,
-        help=f"frame shown and checked against the reference (default {DEFAULT_PICTURE_FRAME})",
+        default=None,
+        help="frame shown and checked against the reference (default: the last measured frame)",
     )
+    add_rounds_argument(parser, DEFAULT_ROUNDS)
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="an earlier compare report folder (its results.json): every config is checked against its "
+        "run there; exit 1 when one is slower beyond both --max-slowdown and the noise",
+    )
+    parser.add_argument(
+        "--max-slowdown",
+        type=parse_share,
+        default=DEFAULT_MAX_SLOWDOWN,
+        metavar="SHARE",
+        help=f"slowdown against --baseline that fails (default {DEFAULT_MAX_SLOWDOWN * 100:g}%%)",
+    )
+    add_junit_argument(parser)
     parser.add_argument(
         "-o", "--output", type=Path, default=Path("report"), help="report folder (default report/)"
     )
@@ -110,11 +131,17 @@ def run(args) -> int:
     from parrender.config import resolve_config
     from parrender.decomp.compound import DEFAULT_SIZE
     from parrender.measure.compare import BalancePair, compare, paired_configs
+    from parrender.measure.compare_baseline import check_compare, load_compare_baseline, refuse_other_models
+    from parrender.measure.noise import warn_if_busy
     from parrender.measure.report import write_report
     from parrender.measure.run import Progress
     from parrender.measure.tables import balance_text_table, compare_text_table
 
     check_run_arguments(args)
+    check_rounds_arguments(args)
+    if args.picture_frame is None:
+        args.picture_frame = args.frames - 1
+    base_doc = load_compare_baseline(args.baseline) if args.baseline is not None else None
     if args.balance_pairs and args.balance is not None:
         raise ValueError("--balance-pairs runs each config with both balance modes: leave out --balance")
     progress = Progress()
@@ -144,6 +171,8 @@ def run(args) -> int:
         print("parrender: interrupted", file=sys.stderr)
         return 130
     progress.clear()
+    if base_doc is not None:
+        refuse_other_models(args.baseline, base_doc, [m for m, _ in models], configs, size)
 
     def cameras(model):
         return camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size))
@@ -161,7 +190,10 @@ def run(args) -> int:
         progress,
         freeze_balance=args.freeze_balance,
         balance_pairs=args.balance_pairs,
+        rounds=args.rounds,
     )
+    if base_doc is not None:
+        check_compare(doc, base_doc, str(args.baseline), args.max_slowdown)
     if args.trade is not None and doc["complete"]:
         from parrender.measure.trade import SETTINGS as TRADE_SETTINGS
         from parrender.measure.trade import run_trade, settings_by_name
@@ -178,20 +210,47 @@ def run(args) -> int:
             *cameras(models[0][0]),
             chosen,
             progress=progress,
+            rounds=args.rounds,
         )
         if not doc["trade"]["complete"]:
             doc["complete"] = False
+            if doc["trade"].get("failure"):
+                doc["failure"] = f"trade: {doc['trade']['failure']}"
     paths = write_report(doc, out_dir)
     for entry in doc["models"]:
         mdl = entry["model"]
-        print(f"{mdl['name']}  ({mdl['triangles']:,} triangles), {size[0]}x{size[1]}, {args.frames} frames")
+        rounds = f" x {args.rounds} rounds" if args.rounds > 1 else ""
+        print(
+            f"{mdl['name']}  ({mdl['triangles']:,} triangles), {size[0]}x{size[1]}, {args.frames} frames{rounds}"
+        )
+        if entry.get("verdict"):
+            print(f"verdict: {entry['verdict']['text']}")
         print(compare_text_table(entry["runs"]))
         if entry["balance_pairs"]:
             print()
             print(balance_text_table([BalancePair.from_json(p) for p in entry["balance_pairs"]]))
         print()
+    for entry in doc["models"]:
+        for run in entry["runs"]:
+            if run.get("baseline"):
+                print(f"{entry['model']['name']} {run['config']['name']}: {run['baseline']['text']}")
     print(f"wrote {paths['html']}, {paths['json'].name}, {paths['md'].name}")
+    if args.junit is not None:
+        from parrender.measure.compare_baseline import compare_junit_cases
+        from parrender.measure.junit import write_junit
+
+        write_junit(args.junit, "parrender compare", compare_junit_cases(doc))
+        print(f"wrote {args.junit}")
+    warn_if_busy(doc.get("noise"))
+    if doc.get("failure"):
+        # a worker died: the report holds every finished run, marked incomplete
+        print(f"parrender: error: {doc['failure']} (the report holds the finished runs, marked incomplete)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if not doc["complete"]:
         print("parrender: interrupted (report holds the finished runs)", file=sys.stderr)
         return 130
+    if any(run.get("baseline", {}).get("regressed") for entry in doc["models"] for run in entry["runs"]):
+        print("parrender: regression against the baseline (see above)", file=sys.stderr)
+        return 1
     return 0

@@ -107,7 +107,7 @@ class BenchResult:
         """Each round's frame times in ms (one round when the run was not repeated)."""
         if self.rounds:
             return [list(r["frames_ms"]) for r in self.rounds]
-        return [[1000.0 * rec.wall for rec in self.frames]]
+        return [[1000.0 * rec.delivered_every for rec in self.frames]]
 
     def summary(self) -> dict:
         """Medians and percentiles of the measured frames (``summary.summarize``) and of the pings."""
@@ -173,7 +173,9 @@ def _round_json(index: int, result: BenchResult) -> dict:
         "round": index,
         "complete": result.complete,
         "startup_s": result.startup_s,
-        "frames_ms": [1000.0 * rec.wall for rec in result.frames],
+        # the time each frame took to deliver (one frame in flight: its wall time), so FPS from it
+        # is the throughput even for a pipelined config
+        "frames_ms": [1000.0 * rec.delivered_every for rec in result.frames],
     }
 
 

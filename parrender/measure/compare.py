@@ -26,11 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-from parrender.measure.benchmark import model_info, run_benchmark
+from parrender.measure.benchmark import combine_rounds, model_info, run_benchmark, stage_medians
 from parrender.measure.images import slug, write_image
+from parrender.measure.noise import judge, machine_state, usable_cores
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD, diff_heatmap, image_error
 from parrender.measure.run import Progress, command_line, machine_info
+from parrender.measure.statistics import rotation, setting_figures
 from parrender.measure.summary import OVERHEAD_DEFINITION
+from parrender.measure.verdict import Contender, compare_verdict
 
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
@@ -41,10 +44,18 @@ SCHEMA = "parrender-compare"
 #    Time-multiplexing added, without a bump, each run's "throughput_fps", "latency_ms",
 #    "latency_p95_ms" and "jitter_ms"; "speedup" is now the throughput's (for one frame in flight
 #    throughput is eqPly's mean FPS, which the older median-frame speedup approximated)
-SCHEMA_VERSION = 3
+# 4: repeated rounds: the document's "rounds", "noise" (``noise.NoiseRecord``), "failure" (a worker's
+#    message when one died) and "interrupted"; each model entry's "run_order" (per round) and
+#    "verdict"; each run's "rounds" (per round its frame times), "statistics"
+#    (``statistics.SettingFigures``, speedup interval included), "failure", each frame's "round";
+#    "speedup" is the median of the per-round ratios of median-interval FPS
+SCHEMA_VERSION = 4
 BASELINE = "single"
-DEFAULT_FRAMES = 30
-DEFAULT_PICTURE_FRAME = 30
+DEFAULT_FRAMES = 10
+"""Measured frames per run and round: with ``DEFAULT_ROUNDS`` the 30 frames a config had in one run."""
+DEFAULT_ROUNDS = 3
+"""Rounds of a compare: three rounds give an interval over rounds, and a default compare of three
+configs (four with single) ends within about two minutes on the default model."""
 PAIR_SIDES = {"static": "none", "balanced": "load"}
 """The two runs of a balance pair, in the order they run, and the ``balance.mode`` of each."""
 
@@ -90,12 +101,15 @@ def run_pair(
     progress: Progress,
     label: str,
     freeze_balance: bool = False,
-) -> dict:
-    """Benchmark one (model, config), then render its picture, demo picture and diff heatmap
-    (``freeze_balance``: see ``run_benchmark``; the demo picture's own engine shows the plan's split).
+    pictures_too: bool = True,
+) -> tuple[dict, object]:
+    """Benchmark one (model, config), then (``pictures_too``) render its picture, demo picture and
+    diff heatmap (``freeze_balance``: see ``run_benchmark``; the demo picture's own engine shows the
+    plan's split).
 
-    Returns the run's entry for ``results.json`` (image paths relative to the report folder); the
-    entry's ``interrupted`` is True when Ctrl-C stopped it.
+    Returns the run's entry for ``results.json`` (image paths relative to the report folder) and its
+    ``BenchResult``; the entry's ``interrupted`` is True when Ctrl-C stopped it. A worker failure
+    raises ``WorkerError`` with the frames measured so far in its ``partial_result``.
     """
     from parrender.parallel.engine import render_reference
     from parrender.parallel.pipeline import open_engine
@@ -120,26 +134,12 @@ def run_pair(
 
     result = run_benchmark(
         model, config, size, settings, frames, warmup, camera_at, camera_desc, engine=True, progress=progress,
-        load_s=load_s, after=pictures_while_running, label=label, freeze_balance=freeze_balance,
+        load_s=load_s, after=pictures_while_running if pictures_too else None, label=label,
+        freeze_balance=freeze_balance,
     )  # fmt: skip
-    entry = {
-        "config": result.config,
-        "complete": result.complete,
-        "interrupted": result.interrupted,
-        "startup_s": result.startup_s,
-        "ping_s": result.ping_s,
-        "settings": result.settings,
-        "workers": result.worker_info,
-        "gl": result.gl,
-        "summary": result.summary(),
-        "frames": result.frames_json(),
-        "picture_frame": picture_frame,
-        "picture_scale": None,
-        "images": {},
-        "image_error": None,
-    }
+    entry = run_entry(result, picture_frame)
     if result.interrupted or "error" not in pictures:
-        return entry
+        return entry, result
     error = pictures["error"]
     entry["picture_scale"] = pictures["scale"]
     entry["image_error"] = {
@@ -163,7 +163,34 @@ def run_pair(
         entry["interrupted"] = True
     finally:
         progress.clear()
-    return entry
+    return entry, result
+
+
+PICTURE_KEYS = ("picture_scale", "images", "image_error")
+"""A run entry's picture figures: made in the config's first round only."""
+
+
+def run_entry(result, picture_frame: int) -> dict:
+    """The ``results.json`` entry of a run (one round or several combined: ``combine_rounds``),
+    without its pictures."""
+    return {
+        "config": result.config,
+        "complete": result.complete,
+        "interrupted": result.interrupted,
+        "startup_s": result.startup_s,
+        "ping_s": result.ping_s,
+        "settings": result.settings,
+        "workers": result.worker_info,
+        "gl": result.gl,
+        "summary": result.summary(),
+        "frames": result.frames_json(),
+        "picture_frame": picture_frame,
+        "picture_scale": None,
+        "images": {},
+        "image_error": None,
+        "failure": result.failure,
+        "rounds": [dict(r) for r in (result.rounds or [])],
+    }
 
 
 @dataclass(frozen=True)
@@ -382,6 +409,8 @@ def add_derived(entry: dict) -> None:
     runs = entry["runs"]
     base = next((r for r in runs if r["config"]["name"] == BASELINE), None)
     base_fps = delivery_figures(base["summary"])["throughput_fps"] if base else None
+    rounds = max([len(r.get("rounds") or [0]) for r in runs], default=1)
+    base_rounds = rounds_ms_of(base, rounds) if base else None
     for run in runs:
         s = run["summary"]
         run["fps_median"] = s["fps_median"]
@@ -390,10 +419,91 @@ def add_derived(entry: dict) -> None:
         run.update(delivery_figures(s))
         fps = run["throughput_fps"]
         run["speedup"] = (fps / base_fps) if (base_fps and fps) else None
+        if run["frames"]:
+            is_base = run is base
+            figures = setting_figures(
+                run["config"]["name"], rounds_ms_of(run, rounds), None if is_base else base_rounds
+            )
+            run["statistics"] = figures.to_json()
+            if figures.speedup is not None:
+                # the median of the per-round ratios (one round: of the medians): the interval's centre
+                run["speedup"] = figures.speedup.value
+    if base is not None and base.get("statistics"):
+        entry["verdict"] = compare_verdict(contenders(runs, rounds), BASELINE, usable_cores()).to_json()
     entry["balance_pairs"] = [p.to_json() for p in pairs_of(runs)]
     entry["dfr_runs"] = [
         d.to_json() for d in (DFRRun.of_run(r) for r in runs if r["frames"]) if d is not None
     ]
+
+
+def run_units(runs_of: list) -> list[list[int]]:
+    """The indices of ``runs_of`` grouped into what rotates as one: a balance pair's static and
+    balanced runs stay together (one right after the other), every other run is its own unit."""
+    units: list[list[int]] = []
+    for ci, (_, pair) in enumerate(runs_of):
+        if pair and pair["side"] != next(iter(PAIR_SIDES)) and units:
+            units[-1].append(ci)
+        else:
+            units.append([ci])
+    return units
+
+
+def _fill_runs(entry, runs_of, results, pictures, rounds: int, picture_frame: int) -> None:
+    """A model entry's ``runs``: each config's rounds combined, in config order, with its pictures."""
+    entry["runs"] = []
+    for ci, (_, pair) in enumerate(runs_of):
+        if not results[ci]:
+            continue
+        run = run_entry(combine_rounds(results[ci], rounds), picture_frame)
+        run.update(pictures[ci])
+        if pair:
+            run["pair"] = pair
+        entry["runs"].append(run)
+
+
+def rounds_ms_of(run: dict, rounds: int) -> list:
+    """A run entry's frame times in ms per round, ``rounds`` long (None: not measured that round)."""
+    out: list = [None] * rounds
+    for r in run.get("rounds") or []:
+        if r["round"] < rounds and r["frames_ms"]:
+            out[r["round"]] = list(r["frames_ms"])
+    if not run.get("rounds") and run.get("frames"):
+        out[0] = [
+            1000.0 * (f["interval"] if f.get("interval") is not None else f["wall"]) for f in run["frames"]
+        ]
+    return out
+
+
+def contenders(runs: list[dict], rounds: int) -> list[Contender]:
+    """The verdict's view of a model entry's runs (their ``statistics`` filled in by ``add_derived``)."""
+    from parrender.measure.statistics import SettingFigures
+
+    out = []
+    for run in runs:
+        if not run.get("statistics"):
+            continue
+        s = run["summary"]
+        draws = tuple(
+            w["draw"]["median"]
+            for w in s.get("workers") or []
+            if (w.get("draw") or {}).get("median") is not None
+        )
+        out.append(Contender(
+            run["config"]["name"], int(run["config"]["workers"]), SettingFigures.from_json(run["statistics"]),
+            tuple(rounds_ms_of(run, rounds)), stage_medians(s), draws, (int(run["config"]["workers"]),),
+        ))  # fmt: skip
+    return out
+
+
+def judge_doc(doc: dict, before: dict, after: dict) -> None:
+    """The study's noise record (``noise.judge`` over every run's spread) into ``doc["noise"]``."""
+    spreads, over = {}, "rounds"
+    for entry in doc["models"]:
+        for run in entry["runs"]:
+            st = run.get("statistics") or {}
+            spreads[f"{entry['model']['name']}/{run['config']['name']}"] = st.get("spread")
+            over = st.get("spread_over", over)
+    doc["noise"] = judge(before, after, spreads, over).to_json()
 
 
 def compare(
@@ -409,8 +519,15 @@ def compare(
     progress: Progress | None = None,
     freeze_balance: bool = False,
     balance_pairs: bool = False,
+    rounds: int = 1,
 ) -> dict:
     """Run every (model, config) pair and return the ``results.json`` document (not yet written).
+
+    ``rounds``: every config runs once a round, in an order that rotates from round to round
+    (``statistics.rotation``; a balance pair's two sides stay together), each run in a fresh
+    engine; pictures are made in the first round. A worker failure or Ctrl-C ends the study with
+    what finished: the document's ``failure`` (the worker's message) or ``interrupted``, and
+    ``complete`` False.
 
     ``models`` holds ``(LoadedModel, load_s)`` pairs; ``cameras(model)`` gives that model's
     ``(frame -> Camera, description)`` (the default spin is fitted to each model). Images are
@@ -421,6 +538,7 @@ def compare(
     """
     progress = progress or Progress(enabled=False)
     from parrender.measure.report import make_report_dirs
+    from parrender.parallel.engine import WorkerError
 
     image_dir = make_report_dirs(out_dir)
     configs, added = with_baseline(list(configs))
@@ -443,42 +561,59 @@ def compare(
         "icet_rule": {"threshold": OFF_THRESHOLD, "max_bad_fraction": ICET_BAD_FRACTION},
         "models": [],
     }
-    total = len(models) * len(runs_of)
+    doc["rounds"] = rounds
+    before = machine_state()
+    units = run_units(runs_of)
+    total = len(models) * len(runs_of) * rounds
     done = 0
-    for mi, (model, load_s) in enumerate(models):
-        entry = {"model": model_info(model, load_s), "runs": [], "plots": {}, "balance_pairs": []}
-        camera_at, camera_desc = cameras(model)
-        entry["camera"] = camera_desc
-        doc["models"].append(entry)
-        for ci, (config, pair) in enumerate(runs_of):
-            done += 1
-            label = f"[{done}/{total}] {model.name} {config.name}"
-            stem = f"m{mi}-c{ci}-{slug(model.name, 24)}-{slug(config.name, 24)}"
-            run = run_pair(
-                model,
-                load_s,
-                config,
-                size,
-                settings,
-                frames,
-                warmup,
-                camera_at,
-                camera_desc,
-                picture_frame,
-                image_dir,
-                stem,
-                progress,
-                label,
-                freeze_balance,
-            )
-            if pair:
-                run["pair"] = pair
-            entry["runs"].append(run)
-            if doc["machine"]["gl"] == {} and run["gl"]:
-                doc["machine"]["gl"] = run["gl"]
-            if run["interrupted"]:
-                add_derived(entry)
-                return doc
-        add_derived(entry)
-    doc["complete"] = True
-    return doc
+    try:
+        for mi, (model, load_s) in enumerate(models):
+            entry = {"model": model_info(model, load_s), "runs": [], "plots": {}, "balance_pairs": []}
+            camera_at, camera_desc = cameras(model)
+            entry["camera"] = camera_desc
+            doc["models"].append(entry)
+            results: list[list] = [[] for _ in runs_of]
+            pictures: list[dict] = [{} for _ in runs_of]
+            entry["run_order"] = []
+            for r in range(rounds):
+                order = [ci for unit in rotation(units, r) for ci in unit]
+                entry["run_order"].append([runs_of[ci][0].name for ci in order])
+                for ci in order:
+                    config = runs_of[ci][0]
+                    done += 1
+                    label = f"[{done}/{total}] {model.name} {config.name}"
+                    if rounds > 1:
+                        label += f" (round {r + 1}/{rounds})"
+                    stem = f"m{mi}-c{ci}-{slug(model.name, 24)}-{slug(config.name, 24)}"
+                    try:
+                        run, result = run_pair(
+                            model, load_s, config, size, settings, frames, warmup, camera_at, camera_desc,
+                            picture_frame, image_dir, stem, progress, label, freeze_balance,
+                            pictures_too=r == 0,
+                        )  # fmt: skip
+                    except WorkerError as exc:
+                        # the finished runs are kept and the failed one's frames too: the report is
+                        # written marked incomplete, then the command fails with the worker's message
+                        partial = getattr(exc, "partial_result", None)
+                        if partial is not None and partial.frames:
+                            results[ci].append(partial)
+                        doc["failure"] = f"{config.name}: {exc}"
+                        _fill_runs(entry, runs_of, results, pictures, rounds, picture_frame)
+                        add_derived(entry)
+                        return doc
+                    if r == 0:
+                        pictures[ci] = {k: run[k] for k in PICTURE_KEYS}
+                    results[ci].append(result)
+                    if doc["machine"]["gl"] == {} and run["gl"]:
+                        doc["machine"]["gl"] = run["gl"]
+                    if run["interrupted"]:
+                        doc["interrupted"] = True
+                        _fill_runs(entry, runs_of, results, pictures, rounds, picture_frame)
+                        add_derived(entry)
+                        return doc
+            _fill_runs(entry, runs_of, results, pictures, rounds, picture_frame)
+            add_derived(entry)
+        doc["complete"] = True
+        return doc
+    finally:
+        judge_doc(doc, before, machine_state())

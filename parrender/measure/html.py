@@ -41,6 +41,7 @@ tr.base td { color: #555; } td.bad { color: #b00; font-weight: bold; }
 .run { border: 1px solid #ddd; padding: 0.5em; } .run h3 { margin: 0 0 0.3em; font-size: 1em; }
 .run img { width: 100%; image-rendering: pixelated; display: block; margin-bottom: 0.3em; background: #000; }
 .run .cap { font-size: 0.85em; color: #555; margin-bottom: 0.6em; }
+.verdict { font-size: 1.1em; background: #f6f8ff; border-left: 4px solid #46c; padding: 0.5em 0.8em; }
 """
 
 
@@ -58,6 +59,14 @@ def render_html(doc: dict) -> str:
         f"<style>{CSS}</style></head><body>",
         "<h1>parrender decomposition comparison</h1>",
     ]
+    for entry in doc["models"]:
+        if entry.get("verdict"):
+            parts.append(
+                f'<p class="verdict"><b>{esc(entry["model"]["name"])}</b>: {esc(entry["verdict"]["text"])}</p>'
+            )
+    if not doc.get("complete", True):
+        why = f"a worker failed ({doc['failure']})" if doc.get("failure") else "interrupted"
+        parts.append(f'<p class="verdict"><b>incomplete</b>: {esc(why)}; the finished runs are kept.</p>')
     gl = m["gl"].get("renderer", "?")
     size = "x".join(map(str, doc["size"])) if doc["size"] else "each config's own size"
     parts.append('<p class="meta">')
@@ -70,10 +79,14 @@ def render_html(doc: dict) -> str:
         f"frames, camera: {esc(doc['camera'])}; created {esc(doc['created'])}<br>"
     )
     parts.append(f"command: <code>{esc(' '.join(doc['command_line']))}</code><br>")
+    from parrender.measure.markdown import study_lines
+
+    parts.extend(f"{esc(line)}<br>" for line in study_lines(doc))
     parts.append(
-        f"overhead = {esc(OVERHEAD_DEFINITION)}; speedup = median FPS / median FPS of "
+        f"overhead = {esc(OVERHEAD_DEFINITION)}; speedup = median over rounds of FPS / FPS of "
         f"<code>{esc(BASELINE)}</code>{' (added as the baseline)' if doc['baseline_added'] else ''}; "
-        f"image error: frame {esc(doc['picture_frame'])} against the single-context reference, a pixel "
+        f"image error: frame {esc(doc['picture_frame'])} of the camera path (measured: frames 0-"
+        f"{esc(doc['frames'] - 1)}) against the single-context reference, a pixel "
         f"is off when a channel differs by &ge; {OFF_THRESHOLD} (IceT; red above "
         f"{ICET_BAD_FRACTION * 100:g}% of the pixels).<br>"
     )

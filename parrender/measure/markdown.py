@@ -62,10 +62,42 @@ def _dfr_markdown(model_name: str, runs: list[DFRRun], plot: str | None) -> list
     return out
 
 
+def study_lines(doc: dict) -> list[str]:
+    """The rounds, the intervals' basis and the machine's noise of a comparison, as plain lines."""
+    rounds = doc.get("rounds", 1)
+    lines = [
+        f"{rounds} round(s), every config once a round in a rotating order, each in a fresh engine; "
+        + (
+            "intervals: 95% bootstrap over the rounds (speedups: over the per-round ratios)"
+            if rounds > 1
+            else "intervals: 95% bootstrap over the frames of the one round (they share the machine's "
+            "state: read them as a lower bound of the noise)"
+        )
+    ]
+    lines.append(
+        "speedup: x single with its 95% interval in brackets; ~ marks an interval that contains 1 (within noise)"
+    )
+    nz = doc.get("noise")
+    if nz:
+        load = [x[0] for x in (nz.get("load_before"), nz.get("load_after")) if x]
+        text = (
+            "load average " + " / ".join(f"{x:.2f}" for x in load) + f" (before / after, {nz['cores']} cores)"
+        )
+        if nz.get("busy"):
+            text += "; **busy machine**: " + "; ".join(nz["reasons"])
+        lines.append(text)
+    return lines
+
+
 def summary_markdown(doc: dict) -> str:
     """``summary.md``: the machine, the settings and one table per model."""
     m = doc["machine"]
     out = ["# parrender decomposition comparison", ""]
+    for entry in doc["models"]:
+        if entry.get("verdict"):
+            out.append(f"**{_md(entry['model']['name'])}**: {_md(entry['verdict']['text'])}")
+            out.append("")
+    out += [f"- {_md(line)}" for line in study_lines(doc)]
     out.append(
         f"- machine: {_md(m['cpu_model'])}, {m['cores']} cores, GL {_md(m['gl'].get('renderer', '?'))}"
     )
@@ -75,11 +107,13 @@ def summary_markdown(doc: dict) -> str:
     )
     out.append(f"- overhead = {_md(OVERHEAD_DEFINITION)}")
     out.append(
-        f"- image error: against the single-context reference of frame {doc['picture_frame']}; "
+        f"- image error: against the single-context reference of frame {doc['picture_frame']} of the camera "
+        f"path (the measured frames are 0-{doc['frames'] - 1}); "
         f"a pixel is off when a channel differs by >= {OFF_THRESHOLD}"
     )
     if not doc["complete"]:
-        out.append("- **incomplete**: interrupted before every run finished")
+        why = f"a worker failed ({doc['failure']})" if doc.get("failure") else "interrupted"
+        out.append(f"- **incomplete**: {_md(why)} before every run finished; the finished runs are kept")
     for entry in doc["models"]:
         mdl = entry["model"]
         out += ["", f"## {_md(mdl['name'])}", "", f"{_md(mdl['source'])}, {mdl['triangles']:,} triangles", ""]

@@ -42,9 +42,21 @@ def compare_cells(run: dict) -> list[str]:
     return [
         cfg["name"], str(cfg["workers"]), cfg["mode"], cfg["compositing"], num(run.get("fps_median"), ".2f"),
         num(run.get("frame_p95_ms"), ".2f"), num(run.get("throughput_fps"), ".2f"), num(run.get("latency_ms"), ".1f"),
-        num(run.get("speedup"), ".2f") + ("x" if run.get("speedup") else ""),
+        speedup_text(run),
         num(None if run.get("overhead") is None else run["overhead"] * 100, ".1f"), *err_cells,
     ]  # fmt: skip
+
+
+def speedup_text(run: dict) -> str:
+    """``1.23x [1.10-1.31]`` (the 95% interval; ``~`` marks one that contains 1: within noise)."""
+    speed = run.get("speedup")
+    if not speed:
+        return "-"
+    interval = ((run.get("statistics") or {}).get("speedup") or {}).get("interval")
+    if not interval:
+        return f"{speed:.2f}x"
+    noise = "~" if interval["low"] <= 1.0 <= interval["high"] else ""
+    return f"{noise}{speed:.2f}x [{interval['low']:.2f}-{interval['high']:.2f}]"
 
 
 def stage_cells(run: dict) -> list[str]:

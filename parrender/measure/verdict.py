@@ -72,7 +72,7 @@ def _ci(e: Estimate, suffix: str = "x") -> str:
     if e.interval is None:
         return f"{e.value:.2f}{suffix} (no interval: one value)"
     i = e.interval
-    return f"{e.value:.2f}{suffix} (95% CI {i.low:.2f}-{i.high:.2f}{suffix} over {i.n} {i.over})"
+    return f"{e.value:.2f}{suffix} (95% CI {i.low:.2f}-{i.high:.2f}, over {i.n} {i.over})"
 
 
 def loss_reason(c: Contender, base: Contender, cores: int | None = None) -> str:
@@ -135,9 +135,11 @@ def compare_verdict(contenders: list[Contender], baseline: str, cores: int | Non
         first = f"{baseline} is the fastest: no config is faster than it"
     else:
         beyond = fastest.figures.speedup is not None and fastest.figures.speedup.low > 1.0
-        first = f"{fastest.name} is the fastest at {_ci(fastest.figures.speedup)} {baseline}" + (
+        first = f"{fastest.name} is the fastest: {_ci(fastest.figures.speedup, 'x ' + baseline)}" + (
             "" if beyond else f", within noise of {baseline}"
         )
+        if not beyond:
+            close = [c for c in close if c is not base]
     if close:
         first += "; within noise of it: " + ", ".join(
             f"{c.name}" + (f" ({_ci(c.figures.speedup)})" if c.figures.speedup is not None else "")
@@ -153,7 +155,7 @@ def compare_verdict(contenders: list[Contender], baseline: str, cores: int | Non
     for c in losers:
         why = loss_reason(c, base, cores)
         verdict.losses[c.name] = why
-        reasons.append(f"{c.name} ({_ci(c.figures.speedup)}): {why}")
+        reasons.append(f"{c.name} at {_ci(c.figures.speedup)}: {why}")
     if reasons:
         verdict.sentences.append(f"Slower than {baseline} beyond noise: " + "; ".join(reasons) + ".")
     return verdict
