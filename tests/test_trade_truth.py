@@ -134,7 +134,7 @@ def test_trade_with_ground_truth_aa_and_dfr_rows(egl, tmp_path, capsys):
         "ground truth: 16 jittered samples" in text and "recommended (most accurate within 1e+06 ms" in text
     )
     doc = json.loads(out_json.read_text())
-    assert doc["schema_version"] == trade.SCHEMA_VERSION == 3
+    assert doc["schema_version"] == trade.SCHEMA_VERSION >= 3
     by_name = {s["name"]: s for s in doc["settings"]}
     full, aa4, half, dfr = (by_name[n] for n in ("full precision", "aa 4", "scale 0.5", "DFR 2x"))
     # the aliased reference is off the ground truth; the 2D engine equals the aliased reference

@@ -25,7 +25,8 @@ from parrender.commands.args import (
     render_settings_from_args,
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
-from parrender.measure.trade import DEFAULT_FRAMES, FULL, GROUND_TRUTH_SAMPLES, SETTINGS
+from parrender.commands.repeat import add_rounds_argument, check_rounds_arguments
+from parrender.measure.trade import DEFAULT_FRAMES, DEFAULT_ROUNDS, FULL, GROUND_TRUTH_SAMPLES, SETTINGS
 
 NAME = "trade"
 RENDERS = True
@@ -95,6 +96,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     )
     parser.add_argument("--json", type=Path, default=None, help="write the settings' figures and errors")
     parser.add_argument("--plot", type=Path, default=None, help="write the time-vs-error scatter plot (PNG)")
+    add_rounds_argument(parser, DEFAULT_ROUNDS)
     parser.set_defaults(frames=DEFAULT_FRAMES)
     return parser
 
@@ -109,6 +111,7 @@ def run(args) -> int:
     from parrender.measure.trade import recommend, run_trade, settings_by_name
 
     check_run_arguments(args)
+    check_rounds_arguments(args)
     given = [knobs.BY_NAME[name].flag for name in given_knobs(args, knobs.TRADED)]
     if given:
         raise ValueError(
@@ -137,6 +140,7 @@ def run(args) -> int:
         chosen,
         progress,
         truth_samples=args.truth_samples,
+        rounds=args.rounds,
     )
     print(
         f"{doc['model']['name']} ({doc['model']['triangles']:,} triangles), config {config.name}, "
@@ -154,6 +158,11 @@ def run(args) -> int:
             f"({truth['frame_ms']:.0f} ms a frame); '*' marks the Pareto front against it"
         )
     print(trade_text_table(doc))
+    noisy = [e["name"] for e in doc["settings"] if e.get("within_noise")]
+    rounds = doc.get("rounds", 1)
+    basis = f"the per-round ratios of {rounds} rounds" if rounds > 1 else "the frames of one round"
+    print(f"speedup: [95% interval over {basis}]; ~ marks a gain within noise (interval contains 1)"
+          + (f": {', '.join(noisy)}" if noisy else ""))  # fmt: skip
     failure = None
     if doc["complete"] and (args.target_ms is not None or args.min_psnr is not None):
         try:
@@ -167,12 +176,18 @@ def run(args) -> int:
                 f"\nrecommended ({rec['criterion']}): {rec['name']!r}, {rec['frame_ms_median']:.1f} ms a frame, "
                 f"{psnr} dB against the ground truth"
             )
+            if rec["within_noise_set_aside"]:
+                print(f"not recommended, within noise of {FULL}: {', '.join(rec['within_noise_set_aside'])}")
     if args.json is not None:
         write_json(args.json, doc)
         print(f"\nwrote {args.json}")
-    if args.plot is not None:
+    if args.plot is not None and any("frame_ms_median" in e for e in doc["settings"]):
         plot_trade(args.plot, doc)
         print(f"wrote {args.plot}")
+    if doc.get("failure"):
+        print(f"parrender: error: {doc['failure']} (the settings measured so far are written, marked incomplete)",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if not doc["complete"]:
         print("parrender: interrupted", file=sys.stderr)
         return 130

@@ -111,6 +111,18 @@ def balance_text_table(pairs: list[BalancePair]) -> str:
     return _text_table(BALANCE_COLUMNS, [balance_cells(p) for p in pairs], 1)
 
 
+def trade_speedup_text(entry: dict) -> str:
+    """A trade setting's speedup with its 95% interval; ``~`` (within noise) when it contains 1."""
+    speed = entry.get("speedup")
+    if not speed:
+        return "-"
+    interval = ((entry.get("statistics") or {}).get("speedup") or {}).get("interval")
+    mark = "~" if entry.get("within_noise") else ""
+    if not interval:
+        return f"{mark}{speed:.2f}x"
+    return f"{mark}{speed:.2f}x [{interval['low']:.2f}-{interval['high']:.2f}]"
+
+
 def trade_rows(doc: dict) -> list[list[str]]:
     """The trade table (one row per setting), in ``TRADE_COLUMNS`` order."""
 
@@ -127,7 +139,7 @@ def trade_rows(doc: dict) -> list[list[str]]:
         err, truth = s["error"], s.get("error_truth")
         rows.append([
             s["name"], s["knob"], f"{s['frame_ms_median']:.1f}",
-            f"{s['speedup']:.2f}x" if s["speedup"] else "-",
+            trade_speedup_text(s),
             f"{s['vertex_bytes'] / 1e6:.2f}", f"{s['transfer_bytes_per_frame'] / 1e6:.2f}",
             str(err["max_diff"]), psnr(err), f"{100 * err['off_fraction']:.3f}",
             psnr(truth), "-" if truth is None else f"{100 * truth['off_fraction']:.3f}",

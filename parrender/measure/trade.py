@@ -43,13 +43,20 @@ from parrender import knobs
 from parrender.measure.benchmark import model_info
 from parrender.measure.quality import OFF_THRESHOLD, ImageError, image_error, pooled_error
 from parrender.measure.run import Progress, command_line, machine_info, plain
+from parrender.measure.statistics import rotation, setting_figures
 
 SCHEMA = "parrender-trade"
 # 2: the reference draws both sides in tree order; rows for the defaults, draw order and closed models
 # 3: "ground_truth" (the 64-sample reference), every setting's "error_truth" and "pareto", DFR rows
 #    ("dfr_speedup", "target_fps", "scale_median"), aa rows, "recommendation"
-SCHEMA_VERSION = 3
+# 4: repeated rounds: "rounds"; every measured setting's "statistics" (``statistics.SettingFigures``),
+#    "within_noise" (its speedup's interval contains 1), "round_frame_ms"; "speedup" is the median
+#    of the per-round ratios (full precision: 1.0); a worker failure's "failure"
+SCHEMA_VERSION = 4
 DEFAULT_FRAMES = 20
+DEFAULT_ROUNDS = 1
+"""Rounds of a trade study: one (every setting's interval then over its frames); ``--rounds 3``
+gives intervals over rounds at three times the time."""
 FULL = "full precision"
 GROUND_TRUTH_SAMPLES = 64
 """Jittered samples a pixel of the ground truth. Against 256 samples, 64 are at 64.5 dB PSNR with
@@ -210,11 +217,17 @@ def _truth_psnr(entry: dict) -> float:
 def recommend(doc: dict, target_ms: float | None = None, min_psnr: float | None = None) -> dict:
     """The setting ``trade`` recommends: the most accurate (PSNR vs the ground truth) within
     ``target_ms`` a frame, or the fastest with PSNR >= ``min_psnr``; ties go to the faster / the more
-    accurate. ``ValueError`` (one line) when both or neither are given or no setting qualifies.
+    accurate. Settings whose speedup is within noise of full precision (``within_noise``) are set
+    aside (``within_noise_set_aside``). ``ValueError`` (one line) when both or neither are given or
+    no setting qualifies.
     """
     if (target_ms is None) == (min_psnr is None):
         raise ValueError("give one of --target-ms and --min-psnr, not both")
-    measured = [e for e in doc["settings"] if "frame_ms_median" in e]
+    # a setting whose speedup's interval contains 1 is not measurably faster than full precision:
+    # it is never recommended (full precision itself stays a candidate)
+    every = [e for e in doc["settings"] if "frame_ms_median" in e]
+    measured = [e for e in every if not e.get("within_noise")]
+    set_aside = [e["name"] for e in every if e.get("within_noise")]
     if target_ms is not None:
         within = [e for e in measured if e["frame_ms_median"] <= target_ms]
         if not within:
@@ -246,6 +259,7 @@ def recommend(doc: dict, target_ms: float | None = None, min_psnr: float | None 
         criterion = f"fastest with PSNR >= {min_psnr:g} dB against the ground truth"
     return {
         "criterion": criterion,
+        "within_noise_set_aside": set_aside,
         "target_ms": target_ms,
         "min_psnr": min_psnr,
         "name": chosen["name"],
@@ -277,6 +291,86 @@ def _truth_frames(
     return truths
 
 
+def _measure_setting(setting, entry, model, size, full_render, full_config, warmup, frames, camera_at,
+                     references, truths, base_ms, label, progress) -> dict:  # fmt: skip
+    """One run of ``setting`` in a fresh engine: its frame times (``times``, seconds) and, where
+    ``references`` are given (its first round), its image errors, bytes and scales."""
+    from parrender.measure.antialias import AntiAliased
+    from parrender.parallel.pipeline import open_engine
+
+    render = dataclasses.replace(full_render, **setting.render)
+    run_config = dataclasses.replace(
+        full_config, engine=dataclasses.replace(full_config.engine, **setting.engine)
+    )
+    settle = warmup
+    if setting.dfr_speedup is not None:
+        if "target_fps" not in entry:
+            entry["target_fps"] = setting.dfr_speedup * 1e3 / base_ms
+        run_config = dataclasses.replace(
+            run_config, balance=dataclasses.replace(run_config.balance, target_fps=entry["target_fps"])
+        )
+        settle = max(warmup, DFR_SETTLE_FRAMES)
+    progress.status(f"{label}: starting the engine...")
+    times, errors, truth_errors, transfers, scales = [], [], [], [], []
+    with open_engine(run_config, model, size=size, settings=render) as engine:
+        # aa N: the engine renders N jittered frames and the master averages them
+        target = AntiAliased(engine, render.aa) if render.aa > 1 else engine
+        depth_bytes = 2 if run_config.engine.depth_transfer == "unorm16" else 4
+        for k in range(settle):
+            target.render(camera_at(k - settle), copy=False)
+        for i in range(frames):
+            progress.update(label, i, frames)
+            t0 = time.perf_counter()
+            image = target.render(camera_at(i), copy=False)
+            times.append(time.perf_counter() - t0)
+            if references is not None:
+                errors.append(image_error(image, references[i]))
+                truth_errors.append(image_error(image, truths[i]))
+            transfers.append(transfer_bytes(engine.plan, target.last_timings.workers, depth_bytes))
+            scales.append(target.last_timings.scale)
+        vertex_bytes = sum(int(w.get("vertex_bytes", w.get("gpu_bytes", 0))) for w in engine.worker_info)
+    figures = {"times": times}
+    if references is not None:
+        figures.update({
+            "vertex_bytes": vertex_bytes,
+            "transfer_bytes_per_frame": int(np.median(transfers)),
+            "error": error_json(pooled_error(errors)),
+            "error_truth": error_json(pooled_error(truth_errors)),
+            "max_position_error": position_error(model.tree, render),
+            "samples": render.aa,
+            "scale_median": float(np.median(scales)),
+        })  # fmt: skip
+    return figures
+
+
+def _fill_trade_figures(measurable, measured: dict, times_of: dict, rounds: int) -> None:
+    """Each measured setting's entry: its first round's figures, its frame times over the rounds
+    (median of the round medians, p95 of all frames) and its speedup over full precision with the
+    interval of the per-round ratios (``statistics.setting_figures``)."""
+    base = [None if t is None else [1e3 * x for x in t] for t in _aligned(times_of.get(FULL), rounds)]
+    has_base = any(base)
+    for setting, entry in measurable:
+        if setting.name not in measured or not times_of.get(setting.name):
+            continue
+        ms = [None if t is None else [1e3 * x for x in t] for t in _aligned(times_of[setting.name], rounds)]
+        is_base = setting.name == FULL
+        figures = setting_figures(setting.name, ms, None if (is_base or not has_base) else base)
+        pooled = [x for t in ms if t for x in t]
+        entry.update(measured[setting.name])
+        entry["frame_ms_median"] = figures.frame_ms.value
+        entry["frame_ms_p95"] = float(np.percentile(pooled, 95))
+        entry["speedup"] = 1.0 if is_base else (None if figures.speedup is None else figures.speedup.value)
+        entry["within_noise"] = (not is_base) and figures.speedup is not None and figures.within_noise
+        entry["statistics"] = figures.to_json()
+        entry["round_frame_ms"] = [None if t is None else float(np.median(t)) for t in ms]
+
+
+def _aligned(times: list | None, rounds: int) -> list:
+    """A setting's per-round times padded with None to ``rounds`` (an interrupted study ran fewer)."""
+    times = list(times or [])
+    return times + [None] * (rounds - len(times))
+
+
 def run_trade(
     model,
     config,
@@ -289,17 +383,23 @@ def run_trade(
     chosen: list[Setting] | None = None,
     progress: Progress | None = None,
     truth_samples: int = GROUND_TRUTH_SAMPLES,
+    rounds: int = 1,
 ) -> dict:
     """Measure every setting of ``chosen`` (default: all) on ``config``; returns the ``trade`` document.
 
-    Ctrl-C stops the study: the document then has ``complete: False`` and the finished settings.
+    ``rounds``: every setting once a round, in an order that rotates (``statistics.rotation``), each
+    in a fresh engine; the image errors come from each setting's first round, the frame times from
+    all, and the speedup over full precision is the median of the per-round ratios with its 95%
+    interval (``within_noise`` when it contains 1). Ctrl-C or a worker failure stops the study: the
+    document then has ``complete: False`` (with ``interrupted`` or ``failure``) and the settings
+    measured so far.
     """
-    from parrender.measure.antialias import AntiAliased
-    from parrender.parallel.engine import render_reference
+    from parrender.parallel.engine import WorkerError, render_reference
     from parrender.parallel.pipeline import open_engine
 
     progress = progress or Progress(enabled=False)
     chosen = list(chosen or SETTINGS)
+    measurable, measured, times_of = [], {}, {}
     full_render, full_config = full_precision(base_settings, config)
     # constructed, never started: the full-precision plan and settings as the engine would run them
     full_engine = open_engine(full_config, model, size=size, settings=full_render)
@@ -342,9 +442,9 @@ def run_trade(
                 pooled_error([image_error(r, t) for r, t in zip(references, truths)])
             ),
         }
-        base_ms = None
-        for n, setting in enumerate(chosen):
-            label = f"[{n + 1}/{len(chosen)}] {setting.name}"
+        entries = []
+        measurable = []  # (setting, its entry)
+        for setting in chosen:
             entry = {
                 "name": setting.name,
                 "knob": setting.knob,
@@ -354,65 +454,51 @@ def run_trade(
             if setting.dfr_speedup is not None:
                 entry["dfr_speedup"] = setting.dfr_speedup
             reason = applicable(setting, plan)
-            if reason is None and setting.dfr_speedup is not None and not base_ms:
+            if reason is None and setting.dfr_speedup is not None and not any(c.name == FULL for c in chosen):
                 reason = "DFR aims at a multiple of the full-precision frame rate, which was not measured"
             if reason is not None:
                 entry["not_applicable"] = reason
-                doc["settings"].append(entry)
-                continue
-            render = dataclasses.replace(full_render, **setting.render)
-            run_config = dataclasses.replace(
-                full_config, engine=dataclasses.replace(full_config.engine, **setting.engine)
-            )
-            settle = warmup
-            if setting.dfr_speedup is not None:
-                entry["target_fps"] = setting.dfr_speedup * 1e3 / base_ms
-                run_config = dataclasses.replace(
-                    run_config,
-                    balance=dataclasses.replace(run_config.balance, target_fps=entry["target_fps"]),
-                )
-                settle = max(warmup, DFR_SETTLE_FRAMES)
-            progress.status(f"{label}: starting the engine...")
-            times, errors, truth_errors, transfers, scales = [], [], [], [], []
-            with open_engine(run_config, model, size=size, settings=render) as engine:
-                # aa N: the engine renders N jittered frames and the master averages them
-                target = AntiAliased(engine, render.aa) if render.aa > 1 else engine
-                depth_bytes = 2 if run_config.engine.depth_transfer == "unorm16" else 4
-                for k in range(settle):
-                    target.render(camera_at(k - settle), copy=False)
-                for i in range(frames):
-                    progress.update(label, i, frames)
-                    t0 = time.perf_counter()
-                    image = target.render(camera_at(i), copy=False)
-                    times.append(time.perf_counter() - t0)
-                    errors.append(image_error(image, references[i]))
-                    truth_errors.append(image_error(image, truths[i]))
-                    transfers.append(transfer_bytes(engine.plan, target.last_timings.workers, depth_bytes))
-                    scales.append(target.last_timings.scale)
-                vertex_bytes = sum(
-                    int(w.get("vertex_bytes", w.get("gpu_bytes", 0))) for w in engine.worker_info
-                )
-            median_ms = 1e3 * float(np.median(times))
-            if setting.name == FULL:
-                base_ms = median_ms
-            entry.update({
-                "frame_ms_median": median_ms,
-                "frame_ms_p95": 1e3 * float(np.percentile(times, 95)),
-                "speedup": (base_ms / median_ms) if base_ms else None,
-                "vertex_bytes": vertex_bytes,
-                "transfer_bytes_per_frame": int(np.median(transfers)),
-                "error": error_json(pooled_error(errors)),
-                "error_truth": error_json(pooled_error(truth_errors)),
-                "max_position_error": position_error(model.tree, render),
-                "samples": render.aa,
-                "scale_median": float(np.median(scales)),
-            })  # fmt: skip
-            doc["settings"].append(entry)
+            else:
+                measurable.append((setting, entry))
+            entries.append(entry)
+        doc["settings"] = entries
+        doc["rounds"] = rounds
+        times_of: dict[str, list] = {setting.name: [] for setting, _ in measurable}
+        measured: dict[str, dict] = {}
+        base_ms = None
+        done, total = 0, len(measurable) * rounds
+        for r in range(rounds):
+            order = rotation(measurable, r)
+            # a DFR row aims at a multiple of full precision's frame rate: it waits for that figure
+            order = [o for o in order if o[0].dfr_speedup is None or base_ms] + [
+                o for o in order if o[0].dfr_speedup is not None and not base_ms
+            ]
+            for setting, entry in order:
+                done += 1
+                label = f"[{done}/{total}] {setting.name}"
+                first = setting.name not in measured
+                figures = _measure_setting(
+                    setting, entry, model, size, full_render, full_config, warmup, frames, camera_at,
+                    references if first else None, truths if first else None, base_ms, label, progress,
+                )  # fmt: skip
+                times_of[setting.name].append(figures.pop("times"))
+                if first:
+                    measured[setting.name] = figures
+                if setting.name == FULL and base_ms is None:
+                    base_ms = 1e3 * float(np.median(times_of[FULL][0]))
+        _fill_trade_figures(measurable, measured, times_of, rounds)
         doc["complete"] = True
     except KeyboardInterrupt:
         doc["interrupted"] = True
+        _fill_trade_figures(measurable, measured, times_of, rounds)
+    except WorkerError as exc:
+        # the settings measured so far are kept and written, marked incomplete
+        doc["failure"] = str(exc)
+        _fill_trade_figures(measurable, measured, times_of, rounds)
     finally:
         progress.clear()
+        # a stopped study lists what it measured (and what could not apply), nothing unmeasured
+        doc["settings"] = [e for e in doc["settings"] if "not_applicable" in e or "frame_ms_median" in e]
         for entry, on_front in zip(doc["settings"], pareto_front(doc["settings"])):
             entry["pareto"] = on_front
     return doc
