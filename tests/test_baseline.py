@@ -164,3 +164,31 @@ def test_planted_slowdown_is_off_by_default_and_checked(monkeypatch):
     monkeypatch.setenv(PLANTED_SLOWDOWN_ENV, "lots")
     with pytest.raises(ValueError, match=PLANTED_SLOWDOWN_ENV):
         planted_slowdown()
+
+
+def test_render_expect_passes_fails_with_a_heat_map_and_refuses_bad_goldens(
+    egl, tmp_path, capsys, monkeypatch
+):
+    from parrender.cli import main
+
+    monkeypatch.setenv("PARRENDER_CACHE_DIR", str(tmp_path))
+    golden, out = tmp_path / "golden.png", tmp_path / "frame.png"
+    args = ["render", MODEL, "--size", SIZE]
+    assert main([*args, "-o", str(golden)]) == 0
+    assert main([*args, "-o", str(out), "--expect", str(golden)]) == 0
+    assert not (tmp_path / "frame-diff.png").exists()
+    capsys.readouterr()
+    # flat shading against a Phong golden: off beyond 0.1%, exit 1 with the heat map beside the output
+    assert main([*args, "-o", str(out), "--expect", str(golden), "--shading", "flat"]) == 1
+    err = capsys.readouterr().err
+    assert "differs from" in err and (tmp_path / "frame-diff.png").exists()
+    # ...and within a generous limit
+    assert (
+        main([*args, "-o", str(out), "--expect", str(golden), "--shading", "flat", "--max-off", "90%"]) == 0
+    )
+    capsys.readouterr()
+    bad = tmp_path / "bad.png"
+    bad.write_text("not a png")
+    assert main([*args, "-o", str(out), "--expect", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"parrender: error: {bad}: not a readable image"), err

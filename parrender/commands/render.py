@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from parrender.commands.args import (
@@ -17,6 +18,9 @@ from parrender.commands.args import (
     render_settings_from_args,
 )
 from parrender.commands.cameras import camera_from_args, read_camera_path
+from parrender.measure.baseline import parse_share
+from parrender.measure.expect import DEFAULT_MAX_OFF
+from parrender.measure.quality import OFF_THRESHOLD
 
 NAME = "render"
 RENDERS = True
@@ -56,7 +60,36 @@ def register(subparsers) -> argparse.ArgumentParser:
     # one frame: the balancer settles over BALANCE_SETTLE_FRAMES of the same camera first, so
     # there is no warm-up after which to freeze it
     add_balance_arguments(parser, freeze=False)
+    parser.add_argument(
+        "--expect",
+        type=Path,
+        default=None,
+        metavar="GOLDEN.png",
+        help="compare the frame with a golden image; exit 1 (with a diff heat map beside -o) when off",
+    )
+    parser.add_argument(
+        "--max-off",
+        type=parse_share,
+        default=DEFAULT_MAX_OFF,
+        metavar="SHARE",
+        help=f"share of pixels allowed off (a channel differs by >= {OFF_THRESHOLD}) for --expect "
+        f"(default {DEFAULT_MAX_OFF * 100:g}%%)",
+    )
     return parser
+
+
+def _expect(args, image) -> int:
+    """With ``--expect``: compare the written frame with the golden image (0 matches, 1 off)."""
+    if args.expect is None:
+        return 0
+    from parrender.measure.expect import OFF_EXIT, compare_with_golden
+
+    outcome = compare_with_golden(image[..., :3], args.golden, args.expect, args.output, args.max_off)
+    print(outcome.text(args.expect))
+    if not outcome.passed:
+        print(f"parrender: frame off: {outcome.text(args.expect)}", file=sys.stderr)
+        return OFF_EXIT
+    return 0
 
 
 def run(args) -> int:
@@ -76,6 +109,11 @@ def _run(args) -> int:
         args.depth = args.depth.with_name(args.depth.name + ".npy")  # the name np.save would have used
     check_writable(args.output, "-o")
     check_writable(args.depth, "--depth")
+    if args.expect is not None:
+        from parrender.measure.expect import diff_path, load_golden
+
+        check_writable(diff_path(args.output), "--expect (its heat map)")
+        args.golden = load_golden(args.expect)  # a bad golden fails before the model loads
     if args.balance is not None and args.config is None:
         raise ValueError("--balance balances the engine's workers: give a config with -c")
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
@@ -86,6 +124,10 @@ def _run(args) -> int:
         config = apply_balance_arguments(resolve_config(args.config), args)
         refuse_mpi_for_plain_config(config)
         if config.cluster is not None and launched_rank() is not None:
+            if args.expect is not None:
+                raise ValueError(
+                    "--expect compares a frame of this process: it does not apply across MPI ranks"
+                )
             return _render_across_ranks(args, config, camera_path)
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree, camera_path)
@@ -102,7 +144,7 @@ def _run(args) -> int:
             )
             write_png(args.output, color)
             print(f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel)")
-            return 0
+            return _expect(args, color)
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
         if args.depth is not None:
@@ -112,7 +154,7 @@ def _run(args) -> int:
         print(
             f"wrote {args.output} ({args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn)"
         )
-        return 0
+        return _expect(args, frame.color)
     from parrender.measure.antialias import AntiAliased
     from parrender.parallel.pipeline import open_engine
 
@@ -132,7 +174,7 @@ def _run(args) -> int:
         f"{engine.plan.worker_count} workers, {timings.samples} sample{'s' if timings.samples > 1 else ''} a pixel, "
         f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s)"
     )
-    return 0
+    return _expect(args, image)
 
 
 def _render_across_ranks(args, config, camera_path) -> int:
