@@ -41,8 +41,9 @@ def bench(args, extra: list[str], out_json: Path | None, baseline: Path | None, 
         env[PLANTED_SLOWDOWN_ENV] = str(slowdown)
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=args.timeout)
     line = next((x for x in proc.stdout.splitlines() if x.startswith("baseline ")), "")
-    if proc.returncode not in (0, 1):
-        line = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+    if proc.returncode not in (0, 1) or (baseline is None and proc.returncode):
+        tail = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "no message"
+        line = f"exit {proc.returncode}: {tail}"
     return proc.returncode, line.removeprefix("baseline").strip()
 
 

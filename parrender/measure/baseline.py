@@ -3,9 +3,10 @@
 A baseline is a ``parrender-bench`` JSON document (schema version 2 and later; 2 and 3 hold one
 round, 4 its ``rounds``). It is compared only with a run of the same model (content hash), config
 (name, mode, workers), output size and settings; anything else is refused in one line naming the
-first difference. The change is the ratio of the run's median frame time to the baseline's
-(> 1: slower) with its 95% bootstrap interval (``statistics.independent_ratio``: over both runs'
-round medians when each has two rounds or more, else over their frames). The run **regresses**
+first difference. The change is the ratio of the run's frame time to the baseline's (> 1: slower),
+each run's figure the median over its rounds of each round's lower quartile (``ROUND_QUANTILE``),
+with its 95% bootstrap interval (``statistics.independent_ratio``: over both runs' rounds when each
+has two rounds or more, else over their frames' lower quartiles). The run **regresses**
 when it is slower beyond both the threshold and the noise: the ratio exceeds ``1 + max_slowdown``
 and the interval lies wholly above 1.
 """
@@ -23,6 +24,10 @@ BENCH_SCHEMA = "parrender-bench"
 READABLE_VERSIONS = (2, 3, 4)
 DEFAULT_MAX_SLOWDOWN = 0.05
 """``--max-slowdown`` when not given: slower by more than 5% (and beyond noise) fails."""
+ROUND_QUANTILE = 0.25
+"""The figure of a round a baseline check compares: its frames' lower quartile. Another process's
+load only ever adds time to a frame, so on a shared machine the faster frames move far less from
+run to run than the median does, while a slowdown of the code moves every frame alike."""
 IGNORED_SETTINGS = ("lp_num_threads",)
 """Settings that describe how the machine ran the config, not what was asked of it."""
 
@@ -157,15 +162,16 @@ def check(run_rounds_ms, base_rounds_ms, max_slowdown: float, baseline: str = "b
     """Compare per-round frame times (ms) of a run with its baseline's (``BaselineCheck``)."""
     import numpy as np
 
-    def medians(rounds):
-        return [float(np.median(r)) for r in rounds if len(r)]
+    def figure(rounds):
+        return [float(np.percentile(r, ROUND_QUANTILE * 100)) for r in rounds if len(r)]
 
     def pooled(rounds):
         return [t for r in rounds for t in r]
 
     change = independent_ratio(
-        medians(run_rounds_ms), medians(base_rounds_ms), pooled(run_rounds_ms), pooled(base_rounds_ms)
-    )
+        figure(run_rounds_ms), figure(base_rounds_ms), pooled(run_rounds_ms), pooled(base_rounds_ms),
+        quantile=ROUND_QUANTILE,
+    )  # fmt: skip
     if change is None:
         return BaselineCheck(baseline, None, max_slowdown, False, False, False)
     slower = change.low > 1.0

@@ -213,22 +213,35 @@ def ratio_estimate(
     return None
 
 
-def independent_ratio(numerator_rounds, denominator_rounds, numerator_frames=None, denominator_frames=None):
+def _ratio_of_quantiles(q: float):
+    def statistic(numerator, denominator, axis=-1):
+        return np.quantile(numerator, q, axis=axis) / np.quantile(denominator, q, axis=axis)
+
+    return statistic
+
+
+def independent_ratio(
+    numerator_rounds, denominator_rounds, numerator_frames=None, denominator_frames=None, quantile=None
+):
     """The ratio of the medians of two independent runs (a run and its baseline file, which share no
-    rounds) with the two-sample bootstrap interval: over the rounds' medians when both have two or
-    more, else over the frames. None when either side has too little."""
+    rounds) with the two-sample bootstrap interval: over the rounds' figures when both have two or
+    more, else over the frames (of whose ``quantile`` the ratio is then taken, when one is given,
+    to match what each round's figure is). None when either side has too little."""
     a, b = _finite(numerator_rounds), _finite(denominator_rounds)
     over = OVER_ROUNDS
+    statistic = _ratio_of_medians
     if a.size < 2 or b.size < 2:
         a, b = _finite(_or_empty(numerator_frames)), _finite(_or_empty(denominator_frames))
         over = OVER_FRAMES
+        if quantile is not None:
+            statistic = _ratio_of_quantiles(quantile)
     if a.size < 2 or b.size < 2 or np.median(b) <= 0:
         return None
-    value = float(np.median(a) / np.median(b))
+    value = float(statistic(a, b))
     n = int(min(a.size, b.size))
     if np.all(a == a[0]) and np.all(b == b[0]):
         return Estimate(value, Interval(value, value, CONFIDENCE, over, n))
-    low, high = _bootstrap((a, b), _ratio_of_medians)
+    low, high = _bootstrap((a, b), statistic)
     return Estimate(value, Interval(low, high, CONFIDENCE, over, n))
 
 
