@@ -42,14 +42,25 @@ def plot_fps(path: Path, model_name: str, runs: list[dict]) -> None:
     """Horizontal bars of the median FPS of each config."""
     plt = pyplot()
     names = [mpl_text(r["config"]["name"]) for r in runs]
-    fps = [r["fps_median"] or 0.0 for r in runs]
+    fps, low, high = [], [], []
+    for r in runs:
+        est = (r.get("statistics") or {}).get("fps") or {}
+        value = est.get("value", r["fps_median"]) or 0.0
+        interval = est.get("interval")
+        fps.append(value)
+        low.append(value - interval["low"] if interval else 0.0)
+        high.append(interval["high"] - value if interval else 0.0)
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(runs) + 1.2), dpi=100)
     bars = ax.barh(
-        names, fps, color=["#7f7f7f" if r["config"]["name"] == BASELINE else "#2c7fb8" for r in runs]
-    )
+        names, fps, color=["#7f7f7f" if r["config"]["name"] == BASELINE else "#2c7fb8" for r in runs],
+        xerr=[low, high], error_kw={"ecolor": "black", "capsize": 3, "lw": 1},
+    )  # fmt: skip
     ax.invert_yaxis()
     ax.bar_label(bars, labels=[f"{v:.1f}" for v in fps], padding=3, fontsize=8)
-    ax.set_xlabel("frames per second (median frame)")
+    over = next((((r.get("statistics") or {}).get("fps") or {}).get("interval") or {} for r in runs), {}).get(
+        "over"
+    )
+    ax.set_xlabel("frames per second (median)" + (f"; bars: 95% interval over {over}" if over else ""))
     ax.set_title(mpl_text(f"{model_name}: frame rate"), fontsize=10)
     ax.margins(x=0.15)
     fig.tight_layout()
@@ -220,6 +231,39 @@ def plot_dfr_scale(path: Path, model_name: str, runs: list[DFRRun]) -> None:
     plt.close(fig)
 
 
+def _frame_ms_error(entry: dict) -> tuple[float, float]:
+    """A trade setting's frame time interval as (below, above) its median (0, 0: none)."""
+    est = (entry.get("statistics") or {}).get("frame_ms") or {}
+    interval = est.get("interval")
+    if not interval:
+        return 0.0, 0.0
+    value = entry["frame_ms_median"]
+    return max(0.0, value - interval["low"]), max(0.0, interval["high"] - value)
+
+
+def _annotate_apart(ax, points: list[tuple[float, float, str]]) -> None:
+    """Label each point, moving a label down a line when it would overlap one already placed
+    (points on top of each other, such as "defaults" and "full precision", get stacked labels)."""
+    fig = ax.figure
+    fig.canvas.draw()
+    placed = []
+    for x, y, text in sorted(points, key=lambda p: (-p[1], p[0])):
+        offset = 3
+        for _ in range(12):
+            label = ax.annotate(
+                mpl_text(text), (x, y), textcoords="offset points", xytext=(4, offset), fontsize=7
+            )
+            box = label.get_window_extent(fig.canvas.get_renderer())
+            if not any(box.overlaps(other) for other in placed):
+                placed.append(box)
+                break
+            label.remove()
+            offset -= 9
+        else:
+            placed.append(box)
+            ax.annotate(mpl_text(text), (x, y), textcoords="offset points", xytext=(4, offset), fontsize=7)
+
+
 def plot_trade(path: Path, doc: dict) -> None:
     """Frame time against PSNR versus the ground truth, one colour per knob; the Pareto front joined
     by a line, the recommended setting (if any) ringed."""
@@ -241,9 +285,10 @@ def plot_trade(path: Path, doc: dict) -> None:
     for k, label in enumerate(labels):
         pts = [s for s in measured if s["knob"] == label]
         xs, ys = [x_of(s) for s in pts], [s["frame_ms_median"] for s in pts]
-        ax.scatter(xs, ys, color=cmap(k % 20), label=mpl_text(label), zorder=3)
-        for s, x, y in zip(pts, xs, ys):
-            ax.annotate(mpl_text(s["name"]), (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7)
+        err = [_frame_ms_error(s) for s in pts]
+        ax.errorbar(xs, ys, yerr=np.array(err).T, fmt="o", color=cmap(k % 20), label=mpl_text(label),
+                    capsize=3, lw=1, zorder=3)  # fmt: skip
+    _annotate_apart(ax, [(x_of(s), s["frame_ms_median"], s["name"]) for s in measured])
     front = sorted((s for s in measured if s.get("pareto")), key=lambda s: s["frame_ms_median"])
     if front:
         ax.plot(
@@ -269,13 +314,22 @@ def plot_trade(path: Path, doc: dict) -> None:
             label=mpl_text(f"recommended ({rec['criterion']})"),
         )
     if rec and rec.get("target_ms") is not None:
-        ax.axhline(rec["target_ms"], color="red", lw=0.8, ls=":", zorder=1)
+        ax.axhline(rec["target_ms"], color="red", lw=0.8, ls=":", zorder=1,
+                   label=f"--target-ms {rec['target_ms']:g}")  # fmt: skip
     if rec and rec.get("min_psnr") is not None and math.isfinite(rec["min_psnr"]):
-        ax.axvline(rec["min_psnr"], color="red", lw=0.8, ls=":", zorder=1)
+        ax.axvline(rec["min_psnr"], color="red", lw=0.8, ls=":", zorder=1,
+                   label=f"--min-psnr {rec['min_psnr']:g} dB")  # fmt: skip
     truth = (doc.get("ground_truth") or {}).get("samples", "?")
     ax.set_xlabel(f"PSNR against the {truth}-sample ground truth (dB; higher is more accurate)")
     ax.set_yscale("log")  # aa N costs N frames: a linear axis squeezes every other setting into a line
-    ax.set_ylabel("frame time, median (ms, log)")
+    # plain numbers on the log axis (matplotlib's default reads "6x10^1")
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    plain_ms = FuncFormatter(lambda v, _pos: f"{v:g}")
+    ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(plain_ms)
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _pos: ""))
+    ax.set_ylabel("frame time, median (ms, log; bars: 95% interval)")
     ax.set_title(
         mpl_text(
             f"{doc['model']['name']}, {doc['config']['name']}, "
