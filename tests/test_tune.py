@@ -50,10 +50,9 @@ def test_tune_writes_a_loadable_config_naming_a_measured_candidate(tuned):
     assert config.balance.mode == (mode or "none")
     shipped = load_config(shipped_config_dir() / f"{name}.toml")
     assert config.worker_count() == shipped.worker_count()
-    # the recommendation is the highest median ratio among the measured
-    compared = [c for c in doc["candidates"] if c["ratio_median"] is not None]
-    chosen = next(c for c in compared if c["label"] == doc["recommended"])
-    assert chosen["ratio_median"] == max(c["ratio_median"] for c in compared)
+    # the recommendation is the fastest, or the simplest candidate within noise of the fastest
+    fastest = doc["verdict"]["fastest"]
+    assert doc["recommended"] == fastest or doc["recommended"] in doc["verdict"]["within_noise_of_fastest"]
 
 
 def test_tuned_config_loads_in_bench(tuned, tmp_path, capsys):

@@ -15,6 +15,7 @@ from parrender.commands.args import (
     parse_view,
 )
 from parrender.commands.cameras import camera_sequence, read_camera_path
+from parrender.commands.repeat import add_rounds_argument, check_rounds_arguments
 from parrender.measure.tune import BASELINE, DEFAULT_BUDGET_S, ROUNDS, WARMUP
 
 NAME = "tune"
@@ -25,7 +26,7 @@ DEFAULT_OUTPUT = Path("tuned.toml")
 EPILOG = f"""\
 Every shipped config runs with balance none and, where it has a 2d or db compound, load.
 A probe run of {BASELINE} sizes the frames per run so that up to {ROUNDS} interleaved rounds
-(A B C, C B A, ...) fit the budget; a run that would pass the budget is not started, and
+(A B C, B C A, ...; --rounds N) fit the budget; a run that would pass the budget is not started, and
 the table says which were skipped. Each run warms up {WARMUP} frames first.
 x single     median over rounds of the candidate's FPS / {BASELINE}'s FPS in the same round
 FPS          1000 / median frame ms (median over rounds)
@@ -76,6 +77,7 @@ def register(subparsers) -> argparse.ArgumentParser:
         help=f"the chosen config (default {DEFAULT_OUTPUT})",
     )
     parser.add_argument("--json", type=Path, default=None, help="write the plan and every candidate's rounds")
+    add_rounds_argument(parser, ROUNDS)
     return parser
 
 
@@ -92,6 +94,7 @@ def run(args) -> int:
         raise ValueError(f"--budget must be a positive number of seconds, got {args.budget:g}")
     check_writable(args.output, "-o")
     check_writable(args.json, "--json")
+    check_rounds_arguments(args)
     camera_path = read_camera_path(args)  # a bad camera path fails before the model loads
     progress = Progress()
     model, load_s = load_model_showing_progress(args, progress)
@@ -106,6 +109,7 @@ def run(args) -> int:
         shipped_config_dir(),
         progress=progress,
         load_s=load_s,
+        rounds=args.rounds,
     )
     print(
         f"{model.name}  ({model.source_triangles:,} triangles), {args.size[0]}x{args.size[1]}, {camera_desc}"
@@ -114,8 +118,10 @@ def run(args) -> int:
         f"{result.plan.frames} frames after {result.plan.warmup} of warm-up, {result.rounds_run} interleaved "
         f"round(s) ({result.plan.rounds} planned), {result.elapsed_s:.1f} s of a {result.budget_s:g} s budget"
     )
+    best, verdict = result.verdict()
+    if verdict.sentences:
+        print(f"verdict: {verdict.text()}")
     print(text_table(result))
-    best = result.best()
     if best is not None:
         _write_config(args, result, best, model, camera_desc)
     if args.json is not None:

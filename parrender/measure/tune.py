@@ -21,12 +21,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from parrender.measure.run import Progress
+from parrender.measure.statistics import rotation
 
 if TYPE_CHECKING:  # the config module loads only when a study runs
     from parrender.config import Config
 
 SCHEMA = "parrender-tune"
-SCHEMA_VERSION = 1
+# 2: "verdict"; the recommendation is the fastest only when faster beyond noise, else the simplest
+#    candidate within noise of it; rounds rotate (A B C, B C A, ...)
+SCHEMA_VERSION = 2
 BASELINE = "single"
 """The shipped config every candidate's FPS is divided by."""
 DEFAULT_BUDGET_S = 120.0
@@ -139,7 +142,9 @@ class TunePlan:
     estimate_s: float  # the planned rounds' estimated wall time
 
 
-def plan_runs(candidates: list[Candidate], probe: Probe, budget_s: float) -> TunePlan:
+def plan_runs(
+    candidates: list[Candidate], probe: Probe, budget_s: float, rounds_wanted: int = ROUNDS
+) -> TunePlan:
     """The plan that fits ``budget_s`` (the time left after the probe).
 
     Measuring every candidate comes first, then rounds (down to one), then frames (between
@@ -152,7 +157,7 @@ def plan_runs(candidates: list[Candidate], probe: Probe, budget_s: float) -> Tun
 
     for count in range(len(candidates), 1, -1):
         chosen = candidates[:count]
-        for rounds in range(ROUNDS, 0, -1):
+        for rounds in range(rounds_wanted, 0, -1):
             if rounds * cost(chosen, MIN_FRAMES) > budget_s:
                 continue
             # cost is linear in frames: solve for the most frames the budget holds
@@ -278,13 +283,47 @@ class TuneResult:
             )
         return out
 
+    def contenders(self) -> list:
+        """The candidates as the verdict reads them (``verdict.Contender``): per round the figure of
+        each run (1000 / its FPS), the speedup from per-round ratios, simplicity = (workers,
+        balanced, plan order)."""
+        from parrender.measure.statistics import setting_figures
+        from parrender.measure.verdict import Contender
+
+        rounds = max((r.round for r in self.runs), default=-1) + 1
+
+        def per_round(label):
+            out = [None] * rounds
+            for r in self.runs:
+                if r.label == label and r.complete and r.fps_median:
+                    out[r.round] = [1000.0 / r.fps_median]
+            return out
+
+        base = per_round(BASELINE)
+        out = []
+        for order, cand in enumerate(self.plan.candidates):
+            mine = per_round(cand.label)
+            if not any(mine):
+                continue
+            figures = setting_figures(cand.label, mine, None if cand.label == BASELINE else base)
+            simplicity = (cand.workers, cand.balance != "none", order)
+            out.append(Contender(cand.label, cand.workers, figures, tuple(mine), {}, (), simplicity))
+        return out
+
+    def verdict(self):
+        """``(recommended Candidate or None, verdict.Verdict)``: the fastest only when it is faster
+        beyond noise than every simpler candidate, else the simplest within noise of it
+        (``verdict.simplest_within_noise``)."""
+        from parrender.measure.verdict import simplest_within_noise
+
+        pick, verdict = simplest_within_noise(self.contenders(), BASELINE)
+        if pick is None:
+            return None, verdict
+        return next(c for c in self.plan.candidates if c.label == pick.name), verdict
+
     def best(self) -> Candidate | None:
-        """The candidate with the highest median ratio to single (None when nothing was compared)."""
-        scored = [(f.ratio_median, i) for i, f in enumerate(self.figures()) if f.ratio_median is not None]
-        if not scored:
-            return None
-        # ties go to the earlier candidate: single, then the static split before the balanced one
-        return self.plan.candidates[max(scored, key=lambda s: (s[0], -s[1]))[1]]
+        """The recommended candidate (``verdict``; None when nothing was compared)."""
+        return self.verdict()[0]
 
     def to_json(self, command_line: list[str], model: dict, size: tuple[int, int], camera: str) -> dict:
         """The JSON document: plan, probe, every candidate's rounds, skips and the recommendation."""
@@ -317,6 +356,7 @@ class TuneResult:
             "skipped": dict(self.skipped),
             "candidates": [f.to_json() for f in self.figures()],
             "recommended": best.label if best is not None else None,
+            "verdict": self.verdict()[1].to_json(),
         }
 
 
@@ -330,6 +370,7 @@ def run_tune(
     config_dir: Path,
     progress: Progress | None = None,
     load_s: float = 0.0,
+    rounds: int = ROUNDS,
 ) -> TuneResult:
     """Probe, plan and run the interleaved rounds within ``budget_s`` (from the probe's start).
 
@@ -364,7 +405,7 @@ def run_tune(
         raise KeyboardInterrupt
     summary = probe_result.summary()
     probe = Probe(probe_wall, probe_result.startup_s, summary["frame_ms"]["median"] / 1000.0)
-    plan = plan_runs(candidates, probe, budget_s - probe_wall)
+    plan = plan_runs(candidates, probe, budget_s - probe_wall, rounds)
     result = TuneResult(plan, probe, budget_s, refused, started=started)
     for cand in plan.left_out:
         result.skipped[cand.label] = "left out by the plan: the budget does not hold it"
@@ -372,13 +413,13 @@ def run_tune(
     failed: set[str] = set()
     stop = False
     try:
-        for rnd in range(ROUNDS):
+        for rnd in range(rounds):
             # a round beyond the plan runs only if the runs as measured show it fits whole
             if rnd >= plan.rounds and (
                 stop or time.perf_counter() - t_start + sum(last_wall.values()) > budget_s
             ):
                 break
-            order = plan.candidates if rnd % 2 == 0 else plan.candidates[::-1]
+            order = rotation(plan.candidates, rnd)
             for cand in order:
                 if cand.label in failed:
                     continue
