@@ -184,6 +184,9 @@ def run(args) -> int:
     if args.plot is not None and any("frame_ms_median" in e for e in doc["settings"]):
         plot_trade(args.plot, doc)
         print(f"wrote {args.plot}")
+    from parrender.measure.noise import warn_if_busy
+
+    warn_if_busy(doc.get("noise"))
     if doc.get("failure"):
         print(f"parrender: error: {doc['failure']} (the settings measured so far are written, marked incomplete)",
               file=sys.stderr)  # fmt: skip

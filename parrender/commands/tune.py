@@ -131,6 +131,9 @@ def run(args) -> int:
             args.json, result.to_json(command_line(), model_info(model, load_s), args.size, camera_desc)
         )
         print(f"wrote {args.json}")
+    from parrender.measure.noise import warn_if_busy
+
+    warn_if_busy(result.noise)
     if result.interrupted:
         print("parrender: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT

@@ -41,6 +41,7 @@ import numpy as np
 
 from parrender import knobs
 from parrender.measure.benchmark import model_info
+from parrender.measure.noise import judge, machine_state
 from parrender.measure.quality import OFF_THRESHOLD, ImageError, image_error, pooled_error
 from parrender.measure.run import Progress, command_line, machine_info, plain
 from parrender.measure.statistics import rotation, setting_figures
@@ -400,6 +401,7 @@ def run_trade(
     progress = progress or Progress(enabled=False)
     chosen = list(chosen or SETTINGS)
     measurable, measured, times_of = [], {}, {}
+    before = machine_state()
     full_render, full_config = full_precision(base_settings, config)
     # constructed, never started: the full-precision plan and settings as the engine would run them
     full_engine = open_engine(full_config, model, size=size, settings=full_render)
@@ -501,4 +503,9 @@ def run_trade(
         doc["settings"] = [e for e in doc["settings"] if "not_applicable" in e or "frame_ms_median" in e]
         for entry, on_front in zip(doc["settings"], pareto_front(doc["settings"])):
             entry["pareto"] = on_front
+        spreads = {e["name"]: (e.get("statistics") or {}).get("spread") for e in doc["settings"]}
+        over = next(
+            (e["statistics"]["spread_over"] for e in doc["settings"] if e.get("statistics")), "rounds"
+        )
+        doc["noise"] = judge(before, machine_state(), spreads, over).to_json()
     return doc

@@ -249,6 +249,7 @@ class TuneResult:
     interrupted: bool = False
     elapsed_s: float = 0.0
     started: str = ""
+    noise: dict | None = None  # ``noise.NoiseRecord.to_json`` of the study
 
     @property
     def complete(self) -> bool:
@@ -357,6 +358,7 @@ class TuneResult:
             "candidates": [f.to_json() for f in self.figures()],
             "recommended": best.label if best is not None else None,
             "verdict": self.verdict()[1].to_json(),
+            "noise": self.noise,
         }
 
 
@@ -379,9 +381,11 @@ def run_tune(
     the runs measured so far (``interrupted``). A ``ValueError`` when the budget holds nothing.
     """
     from parrender.measure.benchmark import run_benchmark
+    from parrender.measure.noise import judge, machine_state
     from parrender.parallel.engine import WorkerError
 
     progress = progress or Progress(enabled=False)
+    before = machine_state()
     candidates, refused = shipped_candidates(config_dir)
     if len(candidates) < 2:
         raise ValueError(f"{config_dir}: only {BASELINE} is shipped: nothing to compare it with")
@@ -460,6 +464,9 @@ def run_tune(
         # Ctrl-C between a run's frames (building an engine, timing a run): the runs so far stand
         result.interrupted = True
     result.elapsed_s = time.perf_counter() - t_start
+    spreads = {c.name: c.figures.spread for c in result.contenders()}
+    over = next((c.figures.spread_over for c in result.contenders()), "rounds")
+    result.noise = judge(before, machine_state(), spreads, over).to_json()
     return result
 
 
