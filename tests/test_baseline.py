@@ -192,3 +192,55 @@ def test_render_expect_passes_fails_with_a_heat_map_and_refuses_bad_goldens(
     assert main([*args, "-o", str(out), "--expect", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"parrender: error: {bad}: not a readable image"), err
+
+
+def compare_doc(medians, settings=None, size=(64, 48)):
+    """A crafted compare results.json: one model, single and db-2 with the given round medians."""
+
+    def run(name, ms):
+        rs = rounds(ms)
+        return {
+            "config": {"name": name, "mode": "db" if name != "single" else "single", "workers": 2},
+            "settings": settings or {"shading": "phong"},
+            "rounds": [{"round": i, "frames_ms": r} for i, r in enumerate(rs)],
+            "frames": [{"wall": t / 1000.0} for r in rs for t in r],
+        }
+
+    return {
+        "schema": "parrender-compare", "size": list(size),
+        "models": [{"model": {"name": "bunny", "content_hash": "h1"},
+                    "runs": [run("single", [20.0] * 3), run("db-2", medians)]}],
+    }  # fmt: skip
+
+
+def test_compare_baseline_checks_every_config(tmp_path):
+    from types import SimpleNamespace
+
+    from parrender.measure import compare_baseline as cb
+
+    folder = tmp_path / "old"
+    folder.mkdir()
+    (folder / "results.json").write_text(json.dumps(compare_doc([10.0, 10.1, 9.9])))
+    base = cb.load_compare_baseline(folder)
+    doc = compare_doc([14.0, 14.2, 13.9])
+    cb.check_compare(doc, base, "old", 0.05)
+    single, db2 = doc["models"][0]["runs"]
+    assert not single["baseline"]["regressed"] and db2["baseline"]["regressed"]
+    cases = cb.compare_junit_cases(doc)
+    assert [c.failure is not None for c in cases] == [False, True]
+    root = ET.fromstring(junit.junit_xml("parrender compare", cases))
+    assert root.find("testsuite").get("failures") == "1"
+    # other settings: not comparable, which fails too
+    doc = compare_doc([10.0, 10.1, 9.9], settings={"shading": "flat"})
+    cb.check_compare(doc, base, "old", 0.05)
+    assert "setting shading differs" in doc["models"][0]["runs"][1]["baseline"]["mismatch"]
+    # a config or size the baseline does not hold is refused before any run
+    model = SimpleNamespace(name="bunny", content_hash="h1")
+    cb.refuse_other_models("old", base, [model], [SimpleNamespace(name="db-2")], (64, 48))
+    with pytest.raises(ValueError, match="no measured run of config '2d-2'"):
+        cb.refuse_other_models("old", base, [model], [SimpleNamespace(name="2d-2")], (64, 48))
+    with pytest.raises(ValueError, match="size differs"):
+        cb.refuse_other_models("old", base, [model], [SimpleNamespace(name="db-2")], (32, 24))
+    (folder / "results.json").write_text('{"schema": "parrender-bench"}')
+    with pytest.raises(ValueError, match="not a parrender compare results.json"):
+        cb.load_compare_baseline(folder)

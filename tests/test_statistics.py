@@ -120,3 +120,18 @@ def test_noise_flags_a_busy_machine_by_load_and_by_spread():
     assert doc["busy"] is True and doc["spread_threshold"] == noise.SPREAD_THRESHOLD
     state = noise.machine_state()
     assert set(state) == {"load_average", "cpu_mhz"}
+
+
+def test_a_balance_pair_rotates_as_one_unit():
+    from parrender.measure.compare import run_units
+
+    runs_of = [
+        ("single", None),
+        ("2d-2 (static)", {"config": "2d-2", "side": "static"}),
+        ("2d-2 (balanced)", {"config": "2d-2", "side": "balanced"}),
+        ("eye-2", None),
+    ]
+    units = run_units(runs_of)
+    assert units == [[0], [1, 2], [3]]
+    orders = [[i for unit in statistics.rotation(units, r) for i in unit] for r in range(3)]
+    assert orders == [[0, 1, 2, 3], [1, 2, 3, 0], [3, 0, 1, 2]]
