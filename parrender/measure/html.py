@@ -62,11 +62,13 @@ def render_html(doc: dict) -> str:
     for entry in doc["models"]:
         if entry.get("verdict"):
             parts.append(
-                f'<p class="verdict"><b>{esc(entry["model"]["name"])}</b>: {esc(entry["verdict"]["text"])}</p>'
+                f'<p class="verdict"><strong>{esc(entry["model"]["name"])}</strong>: {esc(entry["verdict"]["text"])}</p>'
             )
     if not doc.get("complete", True):
         why = f"a worker failed ({doc['failure']})" if doc.get("failure") else "interrupted"
-        parts.append(f'<p class="verdict"><b>incomplete</b>: {esc(why)}; the finished runs are kept.</p>')
+        parts.append(
+            f'<p class="verdict"><strong>incomplete</strong>: {esc(why)}; the finished runs are kept.</p>'
+        )
     gl = m["gl"].get("renderer", "?")
     size = "x".join(map(str, doc["size"])) if doc["size"] else "each config's own size"
     parts.append('<p class="meta">')

@@ -142,7 +142,7 @@ def compare_verdict(contenders: list[Contender], baseline: str, cores: int | Non
             close = [c for c in close if c is not base]
     if close:
         first += "; within noise of it: " + ", ".join(
-            f"{c.name}" + (f" ({_ci(c.figures.speedup)})" if c.figures.speedup is not None else "")
+            f"{c.name}" + (f" at {_ci(c.figures.speedup)}" if c.figures.speedup is not None else "")
             for c in close
         )
     verdict.sentences.append(first + ".")
