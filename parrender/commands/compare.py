@@ -46,7 +46,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "index.html, results.json and summary.md. Give the models first, then -c CONFIG...",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=f"overhead = {OVERHEAD_DEFINITION}\nspeedup  = median over rounds of (FPS / FPS of {BASELINE} "
-               "in the same round), with its 95%% bootstrap interval (one round: ratio of the medians, "
+               "in the same round), with its 95% bootstrap interval (one round: ratio of the medians, "
                "interval over the frames)",
     )  # fmt: skip
     add_model_arguments(parser)
