@@ -170,7 +170,10 @@ def test_nothing_qualifies_is_one_line_error_after_the_table(egl, tmp_path, caps
     assert main(argv) == 2
     captured = capsys.readouterr()
     assert "flat" in captured.out and out_json.is_file()  # the figures are kept
-    err = captured.err.strip()
+    # a loaded machine adds its one busy-machine warning line before the error
+    err = "\n".join(
+        x for x in captured.err.strip().splitlines() if not x.startswith("parrender: warning: busy")
+    )
     assert (
         err.startswith("parrender: error: --min-psnr 500: no setting reached") and len(err.splitlines()) == 1
     )
