@@ -151,7 +151,8 @@ def rounds_lines(result: BenchResult) -> list[str]:
         lines.append("")
         rounds = [f"{1000.0 / m:.2f}" if m else "-" for m in st["round_frame_ms"]]
         lines.append(
-            f"{'rounds':<{LABEL_W}}{len(result.rounds or [0]):>11}   (each in a fresh engine; FPS per round: "
+            f"{'rounds':<{LABEL_W}}{len(result.rounds or [0]):>11}   "
+            f"(each in a fresh {'engine' if result.engine else 'context'}; FPS per round: "
             f"{', '.join(rounds)})"
         )
         if interval:
