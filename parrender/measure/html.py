@@ -77,7 +77,8 @@ def render_html(doc: dict) -> str:
         f"GL {esc(gl)}; {esc(m['platform'])}<br>"
     )
     parts.append(
-        f"output {esc(size)}, {esc(doc['frames'])} measured frames after {esc(doc['warmup'])} warm-up "
+        f"output {esc(size)}, {esc(doc['frames'])} measured frames"
+        f"{' a round' if doc.get('rounds', 1) > 1 else ''} after {esc(doc['warmup'])} warm-up "
         f"frames, camera: {esc(doc['camera'])}; created {esc(doc['created'])}<br>"
     )
     parts.append(f"command: <code>{esc(' '.join(doc['command_line']))}</code><br>")

@@ -103,7 +103,7 @@ def summary_markdown(doc: dict) -> str:
     )
     out.append(
         f"- size {_md('x'.join(map(str, doc['size'] or ['config'])))}, {doc['frames']} frames "
-        f"(+{doc['warmup']} warm-up), camera: {_md(doc['camera'])}; created {_md(doc['created'])}"
+        f"{'a round ' if doc.get('rounds', 1) > 1 else ''}(+{doc['warmup']} warm-up), camera: {_md(doc['camera'])}; created {_md(doc['created'])}"
     )
     out.append(f"- overhead = {_md(OVERHEAD_DEFINITION)}")
     out.append(
