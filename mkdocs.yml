@@ -42,6 +42,7 @@ nav:
       - tune: tune.md
       - view: view.md
       - devices: devices.md
+      - Statistics and verdicts: statistics.md
   - Configs and compounds:
       - Configs: configs.md
       - Decompositions: decompositions.md

@@ -42,9 +42,21 @@ def compare_cells(run: dict) -> list[str]:
     return [
         cfg["name"], str(cfg["workers"]), cfg["mode"], cfg["compositing"], num(run.get("fps_median"), ".2f"),
         num(run.get("frame_p95_ms"), ".2f"), num(run.get("throughput_fps"), ".2f"), num(run.get("latency_ms"), ".1f"),
-        num(run.get("speedup"), ".2f") + ("x" if run.get("speedup") else ""),
+        speedup_text(run),
         num(None if run.get("overhead") is None else run["overhead"] * 100, ".1f"), *err_cells,
     ]  # fmt: skip
+
+
+def speedup_text(run: dict) -> str:
+    """``1.23x [1.10-1.31]`` (the 95% interval; ``~`` marks one that contains 1: within noise)."""
+    speed = run.get("speedup")
+    if not speed:
+        return "-"
+    interval = ((run.get("statistics") or {}).get("speedup") or {}).get("interval")
+    if not interval:
+        return f"{speed:.2f}x"
+    noise = "~" if interval["low"] <= 1.0 <= interval["high"] else ""
+    return f"{noise}{speed:.2f}x [{interval['low']:.2f}-{interval['high']:.2f}]"
 
 
 def stage_cells(run: dict) -> list[str]:
@@ -99,6 +111,18 @@ def balance_text_table(pairs: list[BalancePair]) -> str:
     return _text_table(BALANCE_COLUMNS, [balance_cells(p) for p in pairs], 1)
 
 
+def trade_speedup_text(entry: dict) -> str:
+    """A trade setting's speedup with its 95% interval; ``~`` (within noise) when it contains 1."""
+    speed = entry.get("speedup")
+    if not speed:
+        return "-"
+    interval = ((entry.get("statistics") or {}).get("speedup") or {}).get("interval")
+    mark = "~" if entry.get("within_noise") else ""
+    if not interval:
+        return f"{mark}{speed:.2f}x"
+    return f"{mark}{speed:.2f}x [{interval['low']:.2f}-{interval['high']:.2f}]"
+
+
 def trade_rows(doc: dict) -> list[list[str]]:
     """The trade table (one row per setting), in ``TRADE_COLUMNS`` order."""
 
@@ -115,7 +139,7 @@ def trade_rows(doc: dict) -> list[list[str]]:
         err, truth = s["error"], s.get("error_truth")
         rows.append([
             s["name"], s["knob"], f"{s['frame_ms_median']:.1f}",
-            f"{s['speedup']:.2f}x" if s["speedup"] else "-",
+            trade_speedup_text(s),
             f"{s['vertex_bytes'] / 1e6:.2f}", f"{s['transfer_bytes_per_frame'] / 1e6:.2f}",
             str(err["max_diff"]), psnr(err), f"{100 * err['off_fraction']:.3f}",
             psnr(truth), "-" if truth is None else f"{100 * truth['off_fraction']:.3f}",
