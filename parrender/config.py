@@ -75,18 +75,21 @@ from typing import Any
 
 from parrender import knobs
 from parrender.balance import dfr, tiles
+from parrender.balance.load import BALANCED_MODES
 from parrender.decomp.modes.base import join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec, count_tasks, names_nodes
 from parrender.decomp.reading import HARD_MAX_WORKERS, read_compound
-from parrender.parallel.compositing.registry import STRATEGIES
+from parrender.errors import ConfigError
+from parrender.mesh.budget import available_memory_bytes
 from parrender.text import printable
 
-COMPOSITING = tuple(STRATEGIES)
+COMPOSITING = ("serial", "direct-send")
+"""The compositing strategies a config may name (``[engine] compositing``);
+``parallel.compositing.registry.STRATEGIES`` implements exactly these (tests/test_architecture.py)."""
+
 EYE_LAYOUTS = ("side-by-side", "anaglyph")
 FAILURE_POLICIES = ("fail", "restart")
 BALANCE_MODES = ("none", "load", "tiles")
-BALANCED_MODES = ("2d", "db")
-"""Compound modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
 
 MEMORY_PER_WORKER_BYTES = 160 * 2**20
 """Rough resident cost of one worker (Python, numpy, numba, an llvmpipe context) used to cap the count."""
@@ -94,22 +97,6 @@ MEMORY_PER_WORKER_BYTES = 160 * 2**20
 MAX_CONFIG_BYTES = 1 << 20
 """Largest config file read: the shipped ones are a few hundred bytes; a path to a device or a huge
 file is refused instead of read into memory."""
-
-
-class ConfigError(ValueError):
-    """A config file is malformed; the message names the file and the key path."""
-
-    def __init__(self, message: str = ""):
-        message = str(message)
-        if len(message) > MAX_MESSAGE_CHARS:
-            # a hostile file can make a value or a key path huge: keep the start (file, key) and the
-            # end (what is wrong), cut the middle
-            half = MAX_MESSAGE_CHARS // 2
-            message = f"{message[:half]} ...[{len(message) - 2 * half:,} characters cut]... {message[-half:]}"
-        super().__init__(message)
-
-
-MAX_MESSAGE_CHARS = 400
 
 
 def _finite_number(value: Any) -> bool:
@@ -412,22 +399,6 @@ def _tile_queue_root(node: CompoundSpec | TaskSpec) -> bool:
         and len(node.children) > 1
         and all(isinstance(c, TaskSpec) for c in node.children)
     )
-
-
-def available_memory_bytes() -> int:
-    """Memory a new allocation can get without swapping: Linux's MemAvailable (free memory plus
-    reclaimable caches), else the free physical pages, else 8 GiB when the system does not say."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError):
-        return 8 * 2**30
 
 
 def max_workers() -> int:

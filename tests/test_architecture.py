@@ -1,14 +1,17 @@
-"""The package's import graph: no cycles, and the commands sit on top of everything else.
+"""The package's import graph: no cycles, and every import runs down the layers (``LAYERS``).
 
 Read with the stdlib ``ast`` (nothing is imported): every ``import`` and ``from ... import`` in a
-module, at module level or inside functions, relative ones resolved against the module's package.
-``from package import name`` counts as an import of ``package.name`` when that is a module.
+module, at module level, inside functions or under ``if TYPE_CHECKING:``, relative ones resolved
+against the module's package. ``from package import name`` counts as an import of
+``package.name`` when that is a module.
 """
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
+
+import pytest
 
 PACKAGE = "parrender"
 ROOT = Path(__file__).resolve().parents[1] / PACKAGE
@@ -46,9 +49,54 @@ def imports_of(name: str, path: Path, known: set[str]) -> set[str]:
             # "import a.b.c" runs a, a.b and a.b.c; the deepest package module is the edge that matters
             while target and target not in known:
                 target = target.rpartition(".")[0]
-            if target.startswith(PACKAGE) and target != name:
+            # a module's own packages ("from parrender.x import y" in parrender.x.z) are imported
+            # before it, so they are no edge (a cycle through them is not one)
+            if target.startswith(PACKAGE) and target != name and not name.startswith(target + "."):
                 found.add(target)
     return found
+
+
+LAYERS: tuple[tuple[str, ...], ...] = (
+    ("cli",),
+    ("commands",),
+    ("view", "measure"),
+    ("cluster", "parallel"),
+    ("config",),
+    ("balance",),
+    ("decomp",),
+    ("render",),
+    ("mesh",),
+    ("knobs", "errors", "text", "fileio", ""),
+)
+"""The package's layers, top first, each a tuple of top-level modules or packages (``""``: the
+package's own ``__init__``). A module may import modules of its own layer and of the layers below
+it, never above: the command line on the commands, the commands on the applications (viewer,
+measurements), those on the engines (one machine, a cluster), the engines on the config that
+describes them, the config on the equalizers, the decompositions, drawing, and the meshes; at the
+bottom the registries and helpers every layer reads (the knobs, ``ConfigError``, text, file output).
+A layer that reads a type defined above it names what it reads as a ``typing.Protocol`` of its own
+(``decomp.compound.PlanConfig``, ``balance.load.BalancedConfig``) instead of importing it."""
+
+
+def layer_of(name: str) -> int:
+    """Index in ``LAYERS`` of module ``name`` (0: the top); KeyError for a module no layer holds."""
+    parts = name.split(".")
+    top = parts[1] if len(parts) > 1 else ""
+    for index, layer in enumerate(LAYERS):
+        if top in layer:
+            return index
+    raise KeyError(f"{name}: in no layer of LAYERS ({PACKAGE}.{top} needs a place there)")
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``"a imports b (layer i above j)"`` for every import of a higher layer, sorted."""
+    return sorted(
+        f"{name} imports {target} ({'/'.join(LAYERS[layer_of(target)]) or PACKAGE} above "
+        f"{'/'.join(LAYERS[layer_of(name)]) or PACKAGE})"
+        for name, targets in graph.items()
+        for target in targets
+        if layer_of(target) < layer_of(name)
+    )
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -85,7 +133,55 @@ def test_the_graph_sees_function_level_and_relative_imports():
     assert "parrender.commands.bench" in graph["parrender.commands"]  # from parrender.commands import bench
     assert "parrender.render.quantize" in graph["parrender.render.renderer"]  # from .quantize import ...
     assert "parrender.parallel.engine" in graph["parrender.measure.benchmark"]  # inside run_benchmark
-    assert "parrender.config" in graph["parrender.decomp.compound"]
+    assert "parrender.config" in graph["parrender.parallel.worker"]  # inside auto_leaf_budget
+
+
+def test_the_graph_sees_imports_under_type_checking(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from parrender.cli import main\n"
+    )
+    assert imports_of("parrender.mesh.m", module, {"parrender.cli", "parrender.mesh.m"}) == {"parrender.cli"}
+
+
+def test_every_module_has_a_layer():
+    for name in module_names():
+        layer_of(name)  # KeyError names the module and the missing entry
+    with pytest.raises(KeyError, match="parrender.newpart"):
+        layer_of("parrender.newpart.thing")
+
+
+def test_upward_imports_names_an_import_of_a_higher_layer():
+    graph = {
+        "parrender.decomp.compound": {"parrender.parallel.pixels", "parrender.render.camera"},
+        "parrender.parallel.engine": {"parrender.config", "parrender.knobs", "parrender.parallel.shm"},
+        "parrender.knobs": {"parrender"},
+        "parrender.mesh.model": {"parrender.commands.args"},
+    }
+    assert upward_imports(graph) == [
+        "parrender.decomp.compound imports parrender.parallel.pixels (cluster/parallel above decomp)",
+        "parrender.mesh.model imports parrender.commands.args (commands above mesh)",
+    ]
+
+
+def test_no_import_runs_up_the_layers():
+    upward = upward_imports(import_graph())
+    assert not upward, "imports up the layers (see LAYERS):\n" + "\n".join(upward)
+
+
+def test_the_config_offers_exactly_the_registered_strategies():
+    # config.py sits below parallel/, so it names the strategies itself; the registry implements them
+    from parrender.config import COMPOSITING
+    from parrender.parallel.compositing.registry import STRATEGIES
+
+    assert COMPOSITING == tuple(STRATEGIES)
+
+
+def test_a_module_importing_its_own_package_is_no_edge():
+    graph = import_graph()
+    # cluster/compositing/registry.py: "from parrender.cluster.compositing import binary_swap, ..."
+    assert "parrender.cluster.compositing.binary_swap" in graph["parrender.cluster.compositing.registry"]
+    assert "parrender.cluster.compositing" not in graph["parrender.cluster.compositing.registry"]
 
 
 def test_find_cycle_names_the_modules_of_a_cycle():
@@ -143,7 +239,7 @@ def test_cluster_sits_beside_parallel():
     # cluster (ranks across machines) may use parallel/render/decomp/mesh and the registry below them;
     # nothing under it imports cluster, and cluster never imports measuring or command code
     graph = import_graph()
-    below = ("parallel", "render", "decomp", "mesh", "balance", "knobs", "config", "fileio", "text")
+    below = ("parallel", "render", "decomp", "mesh", "balance", "knobs", "config", "errors", "fileio", "text")
     upward = sorted(
         f"{name} imports {target}"
         for name, targets in graph.items()

@@ -229,8 +229,8 @@ def test_balance_config_is_checked_key_by_key():
 
 
 def test_frame_imbalance_and_idle_share():
-    from parrender.measure.stats import TaskFrameStats
     from parrender.measure.summary import frame_balance
+    from parrender.parallel.stats import TaskFrameStats
 
     imbalance_, idle = frame_balance([TaskFrameStats(busy=0.02), TaskFrameStats(busy=0.01)])
     assert imbalance_ == pytest.approx(2.0) and idle == pytest.approx(0.25)

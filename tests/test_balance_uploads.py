@@ -10,9 +10,9 @@ import pytest
 
 from parrender.measure.bench_text import format_report
 from parrender.measure.benchmark import BenchResult, upload_summary
-from parrender.measure.stats import TaskFrameStats
 from parrender.measure.summary import FrameRecord
 from parrender.mesh.tree import BuildParams
+from parrender.parallel.stats import TaskFrameStats
 from parrender.parallel.worker import initial_leaves
 from parrender.render.renderer import RenderSettings, upload_bytes
 

@@ -14,8 +14,8 @@ from parrender.cli import main
 from parrender.commands import bench as bench_command
 from parrender.measure import bench_text, benchmark, summary
 from parrender.measure.run import Progress
-from parrender.measure.stats import TaskFrameStats
 from parrender.measure.summary import FrameRecord
+from parrender.parallel.stats import TaskFrameStats
 
 MODEL = "synth:sphere:2000"
 SIZE = "64x48"

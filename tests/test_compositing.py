@@ -16,18 +16,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from parrender.decomp.share import ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK, FULL_MASK
 from parrender.parallel.compositing.direct_send import split_rows
 from parrender.parallel.compositing.kernels import composite_rows
 from parrender.parallel.compositing.reference import composite_reference
 from parrender.parallel.compositing.registry import STRATEGIES
 from parrender.parallel.compositing.tables import CompositeTables, FrameComposite, composite
-from parrender.parallel.pixels import (
-    ANAGLYPH_LEFT_MASK,
-    ANAGLYPH_RIGHT_MASK,
-    FULL_MASK,
-    pack_rgba,
-    unpack_rgba,
-)
+from parrender.parallel.pixels import pack_rgba, unpack_rgba
 
 REPO = Path(__file__).resolve().parents[1]
 BG = int(pack_rgba(10, 20, 30, 255))

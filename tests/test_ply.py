@@ -780,7 +780,7 @@ def _no_mapping(path):
 
 @pytest.mark.parametrize("fmt", ["binary_little_endian", "ascii"])
 def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, monkeypatch, fmt):
-    from parrender import config
+    from parrender.mesh import budget
     from parrender.mesh.ply import reader
     from parrender.mesh.synth import sphere
 
@@ -788,7 +788,7 @@ def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, mo
     mesh = sphere(200_000)
     write_ply(path, mesh, format=fmt)
     need = mesh.vertex_count * 24 + mesh.triangle_count * 12  # float64 positions, int32 triangles
-    monkeypatch.setattr(config, "available_memory_bytes", lambda: need - 1)
+    monkeypatch.setattr(budget, "available_memory_bytes", lambda: need - 1)
     monkeypatch.setattr(reader, "_map", _no_mapping)
     with pytest.raises(PlyError) as info:
         read_ply(path)
@@ -800,12 +800,12 @@ def test_a_file_the_memory_cannot_hold_is_refused_before_allocating(tmp_path, mo
         f"{(need - 1) / 2**20:.1f} MiB available"
     )
     monkeypatch.undo()
-    monkeypatch.setattr(config, "available_memory_bytes", lambda: need)  # exactly enough
+    monkeypatch.setattr(budget, "available_memory_bytes", lambda: need)  # exactly enough
     assert read_ply(path).triangle_count == mesh.triangle_count
 
 
 def test_strip_triangles_are_estimated_from_the_bytes_the_element_holds(tmp_path, monkeypatch):
-    from parrender import config
+    from parrender.mesh import budget
 
     strip = np.arange(10_000, dtype="<i4")  # one strip: 9,998 triangles
     header = (
@@ -822,13 +822,13 @@ def test_strip_triangles_are_estimated_from_the_bytes_the_element_holds(tmp_path
         + strip.tobytes()
     )
     assert read_ply(path).triangle_count == 9_998
-    monkeypatch.setattr(config, "available_memory_bytes", lambda: 1000)
+    monkeypatch.setattr(budget, "available_memory_bytes", lambda: 1000)
     with pytest.raises(PlyError, match=r"10,000 vertices and about 9,998 triangles need about"):
         read_ply(path)
 
 
 def test_load_model_refuses_what_it_could_read_but_not_build(tmp_path, monkeypatch):
-    from parrender import config
+    from parrender.mesh import budget
     from parrender.mesh.budget import BUILD_BYTES_PER_TRIANGLE
     from parrender.mesh.model import load_model
     from parrender.mesh.synth import sphere
@@ -837,7 +837,7 @@ def test_load_model_refuses_what_it_could_read_but_not_build(tmp_path, monkeypat
     mesh = sphere(20_000)
     write_ply(path, mesh)
     read_need = mesh.vertex_count * 24 + mesh.triangle_count * 12
-    monkeypatch.setattr(config, "available_memory_bytes", lambda: read_need + mesh.triangle_count * 100)
+    monkeypatch.setattr(budget, "available_memory_bytes", lambda: read_need + mesh.triangle_count * 100)
     assert read_ply(path).triangle_count == mesh.triangle_count  # reading alone fits
     build_need = read_need + mesh.triangle_count * BUILD_BYTES_PER_TRIANGLE
     with pytest.raises(

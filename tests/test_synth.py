@@ -284,9 +284,9 @@ def test_is_synth_spec():
 
 
 def test_a_count_the_machine_cannot_hold_is_refused_before_allocating(monkeypatch):
-    from parrender import config
+    from parrender.mesh import budget
 
-    monkeypatch.setattr(config, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
+    monkeypatch.setattr(budget, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
     with pytest.raises(
         ValueError,
         match=r"synth:sphere:10000000: 10,000,000 triangles need about 4\.7 GiB .* 1\.0 GiB available",

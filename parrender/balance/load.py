@@ -2,7 +2,7 @@
 compound's splits each frame so that every worker's busy time matches its usage share.
 
 :func:`balance_shares` is one compound's algorithm, a pure function of (its children's shares,
-the last complete frame's busy times, ``BalanceSettings``) -> shares:
+the last complete frame's busy times, ``EqualizerSettings``) -> shares:
 
 * the workers form a binary split tree (each node's first half of the tasks to the left), and
   each node cuts its area in two: a ``2d`` node along the longer side of its rectangle, a ``db``
@@ -30,13 +30,39 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from parrender.config import BALANCED_MODES, BalanceSettings, Config
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.share import Share
 from parrender.mesh.tree import leaf_block
+
+BALANCED_MODES = ("2d", "db")
+"""Compound modes the load equalizer splits: screen tiles along the longer side, or kd-tree ranges."""
+
+
+class EqualizerSettings(Protocol):
+    """What the equalizer reads of a compound's balance table (``config.BalanceSettings``, the
+    dataclass a config holds, checked where it is read; the equalizer sits below the config and
+    names only the fields it uses). See the module's docstring for their meaning."""
+
+    mode: str
+    damping: float
+    boundary: int
+    resistance: float
+    usage: tuple[float, ...] | None
+
+
+class BalancedConfig(Protocol):
+    """What :func:`equalizer_for` reads of a run's config (``config.Config``)."""
+
+    balance: EqualizerSettings
+    compound: CompoundSpec | TaskSpec
+
+    def balances(self) -> bool:
+        """Whether any compound's equalizer moves its split."""
+
 
 COST_FLOOR = 1e-6
 """A uniform cost per unit (a fraction of the frame's mean cost per unit) added everywhere: a
@@ -159,7 +185,9 @@ def _snap(at: float, lo: int, hi: int, boundary: int) -> int:
     return min(max(lo + boundary * int(math.floor((at - lo) / boundary + 0.5)), lo), hi)
 
 
-def _divide(space, region, tasks: list[int], usage: np.ndarray, settings: BalanceSettings, out: list) -> None:
+def _divide(
+    space, region, tasks: list[int], usage: np.ndarray, settings: EqualizerSettings, out: list
+) -> None:
     """Give ``tasks`` their parts of ``region``: one split here, then each half recursively."""
     if len(tasks) == 1:
         out[tasks[0]] = region
@@ -183,7 +211,7 @@ def _divide(space, region, tasks: list[int], usage: np.ndarray, settings: Balanc
 def balance_shares(
     shares: Sequence[Share],
     busy: Sequence[float | None],
-    settings: BalanceSettings,
+    settings: EqualizerSettings,
     mode: str,
     root: Share,
     leaf_starts: np.ndarray | None = None,
@@ -235,7 +263,7 @@ class BalanceNode:
 
     mode: str
     children: tuple[int | BalanceNode, ...]
-    settings: BalanceSettings | None = None
+    settings: EqualizerSettings | None = None
 
     @property
     def tasks(self) -> tuple[int, ...]:
@@ -243,7 +271,7 @@ class BalanceNode:
         return tuple(t for c in self.children for t in ((c,) if isinstance(c, int) else c.tasks))
 
     @classmethod
-    def of(cls, compound: CompoundSpec, settings: BalanceSettings | None = None) -> BalanceNode:
+    def of(cls, compound: CompoundSpec, settings: EqualizerSettings | None = None) -> BalanceNode:
         """The node of a config's compound tree; tasks are numbered depth-first, as ``compile_plan`` does.
 
         With ``settings`` (the top-level ``[balance]``) every node carries its own: its compound's
@@ -251,7 +279,7 @@ class BalanceNode:
         a child that inherits its parent's settings does not inherit its weights."""
         numbers = itertools.count()
 
-        def walk(node: CompoundSpec, inherited: BalanceSettings | None) -> BalanceNode:
+        def walk(node: CompoundSpec, inherited: EqualizerSettings | None) -> BalanceNode:
             own = inherited if node.balance is None else node.balance
             below = None if own is None else dataclasses.replace(own, usage=None)
             children = tuple(
@@ -342,7 +370,7 @@ def balance_tree(
     region: Share,
     shares: Sequence[Share],
     busy: Sequence[float | None],
-    settings: BalanceSettings,
+    settings: EqualizerSettings,
     leaf_starts: np.ndarray | None,
     plan_shares: Sequence[Share],
     measured: Sequence[Share] | None = None,
@@ -413,7 +441,7 @@ class LoadEqualizer:
 
     def __init__(
         self,
-        settings: BalanceSettings,
+        settings: EqualizerSettings,
         node: BalanceNode,
         root: Share,
         shares: Sequence[Share],
@@ -445,7 +473,7 @@ class LoadEqualizer:
             )
 
 
-def equalizer_for(config: Config, plan, tree) -> LoadEqualizer | None:
+def equalizer_for(config: BalancedConfig, plan, tree) -> LoadEqualizer | None:
     """The equalizers ``config``'s balance tables attach to the compounds of ``plan`` (a
     ``decomp.compound.Plan`` of the model's kd-tree ``tree``): the top-level ``[balance]`` and each
     compound's own (``CompoundSpec.balance``), or None when no compound balances."""

@@ -1,4 +1,4 @@
-"""Compile a compound tree (a ``Config``) into a flat frame plan for a given output size.
+"""Compile a compound tree (a config, :class:`PlanConfig`) into a flat frame plan for one output size.
 
 The plan is data the engine and the compositor run without knowing which modes made it:
 
@@ -30,15 +30,27 @@ import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 from parrender import knobs
-from parrender.config import Config, ConfigError
 from parrender.decomp.modes.base import Mode
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
 from parrender.decomp.regions import Lineage, Region, cut_regions
 from parrender.decomp.registry import MODES
-from parrender.decomp.share import CompositeOp, EyeImage, Share, lattices_meet
-from parrender.parallel.pixels import FULL_MASK
+from parrender.decomp.share import FULL_MASK, CompositeOp, EyeImage, Share, lattices_meet
+from parrender.errors import ConfigError
+
+
+class PlanConfig(Protocol):
+    """What the plan compiler reads of a config (``config.Config``, which sits above the
+    decompositions and is read into this shape there)."""
+
+    name: str
+    compound: CompoundSpec | TaskSpec
+    size: tuple[int, int] | None
+    eye_layout: str
+    source: str  # the config's file, named in every error
+
 
 DEFAULT_SIZE = (1280, 720)
 """The output size when neither the caller nor the config gives one."""
@@ -187,18 +199,18 @@ def depth_tasks(regions, shares, groups) -> set[int]:
     return need
 
 
-def output_size(config: Config, size: tuple[int, int] | None = None) -> tuple[int, int]:
+def output_size(config: PlanConfig, size: tuple[int, int] | None = None) -> tuple[int, int]:
     """The output size a plan of ``config`` gets: ``size``, else the config's own, else ``DEFAULT_SIZE``."""
     width, height = size or config.size or DEFAULT_SIZE
     return int(width), int(height)
 
 
-def _root_mode(config: Config) -> Mode | None:
+def _root_mode(config: PlanConfig) -> Mode | None:
     root = config.compound
     return MODES[root.mode] if isinstance(root, CompoundSpec) else None
 
 
-def scaled_size(config: Config, size: tuple[int, int] | None, scale: float) -> tuple[int, int]:
+def scaled_size(config: PlanConfig, size: tuple[int, int] | None, scale: float) -> tuple[int, int]:
     """The size the workers render at for ``resolution_scale = scale``: ``round(scale * size)`` per axis.
 
     Rounded half up (not to even, so 0.5 * 5 gives 3), never below 1 pixel (nor below the width
@@ -254,7 +266,7 @@ def rescale_shares(shares, old: Plan, new: Plan) -> tuple[Share, ...]:
     return tuple(out)
 
 
-def compile_plan(config: Config, size: tuple[int, int] | None = None) -> Plan:
+def compile_plan(config: PlanConfig, size: tuple[int, int] | None = None) -> Plan:
     """Compile ``config`` for an output of ``size`` (default: the config's own size, else ``DEFAULT_SIZE``)."""
     width, height = output_size(config, size)
     if width < 1 or height < 1:
@@ -312,7 +324,7 @@ def _summary(node: CompoundSpec | TaskSpec) -> str:
 
 
 def _walk(
-    config: Config,
+    config: PlanConfig,
     node,
     share: Share,
     eyes,

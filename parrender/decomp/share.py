@@ -11,6 +11,16 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+FULL_MASK = 0xFFFFFFFF
+"""Channel mask that writes the whole RGBA pixel (an ``EyeImage``'s ``mask``; a pixel is RGBA8 as
+one little-endian uint32, R in the low byte, ``parallel.pixels``)."""
+
+ANAGLYPH_LEFT_MASK = 0xFF0000FF
+"""Red/cyan glasses: the left eye gives R (and A)."""
+ANAGLYPH_RIGHT_MASK = 0x00FFFF00
+"""Red/cyan glasses: the right eye gives G and B (anaglyph stereo merges the eyes through
+disjoint masks)."""
+
 
 class CompositeOp(Enum):
     """How a compound combines its children's pixels.

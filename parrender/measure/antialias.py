@@ -25,7 +25,7 @@ from typing import Self
 import numpy as np
 
 from parrender.measure.inprocess import OneFrameInFlight
-from parrender.measure.stats import TIME_FIELDS, TaskFrameStats
+from parrender.parallel.stats import TIME_FIELDS, TaskFrameStats
 
 FRAME_TIME_FIELDS = ("send", "render_wait", "composite", "assemble", "sync", "upscale")
 """The ``FrameTimings`` stages summed over a frame's samples (``total`` is the wrapper's own wall time)."""

@@ -420,7 +420,7 @@ def compare(
     (``paired_configs``), and each model entry's ``balance_pairs`` holds their ``BalancePair``.
     """
     progress = progress or Progress(enabled=False)
-    from parrender.measure.report import make_report_dirs
+    from parrender.measure.report_dir import make_report_dirs
 
     image_dir = make_report_dirs(out_dir)
     configs, added = with_baseline(list(configs))

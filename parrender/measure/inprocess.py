@@ -7,7 +7,7 @@ from typing import Self
 
 import numpy as np
 
-from parrender.measure.stats import TaskFrameStats
+from parrender.parallel.stats import TaskFrameStats
 
 
 class OneFrameInFlight:

@@ -18,7 +18,17 @@ from parrender.measure.plots import (
     plot_stages,
     plot_trade,
 )
+from parrender.measure.report_dir import REPORT_FILES, REPORT_FOLDERS, check_report_dir, make_report_dirs
 from parrender.measure.run import write_json
+
+__all__ = [
+    "REPORT_FILES",
+    "REPORT_FOLDERS",
+    "check_report_dir",
+    "make_plots",
+    "make_report_dirs",
+    "write_report",
+]
 
 
 def make_plots(doc: dict, out_dir: Path) -> None:
@@ -55,28 +65,6 @@ def make_plots(doc: dict, out_dir: Path) -> None:
     if trade and any("error" in t for t in trade["settings"]):
         trade["plot"] = "images/trade.png"
         plot_trade(out_dir / trade["plot"], trade)
-
-
-REPORT_FILES = ("index.html", "results.json", "summary.md")
-"""The files a report folder holds at its top (``fileio.check_output_dir`` checks them before a run)."""
-REPORT_FOLDERS = ("images",)
-"""The folders inside a report folder."""
-
-
-def check_report_dir(out_dir: Path, what: str = "-o") -> None:
-    """Refuse, before any run, a report folder whose own entries could not be written (one line)."""
-    from parrender import fileio
-
-    fileio.check_output_dir(out_dir, files=REPORT_FILES, folders=REPORT_FOLDERS, what=what)
-
-
-def make_report_dirs(out_dir: Path) -> Path:
-    """Create ``out_dir`` and ``out_dir/images`` (checked first; one-line errors); returns the images folder."""
-    from parrender import fileio
-
-    check_report_dir(out_dir)
-    fileio.make_output_dir(out_dir)
-    return fileio.make_output_dir(out_dir / "images")
 
 
 def write_report(doc: dict, out_dir: Path) -> dict[str, Path]:

@@ -1,11 +1,14 @@
 """Memory budget of making a model: refuse, before allocating, what the machine cannot hold.
 
 Generated meshes (``synth``) and PLY files (``ply``, ``model.load_model``) estimate their peak
-memory from counts alone and compare it with ``config.available_memory_bytes()``; the refusal is
+memory from counts alone and compare it with :func:`available_memory_bytes` (the engines size their
+worker counts and leaf budgets with the same figure, through ``parrender.config``); the refusal is
 one line naming the estimate and the limit.
 """
 
 from __future__ import annotations
+
+import os
 
 BUILD_BYTES_PER_TRIANGLE = 500
 """Peak memory per triangle of generating a model and building its kd-tree (measured about 440 B:
@@ -16,12 +19,26 @@ before anything is allocated."""
 def memory_refusal(need: int, doing: str) -> str | None:
     """``"need about X GiB <doing>; this machine has Y GiB available"`` when ``need`` bytes exceed
     the memory available now, else None (the caller names what needs it and raises)."""
-    from parrender import config
-
-    available = config.available_memory_bytes()
+    available = available_memory_bytes()
     if need <= available:
         return None
     return f"need about {_size(need)} {doing}; this machine has {_size(available)} available"
+
+
+def available_memory_bytes() -> int:
+    """Memory a new allocation can get without swapping: Linux's MemAvailable (free memory plus
+    reclaimable caches), else the free physical pages, else 8 GiB when the system does not say."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return 8 * 2**30
 
 
 def _size(n: int) -> str:

@@ -74,12 +74,12 @@ from parrender.balance.load import equalizer_for
 from parrender.config import Config, ConfigError
 from parrender.decomp.compound import Plan, compile_plan, rescale_shares, scaled_size, upscale_pairs
 from parrender.decomp.share import CompositeOp
-from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.compositing.registry import STRATEGIES
 from parrender.parallel.compositing.tables import FrameComposite
 from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping, Pong
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.shm import BufferLayout
+from parrender.parallel.stats import TaskFrameStats
 from parrender.parallel.supervisor import EngineError, Supervisor, WorkerError
 from parrender.parallel.tiling import TileScheduler
 from parrender.parallel.transport.base import Transport

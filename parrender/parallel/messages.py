@@ -14,7 +14,7 @@ import numpy as np
 
 from parrender.balance.tiles import TileFrame
 from parrender.decomp.share import Share
-from parrender.measure.stats import TaskFrameStats
+from parrender.parallel.stats import TaskFrameStats
 
 
 @dataclass(frozen=True)

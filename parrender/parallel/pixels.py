@@ -1,22 +1,14 @@
-"""The frame buffers' pixel formats, shared by the plan, the compositor, the engine and the reference.
+"""The frame buffers' pixel formats, shared by the compositor, the engine and the reference.
 
-Colour is RGBA8 viewed as one little-endian uint32 per pixel (R in the low byte); channel masks
-say which bytes of a pixel an eye image writes (anaglyph stereo merges two eyes through disjoint
-masks). Depth is float32 in [0, 1] or the same quantised to unorm16, where ``UNORM16_FAR`` is the
-background.
+Colour is RGBA8 viewed as one little-endian uint32 per pixel (R in the low byte); the channel
+masks that say which bytes of a pixel an eye image writes belong to the plan
+(``decomp.share.FULL_MASK`` and the anaglyph masks). Depth is float32 in [0, 1] or the same
+quantised to unorm16, where ``UNORM16_FAR`` is the background.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-FULL_MASK = 0xFFFFFFFF
-"""Channel mask that writes the whole RGBA pixel."""
-
-ANAGLYPH_LEFT_MASK = 0xFF0000FF
-"""Red/cyan glasses: the left eye gives R (and A)."""
-ANAGLYPH_RIGHT_MASK = 0x00FFFF00
-"""Red/cyan glasses: the right eye gives G and B."""
 
 DEPTH_DTYPES = ("float32", "uint16")
 """Depth buffer dtypes a frame may hand to compositing (one kernel specialisation each)."""

@@ -29,11 +29,11 @@ import time
 import numpy as np
 
 from parrender.balance.tiles import TileChunks, TileFrame, chunks_for, near_order
-from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.compositing.tables import CompositeTables, FrameComposite
 from parrender.parallel.faults import check_faults
 from parrender.parallel.messages import Drawn
 from parrender.parallel.pixels import color_pixel
+from parrender.parallel.stats import TaskFrameStats
 from parrender.parallel.tilequeue import TileQueue
 
 

@@ -43,9 +43,9 @@ import time
 import traceback
 from dataclasses import dataclass
 
-from parrender.measure.stats import TaskFrameStats
 from parrender.parallel.faults import FAULT_ENV, Fault, check_faults, parse_faults
 from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Failed, Ping, Pong, Ready, Stop
+from parrender.parallel.stats import TaskFrameStats
 
 ERROR_EXIT_CODE = 1
 MASTER_GONE_EXIT_CODE = 4

@@ -10,8 +10,14 @@ from typing import Any
 
 from parrender.decomp.modes.base import Mode, join_path
 from parrender.decomp.nodes import CompoundSpec, TaskSpec
-from parrender.decomp.share import CompositeOp, EyeImage, Share
-from parrender.parallel.pixels import ANAGLYPH_LEFT_MASK, ANAGLYPH_RIGHT_MASK, FULL_MASK
+from parrender.decomp.share import (
+    ANAGLYPH_LEFT_MASK,
+    ANAGLYPH_RIGHT_MASK,
+    FULL_MASK,
+    CompositeOp,
+    EyeImage,
+    Share,
+)
 
 EYES = ("left", "right")
 ANAGLYPH_MASKS = {"left": ANAGLYPH_LEFT_MASK, "right": ANAGLYPH_RIGHT_MASK}

@@ -57,7 +57,8 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-from parrender.parallel.pixels import FULL_MASK, UNORM16_FAR
+from parrender.decomp.share import FULL_MASK
+from parrender.parallel.pixels import UNORM16_FAR
 
 # ----------------------------------------------------------------------------------------------
 # numba kernel

@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from parrender.decomp.share import FULL_MASK
 from parrender.parallel.compositing.kernels import AVERAGE_MAX_GROUPS, composite_lattice_rows, composite_rows
-from parrender.parallel.pixels import DEPTH_DTYPES, FULL_MASK
+from parrender.parallel.pixels import DEPTH_DTYPES
 
 KERNEL_ARGUMENTS = ("region_rects", "region_offsets", "region_masks", "region_task_ptr", "region_tasks")
 """The kernel's names of the region tables, in call order (see :meth:`CompositeTables.kernel_arrays`)."""
