@@ -62,13 +62,23 @@ def golden_tolerance(software):
     return GOLDEN_TOLERANCES[name]
 
 
+_SESSION_MODELS: dict = {}
+
+
 def cached_model(tmp_path_factory, spec: str, params=None):
-    """``load_model(spec)`` with its kd-tree cache in a fresh temporary folder (engine workers map the
-    cache file, so engine tests need one), leaving ``PARRENDER_CACHE_DIR`` untouched."""
+    """``load_model(spec)`` with its kd-tree cache in a temporary folder of this session (engine
+    workers map the cache file, so engine tests need one), leaving ``PARRENDER_CACHE_DIR`` untouched.
+
+    Built once per session for each ``(spec, params)``: the modules that ask for the same model
+    share one build and one cache file (a model is read-only to the tests that use it)."""
     from parrender.mesh.model import load_model
     from parrender.mesh.tree import BuildParams
 
-    return load_model(spec, params or BuildParams(), cache_dir=tmp_path_factory.mktemp("cache"))
+    params = params or BuildParams()
+    key = (spec, params)
+    if key not in _SESSION_MODELS:
+        _SESSION_MODELS[key] = load_model(spec, params, cache_dir=tmp_path_factory.mktemp("cache"))
+    return _SESSION_MODELS[key]
 
 
 def egl_or_skip():

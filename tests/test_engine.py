@@ -90,9 +90,8 @@ def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
     assert image[..., :3].max() > 0, "something was drawn"
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-@pytest.mark.parametrize("seed", [1, 2])
-def test_random_splits_match_reference(seed, strategy, model, camera, gl):
+def random_splits(seed: int) -> dict[str, dict]:
+    """A random three-way ``db`` split and a random two-tile ``2d`` split, by compound mode."""
     rng = np.random.default_rng(seed)
     cuts = np.sort(rng.uniform(0.05, 0.95, size=2))
     db = {
@@ -104,14 +103,30 @@ def test_random_splits_match_reference(seed, strategy, model, camera, gl):
         "mode": "2d",
         "children": [{"viewport": [0.0, 0.0, x, 1.0]}, {"viewport": [x, 0.0, 1.0 - x, 1.0]}],
     }
-    for doc in ({"compound": db}, {"compound": tiles}):
-        config = parse_config({**doc, "engine": {"compositing": strategy}})
-        with Engine(config, model, size=SIZE) as engine:
-            image = engine.render(camera)
-            settings = engine.settings
-            plan = engine.plan
+    return {"db": db, "2d": tiles}
+
+
+@pytest.mark.parametrize("strategy", COMPOSITING)
+@pytest.mark.parametrize("mode", ["db", "2d"])
+def test_random_splits_match_reference(mode, strategy, model, camera, gl):
+    from parrender.decomp.compound import compile_plan
+
+    # one engine per mode and strategy: the first seed's split is the config it starts with, the
+    # second seed's (compiled from its own config) is moved in before the next frame
+    configs = [
+        parse_config({"compound": random_splits(seed)[mode], "engine": {"compositing": strategy}})
+        for seed in (1, 2)
+    ]
+    with Engine(configs[0], model, size=SIZE) as engine:
+        first = engine.plan
+        second = compile_plan(configs[1], SIZE)
+        assert second.shares != first.shares
+        images = [engine.render(camera), engine.render_with_shares(camera, second.shares)]
+        settings = engine.settings
+        assert engine.restarts == 0
+    for plan, image in zip((first, first.with_shares(second.shares)), images):
         reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
-        assert_icet_rule(image, reference, exact=doc["compound"]["mode"] == "2d")
+        assert_icet_rule(image, reference, exact=mode == "2d")
 
 
 @pytest.mark.parametrize("strategy", COMPOSITING)
@@ -174,11 +189,18 @@ def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl):
         np.testing.assert_array_equal(image, reference)  # 2D tiles are exact wherever the edge lies
 
 
-def test_db_workers_upload_only_their_share(model, gl):
-    config = load_config(shipped_config_dir() / "db-4.toml")
-    with Engine(config, model, size=SIZE, settings=RANGE_UPLOAD) as engine:
-        uploaded = [info["uploaded_triangles"] for info in engine.worker_info]
-        leaf_ranges = [tuple(info["leaf_range"]) for info in engine.worker_info]
+@pytest.fixture(scope="module")
+def db4_range_upload(model):
+    """A started db-4 engine whose workers upload their own ranges, for the tests that only look at it."""
+    with Engine(
+        load_config(shipped_config_dir() / "db-4.toml"), model, size=SIZE, settings=RANGE_UPLOAD
+    ) as engine:
+        yield engine
+
+
+def test_db_workers_upload_only_their_share(model, db4_range_upload):
+    uploaded = [info["uploaded_triangles"] for info in db4_range_upload.worker_info]
+    leaf_ranges = [tuple(info["leaf_range"]) for info in db4_range_upload.worker_info]
     tree = model.tree
     assert sum(uploaded) == tree.triangle_count
     assert all(0 < u < tree.triangle_count for u in uploaded)
@@ -210,10 +232,8 @@ def test_more_workers_than_leaves(tmp_path, camera, gl):
     assert_icet_rule(image, render_reference(plan, tiny.tree, camera, settings, ctx=gl))
 
 
-def test_sync_cost_is_measured(model):
-    config = load_config(shipped_config_dir() / "db-4.toml")
-    with Engine(config, model, size=SIZE) as engine:
-        times = engine.ping(50)
+def test_sync_cost_is_measured(db4_range_upload):
+    times = db4_range_upload.ping(50)
     assert len(times) == 50 and all(t > 0 for t in times)
 
 
