@@ -9,6 +9,7 @@ against the module's package. ``from package import name`` counts as an import o
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -99,8 +100,9 @@ def upward_imports(graph: dict[str, set[str]]) -> list[str]:
     )
 
 
+@functools.cache
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the package modules it imports."""
+    """Module -> the package modules it imports (parsed once per session; the tests only read it)."""
     modules = module_names()
     known = set(modules)
     return {name: imports_of(name, path, known) for name, path in modules.items()}
