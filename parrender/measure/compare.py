@@ -537,7 +537,7 @@ def compare(
     (``paired_configs``), and each model entry's ``balance_pairs`` holds their ``BalancePair``.
     """
     progress = progress or Progress(enabled=False)
-    from parrender.measure.report import make_report_dirs
+    from parrender.measure.report_dir import make_report_dirs
     from parrender.parallel.engine import WorkerError
 
     image_dir = make_report_dirs(out_dir)
