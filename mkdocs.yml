@@ -2,8 +2,6 @@ site_name: parrender
 site_description: A parallel polygon renderer in Python after eqPly
 docs_dir: docs
 strict: true
-exclude_docs: |
-  _incoming/
 theme:
   name: material
   font: false        # system fonts: the site loads nothing from other hosts
