@@ -265,7 +265,7 @@ def _render(tree, cam=CAM, size=SIZE, settings=None, **kw):
     return render_frame(tree, cam, size, settings or RenderSettings(), **kw)
 
 
-def test_lod_error_zero_is_todays_frame_bit_for_bit(ctx, knot):
+def test_lod_error_zero_is_the_full_detail_frame_bit_for_bit(ctx, knot):
     flat = build_kdtree_from_mesh(synth.torus_knot(10000), BuildParams(max_leaf_triangles=160, lod=False))
     a = _render(knot, settings=RenderSettings(lod_error=0.0))
     b = _render(flat)
