@@ -347,8 +347,12 @@ def test_compare_report_shows_throughput_and_latency(egl, model, tmp_path):
         assert run["latency_ms"] == pytest.approx(run["summary"]["latency_ms"]["median"])
         assert run["image_error"]["max_diff"] == 0
     assert runs["single"]["speedup"] == pytest.approx(1.0)
+    # one round: the speedup is the ratio of the two runs' median-interval FPS (measure.statistics),
+    # the interval's centre, not the ratio of the mean throughputs
+    figures = {name: run["statistics"] for name, run in runs.items()}
+    assert runs["dplex-2"]["speedup"] == pytest.approx(figures["dplex-2"]["speedup"]["value"])
     assert runs["dplex-2"]["speedup"] == pytest.approx(
-        runs["dplex-2"]["throughput_fps"] / runs["single"]["throughput_fps"]
+        figures["dplex-2"]["fps"]["value"] / figures["single"]["fps"]["value"]
     )
     paths = write_report(doc, tmp_path)
     html, md = paths["html"].read_text(), paths["md"].read_text()
