@@ -9,9 +9,11 @@ committed page equals what this script writes now.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from generated_page import write_or_check
 
 from parrender import knobs
 
@@ -112,22 +114,7 @@ def render_page(entries: tuple[knobs.Knob, ...] = knobs.KNOBS) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Write the page, or with ``--check`` say whether the committed one is current."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 if docs/knobs.md is out of date")
-    args = parser.parse_args(argv)
-    text = render_page()
-    if args.check:
-        current = PAGE.read_text() if PAGE.exists() else ""
-        if current != text:
-            print(
-                f"{PAGE.relative_to(ROOT)} is out of date: run python scripts/gen_knob_docs.py",
-                file=sys.stderr,
-            )
-            return 1
-        return 0
-    PAGE.write_text(text)
-    print(f"wrote {PAGE.relative_to(ROOT)}")
-    return 0
+    return write_or_check(PAGE, render_page(), "gen_knob_docs.py", argv, __doc__.splitlines()[0])
 
 
 if __name__ == "__main__":
