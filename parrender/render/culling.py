@@ -159,6 +159,42 @@ def _too_small(node, node_center, node_radius, w_row, w_norm, pixels_per_radius,
     return w_near > 0.0 and r * pixels_per_radius < min_px * w_near
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _box_against_planes(planes, node_lo, node_hi, node, eps):
+    """(outside, fully inside) of a node's box against the six frustum planes: the farthest corner
+    along a plane's normal decides "outside", the nearest one "partly inside"."""
+    fully = True
+    for p in range(6):
+        a = planes[p, 0]
+        b = planes[p, 1]
+        c = planes[p, 2]
+        far_d = planes[p, 3]
+        near_d = planes[p, 3]
+        if a >= 0.0:
+            far_d += a * node_hi[node, 0]
+            near_d += a * node_lo[node, 0]
+        else:
+            far_d += a * node_lo[node, 0]
+            near_d += a * node_hi[node, 0]
+        if b >= 0.0:
+            far_d += b * node_hi[node, 1]
+            near_d += b * node_lo[node, 1]
+        else:
+            far_d += b * node_lo[node, 1]
+            near_d += b * node_hi[node, 1]
+        if c >= 0.0:
+            far_d += c * node_hi[node, 2]
+            near_d += c * node_lo[node, 2]
+        else:
+            far_d += c * node_lo[node, 2]
+            near_d += c * node_hi[node, 2]
+        if far_d < -eps:
+            return True, False
+        if near_d < eps:
+            fully = False
+    return False, fully
+
+
 @njit(cache=True, nogil=True)
 def _cull_kernel(
     node_lo,
@@ -209,39 +245,7 @@ def _cull_kernel(
             skipped += 1
             continue
         if not fully:
-            outside = False
-            fully = True
-            for p in range(6):
-                a = planes[p, 0]
-                b = planes[p, 1]
-                c = planes[p, 2]
-                d = planes[p, 3]
-                # farthest corner along the plane normal decides "outside", nearest one "partial"
-                far_d = d
-                near_d = d
-                if a >= 0.0:
-                    far_d += a * node_hi[node, 0]
-                    near_d += a * node_lo[node, 0]
-                else:
-                    far_d += a * node_lo[node, 0]
-                    near_d += a * node_hi[node, 0]
-                if b >= 0.0:
-                    far_d += b * node_hi[node, 1]
-                    near_d += b * node_lo[node, 1]
-                else:
-                    far_d += b * node_lo[node, 1]
-                    near_d += b * node_hi[node, 1]
-                if c >= 0.0:
-                    far_d += c * node_hi[node, 2]
-                    near_d += c * node_lo[node, 2]
-                else:
-                    far_d += c * node_lo[node, 2]
-                    near_d += c * node_hi[node, 2]
-                if far_d < -eps:
-                    outside = True
-                    break
-                if near_d < eps:
-                    fully = False
+            outside, fully = _box_against_planes(planes, node_lo, node_hi, node, eps)
             if outside:
                 culled += 1
                 continue
@@ -324,37 +328,7 @@ def _cut_kernel(
             skipped += 1
             continue
         if not fully:
-            outside = False
-            fully = True
-            for p in range(6):
-                a = planes[p, 0]
-                b = planes[p, 1]
-                c = planes[p, 2]
-                far_d = planes[p, 3]
-                near_d = planes[p, 3]
-                if a >= 0.0:
-                    far_d += a * node_hi[node, 0]
-                    near_d += a * node_lo[node, 0]
-                else:
-                    far_d += a * node_lo[node, 0]
-                    near_d += a * node_hi[node, 0]
-                if b >= 0.0:
-                    far_d += b * node_hi[node, 1]
-                    near_d += b * node_lo[node, 1]
-                else:
-                    far_d += b * node_lo[node, 1]
-                    near_d += b * node_hi[node, 1]
-                if c >= 0.0:
-                    far_d += c * node_hi[node, 2]
-                    near_d += c * node_lo[node, 2]
-                else:
-                    far_d += c * node_lo[node, 2]
-                    near_d += c * node_hi[node, 2]
-                if far_d < -eps:
-                    outside = True
-                    break
-                if near_d < eps:
-                    fully = False
+            outside, fully = _box_against_planes(planes, node_lo, node_hi, node, eps)
             if outside:
                 culled += 1
                 continue
