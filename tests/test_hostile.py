@@ -21,6 +21,7 @@ import shutil
 import struct
 import sys
 import threading
+import time
 import tomllib
 import warnings
 import zlib
@@ -270,6 +271,11 @@ def _rebuilt(ply: Path, reference, match: str = "rebuilding", **kwargs):
 
 
 def _flip(path: Path, offset: int, restore_mtime: bool = False) -> None:
+    # File times come from the kernel's coarse clock (one tick, at most 10 ms): an edit within the
+    # tick of the rebuild that was just stamped would keep its ctime, so let the tick pass first.
+    # A file edited in place within one tick of its verification is the verification stamp's known
+    # blind spot (docs/reliability-files.md).
+    time.sleep(0.02)
     st = path.stat()
     with open(path, "r+b") as f:
         f.seek(offset)
