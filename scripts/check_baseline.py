@@ -6,7 +6,7 @@ with a planted slowdown against the same baseline (``PARRENDER_PLANTED_SLOWDOWN`
 sleeps that share of each frame's time inside the frame loop: exit 1 is a detection). Prints both
 counts and exits 0 when false alarms are at most ``--max-false-alarms`` and every slowdown was caught.
 
-    python scripts/check_baseline.py --model synth:sphere:20000 --size 160x120 --frames 10 --rounds 3
+    python scripts/check_baseline.py [--model synth:sphere:200000] [--size 640x360] [--frames 80] [--rounds 5]
 
 Extra ``bench`` arguments go after ``--`` (e.g. ``-- --no-engine``).
 """
@@ -53,12 +53,12 @@ def main(argv: list[str] | None = None) -> int:
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--model", default="synth:sphere:20000")
+    parser.add_argument("--model", default="synth:sphere:200000")
     parser.add_argument("-c", "--config", default="single")
-    parser.add_argument("--size", default="160x120")
-    parser.add_argument("--frames", type=int, default=10)
+    parser.add_argument("--size", default="640x360")
+    parser.add_argument("--frames", type=int, default=80)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--pairs", type=int, default=10)
     parser.add_argument("--slowdown", type=float, default=0.3, help="planted slowdown (default 0.3: 30%%)")
     parser.add_argument("--max-slowdown", default="5%", help="bench --max-slowdown (default 5%%)")
