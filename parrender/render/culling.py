@@ -195,44 +195,42 @@ def _box_against_planes(planes, node_lo, node_hi, node, eps):
     return False, fully
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _coarse_enough(node, node_center, node_radius, node_error, w_row, w_norm, ppu, lod_px):
+    r = np.float64(node_radius[node])
+    w_near = (
+        w_row[0] * node_center[node, 0]
+        + w_row[1] * node_center[node, 1]
+        + w_row[2] * node_center[node, 2]
+        + w_row[3]
+        - r * w_norm
+    )
+    # same expression as LodCut.projected_errors <= lod_px, without the division
+    return w_near > 0.0 and np.float64(node_error[node]) * ppu <= lod_px * w_near
+
+
 @njit(cache=True, nogil=True)
-def _cull_kernel(
-    node_lo,
-    node_hi,
-    node_range,
-    node_left,
-    node_right,
-    node_leaf_start,
-    node_leaf_end,
-    planes,
-    r0,
-    r1,
-    eps,
-    out,
-    leaf_node,
-    node_center,
-    node_radius,
-    w_row,
-    pixels_per_radius,
-    min_px,
-    small_out,
-):
+def _walk_kernel(
+    node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end, planes, r0, r1, eps,
+    out, leaf_node, node_center, node_radius, w_row, pixels_per_radius, min_px, small_out, node_error,
+    lod_index_count, lod_w_row, ppu, lod_px, leaf_count,
+):  # fmt: skip
     n_nodes = node_lo.shape[0]
     if n_nodes == 0:
-        return 0, 0, 0, 0, 0
+        return 0, 0, 0, 0, 0, 0
     test_small = min_px > 0.0
+    # lod_px > 0 applies the detail cut: a node coarse enough is an item of its own, so a fully
+    # visible subtree can no longer be emitted as its leaf block without descending
+    cut = lod_px > 0.0
     w_norm = math.sqrt(w_row[0] * w_row[0] + w_row[1] * w_row[1] + w_row[2] * w_row[2])
-    small = 0
+    lod_norm = math.sqrt(lod_w_row[0] ** 2 + lod_w_row[1] ** 2 + lod_w_row[2] ** 2)
     # a DFS stack never holds more entries than there are nodes
     stack = np.empty(n_nodes + 1, dtype=np.int64)
     inside = np.empty(n_nodes + 1, dtype=np.bool_)
     stack[0] = 0
     inside[0] = False
     top = 1
-    count = 0
-    visited = 0
-    culled = 0
-    skipped = 0
+    count = visited = culled = skipped = small = coarse = 0
     while top > 0:
         top -= 1
         node = stack[top]
@@ -250,7 +248,7 @@ def _cull_kernel(
                 culled += 1
                 continue
         is_leaf = node_left[node] < 0
-        if fully and ns >= r0 and ne <= r1:
+        if not cut and fully and ns >= r0 and ne <= r1:
             # whole subtree visible and inside the range: emit its leaf block without descending
             for leaf in range(node_leaf_start[node], node_leaf_end[node]):
                 if test_small and _too_small(
@@ -261,84 +259,12 @@ def _cull_kernel(
                 else:
                     out[count] = leaf
                     count += 1
-        elif is_leaf:
-            # eqPly's rule: a leaf straddling a range border belongs to the range holding its start
-            if ns >= r0 and ns < r1:
-                if test_small and _too_small(
-                    node, node_center, node_radius, w_row, w_norm, pixels_per_radius, min_px
-                ):
-                    small_out[small] = node_leaf_start[node]
-                    small += 1
-                else:
-                    out[count] = node_leaf_start[node]
-                    count += 1
-        else:
-            # right first so the left subtree pops first: leaves come out ascending
-            stack[top] = node_right[node]
-            inside[top] = fully
-            top += 1
-            stack[top] = node_left[node]
-            inside[top] = fully
-            top += 1
-    return count, visited, culled, skipped, small
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _coarse_enough(node, node_center, node_radius, node_error, w_row, w_norm, ppu, lod_px):
-    r = np.float64(node_radius[node])
-    w_near = (
-        w_row[0] * node_center[node, 0]
-        + w_row[1] * node_center[node, 1]
-        + w_row[2] * node_center[node, 2]
-        + w_row[3]
-        - r * w_norm
-    )
-    # same expression as LodCut.projected_errors <= lod_px, without the division
-    return w_near > 0.0 and np.float64(node_error[node]) * ppu <= lod_px * w_near
-
-
-@njit(cache=True, nogil=True)
-def _cut_kernel(
-    node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, planes, r0, r1, eps, out,
-    node_center, node_radius, w_row, pixels_per_radius, min_px, small_out, node_error, lod_index_count,
-    lod_w_row, ppu, lod_px, leaf_count,
-):  # fmt: skip
-    # The walk of _cull_kernel with the detail cut: no block shortcut (a fully visible subtree may
-    # still hold coarse nodes), and a coarse node is an item of its own.
-    n_nodes = node_lo.shape[0]
-    if n_nodes == 0:
-        return 0, 0, 0, 0, 0, 0
-    test_small = min_px > 0.0
-    w_norm = math.sqrt(w_row[0] * w_row[0] + w_row[1] * w_row[1] + w_row[2] * w_row[2])
-    lod_norm = math.sqrt(lod_w_row[0] ** 2 + lod_w_row[1] ** 2 + lod_w_row[2] ** 2)
-    stack = np.empty(n_nodes + 1, dtype=np.int64)
-    inside = np.empty(n_nodes + 1, dtype=np.bool_)
-    stack[0] = 0
-    inside[0] = False
-    top = 1
-    count = visited = culled = skipped = small = coarse = 0
-    while top > 0:
-        top -= 1
-        node = stack[top]
-        fully = inside[top]
-        visited += 1
-        ns = node_range[node, 0]
-        ne = node_range[node, 1]
-        if ns >= r1 or ne <= r0:
-            skipped += 1
-            continue
-        if not fully:
-            outside, fully = _box_against_planes(planes, node_lo, node_hi, node, eps)
-            if outside:
-                culled += 1
-                continue
-        is_leaf = node_left[node] < 0
-        as_item = is_leaf or (
-            lod_index_count[node] > 0
+        elif is_leaf or (
+            cut
+            and lod_index_count[node] > 0
             and _coarse_enough(node, node_center, node_radius, node_error, lod_w_row, lod_norm, ppu, lod_px)
-        )
-        if as_item:
-            # the range holding the item's first leaf start draws it (eqPly's rule for a straddling leaf)
+        ):
+            # eqPly's rule: an item straddling a range border belongs to the range holding its start
             if ns >= r0 and ns < r1:
                 item = node_leaf_start[node] if is_leaf else leaf_count + node
                 if test_small and _too_small(
@@ -352,6 +278,7 @@ def _cut_kernel(
                     if not is_leaf:
                         coarse += 1
         else:
+            # right first so the left subtree pops first: items come out in ascending leaf order
             stack[top] = node_right[node]
             inside[top] = fully
             top += 1
@@ -390,88 +317,44 @@ def cull_arrays(
     detail cut (module docstring); it needs ``node_center``, ``node_radius``, ``node_error`` and
     ``node_lod_index_count`` too, and the items it returns may be coarse nodes.
     """
-    if lod is not None and lod.lod_error > 0.0:
-        return _cull_with_cut(
-            node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, leaf_count, view_proj,
-            db_range, frustum_cull, small, node_center, node_radius, lod, node_error, node_lod_index_count,
-        )  # fmt: skip
     r0, r1 = float(db_range[0]), float(db_range[1])
     if not (0.0 <= r0 <= r1 <= 1.0):
         raise ValueError(f"db_range must satisfy 0 <= start <= end <= 1, got {tuple(db_range)}")
-    out = np.empty(max(int(leaf_count), 1), dtype=np.int32)
+    use_small = small is not None and small.min_pixels > 0.0
+    use_cut = lod is not None and lod.lod_error > 0.0
+    if use_small and (leaf_node is None or node_center is None or node_radius is None):
+        raise ValueError("small-feature culling needs leaf_node, node_center and node_radius")
+    if use_cut and (
+        node_center is None or node_radius is None or node_error is None or node_lod_index_count is None
+    ):
+        raise ValueError("the detail cut needs node_center, node_radius, node_error and node_lod_index_count")
     if frustum_cull:
         planes = frustum_planes(view_proj)
     else:
         planes = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (6, 1))  # every box fully inside
-    if small is not None and small.min_pixels > 0.0:
-        if leaf_node is None or node_center is None or node_radius is None:
-            raise ValueError("small-feature culling needs leaf_node, node_center and node_radius")
-        small_out = np.empty_like(out)
-        w_row = np.ascontiguousarray(small.w_row, dtype=np.float64)
-        ppr, min_px = float(small.pixels_per_radius), float(small.min_pixels)
-    else:
-        # placeholders of the right types: one compiled kernel serves both cases
-        small_out = np.empty(1, dtype=np.int32)
-        leaf_node = np.zeros(1, dtype=np.int32)
+    # placeholders of the right types where a test is off: one compiled kernel serves every case
+    if not (use_small or use_cut):
         node_center = np.zeros((1, 3), dtype=np.float32)
         node_radius = np.zeros(1, dtype=np.float32)
-        w_row = np.zeros(4, dtype=np.float64)
-        ppr, min_px = 0.0, 0.0
-    count, visited, culled, skipped, n_small = _cull_kernel(
-        node_lo,
-        node_hi,
-        node_range,
-        node_left,
-        node_right,
-        node_leaf_start,
-        node_leaf_end,
-        planes,
-        r0,
-        r1,
-        PLANE_EPSILON,
-        out,
-        leaf_node,
-        node_center,
-        node_radius,
-        w_row,
-        ppr,
-        min_px,
-        small_out,
-    )
-    small_ids = small_out[:n_small].copy()  # ascending: emitted in the same DFS order as leaf_ids
-    return CullResult(out[:count].copy(), int(visited), int(culled), int(skipped), small_ids)
-
-
-def _cull_with_cut(
-    node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, leaf_count, view_proj, db_range,
-    frustum_cull, small, node_center, node_radius, lod, node_error, node_lod_index_count,
-) -> CullResult:  # fmt: skip
-    r0, r1 = float(db_range[0]), float(db_range[1])
-    if not (0.0 <= r0 <= r1 <= 1.0):
-        raise ValueError(f"db_range must satisfy 0 <= start <= end <= 1, got {tuple(db_range)}")
-    if node_center is None or node_radius is None or node_error is None or node_lod_index_count is None:
-        raise ValueError("the detail cut needs node_center, node_radius, node_error and node_lod_index_count")
-    n_nodes = int(np.asarray(node_lo).shape[0])
-    out = np.empty(max(n_nodes, 1), dtype=np.int32)
-    small_out = np.empty_like(out)
-    if frustum_cull:
-        planes = frustum_planes(view_proj)
-    else:
-        planes = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (6, 1))
-    if small is not None and small.min_pixels > 0.0:
-        w_row, ppr, min_px = (
-            np.ascontiguousarray(small.w_row, np.float64),
-            float(small.pixels_per_radius),
-            float(small.min_pixels),
-        )
-    else:
-        w_row, ppr, min_px = np.zeros(4, dtype=np.float64), 0.0, 0.0
-    count, visited, culled, skipped, n_small, coarse = _cut_kernel(
-        node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, planes, r0, r1, PLANE_EPSILON,
-        out, node_center, node_radius, w_row, ppr, min_px, small_out, node_error, node_lod_index_count,
-        np.ascontiguousarray(lod.w_row, np.float64), float(lod.pixels_per_unit), float(lod.lod_error),
-        int(leaf_count),
+    if not use_small:
+        leaf_node = np.zeros(1, dtype=np.int32)
+    if not use_cut:
+        node_error = np.zeros(1, dtype=np.float32)
+        node_lod_index_count = np.zeros(1, dtype=np.int32)
+    w_row = np.ascontiguousarray(small.w_row, np.float64) if use_small else np.zeros(4, dtype=np.float64)
+    ppr, min_px = (float(small.pixels_per_radius), float(small.min_pixels)) if use_small else (0.0, 0.0)
+    lod_w_row = np.ascontiguousarray(lod.w_row, np.float64) if use_cut else np.zeros(4, dtype=np.float64)
+    ppu, lod_px = (float(lod.pixels_per_unit), float(lod.lod_error)) if use_cut else (0.0, 0.0)
+    # an item is a leaf or, under the cut, a coarse node: never more of them than nodes
+    capacity = int(np.asarray(node_lo).shape[0]) if use_cut else int(leaf_count)
+    out = np.empty(max(capacity, 1), dtype=np.int32)
+    small_out = np.empty_like(out) if use_small else np.empty(1, dtype=np.int32)
+    count, visited, culled, skipped, n_small, coarse = _walk_kernel(
+        node_lo, node_hi, node_range, node_left, node_right, node_leaf_start, node_leaf_end, planes, r0, r1,
+        PLANE_EPSILON, out, leaf_node, node_center, node_radius, w_row, ppr, min_px, small_out, node_error,
+        node_lod_index_count, lod_w_row, ppu, lod_px, int(leaf_count),
     )  # fmt: skip
+    # both lists ascending: emitted in the walk's DFS order
     return CullResult(
         out[:count].copy(), int(visited), int(culled), int(skipped), small_out[:n_small].copy(), int(coarse)
     )
