@@ -186,6 +186,46 @@ def survey(args) -> int:
     return 0
 
 
+def aliasing(args) -> int:
+    """How far the full-detail frame is from itself moved by a fraction of a pixel, and how far each
+    ``--errors`` value and full detail are from a supersampled truth (the mean of a 4x4 grid of
+    jittered full-detail frames): the scale against which a level of detail's image error reads."""
+    from parrender.mesh.model import load_model
+    from parrender.render.camera import fit_distance, frame_matrices, spin_camera
+
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    errors = [float(v) for v in args.errors.split(",")]
+    model = load_model(args.model)
+    run = SingleRun(model, (w, h), [0.0, *errors])
+    camera = spin_camera(0, distance=fit_distance(model.tree, w / h))
+
+    def frame(error, jitter=(0.0, 0.0)):
+        r = run.renderers[error]
+        r.render(frame_matrices(camera, run.tree, w, h, jitter=jitter), size=(w, h))
+        return r.read()
+
+    ref_c, ref_d = frame(0.0)
+    ref_bg = ref_d >= 1.0
+    print(
+        f"{model.name}: {run.tree.triangle_count:,} triangles, {int((~ref_bg).sum()):,} covered pixels at {w}x{h}"
+    )
+    for shift in (0.125, 0.25, 0.5):
+        c, d = frame(0.0, (shift, 0.0))
+        q = image_figures(c, ref_c, ref_bg, d >= 1.0)
+        print(f"full detail moved {shift:g} px against full detail: {100 * q['off']:.3f}% off, "
+              f"PSNR {q['psnr']:.1f} dB")  # fmt: skip
+    grid = (np.arange(4) + 0.5) / 4 - 0.5
+    truth = np.mean([frame(0.0, (dx, dy))[0].astype(np.float64) for dx in grid for dy in grid], axis=0)
+    truth = np.round(truth).astype(np.uint8)
+    for e in [0.0, *errors]:
+        c, d = frame(e)
+        q = image_figures(c, truth, ref_bg, d >= 1.0)
+        name = "full detail" if e == 0.0 else f"lod {e:g}"
+        print(f"{name} against the 16-sample truth: {100 * q['off']:.3f}% off, PSNR {q['psnr']:.1f} dB")
+    run.close()
+    return 0
+
+
 def main() -> int:
     """Parse the flags, run the rounds, print and optionally save the figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -208,7 +248,15 @@ def main() -> int:
         action="store_true",
         help="instead: time the hierarchy's build on the model's tree, 1 and 2 threads interleaved",
     )
+    ap.add_argument(
+        "--aliasing",
+        action="store_true",
+        help="instead: full detail against itself moved by 1/8-1/2 px, and each error value and full detail "
+        "against a 16-sample truth (single context, default view)",
+    )
     args = ap.parse_args()
+    if args.aliasing:
+        return aliasing(args)
     if args.survey:
         return survey(args)
     if args.build_rate:
