@@ -287,9 +287,10 @@ def test_a_count_the_machine_cannot_hold_is_refused_before_allocating(monkeypatc
     from parrender.mesh import budget
 
     monkeypatch.setattr(budget, "available_memory_bytes", lambda: 1 << 30)  # a 1 GiB machine
+    need = 10_000_000 * budget.BUILD_BYTES_PER_TRIANGLE / 2**30
     with pytest.raises(
         ValueError,
-        match=r"synth:sphere:10000000: 10,000,000 triangles need about 4\.7 GiB .* 1\.0 GiB available",
+        match=rf"synth:sphere:10000000: 10,000,000 triangles need about {need:.1f} GiB .* 1\.0 GiB available",
     ):
         synth.parse_synth_spec("synth:sphere:10000000")
     assert synth.parse_synth_spec("synth:sphere:1000").triangle_count > 0  # small ones still build

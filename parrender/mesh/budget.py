@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import os
 
-BUILD_BYTES_PER_TRIANGLE = 500
-"""Peak memory per triangle of generating a model and building its kd-tree (measured about 440 B:
-1.02 GB for 2M triangles against 0.24 GB for 200k), so a count the machine cannot hold is refused
-before anything is allocated."""
+BUILD_BYTES_PER_TRIANGLE = 250
+"""Peak memory per triangle of generating a model (or reading its PLY) and building its kd-tree and
+detail hierarchy, with a third of margin over the largest measured slope (docs/lod.md, "Scale"), so
+a count the machine cannot hold is refused before anything is allocated."""
 
 
 def memory_refusal(need: int, doing: str) -> str | None:
