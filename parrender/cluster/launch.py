@@ -5,8 +5,9 @@ whether this process is one rank of several (before MPI is even loaded), so that
 reported once, by rank 0, while the other ranks exit quietly with the same status
 (:func:`quiet_off_root`). :func:`start_cluster` then brings MPI up (``cluster.comm``), checks the
 config against the ranks started, compiles the plan, loads the model (rank 0 first: it may build the
-kd-tree cache the others then map), and starts this rank's part (``cluster.part``);
-``cluster.rank.RankLoop`` runs the frames.
+kd-tree cache the others then map) (:func:`open_cluster`), and starts this rank's part
+(``cluster.part``, :func:`start_part`); ``cluster.rank.RankLoop`` runs the frames. A repeated run
+(``bench --rounds``) opens the cluster once and starts a fresh part on every rank for each round.
 """
 
 from __future__ import annotations
@@ -171,29 +172,34 @@ def strategy_options(strategy, config) -> dict:
 
 @dataclass
 class ClusterSetup:
-    """A started rank: its communicator, the global plan, its part renderer, the strategy and the model."""
+    """An opened rank: its communicator, the global plan, the strategy and the model; its part
+    (``part``) and, once started (:func:`start_part`), the part's renderer."""
 
     comm: object
     plan: object
     ranks: tuple[int, ...]
-    renderer: object
+    renderer: object  # cluster.part.PartRenderer; None until start_part
     strategy: object
     strategy_name: str
     options: dict
     model: object
     load_s: float
     background: int
+    part: object = None  # cluster.part.RankPart
+    settings: object = None  # render.renderer.RenderSettings
+    depth_dtype: str = "float32"
 
 
-def start_cluster(config, size, settings, load_model) -> ClusterSetup:
-    """Bring this rank up for ``config`` at output ``size`` (see the module docstring).
+def open_cluster(config, size, settings, load_model) -> ClusterSetup:
+    """Bring this rank up for ``config`` at output ``size`` up to its part (see the module
+    docstring), without starting the part: ``renderer`` is None.
 
-    ``load_model()`` returns ``(model, load seconds)``. Errors before any rank renders are raised
-    (rank 0 reports them, the others stay quiet: :func:`quiet_off_root`); a rank that fails to load
-    the model rank 0 loaded aborts the job naming itself.
+    ``load_model()`` returns ``(model, load seconds)``. Errors here are raised (rank 0 reports them,
+    the others stay quiet: :func:`quiet_off_root`); a rank that fails to load the model rank 0
+    loaded aborts the job naming itself.
     """
     from parrender.cluster.compositing.registry import STRATEGIES
-    from parrender.cluster.part import PartRenderer, rank_part
+    from parrender.cluster.part import rank_part
     from parrender.decomp.compound import compile_plan
     from parrender.parallel.pixels import color_pixel
 
@@ -225,15 +231,37 @@ def start_cluster(config, size, settings, load_model) -> ClusterSetup:
             comm.abort(2, f"parrender: error: rank {comm.rank}: {exc}")
     background = color_pixel(getattr(settings, "background", (0.0, 0.0, 0.0, 1.0)))
     depth_dtype = "uint16" if config.engine.depth_transfer == "unorm16" else "float32"
-    renderer = PartRenderer(part, config, model, settings, background, depth_dtype)
+    return ClusterSetup(
+        comm, plan, ranks, None, strategy, name, options, model, load_s, background,
+        part=part, settings=settings, depth_dtype=depth_dtype,
+    )  # fmt: skip
+
+
+def start_part(setup: ClusterSetup, config):
+    """Start this rank's part of an opened cluster (a fresh ``PartRenderer``: an engine part's
+    workers anew); it is also ``setup.renderer``. From here on a failure is reported by the rank it
+    hits: a part that fails to start aborts the job naming this rank."""
+    from parrender.cluster.part import PartRenderer
+
+    renderer = PartRenderer(
+        setup.part, config, setup.model, setup.settings, setup.background, setup.depth_dtype
+    )
     global _running
     _running = True
     try:
         renderer.start()
     except Exception as exc:  # noqa: BLE001
         renderer.close()
-        comm.abort(2, f"parrender: error: rank {comm.rank}: {exc}")
-    return ClusterSetup(comm, plan, ranks, renderer, strategy, name, options, model, load_s, background)
+        setup.comm.abort(2, f"parrender: error: rank {setup.comm.rank}: {exc}")
+    setup.renderer = renderer
+    return renderer
+
+
+def start_cluster(config, size, settings, load_model) -> ClusterSetup:
+    """:func:`open_cluster`, then :func:`start_part`: a rank ready for ``cluster.rank.RankLoop``."""
+    setup = open_cluster(config, size, settings, load_model)
+    start_part(setup, config)
+    return setup
 
 
 @contextlib.contextmanager
@@ -244,3 +272,13 @@ def started(config, size, settings, load_model):
         yield setup
     finally:
         setup.renderer.close()
+
+
+@contextlib.contextmanager
+def part_started(setup: ClusterSetup, config):
+    """:func:`start_part` as a context manager that stops the part however it ends (one round)."""
+    renderer = start_part(setup, config)
+    try:
+        yield renderer
+    finally:
+        renderer.close()

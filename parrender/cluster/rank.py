@@ -170,11 +170,27 @@ class RankLoop:
         }
 
     # -- rank 0 ----------------------------------------------------------------------------------
-    def drive(self, frames: int, warmup: int, camera_at, on_image=None, progress=None) -> ClusterRun:
+    def drive(
+        self,
+        frames: int,
+        warmup: int,
+        camera_at,
+        on_image=None,
+        progress=None,
+        *,
+        label: str = "",
+        announce: bool = True,
+        slowdown: float = 0.0,
+    ) -> ClusterRun:
         """Rank 0: run ``warmup`` then ``frames`` frames; ``on_image(index, frame)`` sees each measured
         (H, W) uint32 frame. Ctrl-C ends the run early (``interrupted``); the caller then calls
-        :meth:`end_interrupted` once it has written what was measured."""
+        :meth:`end_interrupted` once it has written what was measured. ``label`` prefixes the
+        progress line (``round 2/3``); ``announce``: print the line mapping ranks to pids (a repeated
+        run prints it in its first round only: the ranks stay the same processes). ``slowdown``: the
+        planted-slowdown test aid (``measure.benchmark.planted_slowdown``), that share of each frame's
+        time slept inside its measured wall time."""
         run = ClusterRun()
+        prefix = f"{label} " if label else ""
         restore = _take_sigterm(self._rank0_sigterm)
         try:
             self.control.timeout_s, timeout = self.startup_timeout_s, self.control.timeout_s
@@ -182,12 +198,13 @@ class RankLoop:
             self.control.timeout_s = timeout
             run.rank_info = [self._startup_info()] + [statuses[r].info for r in sorted(statuses)]
             # MPI launchers report a vanished rank by its pid and host: this line says which rank that was
-            print(
-                "parrender: cluster: "
-                + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}" for i in run.rank_info),
-                file=sys.stderr,
-                flush=True,
-            )
+            if announce:
+                print(
+                    "parrender: cluster: "
+                    + ", ".join(f"rank {i['rank']} = pid {i['pid']} on {i['host']}" for i in run.rank_info),
+                    file=sys.stderr,
+                    flush=True,
+                )
             watcher = start_watcher(run.rank_info)
             if watcher is not None:
                 self.control.command(Watch(watcher))
@@ -197,7 +214,7 @@ class RankLoop:
                 index = number - warmup
                 if progress is not None:
                     progress.update(
-                        "frames " if measured else "warm-up",
+                        prefix + ("frames " if measured else "warm-up"),
                         index if measured else number,
                         frames if measured else warmup,
                     )
@@ -211,13 +228,17 @@ class RankLoop:
                 t2 = time.perf_counter()
                 out, stats = self._composite(image, number)
                 t3 = time.perf_counter()
+                end = t3
+                if slowdown:
+                    time.sleep(slowdown * (t3 - t0))
+                    end = time.perf_counter()
                 if previous is not None:
                     for r, status in statuses.items():
                         previous.ranks[r].composite = status.previous_composite
                 mine = self.renderer.last
                 record = ClusterFrame(
                     index,
-                    t3 - t0,
+                    end - t0,
                     t1 - t0,
                     t2 - t1,
                     t3 - t2,
