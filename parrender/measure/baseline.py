@@ -1,9 +1,10 @@
 """Regression checks against an earlier bench run (``bench --baseline old.json``, ``compare --baseline DIR``).
 
 A baseline is a ``parrender-bench`` JSON document (schema version 2 and later; 2 and 3 hold one
-round, 4 its ``rounds``). It is compared only with a run of the same model (content hash), config
-(name, mode, workers), output size and settings; anything else is refused in one line naming the
-first difference. The change is the ratio of the run's frame time to the baseline's (> 1: slower),
+round, 4 its ``rounds``) or a ``parrender-cluster-bench`` one (a run across MPI ranks: version 1
+holds one round, 2 its ``rounds``). It is compared only with a run of the same kind (on one machine,
+or over the same number of MPI ranks), model (content hash), config (name, mode, workers), output
+size and settings; anything else is refused in one line naming the first difference. The change is the ratio of the run's frame time to the baseline's (> 1: slower),
 each run's figure the median over its rounds of each round's lower quartile (``ROUND_QUANTILE``),
 with its 95% bootstrap interval (``statistics.independent_ratio``: over both runs' rounds when each
 has two rounds or more, else over their frames' lower quartiles). The run **regresses**
@@ -22,6 +23,11 @@ from parrender.measure.statistics import Estimate, independent_ratio
 
 BENCH_SCHEMA = "parrender-bench"
 READABLE_VERSIONS = (2, 3, 4)
+CLUSTER_SCHEMA = "parrender-cluster-bench"
+"""``bench`` across MPI ranks (``measure.cluster_bench.SCHEMA``)."""
+CLUSTER_READABLE_VERSIONS = (1, 2)
+READABLE = {BENCH_SCHEMA: READABLE_VERSIONS, CLUSTER_SCHEMA: CLUSTER_READABLE_VERSIONS}
+"""Every schema a baseline may have, with its readable versions."""
 DEFAULT_MAX_SLOWDOWN = 0.05
 """``--max-slowdown`` when not given: slower by more than 5% (and beyond noise) fails."""
 ROUND_QUANTILE = 0.25
@@ -56,12 +62,15 @@ def load_baseline(path) -> dict:
         raise ValueError(f"{path}: baseline not found") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a readable bench JSON file ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("schema") != BENCH_SCHEMA:
-        raise ValueError(f"{path}: not a parrender bench JSON file (schema {BENCH_SCHEMA!r} expected)")
-    if doc.get("schema_version") not in READABLE_VERSIONS:
+    if not isinstance(doc, dict) or doc.get("schema") not in READABLE:
         raise ValueError(
-            f"{path}: bench schema version {doc.get('schema_version')!r} cannot be read as a baseline "
-            f"(readable: {', '.join(map(str, READABLE_VERSIONS))})"
+            f"{path}: not a parrender bench JSON file (schema {BENCH_SCHEMA!r} or {CLUSTER_SCHEMA!r} expected)"
+        )
+    versions = READABLE[doc["schema"]]
+    if doc.get("schema_version") not in versions:
+        raise ValueError(
+            f"{path}: {doc['schema']} schema version {doc.get('schema_version')!r} cannot be read as a "
+            f"baseline (readable: {', '.join(map(str, versions))})"
         )
     if not doc.get("frames") and not doc.get("rounds"):
         raise ValueError(f"{path}: the baseline measured no frames")
@@ -69,10 +78,12 @@ def load_baseline(path) -> dict:
 
 
 def identity(doc: dict) -> dict:
-    """What must match between a run and its baseline: model, config, size and settings."""
+    """What must match between a run and its baseline: where it ran (``ranks``: the MPI ranks of a
+    cluster run, None on one machine), model, config, size and settings."""
     model, config = doc.get("model") or {}, doc.get("config") or {}
     settings = {k: v for k, v in (doc.get("settings") or {}).items() if k not in IGNORED_SETTINGS}
     return {
+        "ranks": doc.get("ranks"),
         "model": model.get("content_hash") or model.get("name"),
         "config": (config.get("name"), config.get("mode"), config.get("workers")),
         "size": list(doc.get("size") or []),
@@ -84,6 +95,8 @@ def mismatch(run: dict, base: dict) -> str | None:
     """The first difference between two documents' identities (None: comparable). Settings are
     compared on the keys both record, so an older baseline without a newer knob still compares."""
     a, b = identity(run), identity(base)
+    if a["ranks"] != b["ranks"]:
+        return f"where it ran differs: {_where(a['ranks'])} in this run, {_where(b['ranks'])} in the baseline"
     names = {"model": "model", "config": "config (name, mode, workers)", "size": "size"}
     for key, name in names.items():
         if a[key] != b[key]:
@@ -97,6 +110,10 @@ def mismatch(run: dict, base: dict) -> str | None:
     return None
 
 
+def _where(ranks) -> str:
+    return "one machine" if ranks is None else f"{ranks} MPI ranks"
+
+
 def _show(value) -> str:
     if isinstance(value, tuple):
         return "/".join(map(str, value))
@@ -106,11 +123,12 @@ def _show(value) -> str:
 
 
 def rounds_ms(doc: dict) -> list[list[float]]:
-    """A bench document's frame times in ms per round (a version 2 or 3 file: one round)."""
+    """A bench document's frame times in ms per round (a bench version 2 or 3 file, or a cluster
+    version 1 file: one round, whose frames say ``wall`` or, across ranks, ``wall_s``)."""
     rounds = doc.get("rounds")
     if rounds:
         return [list(map(float, r["frames_ms"])) for r in rounds if r.get("frames_ms")]
-    return [[1000.0 * float(f["wall"]) for f in doc.get("frames") or []]]
+    return [[1000.0 * float(f["wall"] if "wall" in f else f["wall_s"]) for f in doc.get("frames") or []]]
 
 
 @dataclass(frozen=True)

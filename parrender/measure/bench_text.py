@@ -143,17 +143,25 @@ def format_report(result: BenchResult) -> str:
 
 def rounds_lines(result: BenchResult) -> list[str]:
     """The repeated rounds (each in a fresh engine), the interval's basis and the machine's noise."""
+    return judged_lines(
+        result.statistics, len(result.rounds or [0]), "engine" if result.engine else "context",
+        result.noise, result.baseline,
+    )  # fmt: skip
+
+
+def judged_lines(statistics, rounds: int, fresh: str, noise, baseline) -> list[str]:
+    """The lines of a judged run (``benchmark.Assessment``'s data; on one machine or across MPI
+    ranks): its ``rounds``, each in a fresh ``fresh`` (``engine``, ``context``, ...), their FPS and
+    the interval's basis, the spread, the machine's load and the baseline check."""
     lines = []
-    st = result.statistics
+    st = statistics
     if st and st.get("fps"):
         fps = st["fps"]
         interval = fps.get("interval")
         lines.append("")
-        rounds = [f"{1000.0 / m:.2f}" if m else "-" for m in st["round_frame_ms"]]
+        per_round = [f"{1000.0 / m:.2f}" if m else "-" for m in st["round_frame_ms"]]
         lines.append(
-            f"{'rounds':<{LABEL_W}}{len(result.rounds or [0]):>11}   "
-            f"(each in a fresh {'engine' if result.engine else 'context'}; FPS per round: "
-            f"{', '.join(rounds)})"
+            f"{'rounds':<{LABEL_W}}{rounds:>11}   (each in a fresh {fresh}; FPS per round: {', '.join(per_round)})"
         )
         if interval:
             lines.append(
@@ -163,7 +171,7 @@ def rounds_lines(result: BenchResult) -> list[str]:
         if st.get("spread") is not None:
             what = "rounds' range" if st["spread_over"] == "rounds" else "frames' interquartile range"
             lines.append(f"{'spread':<{LABEL_W}}{st['spread'] * 100:>10.1f}%   ({what} / median)")
-    nz = result.noise
+    nz = noise
     if nz:
         load = [x for x in (nz.get("load_before"), nz.get("load_after")) if x]
         if load:
@@ -171,8 +179,8 @@ def rounds_lines(result: BenchResult) -> list[str]:
                 f"{'load average':<{LABEL_W}}{load[0][0]:>11.2f}{load[-1][0]:>10.2f}   (before / after, "
                 f"{nz['cores']} usable cores{'; busy' if nz['busy'] else ''})"
             )
-    if result.baseline:
-        lines.append(f"{'baseline':<{LABEL_W}}   {result.baseline['text']}")
+    if baseline:
+        lines.append(f"{'baseline':<{LABEL_W}}   {baseline['text']}")
     return lines
 
 

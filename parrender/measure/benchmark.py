@@ -492,26 +492,53 @@ def stage_medians(summary: dict) -> dict:
     return stages
 
 
-def assess(result: BenchResult, before: dict, after: dict, base_doc: dict | None = None,
-           base_name: str = "baseline", max_slowdown: float = 0.05) -> None:  # fmt: skip
-    """Fill ``result``'s statistics (over its rounds), noise record, baseline check (against
-    ``base_doc``, a bench document; None: none) and verdict; ``before``/``after``:
-    ``noise.machine_state()`` around the rounds."""
+@dataclass(frozen=True)
+class Assessment:
+    """A repeated run judged, as plain JSON data: its statistics over the rounds
+    (``statistics.SettingFigures.to_json``), the machine's noise (``noise.NoiseRecord.to_json``),
+    the verdict, and the check against a baseline file (None: none was given)."""
+
+    statistics: dict
+    noise: dict
+    verdict: dict
+    baseline: dict | None
+
+
+def assess_rounds(name: str, rounds_ms, stages_ms: dict, before: dict, after: dict, base_doc: dict | None = None,
+                  base_name: str = "baseline", max_slowdown: float = 0.05, stages=None) -> Assessment:  # fmt: skip
+    """The ``Assessment`` of a run called ``name`` from its frame times in ms per round (each round
+    in a fresh engine, or on a cluster a fresh part on every rank), its stage medians (``stages_ms``,
+    "frame" included; ``stages``: the keys the verdict may name, default the engine's), the
+    ``noise.machine_state()`` before and after the rounds, and ``base_doc`` (a bench document; None:
+    no baseline). One judgement for every bench, on one machine or across MPI ranks."""
     from parrender.measure import baseline as baselines
     from parrender.measure.noise import judge
     from parrender.measure.statistics import setting_figures
-    from parrender.measure.verdict import bench_verdict
+    from parrender.measure.verdict import FRAME_STAGES, bench_verdict
 
-    name = result.config.get("name", "run")
-    figures = setting_figures(name, result.rounds_ms())
+    figures = setting_figures(name, rounds_ms)
     record = judge(before, after, {name: figures.spread}, figures.spread_over)
-    result.statistics = figures.to_json()
-    result.noise = record.to_json()
     check = None
     if base_doc is not None:
-        check = baselines.check(result.rounds_ms(), baselines.rounds_ms(base_doc), max_slowdown, base_name)
-        result.baseline = check.to_json()
-    summary = summarize(result.frames)
-    result.verdict = bench_verdict(
-        name, figures, stage_medians(summary), None if check is None else check.text()
-    ).to_json()
+        check = baselines.check(rounds_ms, baselines.rounds_ms(base_doc), max_slowdown, base_name)
+    verdict = bench_verdict(
+        name, figures, stages_ms, None if check is None else check.text(), stages=stages or FRAME_STAGES
+    )
+    return Assessment(
+        figures.to_json(), record.to_json(), verdict.to_json(), None if check is None else check.to_json()
+    )
+
+
+def assess(result: BenchResult, before: dict, after: dict, base_doc: dict | None = None,
+           base_name: str = "baseline", max_slowdown: float = 0.05) -> None:  # fmt: skip
+    """Fill ``result``'s statistics (over its rounds), noise record, baseline check (against
+    ``base_doc``, a bench document; None: none) and verdict (``assess_rounds``); ``before``/``after``:
+    ``noise.machine_state()`` around the rounds."""
+    judged = assess_rounds(
+        result.config.get("name", "run"), result.rounds_ms(), stage_medians(summarize(result.frames)),
+        before, after, base_doc, base_name, max_slowdown,
+    )  # fmt: skip
+    result.statistics = judged.statistics
+    result.noise = judged.noise
+    result.baseline = judged.baseline
+    result.verdict = judged.verdict

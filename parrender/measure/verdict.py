@@ -196,10 +196,10 @@ def simplest_within_noise(contenders: list[Contender], baseline: str) -> tuple[C
 FRAME_STAGES = ("cull", "draw", "readback", "sync", "composite", "assemble", "upscale")
 
 
-def largest_stage(stages_ms: dict) -> tuple[str, float] | None:
-    """The stage with the largest median and its share of the median frame (None: no frame)."""
+def largest_stage(stages_ms: dict, stages=FRAME_STAGES) -> tuple[str, float] | None:
+    """The stage of ``stages`` with the largest median and its share of the median frame (None: no frame)."""
     frame = stages_ms.get("frame") or 0.0
-    shares = {s: (stages_ms.get(s) or 0.0) / frame for s in FRAME_STAGES if frame > 0}
+    shares = {s: (stages_ms.get(s) or 0.0) / frame for s in stages if frame > 0}
     if not shares:
         return None
     stage = max(shares, key=shares.get)
@@ -207,16 +207,21 @@ def largest_stage(stages_ms: dict) -> tuple[str, float] | None:
 
 
 def bench_verdict(
-    name: str, figures: SettingFigures, stages_ms: dict, baseline_text: str | None = None
+    name: str,
+    figures: SettingFigures,
+    stages_ms: dict,
+    baseline_text: str | None = None,
+    stages=FRAME_STAGES,
 ) -> Verdict:
-    """The verdict of one bench run: its FPS with the interval, the stage that takes most of its
-    frame, and the change against a baseline where one was given (``baseline.BaselineCheck.text``)."""
+    """The verdict of one bench run: its FPS with the interval, the stage of ``stages`` that takes
+    most of its frame (a cluster run names its own stages), and the change against a baseline where
+    one was given (``baseline.BaselineCheck.text``)."""
     verdict = Verdict(fastest=name)
     if figures.fps is None:
         verdict.sentences.append(f"{name}: no frames measured.")
         return verdict
     first = f"{name} renders at {_ci(figures.fps, ' FPS')}"
-    stage = largest_stage(stages_ms)
+    stage = largest_stage(stages_ms, stages)
     if stage is not None:
         first += f"; {STAGE_NAMES.get(stage[0], stage[0])} takes {stage[1] * 100:.0f}% of its median frame"
     verdict.sentences.append(first + ".")
