@@ -4,6 +4,7 @@ composited depth, and the one-line errors (no mpi4py, ranks not started)."""
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import subprocess
 import sys
@@ -470,3 +471,133 @@ def test_cluster_bench_reports_the_render_imbalance_and_the_final_split():
     text = format_report(result)
     assert "render imbalance between ranks (max / mean): median 1.25" in text
     assert "balance load, final split [0.000, 0.750) | [0.750, 1.000)" in text
+
+
+def _crafted_cluster_result(walls_per_round, name="cluster-db-2"):
+    """A ``ClusterBenchResult`` of crafted rounds (per round, each frame's wall seconds; rank 0's part
+    half of the frame), combined and judged as ``bench --rounds`` does on rank 0."""
+    from types import SimpleNamespace
+
+    from parrender.cluster.compositing.registry import STRATEGIES
+    from parrender.cluster.launch import strategy_options
+    from parrender.cluster.rank import ClusterFrame, ClusterRun, RankFrameStats
+    from parrender.measure.cluster_bench import ClusterBenchResult, combine_runs, config_info
+
+    config = config_of("mode = 'db'\nchildren = [{ node = 0 }, { node = 1 }]")
+    plan = compile_plan(config, (64, 32))
+    setup = SimpleNamespace(
+        plan=plan,
+        comm=SimpleNamespace(size=2),
+        strategy_name="radix-k",
+        ranks=(0, 1),
+        options=strategy_options(STRATEGIES["radix-k"], config),
+    )
+    info = [{"rank": 0, "kind": "task", "startup_s": 0.1}, {"rank": 1, "kind": "task", "startup_s": 0.2}]
+    runs = [
+        ClusterRun(
+            [
+                ClusterFrame(i, w, w / 2, w / 10, w / 5, [RankFrameStats(0, w / 2), RankFrameStats(1, w / 2)])
+                for i, w in enumerate(walls)
+            ],
+            info,
+            complete=True,
+        )
+        for walls in walls_per_round
+    ]
+    combined = combine_runs(runs, len(runs))
+    described = dict(config_info(config, setup), name=name)
+    return ClusterBenchResult(
+        config=described,
+        model={"name": "m", "content_hash": "abc"},
+        settings={"shading": "phong"},
+        size=(64, 32),
+        ranks=2,
+        frames_requested=len(walls_per_round[0]),
+        warmup=0,
+        camera="",
+        run=combined.run,
+        rounds_requested=len(runs),
+        rounds=combined.rounds,
+        frame_rounds=combined.frame_rounds,
+    )
+
+
+def _judge(result, base_doc=None):
+    from parrender.measure.benchmark import assess_rounds
+    from parrender.measure.cluster_bench import VERDICT_STAGES
+
+    state = {"load_average": [0.5, 0.5, 0.5], "cpu_mhz": None}
+    judged = assess_rounds(
+        result.config["name"], result.rounds_ms(), result.stage_medians(), state, state, base_doc,
+        "base.json", 0.05, stages=tuple(VERDICT_STAGES.values()),
+    )  # fmt: skip
+    result.statistics, result.noise, result.verdict, result.baseline = (
+        judged.statistics,
+        judged.noise,
+        judged.verdict,
+        judged.baseline,
+    )
+    return result
+
+
+def test_cluster_bench_rounds_are_judged_by_the_shared_statistics_and_read_back_as_a_baseline(tmp_path):
+    from parrender.measure import baseline
+    from parrender.measure.cluster_bench import SCHEMA, SCHEMA_VERSION, format_report
+
+    assert baseline.CLUSTER_SCHEMA == SCHEMA and SCHEMA_VERSION in baseline.CLUSTER_READABLE_VERSIONS
+    result = _judge(_crafted_cluster_result([[0.010, 0.011, 0.012], [0.020, 0.021, 0.022]]))
+    doc = result.to_json([])
+    assert doc["schema_version"] == 2 and doc["rounds_requested"] == 2
+    assert np.allclose([r["frames_ms"] for r in doc["rounds"]], [[10, 11, 12], [20, 21, 22]])
+    assert doc["rounds"][0]["startup_s"] == 0.2  # the slowest rank's part start-up
+    assert [f["round"] for f in doc["frames"]] == [0, 0, 0, 1, 1, 1]
+    interval = doc["statistics"]["fps"]["interval"]
+    assert interval["over"] == "rounds" and interval["n"] == 2 and interval["low"] < interval["high"]
+    assert doc["noise"]["load_before"] == [0.5, 0.5, 0.5] and doc["baseline"] is None
+    # the verdict names a cluster stage: rank 0's part is half of every frame
+    assert doc["verdict"]["text"].startswith("cluster-db-2 renders at ")
+    assert "rank 0's part takes 50% of its median frame" in doc["verdict"]["text"]
+    text = format_report(result)
+    assert text.startswith("verdict: cluster-db-2 renders at ")
+    assert "(each in a fresh part on every rank; FPS per round: 90.91, 47.62)" in text
+    # the document is a baseline for a later cluster run: read back, the same rounds
+    path = tmp_path / "base.json"
+    path.write_text(json.dumps(doc))
+    base_doc = baseline.load_baseline(path)
+    assert np.allclose(baseline.rounds_ms(base_doc), result.rounds_ms())
+    assert baseline.mismatch(doc, base_doc) is None
+    slower = _judge(_crafted_cluster_result([[0.030, 0.031, 0.032], [0.040, 0.041, 0.042]]), base_doc)
+    assert slower.baseline["regressed"] and "regression" in slower.verdict["text"]
+    same = _judge(_crafted_cluster_result([[0.010, 0.011, 0.012], [0.020, 0.021, 0.022]]), base_doc)
+    assert not same.baseline["regressed"]
+    assert "ranks" in format_report(same) and "against base.json" in format_report(same)
+
+
+def test_a_cluster_baseline_is_refused_for_a_run_elsewhere_in_one_line():
+    from parrender.measure import baseline
+
+    doc = _crafted_cluster_result([[0.01, 0.011]]).to_json([])
+    one_machine = {k: v for k, v in doc.items() if k != "ranks"}
+    why = baseline.mismatch(one_machine, doc)
+    assert why == "where it ran differs: one machine in this run, 2 MPI ranks in the baseline"
+    assert baseline.mismatch(dict(doc, ranks=4), doc).startswith("where it ran differs: 4 MPI ranks")
+    assert "\n" not in why
+
+
+def test_a_cluster_bench_document_of_version_1_reads_as_one_round(tmp_path):
+    from parrender.measure import baseline
+
+    path = tmp_path / "v1.json"
+    path.write_text(
+        json.dumps(
+            {
+                "schema": "parrender-cluster-bench",
+                "schema_version": 1,
+                "frames": [{"wall_s": 0.01}, {"wall_s": 0.02}],
+            }
+        )
+    )
+    assert np.allclose(baseline.rounds_ms(baseline.load_baseline(path)), [[10.0, 20.0]])
+    path.write_text(json.dumps({"schema": "parrender-cluster-bench", "schema_version": 9, "frames": [{}]}))
+    with pytest.raises(ValueError, match="parrender-cluster-bench schema version 9 cannot be read"):
+        baseline.load_baseline(path)

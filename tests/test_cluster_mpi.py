@@ -425,3 +425,70 @@ def test_a_cluster_config_without_mpiexec_leaves_no_shared_memory():
     )
     assert result.returncode == 2 and "1 rank (0) started" in result.stderr, result.stderr
     assert not mpi_segments() - before, f"left in /dev/shm: {sorted(mpi_segments() - before)}"
+
+
+# -- rounds, baselines and JUnit across ranks ------------------------------------------------------
+def test_bench_rounds_baseline_and_junit_across_ranks(tmp_path, cache_dir):
+    """``--rounds 2`` gives two rounds and an interval over them; the JSON is a baseline for a later
+    cluster run, which passes unchanged and fails (exit 1 from mpiexec) with a planted slowdown far
+    beyond the threshold (a twentyfold frame time against a 400% threshold, so that neither outcome
+    hangs on the machine's load); a baseline of another size, or given to a run on one machine, is
+    one line and exit 2. One test, few launches: each starts MPI and a context on every rank."""
+    import xml.etree.ElementTree as ET
+
+    from parrender.measure.benchmark import PLANTED_SLOWDOWN_ENV
+
+    args = [
+        "-m", "parrender.cli", "bench", MODEL, "-c", str(CONFIGS / "cluster-db-2.toml"),
+        "--frames", "3", "--warmup", "1", "--rounds", "2", "--max-slowdown", "400%",
+    ]  # fmt: skip
+    tiny = ["--size", "64x48"]
+    base, again, passed, failed = (tmp_path / n for n in ("base.json", "again.json", "ok.xml", "slow.xml"))
+    cache = {"PARRENDER_CACHE_DIR": str(cache_dir)}
+
+    first = mpiexec(2, *args, *tiny, "--json", str(base), extra_env=cache)
+    assert first.returncode == 0, first.stderr[-3000:]
+    doc = json.loads(base.read_text())
+    assert doc["schema"] == "parrender-cluster-bench" and doc["rounds_requested"] == 2
+    assert [len(r["frames_ms"]) for r in doc["rounds"]] == [3, 3]
+    assert [f["round"] for f in doc["frames"]] == [0, 0, 0, 1, 1, 1]
+    interval = doc["statistics"]["fps"]["interval"]
+    assert interval["over"] == "rounds" and interval["n"] == 2
+    assert doc["noise"]["load_before"] is not None and "busy" in doc["noise"]
+    assert first.stdout.startswith("verdict: cluster-db-2 renders at "), first.stdout[:500]
+    announced = [
+        line for line in first.stderr.splitlines() if line.startswith("parrender: cluster: rank 0 = pid")
+    ]
+    assert len(announced) == 1, first.stderr  # the ranks stay the same processes from round to round
+
+    same = mpiexec(
+        2, *args, *tiny, "--baseline", str(base), "--junit", str(passed), "--json", str(again), extra_env=cache
+    )  # fmt: skip
+    assert same.returncode == 0, same.stderr[-3000:]
+    check = json.loads(again.read_text())["baseline"]
+    assert check["regressed"] is False and check["change"]["interval"]["over"] == "rounds"
+    case = ET.parse(passed).getroot().find("testsuite/testcase")
+    assert case.get("name") == "cluster-db-2 vs base.json" and case.find("failure") is None
+
+    slow = mpiexec(
+        2, *args, *tiny, "--baseline", str(base), "--junit", str(failed),
+        extra_env={**cache, PLANTED_SLOWDOWN_ENV: "19"},
+    )  # fmt: skip
+    assert slow.returncode == 1, slow.stderr[-3000:]
+    assert "parrender: regression: against " in slow.stderr
+    suite = ET.parse(failed).getroot().find("testsuite")
+    assert suite.get("failures") == "1" and "regression" in suite.find("testcase/failure").get("message")
+
+    other = mpiexec(2, *args, "--size", "32x24", "--baseline", str(base), extra_env=cache)
+    assert other.returncode == 2, other.stderr
+    lines = [line for line in program_lines(other.stderr) if line.strip()]
+    assert len(lines) == 1 and "not a baseline of this run: size differs: 32x24" in lines[0], other.stderr
+
+    alone = {k: v for k, v in env().items() if not k.startswith(("PMI_", "OMPI_COMM_", "PMIX_", "SLURM_"))}
+    single = subprocess.run(
+        [sys.executable, "-m", "parrender.cli", "bench", MODEL, *tiny, "--frames", "3", "--baseline", str(base)],
+        cwd=REPO, env={**alone, **cache}, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    lines = [line for line in single.stderr.splitlines() if line.strip()]
+    assert single.returncode == 2 and len(lines) == 1, single.stderr
+    assert "where it ran differs: one machine in this run, 2 MPI ranks in the baseline" in lines[0]

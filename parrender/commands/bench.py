@@ -58,6 +58,8 @@ Ctrl-C stops the run, writes what was measured (JSON "complete": false) and exit
 bootstrap of the median over the rounds (one round: over its frames, which share the machine's
 state and so understate the noise). --baseline OLD.json compares with an earlier run: the frame
 time's change with its interval, exit 1 when slower beyond both --max-slowdown and the noise.
+Under mpiexec (a cluster config) the same: each round starts every rank's part afresh, and rank 0
+prints, writes and decides the exit status every rank returns.
 """
 
 
@@ -136,7 +138,7 @@ def _run(args) -> int:
     from parrender.measure.baseline import load_baseline
     from parrender.measure.bench_text import format_report
     from parrender.measure.benchmark import assess, combine_rounds, planted_slowdown, run_benchmark
-    from parrender.measure.noise import machine_state, warn_if_busy
+    from parrender.measure.noise import machine_state
     from parrender.measure.run import Progress
     from parrender.parallel.engine import WorkerError
 
@@ -199,14 +201,24 @@ def _run(args) -> int:
     print(format_report(result))
     _print_samples(result, args.idle_aa)
     _write_outputs(args, result)
-    warn_if_busy(result.noise)
-    regressed = bool(result.baseline and result.baseline["regressed"])
-    if args.junit is not None:
-        _write_junit(args.junit, result)
+    code = _judged_exit(args, result, sum(rec.wall for rec in result.frames), result.interrupted)
     if result.interrupted:
         report_stopped()
         return INTERRUPTED_EXIT
-    if regressed:
+    return code
+
+
+def _judged_exit(args, result, measured_s: float, interrupted: bool) -> int:
+    """What every bench does once its report and files are out, on one machine or on rank 0 of a
+    cluster run: the busy-machine warning, ``--junit``, and the exit status (1 on a regression
+    against ``--baseline``, else 0; an interrupted run's status is the interruption's).
+    ``result``: a ``BenchResult`` or ``ClusterBenchResult``."""
+    from parrender.measure.noise import warn_if_busy
+
+    warn_if_busy(result.noise)
+    if args.junit is not None:
+        _write_junit(args.junit, result, measured_s)
+    if result.baseline and result.baseline["regressed"] and not interrupted:
         print(f"parrender: regression: {result.baseline['text']}", file=sys.stderr)
         return REGRESSION_EXIT
     return 0
@@ -232,7 +244,7 @@ def _refuse_other_baseline(args, base_doc, model, config, size, settings, load_s
         raise ValueError(f"{args.baseline}: not a baseline of this run: {why}")
 
 
-def _write_junit(path, result) -> None:
+def _write_junit(path, result, measured_s: float) -> None:
     """The run's verdict (and its baseline check) as JUnit XML."""
     from parrender.measure.junit import Case, write_junit
 
@@ -241,7 +253,7 @@ def _write_junit(path, result) -> None:
     case = Case(
         name=f"{name} vs {Path(base['baseline']).name}" if base else f"{name}",
         classname=f"parrender.bench.{result.model.get('name', 'model')}",
-        time_s=sum(rec.wall for rec in result.frames),
+        time_s=measured_s,
         output=result.verdict["text"] if result.verdict else "",
         failure=base["text"] if base and base["regressed"] else None,
     )
@@ -259,9 +271,6 @@ def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
         ("--freeze-balance", args.freeze_balance),
         ("--idle-aa", args.idle_aa),
         ("--aa N > 1", config.render.apply(settings).aa > 1),
-        ("--rounds N > 1", args.rounds > 1),
-        ("--baseline", args.baseline is not None),
-        ("--junit", args.junit is not None),
     ):
         if given:
             raise ValueError(
@@ -272,6 +281,8 @@ def _run_cluster(args, config, size, settings, camera_path, progress) -> int:
         load_model=lambda: load_model_showing_progress(args, progress),
         cameras=lambda model: camera_sequence(camera_path, args.view, args.frame, fit=(model.tree, size)),
         json=args.json, csv=args.csv, progress=progress,
+        rounds=args.rounds, baseline=args.baseline, max_slowdown=args.max_slowdown,
+        finish=lambda result: _judged_exit(args, result, result.measured_s(), result.run.interrupted),
     ))  # fmt: skip
 
 
