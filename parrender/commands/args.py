@@ -218,6 +218,32 @@ def apply_engine_arguments(config, args):
 
 
 # -- balance -------------------------------------------------------------------------------------
+def _demo_colors_choice(text: str) -> str:
+    from parrender.render.levels import DEMO_COLORS
+
+    if text not in DEMO_COLORS:
+        raise argparse.ArgumentTypeError(
+            f"expected {' or '.join(DEMO_COLORS)}, got {text!r} (the flag alone means workers; "
+            "give the model before it, or write --demo-colors=workers)"
+        )
+    return text
+
+
+def add_demo_colors_argument(parser: argparse.ArgumentParser) -> None:
+    """``--demo-colors [workers|levels]``: each worker's part in its own colour (the flag alone), or
+    each drawn node in the colour of its tree depth, which shows the detail cut."""
+    parser.add_argument(
+        "--demo-colors",
+        nargs="?",
+        const="workers",
+        default=None,
+        type=_demo_colors_choice,
+        metavar="workers|levels",
+        help="tint each worker's part with its own colour (alone or 'workers'), or with 'levels' paint "
+        "every drawn node in the colour of its kd-tree depth: the detail cut of --lod-error made visible",
+    )
+
+
 def add_balance_arguments(parser: argparse.ArgumentParser, freeze: bool = True) -> None:
     """``--balance MODE`` (replaces the config's ``balance.mode``) and, for runs of many frames,
     ``--freeze-balance`` (the split moves during the warm-up only)."""

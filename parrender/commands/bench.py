@@ -17,6 +17,7 @@ from parrender import knobs
 from parrender.commands.args import (
     add_balance_arguments,
     add_camera_arguments,
+    add_demo_colors_argument,
     add_model_arguments,
     add_run_arguments,
     apply_balance_arguments,
@@ -79,9 +80,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     add_run_arguments(parser)
     add_balance_arguments(parser)
     add_camera_arguments(parser)
-    parser.add_argument(
-        "--demo-colors", action="store_true", help="tint each worker's part with its own colour"
-    )
+    add_demo_colors_argument(parser)
     parser.add_argument(
         "--no-engine",
         action="store_true",

@@ -9,6 +9,7 @@ from pathlib import Path
 from parrender.commands.args import (
     add_balance_arguments,
     add_camera_arguments,
+    add_demo_colors_argument,
     add_model_arguments,
     add_render_arguments,
     apply_balance_arguments,
@@ -61,9 +62,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     parser.add_argument(
         "--depth", type=Path, default=None, help="also write the depth buffer as .npy (no -c)"
     )
-    parser.add_argument(
-        "--demo-colors", action="store_true", help="tint each worker's part with its own colour"
-    )
+    add_demo_colors_argument(parser)
     add_camera_arguments(parser)
     add_render_arguments(parser)
     # one frame: the balancer settles over BALANCE_SETTLE_FRAMES of the same camera first, so
@@ -119,6 +118,7 @@ def wrote_line(args, details: str) -> str:
 
 def _run(args) -> int:
     from parrender.render.accumulate import render_accumulated
+    from parrender.render.levels import demo_color_mode, sum_levels
     from parrender.render.single import render_frame, write_png
 
     args.output_is_default = args.output is None
@@ -150,19 +150,22 @@ def _run(args) -> int:
             return _render_across_ranks(args, config, camera_path)
     model = load_model_from_args(args)
     camera = camera_from_args(args, model.tree, camera_path)
-    settings = render_settings_from_args(args, **({"color_mode": "demo"} if args.demo_colors else {}))
+    color_mode = {"color_mode": demo_color_mode(args.demo_colors)} if args.demo_colors else {}
+    settings = render_settings_from_args(args, **color_mode)
     if args.config is None:
         if settings.aa > 1:
             if args.depth is not None:
                 raise ValueError("--depth writes one sample's depth: it cannot go with --aa > 1")
-            color, _ = render_accumulated(
-                lambda jitter: (
-                    render_frame(model.tree, camera, size=args.size, settings=settings, jitter=jitter).color
-                ),
-                settings.aa,
-            )
+
+            def sample(jitter):
+                frame = render_frame(model.tree, camera, size=args.size, settings=settings, jitter=jitter)
+                return frame.color, frame.result
+
+            color, results = render_accumulated(sample, settings.aa)
             write_png(args.output, color)
             print(wrote_line(args, f"{args.size[0]}x{args.size[1]}, {settings.aa} samples a pixel"))
+            drawn = results[0]  # the legend counts the first sample's draw
+            _print_legend(settings, drawn.level_nodes, drawn.level_triangles, "drawn (first sample)")
             return _expect(args, color)
         frame = render_frame(model.tree, camera, size=args.size, settings=settings)
         write_png(args.output, frame.color)
@@ -175,6 +178,7 @@ def _run(args) -> int:
                 args, f"{args.size[0]}x{args.size[1]}, {frame.result.triangle_count:,} triangles drawn"
             )
         )
+        _print_legend(settings, frame.result.level_nodes, frame.result.level_triangles, "drawn")
         return _expect(args, frame.color)
     from parrender.measure.antialias import AntiAliased
     from parrender.parallel.pipeline import open_engine
@@ -198,7 +202,26 @@ def _run(args) -> int:
             f"frame {timings.total * 1000:.1f} ms, start-up {engine.startup_s:.2f} s",
         )
     )
+    drew = [w for w in timings.workers if w is not None]
+    whose = f"drawn, summed over the {engine.plan.worker_count} workers' tasks" + (
+        f" and {timings.samples} samples" if timings.samples > 1 else ""
+    )
+    _print_legend(
+        engine.settings,
+        sum_levels(w.level_nodes for w in drew),
+        sum_levels(w.level_triangles for w in drew),
+        whose,
+    )
     return _expect(args, image)
+
+
+def _print_legend(settings, level_nodes, level_triangles, whose: str) -> None:
+    """Under ``--demo-colors levels``: which colour each tree depth has, and what the frame drew there."""
+    if settings.color_mode != "levels":
+        return
+    from parrender.render.levels import legend_lines
+
+    print("\n".join(legend_lines(level_nodes, level_triangles, settings.lod_error, whose)))
 
 
 def _render_across_ranks(args, config, camera_path) -> int:

@@ -26,11 +26,14 @@ import numpy as np
 
 from parrender.measure.inprocess import OneFrameInFlight
 from parrender.parallel.stats import TIME_FIELDS, TaskFrameStats
+from parrender.render.levels import sum_levels
 
 FRAME_TIME_FIELDS = ("send", "render_wait", "composite", "assemble", "sync", "upscale")
 """The ``FrameTimings`` stages summed over a frame's samples (``total`` is the wrapper's own wall time)."""
 COUNT_FIELDS = ("leaves", "triangles", "roi_pixels")
 """The per-task counts summed over a frame's samples: the work (and the bytes) of the displayed frame."""
+LEVEL_FIELDS = ("level_nodes", "level_triangles")
+"""The per-task counts per tree depth, summed level by level over a frame's samples likewise."""
 
 
 def combine_timings(parts: list, total: float, samples: int):
@@ -49,6 +52,8 @@ def combine_timings(parts: list, total: float, samples: int):
             continue
         fields = {key: float(sum(s.get(key) for s in stats)) for key in TIME_FIELDS if key != "quantize"}
         fields.update({key: int(sum(getattr(s, key) for s in stats)) for key in COUNT_FIELDS})
+        for key in LEVEL_FIELDS:
+            fields[key] = sum_levels(getattr(s, key) for s in stats)
         quantize = [s.quantize for s in stats if s.quantize is not None]
         workers.append(TaskFrameStats(**fields, quantize=float(sum(quantize)) if quantize else None))
     restarts = int(sum(getattr(p, "restarts", 0) for p in parts))

@@ -12,6 +12,7 @@ from parrender.measure.summary import (
     WORKER_COLUMNS,
     WORKER_STAGES,
     eqply_line,
+    level_table,
     stage_series,
     stats_ms,
 )
@@ -133,12 +134,33 @@ def format_report(result: BenchResult) -> str:
     if s.get("uploads"):
         lines.append("")
         lines.extend(upload_lines(s["uploads"]))
+    lines.extend(detail_lines(result.settings.get("lod_error") or 0.0, s.get("levels")))
     lines.extend(rounds_lines(result))
     if not result.complete:
         lines.append("")
         requested = result.frames_requested * max(1, result.rounds_requested)
         lines.append(f"incomplete: {len(result.frames)} of {requested} frames measured")
     return "\n".join(lines)
+
+
+def detail_lines(lod_error: float, levels: dict | None) -> list[str]:
+    """The detail table (``summary.level_table``): what the measured frames drew per tree depth, per
+    worker and for all; only under the detail cut (``lod_error`` > 0: at 0 every item is a leaf)."""
+    header, rows = level_table(levels)
+    if lod_error <= 0 or not rows:
+        return []
+    widths = [max(len(r[c]) for r in [header, *rows]) for c in range(len(header))]
+    lines = [
+        "",
+        (
+            f"detail     lod_error {lod_error:g} px: nodes / triangles drawn per tree depth (0 = the root, "
+            "coarsest), medians over the measured frames"
+        ),
+    ]
+    for row in [header, *rows]:
+        cells = [f"{row[0]:<{max(widths[0], 6)}}"] + [f"{c:>{w + 3}}" for c, w in zip(row[1:], widths[1:])]
+        lines.append("".join(cells).rstrip())
+    return lines
 
 
 def rounds_lines(result: BenchResult) -> list[str]:

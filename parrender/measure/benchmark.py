@@ -47,6 +47,10 @@ SCHEMA = "parrender-bench"
 #    start-up), every frame's "round", "statistics" (``statistics.SettingFigures``: median, 95%
 #    intervals, spread), "noise" (``noise.NoiseRecord``), "verdict" and, against a baseline file,
 #    "baseline" (``baseline.BaselineCheck``); version 2 and 3 files are still read as baselines
+#    The detail cut's levels added optional keys without a bump (nothing existing changed meaning):
+#    every worker's frame stats' "level_nodes" and "level_triangles" (per tree depth, 0 the root) and
+#    the summary's "levels" (``summary.level_summary``; null in a run without them); the settings'
+#    "color_mode" may be "levels" (``--demo-colors levels``, "demo_colors" is then true)
 SCHEMA_VERSION = 4
 PING_ROUNDS = 20
 PLANTED_SLOWDOWN_ENV = "PARRENDER_PLANTED_SLOWDOWN"
@@ -81,7 +85,7 @@ class BenchResult:
     warmup: int
     camera: str
     engine: bool
-    demo_colors: bool = False
+    demo_colors: bool | str = False  # True or 'workers': each task's tint; 'levels': each tree depth's
     frames: list[FrameRecord] = field(default_factory=list)
     startup_s: float = 0.0
     worker_info: list[dict] = field(default_factory=list)
@@ -143,7 +147,7 @@ class BenchResult:
             "warmup": self.warmup,
             "camera": self.camera,
             "engine": self.engine,
-            "demo_colors": self.demo_colors,
+            "demo_colors": bool(self.demo_colors),
             "startup_s": self.startup_s,
             "ping_s": self.ping_s,
             "restarts": self.restarts,
@@ -333,8 +337,10 @@ def prepare_target(model, config, size, settings, *, engine=True, demo_colors=Fa
     from parrender.measure.inprocess import InProcessTarget
     from parrender.parallel.pipeline import open_engine
 
-    if demo_colors:  # each engine task then shows its own colour
-        settings = dataclasses.replace(settings, color_mode="demo")
+    if demo_colors:  # each engine task then shows its own colour, or each drawn node its level's
+        from parrender.render.levels import demo_color_mode
+
+        settings = dataclasses.replace(settings, color_mode=demo_color_mode(demo_colors))
     # constructing spawns nothing: the plan and the settings as run are read off the target
     if engine:
         target = open_engine(config, model, size=size, settings=settings)

@@ -34,6 +34,7 @@ from parrender.measure.run import Progress, command_line, machine_info
 from parrender.measure.statistics import rotation, setting_figures
 from parrender.measure.summary import OVERHEAD_DEFINITION
 from parrender.measure.verdict import Contender, compare_verdict
+from parrender.render.levels import sum_levels
 
 SCHEMA = "parrender-compare"
 # 2: each model entry has its own "camera" (the default spin is fitted to each model)
@@ -49,6 +50,9 @@ SCHEMA = "parrender-compare"
 #    "verdict"; each run's "rounds" (per round its frame times), "statistics"
 #    (``statistics.SettingFigures``, speedup interval included), "failure", each frame's "round";
 #    "speedup" is the median of the per-round ratios of median-interval FPS
+#    The detail cut added, without a bump, under lod_error > 0: each run's "images" "levels" (the
+#    level-coloured picture) and "picture_levels" (what it drew per tree depth, summed over the
+#    tasks); each run's "summary" carries "levels" (``summary.level_summary``) at any lod_error
 SCHEMA_VERSION = 4
 BASELINE = "single"
 DEFAULT_FRAMES = 10
@@ -159,6 +163,20 @@ def run_pair(
             demo = demo_engine.render(camera, copy=True)
         write_image(image_dir / f"{stem}-demo.png", demo)
         entry["images"]["demo"] = f"images/{stem}-demo.png"
+        if (result.settings.get("lod_error") or 0.0) > 0.0:
+            # the detail cut: every drawn node in its tree depth's colour (render.levels), and what
+            # that frame drew per depth (the legend of the picture)
+            progress.status(f"{label} level-colour picture...")
+            level_settings = dataclasses.replace(settings, color_mode="levels")
+            with open_engine(config, model, size=size, settings=level_settings) as level_engine:
+                levels = level_engine.render(camera, copy=True)
+                drew = [w for w in level_engine.last_timings.workers if w is not None]
+            write_image(image_dir / f"{stem}-levels.png", levels)
+            entry["images"]["levels"] = f"images/{stem}-levels.png"
+            entry["picture_levels"] = {
+                "nodes": list(sum_levels(w.level_nodes for w in drew)),
+                "triangles": list(sum_levels(w.level_triangles for w in drew)),
+            }
     except KeyboardInterrupt:
         entry["interrupted"] = True
     finally:
@@ -166,7 +184,7 @@ def run_pair(
     return entry, result
 
 
-PICTURE_KEYS = ("picture_scale", "images", "image_error")
+PICTURE_KEYS = ("picture_scale", "images", "image_error", "picture_levels")
 """A run entry's picture figures: made in the config's first round only."""
 
 
@@ -188,6 +206,7 @@ def run_entry(result, picture_frame: int) -> dict:
         "picture_scale": None,
         "images": {},
         "image_error": None,
+        "picture_levels": None,
         "failure": result.failure,
         "rounds": [dict(r) for r in (result.rounds or [])],
     }

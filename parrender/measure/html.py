@@ -10,7 +10,13 @@ import html
 
 from parrender.measure.compare import BASELINE, DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import ICET_BAD_FRACTION, OFF_THRESHOLD
-from parrender.measure.summary import IDLE_DEFINITION, IMBALANCE_DEFINITION, OVERHEAD_DEFINITION
+from parrender.measure.summary import (
+    IDLE_DEFINITION,
+    IMBALANCE_DEFINITION,
+    LEVELS_DEFINITION,
+    OVERHEAD_DEFINITION,
+    level_table,
+)
 from parrender.measure.tables import (
     BALANCE_COLUMNS,
     COMPARE_COLUMNS,
@@ -41,6 +47,7 @@ tr.base td { color: #555; } td.bad { color: #b00; font-weight: bold; }
 .run { border: 1px solid #ddd; padding: 0.5em; } .run h3 { margin: 0 0 0.3em; font-size: 1em; }
 .run img { width: 100%; image-rendering: pixelated; display: block; margin-bottom: 0.3em; background: #000; }
 .run .cap { font-size: 0.85em; color: #555; margin-bottom: 0.6em; }
+.run table { font-size: 0.85em; margin: 0.3em 0; } .swatch { display: inline-block; width: 0.9em; height: 0.9em; vertical-align: middle; }
 .verdict { font-size: 1.1em; background: #f6f8ff; border-left: 4px solid #46c; padding: 0.5em 0.8em; }
 """
 
@@ -223,6 +230,30 @@ def _dfr_section(model_name: str, runs: list[DFRRun], plot: str | None) -> list[
     return out
 
 
+def _levels_table(run: dict) -> list[str]:
+    """Under the detail cut (``lod_error`` > 0): what the run drew per tree depth, with each depth's
+    colour in the level-coloured picture."""
+    from parrender.render.levels import hex_color, level_color
+
+    if not (run.get("settings") or {}).get("lod_error"):
+        return []
+    header, rows = level_table((run.get("summary") or {}).get("levels"))
+    if not rows:
+        return []
+    out = [
+        "<table><thead><tr><th></th>" + "".join(f"<th>{esc(c)}</th>" for c in header) + "</tr></thead><tbody>"
+    ]
+    for row in rows:
+        swatch = ""
+        if row[0].isdigit():
+            swatch = f'<span class="swatch" style="background:{hex_color(level_color(int(row[0])))}"></span>'
+        out.append(f"<tr><td>{swatch}</td>" + "".join(f"<td>{esc(c)}</td>" for c in row) + "</tr>")
+    out.append("</tbody></table>")
+    lod = run["settings"]["lod_error"]
+    out.append(f'<div class="cap">lod_error {esc(f"{lod:g}")} px: {esc(LEVELS_DEFINITION)}</div>')
+    return out
+
+
 def _model_section(entry: dict) -> list[str]:
     mdl = entry["model"]
     out = [f"<h2>{esc(mdl['name'])}</h2>", '<p class="meta">']
@@ -304,13 +335,15 @@ def _model_section(entry: dict) -> list[str]:
         captions = {
             "frame": f"frame {run.get('picture_frame')} as rendered",
             "demo": "decomposition: each worker's part in its own colour",
+            "levels": "detail cut: each drawn node in the colour of its kd-tree depth (table below)",
             "diff": "difference to the single-context reference (black = equal, brightest = "
                     f"{(run.get('image_error') or {}).get('diff_scale_max', OFF_THRESHOLD)})",
         }  # fmt: skip
-        for key in ("frame", "demo", "diff"):
+        for key in ("frame", "demo", "levels", "diff"):
             if key in images:
                 out.append(_img(images[key], f"{cfg['name']}: {captions[key]}"))
                 out.append(f'<div class="cap">{esc(captions[key])}</div>')
+        out.extend(_levels_table(run))
         if not images:
             out.append('<div class="cap">no pictures (the run did not finish)</div>')
         out.append("</div>")

@@ -97,6 +97,8 @@ class InProcessTarget(OneFrameInFlight):
             leaves=int(result.leaf_count),
             triangles=int(result.triangle_count),
             roi_pixels=int(w * h),
+            level_nodes=result.level_nodes,
+            level_triangles=result.level_triangles,
         )
         self.last_timings = FrameTimings(self._frame_id, total=total, render_wait=total, workers=[worker])
         return self._color.copy() if copy else self._color

@@ -6,7 +6,7 @@ import html
 
 from parrender.measure.compare import DFR_COLUMNS, BalancePair, DFRRun
 from parrender.measure.quality import OFF_THRESHOLD
-from parrender.measure.summary import OVERHEAD_DEFINITION
+from parrender.measure.summary import LEVELS_DEFINITION, OVERHEAD_DEFINITION, level_table
 from parrender.measure.tables import (
     BALANCE_COLUMNS,
     COMPARE_COLUMNS,
@@ -59,6 +59,35 @@ def _dfr_markdown(model_name: str, runs: list[DFRRun], plot: str | None) -> list
         out.append("| " + " | ".join(_md(c) for c in run.cells()) + " |")
     if plot:
         out += ["", f"![{_md_alt(f'{model_name}: DFR resolution scale')}]({_md(plot)})"]
+    return out
+
+
+def _levels_markdown(model_name: str, runs: list[dict]) -> list[str]:
+    """Under the detail cut (``lod_error`` > 0): per run, what it drew per tree depth and its
+    level-coloured picture."""
+    from parrender.render.levels import hex_color, level_color
+
+    shown = [r for r in runs if (r.get("settings") or {}).get("lod_error")]
+    if not shown:
+        return []
+    out = ["", f"Detail cut: {_md(LEVELS_DEFINITION)}."]
+    for run in shown:
+        header, rows = level_table((run.get("summary") or {}).get("levels"))
+        name = run["config"]["name"]
+        if not rows:
+            continue
+        out += ["", f"{_md(name)} (lod_error {run['settings']['lod_error']:g} px):", ""]
+        out.append("| colour | " + " | ".join(_md(c) for c in header) + " |")
+        out.append("|---|---|" + "---:|" * (len(header) - 1))
+        for row in rows:
+            colour = hex_color(level_color(int(row[0]))) if row[0].isdigit() else ""
+            out.append(f"| {colour} | " + " | ".join(_md(c) for c in row) + " |")
+        picture = (run.get("images") or {}).get("levels")
+        if picture:
+            out += [
+                "",
+                f"![{_md_alt(f'{model_name}, {name}: each drawn node in its depth colour')}]({_md(picture)})",
+            ]
     return out
 
 
@@ -139,6 +168,7 @@ def summary_markdown(doc: dict) -> str:
         out.append("|---|" + "---:|" * (len(STAGE_COLUMNS) - 1))
         for run in entry["runs"]:
             out.append("| " + " | ".join(_md(c) for c in stage_cells(run)) + " |")
+        out += _levels_markdown(mdl["name"], entry["runs"])
         if entry["balance_pairs"]:
             out += _balance_markdown(mdl["name"], [BalancePair.from_json(p) for p in entry["balance_pairs"]])
         if entry.get("dfr_runs"):

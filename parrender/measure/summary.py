@@ -9,7 +9,8 @@ Definitions (all times wall-clock seconds in records, milliseconds in summaries)
 * composite / assemble: the master's depth-compositing / tile-copy time (direct send: the wall time
   of the parallel composite step, which includes the 2D assembly);
 * overhead: ``OVERHEAD_DEFINITION``;
-* imbalance: ``IMBALANCE_DEFINITION``; idle share: ``IDLE_DEFINITION`` (what load balancing removes).
+* imbalance: ``IMBALANCE_DEFINITION``; idle share: ``IDLE_DEFINITION`` (what load balancing removes);
+* detail levels: ``LEVELS_DEFINITION`` (``level_summary``, ``level_table``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from parrender.render.levels import sum_levels
 
 WORKER_STAGES = ("cull", "draw", "readback")
 MASTER_STAGES = ("sync", "composite", "assemble", "upscale")
@@ -44,6 +47,12 @@ INTERVAL_DEFINITION = "time between the delivery of a frame and of the frame bef
 THROUGHPUT_DEFINITION = "frames delivered / their summed intervals (frames per second)"
 JITTER_DEFINITION = "standard deviation of the intervals between delivered frames"
 IMBALANCE_DEFINITION = "max / min busy (draw start to readback end) over the tasks that drew, per frame"
+LEVELS_DEFINITION = (
+    "per tree depth (0: the root, the coarsest level; the leaves are the deepest), the draw items "
+    "(coarse nodes of the detail cut, or leaves) drawn and their triangles: medians over the measured "
+    "frames, per worker and for all workers (each frame's workers summed: a DB split draws every node "
+    "once, 2D tiles each draw the nodes they show)"
+)
 IDLE_DEFINITION = (
     "mean over the tasks of (slowest busy - own busy) / slowest busy, per frame (a task with "
     "nothing to do idles the whole frame): the share of worker time spent waiting"
@@ -159,6 +168,7 @@ def summarize(frames: list[FrameRecord]) -> dict:
         "idle_share_median": _median_of([_balance_of(rec.timings)[1] for rec in frames]),
         # the resolution scale DFR settled on (a fixed resolution_scale, or 1, without DFR)
         "scale_median": _median_of([getattr(rec.timings, "scale", None) for rec in frames]),
+        "levels": level_summary(frames),
         "workers": [],
     }
     if n and frame_ms["median"] > 0:
@@ -177,6 +187,86 @@ def summarize(frames: list[FrameRecord]) -> dict:
             entry[f"{key}_median"] = float(np.median([getattr(w, key) for w in per])) if per else None
         summary["workers"].append(entry)
     return summary
+
+
+def _level_medians(rows: list[tuple[tuple[int, ...], tuple[int, ...]]], width: int) -> dict:
+    """Per depth medians (and of the totals) of ``(nodes, triangles)`` count tuples, one per frame."""
+    nodes = np.zeros((len(rows), width), dtype=np.int64)
+    triangles = np.zeros((len(rows), width), dtype=np.int64)
+    for i, (n, t) in enumerate(rows):
+        nodes[i, : len(n)] = n
+        triangles[i, : len(t)] = t
+    if not rows:
+        return {
+            "nodes": [0.0] * width,
+            "triangles": [0.0] * width,
+            "nodes_total": 0.0,
+            "triangles_total": 0.0,
+        }
+    return {
+        "nodes": np.median(nodes, axis=0).tolist(),
+        "triangles": np.median(triangles, axis=0).tolist(),
+        "nodes_total": float(np.median(nodes.sum(axis=1))),
+        "triangles_total": float(np.median(triangles.sum(axis=1))),
+    }
+
+
+def level_summary(frames: list[FrameRecord]) -> dict | None:
+    """What the measured frames drew per tree depth (``LEVELS_DEFINITION``): medians per depth of the
+    draw items and triangles, for all workers (``nodes``, ``triangles``, their ``*_total``) and per
+    worker (``workers``); None when no frame carries the figures (a run without them)."""
+    width = max(
+        (len(w.level_nodes) for rec in frames for w in rec.workers() if getattr(w, "level_nodes", ())),
+        default=0,
+    )
+    if width == 0:
+        return None
+    every = [
+        (
+            sum_levels(getattr(w, "level_nodes", ()) for w in rec.workers()),
+            sum_levels(getattr(w, "level_triangles", ()) for w in rec.workers()),
+        )
+        for rec in frames
+    ]
+    out = {"definition": LEVELS_DEFINITION, "depths": width, **_level_medians(every, width), "workers": []}
+    worker_count = max((len(rec.timings.workers) for rec in frames), default=0)
+    for i in range(worker_count):
+        per = [
+            (tuple(getattr(w, "level_nodes", ())), tuple(getattr(w, "level_triangles", ())))
+            for rec in frames
+            if i < len(rec.timings.workers) and (w := rec.timings.workers[i]) is not None
+        ]
+        out["workers"].append({"index": i, "frames": len(per), **_level_medians(per, width)})
+    return out
+
+
+def _count_text(value: float) -> str:
+    # medians of an even number of frames can fall between two counts
+    return f"{value:,.0f}" if float(value).is_integer() else f"{value:,.1f}"
+
+
+def level_table(levels: dict | None, per_worker: bool = True) -> tuple[list[str], list[list[str]]]:
+    """The detail table of a ``level_summary``: header and rows of ``depth``, ``all`` and (with
+    ``per_worker`` and more than one worker) each worker's ``nodes / triangles``, one row per depth
+    that drew anything and a ``total`` row; empty when there is nothing to show."""
+    if not levels:
+        return [], []
+    workers = levels["workers"] if per_worker and len(levels["workers"]) > 1 else []
+    header = ["depth", "all: nodes / triangles"] + [f"worker {w['index']}" for w in workers]
+
+    def cell(figures: dict, depth: int | None) -> str:
+        if depth is None:
+            nodes, triangles = figures["nodes_total"], figures["triangles_total"]
+        else:
+            nodes, triangles = figures["nodes"][depth], figures["triangles"][depth]
+        return "-" if not nodes and not triangles else f"{_count_text(nodes)} / {_count_text(triangles)}"
+
+    rows = []
+    for depth in range(levels["depths"]):
+        if levels["nodes"][depth] or any(w["nodes"][depth] for w in levels["workers"]):
+            rows.append([str(depth), cell(levels, depth)] + [cell(w, depth) for w in workers])
+    rows.append(["total", cell(levels, None)] + [cell(w, None) for w in workers])
+    return header, rows
 
 
 def delivery_summary(frames: list[FrameRecord]) -> dict:

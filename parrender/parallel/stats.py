@@ -3,7 +3,10 @@
 Times are seconds on the reporting process's clock. The engine fills in ``composite`` for
 direct-send (the rows that worker composited); ``quantize`` is set only when the worker
 quantizes its depth to unorm16 (that pass's share of ``readback``); ``upload`` and its bytes only
-when a worker re-uploaded leaves before the frame's draw (``parallel.worker``).
+when a worker re-uploaded leaves before the frame's draw (``parallel.worker``). ``level_nodes`` and
+``level_triangles`` count what the task drew per tree depth (``render.levels``: index 0 the root),
+so the detail cut shows per task; under DB each node is drawn by one task only, so the tasks' counts
+add up to the single context's.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ class TaskFrameStats:
     upload: float = 0.0
     upload_bytes: int = 0
     resident_bytes: int = 0
+    # per tree depth (0 = the root): draw items (coarse nodes or leaves) and their triangles drawn
+    level_nodes: tuple[int, ...] = ()
+    level_triangles: tuple[int, ...] = ()
 
     def get(self, key: str, default=0.0):
         """The figure ``key`` (``default`` when it is unset), for code that reads figures by name."""

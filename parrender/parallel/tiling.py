@@ -35,6 +35,7 @@ from parrender.parallel.messages import Drawn
 from parrender.parallel.pixels import color_pixel
 from parrender.parallel.stats import TaskFrameStats
 from parrender.parallel.tilequeue import TileQueue
+from parrender.render.levels import sum_levels
 
 
 def tile_matrices(full, rect) -> object:
@@ -126,6 +127,8 @@ def draw_chunks(state, spec, message, demo_color, depth_scratch, faults) -> Draw
         stats.draw += result.timings.get("draw", 0.0)
         stats.leaves += int(result.leaf_count)
         stats.triangles += int(result.triangle_count)
+        stats.level_nodes = sum_levels((stats.level_nodes, result.level_nodes))
+        stats.level_triangles = sum_levels((stats.level_triangles, result.level_triangles))
         if len(drawn) == 1:
             # a test's fault here kills the worker holding a drawn chunk it has not reported
             check_faults(faults, spec, "tile", frame_id)

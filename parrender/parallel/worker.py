@@ -406,5 +406,7 @@ def _render(renderer, memory, spec: WorkerSpec, share, matrices, demo_color, dep
         triangles=int(result.triangle_count),
         roi_pixels=int(pixels),
         quantize=quantize if depth_scratch is not None else None,
+        level_nodes=result.level_nodes,
+        level_triangles=result.level_triangles,
     )
     return stats, (x, y, w, h)

@@ -19,7 +19,8 @@ All GL state lives here. Decisions:
   ``glDrawElementsBaseVertex`` per leaf, which moderngl does not expose). See
   ``scripts/bench_draw.py`` for the measured difference. Every command's ``baseInstance`` is its
   leaf's index in the upload, so per-leaf data can be fetched as an instanced attribute (GL 4.2
-  core; no ``gl_DrawID``, which a per-leaf draw would reset to 0).
+  core; no ``gl_DrawID``, which a per-leaf draw would reset to 0): unorm16's boxes, and under
+  ``color_mode = 'levels'`` each item's colour.
 * **Leaves are drawn front to back** (nearest bounding-sphere point first): the depth test then
   rejects most hidden fragments before shading. The order is a function of the view alone, so
   every tile draws its leaves in the full frame's order and 2D stays bit-exact. DB compositing
@@ -58,6 +59,7 @@ from parrender.mesh.lod import draw_geometry, draw_geometry_sizes
 from .camera import FrameMatrices
 from .context import make_current, raw_gl
 from .culling import CullResult, LodCut, SmallFeatureTest, cull_arrays, item_nodes, screen_roi_arrays
+from .levels import level_colors, level_counts, node_depths
 from .quantize import (
     OCT_MAX,
     encode_octahedral,
@@ -73,7 +75,7 @@ _GL_DEPTH_COMPONENT32F = 0x8CAC
 _GL_RENDERBUFFER_INTERNAL_FORMAT = 0x8D44
 _Y_FLIP = np.diag([1.0, -1.0, 1.0, 1.0])
 
-COLOR_MODES = ("model", "white", "demo")
+COLOR_MODES = ("model", "white", "demo", "levels")
 
 
 def _color3(value, name: str) -> tuple[float, ...]:
@@ -89,8 +91,10 @@ class RenderSettings:
 
     ``color_mode``: 'model' uses the vertex colors (white when the model has none), 'white'
     ignores them, 'demo' paints everything in ``demo_color`` (or the colour a task passes to
-    ``Renderer.render``), eqPly's way of showing which channel drew what. ``background`` is RGBA
-    in [0, 1]. ``finish`` makes ``render`` wait for the GPU so the 'draw' timing is real.
+    ``Renderer.render``), eqPly's way of showing which channel drew what; 'levels' paints every
+    draw item in the colour of its tree depth (``render.levels``), which shows the detail cut.
+    ``background`` is RGBA in [0, 1]. ``finish`` makes ``render`` wait for the GPU so the 'draw'
+    timing is real.
     ``frustum_cull=False`` draws every leaf of the DB range (reference and benchmarks).
     ``position_format`` ('float32' | 'unorm16'), ``normal_format`` ('float32' | 'oct16' | 'oct8')
     and ``min_leaf_pixels`` (>= 0; 0 keeps every leaf) trade accuracy for memory and speed.
@@ -148,7 +152,8 @@ class DrawResult:
     """What one ``render`` call drew: leaves, triangles, the screen ROI (x, y, w, h; y from the top;
     (0, 0, 0, 0) when nothing was drawn) and timings in seconds ('cull', 'clear', 'draw').
     ``small_leaves_dropped`` / ``small_triangles_dropped``: visible leaves (and their triangles)
-    that ``min_leaf_pixels`` kept from being drawn."""
+    that ``min_leaf_pixels`` kept from being drawn. ``level_nodes`` / ``level_triangles``: per tree
+    depth (0 = the root), the items drawn and their triangles (``render.levels.level_counts``)."""
 
     leaf_count: int
     triangle_count: int
@@ -158,6 +163,8 @@ class DrawResult:
     size: tuple[int, int] = (0, 0)
     small_leaves_dropped: int = 0
     small_triangles_dropped: int = 0
+    level_nodes: tuple[int, ...] = ()
+    level_triangles: tuple[int, ...] = ()
 
 
 @cache
@@ -174,7 +181,11 @@ def _shader_source(name: str) -> str:
 
 
 def _program_sources(
-    shading: str, position_format: str = "float32", normal_format: str = "float32", vertex_color: bool = False
+    shading: str,
+    position_format: str = "float32",
+    normal_format: str = "float32",
+    vertex_color: bool = False,
+    item_color: bool = False,
 ) -> dict[str, str]:
     header = f"#version 430 core\n#define SHADING_{shading.upper()} 1\n"
     if position_format == "unorm16":
@@ -183,6 +194,8 @@ def _program_sources(
         header += f"#define NORMAL_OCT 1\n#define NORMAL_OCT_MAX {OCT_MAX[normal_format]:.1f}\n"
     if vertex_color:
         header += "#define VERTEX_COLOR 1\n"
+    if item_color:
+        header += "#define ITEM_COLOR 1\n"
     src = {
         "vertex_shader": header + _shader_source("mesh.vert.glsl"),
         "fragment_shader": header + _shader_source("mesh.frag.glsl"),
@@ -199,10 +212,11 @@ def _program(
     position_format: str = "float32",
     normal_format: str = "float32",
     vertex_color: bool = False,
+    item_color: bool = False,
 ):
     # programs are per context and immutable: share them between the renderers of one context
     programs = _PROGRAMS.setdefault(ctx, {})
-    key = (shading, position_format, normal_format, vertex_color)
+    key = (shading, position_format, normal_format, vertex_color, item_color)
     if key not in programs:
         programs[key] = ctx.program(**_program_sources(*key))
     return programs[key]
@@ -224,6 +238,7 @@ def upload_bytes(tree, settings: RenderSettings, first: int, end: int) -> int:
     )
     geo = draw_geometry_sizes(tree, first, end, settings.lod_error > 0.0)
     boxes = 24 * max(geo[2], 1) if settings.position_format == "unorm16" else 0
+    boxes += 12 * max(geo[2], 1) if settings.color_mode == "levels" else 0  # the per-item colours
     if geo[2] == 0:  # GL buffers must not be empty: one vertex, one box and a 4-byte index buffer
         return per_vertex + 4 + boxes
     return per_vertex * geo[0] + 2 * geo[1] + boxes
@@ -259,6 +274,7 @@ class Renderer:
             self.settings.position_format,
             self.settings.normal_format,
             self.uses_vertex_colors,
+            self.settings.color_mode == "levels",
         )
         self._upload(first, end)
         self._indirect = None
@@ -341,6 +357,18 @@ class Renderer:
                 ("in_leaf_lo", self._leaf_vbo, "3f", 0, 24, 1),
                 ("in_leaf_step", self._leaf_vbo, "3f", 12, 24, 1),
             ]
+        # every item's tree depth: the frame's per-level counts, and under 'levels' its colour
+        self._item_node = item_nodes(tree.leaf_node, tree.node_count)[: geo.item_space]
+        depths = node_depths(tree.node_end)
+        self._item_depth = depths[self._item_node].astype(np.int64)
+        self._levels = int(depths.max()) + 1 if depths.size else 0
+        self._item_color_vbo = None
+        if settings.color_mode == "levels":
+            # uniform per item, and multi-draw keeps it: like the boxes, fetched at the command's
+            # baseInstance (its row here), which gl_DrawID would not survive in per-item draws
+            colors = level_colors(self._item_depth[geo.items]) if geo.items.size else np.zeros((1, 3))
+            self._item_color_vbo = ctx.buffer(np.ascontiguousarray(colors, dtype=np.float32).tobytes())
+            bindings.append(("in_item_color", self._item_color_vbo, "3f", 0, 12, 1))
         for name, buffer, fmt, offset, stride, divisor in bindings:
             if name not in prog:
                 continue  # optimized out (e.g. colors under color_mode 'white' on some drivers)
@@ -349,8 +377,13 @@ class Renderer:
             )
         self.has_colors = has_colors
         self.bytes_per_vertex = pos_stride + nrm_stride + (4 if has_colors else 0)
-        # vertex data on the GPU: attributes plus the per-leaf boxes unorm16 decodes with
-        self.vertex_buffer_bytes = int(self._vbo.size + (self._leaf_vbo.size if self._leaf_vbo else 0))
+        # vertex data on the GPU: attributes plus the per-leaf boxes unorm16 decodes with (and the
+        # per-item colours of 'levels')
+        self.vertex_buffer_bytes = int(
+            self._vbo.size
+            + (self._leaf_vbo.size if self._leaf_vbo else 0)
+            + (self._item_color_vbo.size if self._item_color_vbo else 0)
+        )
         self.gpu_bytes = self.vertex_buffer_bytes + int(self._ibo.size)
         # per-item draw parameters relative to the uploaded slices, for building commands
         items = geo.items
@@ -363,7 +396,6 @@ class Renderer:
         self._cmd_table[items, 4] = np.arange(items.shape[0])
         self._held = np.zeros(geo.item_space, dtype=bool)  # the items this renderer can draw
         self._held[items] = True
-        self._item_node = item_nodes(tree.leaf_node, tree.node_count)[: geo.item_space]
         self._item_triangles = np.zeros(geo.item_space, dtype=np.int64)
         self._item_triangles[items] = geo.index_count // 3
 
@@ -621,6 +653,7 @@ class Renderer:
         triangles = int(commands[:, 0].sum()) // 3 if len(commands) else 0
         small = culled.small_leaf_ids
         small_triangles = int(self._item_triangles[small].sum()) if culled.small_count else 0
+        level_nodes, level_triangles = level_counts(self._item_depth, self._item_triangles, ids, self._levels)
         return DrawResult(
             leaf_count=len(ids),
             triangle_count=triangles,
@@ -630,6 +663,8 @@ class Renderer:
             size=(w, h),
             small_leaves_dropped=culled.small_count,
             small_triangles_dropped=small_triangles,
+            level_nodes=level_nodes,
+            level_triangles=level_triangles,
         )
 
     # ------------------------------------------------------------------ readback
@@ -738,6 +773,7 @@ class Renderer:
             self._vao,
             self._vbo,
             self._leaf_vbo,
+            self._item_color_vbo,
             self._ibo,
             self._indirect,
             self._fbo,

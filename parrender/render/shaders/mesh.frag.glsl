@@ -5,6 +5,9 @@
 #ifdef VERTEX_COLOR
 in vec3 v_color;
 #define BASE_COLOR v_color
+#elif defined(ITEM_COLOR)
+flat in vec3 v_item_color;   // one colour per draw item (its tree depth's, color_mode 'levels')
+#define BASE_COLOR v_item_color
 #else
 uniform vec3 u_base_color;   // the material colour (demo colour, white, or a colourless model's)
 #define BASE_COLOR u_base_color

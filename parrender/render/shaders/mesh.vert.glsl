@@ -1,8 +1,8 @@
 // Vertex stage for all shading modes. The renderer defines, in front of this file, one of
 // SHADING_FLAT / SHADING_GOURAUD / SHADING_PHONG, and only what the model and the settings use:
 // POSITION_UNORM16, NORMAL_OCT (with NORMAL_OCT_MAX) for the compact vertex formats (encoders and
-// a numpy copy of these decoders: parrender/render/quantize.py) and VERTEX_COLOR when per-vertex
-// colours are drawn. Every stage passes on only the varyings its shading reads: software
+// a numpy copy of these decoders: parrender/render/quantize.py), VERTEX_COLOR when per-vertex
+// colours are drawn and ITEM_COLOR when each draw item has one colour (color_mode 'levels'). Every stage passes on only the varyings its shading reads: software
 // rasterizers pay per vertex and per fragment for each one.
 #ifdef POSITION_UNORM16
 in vec3 in_position;         // raw uint16 0..65535: the offset in the leaf's box, in steps
@@ -21,6 +21,10 @@ in vec3 in_normal;
 #ifdef VERTEX_COLOR
 in vec4 in_color;            // raw uint8 0..255 (see renderer: moderngl cannot bind it normalized)
 out vec3 v_color;
+#endif
+#ifdef ITEM_COLOR
+in vec3 in_item_color;       // per draw item: instanced attribute, fetched at the command's baseInstance
+flat out vec3 v_item_color;
 #endif
 
 uniform mat4 u_mvp;          // projection x view, multiplied in float64 and Y-flipped by the renderer
@@ -69,6 +73,9 @@ void main() {
     gl_Position = u_mvp * vec4(model, 1.0);
 #ifdef VERTEX_COLOR
     v_color = in_color.rgb * (1.0 / 255.0);
+#endif
+#ifdef ITEM_COLOR
+    v_item_color = in_item_color;
 #endif
 #if defined(SHADING_FLAT)
     v_model_pos = model;
