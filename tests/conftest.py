@@ -121,3 +121,13 @@ def egl_or_skip():
         return create_context()
     except ContextError as exc:
         pytest.skip(f"no EGL: {exc}")
+
+
+@pytest.fixture(scope="module")
+def engine_shelf():
+    """A module's shelf of started engines (``tests/engines.py``), closed when the module is done."""
+    from engines import EngineShelf
+
+    shelf = EngineShelf()
+    yield shelf
+    shelf.close()

@@ -1,7 +1,9 @@
 """The multiprocess engine against the single-context reference, plus process and memory hygiene.
 
 Scenario tests cross every shipped config with every registered compositing strategy (IceT's rule
-against one context rendering each eye image whole), and move shares between frames.
+against one context rendering each eye image whole), and move shares between frames. Tests that only
+render and compare share one started engine per config (``engine_shelf``), switched between the
+strategies (``Engine.use_strategy``; the switch tests pin it to a fresh engine's frames).
 """
 
 from __future__ import annotations
@@ -68,19 +70,26 @@ def assert_icet_rule(image, reference, exact=False):
         assert diff.passes_icet_rule, diff
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_shipped_config_matches_reference(path, strategy, model, camera, gl):
-    from parrender.parallel.pipeline import open_engine
-    from parrender.render.renderer import RenderSettings
+def config_then_strategy(paths) -> list:
+    """Every (config, strategy) case, the strategies of one config next to each other: each config's
+    engine then starts once (``engine_shelf``) and switches strategy between its cases."""
+    return [pytest.param(p, s, id=f"{p.stem}-{s}") for p in paths for s in COMPOSITING]
 
-    config = with_strategy(load_config(path), strategy)
-    settings = RenderSettings()
-    with open_engine(config, model, size=SIZE, settings=settings) as engine:
-        image = engine.render(camera)
-        image2 = engine.render(camera)
-        pids = {info["pid"] for info in engine.worker_info}
-        plan = engine.plan
+
+@pytest.mark.parametrize("path, strategy", config_then_strategy(SHIPPED))
+def test_shipped_config_matches_reference(path, strategy, model, camera, gl, engine_shelf):
+    from parrender.parallel.pipeline import open_engine
+
+    config = load_config(path)
+    # one engine per config, switched to each strategy in turn: a switched engine renders what a
+    # fresh one started with that strategy does (test_switching_strategy_between_frames_...)
+    engine = engine_shelf.get(
+        path, lambda: open_engine(config, model, size=SIZE, settings=RenderSettings()), strategy
+    )
+    image = engine.render(camera)
+    image2 = engine.render(camera)
+    pids = {info["pid"] for info in engine.worker_info}
+    plan = engine.plan
     reference = render_reference(plan, model.tree, camera, engine.settings, eye_base=config.eye_base, ctx=gl)
     assert image.shape == (SIZE[1], SIZE[0], 4)
     assert np.array_equal(image, image2), "the same frame twice gives the same pixels"
@@ -106,52 +115,51 @@ def random_splits(seed: int) -> dict[str, dict]:
     return {"db": db, "2d": tiles}
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-@pytest.mark.parametrize("mode", ["db", "2d"])
-def test_random_splits_match_reference(mode, strategy, model, camera, gl):
+@pytest.mark.parametrize(
+    "mode, strategy", [pytest.param(m, s, id=f"{m}-{s}") for m in ("db", "2d") for s in COMPOSITING]
+)
+def test_random_splits_match_reference(mode, strategy, model, camera, gl, engine_shelf):
     from parrender.decomp.compound import compile_plan
 
-    # one engine per mode and strategy: the first seed's split is the config it starts with, the
-    # second seed's (compiled from its own config) is moved in before the next frame
-    configs = [
-        parse_config({"compound": random_splits(seed)[mode], "engine": {"compositing": strategy}})
-        for seed in (1, 2)
-    ]
-    with Engine(configs[0], model, size=SIZE) as engine:
-        first = engine.plan
-        second = compile_plan(configs[1], SIZE)
-        assert second.shares != first.shares
-        images = [engine.render(camera), engine.render_with_shares(camera, second.shares)]
-        settings = engine.settings
-        assert engine.restarts == 0
+    # one engine per mode, switched to each strategy: the first seed's split is the config it starts
+    # with, the second seed's (compiled from its own config) is moved in before the next frame
+    configs = [parse_config({"compound": random_splits(seed)[mode]}) for seed in (1, 2)]
+    engine = engine_shelf.get(("random", mode), lambda: Engine(configs[0], model, size=SIZE), strategy)
+    first = engine.plan
+    second = compile_plan(configs[1], SIZE)
+    assert second.shares != first.shares
+    images = [engine.render(camera), engine.render_with_shares(camera, second.shares)]
+    settings = engine.settings
+    assert engine.restarts == 0
     for plan, image in zip((first, first.with_shares(second.shares)), images):
         reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
         assert_icet_rule(image, reference, exact=mode == "2d")
 
 
 @pytest.mark.parametrize("strategy", COMPOSITING)
-def test_db_split_moves_between_frames_without_restarting(strategy, model, camera, gl):
-    config = with_strategy(load_config(shipped_config_dir() / "db-2.toml"), strategy)
-    # each worker starts with its range's leaves only (the default uploads the whole tree)
-    with Engine(config, model, size=SIZE, settings=RANGE_UPLOAD) as engine:
-        plan, settings = engine.plan, engine.settings
-        first, second = plan.shares
-        start = [tuple(info["leaf_range"]) for info in engine.worker_info]
-        pids = [info["pid"] for info in engine.worker_info]
-        images, triangles = {}, {}
-        for cut in (0.5, 0.3, 0.7, 0.5):
-            moved = [
-                dataclasses.replace(first, db_range=(0.0, cut)),
-                dataclasses.replace(second, db_range=(cut, 1.0)),
-            ]
-            images[cut] = engine.render_with_shares(camera, moved)
-            triangles[cut] = [w.triangles for w in engine.last_timings.workers]
-        with pytest.raises(ValueError, match="partition"):  # a gap in the ranges: refused, the engine runs on
-            engine.render_with_shares(
-                camera, [dataclasses.replace(second, db_range=(0.6, 1.0)), second][::-1]
-            )
-        again = engine.render(camera)
-        assert engine.restarts == 0 and [info["pid"] for info in engine.worker_info] == pids
+def test_db_split_moves_between_frames_without_restarting(strategy, model, camera, gl, engine_shelf):
+    config = load_config(shipped_config_dir() / "db-2.toml")
+    # each worker starts with its range's leaves only (the default uploads the whole tree); one
+    # engine, switched to each strategy (the first strategy's frames make the uploads)
+    engine = engine_shelf.get(
+        ("db-2", "range"), lambda: Engine(config, model, size=SIZE, settings=RANGE_UPLOAD), strategy
+    )
+    plan, settings = engine.plan, engine.settings
+    first, second = plan.shares
+    start = [tuple(info["leaf_range"]) for info in engine.worker_info]
+    pids = [info["pid"] for info in engine.worker_info]
+    images, triangles = {}, {}
+    for cut in (0.5, 0.3, 0.7, 0.5):
+        moved = [
+            dataclasses.replace(first, db_range=(0.0, cut)),
+            dataclasses.replace(second, db_range=(cut, 1.0)),
+        ]
+        images[cut] = engine.render_with_shares(camera, moved)
+        triangles[cut] = [w.triangles for w in engine.last_timings.workers]
+    with pytest.raises(ValueError, match="partition"):  # a gap in the ranges: refused, the engine runs on
+        engine.render_with_shares(camera, [dataclasses.replace(second, db_range=(0.6, 1.0)), second][::-1])
+    again = engine.render(camera)
+    assert engine.restarts == 0 and [info["pid"] for info in engine.worker_info] == pids
     # at 0.3 worker 1 draws leaves below 0.5 it did not upload at start, at 0.7 worker 0 those above
     tree = model.tree
     assert start[0][1] < tree.leaf_count * 0.6 and start[1][0] > tree.leaf_count * 0.4
@@ -164,26 +172,24 @@ def test_db_split_moves_between_frames_without_restarting(strategy, model, camer
 
 
 @pytest.mark.parametrize("strategy", COMPOSITING)
-def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl):
-    config = with_strategy(load_config(shipped_config_dir() / "2d-2.toml"), strategy)
+def test_2d_tile_edge_moves_between_frames(strategy, model, camera, gl, engine_shelf):
+    config = load_config(shipped_config_dir() / "2d-2.toml")
     width, height = SIZE
-    with Engine(config, model, size=SIZE) as engine:
-        plan, settings = engine.plan, engine.settings
-        left, right = plan.shares
-        assert left.viewport == (0, 0, width // 2, height)
-        images = []
-        for edge in (29, 71, 1):
-            moved = [
-                dataclasses.replace(left, viewport=(0, 0, edge, height)),
-                dataclasses.replace(right, viewport=(edge, 0, width - edge, height)),
-            ]
-            images.append(engine.render_with_shares(camera, moved))
-            assert engine.last_timings.workers[1].roi_pixels > 0
-        with pytest.raises(
-            ValueError, match="copies pixels"
-        ):  # overlapping tiles have no depth to compose by
-            engine.render_with_shares(camera, [dataclasses.replace(left, viewport=(0, 0, 60, height)), right])
-        engine.render(camera)
+    engine = engine_shelf.get("2d-2", lambda: Engine(config, model, size=SIZE), strategy)
+    plan, settings = engine.plan, engine.settings
+    left, right = plan.shares
+    assert left.viewport == (0, 0, width // 2, height)
+    images = []
+    for edge in (29, 71, 1):
+        moved = [
+            dataclasses.replace(left, viewport=(0, 0, edge, height)),
+            dataclasses.replace(right, viewport=(edge, 0, width - edge, height)),
+        ]
+        images.append(engine.render_with_shares(camera, moved))
+        assert engine.last_timings.workers[1].roi_pixels > 0
+    with pytest.raises(ValueError, match="copies pixels"):  # overlapping tiles have no depth to compose by
+        engine.render_with_shares(camera, [dataclasses.replace(left, viewport=(0, 0, 60, height)), right])
+    engine.render(camera)
     reference = render_reference(plan, model.tree, camera, settings, ctx=gl)
     for image in images:
         np.testing.assert_array_equal(image, reference)  # 2D tiles are exact wherever the edge lies
@@ -298,10 +304,8 @@ def test_a_plan_that_does_not_fit_in_memory_is_refused_before_starting(model, mo
     Engine(resolve_config("db-2"), model, size=(64, 48)).close()  # a small frame still fits
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-def test_the_engine_runs_on_the_transport_it_is_given(strategy, model, camera, gl):
-    # a second transport (MPI later) plugs in without touching the engine: everything the engine
-    # and its supervisor say to workers and hear back goes through the Transport interface
+def recording_transport():
+    """A local transport that records the type of every message it sends and receives, by worker."""
     from parrender.parallel.transport.local import LocalTransport
 
     class Recording(LocalTransport):
@@ -318,7 +322,14 @@ def test_the_engine_runs_on_the_transport_it_is_given(strategy, model, camera, g
             self.received += [(e.index, type(getattr(e, "message", e)).__name__) for e in events]
             return events
 
-    transport = Recording()
+    return Recording()
+
+
+@pytest.mark.parametrize("strategy", COMPOSITING)
+def test_the_engine_runs_on_the_transport_it_is_given(strategy, model, camera, gl):
+    # a second transport (MPI later) plugs in without touching the engine: everything the engine
+    # and its supervisor say to workers and hear back goes through the Transport interface
+    transport = recording_transport()
     config = with_strategy(load_config(shipped_config_dir() / "db-2.toml"), strategy)
     with Engine(config, model, size=SIZE, transport=transport) as engine:
         assert engine.transport is transport
@@ -331,3 +342,68 @@ def test_the_engine_runs_on_the_transport_it_is_given(strategy, model, camera, g
     assert sorted(draws) == sorted([(i, "Draw") for i in range(2)] * 3)
     assert sum(r[1] == "Drawn" for r in transport.received) == 6
     assert sum(r[1] == "Ready" for r in transport.received) == 2
+
+
+def fresh_frames(config, model, camera, frames: int = 1) -> dict[str, list[np.ndarray]]:
+    """Per strategy, the first ``frames`` frames of a fresh engine (or pipeline) started with it."""
+    from parrender.parallel.pipeline import open_engine
+
+    fresh = {}
+    for strategy in COMPOSITING:
+        with open_engine(with_strategy(config, strategy), model, size=SIZE) as engine:
+            fresh[strategy] = [engine.render(camera) for _ in range(frames)]
+    return fresh
+
+
+def test_switching_strategy_between_frames_gives_a_fresh_engines_frames(model, camera):
+    from parrender.errors import ConfigError
+    from parrender.parallel.engine import EngineError
+
+    config = load_config(shipped_config_dir() / "db-2.toml")  # depth-composited
+    fresh = fresh_frames(config, model, camera)
+    transport = recording_transport()
+    with Engine(config, model, size=SIZE, transport=transport) as engine:
+        pids = [info["pid"] for info in engine.worker_info]
+        workers = engine.plan.worker_count
+        # every strategy after every other one, and after itself
+        for strategy in [*COMPOSITING, *reversed(COMPOSITING), COMPOSITING[0]]:
+            engine.use_strategy(strategy)
+            sent = len(transport.sent)
+            image = engine.render(camera)
+            np.testing.assert_array_equal(image, fresh[strategy][0], err_msg=f"switched to {strategy}")
+            rounds = sum(kind == "Composite" for _, kind in transport.sent[sent:])
+            # the switch took: direct send gives every worker its band to composite, serial none
+            assert rounds == (workers if strategy == "direct-send" else 0), (strategy, rounds)
+        with pytest.raises(ConfigError, match="must be one of 'serial', 'direct-send', got 'binary-swap'"):
+            engine.use_strategy("binary-swap")
+        engine.submit(camera)
+        with pytest.raises(EngineError, match="in flight"):
+            engine.use_strategy(COMPOSITING[1])
+        engine.collect()
+        assert engine.strategy.name == COMPOSITING[0]  # the refusals kept it
+        assert engine.restarts == 0 and [info["pid"] for info in engine.worker_info] == pids
+
+
+def test_a_pipeline_switches_every_phase_between_frames(model, camera):
+    from parrender.errors import ConfigError
+    from parrender.parallel.engine import EngineError
+    from parrender.parallel.pipeline import open_engine
+
+    config = load_config(shipped_config_dir() / "dplex-2.toml")
+    fresh = fresh_frames(config, model, camera, frames=2)  # a frame of each phase
+    with open_engine(config, model, size=SIZE) as pipeline:
+        for strategy in [*COMPOSITING, *reversed(COMPOSITING)]:
+            pipeline.use_strategy(strategy)
+            assert [e.strategy.name for e in pipeline.engines] == [strategy] * len(pipeline.engines)
+            for phase, expected in enumerate(fresh[strategy]):
+                np.testing.assert_array_equal(
+                    pipeline.render(camera), expected, err_msg=f"{strategy} {phase}"
+                )
+        with pytest.raises(ConfigError, match="got 'binary-swap'"):
+            pipeline.use_strategy("binary-swap")
+        assert [e.strategy.name for e in pipeline.engines] == [COMPOSITING[0]] * len(pipeline.engines)
+        pipeline.submit(camera)
+        with pytest.raises(EngineError, match="in flight"):
+            pipeline.use_strategy(COMPOSITING[1])
+        pipeline.collect()
+        assert pipeline.restarts == 0

@@ -40,10 +40,6 @@ def camera():
     return spin_camera(25)
 
 
-def with_strategy(config, strategy: str):
-    return dataclasses.replace(config, engine=dataclasses.replace(config.engine, compositing=strategy))
-
-
 def test_the_cut_coarsens_this_view(model, camera, gl):
     from parrender.render.single import render_frame
 
@@ -52,16 +48,19 @@ def test_the_cut_coarsens_this_view(model, camera, gl):
     assert frame.result.triangle_count < model.tree.triangle_count // 2
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_shipped_config_with_lod_matches_reference(path, strategy, model, camera, gl):
+@pytest.mark.parametrize(
+    "path, strategy", [pytest.param(p, s, id=f"{p.stem}-{s}") for p in SHIPPED for s in COMPOSITING]
+)
+def test_shipped_config_with_lod_matches_reference(path, strategy, model, camera, gl, engine_shelf):
     from parrender.parallel.pipeline import open_engine
 
-    config = with_strategy(load_config(path), strategy)
-    with open_engine(config, model, size=SIZE, settings=LOD) as engine:
-        image = engine.render(camera)
-        plan = engine.plan
-        settings = engine.settings
+    config = load_config(path)
+    # one engine per config, switched to each strategy (tests/test_engine.py pins a switched engine's
+    # frames to a fresh engine's)
+    engine = engine_shelf.get(path, lambda: open_engine(config, model, size=SIZE, settings=LOD), strategy)
+    image = engine.render(camera)
+    plan = engine.plan
+    settings = engine.settings
     assert settings.lod_error == LOD.lod_error
     reference = render_reference(plan, model.tree, camera, settings, eye_base=config.eye_base, ctx=gl)
     diff = image_error(image, reference)

@@ -347,22 +347,22 @@ def test_pixel_compound_is_the_single_context_image_bit_for_bit(kernel, size, mo
     assert (image[..., :3].max(axis=2) > 0).mean() > 0.05, "something was drawn"
 
 
-@pytest.mark.parametrize("strategy", COMPOSITING)
-@pytest.mark.parametrize("name", ["pixel-2", "2d-pixel-4"])
-def test_shipped_pixel_configs_bit_for_bit_with_every_strategy(name, strategy, model, camera, gl):
-    config = load_config(shipped_config_dir() / f"{name}.toml")
-    image, reference, _ = _render_config(config, strategy, model, camera, gl, (83, 57))
-    assert np.array_equal(image, reference)
-
-
-def _render_config(config, strategy, model, camera, gl, size):
+@pytest.mark.parametrize(
+    "name, strategy",
+    [pytest.param(n, s, id=f"{n}-{s}") for n in ("pixel-2", "2d-pixel-4") for s in COMPOSITING],
+)
+def test_shipped_pixel_configs_bit_for_bit_with_every_strategy(
+    name, strategy, model, camera, gl, engine_shelf
+):
     from parrender.parallel.engine import Engine, render_reference
 
-    config = dataclasses.replace(config, engine=dataclasses.replace(config.engine, compositing=strategy))
-    with Engine(config, model, size=size) as engine:
-        image = engine.render(camera)
-        plan, settings = engine.plan, engine.settings
-    return image, render_reference(plan, model.tree, camera, settings, ctx=gl), plan
+    config = load_config(shipped_config_dir() / f"{name}.toml")
+    size = (83, 57)
+    # one engine per config, switched to each strategy (test_engine pins a switch to a fresh engine)
+    engine = engine_shelf.get(name, lambda: Engine(config, model, size=size), strategy)
+    image = engine.render(camera)
+    reference = render_reference(engine.plan, model.tree, camera, engine.settings, ctx=gl)
+    assert np.array_equal(image, reference)
 
 
 @pytest.mark.parametrize("depth_transfer", ["float32", "unorm16"])

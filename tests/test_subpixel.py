@@ -121,11 +121,14 @@ def render(config, model, camera, size, strategy):
 
 
 @pytest.mark.parametrize("strategy", COMPOSITING)
-def test_subpixel_4_is_the_average_of_the_jittered_frames(strategy, model, camera, gl):
+def test_subpixel_4_is_the_average_of_the_jittered_frames(strategy, model, camera, gl, engine_shelf):
+    from parrender.parallel.engine import Engine
+
     size = (83, 59)
-    image, settings = render(
-        load_config(shipped_config_dir() / "subpixel-4.toml"), model, camera, size, strategy
-    )
+    config = load_config(shipped_config_dir() / "subpixel-4.toml")
+    # one engine, switched to each strategy (test_engine pins a switch to a fresh engine's frames)
+    engine = engine_shelf.get("subpixel-4", lambda: Engine(config, model, size=size), strategy)
+    image, settings = engine.render(camera), engine.settings
     expected = jittered_average(model, camera, gl, size, 4, settings)
     assert np.array_equal(image, expected)
     # and it is anti-aliased: not the centre sample's frame

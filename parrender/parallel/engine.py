@@ -21,7 +21,8 @@ and every task's share of the frame (``render_with_shares`` moves shares between
 load balancer would, without restarting anyone). It then waits for every worker's reply, and the
 compositing strategy (``parallel.compositing``) says who composites which output rows: the master
 (``serial``), each worker its own band (``direct-send``), through the same kernel. The engine never
-asks which strategy or which decomposition mode it runs.
+asks which strategy or which decomposition mode it runs. The strategy is consulted per frame, so
+``use_strategy`` switches it between frames without restarting anyone.
 
 The parts: ``transport.local`` starts the workers and owns the shared memory; ``supervisor`` holds
 the failure policy (the config's ``on_worker_failure``: fail, or restart a worker and redo its part
@@ -75,6 +76,7 @@ from parrender.config import Config, ConfigError
 from parrender.decomp.compound import Plan, compile_plan, rescale_shares, scaled_size, upscale_pairs
 from parrender.decomp.share import CompositeOp
 from parrender.parallel.compositing.registry import STRATEGIES
+from parrender.parallel.compositing.strategy import CompositingStrategy
 from parrender.parallel.compositing.tables import FrameComposite
 from parrender.parallel.messages import Composite, Composited, Draw, Drawn, Ping, Pong
 from parrender.parallel.pixels import color_pixel
@@ -212,12 +214,7 @@ class Engine:
         # unless resolution_scale shrinks it and an upscaling pass joins the two (see _upscale).
         self.output_plan: Plan = plan if plan is not None else compile_plan(config, size)
         self.depth_dtype = _depth_slot_dtype(config)
-        if config.engine.compositing not in STRATEGIES:
-            raise ConfigError(
-                f"{config.source}: engine.compositing: must be one of "
-                f"{', '.join(repr(c) for c in STRATEGIES)}, got {config.engine.compositing!r}"
-            )
-        self.strategy = STRATEGIES[config.engine.compositing]
+        self.strategy: CompositingStrategy = _strategy_named(config.engine.compositing, config.source)
         self.settings = config.render.apply(settings or RenderSettings())
         self.background = color_pixel(getattr(self.settings, "background", (0.0, 0.0, 0.0, 1.0)))
         balance = config.balance
@@ -451,6 +448,21 @@ class Engine:
         self.upscaling = plan.output_size != self.output_plan.output_size
         self._base = self._sized[plan.output_size].jobs
         self._moved = None
+
+    def use_strategy(self, name: str) -> None:
+        """Composite the frames from the next one on with the strategy ``name`` (a key of
+        ``compositing.registry.STRATEGIES``); the workers keep running.
+
+        The strategy only says who composites which output rows, and the workers composite whatever
+        rows a frame's ``Composite`` message gives them, so nothing restarts: a frame after the
+        switch has the pixels a fresh engine started with that strategy gives. ``ConfigError`` for
+        an unknown name and ``EngineError`` while a frame is in flight (its compositing was
+        settled when it was submitted); either way the engine keeps its strategy and runs on.
+        """
+        strategy = _strategy_named(name, "use_strategy")
+        if self._pending is not None:
+            raise EngineError("a frame is in flight: collect() it before switching the strategy")
+        self.strategy = strategy
 
     def freeze_balance(self, frozen: bool = True) -> None:
         """Hold the balanced shares and the DFR scale where they are (``frozen``) or let them move again."""
@@ -693,6 +705,16 @@ def _check_footprint(plan: Plan, layout: BufferLayout) -> None:
             f"framebuffer and {MEMORY_PER_WORKER_BYTES / 2**20:.0f} MiB of process per worker); "
             f"this machine has {available / 2**30:,.1f} GiB available"
         )
+
+
+def _strategy_named(name: str, where: str) -> CompositingStrategy:
+    """The registered compositing strategy ``name``, or a one-line ``ConfigError`` that starts with ``where``."""
+    if name not in STRATEGIES:
+        raise ConfigError(
+            f"{where}: engine.compositing: must be one of "
+            f"{', '.join(repr(c) for c in STRATEGIES)}, got {name!r}"
+        )
+    return STRATEGIES[name]
 
 
 def _depth_slot_dtype(config: Config) -> str:

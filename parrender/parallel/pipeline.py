@@ -239,6 +239,16 @@ class Pipeline:
         if self.pacer is not None:
             self.pacer.frozen = frozen
 
+    def use_strategy(self, name: str) -> None:
+        """Composite every child's frames from the next submitted one on with the strategy ``name``
+        (``Engine.use_strategy``). ``EngineError`` while frames are in flight; every child keeps its
+        strategy then, and for an unknown name (``ConfigError``)."""
+        self._check_open()
+        if self._queue:
+            raise EngineError("frames are in flight: collect() them before switching the strategy")
+        for engine in self.engines:
+            engine.use_strategy(name)  # the first refuses an unknown name before any child has switched
+
     def ping(self, rounds: int = 100) -> list[float]:
         """Round-trip times (s) to every worker of every child, the children one after the other."""
         self._check_open()
