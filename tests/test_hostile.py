@@ -270,12 +270,28 @@ def _rebuilt(ply: Path, reference, match: str = "rebuilding", **kwargs):
     return m
 
 
+def _after_the_file_clock_passes(path: Path) -> None:
+    """Return once a file written beside ``path`` gets a later ctime than ``path`` has.
+
+    File times come from the kernel's coarse clock: an edit within the tick of the rebuild that was
+    just stamped would keep its ctime (the verification stamp's known blind spot,
+    docs/reliability-files.md). A fixed sleep is not enough on a VM whose clock ticks late under
+    load, so this watches the clock that stamps the files."""
+    stamped = path.stat().st_ctime_ns
+    probe = path.with_name(path.name + ".clock-probe")
+    deadline = time.monotonic() + 10.0
+    try:
+        while True:
+            probe.write_bytes(b"")
+            if probe.stat().st_ctime_ns > stamped or time.monotonic() > deadline:
+                return
+            time.sleep(0.005)
+    finally:
+        probe.unlink(missing_ok=True)
+
+
 def _flip(path: Path, offset: int, restore_mtime: bool = False) -> None:
-    # File times come from the kernel's coarse clock (one tick, at most 10 ms): an edit within the
-    # tick of the rebuild that was just stamped would keep its ctime, so let the tick pass first.
-    # A file edited in place within one tick of its verification is the verification stamp's known
-    # blind spot (docs/reliability-files.md).
-    time.sleep(0.02)
+    _after_the_file_clock_passes(path)
     st = path.stat()
     with open(path, "r+b") as f:
         f.seek(offset)
