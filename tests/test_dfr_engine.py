@@ -21,7 +21,7 @@ from parrender.decomp.compound import compile_plan, rescale_shares, scaled_size,
 SIZE = (128, 96)
 FRAMES = 8
 UNREACHABLE_FPS = 1e6  # no frame of any size runs a microsecond
-EASY_FPS = 0.5  # every frame here runs far faster than two seconds
+EASY_FPS = 0.001  # every frame here runs far faster than 1,000 s, a cold cache's kernel compiles included
 
 
 def dfr_config(name: str, target_fps: float, mode: str = "none", **engine):
