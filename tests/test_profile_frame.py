@@ -30,7 +30,7 @@ def profile(tmp_path_factory, egl_module):
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp / "cache"))
     proc = subprocess.run(
         [sys.executable, str(SCRIPT), str(mesh), "--size", "160x90", "--frames", "2", "--warmup", "1",
-         "--targets", ",".join(targets), "--peer", str(PEER), "--json", str(out)],
+         "--targets", ",".join(targets), *(["--peer", str(PEER)] if PEER.is_file() else []), "--json", str(out)],
         capture_output=True, text=True, env=env, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr

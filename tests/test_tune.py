@@ -14,7 +14,7 @@ from parrender.measure import tune
 
 MODEL = "synth:sphere:2000"
 SIZE = "64x48"
-BUDGET = "12"
+BUDGET = "30"  # seconds of wall time: the probe alone can take 10 s on a cold numba cache
 
 
 @pytest.fixture(autouse=True)
