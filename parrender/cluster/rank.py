@@ -116,6 +116,23 @@ class RankLoop:
         self.terminated = False  # SIGTERM reached this rank, or (rank 0) another rank said so
 
     # -- failure ---------------------------------------------------------------------------------
+
+    @classmethod
+    def for_setup(cls, config, setup) -> RankLoop:
+        """The loop of a started rank (``cluster.launch.ClusterSetup``) under ``config``: its timeouts,
+        and on rank 0 the load equalizer between ranks where a compound balances."""
+        from parrender.cluster.balance import balancer_for
+
+        return cls(
+            setup.comm,
+            setup.renderer,
+            setup.strategy,
+            setup.options,
+            config.cluster.frame_timeout_s,
+            config.engine.startup_timeout_s,
+            balancer=balancer_for(config, setup),
+        )
+
     def fail(self, message: str, code: int = FAILED_EXIT) -> None:
         """Stop this rank's part, then end every rank with ``code`` after printing ``message``."""
         say("abort")  # first: the watcher then knows that the ranks ending after this are hydra's cleanup

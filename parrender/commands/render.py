@@ -232,7 +232,6 @@ def _render_across_ranks(args, config, camera_path) -> int:
 
     import numpy as np
 
-    from parrender.cluster.balance import balancer_for
     from parrender.cluster.launch import started
     from parrender.cluster.rank import INTERRUPTED_EXIT, RankLoop
     from parrender.decomp.compound import output_size
@@ -255,25 +254,14 @@ def _render_across_ranks(args, config, camera_path) -> int:
 
     size = output_size(config, args.size)
     with started(config, size, settings, load) as setup:
-        balancer = balancer_for(
-            config, setup
-        )  # the load equalizer between ranks settles first, as the engine's
-        loop = RankLoop(
-            setup.comm,
-            setup.renderer,
-            setup.strategy,
-            setup.options,
-            config.cluster.frame_timeout_s,
-            config.engine.startup_timeout_s,
-            balancer=balancer,
-        )
+        loop = RankLoop.for_setup(config, setup)  # its load equalizer settles first, as the engine's
         if setup.comm.rank != 0:
             return loop.follow()
         camera = camera_from_args(args, setup.model.tree, camera_path)
         frames = []
         run = loop.drive(
             1,
-            BALANCE_SETTLE_FRAMES if balancer is not None else 0,
+            BALANCE_SETTLE_FRAMES if loop.balancer is not None else 0,
             lambda index: camera,
             on_image=lambda index, image: frames.append(image.copy()),
         )

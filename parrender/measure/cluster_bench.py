@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from parrender.cluster.balance import balancer_for, imbalance, share_json
+from parrender.cluster.balance import imbalance, share_json
 from parrender.cluster.launch import ClusterSetup
 from parrender.measure.run import machine_info, plain
 from parrender.measure.summary import stats_ms
@@ -496,15 +496,7 @@ def run_cluster_bench(request: BenchRequest) -> int:
 def _loop(config, setup):
     from parrender.cluster.rank import RankLoop
 
-    return RankLoop(
-        setup.comm,
-        setup.renderer,
-        setup.strategy,
-        setup.options,
-        config.cluster.frame_timeout_s,
-        config.engine.startup_timeout_s,
-        balancer=balancer_for(config, setup),
-    )
+    return RankLoop.for_setup(config, setup)
 
 
 def _follow_rounds(config, setup) -> int:

@@ -165,29 +165,16 @@ def _box_against_planes(planes, node_lo, node_hi, node, eps):
     along a plane's normal decides "outside", the nearest one "partly inside"."""
     fully = True
     for p in range(6):
-        a = planes[p, 0]
-        b = planes[p, 1]
-        c = planes[p, 2]
         far_d = planes[p, 3]
         near_d = planes[p, 3]
-        if a >= 0.0:
-            far_d += a * node_hi[node, 0]
-            near_d += a * node_lo[node, 0]
-        else:
-            far_d += a * node_lo[node, 0]
-            near_d += a * node_hi[node, 0]
-        if b >= 0.0:
-            far_d += b * node_hi[node, 1]
-            near_d += b * node_lo[node, 1]
-        else:
-            far_d += b * node_lo[node, 1]
-            near_d += b * node_hi[node, 1]
-        if c >= 0.0:
-            far_d += c * node_hi[node, 2]
-            near_d += c * node_lo[node, 2]
-        else:
-            far_d += c * node_lo[node, 2]
-            near_d += c * node_hi[node, 2]
+        for axis in range(3):
+            a = planes[p, axis]
+            if a >= 0.0:
+                far_d += a * node_hi[node, axis]
+                near_d += a * node_lo[node, axis]
+            else:
+                far_d += a * node_lo[node, axis]
+                near_d += a * node_hi[node, axis]
         if far_d < -eps:
             return True, False
         if near_d < eps:
