@@ -12,9 +12,10 @@ import pytest
 from conftest import cached_model
 
 from parrender.config import load_config, shipped_config_dir
+from parrender.mesh.tree import node_depths
 from parrender.render.camera import frame_matrices
 from parrender.render.culling import LodCut, cull, screen_roi_arrays
-from parrender.render.levels import LEVEL_PALETTE, node_depths
+from parrender.render.levels import LEVEL_PALETTE
 from parrender.render.renderer import RenderSettings
 
 SIZE = (96, 64)

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .tree import MAX_LEAF_VERTICES, KdTree
+from .tree import MAX_LEAF_VERTICES, KdTree, node_depths
 
 LOD_ARRAY_FIELDS = (
     "node_error", "node_lod_vertex_start", "node_lod_vertex_count", "node_lod_index_start",
@@ -210,10 +210,7 @@ def build_lod(tree: KdTree, threads: int | None = None, *, normal_weight: float 
     n = tree.node_count
     cap = int(tree.params.max_leaf_triangles)
     left, right = np.asarray(tree.node_left), np.asarray(tree.node_right)
-    depth = np.zeros(n, dtype=np.int32)
-    for node in range(n):  # preorder: a parent before its children (O(nodes), a few thousand at most)
-        if left[node] >= 0:
-            depth[left[node]] = depth[right[node]] = depth[node] + 1
+    depth = node_depths(tree.node_end)
     ids = _vertex_ids(tree)
     geo: dict[int, _NodeGeometry] = {}
     leaf_of_node = {int(nd): i for i, nd in enumerate(np.asarray(tree.leaf_node))}
@@ -275,12 +272,7 @@ def level_table(tree: KdTree) -> list[dict]:
     largest error there (normalized units). Empty for a tree without the hierarchy."""
     if tree.node_error is None:
         return []
-    n = tree.node_count
-    left, right = np.asarray(tree.node_left), np.asarray(tree.node_right)
-    depth = np.zeros(n, dtype=np.int32)
-    for node in range(n):
-        if left[node] >= 0:
-            depth[left[node]] = depth[right[node]] = depth[node] + 1
+    depth = node_depths(tree.node_end)
     tris = np.asarray(tree.node_lod_index_count, np.int64) // 3
     leaf_tris = np.asarray(tree.leaf_index_count, np.int64) // 3
     tris[np.asarray(tree.leaf_node)] = leaf_tris

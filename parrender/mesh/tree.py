@@ -169,12 +169,7 @@ class KdTree:
 
     def depth(self) -> int:
         """Depth of the tree (a single leaf has depth 0)."""
-        depth = np.zeros(self.node_count, dtype=np.int32)
-        for node in range(self.node_count):  # preorder: parents come before children
-            for child in (self.node_left[node], self.node_right[node]):
-                if child >= 0:
-                    depth[child] = depth[node] + 1
-        return int(depth.max()) if self.node_count else 0
+        return int(node_depths(self.node_end).max()) if self.node_count else 0
 
     def leaf_block(self, db_range: tuple[float, float]) -> tuple[int, int]:
         """The contiguous leaf block ``[first, end)`` a DB range draws: leaves whose range start lies
@@ -206,3 +201,18 @@ def leaf_block(leaf_starts: np.ndarray, db_range: tuple[float, float]) -> tuple[
         int(np.searchsorted(leaf_starts, db_range[1], side="left")) if db_range[1] < 1.0 else len(leaf_starts)
     )
     return first, max(first, end)
+
+
+def node_depths(node_end) -> np.ndarray:
+    """(n,) int32: every node's depth (0 for the root) from the preorder subtree ends ``node_end``.
+
+    In preorder node ``j`` lies under node ``i`` exactly when ``i < j < node_end[i]``, so a node's
+    depth counts the intervals ``(i, node_end[i])`` that hold it: one +1 at ``i + 1`` and one -1 at
+    ``node_end[i]`` per node, summed up (a leaf's interval is empty and adds nothing).
+    """
+    ends = np.asarray(node_end, dtype=np.int64)
+    n = ends.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int32)
+    delta = np.bincount(np.arange(1, n + 1), minlength=n + 1) - np.bincount(ends, minlength=n + 1)
+    return np.cumsum(delta[:n]).astype(np.int32)

@@ -57,21 +57,6 @@ def hex_color(rgb) -> str:
     return "#" + "".join(f"{round(float(c) * 255):02x}" for c in rgb[:3])
 
 
-def node_depths(node_end) -> np.ndarray:
-    """(n,) int32: every node's depth (0 for the root) from the preorder subtree ends ``node_end``.
-
-    In preorder node ``j`` lies under node ``i`` exactly when ``i < j < node_end[i]``, so a node's
-    depth counts the intervals ``(i, node_end[i])`` that hold it: one +1 at ``i + 1`` and one -1 at
-    ``node_end[i]`` per node, summed up (a leaf's interval is empty and adds nothing).
-    """
-    ends = np.asarray(node_end, dtype=np.int64)
-    n = ends.shape[0]
-    if n == 0:
-        return np.zeros(0, dtype=np.int32)
-    delta = np.bincount(np.arange(1, n + 1), minlength=n + 1) - np.bincount(ends, minlength=n + 1)
-    return np.cumsum(delta[:n]).astype(np.int32)
-
-
 def level_counts(item_depth: np.ndarray, item_triangles: np.ndarray, ids: np.ndarray, levels: int):
     """(nodes, triangles) per level, each a tuple of ``levels`` ints, of the draw items ``ids``
     (``item_depth`` and ``item_triangles`` indexed by item id)."""

@@ -55,11 +55,12 @@ import numpy as np
 
 from parrender import knobs
 from parrender.mesh.lod import draw_geometry, draw_geometry_sizes
+from parrender.mesh.tree import node_depths
 
 from .camera import FrameMatrices
 from .context import make_current, raw_gl
 from .culling import CullResult, LodCut, SmallFeatureTest, cull_arrays, item_nodes, screen_roi_arrays
-from .levels import level_colors, level_counts, node_depths
+from .levels import level_colors, level_counts
 from .quantize import (
     OCT_MAX,
     encode_octahedral,
