@@ -15,6 +15,7 @@ import re
 import signal
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -604,6 +605,31 @@ def test_stop_signal_while_workers_start_is_quiet(egl, cache_dir, sig, code, wor
         assert proc.returncode == code, err
         assert "Traceback" not in err and "KeyboardInterrupt" not in err and "error" not in err, err
         assert err.strip().splitlines()[-1] == f"parrender: {word}", err
+
+
+def test_the_first_worker_of_a_process_starts_with_the_stop_signals_blocked():
+    # multiprocessing's resource tracker is launched by the first spawn start of a process and then
+    # unblocks SIGINT and SIGTERM in the launching thread: started inside the block, it left the
+    # first worker's interpreter open to a Ctrl-C before worker_main could set the signals aside
+    # ("Fatal Python error: init_sys_streams ... KeyboardInterrupt" in a bench's stderr)
+    code = textwrap.dedent(
+        """
+        import multiprocessing, signal, time
+        from parrender.parallel.transport.local import _stop_signals_blocked_in_children
+
+        process = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(60,), daemon=True)
+        with _stop_signals_blocked_in_children():
+            process.start()
+        status = open(f"/proc/{process.pid}/status").read()
+        process.kill()
+        process.join()
+        blocked = int(next(line for line in status.splitlines() if line.startswith("SigBlk:")).split()[1], 16)
+        print(sorted(int(s) for s in (signal.SIGINT, signal.SIGTERM) if blocked >> (s - 1) & 1))
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[0] == f"[{int(signal.SIGINT)}, {int(signal.SIGTERM)}]", proc.stdout
 
 
 def test_a_group_kill_leaves_no_shared_memory(egl, cache_dir, model):

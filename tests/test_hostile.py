@@ -291,6 +291,11 @@ def _after_the_file_clock_passes(path: Path) -> None:
 
 
 def _flip(path: Path, offset: int, restore_mtime: bool = False) -> None:
+    """XOR one byte of ``path`` in place, leaving it with a ctime other than the one it had.
+
+    The ctime is what the verification stamp trusts; the edit itself is what is under test, so where
+    the kernel's clock has not moved past the old ctime (a blind spot of file times, not of the
+    cache), the file is touched again until its ctime differs."""
     _after_the_file_clock_passes(path)
     st = path.stat()
     with open(path, "r+b") as f:
@@ -298,8 +303,15 @@ def _flip(path: Path, offset: int, restore_mtime: bool = False) -> None:
         byte = f.read(1)[0]
         f.seek(offset)
         f.write(bytes([byte ^ 0x24]))
+    after = path.stat()
+    deadline = time.monotonic() + 10.0
+    while after.st_ctime_ns == st.st_ctime_ns and time.monotonic() < deadline:
+        time.sleep(0.005)
+        os.utime(path, ns=(after.st_atime_ns, after.st_mtime_ns))  # sets the ctime to now
+        after = path.stat()
     if restore_mtime:
         os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert path.stat().st_ctime_ns != st.st_ctime_ns, f"{path}: the file clock never moved past its ctime"
 
 
 def _regions(path: Path) -> dict[str, int]:
@@ -331,7 +343,10 @@ def test_flipped_byte_in_every_region_rebuilds(ply):
         # the stamp recorded by the previous (re)build trusts this exact file: an in-place edit
         # changes its ctime, so "auto" verifies fully again, even with the mtime put back
         _flip(model.cache_path_for(ply), offset, restore_mtime=where == "array positions")
-        _rebuilt(ply, reference)
+        try:
+            _rebuilt(ply, reference)
+        except (AssertionError, pytest.fail.Exception) as e:
+            raise AssertionError(f"byte {offset} ({where}) flipped: {e}") from e
 
 
 @pytest.mark.parametrize("where", ["prefix", "header", "data start", "arrays", "last byte", "appended"])

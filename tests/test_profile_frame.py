@@ -18,7 +18,9 @@ TRIANGLES = 4000
 
 @pytest.fixture(scope="module")
 def profile(tmp_path_factory, egl_module):
-    """The profile of a tiny sphere (the peer too where its script exists): (targets, json, stdout)."""
+    """The profile of a tiny sphere (the peer too where its script exists): (targets, json, stdout).
+
+    Without the peer script the frames are the ``--view`` spin: the peer's framing reads the script."""
     from parrender.mesh import synth
     from parrender.mesh.ply.writer import write_ply
 
@@ -30,7 +32,8 @@ def profile(tmp_path_factory, egl_module):
     env = dict(os.environ, PARRENDER_CACHE_DIR=str(tmp / "cache"))
     proc = subprocess.run(
         [sys.executable, str(SCRIPT), str(mesh), "--size", "160x90", "--frames", "2", "--warmup", "1",
-         "--targets", ",".join(targets), *(["--peer", str(PEER)] if PEER.is_file() else []), "--json", str(out)],
+         "--targets", ",".join(targets), *(["--peer", str(PEER)] if PEER.is_file() else ["--camera", "view"]),
+         "--json", str(out)],
         capture_output=True, text=True, env=env, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr

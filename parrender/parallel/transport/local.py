@@ -17,6 +17,7 @@ import signal
 import threading
 import time
 import weakref
+from multiprocessing import resource_tracker
 from multiprocessing.connection import wait
 
 from parrender.parallel.messages import Stop
@@ -147,7 +148,13 @@ def _stop_signals_blocked_in_children():
     moments either: ``Process.start`` writes the child's pickled spec, and a write cut short makes
     the child die on a truncated pickle. Another thread of the master can still take a signal, so
     in the main thread one is recorded and raised again once the child has its spec.
+
+    multiprocessing's resource tracker is started first, outside the block: a spawn start launches
+    it when it is not yet running, and it unblocks both signals in the calling thread afterwards
+    (``SIG_UNBLOCK``, not the previous mask), which let the first worker of a process start with
+    them deliverable.
     """
+    resource_tracker.ensure_running()
     main = threading.current_thread() is threading.main_thread()
     deferred: list[int] = []
     previous = (
