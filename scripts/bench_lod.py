@@ -17,9 +17,14 @@ one context (the reference every decomposition must match): the share of pixels 
 in a channel (IceT's rule allows 0.1 %), PSNR, and holes: background pixels more than 2 pixels
 inside the full-detail silhouette.
 
-``--path`` also walks a camera path (every ``--path-step``-th frame) at each error value: per
-frame the error figures and the single-context FPS; it prints the worst frame and the slowest
-frame's FPS as a share of the first (whole-model) frame's.
+``--path`` also walks a camera path (every ``--path-step``-th frame) at each error value, once per
+round: per frame the error figures and the single-context FPS (the median over the rounds); it
+prints the worst frame and the slowest frame's FPS as a share of the first (whole-model) frame's.
+
+``--against OTHER`` (single context) also renders OTHER's default view in every round, right after
+MODEL's, at each value, and prints MODEL's FPS as a share of OTHER's (median of per-round ratios):
+``synth:asteroid:20000000 --against synth:asteroid:1000000`` asks whether the frame's cost follows
+the screen or the model.
 """
 
 from __future__ import annotations
@@ -237,6 +242,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--path", default=None, help="a camera path to walk (single context)")
     ap.add_argument("--path-step", type=int, default=10)
+    ap.add_argument(
+        "--against", default=None, help="a second model whose FPS each round is held against (single)"
+    )
     ap.add_argument("--json", default=None)
     ap.add_argument(
         "--survey",
@@ -279,6 +287,13 @@ def main() -> int:
     out: dict = {"model": model.name, "size": size, "runs": {}}
 
     single = SingleRun(model, size, values)
+    other = None
+    if args.against:
+        other_model = load_model(args.against)
+        other_camera = spin_camera(0, distance=fit_distance(other_model.tree, w / h))
+        other = SingleRun(other_model, size, values)
+        print(f"against {other_model.name}: {other_model.tree.triangle_count} triangles", flush=True)
+        against: dict = {e: [] for e in values}
     ref_color, ref_depth, ref_res = single.frame(0.0, camera)
     ref_bg = ref_depth >= 1.0
     for run_name in args.runs.split(","):
@@ -308,6 +323,11 @@ def main() -> int:
                     fps[e].append(f)
                     ratios[e].append(f / base)
                     line.append(f"lod {e:g} {f:.2f} FPS ({f / base:.2f}x)")
+                if other is not None and run is single:
+                    for e in values:
+                        f = other.fps(e, other_camera, args.frames)
+                        against[e].append(fps[e][-1] / f)
+                        line.append(f"{args.against} lod {e:g} {f:.2f} FPS")
                 print(f"{run_name} " + ", ".join(line), flush=True)
             result = {}
             for e in errors:
@@ -324,6 +344,12 @@ def main() -> int:
                 q = quality[0.0]
                 print(f"{run_name} lod 0 against one context: {100 * q['off']:.3f}% off, {q['holes']} holes")
             result[0.0] = {"fps_median": statistics.median(fps[0.0]), "triangles": ref_res.triangle_count}
+            if other is not None and run is single:
+                for e in values:
+                    share = statistics.median(against[e])
+                    result[e]["fps_share_of_against"] = share
+                    print(f"single lod {e:g}: {share:.2f}x the FPS of {args.against} at lod {e:g} "
+                          f"(median of {args.rounds} per-round ratios)", flush=True)  # fmt: skip
             out["runs"][run_name] = {str(k): v for k, v in result.items()}
         finally:
             if run is not single:
@@ -332,17 +358,27 @@ def main() -> int:
     if args.path:
         path = load_camera_path(args.path)
         rows = []
-        for frame in range(0, path.loop_frames + 1, max(1, args.path_step)):
+        frames = list(range(0, path.loop_frames + 1, max(1, args.path_step)))
+        for frame in frames:
             cam = path.camera_at(frame)
             ref_c, ref_d, ref_r = single.frame(0.0, cam)
-            row = {"frame": frame, "fps": {0.0: single.fps(0.0, cam, max(1, args.frames // 2))},
-                   "triangles": {0.0: ref_r.triangle_count}}  # fmt: skip
+            row = {"frame": frame, "fps": {}, "triangles": {0.0: ref_r.triangle_count}}
             for e in errors:
                 c, d, r = single.frame(e, cam)
                 row[e] = image_figures(c, ref_c, ref_d >= 1.0, d >= 1.0)
-                row["fps"][e] = single.fps(e, cam, max(1, args.frames // 2))
                 row["triangles"][e] = r.triangle_count
             rows.append(row)
+        # the FPS of each frame and value is the median over rounds, each round walking the whole
+        # path (A B A B over the values at every frame), so one slow second cannot make a frame slow
+        samples = {(i, e): [] for i in range(len(rows)) for e in values}
+        for _ in range(args.rounds):
+            for i, frame in enumerate(frames):
+                cam = path.camera_at(frame)
+                for e in values:
+                    samples[i, e].append(single.fps(e, cam, max(1, args.frames // 2)))
+        for i, row in enumerate(rows):
+            row["fps"] = {e: statistics.median(samples[i, e]) for e in values}
+            frame = row["frame"]
             print(f"path frame {frame}: " + ", ".join(
                 f"lod {e:g} {row['fps'][e]:.2f} FPS {row['triangles'][e]} tris"
                 + (f" off {100 * row[e]['off']:.3f}% PSNR {row[e]['psnr']:.1f} holes {row[e]['holes']}" if e else "")
@@ -356,6 +392,8 @@ def main() -> int:
                   f"{holes}; slowest frame {slowest:.2f}x the whole-model frame's FPS")  # fmt: skip
         out["path"] = [{str(k): v for k, v in r.items()} for r in rows]
     single.close()
+    if other is not None:
+        other.close()
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
     return 0
