@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -383,7 +384,15 @@ def test_bad_messages_are_dropped_and_the_server_keeps_serving(host, caplog):
     assert "not JSON" in text or "dropped" in text, text
 
 
-def test_a_flood_is_cut_by_the_rate_limit_and_logged_briefly(host, caplog):
+def test_a_flood_is_cut_by_the_rate_limit_and_logged_briefly(host, caplog, monkeypatch):
+    # A bucket that refills once in 100 s: the flood is cut after its burst however slowly this
+    # machine's one event loop sends it (at the real 300 a second, a loaded machine's ~340 messages
+    # a second let the last one through)
+    import parrender.view.server as view_server
+    from parrender.view.throttle import LOG_INTERVAL_S
+
+    monkeypatch.setattr(view_server, "RATE_PER_S", 0.01)
+    monkeypatch.setattr(view_server, "BURST", 100.0)
     server = serve(host)
     caplog.set_level(logging.WARNING, logger="parrender.view")
 
@@ -393,18 +402,19 @@ def test_a_flood_is_cut_by_the_rate_limit_and_logged_briefly(host, caplog):
             ws = await client.ws_connect("/ws")
             await next_frame(ws)
             (session,) = server.sessions
+            started = time.monotonic()
             for i in range(5000):
                 await ws.send_str(json.dumps({"type": "wheel", "dy": 1.0, "seq": i + 1}))
             await ws.send_str('{"type":"key","key":"h","seq":9999}')
             await asyncio.sleep(1.0)
-            return session.seq
+            return session.seq, time.monotonic() - started
         finally:
             await client.close()
 
-    seq = run(scenario())
-    assert seq < 5000, "some of the flood was dropped before the session"
+    seq, lasted = run(scenario())
+    assert seq <= 100, "the session saw the flood beyond its burst"
     floods = [r for r in caplog.records if "rate limit" in r.getMessage()]
-    assert 1 <= len(floods) <= 5, "the drops are logged, a line a second at most"
+    assert 1 <= len(floods) <= 1 + lasted / LOG_INTERVAL_S, "the drops are logged, a line a second at most"
 
 
 def test_the_token_is_required_on_every_request_and_origin_and_host_are_checked(host):
